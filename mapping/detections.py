@@ -1,0 +1,112 @@
+"""The Detection record: one 3D object in one frame.
+
+The same record comes from the network (through :mod:`mapping.decoding`), from fleet-side
+uploads, from KITTI label and result files, and from the landmark map's reprojected labels.
+Fields are KITTI's (camera frame, metres, radians, pixels), plus a score and optional
+uncertainties.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Detection", "as_arrays"]
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A KITTI object (15 fields) with an optional score and uncertainties.
+
+    Attributes:
+        type: class name ("Car", "Van", "Pedestrian", "DontCare", ...).
+        truncated: fraction of the object outside the image, 0..1 (-1 for DontCare).
+        occluded: 0 fully visible, 1 partly, 2 largely occluded, 3 unknown (-1 for DontCare).
+        alpha: observation angle, radians in [-π, π).
+        bbox: (x1, y1, x2, y2) 2D box in camera-2 pixels.
+        dims: (h, w, l) metres.
+        location: (x, y, z) bottom-face centre in the camera frame, metres.
+        rotation_y: heading about the camera y axis, radians in [-π, π).
+        score: confidence in [0, 1] (KITTI's 16th field), None for ground truth.
+        sigma_depth: predicted standard deviation of depth, metres (None if not predicted).
+        sigma_alpha: predicted standard deviation of alpha, radians (None if not predicted).
+        track_id: ground-truth track id (tracking labels) or landmark id (map labels).
+        extra: free-form metadata (for example the map revision a label comes from).
+    """
+
+    type: str = "Car"
+    truncated: float = 0.0
+    occluded: int = 0
+    alpha: float = 0.0
+    bbox: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    dims: tuple[float, float, float] = (1.53, 1.63, 3.88)
+    location: tuple[float, float, float] = (0.0, 0.0, 10.0)
+    rotation_y: float = 0.0
+    score: float | None = None
+    sigma_depth: float | None = None
+    sigma_alpha: float | None = None
+    track_id: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def depth(self) -> float:
+        """z of the box centre in the camera frame (KITTI's depth)."""
+        return float(self.location[2])
+
+    @property
+    def height_px(self) -> float:
+        return float(self.bbox[3] - self.bbox[1])
+
+    def with_(self, **changes: Any) -> Detection:
+        """A copy with some fields replaced."""
+        return replace(self, **changes)
+
+    def is_finite(self) -> bool:
+        values = [self.truncated, self.alpha, *self.bbox, *self.dims, *self.location]
+        values += [self.rotation_y] + [v for v in (self.score,) if v is not None]
+        return all(math.isfinite(v) for v in values)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        data = asdict(self)
+        for key in ("bbox", "dims", "location"):
+            data[key] = list(data[key])
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Detection:
+        data = dict(data)
+        for key in ("bbox", "dims", "location"):
+            if key in data:
+                data[key] = tuple(float(v) for v in data[key])
+        return cls(**data)
+
+
+def as_arrays(detections: list[Detection]) -> dict[str, np.ndarray]:
+    """Stacks a frame's detections into arrays for vectorised code.
+
+    Returns:
+        dict with ``bbox`` (N, 4), ``dims`` (N, 3), ``location`` (N, 3), ``rotation_y`` (N,),
+        ``alpha`` (N,), ``score`` (N,) (1 where absent), ``sigma_depth`` and ``sigma_alpha``
+        (N,) (NaN where absent). N = 0 gives correctly shaped empty arrays.
+    """
+    n = len(detections)
+
+    def opt(values: list[float | None]) -> np.ndarray:
+        return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+
+    return {
+        "bbox": np.array([d.bbox for d in detections], dtype=np.float64).reshape(n, 4),
+        "dims": np.array([d.dims for d in detections], dtype=np.float64).reshape(n, 3),
+        "location": np.array([d.location for d in detections], dtype=np.float64).reshape(n, 3),
+        "rotation_y": np.array([d.rotation_y for d in detections], dtype=np.float64),
+        "alpha": np.array([d.alpha for d in detections], dtype=np.float64),
+        "score": np.array(
+            [1.0 if d.score is None else d.score for d in detections], dtype=np.float64
+        ),
+        "sigma_depth": opt([d.sigma_depth for d in detections]),
+        "sigma_alpha": opt([d.sigma_alpha for d in detections]),
+    }

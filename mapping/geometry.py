@@ -1,0 +1,436 @@
+"""Rigid transforms, the pinhole camera, KITTI 3D boxes and their projection.
+
+Conventions (used everywhere in the project):
+
+* Column vectors and 4×4 float64 homogeneous transforms. ``T_a_b`` maps a point from frame
+  ``b`` to frame ``a``: ``p_a = T_a_b @ p_b``; compose right to left,
+  ``T_world_obj = T_world_cam @ T_cam_obj``.
+* KITTI camera axes: x right, y down, z forward.
+* "The camera frame" is KITTI's rectified reference camera (camera 0): KITTI object labels are
+  expressed in it and KITTI odometry poses (``T_world_cam``) refer to it. Images are camera 2's;
+  its 3×4 projection ``P`` (KITTI's ``P2``) maps reference-frame points to camera-2 pixels and
+  encodes the stereo offset in its last column (``P = K [I | t]``). Every function that takes
+  points "in the camera frame" means this reference frame and projects them with the full ``P``,
+  so the offset is applied exactly once. :attr:`Camera.center` gives camera 2's optical centre
+  in that frame, which is what visibility (behind-the-camera, near plane) is measured against.
+* KITTI boxes: ``location`` is the bottom-face centre, ``dims`` are (h, w, l), the object's
+  length runs along its own x axis, ``rotation_y`` turns it about the camera y axis, and
+  ``alpha = rotation_y - atan2(x, z)`` (the observation angle).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "Box3D",
+    "Camera",
+    "alpha_from_rotation_y",
+    "box_corners",
+    "box_from_world",
+    "box_to_world",
+    "invert_transform",
+    "iou_2d",
+    "is_rigid",
+    "make_transform",
+    "project_boxes",
+    "project_points",
+    "rot_y",
+    "rotation_y_from_alpha",
+    "transform_points",
+    "wrap_angle",
+    "yaw_from_rotation",
+    "yaw_from_rotation_folded",
+]
+
+# Edges of the box returned by box_corners, as pairs of corner indices.
+BOX_EDGES = np.array(
+    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]]
+)
+
+
+def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) -> None:
+    """Raises ValueError unless ``array`` has ``shape`` (None = any size) in its last axes."""
+    tail = array.shape[array.ndim - len(shape) :] if array.ndim >= len(shape) else None
+    if tail is None or any(s is not None and s != t for s, t in zip(shape, tail, strict=True)):
+        want = "(..., " + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {array.shape}")
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wraps angles to [-π, π). Scalars stay scalars."""
+    wrapped = (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+    return float(wrapped) if np.ndim(angle) == 0 else wrapped
+
+
+# ---------------------------------------------------------------------------------------------
+# Rigid transforms
+# ---------------------------------------------------------------------------------------------
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Builds 4×4 transforms from rotations (..., 3, 3) and translations (..., 3)."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    _check_shape("R", R, (3, 3))
+    _check_shape("t", t, (3,))
+    T = np.zeros((*np.broadcast_shapes(R.shape[:-2], t.shape[:-1]), 4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:
+    """Inverts rigid transforms (..., 4, 4) exactly (Rᵀ, −Rᵀt)."""
+    T = np.asarray(T, dtype=np.float64)
+    _check_shape("T", T, (4, 4))
+    R_inv = np.swapaxes(T[..., :3, :3], -1, -2)
+    return make_transform(R_inv, -np.einsum("...ij,...j->...i", R_inv, T[..., :3, 3]))
+
+
+def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
+    """True if ``T`` (4, 4) is finite, has last row (0, 0, 0, 1) and an orthonormal R, det +1."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return bool(
+        np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=tol)
+        and np.allclose(R @ R.T, np.eye(3), atol=tol)
+        and abs(np.linalg.det(R) - 1.0) < tol
+    )
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Maps points (..., 3) in frame b to frame a with ``T_a_b`` (4, 4)."""
+    points_b = np.asarray(points_b, dtype=np.float64)
+    _check_shape("points_b", points_b, (3,))
+    T_a_b = np.asarray(T_a_b, dtype=np.float64)
+    _check_shape("T_a_b", T_a_b, (4, 4))
+    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def rot_y(angle: np.ndarray | float) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) about the camera y axis by ``angle`` radians."""
+    angle = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros((*angle.shape, 3, 3))
+    R[..., 0, 0] = c
+    R[..., 0, 2] = s
+    R[..., 1, 1] = 1.0
+    R[..., 2, 0] = -s
+    R[..., 2, 2] = c
+    return R
+
+
+def yaw_from_rotation(R: np.ndarray) -> np.ndarray | float:
+    """Heading about the y axis of rotations (..., 3, 3), over the full circle [-π, π).
+
+    The heading is the direction of the object's x axis (its length) in the x–z plane:
+    ``atan2(-R[2, 0], R[0, 0])``; for ``R = rot_y(a)`` this returns ``a`` for every ``a``.
+    Use this, not :func:`yaw_from_rotation_folded`.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    _check_shape("R", R, (3, 3))
+    return wrap_angle(np.arctan2(-R[..., 2, 0], R[..., 0, 0]))
+
+
+def yaw_from_rotation_folded(R: np.ndarray) -> np.ndarray | float:
+    """The paper's formula ``atan2(-R31, sqrt(R11² + R21²))`` — kept for reference and tests.
+
+    Its second argument is never negative, so it can only return angles in [-π/2, π/2]: a car
+    facing backwards comes out facing forwards. Do not use it to recover ``rotation_y``.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    _check_shape("R", R, (3, 3))
+    return np.arctan2(-R[..., 2, 0], np.hypot(R[..., 0, 0], R[..., 1, 0]))
+
+
+def alpha_from_rotation_y(rotation_y: np.ndarray | float, x: np.ndarray | float, z) -> np.ndarray:
+    """KITTI observation angle ``alpha = rotation_y - atan2(x, z)``, wrapped to [-π, π)."""
+    return wrap_angle(np.asarray(rotation_y) - np.arctan2(x, z))
+
+
+def rotation_y_from_alpha(alpha: np.ndarray | float, x: np.ndarray | float, z) -> np.ndarray:
+    """Inverse of :func:`alpha_from_rotation_y`: ``rotation_y = alpha + atan2(x, z)``."""
+    return wrap_angle(np.asarray(alpha) + np.arctan2(x, z))
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A rectified pinhole camera (camera 2) and its image size.
+
+    Attributes:
+        P: (3, 4) projection from the reference camera frame to pixels (KITTI ``P2``).
+        width: image width in pixels.
+        height: image height in pixels.
+    """
+
+    P: np.ndarray
+    width: int
+    height: int
+    K: np.ndarray = field(init=False, repr=False)
+    center: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        P = np.asarray(self.P, dtype=np.float64)
+        if P.shape != (3, 4):
+            raise ValueError(f"P: expected shape (3, 4), got {P.shape}")
+        if not np.all(np.isfinite(P)):
+            raise ValueError("P: must be finite")
+        K = P[:, :3].copy()
+        if abs(K[2, 2]) < 1e-12 or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"P: left 3×3 block is not an intrinsics matrix: {K.tolist()}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise ValueError(f"image size must be positive, got {self.width}×{self.height}")
+        K = K / K[2, 2]
+        object.__setattr__(self, "P", P)
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        # P = K [I | t]: the optical centre c satisfies P [c; 1] = 0, so c = -t.
+        object.__setattr__(self, "center", -np.linalg.solve(P[:, :3], P[:, 3]))
+
+    @classmethod
+    def from_P(cls, P: np.ndarray, width: int, height: int) -> Camera:
+        """From a 3×4 projection (12 numbers accepted, row-major)."""
+        P = np.asarray(P, dtype=np.float64)
+        if P.size != 12:
+            raise ValueError(f"P: expected 12 numbers, got {P.size}")
+        return cls(P.reshape(3, 4), width, height)
+
+    @classmethod
+    def from_K(cls, K: np.ndarray, width: int, height: int) -> Camera:
+        """From 3×3 intrinsics (9 numbers accepted), no stereo offset."""
+        K = np.asarray(K, dtype=np.float64)
+        if K.size != 9:
+            raise ValueError(f"K: expected 9 numbers, got {K.size}")
+        return cls(np.hstack([K.reshape(3, 3), np.zeros((3, 1))]), width, height)
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    def scaled(self, sx: float, sy: float | None = None) -> Camera:
+        """The camera of an image resized by (sx, sy) (pixel centres at half-integers)."""
+        sy = sx if sy is None else sy
+        S = np.diag([sx, sy, 1.0])
+        return Camera(S @ self.P, round(self.width * sx), round(self.height * sy))
+
+    def as_dict(self) -> dict:
+        return {"P": self.P.ravel().tolist(), "width": self.width, "height": self.height}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Camera:
+        return cls.from_P(np.asarray(data["P"], dtype=np.float64), data["width"], data["height"])
+
+
+def project_points(P: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Projects points through P.
+
+    Args:
+        P: (3, 4) projection matrix.
+        points_cam: (..., 3) points in the camera frame, metres.
+
+    Returns:
+        uv: (..., 2) pixel coordinates (meaningless where depth <= 0).
+        depth: (...,) the homogeneous coordinate w (depth along camera 2's axis).
+    """
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    _check_shape("points_cam", points_cam, (3,))
+    h = points_cam @ np.asarray(P, dtype=np.float64)[:, :3].T + np.asarray(P)[:, 3]
+    w = h[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = h[..., :2] / w[..., None]
+    return uv, w
+
+
+# ---------------------------------------------------------------------------------------------
+# 3D boxes
+# ---------------------------------------------------------------------------------------------
+
+
+def box_corners(dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) -> np.ndarray:
+    """The 8 corners of KITTI boxes.
+
+    Args:
+        dims: (N, 3) or (3,) (h, w, l) in metres.
+        location: (N, 3) or (3,) bottom-face centres in the camera frame.
+        rotation_y: (N,) or scalar, radians.
+
+    Returns:
+        (N, 8, 3) (or (8, 3) for a single box) corners in the camera frame. Corners 0–3 are the
+        bottom face, 4–7 the top face above them; 0, 1, 4, 5 are at the front (+x of the object).
+    """
+    dims = np.asarray(dims, dtype=np.float64)
+    location = np.asarray(location, dtype=np.float64)
+    single = dims.ndim == 1
+    dims, location = np.atleast_2d(dims), np.atleast_2d(location)
+    rotation_y = np.atleast_1d(np.asarray(rotation_y, dtype=np.float64))
+    _check_shape("dims", dims, (3,))
+    _check_shape("location", location, (3,))
+    if not (len(dims) == len(location) == len(rotation_y)):
+        raise ValueError(
+            f"dims, location, rotation_y: expected the same N, got "
+            f"{len(dims)}, {len(location)}, {len(rotation_y)}"
+        )
+    h, w, l = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
+    x = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5 * l
+    y = np.array([0, 0, 0, 0, -1, -1, -1, -1]) * h
+    z = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * 0.5 * w
+    corners_obj = np.stack([x, y, z], axis=-1)  # (N, 8, 3)
+    corners = np.einsum("nij,nkj->nki", rot_y(rotation_y), corners_obj) + location[:, None, :]
+    return corners[0] if single else corners
+
+
+def project_boxes(
+    camera: Camera, corners_cam: np.ndarray, near: float = 0.1, clip: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """2D boxes of 3D boxes, with the parts behind the near plane clipped away first.
+
+    Each of the 12 edges is clipped against the plane at ``near`` metres in front of camera 2;
+    the 2D box spans the projections of the corners in front of that plane and of the points
+    where edges cross it, so a box that straddles the camera still gets the right 2D extent.
+
+    Args:
+        camera: the camera (its ``P`` and image size).
+        corners_cam: (N, 8, 3) corners from :func:`box_corners`.
+        near: near-plane distance in metres (> 0).
+        clip: clip the 2D boxes to the image.
+
+    Returns:
+        boxes: (N, 4) x1, y1, x2, y2 in pixels (NaN where the box is wholly behind the plane or,
+            with ``clip``, wholly outside the image).
+        valid: (N,) bool.
+    """
+    corners_cam = np.asarray(corners_cam, dtype=np.float64)
+    _check_shape("corners_cam", corners_cam, (8, 3))
+    if near <= 0:
+        raise ValueError(f"near: expected > 0, got {near}")
+    n = corners_cam.shape[0]
+    if n == 0:
+        return np.zeros((0, 4)), np.zeros(0, dtype=bool)
+    P = camera.P
+    # Depth in front of camera 2 is the homogeneous w of the projection.
+    depth = corners_cam @ P[2, :3] + P[2, 3]  # (N, 8)
+    a, b = BOX_EDGES[:, 0], BOX_EDGES[:, 1]
+    da, db = depth[:, a] - near, depth[:, b] - near  # (N, 12)
+    crosses = (da > 0) != (db > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crosses, da / (da - db), 0.0)
+    cut = corners_cam[:, a] + t[..., None] * (corners_cam[:, b] - corners_cam[:, a])  # (N,12,3)
+    points = np.concatenate([corners_cam, cut], axis=1)  # (N, 20, 3)
+    keep = np.concatenate([depth > near, crosses], axis=1)  # (N, 20)
+    uv, w = project_points(P, points)
+    w = np.where(keep, w, 1.0)
+    uv = np.where(keep[..., None], uv, np.nan)
+    with np.errstate(all="ignore"):
+        x1 = np.nanmin(uv[..., 0], axis=1) if n else np.zeros(0)
+        y1 = np.nanmin(uv[..., 1], axis=1)
+        x2 = np.nanmax(uv[..., 0], axis=1)
+        y2 = np.nanmax(uv[..., 1], axis=1)
+    boxes = np.stack([x1, y1, x2, y2], axis=1)
+    valid = keep.any(axis=1)
+    if clip:
+        boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0.0, camera.width - 1.0)
+        boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0.0, camera.height - 1.0)
+        valid &= (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    boxes[~valid] = np.nan
+    return boxes, valid
+
+
+def iou_2d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
+    """Pairwise IoU of (N, 4) and (M, 4) boxes (x1, y1, x2, y2) → (N, M); NaN boxes give 0."""
+    boxes_a = np.asarray(boxes_a, dtype=np.float64).reshape(-1, 4)
+    boxes_b = np.asarray(boxes_b, dtype=np.float64).reshape(-1, 4)
+    ix1 = np.maximum(boxes_a[:, None, 0], boxes_b[None, :, 0])
+    iy1 = np.maximum(boxes_a[:, None, 1], boxes_b[None, :, 1])
+    ix2 = np.minimum(boxes_a[:, None, 2], boxes_b[None, :, 2])
+    iy2 = np.minimum(boxes_a[:, None, 3], boxes_b[None, :, 3])
+    inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
+    area_a = (boxes_a[:, 2] - boxes_a[:, 0]) * (boxes_a[:, 3] - boxes_a[:, 1])
+    area_b = (boxes_b[:, 2] - boxes_b[:, 0]) * (boxes_b[:, 3] - boxes_b[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = inter / (area_a[:, None] + area_b[None, :] - inter)
+    return np.nan_to_num(iou, nan=0.0)
+
+
+def box_to_world(
+    T_world_cam: np.ndarray, location_cam: np.ndarray, rotation_y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame boxes to the world frame.
+
+    Args:
+        T_world_cam: (4, 4) pose of the camera.
+        location_cam: (N, 3) bottom centres in the camera frame.
+        rotation_y: (N,) headings about the camera y axis.
+
+    Returns:
+        location_world: (N, 3); R_world_obj: (N, 3, 3) full object orientations in the world.
+    """
+    T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
+    location_world = transform_points(T_world_cam, location_cam)
+    R_world_obj = T_world_cam[:3, :3] @ rot_y(np.asarray(rotation_y, dtype=np.float64))
+    return location_world, R_world_obj
+
+
+def box_from_world(
+    T_world_cam: np.ndarray, location_world: np.ndarray, R_world_obj: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame boxes to camera-frame KITTI (location, rotation_y).
+
+    The heading is the object's x axis seen in the camera's x–z plane (full circle), so a small
+    camera pitch or roll between frames does not bend it.
+
+    Returns:
+        location_cam: (N, 3); rotation_y: (N,).
+    """
+    T_cam_world = invert_transform(T_world_cam)
+    location_cam = transform_points(T_cam_world, location_world)
+    R_cam_obj = T_cam_world[:3, :3] @ np.asarray(R_world_obj, dtype=np.float64)
+    return location_cam, yaw_from_rotation(R_cam_obj)
+
+
+@dataclass(frozen=True)
+class Box3D:
+    """One KITTI box in the camera frame: dims (h, w, l), bottom-centre location, rotation_y."""
+
+    dims: tuple[float, float, float]
+    location: tuple[float, float, float]
+    rotation_y: float
+
+    def corners(self) -> np.ndarray:
+        """(8, 3) corners in the camera frame (see :func:`box_corners`)."""
+        return box_corners(np.array(self.dims), np.array(self.location), self.rotation_y)
+
+    @property
+    def alpha(self) -> float:
+        return float(alpha_from_rotation_y(self.rotation_y, self.location[0], self.location[2]))
+
+    def as_world(self, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(location_world (3,), R_world_obj (3, 3))."""
+        loc, R = box_to_world(T_world_cam, np.array([self.location]), np.array([self.rotation_y]))
+        return loc[0], R[0]
+
+    @classmethod
+    def from_world(
+        cls,
+        dims: tuple[float, float, float],
+        location_world: np.ndarray,
+        R_world_obj: np.ndarray,
+        T_world_cam: np.ndarray,
+    ) -> Box3D:
+        loc, ry = box_from_world(T_world_cam, np.asarray(location_world)[None], R_world_obj[None])
+        return cls(tuple(map(float, dims)), tuple(map(float, loc[0])), float(ry[0]))
