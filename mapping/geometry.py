@@ -286,8 +286,8 @@ def box_corners(dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) 
             f"dims, location, rotation_y: expected the same N, got "
             f"{len(dims)}, {len(location)}, {len(rotation_y)}"
         )
-    h, w, l = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
-    x = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5 * l
+    h, w, length = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
+    x = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5 * length
     y = np.array([0, 0, 0, 0, -1, -1, -1, -1]) * h
     z = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * 0.5 * w
     corners_obj = np.stack([x, y, z], axis=-1)  # (N, 8, 3)
