@@ -333,14 +333,10 @@ def project_boxes(
     cut = corners_cam[:, a] + t[..., None] * (corners_cam[:, b] - corners_cam[:, a])  # (N,12,3)
     points = np.concatenate([corners_cam, cut], axis=1)  # (N, 20, 3)
     keep = np.concatenate([depth > near, crosses], axis=1)  # (N, 20)
-    uv, w = project_points(P, points)
-    w = np.where(keep, w, 1.0)
-    uv = np.where(keep[..., None], uv, np.nan)
-    with np.errstate(all="ignore"):
-        x1 = np.nanmin(uv[..., 0], axis=1) if n else np.zeros(0)
-        y1 = np.nanmin(uv[..., 1], axis=1)
-        x2 = np.nanmax(uv[..., 0], axis=1)
-        y2 = np.nanmax(uv[..., 1], axis=1)
+    uv, _ = project_points(P, points)
+    lo = np.where(keep[..., None], uv, np.inf).min(axis=1)  # (N, 2)
+    hi = np.where(keep[..., None], uv, -np.inf).max(axis=1)
+    x1, y1, x2, y2 = lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]
     boxes = np.stack([x1, y1, x2, y2], axis=1)
     valid = keep.any(axis=1)
     if clip:
