@@ -1,0 +1,119 @@
+"""FastAPI dependencies (services, settings, the caller's tenant) and record → schema helpers."""
+
+from __future__ import annotations
+
+import hmac
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from mapping.detections import Detection
+from service.config import Settings
+from service.jobs import JobRunner
+from service.metrics import Metrics
+from service.models import ModelRegistry
+from service.schemas import CameraOut, DetectionOut, ErrorOut, ModelOut, SessionOut
+from service.sessions import SessionService
+from service.store import SessionRecord, Store
+
+__all__ = [
+    "ERRORS",
+    "Services",
+    "Svc",
+    "Tenant",
+    "detections_out",
+    "model_out",
+    "session_out",
+]
+
+
+@dataclass
+class Services:
+    """Everything the routes use; built once by the lifespan, kept on ``app.state``."""
+
+    settings: Settings
+    store: Store
+    metrics: Metrics
+    registry: ModelRegistry
+    sessions: SessionService
+    jobs: JobRunner
+
+
+def get_services(request: Request) -> Services:
+    return request.app.state.services
+
+
+_bearer = HTTPBearer(auto_error=False, description="API key: 'Authorization: Bearer KEY'.")
+
+
+def get_tenant(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> str:
+    """The tenant of the request's API key; 401 without a valid one (the key is never logged)."""
+    if credentials is None or not credentials.credentials:
+        raise HTTPException(
+            401, "missing API key (Authorization: Bearer KEY)", {"WWW-Authenticate": "Bearer"}
+        )
+    given = credentials.credentials.encode()
+    tenant = None
+    for key, owner in get_services(request).settings.tenants_by_key.items():
+        if hmac.compare_digest(key.encode(), given):  # compare all: constant time per key
+            tenant = owner
+    if tenant is None:
+        raise HTTPException(401, "invalid API key", {"WWW-Authenticate": "Bearer"})
+    return tenant
+
+
+Svc = Annotated[Services, Depends(get_services)]
+Tenant = Annotated[str, Depends(get_tenant)]
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorOut, "description": why}
+    for code, why in {
+        401: "Missing or invalid API key.",
+        404: "Unknown (or another tenant's) session, frame or model.",
+        409: "Conflicts with the current state.",
+        413: "Body larger than the configured limit.",
+        422: "Invalid input; the error names the field.",
+        503: "Not ready (e.g. no model).",
+    }.items()
+}
+
+
+def session_out(record: SessionRecord) -> SessionOut:
+    progress = None
+    if record.job and record.job.get("type") == "drive_log" and record.frames_expected:
+        progress = min(1.0, record.frame_count / record.frames_expected)
+    elif record.job and record.job.get("total"):
+        progress = min(1.0, record.job.get("done", 0) / record.job["total"])
+    elif record.kind == "drive_log" and record.status == "closed":
+        progress = 1.0
+    return SessionOut(
+        id=record.id,
+        name=record.name,
+        kind=record.kind,
+        status=record.status,
+        camera=CameraOut(**record.camera),
+        options=record.options,
+        created=record.created,
+        updated=record.updated,
+        frames=record.frame_count,
+        frames_expected=record.frames_expected,
+        progress=progress,
+        job={k: v for k, v in record.job.items() if k not in {"root", "dir"}}
+        if record.job
+        else None,
+        map_revision=record.map_revision,
+        error=record.error,
+    )
+
+
+def model_out(row: dict[str, Any]) -> ModelOut:
+    return ModelOut(**{k: row[k] for k in ModelOut.model_fields})
+
+
+def detections_out(detections: list[Detection]) -> list[DetectionOut]:
+    return [DetectionOut.of(d) for d in detections]

@@ -1,0 +1,99 @@
+"""Session routes: create, list, get, close, delete, landmark map, dataset archive, re-run."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from fastapi.responses import StreamingResponse
+
+from mapping.geometry import Camera
+from service.api.deps import ERRORS, Svc, Tenant, session_out
+from service.errors import Conflict
+from service.exports import dataset_tar
+from service.schemas import MapOut, RerunRequest, SessionCreate, SessionList, SessionOut
+
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"], responses=ERRORS)
+
+
+@router.post("", status_code=201, response_model=SessionOut)
+def create_session(body: SessionCreate, tenant: Tenant, svc: Svc) -> SessionOut:
+    """Creates a streaming session for one camera."""
+    record = svc.sessions.create(
+        tenant, body.name, body.camera.to_camera(), body.options.as_store()
+    )
+    return session_out(record)
+
+
+@router.get("", response_model=SessionList)
+def list_sessions(tenant: Tenant, svc: Svc) -> SessionList:
+    return SessionList(sessions=[session_out(r) for r in svc.sessions.list(tenant)])
+
+
+@router.get("/{session_id}", response_model=SessionOut)
+def get_session(session_id: str, tenant: Tenant, svc: Svc) -> SessionOut:
+    """The session, with the progress of its background job (drive logs, re-runs)."""
+    return session_out(svc.sessions.get(tenant, session_id))
+
+
+@router.post("/{session_id}/close", response_model=SessionOut)
+def close_session(session_id: str, tenant: Tenant, svc: Svc) -> SessionOut:
+    """No more frames; labels, map and dataset stay available."""
+    return session_out(svc.sessions.close(tenant, session_id))
+
+
+@router.delete("/{session_id}", status_code=204, response_class=Response)
+def delete_session(session_id: str, tenant: Tenant, svc: Svc) -> Response:
+    svc.sessions.delete(tenant, session_id)
+    return Response(status_code=204)
+
+
+@router.get("/{session_id}/map", response_model=MapOut)
+def get_map(session_id: str, tenant: Tenant, svc: Svc, response: Response) -> MapOut:
+    """The landmark map (JSON) at the current revision (also in the X-Map-Revision header)."""
+    revision, landmarks = svc.sessions.landmarks(tenant, session_id)
+    response.headers["X-Map-Revision"] = str(revision)
+    return MapOut.of(session_id, revision, landmarks)
+
+
+@router.get(
+    "/{session_id}/dataset",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"application/x-tar": {}}, "description": "KITTI object tar."}},
+)
+def get_dataset(session_id: str, tenant: Tenant, svc: Svc) -> StreamingResponse:
+    """The labeled dataset in KITTI object layout (image_2/, label_2/, calib/), a streamed tar.
+
+    The labels are one snapshot of the map (revision in X-Map-Revision and manifest.json).
+    """
+    record = svc.sessions.get(tenant, session_id)
+    revision, frames, labels = svc.sessions.all_labels(tenant, session_id)
+    stream = dataset_tar(
+        session_id,
+        revision,
+        Camera.from_dict(record.camera),
+        frames,
+        labels,
+        svc.sessions.iter_frame_images(frames),
+    )
+    return StreamingResponse(
+        stream,
+        media_type="application/x-tar",
+        headers={
+            "Content-Disposition": f'attachment; filename="{session_id}.tar"',
+            "X-Map-Revision": str(revision),
+        },
+    )
+
+
+@router.post("/{session_id}/rerun", status_code=202, response_model=SessionOut)
+def rerun_session(session_id: str, body: RerunRequest, tenant: Tenant, svc: Svc) -> SessionOut:
+    """Re-runs every image of the session with a model (default: the active one) in the
+    background and rebuilds the map; precomputed detections are kept."""
+    record = svc.sessions.get(tenant, session_id)
+    if record.status == "processing":
+        raise Conflict("the session is already being processed", "session_id")
+    version = body.model_version or svc.registry.active_version(tenant)
+    svc.registry.describe(tenant, version) if version else svc.registry.get(tenant)
+    job = {"type": "rerun", "model_version": version, "resume_status": record.status}
+    record = svc.store.update_session(session_id, status="processing", job=job)
+    svc.jobs.submit(session_id)
+    return session_out(record)

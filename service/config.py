@@ -1,0 +1,97 @@
+"""Service settings: one pydantic-settings class, read from ``SELFSUP3D_*`` environment variables.
+
+Every field is documented in ``service/README.md`` (the settings table). Validators fail fast at
+start-up so a misconfigured service never starts half-working.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["DEFAULT_MODEL_PATH", "Settings", "parse_api_keys"]
+
+# The shipped default model (written by ``selfsup3d export``); may be absent in a fresh checkout.
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "model.onnx"
+
+
+def parse_api_keys(text: str) -> dict[str, str]:
+    """Parses ``'key1:tenantA,key2:tenantB'`` into ``{key: tenant}``.
+
+    Raises:
+        ValueError: on an entry without ``:``, an empty key or tenant, or a repeated key. The
+            message never contains a key.
+    """
+    keys: dict[str, str] = {}
+    for position, entry in enumerate(e.strip() for e in text.split(",")):
+        if not entry:
+            continue
+        key, sep, tenant = entry.rpartition(":")
+        if not sep or not key.strip() or not tenant.strip():
+            raise ValueError(f"api_keys: entry {position + 1} is not 'key:tenant'")
+        if key.strip() in keys:
+            raise ValueError(f"api_keys: entry {position + 1} repeats an earlier key")
+        keys[key.strip()] = tenant.strip()
+    return keys
+
+
+class Settings(BaseSettings):
+    """All the knobs of the labeling service (env prefix ``SELFSUP3D_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="SELFSUP3D_", extra="ignore")
+
+    # Root of the embedded store: SQLite database, image/model blobs, uploaded drive logs.
+    data_dir: Path = Path("selfsup3d-data")
+    # ONNX model registered as version "builtin" and active for every tenant that has not
+    # activated another one. None: the shipped service/assets/model.onnx if it exists.
+    model_path: Path | None = None
+    # Bearer API keys and their tenants, 'key1:tenantA,key2:tenantB'. Never logged.
+    api_keys: SecretStr = SecretStr("")
+    # Largest accepted request body for frames and other JSON/multipart requests, bytes (→ 413).
+    max_body_bytes: int = Field(default=32 * 2**20, gt=0)
+    # Largest accepted drive-log archive upload, bytes (→ 413).
+    max_archive_bytes: int = Field(default=8 * 2**30, gt=0)
+    # Largest accepted ONNX model upload, bytes (→ 413).
+    max_model_bytes: int = Field(default=512 * 2**20, gt=0)
+    # Largest total size of the files extracted from one drive-log archive, bytes (zip bombs).
+    max_extracted_bytes: int = Field(default=32 * 2**30, gt=0)
+    # Concurrent onnxruntime runs in this process; further frames wait (the queue-depth gauge).
+    inference_slots: int = Field(default=2, ge=1)
+    # onnxruntime intra-op threads per run (0 = onnxruntime's default).
+    intra_op_threads: int = Field(default=0, ge=0)
+    # Background workers that process uploaded drive logs and re-runs.
+    job_workers: int = Field(default=1, ge=1)
+    # SQLite busy timeout: how long a writer waits for another writer's lock, seconds.
+    db_timeout_s: float = Field(default=30.0, gt=0)
+    # Bind address and port of `selfsup3d serve`.
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    # Log level of the service loggers (keys are never logged at any level).
+    log_level: str = "info"
+
+    @field_validator("api_keys")
+    @classmethod
+    def _check_keys(cls, value: SecretStr) -> SecretStr:
+        parse_api_keys(value.get_secret_value())
+        return value
+
+    @field_validator("log_level")
+    @classmethod
+    def _check_level(cls, value: str) -> str:
+        if value.lower() not in {"critical", "error", "warning", "info", "debug"}:
+            raise ValueError(f"log_level: unknown level {value!r}")
+        return value.lower()
+
+    @cached_property
+    def tenants_by_key(self) -> dict[str, str]:
+        """``{api key: tenant}`` parsed from :attr:`api_keys`."""
+        return parse_api_keys(self.api_keys.get_secret_value())
+
+    def resolved_model_path(self) -> Path | None:
+        """The configured model, else the shipped default if it exists, else None."""
+        if self.model_path is not None:
+            return self.model_path
+        return DEFAULT_MODEL_PATH if DEFAULT_MODEL_PATH.exists() else None

@@ -1,0 +1,125 @@
+"""The onnxruntime wrapper: one loaded model, its :class:`~mapping.decoding.ModelSpec`, and a
+``detect`` that goes from a BGR image to KITTI-frame detections.
+
+Pre- and post-processing are :func:`mapping.decoding.preprocess` / :func:`mapping.decoding.decode`
+(the ONNX contract shared with the trainer); this module only runs the network.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import onnxruntime as ort
+
+from mapping.decoding import ModelSpec, decode, preprocess
+from mapping.detections import Detection
+from mapping.geometry import Camera
+
+__all__ = ["Detector", "ModelInvalid"]
+
+
+class ModelInvalid(ValueError):
+    """The bytes are not a model this service can run (the message says why)."""
+
+
+class Detector:
+    """A loaded ONNX detector. Thread-safe: onnxruntime sessions allow concurrent ``run``.
+
+    Args:
+        model: path to an ``.onnx`` file or its bytes.
+        version: the registry version string recorded with every detection it makes.
+        intra_op_threads: onnxruntime intra-op threads (0 = its default).
+        slots: a semaphore bounding concurrent runs (shared by the registry), or None.
+        on_wait: called with +1 / -1 when a run starts / stops waiting for a slot.
+
+    Raises:
+        ModelInvalid: unloadable model, metadata the decoder cannot read, or a self-test run
+            (one blank image) that fails or gives non-finite outputs.
+    """
+
+    def __init__(
+        self,
+        model: str | bytes,
+        version: str,
+        intra_op_threads: int = 0,
+        slots: threading.Semaphore | None = None,
+        on_wait: Callable[[int], None] | None = None,
+    ):
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = intra_op_threads
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises several unrelated exception types
+            raise ModelInvalid(f"onnxruntime cannot load the model: {exc}") from None
+        metadata = self.session.get_modelmeta().custom_metadata_map
+        try:
+            self.spec = ModelSpec.from_metadata(metadata)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ModelInvalid(f"model metadata: {exc}") from None
+        inputs = [i.name for i in self.session.get_inputs()]
+        outputs = [o.name for o in self.session.get_outputs()]
+        if self.spec.input_name not in inputs or self.spec.output_name not in outputs:
+            raise ModelInvalid(
+                f"model graph has inputs {inputs} / outputs {outputs}, metadata names "
+                f"{self.spec.input_name!r} / {self.spec.output_name!r}"
+            )
+        self.version = version
+        self._slots = slots
+        self._on_wait = on_wait
+        self._self_test()
+
+    def _self_test(self) -> None:
+        x = np.zeros((1, 3, self.spec.input_height, self.spec.input_width), dtype=np.float32)
+        try:
+            raw = self.run(x)
+        except Exception as exc:
+            raise ModelInvalid(f"model does not run on a blank input: {exc}") from None
+        if not np.all(np.isfinite(raw)):
+            raise ModelInvalid("model gives non-finite outputs on a blank input")
+
+    def run(self, x: np.ndarray) -> np.ndarray:
+        """Runs the network on a preprocessed batch (N, 3, H, W) float32 → raw output."""
+        if self._slots is None:
+            return self.session.run([self.spec.output_name], {self.spec.input_name: x})[0]
+        if self._on_wait:
+            self._on_wait(+1)
+        try:
+            self._slots.acquire()
+        finally:
+            if self._on_wait:
+                self._on_wait(-1)
+        try:
+            return self.session.run([self.spec.output_name], {self.spec.input_name: x})[0]
+        finally:
+            self._slots.release()
+
+    def detect(
+        self,
+        image_bgr: np.ndarray,
+        camera: Camera,
+        score_threshold: float,
+        nms_iou: float = 0.5,
+    ) -> tuple[list[Detection], float]:
+        """Detections in one image.
+
+        Args:
+            image_bgr: (H, W, 3) uint8 BGR image of ``camera``'s size.
+            camera: the image's camera (original resolution).
+            score_threshold: detections below this score are dropped.
+            nms_iou: non-maximum suppression IoU threshold.
+
+        Returns:
+            (detections, seconds spent in onnxruntime).
+        """
+        x, letterbox = preprocess(image_bgr, self.spec)
+        start = time.perf_counter()
+        raw = self.run(x)
+        elapsed = time.perf_counter() - start
+        detections = decode(raw[0], self.spec, camera, letterbox, score_threshold, nms_iou)
+        return [d for d in detections if d.is_finite() and math.isfinite(d.score or 0.0)], elapsed

@@ -1,0 +1,321 @@
+"""Pydantic models of every request and response: the OpenAPI schema is the API contract."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from mapping.detections import Detection
+from mapping.geometry import Camera
+
+__all__ = [
+    "CameraIn",
+    "CameraOut",
+    "DetectionIn",
+    "DetectionOut",
+    "ErrorBody",
+    "ErrorOut",
+    "FrameInfo",
+    "FrameList",
+    "FrameMeta",
+    "FrameOut",
+    "Health",
+    "LabelOut",
+    "LabelsOut",
+    "MapOut",
+    "ModelList",
+    "ModelOut",
+    "Readiness",
+    "RerunRequest",
+    "SessionCreate",
+    "SessionList",
+    "SessionOptions",
+    "SessionOut",
+]
+
+
+class _In(BaseModel):
+    """Strict request models: unknown fields and NaN/Inf are rejected (422 naming the field)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class ErrorBody(BaseModel):
+    type: str = Field(description="Error class, e.g. invalid_input, not_found, too_large.")
+    field: str | None = Field(description="The offending input, e.g. 'image' or 'camera.P'.")
+    message: str
+
+
+class ErrorOut(BaseModel):
+    """Every 4xx/5xx answer."""
+
+    error: ErrorBody
+
+
+class CameraIn(_In):
+    """The session camera: the 3×4 projection P (KITTI P2) or the 3×3 intrinsics K."""
+
+    P: list[float] | None = Field(default=None, description="12 numbers, row-major 3×4.")
+    K: list[float] | None = Field(default=None, description="9 numbers, row-major 3×3.")
+    width: int = Field(gt=0, le=16384, description="Image width, pixels.")
+    height: int = Field(gt=0, le=16384, description="Image height, pixels.")
+
+    @model_validator(mode="after")
+    def _one_matrix(self) -> CameraIn:
+        if (self.P is None) == (self.K is None):
+            raise ValueError("give exactly one of P (12 numbers) or K (9 numbers)")
+        if self.P is not None and len(self.P) != 12:
+            raise ValueError(f"P: expected 12 numbers, got {len(self.P)}")
+        if self.K is not None and len(self.K) != 9:
+            raise ValueError(f"K: expected 9 numbers, got {len(self.K)}")
+        self.to_camera()
+        return self
+
+    def to_camera(self) -> Camera:
+        if self.P is not None:
+            return Camera.from_P(self.P, self.width, self.height)
+        return Camera.from_K(self.K, self.width, self.height)
+
+
+class CameraOut(BaseModel):
+    P: list[float] = Field(description="12 numbers, row-major 3×4 (KITTI P2).")
+    width: int
+    height: int
+
+
+class SessionOptions(_In):
+    """Detector and landmark-map settings of a session."""
+
+    score_threshold: float = Field(default=0.3, ge=0.0, le=1.0, description="Detector threshold.")
+    nms_iou: float = Field(default=0.5, gt=0.0, le=1.0, description="Detector NMS IoU.")
+    frame_window: int | None = Field(
+        default=None, ge=1, le=100000, description="MapConfig.frame_window (None: map default)."
+    )
+    map: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Further mapping.landmarks.MapConfig fields (association gates, weighting, …).",
+    )
+
+    def as_store(self) -> dict[str, Any]:
+        map_fields = dict(self.map)
+        if self.frame_window is not None:
+            map_fields["frame_window"] = self.frame_window
+        return {"score_threshold": self.score_threshold, "nms_iou": self.nms_iou, "map": map_fields}
+
+
+class SessionCreate(_In):
+    name: str = Field(default="", max_length=200)
+    camera: CameraIn
+    options: SessionOptions = Field(default_factory=SessionOptions)
+
+
+class SessionOut(BaseModel):
+    id: str
+    name: str
+    kind: Literal["stream", "drive_log"]
+    status: Literal["open", "processing", "closed", "failed"]
+    camera: CameraOut
+    options: dict[str, Any]
+    created: float = Field(description="Unix time, seconds.")
+    updated: float
+    frames: int = Field(description="Frames committed.")
+    frames_expected: int | None = Field(description="Drive logs: frames in the log.")
+    progress: float | None = Field(description="Background job progress in [0, 1], if any.")
+    job: dict[str, Any] | None
+    map_revision: int
+    error: str | None
+
+
+class SessionList(BaseModel):
+    sessions: list[SessionOut]
+
+
+class DetectionIn(_In):
+    """A KITTI object (15 fields) plus score and optional σ — fleet-side detections."""
+
+    type: str = Field(default="Car", min_length=1, max_length=64, pattern=r"^\S+$")
+    truncated: float = Field(default=0.0, ge=0.0, le=1.0)
+    occluded: int = Field(default=0, ge=0, le=3)
+    alpha: float = Field(ge=-10.0, le=10.0)
+    bbox: list[float] = Field(min_length=4, max_length=4, description="x1, y1, x2, y2 pixels.")
+    dims: list[float] = Field(min_length=3, max_length=3, description="h, w, l metres.")
+    location: list[float] = Field(min_length=3, max_length=3, description="x, y, z metres.")
+    rotation_y: float = Field(ge=-10.0, le=10.0)
+    score: float = Field(default=1.0, ge=0.0, le=1.0)
+    sigma_depth: float | None = Field(default=None, gt=0.0)
+    sigma_alpha: float | None = Field(default=None, gt=0.0)
+
+    @model_validator(mode="after")
+    def _sane(self) -> DetectionIn:
+        if any(d <= 0 for d in self.dims):
+            raise ValueError("dims: h, w, l must be > 0")
+        if self.bbox[2] < self.bbox[0] or self.bbox[3] < self.bbox[1]:
+            raise ValueError("bbox: expected x1 <= x2 and y1 <= y2")
+        return self
+
+    def to_detection(self) -> Detection:
+        return Detection(
+            type=self.type,
+            truncated=self.truncated,
+            occluded=self.occluded,
+            alpha=self.alpha,
+            bbox=tuple(self.bbox),
+            dims=tuple(self.dims),
+            location=tuple(self.location),
+            rotation_y=self.rotation_y,
+            score=self.score,
+            sigma_depth=self.sigma_depth,
+            sigma_alpha=self.sigma_alpha,
+        )
+
+
+def _finite(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+class DetectionOut(BaseModel):
+    type: str
+    truncated: float
+    occluded: int
+    alpha: float
+    bbox: list[float]
+    dims: list[float]
+    location: list[float]
+    rotation_y: float
+    score: float | None
+    sigma_depth: float | None
+    sigma_alpha: float | None
+
+    @classmethod
+    def of(cls, det: Detection) -> DetectionOut:
+        return cls(
+            type=det.type,
+            truncated=det.truncated,
+            occluded=det.occluded,
+            alpha=det.alpha,
+            bbox=list(det.bbox),
+            dims=list(det.dims),
+            location=list(det.location),
+            rotation_y=det.rotation_y,
+            score=_finite(det.score),
+            sigma_depth=_finite(det.sigma_depth),
+            sigma_alpha=_finite(det.sigma_alpha),
+        )
+
+
+class LabelOut(DetectionOut):
+    """A map label: ``track_id`` is the landmark id; ``extra`` holds revision, n_obs, …"""
+
+    track_id: int | None
+    extra: dict[str, Any]
+
+    @classmethod
+    def of(cls, det: Detection) -> LabelOut:
+        base = DetectionOut.of(det).model_dump()
+        return cls(**base, track_id=det.track_id, extra=_json_safe(det.extra))
+
+
+def _json_safe(value: Any) -> Any:
+    """Replaces non-finite floats (invalid JSON) with None, recursively."""
+    if isinstance(value, float):
+        return _finite(value)
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):  # numpy scalars
+        return _json_safe(value.item())
+    return value
+
+
+class FrameMeta(_In):
+    """The metadata part of a frame upload (the ``meta`` form field, JSON)."""
+
+    index: int = Field(ge=0, le=10**9, description="Frame index in the session.")
+    timestamp: float = Field(default=0.0, description="Seconds.")
+    T_world_cam: list[float] = Field(
+        min_length=12, max_length=16, description="12 (3×4) or 16 (4×4) numbers, row-major."
+    )
+    detections: list[DetectionIn] | None = Field(
+        default=None,
+        max_length=1000,
+        description="Precomputed (fleet-side) detections; when given the model is not run "
+        "and the image is optional.",
+    )
+
+
+class FrameOut(BaseModel):
+    session_id: str
+    index: int
+    revision: int = Field(description="Map revision the labels reflect.")
+    source: Literal["model", "precomputed"]
+    model_version: str | None
+    replayed: bool = Field(description="True when this repeats an already committed request.")
+    detections: list[DetectionOut]
+    labels: list[LabelOut]
+
+
+class FrameInfo(BaseModel):
+    session_id: str
+    index: int
+    timestamp: float
+    T_world_cam: list[float]
+    has_image: bool
+    source: Literal["model", "precomputed"]
+    model_version: str | None
+    detections: list[DetectionOut]
+
+
+class FrameList(BaseModel):
+    session_id: str
+    indices: list[int]
+
+
+class LabelsOut(BaseModel):
+    session_id: str
+    index: int
+    revision: int
+    labels: list[LabelOut]
+
+
+class MapOut(BaseModel):
+    session_id: str
+    revision: int
+    landmarks: list[dict[str, Any]]
+
+    @classmethod
+    def of(cls, session_id: str, revision: int, landmarks: list[dict[str, Any]]) -> MapOut:
+        return cls(session_id=session_id, revision=revision, landmarks=_json_safe(landmarks))
+
+
+class ModelOut(BaseModel):
+    version: str = Field(description="Content address: first 16 hex digits of the SHA-256.")
+    name: str
+    sha256: str
+    size: int
+    created: float
+    active: bool
+    shared: bool = Field(description="True for the builtin model, visible to every tenant.")
+
+
+class ModelList(BaseModel):
+    active: str | None
+    models: list[ModelOut]
+
+
+class RerunRequest(_In):
+    model_version: str | None = Field(
+        default=None, max_length=64, description="Model to re-run with (default: active)."
+    )
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    ready: bool
+    model_version: str | None
+    reason: str | None

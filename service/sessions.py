@@ -1,0 +1,454 @@
+"""Sessions: the domain logic of the labeling service (no FastAPI here).
+
+A session is one camera's stream of frames and its landmark map. Adding a frame runs the
+detector (or takes the fleet's precomputed detections), updates the map and commits the frame,
+its detections and the new map state in one store transaction; only then is it acknowledged.
+
+Workers keep no session state that is not in the store: the in-memory map of a session is a
+cache keyed by the session's store version and is reloaded whenever another worker (thread or
+process) has committed since. Frames of one session are serialised by a per-session lock in this
+process and, across processes, by the store's version check (:class:`~service.store.
+VersionConflict` → reload and redo the map update).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mapping.detections import Detection
+from mapping.geometry import Camera, is_rigid
+from mapping.landmarks import LandmarkMap, MapConfig
+from service.errors import Conflict, InvalidInput, ResourceNotFound
+from service.images import decode_image
+from service.metrics import Metrics
+from service.models import ModelRegistry
+from service.store import FrameRecord, NotFound, SessionRecord, Store, VersionConflict
+
+__all__ = [
+    "FrameInput",
+    "FrameResult",
+    "SessionService",
+    "build_map_config",
+    "parse_pose",
+]
+
+_MAX_COMMIT_RETRIES = 20
+
+
+def parse_pose(values: Sequence[float], field: str = "T_world_cam") -> np.ndarray:
+    """12 (row-major 3×4) or 16 (row-major 4×4) numbers → a rigid (4, 4) transform.
+
+    Raises:
+        InvalidInput: naming ``field`` for a wrong count, NaN/Inf or a non-rigid matrix.
+    """
+    array = np.asarray(values, dtype=np.float64).ravel()
+    if array.size not in (12, 16):
+        raise InvalidInput(f"expected 12 or 16 numbers, got {array.size}", field)
+    if not np.all(np.isfinite(array)):
+        raise InvalidInput("contains NaN or Inf", field)
+    T = np.eye(4)
+    T[: array.size // 4] = array.reshape(-1, 4)
+    if not is_rigid(T, tol=1e-3):
+        raise InvalidInput("not a rigid transform (R must be a rotation, last row 0 0 0 1)", field)
+    return T
+
+
+def build_map_config(options: dict[str, Any]) -> MapConfig:
+    """The session's :class:`MapConfig` from its stored options (``options['map']``)."""
+    try:
+        return MapConfig.from_dict(dict(options.get("map") or {}))
+    except (TypeError, ValueError, KeyError) as exc:
+        raise InvalidInput(f"invalid map settings: {exc}", "options.map") from None
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """One frame as received.
+
+    Attributes:
+        index: frame index (≥ 0) in the session.
+        timestamp: seconds.
+        T_world_cam: 12 or 16 numbers (validated by :func:`parse_pose`).
+        image: JPEG/PNG bytes or None.
+        detections: precomputed (fleet-side) detections, or None to run the model.
+    """
+
+    index: int
+    timestamp: float
+    T_world_cam: Sequence[float]
+    image: bytes | None = None
+    detections: Sequence[Detection] | None = None
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What a frame request returns: its detections and its labels at ``revision``."""
+
+    session_id: str
+    index: int
+    revision: int
+    detections: list[Detection]
+    labels: list[Detection]
+    source: str
+    model_version: str | None
+    replayed: bool  # True: an identical earlier request had already committed this frame
+
+
+def _request_hash(index: int, timestamp: float, T: np.ndarray, image_sha: str | None, dets) -> str:
+    payload = {
+        "index": index,
+        "timestamp": timestamp,
+        "pose": T.ravel().tolist(),
+        "image": image_sha,
+        "detections": None if dets is None else [d.as_dict() for d in dets],
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+class SessionService:
+    """Create/list/close/delete sessions, add frames, read labels and maps.
+
+    Args:
+        store: the embedded store.
+        registry: the model registry (hot-swappable active model per tenant).
+        metrics: where to count frames and stage latencies.
+        map_cache_size: session maps kept in memory (a cache; the store is the truth).
+    """
+
+    def __init__(
+        self,
+        store: Store,
+        registry: ModelRegistry,
+        metrics: Metrics | None = None,
+        map_cache_size: int = 64,
+    ):
+        self.store = store
+        self.registry = registry
+        self.metrics = metrics or Metrics()
+        self._locks: dict[str, threading.Lock] = {}
+        self._locks_guard = threading.Lock()
+        self._maps: OrderedDict[str, tuple[int, LandmarkMap]] = OrderedDict()
+        self._map_cache_size = map_cache_size
+
+    # -- sessions ---------------------------------------------------------------------------
+
+    def create(
+        self,
+        tenant: str,
+        name: str,
+        camera: Camera,
+        options: dict[str, Any],
+        kind: str = "stream",
+        status: str = "open",
+        frames_expected: int | None = None,
+        job: dict[str, Any] | None = None,
+    ) -> SessionRecord:
+        """Creates a session; ``options['map']`` must be valid :class:`MapConfig` fields."""
+        config = build_map_config(options)
+        options = dict(options, map=config.as_dict())
+        state = LandmarkMap(camera, config).to_state()
+        return self.store.create_session(
+            uuid.uuid4().hex,
+            tenant,
+            name,
+            kind,
+            status,
+            camera.as_dict(),
+            options,
+            state,
+            frames_expected,
+            job,
+        )
+
+    def get(self, tenant: str, session_id: str) -> SessionRecord:
+        """The session, or ResourceNotFound — also for another tenant's session."""
+        try:
+            record = self.store.get_session(session_id)
+        except NotFound:
+            record = None
+        if record is None or record.tenant != tenant:
+            raise ResourceNotFound(f"unknown session {session_id!r}", "session_id")
+        return record
+
+    def list(self, tenant: str) -> list[SessionRecord]:
+        return self.store.list_sessions(tenant)
+
+    def close(self, tenant: str, session_id: str) -> SessionRecord:
+        record = self.get(tenant, session_id)
+        if record.status == "processing":
+            raise Conflict("session is being processed in the background", "session_id")
+        return self.store.update_session(session_id, status="closed")
+
+    def delete(self, tenant: str, session_id: str) -> None:
+        self.get(tenant, session_id)
+        with self._lock(session_id):
+            self.store.delete_session(session_id)
+            self._maps.pop(session_id, None)
+
+    # -- the session map (cache validated against the store) --------------------------------
+
+    def _lock(self, session_id: str) -> threading.Lock:
+        with self._locks_guard:
+            return self._locks.setdefault(session_id, threading.Lock())
+
+    def _map(self, session_id: str) -> tuple[int, LandmarkMap]:
+        """(version, map) at the store's current version. Call with the session lock held."""
+        version = self.store.session_version(session_id)
+        cached = self._maps.get(session_id)
+        if cached is not None and cached[0] == version:
+            self._maps.move_to_end(session_id)
+            return cached
+        version, state = self.store.load_map_state(session_id)
+        landmark_map = LandmarkMap.from_state(state)
+        self._cache_map(session_id, version, landmark_map)
+        return version, landmark_map
+
+    def _cache_map(self, session_id: str, version: int, landmark_map: LandmarkMap) -> None:
+        self._maps[session_id] = (version, landmark_map)
+        self._maps.move_to_end(session_id)
+        while len(self._maps) > self._map_cache_size:
+            self._maps.popitem(last=False)
+
+    # -- frames -----------------------------------------------------------------------------
+
+    def add_frame(
+        self, tenant: str, session_id: str, frame: FrameInput, background: bool = False
+    ) -> FrameResult:
+        """Detects (or takes the given detections), updates the map, commits; see module doc.
+
+        Args:
+            tenant: the caller's tenant.
+            session_id: the session.
+            frame: the frame.
+            background: True for the drive-log worker (allowed while ``processing``).
+
+        Raises:
+            ResourceNotFound: unknown session.
+            Conflict: the session is closed/processing, or this index already holds a
+                different frame (an identical retry is answered from the store instead).
+            InvalidInput: naming the field (pose, image, detections, index).
+            NotReady: no model is available and no detections were given.
+        """
+        t_start = time.perf_counter()
+        record = self.get(tenant, session_id)
+        allowed = {"open", "processing"} if background else {"open"}
+        if record.status not in allowed:
+            raise Conflict(f"session is {record.status}; frames are not accepted", "session_id")
+        if frame.index < 0:
+            raise InvalidInput("must be ≥ 0", "index")
+        if not np.isfinite(frame.timestamp):
+            raise InvalidInput("must be finite", "timestamp")
+        T_world_cam = parse_pose(frame.T_world_cam)
+        camera = Camera.from_dict(record.camera)
+        if frame.detections is not None:
+            for i, det in enumerate(frame.detections):
+                if not det.is_finite():
+                    raise InvalidInput("contains NaN or Inf", f"detections[{i}]")
+
+        image = ext = image_sha = None
+        if frame.image is not None:
+            image, ext = decode_image(frame.image)
+            if image.shape[1] != camera.width or image.shape[0] != camera.height:
+                raise InvalidInput(
+                    f"expected {camera.width}×{camera.height} (the session camera), got "
+                    f"{image.shape[1]}×{image.shape[0]}",
+                    "image",
+                )
+            image_sha = hashlib.sha256(frame.image).hexdigest()
+        elif frame.detections is None:
+            raise InvalidInput("an image is required when no detections are given", "image")
+        request_hash = _request_hash(
+            frame.index, frame.timestamp, T_world_cam, image_sha, frame.detections
+        )
+        replay = self._replay(tenant, session_id, frame.index, request_hash)
+        if replay is not None:
+            return replay
+        t_decoded = time.perf_counter()
+
+        if frame.detections is not None:
+            detections, source, version = list(frame.detections), "precomputed", None
+        else:
+            detector = self.registry.get(tenant)  # held to the end: a swap cannot drop us
+            detections, _ = detector.detect(
+                image,
+                camera,
+                float(record.options.get("score_threshold", 0.3)),
+                float(record.options.get("nms_iou", 0.5)),
+            )
+            source, version = "model", detector.version
+        t_inferred = time.perf_counter()
+        if frame.image is not None:
+            self.store.put_blob(frame.image)  # durable before the commit that references it
+        row = FrameRecord(
+            session_id=session_id,
+            index=frame.index,
+            timestamp=float(frame.timestamp),
+            pose=T_world_cam.ravel().tolist(),
+            image_sha=image_sha,
+            image_ext=ext,
+            detections=[d.as_dict() for d in detections],
+            source=source,
+            model_version=version,
+            request_hash=request_hash,
+            created=time.time(),
+        )
+        result, t_map, t_commit = self._commit(session_id, row, T_world_cam, detections, image)
+        if result.replayed:
+            return result
+        t_end = time.perf_counter()
+        stages = self.metrics.frame_stage_seconds
+        stages.labels("decode").observe(t_decoded - t_start)
+        stages.labels("inference").observe(t_inferred - t_decoded)
+        stages.labels("map").observe(t_map)
+        stages.labels("commit").observe(t_commit)
+        stages.labels("total").observe(t_end - t_start)
+        self.metrics.frames.labels(source, "committed").inc()
+        return result
+
+    def _replay(self, tenant: str, session_id: str, index: int, request_hash: str):
+        try:
+            existing = self.store.get_frame(session_id, index)
+        except NotFound:
+            return None
+        if existing.request_hash != request_hash:
+            raise Conflict(
+                f"frame {index} already exists with different content "
+                "(retries must repeat the same request)",
+                "index",
+            )
+        revision, labels = self.labels(tenant, session_id, index)
+        self.metrics.frames.labels(existing.source, "replayed").inc()
+        return FrameResult(
+            session_id,
+            index,
+            revision,
+            [Detection.from_dict(d) for d in existing.detections],
+            labels,
+            existing.source,
+            existing.model_version,
+            replayed=True,
+        )
+
+    def _commit(self, session_id, row, T_world_cam, detections, image):
+        with self._lock(session_id):
+            for _ in range(_MAX_COMMIT_RETRIES):
+                try:
+                    existing = self.store.get_frame(session_id, row.index)
+                except NotFound:
+                    existing = None
+                if existing is not None:  # a concurrent identical request won the race
+                    break
+                version, landmark_map = self._map(session_id)
+                self._maps.pop(session_id, None)  # mutated below: only re-cached on success
+                t0 = time.perf_counter()
+                try:
+                    landmark_map.add_frame(row.index, T_world_cam, detections, image)
+                except ValueError as exc:
+                    raise InvalidInput(f"rejected by the landmark map: {exc}", "frame") from None
+                state = landmark_map.to_state()
+                t1 = time.perf_counter()
+                try:
+                    new_version = self.store.commit_frames(
+                        session_id, version, [row], state, landmark_map.revision
+                    )
+                except VersionConflict:
+                    self.metrics.conflicts.inc()
+                    continue
+                except NotFound:
+                    raise ResourceNotFound(
+                        f"unknown session {session_id!r}", "session_id"
+                    ) from None
+                self._cache_map(session_id, new_version, landmark_map)
+                labels = landmark_map.labels_for_frame(row.index)
+                return (
+                    FrameResult(
+                        session_id,
+                        row.index,
+                        landmark_map.revision,
+                        list(detections),
+                        labels,
+                        row.source,
+                        row.model_version,
+                        replayed=False,
+                    ),
+                    t1 - t0,
+                    time.perf_counter() - t1,
+                )
+            else:
+                raise Conflict("the session is too busy; retry the frame", "session_id")
+        tenant = self.store.get_session(session_id).tenant
+        result = self._replay(tenant, session_id, row.index, row.request_hash)
+        return result, 0.0, 0.0
+
+    def frame(self, tenant: str, session_id: str, index: int) -> FrameRecord:
+        self.get(tenant, session_id)
+        try:
+            return self.store.get_frame(session_id, index)
+        except NotFound:
+            raise ResourceNotFound(f"unknown frame {index}", "index") from None
+
+    def frame_indices(self, tenant: str, session_id: str) -> list[int]:
+        self.get(tenant, session_id)
+        return self.store.frame_indices(session_id)
+
+    def labels(self, tenant: str, session_id: str, index: int) -> tuple[int, list[Detection]]:
+        """(map revision, labels) of a frame at the session's current map."""
+        self.frame(tenant, session_id, index)
+        with self._lock(session_id):
+            _, landmark_map = self._map(session_id)
+            return landmark_map.revision, landmark_map.labels_for_frame(index)
+
+    def all_labels(
+        self, tenant: str, session_id: str
+    ) -> tuple[int, list[FrameRecord], dict[int, list[Detection]]]:
+        """One consistent snapshot: (revision, frames, labels of every frame)."""
+        self.get(tenant, session_id)
+        with self._lock(session_id):
+            _, landmark_map = self._map(session_id)
+            frames = list(self.store.iter_frames(session_id))
+            labels = {f.index: landmark_map.labels_for_frame(f.index) for f in frames}
+            return landmark_map.revision, frames, labels
+
+    def landmarks(self, tenant: str, session_id: str) -> tuple[int, list[dict[str, Any]]]:
+        """(map revision, the landmark map as JSON-ready dicts)."""
+        self.get(tenant, session_id)
+        with self._lock(session_id):
+            _, landmark_map = self._map(session_id)
+            return landmark_map.revision, landmark_map.landmarks_json()
+
+    def replace_all(
+        self,
+        session_id: str,
+        expected_version: int,
+        rows: list[FrameRecord],
+        landmark_map: LandmarkMap,
+    ) -> None:
+        """Commits a re-run: every frame's new detections and the rebuilt map, atomically."""
+        with self._lock(session_id):
+            self._maps.pop(session_id, None)
+            new_version = self.store.commit_frames(
+                session_id,
+                expected_version,
+                rows,
+                landmark_map.to_state(),
+                landmark_map.revision,
+                replace_all=True,
+            )
+            self._cache_map(session_id, new_version, landmark_map)
+
+    def iter_frame_images(
+        self, frames: Sequence[FrameRecord]
+    ) -> Iterator[tuple[FrameRecord, bytes]]:
+        for frame in frames:
+            if frame.image_sha is not None:
+                yield frame, self.store.get_blob(frame.image_sha)

@@ -1,0 +1,493 @@
+"""The embedded store: SQLite in WAL mode for rows, a content-addressed blob directory for bytes.
+
+Durability: blob bytes (images, models) are written to a temporary file, fsynced and renamed
+into place *before* the transaction that references them commits; the database runs with
+``synchronous=FULL``. A committed frame therefore survives ``kill -9`` together with its image,
+its detections and the map state it produced — all written in one transaction.
+
+Concurrency: each thread gets its own connection. A frame commit is ``BEGIN IMMEDIATE`` (the
+SQLite writer lock) plus a check of the session row's ``version`` that the caller read before
+it did the map update: if another worker or process committed in between, the commit raises
+:class:`VersionConflict` and the caller retries on fresh state. Heavy work (image decoding,
+inference, the map update) happens outside the transaction, so different sessions proceed in
+parallel and only the short writes are serialised.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sqlite3
+import tempfile
+import threading
+import time
+import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "FrameRecord",
+    "NotFound",
+    "SessionRecord",
+    "Store",
+    "VersionConflict",
+    "decode_state",
+    "encode_state",
+]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS sessions (
+    id TEXT PRIMARY KEY,
+    tenant TEXT NOT NULL,
+    name TEXT NOT NULL,
+    kind TEXT NOT NULL,                 -- 'stream' | 'drive_log'
+    status TEXT NOT NULL,               -- 'open' | 'processing' | 'closed' | 'failed'
+    camera TEXT NOT NULL,               -- JSON Camera.as_dict()
+    options TEXT NOT NULL,              -- JSON session options (map config, thresholds)
+    created REAL NOT NULL,
+    updated REAL NOT NULL,
+    version INTEGER NOT NULL DEFAULT 0, -- advances on every committed change of frames/map
+    map_state BLOB,                     -- zlib(JSON LandmarkMap.to_state())
+    map_revision INTEGER NOT NULL DEFAULT 0,
+    frames_expected INTEGER,            -- drive logs: frames in the log
+    job TEXT,                           -- JSON description of a pending background job
+    error TEXT
+);
+CREATE INDEX IF NOT EXISTS sessions_tenant ON sessions (tenant, created);
+CREATE TABLE IF NOT EXISTS frames (
+    session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
+    idx INTEGER NOT NULL,
+    timestamp REAL NOT NULL,
+    pose TEXT NOT NULL,                 -- JSON 16 numbers, row-major T_world_cam
+    image_sha TEXT,                     -- blob name of the image bytes, NULL if none
+    image_ext TEXT,                     -- 'png' | 'jpg'
+    detections TEXT NOT NULL,           -- JSON list of Detection.as_dict()
+    source TEXT NOT NULL,               -- 'model' | 'precomputed'
+    model_version TEXT,
+    request_hash TEXT NOT NULL,         -- identifies the request for idempotent retries
+    created REAL NOT NULL,
+    PRIMARY KEY (session_id, idx)
+);
+CREATE TABLE IF NOT EXISTS models (
+    tenant TEXT NOT NULL,               -- '' = shared by every tenant (the builtin model)
+    version TEXT NOT NULL,
+    name TEXT NOT NULL,
+    sha256 TEXT NOT NULL,
+    size INTEGER NOT NULL,
+    created REAL NOT NULL,
+    PRIMARY KEY (tenant, version)
+);
+CREATE TABLE IF NOT EXISTS active_models (
+    tenant TEXT PRIMARY KEY,
+    version TEXT NOT NULL
+);
+"""
+
+
+class VersionConflict(RuntimeError):
+    """The session changed between reading its state and committing an update."""
+
+
+class NotFound(KeyError):
+    """No such row (the caller maps it to its own domain error)."""
+
+
+def encode_state(state: dict[str, Any]) -> bytes:
+    """Map state → compact zlib-compressed JSON bytes."""
+    return zlib.compress(json.dumps(state, separators=(",", ":")).encode(), level=1)
+
+
+def decode_state(blob: bytes) -> dict[str, Any]:
+    """Inverse of :func:`encode_state`."""
+    return json.loads(zlib.decompress(blob))
+
+
+@dataclass(frozen=True)
+class SessionRecord:
+    """One row of ``sessions`` (map state not included; see :meth:`Store.load_map_state`)."""
+
+    id: str
+    tenant: str
+    name: str
+    kind: str
+    status: str
+    camera: dict[str, Any]
+    options: dict[str, Any]
+    created: float
+    updated: float
+    version: int
+    map_revision: int
+    frames_expected: int | None
+    job: dict[str, Any] | None
+    error: str | None
+    frame_count: int
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One row of ``frames``."""
+
+    session_id: str
+    index: int
+    timestamp: float
+    pose: list[float]
+    image_sha: str | None
+    image_ext: str | None
+    detections: list[dict[str, Any]]
+    source: str
+    model_version: str | None
+    request_hash: str
+    created: float
+
+
+_SESSION_COLUMNS = (
+    "s.id, s.tenant, s.name, s.kind, s.status, s.camera, s.options, s.created, s.updated, "
+    "s.version, s.map_revision, s.frames_expected, s.job, s.error, "
+    "(SELECT COUNT(*) FROM frames f WHERE f.session_id = s.id)"
+)
+_FRAME_COLUMNS = (
+    "session_id, idx, timestamp, pose, image_sha, image_ext, detections, source, model_version, "
+    "request_hash, created"
+)
+
+
+def _session(row: tuple) -> SessionRecord:
+    return SessionRecord(
+        id=row[0],
+        tenant=row[1],
+        name=row[2],
+        kind=row[3],
+        status=row[4],
+        camera=json.loads(row[5]),
+        options=json.loads(row[6]),
+        created=row[7],
+        updated=row[8],
+        version=row[9],
+        map_revision=row[10],
+        frames_expected=row[11],
+        job=json.loads(row[12]) if row[12] else None,
+        error=row[13],
+        frame_count=row[14],
+    )
+
+
+def _frame(row: tuple) -> FrameRecord:
+    return FrameRecord(
+        session_id=row[0],
+        index=row[1],
+        timestamp=row[2],
+        pose=json.loads(row[3]),
+        image_sha=row[4],
+        image_ext=row[5],
+        detections=json.loads(row[6]),
+        source=row[7],
+        model_version=row[8],
+        request_hash=row[9],
+        created=row[10],
+    )
+
+
+class Store:
+    """SQLite (WAL) + blob directory under ``data_dir``; safe to share between threads."""
+
+    def __init__(self, data_dir: str | os.PathLike, timeout_s: float = 30.0):
+        self.data_dir = Path(data_dir)
+        self.blob_dir = self.data_dir / "blobs"
+        self.blob_dir.mkdir(parents=True, exist_ok=True)
+        self.db_path = self.data_dir / "selfsup3d.sqlite"
+        self._timeout_s = timeout_s
+        self._local = threading.local()
+        with self._connect() as conn:
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.executescript(_SCHEMA)
+
+    # -- connections and transactions ---------------------------------------------------------
+
+    def _connect(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(self.db_path, timeout=self._timeout_s, isolation_level=None)
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        return conn
+
+    @property
+    def _conn(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._local.conn = self._connect()
+        return conn
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """An immediate (writer-locked) transaction, committed on success."""
+        conn = self._conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
+
+    # -- blobs ------------------------------------------------------------------------------
+
+    def blob_path(self, sha: str) -> Path:
+        return self.blob_dir / sha[:2] / sha
+
+    def put_blob(self, data: bytes) -> str:
+        """Writes bytes durably (fsync + atomic rename) under their SHA-256; returns the hash."""
+        sha = hashlib.sha256(data).hexdigest()
+        path = self.blob_path(sha)
+        if path.exists() and path.stat().st_size == len(data):
+            return sha
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+        return sha
+
+    def get_blob(self, sha: str) -> bytes:
+        return self.blob_path(sha).read_bytes()
+
+    # -- sessions ---------------------------------------------------------------------------
+
+    def create_session(
+        self,
+        session_id: str,
+        tenant: str,
+        name: str,
+        kind: str,
+        status: str,
+        camera: dict[str, Any],
+        options: dict[str, Any],
+        map_state: dict[str, Any],
+        frames_expected: int | None = None,
+        job: dict[str, Any] | None = None,
+    ) -> SessionRecord:
+        now = time.time()
+        with self._write() as conn:
+            conn.execute(
+                "INSERT INTO sessions (id, tenant, name, kind, status, camera, options, created, "
+                "updated, version, map_state, map_revision, frames_expected, job) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?, 0, ?, ?)",
+                (
+                    session_id,
+                    tenant,
+                    name,
+                    kind,
+                    status,
+                    json.dumps(camera),
+                    json.dumps(options),
+                    now,
+                    now,
+                    encode_state(map_state),
+                    frames_expected,
+                    json.dumps(job) if job else None,
+                ),
+            )
+        return self.get_session(session_id)
+
+    def get_session(self, session_id: str) -> SessionRecord:
+        row = self._conn.execute(
+            f"SELECT {_SESSION_COLUMNS} FROM sessions s WHERE s.id = ?", (session_id,)
+        ).fetchone()
+        if row is None:
+            raise NotFound(session_id)
+        return _session(row)
+
+    def list_sessions(self, tenant: str) -> list[SessionRecord]:
+        rows = self._conn.execute(
+            f"SELECT {_SESSION_COLUMNS} FROM sessions s WHERE s.tenant = ? ORDER BY s.created",
+            (tenant,),
+        ).fetchall()
+        return [_session(r) for r in rows]
+
+    def sessions_with_jobs(self) -> list[SessionRecord]:
+        rows = self._conn.execute(
+            f"SELECT {_SESSION_COLUMNS} FROM sessions s WHERE s.job IS NOT NULL ORDER BY s.created"
+        ).fetchall()
+        return [_session(r) for r in rows]
+
+    def update_session(self, session_id: str, **fields: Any) -> SessionRecord:
+        """Sets ``status``, ``job``, ``error`` or ``frames_expected`` (no version change)."""
+        allowed = {"status", "job", "error", "frames_expected"}
+        if not fields or set(fields) - allowed:
+            raise ValueError(f"update_session: fields must be among {sorted(allowed)}")
+        values = [json.dumps(v) if k == "job" and v is not None else v for k, v in fields.items()]
+        sets = ", ".join(f"{k} = ?" for k in fields)
+        with self._write() as conn:
+            cur = conn.execute(
+                f"UPDATE sessions SET {sets}, updated = ? WHERE id = ?",
+                (*values, time.time(), session_id),
+            )
+            if cur.rowcount == 0:
+                raise NotFound(session_id)
+        return self.get_session(session_id)
+
+    def delete_session(self, session_id: str) -> None:
+        with self._write() as conn:
+            conn.execute("DELETE FROM frames WHERE session_id = ?", (session_id,))
+            if conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,)).rowcount == 0:
+                raise NotFound(session_id)
+
+    def load_map_state(self, session_id: str) -> tuple[int, dict[str, Any]]:
+        """(version, map state) of a session, read in one statement (consistent)."""
+        row = self._conn.execute(
+            "SELECT version, map_state FROM sessions WHERE id = ?", (session_id,)
+        ).fetchone()
+        if row is None:
+            raise NotFound(session_id)
+        return row[0], decode_state(row[1])
+
+    def session_version(self, session_id: str) -> int:
+        row = self._conn.execute(
+            "SELECT version FROM sessions WHERE id = ?", (session_id,)
+        ).fetchone()
+        if row is None:
+            raise NotFound(session_id)
+        return int(row[0])
+
+    # -- frames -----------------------------------------------------------------------------
+
+    def commit_frames(
+        self,
+        session_id: str,
+        expected_version: int,
+        frames: list[FrameRecord],
+        map_state: dict[str, Any],
+        map_revision: int,
+        replace_all: bool = False,
+    ) -> int:
+        """Writes frames and the map state they produced in ONE transaction.
+
+        Args:
+            session_id: the session.
+            expected_version: the session version the map update was computed from.
+            frames: rows to insert or replace.
+            map_state: the map's ``to_state()`` after these frames.
+            map_revision: the map's revision after these frames.
+            replace_all: delete the session's other frames first (a re-run rewrites them all).
+
+        Returns:
+            The new session version.
+
+        Raises:
+            VersionConflict: the session's version is no longer ``expected_version``.
+            NotFound: the session does not exist (deleted meanwhile).
+        """
+        blob = encode_state(map_state)
+        with self._write() as conn:
+            row = conn.execute(
+                "SELECT version FROM sessions WHERE id = ?", (session_id,)
+            ).fetchone()
+            if row is None:
+                raise NotFound(session_id)
+            if row[0] != expected_version:
+                raise VersionConflict(f"{session_id}: version {row[0]} != {expected_version}")
+            if replace_all:
+                conn.execute("DELETE FROM frames WHERE session_id = ?", (session_id,))
+            conn.executemany(
+                f"INSERT OR REPLACE INTO frames ({_FRAME_COLUMNS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (
+                        session_id,
+                        f.index,
+                        f.timestamp,
+                        json.dumps(f.pose),
+                        f.image_sha,
+                        f.image_ext,
+                        json.dumps(f.detections),
+                        f.source,
+                        f.model_version,
+                        f.request_hash,
+                        f.created,
+                    )
+                    for f in frames
+                ],
+            )
+            conn.execute(
+                "UPDATE sessions SET version = version + 1, map_state = ?, map_revision = ?, "
+                "updated = ? WHERE id = ?",
+                (blob, map_revision, time.time(), session_id),
+            )
+        return expected_version + 1
+
+    def get_frame(self, session_id: str, index: int) -> FrameRecord:
+        row = self._conn.execute(
+            f"SELECT {_FRAME_COLUMNS} FROM frames WHERE session_id = ? AND idx = ?",
+            (session_id, index),
+        ).fetchone()
+        if row is None:
+            raise NotFound((session_id, index))
+        return _frame(row)
+
+    def iter_frames(self, session_id: str) -> Iterator[FrameRecord]:
+        """All frames of a session in index order (read in one snapshot)."""
+        rows = self._conn.execute(
+            f"SELECT {_FRAME_COLUMNS} FROM frames WHERE session_id = ? ORDER BY idx",
+            (session_id,),
+        ).fetchall()
+        for row in rows:
+            yield _frame(row)
+
+    def frame_indices(self, session_id: str) -> list[int]:
+        rows = self._conn.execute(
+            "SELECT idx FROM frames WHERE session_id = ? ORDER BY idx", (session_id,)
+        ).fetchall()
+        return [r[0] for r in rows]
+
+    # -- models -----------------------------------------------------------------------------
+
+    def add_model(self, tenant: str, version: str, name: str, sha256: str, size: int) -> None:
+        with self._write() as conn:
+            conn.execute(
+                "INSERT OR IGNORE INTO models (tenant, version, name, sha256, size, created) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                (tenant, version, name, sha256, size, time.time()),
+            )
+
+    def list_models(self, tenant: str) -> list[dict[str, Any]]:
+        """Models visible to ``tenant`` (its own and the shared ones), oldest first."""
+        rows = self._conn.execute(
+            "SELECT tenant, version, name, sha256, size, created FROM models "
+            "WHERE tenant IN ('', ?) ORDER BY created",
+            (tenant,),
+        ).fetchall()
+        keys = ("tenant", "version", "name", "sha256", "size", "created")
+        return [dict(zip(keys, r, strict=True)) for r in rows]
+
+    def get_model(self, tenant: str, version: str) -> dict[str, Any]:
+        for model in self.list_models(tenant):
+            if model["version"] == version:
+                return model
+        raise NotFound(version)
+
+    def set_active_model(self, tenant: str, version: str) -> None:
+        with self._write() as conn:
+            conn.execute(
+                "INSERT INTO active_models (tenant, version) VALUES (?, ?) "
+                "ON CONFLICT (tenant) DO UPDATE SET version = excluded.version",
+                (tenant, version),
+            )
+
+    def active_model(self, tenant: str) -> str | None:
+        row = self._conn.execute(
+            "SELECT version FROM active_models WHERE tenant = ?", (tenant,)
+        ).fetchone()
+        return row[0] if row else None
