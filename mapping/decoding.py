@@ -1,0 +1,536 @@
+"""Decoding the detector's output tensor into KITTI detections (numpy + OpenCV, no torch).
+
+This is the consumer side of **the ONNX contract**; :mod:`trainer.export` is the producer and
+:mod:`trainer.coder` the torch twin used in training (a parity test keeps the two equal).
+
+The network
+-----------
+* Input ``image``: float32 ``(N, 3, H, W)``, RGB, values in [0, 1], the original image
+  *letterboxed* into ``W × H``: scaled by one factor ``s`` (the largest that fits), centred, the
+  rest filled with ``pad_value``. :func:`preprocess` does exactly this. Mean/std normalisation is
+  inside the network.
+* Output ``raw``: float32 ``(N, H / stride, W / stride, K, C)`` (layout ``NHWKC``): for every grid
+  cell (row ``i``, column ``j``) and every anchor depth ``k`` one predictor of ``C`` raw
+  (pre-activation) numbers, in the order :attr:`ModelSpec.channels`:
+
+  ============== ================================================================================
+  ``obj``        objectness logit; score = sigmoid(obj) (× the best class probability)
+  ``cx, cy``     projected 3D-centre offset in the cell: u = (j + sigmoid(cx)) · stride, same for v
+  ``left ...``   2D box edges as distances from (u, v): ``left = exp(t) · ref_k`` (also ``top``,
+                 ``right``, ``bottom``), ``ref_k = box_ref · focal_ref / anchor_k`` pixels
+  ``depth``      ``z_norm = anchor_k · exp(t)``: the depth the object would have seen through a
+                 camera of focal length ``focal_ref`` (pixels). The true depth is
+                 ``z = z_norm · f / focal_ref`` with ``f`` = the camera's fx after letterboxing,
+                 so one network serves cameras of any focal length.
+  ``logvar_depth`` log σ² of ``log z`` (so σ_z ≈ z · exp(logvar / 2))
+  ``h, w, l``    3D size: ``mean_dims[class] · exp(t)``
+  ``logvar_alpha`` log σ² of the viewpoint error (radians², chord approximation)
+  viewpoint      ``multibin``: ``num_bins`` bin logits ``bin0..`` then per bin a (sin, cos) residual
+                 ``sin0, cos0, ...``; bin b is centred at ``2πb / num_bins``; α = centre of the best
+                 bin + atan2(sin, cos). ``sincos``: α = atan2(sin, cos).
+  classes        ``cls0..``: class logits (only when there is more than one class)
+  ============== ================================================================================
+
+* ``alpha`` becomes ``rotation_y = alpha + atan2(x, z)`` through the ray of the decoded location.
+
+Every constant the decoder needs is in :class:`ModelSpec`, stored as ONNX ``metadata_props``
+(:meth:`ModelSpec.as_metadata` / :meth:`ModelSpec.from_metadata`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mapping.detections import Detection
+from mapping.geometry import Camera, wrap_angle
+
+__all__ = [
+    "SPEC_VERSION",
+    "Letterbox",
+    "ModelSpec",
+    "decode",
+    "decode_grid",
+    "letterbox_camera",
+    "nms",
+    "preprocess",
+    "viewpoint_channels",
+]
+
+SPEC_VERSION = "1"
+# Raw values are clipped to ±EXP_CLIP before exp() so a wild output cannot overflow.
+EXP_CLIP = 12.0
+LOGVAR_CLIP = 20.0
+BASE_CHANNELS = (
+    "obj",
+    "cx",
+    "cy",
+    "left",
+    "top",
+    "right",
+    "bottom",
+    "depth",
+    "logvar_depth",
+    "h",
+    "w",
+    "l",
+    "logvar_alpha",
+)
+VIEWPOINT_ENCODINGS = ("multibin", "sincos")
+
+
+def viewpoint_channels(encoding: str, num_bins: int) -> tuple[str, ...]:
+    """Names of the viewpoint channels of an encoding (see the module doc)."""
+    if encoding == "multibin":
+        if num_bins < 2:
+            raise ValueError(f"num_bins: multibin needs at least 2 bins, got {num_bins}")
+        bins = tuple(f"bin{b}" for b in range(num_bins))
+        return bins + tuple(f"{t}{b}" for b in range(num_bins) for t in ("sin", "cos"))
+    if encoding == "sincos":
+        return ("sin", "cos")
+    raise ValueError(f"viewpoint: expected one of {VIEWPOINT_ENCODINGS}, got {encoding!r}")
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """Everything needed to feed the network and decode its output.
+
+    Attributes:
+        input_width, input_height: network input size, pixels (multiples of ``stride``).
+        stride: output cell size in input pixels.
+        anchors: (K,) anchor depths, metres at ``focal_ref``, ascending.
+        focal_ref: reference focal length (pixels) that depths are normalised to.
+        box_ref: size (metres) that sets the 2D box scale of anchor k: box_ref·focal_ref/anchor_k px.
+        viewpoint: ``"multibin"`` or ``"sincos"``.
+        num_bins: number of viewpoint bins (multibin; ignored for sincos).
+        class_names: detected classes, e.g. ("Car",).
+        mean_dims: per class (h, w, l) in metres, the 3D size prior.
+        pad_value: letterbox fill value in [0, 1].
+        input_name, output_name: ONNX tensor names.
+        version: the contract version (:data:`SPEC_VERSION`).
+    """
+
+    input_width: int
+    input_height: int
+    stride: int
+    anchors: tuple[float, ...]
+    focal_ref: float
+    box_ref: float = 1.0
+    viewpoint: str = "multibin"
+    num_bins: int = 4
+    class_names: tuple[str, ...] = ("Car",)
+    mean_dims: tuple[tuple[float, float, float], ...] = ((1.53, 1.63, 3.88),)
+    pad_value: float = 0.5
+    input_name: str = "image"
+    output_name: str = "raw"
+    version: str = SPEC_VERSION
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "anchors", tuple(float(a) for a in self.anchors))
+        object.__setattr__(self, "class_names", tuple(str(c) for c in self.class_names))
+        object.__setattr__(
+            self, "mean_dims", tuple(tuple(float(x) for x in d) for d in self.mean_dims)
+        )
+        if self.stride <= 0 or self.input_width % self.stride or self.input_height % self.stride:
+            raise ValueError(
+                f"input size {self.input_width}×{self.input_height} is not a multiple of "
+                f"stride {self.stride}"
+            )
+        if not self.anchors or any(a <= 0 for a in self.anchors):
+            raise ValueError(f"anchors: expected positive depths, got {self.anchors}")
+        if list(self.anchors) != sorted(self.anchors):
+            raise ValueError(f"anchors: expected ascending depths, got {self.anchors}")
+        if self.focal_ref <= 0 or self.box_ref <= 0:
+            raise ValueError(
+                f"focal_ref, box_ref: expected > 0, got {self.focal_ref}, {self.box_ref}"
+            )
+        if not self.class_names or len(self.mean_dims) != len(self.class_names):
+            raise ValueError(
+                f"mean_dims: expected one (h, w, l) per class {self.class_names}, "
+                f"got {len(self.mean_dims)}"
+            )
+        if any(len(d) != 3 or min(d) <= 0 for d in self.mean_dims):
+            raise ValueError(
+                f"mean_dims: expected positive (h, w, l) triples, got {self.mean_dims}"
+            )
+        viewpoint_channels(self.viewpoint, self.num_bins)  # validates the encoding
+
+    # -- layout ---------------------------------------------------------------------------------
+
+    @property
+    def num_anchors(self) -> int:
+        return len(self.anchors)
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """(rows, columns) of the output grid."""
+        return self.input_height // self.stride, self.input_width // self.stride
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        classes = tuple(f"cls{c}" for c in range(len(self.class_names)))
+        return (
+            BASE_CHANNELS
+            + viewpoint_channels(self.viewpoint, self.num_bins)
+            + (classes if len(classes) > 1 else ())
+        )
+
+    @property
+    def num_channels(self) -> int:
+        return len(self.channels)
+
+    def channel(self, name: str) -> int:
+        """Index of a channel in the last axis of ``raw``."""
+        return self.channels.index(name)
+
+    @property
+    def output_shape(self) -> tuple[int, int, int, int]:
+        """Shape of one image's output: (rows, columns, K, C)."""
+        rows, cols = self.grid
+        return rows, cols, self.num_anchors, self.num_channels
+
+    def bin_centers(self) -> np.ndarray:
+        """(num_bins,) viewpoint bin centres, radians in [-π, π)."""
+        return wrap_angle(2.0 * np.pi * np.arange(self.num_bins) / self.num_bins)
+
+    # -- metadata -------------------------------------------------------------------------------
+
+    def as_metadata(self) -> dict[str, str]:
+        """String key → string value pairs for ONNX ``metadata_props``."""
+        return {
+            "spec_version": self.version,
+            "input_name": self.input_name,
+            "output_name": self.output_name,
+            "input_width": str(self.input_width),
+            "input_height": str(self.input_height),
+            "stride": str(self.stride),
+            "anchors": json.dumps(list(self.anchors)),
+            "focal_ref": repr(float(self.focal_ref)),
+            "box_ref": repr(float(self.box_ref)),
+            "viewpoint": self.viewpoint,
+            "num_bins": str(self.num_bins),
+            "class_names": json.dumps(list(self.class_names)),
+            "mean_dims": json.dumps([list(d) for d in self.mean_dims]),
+            "pad_value": repr(float(self.pad_value)),
+            "layout": "NHWKC",
+            "channels": json.dumps(list(self.channels)),
+        }
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, str]) -> ModelSpec:
+        """Reads a spec back; raises ValueError naming a missing or malformed key."""
+
+        def get(key: str) -> str:
+            if key not in meta:
+                raise ValueError(f"model metadata: missing key {key!r}")
+            return meta[key]
+
+        def parse(key: str, convert):
+            text = get(key)
+            try:
+                return convert(text)
+            except (ValueError, TypeError, json.JSONDecodeError) as exc:
+                raise ValueError(f"model metadata: key {key!r}: cannot parse {text!r}") from exc
+
+        if get("spec_version") != SPEC_VERSION:
+            raise ValueError(
+                f"model metadata: key 'spec_version': expected {SPEC_VERSION!r}, "
+                f"got {meta['spec_version']!r}"
+            )
+        if get("layout") != "NHWKC":
+            raise ValueError(
+                f"model metadata: key 'layout': expected 'NHWKC', got {meta['layout']!r}"
+            )
+        spec = cls(
+            input_width=parse("input_width", int),
+            input_height=parse("input_height", int),
+            stride=parse("stride", int),
+            anchors=tuple(parse("anchors", json.loads)),
+            focal_ref=parse("focal_ref", float),
+            box_ref=parse("box_ref", float),
+            viewpoint=get("viewpoint"),
+            num_bins=parse("num_bins", int),
+            class_names=tuple(parse("class_names", json.loads)),
+            mean_dims=tuple(tuple(d) for d in parse("mean_dims", json.loads)),
+            pad_value=parse("pad_value", float),
+            input_name=get("input_name"),
+            output_name=get("output_name"),
+        )
+        if tuple(parse("channels", json.loads)) != spec.channels:
+            raise ValueError(
+                f"model metadata: key 'channels': {meta['channels']} does not match the layout "
+                f"implied by the other keys {list(spec.channels)}"
+            )
+        return spec
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """How an original image was mapped to the network input: ``u_net = scale·u + pad_x``.
+
+    Coordinates are continuous (pixel centres at half-integers), as in
+    :meth:`mapping.geometry.Camera.scaled`.
+    """
+
+    scale: float
+    pad_x: int
+    pad_y: int
+
+    @classmethod
+    def fit(cls, width: int, height: int, spec: ModelSpec) -> Letterbox:
+        """The letterbox of a ``width × height`` image into the spec's input size."""
+        if width <= 0 or height <= 0:
+            raise ValueError(f"image size must be positive, got {width}×{height}")
+        scale = min(spec.input_width / width, spec.input_height / height)
+        new_w, new_h = _resized_size(width, height, scale, spec)
+        return cls(scale, (spec.input_width - new_w) // 2, (spec.input_height - new_h) // 2)
+
+    def to_network(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) original pixels → network pixels."""
+        return np.asarray(uv, dtype=np.float64) * self.scale + np.array([self.pad_x, self.pad_y])
+
+    def to_original(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) network pixels → original pixels."""
+        return (np.asarray(uv, dtype=np.float64) - np.array([self.pad_x, self.pad_y])) / self.scale
+
+
+def _resized_size(width: int, height: int, scale: float, spec: ModelSpec) -> tuple[int, int]:
+    new_w = min(spec.input_width, max(1, round(width * scale)))
+    new_h = min(spec.input_height, max(1, round(height * scale)))
+    return new_w, new_h
+
+
+def letterbox_camera(camera: Camera, letterbox: Letterbox, spec: ModelSpec) -> Camera:
+    """The camera of the network input: ``A @ P`` with A the letterbox's affine map."""
+    A = np.array(
+        [
+            [letterbox.scale, 0.0, letterbox.pad_x],
+            [0.0, letterbox.scale, letterbox.pad_y],
+            [0, 0, 1],
+        ]
+    )
+    return Camera(A @ camera.P, spec.input_width, spec.input_height)
+
+
+def preprocess(image_bgr: np.ndarray, spec: ModelSpec) -> tuple[np.ndarray, Letterbox]:
+    """Letterboxes an OpenCV image into the network input.
+
+    The image is resized by one factor (area interpolation when shrinking; the resized size is
+    rounded to whole pixels, which shifts the far edge of the non-limiting axis by < 0.5 px),
+    centred and padded with ``spec.pad_value``.
+
+    Args:
+        image_bgr: (H, W, 3) uint8 BGR image.
+        spec: the model's spec.
+
+    Returns:
+        (1, 3, input_height, input_width) float32 RGB in [0, 1], and the letterbox used.
+    """
+    image_bgr = np.asarray(image_bgr)
+    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
+        raise ValueError(f"image_bgr: expected shape (H, W, 3), got {image_bgr.shape}")
+    if image_bgr.dtype != np.uint8:
+        raise ValueError(f"image_bgr: expected dtype uint8, got {image_bgr.dtype}")
+    height, width = image_bgr.shape[:2]
+    box = Letterbox.fit(width, height, spec)
+    canvas = letterbox_uint8(image_bgr, box, spec)
+    rgb = canvas[:, :, ::-1].astype(np.float32) * np.float32(1.0 / 255.0)
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1)[None]), box
+
+
+def letterbox_uint8(image_bgr: np.ndarray, box: Letterbox, spec: ModelSpec) -> np.ndarray:
+    """(H, W, 3) uint8 → (input_height, input_width, 3) uint8 letterboxed, same channel order."""
+    height, width = image_bgr.shape[:2]
+    new_w, new_h = _resized_size(width, height, box.scale, spec)
+    interp = cv2.INTER_AREA if box.scale < 1.0 else cv2.INTER_LINEAR
+    resized = cv2.resize(image_bgr, (new_w, new_h), interpolation=interp)
+    fill = round(spec.pad_value * 255.0)
+    canvas = np.full((spec.input_height, spec.input_width, 3), fill, dtype=np.uint8)
+    canvas[box.pad_y : box.pad_y + new_h, box.pad_x : box.pad_x + new_w] = resized
+    return canvas
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))  # overflow-free logistic
+
+
+def _softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    e = np.exp(x - x.max(axis=axis, keepdims=True))
+    return e / e.sum(axis=axis, keepdims=True)
+
+
+def decode_grid(raw: np.ndarray, spec: ModelSpec) -> dict[str, np.ndarray]:
+    """Applies the output activations to every predictor, in network-input space.
+
+    Args:
+        raw: (rows, cols, K, C) or (1, rows, cols, K, C) one image's output.
+        spec: the model's spec.
+
+    Returns:
+        dict of arrays over the P = rows·cols·K predictors (row-major over rows, cols, K):
+        ``score`` (P,), ``class_id`` (P,) int, ``center`` (P, 2) projected 3D centre (net px),
+        ``box`` (P, 4) x1, y1, x2, y2 (net px), ``z_norm`` (P,) metres at ``focal_ref``,
+        ``dims`` (P, 3) h, w, l metres, ``alpha`` (P,) radians, ``logvar_depth`` (P,),
+        ``logvar_alpha`` (P,).
+    """
+    raw = np.asarray(raw, dtype=np.float64)
+    if raw.ndim == 5 and raw.shape[0] == 1:
+        raw = raw[0]
+    if raw.shape != spec.output_shape:
+        raise ValueError(
+            f"raw: expected shape {spec.output_shape} (or with batch 1), got {raw.shape}"
+        )
+    rows, cols, n_anchors, _ = raw.shape
+    ch = {name: i for i, name in enumerate(spec.channels)}
+    anchors = np.array(spec.anchors)
+    ii, jj, kk = np.meshgrid(np.arange(rows), np.arange(cols), np.arange(n_anchors), indexing="ij")
+    ii, jj, kk = ii.ravel(), jj.ravel(), kk.ravel()
+    r = raw.reshape(-1, raw.shape[-1])  # (P, C)
+
+    def ex(name: str) -> np.ndarray:
+        return np.exp(np.clip(r[:, ch[name]], -EXP_CLIP, EXP_CLIP))
+
+    score = _sigmoid(r[:, ch["obj"]])
+    n_classes = len(spec.class_names)
+    if n_classes > 1:
+        probs = _softmax(r[:, [ch[f"cls{c}"] for c in range(n_classes)]])
+        class_id = probs.argmax(axis=1)
+        score = score * probs.max(axis=1)
+    else:
+        class_id = np.zeros(len(r), dtype=np.int64)
+    u = (jj + _sigmoid(r[:, ch["cx"]])) * spec.stride
+    v = (ii + _sigmoid(r[:, ch["cy"]])) * spec.stride
+    ref = spec.box_ref * spec.focal_ref / anchors[kk]
+    box = np.stack(
+        [u - ex("left") * ref, v - ex("top") * ref, u + ex("right") * ref, v + ex("bottom") * ref],
+        axis=1,
+    )
+    mean_dims = np.array(spec.mean_dims)[class_id]
+    dims = mean_dims * np.exp(np.clip(r[:, [ch["h"], ch["w"], ch["l"]]], -EXP_CLIP, EXP_CLIP))
+    if spec.viewpoint == "multibin":
+        nb = spec.num_bins
+        best = r[:, [ch[f"bin{b}"] for b in range(nb)]].argmax(axis=1)
+        sin = r[np.arange(len(r)), np.array([ch[f"sin{b}"] for b in range(nb)])[best]]
+        cos = r[np.arange(len(r)), np.array([ch[f"cos{b}"] for b in range(nb)])[best]]
+        alpha = wrap_angle(spec.bin_centers()[best] + np.arctan2(sin, cos))
+    else:
+        alpha = wrap_angle(np.arctan2(r[:, ch["sin"]], r[:, ch["cos"]]))
+    return {
+        "score": score,
+        "class_id": class_id,
+        "center": np.stack([u, v], axis=1),
+        "box": box,
+        "z_norm": anchors[kk] * ex("depth"),
+        "dims": dims,
+        "alpha": np.asarray(alpha, dtype=np.float64).reshape(-1),
+        "logvar_depth": np.clip(r[:, ch["logvar_depth"]], -LOGVAR_CLIP, LOGVAR_CLIP),
+        "logvar_alpha": np.clip(r[:, ch["logvar_alpha"]], -LOGVAR_CLIP, LOGVAR_CLIP),
+    }
+
+
+def nms(
+    boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_keep: int | None = None
+) -> np.ndarray:
+    """Greedy non-maximum suppression.
+
+    Args:
+        boxes: (N, 4) x1, y1, x2, y2.
+        scores: (N,).
+        iou_threshold: a box is dropped when its IoU with a kept, higher-scoring box exceeds this.
+        max_keep: keep at most this many.
+
+    Returns:
+        (M,) int64 indices of the kept boxes, by descending score.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(boxes) != len(scores):
+        raise ValueError(f"boxes, scores: expected the same N, got {len(boxes)}, {len(scores)}")
+    order = np.argsort(-scores, kind="stable")
+    area = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
+    keep: list[int] = []
+    while order.size and (max_keep is None or len(keep) < max_keep):
+        i, rest = order[0], order[1:]
+        keep.append(int(i))
+        ix1 = np.maximum(boxes[i, 0], boxes[rest, 0])
+        iy1 = np.maximum(boxes[i, 1], boxes[rest, 1])
+        ix2 = np.minimum(boxes[i, 2], boxes[rest, 2])
+        iy2 = np.minimum(boxes[i, 3], boxes[rest, 3])
+        inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
+        union = area[i] + area[rest] - inter
+        iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+        order = rest[iou <= iou_threshold]
+    return np.array(keep, dtype=np.int64)
+
+
+def decode(
+    raw: np.ndarray,
+    spec: ModelSpec,
+    camera: Camera,
+    letterbox: Letterbox,
+    score_threshold: float = 0.5,
+    nms_iou: float = 0.5,
+    max_detections: int = 100,
+) -> list[Detection]:
+    """One image's network output → KITTI detections in the original image's camera frame.
+
+    Args:
+        raw: (rows, cols, K, C) or (1, rows, cols, K, C), the image's slice of ``raw``.
+        spec: the model's spec.
+        camera: the ORIGINAL image's camera (its P and size).
+        letterbox: how that image was letterboxed (from :func:`preprocess`).
+        score_threshold: minimum score kept.
+        nms_iou: 2D IoU above which lower-scoring boxes (of the same class) are suppressed.
+        max_detections: at most this many detections (highest scores).
+
+    Returns:
+        Detections sorted by descending score: 2D boxes in original pixels (clipped to the
+        image), 3D boxes in the camera frame, ``alpha``/``rotation_y``, ``score``,
+        ``sigma_depth`` (metres) and ``sigma_alpha`` (radians).
+    """
+    grid = decode_grid(raw, spec)
+    sel = np.where(grid["score"] >= score_threshold)[0]
+    if sel.size == 0:
+        return []
+    # Class-aware NMS: offset each class's boxes so that they never overlap another's.
+    offset = grid["class_id"][sel, None] * (4.0 * (spec.input_width + spec.input_height))
+    kept = sel[nms(grid["box"][sel] + offset, grid["score"][sel], nms_iou, max_detections)]
+    if kept.size == 0:
+        return []
+    f_net = camera.fx * letterbox.scale
+    depth_w = grid["z_norm"][kept] * f_net / spec.focal_ref  # (M,) camera-2 depth
+    uv = letterbox.to_original(grid["center"][kept])  # (M, 2)
+    box = letterbox.to_original(grid["box"][kept].reshape(-1, 2)).reshape(-1, 4)
+    box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0.0, camera.width - 1.0)
+    box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0.0, camera.height - 1.0)
+    # Back-project the centre: P[:, :3] X + P[:, 3] = w (u, v, 1).
+    rhs = np.stack([uv[:, 0] * depth_w, uv[:, 1] * depth_w, depth_w], axis=1) - camera.P[:, 3]
+    center_cam = np.linalg.solve(camera.P[:, :3], rhs.T).T  # (M, 3)
+    dims = grid["dims"][kept]
+    location = center_cam + np.stack([np.zeros(len(kept)), dims[:, 0] / 2, np.zeros(len(kept))], 1)
+    alpha = grid["alpha"][kept]
+    rotation_y = wrap_angle(alpha + np.arctan2(location[:, 0], location[:, 2]))
+    sigma_depth = depth_w * np.exp(0.5 * grid["logvar_depth"][kept])
+    sigma_alpha = np.exp(0.5 * grid["logvar_alpha"][kept])
+    detections = []
+    for m, p in enumerate(kept):
+        detections.append(
+            Detection(
+                type=spec.class_names[int(grid["class_id"][p])],
+                truncated=0.0,
+                occluded=0,
+                alpha=float(alpha[m]),
+                bbox=tuple(float(x) for x in box[m]),
+                dims=tuple(float(x) for x in dims[m]),
+                location=tuple(float(x) for x in location[m]),
+                rotation_y=float(rotation_y[m]),
+                score=float(grid["score"][p]),
+                sigma_depth=float(sigma_depth[m]),
+                sigma_alpha=float(min(sigma_alpha[m], math.pi)),
+            )
+        )
+    return detections
