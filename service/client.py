@@ -1,0 +1,248 @@
+"""A small HTTP client of the labeling service (httpx), used by the CLI and by the trainer.
+
+Example::
+
+    client = Client("http://127.0.0.1:8000", api_key="key1")
+    session = client.create_session(camera={"P": P.ravel().tolist(), "width": W, "height": H})
+    client.add_frame(session["id"], 0, T_world_cam, image=png_bytes)
+    client.download_dataset(session["id"], "out/")  # KITTI object layout
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tarfile
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+__all__ = ["Client", "ServiceHTTPError", "pack_drive_log"]
+
+
+class ServiceHTTPError(RuntimeError):
+    """A non-2xx answer; ``status``, ``field`` and ``message`` come from the error body."""
+
+    def __init__(self, status: int, field: str | None, message: str):
+        self.status, self.field, self.message = status, field, message
+        where = f" field {field!r}:" if field else ""
+        super().__init__(f"HTTP {status}:{where} {message}")
+
+
+def _raise_for(response: httpx.Response) -> httpx.Response:
+    if response.is_success:
+        return response
+    try:
+        response.read()
+        error = response.json().get("error", {})
+        field, message = error.get("field"), error.get("message", response.text)
+    except (ValueError, AttributeError):
+        field, message = None, response.text[:200]
+    raise ServiceHTTPError(response.status_code, field, message)
+
+
+def pack_drive_log(log_dir: str | os.PathLike, archive: str | os.PathLike) -> int:
+    """Tars a KITTI odometry-layout folder (calib.txt, poses.txt, times.txt, image_2/).
+
+    Returns:
+        The number of images packed.
+    """
+    log_dir = Path(log_dir)
+    images = sorted(
+        p for p in (log_dir / "image_2").glob("*") if p.suffix.lower() in {".png", ".jpg", ".jpeg"}
+    )
+    with tarfile.open(archive, "w") as tar:
+        for name in ("calib.txt", "poses.txt", "times.txt"):
+            if (log_dir / name).is_file():
+                tar.add(log_dir / name, arcname=name)
+        for image in images:
+            tar.add(image, arcname=f"image_2/{image.name}")
+    return len(images)
+
+
+class Client:
+    """Client of one service.
+
+    Args:
+        base_url: e.g. ``http://127.0.0.1:8000``.
+        api_key: bearer key (default: ``$SELFSUP3D_API_KEY``).
+        timeout: seconds per request.
+        retries: extra attempts on connection errors and 503 (frame uploads are idempotent).
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout: float = 60.0,
+        retries: int = 3,
+    ):
+        api_key = api_key if api_key is not None else os.environ.get("SELFSUP3D_API_KEY", "")
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout)
+        self._retries = retries
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _request(self, method: str, url: str, **kwargs) -> httpx.Response:
+        for attempt in range(self._retries + 1):
+            try:
+                response = self._http.request(method, url, **kwargs)
+            except httpx.TransportError:
+                if attempt == self._retries:
+                    raise
+                time.sleep(0.2 * 2**attempt)
+                continue
+            if response.status_code == 503 and attempt < self._retries:
+                time.sleep(0.2 * 2**attempt)
+                continue
+            return _raise_for(response)
+        raise AssertionError("unreachable")
+
+    # -- sessions ---------------------------------------------------------------------------
+
+    def health(self) -> dict[str, Any]:
+        return self._request("GET", "/healthz").json()
+
+    def create_session(
+        self, camera: dict[str, Any], name: str = "", options: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
+        body = {"name": name, "camera": camera, "options": options or {}}
+        return self._request("POST", "/v1/sessions", json=body).json()
+
+    def session(self, session_id: str) -> dict[str, Any]:
+        return self._request("GET", f"/v1/sessions/{session_id}").json()
+
+    def sessions(self) -> list[dict[str, Any]]:
+        return self._request("GET", "/v1/sessions").json()["sessions"]
+
+    def close_session(self, session_id: str) -> dict[str, Any]:
+        return self._request("POST", f"/v1/sessions/{session_id}/close").json()
+
+    def delete_session(self, session_id: str) -> None:
+        self._request("DELETE", f"/v1/sessions/{session_id}")
+
+    def add_frame(
+        self,
+        session_id: str,
+        index: int,
+        T_world_cam: np.ndarray | Sequence[float],
+        timestamp: float = 0.0,
+        image: bytes | None = None,
+        detections: list[dict[str, Any]] | None = None,
+    ) -> dict[str, Any]:
+        """Adds one frame (multipart); ``detections`` are KITTI dicts with a score."""
+        meta = {
+            "index": int(index),
+            "timestamp": float(timestamp),
+            "T_world_cam": np.asarray(T_world_cam, dtype=np.float64).ravel().tolist(),
+        }
+        if detections is not None:
+            meta["detections"] = detections
+        files = {"image": ("image", image, "application/octet-stream")} if image else None
+        return self._request(
+            "POST",
+            f"/v1/sessions/{session_id}/frames",
+            data={"meta": json.dumps(meta)},
+            files=files,
+        ).json()
+
+    def labels(self, session_id: str, index: int, kitti: bool = False) -> dict[str, Any] | str:
+        params = {"format": "kitti" if kitti else "json"}
+        response = self._request(
+            "GET", f"/v1/sessions/{session_id}/frames/{index}/labels", params=params
+        )
+        return response.text if kitti else response.json()
+
+    def landmark_map(self, session_id: str) -> dict[str, Any]:
+        return self._request("GET", f"/v1/sessions/{session_id}/map").json()
+
+    def rerun(self, session_id: str, model_version: str | None = None) -> dict[str, Any]:
+        body = {"model_version": model_version} if model_version else {}
+        return self._request("POST", f"/v1/sessions/{session_id}/rerun", json=body).json()
+
+    def wait(
+        self,
+        session_id: str,
+        timeout: float = 3600.0,
+        poll: float = 0.5,
+        on_progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> dict[str, Any]:
+        """Polls until the session leaves ``processing``; returns it (check ``status``)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            session = self.session(session_id)
+            if on_progress:
+                on_progress(session)
+            if session["status"] != "processing":
+                return session
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"session {session_id} still processing after {timeout} s")
+            time.sleep(poll)
+
+    # -- drive logs and datasets ------------------------------------------------------------
+
+    def upload_drive_log(
+        self, log_dir: str | os.PathLike, name: str = "", score_threshold: float = 0.3
+    ) -> dict[str, Any]:
+        """Packs a drive-log folder into a tar and uploads it (streamed from a temp file)."""
+        with tempfile.TemporaryDirectory() as tmp:
+            archive = Path(tmp) / "log.tar"
+            pack_drive_log(log_dir, archive)
+            with open(archive, "rb") as f:
+                return self._request(
+                    "POST",
+                    "/v1/logs",
+                    params={"name": name or Path(log_dir).name, "score_threshold": score_threshold},
+                    content=f,
+                    headers={"Content-Type": "application/x-tar"},
+                ).json()
+
+    def download_dataset(self, session_id: str, out_dir: str | os.PathLike) -> dict[str, Any]:
+        """Downloads a session's KITTI object-layout dataset into ``out_dir``.
+
+        Returns:
+            The archive's manifest (session, map revision, frames, model versions).
+        """
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            archive = Path(tmp) / "dataset.tar"
+            with self._http.stream("GET", f"/v1/sessions/{session_id}/dataset") as response:
+                _raise_for(response)
+                with open(archive, "wb") as f:
+                    for chunk in response.iter_bytes():
+                        f.write(chunk)
+            with tarfile.open(archive) as tar:
+                tar.extractall(out_dir, filter="data")
+        return json.loads((out_dir / "manifest.json").read_text(encoding="utf-8"))
+
+    # -- models -----------------------------------------------------------------------------
+
+    def models(self) -> dict[str, Any]:
+        return self._request("GET", "/v1/models").json()
+
+    def upload_model(self, path: str | os.PathLike, name: str = "") -> dict[str, Any]:
+        data = Path(path).read_bytes()
+        return self._request(
+            "POST",
+            "/v1/models",
+            params={"name": name or Path(path).name},
+            content=data,
+            headers={"Content-Type": "application/octet-stream"},
+        ).json()
+
+    def activate_model(self, version: str) -> dict[str, Any]:
+        return self._request("POST", f"/v1/models/{version}/activate").json()

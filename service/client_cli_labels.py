@@ -1,0 +1,43 @@
+"""``selfsup3d labels SESSION --out DIR --server URL``: download a session's labeled dataset."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import httpx
+
+from service.client import Client, ServiceHTTPError
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="selfsup3d labels",
+        description="Download a session's labeled dataset in KITTI object layout "
+        "(image_2/, label_2/, calib/, manifest.json) into DIR.",
+    )
+    p.add_argument("session", metavar="SESSION")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--server", required=True, help="service URL, e.g. http://127.0.0.1:8000")
+    p.add_argument("--api-key", help="bearer key (default: $SELFSUP3D_API_KEY)")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        with Client(args.server, args.api_key) as client:
+            manifest = client.download_dataset(args.session, args.out)
+    except ServiceHTTPError as exc:
+        print(f"selfsup3d labels: {exc}", file=sys.stderr)
+        return 2
+    except httpx.HTTPError as exc:
+        print(f"selfsup3d labels: cannot reach {args.server}: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"{len(manifest['frames'])} frames at map revision {manifest['revision']} → {args.out}",
+        file=sys.stderr,
+    )
+    return 0
