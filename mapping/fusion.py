@@ -1,0 +1,294 @@
+"""Fusing one object's observations: position, orientation, dimensions, motion.
+
+Every function here works on the observations of ONE landmark, in the world frame:
+
+* Position: an information-weighted average. Monocular depth is uncertain along the viewing
+  ray and much less across it, so observation ``i`` gets the 3×3 weight
+  ``w_i (u uᵀ / σ_along² + (I − u uᵀ) / σ_perp²)`` (``u`` its unit ray). With one viewpoint
+  this is the plain weighted average; as the camera moves past an object the rays fan out and
+  the cross-ray precision of each view pins the depth of the others. Outliers (normalised
+  residual above a threshold) are rejected and the average recomputed.
+* Orientation: the weighted chordal L2 mean of rotation matrices (sum → SVD →
+  ``U diag(1, 1, det(U Vᵀ)) Vᵀ``), after the 180° heading flips have been resolved: the
+  object's length axis is found sign-free (principal axis of the weighted x-axis scatter),
+  the weighted majority decides the heading along it, and minority observations are flipped
+  by π about the object's own vertical axis (not averaged into a sideways car). Observations
+  far off the axis (> ``axis_tolerance``) are rejected.
+* Dimensions: weighted median per dimension.
+* Motion: a constant-velocity fit with the same weights, and the test that decides whether
+  the static model explains the observations (see :func:`motion_test`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.geometry import rot_y
+
+__all__ = [
+    "MotionFit",
+    "chordal_mean",
+    "fit_constant_velocity",
+    "fuse_position",
+    "information_matrices",
+    "motion_test",
+    "resolve_heading_flips",
+    "weighted_median",
+]
+
+
+def chordal_mean(R: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Weighted chordal L2 mean of rotations.
+
+    Args:
+        R: (N, 3, 3) rotation matrices, N ≥ 1.
+        weights: (N,) non-negative weights (default: all 1), not all zero.
+
+    Returns:
+        (3, 3) the rotation closest (Frobenius) to ``Σ w_i R_i``.
+
+    Raises:
+        ValueError: on bad shapes, negative or all-zero weights.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or R.shape[0] == 0:
+        raise ValueError(f"R: expected shape (N, 3, 3) with N ≥ 1, got {R.shape}")
+    w = np.ones(len(R)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (len(R),):
+        raise ValueError(f"weights: expected shape ({len(R)},), got {w.shape}")
+    if np.any(w < 0) or not np.all(np.isfinite(w)):
+        raise ValueError("weights: must be finite and non-negative")
+    if w.sum() <= 0:
+        raise ValueError("weights: must not all be zero")
+    M = np.einsum("n,nij->ij", w, R)
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt
+
+
+def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted median along axis 0.
+
+    Args:
+        values: (N,) or (N, D).
+        weights: (N,) non-negative, not all zero.
+
+    Returns:
+        scalar array or (D,): the smallest value whose cumulative weight reaches half.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    flat = values.reshape(len(values), -1)
+    order = np.argsort(flat, axis=0)
+    cum = np.cumsum(w[order], axis=0)
+    idx = np.argmax(cum >= 0.5 * cum[-1], axis=0)
+    result = flat[order[idx, np.arange(flat.shape[1])], np.arange(flat.shape[1])]
+    return result.reshape(values.shape[1:])
+
+
+def information_matrices(
+    rays: np.ndarray, sigma_along: np.ndarray, sigma_perp: np.ndarray, weights: np.ndarray
+) -> np.ndarray:
+    """Per-observation 3×3 information matrices for ray-anisotropic position noise.
+
+    Args:
+        rays: (N, 3) unit viewing rays in the world frame.
+        sigma_along: (N,) standard deviation along the ray, metres.
+        sigma_perp: (N,) standard deviation across the ray, metres.
+        weights: (N,) scalar weights multiplying each matrix.
+
+    Returns:
+        (N, 3, 3).
+    """
+    uu = rays[:, :, None] * rays[:, None, :]
+    inv_a = 1.0 / np.square(sigma_along)
+    inv_p = 1.0 / np.square(sigma_perp)
+    info = uu * (inv_a - inv_p)[:, None, None] + np.eye(3) * inv_p[:, None, None]
+    return info * weights[:, None, None]
+
+
+def _solve_weighted(info: np.ndarray, points: np.ndarray) -> np.ndarray:
+    A = info.sum(axis=0)
+    b = np.einsum("nij,nj->i", info, points)
+    return np.linalg.solve(A + 1e-12 * np.eye(3), b)
+
+
+def fuse_position(
+    points: np.ndarray,
+    info: np.ndarray,
+    info_unit: np.ndarray,
+    reject: float = 3.0,
+    iterations: int = 2,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust information-weighted average of positions.
+
+    Args:
+        points: (N, 3) observed positions, world frame, metres; N ≥ 1.
+        info: (N, 3, 3) weighted information matrices (fusion weights).
+        info_unit: (N, 3, 3) unweighted information matrices (for the normalised residuals).
+        reject: observations whose normalised residual ``sqrt(rᵀ Λ r)`` exceeds this are
+            dropped (never below 2 observations kept, never the majority).
+        iterations: rejection rounds.
+
+    Returns:
+        position (3,), inliers (N,) bool, residuals (N,) normalised residuals to the result.
+    """
+    inliers = np.ones(len(points), dtype=bool)
+    p = _solve_weighted(info, points)
+    for _ in range(iterations):
+        r = points - p
+        res = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
+        new = res <= reject
+        if new.sum() < max(2, (len(points) + 1) // 2):
+            # Too few survive: keep the best half instead of trusting the gate.
+            new = res <= np.quantile(res, 0.5)
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+        p = _solve_weighted(info[inliers], points[inliers])
+    r = points - p
+    res = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
+    return p, inliers, res
+
+
+def resolve_heading_flips(
+    R: np.ndarray, weights: np.ndarray, axis_tolerance: float = np.pi / 4
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resolves the 180° heading ambiguity of a set of object orientations.
+
+    Args:
+        R: (N, 3, 3) object-to-world rotations (object x = length axis).
+        weights: (N,) non-negative weights.
+        axis_tolerance: observations whose length axis is further than this (radians) from
+            the consensus axis are marked as outliers.
+
+    Returns:
+        R_fixed (N, 3, 3) with minority headings turned by π about the object's y axis,
+        flipped (N,) bool, inliers (N,) bool.
+    """
+    x_axes = R[:, :, 0]  # (N, 3) each object's length axis in the world
+    scatter = np.einsum("n,ni,nj->ij", weights, x_axes, x_axes)
+    _, vecs = np.linalg.eigh(scatter)
+    axis = vecs[:, -1]
+    cosines = x_axes @ axis
+    if np.sum(weights * np.sign(cosines)) < 0:
+        axis, cosines = -axis, -cosines
+    flipped = cosines < 0
+    R_fixed = R.copy()
+    if flipped.any():
+        R_fixed[flipped] = R[flipped] @ rot_y(np.pi)
+    inliers = np.abs(cosines) >= np.cos(axis_tolerance)
+    return R_fixed, flipped, inliers
+
+
+@dataclass(frozen=True)
+class MotionFit:
+    """Constant-velocity fit ``p(t) = position + velocity (t − t_ref)``.
+
+    Attributes:
+        position: (3,) metres at ``t_ref``.
+        velocity: (3,) metres per frame.
+        t_ref: reference frame index (weighted mean of the fitted frames).
+        velocity_sigma: (3,) standard deviation of the velocity, scaled by the empirical
+            residual level when that exceeds the model's.
+        chi2_static: Σ rᵀΛr of the static (weighted mean) model.
+        chi2_moving: Σ rᵀΛr of the constant-velocity model.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    t_ref: float
+    velocity_sigma: np.ndarray
+    chi2_static: float
+    chi2_moving: float
+
+    def at(self, t: float | np.ndarray) -> np.ndarray:
+        """Predicted positions (…, 3) at frame(s) ``t``."""
+        dt = np.asarray(t, dtype=np.float64) - self.t_ref
+        return self.position + dt[..., None] * self.velocity
+
+
+def fit_constant_velocity(
+    points: np.ndarray, times: np.ndarray, info: np.ndarray
+) -> MotionFit | None:
+    """Weighted least-squares constant-velocity fit.
+
+    Args:
+        points: (N, 3) positions, world frame.
+        times: (N,) frame indices.
+        info: (N, 3, 3) information matrices (their scale sets the residual normalisation).
+
+    Returns:
+        The fit, or None when fewer than 3 observations or fewer than 2 distinct frames.
+    """
+    if len(points) < 3 or np.ptp(times) <= 0:
+        return None
+    trace = np.trace(info, axis1=1, axis2=2)
+    t_ref = float(np.sum(trace * times) / np.sum(trace))
+    dt = times - t_ref
+    # Normal equations for x = (p, v): A = Σ [Λ, dtΛ; dtΛ, dt²Λ].
+    A = np.zeros((6, 6))
+    b = np.zeros(6)
+    A[:3, :3] = info.sum(0)
+    A[:3, 3:] = A[3:, :3] = np.einsum("n,nij->ij", dt, info)
+    A[3:, 3:] = np.einsum("n,nij->ij", dt * dt, info)
+    Lp = np.einsum("nij,nj->ni", info, points)
+    b[:3] = Lp.sum(0)
+    b[3:] = (dt[:, None] * Lp).sum(0)
+    try:
+        cov = np.linalg.inv(A + 1e-9 * np.eye(6))
+    except np.linalg.LinAlgError:
+        return None
+    x = cov @ b
+    p0, v = x[:3], x[3:]
+    r_mov = points - (p0 + dt[:, None] * v)
+    chi2_moving = float(np.einsum("ni,nij,nj->", r_mov, info, r_mov))
+    p_static = _solve_weighted(info, points)
+    r_sta = points - p_static
+    chi2_static = float(np.einsum("ni,nij,nj->", r_sta, info, r_sta))
+    dof = max(3 * len(points) - 6, 1)
+    scale = max(1.0, chi2_moving / dof)
+    v_sigma = np.sqrt(np.clip(np.diag(cov)[3:] * scale, 0.0, None))
+    return MotionFit(p0, v, t_ref, v_sigma, chi2_static, chi2_moving)
+
+
+def motion_test(
+    fit: MotionFit | None,
+    span_frames: float,
+    ego_displacement: float,
+    min_displacement: float,
+    scale_tolerance: float,
+    z_threshold: float = 3.0,
+) -> bool:
+    """Whether the observations need a moving object to explain them.
+
+    The apparent displacement over the observed span, ``|v| · span``, must exceed all of:
+    ``min_displacement`` metres; what a depth scale error of ``scale_tolerance`` would fake
+    while the camera moves ``ego_displacement`` metres (a detector that is consistently 10 %
+    short makes a parked car seem to drift along with the ego motion); and ``z_threshold``
+    standard deviations of the fitted displacement.
+
+    Args:
+        fit: from :func:`fit_constant_velocity` (None → not moving).
+        span_frames: last − first observed frame.
+        ego_displacement: camera travel between those frames, metres.
+        min_displacement: metres.
+        scale_tolerance: relative depth scale error the static model tolerates.
+        z_threshold: significance in standard deviations.
+    """
+    if fit is None or span_frames <= 0:
+        return False
+    speed = float(np.linalg.norm(fit.velocity))
+    displacement = speed * span_frames
+    if speed > 0:
+        sigma_speed = float(np.linalg.norm(fit.velocity * fit.velocity_sigma) / speed)
+    else:
+        sigma_speed = float(np.linalg.norm(fit.velocity_sigma))
+    limit = max(
+        min_displacement,
+        scale_tolerance * ego_displacement,
+        z_threshold * sigma_speed * span_frames,
+    )
+    return displacement > limit

@@ -1,0 +1,272 @@
+"""One landmark: its observation table, descriptor bank and fused estimate.
+
+Internal to :mod:`mapping.landmarks` (which owns association and the map); kept apart so
+that each file holds one concept. Observations are rows of a float64 table whose columns
+are named by :data:`OBS`; all positions are in the world frame.
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mapping import fusion
+
+if TYPE_CHECKING:
+    from mapping.landmarks import MapConfig
+
+__all__ = ["OBS", "Landmark", "decode_array", "encode_array"]
+
+# Column slices of the observation table (one row per observation).
+_COLUMNS = [("frame", 1), ("score", 1), ("sigma_depth", 1), ("sigma_alpha", 1), ("depth", 1),
+            ("loc", 3), ("R", 9), ("dims", 3), ("cam", 3)]  # fmt: skip
+OBS: dict[str, int | slice] = {}
+_start = 0
+for _name, _width in _COLUMNS:
+    OBS[_name] = _start if _width == 1 else slice(_start, _start + _width)
+    _start += _width
+N_COLUMNS = _start
+_SIGMA_ALPHA_REF = 0.1  # radians: σ_alpha that weighs like score 1 in "sigma" weighting
+
+
+def encode_array(array: np.ndarray, dtype: str) -> str:
+    """Base64 of the little-endian bytes of ``array`` as ``dtype``."""
+    return base64.b64encode(np.ascontiguousarray(array, dtype=dtype).tobytes()).decode("ascii")
+
+
+def decode_array(text: str, dtype: str, width: int) -> np.ndarray:
+    """Inverse of :func:`encode_array` → (N, width)."""
+    return np.frombuffer(base64.b64decode(text), dtype=dtype).reshape(-1, width).copy()
+
+
+class Landmark:
+    """Observations of one object and their fusion (see :mod:`mapping.fusion`)."""
+
+    def __init__(self, landmark_id: int, type_: str = "Car"):
+        self.id = int(landmark_id)
+        self.type = type_
+        self.obs = np.zeros((0, N_COLUMNS))
+        self.descriptors = np.zeros((0, 32), dtype=np.uint8)
+        self.status = "tentative"  # "tentative" | "static" | "moving"
+        self.location = np.zeros(3)
+        self.R = np.eye(3)
+        self.dims = np.array([1.5, 1.6, 3.9])
+        self.anchor = np.zeros(3)
+        self.n_inliers = 0
+        self.quality = 0.0
+        self.agreement = 0.0
+        self.mean_depth = 0.0
+        self.velocity = np.zeros(3)
+        self._frames = np.zeros(0, dtype=np.int64)
+
+    # -------------------------------------------------------------- observations
+
+    @property
+    def n_obs(self) -> int:
+        return len(self.obs)
+
+    def add(self, row: np.ndarray, descriptors: np.ndarray | None, max_descriptors: int) -> None:
+        self.obs = np.vstack([self.obs, row[None]])
+        self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
+        if descriptors is not None and len(descriptors):
+            bank = np.vstack([self.descriptors, descriptors])
+            self.descriptors = bank[-max_descriptors:]
+
+    def remove_frame(self, index: int) -> None:
+        self.obs = self.obs[self.obs[:, OBS["frame"]] != index]
+        self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
+
+    def absorb(self, other: Landmark, max_descriptors: int) -> None:
+        """Takes over the observations and descriptors of ``other``."""
+        self.obs = np.vstack([self.obs, other.obs])
+        self.obs = self.obs[np.argsort(self.obs[:, OBS["frame"]], kind="stable")]
+        self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
+        self.descriptors = np.vstack([self.descriptors, other.descriptors])[-max_descriptors:]
+
+    def observed_in(self, index: int) -> bool:
+        i = np.searchsorted(self._frames, index)
+        return bool(i < len(self._frames) and self._frames[i] == index)
+
+    def shares_frames(self, other: Landmark) -> bool:
+        return bool(np.intersect1d(self._frames, other._frames).size)
+
+    def gap_to(self, index: int) -> int:
+        """Frames between ``index`` and the nearest observation (large if none)."""
+        if len(self._frames) == 0:
+            return 1 << 30
+        i = np.searchsorted(self._frames, index)
+        best = 1 << 30
+        if i < len(self._frames):
+            best = int(self._frames[i] - index)
+        if i > 0:
+            best = min(best, int(index - self._frames[i - 1]))
+        return best
+
+    def spans(self, index: int) -> bool:
+        return bool(len(self._frames) and self._frames[0] <= index <= self._frames[-1])
+
+    # -------------------------------------------------------------- fusion
+
+    def _weights(self, obs: np.ndarray, config: MapConfig):
+        """Position information (weighted, unit) and rotation weights of ``obs`` rows."""
+        c = config
+        score = np.clip(obs[:, OBS["score"]], 1e-3, None)
+        depth = np.abs(obs[:, OBS["depth"]])
+        sigma_a = c.depth_sigma_abs + c.depth_sigma_rel * depth
+        sigma_p = c.perp_sigma_abs + c.perp_sigma_rel * depth
+        w_pos, w_rot = score.copy(), score.copy()
+        if c.weighting == "sigma":
+            sd, sa = obs[:, OBS["sigma_depth"]], obs[:, OBS["sigma_alpha"]]
+            has_d, has_a = np.isfinite(sd), np.isfinite(sa)
+            sigma_a = np.where(has_d, np.maximum(sd, c.sigma_floor), sigma_a)
+            w_pos = np.where(has_d, 1.0, w_pos)
+            ref = np.maximum(np.where(has_a, sa, 1.0), c.sigma_floor)
+            w_rot = np.where(has_a, (_SIGMA_ALPHA_REF / ref) ** 2, w_rot)
+        rays = obs[:, OBS["loc"]] - obs[:, OBS["cam"]]
+        rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-9)
+        info_unit = fusion.information_matrices(rays, sigma_a, sigma_p, np.ones(len(obs)))
+        return info_unit * w_pos[:, None, None], info_unit, w_pos, w_rot
+
+    def _orientation(self, R: np.ndarray, w: np.ndarray, tol: float):
+        R_fixed, _, inliers = fusion.resolve_heading_flips(R, w, tol)
+        if not inliers.any() or w[inliers].sum() <= 0:
+            inliers = np.ones(len(R), dtype=bool)
+        return fusion.chordal_mean(R_fixed[inliers], w[inliers]), inliers
+
+    def fuse(self, config: MapConfig) -> None:
+        """Recomputes the fused estimate and the static/moving status from all observations."""
+        c = config
+        obs = self.obs
+        n = len(obs)
+        info, info_unit, w_pos, w_rot = self._weights(obs, c)
+        points = obs[:, OBS["loc"]]
+        R_all = obs[:, OBS["R"]].reshape(n, 3, 3)
+        frames = obs[:, OBS["frame"]]
+        tol = math.radians(c.axis_tolerance_deg)
+        moving = False
+        if n >= c.min_obs_motion:
+            fit = fusion.fit_constant_velocity(points, frames, info_unit)
+            first, last = np.argmin(frames), np.argmax(frames)
+            ego = float(np.linalg.norm(obs[last, OBS["cam"]] - obs[first, OBS["cam"]]))
+            moving = fusion.motion_test(
+                fit, float(np.ptp(frames)), ego, c.motion_min_displacement,
+                c.motion_scale_tolerance, c.motion_z,
+            )  # fmt: skip
+        if moving:
+            assert fit is not None
+            self.status = "moving"
+            self.velocity = fit.velocity
+            self.location = fit.position
+            self.R, rot_in = self._orientation(R_all, w_rot, tol)
+            inliers = rot_in
+            self.anchor = fit.at(float(frames.max()))
+        else:
+            self.status = "static" if n >= c.min_observations else "tentative"
+            self.velocity = np.zeros(3)
+            self.location, pos_in, _ = fusion.fuse_position(
+                points, info, info_unit, c.outlier_threshold
+            )
+            self.R, rot_in = self._orientation(R_all[pos_in], w_rot[pos_in], tol)
+            inliers = pos_in.copy()
+            inliers[np.flatnonzero(pos_in)[~rot_in]] = False
+            self.anchor = self.location
+        w_in = w_pos[inliers] if inliers.any() else w_pos
+        dims_src = obs[inliers, OBS["dims"]] if inliers.any() else obs[:, OBS["dims"]]
+        self.dims = fusion.weighted_median(dims_src, w_in)
+        self.n_inliers = int(inliers.sum())
+        scores = obs[:, OBS["score"]]
+        self.quality = float(np.average(scores[inliers], weights=w_in)) if inliers.any() else 0.0
+        self.agreement = self.n_inliers / n
+        self.mean_depth = float(np.mean(np.abs(obs[:, OBS["depth"]])))
+
+    def moving_pose(self, index: int, config: MapConfig) -> tuple[np.ndarray, np.ndarray] | None:
+        """(location (3,), R (3, 3)) of a moving landmark at frame ``index`` from a local fit.
+
+        The window is centred on the observed frame nearest ``index``, so the same code
+        interpolates inside the track and extrapolates a frame or two beyond it.
+        """
+        if len(self._frames) == 0:
+            return None
+        c = config
+        frames = self.obs[:, OBS["frame"]]
+        nearest = frames[np.argmin(np.abs(frames - index))]
+        local = np.abs(frames - nearest) <= c.moving_window
+        obs = self.obs[local]
+        info, info_unit, _, w_rot = self._weights(obs, c)
+        fit = fusion.fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
+        if fit is not None:
+            location = fit.at(float(index))
+        else:
+            location = fusion.fuse_position(obs[:, OBS["loc"]], info, info_unit, 1e9, 0)[0]
+        R_local = obs[:, OBS["R"]].reshape(-1, 3, 3)
+        R, _ = self._orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
+        return location, R
+
+    def predict(self, index: int, config: MapConfig) -> tuple[np.ndarray, np.ndarray]:
+        """Expected (location, R) at frame ``index`` for association."""
+        if self.status == "moving":
+            pose = self.moving_pose(index, config)
+            if pose is not None:
+                return pose
+        return self.location, self.R
+
+    # -------------------------------------------------------------- serialisation
+
+    def summary(self) -> dict:
+        """JSON-ready description of the fused landmark (world frame)."""
+        yaw = math.atan2(-self.R[2, 0], self.R[0, 0])
+        return {
+            "id": self.id,
+            "type": self.type,
+            "status": self.status,
+            "location_world": self.location.tolist(),
+            "R_world_obj": self.R.ravel().tolist(),
+            "yaw_world": yaw,
+            "dims": self.dims.tolist(),
+            "velocity_world_per_frame": self.velocity.tolist(),
+            "n_obs": self.n_obs,
+            "n_inliers": self.n_inliers,
+            "quality": self.quality,
+            "agreement": self.agreement,
+            "frames": [int(self._frames[0]), int(self._frames[-1])] if self.n_obs else [],
+        }
+
+    def to_dict(self) -> dict:
+        """Complete state: observations and descriptors as base64, fused values as lists."""
+        return {
+            "id": self.id,
+            "type": self.type,
+            "obs": encode_array(self.obs, "<f8"),
+            "descriptors": encode_array(self.descriptors, "u1"),
+            "status": self.status,
+            "location": self.location.tolist(),
+            "R": self.R.ravel().tolist(),
+            "dims": self.dims.tolist(),
+            "anchor": self.anchor.tolist(),
+            "velocity": self.velocity.tolist(),
+            "n_inliers": self.n_inliers,
+            "quality": self.quality,
+            "agreement": self.agreement,
+            "mean_depth": self.mean_depth,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Landmark:
+        lm = cls(int(data["id"]), data["type"])
+        lm.obs = decode_array(data["obs"], "<f8", N_COLUMNS)
+        lm.descriptors = decode_array(data["descriptors"], "u1", 32)
+        lm._frames = np.sort(lm.obs[:, OBS["frame"]].astype(np.int64))
+        lm.status = data["status"]
+        lm.location = np.array(data["location"], dtype=np.float64)
+        lm.R = np.array(data["R"], dtype=np.float64).reshape(3, 3)
+        lm.dims = np.array(data["dims"], dtype=np.float64)
+        lm.anchor = np.array(data["anchor"], dtype=np.float64)
+        lm.velocity = np.array(data["velocity"], dtype=np.float64)
+        lm.n_inliers = int(data["n_inliers"])
+        lm.quality = float(data["quality"])
+        lm.agreement = float(data["agreement"])
+        lm.mean_depth = float(data["mean_depth"])
+        return lm

@@ -1,0 +1,558 @@
+"""The incremental landmark map: detections in, consistent labels for any frame out.
+
+Usage::
+
+    m = LandmarkMap(camera, MapConfig())
+    for k, (T_world_cam, dets) in enumerate(frames):
+        m.add_frame(k, T_world_cam, dets)      # associate → fuse → revision += 1
+    labels = m.labels_for_frame(12)            # at any time, for any added frame
+
+Semantics:
+
+* Frames may arrive in any order. Adding an index again REPLACES that frame: its previous
+  observations are removed from their landmarks (landmarks left with none are deleted) and the
+  new ones associated. Re-adding identical input (same pose, same detections) is a no-op that
+  leaves the revision unchanged, so retries are idempotent. Descriptor banks are an appearance
+  memory and are not rolled back by a replacement.
+* ``revision`` advances by one on every ``add_frame`` that changes the map. Labels carry the
+  revision they were computed at and their landmark id (``Detection.track_id``).
+* A landmark is labelled in a frame only when it has at least ``min_observations`` inlier
+  observations, is within ``frame_window`` frames of one of them, is visible there (see
+  :mod:`mapping.reprojection`) and is not hidden behind nearer landmarks.
+* Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
+  ``moving_policy="track"`` they are labelled only in frames within ``moving_max_gap`` of one of
+  their observations, at the position of a local constant-velocity fit (the ``moving_window``
+  observed frames either side), with their heading from the same local observations and their
+  dimensions from all of them; with ``"drop"`` they are not labelled at all.
+* The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
+  detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+
+from mapping import association as assoc
+from mapping import reprojection as reproj
+from mapping.detections import Detection
+from mapping.geometry import (
+    Camera,
+    alpha_from_rotation_y,
+    box_to_world,
+    iou_2d,
+    is_rigid,
+    transform_points,
+)
+from mapping.landmark_record import N_COLUMNS, OBS, Landmark
+
+__all__ = ["FrameUpdate", "LandmarkMap", "MapConfig"]
+
+STATE_FORMAT = "selfsup3d.landmark_map"
+STATE_VERSION = 1
+
+
+@dataclass
+class MapConfig:
+    """Settings of the landmark map (JSON round-trip via :meth:`as_dict` / :meth:`from_dict`)."""
+
+    score_threshold: float = 0.3  # detections scoring below are ignored by the map
+    frame_window: int = (
+        15  # a static landmark is labelled within this many frames of an observation
+    )
+    extrapolate_frames: int = 3  # ... but before its first / after its last only this many
+    weighting: str = "score"  # "score" or "sigma": fusion weights (sigma falls back to score)
+    classes: tuple[str, ...] = ("Car",)  # detection types the map takes in
+    min_observations: int = 3  # inlier observations a landmark needs before it emits labels
+    max_range: float = 100.0  # metres: landmarks further from the camera take no part
+    hash_cell: float = 25.0  # metres: cell size of the spatial hash
+    gate_along_abs: float = 2.0  # metres: 3D gate along the viewing ray at depth 0
+    gate_along_rel: float = 0.25  # growth of that gate per metre of depth
+    gate_perp_abs: float = 0.8  # metres: 3D gate across the ray at depth 0
+    gate_perp_rel: float = 0.02  # growth of that gate per metre of depth
+    iou_weight: float = 1.0  # association cost weight of (1 − IoU)
+    distance_weight: float = 1.0  # association cost weight of the normalised 3D distance
+    descriptor_weight: float = 0.5  # association cost weight of (1 − ORB similarity)
+    iou_min: float = 0.1  # pairs whose landmark is visible need at least this IoU
+    iou_rescue: float = 0.5  # IoU that admits a pair out to twice the 3D gate
+    descriptor_rescue: float = 0.3  # ORB similarity that admits a pair out to twice the gate
+    max_cost: float = 1.3  # assigned pairs costing more start a new landmark instead
+    depth_sigma_abs: float = 0.3  # metres: assumed depth noise at depth 0 (score weighting)
+    depth_sigma_rel: float = 0.08  # assumed depth noise per metre of depth
+    perp_sigma_abs: float = 0.2  # metres: assumed cross-ray position noise at depth 0
+    perp_sigma_rel: float = 0.01  # assumed cross-ray noise per metre of depth
+    sigma_floor: float = 0.05  # metres / radians: smallest σ taken from a detection
+    outlier_threshold: float = 3.0  # normalised residual beyond which an observation is rejected
+    axis_tolerance_deg: float = 45.0  # heading further off the consensus axis is an outlier
+    min_obs_motion: int = 4  # observations before the motion test runs
+    motion_min_displacement: float = 1.5  # metres of apparent travel a moving object needs
+    motion_scale_tolerance: float = 0.15  # depth scale error the static model may explain
+    motion_z: float = 3.0  # significance (σ) of the apparent motion
+    moving_policy: str = "track"  # "track": label moving objects where observed; "drop": never
+    moving_window: int = 5  # observed frames either side used for a moving object's local fit
+    moving_max_gap: int = 1  # moving objects are labelled only this close to an observation
+    min_depth: float = 1.0  # metres: labels need the box centre this far in front of camera 2
+    max_truncated: float = 0.7  # labels truncated more than this are not emitted
+    hide_coverage: float = 0.9  # a landmark covered this much by nearer ones is not labelled
+    nms_iou: float = 0.7  # labels overlapping more keep only the most confident
+    merge_distance_abs: float = 1.0  # metres: never co-observed landmarks this close are merged
+    merge_distance_rel: float = 0.05  # merge distance growth per metre of observation depth
+    orb_features: int = 32  # ORB keypoints per detection crop
+    max_descriptors: int = 64  # ORB descriptors a landmark keeps (most recent)
+
+    def __post_init__(self) -> None:
+        self.classes = tuple(self.classes)
+        if self.weighting not in ("score", "sigma"):
+            raise ValueError(f"weighting: expected 'score' or 'sigma', got {self.weighting!r}")
+        if self.moving_policy not in ("track", "drop"):
+            raise ValueError(
+                f"moving_policy: expected 'track' or 'drop', got {self.moving_policy!r}"
+            )
+        for name in ("frame_window", "min_observations", "min_obs_motion", "moving_window"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
+        for name in ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+
+    def as_dict(self) -> dict:
+        data = asdict(self)
+        data["classes"] = list(self.classes)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> MapConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"MapConfig: unknown fields {unknown}")
+        return cls(**data)
+
+
+@dataclass
+class FrameUpdate:
+    """What one ``add_frame`` did.
+
+    Attributes:
+        index: the frame index.
+        revision: the map revision after the call.
+        associated: detections assigned to an existing landmark.
+        new: detections that started a landmark.
+        rejected: detections the map ignored (score, class, non-finite values).
+        landmark_ids: per input detection, the landmark it went to (None if rejected).
+        replaced: the frame had been added before and was replaced.
+        changed: False when the input was identical to the stored frame (nothing done).
+    """
+
+    index: int
+    revision: int
+    associated: int = 0
+    new: int = 0
+    rejected: int = 0
+    landmark_ids: list[int | None] = field(default_factory=list)
+    replaced: bool = False
+    changed: bool = True
+
+
+def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> str:
+    h = hashlib.sha1(np.ascontiguousarray(T_world_cam, dtype="<f8").tobytes())
+    for d in detections:
+        h.update(repr((d.type, d.bbox, d.dims, d.location, d.rotation_y, d.score)).encode())
+        h.update(repr((d.sigma_depth, d.sigma_alpha)).encode())
+    h.update(b"image" if image is not None else b"-")
+    return h.hexdigest()
+
+
+class LandmarkMap:
+    """The incremental map (see the module docstring for its semantics)."""
+
+    def __init__(self, camera: Camera, config: MapConfig | None = None):
+        self.camera = camera
+        self.config = config or MapConfig()
+        self.revision = 0
+        self._next_id = 0
+        self._landmarks: dict[int, Landmark] = {}
+        self._frames: dict[int, dict] = {}  # index → {"T", "digest", "update"}
+        self._hash = assoc.SpatialHash(self.config.hash_cell)
+        c = self.config
+        self._weights = assoc.AssociationWeights(
+            c.iou_weight, c.distance_weight, c.descriptor_weight, c.iou_min, c.iou_rescue,
+            c.descriptor_rescue, c.max_cost,
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------ public API
+
+    def frame_indices(self) -> list[int]:
+        """Indices of the frames added so far, ascending."""
+        return sorted(self._frames)
+
+    def __len__(self) -> int:
+        return len(self._landmarks)
+
+    def assignments(self, index: int) -> list[int | None]:
+        """Current landmark id of each detection of an added frame (None = ignored).
+
+        Unlike the :class:`FrameUpdate` returned when the frame was added, this follows later
+        merges of duplicate landmarks.
+        """
+        return list(self._frames[self._check_index(index)]["update"].landmark_ids)
+
+    def add_frame(
+        self,
+        index: int,
+        T_world_cam: np.ndarray,
+        detections: Sequence[Detection],
+        image: np.ndarray | None = None,
+    ) -> FrameUpdate:
+        """Associates one frame's detections with the map and fuses them.
+
+        Args:
+            index: frame index (≥ 0); any order; an index seen before replaces that frame.
+            T_world_cam: (4, 4) rigid pose of the reference camera.
+            detections: the frame's detections (camera frame, KITTI fields, score).
+            image: optional (H, W, 3) uint8 BGR or (H, W) uint8 image of camera 2, used for ORB
+                descriptors on the detection crops.
+
+        Returns:
+            The :class:`FrameUpdate`.
+
+        Raises:
+            ValueError: bad index, non-rigid pose, or an image that is not uint8 (H, W[, 3]).
+        """
+        index = self._check_index(index)
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not is_rigid(T, tol=1e-3):
+            raise ValueError(f"frame {index}: T_world_cam must be a rigid (4, 4) transform")
+        if image is not None:
+            image = np.asarray(image)
+            if (
+                image.dtype != np.uint8
+                or image.ndim not in (2, 3)
+                or (image.ndim == 3 and image.shape[2] != 3)
+            ):
+                raise ValueError(
+                    f"frame {index}: image must be uint8 (H, W) or (H, W, 3), "
+                    f"got {image.dtype} {image.shape}"
+                )
+        digest = _digest(T, detections, image)
+        old = self._frames.get(index)
+        if old is not None and old["digest"] == digest:
+            u = old["update"]
+            return FrameUpdate(index, self.revision, u.associated, u.new, u.rejected,
+                               list(u.landmark_ids), replaced=False, changed=False)  # fmt: skip
+        if old is not None:
+            self._remove_frame_observations(index)
+        update = self._associate_and_fuse(index, T, detections, image)
+        update.replaced = old is not None
+        self.revision += 1
+        update.revision = self.revision
+        self._frames[index] = {"T": T.copy(), "digest": digest, "update": update}
+        return update
+
+    def labels_for_frame(self, index: int) -> list[Detection]:
+        """Labels for an added frame from every landmark visible there (see module docstring).
+
+        Raises:
+            KeyError: the frame has not been added.
+        """
+        index = self._check_index(index)
+        if index not in self._frames:
+            raise KeyError(f"frame {index} has not been added to the map")
+        c = self.config
+        T = self._frames[index]["T"]
+        cam_world = transform_points(T, self.camera.center)
+        candidates = []
+        for lid in self._hash.query(cam_world, c.max_range + 10.0):
+            lm = self._landmarks[lid]
+            if lm.n_inliers < c.min_observations:
+                continue
+            gap = lm.gap_to(index)
+            if lm.status == "moving":
+                if c.moving_policy == "drop" or gap > c.moving_max_gap or not lm.spans(index):
+                    continue
+                pose = lm.moving_pose(index, c)
+                if pose is None:
+                    continue
+                location, R = pose
+            else:
+                limit = c.frame_window if lm.spans(index) else c.extrapolate_frames
+                if gap > limit:
+                    continue
+                location, R = lm.location, lm.R
+            candidates.append((lm, location, R, gap))
+        if not candidates:
+            return []
+        proj = reproj.project_landmarks(
+            self.camera,
+            T,
+            np.array([x[1] for x in candidates]),
+            np.array([x[2] for x in candidates]),
+            np.array([x[0].dims for x in candidates]),
+            c.min_depth,
+        )
+        vis = np.flatnonzero(proj.visible)
+        if vis.size == 0:
+            return []
+        boxes = proj.boxes[vis]
+        coverage = reproj.occlusion_coverage(boxes, proj.depth[vis])
+        trunc = reproj.truncation(boxes, proj.boxes_unclipped[vis])
+        shown = (coverage < c.hide_coverage) & (trunc <= c.max_truncated)
+        vis, boxes, coverage, trunc = vis[shown], boxes[shown], coverage[shown], trunc[shown]
+        lms = [candidates[i][0] for i in vis]
+        conf = reproj.label_confidence(
+            np.array([lm.quality for lm in lms]),
+            np.array([lm.n_inliers for lm in lms]),
+            np.array([lm.agreement for lm in lms]),
+            np.array([candidates[i][3] for i in vis]),
+            c.frame_window,
+        )
+        keep = reproj.suppress_duplicates(boxes, conf, c.nms_iou)
+        occl = reproj.occlusion_level(coverage)
+        labels = []
+        for k in np.flatnonzero(keep):
+            i, lm = vis[k], lms[k]
+            loc = proj.location_cam[i]
+            ry = float(proj.rotation_y[i])
+            labels.append(
+                Detection(
+                    type=lm.type,
+                    truncated=float(trunc[k]),
+                    occluded=int(occl[k]),
+                    alpha=float(alpha_from_rotation_y(ry, loc[0], loc[2])),
+                    bbox=tuple(float(v) for v in boxes[k]),
+                    dims=tuple(float(v) for v in lm.dims),
+                    location=tuple(float(v) for v in loc),
+                    rotation_y=ry,
+                    score=float(conf[k]),
+                    track_id=lm.id,
+                    extra={
+                        "landmark_id": lm.id,
+                        "revision": self.revision,
+                        "n_obs": lm.n_obs,
+                        "n_inliers": lm.n_inliers,
+                        "status": lm.status,
+                        "gap": int(candidates[i][3]),
+                        "coverage": float(coverage[k]),
+                    },
+                )
+            )
+        labels.sort(key=lambda d: d.location[2])
+        return labels
+
+    def landmarks_json(self) -> list[dict]:
+        """The landmarks as JSON-ready dicts (world frame), ordered by id."""
+        return [self._landmarks[i].summary() for i in sorted(self._landmarks)]
+
+    def to_state(self) -> dict:
+        """The complete map state, JSON-serialisable (arrays as base64)."""
+        frames = []
+        for index in sorted(self._frames):
+            f = self._frames[index]
+            u = f["update"]
+            frames.append({
+                "index": index,
+                "T": f["T"][:3].ravel().tolist(),
+                "digest": f["digest"],
+                "associated": u.associated,
+                "new": u.new,
+                "rejected": u.rejected,
+                "landmark_ids": list(u.landmark_ids),
+            })  # fmt: skip
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "camera": self.camera.as_dict(),
+            "config": self.config.as_dict(),
+            "revision": self.revision,
+            "next_id": self._next_id,
+            "frames": frames,
+            "landmarks": [self._landmarks[i].to_dict() for i in sorted(self._landmarks)],
+        }
+
+    @classmethod
+    def from_state(cls, state: dict) -> LandmarkMap:
+        """Rebuilds a map from :meth:`to_state`; the result behaves identically.
+
+        Raises:
+            ValueError: not a landmark-map state, or an unsupported version.
+        """
+        if state.get("format") != STATE_FORMAT or state.get("version") != STATE_VERSION:
+            raise ValueError(
+                f"state: expected format {STATE_FORMAT!r} version {STATE_VERSION}, got "
+                f"{state.get('format')!r} version {state.get('version')!r}"
+            )
+        m = cls(Camera.from_dict(state["camera"]), MapConfig.from_dict(state["config"]))
+        m.revision = int(state["revision"])
+        m._next_id = int(state["next_id"])
+        for f in state["frames"]:
+            T = np.eye(4)
+            T[:3] = np.asarray(f["T"], dtype=np.float64).reshape(3, 4)
+            update = FrameUpdate(
+                int(f["index"]), m.revision, f["associated"], f["new"], f["rejected"],
+                list(f["landmark_ids"]),
+            )  # fmt: skip
+            m._frames[int(f["index"])] = {"T": T, "digest": f["digest"], "update": update}
+        for data in state["landmarks"]:
+            lm = Landmark.from_dict(data)
+            m._landmarks[lm.id] = lm
+            m._hash.insert(lm.id, lm.anchor)
+        return m
+
+    # ------------------------------------------------------------------ internals
+
+    @staticmethod
+    def _check_index(index: int) -> int:
+        if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
+            raise ValueError(f"frame index: expected an integer ≥ 0, got {index!r}")
+        return int(index)
+
+    def _gates(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        z = np.abs(depth)
+        return c.gate_along_abs + c.gate_along_rel * z, c.gate_perp_abs + c.gate_perp_rel * z
+
+    def _observations(
+        self, index: int, T: np.ndarray, dets: list[Detection], cam_world: np.ndarray
+    ) -> np.ndarray:
+        """(N, N_COLUMNS) observation rows of accepted detections."""
+        n = len(dets)
+        rows = np.full((n, N_COLUMNS), np.nan)
+        if n == 0:
+            return rows
+        loc_cam = np.array([d.location for d in dets], dtype=np.float64)
+        loc_w, R_w = box_to_world(T, loc_cam, np.array([d.rotation_y for d in dets]))
+        rows[:, OBS["frame"]] = index
+        rows[:, OBS["score"]] = [1.0 if d.score is None else d.score for d in dets]
+        rows[:, OBS["sigma_depth"]] = [np.nan if d.sigma_depth is None else d.sigma_depth
+                                       for d in dets]  # fmt: skip
+        rows[:, OBS["sigma_alpha"]] = [np.nan if d.sigma_alpha is None else d.sigma_alpha
+                                       for d in dets]  # fmt: skip
+        rows[:, OBS["depth"]] = loc_cam[:, 2]
+        rows[:, OBS["loc"]] = loc_w
+        rows[:, OBS["R"]] = R_w.reshape(n, 9)
+        rows[:, OBS["dims"]] = [d.dims for d in dets]
+        rows[:, OBS["cam"]] = cam_world
+        return rows
+
+    def _accept(self, det: Detection) -> bool:
+        c = self.config
+        score = 1.0 if det.score is None else det.score
+        return (
+            det.type in c.classes
+            and score >= c.score_threshold
+            and det.is_finite()
+            and all(v > 0 for v in det.dims)
+        )
+
+    def _associate_and_fuse(
+        self, index: int, T: np.ndarray, detections: Sequence[Detection], image
+    ) -> FrameUpdate:
+        c = self.config
+        update = FrameUpdate(index, self.revision, landmark_ids=[None] * len(detections))
+        accepted = [i for i, d in enumerate(detections) if self._accept(d)]
+        update.rejected = len(detections) - len(accepted)
+        dets = [detections[i] for i in accepted]
+        cam_world = transform_points(T, self.camera.center)
+        rows = self._observations(index, T, dets, cam_world)
+        descs = None
+        if image is not None:
+            descs = [assoc.orb_descriptors(image, d.bbox, c.orb_features) for d in dets]
+        candidates = [
+            lid
+            for lid in self._hash.query(cam_world, c.max_range + 10.0)
+            if not self._landmarks[lid].observed_in(index)
+        ]
+        pairs: list[tuple[int, int]] = []
+        if dets and candidates:
+            pairs = self._match(index, T, dets, rows, cam_world, candidates, descs)
+        matched = dict(pairs)
+        touched: list[int] = []
+        for k, i in enumerate(accepted):
+            if k in matched:
+                lm = self._landmarks[candidates[matched[k]]]
+                update.associated += 1
+            else:
+                lm = Landmark(self._next_id, dets[k].type)
+                self._next_id += 1
+                self._landmarks[lm.id] = lm
+                update.new += 1
+            lm.add(rows[k], None if descs is None else descs[k], c.max_descriptors)
+            update.landmark_ids[i] = lm.id
+            touched.append(lm.id)
+        for lid in touched:
+            self._refuse(lid)
+        for lid in touched:
+            if lid in self._landmarks:
+                self._try_merge(lid, update)
+        return update
+
+    def _match(self, index, T, dets, rows, cam_world, candidates, descs) -> list[tuple[int, int]]:
+        c = self.config
+        lms = [self._landmarks[lid] for lid in candidates]
+        predicted = [lm.predict(index, c) for lm in lms]
+        loc_w = np.array([p[0] for p in predicted])
+        R_w = np.array([p[1] for p in predicted])
+        proj = reproj.project_landmarks(
+            self.camera, T, loc_w, R_w, np.array([lm.dims for lm in lms]), 0.1
+        )
+        det_boxes = np.array([d.bbox for d in dets], dtype=np.float64)
+        iou = iou_2d(det_boxes, np.where(proj.visible[:, None], proj.boxes, np.nan))
+        iou = np.where(proj.visible[None, :], iou, np.nan)  # NaN: no 2D evidence
+        gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
+        dist = assoc.normalised_distances(rows[:, OBS["loc"]], cam_world, loc_w, gate_a, gate_p)
+        sim = None
+        if descs is not None:
+            sim = np.array(
+                [[assoc.descriptor_similarity(q, lm.descriptors) for lm in lms] for q in descs]
+            ).reshape(len(dets), len(lms))
+        cost = assoc.association_costs(iou, dist, sim, self._weights)
+        return assoc.assign(cost, c.max_cost)
+
+    def _refuse(self, lid: int) -> None:
+        lm = self._landmarks[lid]
+        if lm.n_obs == 0:
+            del self._landmarks[lid]
+            self._hash.remove(lid)
+            return
+        lm.fuse(self.config)
+        self._hash.insert(lid, lm.anchor)
+
+    def _try_merge(self, lid: int, update: FrameUpdate) -> None:
+        """Merges ``lid`` with a never co-observed static landmark at the same place."""
+        c = self.config
+        lm = self._landmarks[lid]
+        if lm.status == "moving":
+            return
+        radius = c.merge_distance_abs + c.merge_distance_rel * lm.mean_depth
+        for other_id in self._hash.query(lm.anchor, radius):
+            if other_id == lid:
+                continue
+            other = self._landmarks[other_id]
+            if other.status == "moving" or other.shares_frames(lm):
+                continue
+            if np.linalg.norm(other.location - lm.location) > radius:
+                continue
+            if abs(float(other.R[:, 0] @ lm.R[:, 0])) < math.cos(math.radians(45.0)):
+                continue
+            keep, gone = (other, lm) if other.n_obs >= lm.n_obs else (lm, other)
+            keep.absorb(gone, c.max_descriptors)
+            del self._landmarks[gone.id]
+            self._hash.remove(gone.id)
+            for f in self._frames.values():
+                ids = f["update"].landmark_ids
+                f["update"].landmark_ids = [keep.id if x == gone.id else x for x in ids]
+            update.landmark_ids = [keep.id if x == gone.id else x for x in update.landmark_ids]
+            self._refuse(keep.id)
+            return
+
+    def _remove_frame_observations(self, index: int) -> None:
+        ids = self._frames[index]["update"].landmark_ids
+        for lid in sorted({x for x in ids if x is not None}):
+            lm = self._landmarks.get(lid)
+            if lm is not None and lm.observed_in(index):
+                lm.remove_frame(index)
+                self._refuse(lid)

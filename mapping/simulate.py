@@ -1,0 +1,213 @@
+"""A simulated single-frame monocular 3D detector: ground truth in, realistic detections out.
+
+Used by the relabel benchmark and tests, where real images (and so a real network) are not
+available. The noise model follows what monocular 3D detectors get wrong; every number is a
+field of :class:`NoiseModel`. For a ground-truth car at depth ``z`` (metres), occlusion level
+``o`` (0..3), truncation ``t`` (0..1) and 2D box height ``h`` (pixels):
+
+**Misses.** It is detected with probability::
+
+    p = p_max · (1 − miss_occlusion[o]) · (1 − t)^truncation_power
+          · 1 / (1 + (z / far_half)^far_power) · clip((h − min_height) / height_ramp, 0, 1)
+
+so misses grow with occlusion, truncation, distance and smallness. Detection is independent
+per frame (a car missed in one frame may be found in the next).
+
+**Depth along the viewing ray.** The box location ``X`` (bottom centre) moves along the ray
+from camera 2's centre ``c``: ``X' = c + (X − c)(1 + ε)`` with
+``ε = b_track + N(0, (depth_rel_abs + depth_rel_per_m · z)²)``, i.e. a relative error whose
+spread grows with distance (≈ 3 % at 5 m, 9 % at 40 m by default), plus a small persistent
+per-track bias ``b_track ~ N(0, track_bias²)`` that no amount of averaging removes (real
+detectors err consistently on a given car). A small lateral error (``lateral_px`` pixels)
+turns the ray.
+
+**Viewpoint.** ``alpha`` (what a monocular network sees) gets Gaussian noise with
+σ = ``yaw_abs + yaw_per_m · z`` radians; with probability ``p_flip`` it is turned by π (the
+front/back confusion). ``rotation_y`` follows from the noisy alpha and location.
+
+**Dimensions and 2D box.** Dimensions get log-normal relative noise (``dims_rel``); the 2D box
+corners get Gaussian noise of ``bbox_rel`` × box size.
+
+**False positives.** A Poisson number (mean ``fp_rate``) per frame, placed uniformly in the
+image at 5–60 m on the ground with car-like dimensions, independently each frame; their scores
+are Beta(2, 5)-distributed (mostly low, sometimes high).
+
+**Scores correlate with quality.** ``score = sigmoid(score_bias − score_depth · |ε_frame| /
+σ_ε − score_flip · flipped − score_occ · o − score_dist · z / 50 + N(0, score_noise²))``: well
+detected, near, unoccluded cars score high, bad estimates score lower.
+
+**Uncertainties (optional).** With ``predict_sigma``, ``sigma_depth = σ_ε · z`` and
+``sigma_alpha = σ_yaw`` each times a log-normal factor (``sigma_noise``); a flipped alpha gets
+``sigma_alpha`` of π/2 half of the time. The σ's thus correlate with the actual error but are
+not oracles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapping.detections import Detection
+from mapping.geometry import Camera, box_corners, project_boxes, wrap_angle
+
+__all__ = ["NoiseModel", "SimulatedDetector"]
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Parameters of the simulated detector (see the module docstring)."""
+
+    p_max: float = 0.93  # detection probability of an easy car
+    miss_occlusion: tuple[float, float, float, float] = (0.0, 0.15, 0.45, 0.8)  # by occlusion level
+    truncation_power: float = 1.5  # (1 − t)^power
+    far_half: float = 55.0  # metres at which distance halves the detection probability
+    far_power: float = 4.0  # sharpness of the distance fall-off
+    min_height: float = 12.0  # pixels: no detections below
+    height_ramp: float = 15.0  # pixels over which the probability ramps up above min_height
+    depth_rel_abs: float = 0.025  # relative depth σ at 0 m
+    depth_rel_per_m: float = 0.0016  # growth of the relative depth σ per metre
+    track_bias: float = 0.015  # σ of the persistent per-track relative depth bias
+    lateral_px: float = 1.5  # σ of the lateral (ray-turning) error, pixels
+    yaw_abs: float = 0.08  # radians: alpha σ at 0 m
+    yaw_per_m: float = 0.003  # radians per metre
+    p_flip: float = 0.08  # probability of a 180° alpha flip
+    dims_rel: float = 0.06  # σ of log dimension noise
+    bbox_rel: float = 0.03  # σ of 2D box corner noise, fraction of box size
+    fp_rate: float = 0.3  # mean false positives per frame
+    score_bias: float = 2.2  # score logit of a perfect, near, unoccluded detection
+    score_depth: float = 0.6  # logit penalty per σ of depth error
+    score_flip: float = 1.0  # logit penalty of a flipped alpha
+    score_occ: float = 0.5  # logit penalty per occlusion level
+    score_dist: float = 0.8  # logit penalty per 50 m
+    score_noise: float = 0.6  # σ of logit noise
+    predict_sigma: bool = True  # emit sigma_depth / sigma_alpha
+    sigma_noise: float = 0.3  # σ of the log-normal factor on the emitted σ's
+
+
+@dataclass
+class SimulatedDetector:
+    """Turns a frame's ground truth into detections (cars only).
+
+    Attributes:
+        camera: camera 2 (projection and image size).
+        noise: the noise model.
+        seed: RNG seed; the same seed and call sequence give the same detections.
+    """
+
+    camera: Camera
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self._bias: dict[int, float] = {}
+
+    def detect(self, ground_truth: Sequence[Detection]) -> list[Detection]:
+        """Simulated detections (type "Car", with score) for one frame's ground truth."""
+        out = [d for g in ground_truth if g.type == "Car" for d in [self._detect_one(g)] if d]
+        out += self._false_positives()
+        return out
+
+    def _p_detect(self, g: Detection) -> float:
+        n = self.noise
+        occ = min(max(g.occluded, 0), 3)
+        p = n.p_max * (1.0 - n.miss_occlusion[occ])
+        p *= (1.0 - min(max(g.truncated, 0.0), 1.0)) ** n.truncation_power
+        p /= 1.0 + (max(g.depth, 0.0) / n.far_half) ** n.far_power
+        return p * min(max((g.height_px - n.min_height) / n.height_ramp, 0.0), 1.0)
+
+    def _detect_one(self, g: Detection) -> Detection | None:
+        n, rng = self.noise, self._rng
+        if g.depth <= 0.5 or rng.random() >= self._p_detect(g):
+            return None
+        z = g.depth
+        key = -1 if g.track_id is None else int(g.track_id)
+        if key not in self._bias:
+            self._bias[key] = float(rng.normal(0.0, n.track_bias))
+        sigma_rel = n.depth_rel_abs + n.depth_rel_per_m * z
+        eps_frame = float(rng.normal(0.0, sigma_rel))
+        eps = self._bias[key] + eps_frame
+        c = self.camera.center
+        X = np.asarray(g.location, dtype=np.float64)
+        ray = X - c
+        turn = float(rng.normal(0.0, n.lateral_px / self.camera.fx))
+        ct, st = math.cos(turn), math.sin(turn)
+        ray = np.array([ct * ray[0] + st * ray[2], ray[1], -st * ray[0] + ct * ray[2]])
+        loc = c + ray * (1.0 + eps)
+        sigma_yaw = n.yaw_abs + n.yaw_per_m * z
+        flipped = rng.random() < n.p_flip
+        alpha = float(
+            wrap_angle(g.alpha + rng.normal(0.0, sigma_yaw) + (math.pi if flipped else 0))
+        )
+        rotation_y = float(wrap_angle(alpha + math.atan2(loc[0], loc[2])))
+        dims = tuple(float(d * math.exp(rng.normal(0.0, n.dims_rel))) for d in g.dims)
+        x1, y1, x2, y2 = g.bbox
+        jitter = rng.normal(0.0, n.bbox_rel, 4) * np.array([x2 - x1, y2 - y1] * 2)
+        bbox = np.array(g.bbox) + jitter
+        bbox[[0, 2]] = np.clip(np.sort(bbox[[0, 2]]), 0, self.camera.width - 1)
+        bbox[[1, 3]] = np.clip(np.sort(bbox[[1, 3]]), 0, self.camera.height - 1)
+        logit = (
+            n.score_bias
+            - n.score_depth * abs(eps_frame) / sigma_rel
+            - n.score_flip * flipped
+            - n.score_occ * max(g.occluded, 0)
+            - n.score_dist * z / 50.0
+            + rng.normal(0.0, n.score_noise)
+        )
+        sigma_depth = sigma_alpha = None
+        if n.predict_sigma:
+            sigma_depth = float(sigma_rel * z * math.exp(rng.normal(0.0, n.sigma_noise)))
+            sigma_alpha = float(sigma_yaw * math.exp(rng.normal(0.0, n.sigma_noise)))
+            if flipped and rng.random() < 0.5:
+                sigma_alpha = math.pi / 2
+        return Detection(
+            type="Car",
+            truncated=g.truncated,
+            occluded=max(g.occluded, 0),
+            alpha=alpha,
+            bbox=tuple(float(v) for v in bbox),
+            dims=dims,
+            location=tuple(float(v) for v in loc),
+            rotation_y=rotation_y,
+            score=float(1.0 / (1.0 + math.exp(-logit))),
+            sigma_depth=sigma_depth,
+            sigma_alpha=sigma_alpha,
+            extra={"gt_track_id": g.track_id},
+        )
+
+    def _false_positives(self) -> list[Detection]:
+        n, rng, cam = self.noise, self._rng, self.camera
+        out = []
+        for _ in range(rng.poisson(n.fp_rate)):
+            z = float(rng.uniform(5.0, 60.0))
+            u = float(rng.uniform(0.1, 0.9) * cam.width)
+            x = (u - cam.K[0, 2]) * z / cam.fx
+            dims = (
+                float(rng.uniform(1.4, 1.7)),
+                float(rng.uniform(1.5, 1.8)),
+                float(rng.uniform(3.5, 4.5)),
+            )
+            ry = float(rng.uniform(-math.pi, math.pi))
+            loc = (x, 1.65, z)
+            corners = box_corners(np.array(dims), np.array(loc), ry)[None]
+            box, valid = project_boxes(cam, corners)
+            if not valid[0]:
+                continue
+            out.append(
+                Detection(
+                    type="Car",
+                    alpha=float(wrap_angle(ry - math.atan2(x, z))),
+                    bbox=tuple(float(v) for v in box[0]),
+                    dims=dims,
+                    location=loc,
+                    rotation_y=ry,
+                    score=float(rng.beta(2.0, 5.0)),
+                    sigma_depth=0.1 * z if n.predict_sigma else None,
+                    sigma_alpha=0.5 if n.predict_sigma else None,
+                    extra={"gt_track_id": None},
+                )
+            )
+        return out

@@ -1,0 +1,98 @@
+"""Association cues: spatial hash, ray-anisotropic gate, ORB similarity, cost and assignment."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from mapping import association as assoc
+
+
+def test_spatial_hash_query_is_superset_of_ball(rng):
+    h = assoc.SpatialHash(10.0)
+    points = rng.uniform(-200, 200, (500, 3))
+    for i, p in enumerate(points):
+        h.insert(i, p)
+    h.insert(3, np.array([1000.0, 0, 0]))  # moving an item updates its cell
+    points[3] = [1000.0, 0, 0]
+    h.remove(7)
+    centre = np.array([10.0, -5.0, 20.0])
+    found = set(h.query(centre, 35.0))
+    inside = {i for i, p in enumerate(points) if np.linalg.norm(p - centre) <= 35.0 and i != 7}
+    assert inside <= found
+    assert 7 not in found and 3 not in found
+    # The superset is bounded by the cells overlapping the ball's bounding cube.
+    cube = {i for i, p in enumerate(points) if np.all(np.abs(p - centre) <= 35.0 + 10.0)}
+    assert found <= cube
+    assert len(h) == 499
+
+
+def test_spatial_hash_rejects_bad_cell():
+    with pytest.raises(ValueError, match="cell_size"):
+        assoc.SpatialHash(0.0)
+
+
+def test_normalised_distance_is_anisotropic():
+    det = np.array([[0.0, 0.0, 20.0]])
+    cam = np.zeros(3)
+    landmarks = np.array([[0.0, 0.0, 24.0], [2.0, 0.0, 20.0]])  # 4 m along the ray, 2 m across
+    d = assoc.normalised_distances(det, cam, landmarks, np.array([8.0]), np.array([1.0]))
+    np.testing.assert_allclose(d, [[0.5, 2.0]])
+
+
+def test_costs_gate_and_prefer_the_consistent_pair():
+    iou = np.array([[0.8, 0.05], [0.1, 0.6]])
+    dist = np.array([[0.2, 0.3], [1.5, 0.4]])
+    w = assoc.AssociationWeights()
+    cost = assoc.association_costs(iou, dist, None, w)
+    assert cost[0, 1] >= 1e6  # IoU below iou_min although inside the 3D gate
+    assert cost[1, 0] >= 1e6  # outside the gate and not rescued by IoU
+    assert assoc.assign(cost, w.max_cost) == [(0, 0), (1, 1)]
+    # No 2D evidence (landmark off-image): the 3D gate alone decides.
+    cost = assoc.association_costs(np.full((1, 1), np.nan), np.array([[0.5]]), None, w)
+    assert cost[0, 0] == pytest.approx(1.0)
+
+
+def test_descriptor_rescue_and_penalty():
+    w = assoc.AssociationWeights()
+    iou = np.array([[0.3, 0.3]])
+    dist = np.array([[1.4, 1.4]])  # outside the plain gate, inside twice the gate
+    sim = np.array([[0.8, 0.0]])
+    cost = assoc.association_costs(iou, dist, sim, w)
+    assert cost[0, 0] < 1e6 <= cost[0, 1]
+
+
+def test_assign_empty():
+    assert assoc.assign(np.zeros((0, 3)), 1.0) == []
+    assert assoc.assign(np.zeros((2, 0)), 1.0) == []
+
+
+def _texture(seed: int, size=(200, 300)) -> np.ndarray:
+    r = np.random.default_rng(seed)
+    img = r.uniform(0, 255, (size[0] // 6, size[1] // 6)).astype(np.float32)
+    img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_CUBIC)
+    return cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+
+
+def test_orb_similarity_separates_same_and_different_objects():
+    a, b = _texture(1), _texture(2)
+    box = (40.0, 30.0, 200.0, 150.0)
+    da = assoc.orb_descriptors(a, box)
+    assert da.dtype == np.uint8 and da.shape[1] == 32 and 5 <= len(da) <= 32
+    shifted = np.roll(a, (3, 5), axis=(0, 1))  # same object, moved a few pixels
+    same = assoc.descriptor_similarity(
+        assoc.orb_descriptors(shifted, (45.0, 33.0, 205.0, 153.0)), da
+    )
+    other = assoc.descriptor_similarity(assoc.orb_descriptors(b, box), da)
+    assert same > 0.8 and other < 0.2
+
+
+def test_orb_empty_and_tiny_crops():
+    img = np.zeros((50, 50), dtype=np.uint8)
+    assert assoc.orb_descriptors(img, (0, 0, 40, 40)).shape == (0, 32)  # featureless
+    assert assoc.orb_descriptors(_texture(0), (10, 10, 14, 14)).shape == (0, 32)  # too small
+    assert assoc.orb_descriptors(_texture(0), (500, 500, 600, 600)).shape == (0, 32)  # outside
+    assert np.isnan(
+        assoc.descriptor_similarity(np.zeros((0, 32), np.uint8), np.ones((3, 32), np.uint8))
+    )
