@@ -52,3 +52,55 @@ def random_cars(rng: np.random.Generator, camera: Camera, n: int) -> list[Detect
 @pytest.fixture
 def torch_seed():
     torch.manual_seed(0)
+
+
+FIXTURE_CAMERA = Camera.from_K([400.0, 0, 320, 0, 400.0, 100, 0, 0, 1], 640, 200)
+
+
+def _draw_car(image: np.ndarray, camera: Camera, car: Detection, colour) -> None:
+    import cv2
+
+    from mapping.geometry import project_points
+
+    corners = box_corners(np.array(car.dims), np.array(car.location), car.rotation_y)
+    uv, _ = project_points(camera.P, corners)
+    hull = cv2.convexHull(uv.astype(np.float32)).astype(np.int32)
+    cv2.fillConvexPoly(image, hull, colour)
+    center = np.array(car.location)
+    # Front face (corners 0, 1, 5, 4) light, rear face (2, 3, 7, 6) red, where they face us.
+    for face, face_colour in (((0, 1, 5, 4), (235, 235, 235)), ((2, 3, 7, 6), (30, 30, 200))):
+        mid = corners[list(face)].mean(axis=0)
+        normal = mid - np.array([center[0], mid[1], center[2]])
+        if np.dot(normal, mid) < 0:  # facing the camera
+            cv2.fillConvexPoly(image, uv[list(face)].astype(np.int32), face_colour)
+
+
+def write_fixture_dataset(root, n_frames: int, seed: int = 0, cars_per_frame: int = 3):
+    """A KITTI object layout directory of drawn scenes: grey road, sky, boxy two-tone cars."""
+    import cv2
+
+    from mapping.kitti import write_calib_file, write_object_labels
+
+    rng = np.random.default_rng(seed)
+    camera = FIXTURE_CAMERA
+    for sub in ("image_2", "label_2", "calib"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    for frame in range(n_frames):
+        image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
+        image[: camera.height // 2] = (200, 170, 120)
+        image[camera.height // 2 :] = (90, 90, 90)
+        image = np.clip(image + rng.normal(0, 4, image.shape), 0, 255).astype(np.uint8)
+        cars = random_cars(rng, camera, int(rng.integers(1, cars_per_frame + 1)))
+        for car in sorted(cars, key=lambda c: -c.location[2]):
+            colour = tuple(int(c) for c in rng.integers(40, 200, 3))
+            _draw_car(image, camera, car, colour)
+        name = f"{frame:06d}"
+        cv2.imwrite(str(root / "image_2" / f"{name}.png"), image)
+        write_object_labels(root / "label_2" / f"{name}.txt", cars)
+        write_calib_file(root / "calib" / f"{name}.txt", {"P2": camera.P})
+    return root
+
+
+@pytest.fixture(scope="session")
+def fixture_dataset(tmp_path_factory):
+    return write_fixture_dataset(tmp_path_factory.mktemp("kitti_fixture"), 24)

@@ -1,0 +1,78 @@
+"""selfsup3d train / eval / export end to end on a tiny drawn dataset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from selfsup3d.cli import main as selfsup3d
+from trainer.checkpoint import load_checkpoint
+
+
+def _train(fixture, out, *extra):
+    argv = ["train", "--data", str(fixture), "--out", str(out), "--epochs", "2"]
+    argv += ["--epoch-size", "16", "--batch-size", "8", "--workers", "0", "--no-progress"]
+    argv += ["--threads", "1", *extra]
+    return selfsup3d(argv)
+
+
+@pytest.fixture(scope="module")
+def small_run(fixture_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert _train(fixture_dataset, out) == 0
+    return out
+
+
+def test_train_writes_checkpoint_log_and_config(small_run):
+    lines = [json.loads(x) for x in (small_run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [0, 1]
+    assert all(np.isfinite(r["loss"]) for r in lines)
+    assert {"loss_depth", "loss_viewpoint", "images_per_s", "train_gflop_per_s"} <= set(lines[0])
+    state = load_checkpoint(small_run)
+    assert state["epoch"] == 1 and state["data_fingerprint"]
+    saved = json.loads((small_run / "config.json").read_text())
+    assert saved["model"]["anchors"] == list(state["config"].model.anchors)
+    assert saved["model"]["anchors"] != list(
+        __import__("trainer.config", fromlist=["x"]).get_config("tiny").model.anchors
+    )  # k-means over the data replaced the defaults
+
+
+def test_resume_equals_uninterrupted(fixture_dataset, small_run, tmp_path):
+    out = tmp_path / "resumed"
+    argv = ["--data", str(fixture_dataset), "--out", str(out), "--epoch-size", "16"]
+    argv += ["--batch-size", "8", "--workers", "0", "--no-progress", "--threads", "1"]
+    assert selfsup3d(["train", *argv, "--epochs", "1"]) == 0
+    assert selfsup3d(["train", *argv, "--epochs", "2", "--resume"]) == 0
+    a, b = load_checkpoint(small_run)["model"], load_checkpoint(out)["model"]
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6, msg=key)
+
+
+def test_export_and_eval_torch_and_onnx_agree(small_run, fixture_dataset, tmp_path, capsys):
+    onnx_path = tmp_path / "m.onnx"
+    assert selfsup3d(["export", "--run", str(small_run), "--out", str(onnx_path)]) == 0
+    meta = ort.InferenceSession(str(onnx_path)).get_modelmeta().custom_metadata_map
+    assert meta["data_manifest_sha256"] == load_checkpoint(small_run)["data_fingerprint"]
+    reports = {}
+    for name, model in (("torch", small_run), ("onnx", onnx_path)):
+        out = tmp_path / f"eval_{name}"
+        argv = ["eval", "--model", str(model), "--data", str(fixture_dataset), "--out", str(out)]
+        assert selfsup3d([*argv, "--score-threshold", "0.1", "--threads", "1"]) == 0
+        reports[name] = json.loads((out / "eval.json").read_text())
+        assert (out / "eval.md").read_text().startswith("###")
+        assert (out / "error_vs_depth.png").stat().st_size > 1000
+    assert reports["torch"]["operating"]["n_gt"] == reports["onnx"]["operating"]["n_gt"] > 0
+    assert reports["torch"]["operating"]["tp"] == reports["onnx"]["operating"]["tp"]
+    assert "AbsRel" in capsys.readouterr().out
+
+
+def test_bad_input_exits_2(tmp_path, capsys):
+    assert selfsup3d(["train", "--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "image_2" in capsys.readouterr().err
+    assert selfsup3d(["eval", "--model", str(tmp_path / "nope.onnx"), "--data", "x"]) == 2
+    assert "nope.onnx" in capsys.readouterr().err
+    assert selfsup3d(["export", "--run", str(tmp_path), "--out", str(tmp_path / "m.onnx")]) == 2

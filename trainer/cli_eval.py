@@ -1,0 +1,137 @@
+"""``selfsup3d eval``: the paper's tables for a model on a KITTI object layout directory.
+
+``--model`` is a run directory, a checkpoint (``.pt``) or an exported ``.onnx`` model (run with
+onnxruntime, decoded by the same numpy decoder the service uses). Prints the markdown tables and
+writes ``eval.json``, ``eval.md`` and ``error_vs_depth.png`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mapping.decoding import ModelSpec
+from trainer.data import DatasetError, KittiObjectDataset
+from trainer.engine import DetectorEvaluation, evaluate
+
+__all__ = ["load_predictor", "main", "plot_error_vs_depth"]
+
+
+def load_predictor(model: str, threads: int = 2):
+    """(predict function, spec, description) for a run dir, checkpoint or ONNX file."""
+    path = Path(model)
+    if path.suffix == ".onnx":
+        import onnxruntime as ort
+
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such model")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        spec = ModelSpec.from_metadata(dict(session.get_modelmeta().custom_metadata_map))
+
+        def predict(images: np.ndarray) -> np.ndarray:
+            return session.run([spec.output_name], {spec.input_name: images})[0]
+
+        return predict, spec, f"onnx:{path}"
+    import torch
+
+    from trainer.checkpoint import load_model
+    from trainer.engine import torch_predictor
+
+    torch.set_num_threads(threads)
+    net, config, _ = load_model(path)
+    if config.channels_last:
+        net = net.to(memory_format=torch.channels_last)
+    return torch_predictor(net, config.channels_last), net.spec, f"torch:{path}"
+
+
+def plot_error_vs_depth(result: DetectorEvaluation, path: Path, title: str) -> None:
+    """Depth and viewpoint errors of matched cars against ground-truth depth (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = result.pairs
+    gt, err_z = pairs["gt_z"], np.abs(pairs["pred_z"] - pairs["gt_z"])
+    err_a = np.degrees(pairs["err_alpha"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    edges = np.arange(0, 70, 10)
+    for ax, err, label in (
+        (axes[0], err_z, "|depth error| (m)"),
+        (axes[1], err_a, "viewpoint error (°)"),
+    ):
+        ax.scatter(gt, err, s=4, alpha=0.3)
+        mids, meds = [], []
+        for lo in edges:
+            sel = (gt >= lo) & (gt < lo + 10)
+            if sel.sum() >= 3:
+                mids.append(lo + 5)
+                meds.append(np.median(err[sel]))
+        ax.plot(mids, meds, "r-o", label="median per 10 m")
+        ax.set_xlabel("ground-truth depth (m)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="selfsup3d eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True, help="run dir, checkpoint .pt or model .onnx")
+    p.add_argument("--data", required=True, help="KITTI object layout directory")
+    p.add_argument("--out", help="output directory (default: next to the model)")
+    p.add_argument("--score-threshold", type=float, default=0.5)
+    p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--max-frames", type=int, help="evaluate the first N frames only")
+    return p
+
+
+def _nan_to_none(value):
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_nan_to_none(v) for v in value]
+    return value
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        predict, spec, what = load_predictor(args.model, args.threads)
+        dataset = KittiObjectDataset(args.data, spec, train=False)
+    except (DatasetError, ValueError, FileNotFoundError) as exc:
+        print(f"selfsup3d eval: {exc}", file=sys.stderr)
+        return 2
+    if args.max_frames:
+        dataset.frames = dataset.frames[: args.max_frames]
+    result = evaluate(
+        predict, dataset, spec, args.score_threshold, nms_iou=args.nms_iou,
+        batch_size=args.batch_size, progress=True,
+    )  # fmt: skip
+    model_path = Path(args.model)
+    base = model_path if model_path.is_dir() else model_path.parent
+    out = Path(args.out) if args.out else base / f"eval-{Path(args.data).resolve().name}"
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"{what} on {args.data}"
+    markdown = result.markdown(title)
+    report = {"model": str(args.model), "data": str(args.data), **result.as_dict()}
+    (out / "eval.json").write_text(json.dumps(_nan_to_none(report), indent=2) + "\n")
+    (out / "eval.md").write_text(markdown)
+    plot_error_vs_depth(result, out / "error_vs_depth.png", title)
+    print(markdown)
+    print(f"wrote {out}/eval.json, eval.md, error_vs_depth.png", file=sys.stderr)
+    return 0
