@@ -1,0 +1,29 @@
+"""The synthetic driving world: KITTI-format datasets and posed sequences with ground truth.
+
+Plain numpy + OpenCV (no torch), so the service's tests and benchmarks can render data too.
+"""
+
+from trainer.synth.domains import DOMAINS, DomainPreset, get_domain
+from trainer.synth.render import Frame, LabelConfig
+from trainer.synth.scenes import (
+    frame_seed,
+    kitti_camera,
+    render_drive_frame,
+    render_frame,
+    render_labeled_frame,
+    simulate_drive,
+)
+
+__all__ = [
+    "DOMAINS",
+    "DomainPreset",
+    "Frame",
+    "LabelConfig",
+    "frame_seed",
+    "get_domain",
+    "kitti_camera",
+    "render_drive_frame",
+    "render_frame",
+    "render_labeled_frame",
+    "simulate_drive",
+]

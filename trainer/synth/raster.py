@@ -1,0 +1,209 @@
+"""Rasterising meshes: near-plane clipping, projection, flat shading, haze, instance ids.
+
+Vertices are projected with :func:`mapping.geometry.project_points` (the camera's full ``P``).
+Faces that cross the near plane are clipped against it in 3D first (Sutherland–Hodgman against
+``w = P[2] · [p; 1] ≥ near``, the same depth that :func:`mapping.geometry.project_boxes` clips
+at); faces whose projections reach far outside the image are clipped to a guard band, so
+the fixed-point coordinates handed to OpenCV stay small. Faces are filled with
+``cv2.fillConvexPoly`` at 1/16-pixel precision (OpenCV's pixel centres are integers, like
+KITTI's 0-based box coordinates).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mapping.geometry import Camera, invert_transform, project_points
+from trainer.synth.mesh import EMISSIVE, GLASS, Mesh
+from trainer.synth.world import Lighting
+
+__all__ = ["View", "clip_polygon", "draw_mesh", "shade"]
+
+SHIFT = 4  # fixed-point bits of the polygon coordinates given to OpenCV
+SCALE = float(1 << SHIFT)
+
+
+@dataclass(frozen=True)
+class View:
+    """A camera placed in the ground frame, with the light of the world.
+
+    Attributes:
+        camera: intrinsics and image size.
+        T_world_cam: (4, 4) pose of the reference camera in the ground frame.
+        lighting: the world's light.
+        near: near-plane depth, metres.
+    """
+
+    camera: Camera
+    T_world_cam: np.ndarray
+    lighting: Lighting
+    near: float = 0.3
+
+    @property
+    def T_cam_world(self) -> np.ndarray:
+        return invert_transform(self.T_world_cam)
+
+    @property
+    def centre_world(self) -> np.ndarray:
+        """(3,) optical centre of the image camera (camera 2) in the ground frame."""
+        return self.T_world_cam[:3, :3] @ self.camera.center + self.T_world_cam[:3, 3]
+
+
+def clip_polygon(points: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Sutherland–Hodgman step: keeps the part of a convex polygon where ``dist ≥ 0``.
+
+    Args:
+        points: (n, k) polygon vertices (any dimension k).
+        dist: (n,) signed distances to the clipping plane (linear in the points).
+
+    Returns:
+        (m, k) clipped polygon (m may be 0).
+    """
+    out = []
+    n = len(points)
+    for i in range(n):
+        j = (i + 1) % n
+        di, dj = dist[i], dist[j]
+        if di >= 0:
+            out.append(points[i])
+        if (di >= 0) != (dj >= 0):
+            t = di / (di - dj)
+            out.append(points[i] + t * (points[j] - points[i]))
+    return np.array(out).reshape(-1, points.shape[1])
+
+
+def _guard_clip(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Clips a projected convex polygon (n, 2) to a guard band around the image."""
+    gx, gy = 2.0 * width, 2.0 * height
+    for axis, lo, hi in ((0, -gx, width + gx), (1, -gy, height + gy)):
+        if len(uv):
+            uv = clip_polygon(uv, uv[:, axis] - lo)
+        if len(uv):
+            uv = clip_polygon(uv, hi - uv[:, axis])
+    return uv
+
+
+def shade(
+    normals_world: np.ndarray,
+    colours: np.ndarray,
+    materials: np.ndarray,
+    lighting: Lighting,
+    distance: np.ndarray,
+) -> np.ndarray:
+    """Flat shading with sun, sky and haze.
+
+    Args:
+        normals_world: (F, 3) unit normals in the ground frame (y down).
+        colours: (F, 3) base colours, BGR 0..255.
+        materials: (F,) materials.
+        lighting: the light.
+        distance: (F,) distance of each face from the camera, metres (for haze).
+
+    Returns:
+        (F, 3) float colours 0..255.
+    """
+    lam = np.clip(normals_world @ lighting.sun, 0.0, None)
+    up = np.clip(-normals_world[:, 1], -1.0, 1.0)
+    light = lighting.ambient * (0.78 + 0.22 * up) + lighting.sun_strength * lam
+    out = colours * (light * lighting.exposure)[:, None] * lighting.tint
+    emissive = materials == EMISSIVE
+    out[emissive] = colours[emissive] * min(1.1, 1.1 * lighting.exposure)
+    glass = materials == GLASS
+    if np.any(glass):
+        sky = lighting.sky_horizon * (0.25 + 0.2 * up[glass, None]) * lighting.exposure
+        out[glass] = out[glass] * 0.75 + sky
+    haze = 1.0 - np.exp(-distance / lighting.haze_distance)
+    out = out * (1.0 - haze)[:, None] + lighting.sky_horizon * haze[:, None]
+    return np.clip(out, 0.0, 255.0)
+
+
+def draw_mesh(
+    view: View,
+    mesh: Mesh,
+    T_world_obj: np.ndarray,
+    image: np.ndarray | None,
+    ids: np.ndarray | None,
+    instance_id: int = 0,
+    offset: tuple[float, float] = (0.0, 0.0),
+    max_distance: float | None = None,
+) -> int:
+    """Draws the front-facing faces of a mesh, in order, into an image and/or an id buffer.
+
+    Args:
+        view: camera, pose and light.
+        mesh: the mesh, in its object frame.
+        T_world_obj: (4, 4) pose of the object in the ground frame.
+        image: (H, W, 3) uint8 BGR target, or None.
+        ids: (H, W) integer instance-id target, or None; faces with ``writes_id`` write
+            ``instance_id`` there.
+        instance_id: the id written.
+        offset: (x, y) pixel offset subtracted from the projections (to draw into a crop).
+        max_distance: skip faces whose centre is farther than this from the camera.
+
+    Returns:
+        The number of faces drawn.
+    """
+    if len(mesh.faces) == 0:
+        return 0
+    camera, near = view.camera, view.near
+    T_cam_obj = view.T_cam_world @ T_world_obj
+    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
+    verts = mesh.vertices @ R.T + t  # (V, 3) camera frame
+    uv, w = project_points(camera.P, verts)
+    centres = mesh.centres @ R.T + t  # (F, 3)
+    eye = camera.center
+    normals_cam = mesh.normals @ R.T
+    facing = np.einsum("fk,fk->f", normals_cam, eye - verts[mesh.first]) > 0
+    distance = np.linalg.norm(centres - eye, axis=1)
+    if max_distance is not None:
+        facing &= distance < max_distance
+    if not np.any(facing) or w.max() <= near:
+        return 0
+    colours = None
+    if image is not None:
+        normals_world = mesh.normals @ (T_world_obj[:3, :3]).T
+        colours = shade(normals_world, mesh.colours, mesh.materials, view.lighting, distance)
+    front = w > near
+    uv = uv - np.asarray(offset)
+    limit = 8.0 * max(camera.width, camera.height)
+    drawn = 0
+    P = camera.P
+    for start, stop in mesh.runs:
+        polys = []
+        for k in range(start, stop):
+            if not facing[k]:
+                continue
+            idx = mesh.faces[k]
+            if front[idx].all():
+                pts = uv[idx]
+            elif not front[idx].any():
+                continue
+            else:
+                clipped = clip_polygon(verts[idx], w[idx] - near)
+                if len(clipped) < 3:
+                    continue
+                pts, _ = project_points(P, clipped)
+                pts = pts - np.asarray(offset)
+            if np.abs(pts).max() > limit:
+                pts = _guard_clip(pts, camera.width, camera.height)
+                if len(pts) < 3:
+                    continue
+            polys.append(np.round(pts * SCALE).astype(np.int32))
+        if not polys:
+            continue
+        drawn += len(polys)
+        write_id = ids is not None and mesh.writes_id[start]
+        if len(polys) == 1:
+            if image is not None:
+                cv2.fillConvexPoly(image, polys[0], colours[start].tolist(), cv2.LINE_8, SHIFT)
+            if write_id:
+                cv2.fillConvexPoly(ids, polys[0], instance_id, cv2.LINE_8, SHIFT)
+        else:
+            if image is not None:
+                cv2.fillPoly(image, polys, colours[start].tolist(), cv2.LINE_8, SHIFT)
+            if write_id:
+                cv2.fillPoly(ids, polys, instance_id, cv2.LINE_8, SHIFT)
+    return drawn
