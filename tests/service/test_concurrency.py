@@ -49,7 +49,7 @@ def test_parallel_sessions_with_a_model_swap(server, model_dir):
     with ThreadPoolExecutor(N_SESSIONS) as pool:
         list(pool.map(stream, sessions))  # re-raises any failed request
     assert swapped.is_set()
-    for session_id, frames in results.items():
+    for frames in results.values():
         assert [f["index"] for f in frames] == list(range(N_FRAMES))
         versions = [f["model_version"] for f in frames]
         assert set(versions) <= {old, new}

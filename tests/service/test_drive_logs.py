@@ -44,7 +44,7 @@ def tar_with(path: Path, members: dict[str, bytes], links: dict[str, str] | None
 
 @pytest.mark.parametrize(
     ("name", "why"),
-    [("../evil.txt", "'..'"), ("/etc/evil.txt", "absolute"), ("a/../../evil.txt", "'..'")],
+    [("../evil.txt", r"'\.\.'"), ("/etc/evil.txt", "absolute"), ("a/../../evil.txt", r"'\.\.'")],
 )
 def test_archive_paths_that_escape_are_refused(tmp_path, name, why):
     archive = tar_with(tmp_path / "a.tar", {"calib.txt": b"P2: 1", name: b"x"})
@@ -67,7 +67,7 @@ def test_zip_with_dotdot_and_size_limit(tmp_path):
     with zipfile.ZipFile(tmp_path / "a.zip", "w") as zf:
         zf.writestr("calib.txt", "x")
         zf.writestr("../../evil.txt", "x")
-    with pytest.raises(InvalidInput, match="'..'"):
+    with pytest.raises(InvalidInput, match=r"'\.\.'"):
         extract_archive(tmp_path / "a.zip", tmp_path / "out", 10**6)
     archive = tar_with(tmp_path / "big.tar", {"calib.txt": b"x" * 5000})
     with pytest.raises(TooLarge):
@@ -78,7 +78,7 @@ def test_read_drive_log_names_the_missing_or_bad_file(tmp_path, camera):
     root = make_log(tmp_path / "log", camera, 4)
     assert len(read_drive_log(root)) == 4
     (root / "image_2" / "000002.png").unlink()
-    with pytest.raises(InvalidInput, match="image_2/000002.png"):
+    with pytest.raises(InvalidInput, match=r"image_2/000002\.png"):
         read_drive_log(root)
     root = make_log(tmp_path / "log2", camera, 3)
     (root / "times.txt").write_text("0.0\n0.1\n")

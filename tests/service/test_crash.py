@@ -1,0 +1,84 @@
+"""kill -9 during a streaming upload: every acknowledged frame and the same labels survive."""
+
+from __future__ import annotations
+
+import threading
+
+import httpx
+import numpy as np
+
+from mapping.detections import Detection
+from mapping.geometry import Camera
+from mapping.landmarks import LandmarkMap, MapConfig
+from service.client import Client
+from tests.service.conftest import CAMERA_JSON, ServerProcess, det_json, synthetic_stream
+
+N_FRAMES, KILL_AFTER = 300, 140
+
+
+def _labels_key(labels: list[dict]) -> list[tuple]:
+    return sorted((x["track_id"], *np.round(x["location"], 6), round(x["rotation_y"], 6))
+                  for x in labels)  # fmt: skip
+
+
+def test_kill9_during_streaming_loses_nothing_acknowledged(tmp_path, model_path, camera: Camera):
+    stream = synthetic_stream(camera, N_FRAMES, seed=1)
+    payloads = [[det_json(d) for d in dets] for dets in stream.detections]
+    server = ServerProcess(tmp_path / "store", model_path).start()
+    with Client(server.url, "key-a") as c:
+        session_id = c.create_session(CAMERA_JSON)["id"]
+    acked: dict[int, dict] = {}
+    enough = threading.Event()
+
+    def upload() -> None:
+        with Client(server.url, "key-a", retries=0, timeout=10) as c:
+            for k in range(N_FRAMES):
+                try:
+                    acked[k] = c.add_frame(session_id, k, stream.poses[k], detections=payloads[k])
+                except httpx.HTTPError:
+                    return  # the server died under us
+                if len(acked) >= KILL_AFTER:
+                    enough.set()
+
+    thread = threading.Thread(target=upload)
+    thread.start()
+    assert enough.wait(timeout=240), "the upload did not get far enough"
+    server.kill9()
+    thread.join(timeout=30)
+    assert KILL_AFTER <= len(acked) < N_FRAMES
+
+    server = ServerProcess(tmp_path / "store", model_path, port=server.port).start()
+    try:
+        with Client(server.url, "key-a") as c:
+            session = c.session(session_id)
+            committed = c._request("GET", f"/v1/sessions/{session_id}/frames").json()["indices"]
+            # every acknowledged frame is there; at most the one in flight was added besides
+            assert set(acked) <= set(committed) and len(committed) - len(acked) in (0, 1)
+            assert committed == list(range(len(committed)))
+            assert session["map_revision"] == len(committed)
+            for k in (0, len(acked) // 2, max(acked)):
+                frame = c._request("GET", f"/v1/sessions/{session_id}/frames/{k}").json()
+                assert frame["detections"] == acked[k]["detections"]
+
+            # the labels are those of the map that saw exactly the committed frames
+            reference = LandmarkMap(camera, MapConfig())
+            for k in committed:
+                reference.add_frame(k, stream.poses[k], stream.detections[k])
+            for k in range(0, len(committed), 7):
+                served = c.labels(session_id, k)
+                assert served["revision"] == reference.revision
+                expected = [Detection.as_dict(d) for d in reference.labels_for_frame(k)]
+                assert _labels_key(served["labels"]) == _labels_key(expected), k
+            if len(committed) == len(acked):  # the last acknowledged answer is still current
+                last = max(acked)
+                assert _labels_key(c.labels(session_id, last)["labels"]) == _labels_key(
+                    acked[last]["labels"]
+                )
+
+            # resume: re-sending the frame in flight is idempotent, then finish the stream
+            for k in range(len(acked), N_FRAMES):
+                r = c.add_frame(session_id, k, stream.poses[k], detections=payloads[k])
+                assert r["replayed"] == (k < len(committed))
+            assert c.session(session_id)["map_revision"] == N_FRAMES
+    finally:
+        server.stop()
