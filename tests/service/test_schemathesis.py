@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import json
 
-import pytest
-import schemathesis
 import httpx
 import numpy as np
+import pytest
+import schemathesis
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis.specs.openapi.checks import (
@@ -43,28 +43,25 @@ def test_api_conforms(server):
 
     active = httpx.get(server.url + "/v1/models", headers=AUTH_A).json()["active"]
     for operation in operations:
-        sid = known_session()
+        _check_operation(operation, known_session(), active, checks)
 
-        @given(case=operation.as_strategy(), real=st.booleans(), index=st.integers(0, 3))
-        @settings(
-            max_examples=6,
-            deadline=None,
-            suppress_health_check=list(HealthCheck),
-            derandomize=True,
-            database=None,
-        )
-        def check(case, real, index):
-            params = case.path_parameters or {}
-            if real:  # half the cases address real resources
-                params.update(
-                    {
-                        k: v
-                        for k, v in (("session_id", sid), ("index", index), ("version", active))
-                        if k in params
-                    }  # fmt: skip
-                )
-            response = case.call(headers=AUTH_A, timeout=30)
-            assert response.status_code < 500, (case.method, case.path, response.text[:300])
-            case.validate_response(response, checks=checks)
 
-        check()
+def _check_operation(operation, sid: str, active: str, checks) -> None:
+    @given(case=operation.as_strategy(), real=st.booleans(), index=st.integers(0, 3))
+    @settings(
+        max_examples=6,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+        derandomize=True,
+        database=None,
+    )
+    def check(case, real, index):
+        params = case.path_parameters or {}
+        if real:  # half the cases address real resources
+            known = {"session_id": sid, "index": index, "version": active}
+            params.update({k: v for k, v in known.items() if k in params})
+        response = case.call(headers=AUTH_A, timeout=30)
+        assert response.status_code < 500, (case.method, case.path, response.text[:300])
+        case.validate_response(response, checks=checks)
+
+    check()
