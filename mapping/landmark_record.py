@@ -205,6 +205,11 @@ class Landmark:
         R, _ = self._orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
         return location, R
 
+    def nearest_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(location, R) of the observation nearest in time to frame ``index``."""
+        row = self.obs[np.argmin(np.abs(self.obs[:, OBS["frame"]] - index))]
+        return row[OBS["loc"]], row[OBS["R"]].reshape(3, 3)
+
     def predict(self, index: int, config: MapConfig) -> tuple[np.ndarray, np.ndarray]:
         """Expected (location, R) at frame ``index`` for association."""
         if self.status == "moving":

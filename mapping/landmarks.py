@@ -491,26 +491,49 @@ class LandmarkMap:
         return update
 
     def _match(self, index, T, dets, rows, cam_world, candidates, descs) -> list[tuple[int, int]]:
+        """Global assignment of detections to candidate landmarks.
+
+        Each landmark is tried under two hypotheses and the cheaper one counts: its fused
+        pose (a static landmark, or a moving one's local motion fit) and the pose of its
+        observation nearest in time. The second keeps a moving car associated while it has
+        too few observations for the motion test to flag it.
+        """
         c = self.config
         lms = [self._landmarks[lid] for lid in candidates]
-        predicted = [lm.predict(index, c) for lm in lms]
-        loc_w = np.array([p[0] for p in predicted])
-        R_w = np.array([p[1] for p in predicted])
-        proj = reproj.project_landmarks(
-            self.camera, T, loc_w, R_w, np.array([lm.dims for lm in lms]), 0.1
-        )
         det_boxes = np.array([d.bbox for d in dets], dtype=np.float64)
-        iou = iou_2d(det_boxes, np.where(proj.visible[:, None], proj.boxes, np.nan))
-        iou = np.where(proj.visible[None, :], iou, np.nan)  # NaN: no 2D evidence
-        gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
-        dist = assoc.normalised_distances(rows[:, OBS["loc"]], cam_world, loc_w, gate_a, gate_p)
+        dims = np.array([lm.dims for lm in lms])
         sim = None
         if descs is not None:
             sim = np.array(
                 [[assoc.descriptor_similarity(q, lm.descriptors) for lm in lms] for q in descs]
             ).reshape(len(dets), len(lms))
-        cost = assoc.association_costs(iou, dist, sim, self._weights)
+        fused = [lm.predict(index, c) for lm in lms]
+        nearest = [lm.nearest_pose(index) for lm in lms]
+        # The second hypothesis only matters where it differs from the first.
+        differs = [
+            i for i, (a, b) in enumerate(zip(fused, nearest, strict=True))
+            if np.linalg.norm(a[0] - b[0]) > 0.5
+        ]  # fmt: skip
+        cost = self._hypothesis_cost(T, det_boxes, rows, cam_world, fused, dims, sim)
+        if differs:
+            sub_sim = None if sim is None else sim[:, differs]
+            alt = self._hypothesis_cost(
+                T, det_boxes, rows, cam_world, [nearest[i] for i in differs], dims[differs],
+                sub_sim,
+            )  # fmt: skip
+            cost[:, differs] = np.minimum(cost[:, differs], alt)
         return assoc.assign(cost, c.max_cost)
+
+    def _hypothesis_cost(self, T, det_boxes, rows, cam_world, poses, dims, sim) -> np.ndarray:
+        """(N, M) association costs of detections vs landmarks at the given (loc, R) poses."""
+        loc_w = np.array([p[0] for p in poses])
+        R_w = np.array([p[1] for p in poses])
+        proj = reproj.project_landmarks(self.camera, T, loc_w, R_w, dims, 0.1, unclipped=False)
+        iou = iou_2d(det_boxes, np.where(proj.visible[:, None], proj.boxes, np.nan))
+        iou = np.where(proj.visible[None, :], iou, np.nan)  # NaN: no 2D evidence
+        gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
+        dist = assoc.normalised_distances(rows[:, OBS["loc"]], cam_world, loc_w, gate_a, gate_p)
+        return assoc.association_costs(iou, dist, sim, self._weights)
 
     def _refuse(self, lid: int) -> None:
         lm = self._landmarks[lid]
@@ -532,9 +555,9 @@ class LandmarkMap:
             if other_id == lid:
                 continue
             other = self._landmarks[other_id]
-            if other.status == "moving" or other.shares_frames(lm):
+            if other.status == "moving" or np.linalg.norm(other.location - lm.location) > radius:
                 continue
-            if np.linalg.norm(other.location - lm.location) > radius:
+            if other.shares_frames(lm):
                 continue
             if abs(float(other.R[:, 0] @ lm.R[:, 0])) < math.cos(math.radians(45.0)):
                 continue

@@ -41,7 +41,7 @@ class ProjectedBoxes:
         rotation_y: (M,) headings.
         depth: (M,) depth of the box centre in front of camera 2, metres.
         boxes: (M, 4) 2D boxes clipped to the image (NaN where not visible).
-        boxes_unclipped: (M, 4) 2D boxes before clipping to the image.
+        boxes_unclipped: (M, 4) 2D boxes before clipping to the image (None if not asked).
         visible: (M,) bool.
     """
 
@@ -53,6 +53,7 @@ class ProjectedBoxes:
         R_world_obj: np.ndarray,
         dims: np.ndarray,
         min_depth: float = 0.5,
+        unclipped: bool = True,
     ):
         T_world_cam = np.linalg.inv(T_cam_world)
         self.location_cam, self.rotation_y = box_from_world(
@@ -63,7 +64,7 @@ class ProjectedBoxes:
         centre = self.location_cam - np.array([0.0, 0.5, 0.0]) * dims[:, :1]
         self.depth = centre @ camera.P[2, :3] + camera.P[2, 3]
         self.boxes, valid = project_boxes(camera, corners, clip=True)
-        self.boxes_unclipped, _ = project_boxes(camera, corners, clip=False)
+        self.boxes_unclipped = project_boxes(camera, corners, clip=False)[0] if unclipped else None
         self.visible = valid & (self.depth >= min_depth)
 
 
@@ -74,6 +75,7 @@ def project_landmarks(
     R_world_obj: np.ndarray,
     dims: np.ndarray,
     min_depth: float = 0.5,
+    unclipped: bool = True,
 ) -> ProjectedBoxes:
     """Projects M world-frame boxes into the frame whose pose is ``T_world_cam`` (4, 4).
 
@@ -84,6 +86,7 @@ def project_landmarks(
         R_world_obj: (M, 3, 3) object orientations, world frame.
         dims: (M, 3) (h, w, l) metres.
         min_depth: boxes whose centre is nearer than this (metres) are not visible.
+        unclipped: also compute ``boxes_unclipped`` (needed for truncation only).
     """
     return ProjectedBoxes(
         camera,
@@ -92,6 +95,7 @@ def project_landmarks(
         np.asarray(R_world_obj, dtype=np.float64).reshape(-1, 3, 3),
         np.asarray(dims, dtype=np.float64).reshape(-1, 3),
         min_depth,
+        unclipped,
     )
 
 

@@ -1,0 +1,184 @@
+"""``selfsup3d relabel``: fuse per-frame detections into landmarks and write consistent labels.
+
+Inputs: a calib file with ``P2`` (object or odometry style), a KITTI ``poses.txt`` (one
+``T_world_cam`` line per frame), and a folder of per-frame KITTI detection files
+(``NNNNNN.txt``, 16 fields with the score last; a missing file means no detections).
+Optionally ``--images`` (``NNNNNN.png`` / ``.jpg`` of camera 2, used for ORB descriptors).
+
+Image size: ``--image-size W H`` if given; else read from the first image when ``--images``
+is given; else KITTI's 1242×375.
+
+Outputs in ``--out``: one KITTI label file (with score) per pose line, ``NNNNNN.txt`` (empty
+when there is nothing), and ``landmarks.json`` (the map's landmarks plus the config used).
+Frames are processed in order; all labels are written after the last frame, so every frame
+benefits from every observation. Bad input exits 2 with one line naming the file and line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mapping.geometry import Camera
+from mapping.kitti import (
+    KittiFormatError,
+    read_object_labels,
+    read_poses,
+    read_projection,
+    write_object_labels,
+)
+from mapping.landmarks import LandmarkMap, MapConfig
+
+__all__ = ["main", "relabel"]
+
+KITTI_SIZE = (1242, 375)
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _image_path(folder: Path, index: int) -> Path | None:
+    for suffix in IMAGE_SUFFIXES:
+        path = folder / f"{index:06d}{suffix}"
+        if path.exists():
+            return path
+    return None
+
+
+def _read_image(path: Path) -> np.ndarray:
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{path}: not a readable image")
+    return image
+
+
+def _image_size(args: argparse.Namespace) -> tuple[int, int]:
+    if args.image_size:
+        return tuple(args.image_size)
+    if args.images:
+        first = sorted(p for p in args.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not first:
+            raise ValueError(f"{args.images}: no images (*.png, *.jpg)")
+        h, w = _read_image(first[0]).shape[:2]
+        return w, h
+    return KITTI_SIZE
+
+
+def relabel(
+    calib: Path,
+    poses_path: Path,
+    detections: Path,
+    out: Path,
+    images: Path | None = None,
+    image_size: tuple[int, int] = KITTI_SIZE,
+    config: MapConfig | None = None,
+    progress: bool = True,
+) -> LandmarkMap:
+    """Runs the relabel pipeline (see the module docstring) and returns the map.
+
+    Raises:
+        KittiFormatError, FileNotFoundError, ValueError: on bad input (messages name the file).
+    """
+    camera = Camera.from_P(read_projection(calib), *image_size)
+    poses = read_poses(poses_path)
+    if len(poses) == 0:
+        raise ValueError(f"{poses_path}: no poses")
+    if not detections.is_dir():
+        raise FileNotFoundError(f"{detections}: detections folder not found")
+    extra = sorted(
+        p.name
+        for p in detections.glob("*.txt")
+        if not p.stem.isdigit() or int(p.stem) >= len(poses)
+    )
+    if extra:
+        raise ValueError(
+            f"{detections / extra[0]}: no matching line in {poses_path} ({len(poses)} poses)"
+        )
+    m = LandmarkMap(camera, config or MapConfig())
+    for k in tqdm(
+        range(len(poses)), desc="relabel", unit="frame", file=sys.stderr, disable=not progress
+    ):
+        path = detections / f"{k:06d}.txt"
+        dets = read_object_labels(path) if path.exists() else []
+        image = None
+        if images is not None:
+            image_path = _image_path(images, k)
+            image = _read_image(image_path) if image_path else None
+        try:
+            m.add_frame(k, poses[k], dets, image)
+        except ValueError as exc:
+            raise ValueError(f"{poses_path}:{k + 1}: {exc}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    for k in range(len(poses)):
+        write_object_labels(out / f"{k:06d}.txt", m.labels_for_frame(k), with_score=True)
+    payload = {
+        "revision": m.revision,
+        "config": m.config.as_dict(),
+        "landmarks": m.landmarks_json(),
+    }
+    (out / "landmarks.json").write_text(json.dumps(payload, indent=1), encoding="utf-8")
+    return m
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="selfsup3d relabel",
+        description="Fuse per-frame KITTI detections into landmarks; write one label file per frame.",
+    )
+    parser.add_argument("--calib", type=Path, required=True, help="calib file with P2")
+    parser.add_argument(
+        "--poses", type=Path, required=True, help="poses.txt (T_world_cam per line)"
+    )
+    parser.add_argument("--detections", type=Path, required=True, help="folder of NNNNNN.txt")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--images", type=Path, help="folder of camera-2 images NNNNNN.png/.jpg")
+    parser.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("W", "H"),
+        help="default: first image, else 1242 375",
+    )
+    parser.add_argument("--config", type=Path, help="MapConfig as JSON (unknown keys are an error)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    try:
+        config = None
+        if args.config:
+            try:
+                config = MapConfig.from_dict(json.loads(args.config.read_text(encoding="utf-8")))
+            except (json.JSONDecodeError, TypeError) as exc:
+                raise ValueError(f"{args.config}: {exc}") from None
+        if args.images and not args.images.is_dir():
+            raise FileNotFoundError(f"{args.images}: images folder not found")
+        size = _image_size(args)
+        if min(size) <= 0:
+            raise ValueError(f"--image-size: expected positive W H, got {size[0]} {size[1]}")
+        m = relabel(
+            args.calib,
+            args.poses,
+            args.detections,
+            args.out,
+            args.images,
+            size,
+            config,
+            not args.quiet,
+        )
+    except (KittiFormatError, FileNotFoundError, ValueError) as exc:
+        reason = (
+            str(exc)
+            if not isinstance(exc, FileNotFoundError) or not exc.filename
+            else f"{exc.filename}: {exc.strerror}"
+        )
+        print(f"selfsup3d relabel: {reason}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {len(m.frame_indices())} label files and landmarks.json ({len(m)} landmarks) to {args.out}",
+        file=sys.stderr,
+    )
+    return 0

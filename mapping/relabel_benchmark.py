@@ -1,0 +1,272 @@
+"""The relabel benchmark on real KITTI tracking ground truth and camera trajectories.
+
+For each sequence: the simulated single-frame detector (:mod:`mapping.simulate`) runs on the
+ground truth of every frame; its detections are (a) kept as single-frame self-annotation at a
+high and at a low score threshold and (b) fed through the :class:`~mapping.landmarks.LandmarkMap`,
+whose reprojected labels are (c) the relabel output. All three are evaluated against the same
+ground truth with :mod:`mapping.metrics` (moderate cars, 2D IoU ≥ 0.5), overall and for
+static / moving cars separately (the other group is then treated as an ignored class: it
+neither rewards nor penalises). A ground-truth track is moving when its world-frame position
+strays more than ``moving_spread`` metres from its median. Association purity is measured on
+the detections (landmark id vs ground-truth track id of the car each simulated detection came
+from) and on the labels matched to ground truth.
+
+Run: ``selfsup3d bench-relabel`` or ``python bench/relabel_kitti_tracking.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mapping import metrics
+from mapping.detections import Detection
+from mapping.geometry import Camera, transform_points
+from mapping.kitti import read_poses, read_projection, read_tracking_labels
+from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.simulate import NoiseModel, SimulatedDetector
+
+__all__ = ["SequenceResult", "main", "run_sequence"]
+
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_tracking"
+METHODS = ("single@high", "single@low", "relabel")
+
+
+@dataclass
+class SequenceResult:
+    """One sequence: per method, per frame (predictions, ground truth); plus timings."""
+
+    name: str
+    frames: dict[str, list[tuple[list[Detection], list[Detection]]]]
+    moving_tracks: set[int]
+    observation_pairs: list[tuple[int, int]]
+    label_pairs: list[tuple[int, int]]
+    map_seconds: float
+    n_frames: int
+    n_landmarks: int
+
+
+def moving_tracks(
+    labels: dict[int, list[Detection]], poses: np.ndarray, spread: float = 1.0
+) -> set[int]:
+    """Track ids of cars whose world position strays more than ``spread`` m from its median."""
+    positions: dict[int, list[np.ndarray]] = {}
+    for frame, dets in labels.items():
+        for d in dets:
+            if d.type == "Car" and d.track_id is not None and frame < len(poses):
+                p = transform_points(poses[frame], np.array(d.location))
+                positions.setdefault(d.track_id, []).append(p)
+    moving = set()
+    for track, pts in positions.items():
+        pts_a = np.array(pts)
+        if np.max(np.linalg.norm(pts_a - np.median(pts_a, axis=0), axis=1)) > spread:
+            moving.add(track)
+    return moving
+
+
+def image_sizes(data: Path) -> dict[str, tuple[int, int]]:
+    """Sequence name → (width, height) from ``sequences.tsv``."""
+    with open(data / "sequences.tsv", encoding="utf-8") as f:
+        return {
+            r["sequence"]: (int(r["width"]), int(r["height"]))
+            for r in csv.DictReader(f, delimiter="\t")
+        }
+
+
+def run_sequence(
+    data: Path,
+    name: str,
+    seed: int,
+    config: MapConfig,
+    noise: NoiseModel,
+    high: float,
+    low: float,
+    size: tuple[int, int] = (1242, 375),
+) -> SequenceResult:
+    """Simulates, relabels and collects per-frame predictions/ground truth of one sequence."""
+    camera = Camera.from_P(read_projection(data / "calib" / f"{name}.txt"), *size)
+    poses = read_poses(data / "poses" / f"{name}.txt")
+    gt = read_tracking_labels(data / "label_02" / f"{name}.txt")
+    moving = moving_tracks(gt, poses)
+    detector = SimulatedDetector(camera, noise, seed=seed * 1000 + int(name))
+    detections = [detector.detect(gt.get(k, [])) for k in range(len(poses))]
+    start = time.perf_counter()
+    m = LandmarkMap(camera, config)
+    for k, T in enumerate(poses):
+        m.add_frame(k, T, detections[k])
+    labels = [m.labels_for_frame(k) for k in range(len(poses))]
+    map_seconds = time.perf_counter() - start
+    frames: dict[str, list] = {key: [] for key in METHODS}
+    obs_pairs, label_pairs = [], []
+    for k in range(len(poses)):
+        gts = gt.get(k, [])
+        dets = detections[k]
+        frames["single@high"].append(([d for d in dets if (d.score or 0) >= high], gts))
+        frames["single@low"].append(([d for d in dets if (d.score or 0) >= low], gts))
+        frames["relabel"].append((labels[k], gts))
+        for d, lid in zip(dets, m.assignments(k), strict=True):
+            if lid is not None and d.extra.get("gt_track_id") is not None:
+                obs_pairs.append((lid, d.extra["gt_track_id"]))
+        match = metrics.match_frame(labels[k], gts)
+        label_pairs += [(labels[k][i].track_id, gts[j].track_id) for i, j, _ in match.matches]
+    return SequenceResult(
+        name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m)
+    )
+
+
+def _split(frames, moving: set[int], keep_moving: bool):
+    """Ground truth of the other group turned into an ignored class."""
+    out = []
+    for preds, gts in frames:
+        new = []
+        for g in gts:
+            is_moving = g.type == "Car" and g.track_id in moving
+            if g.type == "Car" and is_moving != keep_moving:
+                g = g.with_(type="Car-other-group")
+            new.append(g)
+        out.append((preds, new))
+    return out
+
+
+def evaluate_all(results: list[SequenceResult]) -> dict[str, dict[str, metrics.Evaluation]]:
+    """method → {"all", "static", "moving"} → Evaluation over every sequence."""
+    table: dict[str, dict[str, metrics.Evaluation]] = {}
+    for method in METHODS:
+        every = [f for r in results for f in r.frames[method]]
+        static = [f for r in results for f in _split(r.frames[method], r.moving_tracks, False)]
+        moving = [f for r in results for f in _split(r.frames[method], r.moving_tracks, True)]
+        table[method] = {
+            "all": metrics.evaluate(every),
+            "static": metrics.evaluate(static),
+            "moving": metrics.evaluate(moving),
+        }
+    return table
+
+
+def summary_markdown(table, results: list[SequenceResult]) -> str:
+    lines = [
+        "| method | recall | precision | static R | static P | moving R | moving P | AP | "
+        "δ<1.25 | AbsRel | RMSE | Acc_π/6 | MedErr (°) |",
+        "|---|" + "---:|" * 12,
+    ]
+    for method, ev in table.items():
+        a, s, mv = ev["all"], ev["static"], ev["moving"]
+        lines.append(
+            f"| {method} | {a.recall:.3f} | {a.precision:.3f} | {s.recall:.3f} | "
+            f"{s.precision:.3f} | {mv.recall:.3f} | {mv.precision:.3f} | {a.ap:.3f} | "
+            f"{a.depth['delta_1.25']:.3f} | {a.depth['abs_rel']:.3f} | {a.depth['rmse']:.2f} | "
+            f"{a.viewpoint['acc_pi_6']:.3f} | {a.viewpoint['med_err_deg']:.1f} |"
+        )
+    obs = [p for r in results for p in r.observation_pairs]
+    lab = [p for r in results for p in r.label_pairs]
+    frames = sum(r.n_frames for r in results)
+    secs = sum(r.map_seconds for r in results)
+    lines += [
+        "",
+        f"Association purity: detections {metrics.association_purity(obs):.4f} "
+        f"({len(obs)} detections), labels {metrics.association_purity(lab):.4f} ({len(lab)}).",
+        f"Map time: {secs:.2f} s for {frames} frames ({1000 * secs / max(frames, 1):.2f} ms/frame, "
+        f"add_frame + labels_for_frame, no images).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def plot(table, path: Path) -> bool:
+    """Per-10 m recall, AbsRel and MedErr of each method → PNG. False without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ModuleNotFoundError:
+        return False
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for method, ev in table.items():
+        rows = ev["all"].per_interval
+        names = [r["interval"] for r in rows]
+        for ax, key in zip(axes, ("recall", "abs_rel", "med_err_deg"), strict=True):
+            ax.plot(names, [r[key] for r in rows], marker="o", label=method)
+            ax.set_title(key)
+            ax.set_xlabel("ground-truth depth (m)")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="selfsup3d bench-relabel", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
+    parser.add_argument("--sequences", default="0000-0010", help="e.g. 0000-0010 or 0001,0004")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
+    parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
+    parser.add_argument("--low", type=float, default=0.3, help="single-frame low threshold")
+    parser.add_argument("--config", type=Path, help="MapConfig JSON (defaults otherwise)")
+    args = parser.parse_args(argv)
+    try:
+        names = _parse_sequences(args.sequences)
+        config = (
+            MapConfig.from_dict(json.loads(args.config.read_text())) if args.config else MapConfig()
+        )
+        sizes = image_sizes(args.data)
+        results = []
+        for name in names:
+            results.append(
+                run_sequence(
+                    args.data,
+                    name,
+                    args.seed,
+                    config,
+                    NoiseModel(),
+                    args.high,
+                    args.low,
+                    sizes.get(name, (1242, 375)),
+                )
+            )
+            print(
+                f"sequence {name}: {results[-1].n_frames} frames, {results[-1].n_landmarks} landmarks, {results[-1].map_seconds:.2f} s",
+                file=sys.stderr,
+            )
+    except (OSError, ValueError) as exc:
+        print(f"bench-relabel: {exc}", file=sys.stderr)
+        return 2
+    table = evaluate_all(results)
+    text = summary_markdown(table, results)
+    for method, ev in table.items():
+        text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {args.sequences})")
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "report.md").write_text(text, encoding="utf-8")
+    (args.out / "results.json").write_text(
+        json.dumps(
+            {m: {g: e.as_dict() for g, e in ev.items()} for m, ev in table.items()}, indent=1
+        )
+    )
+    if plot(table, args.out / "per_interval.png"):
+        print(f"plot: {args.out / 'per_interval.png'}", file=sys.stderr)
+    return 0
+
+
+def _parse_sequences(text: str) -> list[str]:
+    names: list[str] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-")
+            names += [f"{i:04d}" for i in range(int(lo), int(hi) + 1)]
+        elif part:
+            names.append(f"{int(part):04d}")
+    if not names:
+        raise ValueError(f"--sequences: no sequences in {text!r}")
+    return names

@@ -1,0 +1,234 @@
+"""The incremental map on synthetic drives with known ground truth."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mapping.detections import Detection
+from mapping.geometry import (
+    alpha_from_rotation_y,
+    box_corners,
+    box_from_world,
+    invert_transform,
+    make_transform,
+    project_boxes,
+    rot_y,
+    transform_points,
+    wrap_angle,
+)
+from mapping.landmarks import LandmarkMap, MapConfig
+
+DIMS = np.array([1.5, 1.6, 3.9])
+
+
+def ego_pose(k: int, speed: float = 1.0) -> np.ndarray:
+    """The camera drives along world +z at ``speed`` m/frame."""
+    return make_transform(np.eye(3), np.array([0.0, 0.0, speed * k]))
+
+
+def observe(camera, T_world_cam, cars, score=0.9, yaw_offset=None):
+    """Noise-free detections of cars given as (track, location_world (3,), yaw_world)."""
+    dets = []
+    for track, loc_w, yaw in cars:
+        loc, ry = box_from_world(T_world_cam, np.array([loc_w]), rot_y(np.array([yaw])))
+        if loc[0, 2] < 2.0:
+            continue
+        ry = float(ry[0]) + (yaw_offset(track) if yaw_offset else 0.0)
+        box, valid = project_boxes(camera, box_corners(DIMS, loc[0], ry)[None])
+        if not valid[0]:
+            continue
+        dets.append(Detection(
+            alpha=float(alpha_from_rotation_y(ry, loc[0, 0], loc[0, 2])),
+            bbox=tuple(box[0]), dims=tuple(DIMS), location=tuple(loc[0]),
+            rotation_y=float(wrap_angle(ry)), score=score, track_id=track,
+        ))  # fmt: skip
+    return dets
+
+
+STATIC_CARS = [(1, np.array([-4.0, 1.6, 25.0]), 0.3), (2, np.array([4.0, 1.6, 40.0]), 2.8),
+               (3, np.array([-4.5, 1.6, 55.0]), -1.2)]  # fmt: skip
+
+
+def run(camera, frames, config=None, cars=STATIC_CARS, **kw):
+    m = LandmarkMap(camera, config or MapConfig())
+    updates = {k: m.add_frame(k, ego_pose(k), observe(camera, ego_pose(k), cars, **kw))
+               for k in frames}  # fmt: skip
+    return m, updates
+
+
+def test_static_cars_one_landmark_each_and_exact_labels(kitti_camera):
+    m, updates = run(kitti_camera, range(20))
+    assert len(m) == 3
+    assert m.revision == 20 and m.frame_indices() == list(range(20))
+    # Each track always went to the same landmark.
+    per_track: dict[int, set[int]] = {}
+    for k, u in updates.items():
+        for det, lid in zip(observe(kitti_camera, ego_pose(k), STATIC_CARS), u.landmark_ids,
+                            strict=True):  # fmt: skip
+            per_track.setdefault(det.track_id, set()).add(lid)
+    assert all(len(v) == 1 for v in per_track.values())
+    labels = m.labels_for_frame(10)
+    truth = {d.track_id: d for d in observe(kitti_camera, ego_pose(10), STATIC_CARS)}
+    assert len(labels) == len(truth)
+    lid_to_track = {next(iter(v)): t for t, v in per_track.items()}
+    for lab in labels:
+        gt = truth[lid_to_track[lab.track_id]]
+        np.testing.assert_allclose(lab.location, gt.location, atol=1e-6)
+        np.testing.assert_allclose(lab.bbox, gt.bbox, atol=1e-4)
+        assert abs(wrap_angle(lab.rotation_y - gt.rotation_y)) < 1e-6
+        assert lab.extra["landmark_id"] == lab.track_id and lab.extra["revision"] == 20
+        assert lab.extra["n_obs"] == 20 and 0.0 < lab.score <= 1.0
+        assert lab.truncated == pytest.approx(0.0) and lab.occluded in (0, 1, 2)
+
+
+def test_gap_reassociates_and_labels_missed_frames(kitti_camera):
+    m = LandmarkMap(kitti_camera, MapConfig(frame_window=15))
+    car = [STATIC_CARS[1]]
+    for k in list(range(10)) + list(range(22, 30)):  # missed in frames 10..21
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car))
+    for k in range(10, 22):
+        m.add_frame(k, ego_pose(k), [])
+    assert len(m) == 1
+    labels = m.labels_for_frame(15)
+    assert len(labels) == 1  # a label where the detector saw nothing
+    truth = observe(kitti_camera, ego_pose(15), car)[0]
+    np.testing.assert_allclose(labels[0].location, truth.location, atol=1e-6)
+    # Extrapolation beyond the observed range is limited to a few frames.
+    for k in range(30, 40):
+        m.add_frame(k, ego_pose(k), [])
+    assert m.labels_for_frame(31) and not m.labels_for_frame(39)
+
+
+def test_single_observations_emit_no_labels(kitti_camera):
+    m = LandmarkMap(kitti_camera, MapConfig(min_observations=3))
+    ghost = observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]])
+    m.add_frame(0, ego_pose(0), ghost)
+    m.add_frame(1, ego_pose(1), [])
+    assert len(m) == 1 and m.labels_for_frame(0) == [] and m.labels_for_frame(1) == []
+
+
+def test_low_scores_and_other_classes_are_rejected(kitti_camera):
+    m = LandmarkMap(kitti_camera, MapConfig(score_threshold=0.5))
+    dets = observe(kitti_camera, ego_pose(0), STATIC_CARS, score=0.4)
+    dets.append(dets[0].with_(type="Pedestrian", score=0.9))
+    u = m.add_frame(0, ego_pose(0), dets)
+    assert u.rejected == len(dets) and u.new == 0 and u.landmark_ids == [None] * len(dets)
+
+
+def test_out_of_order_and_idempotent_replacement(kitti_camera):
+    order = np.random.default_rng(0).permutation(20).tolist()
+    shuffled, _ = run(kitti_camera, order)
+    in_order, _ = run(kitti_camera, range(20))
+    assert len(shuffled) == len(in_order) == 3
+    a = sorted(d.location for d in shuffled.labels_for_frame(7))
+    b = sorted(d.location for d in in_order.labels_for_frame(7))
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    # Identical re-add: nothing changes, revision stays.
+    rev = shuffled.revision
+    again = shuffled.add_frame(5, ego_pose(5), observe(kitti_camera, ego_pose(5), STATIC_CARS))
+    assert not again.changed and shuffled.revision == rev
+    # Replacing a frame by an empty one removes its observations.
+    n_obs = {d.track_id: d.extra["n_obs"] for d in shuffled.labels_for_frame(5)}
+    upd = shuffled.add_frame(5, ego_pose(5), [])
+    assert upd.replaced and upd.changed and shuffled.revision == rev + 1
+    assert {d.track_id: d.extra["n_obs"] for d in shuffled.labels_for_frame(5)} == {
+        k: v - 1 for k, v in n_obs.items()
+    }
+
+
+def test_state_round_trip_behaves_identically(kitti_camera, rng):
+    m, _ = run(kitti_camera, range(12))
+    state = json.loads(json.dumps(m.to_state()))
+    m2 = LandmarkMap.from_state(state)
+    assert m2.to_state() == m.to_state()
+    for k in range(12, 18):
+        dets = observe(kitti_camera, ego_pose(k), STATIC_CARS)
+        dets = [d.with_(location=tuple(np.array(d.location) * (1 + rng.normal(0, 0.05))))
+                for d in dets]  # fmt: skip
+        u1, u2 = m.add_frame(k, ego_pose(k), dets), m2.add_frame(k, ego_pose(k), dets)
+        assert u1 == u2
+    for k in (3, 15):
+        assert [d.as_dict() for d in m.labels_for_frame(k)] == [
+            d.as_dict() for d in m2.labels_for_frame(k)
+        ]
+    with pytest.raises(ValueError, match="format"):
+        LandmarkMap.from_state({"format": "other"})
+
+
+def test_flipped_headings_are_not_averaged_sideways(kitti_camera):
+    flips = iter(np.random.default_rng(1).random(200) < 0.25)
+    m, _ = run(kitti_camera, range(20), yaw_offset=lambda track: math.pi * next(flips))
+    truth = {round(d.location[2]): d for d in observe(kitti_camera, ego_pose(8), STATIC_CARS)}
+    for lab in m.labels_for_frame(8):
+        gt = min(truth.values(), key=lambda g: abs(g.location[2] - lab.location[2]))
+        assert abs(wrap_angle(lab.rotation_y - gt.rotation_y)) < 1e-6
+
+
+def test_moving_car_is_tracked_not_smeared(kitti_camera):
+    def cars(k):  # a parked car and one overtaking us at +0.8 m/frame relative to the world
+        return [STATIC_CARS[0], (9, np.array([3.5, 1.6, 20.0 + 1.8 * k]), 0.0)]
+
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in range(25):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), cars(k)))
+    statuses = sorted(lm["status"] for lm in m.landmarks_json())
+    assert statuses == ["moving", "static"]
+    labels = {d.extra["status"]: d for d in m.labels_for_frame(12)}
+    truth = {d.track_id: d for d in observe(kitti_camera, ego_pose(12), cars(12))}
+    np.testing.assert_allclose(labels["moving"].location, truth[9].location, atol=0.05)
+    # Not labelled far from its observations (policy "track"), never with "drop".
+    dropped = LandmarkMap.from_state({**m.to_state(), "config": {
+        **m.config.as_dict(), "moving_policy": "drop"}})  # fmt: skip
+    assert [d.extra["status"] for d in dropped.labels_for_frame(12)] == ["static"]
+
+
+def test_images_feed_bounded_descriptor_banks(kitti_camera):
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (375, 1242, 3), dtype=np.uint8)
+    m = LandmarkMap(kitti_camera, MapConfig(max_descriptors=40))
+    for k in range(6):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS), image)
+    assert len(m) == 3
+    banks = [lm["descriptors"] for lm in m.to_state()["landmarks"]]
+    assert all(0 < len(b) <= math.ceil(40 * 32 / 3) * 4 for b in banks)
+
+
+def test_bad_input_raises_clear_errors(kitti_camera):
+    m = LandmarkMap(kitti_camera)
+    bad = np.eye(4)
+    bad[0, 0] = 2.0
+    with pytest.raises(ValueError, match="rigid"):
+        m.add_frame(0, bad, [])
+    with pytest.raises(ValueError, match="frame index"):
+        m.add_frame(-1, np.eye(4), [])
+    with pytest.raises(ValueError, match="uint8"):
+        m.add_frame(0, np.eye(4), [], image=np.zeros((5, 5, 3), dtype=np.float32))
+    with pytest.raises(KeyError, match="not been added"):
+        m.labels_for_frame(3)
+    with pytest.raises(ValueError, match="weighting"):
+        MapConfig(weighting="median")
+
+
+def test_config_round_trip():
+    c = MapConfig(score_threshold=0.42, classes=("Car", "Van"))
+    assert MapConfig.from_dict(json.loads(json.dumps(c.as_dict()))) == c
+    with pytest.raises(ValueError, match="unknown"):
+        MapConfig.from_dict({"nope": 1})
+
+
+def test_world_frame_is_arbitrary(kitti_camera):
+    # The same drive expressed in a rotated and shifted world gives the same labels.
+    T_new_old = make_transform(rot_y(0.7), np.array([100.0, -2.0, 50.0]))
+    a = LandmarkMap(kitti_camera)
+    b = LandmarkMap(kitti_camera)
+    for k in range(10):
+        dets = observe(kitti_camera, ego_pose(k), STATIC_CARS)
+        a.add_frame(k, ego_pose(k), dets)
+        b.add_frame(k, T_new_old @ ego_pose(k), dets)
+    la, lb = a.labels_for_frame(4), b.labels_for_frame(4)
+    np.testing.assert_allclose([d.location for d in la], [d.location for d in lb], atol=1e-6)
+    assert transform_points(invert_transform(T_new_old), np.zeros(3)).shape == (3,)

@@ -1,0 +1,112 @@
+"""``selfsup3d relabel`` end to end on real KITTI poses/labels (sequence 0000, carried)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from mapping.cli import main
+from mapping.geometry import Camera
+from mapping.kitti import (
+    read_object_labels,
+    read_poses,
+    read_projection,
+    read_tracking_labels,
+    write_object_labels,
+)
+from mapping.simulate import SimulatedDetector
+
+FRAMES = 154  # the whole sequence: its cars appear from frame ~110 on
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory, kitti_tracking_dir):
+    """Sequence 0000: calib, poses and simulated detections."""
+    root = tmp_path_factory.mktemp("drive")
+    shutil.copy(kitti_tracking_dir / "calib" / "0000.txt", root / "calib.txt")
+    lines = (kitti_tracking_dir / "poses" / "0000.txt").read_text().splitlines()[:FRAMES]
+    (root / "poses.txt").write_text("\n".join(lines) + "\n")
+    gt = read_tracking_labels(kitti_tracking_dir / "label_02" / "0000.txt")
+    camera = Camera(read_projection(root / "calib.txt"), 1242, 375)
+    det = SimulatedDetector(camera, seed=0)
+    (root / "dets").mkdir()
+    for k in range(FRAMES):
+        if k != 7:  # frame 7 has no file: no detections
+            write_object_labels(root / "dets" / f"{k:06d}.txt", det.detect(gt.get(k, [])))
+    return root
+
+
+def args(root, out, *extra):
+    return ["--calib", str(root / "calib.txt"), "--poses", str(root / "poses.txt"),
+            "--detections", str(root / "dets"), "--out", str(out), "--quiet", *extra]  # fmt: skip
+
+
+def test_relabel_writes_one_file_per_pose_and_landmarks(drive, tmp_path):
+    out = tmp_path / "out"
+    assert main(args(drive, out)) == 0
+    files = sorted(p.name for p in out.glob("*.txt"))
+    assert files == [f"{k:06d}.txt" for k in range(FRAMES)]
+    labels = [read_object_labels(out / f) for f in files]
+    assert sum(map(len, labels)) > 0
+    assert all(d.score is not None and 0 <= d.score <= 1 for frame in labels for d in frame)
+    landmarks = json.loads((out / "landmarks.json").read_text())
+    assert landmarks["revision"] == FRAMES and landmarks["landmarks"]
+    assert {"id", "status", "location_world", "n_obs"} <= set(landmarks["landmarks"][0])
+    assert len(read_poses(drive / "poses.txt")) == FRAMES
+
+
+def test_image_size_default_and_flag(drive, tmp_path):
+    assert main(args(drive, tmp_path / "a", "--image-size", "1242", "375")) == 0
+    assert main(args(drive, tmp_path / "b", "--image-size", "0", "375")) == 2
+
+
+def _corrupt(drive, tmp_path, name, text):
+    bad = tmp_path / "bad"
+    shutil.copytree(drive, bad)
+    (bad / name).write_text(text)
+    return bad
+
+
+def test_malformed_detection_file_names_file_and_line(drive, tmp_path, capsys):
+    good = (drive / "dets" / "000130.txt").read_text().splitlines()
+    bad = _corrupt(drive, tmp_path, "dets/000130.txt", "\n".join([good[0], "Car 0 0 x"]) + "\n")
+    assert main(args(bad, tmp_path / "out")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "000130.txt:2" in err[0]
+
+
+def test_non_rotation_pose_names_line(drive, tmp_path, capsys):
+    lines = (drive / "poses.txt").read_text().splitlines()
+    lines[4] = " ".join(["2", *lines[4].split()[1:]])
+    bad = _corrupt(drive, tmp_path, "poses.txt", "\n".join(lines) + "\n")
+    assert main(args(bad, tmp_path / "out")) == 2
+    assert "poses.txt:5" in capsys.readouterr().err
+
+
+def test_more_detection_files_than_poses(drive, tmp_path, capsys):
+    bad = _corrupt(drive, tmp_path, f"dets/{FRAMES + 5:06d}.txt", "")
+    assert main(args(bad, tmp_path / "out")) == 2
+    assert f"{FRAMES + 5:06d}.txt" in capsys.readouterr().err
+
+
+def test_missing_inputs(drive, tmp_path, capsys):
+    assert main(["--calib", str(tmp_path / "nope.txt"), "--poses", str(drive / "poses.txt"),
+                 "--detections", str(drive / "dets"), "--out", str(tmp_path / "o")]) == 2  # fmt: skip
+    assert "nope.txt" in capsys.readouterr().err
+
+
+def test_images_are_used(drive, tmp_path):
+    import cv2
+
+    images = tmp_path / "images"
+    images.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(115, 125):  # frames without an image get no descriptors
+        cv2.imwrite(
+            str(images / f"{k:06d}.png"), rng.integers(0, 255, (375, 1242, 3), dtype=np.uint8)
+        )
+    assert main(args(drive, tmp_path / "out", "--images", str(images))) == 0
+    assert len(list((tmp_path / "out").glob("*.txt"))) == FRAMES
