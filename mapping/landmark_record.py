@@ -60,6 +60,7 @@ class Landmark:
         self.agreement = 0.0
         self.mean_depth = 0.0
         self.velocity = np.zeros(3)
+        self.speed_bound = math.inf  # |v| + 2σ of the motion fit, metres/frame (inf: no fit)
         self._frames = np.zeros(0, dtype=np.int64)
 
     # -------------------------------------------------------------- observations
@@ -147,8 +148,13 @@ class Landmark:
         frames = obs[:, OBS["frame"]]
         tol = math.radians(c.axis_tolerance_deg)
         moving = False
+        fit = fusion.fit_constant_velocity(points, frames, info_unit)
+        self.speed_bound = math.inf
+        if fit is not None:
+            self.speed_bound = float(
+                np.linalg.norm(fit.velocity) + 2 * np.linalg.norm(fit.velocity_sigma)
+            )
         if n >= c.min_obs_motion:
-            fit = fusion.fit_constant_velocity(points, frames, info_unit)
             first, last = np.argmin(frames), np.argmax(frames)
             ego = float(np.linalg.norm(obs[last, OBS["cam"]] - obs[first, OBS["cam"]]))
             moving = fusion.motion_test(
@@ -256,6 +262,7 @@ class Landmark:
             "quality": self.quality,
             "agreement": self.agreement,
             "mean_depth": self.mean_depth,
+            "speed_bound": None if math.isinf(self.speed_bound) else self.speed_bound,
         }
 
     @classmethod
@@ -274,4 +281,6 @@ class Landmark:
         lm.quality = float(data["quality"])
         lm.agreement = float(data["agreement"])
         lm.mean_depth = float(data["mean_depth"])
+        bound = data.get("speed_bound")
+        lm.speed_bound = math.inf if bound is None else float(bound)
         return lm

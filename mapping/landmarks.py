@@ -65,6 +65,8 @@ class MapConfig:
         15  # a static landmark is labelled within this many frames of an observation
     )
     extrapolate_frames: int = 3  # ... but before its first / after its last only this many
+    static_drift_abs: float = 0.5  # metres: the motion still compatible with the observations
+    static_drift_rel: float = 0.03  # (|v| + 2σ_v) × gap may not exceed abs + rel × depth
     weighting: str = "score"  # "score" or "sigma": fusion weights (sigma falls back to score)
     classes: tuple[str, ...] = ("Car",)  # detection types the map takes in
     min_observations: int = 3  # inlier observations a landmark needs before it emits labels
@@ -280,8 +282,11 @@ class LandmarkMap:
                 location, R = pose
             else:
                 limit = c.frame_window if lm.spans(index) else c.extrapolate_frames
-                if gap > limit:
+                if gap > limit or not self._locally_consistent(lm, index):
                     continue
+                drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
+                if gap > 0 and lm.speed_bound * gap > drift:
+                    continue  # motion not ruled out well enough to label unobserved frames
                 location, R = lm.location, lm.R
             candidates.append((lm, location, R, gap))
         if not candidates:
@@ -523,6 +528,27 @@ class LandmarkMap:
             )  # fmt: skip
             cost[:, differs] = np.minimum(cost[:, differs], alt)
         return assoc.assign(cost, c.max_cost)
+
+    def _locally_consistent(self, lm: Landmark, index: int) -> bool:
+        """Whether the observations nearest in time to ``index`` agree with the fused position.
+
+        The median normalised distance (association gates) of the up to 3 observations nearest
+        in time must be inside the gate: a moving car the motion test has not (yet) caught is
+        then not labelled where it no longer is.
+        """
+        obs = lm.obs
+        near = np.argsort(np.abs(obs[:, OBS["frame"]] - index), kind="stable")[:3]
+        rows = obs[near]
+        gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
+        cam = rows[:, OBS["cam"]]
+        d = [
+            assoc.normalised_distances(
+                rows[i : i + 1, OBS["loc"]], cam[i], lm.location[None], gate_a[i : i + 1],
+                gate_p[i : i + 1],
+            )[0, 0]
+            for i in range(len(rows))
+        ]  # fmt: skip
+        return float(np.median(d)) <= 1.0
 
     def _hypothesis_cost(self, T, det_boxes, rows, cam_world, poses, dims, sim) -> np.ndarray:
         """(N, M) association costs of detections vs landmarks at the given (loc, R) poses."""

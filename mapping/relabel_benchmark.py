@@ -46,8 +46,8 @@ class SequenceResult:
     name: str
     frames: dict[str, list[tuple[list[Detection], list[Detection]]]]
     moving_tracks: set[int]
-    observation_pairs: list[tuple[int, int]]
-    label_pairs: list[tuple[int, int]]
+    observation_pairs: list[tuple]  # ((sequence, landmark id), (sequence, GT track id))
+    label_pairs: list[tuple]
     map_seconds: float
     n_frames: int
     n_landmarks: int
@@ -113,9 +113,11 @@ def run_sequence(
         frames["relabel"].append((labels[k], gts))
         for d, lid in zip(dets, m.assignments(k), strict=True):
             if lid is not None and d.extra.get("gt_track_id") is not None:
-                obs_pairs.append((lid, d.extra["gt_track_id"]))
+                obs_pairs.append(((name, lid), (name, d.extra["gt_track_id"])))
         match = metrics.match_frame(labels[k], gts)
-        label_pairs += [(labels[k][i].track_id, gts[j].track_id) for i, j, _ in match.matches]
+        label_pairs += [
+            ((name, labels[k][i].track_id), (name, gts[j].track_id)) for i, j, _ in match.matches
+        ]
     return SequenceResult(
         name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m)
     )
