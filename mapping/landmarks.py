@@ -69,7 +69,7 @@ class MapConfig:
     static_drift_rel: float = 0.03  # (|v| + 2σ_v) × gap may not exceed abs + rel × depth
     weighting: str = "score"  # "score" or "sigma": fusion weights (sigma falls back to score)
     classes: tuple[str, ...] = ("Car",)  # detection types the map takes in
-    min_observations: int = 3  # inlier observations a landmark needs before it emits labels
+    min_observations: int = 5  # inlier observations a landmark needs before it emits labels
     max_range: float = 100.0  # metres: landmarks further from the camera take no part
     hash_cell: float = 25.0  # metres: cell size of the spatial hash
     gate_along_abs: float = 2.0  # metres: 3D gate along the viewing ray at depth 0
