@@ -21,7 +21,7 @@ from mapping.decoding import EXP_CLIP, LOGVAR_CLIP, ModelSpec
 from mapping.detections import Detection
 from mapping.geometry import Camera, project_points, wrap_angle
 
-__all__ = ["decode", "encode", "labels_to_objects", "targets_to_raw"]
+__all__ = ["decode", "decode_boxes", "encode", "labels_to_objects", "targets_to_raw"]
 
 TARGET_KEYS = ("pos", "t_center", "t_box", "t_depth", "t_dims", "t_alpha", "t_class")
 
@@ -252,6 +252,22 @@ def decode(raw: torch.Tensor, spec: ModelSpec) -> dict[str, torch.Tensor]:
     }
     p = rows * cols * k_n
     return {key: val.reshape(b_n, p, *val.shape[4:]) for key, val in out.items()}
+
+
+def decode_boxes(raw: torch.Tensor, spec: ModelSpec) -> torch.Tensor:
+    """Only the 2D boxes of :func:`decode` (B, P, 4), network pixels (cheap; for the loss)."""
+    b_n, rows, cols, k_n, _ = raw.shape
+    ch = spec.channel
+    dev, dt = raw.device, raw.dtype
+    ii = torch.arange(rows, device=dev, dtype=dt).view(1, rows, 1, 1)
+    jj = torch.arange(cols, device=dev, dtype=dt).view(1, 1, cols, 1)
+    ref = spec.box_ref * spec.focal_ref / torch.tensor(spec.anchors, device=dev, dtype=dt)
+    u = (jj + torch.sigmoid(raw[..., ch("cx")])) * spec.stride
+    v = (ii + torch.sigmoid(raw[..., ch("cy")])) * spec.stride
+    edges = torch.exp(raw[..., ch("left") : ch("bottom") + 1].clamp(-EXP_CLIP, EXP_CLIP))
+    edges = edges * ref.view(1, 1, 1, k_n, 1)  # (B, rows, cols, K, 4)
+    box = torch.stack([u - edges[..., 0], v - edges[..., 1], u + edges[..., 2], v + edges[..., 3]])
+    return box.permute(1, 2, 3, 4, 0).reshape(b_n, rows * cols * k_n, 4)
 
 
 def alpha_error(pred: np.ndarray, true: np.ndarray) -> np.ndarray:

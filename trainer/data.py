@@ -142,7 +142,8 @@ def _photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     x = gray + (x - gray) * rng.uniform(0.6, 1.4)  # saturation
     x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean()  # contrast
     x = x * rng.uniform(0.65, 1.35) * rng.uniform(0.9, 1.1, size=3)  # exposure and white balance
-    x = x + rng.normal(0.0, rng.uniform(0.0, 6.0), size=x.shape).astype(np.float32)
+    if rng.uniform() < 0.5:
+        x += rng.standard_normal(x.shape, dtype=np.float32) * np.float32(rng.uniform(1.0, 6.0))
     return np.clip(x, 0, 255).astype(np.uint8)
 
 

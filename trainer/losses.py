@@ -23,8 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from mapping.decoding import LOGVAR_CLIP, ModelSpec
-from trainer.coder import _wrap
-from trainer.coder import decode as decode_torch
+from trainer.coder import _wrap, decode_boxes
 from trainer.config import LossConfig
 
 __all__ = ["box_iou", "detection_losses"]
@@ -71,7 +70,7 @@ def detection_losses(
     n_pos = pos.sum().clamp(min=1).to(raw.dtype)
     obj = raw[..., ch("obj")]
     with torch.no_grad():
-        boxes = decode_torch(raw.detach().float(), spec)["box"]  # (B, P, 4)
+        boxes = decode_boxes(raw.detach(), spec)  # (B, P, 4)
         gt = targets["gt_boxes"].to(boxes.dtype)
         if gt.shape[1]:
             iou = box_iou(boxes, gt).masked_fill(~targets["gt_valid"][:, None, :], 0.0)

@@ -102,3 +102,11 @@ def test_empty_labels_encode_to_no_positives():
     targets = encode(objects, spec)
     assert not targets["pos"].any()
     assert targets["t_box"].shape == (*spec.grid, spec.num_anchors, 4)
+
+
+def test_decode_boxes_matches_full_decoder():
+    from trainer.coder import decode_boxes
+
+    spec = small_config().model.spec()
+    raw = torch.randn((2, *spec.output_shape), generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(decode_boxes(raw, spec), decode_torch(raw, spec)["box"])

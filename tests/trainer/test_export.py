@@ -84,3 +84,22 @@ def test_paper_config_builds_runs_and_exports(tmp_path):
     session = _session(path)
     x = np.random.default_rng(0).uniform(size=(1, 3, 128, 256)).astype(np.float32)
     assert session.run(None, {"image": x})[0].shape == (1, 4, 8, 12, spec.num_channels)
+
+
+def test_int8_quantisation_keeps_contract(tmp_path):
+    from trainer.export import quantize_int8
+
+    src, dst = tmp_path / "fp32.onnx", tmp_path / "int8.onnx"
+    spec = export_untrained("tiny", src, input_width=256, input_height=96)
+    rng = np.random.default_rng(0)
+    calib = (rng.uniform(size=(1, 3, 96, 256)).astype(np.float32) for _ in range(4))
+    quantize_int8(src, dst, calib)
+    meta = read_metadata(dst)
+    assert meta["quantization"] == "int8-qdq" and ModelSpec.from_metadata(meta) == spec
+    x = rng.uniform(size=(2, 3, 96, 256)).astype(np.float32)
+    got = _session(dst).run(None, {"image": x})[0]
+    want = _session(src).run(None, {"image": x})[0]
+    assert got.shape == want.shape
+    # Quantisation error is small against the output's range (untrained, calibrated on noise).
+    assert np.abs(got - want).max() < 0.05 * np.abs(want).max()
+    assert any(n.op_type == "QuantizeLinear" for n in onnx.load(str(dst)).graph.node)
