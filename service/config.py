@@ -64,6 +64,9 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(default=0, ge=0)
     # Background workers that process uploaded drive logs and re-runs.
     job_workers: int = Field(default=1, ge=1)
+    # fsync blobs and SQLite commits (power-loss safe). false: safe against process crashes
+    # (kill -9) only, faster on slow disks.
+    fsync: bool = True
     # SQLite busy timeout: how long a writer waits for another writer's lock, seconds.
     db_timeout_s: float = Field(default=30.0, gt=0)
     # Bind address and port of `selfsup3d serve`.

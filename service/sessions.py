@@ -20,6 +20,7 @@ import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -139,6 +140,7 @@ class SessionService:
         self._locks_guard = threading.Lock()
         self._maps: OrderedDict[str, tuple[int, LandmarkMap]] = OrderedDict()
         self._map_cache_size = map_cache_size
+        self._io = ThreadPoolExecutor(max_workers=8, thread_name_prefix="selfsup3d-blob")
 
     # -- sessions ---------------------------------------------------------------------------
 
@@ -274,6 +276,9 @@ class SessionService:
         if replay is not None:
             return replay
         t_decoded = time.perf_counter()
+        # The image's durable write (fsync) is I/O: overlap it with inference; the commit
+        # below waits for it, so the bytes are on disk before the row that references them.
+        blob = self._io.submit(self.store.put_blob, frame.image) if frame.image else None
 
         if frame.detections is not None:
             detections, source, version = list(frame.detections), "precomputed", None
@@ -287,8 +292,8 @@ class SessionService:
             )
             source, version = "model", detector.version
         t_inferred = time.perf_counter()
-        if frame.image is not None:
-            self.store.put_blob(frame.image)  # durable before the commit that references it
+        if blob is not None:
+            blob.result()
         row = FrameRecord(
             session_id=session_id,
             index=frame.index,

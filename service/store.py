@@ -2,7 +2,9 @@
 
 Durability: blob bytes (images, models) are written to a temporary file, fsynced and renamed
 into place *before* the transaction that references them commits; the database runs with
-``synchronous=FULL``. A committed frame therefore survives ``kill -9`` together with its image,
+``synchronous=FULL``. With ``fsync=False`` (setting ``SELFSUP3D_FSYNC=false``) nothing is
+fsynced and SQLite runs ``synchronous=NORMAL``: still safe against process crashes (the
+page cache survives ``kill -9``), not against power loss. A committed frame therefore survives ``kill -9`` together with its image,
 its detections and the map state it produced — all written in one transaction.
 
 Concurrency: each thread gets its own connection. A frame commit is ``BEGIN IMMEDIATE`` (the
@@ -194,8 +196,9 @@ def _frame(row: tuple) -> FrameRecord:
 class Store:
     """SQLite (WAL) + blob directory under ``data_dir``; safe to share between threads."""
 
-    def __init__(self, data_dir: str | os.PathLike, timeout_s: float = 30.0):
+    def __init__(self, data_dir: str | os.PathLike, timeout_s: float = 30.0, fsync: bool = True):
         self.data_dir = Path(data_dir)
+        self.fsync = fsync
         self.blob_dir = self.data_dir / "blobs"
         self.blob_dir.mkdir(parents=True, exist_ok=True)
         self.db_path = self.data_dir / "selfsup3d.sqlite"
@@ -209,7 +212,9 @@ class Store:
 
     def _connect(self) -> sqlite3.Connection:
         conn = sqlite3.connect(self.db_path, timeout=self._timeout_s, isolation_level=None)
-        conn.execute("PRAGMA synchronous=FULL")
+        # FULL: a commit is on disk when it returns (power-loss safe). NORMAL in WAL mode
+        # survives process crashes (kill -9) but may lose the last commits on power loss.
+        conn.execute(f"PRAGMA synchronous={'FULL' if self.fsync else 'NORMAL'}")
         conn.execute("PRAGMA foreign_keys=ON")
         return conn
 
@@ -249,11 +254,14 @@ class Store:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
                 f.flush()
-                os.fsync(f.fileno())
+                if self.fsync:
+                    os.fsync(f.fileno())
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+        if not self.fsync:
+            return sha
         dir_fd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dir_fd)
