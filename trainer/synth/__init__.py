@@ -4,7 +4,8 @@ Plain numpy + OpenCV (no torch), so the service's tests and benchmarks can rende
 """
 
 from trainer.synth.domains import DOMAINS, DomainPreset, get_domain
-from trainer.synth.render import Frame, LabelConfig
+from trainer.synth.labels import LabelConfig
+from trainer.synth.render import Frame
 from trainer.synth.scenes import (
     frame_seed,
     kitti_camera,

@@ -14,11 +14,11 @@ about 1.1 m), which a car-mounted camera at ≈1.65 m always is.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from trainer.synth.mesh import EMISSIVE, GLASS, Mesh, MeshBuilder
+from trainer.synth.mesh import EMISSIVE, GLASS, Mesh, MeshBuilder, scaled_mesh
 
 __all__ = ["CarShape", "build_car_mesh", "build_car_mesh_exact", "sample_car_shape"]
 
@@ -113,26 +113,15 @@ def build_car_mesh(shape: CarShape) -> Mesh:
     if key not in _TEMPLATES:
         template = CarShape(KITTI_CAR_MEAN, _BODY, shape.hatchback, shape.belt, shape.clearance)
         _TEMPLATES[key] = build_car_mesh_exact(template)
-    mesh = _TEMPLATES[key]
     h, w, length = shape.dims
     scale = np.array([length / KITTI_CAR_MEAN[2], h / KITTI_CAR_MEAN[0], w / KITTI_CAR_MEAN[1]])
-    normals = mesh.normals / scale
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    colours = mesh.colours.copy()
-    colours[colours[:, 0] < 0] = shape.colour
-    return replace(
-        mesh,
-        vertices=mesh.vertices * scale,
-        normals=normals,
-        centres=mesh.centres * scale,
-        colours=colours,
-    )
+    return scaled_mesh(_TEMPLATES[key], scale, {_BODY[0]: shape.colour})
 
 
 def build_car_mesh_exact(shape: CarShape) -> Mesh:
     """The mesh of a car built face by face at its exact size (slow; see build_car_mesh)."""
     h, w, length = shape.dims
-    L, W = length / 2.0, w / 2.0 - 0.01
+    L, W = length / 2.0 - 0.015, w / 2.0 - 0.015  # decals (≤ 12 mm proud) stay in the box
     c, b = shape.clearance, shape.belt * h
     mb = MeshBuilder()
     colour = shape.colour

@@ -15,11 +15,11 @@ is always above the body's top face (see ``trainer.synth.cars``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["DIFFUSE", "EMISSIVE", "GLASS", "Mesh", "MeshBuilder", "box_solid"]
+__all__ = ["DIFFUSE", "EMISSIVE", "GLASS", "Mesh", "MeshBuilder", "box_solid", "scaled_mesh"]
 
 DIFFUSE, EMISSIVE, GLASS = 0, 1, 2  # materials: shaded, self-lit (lamps), glass (sky reflection)
 
@@ -41,6 +41,8 @@ class Mesh:
         first: (F,) index of the first vertex of every face (a point on its plane).
         centres: (F, 3) mean vertex of every face.
         runs: (start, stop) face ranges of equal batch id, in drawing order.
+        flat: all faces' vertex indices, concatenated.
+        starts: (F,) offset of every face in ``flat`` (for ``np.ufunc.reduceat``).
     """
 
     vertices: np.ndarray
@@ -54,6 +56,34 @@ class Mesh:
     first: np.ndarray
     centres: np.ndarray
     runs: tuple[tuple[int, int], ...]
+    flat: np.ndarray
+    starts: np.ndarray
+
+
+def scaled_mesh(mesh: Mesh, scale: np.ndarray, colour_map: dict | None = None) -> Mesh:
+    """``mesh`` scaled per axis by ``scale`` (3,) (normals transform with the inverse scale).
+
+    Args:
+        mesh: the template.
+        scale: (3,) positive factors along x, y, z.
+        colour_map: optional replacement colours: faces whose blue channel equals a key (a
+            negative placeholder) get that colour.
+    """
+    scale = np.asarray(scale, dtype=np.float64)
+    normals = mesh.normals / scale
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    colours = mesh.colours
+    if colour_map:
+        colours = colours.copy()
+        for key, colour in colour_map.items():
+            colours[colours[:, 0] == key] = colour
+    return replace(
+        mesh,
+        vertices=mesh.vertices * scale,
+        normals=normals,
+        centres=mesh.centres * scale,
+        colours=colours,
+    )
 
 
 class MeshBuilder:
@@ -159,9 +189,10 @@ class MeshBuilder:
         batch = self._next_batch
         self._next_batch += 1
         normal = np.asarray(normal, dtype=np.float64)
-        for poly in polygons:
-            idx = self._add_vertices(poly + offset * normal)
-            self._add_face(idx, normal, colour, DIFFUSE, writes_id=False, batch=batch)
+        m, n = polygons.shape[:2]
+        idx = self._add_vertices(polygons.reshape(-1, 3) + offset * normal).reshape(m, n)
+        for face in idx:
+            self._add_face(face, normal, colour, DIFFUSE, writes_id=False, batch=batch)
 
     def build(self) -> Mesh:
         vertices = np.concatenate(self._vertices) if self._vertices else np.zeros((0, 3))
@@ -182,6 +213,12 @@ class MeshBuilder:
             first=np.array([f[0] for f in self._faces], dtype=np.int64),
             centres=_face_centres(vertices, self._faces),
             runs=tuple(runs),
+            flat=np.concatenate(self._faces) if self._faces else np.zeros(0, dtype=np.int64),
+            starts=np.concatenate([[0], np.cumsum([len(f) for f in self._faces])[:-1]]).astype(
+                np.int64
+            )
+            if self._faces
+            else np.zeros(0, dtype=np.int64),
         )
 
 

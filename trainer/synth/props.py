@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from trainer.synth.mesh import EMISSIVE, Mesh, MeshBuilder, box_solid
+from trainer.synth.mesh import EMISSIVE, Mesh, MeshBuilder, box_solid, scaled_mesh
 
 __all__ = [
     "build_building",
@@ -48,21 +48,17 @@ def build_building(
         n_rows = int((height - ground_floor - 0.6) // floor_h)
         if n_cols < 1 or n_rows < 1:
             continue
-        plane = points[0] + 0.0 * normal
+        plane = points[0]
         us = (np.arange(n_cols) - (n_cols - 1) / 2) * col_w
         vs = ground_floor + (np.arange(n_rows) + 0.5) * floor_h
-        quads = []
-        for v in vs:
-            for u in us:
-                corners = []
-                for du, dv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-                    p = plane.copy()
-                    p[axis] = u + du * win_w / 2
-                    p[1] = -(v + dv * win_h / 2)
-                    corners.append(p)
-                quads.append(corners)
-        mb.decal_batch(np.array(quads), normal, window_colour)
-        if (k == 4 and facade_sign > 0) or (k == 5 and facade_sign < 0):
+        du = np.array([-1.0, 1.0, 1.0, -1.0]) * win_w / 2
+        dv = np.array([-1.0, -1.0, 1.0, 1.0]) * win_h / 2
+        quads = np.broadcast_to(plane, (n_rows, n_cols, 4, 3)).copy()
+        quads[..., axis] = us[None, :, None] + du
+        quads[..., 1] = -(vs[:, None, None] + dv)
+        quads = quads.reshape(-1, 4, 3)
+        mb.decal_batch(quads, normal, window_colour)
+        if ((k == 4 and facade_sign > 0) or (k == 5 and facade_sign < 0)) and u_len > 2.0:
             door_u = rng.uniform(-u_len + 1.5, u_len - 1.5)
             door = []
             for du, v in ((-0.7, 0.0), (0.7, 0.0), (0.7, 2.3), (-0.7, 2.3)):
@@ -74,13 +70,31 @@ def build_building(
     return mb.build()
 
 
+_TREE_TEMPLATES: dict[tuple, Mesh] = {}
+TREE_VARIANTS = 6  # canopy shapes per colour pair
+
+
 def build_tree(rng: np.random.Generator, trunk_colour, foliage_colour, max_radius: float) -> Mesh:
-    """A street tree: a square trunk and a low-poly convex canopy above 2.3 m."""
-    mb = MeshBuilder()
-    t = rng.uniform(0.12, 0.2)
-    crown_base = rng.uniform(2.3, 3.2)
-    box_solid(mb, (-t, -crown_base - 0.3, -t), (t, 0.0, t), trunk_colour)
+    """A street tree: a square trunk and a low-poly convex canopy above 2.3 m.
+
+    One of :data:`TREE_VARIANTS` cached templates (canopy radius 2 m), scaled to a canopy
+    radius of 1.3–2.6 m (at most ``max_radius``) and a height factor of 0.9–1.25.
+    """
+    key = (tuple(trunk_colour), tuple(foliage_colour), int(rng.integers(TREE_VARIANTS)))
+    if key not in _TREE_TEMPLATES:
+        _TREE_TEMPLATES[key] = _tree_template(
+            np.random.default_rng(key[2]), trunk_colour, foliage_colour
+        )
     radius = min(max_radius, rng.uniform(1.3, 2.6))
+    return scaled_mesh(_TREE_TEMPLATES[key], (radius / 2, rng.uniform(0.9, 1.25), radius / 2))
+
+
+def _tree_template(rng: np.random.Generator, trunk_colour, foliage_colour) -> Mesh:
+    mb = MeshBuilder()
+    t = rng.uniform(0.14, 0.2)
+    crown_base = rng.uniform(2.6, 3.2)
+    box_solid(mb, (-t, -crown_base - 0.3, -t), (t, 0.0, t), trunk_colour)
+    radius = 2.0
     top = crown_base + rng.uniform(1.8, 3.5) * radius / 2
     n = 8
     ang = np.arange(n) * 2 * np.pi / n + rng.uniform(0, np.pi / 4)

@@ -12,6 +12,7 @@ KITTI's 0-based box coordinates).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -42,11 +43,11 @@ class View:
     lighting: Lighting
     near: float = 0.3
 
-    @property
+    @cached_property
     def T_cam_world(self) -> np.ndarray:
         return invert_transform(self.T_world_cam)
 
-    @property
+    @cached_property
     def centre_world(self) -> np.ndarray:
         """(3,) optical centre of the image camera (camera 2) in the ground frame."""
         return self.T_world_cam[:3, :3] @ self.camera.center + self.T_world_cam[:3, 3]
@@ -84,6 +85,30 @@ def _guard_clip(uv: np.ndarray, width: int, height: int) -> np.ndarray:
         if len(uv):
             uv = clip_polygon(uv, hi - uv[:, axis])
     return uv
+
+
+def _clip_face(
+    verts_cam: np.ndarray,
+    w: np.ndarray,
+    near: float,
+    P: np.ndarray,
+    offset: np.ndarray,
+    limit: float,
+    camera: Camera,
+) -> np.ndarray | None:
+    """Fixed-point image polygon of one face after near-plane and guard-band clipping."""
+    if np.all(w > near):
+        pts = project_points(P, verts_cam)[0] - offset
+    else:
+        clipped = clip_polygon(verts_cam, w - near)
+        if len(clipped) < 3:
+            return None
+        pts = project_points(P, clipped)[0] - offset
+    if np.abs(pts).max() > limit:
+        pts = _guard_clip(pts, camera.width, camera.height)
+        if len(pts) < 3:
+            return None
+    return np.round(pts * SCALE).astype(np.int32)
 
 
 def shade(
@@ -167,43 +192,52 @@ def draw_mesh(
         normals_world = mesh.normals @ (T_world_obj[:3, :3]).T
         colours = shade(normals_world, mesh.colours, mesh.materials, view.lighting, distance)
     front = w > near
-    uv = uv - np.asarray(offset)
+    front_flat = front[mesh.flat]
+    any_front = np.logical_or.reduceat(front_flat, mesh.starts)
+    all_front = np.logical_and.reduceat(front_flat, mesh.starts)
+    candidates = np.nonzero(facing & any_front)[0]
+    if len(candidates) == 0:
+        return 0
+    offset = np.asarray(offset, dtype=np.float64)
+    uv = uv - offset
     limit = 8.0 * max(camera.width, camera.height)
-    drawn = 0
+    # Fast path: faces wholly in front of the near plane and inside the guard band are drawn
+    # from fixed-point vertex coordinates computed once for the whole mesh.
+    inside = np.zeros(len(w), dtype=bool)
+    inside[front] = np.abs(uv[front]).max(axis=1) <= limit
+    simple = np.logical_and.reduceat(inside[mesh.flat], mesh.starts) & all_front
+    fixed = np.zeros((len(w), 2), dtype=np.int32)
+    fixed[inside] = np.round(uv[inside] * SCALE).astype(np.int32)
     P = camera.P
-    for start, stop in mesh.runs:
-        polys = []
-        for k in range(start, stop):
-            if not facing[k]:
-                continue
-            idx = mesh.faces[k]
-            if front[idx].all():
-                pts = uv[idx]
-            elif not front[idx].any():
-                continue
-            else:
-                clipped = clip_polygon(verts[idx], w[idx] - near)
-                if len(clipped) < 3:
-                    continue
-                pts, _ = project_points(P, clipped)
-                pts = pts - np.asarray(offset)
-            if np.abs(pts).max() > limit:
-                pts = _guard_clip(pts, camera.width, camera.height)
-                if len(pts) < 3:
-                    continue
-            polys.append(np.round(pts * SCALE).astype(np.int32))
+    batches = mesh.batches
+    faces = mesh.faces
+    drawn = 0
+    polys: list[np.ndarray] = []
+    cand = candidates.tolist()
+    simple_l = simple.tolist()
+    for n, k in enumerate(cand):
+        idx = faces[k]
+        if simple_l[k]:
+            polys.append(fixed[idx])
+        else:
+            pts = _clip_face(verts[idx], w[idx], near, P, offset, limit, camera)
+            if pts is not None:
+                polys.append(pts)
+        if n + 1 < len(cand) and batches[cand[n + 1]] == batches[k]:
+            continue
         if not polys:
             continue
         drawn += len(polys)
-        write_id = ids is not None and mesh.writes_id[start]
+        write_id = ids is not None and mesh.writes_id[k]
         if len(polys) == 1:
             if image is not None:
-                cv2.fillConvexPoly(image, polys[0], colours[start].tolist(), cv2.LINE_8, SHIFT)
+                cv2.fillConvexPoly(image, polys[0], colours[k].tolist(), cv2.LINE_8, SHIFT)
             if write_id:
                 cv2.fillConvexPoly(ids, polys[0], instance_id, cv2.LINE_8, SHIFT)
         else:
             if image is not None:
-                cv2.fillPoly(image, polys, colours[start].tolist(), cv2.LINE_8, SHIFT)
+                cv2.fillPoly(image, polys, colours[k].tolist(), cv2.LINE_8, SHIFT)
             if write_id:
                 cv2.fillPoly(ids, polys, instance_id, cv2.LINE_8, SHIFT)
+        polys = []
     return drawn

@@ -21,43 +21,14 @@ import cv2
 import numpy as np
 
 from mapping.detections import Detection
-from mapping.geometry import (
-    Camera,
-    alpha_from_rotation_y,
-    box_corners,
-    box_from_world,
-    make_transform,
-    project_boxes,
-    rot_y,
-)
+from mapping.geometry import Camera, make_transform, rot_y
+from trainer.synth.labels import CarView, LabelConfig, kitti_labels
+from trainer.synth.mesh import Mesh
 from trainer.synth.props import build_ground_quads
 from trainer.synth.raster import View, draw_mesh
 from trainer.synth.world import Thing, World, rect_footprint
 
-__all__ = ["Frame", "LabelConfig", "camera_pose", "render_view"]
-
-
-@dataclass(frozen=True)
-class LabelConfig:
-    """How labels are derived from the rendering.
-
-    Attributes:
-        min_visible_px: a car with fewer visible pixels (at 1242×375; scaled with the image
-            area) gets no label at all.
-        dontcare_height_px: a car whose 2D box is lower than this (at 375 px image height,
-            scaled) is labelled ``DontCare``.
-        dontcare_depth_m: a car farther than this is labelled ``DontCare``.
-        max_truncation: cars more truncated than this get no label.
-        occlusion_visible: visible-fraction thresholds (v0, v1) of the occlusion levels:
-            visible ≥ v0 → 0 (fully visible), v1 ≤ visible < v0 → 1 (partly occluded),
-            visible < v1 → 2 (largely occluded). Level 3 (unknown) is never written.
-    """
-
-    min_visible_px: float = 30.0
-    dontcare_height_px: float = 12.0
-    dontcare_depth_m: float = 80.0
-    max_truncation: float = 0.9
-    occlusion_visible: tuple[float, float] = (0.9, 0.5)
+__all__ = ["Frame", "LabelConfig", "camera_pose", "painter_order", "render_view"]
 
 
 @dataclass
@@ -72,6 +43,7 @@ class Frame:
         visible_fraction: track_id → visible share of the car's in-image silhouette.
         silhouette_px: track_id → pixels of the car's silhouette inside the image, unoccluded.
         cars_world: track_id → (position (3,), rotation_y) in the ground frame.
+        car_meshes: track_id → the mesh drawn (object frame), for independent checks.
     """
 
     image: np.ndarray
@@ -81,6 +53,7 @@ class Frame:
     visible_fraction: dict[int, float] = field(default_factory=dict)
     silhouette_px: dict[int, int] = field(default_factory=dict)
     cars_world: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
+    car_meshes: dict[int, Mesh] = field(default_factory=dict)
 
 
 def camera_pose(
@@ -116,7 +89,9 @@ def _sky(view: View) -> np.ndarray:
     lt = view.lighting
     colours = (lt.sky_horizon * (1 - f) + lt.sky_zenith * f) * min(1.1, lt.exposure)
     colours = np.clip(colours, 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(np.broadcast_to(colours[:, None, :], (cam.height, cam.width, 3)))
+    image = np.empty((cam.height, cam.width, 3), dtype=np.uint8)
+    image[:] = colours[:, None, :]
+    return image
 
 
 def _screen_box(view: View, footprint: np.ndarray, top: float) -> np.ndarray | None:
@@ -280,23 +255,32 @@ def render_view(
     order = painter_order(
         [it[3] for it in items], np.array([it[4] for it in items]).reshape(-1, 4), eye_xz
     )
-    poses = {}
+    cars: list[CarView] = []
     for k in order:
-        thing, position, yaw, _, _ = items[k]
+        thing, position, yaw, _, box = items[k]
         T_world_obj = make_transform(rot_y(yaw), position)
-        poses[k] = T_world_obj
         inst = thing.track_id + 1 if thing.kind == "car" else 0
         draw_mesh(view, thing.mesh, T_world_obj, image, ids, inst)
+        if thing.kind == "car":
+            x0, y0 = (
+                max(int(np.floor(max(box[0], -1.0))), 0),
+                max(int(np.floor(max(box[1], -1.0))), 0),
+            )
+            x1 = min(int(np.ceil(min(box[2], camera.width))) + 1, camera.width)
+            y1 = min(int(np.ceil(min(box[3], camera.height))) + 1, camera.height)
+            silhouette = int(np.count_nonzero(ids[y0:y1, x0:x1] == inst))
+            cars.append(
+                CarView(
+                    thing.track_id, thing.shape.dims, position, yaw, (x0, y0, x1, y1), silhouette
+                )
+            )
 
     image = _postprocess(image, world, camera, rng)
     frame = Frame(image=image, instance_ids=ids, labels=[], T_world_cam=view.T_world_cam)
-    for k, (thing, position, yaw, _, _) in enumerate(items):
-        if thing.kind == "car":
-            frame.cars_world[thing.track_id] = (position, yaw)
-            det = _label(view, thing, poses[k], position, yaw, ids, labels, frame)
-            if det is not None:
-                frame.labels.append(det)
-    frame.labels.sort(key=lambda d: (d.type != "Car", d.location[2]))
+    frame.cars_world = {c.track_id: (c.position, c.yaw) for c in cars}
+    frame.car_meshes = {t.track_id: t.mesh for t, *_ in items if t.kind == "car"}
+    frame.labels, frame.visible_fraction = kitti_labels(view, cars, ids, labels)
+    frame.silhouette_px = {c.track_id: c.silhouette_px for c in cars}
     return frame
 
 
@@ -307,83 +291,10 @@ def _postprocess(image: np.ndarray, world: World, camera: Camera, rng) -> np.nda
         image = cv2.GaussianBlur(image, (0, 0), sigma)
     amp = round(world.lighting.noise_sigma * np.sqrt(3.0))
     if amp > 0:
-        noise = rng.integers(-amp, amp + 1, size=image.shape, dtype=np.int16)
-        image = np.clip(image.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        # Uniform noise n in [-amp, amp] from random bytes through a lookup table, added with
+        # saturation as a positive and a negative part (exactly clip(x + n, 0, 255)).
+        noise = rng.integers(0, 256, size=image.shape, dtype=np.uint8)
+        n = (np.arange(256) * (2 * amp + 1) >> 8) - amp
+        image = cv2.add(image, cv2.LUT(noise, np.maximum(n, 0).astype(np.uint8)))
+        image = cv2.subtract(image, cv2.LUT(noise, np.maximum(-n, 0).astype(np.uint8)))
     return image
-
-
-def _label(
-    view: View,
-    thing: Thing,
-    T_world_obj: np.ndarray,
-    position: np.ndarray,
-    yaw: float,
-    ids: np.ndarray,
-    cfg: LabelConfig,
-    frame: Frame,
-) -> Detection | None:
-    """The KITTI label of one car, or None if it is not visible enough to be labelled."""
-    camera = view.camera
-    h, w, length = thing.shape.dims
-    loc, ry = box_from_world(view.T_world_cam, position[None], rot_y(yaw)[None])
-    loc, ry = loc[0], float(ry[0])
-    corners = box_corners(np.array([h, w, length]), loc, ry)[None]
-    box, valid = project_boxes(camera, corners, near=view.near)
-    if not valid[0]:
-        return None
-    full_box, _ = project_boxes(camera, corners, near=view.near, clip=False)
-    # Silhouette of the car alone, in a crop around its true (pose-exact) projected box.
-    true_corners = box_corners(np.array([h, w, length]), np.zeros(3), 0.0) @ T_world_obj[:3, :3].T
-    true_corners = (true_corners + T_world_obj[:3, 3]) @ view.T_cam_world[:3, :3].T
-    true_corners = true_corners + view.T_cam_world[:3, 3]
-    tbox, tvalid = project_boxes(camera, true_corners[None], near=view.near)
-    if not tvalid[0]:
-        return None
-    x0, y0 = int(np.floor(tbox[0, 0])) - 1, int(np.floor(tbox[0, 1])) - 1
-    x1, y1 = int(np.ceil(tbox[0, 2])) + 2, int(np.ceil(tbox[0, 3])) + 2
-    x0, y0 = max(x0, 0), max(y0, 0)
-    x1, y1 = min(x1, camera.width), min(y1, camera.height)
-    crop = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
-    draw_mesh(view, thing.mesh, T_world_obj, None, crop, 1, offset=(x0, y0))
-    full = int(np.count_nonzero(crop))
-    cid = thing.track_id + 1
-    visible = int(np.count_nonzero(ids[y0:y1, x0:x1] == cid))
-    area_scale = camera.width * camera.height / (1242.0 * 375.0)
-    if full == 0 or visible < cfg.min_visible_px * area_scale:
-        return None
-    fraction = visible / full
-    frame.visible_fraction[thing.track_id] = fraction
-    frame.silhouette_px[thing.track_id] = full
-    fb = full_box[0]
-    full_area = max((fb[2] - fb[0]) * (fb[3] - fb[1]), 1e-9)
-    b = box[0]
-    truncated = float(np.clip(1.0 - (b[2] - b[0]) * (b[3] - b[1]) / full_area, 0.0, 1.0))
-    if truncated > cfg.max_truncation:
-        return None
-    bbox = tuple(float(v) for v in b)
-    height_px = b[3] - b[1]
-    if height_px < cfg.dontcare_height_px * camera.height / 375.0 or loc[2] > cfg.dontcare_depth_m:
-        return Detection(
-            type="DontCare",
-            truncated=-1.0,
-            occluded=-1,
-            alpha=-10.0,
-            bbox=bbox,
-            dims=(-1.0, -1.0, -1.0),
-            location=(-1000.0, -1000.0, -1000.0),
-            rotation_y=-10.0,
-            track_id=-1,
-        )
-    v0, v1 = cfg.occlusion_visible
-    occluded = 0 if fraction >= v0 else (1 if fraction >= v1 else 2)
-    return Detection(
-        type="Car",
-        truncated=truncated,
-        occluded=occluded,
-        alpha=float(alpha_from_rotation_y(ry, loc[0], loc[2])),
-        bbox=bbox,
-        dims=(float(h), float(w), float(length)),
-        location=tuple(float(v) for v in loc),
-        rotation_y=ry,
-        track_id=thing.track_id,
-    )

@@ -12,6 +12,7 @@ length axis points along heading ``psi`` has KITTI ``rotation_y = atan2(−cos p
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,7 +61,28 @@ class Road:
     def sidewalk(self, side: int) -> float:
         return self.sidewalk_right if side > 0 else self.sidewalk_left
 
+    def _interp_scalar(self, s: float) -> tuple[float, float, float]:
+        f = min(max((s - self._s0) / self._ds, 0.0), self._n - 1.000001)
+        i = int(f)
+        t = f - i
+        x = self._x[i] * (1 - t) + self._x[i + 1] * t
+        z = self._z[i] * (1 - t) + self._z[i + 1] * t
+        return x, z, self._psi[i] * (1 - t) + self._psi[i + 1] * t
+
+    def __post_init__(self) -> None:
+        # Plain-float copies for the scalar fast path (world generation calls it thousands of
+        # times per street).
+        object.__setattr__(self, "_s0", float(self.s[0]))
+        object.__setattr__(self, "_ds", float(self.s[1] - self.s[0]))
+        object.__setattr__(self, "_n", len(self.s))
+        object.__setattr__(self, "_x", self.xz[:, 0].tolist())
+        object.__setattr__(self, "_z", self.xz[:, 1].tolist())
+        object.__setattr__(self, "_psi", self.psi.tolist())
+
     def _interp(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if isinstance(s, float | int | np.floating):
+            x, z, psi = self._interp_scalar(float(s))
+            return np.array([x, z]), np.float64(psi)
         s = np.asarray(s, dtype=np.float64)
         f = np.clip((s - self.s[0]) / self.ds, 0.0, len(self.s) - 1.000001)
         i = np.floor(f).astype(int)
@@ -75,6 +97,10 @@ class Road:
 
     def point(self, s: np.ndarray | float, d: np.ndarray | float) -> np.ndarray:
         """Ground positions (..., 2) (x, z) of road coordinates (s, d)."""
+        if isinstance(s, float | int | np.floating) and isinstance(d, float | int | np.floating):
+            x, z, psi = self._interp_scalar(float(s))
+            c, sn = math.cos(psi), math.sin(psi)
+            return np.array([x + d * c, z - d * sn])
         xz, psi = self._interp(s)
         d = np.asarray(d, dtype=np.float64)
         right = np.stack([np.cos(psi), -np.sin(psi)], axis=-1)

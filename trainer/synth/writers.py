@@ -30,7 +30,8 @@ from tqdm import tqdm
 from mapping.geometry import Camera, invert_transform
 from mapping.kitti import format_object_line, write_calib_file, write_object_labels, write_poses
 from trainer.synth.domains import DomainPreset, get_domain
-from trainer.synth.render import Frame, LabelConfig
+from trainer.synth.labels import LabelConfig
+from trainer.synth.render import Frame
 from trainer.synth.scenes import (
     frame_seed,
     kitti_camera,
@@ -89,8 +90,11 @@ def _manifest(kind: str, domain: DomainPreset, seed: int, camera: Camera, **para
     }
 
 
-def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+def _write_json(path: Path, data: dict) -> dict:
+    """Writes ``data`` as JSON; returns it as read back (tuples become lists)."""
+    text = json.dumps(data, indent=2, sort_keys=True)
+    path.write_text(text + "\n", encoding="utf-8")
+    return json.loads(text)
 
 
 def _run(fn, tasks: list, workers: int, progress: bool, desc: str, unit: str) -> Iterable:
@@ -182,8 +186,7 @@ def write_dataset(
         layout="kitti_object",
         counts={"frames": int(totals[0]), "cars": int(totals[1]), "dontcare": int(totals[2])},
     )
-    _write_json(out / "manifest.json", manifest)
-    return manifest
+    return _write_json(out / "manifest.json", manifest)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,7 +273,9 @@ def write_sequences(
         (out / "poses").mkdir(parents=True, exist_ok=True)
         drive = _drive(dom, seed, seq, frames, fps)
         T0_inv = invert_transform(drive.T_world_cam[0])
-        write_poses(out / "poses" / f"{seq:02d}.txt", T0_inv @ drive.T_world_cam)
+        T_first_cam = T0_inv @ drive.T_world_cam
+        T_first_cam[0] = np.eye(4)
+        write_poses(out / "poses" / f"{seq:02d}.txt", T_first_cam)
         (seq_dir / "times.txt").write_text(
             "".join(f"{t:.6e}\n" for t in drive.times), encoding="utf-8"
         )
@@ -325,8 +330,7 @@ def write_sequences(
         sequences=sequences_info,
         counts={"labels": n_labels},
     )
-    _write_json(out / "manifest.json", manifest)
-    return manifest
+    return _write_json(out / "manifest.json", manifest)
 
 
 def _path_length(drive) -> float:

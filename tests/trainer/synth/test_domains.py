@@ -1,0 +1,53 @@
+"""Domain presets: distinct appearance, the same task, deterministic worlds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trainer.synth.domains import DOMAINS, get_domain
+from trainer.synth.world import generate_world
+
+APPEARANCE = (
+    "sky_zenith",
+    "road_colour",
+    "sidewalk_colour",
+    "facade_palette",
+    "car_palette",
+    "foliage_colour",
+    "exposure",
+)
+
+
+def test_presets_exist_and_differ_in_appearance():
+    assert {"source", "target", "heldout"} <= set(DOMAINS)
+    for a, b in (("source", "target"), ("source", "heldout"), ("target", "heldout")):
+        da, db = get_domain(a), get_domain(b)
+        for name in APPEARANCE:
+            assert getattr(da, name) != getattr(db, name), (a, b, name)
+        # Camera pitch differs by at most about two degrees between domains.
+        assert abs(np.mean(da.camera_pitch_deg) - np.mean(db.camera_pitch_deg)) <= 2.0
+
+
+def test_unknown_domain_is_rejected():
+    with pytest.raises(ValueError, match="unknown domain 'winter'"):
+        get_domain("winter")
+    preset = get_domain("source").with_(exposure=(1.0, 1.0))
+    assert get_domain(preset) is preset
+
+
+def test_world_is_deterministic_and_cars_do_not_overlap():
+    from trainer.synth.world import footprints_overlap, rect_footprint
+
+    a = generate_world(np.random.default_rng(4), get_domain("target"), 0.0, 120.0)
+    b = generate_world(np.random.default_rng(4), get_domain("target"), 0.0, 120.0)
+    assert [t.kind for t in a.things] == [t.kind for t in b.things]
+    np.testing.assert_array_equal([t.position for t in a.things], [t.position for t in b.things])
+    static = [t for t in a.things if t.motion is None]
+    polys = [rect_footprint(t.position, t.yaw, t.half_extent) for t in static]
+    for i in range(len(polys)):
+        for j in range(i + 1, len(polys)):
+            if np.linalg.norm(polys[i].mean(0) - polys[j].mean(0)) < 40:
+                assert not footprints_overlap(polys[i], polys[j]), (static[i].kind, static[j].kind)
+    kinds = {t.kind for t in a.things}
+    assert {"car", "building", "tree"} <= kinds
