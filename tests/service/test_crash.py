@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -80,5 +81,30 @@ def test_kill9_during_streaming_loses_nothing_acknowledged(tmp_path, model_path,
                 r = c.add_frame(session_id, k, stream.poses[k], detections=payloads[k])
                 assert r["replayed"] == (k < len(committed))
             assert c.session(session_id)["map_revision"] == N_FRAMES
+    finally:
+        server.stop()
+
+
+def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera):
+    from tests.service.test_drive_logs import make_log
+
+    log = make_log(tmp_path / "drive", camera, 60, seed=2)
+    server = ServerProcess(tmp_path / "store", model_path).start()
+    with Client(server.url, "key-a") as c:
+        session_id = c.upload_drive_log(log)["id"]
+        deadline = time.monotonic() + 120
+        while c.session(session_id)["frames"] < 5:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert c.session(session_id)["status"] == "processing"
+    server.kill9()
+    server = ServerProcess(tmp_path / "store", model_path, port=server.port).start()
+    try:
+        with Client(server.url, "key-a") as c:
+            done = c.wait(session_id, timeout=180, poll=0.1)
+            assert done["status"] == "closed" and done["frames"] == 60, done
+            assert done["map_revision"] == 60
+            indices = c._request("GET", f"/v1/sessions/{session_id}/frames").json()["indices"]
+            assert indices == list(range(60))
     finally:
         server.stop()
