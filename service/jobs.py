@@ -21,10 +21,10 @@ from mapping.detections import Detection
 from mapping.geometry import Camera
 from mapping.landmarks import LandmarkMap
 from service.drive_logs import extract_archive, find_image, read_drive_log
-from service.errors import ServiceError
+from service.errors import Conflict, ServiceError
 from service.images import decode_image
 from service.sessions import FrameInput, SessionService, build_map_config
-from service.store import NotFound, VersionConflict
+from service.store import NotFound, SessionRecord, VersionConflict
 
 __all__ = ["JobRunner"]
 
@@ -55,6 +55,23 @@ class JobRunner:
             self._active.add(session_id)
         self.sessions.metrics.jobs.inc()
         self._pool.submit(self._run, session_id)
+
+    def rerun(self, tenant: str, session_id: str, model_version: str | None) -> SessionRecord:
+        """Queues a re-run of a session with ``model_version`` (default: the active model).
+
+        Raises:
+            ResourceNotFound: unknown session or model version.
+            Conflict: the session is already being processed.
+            NotReady: no model at all.
+        """
+        record = self.sessions.get(tenant, session_id)
+        if record.status == "processing":
+            raise Conflict("the session is already being processed", "session_id")
+        version = self.sessions.registry.get(tenant, model_version).version
+        job = {"type": "rerun", "model_version": version, "resume_status": record.status}
+        record = self.store.update_session(session_id, status="processing", job=job)
+        self.submit(session_id)
+        return record
 
     def resume_pending(self) -> int:
         """Re-queues the jobs of every session that still has one; returns how many."""

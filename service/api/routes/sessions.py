@@ -7,7 +7,6 @@ from fastapi.responses import StreamingResponse
 
 from mapping.geometry import Camera
 from service.api.deps import ERRORS, Svc, Tenant, session_out
-from service.errors import Conflict
 from service.exports import dataset_tar
 from service.schemas import MapOut, RerunRequest, SessionCreate, SessionList, SessionOut
 
@@ -88,12 +87,4 @@ def get_dataset(session_id: str, tenant: Tenant, svc: Svc) -> StreamingResponse:
 def rerun_session(session_id: str, body: RerunRequest, tenant: Tenant, svc: Svc) -> SessionOut:
     """Re-runs every image of the session with a model (default: the active one) in the
     background and rebuilds the map; precomputed detections are kept."""
-    record = svc.sessions.get(tenant, session_id)
-    if record.status == "processing":
-        raise Conflict("the session is already being processed", "session_id")
-    version = body.model_version or svc.registry.active_version(tenant)
-    svc.registry.describe(tenant, version) if version else svc.registry.get(tenant)
-    job = {"type": "rerun", "model_version": version, "resume_status": record.status}
-    record = svc.store.update_session(session_id, status="processing", job=job)
-    svc.jobs.submit(session_id)
-    return session_out(record)
+    return session_out(svc.jobs.rerun(tenant, session_id, body.model_version))
