@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -139,9 +139,15 @@ class DetectionIn(_In):
     truncated: float = Field(default=0.0, ge=0.0, le=1.0)
     occluded: int = Field(default=0, ge=0, le=3)
     alpha: float = Field(ge=-10.0, le=10.0)
-    bbox: list[float] = Field(min_length=4, max_length=4, description="x1, y1, x2, y2 pixels.")
-    dims: list[float] = Field(min_length=3, max_length=3, description="h, w, l metres.")
-    location: list[float] = Field(min_length=3, max_length=3, description="x, y, z metres.")
+    bbox: list[Annotated[float, Field(ge=-1e5, le=1e5)]] = Field(
+        min_length=4, max_length=4, description="x1, y1, x2, y2 pixels."
+    )
+    dims: list[Annotated[float, Field(gt=0.0, le=100.0)]] = Field(
+        min_length=3, max_length=3, description="h, w, l metres."
+    )
+    location: list[Annotated[float, Field(ge=-1e4, le=1e4)]] = Field(
+        min_length=3, max_length=3, description="x, y, z metres (camera frame)."
+    )
     rotation_y: float = Field(ge=-10.0, le=10.0)
     score: float = Field(default=1.0, ge=0.0, le=1.0)
     sigma_depth: float | None = Field(default=None, gt=0.0)
@@ -149,8 +155,6 @@ class DetectionIn(_In):
 
     @model_validator(mode="after")
     def _sane(self) -> DetectionIn:
-        if any(d <= 0 for d in self.dims):
-            raise ValueError("dims: h, w, l must be > 0")
         if self.bbox[2] < self.bbox[0] or self.bbox[3] < self.bbox[1]:
             raise ValueError("bbox: expected x1 <= x2 and y1 <= y2")
         return self

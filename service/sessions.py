@@ -44,6 +44,7 @@ __all__ = [
 ]
 
 _MAX_COMMIT_RETRIES = 20
+_MAX_TRANSLATION = 1e7  # metres: beyond this a pose is garbage, not a drive
 
 
 def parse_pose(values: Sequence[float], field: str = "T_world_cam") -> np.ndarray:
@@ -61,6 +62,8 @@ def parse_pose(values: Sequence[float], field: str = "T_world_cam") -> np.ndarra
     T[: array.size // 4] = array.reshape(-1, 4)
     if not is_rigid(T, tol=1e-3):
         raise InvalidInput("not a rigid transform (R must be a rotation, last row 0 0 0 1)", field)
+    if np.abs(T[:3, 3]).max() > _MAX_TRANSLATION:
+        raise InvalidInput(f"translation beyond ±{_MAX_TRANSLATION:g} m", field)
     return T
 
 
