@@ -98,7 +98,7 @@ def _raw_rates(
 
 
 class _Server:
-    def __init__(self, model: Path, data: Path, threads: int, slots: int):
+    def __init__(self, model: Path, data: Path, threads: int, slots: int, fsync: bool):
         with __import__("socket").socket() as s:
             s.bind(("127.0.0.1", 0))
             self.port = s.getsockname()[1]
@@ -109,6 +109,7 @@ class _Server:
             SELFSUP3D_API_KEYS=f"{KEY}:bench",
             SELFSUP3D_INTRA_OP_THREADS=str(threads),
             SELFSUP3D_INFERENCE_SLOTS=str(slots),
+            SELFSUP3D_FSYNC=str(fsync).lower(),
         )
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "service.main:create_app", "--factory",
@@ -123,6 +124,18 @@ class _Server:
             except httpx.TransportError:
                 time.sleep(0.1)
         raise RuntimeError("service did not become ready")
+
+    def stages(self) -> dict[str, float]:
+        """Mean seconds per frame of each stage, from the service's own histograms."""
+        text = httpx.get(self.url + "/metrics", headers={"Authorization": f"Bearer {KEY}"}).text
+        sums, counts = {}, {}
+        for line in text.splitlines():
+            for kind, table in (("_sum", sums), ("_count", counts)):
+                head = f'selfsup3d_frame_stage_seconds{kind}{{stage="'
+                if line.startswith(head):
+                    stage, value = line[len(head) :].split('"} ')
+                    table[stage] = float(value)
+        return {k: sums[k] / counts[k] for k in sums if counts.get(k)}
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -178,6 +191,7 @@ def main() -> int:
     p.add_argument("--sessions", default="1,4", help="concurrent sessions to measure")
     p.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads")
     p.add_argument("--slots", type=int, default=1, help="SELFSUP3D_INFERENCE_SLOTS")
+    p.add_argument("--no-fsync", action="store_true", help="SELFSUP3D_FSYNC=false")
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -186,7 +200,7 @@ def main() -> int:
         P, width, height, jpegs, poses = _frames(tmp, args.images)
         camera = {"P": P.ravel().tolist(), "width": width, "height": height}
         rows = []
-        server = _Server(model, tmp / "store", args.threads, args.slots)
+        server = _Server(model, tmp / "store", args.threads, args.slots, not args.no_fsync)
         try:
             cam = Camera(P, width, height)
             for n in (int(s) for s in args.sessions.split(",")):
@@ -198,10 +212,12 @@ def main() -> int:
                 rows.append({"sessions": n, "raw_fps": raw, "pipeline_fps": pipeline,
                              "http_fps": fps, "p50_ms": p50, "p95_ms": p95,
                              "ratio": fps / raw, "ratio_pipeline": fps / pipeline})  # fmt: skip
+            stages = server.stages()
         finally:
             server.stop()
     print(f"model {model.name}, images {width}×{height} JPEG, {args.frames} frames/session, "
           f"intra-op threads {args.threads or 'default'}, inference slots {args.slots}, "
+          f"fsync {'off' if args.no_fsync else 'on'}, "
           f"{os.cpu_count()} CPUs\n")  # fmt: skip
     print("| sessions | raw run frames/s | raw pre+run+decode frames/s | HTTP frames/s "
           "| HTTP / raw run | HTTP / raw pipeline | p50 ms | p95 ms |")  # fmt: skip
@@ -210,6 +226,8 @@ def main() -> int:
         print(f"| {r['sessions']} | {r['raw_fps']:.1f} | {r['pipeline_fps']:.1f} | "
               f"{r['http_fps']:.1f} | {r['ratio']:.2f} | {r['ratio_pipeline']:.2f} | "
               f"{r['p50_ms']:.1f} | {r['p95_ms']:.1f} |")  # fmt: skip
+    print("\nservice-side mean per frame (all runs): " + ", ".join(
+        f"{k} {v * 1e3:.1f} ms" for k, v in stages.items()))  # fmt: skip
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1), encoding="utf-8")
     return 0

@@ -59,7 +59,7 @@ class Settings(BaseSettings):
     # Largest total size of the files extracted from one drive-log archive, bytes (zip bombs).
     max_extracted_bytes: int = Field(default=32 * 2**30, gt=0)
     # Concurrent onnxruntime runs in this process; further frames wait (the queue-depth gauge).
-    inference_slots: int = Field(default=2, ge=1)
+    inference_slots: int = Field(default=1, ge=1)
     # onnxruntime intra-op threads per run (0 = onnxruntime's default).
     intra_op_threads: int = Field(default=0, ge=0)
     # Background workers that process uploaded drive logs and re-runs.
