@@ -9,6 +9,7 @@ from trainer.synth.render import Frame
 from trainer.synth.scenes import (
     frame_seed,
     kitti_camera,
+    render_dataset_frame,
     render_drive_frame,
     render_frame,
     render_labeled_frame,
@@ -23,6 +24,7 @@ __all__ = [
     "frame_seed",
     "get_domain",
     "kitti_camera",
+    "render_dataset_frame",
     "render_drive_frame",
     "render_frame",
     "render_labeled_frame",

@@ -154,6 +154,7 @@ def draw_mesh(
     instance_id: int = 0,
     offset: tuple[float, float] = (0.0, 0.0),
     max_distance: float | None = None,
+    details: bool = True,
 ) -> int:
     """Draws the front-facing faces of a mesh, in order, into an image and/or an id buffer.
 
@@ -167,6 +168,8 @@ def draw_mesh(
         instance_id: the id written.
         offset: (x, y) pixel offset subtracted from the projections (to draw into a crop).
         max_distance: skip faces whose centre is farther than this from the camera.
+        details: draw decals that lie inside their parent faces (False for objects a few
+            pixels tall, where they would not show).
 
     Returns:
         The number of faces drawn.
@@ -195,7 +198,7 @@ def draw_mesh(
     front_flat = front[mesh.flat]
     any_front = np.logical_or.reduceat(front_flat, mesh.starts)
     all_front = np.logical_and.reduceat(front_flat, mesh.starts)
-    candidates = np.nonzero(facing & any_front)[0]
+    candidates = np.nonzero(facing & any_front & (mesh.writes_id | details))[0]
     if len(candidates) == 0:
         return 0
     offset = np.asarray(offset, dtype=np.float64)

@@ -26,7 +26,7 @@ from trainer.synth.labels import CarView, LabelConfig, kitti_labels
 from trainer.synth.mesh import Mesh
 from trainer.synth.props import build_ground_quads
 from trainer.synth.raster import View, draw_mesh
-from trainer.synth.world import Thing, World, rect_footprint
+from trainer.synth.world import Thing, World, rect_footprint, rect_footprints
 
 __all__ = ["Frame", "LabelConfig", "camera_pose", "painter_order", "render_view"]
 
@@ -94,28 +94,36 @@ def _sky(view: View) -> np.ndarray:
     return image
 
 
-def _screen_box(view: View, footprint: np.ndarray, top: float) -> np.ndarray | None:
-    """Conservative image box (x1, y1, x2, y2) of a prism over a footprint, None if unseen."""
-    pts = np.concatenate(
-        [
-            np.stack([footprint[:, 0], np.zeros(len(footprint)), footprint[:, 1]], 1),
-            np.stack([footprint[:, 0], np.full(len(footprint), -top), footprint[:, 1]], 1),
-        ]
+def _screen_boxes(view: View, footprints: np.ndarray, tops: np.ndarray) -> np.ndarray:
+    """Conservative image boxes of prisms over footprints (n, k, 2) from y = 0 up to ``tops``.
+
+    Returns:
+        (n, 4) x1, y1, x2, y2; NaN where the prism is wholly behind the near plane or outside
+        the image, ±inf where it straddles the near plane (it may cover anything).
+    """
+    n, k = footprints.shape[:2]
+    pts = np.zeros((n, 2 * k, 3))
+    pts[:, :k, 0] = pts[:, k:, 0] = footprints[..., 0]
+    pts[:, :k, 2] = pts[:, k:, 2] = footprints[..., 1]
+    pts[:, k:, 1] = -tops[:, None]
+    T, cam = view.T_cam_world, view.camera
+    M = cam.P[:, :3] @ T[:3, :3]  # world → homogeneous pixels
+    h = pts @ M.T + (cam.P[:, :3] @ T[:3, 3] + cam.P[:, 3])
+    w = h[..., 2]
+    boxes = np.full((n, 4), np.nan)
+    ahead = w.min(axis=1) > view.near
+    uv = h[ahead, :, :2] / w[ahead, :, None]
+    boxes[ahead] = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
+    straddles = ~ahead & (w.max(axis=1) > view.near)
+    boxes[straddles] = [-np.inf, -np.inf, np.inf, np.inf]
+    outside = (
+        (boxes[:, 2] < 0)
+        | (boxes[:, 0] > cam.width)
+        | (boxes[:, 3] < 0)
+        | (boxes[:, 1] > cam.height)
     )
-    T = view.T_cam_world
-    cam = view.camera
-    pc = pts @ T[:3, :3].T + T[:3, 3]
-    h = pc @ cam.P[:, :3].T + cam.P[:, 3]
-    w = h[:, 2]
-    if w.max() <= view.near:
-        return None
-    if w.min() <= view.near:  # straddles the camera: treat as covering the whole image
-        return np.array([-np.inf, -np.inf, np.inf, np.inf])
-    uv = h[:, :2] / w[:, None]
-    box = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
-    if box[2] < 0 or box[0] > cam.width or box[3] < 0 or box[1] > cam.height:
-        return None
-    return box
+    boxes[outside] = np.nan
+    return boxes
 
 
 def _in_front(a: np.ndarray, b: np.ndarray, eye_xz: np.ndarray) -> np.ndarray:
@@ -230,20 +238,24 @@ def render_view(
     eye_xz = eye[[0, 2]]
 
     # Objects in view, with their poses at time t.
-    items = []
-    for thing in world.things:
-        if not thing.is_on_road(world.road, t):
-            continue
-        position, yaw = thing.pose_at(world.road, t)
-        limit = max_distance * (1.8 if thing.kind == "building" else 1.0)
-        if np.linalg.norm(position[[0, 2]] - eye_xz) > limit + np.linalg.norm(thing.half_extent):
-            continue
-        footprint = rect_footprint(position, yaw, thing.half_extent)
-        top = (thing.shape.dims[0] if thing.shape is not None else 30.0) - position[1]
-        box = _screen_box(view, footprint, top)
-        if box is None:
-            continue
-        items.append((thing, position, yaw, footprint, box))
+    things = [th for th in world.things if th.is_on_road(world.road, t)]
+    poses = [th.pose_at(world.road, t) for th in things]
+    positions = np.array([p for p, _ in poses]).reshape(-1, 3)
+    yaws = np.array([y for _, y in poses])
+    half = np.array([th.half_extent for th in things]).reshape(-1, 2)
+    radius = np.linalg.norm(half, axis=1)
+    limit = np.array([max_distance * (1.8 if th.kind == "building" else 1.0) for th in things])
+    near_enough = np.linalg.norm(positions[:, [0, 2]] - eye_xz, axis=1) < limit + radius
+    idx = np.nonzero(near_enough)[0]
+    footprints = rect_footprints(positions[idx], yaws[idx], half[idx])
+    tops = np.array([th.shape.dims[0] if th.shape is not None else 30.0 for th in things])[idx]
+    boxes = _screen_boxes(view, footprints, tops - positions[idx, 1])
+    seen = ~np.isnan(boxes[:, 0])
+    items = [
+        (things[i], positions[i], float(yaws[i]), footprints[j], boxes[j])
+        for j, i in enumerate(idx)
+        if seen[j]
+    ]
     # Ground shadows under cars.
     shadows = [
         rect_footprint(p, y, th.half_extent + 0.12) for th, p, y, _, _ in items if th.kind == "car"
@@ -256,11 +268,13 @@ def render_view(
         [it[3] for it in items], np.array([it[4] for it in items]).reshape(-1, 4), eye_xz
     )
     cars: list[CarView] = []
+    lod_px = 8.0 * camera.height / 375.0  # objects lower than this are drawn without decals
     for k in order:
         thing, position, yaw, _, box = items[k]
         T_world_obj = make_transform(rot_y(yaw), position)
         inst = thing.track_id + 1 if thing.kind == "car" else 0
-        draw_mesh(view, thing.mesh, T_world_obj, image, ids, inst)
+        details = box[3] - box[1] > lod_px
+        draw_mesh(view, thing.mesh, T_world_obj, image, ids, inst, details=details)
         if thing.kind == "car":
             x0, y0 = (
                 max(int(np.floor(max(box[0], -1.0))), 0),
@@ -278,7 +292,7 @@ def render_view(
     image = _postprocess(image, world, camera, rng)
     frame = Frame(image=image, instance_ids=ids, labels=[], T_world_cam=view.T_world_cam)
     frame.cars_world = {c.track_id: (c.position, c.yaw) for c in cars}
-    frame.car_meshes = {t.track_id: t.mesh for t, *_ in items if t.kind == "car"}
+    frame.car_meshes = {it[0].track_id: it[0].mesh for it in items if it[0].kind == "car"}
     frame.labels, frame.visible_fraction = kitti_labels(view, cars, ids, labels)
     frame.silhouette_px = {c.track_id: c.silhouette_px for c in cars}
     return frame

@@ -1,7 +1,9 @@
 """The Python API of the synthetic world: single labeled frames and drives through a street.
 
-* :func:`render_frame` — one random street, one random camera: ``(image_bgr, labels)``.
-  Frame ``i`` of a dataset with seed ``S`` is ``render_frame(domain, frame_seed(S, i), camera)``.
+* :func:`render_frame` — one random street, one random camera: ``(image_bgr, labels)``
+  (for rendering on the fly: call it with ``frame_seed(S, i)`` for frame i of stream S).
+* :func:`render_dataset_frame` — frame ``i`` of the dataset :func:`write_dataset` writes
+  (four views per street, so a street's generation is shared).
 * :func:`simulate_drive` — a street and a smooth camera trajectory through it (with turns,
   speed changes and suspension motion); :func:`render_drive_frame` renders frame ``k``.
 """
@@ -24,6 +26,7 @@ __all__ = [
     "Drive",
     "frame_seed",
     "kitti_camera",
+    "render_dataset_frame",
     "render_drive_frame",
     "render_frame",
     "render_labeled_frame",
@@ -70,6 +73,21 @@ def _uniform(rng: np.random.Generator, r) -> float:
     return float(rng.uniform(r[0], r[1]))
 
 
+def _view_pose(rng: np.random.Generator, world: World, s: float) -> np.ndarray:
+    """A random camera pose at arc length s: a lane, a little offset, yaw, height, pitch."""
+    dom, road = world.domain, world.road
+    lane = int(rng.integers(road.lanes)) if rng.random() < 0.3 else 0
+    d = road.lane_width * (lane + 0.5) + rng.normal(0.0, 0.25)
+    yaw = np.deg2rad(rng.normal(0.0, 1.5))
+    return camera_pose(
+        road.point(s, d),
+        float(road.heading(s)) + yaw,
+        _uniform(rng, dom.camera_height_m),
+        np.deg2rad(_uniform(rng, dom.camera_pitch_deg)),
+        np.deg2rad(rng.normal(0.0, 0.3)),
+    )
+
+
 def render_labeled_frame(
     domain: DomainPreset | str,
     seed,
@@ -87,19 +105,46 @@ def render_labeled_frame(
     dom = get_domain(domain)
     camera = camera or kitti_camera()
     rng = _rng(dom, seed)
-    world = generate_world(rng, dom, -30.0, 180.0, ego_lane_clear=(0.0, 10.0))
-    road = world.road
-    lane = int(rng.integers(road.lanes)) if rng.random() < 0.3 else 0
-    d = road.lane_width * (lane + 0.5) + rng.normal(0.0, 0.25)
-    yaw = np.deg2rad(rng.normal(0.0, 1.5))
-    T = camera_pose(
-        road.point(0.0, d),
-        float(road.heading(0.0)) + yaw,
-        _uniform(rng, dom.camera_height_m),
-        np.deg2rad(_uniform(rng, dom.camera_pitch_deg)),
-        np.deg2rad(rng.normal(0.0, 0.3)),
-    )
-    return render_view(world, 0.0, T, camera, rng, labels)
+    world = generate_world(rng, dom, -30.0, 180.0, clear_at=(0.0,))
+    return render_view(world, 0.0, _view_pose(rng, world, 0.0), camera, rng, labels)
+
+
+VIEWS_PER_STREET = 4  # dataset frames rendered from one street (world generation amortised)
+VIEW_SPACING_M = 45.0  # distance between those views along the street
+
+
+_STREET_CACHE: dict[tuple, World] = {}
+
+
+def _street(dom: DomainPreset, seed: int, street: int) -> World:
+    key = (dom, int(seed), int(street))
+    if key not in _STREET_CACHE:
+        _STREET_CACHE.clear()
+        rng = _rng(dom, [int(seed), 3, int(street)])
+        views = tuple(k * VIEW_SPACING_M for k in range(VIEWS_PER_STREET))
+        _STREET_CACHE[key] = generate_world(rng, dom, -30.0, views[-1] + 180.0, clear_at=views)
+    return _STREET_CACHE[key]
+
+
+def render_dataset_frame(
+    domain: DomainPreset | str,
+    seed: int,
+    index: int,
+    camera: Camera | None = None,
+    labels: LabelConfig | None = None,
+) -> Frame:
+    """Frame ``index`` of the labeled dataset with ``seed`` (what :func:`write_dataset` writes).
+
+    Frames ``4k … 4k + 3`` are views of street ``k``, 45 m apart along it (each with its own
+    lane, height, pitch, noise); the frame depends on (domain, seed, index) only.
+    """
+    dom = get_domain(domain)
+    camera = camera or kitti_camera()
+    street, view = divmod(int(index), VIEWS_PER_STREET)
+    world = _street(dom, seed, street)
+    rng = _rng(dom, frame_seed(seed, index, 4))
+    pose = _view_pose(rng, world, view * VIEW_SPACING_M)
+    return render_view(world, 0.0, pose, camera, rng, labels)
 
 
 def render_frame(
@@ -142,8 +187,9 @@ def simulate_drive(domain: DomainPreset | str, seed, frames: int, fps: float = 1
     times = np.arange(frames) / fps
     duration = float(times[-1]) if frames > 1 else 0.0
     v_mean = rng.uniform(7.0, 12.0)
-    amp = rng.uniform(0.0, 0.25) * v_mean
     period = rng.uniform(8.0, 20.0)
+    # Speed v + amp·sin: the gap to the car ahead (at speed v) varies by ±amp·period/2π ≤ 4 m.
+    amp = min(rng.uniform(0.0, 0.25) * v_mean, 4.0 * 2 * np.pi / period)
     phase = rng.uniform(0, 2 * np.pi)
     # s(t) = v t + (amp period / 2π) (cos φ − cos(2π t / period + φ)): speed v + amp sin(...).
     s_cam = v_mean * times + amp * period / (2 * np.pi) * (
@@ -151,7 +197,13 @@ def simulate_drive(domain: DomainPreset | str, seed, frames: int, fps: float = 1
     )
     length = float(s_cam[-1])
     world = generate_world(
-        rng, dom, -30.0, length + 180.0, moving_duration=duration, ego_lane_clear=(0.0, v_mean)
+        rng,
+        dom,
+        -30.0,
+        length + 180.0,
+        moving_duration=duration,
+        clear_at=(0.0,),
+        ego_speed=v_mean,
     )
     road = world.road
     height0 = _uniform(rng, dom.camera_height_m)

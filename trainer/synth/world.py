@@ -27,7 +27,15 @@ from trainer.synth.props import (
 )
 from trainer.synth.road import Road, rotation_y_from_heading, sample_road
 
-__all__ = ["Lighting", "Motion", "Thing", "World", "generate_world", "rect_footprint"]
+__all__ = [
+    "Lighting",
+    "Motion",
+    "Thing",
+    "World",
+    "generate_world",
+    "rect_footprint",
+    "rect_footprints",
+]
 
 SIDEWALK_HEIGHT = 0.12  # kerb height, metres
 
@@ -90,6 +98,17 @@ def rect_footprint(position: np.ndarray, yaw: float, half_extent: np.ndarray) ->
     local = np.array([[hx, 0, hz], [hx, 0, -hz], [-hx, 0, -hz], [-hx, 0, hz]], dtype=float)
     world = local @ rot_y(yaw).T + np.asarray(position)
     return world[:, [0, 2]]
+
+
+def rect_footprints(positions: np.ndarray, yaws: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`rect_footprint`: (n, 3), (n,), (n, 2) → (n, 4, 2)."""
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+    hx = half[:, :1] * np.array([1.0, 1.0, -1.0, -1.0])
+    hz = half[:, 1:] * np.array([1.0, -1.0, -1.0, 1.0])
+    # rot_y(yaw) @ (hx, 0, hz): x' = c·hx + s·hz, z' = −s·hx + c·hz.
+    x = c * hx + s * hz + positions[:, :1]
+    z = -s * hx + c * hz + positions[:, 2:3]
+    return np.stack([x, z], axis=-1)
 
 
 def footprints_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> bool:
@@ -476,7 +495,8 @@ def generate_world(
     s_lo: float,
     s_hi: float,
     moving_duration: float = 0.0,
-    ego_lane_clear: tuple[float, float] | None = None,
+    clear_at: tuple[float, ...] = (),
+    ego_speed: float | None = None,
 ) -> World:
     """Generates a street covering arc lengths [s_lo, s_hi].
 
@@ -485,8 +505,10 @@ def generate_world(
         domain: the preset.
         s_lo, s_hi: extent of the street, metres.
         moving_duration: seconds the moving cars must stay on the road (sequences).
-        ego_lane_clear: (s_from, speed) — no car in the ego lane (right lane 0) closer than
-            12 m ahead of s_from, and ego-lane cars drive at ``speed`` (so they keep their gap).
+        clear_at: arc lengths of camera positions: at t = 0 no moving car in a right-hand
+            lane starts within 8 m behind to 15 m ahead of them.
+        ego_speed: if given (a drive), the cars of right lane 0 — the camera's lane — drive
+            at this speed and start ahead of the first camera position, so they keep their gap.
     """
     dom = domain
     lanes = int(rng.choice(dom.lanes_per_direction))
@@ -522,8 +544,9 @@ def generate_world(
         for lane in range(lanes):
             d = side * lane_w * (lane + 0.5)
             speed = side * rng.uniform(6.0, 14.0)
-            if side > 0 and lane == 0 and ego_lane_clear is not None:
-                speed = ego_lane_clear[1]
+            ego_lane = side > 0 and lane == 0 and ego_speed is not None
+            if ego_lane:
+                speed = ego_speed
             span_lo = s_lo - (abs(speed) * moving_duration if side > 0 else 0.0)
             span_hi = s_hi + (abs(speed) * moving_duration if side < 0 else 0.0)
             n = rng.poisson(dom.moving_cars_per_100m * (span_hi - span_lo) / 100.0)
@@ -532,9 +555,10 @@ def generate_world(
             for s0 in starts:
                 if s0 - last < 12.0:
                     continue
-                if side > 0 and lane == 0 and ego_lane_clear is not None:
-                    if abs(s0 - ego_lane_clear[0]) < 12.0 or s0 < ego_lane_clear[0]:
-                        continue
+                if side > 0 and any(-8.0 < s0 - c < 15.0 for c in clear_at):
+                    continue
+                if ego_lane and clear_at and s0 < min(clear_at):
+                    continue
                 last = s0
                 psi = road.heading(s0) + (0.0 if side > 0 else np.pi)
                 dd = d + rng.uniform(-0.25, 0.25)

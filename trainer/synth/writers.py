@@ -33,17 +33,23 @@ from trainer.synth.domains import DomainPreset, get_domain
 from trainer.synth.labels import LabelConfig
 from trainer.synth.render import Frame
 from trainer.synth.scenes import (
+    VIEWS_PER_STREET,
     frame_seed,
     kitti_camera,
+    render_dataset_frame,
     render_drive_frame,
-    render_labeled_frame,
     simulate_drive,
 )
 
 __all__ = ["GENERATOR_VERSION", "kitti_calib", "write_dataset", "write_sequences"]
 
 GENERATOR_VERSION = "selfsup3d-synth 1.0"
+# Fast lossless PNG: zlib level 1, Huffman-only, the "up" filter (≈13 ms at 1242×375, about
+# the size of KITTI's own PNGs for these noisy images).
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+PNG_PARAMS += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV ≥ 4.11
+    PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 
 # KITTI's LiDAR/IMU extrinsics (object benchmark, frame 000000), written for completeness.
 TR_VELO_TO_CAM = np.array(
@@ -97,6 +103,11 @@ def _write_json(path: Path, data: dict) -> dict:
     return json.loads(text)
 
 
+def _init_worker() -> None:
+    """Worker processes: one OpenCV thread each (the pool already uses every core)."""
+    cv2.setNumThreads(1)
+
+
 def _run(fn, tasks: list, workers: int, progress: bool, desc: str, unit: str) -> Iterable:
     """Maps fn over tasks in order, in ``workers`` processes, with a progress bar."""
     bar = tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
@@ -106,7 +117,7 @@ def _run(fn, tasks: list, workers: int, progress: bool, desc: str, unit: str) ->
                 yield fn(task)
                 bar.update(1)
         else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
+            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
                 for result in pool.map(fn, tasks, chunksize=1):
                     yield result
                     bar.update(1)
@@ -125,7 +136,7 @@ def _dataset_task(task: tuple) -> tuple[int, int, int]:
     calib = kitti_calib(camera)
     n_cars = n_dontcare = 0
     for index in indices:
-        frame = render_labeled_frame(domain, frame_seed(seed, index), camera, label_cfg)
+        frame = render_dataset_frame(domain, seed, index, camera, label_cfg)
         name = f"{index:06d}"
         cv2.imwrite(str(out_dir / "image_2" / f"{name}.png"), frame.image, PNG_PARAMS)
         write_object_labels(out_dir / "label_2" / f"{name}.txt", frame.labels, with_score=False)
@@ -168,7 +179,7 @@ def write_dataset(
     out = Path(out_dir)
     for sub in ("image_2", "label_2", "calib"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    chunk = 8
+    chunk = 2 * VIEWS_PER_STREET  # whole streets per task
     tasks = [
         (out, dom, seed, list(range(i, min(i + chunk, frames))), camera.as_dict(), labels)
         for i in range(0, frames, chunk)

@@ -17,8 +17,8 @@ from mapping.kitti import (
     read_times,
     read_tracking_labels,
 )
-from trainer.synth import kitti_camera, render_labeled_frame
-from trainer.synth.scenes import frame_seed
+from trainer.synth import kitti_camera
+from trainer.synth.scenes import render_dataset_frame
 from trainer.synth.writers import write_dataset, write_sequences
 
 CAMERA = kitti_camera(621, 188)
@@ -54,7 +54,7 @@ def test_dataset_layout_and_label_round_trip(dataset):
         name = f"{i:06d}"
         assert (out / "image_2" / f"{name}.png").is_file()
         labels = read_object_labels(out / "label_2" / f"{name}.txt")
-        expected = render_labeled_frame("target", frame_seed(5, i), CAMERA).labels
+        expected = render_dataset_frame("target", 5, i, CAMERA).labels
         assert len(labels) == len(expected) > 0
         for got, want in zip(labels, expected, strict=True):
             assert got.type == want.type and got.occluded == want.occluded
