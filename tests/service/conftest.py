@@ -131,8 +131,15 @@ def free_port() -> int:
 class ServerProcess:
     """``uvicorn service.main:create_app`` in a subprocess; settings through the environment."""
 
-    def __init__(self, data_dir: Path, model: Path | None, port: int | None = None, **env):
-        self.data_dir, self.model = data_dir, model
+    def __init__(
+        self,
+        data_dir: Path,
+        model: Path | None,
+        port: int | None = None,
+        log: Path | None = None,
+        **env,
+    ):
+        self.data_dir, self.model, self.log = data_dir, model, log
         self.port = port or free_port()
         self.env = {k.upper(): str(v) for k, v in env.items()}
         self.proc: subprocess.Popen | None = None
@@ -146,15 +153,21 @@ class ServerProcess:
             SELFSUP3D_LOG_LEVEL="warning",
             OMP_NUM_THREADS="1",
         )
+        level = env["SELFSUP3D_LOG_LEVEL"] if "LOG_LEVEL" not in self.env else self.env["LOG_LEVEL"]
+        output = open(self.log, "ab") if self.log else None
         if self.model is not None:
             env["SELFSUP3D_MODEL_PATH"] = str(self.model)
         env.update({f"SELFSUP3D_{k}": v for k, v in self.env.items()})
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "service.main:create_app", "--factory",
-             "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+             "--host", "127.0.0.1", "--port", str(self.port), "--log-level", level.lower()],
             cwd=ROOT,
             env=env,
+            stdout=output,
+            stderr=subprocess.STDOUT if output else None,
         )  # fmt: skip
+        if output:
+            output.close()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -8,10 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import httpx
 import pytest
 
 from service.config import DEFAULT_MODEL_PATH, Settings, parse_api_keys
 from service.main import openapi_json
+from tests.service.conftest import AUTH_A, CAMERA_JSON, ServerProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -96,3 +98,19 @@ def test_serve_fails_fast_with_a_clear_message(tmp_path, model_path):
 def test_serve_without_any_model_says_so(tmp_path):
     r = _serve({"SELFSUP3D_API_KEYS": "k:t", "SELFSUP3D_DATA_DIR": str(tmp_path)})
     assert r.returncode == 2 and "no model" in r.stderr
+
+
+def test_keys_are_never_logged(tmp_path, model_path):
+    log = tmp_path / "server.log"
+    server = ServerProcess(tmp_path / "store", model_path, log=log, log_level="debug").start()
+    try:
+        with httpx.Client(base_url=server.url, headers=AUTH_A) as c:
+            sid = c.post("/v1/sessions", json={"camera": CAMERA_JSON}).json()["id"]
+            c.get(f"/v1/sessions/{sid}")
+            c.get("/v1/sessions/unknown")
+        httpx.get(server.url + "/v1/sessions", headers={"Authorization": "Bearer wrong-key-xyz"})
+    finally:
+        server.stop()
+    text = log.read_text(errors="replace")
+    assert "GET /v1/sessions/" in text  # the access log was written at all
+    assert "key-a" not in text and "key-b" not in text and "wrong-key-xyz" not in text
