@@ -119,6 +119,40 @@ def _request_hash(index: int, timestamp: float, T: np.ndarray, image_sha: str | 
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def _checked(
+    frame: FrameInput, camera: Camera
+) -> tuple[np.ndarray, np.ndarray | None, str | None, str | None]:
+    """Validates a frame against its session camera.
+
+    Returns:
+        (T_world_cam (4, 4), decoded image (H, W, 3) or None, 'png'/'jpg' or None, SHA-256 of
+        the image bytes or None).
+
+    Raises:
+        InvalidInput: naming the field at fault.
+    """
+    if frame.index < 0:
+        raise InvalidInput("must be ≥ 0", "index")
+    if not np.isfinite(frame.timestamp):
+        raise InvalidInput("must be finite", "timestamp")
+    T_world_cam = parse_pose(frame.T_world_cam)
+    for i, det in enumerate(frame.detections or ()):
+        if not det.is_finite():
+            raise InvalidInput("contains NaN or Inf", f"detections[{i}]")
+    if frame.image is None:
+        if frame.detections is None:
+            raise InvalidInput("an image is required when no detections are given", "image")
+        return T_world_cam, None, None, None
+    image, ext = decode_image(frame.image)
+    if image.shape[1] != camera.width or image.shape[0] != camera.height:
+        raise InvalidInput(
+            f"expected {camera.width}×{camera.height} (the session camera), got "
+            f"{image.shape[1]}×{image.shape[0]}",
+            "image",
+        )
+    return T_world_cam, image, ext, hashlib.sha256(frame.image).hexdigest()
+
+
 class SessionService:
     """Create/list/close/delete sessions, add frames, read labels and maps.
 
@@ -249,29 +283,8 @@ class SessionService:
         allowed = {"open", "processing"} if background else {"open"}
         if record.status not in allowed:
             raise Conflict(f"session is {record.status}; frames are not accepted", "session_id")
-        if frame.index < 0:
-            raise InvalidInput("must be ≥ 0", "index")
-        if not np.isfinite(frame.timestamp):
-            raise InvalidInput("must be finite", "timestamp")
-        T_world_cam = parse_pose(frame.T_world_cam)
         camera = Camera.from_dict(record.camera)
-        if frame.detections is not None:
-            for i, det in enumerate(frame.detections):
-                if not det.is_finite():
-                    raise InvalidInput("contains NaN or Inf", f"detections[{i}]")
-
-        image = ext = image_sha = None
-        if frame.image is not None:
-            image, ext = decode_image(frame.image)
-            if image.shape[1] != camera.width or image.shape[0] != camera.height:
-                raise InvalidInput(
-                    f"expected {camera.width}×{camera.height} (the session camera), got "
-                    f"{image.shape[1]}×{image.shape[0]}",
-                    "image",
-                )
-            image_sha = hashlib.sha256(frame.image).hexdigest()
-        elif frame.detections is None:
-            raise InvalidInput("an image is required when no detections are given", "image")
+        T_world_cam, image, ext, image_sha = _checked(frame, camera)
         request_hash = _request_hash(
             frame.index, frame.timestamp, T_world_cam, image_sha, frame.detections
         )
