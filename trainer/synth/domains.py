@@ -76,7 +76,7 @@ class DomainPreset:
         (110, 110, 115),
     )  # body colours (white, silver, black, blue, red, grey)
     car_palette_weights: tuple[float, ...] = (0.25, 0.25, 0.2, 0.1, 0.1, 0.1)  # frequencies
-    parked_density: float = 0.75  # probability that a parking slot is taken
+    parked_density: float = 0.55  # probability that a parking slot is taken
     parking_modes: tuple[float, float, float] = (0.7, 0.15, 0.15)  # parallel, angled, perpendicular
     lot_prob: float = 0.15  # probability that a building plot is a parking lot instead
     moving_cars_per_100m: float = 2.0  # moving cars per lane and 100 m
@@ -142,7 +142,7 @@ TARGET = DomainPreset(
         (30, 30, 120),
     ),
     car_palette_weights=(0.3, 0.15, 0.1, 0.1, 0.2, 0.15),
-    parked_density=0.8,
+    parked_density=0.65,
     parking_modes=(0.4, 0.3, 0.3),
     lot_prob=0.25,
     moving_cars_per_100m=2.5,
@@ -178,7 +178,7 @@ HELDOUT = DomainPreset(
     foliage_colour=(50, 150, 110),
     car_palette=((60, 200, 240), (40, 40, 220), (220, 220, 220), (200, 140, 60), (60, 160, 60)),
     car_palette_weights=(0.2, 0.2, 0.3, 0.15, 0.15),
-    parked_density=0.6,
+    parked_density=0.45,
     parking_modes=(0.5, 0.4, 0.1),
     moving_cars_per_100m=1.5,
     hatchback_share=0.7,

@@ -19,7 +19,16 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["DIFFUSE", "EMISSIVE", "GLASS", "Mesh", "MeshBuilder", "box_solid", "scaled_mesh"]
+__all__ = [
+    "DIFFUSE",
+    "EMISSIVE",
+    "GLASS",
+    "Mesh",
+    "MeshBuilder",
+    "box_solid",
+    "quads_mesh",
+    "scaled_mesh",
+]
 
 DIFFUSE, EMISSIVE, GLASS = 0, 1, 2  # materials: shaded, self-lit (lamps), glass (sky reflection)
 
@@ -83,6 +92,28 @@ def scaled_mesh(mesh: Mesh, scale: np.ndarray, colour_map: dict | None = None) -
         normals=normals,
         centres=mesh.centres * scale,
         colours=colours,
+    )
+
+
+def quads_mesh(vertices: np.ndarray, normals: np.ndarray, colours: np.ndarray) -> Mesh:
+    """A mesh of M independent quads (M, 4, 3) with normals (M, 3) and colours (M, 3), built
+    without a builder (ground strips: hundreds of quads). Every quad writes instance ids."""
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 4, 3)
+    m = len(vertices)
+    idx = np.arange(4 * m).reshape(m, 4)
+    return Mesh(
+        vertices=vertices.reshape(-1, 3),
+        faces=tuple(idx),
+        normals=np.asarray(normals, dtype=np.float64).reshape(m, 3),
+        colours=np.asarray(colours, dtype=np.float64).reshape(m, 3),
+        materials=np.zeros(m, dtype=np.int8),
+        batches=np.arange(m, dtype=np.int32),
+        writes_id=np.ones(m, dtype=bool),
+        first=idx[:, 0].copy(),
+        centres=vertices.mean(axis=1),
+        runs=tuple((k, k + 1) for k in range(m)),
+        flat=idx.ravel(),
+        starts=idx[:, 0].copy(),
     )
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from trainer.synth.mesh import EMISSIVE, Mesh, MeshBuilder, box_solid, scaled_mesh
+from trainer.synth.mesh import EMISSIVE, Mesh, MeshBuilder, box_solid, quads_mesh, scaled_mesh
 
 __all__ = [
     "build_building",
@@ -157,10 +157,9 @@ def build_hedge(length: float, depth: float, height: float, colour) -> Mesh:
 
 
 def build_ground_quads(quads: np.ndarray, colours: np.ndarray, height: float = 0.0) -> Mesh:
-    """Flat ground polygons (M, n, 2) (x, z) at y = −height, normals up, with colours (M, 3)."""
-    mb = MeshBuilder()
-    up = np.array([0.0, -1.0, 0.0])
-    for quad, colour in zip(quads, colours, strict=True):
-        pts = np.stack([quad[:, 0], np.full(len(quad), -height), quad[:, 1]], axis=1)
-        mb.decal(pts, up, colour, offset=0.0, inside=False)
-    return mb.build()
+    """Flat ground quads (M, 4, 2) (x, z) at y = −height, normals up, with colours (M, 3)."""
+    quads = np.asarray(quads, dtype=np.float64).reshape(-1, 4, 2)
+    m = len(quads)
+    vertices = np.zeros((m, 4, 3))
+    vertices[..., 0], vertices[..., 1], vertices[..., 2] = quads[..., 0], -height, quads[..., 1]
+    return quads_mesh(vertices, np.tile([0.0, -1.0, 0.0], (m, 1)), colours)

@@ -16,7 +16,7 @@ import numpy as np
 from mapping.geometry import rot_y
 from trainer.synth.cars import CarShape, build_car_mesh, sample_car_shape
 from trainer.synth.domains import DomainPreset
-from trainer.synth.mesh import Mesh, MeshBuilder
+from trainer.synth.mesh import Mesh, quads_mesh
 from trainer.synth.props import (
     build_building,
     build_ground_quads,
@@ -203,24 +203,27 @@ def _sample_lighting(rng: np.random.Generator, dom: DomainPreset) -> Lighting:
 
 
 class _Placer:
-    """Keeps the footprints placed so far and rejects overlapping ones."""
+    """Keeps the footprints placed so far (in a 16 m grid) and rejects overlapping ones."""
+
+    CELL = 16.0
 
     def __init__(self) -> None:
-        self.centres: list[np.ndarray] = []
-        self.radii: list[float] = []
-        self.polys: list[np.ndarray] = []
+        self.grid: dict[tuple[int, int], list[tuple[np.ndarray, float, np.ndarray]]] = {}
 
     def try_place(self, poly: np.ndarray, margin: float = 0.25) -> bool:
         centre = poly.mean(axis=0)
         radius = float(np.max(np.linalg.norm(poly - centre, axis=1)))
-        if self.centres:
-            dist = np.linalg.norm(np.array(self.centres) - centre, axis=1)
-            near = np.nonzero(dist < np.array(self.radii) + radius + margin)[0]
-            if any(footprints_overlap(poly, self.polys[i], margin) for i in near):
-                return False
-        self.centres.append(centre)
-        self.radii.append(radius)
-        self.polys.append(poly)
+        reach = radius + margin
+        lo = np.floor((centre - reach) / self.CELL).astype(int)
+        hi = np.floor((centre + reach) / self.CELL).astype(int)
+        cells = [(i, j) for i in range(lo[0], hi[0] + 1) for j in range(lo[1], hi[1] + 1)]
+        for cell in cells:
+            for other_centre, other_radius, other in self.grid.get(cell, ()):
+                gap = np.hypot(*(other_centre - centre)) - other_radius - reach
+                if gap < 0 and footprints_overlap(poly, other, margin):
+                    return False
+        for cell in cells:  # stored in every cell it reaches into
+            self.grid.setdefault(cell, []).append((centre, radius + margin, poly))
         return True
 
 
@@ -410,12 +413,28 @@ def _street_side(b: _Builder, side: int, s_lo: float, s_hi: float) -> None:
         s += plot
 
 
+def _stations(road: Road, s0: float, s1: float, fine: float = 4.0, coarse: float = 20.0):
+    """Arc lengths splitting [s0, s1] into ground strips: ``fine`` on curves, ``coarse`` on
+    straights (a strip is a flat quad, so curves need short ones)."""
+    out = [s0]
+    s = s0
+    while s < s1:
+        step = coarse
+        probe = np.linspace(s, min(s + coarse, s1), 6)
+        psi = road.heading(probe)
+        if np.ptp(psi) > 0.01:  # more than ~0.6° of turn over the coarse step
+            step = fine
+        s = min(s + step, s1)
+        out.append(s)
+    return np.array(out)
+
+
 def _markings(b: _Builder, s_lo: float, s_hi: float) -> None:
     """Lane markings and asphalt patches as flat quads on the road."""
     rng, road, dom = b.rng, b.road, b.dom
 
     def strip(s0, s1, d0, d1, key="mark"):
-        ss = np.linspace(s0, s1, max(2, int((s1 - s0) / 4) + 1))
+        ss = np.array([s0, s1]) if s1 - s0 <= 4.0 else _stations(road, s0, s1)
         a, c = road.point(ss, d0), road.point(ss, d1)
         for i in range(len(ss) - 1):
             b.ground_quads[key].append(np.array([a[i], a[i + 1], c[i + 1], c[i]]))
@@ -443,7 +462,7 @@ def _markings(b: _Builder, s_lo: float, s_hi: float) -> None:
 def _ground(b: _Builder, s_lo: float, s_hi: float) -> list[Mesh]:
     """The flat layers: verge, road, patches, markings, lots, sidewalks (raised), kerbs."""
     rng, road, dom = b.rng, b.road, b.dom
-    ss = np.arange(s_lo, s_hi + 4.0, 4.0)
+    ss = _stations(road, s_lo, s_hi)
 
     def band(d0: float, d1: float) -> np.ndarray:
         a, c = road.point(ss, d0), road.point(ss, d1)
@@ -470,22 +489,17 @@ def _ground(b: _Builder, s_lo: float, s_hi: float) -> list[Mesh]:
         layers.append(layer(band(k, k + side * w), dom.sidewalk_colour, SIDEWALK_HEIGHT, 0.05))
     # Kerb faces: vertical strips at the road edge, facing the road.
     kerb_meshes = []
+    psi = road.heading(0.5 * (ss[1:] + ss[:-1]))
     for side in (1, -1):
         a = road.point(ss, road.edge(side))
-        mb = MeshBuilder()
-        psi = road.heading(ss)
-        for i in range(len(ss) - 1):
-            normal = -side * np.array([np.cos(psi[i]), 0.0, -np.sin(psi[i])])
-            quad = np.array(
-                [
-                    [a[i, 0], 0.0, a[i, 1]],
-                    [a[i + 1, 0], 0.0, a[i + 1, 1]],
-                    [a[i + 1, 0], -SIDEWALK_HEIGHT, a[i + 1, 1]],
-                    [a[i, 0], -SIDEWALK_HEIGHT, a[i, 1]],
-                ]
-            )
-            mb.decal(quad, normal, dom.kerb_colour, offset=0.0, inside=False)
-        kerb_meshes.append(mb.build())
+        m = len(ss) - 1
+        quads = np.zeros((m, 4, 3))
+        quads[:, 0, [0, 2]], quads[:, 1, [0, 2]] = a[:-1], a[1:]
+        quads[:, 2, [0, 2]], quads[:, 3, [0, 2]] = a[1:], a[:-1]
+        quads[:, 2:, 1] = -SIDEWALK_HEIGHT
+        normals = -side * np.stack([np.cos(psi), np.zeros(m), -np.sin(psi)], axis=1)
+        colours = np.tile(np.asarray(dom.kerb_colour, float), (m, 1))
+        kerb_meshes.append(quads_mesh(quads, normals, colours))
     return layers + kerb_meshes
 
 

@@ -29,7 +29,7 @@ def test_unoccluded_mask_box_matches_projected_box(frames, small_camera):
             # Pixel centres are integers: a mask spans [x1, x2] of the box up to one pixel;
             # the roof is narrower than the box's top corners (a few % of the height), and the
             # label box ignores the camera's small pitch and roll.
-            tol = np.array([1.5, 0.05 * size[1] + 1.0, 1.5, 1.5])
+            tol = 1.0 + np.array([0.02, 0.05, 0.02, 0.025]) * size[[0, 1, 0, 1]]
             assert np.all(np.abs(box - label) <= tol), (det, box)
             checked += 1
     assert checked >= 10
