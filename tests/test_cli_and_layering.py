@@ -31,14 +31,20 @@ def test_every_command_module_exists():
         assert path.exists(), f"{name}: {path} missing"
 
 
+def _top(module: str) -> str:
+    return "service.client" if module == "service.client" else module.split(".")[0]
+
+
 def _imports(package: str) -> set[str]:
+    """Top-level names a package imports (``service.client`` counts as its own name)."""
     found = set()
-    for path in (ROOT / package).rglob("*.py"):
+    paths = [ROOT / package] if package.endswith(".py") else (ROOT / package).rglob("*.py")
+    for path in paths:
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.Import):
-                found |= {a.name.split(".")[0] for a in node.names}
+                found |= {_top(a.name) for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                found.add(node.module.split(".")[0])
+                found.add(_top(node.module))
     return found
 
 
@@ -47,7 +53,9 @@ def _imports(package: str) -> set[str]:
     [
         ("mapping", {"service", "trainer", "torch", "fastapi", "onnxruntime"}),
         ("service", {"torch", "trainer"}),
-        ("trainer", {"fastapi", "service"}),
+        # The trainer talks to the service only through its HTTP client.
+        ("trainer", {"fastapi", "service", "uvicorn"}),
+        ("service/client.py", {"fastapi", "torch", "uvicorn", "service", "onnxruntime"}),
     ],
 )
 def test_dependency_rule(package, forbidden):

@@ -1,0 +1,81 @@
+"""The self-training loop end to end, at smoke size, through the real HTTP service.
+
+Renders a tiny synthetic world, trains a one-epoch baseline, starts ``selfsup3d serve`` as a
+subprocess, streams the unlabeled sequences into it over HTTP, pulls the labeled datasets back,
+fine-tunes every variant, evaluates on held-out sequences and hot-swaps the proposed model in.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from trainer.experiment import make_config, run_experiment
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("experiment")
+    report = run_experiment(make_config("smoke", out, threads=2, workers=1))
+    return out, report
+
+
+def test_fine_tuned_model_changed_and_was_activated(smoke):
+    out, report = smoke
+    baseline, proposed = out / "models" / "baseline.onnx", out / "models" / "split0-proposed.onnx"
+    assert proposed.is_file() and _sha(proposed) != _sha(baseline)
+    service_model = report["service_model"]
+    assert service_model["active"] == service_model["uploaded"]["version"]
+    assert service_model["uploaded"]["sha256"] == _sha(proposed)
+
+
+def test_metrics_were_computed_on_held_out_frames(smoke):
+    out, report = smoke
+    cfg = report["config"]
+    split = report["splits"][0]
+    expected = cfg["eval_sequences"] * cfg["eval_frames"]
+    assert split["eval_frames"] == expected
+    for variant in ("baseline", "naive", "proposed", "proposed_sigma", "upper"):
+        assert split["results"][variant]["tables"]["n_frames"] == expected
+    # No held-out image was in any training set (pulled from the service or written locally).
+    held_out = {_sha(p) for p in (out / "split0" / "eval" / "image_2").iterdir()}
+    trained = {
+        _sha(p)
+        for folder in (out / "split0").glob("**/image_2")
+        if "eval" not in folder.parts
+        for p in folder.iterdir()
+    }
+    trained |= {_sha(p) for p in (out / "data" / "source" / "image_2").iterdir()}
+    assert trained and held_out and not held_out & trained
+
+
+def test_labels_were_pulled_from_the_service(smoke):
+    out, report = smoke
+    pulled = sorted((out / "split0" / "pulled").iterdir())
+    assert [p.name.split("-")[0] for p in pulled] == ["proposed", "proposed_sigma"]
+    manifest = json.loads((pulled[0] / "manifest.json").read_text())
+    assert manifest["revision"] >= 1 and len(manifest["frames"]) == report["config"]["train_frames"]
+    assert set(report["splits"][0]["label_quality"]) == {
+        "naive",
+        "proposed",
+        "proposed_sigma",
+        "upper",
+    }
+    # The ground truth scores perfectly against itself: the label-quality plumbing is honest.
+    upper = report["splits"][0]["label_quality"]["upper"]
+    assert upper["precision"] == 1.0 and upper["recall"] == 1.0
+
+
+def test_report_files(smoke):
+    out, _ = smoke
+    text = (out / "report.md").read_text()
+    assert "## Summary" in text and "upper bound" in text
+    assert (out / "metrics.png").stat().st_size > 1000
+    assert (out / "error_vs_depth.png").stat().st_size > 1000

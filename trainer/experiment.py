@@ -1,0 +1,424 @@
+"""The paper's experiment: self-training a monocular 3D detector with landmark-map labels.
+
+The loop, per split (a split = its own unlabeled target sequences and held-out target
+sequences, rendered with their own seeds — or given with ``data``):
+
+1. the baseline (trained on the labeled ``source`` set) is exported and served;
+2. the unlabeled target sequences are streamed into the service over HTTP, image + pose, one
+   session each (score-weighted fusion), and once more with the recorded detections as
+   fleet-side detections into sessions that fuse with the predicted σ;
+3. the trainer pulls each session's labeled dataset from the service and fine-tunes the
+   baseline on it mixed with the source set — and, as controls, on the network's own
+   single-frame detections (naive) and on the ground truth (upper bound);
+4. every model is exported and evaluated on the held-out target sequences; the proposed model
+   is uploaded to the service and activated (hot swap).
+
+The report (``report.md``, ``report.json``, PNG plots, a few frames with labels drawn) gives the
+paper's depth and viewpoint tables, the per-interval tables, detection AP and the quality of
+each label source against ground truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from mapping.detections import Detection
+from mapping.kitti import read_object_labels
+from service.client import Client
+from trainer.selftrain import (
+    PosedSequence,
+    label_quality,
+    load_sequences,
+    stream_sequence,
+    write_object_dataset,
+)
+from trainer.service_process import ServiceProcess
+
+__all__ = ["PRESETS", "ExperimentConfig", "run_experiment"]
+
+log = logging.getLogger("selfsup3d.experiment")
+
+VARIANTS = ("baseline", "naive", "proposed", "proposed_sigma", "upper")
+SHIPPED_BASELINE = Path(__file__).resolve().parent / "assets" / "baseline_tiny.pt"
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything the experiment does; the presets below fill it in."""
+
+    out: Path  # output folder (data, runs, service store, report)
+    preset: str = "quick"  # name of the preset this came from (recorded in the report)
+    data: Path | None = None  # None: render the synthetic world; else a folder laid out as below
+    splits: int = 2  # independent (train sequences, held-out sequences) splits
+    seed: int = 0  # seed of everything (rendering, training)
+    scale: float = 0.512  # synthetic images: KITTI's 1242×375 camera scaled by this
+    source_frames: int = 400  # labeled source images (mixed into every fine-tuning)
+    train_sequences: int = 2  # unlabeled target sequences per split (self-training)
+    train_frames: int = 80  # frames per unlabeled sequence
+    eval_sequences: int = 2  # held-out target sequences per split (evaluation only)
+    eval_frames: int = 60  # frames per held-out sequence
+    baseline: Path | None = None  # run dir / checkpoint of the baseline; None: shipped or trained
+    baseline_epochs: int = 12  # epochs if the baseline has to be trained here
+    finetune_epochs: int = 4  # fine-tuning epochs of every variant
+    finetune_epoch_size: int = 480  # images sampled per fine-tuning epoch
+    finetune_lr: float = 3e-4  # fine-tuning learning rate (Adam, cosine)
+    source_weight: float = 1.0  # sampling weight of the source set when mixing
+    label_weight: float = 1.0  # sampling weight of the pulled label sets (together)
+    detector_threshold: float = 0.3  # score threshold of the service's detector
+    naive_threshold: float = 0.6  # naive self-training keeps detections scoring ≥ this
+    eval_threshold: float = 0.5  # operating point of the evaluation tables
+    workers: int = 2  # rendering processes
+    threads: int = 2  # torch / onnxruntime threads
+    map_options: dict = field(default_factory=dict)  # extra MapConfig fields for the sessions
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+PRESETS: dict[str, dict] = {
+    # ≤ 15 minutes on a 2-core CPU from a fresh clone, starting from the shipped baseline.
+    "quick": {},
+    # For a bigger machine or a GPU: more data, longer fine-tuning, the baseline trained here.
+    "full": {
+        "source_frames": 4000,
+        "train_sequences": 8,
+        "train_frames": 200,
+        "eval_sequences": 4,
+        "eval_frames": 150,
+        "finetune_epochs": 12,
+        "finetune_epoch_size": 4000,
+        "baseline_epochs": 30,
+    },
+    # The test suite's smoke run: tiny sizes, a couple of minutes.
+    "smoke": {
+        "splits": 1,
+        "source_frames": 24,
+        "train_sequences": 1,
+        "train_frames": 16,
+        "eval_sequences": 1,
+        "eval_frames": 8,
+        "finetune_epochs": 1,
+        "finetune_epoch_size": 16,
+        "baseline_epochs": 1,
+        "scale": 0.25,
+    },
+}
+
+
+def make_config(preset: str, out: Path, **overrides) -> ExperimentConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"preset: unknown {preset!r}; expected one of {sorted(PRESETS)}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    return ExperimentConfig(out=Path(out), preset=preset, **values)
+
+
+class _Clock:
+    """Progress lines with elapsed time (the experiment is long; people watch it)."""
+
+    def __init__(self) -> None:
+        self.start = time.monotonic()
+
+    def __call__(self, message: str) -> None:
+        elapsed = time.monotonic() - self.start
+        print(f"[experiment {elapsed / 60:5.1f} min] {message}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+# ---------------------------------------------------------------------------------------------
+
+
+def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
+    """Renders the synthetic world in the layout :func:`_data_dirs` expects."""
+    from trainer.synth import kitti_camera
+    from trainer.synth.writers import write_dataset, write_sequences
+
+    camera = kitti_camera().scaled(cfg.scale)
+    if not (root / "source" / "manifest.json").is_file():
+        say(f"rendering {cfg.source_frames} labeled source images ({camera.width}×{camera.height})")
+        write_dataset(
+            root / "source",
+            "source",
+            cfg.source_frames,
+            cfg.seed,
+            camera,
+            workers=cfg.workers,
+            progress=True,
+        )
+    for s in range(cfg.splits):
+        for part, count, frames, offset in (
+            ("train", cfg.train_sequences, cfg.train_frames, 1000),
+            ("eval", cfg.eval_sequences, cfg.eval_frames, 2000),
+        ):
+            folder = root / f"split{s}" / f"target_{part}"
+            if (folder / "manifest.json").is_file():
+                continue
+            say(f"split {s}: rendering {count} target {part} sequences × {frames} frames")
+            write_sequences(
+                folder,
+                "target",
+                count,
+                frames,
+                cfg.seed + offset + 97 * s,
+                camera,
+                workers=cfg.workers,
+                progress=True,
+            )
+
+
+def _data_dirs(root: Path, split: int) -> tuple[Path, Path, Path]:
+    """(source object dir, target train sequences dir, target eval sequences dir)."""
+    source = root / "source"
+    train, held_out = (
+        root / f"split{split}" / "target_train",
+        root / f"split{split}" / "target_eval",
+    )
+    for path in (source, train, held_out):
+        if not path.is_dir():
+            raise ValueError(
+                f"{path}: missing; --data must hold source/ (KITTI object layout) and "
+                f"splitN/target_train/, splitN/target_eval/ (KITTI odometry layout)"
+            )
+    return source, train, held_out
+
+
+# ---------------------------------------------------------------------------------------------
+# Models
+# ---------------------------------------------------------------------------------------------
+
+
+def _train(
+    run: Path,
+    data: list[Path],
+    weights: list[float],
+    cfg: ExperimentConfig,
+    epochs: int,
+    init: Path | None,
+    epoch_size: int | None,
+    lr: float | None,
+) -> Path:
+    from trainer.cli import build_parser, train
+
+    argv = ["--data", ",".join(map(str, data)), "--weights", ",".join(f"{w:g}" for w in weights)]
+    argv += ["--out", str(run), "--epochs", str(epochs), "--seed", str(cfg.seed)]
+    argv += ["--threads", str(cfg.threads)]
+    if init is not None:
+        argv += ["--init", str(init)]
+    if epoch_size:
+        argv += ["--epoch-size", str(epoch_size)]
+    if lr:
+        argv += ["--lr", str(lr)]
+    if (run / "checkpoint.pt").is_file():
+        argv.append("--resume")
+    return train(build_parser().parse_args(argv))
+
+
+def _export(run: Path, path: Path) -> Path:
+    from trainer.cli_export import main as export_main
+
+    if export_main(["--run", str(run), "--out", str(path)]) != 0:
+        raise RuntimeError(f"export of {run} failed")
+    return path
+
+
+def _evaluate(model: Path, eval_dir: Path, cfg: ExperimentConfig) -> dict:
+    from trainer.cli_eval import load_predictor
+    from trainer.data import KittiObjectDataset
+    from trainer.engine import evaluate
+
+    predict, spec, _ = load_predictor(str(model), cfg.threads)
+    dataset = KittiObjectDataset(eval_dir, spec, train=False)
+    result = evaluate(predict, dataset, spec, cfg.eval_threshold)
+    out = result.as_dict()
+    out["tables"] = result.operating.as_dict()
+    out["pairs"] = {k: v.tolist() for k, v in result.pairs.items()}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------------
+
+
+def _read_label_dir(folder: Path, count: int) -> dict[int, list[Detection]]:
+    return {
+        k: read_object_labels(folder / "label_2" / f"{k:06d}.txt")
+        for k in range(count)
+        if (folder / "label_2" / f"{k:06d}.txt").is_file()
+    }
+
+
+def _label_sets(
+    client: Client, seqs: list[PosedSequence], split_dir: Path, cfg: ExperimentConfig, say: _Clock
+) -> tuple[dict[str, list[Path]], dict[str, list[dict]]]:
+    """Streams the sequences through the service; returns (training dirs, labels) per source."""
+    options = {"score_threshold": cfg.detector_threshold}
+    dirs: dict[str, list[Path]] = {k: [] for k in ("naive", "proposed", "proposed_sigma", "upper")}
+    labels: dict[str, list[dict]] = {k: [] for k in dirs}
+    for seq in seqs:
+        bar = tqdm(total=2 * len(seq), desc=f"stream seq {seq.name}", unit="frame", leave=False)
+        score_opts = {**options, "map": {**cfg.map_options, "weighting": "score"}}
+        sid, dets = stream_sequence(
+            client,
+            seq,
+            f"{split_dir.name}-{seq.name}-score",
+            score_opts,
+            on_frame=lambda _, bar=bar: bar.update(),
+        )
+        sigma_opts = {**options, "map": {**cfg.map_options, "weighting": "sigma"}}
+        sid_sigma, _ = stream_sequence(
+            client,
+            seq,
+            f"{split_dir.name}-{seq.name}-sigma",
+            sigma_opts,
+            detections=dets,
+            on_frame=lambda _, bar=bar: bar.update(),
+        )
+        bar.close()
+        for source, session in (("proposed", sid), ("proposed_sigma", sid_sigma)):
+            pulled = split_dir / "pulled" / f"{source}-{seq.name}"
+            if pulled.exists():
+                shutil.rmtree(pulled)
+            manifest = client.download_dataset(session, pulled)
+            say(
+                f"pulled {source} labels of seq {seq.name}: {len(manifest['frames'])} frames, "
+                f"map revision {manifest['revision']}"
+            )
+            dirs[source].append(pulled)
+            labels[source].append(_read_label_dir(pulled, len(seq)))
+        naive = {
+            k: [d for d in v if (d.score or 0) >= cfg.naive_threshold] for k, v in dets.items()
+        }
+        labels["naive"].append(naive)
+        if seq.ground_truth is not None:
+            labels["upper"].append(seq.ground_truth)
+    for source in ("naive", "upper"):
+        if len(labels[source]) == len(seqs):
+            dirs[source] = [
+                write_object_dataset(split_dir / f"labels_{source}", seqs, labels[source])
+            ]
+    return dirs, labels
+
+
+def run_experiment(cfg: ExperimentConfig) -> dict:
+    """Runs the whole study; writes the report into ``cfg.out``; returns the report dict."""
+    from trainer.report import write_report
+
+    say = _Clock()
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    root = cfg.data or (cfg.out / "data")
+    if cfg.data is None:
+        _render_data(cfg, root, say)
+    source_dir = _data_dirs(root, 0)[0]
+    runs = cfg.out / "runs"
+    if cfg.baseline is not None:
+        baseline = cfg.baseline
+    elif SHIPPED_BASELINE.is_file() and cfg.preset != "full":
+        baseline = SHIPPED_BASELINE
+        say(f"baseline: the shipped model {SHIPPED_BASELINE.name}")
+    else:
+        say(f"training the baseline on {source_dir} ({cfg.baseline_epochs} epochs)")
+        baseline = _train(
+            runs / "baseline", [source_dir], [1.0], cfg, cfg.baseline_epochs, None, None, None
+        )
+    models = cfg.out / "models"
+    baseline_onnx = _export(baseline, models / "baseline.onnx")
+    report: dict = {"config": cfg.as_dict(), "splits": []}
+    with ServiceProcess(cfg.out / "service", model=baseline_onnx) as svc:
+        client = Client(svc.url, api_key=svc.api_key)
+        say(f"service up at {svc.url}")
+        for s in range(cfg.splits):
+            _, train_dir, eval_dir = _data_dirs(root, s)
+            split_dir = cfg.out / f"split{s}"
+            seqs, held_out = load_sequences(train_dir), load_sequences(eval_dir)
+            if any(q.ground_truth is None for q in held_out):
+                raise ValueError(f"{eval_dir}: held-out sequences need ground_truth/ to evaluate")
+            eval_set = write_object_dataset(
+                split_dir / "eval", held_out, [q.ground_truth for q in held_out]
+            )
+            say(f"split {s}: streaming {len(seqs)} sequences into the service")
+            dirs, labels = _label_sets(client, seqs, split_dir, cfg, say)
+            quality = {}
+            if all(q.ground_truth is not None for q in seqs):
+                quality = {k: label_quality(seqs, v).as_dict() for k, v in labels.items() if v}
+            results = {"baseline": _evaluate(baseline_onnx, eval_set, cfg)}
+            say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
+            for variant in ("naive", "proposed", "proposed_sigma", "upper"):
+                if not dirs[variant]:
+                    continue
+                n = len(dirs[variant])
+                weights = [cfg.source_weight] + [cfg.label_weight / n] * n
+                say(f"split {s}: fine-tuning '{variant}' on {n} label set(s) + source")
+                run = _train(
+                    split_dir / "runs" / variant,
+                    [source_dir, *dirs[variant]],
+                    weights,
+                    cfg,
+                    cfg.finetune_epochs,
+                    baseline,
+                    cfg.finetune_epoch_size,
+                    cfg.finetune_lr,
+                )
+                onnx_path = _export(run, models / f"split{s}-{variant}.onnx")
+                results[variant] = _evaluate(onnx_path, eval_set, cfg)
+                say(
+                    f"split {s}: {variant}: AP {results[variant]['ap']:.3f}, "
+                    f"AbsRel {results[variant]['depth']['abs_rel']:.3f}, "
+                    f"MedErr {results[variant]['viewpoint']['med_err_deg']:.1f}°"
+                )
+            report["splits"].append(
+                {
+                    "split": s,
+                    "results": results,
+                    "label_quality": quality,
+                    "eval_frames": sum(len(q) for q in held_out),
+                }
+            )
+        proposed = models / "split0-proposed.onnx"
+        if proposed.is_file():
+            uploaded = client.upload_model(proposed, name="split0-proposed")
+            client.activate_model(uploaded["version"])
+            active = client.models().get("active")
+            report["service_model"] = {"uploaded": uploaded, "active": active}
+            say(f"activated the proposed model in the service: version {uploaded['version']}")
+    write_report(cfg.out, report, root)
+    say(f"report: {cfg.out / 'report.md'}")
+    return report
+
+
+def gap_closed(report: dict, metric: str) -> float:
+    """Mean over splits of (baseline − proposed) / (baseline − upper) for a lower-is-better metric."""
+    fractions = []
+    for split in report["splits"]:
+        r = split["results"]
+        if "upper" not in r or "proposed" not in r:
+            continue
+        key = ("depth", "abs_rel") if metric == "abs_rel" else ("viewpoint", "med_err_deg")
+        b, p, u = (r[v][key[0]][key[1]] for v in ("baseline", "proposed", "upper"))
+        if math.isfinite(b - u) and abs(b - u) > 1e-9:
+            fractions.append((b - p) / (b - u))
+    return sum(fractions) / len(fractions) if fractions else float("nan")
+
+
+def save_json(path: Path, data: dict) -> None:
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    path.write_text(json.dumps(clean(data), indent=1) + "\n", encoding="utf-8")

@@ -1,0 +1,263 @@
+"""The experiment's report: markdown tables, PNG plots and frames with their labels drawn."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mapping.drawing import draw_box_3d
+from mapping.kitti import read_object_labels
+
+__all__ = ["summary_table", "write_report"]
+
+NAMES = {
+    "baseline": "baseline (source only)",
+    "naive": "naive self-training",
+    "proposed": "proposed (map, score-weighted)",
+    "proposed_sigma": "proposed + uncertainty (σ-weighted)",
+    "upper": "upper bound (ground truth)",
+}
+
+
+def _f(value, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return f"{value:.{digits}f}"
+
+
+def _mean(report: dict, variant: str, key: tuple[str, str]) -> float:
+    values = [
+        s["results"][variant][key[0]][key[1]]
+        for s in report["splits"]
+        if variant in s["results"] and s["results"][variant][key[0]][key[1]] is not None
+    ]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _gap(report: dict, key: tuple[str, str], variant: str) -> float:
+    b, v, u = (_mean(report, x, key) for x in ("baseline", variant, "upper"))
+    return (b - v) / (b - u) if math.isfinite(b - u) and abs(b - u) > 1e-9 else float("nan")
+
+
+def summary_table(report: dict) -> str:
+    """Mean over splits of the headline figures, and the share of the gap each closes."""
+    lines = [
+        "| model | AP ↑ | δ<1.25 ↑ | AbsRel ↓ | RMSE ↓ | Acc_π/6 ↑ | MedErr (°) ↓ | "
+        "gap closed AbsRel | gap closed MedErr |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    present = [v for v in NAMES if any(v in s["results"] for s in report["splits"])]
+    for v in present:
+        ap = np.mean([s["results"][v]["ap"] for s in report["splits"] if v in s["results"]])
+        lines.append(
+            f"| {NAMES[v]} | {_f(ap)} | {_f(_mean(report, v, ('depth', 'delta_1.25')))} | "
+            f"{_f(_mean(report, v, ('depth', 'abs_rel')))} | "
+            f"{_f(_mean(report, v, ('depth', 'rmse')), 2)} | "
+            f"{_f(_mean(report, v, ('viewpoint', 'acc_pi_6')))} | "
+            f"{_f(_mean(report, v, ('viewpoint', 'med_err_deg')), 1)} | "
+            f"{_f(_gap(report, ('depth', 'abs_rel'), v), 2)} | "
+            f"{_f(_gap(report, ('viewpoint', 'med_err_deg'), v), 2)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _model_table(results: dict) -> str:
+    lines = [
+        "| model | AP | recall | precision | δ<1.25 | AbsRel | SqRel | RMSE | RMSElog | "
+        "Acc_π/4 | Acc_π/6 | MedErr (°) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for v, r in results.items():
+        d, vp = r["depth"], r["viewpoint"]
+        lines.append(
+            f"| {NAMES.get(v, v)} | {_f(r['ap'])} | {_f(r['recall'])} | {_f(r['precision'])} | "
+            f"{_f(d['delta_1.25'])} | {_f(d['abs_rel'])} | {_f(d['sq_rel'])} | "
+            f"{_f(d['rmse'], 2)} | {_f(d['rmse_log'])} | {_f(vp['acc_pi_4'])} | "
+            f"{_f(vp['acc_pi_6'])} | {_f(vp['med_err_deg'], 1)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _interval_table(results: dict) -> str:
+    intervals = [row["interval"] for row in next(iter(results.values()))["tables"]["per_interval"]]
+    head = "| model | " + " | ".join(f"{i} m AbsRel / MedErr°" for i in intervals) + " |"
+    lines = [head, "|---|" + "---:|" * len(intervals)]
+    for v, r in results.items():
+        cells = [
+            f"{_f(row['abs_rel'])} / {_f(row['med_err_deg'], 1)}"
+            for row in r["tables"]["per_interval"]
+        ]
+        lines.append(f"| {NAMES.get(v, v)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _quality_table(quality: dict) -> str:
+    lines = [
+        "| labels | frames | labels | recall | precision | static recall | moving recall | "
+        "δ<1.25 | AbsRel | RMSE | Acc_π/6 | MedErr (°) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for source, q in quality.items():
+        g = q.get("groups", {})
+        lines.append(
+            f"| {NAMES.get(source, source)} | {q['n_frames']} | {q['n_pred']} | "
+            f"{_f(q['recall'])} | {_f(q['precision'])} | "
+            f"{_f(g.get('static', {}).get('recall'))} | {_f(g.get('moving', {}).get('recall'))} | "
+            f"{_f(q['depth']['delta_1.25'])} | {_f(q['depth']['abs_rel'])} | "
+            f"{_f(q['depth']['rmse'], 2)} | {_f(q['viewpoint']['acc_pi_6'])} | "
+            f"{_f(q['viewpoint']['med_err_deg'], 1)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _plots(out: Path, report: dict) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    variants = [v for v in NAMES if v in report["splits"][0]["results"]]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for ax, (key, label) in zip(
+        axes,
+        [
+            (("depth", "abs_rel"), "AbsRel ↓"),
+            (("viewpoint", "med_err_deg"), "MedErr (°) ↓"),
+            (("ap", None), "AP ↑"),
+        ],
+        strict=True,
+    ):
+        width = 0.8 / max(len(report["splits"]), 1)
+        for s, split in enumerate(report["splits"]):
+            vals = [
+                split["results"][v][key[0]]
+                if key[1] is None
+                else split["results"][v][key[0]][key[1]]
+                for v in variants
+            ]
+            vals = [np.nan if x is None else x for x in vals]
+            ax.bar(np.arange(len(variants)) + s * width, vals, width, label=f"split {s}")
+        ax.set_xticks(np.arange(len(variants)) + width * (len(report["splits"]) - 1) / 2)
+        ax.set_xticklabels(variants, rotation=20)
+        ax.set_title(label)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "metrics.png", dpi=110)
+    plt.close(fig)
+    names.append("metrics.png")
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for v in variants:
+        rows = report["splits"][0]["results"][v]["tables"]["per_interval"]
+        x = np.arange(len(rows))
+        for ax, key in zip(axes, ("abs_rel", "med_err_deg"), strict=True):
+            ax.plot(x, [np.nan if r[key] is None else r[key] for r in rows], "o-", label=v)
+            ax.set_xticks(x)
+            ax.set_xticklabels([r["interval"] for r in rows])
+            ax.set_xlabel("ground-truth depth (m)")
+    axes[0].set_ylabel("AbsRel")
+    axes[1].set_ylabel("MedErr (°)")
+    axes[0].legend()
+    fig.suptitle("split 0: error per 10 m interval")
+    fig.tight_layout()
+    fig.savefig(out / "error_vs_depth.png", dpi=110)
+    plt.close(fig)
+    names.append("error_vs_depth.png")
+    return names
+
+
+def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
+    """Frames of split 0 with naive (orange), proposed (green) and true (white) boxes."""
+    from mapping.geometry import Camera
+    from mapping.kitti import read_projection
+
+    naive, proposed = split_dir / "labels_naive", sorted((split_dir / "pulled").glob("proposed-*"))
+    truth = split_dir / "labels_upper"
+    if not naive.is_dir() or not proposed or not truth.is_dir():
+        return []
+    stems = sorted(p.stem for p in (naive / "label_2").glob("00*.txt"))
+    picks = [stems[int(i)] for i in np.linspace(len(stems) * 0.2, len(stems) * 0.8, count)]
+    names = []
+    for stem in picks:
+        image_path = next((naive / "image_2").glob(f"{stem}.*"))
+        image = cv2.imread(str(image_path))
+        camera = Camera(
+            read_projection(naive / "calib" / f"{stem}.txt"), image.shape[1], image.shape[0]
+        )
+        frame = int(stem[2:])
+        panels = []
+        for title, labels, color in (
+            (
+                "ground truth",
+                read_object_labels(truth / "label_2" / f"{stem}.txt"),
+                (255, 255, 255),
+            ),
+            ("naive", read_object_labels(naive / "label_2" / f"{stem}.txt"), (0, 165, 255)),
+            (
+                "proposed",
+                read_object_labels(proposed[0] / "label_2" / f"{frame:06d}.txt"),
+                (60, 220, 60),
+            ),
+        ):
+            canvas = image.copy()
+            for det in labels:
+                if det.type == "Car":
+                    draw_box_3d(canvas, camera, det, color)
+            cv2.putText(
+                canvas,
+                f"{title} ({sum(d.type == 'Car' for d in labels)})",
+                (6, 16),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.5,
+                color,
+                1,
+                cv2.LINE_AA,
+            )
+            panels.append(canvas)
+        name = f"labels_{stem}.png"
+        cv2.imwrite(str(out / name), np.vstack(panels))
+        names.append(name)
+    return names
+
+
+def write_report(out: Path, report: dict, data_root: Path) -> None:
+    """Writes ``report.md``, ``report.json``, the plots and the label images into ``out``."""
+    from trainer.experiment import save_json
+
+    save_json(out / "report.json", report)
+    cfg = report["config"]
+    md = [
+        "# Self-training with landmark-map labels",
+        "",
+        f"Preset `{cfg['preset']}`, {len(report['splits'])} split(s), seed {cfg['seed']}; data: "
+        f"`{cfg['data'] or data_root}`. Every model is evaluated on held-out target sequences "
+        f"that no fine-tuning saw (moderate cars, 2D IoU ≥ 0.5; tables at score ≥ "
+        f"{cfg['eval_threshold']}).",
+        "",
+        "## Summary (mean over splits)",
+        "",
+        summary_table(report),
+        "Gap closed = (baseline − model) / (baseline − upper bound).",
+        "",
+    ]
+    for split in report["splits"]:
+        s = split["split"]
+        md += [f"## Split {s} ({split['eval_frames']} held-out frames)", "", "### Models", ""]
+        md += [_model_table(split["results"]), "### Per 10 m interval (AbsRel / MedErr°)", ""]
+        md += [_interval_table(split["results"])]
+        if split["label_quality"]:
+            md += ["### Label quality on the unlabeled sequences (vs. ground truth)", ""]
+            md += [_quality_table(split["label_quality"])]
+    if "service_model" in report:
+        md += [
+            f"The service's active model is now `{report['service_model']['active']}` "
+            "(the proposed model of split 0, uploaded and hot-swapped).",
+            "",
+        ]
+    images = _plots(out, report) + _label_images(out, out / "split0")
+    md += ["## Figures", ""] + [f"![{n}]({n})" for n in images] + [""]
+    (out / "report.md").write_text("\n".join(md), encoding="utf-8")
