@@ -167,6 +167,9 @@ def train(args: argparse.Namespace) -> Path:
         num_workers=config.data.num_workers,
         persistent_workers=config.data.num_workers > 0,
         worker_init_fn=_worker_init if config.data.num_workers > 0 else None,
+        # Not fork: a process that already ran onnxruntime or OpenMP (the experiment evaluates
+        # between fine-tunings) can deadlock a forked worker in its first torch call.
+        multiprocessing_context="forkserver" if config.data.num_workers > 0 else None,
         drop_last=len(sampler) >= optim.batch_size,
     )
     steps_per_epoch = max(1, len(loader))
