@@ -14,11 +14,13 @@ to the service and activated (hot swap).
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from pathlib import Path
 
 from service.client import Client, ServiceHTTPError
+from trainer.finetune import finetune, pull_sessions
 
 __all__ = ["main"]
 
@@ -43,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     key = args.api_key or os.environ.get("SELFSUP3D_API_KEY")
     if not key:
         print("selfsup3d finetune: no API key (--api-key or SELFSUP3D_API_KEY)", file=sys.stderr)
@@ -55,28 +58,18 @@ def main(argv: list[str]) -> int:
     out = Path(args.out)
     try:
         with Client(args.from_server, api_key=key) as client:
-            pulled = []
-            for sid in sessions:
-                folder = out / "pulled" / sid
-                manifest = client.download_dataset(sid, folder)
-                print(
-                    f"pulled session {sid}: {len(manifest['frames'])} frames at map revision "
-                    f"{manifest['revision']}",
-                    file=sys.stderr,
-                )
-                pulled.append(folder)
-            from trainer.cli import build_parser as train_parser
-            from trainer.cli import train
-
-            weights = [args.source_weight] * len(sources)
-            weights += [args.label_weight / len(pulled)] * len(pulled)
-            train_argv = ["--data", ",".join(map(str, [*sources, *pulled]))]
-            train_argv += ["--weights", ",".join(f"{w:g}" for w in weights)]
-            train_argv += ["--init", args.init, "--out", str(out), "--epochs", str(args.epochs)]
-            train_argv += ["--lr", str(args.lr)]
-            if args.epoch_size:
-                train_argv += ["--epoch-size", str(args.epoch_size)]
-            run = train(train_parser().parse_args(train_argv))
+            pulled = pull_sessions(client, sessions, out / "pulled")
+            run = finetune(
+                args.init,
+                sources,
+                pulled,
+                out,
+                args.epochs,
+                lr=args.lr,
+                epoch_size=args.epoch_size,
+                source_weight=args.source_weight,
+                label_weight=args.label_weight,
+            )
             if args.export:
                 from trainer.cli_export import main as export_main
 

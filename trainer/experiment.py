@@ -35,6 +35,7 @@ from tqdm import tqdm
 from mapping.detections import Detection
 from mapping.kitti import read_object_labels
 from service.client import Client
+from trainer.finetune import finetune, pull_sessions
 from trainer.selftrain import (
     PosedSequence,
     label_quality,
@@ -198,27 +199,11 @@ def _data_dirs(root: Path, split: int) -> tuple[Path, Path, Path]:
 # ---------------------------------------------------------------------------------------------
 
 
-def _train(
-    run: Path,
-    data: list[Path],
-    weights: list[float],
-    cfg: ExperimentConfig,
-    epochs: int,
-    init: Path | None,
-    epoch_size: int | None,
-    lr: float | None,
-) -> Path:
+def _train_baseline(run: Path, source: Path, cfg: ExperimentConfig) -> Path:
     from trainer.cli import build_parser, train
 
-    argv = ["--data", ",".join(map(str, data)), "--weights", ",".join(f"{w:g}" for w in weights)]
-    argv += ["--out", str(run), "--epochs", str(epochs), "--seed", str(cfg.seed)]
-    argv += ["--threads", str(cfg.threads)]
-    if init is not None:
-        argv += ["--init", str(init)]
-    if epoch_size:
-        argv += ["--epoch-size", str(epoch_size)]
-    if lr:
-        argv += ["--lr", str(lr)]
+    argv = ["--data", str(source), "--out", str(run), "--epochs", str(cfg.baseline_epochs)]
+    argv += ["--seed", str(cfg.seed), "--threads", str(cfg.threads)]
     if (run / "checkpoint.pt").is_file():
         argv.append("--resume")
     return train(build_parser().parse_args(argv))
@@ -288,13 +273,11 @@ def _label_sets(
         bar.close()
         for source, session in (("proposed", sid), ("proposed_sigma", sid_sigma)):
             pulled = split_dir / "pulled" / f"{source}-{seq.name}"
-            if pulled.exists():
-                shutil.rmtree(pulled)
-            manifest = client.download_dataset(session, pulled)
-            say(
-                f"pulled {source} labels of seq {seq.name}: {len(manifest['frames'])} frames, "
-                f"map revision {manifest['revision']}"
-            )
+            for stale in (pulled, split_dir / "pulled" / session):
+                if stale.exists():
+                    shutil.rmtree(stale)
+            pull_sessions(client, [session], split_dir / "pulled")[0].rename(pulled)
+            say(f"pulled the {source} labels of sequence {seq.name} from session {session}")
             dirs[source].append(pulled)
             labels[source].append(_read_label_dir(pulled, len(seq)))
         naive = {
@@ -329,9 +312,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         say(f"baseline: the shipped model {SHIPPED_BASELINE.name}")
     else:
         say(f"training the baseline on {source_dir} ({cfg.baseline_epochs} epochs)")
-        baseline = _train(
-            runs / "baseline", [source_dir], [1.0], cfg, cfg.baseline_epochs, None, None, None
-        )
+        baseline = _train_baseline(runs / "baseline", source_dir, cfg)
     models = cfg.out / "models"
     baseline_onnx = _export(baseline, models / "baseline.onnx")
     report: dict = {"config": cfg.as_dict(), "splits": []}
@@ -357,18 +338,19 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             for variant in ("naive", "proposed", "proposed_sigma", "upper"):
                 if not dirs[variant]:
                     continue
-                n = len(dirs[variant])
-                weights = [cfg.source_weight] + [cfg.label_weight / n] * n
-                say(f"split {s}: fine-tuning '{variant}' on {n} label set(s) + source")
-                run = _train(
-                    split_dir / "runs" / variant,
-                    [source_dir, *dirs[variant]],
-                    weights,
-                    cfg,
-                    cfg.finetune_epochs,
+                say(f"split {s}: fine-tuning '{variant}' on {len(dirs[variant])} label set(s)")
+                run = finetune(
                     baseline,
-                    cfg.finetune_epoch_size,
-                    cfg.finetune_lr,
+                    [source_dir],
+                    dirs[variant],
+                    split_dir / "runs" / variant,
+                    cfg.finetune_epochs,
+                    lr=cfg.finetune_lr,
+                    epoch_size=cfg.finetune_epoch_size,
+                    source_weight=cfg.source_weight,
+                    label_weight=cfg.label_weight,
+                    seed=cfg.seed,
+                    threads=cfg.threads,
                 )
                 onnx_path = _export(run, models / f"split{s}-{variant}.onnx")
                 results[variant] = _evaluate(onnx_path, eval_set, cfg)

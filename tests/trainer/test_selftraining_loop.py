@@ -79,3 +79,36 @@ def test_report_files(smoke):
     assert "## Summary" in text and "upper bound" in text
     assert (out / "metrics.png").stat().st_size > 1000
     assert (out / "error_vs_depth.png").stat().st_size > 1000
+
+
+def test_finetune_cli_pulls_from_a_live_service_and_activates(smoke, tmp_path, capsys):
+    from service.client import Client
+    from trainer.cli_finetune import main as finetune_main
+    from trainer.selftrain import load_sequences, stream_sequence
+    from trainer.service_process import ServiceProcess
+
+    out, _ = smoke
+    baseline_run = out / "runs" / "baseline"
+    seq = load_sequences(out / "data" / "split0" / "target_train")[0]
+    with ServiceProcess(tmp_path / "svc", model=out / "models" / "baseline.onnx") as svc:
+        client = Client(svc.url, api_key=svc.api_key)
+        # Fleet-side detections: the ground truth stands in for an on-board detector.
+        truth = {
+            k: [d.with_(score=0.9) for d in v if d.type == "Car"]
+            for k, v in seq.ground_truth.items()
+        }
+        sid, _ = stream_sequence(client, seq, "fleet", {}, detections=truth)
+        before = client.models()["active"]
+        argv = ["--from-server", svc.url, "--sessions", sid, "--init", str(baseline_run)]
+        argv += ["--source", str(out / "data" / "source"), "--out", str(tmp_path / "ft")]
+        argv += ["--epochs", "1", "--epoch-size", "8", "--export", str(tmp_path / "ft.onnx")]
+        assert finetune_main([*argv, "--api-key", "wrong"]) == 2
+        assert "401" in capsys.readouterr().err
+        assert finetune_main([*argv, "--api-key", svc.api_key, "--activate"]) == 0
+        after = client.models()["active"]
+        assert after != before and after == _sha(tmp_path / "ft.onnx")[:16]
+        assert (tmp_path / "ft" / "pulled" / sid / "manifest.json").is_file()
+        missing = [*argv, "--api-key", svc.api_key]
+        missing[missing.index(sid)] = "no-such-session"
+        assert finetune_main(missing) == 2
+        assert "404" in capsys.readouterr().err
