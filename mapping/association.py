@@ -40,6 +40,7 @@ __all__ = [
     "descriptor_similarity",
     "normalised_distances",
     "orb_descriptors",
+    "pointwise_normalised_distances",
 ]
 
 _INFEASIBLE = 1e6
@@ -128,6 +129,32 @@ def normalised_distances(
     along = np.einsum("nmi,ni->nm", delta, rays)
     perp_sq = np.clip(np.einsum("nmi,nmi->nm", delta, delta) - along**2, 0.0, None)
     return np.sqrt((along / gate_along[:, None]) ** 2 + perp_sq / gate_perp[:, None] ** 2)
+
+
+def pointwise_normalised_distances(
+    det_points: np.ndarray,
+    cam_centers: np.ndarray,
+    landmark_point: np.ndarray,
+    gate_along: np.ndarray,
+    gate_perp: np.ndarray,
+) -> np.ndarray:
+    """Ray-anisotropic distances of N observations (each with its own camera) to one point.
+
+    Args:
+        det_points: (N, 3) observed positions, world frame, metres.
+        cam_centers: (N, 3) camera-2 centre of each observation, world frame.
+        landmark_point: (3,) the landmark position.
+        gate_along, gate_perp: (N,) gates as in :func:`normalised_distances`.
+
+    Returns:
+        (N,) normalised distances (1 = edge of the gate).
+    """
+    rays = det_points - cam_centers
+    rays = rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-9)
+    delta = np.asarray(landmark_point, dtype=np.float64)[None, :] - det_points
+    along = np.einsum("ni,ni->n", delta, rays)
+    perp_sq = np.clip(np.einsum("ni,ni->n", delta, delta) - along**2, 0.0, None)
+    return np.sqrt((along / gate_along) ** 2 + perp_sq / gate_perp**2)
 
 
 def orb_descriptors(

@@ -111,7 +111,7 @@ class Landmark:
 
     # -------------------------------------------------------------- fusion
 
-    def _weights(self, obs: np.ndarray, config: MapConfig):
+    def weights(self, obs: np.ndarray, config: MapConfig):
         """Position information (weighted, unit) and rotation weights of ``obs`` rows."""
         c = config
         score = np.clip(obs[:, OBS["score"]], 1e-3, None)
@@ -142,7 +142,7 @@ class Landmark:
         c = config
         obs = self.obs
         n = len(obs)
-        info, info_unit, w_pos, w_rot = self._weights(obs, c)
+        info, info_unit, w_pos, w_rot = self.weights(obs, c)
         points = obs[:, OBS["loc"]]
         R_all = obs[:, OBS["R"]].reshape(n, 3, 3)
         frames = obs[:, OBS["frame"]]
@@ -201,7 +201,7 @@ class Landmark:
         nearest = frames[np.argmin(np.abs(frames - index))]
         local = np.abs(frames - nearest) <= c.moving_window
         obs = self.obs[local]
-        info, info_unit, _, w_rot = self._weights(obs, c)
+        info, info_unit, _, w_rot = self.weights(obs, c)
         fit = fusion.fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
         if fit is not None:
             location = fit.at(float(index))

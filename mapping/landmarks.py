@@ -61,10 +61,8 @@ class MapConfig:
     """Settings of the landmark map (JSON round-trip via :meth:`as_dict` / :meth:`from_dict`)."""
 
     score_threshold: float = 0.3  # detections scoring below are ignored by the map
-    frame_window: int = (
-        15  # a static landmark is labelled within this many frames of an observation
-    )
-    extrapolate_frames: int = 3  # ... but before its first / after its last only this many
+    frame_window: int = 15  # static: labelled between agreeing observations this close each side
+    extrapolate_frames: int = 3  # ... or this close to one on one side only
     static_drift_abs: float = 0.5  # metres: the motion still compatible with the observations
     static_drift_rel: float = 0.03  # (|v| + 2σ_v) × gap may not exceed abs + rel × depth
     weighting: str = "score"  # "score" or "sigma": fusion weights (sigma falls back to score)
@@ -273,21 +271,21 @@ class LandmarkMap:
             if lm.n_inliers < c.min_observations:
                 continue
             gap = lm.gap_to(index)
-            if lm.status == "moving":
-                if c.moving_policy == "drop" or gap > c.moving_max_gap or not lm.spans(index):
+            settled = lm.status != "moving" and self._motion_ruled_out(lm, index, gap)
+            if settled:
+                if not self._static_support(lm, index, gap):
+                    continue
+                location, R = lm.location, lm.R
+            else:
+                # Moving, or motion not ruled out: only where observations support it.
+                if c.moving_policy == "drop" and lm.status == "moving":
+                    continue
+                if gap > c.moving_max_gap or not lm.spans(index):
                     continue
                 pose = lm.moving_pose(index, c)
                 if pose is None:
                     continue
                 location, R = pose
-            else:
-                limit = c.frame_window if lm.spans(index) else c.extrapolate_frames
-                if gap > limit or not self._locally_consistent(lm, index):
-                    continue
-                drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
-                if gap > 0 and lm.speed_bound * gap > drift:
-                    continue  # motion not ruled out well enough to label unobserved frames
-                location, R = lm.location, lm.R
             candidates.append((lm, location, R, gap))
         if not candidates:
             return []
@@ -529,26 +527,56 @@ class LandmarkMap:
             cost[:, differs] = np.minimum(cost[:, differs], alt)
         return assoc.assign(cost, c.max_cost)
 
-    def _locally_consistent(self, lm: Landmark, index: int) -> bool:
-        """Whether the observations nearest in time to ``index`` agree with the fused position.
+    def _motion_ruled_out(self, lm: Landmark, index: int, gap: int) -> bool:
+        """Whether the static pose of ``lm`` may label frame ``index``.
 
-        The median normalised distance (association gates) of the up to 3 observations nearest
-        in time must be inside the gate: a moving car the motion test has not (yet) caught is
-        then not labelled where it no longer is.
+        The fused position stands for the object at the observations' mean frame ``t̄``. It
+        may label frame ``index`` only when the motion the observations still allow over
+        ``max(gap, |index − t̄|)`` frames — ``speed_bound`` (|v| + 2σ of the
+        constant-velocity fit) times that — stays within ``static_drift_abs +
+        static_drift_rel · depth``. Otherwise the landmark is labelled like a moving one
+        (local motion fit, only next to its observations) whatever its status.
         """
+        c = self.config
+        t_mean = float(np.mean(lm.obs[:, OBS["frame"]]))
+        horizon = max(float(gap), abs(index - t_mean))
+        drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
+        return lm.speed_bound * horizon <= drift
+
+    def _static_support(self, lm: Landmark, index: int, gap: int) -> bool:
+        """Whether observations support labelling static landmark ``lm`` at its fused pose.
+
+        An observation "agrees" when the fused position would keep it as an inlier: its
+        normalised residual (the fusion's ray-anisotropic noise model, see
+        :mod:`mapping.fusion`) is at most ``outlier_threshold``. Then:
+
+        * an observed frame (``gap == 0``) needs its own observation to agree;
+        * an unobserved frame needs agreeing observations on BOTH sides within
+          ``frame_window`` frames (the object was there before and after: interpolation),
+          or on one side within ``extrapolate_frames`` frames;
+
+        Agreement is judged on the observations nearest in time, not on the landmark as a
+        whole: a car that waited at a light and drove off, or two cars that stopped at the same
+        place minutes apart, are labelled only where (and next to where) they were seen.
+        """
+        c = self.config
         obs = lm.obs
-        near = np.argsort(np.abs(obs[:, OBS["frame"]] - index), kind="stable")[:3]
+        frames = obs[:, OBS["frame"]]
+        near = np.abs(frames - index) <= max(c.frame_window, c.extrapolate_frames)
         rows = obs[near]
-        gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
-        cam = rows[:, OBS["cam"]]
-        d = [
-            assoc.normalised_distances(
-                rows[i : i + 1, OBS["loc"]], cam[i], lm.location[None], gate_a[i : i + 1],
-                gate_p[i : i + 1],
-            )[0, 0]
-            for i in range(len(rows))
-        ]  # fmt: skip
-        return float(np.median(d)) <= 1.0
+        _, info_unit, _, _ = lm.weights(rows, c)
+        r = rows[:, OBS["loc"]] - lm.location
+        residual = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
+        agree = rows[residual <= c.outlier_threshold, OBS["frame"]]
+        if gap == 0:
+            return bool(np.any(agree == index))
+        before = index - agree[agree < index]
+        after = agree[agree > index] - index
+        b = float(before.min()) if before.size else math.inf
+        a = float(after.min()) if after.size else math.inf
+        if b <= c.frame_window and a <= c.frame_window:
+            return True
+        return min(a, b) <= c.extrapolate_frames
 
     def _hypothesis_cost(self, T, det_boxes, rows, cam_world, poses, dims, sim) -> np.ndarray:
         """(N, M) association costs of detections vs landmarks at the given (loc, R) poses."""

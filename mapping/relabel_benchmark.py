@@ -5,8 +5,11 @@ ground truth of every frame; its detections are (a) kept as single-frame self-an
 high and at a low score threshold and (b) fed through the :class:`~mapping.landmarks.LandmarkMap`,
 whose reprojected labels are (c) the relabel output. All three are evaluated against the same
 ground truth with :mod:`mapping.metrics` (moderate cars, 2D IoU ≥ 0.5), overall and for
-static / moving cars separately (the other group is then treated as an ignored class: it
-neither rewards nor penalises). A ground-truth track is moving when its world-frame position
+static / moving cars separately: the other group's ground truth is then an ignored class (it
+neither rewards nor penalises), and each false positive is charged to exactly one group — the
+group of the car it overlaps most (IoU ≥ 0.1), or the static group when it overlaps no car
+(see :func:`fp_group`). Group precisions are therefore TP_g / (TP_g + FP_g) with the FP_g
+summing to the overall FP count. A ground-truth track is moving when its world-frame position
 strays more than ``moving_spread`` metres from its median. Association purity is measured on
 the detections (landmark id vs ground-truth track id of the car each simulated detection came
 from) and on the labels matched to ground truth.
@@ -21,6 +24,7 @@ import csv
 import json
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +32,7 @@ import numpy as np
 
 from mapping import metrics
 from mapping.detections import Detection
-from mapping.geometry import Camera, transform_points
+from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.landmarks import LandmarkMap, MapConfig
 from mapping.simulate import NoiseModel, SimulatedDetector
@@ -37,6 +41,7 @@ __all__ = ["SequenceResult", "main", "run_sequence"]
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_tracking"
 METHODS = ("single@high", "single@low", "relabel")
+FP_ATTRIBUTION_IOU = 0.1  # a false positive overlapping a car this much is charged to its group
 
 
 @dataclass
@@ -123,17 +128,43 @@ def run_sequence(
     )
 
 
+def fp_group(pred: Detection, gts: Sequence[Detection], moving: set[int]) -> str:
+    """The group ("static" or "moving") a false-positive label is charged to.
+
+    A label that matches nothing is charged to the ground-truth car it overlaps most (2D IoU
+    ≥ ``FP_ATTRIBUTION_IOU``, any car, counted or not): a mislocalised label of a moving car
+    is a moving-car error. A label that overlaps no car (a hallucination) is charged to the
+    static group, the conservative choice for the static-car target (the map would keep a
+    hallucinated object as a static landmark).
+    """
+    cars = [g for g in gts if g.type == "Car"]
+    if cars:
+        iou = iou_2d(np.array([pred.bbox], dtype=np.float64), np.array([g.bbox for g in cars]))[0]
+        k = int(np.argmax(iou))
+        if iou[k] >= FP_ATTRIBUTION_IOU:
+            return "moving" if cars[k].track_id in moving else "static"
+    return "static"
+
+
 def _split(frames, moving: set[int], keep_moving: bool):
-    """Ground truth of the other group turned into an ignored class."""
+    """One group's view of the frames.
+
+    Ground truth of the other group becomes an ignored class (a label matching it neither
+    rewards nor penalises), and false positives charged to the other group
+    (:func:`fp_group`) are dropped, so every false positive counts in exactly one group.
+    """
     out = []
+    want = "moving" if keep_moving else "static"
     for preds, gts in frames:
+        match = metrics.match_frame(preds, gts)
+        other_fp = {i for i in match.false_positives if fp_group(preds[i], gts, moving) != want}
         new = []
         for g in gts:
             is_moving = g.type == "Car" and g.track_id in moving
             if g.type == "Car" and is_moving != keep_moving:
                 g = g.with_(type="Car-other-group")
             new.append(g)
-        out.append((preds, new))
+        out.append(([p for i, p in enumerate(preds) if i not in other_fp], new))
     return out
 
 

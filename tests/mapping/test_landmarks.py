@@ -97,9 +97,13 @@ def test_gap_reassociates_and_labels_missed_frames(kitti_camera):
     assert len(labels) == 1  # a label where the detector saw nothing
     truth = observe(kitti_camera, ego_pose(15), car)[0]
     np.testing.assert_allclose(labels[0].location, truth.location, atol=1e-6)
-    # Extrapolation beyond the observed range is limited to a few frames.
+    # Beyond the observed range: not here, because the motion 18 observations at ~26 m still
+    # allow over the ≥ 16 frames to their mean frame is not ruled out (static_drift_*).
     for k in range(30, 40):
         m.add_frame(k, ego_pose(k), [])
+    assert m.labels_for_frame(29) and not m.labels_for_frame(31) and not m.labels_for_frame(39)
+    # With a looser drift allowance the same landmark extrapolates a few frames, no further.
+    m.config.static_drift_abs = 5.0
     assert m.labels_for_frame(31) and not m.labels_for_frame(39)
 
 
