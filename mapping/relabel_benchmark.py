@@ -35,7 +35,7 @@ from mapping.detections import Detection
 from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.landmarks import LandmarkMap, MapConfig
-from mapping.simulate import NoiseModel, SimulatedDetector
+from mapping.simulate import HARSH, NoiseModel, SimulatedDetector
 
 __all__ = ["SequenceResult", "main", "run_sequence"]
 
@@ -246,6 +246,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
     parser.add_argument("--low", type=float, default=0.3, help="single-frame low threshold")
     parser.add_argument("--config", type=Path, help="MapConfig JSON (defaults otherwise)")
+    parser.add_argument(
+        "--noise",
+        choices=("default", "harsh"),
+        default="default",
+        help="simulated detector noise: the documented default or mapping.simulate.HARSH",
+    )
     args = parser.parse_args(argv)
     try:
         names = _parse_sequences(args.sequences)
@@ -261,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
                     name,
                     args.seed,
                     config,
-                    NoiseModel(),
+                    HARSH if args.noise == "harsh" else NoiseModel(),
                     args.high,
                     args.low,
                     sizes.get(name, (1242, 375)),

@@ -29,8 +29,12 @@ front/back confusion). ``rotation_y`` follows from the noisy alpha and location.
 corners get Gaussian noise of ``bbox_rel`` × box size.
 
 **False positives.** A Poisson number (mean ``fp_rate``) per frame, placed uniformly in the
-image at 5–60 m on the ground with car-like dimensions, independently each frame; their scores
-are Beta(2, 5)-distributed (mostly low, sometimes high).
+image at 5–60 m on the ground with car-like dimensions; their scores are Beta(2, 5)-distributed
+(mostly low, sometimes high). With ``fp_repeat`` > 0 each false positive comes back in the next
+frame with that probability, at the same camera-frame place (jittered by ``bbox_rel``) and
+score ±0.05: a detector artefact tied to the image (a reflection, a poster, a shadow) that
+repeats for a geometric number of frames and that, seen from the moving camera, is not static
+in the world.
 
 **Scores correlate with quality.** ``score = sigmoid(score_bias − score_depth · |ε_frame| /
 σ_ε − score_flip · flipped − score_occ · o − score_dist · z / 50 + N(0, score_noise²))``: well
@@ -53,7 +57,7 @@ import numpy as np
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_corners, project_boxes, wrap_angle
 
-__all__ = ["NoiseModel", "SimulatedDetector"]
+__all__ = ["HARSH", "NoiseModel", "SimulatedDetector"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,7 @@ class NoiseModel:
     dims_rel: float = 0.06  # σ of log dimension noise
     bbox_rel: float = 0.03  # σ of 2D box corner noise, fraction of box size
     fp_rate: float = 0.3  # mean false positives per frame
+    fp_repeat: float = 0.0  # probability that a false positive repeats in the next frame
     score_bias: float = 2.2  # score logit of a perfect, near, unoccluded detection
     score_depth: float = 0.6  # logit penalty per σ of depth error
     score_flip: float = 1.0  # logit penalty of a flipped alpha
@@ -85,6 +90,19 @@ class NoiseModel:
     score_noise: float = 0.6  # σ of logit noise
     predict_sigma: bool = True  # emit sigma_depth / sigma_alpha
     sigma_noise: float = 0.3  # σ of the log-normal factor on the emitted σ's
+
+
+# A harsher setting for robustness checks: 3× the false positives, most of them repeating in
+# place for a few frames, 2.5× the flips, 1.5× the depth noise and noisier scores.
+HARSH = NoiseModel(
+    fp_rate=1.0,
+    fp_repeat=0.6,
+    p_flip=0.2,
+    depth_rel_abs=0.0375,
+    depth_rel_per_m=0.0024,
+    track_bias=0.0225,
+    score_noise=1.0,
+)
 
 
 @dataclass
@@ -104,6 +122,7 @@ class SimulatedDetector:
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
         self._bias: dict[int, float] = {}
+        self._repeating: list[Detection] = []
 
     def detect(self, ground_truth: Sequence[Detection]) -> list[Detection]:
         """Simulated detections (type "Car", with score) for one frame's ground truth."""
@@ -181,6 +200,15 @@ class SimulatedDetector:
     def _false_positives(self) -> list[Detection]:
         n, rng, cam = self.noise, self._rng, self.camera
         out = []
+        for d in self._repeating:
+            if rng.random() < n.fp_repeat:
+                x1, y1, x2, y2 = d.bbox
+                jitter = rng.normal(0.0, n.bbox_rel, 4) * np.array([x2 - x1, y2 - y1] * 2)
+                box = np.array(d.bbox) + jitter
+                box[[0, 2]] = np.clip(np.sort(box[[0, 2]]), 0, cam.width - 1)
+                box[[1, 3]] = np.clip(np.sort(box[[1, 3]]), 0, cam.height - 1)
+                score = float(np.clip((d.score or 0.0) + rng.uniform(-0.05, 0.05), 0.0, 1.0))
+                out.append(d.with_(bbox=tuple(float(v) for v in box), score=score))
         for _ in range(rng.poisson(n.fp_rate)):
             z = float(rng.uniform(5.0, 60.0))
             u = float(rng.uniform(0.1, 0.9) * cam.width)
@@ -210,4 +238,5 @@ class SimulatedDetector:
                     extra={"gt_track_id": None},
                 )
             )
+        self._repeating = out if n.fp_repeat > 0 else []
         return out

@@ -1,4 +1,4 @@
-"""Association cues: spatial hash, ray-anisotropic gate, ORB similarity, cost and assignment."""
+"""Association cues (spatial hash, ray-anisotropic gate, ORB, cost, assignment) and purity."""
 
 from __future__ import annotations
 
@@ -7,6 +7,10 @@ import numpy as np
 import pytest
 
 from mapping import association as assoc
+from mapping import metrics
+from mapping.landmarks import MapConfig
+from mapping.relabel_benchmark import run_sequence
+from mapping.simulate import HARSH, NoiseModel
 
 
 def test_spatial_hash_query_is_superset_of_ball(rng):
@@ -96,3 +100,26 @@ def test_orb_empty_and_tiny_crops():
     assert np.isnan(
         assoc.descriptor_similarity(np.zeros((0, 32), np.uint8), np.ones((3, 32), np.uint8))
     )
+
+
+@pytest.mark.parametrize(
+    ("noise", "seeds", "min_purity"),
+    [(NoiseModel(), (0, 1, 2), 0.97), (HARSH, (0,), 0.93)],
+    ids=["default-noise", "harsh-noise"],
+)
+def test_association_purity_on_real_sequence_0000(kitti_tracking_dir, noise, seeds, min_purity):
+    """Landmarks vs ground-truth tracks on real poses/labels with the simulated detector.
+
+    Purity: each landmark's detections come from one car; completeness (purity with the roles
+    swapped): each car's detections went to one landmark (re-association, no duplicates).
+    Measured 1.0 / 1.0 for seeds 0–3 at default noise and ≥ 0.97 with HARSH (seed 0–3);
+    the thresholds leave margin for other seeds.
+    """
+    for seed in seeds:
+        r = run_sequence(kitti_tracking_dir, "0000", seed, MapConfig(), noise, 0.7, 0.3)
+        pairs = r.observation_pairs
+        assert len(pairs) > 100
+        purity = metrics.association_purity(pairs)
+        completeness = metrics.association_purity([(t, lm) for lm, t in pairs])
+        assert purity >= min_purity, (seed, purity)
+        assert completeness >= min_purity - 0.02, (seed, completeness)
