@@ -17,10 +17,15 @@ Semantics:
 * ``revision`` advances by one on every ``add_frame`` that changes the map. Labels carry the
   revision they were computed at and their landmark id (``Detection.track_id``).
 * A landmark is labelled in a frame only when it has at least ``min_observations`` inlier
-  observations, is within ``frame_window`` frames of one of them, is visible there (see
-  :mod:`mapping.reprojection`) and is not hidden behind nearer landmarks.
+  observations, is visible there (see :mod:`mapping.reprojection`), is not hidden behind
+  nearer landmarks, and its observations support it there: at its static fused pose only when
+  motion is ruled out (the |v| + 2σ bound of its constant-velocity fit, times the frames
+  between the label and the observations' mean frame, within ``static_drift_*``) and
+  observations that agree with that pose lie within ``frame_window`` frames on both sides (or
+  ``extrapolate_frames`` on one side); otherwise like a moving object (below).
 * Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
-  ``moving_policy="track"`` they are labelled only in frames within ``moving_max_gap`` of one of
+  ``moving_policy="track"`` they — and landmarks whose motion is neither detected nor ruled
+  out — are labelled only in frames within ``moving_max_gap`` of one of
   their observations, at the position of a local constant-velocity fit (the ``moving_window``
   observed frames either side), with their heading from the same local observations and their
   dimensions from all of them; with ``"drop"`` they are not labelled at all.
