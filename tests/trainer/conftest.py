@@ -12,6 +12,9 @@ from mapping.detections import Detection
 from mapping.geometry import Camera, alpha_from_rotation_y, box_corners, project_boxes
 from trainer.config import TrainConfig, get_config
 
+# One thread: multi-threaded OpenMP degrades badly when the CI machine is oversubscribed.
+torch.set_num_threads(1)
+
 
 def small_config(**model) -> TrainConfig:
     """The tiny preset at 256×96 input (fast), with overrides of ModelConfig fields."""
