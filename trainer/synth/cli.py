@@ -17,7 +17,7 @@ from pathlib import Path
 
 import cv2
 
-from trainer.synth.domains import DOMAINS
+from trainer.synth.domains import DOMAINS, get_domain
 from trainer.synth.preview import contact_sheet
 from trainer.synth.scenes import kitti_camera
 from trainer.synth.writers import write_dataset, write_sequences
@@ -42,12 +42,25 @@ def _positive(name: str):
     return parse
 
 
+def _domain(text: str) -> str:
+    try:
+        get_domain(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="selfsup3d synth", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(p: argparse.ArgumentParser, out_help: str) -> None:
-        p.add_argument("--domain", choices=sorted(DOMAINS), default="source", help="preset")
+        p.add_argument(
+            "--domain",
+            type=_domain,
+            default="source",
+            help=f"preset: {', '.join(sorted(DOMAINS))}, or NAME@T = T of the way from source",
+        )
         p.add_argument("--out", required=True, type=Path, help=out_help)
         p.add_argument("--seed", type=int, default=0, help="seed (same seed → same bytes)")
         p.add_argument("--width", type=_positive("--width"), help="image width (default 1242)")

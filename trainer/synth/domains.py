@@ -6,17 +6,19 @@ The geometry of cars (sizes, shapes) is the same in every domain, so the task st
 the presets differ mostly in appearance, which is what a domain gap between two cities or two
 seasons looks like. Colours are BGR (OpenCV order), 0..255.
 
-Tuning the gap: ``source`` vs ``target`` differ in every appearance field below. To narrow the
-gap, move ``target``'s palettes and lighting towards ``source``'s (or set ``car_palette`` and
-``car_palette_weights`` equal); to widen it, push lighting (``sun_elevation_deg``, ``ambient``,
-``exposure``), ``haze_distance_m`` and the road/facade colours further apart.
+Tuning the gap: ``source`` vs ``target`` differ in every appearance field below. The quickest
+knob is a blend: ``get_domain("target@0.6")`` is the preset 60 % of the way from ``source`` to
+``target`` (:func:`interpolate_domains`; every number, range and colour interpolated), so the
+gap narrows continuously as the fraction goes to 0. For finer control, move single fields of
+``TARGET`` towards ``SOURCE`` (palettes and lighting matter most) or further away.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+import re
+from dataclasses import asdict, dataclass, field, fields, replace
 
-__all__ = ["DOMAINS", "DomainPreset", "get_domain"]
+__all__ = ["DOMAINS", "DomainPreset", "get_domain", "interpolate_domains"]
 
 Colour = tuple[int, int, int]
 Range = tuple[float, float]
@@ -188,10 +190,54 @@ HELDOUT = DomainPreset(
 DOMAINS: dict[str, DomainPreset] = {d.name: d for d in (SOURCE, TARGET, HELDOUT)}
 
 
+_CHOICES = ("lanes_per_direction",)  # fields that are sets of discrete choices
+
+
+def _lerp(a, b, t: float):
+    """Interpolates numbers, and tuples element-wise (cycling the shorter one)."""
+    if isinstance(a, tuple):
+        n = max(len(a), len(b))
+        return tuple(_lerp(a[i % len(a)], b[i % len(b)], t) for i in range(n))
+    value = (1.0 - t) * a + t * b
+    return round(value) if isinstance(a, int) and isinstance(b, int) else float(value)
+
+
+def interpolate_domains(a: DomainPreset, b: DomainPreset, t: float) -> DomainPreset:
+    """The preset a fraction ``t`` ∈ [0, 1] of the way from ``a`` to ``b``.
+
+    Numbers and ranges interpolate linearly; colours interpolate channel-wise; palettes pair
+    their entries in order (the shorter one cycled) and interpolate them and their weights;
+    sets of discrete choices (lanes per direction) come from the nearer preset.
+    """
+    if not 0.0 <= t <= 1.0:
+        raise ValueError(f"blend fraction: expected 0 ≤ t ≤ 1, got {t}")
+    if t in (0.0, 1.0):
+        return a if t == 0.0 else b
+    changes = {}
+    for f in fields(DomainPreset):
+        if f.name in ("name", "extra"):
+            continue
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        changes[f.name] = (va if t < 0.5 else vb) if f.name in _CHOICES else _lerp(va, vb, t)
+    return replace(a, name=f"{b.name}@{t:g}", extra={"blend": [a.name, b.name, t]}, **changes)
+
+
+_BLEND = re.compile(r"^(?P<name>[a-z_]+)@(?P<t>[0-9]*\.?[0-9]+)$")
+
+
 def get_domain(domain: DomainPreset | str) -> DomainPreset:
-    """The preset named ``domain`` (or ``domain`` itself); unknown names raise ValueError."""
+    """The preset named ``domain`` (or ``domain`` itself).
+
+    ``"NAME@T"`` is the blend a fraction T of the way from ``source`` to preset NAME
+    (``"target@0.5"``). Unknown names and fractions outside [0, 1] raise ValueError.
+    """
     if isinstance(domain, DomainPreset):
         return domain
+    match = _BLEND.match(domain)
+    if match and match["name"] in DOMAINS:
+        return interpolate_domains(SOURCE, DOMAINS[match["name"]], float(match["t"]))
     if domain not in DOMAINS:
-        raise ValueError(f"unknown domain {domain!r}; expected one of {sorted(DOMAINS)}")
+        raise ValueError(
+            f"unknown domain {domain!r}; expected one of {sorted(DOMAINS)} or NAME@T (0 ≤ T ≤ 1)"
+        )
     return DOMAINS[domain]

@@ -17,6 +17,7 @@ worker processes.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
@@ -117,7 +118,9 @@ def _run(fn, tasks: list, workers: int, progress: bool, desc: str, unit: str) ->
                 yield fn(task)
                 bar.update(1)
         else:
-            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
+            # "spawn": forking a parent whose OpenCV thread pool is running can deadlock.
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(workers, context, initializer=_init_worker) as pool:
                 for result in pool.map(fn, tasks, chunksize=1):
                     yield result
                     bar.update(1)

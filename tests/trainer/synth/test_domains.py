@@ -51,3 +51,21 @@ def test_world_is_deterministic_and_cars_do_not_overlap():
                 assert not footprints_overlap(polys[i], polys[j]), (static[i].kind, static[j].kind)
     kinds = {t.kind for t in a.things}
     assert {"car", "building", "tree"} <= kinds
+
+
+def test_blends_interpolate_between_presets():
+    source, target = get_domain("source"), get_domain("target")
+    half = get_domain("target@0.5")
+    assert half.name == "target@0.5"
+    assert get_domain("target@1") is target and get_domain("target@0.0") is source
+    for a, b, m in zip(source.road_colour, target.road_colour, half.road_colour, strict=True):
+        assert abs(m - (a + b) / 2) <= 0.5
+    assert half.exposure == pytest.approx(
+        tuple((a + b) / 2 for a, b in zip(source.exposure, target.exposure, strict=True))
+    )
+    assert half.lanes_per_direction == target.lanes_per_direction
+    with pytest.raises(ValueError, match="0 ≤ t ≤ 1"):
+        get_domain("target@1.5")
+    # A blend renders like any preset.
+    world = generate_world(np.random.default_rng(0), half, 0.0, 60.0)
+    assert world.cars
