@@ -7,9 +7,11 @@ exists in the ground plane, and the one on the camera's side of that line is in 
 every ray that meets both (a ray from the camera crosses the line once). Pairs whose screen
 boxes overlap are ordered that way and the order is completed by a topological sort (ties by
 distance). Within an object, faces are back-face culled and drawn in the mesh's order
-(see :mod:`trainer.synth.cars`). Tree canopies overhang their trunk's footprint but start above
-2.3 m, higher than any car roof and the camera, so they cannot be in front of or behind a car
-along a ray that also meets the car... except through the trunk, which is in the footprint.
+(see :mod:`trainer.synth.cars`).
+
+One liberty: tree canopies overhang their trunk's footprint. They start above 2.3 m, higher than
+any car roof (≤ 1.9 m) and the camera (≤ 1.75 m), so no ray from the camera meets a canopy and
+a car in the wrong order; only canopy against building or pole can be misordered, rarely.
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ from mapping.detections import Detection
 from mapping.geometry import Camera
 from trainer.synth.domains import DomainPreset, get_domain
 from trainer.synth.render import Frame, LabelConfig, camera_pose, render_view
-from trainer.synth.world import World, generate_world
+from trainer.synth.street import generate_world
+from trainer.synth.world import World
 
 __all__ = [
     "KITTI_P2",

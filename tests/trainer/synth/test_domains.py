@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from trainer.synth.domains import DOMAINS, get_domain
-from trainer.synth.world import generate_world
+from trainer.synth.street import generate_world
 
 APPEARANCE = (
     "sky_zenith",
