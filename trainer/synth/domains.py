@@ -78,14 +78,14 @@ class DomainPreset:
         (110, 110, 115),
     )  # body colours (white, silver, black, blue, red, grey)
     car_palette_weights: tuple[float, ...] = (0.25, 0.25, 0.2, 0.1, 0.1, 0.1)  # frequencies
-    parked_density: float = 0.55  # probability that a parking slot is taken
+    parked_density: float = 0.4  # probability that a parking slot is taken
     parking_modes: tuple[float, float, float] = (0.7, 0.15, 0.15)  # parallel, angled, perpendicular
     lot_prob: float = 0.15  # probability that a building plot is a parking lot instead
     moving_cars_per_100m: float = 2.0  # moving cars per lane and 100 m
     hatchback_share: float = 0.4  # share of hatchbacks/estates (cabin to the rear) vs saloons
     # --- Camera -----------------------------------------------------------------------------
-    camera_height_m: Range = (1.58, 1.72)  # mounting height per sequence/frame
-    camera_pitch_deg: Range = (-0.5, 1.0)  # pitch (positive = looking down) per sequence/frame
+    camera_height_m: Range = (1.6, 1.75)  # mounting height per sequence/frame
+    camera_pitch_deg: Range = (-0.75, 0.75)  # pitch (positive = looking down), per sequence
     suspension_pitch_deg: float = 0.35  # amplitude of pitch oscillation over a drive
     suspension_height_m: float = 0.02  # amplitude of height oscillation over a drive
     lanes_per_direction: tuple[int, ...] = (1, 1, 2)  # drawn uniformly from these
@@ -105,7 +105,7 @@ SOURCE = DomainPreset(name="source")
 
 # A northern city in autumn under an overcast sky: flat, cooler light, concrete and dark brick,
 # lighter worn asphalt, darker and more saturated cars, more angled/perpendicular parking and
-# more trees; the camera sits a little lower and looks a little further down.
+# more trees; the camera sits 5 cm lower and looks half a degree further down.
 TARGET = DomainPreset(
     name="target",
     sky_zenith=(170, 160, 150),
@@ -144,13 +144,13 @@ TARGET = DomainPreset(
         (30, 30, 120),
     ),
     car_palette_weights=(0.3, 0.15, 0.1, 0.1, 0.2, 0.15),
-    parked_density=0.65,
+    parked_density=0.45,
     parking_modes=(0.4, 0.3, 0.3),
-    lot_prob=0.25,
+    lot_prob=0.2,
     moving_cars_per_100m=2.5,
     hatchback_share=0.6,
-    camera_height_m=(1.52, 1.66),
-    camera_pitch_deg=(0.5, 2.0),
+    camera_height_m=(1.55, 1.7),
+    camera_pitch_deg=(-0.25, 1.25),
 )
 
 # Held out for testing generalisation: a warm dusk in a southern town, low orange sun, long
@@ -180,11 +180,11 @@ HELDOUT = DomainPreset(
     foliage_colour=(50, 150, 110),
     car_palette=((60, 200, 240), (40, 40, 220), (220, 220, 220), (200, 140, 60), (60, 160, 60)),
     car_palette_weights=(0.2, 0.2, 0.3, 0.15, 0.15),
-    parked_density=0.45,
+    parked_density=0.35,
     parking_modes=(0.5, 0.4, 0.1),
     moving_cars_per_100m=1.5,
     hatchback_share=0.7,
-    camera_pitch_deg=(-1.0, 0.5),
+    camera_pitch_deg=(-1.25, 0.25),
 )
 
 DOMAINS: dict[str, DomainPreset] = {d.name: d for d in (SOURCE, TARGET, HELDOUT)}

@@ -13,8 +13,9 @@
 * ``location``/``rotation_y``: the car's bottom centre and heading in the camera frame
   (:func:`mapping.geometry.box_from_world`), ``alpha`` from them.
 
-Cars too small (2D box lower than ``dontcare_height_px``) or too far (``dontcare_depth_m``)
-become ``DontCare`` regions; cars with almost no visible pixels or truncated beyond
+Cars too small (2D box lower than ``dontcare_height_px``), too far (``dontcare_depth_m``) or
+almost hidden (visible fraction below ``dontcare_visible``) become ``DontCare`` regions, which
+KITTI's evaluation ignores; cars with almost no visible pixels or truncated beyond
 ``max_truncation`` get no line at all.
 """
 
@@ -46,13 +47,15 @@ class LabelConfig:
         dontcare_height_px: a car whose 2D box is lower than this (at 375 px image height,
             scaled) is labelled ``DontCare``.
         dontcare_depth_m: a car farther than this is labelled ``DontCare``.
+        dontcare_visible: a car with a smaller visible fraction is labelled ``DontCare``.
         max_truncation: cars more truncated than this get no label.
         occlusion_visible: visible-fraction thresholds (v0, v1) of occlusion levels 0 / 1 / 2.
     """
 
     min_visible_px: float = 30.0
     dontcare_height_px: float = 12.0
-    dontcare_depth_m: float = 80.0
+    dontcare_depth_m: float = 70.0
+    dontcare_visible: float = 0.15
     max_truncation: float = 0.9
     occlusion_visible: tuple[float, float] = (0.9, 0.5)
 
@@ -138,7 +141,8 @@ def kitti_labels(
             continue
         bbox = (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
         loc = location[k]
-        if b[3] - b[1] < min_height or loc[2] > cfg.dontcare_depth_m:
+        too_small = b[3] - b[1] < min_height or fraction < cfg.dontcare_visible
+        if too_small or loc[2] > cfg.dontcare_depth_m:
             labels.append(_dontcare(bbox))
             continue
         ry = float(rotation_y[k])
