@@ -14,9 +14,9 @@
   (:func:`mapping.geometry.box_from_world`), ``alpha`` from them.
 
 Cars too small (2D box lower than ``dontcare_height_px``), too far (``dontcare_depth_m``) or
-almost hidden (visible fraction below ``dontcare_visible``) become ``DontCare`` regions, which
-KITTI's evaluation ignores; cars with almost no visible pixels or truncated beyond
-``max_truncation`` get no line at all.
+almost hidden (visible fraction below ``dontcare_visible``) or truncated beyond
+``max_truncation`` become ``DontCare`` regions, which KITTI's evaluation ignores; cars with
+fewer than ``min_visible_px`` visible pixels get no line at all.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class LabelConfig:
             scaled) is labelled ``DontCare``.
         dontcare_depth_m: a car farther than this is labelled ``DontCare``.
         dontcare_visible: a car with a smaller visible fraction is labelled ``DontCare``.
-        max_truncation: cars more truncated than this get no label.
+        max_truncation: cars more truncated than this are labelled ``DontCare``.
         occlusion_visible: visible-fraction thresholds (v0, v1) of occlusion levels 0 / 1 / 2.
     """
 
@@ -137,9 +137,10 @@ def kitti_labels(
         b, f = boxes[k], full[k]
         full_area = max((f[2] - f[0]) * (f[3] - f[1]), 1e-9)
         truncated = float(np.clip(1.0 - (b[2] - b[0]) * (b[3] - b[1]) / full_area, 0.0, 1.0))
-        if truncated > cfg.max_truncation:
-            continue
         bbox = (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
+        if truncated > cfg.max_truncation:  # mostly outside: its visible part is ignored
+            labels.append(_dontcare(bbox))
+            continue
         loc = location[k]
         too_small = b[3] - b[1] < min_height or fraction < cfg.dontcare_visible
         if too_small or loc[2] > cfg.dontcare_depth_m:

@@ -154,3 +154,23 @@ def _pose(position, yaw):
 
 def _mesh_of(frame, track_id):
     return frame.car_meshes[track_id]
+
+
+def test_every_visible_car_is_labelled_or_ignored(frames, small_camera):
+    """A car seen in the image is a Car label, or lies inside a DontCare region."""
+    min_px = 30.0 * small_camera.width * small_camera.height / (1242 * 375)
+    for frame in frames:
+        cars = {d.track_id for d in frame.labels if d.type == "Car"}
+        ignored = np.array([d.bbox for d in frame.labels if d.type == "DontCare"]).reshape(-1, 4)
+        ids, counts = np.unique(frame.instance_ids, return_counts=True)
+        for inst, count in zip(ids, counts, strict=True):
+            if inst == 0 or count < min_px or inst - 1 in cars:
+                continue
+            box = _mask_box(frame.instance_ids == inst)
+            inside = (
+                (ignored[:, 0] <= box[0] + 1.5)
+                & (ignored[:, 1] <= box[1] + 1.5)
+                & (ignored[:, 2] >= box[2] - 1.5)
+                & (ignored[:, 3] >= box[3] - 1.5)
+            )
+            assert inside.any(), (inst, count, box)
