@@ -51,7 +51,9 @@ def _domain(text: str) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="selfsup3d synth", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="selfsup3d synth", description="Render synthetic KITTI-format data."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(p: argparse.ArgumentParser, out_help: str) -> None:
