@@ -15,9 +15,11 @@ from trainer.synth.scenes import (
     render_labeled_frame,
     simulate_drive,
 )
+from trainer.synth.writers import GENERATOR_VERSION, write_dataset, write_sequences
 
 __all__ = [
     "DOMAINS",
+    "GENERATOR_VERSION",
     "DomainPreset",
     "Frame",
     "LabelConfig",
@@ -29,4 +31,6 @@ __all__ = [
     "render_frame",
     "render_labeled_frame",
     "simulate_drive",
+    "write_dataset",
+    "write_sequences",
 ]
