@@ -84,7 +84,11 @@ class SpatialHash:
                 del self._cells[key]
 
     def query(self, center: np.ndarray, radius: float) -> list[int]:
-        """Items whose cell overlaps the ball (a superset of the items within ``radius``)."""
+        """Items whose cell overlaps the ball (a superset of the items within ``radius``).
+
+        Sorted, so that the result does not depend on the order of earlier inserts: a map
+        rebuilt from its stored state associates exactly like the one that was stored.
+        """
         lo = np.floor((np.asarray(center) - radius) / self.cell_size).astype(int)
         hi = np.floor((np.asarray(center) + radius) / self.cell_size).astype(int)
         n_cells = int(np.prod(hi - lo + 1))
@@ -93,7 +97,7 @@ class SpatialHash:
             for (i, j, k), items in self._cells.items():
                 if lo[0] <= i <= hi[0] and lo[1] <= j <= hi[1] and lo[2] <= k <= hi[2]:
                     found.extend(items)
-            return found
+            return sorted(found)
         cells = self._cells
         for i in range(lo[0], hi[0] + 1):
             for j in range(lo[1], hi[1] + 1):
@@ -101,7 +105,7 @@ class SpatialHash:
                     items = cells.get((i, j, k))
                     if items:
                         found.extend(items)
-        return found
+        return sorted(found)
 
 
 def normalised_distances(

@@ -39,12 +39,15 @@ __all__ = [
 ]
 
 
-def chordal_mean(R: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+def chordal_mean(
+    R: np.ndarray, weights: np.ndarray | None = None, validate: bool = True
+) -> np.ndarray:
     """Weighted chordal L2 mean of rotations.
 
     Args:
         R: (N, 3, 3) rotation matrices, N ≥ 1.
         weights: (N,) non-negative weights (default: all 1), not all zero.
+        validate: check shapes and weights (callers that guarantee them may skip it).
 
     Returns:
         (3, 3) the rotation closest (Frobenius) to ``Σ w_i R_i``.
@@ -52,6 +55,11 @@ def chordal_mean(R: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray
     Raises:
         ValueError: on bad shapes, negative or all-zero weights.
     """
+    if not validate:
+        M = np.einsum("n,nij->ij", weights, R)
+        U, _, Vt = np.linalg.svd(M)
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+        return U @ D @ Vt
     R = np.asarray(R, dtype=np.float64)
     if R.ndim != 3 or R.shape[1:] != (3, 3) or R.shape[0] == 0:
         raise ValueError(f"R: expected shape (N, 3, 3) with N ≥ 1, got {R.shape}")

@@ -62,6 +62,10 @@ class Landmark:
         self.velocity = np.zeros(3)
         self.speed_bound = math.inf  # |v| + 2σ of the motion fit, metres/frame (inf: no fit)
         self._frames = np.zeros(0, dtype=np.int64)
+        # Per-row fusion weights of ``obs`` (see :meth:`weights`), kept in step with appends
+        # and dropped when rows are removed or reordered: (config key, info, info_unit,
+        # w_pos, w_rot). Row-wise and exact: the same numbers as recomputing them.
+        self._weight_cache: tuple | None = None
 
     # -------------------------------------------------------------- observations
 
@@ -70,7 +74,7 @@ class Landmark:
         return len(self.obs)
 
     def add(self, row: np.ndarray, descriptors: np.ndarray | None, max_descriptors: int) -> None:
-        self.obs = np.vstack([self.obs, row[None]])
+        self.obs = np.vstack([self.obs, row[None]])  # appended: the weight cache stays valid
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
         if descriptors is not None and len(descriptors):
             bank = np.vstack([self.descriptors, descriptors])
@@ -78,14 +82,21 @@ class Landmark:
 
     def remove_frame(self, index: int) -> None:
         self.obs = self.obs[self.obs[:, OBS["frame"]] != index]
+        self._weight_cache = None
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
 
     def absorb(self, other: Landmark, max_descriptors: int) -> None:
         """Takes over the observations and descriptors of ``other``."""
         self.obs = np.vstack([self.obs, other.obs])
         self.obs = self.obs[np.argsort(self.obs[:, OBS["frame"]], kind="stable")]
+        self._weight_cache = None
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
         self.descriptors = np.vstack([self.descriptors, other.descriptors])[-max_descriptors:]
+
+    @property
+    def observed_frames(self) -> np.ndarray:
+        """(n_obs,) int64 frame indices of the observations, ascending."""
+        return self._frames
 
     def observed_in(self, index: int) -> bool:
         i = np.searchsorted(self._frames, index)
@@ -131,18 +142,43 @@ class Landmark:
         info_unit = fusion.information_matrices(rays, sigma_a, sigma_p, np.ones(len(obs)))
         return info_unit * w_pos[:, None, None], info_unit, w_pos, w_rot
 
+    def cached_weights(self, config: MapConfig, rows: np.ndarray | None = None):
+        """:meth:`weights` of all observations (or of the ``rows`` mask/indices), cached.
+
+        Only the rows appended since the previous call are computed; the result is
+        identical to ``weights(self.obs[rows], config)``.
+        """
+        c = config
+        key = (c.weighting, c.depth_sigma_abs, c.depth_sigma_rel, c.perp_sigma_abs,
+               c.perp_sigma_rel, c.sigma_floor)  # fmt: skip
+        cache = self._weight_cache
+        n = len(self.obs)
+        if cache is None or cache[0] != key or len(cache[3]) > n:
+            cache = (key, *self.weights(self.obs, c))
+        elif len(cache[3]) < n:
+            new = self.weights(self.obs[len(cache[3]) :], c)
+            cache = (
+                key,
+                *(np.concatenate([old, x]) for old, x in zip(cache[1:], new, strict=True)),
+            )
+        self._weight_cache = cache
+        if rows is None:
+            return cache[1:]
+        return tuple(x[rows] for x in cache[1:])
+
     def _orientation(self, R: np.ndarray, w: np.ndarray, tol: float):
         R_fixed, _, inliers = fusion.resolve_heading_flips(R, w, tol)
         if not inliers.any() or w[inliers].sum() <= 0:
             inliers = np.ones(len(R), dtype=bool)
-        return fusion.chordal_mean(R_fixed[inliers], w[inliers]), inliers
+        # Weights here are ours (finite, non-negative, not all zero): no re-validation.
+        return fusion.chordal_mean(R_fixed[inliers], w[inliers], validate=False), inliers
 
     def fuse(self, config: MapConfig) -> None:
         """Recomputes the fused estimate and the static/moving status from all observations."""
         c = config
         obs = self.obs
         n = len(obs)
-        info, info_unit, w_pos, w_rot = self.weights(obs, c)
+        info, info_unit, w_pos, w_rot = self.cached_weights(c)
         points = obs[:, OBS["loc"]]
         R_all = obs[:, OBS["R"]].reshape(n, 3, 3)
         frames = obs[:, OBS["frame"]]
@@ -201,7 +237,7 @@ class Landmark:
         nearest = frames[np.argmin(np.abs(frames - index))]
         local = np.abs(frames - nearest) <= c.moving_window
         obs = self.obs[local]
-        info, info_unit, _, w_rot = self.weights(obs, c)
+        info, info_unit, _, w_rot = self.cached_weights(c, local)
         fit = fusion.fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
         if fit is not None:
             location = fit.at(float(index))
@@ -283,4 +319,5 @@ class Landmark:
         lm.mean_depth = float(data["mean_depth"])
         bound = data.get("speed_bound")
         lm.speed_bound = math.inf if bound is None else float(bound)
+        lm._weight_cache = None
         return lm

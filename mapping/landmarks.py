@@ -172,6 +172,15 @@ def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> 
     return h.hexdigest()
 
 
+def _check_header(header: dict) -> dict:
+    if header.get("format") != STATE_FORMAT or header.get("version") != STATE_VERSION:
+        raise ValueError(
+            f"state: expected format {STATE_FORMAT!r} version {STATE_VERSION}, got "
+            f"{header.get('format')!r} version {header.get('version')!r}"
+        )
+    return header
+
+
 class LandmarkMap:
     """The incremental map (see the module docstring for its semantics)."""
 
@@ -183,6 +192,10 @@ class LandmarkMap:
         self._landmarks: dict[int, Landmark] = {}
         self._frames: dict[int, dict] = {}  # index → {"T", "digest", "update"}
         self._hash = assoc.SpatialHash(self.config.hash_cell)
+        # What changed since the last take_delta() (see there).
+        self._dirty_frames: set[int] = set()
+        self._dirty_landmarks: set[int] = set()
+        self._deleted_landmarks: set[int] = set()
         c = self.config
         self._weights = assoc.AssociationWeights(
             c.iou_weight, c.distance_weight, c.descriptor_weight, c.iou_min, c.iou_rescue,
@@ -256,6 +269,7 @@ class LandmarkMap:
         self.revision += 1
         update.revision = self.revision
         self._frames[index] = {"T": T.copy(), "digest": digest, "update": update}
+        self._dirty_frames.add(index)
         return update
 
     def labels_for_frame(self, index: int) -> list[Detection]:
@@ -357,27 +371,9 @@ class LandmarkMap:
 
     def to_state(self) -> dict:
         """The complete map state, JSON-serialisable (arrays as base64)."""
-        frames = []
-        for index in sorted(self._frames):
-            f = self._frames[index]
-            u = f["update"]
-            frames.append({
-                "index": index,
-                "T": f["T"][:3].ravel().tolist(),
-                "digest": f["digest"],
-                "associated": u.associated,
-                "new": u.new,
-                "rejected": u.rejected,
-                "landmark_ids": list(u.landmark_ids),
-            })  # fmt: skip
         return {
-            "format": STATE_FORMAT,
-            "version": STATE_VERSION,
-            "camera": self.camera.as_dict(),
-            "config": self.config.as_dict(),
-            "revision": self.revision,
-            "next_id": self._next_id,
-            "frames": frames,
+            **self._header(),
+            "frames": [self._frame_dict(i) for i in sorted(self._frames)],
             "landmarks": [self._landmarks[i].to_dict() for i in sorted(self._landmarks)],
         }
 
@@ -388,29 +384,134 @@ class LandmarkMap:
         Raises:
             ValueError: not a landmark-map state, or an unsupported version.
         """
-        if state.get("format") != STATE_FORMAT or state.get("version") != STATE_VERSION:
-            raise ValueError(
-                f"state: expected format {STATE_FORMAT!r} version {STATE_VERSION}, got "
-                f"{state.get('format')!r} version {state.get('version')!r}"
-            )
-        m = cls(Camera.from_dict(state["camera"]), MapConfig.from_dict(state["config"]))
-        m.revision = int(state["revision"])
-        m._next_id = int(state["next_id"])
-        for f in state["frames"]:
-            T = np.eye(4)
-            T[:3] = np.asarray(f["T"], dtype=np.float64).reshape(3, 4)
-            update = FrameUpdate(
-                int(f["index"]), m.revision, f["associated"], f["new"], f["rejected"],
-                list(f["landmark_ids"]),
-            )  # fmt: skip
-            m._frames[int(f["index"])] = {"T": T, "digest": f["digest"], "update": update}
-        for data in state["landmarks"]:
-            lm = Landmark.from_dict(data)
-            m._landmarks[lm.id] = lm
-            m._hash.insert(lm.id, lm.anchor)
+        _check_header(state)
+        return cls.from_parts(state, state["frames"], state["landmarks"])
+
+    def take_delta(self, full: bool = False) -> dict:
+        """What changed since the previous call (or since construction), then forgets it.
+
+        The map is stored as three kinds of parts: a small header (format, camera, config,
+        revision, id counter), one record per frame (pose, digest, the landmark id of each
+        detection) and one record per landmark (:meth:`Landmark.to_dict`, observations
+        included). Upserting ``frames`` and ``landmarks`` by key, deleting
+        ``deleted_landmarks`` and replacing the header — delta after delta, in order —
+        keeps a copy whose :meth:`from_parts` equals this map (``to_state()`` identical).
+        A delta holds only what ``add_frame`` touched: the added frame, frames whose
+        assignments a merge rewrote, and the landmarks that gained, lost or merged
+        observations — its size does not grow with the number of frames or landmarks.
+        Frames are never deleted (a re-added index replaces its record). Ids are never
+        reused, so a deleted landmark stays deleted.
+
+        Args:
+            full: return every frame and landmark (``"full": True``: the receiver drops
+                what it held first), e.g. for a map rebuilt from scratch.
+
+        Returns:
+            ``{"header": dict, "frames": [dict], "landmarks": [dict],
+            "deleted_landmarks": [int], "full": bool}``, JSON-serialisable.
+        """
+        frames = sorted(self._frames) if full else sorted(self._dirty_frames)
+        landmarks = sorted(self._landmarks) if full else sorted(self._dirty_landmarks)
+        delta = {
+            "header": self._header(),
+            "frames": [self._frame_dict(i) for i in frames],
+            "landmarks": [self._landmarks[i].to_dict() for i in landmarks],
+            "deleted_landmarks": [] if full else sorted(self._deleted_landmarks),
+            "full": bool(full),
+        }
+        self._dirty_frames.clear()
+        self._dirty_landmarks.clear()
+        self._deleted_landmarks.clear()
+        return delta
+
+    @classmethod
+    def from_parts(cls, header: dict, frames: Sequence[dict], landmarks: Sequence[dict]):
+        """Rebuilds a map from its stored parts (see :meth:`take_delta`).
+
+        Args:
+            header: the ``header`` of the latest delta (or a :meth:`to_state` dict).
+            frames: every frame record, any order.
+            landmarks: every landmark record, any order.
+
+        Raises:
+            ValueError: not a landmark-map header, or an unsupported version.
+        """
+        m = cls(Camera.from_dict(_check_header(header)["camera"]),
+                MapConfig.from_dict(header["config"]))  # fmt: skip
+        m.revision = int(header["revision"])
+        m._next_id = int(header["next_id"])
+        for f in frames:
+            m._set_frame(f)
+        for data in landmarks:
+            m._set_landmark(data)
         return m
 
-    # ------------------------------------------------------------------ internals
+    def apply_delta(self, delta: dict) -> None:
+        """Brings this map up to date with a later :meth:`take_delta` of another copy.
+
+        For a reader that holds the map at an earlier point of the same history (e.g. a
+        worker whose cached map another worker has moved on): applying the deltas of the
+        commits it missed, in order, gives the same map as :meth:`from_parts` would.
+
+        Raises:
+            ValueError: a bad header, or one of another camera or configuration.
+        """
+        header = _check_header(delta["header"])
+        if header["camera"] != self.camera.as_dict() or header["config"] != self.config.as_dict():
+            raise ValueError("delta: camera or config differ from this map's")
+        if delta.get("full"):
+            self._frames.clear()
+            self._landmarks.clear()
+            self._hash = assoc.SpatialHash(self.config.hash_cell)
+        self.revision = int(header["revision"])
+        self._next_id = int(header["next_id"])
+        for lid in delta["deleted_landmarks"]:
+            self._landmarks.pop(int(lid), None)
+            self._hash.remove(int(lid))
+        for f in delta["frames"]:
+            self._set_frame(f)
+        for data in delta["landmarks"]:
+            self._set_landmark(data)
+
+        # ------------------------------------------------------------------ internals
+
+    def _header(self) -> dict:
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "camera": self.camera.as_dict(),
+            "config": self.config.as_dict(),
+            "revision": self.revision,
+            "next_id": self._next_id,
+        }
+
+    def _frame_dict(self, index: int) -> dict:
+        f = self._frames[index]
+        u = f["update"]
+        return {
+            "index": index,
+            "T": f["T"][:3].ravel().tolist(),
+            "digest": f["digest"],
+            "associated": u.associated,
+            "new": u.new,
+            "rejected": u.rejected,
+            "landmark_ids": list(u.landmark_ids),
+        }
+
+    def _set_frame(self, f: dict) -> None:
+        T = np.eye(4)
+        T[:3] = np.asarray(f["T"], dtype=np.float64).reshape(3, 4)
+        index = int(f["index"])
+        update = FrameUpdate(
+            index, self.revision, f["associated"], f["new"], f["rejected"],
+            list(f["landmark_ids"]),
+        )  # fmt: skip
+        self._frames[index] = {"T": T, "digest": f["digest"], "update": update}
+
+    def _set_landmark(self, data: dict) -> None:
+        lm = Landmark.from_dict(data)
+        self._landmarks[lm.id] = lm
+        self._hash.insert(lm.id, lm.anchor)
 
     @staticmethod
     def _check_index(index: int) -> int:
@@ -569,7 +670,7 @@ class LandmarkMap:
         frames = obs[:, OBS["frame"]]
         near = np.abs(frames - index) <= max(c.frame_window, c.extrapolate_frames)
         rows = obs[near]
-        _, info_unit, _, _ = lm.weights(rows, c)
+        _, info_unit, _, _ = lm.cached_weights(c, near)
         r = rows[:, OBS["loc"]] - lm.location
         residual = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
         agree = rows[residual <= c.outlier_threshold, OBS["frame"]]
@@ -599,9 +700,12 @@ class LandmarkMap:
         if lm.n_obs == 0:
             del self._landmarks[lid]
             self._hash.remove(lid)
+            self._dirty_landmarks.discard(lid)
+            self._deleted_landmarks.add(lid)
             return
         lm.fuse(self.config)
         self._hash.insert(lid, lm.anchor)
+        self._dirty_landmarks.add(lid)
 
     def _try_merge(self, lid: int, update: FrameUpdate) -> None:
         """Merges ``lid`` with a never co-observed static landmark at the same place."""
@@ -621,12 +725,21 @@ class LandmarkMap:
             if abs(float(other.R[:, 0] @ lm.R[:, 0])) < math.cos(math.radians(45.0)):
                 continue
             keep, gone = (other, lm) if other.n_obs >= lm.n_obs else (lm, other)
+            # Only frames where ``gone`` was observed can name it (each frame's ids are
+            # the landmarks holding its observations), so no scan of the whole map.
+            gone_frames = [int(i) for i in gone.observed_frames]
             keep.absorb(gone, c.max_descriptors)
             del self._landmarks[gone.id]
             self._hash.remove(gone.id)
-            for f in self._frames.values():
+            self._dirty_landmarks.discard(gone.id)
+            self._deleted_landmarks.add(gone.id)
+            for fi in gone_frames:
+                f = self._frames.get(fi)
+                if f is None or gone.id not in f["update"].landmark_ids:
+                    continue
                 ids = f["update"].landmark_ids
                 f["update"].landmark_ids = [keep.id if x == gone.id else x for x in ids]
+                self._dirty_frames.add(fi)
             update.landmark_ids = [keep.id if x == gone.id else x for x in update.landmark_ids]
             self._refuse(keep.id)
             return

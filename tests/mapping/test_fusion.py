@@ -121,3 +121,39 @@ def test_fit_needs_three_observations():
     assert (
         fusion.fit_constant_velocity(pts, np.array([0.0, 1.0]), np.stack([np.eye(3)] * 2)) is None
     )
+
+
+@pytest.mark.parametrize("weighting", ["score", "sigma"])
+def test_cached_weights_equal_recomputed_ones(weighting):
+    from mapping.landmark_record import N_COLUMNS, OBS, Landmark
+    from mapping.landmarks import MapConfig
+
+    rng = np.random.default_rng(0)
+    config = MapConfig(weighting=weighting)
+
+    def row(frame):
+        r = np.zeros(N_COLUMNS)
+        r[OBS["frame"]], r[OBS["score"]], r[OBS["depth"]] = frame, rng.uniform(0.3, 1), 20
+        r[OBS["sigma_depth"]] = rng.uniform(0.2, 2) if frame % 2 else np.nan
+        r[OBS["sigma_alpha"]] = np.nan if frame % 3 else rng.uniform(0.05, 0.5)
+        r[OBS["loc"]], r[OBS["cam"]] = rng.normal(0, 5, 3), rng.normal(0, 1, 3)
+        r[OBS["R"]], r[OBS["dims"]] = rot_y(rng.uniform(-3, 3)).ravel(), [1.5, 1.6, 3.9]
+        return r
+
+    a, b = Landmark(0), Landmark(1)
+    for k in range(6):
+        a.add(row(k), None, 8)
+        if k % 2:
+            a.cached_weights(config)  # grows the cache in steps
+        b.add(row(10 + k), None, 8)
+    mask = np.arange(6) % 2 == 0
+    for got, want in zip(a.cached_weights(config, mask), a.weights(a.obs[mask], config),
+                         strict=True):  # fmt: skip
+        np.testing.assert_array_equal(got, want)
+    a.remove_frame(3)
+    a.absorb(b, 8)  # rows removed and reordered: the cache is rebuilt
+    for got, want in zip(a.cached_weights(config), a.weights(a.obs, config), strict=True):
+        np.testing.assert_array_equal(got, want)
+    other = MapConfig(weighting=weighting, depth_sigma_rel=0.2)  # another config: recomputed
+    for got, want in zip(a.cached_weights(other), a.weights(a.obs, other), strict=True):
+        np.testing.assert_array_equal(got, want)
