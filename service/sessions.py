@@ -2,7 +2,8 @@
 
 A session is one camera's stream of frames and its landmark map. Adding a frame runs the
 detector (or takes the fleet's precomputed detections), updates the map and commits the frame,
-its detections and the new map state in one store transaction; only then is it acknowledged.
+its detections and the map delta it produced (the parts of the map it changed) in one store
+transaction; only then is it acknowledged.
 
 Workers keep no session state that is not in the store: the in-memory map of a session is a
 cache keyed by the session's store version and is reloaded whenever another worker (thread or
@@ -195,7 +196,7 @@ class SessionService:
         """Creates a session; ``options['map']`` must be valid :class:`MapConfig` fields."""
         config = build_map_config(options)
         options = dict(options, map=config.as_dict())
-        state = LandmarkMap(camera, config).to_state()
+        initial = LandmarkMap(camera, config).take_delta(full=True)
         return self.store.create_session(
             uuid.uuid4().hex,
             tenant,
@@ -204,7 +205,7 @@ class SessionService:
             status,
             camera.as_dict(),
             options,
-            state,
+            initial,
             frames_expected,
             job,
         )
@@ -247,8 +248,8 @@ class SessionService:
         if cached is not None and cached[0] == version:
             self._maps.move_to_end(session_id)
             return cached
-        version, state = self.store.load_map_state(session_id)
-        landmark_map = LandmarkMap.from_state(state)
+        version, header, frames, landmarks = self.store.load_map_parts(session_id)
+        landmark_map = LandmarkMap.from_parts(header, frames, landmarks)
         self._cache_map(session_id, version, landmark_map)
         return version, landmark_map
 
@@ -376,11 +377,12 @@ class SessionService:
                     landmark_map.add_frame(row.index, T_world_cam, detections, image)
                 except ValueError as exc:
                     raise InvalidInput(f"rejected by the landmark map: {exc}", "frame") from None
-                state = landmark_map.to_state()
+                # Only what this frame changed (the cached map's earlier changes are stored).
+                delta = landmark_map.take_delta()
                 t1 = time.perf_counter()
                 try:
                     new_version = self.store.commit_frames(
-                        session_id, version, [row], state, landmark_map.revision
+                        session_id, version, [row], delta, landmark_map.revision
                     )
                 except VersionConflict:
                     self.metrics.conflicts.inc()
@@ -461,7 +463,7 @@ class SessionService:
                 session_id,
                 expected_version,
                 rows,
-                landmark_map.to_state(),
+                landmark_map.take_delta(full=True),
                 landmark_map.revision,
                 replace_all=True,
             )

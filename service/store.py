@@ -7,6 +7,17 @@ fsynced and SQLite runs ``synchronous=NORMAL``: still safe against process crash
 page cache survives ``kill -9``), not against power loss. A committed frame therefore survives ``kill -9`` together with its image,
 its detections and the map state it produced — all written in one transaction.
 
+The landmark map is stored in parts (see :meth:`mapping.landmarks.LandmarkMap.take_delta`):
+a small header on the session row, one row per map frame (``map_frames``) and one per
+landmark (``map_landmarks``). A frame commit upserts only what that frame changed (its own
+record, the few landmarks it touched, frames a merge renamed) and deletes merged-away
+landmarks, so its cost does not grow with the length of the session; loading a map reads
+all of a session's parts in one snapshot.
+
+Schema versions (``PRAGMA user_version``): 0 — the pre-release layout with the whole map
+state in ``sessions.map_state``; 1 — the current one. Opening a version-0 database migrates
+it in place, in one transaction (each stored state is split into its parts).
+
 Concurrency: each thread gets its own connection. A frame commit is ``BEGIN IMMEDIATE`` (the
 SQLite writer lock) plus a check of the session row's ``version`` that the caller read before
 it did the map update: if another worker or process committed in between, the commit raises
@@ -32,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "SCHEMA_VERSION",
     "FrameRecord",
     "NotFound",
     "SessionRecord",
@@ -40,6 +52,8 @@ __all__ = [
     "decode_state",
     "encode_state",
 ]
+
+SCHEMA_VERSION = 1
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
@@ -53,7 +67,7 @@ CREATE TABLE IF NOT EXISTS sessions (
     created REAL NOT NULL,
     updated REAL NOT NULL,
     version INTEGER NOT NULL DEFAULT 0, -- advances on every committed change of frames/map
-    map_state BLOB,                     -- zlib(JSON LandmarkMap.to_state())
+    map_header BLOB,                    -- zlib(JSON) header of the map (take_delta()["header"])
     map_revision INTEGER NOT NULL DEFAULT 0,
     frames_expected INTEGER,            -- drive logs: frames in the log
     job TEXT,                           -- JSON description of a pending background job
@@ -74,6 +88,18 @@ CREATE TABLE IF NOT EXISTS frames (
     created REAL NOT NULL,
     PRIMARY KEY (session_id, idx)
 );
+CREATE TABLE IF NOT EXISTS map_frames (      -- the map's record of each frame
+    session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
+    idx INTEGER NOT NULL,
+    state BLOB NOT NULL,                -- zlib(JSON) frame record of take_delta()["frames"]
+    PRIMARY KEY (session_id, idx)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS map_landmarks (
+    session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
+    landmark_id INTEGER NOT NULL,
+    state BLOB NOT NULL,                -- zlib(JSON) Landmark.to_dict()
+    PRIMARY KEY (session_id, landmark_id)
+) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS models (
     tenant TEXT NOT NULL,               -- '' = shared by every tenant (the builtin model)
     version TEXT NOT NULL,
@@ -110,7 +136,7 @@ def decode_state(blob: bytes) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class SessionRecord:
-    """One row of ``sessions`` (map state not included; see :meth:`Store.load_map_state`)."""
+    """One row of ``sessions`` (map not included; see :meth:`Store.load_map_parts`)."""
 
     id: str
     tenant: str
@@ -177,6 +203,29 @@ def _session(row: tuple) -> SessionRecord:
     )
 
 
+def _write_map_delta(conn: sqlite3.Connection, session_id: str, delta: dict[str, Any]) -> None:
+    """Applies a map delta (``LandmarkMap.take_delta()``) inside the caller's transaction."""
+    if delta.get("full"):
+        conn.execute("DELETE FROM map_frames WHERE session_id = ?", (session_id,))
+        conn.execute("DELETE FROM map_landmarks WHERE session_id = ?", (session_id,))
+    conn.executemany(
+        "DELETE FROM map_landmarks WHERE session_id = ? AND landmark_id = ?",
+        [(session_id, int(lid)) for lid in delta["deleted_landmarks"]],
+    )
+    conn.executemany(
+        "INSERT OR REPLACE INTO map_frames (session_id, idx, state) VALUES (?, ?, ?)",
+        [(session_id, int(f["index"]), encode_state(f)) for f in delta["frames"]],
+    )
+    conn.executemany(
+        "INSERT OR REPLACE INTO map_landmarks (session_id, landmark_id, state) VALUES (?, ?, ?)",
+        [(session_id, int(lm["id"]), encode_state(lm)) for lm in delta["landmarks"]],
+    )
+    conn.execute(
+        "UPDATE sessions SET map_header = ? WHERE id = ?",
+        (encode_state(delta["header"]), session_id),
+    )
+
+
 def _frame(row: tuple) -> FrameRecord:
     return FrameRecord(
         session_id=row[0],
@@ -204,9 +253,49 @@ class Store:
         self.db_path = self.data_dir / "selfsup3d.sqlite"
         self._timeout_s = timeout_s
         self._local = threading.local()
-        with self._connect() as conn:
+        conn = self._connect()
+        try:
             conn.execute("PRAGMA journal_mode=WAL")
-            conn.executescript(_SCHEMA)
+            self._open_schema(conn)
+        finally:
+            conn.close()
+
+    @staticmethod
+    def _open_schema(conn: sqlite3.Connection) -> None:
+        """Creates the schema, or migrates an older one (see the module docstring)."""
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            columns = {r[1] for r in conn.execute("PRAGMA table_info(sessions)")}
+            if version > SCHEMA_VERSION:
+                raise RuntimeError(
+                    f"store schema version {version} is newer than this service's "
+                    f"({SCHEMA_VERSION}); upgrade the service"
+                )
+            legacy = version == 0 and "map_state" in columns
+            if legacy:
+                conn.execute("ALTER TABLE sessions RENAME COLUMN map_state TO map_header")
+            for statement in _SCHEMA.split(";"):
+                if statement.strip():
+                    conn.execute(statement)
+            if legacy:
+                rows = conn.execute("SELECT id, map_header FROM sessions").fetchall()
+                for session_id, blob in rows:
+                    state = decode_state(blob)
+                    parts = {
+                        "header": {k: v for k, v in state.items()
+                                   if k not in ("frames", "landmarks")},
+                        "frames": state.get("frames", []),
+                        "landmarks": state.get("landmarks", []),
+                        "deleted_landmarks": [],
+                        "full": True,
+                    }  # fmt: skip
+                    _write_map_delta(conn, session_id, parts)
+            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
 
     # -- connections and transactions ---------------------------------------------------------
 
@@ -283,16 +372,17 @@ class Store:
         status: str,
         camera: dict[str, Any],
         options: dict[str, Any],
-        map_state: dict[str, Any],
+        map_delta: dict[str, Any],
         frames_expected: int | None = None,
         job: dict[str, Any] | None = None,
     ) -> SessionRecord:
+        """Inserts a session with its initial map (``LandmarkMap.take_delta(full=True)``)."""
         now = time.time()
         with self._write() as conn:
             conn.execute(
                 "INSERT INTO sessions (id, tenant, name, kind, status, camera, options, created, "
-                "updated, version, map_state, map_revision, frames_expected, job) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, ?, 0, ?, ?)",
+                "updated, version, map_revision, frames_expected, job) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 0, 0, ?, ?)",
                 (
                     session_id,
                     tenant,
@@ -303,11 +393,11 @@ class Store:
                     json.dumps(options),
                     now,
                     now,
-                    encode_state(map_state),
                     frames_expected,
                     json.dumps(job) if job else None,
                 ),
             )
+            _write_map_delta(conn, session_id, {**map_delta, "full": True})
         return self.get_session(session_id)
 
     def get_session(self, session_id: str) -> SessionRecord:
@@ -349,18 +439,41 @@ class Store:
 
     def delete_session(self, session_id: str) -> None:
         with self._write() as conn:
-            conn.execute("DELETE FROM frames WHERE session_id = ?", (session_id,))
+            for table in ("frames", "map_frames", "map_landmarks"):
+                conn.execute(f"DELETE FROM {table} WHERE session_id = ?", (session_id,))
             if conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,)).rowcount == 0:
                 raise NotFound(session_id)
 
-    def load_map_state(self, session_id: str) -> tuple[int, dict[str, Any]]:
-        """(version, map state) of a session, read in one statement (consistent)."""
-        row = self._conn.execute(
-            "SELECT version, map_state FROM sessions WHERE id = ?", (session_id,)
-        ).fetchone()
-        if row is None:
-            raise NotFound(session_id)
-        return row[0], decode_state(row[1])
+    def load_map_parts(
+        self, session_id: str
+    ) -> tuple[int, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+        """(version, header, frame records, landmark records) of a session's map.
+
+        Read in one transaction, so the parts are one consistent snapshot.
+        """
+        conn = self._conn
+        conn.execute("BEGIN")
+        try:
+            row = conn.execute(
+                "SELECT version, map_header FROM sessions WHERE id = ?", (session_id,)
+            ).fetchone()
+            if row is None:
+                raise NotFound(session_id)
+            frames = conn.execute(
+                "SELECT state FROM map_frames WHERE session_id = ? ORDER BY idx", (session_id,)
+            ).fetchall()
+            landmarks = conn.execute(
+                "SELECT state FROM map_landmarks WHERE session_id = ? ORDER BY landmark_id",
+                (session_id,),
+            ).fetchall()
+        finally:
+            conn.execute("COMMIT")
+        return (
+            row[0],
+            decode_state(row[1]),
+            [decode_state(r[0]) for r in frames],
+            [decode_state(r[0]) for r in landmarks],
+        )
 
     def session_version(self, session_id: str) -> int:
         row = self._conn.execute(
@@ -377,17 +490,18 @@ class Store:
         session_id: str,
         expected_version: int,
         frames: list[FrameRecord],
-        map_state: dict[str, Any],
+        map_delta: dict[str, Any],
         map_revision: int,
         replace_all: bool = False,
     ) -> int:
-        """Writes frames and the map state they produced in ONE transaction.
+        """Writes frames and the map update they produced in ONE transaction.
 
         Args:
             session_id: the session.
             expected_version: the session version the map update was computed from.
             frames: rows to insert or replace.
-            map_state: the map's ``to_state()`` after these frames.
+            map_delta: the map's ``take_delta()`` for these frames (``full=True`` when the
+                map was rebuilt: its stored parts are replaced).
             map_revision: the map's revision after these frames.
             replace_all: delete the session's other frames first (a re-run rewrites them all).
 
@@ -398,7 +512,6 @@ class Store:
             VersionConflict: the session's version is no longer ``expected_version``.
             NotFound: the session does not exist (deleted meanwhile).
         """
-        blob = encode_state(map_state)
         with self._write() as conn:
             row = conn.execute(
                 "SELECT version FROM sessions WHERE id = ?", (session_id,)
@@ -429,10 +542,11 @@ class Store:
                     for f in frames
                 ],
             )
+            _write_map_delta(conn, session_id, map_delta)
             conn.execute(
-                "UPDATE sessions SET version = version + 1, map_state = ?, map_revision = ?, "
-                "updated = ? WHERE id = ?",
-                (blob, map_revision, time.time(), session_id),
+                "UPDATE sessions SET version = version + 1, map_revision = ?, updated = ? "
+                "WHERE id = ?",
+                (map_revision, time.time(), session_id),
             )
         return expected_version + 1
 

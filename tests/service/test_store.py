@@ -2,14 +2,27 @@
 
 from __future__ import annotations
 
+import sqlite3
+
 import numpy as np
 import pytest
 
 from service.errors import InvalidInput
 from service.images import decode_image
 from service.sessions import parse_pose
-from service.store import FrameRecord, NotFound, Store, VersionConflict, decode_state, encode_state
+from service.store import (
+    _SCHEMA,
+    SCHEMA_VERSION,
+    FrameRecord,
+    NotFound,
+    Store,
+    VersionConflict,
+    decode_state,
+    encode_state,
+)
 from tests.service.conftest import image_bytes
+
+_SCHEMA_V0 = _SCHEMA.split("CREATE TABLE IF NOT EXISTS map_frames")[0]
 
 
 def _frame(session_id: str, index: int) -> FrameRecord:
@@ -17,24 +30,84 @@ def _frame(session_id: str, index: int) -> FrameRecord:
                        [], "precomputed", None, f"h{index}", 0.0)  # fmt: skip
 
 
+def _delta(m, frames=(), landmarks=(), deleted=()) -> dict:
+    return {"header": {"m": m}, "frames": [{"index": i, "v": m} for i in frames],
+            "landmarks": [{"id": i, "v": m} for i in landmarks],
+            "deleted_landmarks": list(deleted), "full": False}  # fmt: skip
+
+
 @pytest.mark.parametrize("fsync", [True, False])
 def test_commit_checks_the_version(tmp_path, fsync):
     store = Store(tmp_path, fsync=fsync)
-    store.create_session("s", "t", "n", "stream", "open", {"P": [1] * 12}, {}, {"m": 0})
-    v1 = store.commit_frames("s", 0, [_frame("s", 0)], {"m": 1}, 1)
-    assert v1 == 1 and store.load_map_state("s") == (1, {"m": 1})
+    store.create_session("s", "t", "n", "stream", "open", {"P": [1] * 12}, {}, _delta(0))
+    assert store.load_map_parts("s") == (0, {"m": 0}, [], [])
+    v1 = store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0], [7, 8]), 1)
+    assert v1 == 1
+    assert store.load_map_parts("s") == (
+        1,
+        {"m": 1},
+        [{"index": 0, "v": 1}],
+        [{"id": 7, "v": 1}, {"id": 8, "v": 1}],
+    )
     with pytest.raises(VersionConflict):  # a writer that read version 0 lost the race
-        store.commit_frames("s", 0, [_frame("s", 1)], {"m": 99}, 2)
-    assert store.frame_indices("s") == [0] and store.load_map_state("s")[1] == {"m": 1}
+        store.commit_frames("s", 0, [_frame("s", 1)], _delta(99, [1], [9]), 2)
+    assert store.frame_indices("s") == [0] and store.load_map_parts("s")[1] == {"m": 1}
     assert store.get_session("s").frame_count == 1 and store.get_session("s").map_revision == 1
+    # A delta upserts by key and deletes merged-away landmarks; the rest is untouched.
+    v2 = store.commit_frames("s", 1, [_frame("s", 1)], _delta(2, [1], [8], [7]), 2)
+    _, header, frames, landmarks = store.load_map_parts("s")
+    assert v2 == 2 and header == {"m": 2}
+    assert frames == [{"index": 0, "v": 1}, {"index": 1, "v": 2}]
+    assert landmarks == [{"id": 8, "v": 2}]
     # a second Store on the same files (another process) sees the same rows
     other = Store(tmp_path)
     assert other.get_frame("s", 0).timestamp == 0.0
+    assert other.load_map_parts("s")[3] == [{"id": 8, "v": 2}]
     store.delete_session("s")
     with pytest.raises(NotFound):
         other.get_frame("s", 0)
     with pytest.raises(NotFound):
-        store.commit_frames("s", 1, [], {}, 0)
+        other.load_map_parts("s")
+    with pytest.raises(NotFound):
+        store.commit_frames("s", 2, [], _delta(3), 0)
+    with sqlite3.connect(store.db_path) as conn:
+        for table in ("map_frames", "map_landmarks"):
+            assert conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] == 0
+
+
+def test_full_delta_replaces_the_map(tmp_path):
+    store = Store(tmp_path)
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+    store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0, 1], [1, 2]), 1)
+    full = {**_delta(2, [0], [5]), "full": True}
+    store.commit_frames("s", 1, [_frame("s", 0)], full, 2, replace_all=True)
+    assert store.load_map_parts("s") == (2, {"m": 2}, [{"index": 0, "v": 2}], [{"id": 5, "v": 2}])
+
+
+def test_a_version_0_database_is_migrated(tmp_path, kitti_camera):
+    from mapping.landmarks import LandmarkMap
+    from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+
+    m = LandmarkMap(kitti_camera)
+    for k in range(8):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS))
+    legacy = _SCHEMA_V0.replace("map_header BLOB", "map_state BLOB")
+    with sqlite3.connect(tmp_path / "selfsup3d.sqlite") as conn:
+        conn.executescript(legacy)
+        conn.execute(
+            "INSERT INTO sessions (id, tenant, name, kind, status, camera, options, created, "
+            "updated, version, map_state, map_revision) VALUES "
+            "('s', 't', 'n', 'stream', 'open', '{}', '{}', 0, 0, 3, ?, ?)",
+            (encode_state(m.to_state()), m.revision),
+        )
+    store = Store(tmp_path)
+    version, header, frames, landmarks = store.load_map_parts("s")
+    assert version == 3
+    assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == m.to_state()
+    with sqlite3.connect(store.db_path) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+    Store(tmp_path)  # opening again is a no-op
+    assert store.load_map_parts("s")[0] == 3
 
 
 def test_blobs_are_content_addressed(tmp_path):
