@@ -403,7 +403,7 @@ def generate_world(
         mode = int(rng.choice(3, p=np.asarray(dom.parking_modes) / np.sum(dom.parking_modes)))
         none = rng.random() < 0.15
         modes.append(-1 if none else mode)
-        widths.append(0.0 if none else (2.2, 4.6, 5.2)[mode])
+        widths.append(0.0 if none else (2.2, 5.4, 5.6)[mode])  # fits any car at any angle
     road = sample_road(
         rng,
         s_lo - 40.0,

@@ -69,3 +69,35 @@ def test_blends_interpolate_between_presets():
     # A blend renders like any preset.
     world = generate_world(np.random.default_rng(0), half, 0.0, 60.0)
     assert world.cars
+
+
+def test_moving_cars_never_touch_static_things_or_the_camera():
+    from trainer.synth import simulate_drive
+    from trainer.synth.world import footprints_overlap, rect_footprint
+
+    # Angled and perpendicular parking (the widest footprints) and dense traffic.
+    dense = get_domain("target").with_(parking_modes=(0.0, 0.5, 0.5), moving_cars_per_100m=10.0)
+    for seed in range(3):
+        domain = dense.with_(name=f"dense{seed}")
+        drive = simulate_drive(domain, [2, 1, seed], 60)
+        world = drive.world
+        static = [t for t in world.things if t.motion is None]
+        centres = np.array([t.position[[0, 2]] for t in static])
+        polys = [rect_footprint(t.position, t.yaw, t.half_extent) for t in static]
+        moving = [t for t in world.things if t.motion is not None]
+        assert moving
+        # The lanes belong to the moving cars: every static footprint stays off them.
+        lanes_edge = world.road.lanes * world.road.lane_width
+        for poly in polys:
+            offsets = world.road.lateral_offset(poly)
+            assert np.all(np.abs(offsets) > lanes_edge - 0.05) and np.ptp(np.sign(offsets)) == 0
+        for k, t in enumerate(drive.times[::6]):
+            eye = drive.T_world_cam[6 * k][[0, 2], 3]
+            for car in moving:
+                if not car.is_on_road(world.road, t):
+                    continue
+                position, yaw = car.pose_at(world.road, t)
+                poly = rect_footprint(position, yaw, car.half_extent)
+                near = np.nonzero(np.linalg.norm(centres - position[[0, 2]], axis=1) < 30)[0]
+                assert not any(footprints_overlap(poly, polys[i]) for i in near), domain
+                assert np.linalg.norm(position[[0, 2]] - eye) > 2.0  # not through the ego car
