@@ -41,9 +41,16 @@ def build_building(
     col_w = rng.uniform(2.2, 3.6)
     win_w, win_h = col_w * rng.uniform(0.35, 0.6), floor_h * rng.uniform(0.35, 0.55)
     ground_floor = rng.uniform(0.5, 1.2)  # extra height of a shop floor
+    cornice = rng.uniform(0.25, 0.6)  # a darker band under the roof and a plinth at the bottom
+    band_colour = np.asarray(colour, dtype=np.float64) * rng.uniform(0.7, 0.85)
     # Faces: 2 = +x, 3 = -x, 4 = +z, 5 = -z (see box_solid).
     for k, (u_len, axis) in ((2, (D, 2)), (3, (D, 2)), (4, (L, 0)), (5, (L, 0))):
         points, normal = faces[k]
+        for y0, y1 in ((height - cornice, height), (0.0, 0.45)):
+            band = np.broadcast_to(points[0], (4, 3)).copy()
+            band[:, axis] = np.array([-1.0, 1.0, 1.0, -1.0]) * u_len
+            band[:, 1] = -np.array([y0, y0, y1, y1])
+            mb.decal(band, normal, band_colour, offset=0.01)
         n_cols = int((2 * u_len - 0.6) // col_w)
         n_rows = int((height - ground_floor - 0.6) // floor_h)
         if n_cols < 1 or n_rows < 1:

@@ -44,7 +44,7 @@ from trainer.synth.scenes import (
 
 __all__ = ["GENERATOR_VERSION", "kitti_calib", "write_dataset", "write_sequences"]
 
-GENERATOR_VERSION = "selfsup3d-synth 1.2"
+GENERATOR_VERSION = "selfsup3d-synth 1.3"
 # Fast lossless PNG: zlib level 1, Huffman-only, the "up" filter (≈13 ms at 1242×375, about
 # the size of KITTI's own PNGs for these noisy images).
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
