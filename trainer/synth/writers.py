@@ -34,6 +34,7 @@ from trainer.synth.domains import DomainPreset, get_domain
 from trainer.synth.labels import LabelConfig
 from trainer.synth.render import Frame
 from trainer.synth.scenes import (
+    VIEW_SPACING_M,
     VIEWS_PER_STREET,
     frame_seed,
     kitti_camera,
@@ -196,6 +197,8 @@ def write_dataset(
         seed,
         camera,
         frames=frames,
+        views_per_street=VIEWS_PER_STREET,
+        view_spacing_m=VIEW_SPACING_M,
         labels=asdict(labels),
         layout="kitti_object",
         counts={"frames": int(totals[0]), "cars": int(totals[1]), "dontcare": int(totals[2])},
