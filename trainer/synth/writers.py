@@ -110,21 +110,21 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)
 
 
-def _run(fn, tasks: list, workers: int, progress: bool, desc: str, unit: str) -> Iterable:
+def _run(fn, tasks: list, sizes: list[int], workers: int, progress: bool, desc: str) -> Iterable:
     """Maps fn over tasks in order, in ``workers`` processes, with a progress bar."""
-    bar = tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=sum(sizes), desc=desc, unit="frame", disable=not progress, dynamic_ncols=True)
     try:
         if workers <= 1:
-            for task in tasks:
+            for task, size in zip(tasks, sizes, strict=True):
                 yield fn(task)
-                bar.update(1)
+                bar.update(size)
         else:
             # "spawn": forking a parent whose OpenCV thread pool is running can deadlock.
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(workers, context, initializer=_init_worker) as pool:
-                for result in pool.map(fn, tasks, chunksize=1):
+                for result, size in zip(pool.map(fn, tasks, chunksize=1), sizes, strict=True):
                     yield result
-                    bar.update(1)
+                    bar.update(size)
     finally:
         bar.close()
 
@@ -189,7 +189,8 @@ def write_dataset(
         for i in range(0, frames, chunk)
     ]
     totals = np.zeros(3, dtype=int)
-    for result in _run(_dataset_task, tasks, workers, progress, f"synth {dom.name}", "chunk"):
+    sizes = [len(task[3]) for task in tasks]
+    for result in _run(_dataset_task, tasks, sizes, workers, progress, f"synth {dom.name}"):
         totals += result
     manifest = _manifest(
         "dataset",
@@ -322,9 +323,9 @@ def write_sequences(
         for i in range(0, frames, chunk)
     ]
     lines: dict[int, dict[int, list[str]]] = {seq: {} for seq in range(count)}
-    for seq, indices, chunk_lines in _run(
-        _sequence_task, tasks, workers, progress, f"synth {dom.name} sequences", "chunk"
-    ):
+    sizes = [len(task[6]) for task in tasks]
+    desc = f"synth {dom.name} sequences"
+    for seq, indices, chunk_lines in _run(_sequence_task, tasks, sizes, workers, progress, desc):
         lines[seq].update(zip(indices, chunk_lines, strict=True))
     n_labels = 0
     for seq in range(count):
