@@ -9,7 +9,9 @@ Workers keep no session state that is not in the store: the in-memory map of a s
 cache keyed by the session's store version and is reloaded whenever another worker (thread or
 process) has committed since. Frames of one session are serialised by a per-session lock in this
 process and, across processes, by the store's version check (:class:`~service.store.
-VersionConflict` → reload and redo the map update).
+VersionConflict` → refresh and redo the map update). A cached map that another worker has
+moved on is brought up to date with the map rows written since its version (cost: what
+changed, not the session size); only a first touch or a re-run reloads the whole map.
 """
 
 from __future__ import annotations
@@ -248,6 +250,16 @@ class SessionService:
         if cached is not None and cached[0] == version:
             self._maps.move_to_end(session_id)
             return cached
+        if cached is not None and cached[0] < version:
+            # Another worker committed: apply only what changed since our copy.
+            changes = self.store.load_map_changes(session_id, cached[0])
+            if changes is not None:
+                new_version, delta = changes
+                landmark_map = cached[1]
+                self._maps.pop(session_id, None)
+                landmark_map.apply_delta(delta)
+                self._cache_map(session_id, new_version, landmark_map)
+                return new_version, landmark_map
         version, header, frames, landmarks = self.store.load_map_parts(session_id)
         landmark_map = LandmarkMap.from_parts(header, frames, landmarks)
         self._cache_map(session_id, version, landmark_map)

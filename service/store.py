@@ -11,8 +11,10 @@ The landmark map is stored in parts (see :meth:`mapping.landmarks.LandmarkMap.ta
 a small header on the session row, one row per map frame (``map_frames``) and one per
 landmark (``map_landmarks``). A frame commit upserts only what that frame changed (its own
 record, the few landmarks it touched, frames a merge renamed) and deletes merged-away
-landmarks, so its cost does not grow with the length of the session; loading a map reads
-all of a session's parts in one snapshot.
+landmarks (a tombstone row), so its cost does not grow with the length of the session.
+Map rows carry the session version that wrote them: a reader whose cached map is at version
+``v`` catches up with the rows written after ``v`` (:meth:`Store.load_map_changes`) instead
+of reloading everything (:meth:`Store.load_map_parts`, one snapshot).
 
 Schema versions (``PRAGMA user_version``): 0 — the pre-release layout with the whole map
 state in ``sessions.map_state``; 1 — the current one. Opening a version-0 database migrates
@@ -68,6 +70,7 @@ CREATE TABLE IF NOT EXISTS sessions (
     updated REAL NOT NULL,
     version INTEGER NOT NULL DEFAULT 0, -- advances on every committed change of frames/map
     map_header BLOB,                    -- zlib(JSON) header of the map (take_delta()["header"])
+    map_base INTEGER NOT NULL DEFAULT 0,  -- version of the last full map write (see map rows)
     map_revision INTEGER NOT NULL DEFAULT 0,
     frames_expected INTEGER,            -- drive logs: frames in the log
     job TEXT,                           -- JSON description of a pending background job
@@ -91,15 +94,19 @@ CREATE TABLE IF NOT EXISTS frames (
 CREATE TABLE IF NOT EXISTS map_frames (      -- the map's record of each frame
     session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
     idx INTEGER NOT NULL,
+    version INTEGER NOT NULL,           -- the session version that wrote it
     state BLOB NOT NULL,                -- zlib(JSON) frame record of take_delta()["frames"]
     PRIMARY KEY (session_id, idx)
 ) WITHOUT ROWID;
+CREATE INDEX IF NOT EXISTS map_frames_version ON map_frames (session_id, version);
 CREATE TABLE IF NOT EXISTS map_landmarks (
     session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
     landmark_id INTEGER NOT NULL,
-    state BLOB NOT NULL,                -- zlib(JSON) Landmark.to_dict()
+    version INTEGER NOT NULL,           -- the session version that wrote it
+    state BLOB,                         -- zlib(JSON) Landmark.to_dict(), NULL: merged away
     PRIMARY KEY (session_id, landmark_id)
 ) WITHOUT ROWID;
+CREATE INDEX IF NOT EXISTS map_landmarks_version ON map_landmarks (session_id, version);
 CREATE TABLE IF NOT EXISTS models (
     tenant TEXT NOT NULL,               -- '' = shared by every tenant (the builtin model)
     version TEXT NOT NULL,
@@ -203,22 +210,32 @@ def _session(row: tuple) -> SessionRecord:
     )
 
 
-def _write_map_delta(conn: sqlite3.Connection, session_id: str, delta: dict[str, Any]) -> None:
-    """Applies a map delta (``LandmarkMap.take_delta()``) inside the caller's transaction."""
+def _write_map_delta(
+    conn: sqlite3.Connection, session_id: str, delta: dict[str, Any], version: int
+) -> None:
+    """Applies a map delta (``LandmarkMap.take_delta()``) inside the caller's transaction.
+
+    Rows are stamped with ``version`` (the session version being committed); a merged-away
+    landmark keeps a tombstone (NULL state) so that readers catching up see the deletion.
+    A full delta replaces every row and moves ``map_base``: readers older than that reload.
+    """
     if delta.get("full"):
         conn.execute("DELETE FROM map_frames WHERE session_id = ?", (session_id,))
         conn.execute("DELETE FROM map_landmarks WHERE session_id = ?", (session_id,))
+        conn.execute("UPDATE sessions SET map_base = ? WHERE id = ?", (version, session_id))
     conn.executemany(
-        "DELETE FROM map_landmarks WHERE session_id = ? AND landmark_id = ?",
-        [(session_id, int(lid)) for lid in delta["deleted_landmarks"]],
+        "INSERT OR REPLACE INTO map_landmarks (session_id, landmark_id, version, state) "
+        "VALUES (?, ?, ?, NULL)",
+        [(session_id, int(lid), version) for lid in delta["deleted_landmarks"]],
     )
     conn.executemany(
-        "INSERT OR REPLACE INTO map_frames (session_id, idx, state) VALUES (?, ?, ?)",
-        [(session_id, int(f["index"]), encode_state(f)) for f in delta["frames"]],
+        "INSERT OR REPLACE INTO map_frames (session_id, idx, version, state) VALUES (?, ?, ?, ?)",
+        [(session_id, int(f["index"]), version, encode_state(f)) for f in delta["frames"]],
     )
     conn.executemany(
-        "INSERT OR REPLACE INTO map_landmarks (session_id, landmark_id, state) VALUES (?, ?, ?)",
-        [(session_id, int(lm["id"]), encode_state(lm)) for lm in delta["landmarks"]],
+        "INSERT OR REPLACE INTO map_landmarks (session_id, landmark_id, version, state) "
+        "VALUES (?, ?, ?, ?)",
+        [(session_id, int(lm["id"]), version, encode_state(lm)) for lm in delta["landmarks"]],
     )
     conn.execute(
         "UPDATE sessions SET map_header = ? WHERE id = ?",
@@ -275,12 +292,13 @@ class Store:
             legacy = version == 0 and "map_state" in columns
             if legacy:
                 conn.execute("ALTER TABLE sessions RENAME COLUMN map_state TO map_header")
-            for statement in _SCHEMA.split(";"):
+                conn.execute("ALTER TABLE sessions ADD COLUMN map_base INTEGER NOT NULL DEFAULT 0")
+            for statement in _SCHEMA.split(";"):  # (no ";" inside the schema's comments)
                 if statement.strip():
                     conn.execute(statement)
             if legacy:
-                rows = conn.execute("SELECT id, map_header FROM sessions").fetchall()
-                for session_id, blob in rows:
+                rows = conn.execute("SELECT id, map_header, version FROM sessions").fetchall()
+                for session_id, blob, version in rows:
                     state = decode_state(blob)
                     parts = {
                         "header": {k: v for k, v in state.items()
@@ -290,7 +308,7 @@ class Store:
                         "deleted_landmarks": [],
                         "full": True,
                     }  # fmt: skip
-                    _write_map_delta(conn, session_id, parts)
+                    _write_map_delta(conn, session_id, parts, version)
             conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         except BaseException:
             conn.execute("ROLLBACK")
@@ -397,7 +415,7 @@ class Store:
                     json.dumps(job) if job else None,
                 ),
             )
-            _write_map_delta(conn, session_id, {**map_delta, "full": True})
+            _write_map_delta(conn, session_id, {**map_delta, "full": True}, 0)
         return self.get_session(session_id)
 
     def get_session(self, session_id: str) -> SessionRecord:
@@ -463,7 +481,8 @@ class Store:
                 "SELECT state FROM map_frames WHERE session_id = ? ORDER BY idx", (session_id,)
             ).fetchall()
             landmarks = conn.execute(
-                "SELECT state FROM map_landmarks WHERE session_id = ? ORDER BY landmark_id",
+                "SELECT state FROM map_landmarks WHERE session_id = ? AND state IS NOT NULL "
+                "ORDER BY landmark_id",
                 (session_id,),
             ).fetchall()
         finally:
@@ -474,6 +493,48 @@ class Store:
             [decode_state(r[0]) for r in frames],
             [decode_state(r[0]) for r in landmarks],
         )
+
+    def load_map_changes(self, session_id: str, since: int) -> tuple[int, dict[str, Any]] | None:
+        """What a reader holding the map at version ``since`` lacks, as one map delta.
+
+        Returns:
+            (version, delta) with the latest header, every frame and landmark row written
+            after ``since`` and the landmarks merged away since (``delta`` suits
+            ``LandmarkMap.apply_delta``), read in one snapshot; None when a full rewrite
+            (a re-run) happened after ``since``: then reload with :meth:`load_map_parts`.
+
+        Raises:
+            NotFound: no such session.
+        """
+        conn = self._conn
+        conn.execute("BEGIN")
+        try:
+            row = conn.execute(
+                "SELECT version, map_header, map_base FROM sessions WHERE id = ?", (session_id,)
+            ).fetchone()
+            if row is None:
+                raise NotFound(session_id)
+            if row[2] > since or row[0] < since:
+                return None
+            frames = conn.execute(
+                "SELECT state FROM map_frames WHERE session_id = ? AND version > ? ORDER BY idx",
+                (session_id, since),
+            ).fetchall()
+            landmarks = conn.execute(
+                "SELECT landmark_id, state FROM map_landmarks WHERE session_id = ? "
+                "AND version > ? ORDER BY landmark_id",
+                (session_id, since),
+            ).fetchall()
+        finally:
+            conn.execute("COMMIT")
+        delta = {
+            "header": decode_state(row[1]),
+            "frames": [decode_state(r[0]) for r in frames],
+            "landmarks": [decode_state(r[1]) for r in landmarks if r[1] is not None],
+            "deleted_landmarks": [r[0] for r in landmarks if r[1] is None],
+            "full": False,
+        }
+        return row[0], delta
 
     def session_version(self, session_id: str) -> int:
         row = self._conn.execute(
@@ -542,7 +603,7 @@ class Store:
                     for f in frames
                 ],
             )
-            _write_map_delta(conn, session_id, map_delta)
+            _write_map_delta(conn, session_id, map_delta, expected_version + 1)
             conn.execute(
                 "UPDATE sessions SET version = version + 1, map_revision = ?, updated = ? "
                 "WHERE id = ?",

@@ -22,7 +22,12 @@ from service.store import (
 )
 from tests.service.conftest import image_bytes
 
-_SCHEMA_V0 = _SCHEMA.split("CREATE TABLE IF NOT EXISTS map_frames")[0]
+# Version 0: the same sessions/frames tables, the whole map state in one column.
+_SCHEMA_V0 = "\n".join(
+    line
+    for line in _SCHEMA.split("CREATE TABLE IF NOT EXISTS map_frames")[0].splitlines()
+    if "map_base" not in line
+)
 
 
 def _frame(session_id: str, index: int) -> FrameRecord:
@@ -59,6 +64,12 @@ def test_commit_checks_the_version(tmp_path, fsync):
     assert v2 == 2 and header == {"m": 2}
     assert frames == [{"index": 0, "v": 1}, {"index": 1, "v": 2}]
     assert landmarks == [{"id": 8, "v": 2}]
+    # A reader at version 1 gets only what was written after it, deletions included.
+    assert store.load_map_changes("s", 1) == (2, {"header": {"m": 2},
+        "frames": [{"index": 1, "v": 2}], "landmarks": [{"id": 8, "v": 2}],
+        "deleted_landmarks": [7], "full": False})  # fmt: skip
+    assert store.load_map_changes("s", 2)[1]["frames"] == []
+    assert store.load_map_changes("s", 5) is None  # newer than the store: reload
     # a second Store on the same files (another process) sees the same rows
     other = Store(tmp_path)
     assert other.get_frame("s", 0).timestamp == 0.0
@@ -82,6 +93,8 @@ def test_full_delta_replaces_the_map(tmp_path):
     full = {**_delta(2, [0], [5]), "full": True}
     store.commit_frames("s", 1, [_frame("s", 0)], full, 2, replace_all=True)
     assert store.load_map_parts("s") == (2, {"m": 2}, [{"index": 0, "v": 2}], [{"id": 5, "v": 2}])
+    assert store.load_map_changes("s", 1) is None  # rewritten since: a catch-up cannot know
+    assert store.load_map_changes("s", 2)[0] == 2
 
 
 def test_a_version_0_database_is_migrated(tmp_path, kitti_camera):

@@ -1,0 +1,45 @@
+"""Incremental map persistence through the session service: two workers on one store."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mapping.landmarks import LandmarkMap
+from service.sessions import FrameInput, SessionService
+from service.store import Store
+from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+
+
+def _frame(camera, k: int) -> FrameInput:
+    T = ego_pose(k)
+    return FrameInput(k, 0.1 * k, T.ravel().tolist(), None, observe(camera, T, STATIC_CARS))
+
+
+def test_two_workers_catch_up_from_the_rows_written_since(tmp_path, kitti_camera, monkeypatch):
+    a = SessionService(Store(tmp_path), registry=None)  # precomputed detections: no model
+    b = SessionService(Store(tmp_path), registry=None)  # "another process" on the same files
+    sid = a.create("t", "drive", kitti_camera, {}).id
+    reference = LandmarkMap(kitti_camera)
+    full_loads = []
+    load = b.store.load_map_parts
+    monkeypatch.setattr(b.store, "load_map_parts", lambda s: full_loads.append(s) or load(s))
+    order = [3, 0, 1, 7, 2, 5, 4, 6, 9, 8, 11, 10]  # out of order, alternating workers
+    for n, k in enumerate(order):
+        worker = (a, b)[n % 2]
+        result = worker.add_frame("t", sid, _frame(kitti_camera, k))
+        f = _frame(kitti_camera, k)
+        reference.add_frame(k, np.asarray(f.T_world_cam).reshape(4, 4), f.detections)
+        assert result.revision == reference.revision
+        assert [d.as_dict() for d in result.labels] == [
+            d.as_dict() for d in reference.labels_for_frame(k)
+        ]
+    assert full_loads == [sid]  # one cold load; every later miss was an incremental catch-up
+    _, b_map = b._map(sid)
+    _, a_map = a._map(sid)
+    assert b_map.to_state() == a_map.to_state() == reference.to_state()
+    # A retry is answered from the store on either worker.
+    again = b.add_frame("t", sid, _frame(kitti_camera, order[0]))
+    assert again.replayed and again.revision == reference.revision
+    # A fresh process rebuilds the same map from the rows.
+    _, cold = SessionService(Store(tmp_path), registry=None)._map(sid)
+    assert cold.to_state() == reference.to_state()
