@@ -54,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optim", choices=["preset", "paper"], default="preset",
                    help="paper = Adam 1e-4, batch 8, constant")  # fmt: skip
     p.add_argument("--viewpoint", choices=["multibin", "sincos"])
+    p.add_argument("--input-size", help="network input WxH (multiples of the stride), e.g. 320x96")
     p.add_argument("--seed", type=int)
     p.add_argument("--threads", type=int, help="torch threads (default: the config's)")
     p.add_argument("--workers", type=int, help="DataLoader workers")
@@ -79,6 +80,18 @@ def _resolve_config(args: argparse.Namespace) -> TrainConfig:
     )
     if args.viewpoint:
         config.model = dataclasses.replace(config.model, viewpoint=args.viewpoint)
+    if args.input_size:
+        try:
+            width, height = (int(v) for v in args.input_size.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--input-size: expected WxH, got {args.input_size!r}") from None
+        m = config.model
+        # Keep depths normalised to the preset camera's focal length at the new scale.
+        scale = min(width / m.input_width, height / m.input_height)
+        config.model = dataclasses.replace(
+            m, input_width=width, input_height=height, focal_ref=m.focal_ref * scale
+        )
+        config.model.spec()  # validates the size against the stride
     if args.seed is not None:
         config.seed = args.seed
     if args.threads is not None:

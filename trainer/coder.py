@@ -19,7 +19,7 @@ import torch
 
 from mapping.decoding import EXP_CLIP, LOGVAR_CLIP, ModelSpec
 from mapping.detections import Detection
-from mapping.geometry import Camera, project_points, wrap_angle
+from mapping.geometry import Camera, project_points
 
 __all__ = ["decode", "decode_boxes", "encode", "labels_to_objects", "targets_to_raw"]
 
@@ -268,8 +268,3 @@ def decode_boxes(raw: torch.Tensor, spec: ModelSpec) -> torch.Tensor:
     edges = edges * ref.view(1, 1, 1, k_n, 1)  # (B, rows, cols, K, 4)
     box = torch.stack([u - edges[..., 0], v - edges[..., 1], u + edges[..., 2], v + edges[..., 3]])
     return box.permute(1, 2, 3, 4, 0).reshape(b_n, rows * cols * k_n, 4)
-
-
-def alpha_error(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """|wrap(pred − true)| radians (helper for tests and reports)."""
-    return np.abs(np.asarray(wrap_angle(np.asarray(pred) - np.asarray(true))))

@@ -15,7 +15,6 @@ sampler draws, so a run is reproducible whatever the number of workers.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 from collections.abc import Sequence
@@ -407,7 +406,3 @@ def data_fingerprint(roots: Sequence[str | os.PathLike]) -> str:
                 for path in sorted(directory.iterdir()):
                     digest.update(f"{sub}/{path.name}:{path.stat().st_size}\n".encode())
     return digest.hexdigest()
-
-
-def describe(roots: Sequence[str | os.PathLike], weights: Sequence[float]) -> str:
-    return json.dumps({"data": [str(r) for r in roots], "weights": list(weights)})

@@ -11,6 +11,7 @@ import torch
 
 from selfsup3d.cli import main as selfsup3d
 from trainer.checkpoint import load_checkpoint
+from trainer.config import get_config
 
 
 def _train(fixture, out, *extra):
@@ -36,9 +37,8 @@ def test_train_writes_checkpoint_log_and_config(small_run):
     assert state["epoch"] == 1 and state["data_fingerprint"]
     saved = json.loads((small_run / "config.json").read_text())
     assert saved["model"]["anchors"] == list(state["config"].model.anchors)
-    assert saved["model"]["anchors"] != list(
-        __import__("trainer.config", fromlist=["x"]).get_config("tiny").model.anchors
-    )  # k-means over the data replaced the defaults
+    # k-means over the data replaced the preset's evenly spaced anchors
+    assert saved["model"]["anchors"] != list(get_config("tiny").model.anchors)
 
 
 def test_resume_equals_uninterrupted(fixture_dataset, small_run, tmp_path):
