@@ -121,7 +121,8 @@ def torch_predictor(model: torch.nn.Module, channels_last: bool = True) -> Calla
         x = torch.from_numpy(images)
         if channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        return model(x).float().numpy()
+        with torch.inference_mode():
+            return model(x).float().numpy()
 
     return predict
 
