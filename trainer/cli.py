@@ -35,6 +35,7 @@ from trainer.data import (
     data_fingerprint,
     kmeans_anchors,
 )
+from trainer.distributed import ShardedSampler, init_distributed, mean_over_ranks, shutdown
 from trainer.engine import NonFiniteLossError, evaluate, lr_lambda, torch_predictor, train_one_epoch
 from trainer.model import build_model, count_parameters
 
@@ -51,8 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epoch-size", type=int, help="images per epoch (default: all, once)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
-    p.add_argument("--optim", choices=["preset", "paper"], default="preset",
-                   help="paper = Adam 1e-4, batch 8, constant")  # fmt: skip
+    p.add_argument(
+        "--optim",
+        choices=["preset", "paper"],
+        default="preset",
+        help="paper = Adam 1e-4, batch 8, constant",
+    )
     p.add_argument("--viewpoint", choices=["multibin", "sincos"])
     p.add_argument("--input-size", help="network input WxH (multiples of the stride), e.g. 320x96")
     p.add_argument("--seed", type=int)
@@ -141,7 +146,13 @@ def train(args: argparse.Namespace) -> Path:
             config.optim.epochs = args.epochs
     else:
         config = _resolve_config(args)
-    torch.set_num_threads(config.threads)
+    info = init_distributed()
+    # Each process of a torchrun group takes its share of the cores and of every batch.
+    torch.set_num_threads(max(1, config.threads // info.world))
+    if config.optim.batch_size % info.world:
+        raise ValueError(
+            f"batch size {config.optim.batch_size} is not divisible by {info.world} processes"
+        )
     _seed_everything(config.seed)
     init = None
     if state is None and args.init:
@@ -162,6 +173,9 @@ def train(args: argparse.Namespace) -> Path:
         model.load_state_dict(state["model"])
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
+    net = model  # the module itself: what is saved, evaluated and measured
+    if info.enabled:
+        model = torch.nn.parallel.DistributedDataParallel(model)
     optim = config.optim
     params = [p for p in model.parameters() if p.requires_grad]
     if optim.name == "adam":
@@ -172,9 +186,11 @@ def train(args: argparse.Namespace) -> Path:
         raise ValueError(f"optim.name: expected 'adam' or 'adamw', got {optim.name!r}")
     mixed = MixedDataset(datasets)
     sampler = MixedSampler([len(d) for d in datasets], weights, args.epoch_size, config.seed)
+    if info.enabled:
+        sampler = ShardedSampler(sampler, info)
     loader = DataLoader(
         mixed,
-        batch_size=optim.batch_size,
+        batch_size=optim.batch_size // info.world,
         sampler=sampler,
         collate_fn=collate,
         num_workers=config.data.num_workers,
@@ -183,7 +199,7 @@ def train(args: argparse.Namespace) -> Path:
         # Not fork: a process that already ran onnxruntime or OpenMP (the experiment evaluates
         # between fine-tunings) can deadlock a forked worker in its first torch call.
         multiprocessing_context="forkserver" if config.data.num_workers > 0 else None,
-        drop_last=len(sampler) >= optim.batch_size,
+        drop_last=len(sampler) >= optim.batch_size // info.world,
     )
     steps_per_epoch = max(1, len(loader))
     schedule = lr_lambda(
@@ -196,13 +212,30 @@ def train(args: argparse.Namespace) -> Path:
         scheduler.load_state_dict(state["scheduler"])
         start_epoch = state["epoch"] + 1
     fingerprint = data_fingerprint(roots)
+    flops = forward_flops(net, config.model.input_height, config.model.input_width)
+    if not info.main:  # the other processes of a torchrun group only compute
+        for epoch in range(start_epoch, optim.epochs):
+            sampler.set_epoch(epoch)
+            stats = train_one_epoch(
+                model,
+                loader,
+                optimizer,
+                scheduler,
+                epoch,
+                channels_last=config.channels_last,
+                grad_clip=optim.grad_clip,
+                progress=False,
+            )
+            mean_over_ranks(info, stats)
+        shutdown(info)
+        return out
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-    flops = forward_flops(model, config.model.input_height, config.model.input_width)
     print(
         f"train: {len(mixed)} images from {len(roots)} dir(s), {count_parameters(model):,} "
         f"parameters, {flops / 1e9:.2f} GFLOP/image forward, anchors {list(spec.anchors)}, "
-        f"epochs {start_epoch}..{optim.epochs - 1}",
+        f"epochs {start_epoch}..{optim.epochs - 1}"
+        + (f", {info.world} processes" if info.enabled else ""),
         file=sys.stderr,
     )
     log = (out / "metrics.jsonl").open("a")
@@ -219,11 +252,14 @@ def train(args: argparse.Namespace) -> Path:
             grad_clip=optim.grad_clip,
             progress=not args.no_progress,
         )
+        stats = mean_over_ranks(info, stats)
+        stats["images"] *= info.world
+        stats["images_per_s"] *= info.world  # every process ran the same number of images
         stats["train_gflop_per_s"] = 3.0 * flops * stats["images_per_s"] / 1e9
         record = {"epoch": epoch, "lr": scheduler.get_last_lr()[0], "time": time.time(), **stats}
         last = epoch == optim.epochs - 1
         if val is not None and (last or (args.val_every and (epoch + 1) % args.val_every == 0)):
-            result = evaluate(torch_predictor(model, config.channels_last), val, spec)
+            result = evaluate(torch_predictor(net, config.channels_last), val, spec)
             record["val"] = result.as_dict()
         log.write(json.dumps(record) + "\n")
         log.flush()
@@ -231,7 +267,7 @@ def train(args: argparse.Namespace) -> Path:
             out / CHECKPOINT_NAME,
             {
                 "config": config.to_dict(),
-                "model": model.state_dict(),
+                "model": net.state_dict(),
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
                 "epoch": epoch,
@@ -240,8 +276,9 @@ def train(args: argparse.Namespace) -> Path:
                 "data_fingerprint": fingerprint,
             },
         )
-        summary = ", ".join(f"{k.removeprefix('loss_')} {v:.3f}" for k, v in stats.items()
-                            if k.startswith("loss"))  # fmt: skip
+        summary = ", ".join(
+            f"{k.removeprefix('loss_')} {v:.3f}" for k, v in stats.items() if k.startswith("loss")
+        )
         line = f"epoch {epoch}: {summary}; {stats['images_per_s']:.1f} img/s"
         if "val" in record:
             v = record["val"]
@@ -251,6 +288,7 @@ def train(args: argparse.Namespace) -> Path:
             )
         print(line, file=sys.stderr)
     log.close()
+    shutdown(info)
     return out
 
 
