@@ -213,20 +213,28 @@ def train(args: argparse.Namespace) -> Path:
         start_epoch = state["epoch"] + 1
     fingerprint = data_fingerprint(roots)
     flops = forward_flops(net, config.model.input_height, config.model.input_width)
+
+    def run_epoch(epoch: int) -> dict[str, float]:
+        """One epoch of this process; losses averaged and images summed over the group."""
+        sampler.set_epoch(epoch)
+        stats = train_one_epoch(
+            model,
+            loader,
+            optimizer,
+            scheduler,
+            epoch,
+            channels_last=config.channels_last,
+            grad_clip=optim.grad_clip,
+            progress=info.main and not args.no_progress,
+        )
+        stats = mean_over_ranks(info, stats)
+        stats["images"] *= info.world
+        stats["images_per_s"] *= info.world  # every process ran the same number of images
+        return stats
+
     if not info.main:  # the other processes of a torchrun group only compute
         for epoch in range(start_epoch, optim.epochs):
-            sampler.set_epoch(epoch)
-            stats = train_one_epoch(
-                model,
-                loader,
-                optimizer,
-                scheduler,
-                epoch,
-                channels_last=config.channels_last,
-                grad_clip=optim.grad_clip,
-                progress=False,
-            )
-            mean_over_ranks(info, stats)
+            run_epoch(epoch)
         shutdown(info)
         return out
     out.mkdir(parents=True, exist_ok=True)
@@ -241,20 +249,7 @@ def train(args: argparse.Namespace) -> Path:
     log = (out / "metrics.jsonl").open("a")
     val = KittiObjectDataset(args.val, spec, config.data, train=False) if args.val else None
     for epoch in range(start_epoch, optim.epochs):
-        sampler.set_epoch(epoch)
-        stats = train_one_epoch(
-            model,
-            loader,
-            optimizer,
-            scheduler,
-            epoch,
-            channels_last=config.channels_last,
-            grad_clip=optim.grad_clip,
-            progress=not args.no_progress,
-        )
-        stats = mean_over_ranks(info, stats)
-        stats["images"] *= info.world
-        stats["images_per_s"] *= info.world  # every process ran the same number of images
+        stats = run_epoch(epoch)
         stats["train_gflop_per_s"] = 3.0 * flops * stats["images_per_s"] / 1e9
         record = {"epoch": epoch, "lr": scheduler.get_last_lr()[0], "time": time.time(), **stats}
         last = epoch == optim.epochs - 1
