@@ -45,10 +45,36 @@ def _summary(result) -> dict:
     }
 
 
+def train_summary(runs: list[str]) -> dict:
+    """Epochs, images, time and speed of each training stage (from metrics.jsonl)."""
+    stages = []
+    for run in runs:
+        log = [json.loads(x) for x in (Path(run) / "metrics.jsonl").read_text().splitlines()]
+        images, seconds = sum(r["images"] for r in log), sum(r["seconds"] for r in log)
+        stages.append(
+            {
+                "run": str(run),
+                "epochs": len(log),
+                "images": images,
+                "seconds": seconds,
+                "images_per_s": images / seconds,
+                "final_loss": log[-1]["loss"],
+            }
+        )
+    total_images = sum(s["images"] for s in stages)
+    total_seconds = sum(s["seconds"] for s in stages)
+    return {
+        "stages": stages,
+        "images": total_images,
+        "seconds": total_seconds,
+        "images_per_s": total_images / total_seconds,
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--model", default="service/assets/model.onnx")
-    p.add_argument("--run", required=True, help="the training run (for its log)")
+    p.add_argument("--run", action="append", required=True, help="training run(s), in order")
     p.add_argument("--eval", action="append", default=[], help="NAME=DIR")
     p.add_argument("--out", default="service/assets/model_metrics.json")
     p.add_argument("--command", default="bench/reproduce_shipped_model.sh")
@@ -64,14 +90,7 @@ def main() -> None:
         "score_threshold": 0.5,
         "eval": {},
     }
-    log = [json.loads(x) for x in (Path(args.run) / "metrics.jsonl").read_text().splitlines()]
-    record["train"] = {
-        "epochs": len(log),
-        "images": sum(r["images"] for r in log),
-        "seconds": sum(r["seconds"] for r in log),
-        "images_per_s": sum(r["images"] for r in log) / sum(r["seconds"] for r in log),
-        "final_loss": log[-1]["loss"],
-    }
+    record["train"] = train_summary(args.run)
     for item in args.eval:
         name, directory = item.split("=", 1)
         result = evaluate(predict, KittiObjectDataset(directory, spec, train=False), spec)

@@ -19,5 +19,6 @@ $S3D train --data "$D/source_train" --config tiny --out "$RUN/stage1" --epochs 4
 $S3D train --data "$D/source_train" --init "$RUN/stage1" --out "$RUN/stage2" --epochs 2 \
     --lr 5e-4 --seed 1
 $S3D export --run "$RUN/stage2" --out service/assets/model.onnx
-$PY bench/record_shipped_metrics.py --model service/assets/model.onnx --run "$RUN/stage2" \
+$PY bench/record_shipped_metrics.py --model service/assets/model.onnx --run "$RUN/stage1" \
+    --run "$RUN/stage2" \
     --eval "source=$D/source_val" --eval "target=$D/target_val"
