@@ -70,12 +70,15 @@ class ExperimentConfig:
     eval_frames: int = 60  # frames per held-out sequence
     baseline: Path | None = None  # run dir / checkpoint of the baseline; None: shipped or trained
     baseline_epochs: int = 12  # epochs if the baseline has to be trained here
-    finetune_epochs: int = 4  # fine-tuning epochs of every variant
-    finetune_epoch_size: int = 480  # images sampled per fine-tuning epoch
+    finetune_epochs: int = 3  # fine-tuning epochs of every variant
+    finetune_epoch_size: int = 320  # images sampled per fine-tuning epoch
     finetune_lr: float = 3e-4  # fine-tuning learning rate (Adam, cosine)
     source_weight: float = 1.0  # sampling weight of the source set when mixing
     label_weight: float = 1.0  # sampling weight of the pulled label sets (together)
-    detector_threshold: float = 0.3  # score threshold of the service's detector
+    # The method runs the detector at a high threshold (high precision, low recall); naive
+    # self-training keeps exactly those detections, the map fuses exactly those: the two label
+    # sources differ only by what the map does with them.
+    detector_threshold: float = 0.6  # score threshold of the service's detector
     naive_threshold: float = 0.6  # naive self-training keeps detections scoring ≥ this
     eval_threshold: float = 0.5  # operating point of the evaluation tables
     workers: int = 2  # rendering processes
