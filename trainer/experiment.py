@@ -68,7 +68,8 @@ class ExperimentConfig:
     train_frames: int = 80  # frames per unlabeled sequence
     eval_sequences: int = 2  # held-out target sequences per split (evaluation only)
     eval_frames: int = 60  # frames per held-out sequence
-    baseline: Path | None = None  # run dir / checkpoint of the baseline; None: shipped or trained
+    baseline: Path | None = None  # run dir / checkpoint of the baseline; None: see below
+    shipped_baseline: bool = True  # without `baseline`: start from the shipped model, not train
     baseline_epochs: int = 12  # epochs if the baseline has to be trained here
     finetune_epochs: int = 3  # fine-tuning epochs of every variant
     finetune_epoch_size: int = 320  # images sampled per fine-tuning epoch
@@ -103,6 +104,7 @@ PRESETS: dict[str, dict] = {
         "finetune_epochs": 12,
         "finetune_epoch_size": 4000,
         "baseline_epochs": 30,
+        "shipped_baseline": False,
     },
     # The test suite's smoke run: tiny sizes, a couple of minutes.
     "smoke": {
@@ -116,6 +118,7 @@ PRESETS: dict[str, dict] = {
         "finetune_epoch_size": 16,
         "baseline_epochs": 1,
         "scale": 0.25,
+        "shipped_baseline": False,
     },
 }
 
@@ -310,7 +313,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
     runs = cfg.out / "runs"
     if cfg.baseline is not None:
         baseline = cfg.baseline
-    elif SHIPPED_BASELINE.is_file() and cfg.preset != "full":
+    elif cfg.shipped_baseline and SHIPPED_BASELINE.is_file():
         baseline = SHIPPED_BASELINE
         say(f"baseline: the shipped model {SHIPPED_BASELINE.name}")
     else:
