@@ -225,6 +225,49 @@ def descriptor_similarity(
     return float(np.mean(good))
 
 
+def descriptor_similarity_matrix(
+    queries: list[np.ndarray],
+    banks: list[np.ndarray],
+    max_hamming: int = 40,
+    ratio: float = 0.85,
+) -> np.ndarray:
+    """:func:`descriptor_similarity` of every (query, bank) pair at once.
+
+    The Hamming distances of all query descriptors to one bank are computed in one step
+    (descriptors viewed as four 64-bit words, ``np.bitwise_count`` of their XOR), so the loop
+    runs over banks, not pairs. The result equals the pairwise function exactly (integer
+    distances, the same tests).
+
+    Args:
+        queries: N arrays (K_i, 32) uint8 (a detection's descriptors; K_i may be 0).
+        banks: M arrays (L_j, 32) uint8 (a landmark's descriptors; L_j may be 0).
+
+    Returns:
+        (N, M) similarities in [0, 1]; NaN where either side is empty.
+    """
+    n, m = len(queries), len(banks)
+    out = np.full((n, m), np.nan)
+    q_sizes = np.array([len(q) for q in queries], dtype=np.int64)
+    if n == 0 or m == 0 or q_sizes.sum() == 0:
+        return out
+    Q = np.ascontiguousarray(np.concatenate([q for q in queries if len(q)]), dtype=np.uint8)
+    Q64 = Q.view(np.uint64)  # (ΣK, 4)
+    nonempty = q_sizes > 0
+    starts = np.concatenate([[0], np.cumsum(q_sizes[nonempty])])[:-1]
+    for j, bank in enumerate(banks):
+        if len(bank) == 0:
+            continue
+        B64 = np.ascontiguousarray(bank, dtype=np.uint8).view(np.uint64)  # (L, 4)
+        dist = np.bitwise_count(Q64[:, None, :] ^ B64[None, :, :]).sum(axis=2, dtype=np.int64)
+        if dist.shape[1] >= 2:
+            two = np.partition(dist, 1, axis=1)[:, :2]
+            good = (two[:, 0] <= max_hamming) & (two[:, 0] < ratio * two[:, 1])
+        else:
+            good = dist[:, 0] <= max_hamming
+        out[nonempty, j] = np.add.reduceat(good.astype(np.float64), starts) / q_sizes[nonempty]
+    return out
+
+
 @dataclass(frozen=True)
 class AssociationWeights:
     """Weights and gates of the association cost (see the module docstring)."""

@@ -613,9 +613,7 @@ class LandmarkMap:
         dims = np.array([lm.dims for lm in lms])
         sim = None
         if descs is not None:
-            sim = np.array(
-                [[assoc.descriptor_similarity(q, lm.descriptors) for lm in lms] for q in descs]
-            ).reshape(len(dets), len(lms))
+            sim = assoc.descriptor_similarity_matrix(list(descs), [lm.descriptors for lm in lms])
         fused = [lm.predict(index, c) for lm in lms]
         nearest = [lm.nearest_pose(index) for lm in lms]
         # The second hypothesis only matters where it differs from the first.

@@ -123,3 +123,27 @@ def test_association_purity_on_real_sequence_0000(kitti_tracking_dir, noise, see
         completeness = metrics.association_purity([(t, lm) for lm, t in pairs])
         assert purity >= min_purity, (seed, purity)
         assert completeness >= min_purity - 0.02, (seed, completeness)
+
+
+def test_descriptor_similarity_matrix_equals_pairwise():
+    from mapping.association import descriptor_similarity, descriptor_similarity_matrix
+
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 256, size=(40, 32), dtype=np.uint8)
+
+    def noisy(rows, flips):
+        d = base[rows].copy()
+        for r in range(len(d)):
+            for _ in range(flips):
+                d[r, rng.integers(32)] ^= np.uint8(1 << int(rng.integers(8)))
+        return d
+
+    queries = [noisy(rng.choice(40, k, replace=False), 3) for k in (5, 0, 12, 1)]
+    banks = [noisy(rng.choice(40, k, replace=False), 6) for k in (20, 1, 0, 33)]
+    banks.append(rng.integers(0, 256, size=(7, 32), dtype=np.uint8))
+    got = descriptor_similarity_matrix(queries, banks)
+    want = np.array([[descriptor_similarity(q, b) for b in banks] for q in queries])
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[~np.isnan(got)], want[~np.isnan(want)], rtol=0, atol=1e-12)
+    assert np.nanmax(got) > 0.5 and np.nanmin(got) < 0.5  # both regimes exercised
+    assert descriptor_similarity_matrix([], banks).shape == (0, 5)
