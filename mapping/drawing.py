@@ -38,6 +38,7 @@ def draw_box_3d(
     corners = box_corners(np.array(det.dims), np.array(det.location), det.rotation_y)
     uv, depth = project_points(camera.P, corners)
     ok = depth > near
+    uv = np.clip(np.nan_to_num(uv), -1e4, 1e4)  # OpenCV's integer coordinates must not overflow
     pts = [tuple(round(c) for c in p) if o else None for p, o in zip(uv, ok, strict=True)]
     for a, b in BOX_EDGES:
         if pts[a] is not None and pts[b] is not None:

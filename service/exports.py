@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 
 from mapping.detections import Detection
-from mapping.geometry import BOX_EDGES, Camera, box_corners, project_points
+from mapping.drawing import draw_box_2d, draw_box_3d
+from mapping.geometry import Camera
 from mapping.kitti import format_object_line, write_calib_file
 from service.store import FrameRecord
 
@@ -143,38 +144,10 @@ def render_preview(
     else:
         canvas = image_bgr.copy()
     for det in detections:
-        x1, y1, x2, y2 = (round(v) for v in det.bbox)
-        cv2.rectangle(canvas, (x1, y1), (x2, y2), _DETECTION_COLOR, 1, cv2.LINE_AA)
-        cv2.putText(
-            canvas,
-            f"{det.score or 0:.2f}",
-            (x1, max(y1 - 3, 10)),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.4,
-            _DETECTION_COLOR,
-            1,
-            cv2.LINE_AA,
-        )
+        draw_box_2d(canvas, det, _DETECTION_COLOR, label=f"{det.score or 0:.2f}")
     for label in labels:
-        corners = box_corners(np.array(label.dims), np.array(label.location), label.rotation_y)
-        uv, depth = project_points(camera.P, corners)
-        for a, b in BOX_EDGES:
-            if depth[a] > 0.1 and depth[b] > 0.1:
-                pa = tuple(round(v) for v in np.clip(uv[a], -1e4, 1e4))
-                pb = tuple(round(v) for v in np.clip(uv[b], -1e4, 1e4))
-                cv2.line(canvas, pa, pb, _LABEL_COLOR, 2, cv2.LINE_AA)
-        if label.track_id is not None:
-            x1, y1 = round(label.bbox[0]), round(label.bbox[1])
-            cv2.putText(
-                canvas,
-                f"L{label.track_id}",
-                (x1, max(y1 - 3, 10)),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.45,
-                _LABEL_COLOR,
-                1,
-                cv2.LINE_AA,
-            )
+        text = None if label.track_id is None else f"L{label.track_id}"
+        draw_box_3d(canvas, camera, label, _LABEL_COLOR, thickness=2, label=text)
     ok, png = cv2.imencode(".png", canvas)
     assert ok, "PNG encoding of a uint8 BGR image cannot fail"
     return png.tobytes()
