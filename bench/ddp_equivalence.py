@@ -35,6 +35,7 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=600)
     p.add_argument("--epochs", type=int, default=3)
     p.add_argument("--threads", type=int, default=2, help="cores in total for each run")
+    p.add_argument("--score-threshold", type=float, default=0.3, help="eval operating point")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
@@ -119,23 +120,26 @@ def main() -> int:
                 str(out / "eval"),
                 "--threads",
                 str(args.threads),
+                "--score-threshold",
+                str(args.score_threshold),
             ]
         )
         ev = json.loads((out / "eval" / "eval.json").read_text())
         rows.append((name, ev["ap"], ev["depth"]["abs_rel"], ev["viewpoint"]["med_err_deg"], speed))
     print("\n| run | AP | AbsRel | MedErr (°) | train img/s |")
     print("|---|---:|---:|---:|---:|")
+
+    def fmt(value, digits: int) -> str:
+        return "–" if value is None else f"{value:.{digits}f}"  # None: no match at the threshold
+
+    def delta(a, b):
+        return None if a is None or b is None else abs(a - b)
+
     for name, ap, absrel, med, speed in rows:
-        print(f"| {name} | {ap:.3f} | {absrel:.3f} | {med:.1f} | {speed:.1f} |")
-    noise = [abs(rows[0][i] - rows[1][i]) for i in (1, 2, 3)]
-    ddp = [abs(rows[0][i] - rows[2][i]) for i in (1, 2, 3)]
-    print(
-        f"\n|Δ| seed 0 vs seed 1 (noise): AP {noise[0]:.3f}, AbsRel {noise[1]:.3f}, "
-        f"MedErr {noise[2]:.1f}°"
-    )
-    print(
-        f"|Δ| 1 vs 2 processes:        AP {ddp[0]:.3f}, AbsRel {ddp[1]:.3f}, MedErr {ddp[2]:.1f}°"
-    )
+        print(f"| {name} | {fmt(ap, 3)} | {fmt(absrel, 3)} | {fmt(med, 1)} | {speed:.1f} |")
+    for title, other in (("seed 0 vs seed 1 (noise)", rows[1]), ("1 vs 2 processes", rows[2])):
+        d = [delta(rows[0][k], other[k]) for k in (1, 2, 3)]
+        print(f"|Δ| {title}: AP {fmt(d[0], 3)}, AbsRel {fmt(d[1], 3)}, MedErr {fmt(d[2], 1)}°")
     return 0
 
 
