@@ -19,7 +19,7 @@ from mapping.decoding import ModelSpec
 from trainer.data import DatasetError, KittiObjectDataset
 from trainer.engine import DetectorEvaluation, evaluate
 
-__all__ = ["load_predictor", "main", "plot_error_vs_depth"]
+__all__ = ["load_predictor", "main", "nan_to_none", "plot_error_vs_depth"]
 
 
 def load_predictor(model: str, threads: int = 2):
@@ -98,13 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _nan_to_none(value):
-    if isinstance(value, float) and math.isnan(value):
+def nan_to_none(value):
+    """Non-finite floats → None, recursively (JSON has no NaN or infinity)."""
+    if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _nan_to_none(v) for k, v in value.items()}
+        return {k: nan_to_none(v) for k, v in value.items()}
     if isinstance(value, list):
-        return [_nan_to_none(v) for v in value]
+        return [nan_to_none(v) for v in value]
     return value
 
 
@@ -129,7 +130,7 @@ def main(argv: list[str]) -> int:
     title = f"{what} on {args.data}"
     markdown = result.markdown(title)
     report = {"model": str(args.model), "data": str(args.data), **result.as_dict()}
-    (out / "eval.json").write_text(json.dumps(_nan_to_none(report), indent=2) + "\n")
+    (out / "eval.json").write_text(json.dumps(nan_to_none(report), indent=2) + "\n")
     (out / "eval.md").write_text(markdown)
     plot_error_vs_depth(result, out / "error_vs_depth.png", title)
     print(markdown)

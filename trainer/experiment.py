@@ -21,9 +21,6 @@ each label source against ground truth.
 from __future__ import annotations
 
 import dataclasses
-import json
-import logging
-import math
 import shutil
 import sys
 import time
@@ -47,9 +44,6 @@ from trainer.service_process import ServiceProcess
 
 __all__ = ["PRESETS", "ExperimentConfig", "run_experiment"]
 
-log = logging.getLogger("selfsup3d.experiment")
-
-VARIANTS = ("baseline", "naive", "proposed", "proposed_sigma", "upper")
 SHIPPED_BASELINE = Path(__file__).resolve().parent / "assets" / "baseline_tiny.pt"
 
 
@@ -383,30 +377,3 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
     write_report(cfg.out, report, root)
     say(f"report: {cfg.out / 'report.md'}")
     return report
-
-
-def gap_closed(report: dict, metric: str) -> float:
-    """Mean over splits of (baseline − proposed) / (baseline − upper) for a lower-is-better metric."""
-    fractions = []
-    for split in report["splits"]:
-        r = split["results"]
-        if "upper" not in r or "proposed" not in r:
-            continue
-        key = ("depth", "abs_rel") if metric == "abs_rel" else ("viewpoint", "med_err_deg")
-        b, p, u = (r[v][key[0]][key[1]] for v in ("baseline", "proposed", "upper"))
-        if math.isfinite(b - u) and abs(b - u) > 1e-9:
-            fractions.append((b - p) / (b - u))
-    return sum(fractions) / len(fractions) if fractions else float("nan")
-
-
-def save_json(path: Path, data: dict) -> None:
-    def clean(v):
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, list):
-            return [clean(x) for x in v]
-        return v
-
-    path.write_text(json.dumps(clean(data), indent=1) + "\n", encoding="utf-8")

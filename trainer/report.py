@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -226,9 +227,9 @@ def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
 
 def write_report(out: Path, report: dict, data_root: Path) -> None:
     """Writes ``report.md``, ``report.json``, the plots and the label images into ``out``."""
-    from trainer.experiment import save_json
+    from trainer.cli_eval import nan_to_none
 
-    save_json(out / "report.json", report)
+    (out / "report.json").write_text(json.dumps(nan_to_none(report), indent=1) + "\n")
     cfg = report["config"]
     md = [
         "# Self-training with landmark-map labels",
