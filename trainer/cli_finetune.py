@@ -19,6 +19,8 @@ import os
 import sys
 from pathlib import Path
 
+import httpx
+
 from service.client import Client, ServiceHTTPError
 from trainer.finetune import finetune, pull_sessions
 
@@ -46,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    key = args.api_key or os.environ.get("SELFSUP3D_API_KEY")
+    key = args.api_key or os.environ.get("SELFSUP3D_API_KEY")  # as Client reads it
     if not key:
         print("selfsup3d finetune: no API key (--api-key or SELFSUP3D_API_KEY)", file=sys.stderr)
         return 2
@@ -81,6 +83,9 @@ def main(argv: list[str]) -> int:
                     print(f"activated model {model['version']}", file=sys.stderr)
     except ServiceHTTPError as exc:
         print(f"selfsup3d finetune: service answered {exc}", file=sys.stderr)
+        return 2
+    except httpx.HTTPError as exc:
+        print(f"selfsup3d finetune: cannot reach {args.from_server}: {exc}", file=sys.stderr)
         return 2
     except (ValueError, FileNotFoundError, OSError) as exc:
         print(f"selfsup3d finetune: {exc}", file=sys.stderr)

@@ -130,17 +130,8 @@ def load_sequences(root: str | os.PathLike) -> list[PosedSequence]:
 
 
 def _detection_from_json(d: dict) -> Detection:
-    keep = {k: d[k] for k in ("type", "truncated", "occluded", "alpha", "rotation_y")}
-    keep.update(
-        bbox=tuple(d["bbox"]),
-        dims=tuple(d["dims"]),
-        location=tuple(d["location"]),
-        score=d.get("score"),
-        sigma_depth=d.get("sigma_depth"),
-        sigma_alpha=d.get("sigma_alpha"),
-        track_id=d.get("track_id"),
-    )
-    return Detection(**keep)
+    """A detection or label from the service's JSON (its ``extra`` metadata dropped)."""
+    return Detection.from_dict({k: v for k, v in d.items() if k != "extra"})
 
 
 def stream_sequence(
