@@ -1,18 +1,37 @@
 """Labeling-service throughput: frames/s and p50/p95 latency through HTTP at 1 and 4
 concurrent sessions, next to the raw onnxruntime rate on the same images, in the same run.
 
-    .venv/bin/python bench/service_throughput.py                     # default model
-    .venv/bin/python bench/service_throughput.py --model runs/tiny/model.onnx --frames 80
+    .venv/bin/python bench/service_throughput.py                     # default model, fsync on
+    .venv/bin/python bench/service_throughput.py --frames 80 --fsync both --out /tmp/t.json
+    .venv/bin/python bench/service_throughput.py --model runs/tiny/model.onnx --sessions 1,2,4
 
 The model is ``--model``, else the shipped ``service/assets/model.onnx``, else an untrained
-``tiny`` export (same architecture and cost as a trained one). Images are a rendered synthetic
-drive (``trainer.synth``) at KITTI's 1242×375, sent as JPEG (quality 90) with their poses.
+``tiny`` export (same architecture and cost as a trained one, but it detects little, so the map
+has almost nothing to do). Images are a rendered synthetic drive (``trainer.synth``) at KITTI's
+1242×375, sent as JPEG (quality 90) with their poses, one multipart POST per frame.
 
-What is compared:
-* raw: ``InferenceSession.run`` alone on the preprocessed images, back to back, same threads;
-* HTTP: the full service — upload, JPEG decode, letterbox, onnxruntime, decoding + NMS,
-  landmark-map update, SQLite commit (fsync) and the JSON answer — uvicorn in a subprocess.
-Target: HTTP frames/s ≥ 0.85 × raw. Run on an otherwise idle machine.
+What is compared (all on the same images, in this one process and run):
+
+* **raw run** — the raw model rate: ``InferenceSession.run`` alone on already preprocessed
+  (1, 3, H, W) inputs, batch 1, back to back, onnxruntime's default options (intra-op threads:
+  ``--threads``, 0 = all cores; spinning on). Nothing but the network. THE TARGET IS AGAINST
+  THIS: HTTP frames/s ≥ 0.85 × raw run frames/s.
+* **raw pipeline** — JPEG decode + letterbox + run + decoding/NMS (``mapping.decoding``), one
+  thread, back to back: what a client doing its own inference would get.
+* **HTTP** — the whole service, uvicorn in a subprocess with default settings except those
+  named in the header: multipart upload, JSON meta validation, JPEG decode, inference, the
+  landmark-map update (ORB on every detection, association, fusion), the frame's labels, the
+  durable commit (blob fsync + SQLite WAL commit with ``synchronous=FULL`` when fsync is on)
+  and the JSON answer. ``sessions`` client threads each stream their own session, one frame
+  at a time (the next is sent when the previous is acknowledged).
+
+The raw rates are measured in chunks right before and right after each HTTP run and the
+best chunk is reported (the machine may be shared; the best chunk is the least disturbed, so
+the ratio is, if anything, pessimistic). Per-stage times come from the service's own
+``selfsup3d_frame_stage_seconds`` histograms, differenced around each HTTP run; CPU ms/frame
+are the server process's and this (client) process's CPU time during the HTTP run divided by
+the frames sent: on a machine with C cores, HTTP frames/s can at best reach
+1000 · C / (server + client CPU ms per frame), whatever the latency.
 """
 
 from __future__ import annotations
@@ -20,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
 import subprocess
 import sys
 import tempfile
@@ -41,10 +61,14 @@ from mapping.kitti import read_poses, read_projection  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 
 KEY = "bench-key"
+TARGET = 0.85
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def _model(path: str | None, tmp: Path) -> Path:
     if path:
+        if not Path(path).is_file():
+            raise SystemExit(f"service_throughput: no such model: {path}")
         return Path(path)
     if DEFAULT_MODEL_PATH.exists():
         return DEFAULT_MODEL_PATH
@@ -72,44 +96,66 @@ def _frames(tmp: Path, n: int) -> tuple[np.ndarray, int, int, list[bytes], np.nd
     return P, width, height, jpegs, poses
 
 
-def _raw_rates(
-    model: Path, jpegs: list[bytes], camera, threads: int, n: int
-) -> tuple[float, float]:
-    """(session.run alone, preprocess + run + decode) frames/s, on already decoded images."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
-    spec = ModelSpec.from_metadata(session.get_modelmeta().custom_metadata_map)
-    images = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
-    inputs = [preprocess(image, spec)[0] for image in images]
-    for x in inputs[:3]:
-        session.run([spec.output_name], {spec.input_name: x})
-    start = time.perf_counter()
-    for k in range(n):
-        session.run([spec.output_name], {spec.input_name: inputs[k % len(inputs)]})
-    run_only = n / (time.perf_counter() - start)
-    start = time.perf_counter()
-    for k in range(n):
-        x, box = preprocess(images[k % len(images)], spec)
-        raw = session.run([spec.output_name], {spec.input_name: x})[0]
-        decode(raw[0], spec, camera, box, 0.3, 0.5)
-    return run_only, n / (time.perf_counter() - start)
+class _Raw:
+    """The raw rates (see the module docstring), measured in chunks of ``chunk`` frames."""
+
+    def __init__(self, model: Path, jpegs: list[bytes], camera: Camera, threads: int):
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
+        self.spec = ModelSpec.from_metadata(self.session.get_modelmeta().custom_metadata_map)
+        self.jpegs = jpegs
+        self.camera = camera
+        images = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
+        self.inputs = [preprocess(image, self.spec)[0] for image in images]
+        self.run_chunks: list[float] = []
+        self.pipeline_chunks: list[float] = []
+        self.run_cpu_ms: list[float] = []
+        for x in self.inputs[:5]:
+            self._run(x)
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        return self.session.run([self.spec.output_name], {self.spec.input_name: x})[0]
+
+    def measure(self, chunks: int, chunk: int) -> None:
+        spec, camera = self.spec, self.camera
+        for _ in range(chunks):
+            start, cpu = time.perf_counter(), time.process_time()
+            for k in range(chunk):
+                self._run(self.inputs[k % len(self.inputs)])
+            self.run_chunks.append(chunk / (time.perf_counter() - start))
+            self.run_cpu_ms.append((time.process_time() - cpu) / chunk * 1e3)
+            start = time.perf_counter()
+            for k in range(chunk):
+                jpeg = self.jpegs[k % len(self.jpegs)]
+                image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+                x, box = preprocess(image, spec)
+                decode(self._run(x)[0], spec, camera, box, 0.3, 0.5)
+            self.pipeline_chunks.append(chunk / (time.perf_counter() - start))
+
+    def reset(self) -> None:
+        self.run_chunks, self.pipeline_chunks, self.run_cpu_ms = [], [], []
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 class _Server:
-    def __init__(self, model: Path, data: Path, threads: int, slots: int, fsync: bool):
-        with __import__("socket").socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
+    """``uvicorn service.main:create_app`` in a subprocess (one worker, the service's defaults
+    except the environment given)."""
+
+    def __init__(self, model: Path, data: Path, env_overrides: dict[str, str]):
+        self.port = _free_port()
         env = dict(os.environ)
         env.update(
             SELFSUP3D_DATA_DIR=str(data),
             SELFSUP3D_MODEL_PATH=str(model),
             SELFSUP3D_API_KEYS=f"{KEY}:bench",
-            SELFSUP3D_INTRA_OP_THREADS=str(threads),
-            SELFSUP3D_INFERENCE_SLOTS=str(slots),
-            SELFSUP3D_FSYNC=str(fsync).lower(),
+            **env_overrides,
         )
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "service.main:create_app", "--factory",
@@ -117,60 +163,77 @@ class _Server:
             cwd=ROOT, env=env,
         )  # fmt: skip
         self.url = f"http://127.0.0.1:{self.port}"
-        for _ in range(300):
+        for _ in range(600):
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"service exited with {self.proc.returncode}")
             try:
                 if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
                     return
             except httpx.TransportError:
-                time.sleep(0.1)
+                pass
+            time.sleep(0.1)
         raise RuntimeError("service did not become ready")
 
-    def stages(self) -> dict[str, float]:
-        """Mean seconds per frame of each stage, from the service's own histograms."""
+    def cpu_seconds(self) -> float:
+        """User + system CPU time of the server process so far."""
+        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+
+    def stage_sums(self) -> dict[str, tuple[float, int]]:
         text = httpx.get(self.url + "/metrics", headers={"Authorization": f"Bearer {KEY}"}).text
-        sums, counts = {}, {}
-        for line in text.splitlines():
-            for kind, table in (("_sum", sums), ("_count", counts)):
-                head = f'selfsup3d_frame_stage_seconds{kind}{{stage="'
-                if line.startswith(head):
-                    stage, value = line[len(head) :].split('"} ')
-                    table[stage] = float(value)
-        return {k: sums[k] / counts[k] for k in sums if counts.get(k)}
+        return parse_stage_sums(text)
 
     def stop(self) -> None:
         self.proc.terminate()
-        self.proc.wait(timeout=20)
+        self.proc.wait(timeout=30)
 
 
-def _http_run(url: str, camera: dict, jpegs, poses, sessions: int, per_session: int):
-    headers = {"Authorization": f"Bearer {KEY}"}
-    latencies: list[float] = []
-    lock = threading.Lock()
-    with httpx.Client(base_url=url, headers=headers) as c:
-        ids = [
-            c.post("/v1/sessions", json={"camera": camera}).json()["id"] for _ in range(sessions)
-        ]
-        for sid in ids:  # warm-up frame per session (not timed)
-            _post(c, sid, 10**6, poses[0], jpegs[0])
+def parse_stage_sums(text: str) -> dict[str, tuple[float, int]]:
+    """``{stage: (seconds summed, frames counted)}`` from Prometheus text: the
+    ``selfsup3d_frame_stage_seconds`` histogram and the frame POST's HTTP latency (as
+    stage ``http``)."""
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    for line in text.splitlines():
+        if line.startswith("#") or " " not in line:
+            continue
+        name, value = line.rsplit(" ", 1)
+        for kind in ("_sum", "_count"):
+            stage = None
+            head = f"selfsup3d_frame_stage_seconds{kind}{{"
+            if name.startswith(head):
+                stage = _label(name, "stage")
+            elif (
+                name.startswith(f"selfsup3d_http_request_seconds{kind}{{")
+                and _label(name, "route") == "/v1/sessions/{session_id}/frames"
+                and _label(name, "method") == "POST"
+            ):
+                stage = "http"
+            if stage is None:
+                continue
+            if kind == "_sum":
+                sums[stage] = float(value)
+            else:
+                counts[stage] = int(float(value))
+    return {k: (sums[k], counts.get(k, 0)) for k in sums}
 
-    def stream(sid: str, offset: int) -> None:
-        with httpx.Client(base_url=url, headers=headers, timeout=60) as c:
-            for k in range(per_session):
-                i = (k + offset) % len(jpegs)
-                t0 = time.perf_counter()
-                _post(c, sid, k, poses[i], jpegs[i])
-                with lock:
-                    latencies.append(time.perf_counter() - t0)
 
-    threads = [threading.Thread(target=stream, args=(sid, 7 * n)) for n, sid in enumerate(ids)]
-    start = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    wall = time.perf_counter() - start
-    ms = np.array(latencies) * 1e3
-    return len(latencies) / wall, float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
+def _label(name: str, label: str) -> str | None:
+    head = f'{label}="'
+    at = name.find(head)
+    if at < 0:
+        return None
+    return name[at + len(head) : name.index('"', at + len(head))]
+
+
+def _stage_means(before, after) -> dict[str, float]:
+    """Mean ms per frame of each stage between two :func:`parse_stage_sums` snapshots."""
+    out = {}
+    for stage, (total, count) in after.items():
+        total0, count0 = before.get(stage, (0.0, 0))
+        if count > count0:
+            out[stage] = (total - total0) / (count - count0) * 1e3
+    return out
 
 
 def _post(c: httpx.Client, sid: str, index: int, T: np.ndarray, jpeg: bytes) -> None:
@@ -183,54 +246,158 @@ def _post(c: httpx.Client, sid: str, index: int, T: np.ndarray, jpeg: bytes) -> 
     r.raise_for_status()
 
 
+def _http_run(server: _Server, camera: dict, jpegs, poses, sessions: int, per_session: int):
+    headers = {"Authorization": f"Bearer {KEY}"}
+    latencies: list[float] = []
+    lock = threading.Lock()
+    with httpx.Client(base_url=server.url, headers=headers, timeout=60) as c:
+        ids = [
+            c.post("/v1/sessions", json={"camera": camera}).json()["id"] for _ in range(sessions)
+        ]
+        for sid in ids:  # warm-up frame per session (not timed)
+            _post(c, sid, 10**6, poses[0], jpegs[0])
+    errors: list[BaseException] = []
+
+    def stream(sid: str, offset: int) -> None:
+        try:
+            with httpx.Client(base_url=server.url, headers=headers, timeout=60) as c:
+                for k in range(per_session):
+                    i = (k + offset) % len(jpegs)
+                    t0 = time.perf_counter()
+                    _post(c, sid, k, poses[i], jpegs[i])
+                    with lock:
+                        latencies.append(time.perf_counter() - t0)
+        except BaseException as exc:  # reported by the main thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=stream, args=(sid, 7 * n)) for n, sid in enumerate(ids)]
+    stages0, server_cpu0 = server.stage_sums(), server.cpu_seconds()
+    client_cpu0, start = time.process_time(), time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - start
+    client_cpu = time.process_time() - client_cpu0
+    server_cpu = server.cpu_seconds() - server_cpu0
+    if errors:
+        raise RuntimeError(f"a client stream failed: {errors[0]!r}")
+    stages = _stage_means(stages0, server.stage_sums())
+    n = len(latencies)
+    ms = np.array(latencies) * 1e3
+    return {
+        "http_fps": n / wall,
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "server_cpu_ms": server_cpu / n * 1e3,
+        "client_cpu_ms": client_cpu / n * 1e3,
+        "stages_ms": stages,
+    }
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", help="ONNX model (default: the shipped one, else untrained tiny)")
     p.add_argument("--frames", type=int, default=60, help="frames per measurement and session")
     p.add_argument("--images", type=int, default=20, help="distinct rendered images (cycled)")
     p.add_argument("--sessions", default="1,4", help="concurrent sessions to measure")
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads")
-    p.add_argument("--slots", type=int, default=1, help="SELFSUP3D_INFERENCE_SLOTS")
-    p.add_argument("--no-fsync", action="store_true", help="SELFSUP3D_FSYNC=false")
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads (raw)")
+    p.add_argument(
+        "--fsync", choices=("on", "off", "both"), default="on", help="SELFSUP3D_FSYNC (on: default)"
+    )
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="extra service setting, e.g. SELFSUP3D_INTRA_OP_THREADS=1 (repeatable)",
+    )
+    p.add_argument("--raw-chunks", type=int, default=3, help="raw chunks before and after")
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()
+    try:
+        counts = [int(s) for s in args.sessions.split(",")]
+        extra = dict(e.split("=", 1) for e in args.env)
+    except ValueError:
+        p.error("--sessions: comma-separated integers; --env: NAME=VALUE")
+    if min(counts) < 1 or args.frames < 1 or args.images < 1 or args.raw_chunks < 1:
+        p.error("--sessions, --frames, --images and --raw-chunks must be ≥ 1")
+    modes = {"on": [True], "off": [False], "both": [True, False]}[args.fsync]
+    rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         model = _model(args.model, tmp)
         P, width, height, jpegs, poses = _frames(tmp, args.images)
         camera = {"P": P.ravel().tolist(), "width": width, "height": height}
-        rows = []
-        server = _Server(model, tmp / "store", args.threads, args.slots, not args.no_fsync)
-        try:
-            cam = Camera(P, width, height)
-            for n in (int(s) for s in args.sessions.split(",")):
-                # raw rates right before and after the HTTP run (the machine may be shared)
-                before = _raw_rates(model, jpegs, cam, args.threads, args.frames)
-                fps, p50, p95 = _http_run(server.url, camera, jpegs, poses, n, args.frames)
-                after = _raw_rates(model, jpegs, cam, args.threads, args.frames)
-                raw, pipeline = (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
-                rows.append({"sessions": n, "raw_fps": raw, "pipeline_fps": pipeline,
-                             "http_fps": fps, "p50_ms": p50, "p95_ms": p95,
-                             "ratio": fps / raw, "ratio_pipeline": fps / pipeline})  # fmt: skip
-            stages = server.stages()
-        finally:
-            server.stop()
-    print(f"model {model.name}, images {width}×{height} JPEG, {args.frames} frames/session, "
-          f"intra-op threads {args.threads or 'default'}, inference slots {args.slots}, "
-          f"fsync {'off' if args.no_fsync else 'on'}, "
-          f"{os.cpu_count()} CPUs\n")  # fmt: skip
-    print("| sessions | raw run frames/s | raw pre+run+decode frames/s | HTTP frames/s "
-          "| HTTP / raw run | HTTP / raw pipeline | p50 ms | p95 ms |")  # fmt: skip
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-    for r in rows:
-        print(f"| {r['sessions']} | {r['raw_fps']:.1f} | {r['pipeline_fps']:.1f} | "
-              f"{r['http_fps']:.1f} | {r['ratio']:.2f} | {r['ratio_pipeline']:.2f} | "
-              f"{r['p50_ms']:.1f} | {r['p95_ms']:.1f} |")  # fmt: skip
-    print("\nservice-side mean per frame (all runs): " + ", ".join(
-        f"{k} {v * 1e3:.1f} ms" for k, v in stages.items()))  # fmt: skip
+        raw = _Raw(model, jpegs, Camera(P, width, height), args.threads)
+        chunk = max(10, args.frames // 2)
+        for fsync in modes:
+            env = {"SELFSUP3D_FSYNC": str(fsync).lower(), **extra}
+            server = _Server(model, tmp / f"store-{fsync}", env)
+            try:
+                for n in counts:
+                    raw.reset()
+                    raw.measure(args.raw_chunks, chunk)
+                    http = _http_run(server, camera, jpegs, poses, n, args.frames)
+                    raw.measure(args.raw_chunks, chunk)
+                    run_fps, pipe_fps = max(raw.run_chunks), max(raw.pipeline_chunks)
+                    rows.append({
+                        "fsync": fsync, "sessions": n, "raw_run_fps": run_fps,
+                        "raw_pipeline_fps": pipe_fps,
+                        "raw_run_cpu_ms": float(np.median(raw.run_cpu_ms)),
+                        "raw_run_chunks_fps": raw.run_chunks,
+                        "raw_pipeline_chunks_fps": raw.pipeline_chunks, **http,
+                        "ratio_run": http["http_fps"] / run_fps,
+                        "ratio_pipeline": http["http_fps"] / pipe_fps,
+                    })  # fmt: skip
+            finally:
+                server.stop()
+    _report(args, model, width, height, extra, rows)
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1), encoding="utf-8")
     return 0
+
+
+def _report(args, model: Path, width: int, height: int, extra: dict, rows: list[dict]) -> None:
+    settings = ", ".join(f"{k}={v}" for k, v in extra.items()) or "service defaults"
+    print(f"model {model.name}, {width}×{height} JPEG, {args.frames} frames per session and run, "
+          f"{settings} (+ SELFSUP3D_FSYNC as in the table), {os.cpu_count()} CPUs, "
+          f"raw: onnxruntime defaults, intra-op threads {args.threads or 'all'}\n")  # fmt: skip
+    print("raw run = InferenceSession.run alone (batch 1, preprocessed input); raw pipeline = "
+          "JPEG decode + letterbox + run + decode/NMS; HTTP = the whole service\n")  # fmt: skip
+    print(
+        "| fsync | sessions | raw run fps | raw pipeline fps | HTTP fps | HTTP / raw run "
+        "| HTTP / raw pipeline | p50 ms | p95 ms | server CPU ms/frame | client CPU ms/frame |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(f"| {'on' if r['fsync'] else 'off'} | {r['sessions']} | {r['raw_run_fps']:.1f} | "
+              f"{r['raw_pipeline_fps']:.1f} | {r['http_fps']:.1f} | {r['ratio_run']:.2f} | "
+              f"{r['ratio_pipeline']:.2f} | {r['p50_ms']:.1f} | {r['p95_ms']:.1f} | "
+              f"{r['server_cpu_ms']:.1f} | {r['client_cpu_ms']:.1f} |")  # fmt: skip
+    stages = sorted({s for r in rows for s in r["stages_ms"]}, key=_stage_order)
+    print("\nservice-side mean ms per frame (its own histograms; wall time, overlapping stages "
+          "of concurrent frames add up to more than the wall clock):\n")  # fmt: skip
+    print("| fsync | sessions | " + " | ".join(stages) + " |")
+    print("| --- | ---: | " + " | ".join("---:" for _ in stages) + " |")
+    for r in rows:
+        cells = " | ".join(
+            f"{r['stages_ms'][s]:.1f}" if s in r["stages_ms"] else "–" for s in stages
+        )
+        print(f"| {'on' if r['fsync'] else 'off'} | {r['sessions']} | {cells} |")
+    cpu = float(np.median([r["raw_run_cpu_ms"] for r in rows]))
+    print(f"\nraw run CPU: {cpu:.1f} ms per frame (all intra-op threads)")
+    for r in rows:
+        verdict = "met" if r["ratio_run"] >= TARGET else "NOT met"
+        print(f"target HTTP ≥ {TARGET} × raw run, fsync {'on' if r['fsync'] else 'off'}, "
+              f"{r['sessions']} session(s): {r['ratio_run']:.2f} — {verdict}")  # fmt: skip
+
+
+_ORDER = ("http", "total", "decode", "inference", "model_run", "durable_wait", "map", "labels")
+
+
+def _stage_order(stage: str) -> tuple[int, str]:
+    return (_ORDER.index(stage) if stage in _ORDER else len(_ORDER), stage)
 
 
 if __name__ == "__main__":

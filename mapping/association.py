@@ -44,6 +44,7 @@ __all__ = [
 ]
 
 _INFEASIBLE = 1e6
+ORB_CROP_SIZE = 64  # px: shorter side of the crops ORB describes (see orb_descriptors)
 
 
 class SpatialHash:
@@ -170,8 +171,10 @@ def orb_descriptors(
         image: (H, W, 3) uint8 BGR or (H, W) uint8 gray.
         bbox: (x1, y1, x2, y2) pixels.
         max_features: keypoints kept (strongest first).
-        min_size: crops whose shorter side is below this (pixels) give no descriptors; larger
-            crops are upscaled to a shorter side of 64 px so ORB's patches fit.
+        min_size: crops whose shorter side is below this (pixels) give no descriptors. Every
+            other crop is rescaled to a shorter side of :data:`ORB_CROP_SIZE` px — small ones
+            up so ORB's patches fit, large (near) ones down — so the cost per crop is bounded
+            and an object is described at about the same scale at any distance.
 
     Returns:
         (K, 32) uint8, K ≤ max_features (K = 0 for empty or featureless crops).
@@ -183,15 +186,14 @@ def orb_descriptors(
     if xb - xa < min_size or yb - ya < min_size:
         return np.zeros((0, 32), dtype=np.uint8)
     crop = image[ya:yb, xa:xb]
+    short = min(crop.shape[:2])
+    if short != ORB_CROP_SIZE:  # resize before the grey conversion: fewer pixels to convert
+        scale = ORB_CROP_SIZE / short
+        interpolation = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=interpolation)
     if crop.ndim == 3:
         crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
     crop = np.ascontiguousarray(crop, dtype=np.uint8)
-    short = min(crop.shape)
-    if short < min_size:
-        return np.zeros((0, 32), dtype=np.uint8)
-    if short < 64:
-        scale = 64.0 / short
-        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
     orb = cv2.ORB_create(nfeatures=max_features, edgeThreshold=8, patchSize=15, fastThreshold=10)
     _, desc = orb.detectAndCompute(crop, None)
     if desc is None:

@@ -53,6 +53,10 @@ class Detector:
         options.intra_op_num_threads = intra_op_threads
         options.inter_op_num_threads = 1
         options.log_severity_level = 3
+        # No busy-waiting between runs: onnxruntime's pool threads otherwise spin for a while
+        # after each run, on the cores that the map update, SQLite and HTTP of the other
+        # frames need (measured: bench/service_throughput.py).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises several unrelated exception types

@@ -25,7 +25,10 @@ SQLite writer lock) plus a check of the session row's ``version`` that the calle
 it did the map update: if another worker or process committed in between, the commit raises
 :class:`VersionConflict` and the caller retries on fresh state. Heavy work (image decoding,
 inference, the map update) happens outside the transaction, so different sessions proceed in
-parallel and only the short writes are serialised.
+parallel and only the short writes are serialised. Within a process, concurrent frame commits
+are group-committed (:meth:`Store.commit_frames`): those that arrive while one transaction is
+being written share the next one and its fsync, each in its own savepoint with its own
+version check.
 """
 
 from __future__ import annotations
@@ -259,6 +262,63 @@ def _frame(row: tuple) -> FrameRecord:
     )
 
 
+class _CommitRequest:
+    """One caller's :meth:`Store.commit_frames` waiting to be written (group commit)."""
+
+    __slots__ = ("args", "done", "error", "version")
+
+    def __init__(self, args: tuple):
+        self.args = args
+        self.done = False
+        self.version: int | None = None
+        self.error: BaseException | None = None
+
+
+def _commit_one(
+    conn: sqlite3.Connection,
+    session_id: str,
+    expected_version: int,
+    frames: list[FrameRecord],
+    map_delta: dict[str, Any],
+    map_revision: int,
+    replace_all: bool,
+) -> int:
+    """The writes of one :meth:`Store.commit_frames` request, inside the caller's transaction."""
+    row = conn.execute("SELECT version FROM sessions WHERE id = ?", (session_id,)).fetchone()
+    if row is None:
+        raise NotFound(session_id)
+    if row[0] != expected_version:
+        raise VersionConflict(f"{session_id}: version {row[0]} != {expected_version}")
+    if replace_all:
+        conn.execute("DELETE FROM frames WHERE session_id = ?", (session_id,))
+    conn.executemany(
+        f"INSERT OR REPLACE INTO frames ({_FRAME_COLUMNS}) "
+        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        [
+            (
+                session_id,
+                f.index,
+                f.timestamp,
+                json.dumps(f.pose),
+                f.image_sha,
+                f.image_ext,
+                json.dumps(f.detections),
+                f.source,
+                f.model_version,
+                f.request_hash,
+                f.created,
+            )
+            for f in frames
+        ],
+    )
+    _write_map_delta(conn, session_id, map_delta, expected_version + 1)
+    conn.execute(
+        "UPDATE sessions SET version = version + 1, map_revision = ?, updated = ? WHERE id = ?",
+        (map_revision, time.time(), session_id),
+    )
+    return expected_version + 1
+
+
 class Store:
     """SQLite (WAL) + blob directory under ``data_dir``; safe to share between threads."""
 
@@ -270,6 +330,9 @@ class Store:
         self.db_path = self.data_dir / "selfsup3d.sqlite"
         self._timeout_s = timeout_s
         self._local = threading.local()
+        self._group = threading.Condition()  # group commit (see commit_frames)
+        self._queue: list[_CommitRequest] = []
+        self._writing = False
         conn = self._connect()
         try:
             conn.execute("PRAGMA journal_mode=WAL")
@@ -339,10 +402,11 @@ class Store:
         conn.execute("BEGIN IMMEDIATE")
         try:
             yield conn
+            conn.execute("COMMIT")
         except BaseException:
-            conn.execute("ROLLBACK")
+            if conn.in_transaction:  # (a failed COMMIT may leave it open)
+                conn.execute("ROLLBACK")
             raise
-        conn.execute("COMMIT")
 
     # -- blobs ------------------------------------------------------------------------------
 
@@ -557,6 +621,14 @@ class Store:
     ) -> int:
         """Writes frames and the map update they produced in ONE transaction.
 
+        Group commit: commits that threads of this process request while another one is
+        being written are written together, in the next transaction — each inside its own
+        savepoint, with its own version check, so one conflicting request does not affect
+        the others — and share its commit (one WAL fsync for all of them). Every caller
+        returns only once the transaction holding its rows has committed. This also keeps
+        the threads of one process from queueing on SQLite's writer lock (whose busy
+        handler sleeps in steps of milliseconds).
+
         Args:
             session_id: the session.
             expected_version: the session version the map update was computed from.
@@ -573,43 +645,48 @@ class Store:
             VersionConflict: the session's version is no longer ``expected_version``.
             NotFound: the session does not exist (deleted meanwhile).
         """
-        with self._write() as conn:
-            row = conn.execute(
-                "SELECT version FROM sessions WHERE id = ?", (session_id,)
-            ).fetchone()
-            if row is None:
-                raise NotFound(session_id)
-            if row[0] != expected_version:
-                raise VersionConflict(f"{session_id}: version {row[0]} != {expected_version}")
-            if replace_all:
-                conn.execute("DELETE FROM frames WHERE session_id = ?", (session_id,))
-            conn.executemany(
-                f"INSERT OR REPLACE INTO frames ({_FRAME_COLUMNS}) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                [
-                    (
-                        session_id,
-                        f.index,
-                        f.timestamp,
-                        json.dumps(f.pose),
-                        f.image_sha,
-                        f.image_ext,
-                        json.dumps(f.detections),
-                        f.source,
-                        f.model_version,
-                        f.request_hash,
-                        f.created,
-                    )
-                    for f in frames
-                ],
-            )
-            _write_map_delta(conn, session_id, map_delta, expected_version + 1)
-            conn.execute(
-                "UPDATE sessions SET version = version + 1, map_revision = ?, updated = ? "
-                "WHERE id = ?",
-                (map_revision, time.time(), session_id),
-            )
-        return expected_version + 1
+        request = _CommitRequest(
+            (session_id, expected_version, frames, map_delta, map_revision, replace_all)
+        )
+        batch: list[_CommitRequest] = []
+        with self._group:
+            self._queue.append(request)
+            while self._writing and not request.done:
+                self._group.wait()
+            if not request.done:  # lead: write everything queued, this request included
+                self._writing = True
+                batch, self._queue = self._queue, []
+        if batch:
+            try:
+                self._write_batch(batch)
+            finally:
+                with self._group:
+                    for r in batch:
+                        r.done = True
+                    self._writing = False
+                    self._group.notify_all()
+        if request.error is not None:
+            raise request.error
+        return request.version
+
+    def _write_batch(self, batch: list[_CommitRequest]) -> None:
+        """One transaction for ``batch``; sets each request's version or error."""
+        try:
+            with self._write() as conn:
+                for r in batch:
+                    conn.execute("SAVEPOINT frame_commit")
+                    try:
+                        r.version = _commit_one(conn, *r.args)
+                    except Exception as exc:  # this request only; the others go on
+                        conn.execute("ROLLBACK TO frame_commit")
+                        r.error = exc
+                    conn.execute("RELEASE frame_commit")
+        except BaseException as exc:  # the transaction failed: nothing of it is durable
+            for r in batch:
+                if r.error is None:
+                    r.version, r.error = None, exc
+            if not isinstance(exc, Exception):
+                raise
 
     def get_frame(self, session_id: str, index: int) -> FrameRecord:
         row = self._conn.execute(

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import sqlite3
+import threading
+import time
 
 import numpy as np
 import pytest
 
+import service.store as store_module
+from mapping.detections import Detection
 from service.errors import InvalidInput
 from service.images import decode_image
-from service.sessions import parse_pose
+from service.sessions import _detection_dict, parse_pose
 from service.store import (
     _SCHEMA,
     SCHEMA_VERSION,
@@ -84,6 +88,81 @@ def test_commit_checks_the_version(tmp_path, fsync):
     with sqlite3.connect(store.db_path) as conn:
         for table in ("map_frames", "map_landmarks"):
             assert conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] == 0
+
+
+def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch):
+    """Group commit: requests queued while one is written go in the next transaction, each
+    with its own version check; a conflicting one fails alone; all return only once written."""
+    store = Store(tmp_path)
+    for sid in "abcd":
+        store.create_session(sid, "t", "n", "stream", "open", {}, {}, _delta(0))
+    entered, release = threading.Event(), threading.Event()
+    real_one, real_batch = store_module._commit_one, store._write_batch
+
+    def slow_one(conn, session_id, *rest):
+        if session_id == "a":  # the first writer holds its transaction until released
+            entered.set()
+            assert release.wait(10)
+        return real_one(conn, session_id, *rest)
+
+    batches: list[list[str]] = []
+
+    def counting_batch(batch):
+        batches.append(sorted(r.args[0] for r in batch))
+        real_batch(batch)
+
+    monkeypatch.setattr(store_module, "_commit_one", slow_one)
+    monkeypatch.setattr(store, "_write_batch", counting_batch)
+    results: dict[str, object] = {}
+
+    def commit(sid: str, expected: int) -> None:
+        try:
+            results[sid] = store.commit_frames(sid, expected, [_frame(sid, 0)],
+                                               _delta(1, [0], [1]), 1)  # fmt: skip
+        except Exception as exc:
+            results[sid] = exc
+
+    first = threading.Thread(target=commit, args=("a", 0))
+    first.start()
+    assert entered.wait(10)
+    others = [threading.Thread(target=commit, args=(s, 5 if s == "c" else 0)) for s in "bcd"]
+    for t in others:
+        t.start()
+    deadline = time.monotonic() + 10
+    while len(store._queue) < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert results == {}  # nobody returns before its transaction commits
+    release.set()
+    for t in [first, *others]:
+        t.join(10)
+    assert batches == [["a"], ["b", "c", "d"]]
+    assert results["a"] == results["b"] == results["d"] == 1
+    assert isinstance(results["c"], VersionConflict)
+    assert [store.frame_indices(s) for s in "abcd"] == [[0], [0], [], [0]]
+    assert store.load_map_parts("c") == (0, {"m": 0}, [], [])
+    assert store.load_map_parts("d")[1:] == ({"m": 1}, [{"index": 0, "v": 1}], [{"id": 1, "v": 1}])
+
+
+def test_a_failed_transaction_fails_every_request_of_its_batch(tmp_path, monkeypatch):
+    store = Store(tmp_path)
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+
+    def broken_write():
+        raise sqlite3.OperationalError("disk I/O error")
+
+    monkeypatch.setattr(store, "_write", broken_write)
+    with pytest.raises(sqlite3.OperationalError):
+        store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]), 1)
+    monkeypatch.undo()
+    assert store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]), 1) == 1  # not stuck
+
+
+def test_detection_dict_is_as_dict():
+    d = Detection("Van", 0.25, 1, -0.5, (1.0, 2.0, 30.0, 40.0), (1.5, 1.6, 4.0), (1.0, 1.5, 20.0),
+                  0.3, 0.9, 1.2, 0.1, 7, {"revision": 3, "n_obs": [1, 2]})  # fmt: skip
+    assert _detection_dict(d) == d.as_dict()
+    assert list(_detection_dict(d)) == list(d.as_dict())
+    assert _detection_dict(d)["extra"] is not d.extra  # a copy, like asdict
 
 
 def test_full_delta_replaces_the_map(tmp_path):
