@@ -186,14 +186,14 @@ def orb_descriptors(
     if xb - xa < min_size or yb - ya < min_size:
         return np.zeros((0, 32), dtype=np.uint8)
     crop = image[ya:yb, xa:xb]
-    short = min(crop.shape[:2])
-    if short != ORB_CROP_SIZE:  # resize before the grey conversion: fewer pixels to convert
-        scale = ORB_CROP_SIZE / short
-        interpolation = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
-        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=interpolation)
     if crop.ndim == 3:
         crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
     crop = np.ascontiguousarray(crop, dtype=np.uint8)
+    short = min(crop.shape)
+    if short != ORB_CROP_SIZE:
+        scale = ORB_CROP_SIZE / short
+        interpolation = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=interpolation)
     orb = cv2.ORB_create(nfeatures=max_features, edgeThreshold=8, patchSize=15, fastThreshold=10)
     _, desc = orb.detectAndCompute(crop, None)
     if desc is None:
