@@ -148,8 +148,9 @@ class _Server:
     """``uvicorn service.main:create_app`` in a subprocess (one worker, the service's defaults
     except the environment given)."""
 
-    def __init__(self, model: Path, data: Path, env_overrides: dict[str, str]):
+    def __init__(self, model: Path, data: Path, env_overrides: dict[str, str], workers: int = 1):
         self.port = _free_port()
+        self.workers = workers
         env = dict(os.environ)
         env.update(
             SELFSUP3D_DATA_DIR=str(data),
@@ -159,7 +160,8 @@ class _Server:
         )
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "service.main:create_app", "--factory",
-             "--port", str(self.port), "--log-level", "warning", "--no-access-log"],
+             "--port", str(self.port), "--log-level", "warning", "--no-access-log",
+             "--workers", str(workers)],
             cwd=ROOT, env=env,
         )  # fmt: skip
         self.url = f"http://127.0.0.1:{self.port}"
@@ -175,11 +177,24 @@ class _Server:
         raise RuntimeError("service did not become ready")
 
     def cpu_seconds(self) -> float:
-        """User + system CPU time of the server process so far."""
-        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+        """User + system CPU time so far of the server process and its worker processes."""
+        total, parents = 0.0, {self.proc.pid}
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:  # the process ended meanwhile
+                continue
+            pid, ppid = int(stat.parent.name), int(fields[1])
+            if pid in parents or ppid in parents:
+                total += (int(fields[11]) + int(fields[12])) / _CLK_TCK
+        return total
 
     def stage_sums(self) -> dict[str, tuple[float, int]]:
+        if self.workers > 1:  # each worker has its own metrics: one /metrics is not all
+            return {}
+        return self._stage_sums()
+
+    def _stage_sums(self) -> dict[str, tuple[float, int]]:
         text = httpx.get(self.url + "/metrics", headers={"Authorization": f"Bearer {KEY}"}).text
         return parse_stage_sums(text)
 
@@ -312,6 +327,12 @@ def main() -> int:
         metavar="NAME=VALUE",
         help="extra service setting, e.g. SELFSUP3D_INTRA_OP_THREADS=1 (repeatable)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="uvicorn worker processes (as `selfsup3d serve --workers`; >1: no stage times)",
+    )
     p.add_argument("--raw-chunks", type=int, default=3, help="raw chunks before and after")
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()
@@ -320,8 +341,8 @@ def main() -> int:
         extra = dict(e.split("=", 1) for e in args.env)
     except ValueError:
         p.error("--sessions: comma-separated integers; --env: NAME=VALUE")
-    if min(counts) < 1 or args.frames < 1 or args.images < 1 or args.raw_chunks < 1:
-        p.error("--sessions, --frames, --images and --raw-chunks must be ≥ 1")
+    if min(counts) < 1 or min(args.frames, args.images, args.raw_chunks, args.workers) < 1:
+        p.error("--sessions, --frames, --images, --raw-chunks and --workers must be ≥ 1")
     modes = {"on": [True], "off": [False], "both": [True, False]}[args.fsync]
     rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -333,7 +354,7 @@ def main() -> int:
         chunk = max(10, args.frames // 2)
         for fsync in modes:
             env = {"SELFSUP3D_FSYNC": str(fsync).lower(), **extra}
-            server = _Server(model, tmp / f"store-{fsync}", env)
+            server = _Server(model, tmp / f"store-{fsync}", env, args.workers)
             try:
                 for n in counts:
                     raw.reset()
@@ -360,6 +381,7 @@ def main() -> int:
 
 def _report(args, model: Path, width: int, height: int, extra: dict, rows: list[dict]) -> None:
     settings = ", ".join(f"{k}={v}" for k, v in extra.items()) or "service defaults"
+    settings += f", {args.workers} uvicorn worker(s)"
     print(f"model {model.name}, {width}×{height} JPEG, {args.frames} frames per session and run, "
           f"{settings} (+ SELFSUP3D_FSYNC as in the table), {os.cpu_count()} CPUs, "
           f"raw: onnxruntime defaults, intra-op threads {args.threads or 'all'}\n")  # fmt: skip
@@ -376,6 +398,19 @@ def _report(args, model: Path, width: int, height: int, extra: dict, rows: list[
               f"{r['ratio_pipeline']:.2f} | {r['p50_ms']:.1f} | {r['p95_ms']:.1f} | "
               f"{r['server_cpu_ms']:.1f} | {r['client_cpu_ms']:.1f} |")  # fmt: skip
     stages = sorted({s for r in rows for s in r["stages_ms"]}, key=_stage_order)
+    if not stages:
+        print("\n(no per-stage times: each worker process has its own metrics)")
+    else:
+        _stage_table(rows, stages)
+    cpu = float(np.median([r["raw_run_cpu_ms"] for r in rows]))
+    print(f"\nraw run CPU: {cpu:.1f} ms per frame (all intra-op threads)")
+    for r in rows:
+        verdict = "met" if r["ratio_run"] >= TARGET else "NOT met"
+        print(f"target HTTP ≥ {TARGET} × raw run, fsync {'on' if r['fsync'] else 'off'}, "
+              f"{r['sessions']} session(s): {r['ratio_run']:.2f} — {verdict}")  # fmt: skip
+
+
+def _stage_table(rows: list[dict], stages: list[str]) -> None:
     print("\nservice-side mean ms per frame (its own histograms; wall time, overlapping stages "
           "of concurrent frames add up to more than the wall clock):\n")  # fmt: skip
     print("| fsync | sessions | " + " | ".join(stages) + " |")
@@ -385,15 +420,10 @@ def _report(args, model: Path, width: int, height: int, extra: dict, rows: list[
             f"{r['stages_ms'][s]:.1f}" if s in r["stages_ms"] else "–" for s in stages
         )
         print(f"| {'on' if r['fsync'] else 'off'} | {r['sessions']} | {cells} |")
-    cpu = float(np.median([r["raw_run_cpu_ms"] for r in rows]))
-    print(f"\nraw run CPU: {cpu:.1f} ms per frame (all intra-op threads)")
-    for r in rows:
-        verdict = "met" if r["ratio_run"] >= TARGET else "NOT met"
-        print(f"target HTTP ≥ {TARGET} × raw run, fsync {'on' if r['fsync'] else 'off'}, "
-              f"{r['sessions']} session(s): {r['ratio_run']:.2f} — {verdict}")  # fmt: skip
 
 
-_ORDER = ("http", "total", "decode", "inference", "model_run", "durable_wait", "map", "labels")
+_ORDER = ("http", "total", "decode", "inference", "inference_wait", "model_run", "durable_wait",
+          "map", "labels", "commit")  # fmt: skip
 
 
 def _stage_order(stage: str) -> tuple[int, str]:

@@ -76,6 +76,7 @@ class Detector:
         self.version = version
         self._slots = slots
         self._on_wait = on_wait
+        self._waits = threading.local()
         self._self_test()
 
     def _self_test(self) -> None:
@@ -89,19 +90,29 @@ class Detector:
 
     def run(self, x: np.ndarray) -> np.ndarray:
         """Runs the network on a preprocessed batch (N, 3, H, W) float32 → raw output."""
+        return self._run(x)[0]
+
+    def _run(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """(raw output, seconds waiting for a slot, seconds in onnxruntime)."""
+        feeds = {self.spec.input_name: x}
         if self._slots is None:
-            return self.session.run([self.spec.output_name], {self.spec.input_name: x})[0]
+            start = time.perf_counter()
+            raw = self.session.run([self.spec.output_name], feeds)[0]
+            return raw, 0.0, time.perf_counter() - start
         if self._on_wait:
             self._on_wait(+1)
+        start = time.perf_counter()
         try:
             self._slots.acquire()
         finally:
             if self._on_wait:
                 self._on_wait(-1)
+        acquired = time.perf_counter()
         try:
-            return self.session.run([self.spec.output_name], {self.spec.input_name: x})[0]
+            raw = self.session.run([self.spec.output_name], feeds)[0]
         finally:
             self._slots.release()
+        return raw, acquired - start, time.perf_counter() - acquired
 
     def detect(
         self,
@@ -119,11 +130,16 @@ class Detector:
             nms_iou: non-maximum suppression IoU threshold.
 
         Returns:
-            (detections, seconds spent in onnxruntime).
+            (detections, seconds spent in onnxruntime — not counting the wait for a slot,
+            which :attr:`last_wait` has for the calling thread).
         """
         x, letterbox = preprocess(image_bgr, self.spec)
-        start = time.perf_counter()
-        raw = self.run(x)
-        elapsed = time.perf_counter() - start
+        raw, wait, elapsed = self._run(x)
+        self._waits.seconds = wait
         detections = decode(raw[0], self.spec, camera, letterbox, score_threshold, nms_iou)
         return [d for d in detections if d.is_finite() and math.isfinite(d.score or 0.0)], elapsed
+
+    @property
+    def last_wait(self) -> float:
+        """Seconds the calling thread's last :meth:`detect` waited for an inference slot."""
+        return getattr(self._waits, "seconds", 0.0)

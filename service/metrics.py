@@ -23,7 +23,10 @@ class Metrics:
         )
         self.frame_stage_seconds = Histogram(
             "selfsup3d_frame_stage_seconds",
-            "Time per frame spent in each stage (decode, inference, map, commit, total).",
+            "Time per frame spent in each stage: decode (checks, JPEG/PNG decode), inference "
+            "(preprocess + onnxruntime + decoding; within it inference_wait for a slot and "
+            "model_run in onnxruntime), durable_wait (image fsync outlasting inference), map "
+            "(association + fusion), commit (until durable), labels (overlaps commit), total.",
             ["stage"],
             buckets=_LATENCY_BUCKETS,
             registry=r,

@@ -324,7 +324,7 @@ class SessionService:
         # below waits for it, so the bytes are on disk before the row that references them.
         blob = self._io.submit(self.store.put_blob, frame.image) if frame.image else None
 
-        run_s = 0.0
+        run_s = wait_s = 0.0
         if frame.detections is not None:
             detections, source, version = list(frame.detections), "precomputed", None
         else:
@@ -335,7 +335,7 @@ class SessionService:
                 float(record.options.get("score_threshold", 0.3)),
                 float(record.options.get("nms_iou", 0.5)),
             )
-            source, version = "model", detector.version
+            source, version, wait_s = "model", detector.version, detector.last_wait
         t_inferred = time.perf_counter()
         if blob is not None:
             blob.result()
@@ -361,7 +361,8 @@ class SessionService:
         stages.labels("decode").observe(t_decoded - t_start)
         stages.labels("inference").observe(t_inferred - t_decoded)
         if source == "model":
-            stages.labels("model_run").observe(run_s)
+            stages.labels("model_run").observe(run_s)  # onnxruntime alone
+            stages.labels("inference_wait").observe(wait_s)  # for an inference slot
         stages.labels("durable_wait").observe(t_durable - t_inferred)
         for stage, seconds in spans.items():
             stages.labels(stage).observe(seconds)
