@@ -83,17 +83,17 @@ def scaling(n_landmarks: int, frames: int = 60) -> float:
     return 1000.0 * float(np.median(times))
 
 
-def sequence(frames: int) -> tuple[float, int]:
+def sequence(frames: int) -> tuple[float, float, int]:
     cars = parked_cars(int(frames / 4) + 40, 8.0, start=10.0)
     det = SimulatedDetector(CAMERA, seed=2)
     dets = [det.detect(ground_truth(pose(k), cars)) for k in range(frames)]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     m = LandmarkMap(CAMERA, MapConfig())
     for k in range(frames):
         m.add_frame(k, pose(k), dets[k])
     for k in range(frames):
         m.labels_for_frame(k)
-    return time.perf_counter() - t0, sum(len(d) for d in dets)
+    return time.perf_counter() - t0, time.process_time() - c0, sum(len(d) for d in dets)
 
 
 def main() -> None:
@@ -109,10 +109,11 @@ def main() -> None:
     print(f"| 100 | {small:.2f} |")
     print(f"| 10,000 | {large:.2f} |")
     print(f"ratio 10,000 / 100: {large / small:.2f}×")
-    seconds, n_dets = sequence(args.frames)
+    seconds, cpu, n_dets = sequence(args.frames)
     print(
         f"{args.frames}-frame sequence ({n_dets} detections, no images): {seconds:.2f} s "
-        f"({1000 * seconds / args.frames:.2f} ms/frame)"
+        f"wall, {cpu:.2f} s CPU ({1000 * seconds / args.frames:.2f} ms/frame; target ≤ 10 s; "
+        "CPU time is the figure to trust on a busy machine)"
     )
 
 

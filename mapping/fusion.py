@@ -25,8 +25,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.geometry import rot_y
-
 __all__ = [
     "MotionFit",
     "chordal_mean",
@@ -37,6 +35,13 @@ __all__ = [
     "resolve_heading_flips",
     "weighted_median",
 ]
+
+
+_EYE3_TINY = 1e-12 * np.eye(3)
+_FLIP_LAST = np.array([1.0, 1.0, -1.0])  # U · diag(1, 1, −1) as a column scaling
+_EYE6_TINY = 1e-9 * np.eye(6)
+_V_DIAG = np.array([3, 4, 5])  # the velocity block's diagonal in the 6×6 covariance
+_TURN_Y = np.array([-1.0, 1.0, -1.0])  # rot_y(π) = diag(−1, 1, −1), as a column scaling
 
 
 def chordal_mean(
@@ -58,8 +63,9 @@ def chordal_mean(
     if not validate:
         M = np.einsum("n,nij->ij", weights, R)
         U, _, Vt = np.linalg.svd(M)
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-        return U @ D @ Vt
+        if np.linalg.det(U @ Vt) < 0:
+            U = U * _FLIP_LAST
+        return U @ Vt
     R = np.asarray(R, dtype=np.float64)
     if R.ndim != 3 or R.shape[1:] != (3, 3) or R.shape[0] == 0:
         raise ValueError(f"R: expected shape (N, 3, 3) with N ≥ 1, got {R.shape}")
@@ -120,7 +126,7 @@ def information_matrices(
 def _solve_weighted(info: np.ndarray, points: np.ndarray) -> np.ndarray:
     A = info.sum(axis=0)
     b = np.einsum("nij,nj->i", info, points)
-    return np.linalg.solve(A + 1e-12 * np.eye(3), b)
+    return np.linalg.solve(A + _EYE3_TINY, b)
 
 
 def fuse_position(
@@ -186,7 +192,7 @@ def resolve_heading_flips(
     flipped = cosines < 0
     R_fixed = R.copy()
     if flipped.any():
-        R_fixed[flipped] = R[flipped] @ rot_y(np.pi)
+        R_fixed[flipped] = R[flipped] * _TURN_Y  # R · rot_y(π): columns x and z negated
     inliers = np.abs(cosines) >= np.cos(axis_tolerance)
     return R_fixed, flipped, inliers
 
@@ -233,32 +239,32 @@ def fit_constant_velocity(
     """
     if len(points) < 3 or np.ptp(times) <= 0:
         return None
-    trace = np.trace(info, axis1=1, axis2=2)
-    t_ref = float(np.sum(trace * times) / np.sum(trace))
+    n = len(points)
+    info9 = info.reshape(n, 9)
+    trace = info9[:, 0] + info9[:, 4] + info9[:, 8]
+    t_ref = float(trace @ times / trace.sum())
     dt = times - t_ref
-    # Normal equations for x = (p, v): A = Σ [Λ, dtΛ; dtΛ, dt²Λ].
-    A = np.zeros((6, 6))
-    b = np.zeros(6)
-    A[:3, :3] = info.sum(0)
-    A[:3, 3:] = A[3:, :3] = np.einsum("n,nij->ij", dt, info)
-    A[3:, 3:] = np.einsum("n,nij->ij", dt * dt, info)
-    Lp = np.einsum("nij,nj->ni", info, points)
-    b[:3] = Lp.sum(0)
-    b[3:] = (dt[:, None] * Lp).sum(0)
+    # Normal equations for x = (p, v): A = Σ [Λ, dtΛ; dtΛ, dt²Λ], b = Σ [Λp; dtΛp].
+    powers = np.empty((3, n))
+    powers[0], powers[1], powers[2] = 1.0, dt, dt * dt
+    m = (powers @ info9).reshape(3, 3, 3)
+    A = np.block([[m[0], m[1]], [m[1], m[2]]])
+    Lp = (info @ points[:, :, None])[:, :, 0]
+    b = (powers[:2] @ Lp).ravel()
     try:
-        cov = np.linalg.inv(A + 1e-9 * np.eye(6))
+        cov = np.linalg.inv(A + _EYE6_TINY)
     except np.linalg.LinAlgError:
         return None
     x = cov @ b
     p0, v = x[:3], x[3:]
     r_mov = points - (p0 + dt[:, None] * v)
     chi2_moving = float(np.einsum("ni,nij,nj->", r_mov, info, r_mov))
-    p_static = _solve_weighted(info, points)
+    p_static = np.linalg.solve(A[:3, :3] + _EYE3_TINY, b[:3])
     r_sta = points - p_static
     chi2_static = float(np.einsum("ni,nij,nj->", r_sta, info, r_sta))
     dof = max(3 * len(points) - 6, 1)
     scale = max(1.0, chi2_moving / dof)
-    v_sigma = np.sqrt(np.clip(np.diag(cov)[3:] * scale, 0.0, None))
+    v_sigma = np.sqrt(np.maximum(cov[_V_DIAG, _V_DIAG] * scale, 0.0))
     return MotionFit(p0, v, t_ref, v_sigma, chi2_static, chi2_moving)
 
 

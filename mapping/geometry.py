@@ -31,6 +31,7 @@ __all__ = [
     "box_corners",
     "box_from_world",
     "box_to_world",
+    "clip_boxes",
     "invert_transform",
     "iou_2d",
     "is_rigid",
@@ -339,10 +340,21 @@ def project_boxes(
     x1, y1, x2, y2 = lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]
     boxes = np.stack([x1, y1, x2, y2], axis=1)
     valid = keep.any(axis=1)
-    if clip:
-        boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0.0, camera.width - 1.0)
-        boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0.0, camera.height - 1.0)
-        valid &= (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    boxes[~valid] = np.nan
+    return clip_boxes(camera, boxes, valid) if clip else (boxes, valid)
+
+
+def clip_boxes(
+    camera: Camera, boxes: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unclipped 2D boxes from :func:`project_boxes` (``clip=False``) clipped to the image.
+
+    Returns new (boxes, valid): boxes wholly outside the image become invalid (NaN).
+    """
+    boxes = boxes.copy()
+    boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0.0, camera.width - 1.0)
+    boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0.0, camera.height - 1.0)
+    valid = valid & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     boxes[~valid] = np.nan
     return boxes, valid
 

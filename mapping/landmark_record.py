@@ -57,8 +57,10 @@ class Landmark:
         self.anchor = np.zeros(3)
         self.n_inliers = 0
         self.quality = 0.0
+        self.best_score = 0.0  # highest score among the inlier observations
         self.agreement = 0.0
         self.mean_depth = 0.0
+        self.mean_frame = 0.0  # mean frame index of the observations
         self.velocity = np.zeros(3)
         self.speed_bound = math.inf  # |v| + 2σ of the motion fit, metres/frame (inf: no fit)
         self._frames = np.zeros(0, dtype=np.int64)
@@ -187,12 +189,12 @@ class Landmark:
         fit = fusion.fit_constant_velocity(points, frames, info_unit)
         self.speed_bound = math.inf
         if fit is not None:
-            self.speed_bound = float(
-                np.linalg.norm(fit.velocity) + 2 * np.linalg.norm(fit.velocity_sigma)
-            )
+            v, sv = fit.velocity, fit.velocity_sigma
+            self.speed_bound = math.sqrt(v @ v) + 2 * math.sqrt(sv @ sv)
         if n >= c.min_obs_motion:
             first, last = np.argmin(frames), np.argmax(frames)
-            ego = float(np.linalg.norm(obs[last, OBS["cam"]] - obs[first, OBS["cam"]]))
+            step = obs[last, OBS["cam"]] - obs[first, OBS["cam"]]
+            ego = math.sqrt(step @ step)
             moving = fusion.motion_test(
                 fit, float(np.ptp(frames)), ego, c.motion_min_displacement,
                 c.motion_scale_tolerance, c.motion_z,
@@ -221,8 +223,10 @@ class Landmark:
         self.n_inliers = int(inliers.sum())
         scores = obs[:, OBS["score"]]
         self.quality = float(np.average(scores[inliers], weights=w_in)) if inliers.any() else 0.0
+        self.best_score = float(scores[inliers].max()) if inliers.any() else 0.0
         self.agreement = self.n_inliers / n
         self.mean_depth = float(np.mean(np.abs(obs[:, OBS["depth"]])))
+        self.mean_frame = float(frames.mean())
 
     def moving_pose(self, index: int, config: MapConfig) -> tuple[np.ndarray, np.ndarray] | None:
         """(location (3,), R (3, 3)) of a moving landmark at frame ``index`` from a local fit.
@@ -277,6 +281,7 @@ class Landmark:
             "n_obs": self.n_obs,
             "n_inliers": self.n_inliers,
             "quality": self.quality,
+            "best_score": self.best_score,
             "agreement": self.agreement,
             "frames": [int(self._frames[0]), int(self._frames[-1])] if self.n_obs else [],
         }
@@ -296,6 +301,7 @@ class Landmark:
             "velocity": self.velocity.tolist(),
             "n_inliers": self.n_inliers,
             "quality": self.quality,
+            "best_score": self.best_score,
             "agreement": self.agreement,
             "mean_depth": self.mean_depth,
             "speed_bound": None if math.isinf(self.speed_bound) else self.speed_bound,
@@ -315,8 +321,13 @@ class Landmark:
         lm.velocity = np.array(data["velocity"], dtype=np.float64)
         lm.n_inliers = int(data["n_inliers"])
         lm.quality = float(data["quality"])
+        # Maps saved before best_score existed: the best score of all observations.
+        best = data.get("best_score")
+        scores = lm.obs[:, OBS["score"]]
+        lm.best_score = float(best) if best is not None else float(scores.max(initial=0.0))
         lm.agreement = float(data["agreement"])
         lm.mean_depth = float(data["mean_depth"])
+        lm.mean_frame = float(lm.obs[:, OBS["frame"]].mean()) if len(lm.obs) else 0.0
         bound = data.get("speed_bound")
         lm.speed_bound = math.inf if bound is None else float(bound)
         lm._weight_cache = None

@@ -21,8 +21,9 @@ Semantics:
   nearer landmarks, and its observations support it there: at its static fused pose only when
   motion is ruled out (the |v| + 2σ bound of its constant-velocity fit, times the frames
   between the label and the observations' mean frame, within ``static_drift_*``) and
-  observations that agree with that pose lie within ``frame_window`` frames on both sides (or
-  ``extrapolate_frames`` on one side); otherwise like a moving object (below).
+  observations that agree with that pose lie within ``frame_window`` frames on both sides with
+  at most ``bridge_frames`` unobserved frames between them (or, before the first or after the
+  last observation, within ``extrapolate_frames``); otherwise like a moving object (below).
 * Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
   ``moving_policy="track"`` they — and landmarks whose motion is neither detected nor ruled
   out — are labelled only in frames within ``moving_max_gap`` of one of
@@ -35,6 +36,7 @@ Semantics:
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import math
 from collections.abc import Sequence
@@ -57,6 +59,7 @@ from mapping.landmark_record import N_COLUMNS, OBS, Landmark
 
 __all__ = ["FrameUpdate", "LandmarkMap", "MapConfig"]
 
+BEHIND_MARGIN = 10.0  # metres behind the camera a landmark's anchor may be and still count
 STATE_FORMAT = "selfsup3d.landmark_map"
 STATE_VERSION = 1
 
@@ -67,12 +70,15 @@ class MapConfig:
 
     score_threshold: float = 0.3  # detections scoring below are ignored by the map
     frame_window: int = 15  # static: labelled between agreeing observations this close each side
-    extrapolate_frames: int = 3  # ... or this close to one on one side only
+    bridge_frames: int = 10  # ... that leave at most this many unobserved frames between them
+    hole_probability: float = 0.01  # ... and whose misses in a row are at least this probable
+    extrapolate_frames: int = 3  # ... or this close to one, with none on the other side
     static_drift_abs: float = 0.5  # metres: the motion still compatible with the observations
     static_drift_rel: float = 0.03  # (|v| + 2σ_v) × gap may not exceed abs + rel × depth
     weighting: str = "score"  # "score" or "sigma": fusion weights (sigma falls back to score)
     classes: tuple[str, ...] = ("Car",)  # detection types the map takes in
     min_observations: int = 5  # inlier observations a landmark needs before it emits labels
+    confirm_score: float = 0.7  # ... and one of them scoring at least this (confirmation)
     max_range: float = 100.0  # metres: landmarks further from the camera take no part
     hash_cell: float = 25.0  # metres: cell size of the spatial hash
     gate_along_abs: float = 2.0  # metres: 3D gate along the viewing ray at depth 0
@@ -117,7 +123,9 @@ class MapConfig:
             raise ValueError(
                 f"moving_policy: expected 'track' or 'drop', got {self.moving_policy!r}"
             )
-        for name in ("frame_window", "min_observations", "min_obs_motion", "moving_window"):
+        names = ("frame_window", "bridge_frames", "min_observations", "min_obs_motion",
+                 "moving_window")  # fmt: skip
+        for name in names:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
         for name in ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor"):
@@ -191,6 +199,7 @@ class LandmarkMap:
         self._next_id = 0
         self._landmarks: dict[int, Landmark] = {}
         self._frames: dict[int, dict] = {}  # index → {"T", "digest", "update"}
+        self._sorted_frames: list[int] = []  # the keys of _frames, ascending
         self._hash = assoc.SpatialHash(self.config.hash_cell)
         # What changed since the last take_delta() (see there).
         self._dirty_frames: set[int] = set()
@@ -206,7 +215,12 @@ class LandmarkMap:
 
     def frame_indices(self) -> list[int]:
         """Indices of the frames added so far, ascending."""
-        return sorted(self._frames)
+        return list(self._sorted_frames)
+
+    def _added_between(self, first: int, last: int) -> int:
+        """How many frames with index in [first, last] have been added."""
+        f = self._sorted_frames
+        return bisect.bisect_right(f, last) - bisect.bisect_left(f, first)
 
     def __len__(self) -> int:
         return len(self._landmarks)
@@ -268,6 +282,8 @@ class LandmarkMap:
         update.replaced = old is not None
         self.revision += 1
         update.revision = self.revision
+        if old is None:
+            bisect.insort(self._sorted_frames, index)
         self._frames[index] = {"T": T.copy(), "digest": digest, "update": update}
         self._dirty_frames.add(index)
         return update
@@ -285,9 +301,9 @@ class LandmarkMap:
         T = self._frames[index]["T"]
         cam_world = transform_points(T, self.camera.center)
         candidates = []
-        for lid in self._hash.query(cam_world, c.max_range + 10.0):
+        for lid in self._nearby(T, cam_world):
             lm = self._landmarks[lid]
-            if lm.n_inliers < c.min_observations:
+            if lm.n_inliers < c.min_observations or lm.best_score < c.confirm_score:
                 continue
             gap = lm.gap_to(index)
             settled = lm.status != "moving" and self._motion_ruled_out(lm, index, gap)
@@ -506,6 +522,8 @@ class LandmarkMap:
             index, self.revision, f["associated"], f["new"], f["rejected"],
             list(f["landmark_ids"]),
         )  # fmt: skip
+        if index not in self._frames:
+            bisect.insort(self._sorted_frames, index)
         self._frames[index] = {"T": T, "digest": f["digest"], "update": update}
 
     def _set_landmark(self, data: dict) -> None:
@@ -518,6 +536,20 @@ class LandmarkMap:
         if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
             raise ValueError(f"frame index: expected an integer ≥ 0, got {index!r}")
         return int(index)
+
+    def _nearby(self, T: np.ndarray, cam_world: np.ndarray) -> list[int]:
+        """Landmarks that can take part in a frame: near the camera and not behind it.
+
+        The spatial hash bounds the cost by the map's density, not its size; the depth test
+        drops the half of the neighbourhood behind the camera (with a margin of
+        ``BEHIND_MARGIN`` metres for the extent of a car and one frame of its motion).
+        """
+        ids = self._hash.query(cam_world, self.config.max_range + 10.0)
+        if not ids:
+            return ids
+        anchors = np.array([self._landmarks[i].anchor for i in ids])
+        depth = (anchors - T[:3, 3]) @ T[:3, 2]  # along the optical axis
+        return [i for i, z in zip(ids, depth.tolist(), strict=True) if z > -BEHIND_MARGIN]
 
     def _gates(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
@@ -571,9 +603,7 @@ class LandmarkMap:
         if image is not None:
             descs = [assoc.orb_descriptors(image, d.bbox, c.orb_features) for d in dets]
         candidates = [
-            lid
-            for lid in self._hash.query(cam_world, c.max_range + 10.0)
-            if not self._landmarks[lid].observed_in(index)
+            lid for lid in self._nearby(T, cam_world) if not self._landmarks[lid].observed_in(index)
         ]
         pairs: list[tuple[int, int]] = []
         if dets and candidates:
@@ -642,8 +672,7 @@ class LandmarkMap:
         (local motion fit, only next to its observations) whatever its status.
         """
         c = self.config
-        t_mean = float(np.mean(lm.obs[:, OBS["frame"]]))
-        horizon = max(float(gap), abs(index - t_mean))
+        horizon = max(float(gap), abs(index - lm.mean_frame))
         drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
         return lm.speed_bound * horizon <= drift
 
@@ -655,9 +684,11 @@ class LandmarkMap:
         :mod:`mapping.fusion`) is at most ``outlier_threshold``. Then:
 
         * an observed frame (``gap == 0``) needs its own observation to agree;
-        * an unobserved frame needs agreeing observations on BOTH sides within
-          ``frame_window`` frames (the object was there before and after: interpolation),
-          or on one side within ``extrapolate_frames`` frames;
+        * an unobserved frame inside the observed span needs agreeing observations on BOTH
+          sides within ``frame_window`` frames that leave at most ``bridge_frames``
+          unobserved frames between them (the object was there before and after:
+          interpolation); a frame before the first or after the last observation needs an
+          agreeing observation within ``extrapolate_frames`` frames;
 
         Agreement is judged on the observations nearest in time, not on the landmark as a
         whole: a car that waited at a light and drove off, or two cars that stopped at the same
@@ -674,12 +705,25 @@ class LandmarkMap:
         agree = rows[residual <= c.outlier_threshold, OBS["frame"]]
         if gap == 0:
             return bool(np.any(agree == index))
-        before = index - agree[agree < index]
-        after = agree[agree > index] - index
+        before = index - agree[(agree < index) & (agree >= index - c.frame_window)]
+        after = agree[(agree > index) & (agree <= index + c.frame_window)] - index
         b = float(before.min()) if before.size else math.inf
         a = float(after.min()) if after.size else math.inf
-        if b <= c.frame_window and a <= c.frame_window:
-            return True
+        if frames.min() < index < frames.max():
+            # Inside the observed span: interpolation only. A hole longer than
+            # ``bridge_frames`` is evidence against the landmark there (a car standing there
+            # would have been seen again); most often it is two cars that passed the same
+            # place at different times.
+            if not (a <= c.frame_window and b <= c.frame_window):
+                return False
+            hole = self._added_between(index - int(b) + 1, index + int(a) - 1)
+            if hole > c.bridge_frames:
+                return False
+            # A hole is also too long when the landmark's own detection rate over its span
+            # makes missing it that many times in a row improbable.
+            span = self._added_between(int(frames.min()), int(frames.max()))
+            rate = min(len(lm.observed_frames) / max(span, 1), 1.0)
+            return (1.0 - rate) ** hole >= c.hole_probability
         return min(a, b) <= c.extrapolate_frames
 
     def _hypothesis_cost(self, T, det_boxes, rows, cam_world, poses, dims, sim) -> np.ndarray:

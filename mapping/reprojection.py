@@ -20,7 +20,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.geometry import Camera, box_corners, box_from_world, iou_2d, project_boxes
+from mapping.geometry import (
+    Camera,
+    box_corners,
+    box_from_world,
+    clip_boxes,
+    iou_2d,
+    project_boxes,
+)
 
 __all__ = [
     "ProjectedBoxes",
@@ -63,8 +70,9 @@ class ProjectedBoxes:
         corners = box_corners(dims, self.location_cam, self.rotation_y).reshape(-1, 8, 3)
         centre = self.location_cam - np.array([0.0, 0.5, 0.0]) * dims[:, :1]
         self.depth = centre @ camera.P[2, :3] + camera.P[2, 3]
-        self.boxes, valid = project_boxes(camera, corners, clip=True)
-        self.boxes_unclipped = project_boxes(camera, corners, clip=False)[0] if unclipped else None
+        raw, front = project_boxes(camera, corners, clip=False)
+        self.boxes, valid = clip_boxes(camera, raw, front)
+        self.boxes_unclipped = raw if unclipped else None
         self.visible = valid & (self.depth >= min_depth)
 
 

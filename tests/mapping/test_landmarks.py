@@ -86,11 +86,13 @@ def test_static_cars_one_landmark_each_and_exact_labels(kitti_camera):
 
 
 def test_gap_reassociates_and_labels_missed_frames(kitti_camera):
-    m = LandmarkMap(kitti_camera, MapConfig(frame_window=15))
+    # hole_probability=0: ten misses in a row are improbable for a car seen in every other
+    # frame (test_long_holes_are_not_bridged); here the bridge itself is under test.
+    m = LandmarkMap(kitti_camera, MapConfig(frame_window=15, hole_probability=0.0))
     car = [STATIC_CARS[1]]
-    for k in list(range(10)) + list(range(22, 30)):  # missed in frames 10..21
+    for k in list(range(10)) + list(range(20, 30)):  # missed in frames 10..19
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car))
-    for k in range(10, 22):
+    for k in range(10, 20):
         m.add_frame(k, ego_pose(k), [])
     assert len(m) == 1
     labels = m.labels_for_frame(15)
@@ -105,6 +107,46 @@ def test_gap_reassociates_and_labels_missed_frames(kitti_camera):
     # With a looser drift allowance the same landmark extrapolates a few frames, no further.
     m.config.static_drift_abs = 5.0
     assert m.labels_for_frame(31) and not m.labels_for_frame(39)
+
+
+def test_long_holes_are_not_bridged(kitti_camera):
+    # Seen in frames 0..9 and 22..29: a car that stood there all along would not have been
+    # missed 12 times in a row (bridge_frames), nor 5 times at its detection rate (1 of 1).
+    car = [STATIC_CARS[1]]
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in range(30):
+        seen = k < 10 or k >= 22
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car) if seen else [])
+    assert len(m) == 1 and m.labels_for_frame(9) and m.labels_for_frame(22)
+    assert not m.labels_for_frame(15)
+    assert MapConfig().bridge_frames < 12
+    m.config.bridge_frames = 12
+    m.config.hole_probability = 0.0
+    assert m.labels_for_frame(15)  # the same hole, bridged when both limits allow it
+    # A hole of 4 frames is improbable for a landmark seen in 26 of its 30 frames ...
+    dense = LandmarkMap(kitti_camera, MapConfig())
+    for k in range(30):
+        seen = not 12 <= k < 16
+        dense.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car) if seen else [])
+    assert (4 / 30) ** 4 < MapConfig().hole_probability and not dense.labels_for_frame(13)
+    # ... but frames not added yet are no evidence: streamed without 12, 14 and 15.
+    sparse = LandmarkMap(kitti_camera, MapConfig())
+    for k in [k for k in range(30) if not 12 <= k < 16]:
+        sparse.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car))
+    sparse.add_frame(13, ego_pose(13), [])
+    assert 1 / 27 >= MapConfig().hole_probability and len(sparse.labels_for_frame(13)) == 1
+
+
+def test_confirmation_needs_one_confident_observation(kitti_camera):
+    car = [STATIC_CARS[0]]
+    m = LandmarkMap(kitti_camera, MapConfig(confirm_score=0.7))
+    for k in range(8):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car, score=0.5))
+    assert len(m) == 1 and m.labels_for_frame(5) == []  # eight weak sightings: unconfirmed
+    m.add_frame(8, ego_pose(8), observe(kitti_camera, ego_pose(8), car, score=0.75))
+    assert len(m.labels_for_frame(5)) == 1  # one confident one confirms the whole landmark
+    restored = LandmarkMap.from_state(m.to_state())
+    assert restored.labels_for_frame(5) == m.labels_for_frame(5)
 
 
 def test_single_observations_emit_no_labels(kitti_camera):
