@@ -21,8 +21,11 @@ if TYPE_CHECKING:
 __all__ = ["OBS", "Landmark", "decode_array", "encode_array"]
 
 # Column slices of the observation table (one row per observation).
+# "bbox" (the detection's 2D box, camera 2 pixels) came last and later: landmarks saved
+# without it (LEGACY_COLUMNS wide) load with NaN boxes.
 _COLUMNS = [("frame", 1), ("score", 1), ("sigma_depth", 1), ("sigma_alpha", 1), ("depth", 1),
-            ("loc", 3), ("R", 9), ("dims", 3), ("cam", 3)]  # fmt: skip
+            ("loc", 3), ("R", 9), ("dims", 3), ("cam", 3), ("bbox", 4)]  # fmt: skip
+LEGACY_COLUMNS = 25
 OBS: dict[str, int | slice] = {}
 _start = 0
 for _name, _width in _COLUMNS:
@@ -106,6 +109,14 @@ class Landmark:
 
     def shares_frames(self, other: Landmark) -> bool:
         return bool(np.intersect1d(self._frames, other._frames).size)
+
+    def observed_box(self, index: int) -> np.ndarray | None:
+        """(4,) the 2D box of the observation in frame ``index`` (None: none, or not stored)."""
+        rows = np.flatnonzero(self.obs[:, OBS["frame"]] == index)
+        if rows.size == 0:
+            return None
+        box = self.obs[rows[0], OBS["bbox"]]
+        return box if np.all(np.isfinite(box)) else None
 
     def gap_to(self, index: int) -> int:
         """Frames between ``index`` and the nearest observation (large if none)."""
@@ -292,6 +303,7 @@ class Landmark:
             "id": self.id,
             "type": self.type,
             "obs": encode_array(self.obs, "<f8"),
+            "obs_columns": N_COLUMNS,
             "descriptors": encode_array(self.descriptors, "u1"),
             "status": self.status,
             "location": self.location.tolist(),
@@ -310,7 +322,13 @@ class Landmark:
     @classmethod
     def from_dict(cls, data: dict) -> Landmark:
         lm = cls(int(data["id"]), data["type"])
-        lm.obs = decode_array(data["obs"], "<f8", N_COLUMNS)
+        width = int(data.get("obs_columns", LEGACY_COLUMNS))
+        if width not in (N_COLUMNS, LEGACY_COLUMNS):
+            raise ValueError(f"landmark {data['id']}: obs_columns {width} is not supported")
+        obs = decode_array(data["obs"], "<f8", width)
+        if width < N_COLUMNS:
+            obs = np.hstack([obs, np.full((len(obs), N_COLUMNS - width), np.nan)])
+        lm.obs = obs
         lm.descriptors = decode_array(data["descriptors"], "u1", 32)
         lm._frames = np.sort(lm.obs[:, OBS["frame"]].astype(np.int64))
         lm.status = data["status"]

@@ -109,6 +109,7 @@ class MapConfig:
     min_depth: float = 1.0  # metres: labels need the box centre this far in front of camera 2
     max_truncated: float = 0.7  # labels truncated more than this are not emitted
     hide_coverage: float = 0.9  # a landmark covered this much by nearer ones is not labelled
+    observed_iou: float = 0.5  # in an observed frame, a label needs this IoU with what was seen
     nms_iou: float = 0.7  # labels overlapping more keep only the most confident
     merge_distance_abs: float = 1.0  # metres: never co-observed landmarks this close are merged
     merge_distance_rel: float = 0.05  # merge distance growth per metre of observation depth
@@ -339,6 +340,13 @@ class LandmarkMap:
         coverage = reproj.occlusion_coverage(boxes, proj.depth[vis])
         trunc = reproj.truncation(boxes, proj.boxes_unclipped[vis])
         shown = (coverage < c.hide_coverage) & (trunc <= c.max_truncated)
+        # Where the landmark was observed, its label must agree with what was seen there: a
+        # fused pose that misses its own detection's 2D box is wrong in this frame (most often
+        # a slowly moving car that passed for a static one).
+        for k, i in enumerate(vis):
+            own = candidates[i][0].observed_box(index) if candidates[i][3] == 0 else None
+            if own is not None and iou_2d(boxes[k : k + 1], own[None])[0, 0] < c.observed_iou:
+                shown[k] = False
         vis, boxes, coverage, trunc = vis[shown], boxes[shown], coverage[shown], trunc[shown]
         lms = [candidates[i][0] for i in vis]
         conf = reproj.label_confidence(
@@ -577,6 +585,7 @@ class LandmarkMap:
         rows[:, OBS["R"]] = R_w.reshape(n, 9)
         rows[:, OBS["dims"]] = [d.dims for d in dets]
         rows[:, OBS["cam"]] = cam_world
+        rows[:, OBS["bbox"]] = [d.bbox for d in dets]
         return rows
 
     def _accept(self, det: Detection) -> bool:

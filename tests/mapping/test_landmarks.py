@@ -20,6 +20,7 @@ from mapping.geometry import (
     transform_points,
     wrap_angle,
 )
+from mapping.landmark_record import LEGACY_COLUMNS, decode_array, encode_array
 from mapping.landmarks import LandmarkMap, MapConfig
 
 DIMS = np.array([1.5, 1.6, 3.9])
@@ -147,6 +148,39 @@ def test_confirmation_needs_one_confident_observation(kitti_camera):
     assert len(m.labels_for_frame(5)) == 1  # one confident one confirms the whole landmark
     restored = LandmarkMap.from_state(m.to_state())
     assert restored.labels_for_frame(5) == m.labels_for_frame(5)
+
+
+def test_observed_frames_need_their_own_box(kitti_camera):
+    car = [STATIC_CARS[0]]
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in range(12):
+        dets = observe(kitti_camera, ego_pose(k), car)
+        if k == 6:  # the right 3D box, but a 2D box shifted by most of its width
+            x1, y1, x2, y2 = dets[0].bbox
+            shift = 0.7 * (x2 - x1)
+            dets = [dets[0].with_(bbox=(x1 + shift, y1, x2 + shift, y2))]
+        m.add_frame(k, ego_pose(k), dets)
+    assert len(m) == 1 and m.assignments(6) == m.assignments(5)
+    assert m.labels_for_frame(5) and m.labels_for_frame(6) == []
+    m.config.observed_iou = 0.0
+    assert len(m.labels_for_frame(6)) == 1
+
+
+def test_landmarks_saved_without_boxes_still_load(kitti_camera):
+    m, _ = run(kitti_camera, range(12))
+    state = m.to_state()
+    for lm in state["landmarks"]:  # as written before the bbox columns existed
+        obs = decode_array(lm["obs"], "<f8", lm.pop("obs_columns"))
+        lm["obs"] = encode_array(obs[:, :LEGACY_COLUMNS], "<f8")
+        lm.pop("best_score")
+    old = LandmarkMap.from_state(state)
+    assert [d.location for d in old.labels_for_frame(8)] == [
+        d.location for d in m.labels_for_frame(8)
+    ]
+    with pytest.raises(ValueError, match="obs_columns"):
+        LandmarkMap.from_state(
+            {**state, "landmarks": [{**state["landmarks"][0], "obs_columns": 7}]}
+        )
 
 
 def test_single_observations_emit_no_labels(kitti_camera):
