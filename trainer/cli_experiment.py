@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     from trainer.experiment import make_config, run_experiment
-    from trainer.report import summary_table
+    from trainer.report import common_table, summary_table
 
     args = build_parser().parse_args(argv)
     try:
@@ -61,5 +61,6 @@ def main(argv: list[str]) -> int:
         print(f"selfsup3d experiment: {exc}", file=sys.stderr)
         return 2
     print(summary_table(report))
+    print(common_table(report))
     print(f"full report: {Path(args.out) / 'report.md'}")
     return 0

@@ -27,10 +27,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from mapping.detections import Detection
 from mapping.kitti import read_object_labels
+from mapping.metrics import MODERATE, Difficulty
 from service.client import Client
 from trainer.finetune import finetune, pull_sessions
 from trainer.selftrain import (
@@ -58,10 +60,10 @@ class ExperimentConfig:
     seed: int = 0  # seed of everything (rendering, training)
     scale: float = 0.512  # synthetic images: KITTI's 1242×375 camera scaled by this
     source_frames: int = 400  # labeled source images (mixed into every fine-tuning)
-    train_sequences: int = 2  # unlabeled target sequences per split (self-training)
+    train_sequences: int = 3  # unlabeled target sequences per split (self-training)
     train_frames: int = 80  # frames per unlabeled sequence
-    eval_sequences: int = 2  # held-out target sequences per split (evaluation only)
-    eval_frames: int = 60  # frames per held-out sequence
+    eval_sequences: int = 3  # held-out target sequences per split (evaluation only)
+    eval_frames: int = 80  # frames per held-out sequence
     baseline: Path | None = None  # run dir / checkpoint of the baseline; None: see below
     shipped_baseline: bool = True  # without `baseline`: start from the shipped model, not train
     baseline_epochs: int = 12  # epochs if the baseline has to be trained here
@@ -217,17 +219,85 @@ def _export(run: Path, path: Path) -> Path:
     return path
 
 
+def moderate_for(height: int) -> Difficulty:
+    """KITTI's moderate cars for images ``height`` px high: 25 px at KITTI's 375 px, scaled.
+
+    The synthetic world renders KITTI's camera scaled down (0.512: 636×192, the network's
+    input); an unscaled 25 px threshold would keep only cars nearer than about 22 m there.
+    """
+    return dataclasses.replace(MODERATE, min_height=MODERATE.min_height * height / 375.0)
+
+
 def _evaluate(model: Path, eval_dir: Path, cfg: ExperimentConfig) -> dict:
+    """The paper's tables for ``model`` on ``eval_dir`` (moderate cars at the images' scale)."""
+    from torch.utils.data import DataLoader
+
+    from mapping import metrics
+    from mapping.decoding import decode
     from trainer.cli_eval import load_predictor
-    from trainer.data import KittiObjectDataset
-    from trainer.engine import evaluate
+    from trainer.data import KittiObjectDataset, collate_eval
+    from trainer.engine import DetectorEvaluation
 
     predict, spec, _ = load_predictor(str(model), cfg.threads)
     dataset = KittiObjectDataset(eval_dir, spec, train=False)
-    result = evaluate(predict, dataset, spec, cfg.eval_threshold)
+    curve, op = [], []
+    difficulty = None
+    start = time.perf_counter()
+    for batch in DataLoader(dataset, batch_size=8, collate_fn=collate_eval):
+        raw = predict(batch["image"].numpy())
+        for b, (box, frame) in enumerate(zip(batch["letterbox"], batch["frame"], strict=True)):
+            difficulty = difficulty or moderate_for(frame.camera.height)
+            dets = decode(raw[b], spec, frame.camera, box, 0.05, 0.5)
+            curve.append((dets, list(frame.labels)))
+            op.append(([d for d in dets if (d.score or 0) >= cfg.eval_threshold], curve[-1][1]))
+    seconds = time.perf_counter() - start
+    difficulty = difficulty or MODERATE
+    result = DetectorEvaluation(
+        score_threshold=cfg.eval_threshold,
+        curve=metrics.evaluate(curve, difficulty=difficulty),
+        operating=metrics.evaluate(op, difficulty=difficulty),
+        seconds=seconds,
+    )
+    pairs: dict[str, list] = {k: [] for k in ("car", "gt_z", "pred_z", "gt_alpha", "pred_alpha")}
+    pairs["err_alpha"] = []
+    for (preds, gts), frame in zip(op, dataset.frames, strict=True):
+        for i, j, _ in metrics.match_frame(preds, gts, difficulty=difficulty).matches:
+            pairs["car"].append(f"{frame.frame_id}/{j}")  # the ground-truth car matched
+            pairs["gt_z"].append(gts[j].depth)
+            pairs["pred_z"].append(preds[i].depth)
+            pairs["gt_alpha"].append(gts[j].alpha)
+            pairs["pred_alpha"].append(preds[i].alpha)
+            err = (preds[i].alpha - gts[j].alpha + np.pi) % (2 * np.pi) - np.pi
+            pairs["err_alpha"].append(abs(float(err)))
     out = result.as_dict()
     out["tables"] = result.operating.as_dict()
-    out["pairs"] = {k: v.tolist() for k, v in result.pairs.items()}
+    out["pairs"] = pairs
+    out["min_height_px"] = difficulty.min_height
+    return out
+
+
+def common_set(results: dict[str, dict]) -> dict[str, dict]:
+    """Depth and viewpoint tables of every model over the cars that *every* model detects.
+
+    Each model's own tables average over the cars it detects at the operating threshold; a
+    model that detects more (harder, farther) cars is judged on a harder set. Over the common
+    set the models are compared car for car.
+    """
+    from mapping.metrics import depth_metrics, viewpoint_metrics
+
+    index = {v: {c: k for k, c in enumerate(r["pairs"]["car"])} for v, r in results.items()}
+    common = sorted(set.intersection(*(set(i) for i in index.values()))) if index else []
+    out = {}
+    for v, r in results.items():
+        rows = [index[v][c] for c in common]
+        pick = {key: [r["pairs"][key][k] for k in rows] for key in r["pairs"]}
+        out[v] = {
+            "cars": len(common),
+            "depth": depth_metrics(np.array(pick["pred_z"]), np.array(pick["gt_z"])),
+            "viewpoint": viewpoint_metrics(
+                np.array(pick["pred_alpha"]), np.array(pick["gt_alpha"])
+            ),
+        }
     return out
 
 
@@ -332,7 +402,10 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             dirs, labels = _label_sets(client, seqs, split_dir, cfg, say)
             quality = {}
             if all(q.ground_truth is not None for q in seqs):
-                quality = {k: label_quality(seqs, v).as_dict() for k, v in labels.items() if v}
+                difficulty = moderate_for(seqs[0].camera.height)
+                quality = {
+                    k: label_quality(seqs, v, difficulty).as_dict() for k, v in labels.items() if v
+                }
             results = {"baseline": _evaluate(baseline_onnx, eval_set, cfg)}
             say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
             for variant in ("naive", "proposed", "proposed_sigma", "upper"):
@@ -364,6 +437,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
                     "split": s,
                     "results": results,
                     "label_quality": quality,
+                    "common": common_set(results),
                     "eval_frames": sum(len(q) for q in held_out),
                 }
             )

@@ -12,7 +12,7 @@ import numpy as np
 from mapping.drawing import draw_box_3d
 from mapping.kitti import read_object_labels
 
-__all__ = ["summary_table", "write_report"]
+__all__ = ["common_table", "summary_table", "write_report"]
 
 NAMES = {
     "baseline": "baseline (source only)",
@@ -61,6 +61,44 @@ def summary_table(report: dict) -> str:
             f"{_f(_mean(report, v, ('viewpoint', 'med_err_deg')), 1)} | "
             f"{_f(_gap(report, ('depth', 'abs_rel'), v), 2)} | "
             f"{_f(_gap(report, ('viewpoint', 'med_err_deg'), v), 2)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _common_mean(report: dict, variant: str, key: tuple[str, str]) -> float:
+    values = [
+        s["common"][variant][key[0]][key[1]]
+        for s in report["splits"]
+        if variant in s.get("common", {}) and s["common"][variant][key[0]][key[1]] is not None
+    ]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def common_table(report: dict) -> str:
+    """Mean over splits of depth and viewpoint over the cars every model detects (see
+    :func:`trainer.experiment.common_set`), and the share of the gap each model closes."""
+    if not all(s.get("common") for s in report["splits"]):
+        return ""
+    cars = " + ".join(str(next(iter(s["common"].values()))["cars"]) for s in report["splits"])
+    lines = [
+        f"| model ({cars} cars) | δ<1.25 ↑ | AbsRel ↓ | RMSE ↓ | Acc_π/6 ↑ | MedErr (°) ↓ | "
+        "gap closed AbsRel | gap closed MedErr |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+
+    def gap(key, v):
+        b, m, u = (_common_mean(report, x, key) for x in ("baseline", v, "upper"))
+        return (b - m) / (b - u) if math.isfinite(b - u) and abs(b - u) > 1e-9 else float("nan")
+
+    for v in [v for v in NAMES if all(v in s["common"] for s in report["splits"])]:
+        lines.append(
+            f"| {NAMES[v]} | {_f(_common_mean(report, v, ('depth', 'delta_1.25')))} | "
+            f"{_f(_common_mean(report, v, ('depth', 'abs_rel')))} | "
+            f"{_f(_common_mean(report, v, ('depth', 'rmse')), 2)} | "
+            f"{_f(_common_mean(report, v, ('viewpoint', 'acc_pi_6')))} | "
+            f"{_f(_common_mean(report, v, ('viewpoint', 'med_err_deg')), 1)} | "
+            f"{_f(gap(('depth', 'abs_rel'), v), 2)} | "
+            f"{_f(gap(('viewpoint', 'med_err_deg'), v), 2)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -231,12 +269,16 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
 
     (out / "report.json").write_text(json.dumps(nan_to_none(report), indent=1) + "\n")
     cfg = report["config"]
+    first = report["splits"][0]["results"]["baseline"] if report["splits"] else {}
+    height = ""
+    if "min_height_px" in first:
+        height = f": box ≥ {first['min_height_px']:.1f} px, KITTI's 25 px at 375 px scaled"
     md = [
         "# Self-training with landmark-map labels",
         "",
         f"Preset `{cfg['preset']}`, {len(report['splits'])} split(s), seed {cfg['seed']}; data: "
         f"`{cfg['data'] or data_root}`. Every model is evaluated on held-out target sequences "
-        f"that no fine-tuning saw (moderate cars, 2D IoU ≥ 0.5; tables at score ≥ "
+        f"that no fine-tuning saw (moderate cars{height}, 2D IoU ≥ 0.5; tables at score ≥ "
         f"{cfg['eval_threshold']}).",
         "",
         "## Summary (mean over splits)",
@@ -245,6 +287,17 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
         "Gap closed = (baseline − model) / (baseline − upper bound).",
         "",
     ]
+    common = common_table(report)
+    if common:
+        md += [
+            "### The same cars for every model",
+            "",
+            "Each model's own tables average over the cars it detects, so a model that detects "
+            "more (farther, harder) cars is judged on a harder set. Here depth and viewpoint are "
+            "measured over the held-out cars that every model detects (mean over splits):",
+            "",
+            common,
+        ]
     for split in report["splits"]:
         s = split["split"]
         md += [f"## Split {s} ({split['eval_frames']} held-out frames)", "", "### Models", ""]

@@ -35,7 +35,7 @@ from mapping.kitti import (
     write_calib_file,
     write_object_labels,
 )
-from mapping.metrics import Evaluation, evaluate
+from mapping.metrics import MODERATE, Difficulty, Evaluation, evaluate
 from service.client import Client
 
 __all__ = [
@@ -227,9 +227,13 @@ def write_object_dataset(
 
 
 def label_quality(
-    sequences: list[PosedSequence], labels: list[dict[int, list[Detection]]]
+    sequences: list[PosedSequence],
+    labels: list[dict[int, list[Detection]]],
+    difficulty: Difficulty = MODERATE,
 ) -> Evaluation:
     """Labels of a source against the sequences' ground truth (static/moving recall groups).
+
+    ``difficulty`` picks the ground truth that counts (default: moderate at KITTI's scale).
 
     Raises:
         ValueError: if a sequence has no ground truth.
@@ -244,4 +248,4 @@ def label_quality(
             for g in gts:
                 groups[id(g)] = "moving" if seq.moving.get(g.track_id or -1, False) else "static"
             frames.append((seq_labels.get(k, []), gts))
-    return evaluate(frames, group_of=lambda g: groups.get(id(g), "static"))
+    return evaluate(frames, difficulty=difficulty, group_of=lambda g: groups.get(id(g), "static"))

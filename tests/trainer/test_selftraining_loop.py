@@ -44,6 +44,13 @@ def test_metrics_were_computed_on_held_out_frames(smoke):
     assert split["eval_frames"] == expected
     for variant in ("baseline", "naive", "proposed", "proposed_sigma", "upper"):
         assert split["results"][variant]["tables"]["n_frames"] == expected
+    # Moderate cars at the rendered scale (25 px at KITTI's 375 px image height).
+    assert split["results"]["baseline"]["min_height_px"] == pytest.approx(25.0 * 0.25, rel=0.01)
+    # The common set is the same cars for every model, no more than any model matched.
+    cars = {v: c["cars"] for v, c in split["common"].items()}
+    assert len(set(cars.values())) == 1
+    for variant, result in split["results"].items():
+        assert cars[variant] <= len(result["pairs"]["car"])
     # No held-out image was in any training set (pulled from the service or written locally).
     held_out = {_sha(p) for p in (out / "split0" / "eval" / "image_2").iterdir()}
     trained = {
@@ -77,6 +84,7 @@ def test_report_files(smoke):
     out, _ = smoke
     text = (out / "report.md").read_text()
     assert "## Summary" in text and "upper bound" in text
+    assert "The same cars for every model" in text
     assert (out / "metrics.png").stat().st_size > 1000
     assert (out / "error_vs_depth.png").stat().st_size > 1000
 

@@ -1,0 +1,46 @@
+"""The experiment's evaluation choices: moderate cars at the rendered scale, the common set."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from mapping.metrics import MODERATE
+from trainer.experiment import common_set, moderate_for
+from trainer.report import common_table
+
+
+def _result(cars: list[str], pred_z: list[float], pred_alpha: list[float]) -> dict:
+    n = len(cars)
+    pairs = {"car": cars, "gt_z": [10.0] * n, "pred_z": pred_z, "gt_alpha": [0.0] * n}
+    return {"pairs": {**pairs, "pred_alpha": pred_alpha, "err_alpha": [abs(a) for a in pred_alpha]}}
+
+
+def test_moderate_threshold_scales_with_the_image_height():
+    assert moderate_for(375).min_height == MODERATE.min_height
+    assert moderate_for(192).min_height == pytest.approx(25.0 * 192 / 375)
+    assert moderate_for(192).max_occluded == MODERATE.max_occluded
+
+
+def test_common_set_compares_the_same_cars():
+    results = {
+        "baseline": _result(["f/0", "f/1", "g/0"], [11.0, 12.0, 13.0], [0.1, 0.2, 0.3]),
+        "proposed": _result(["f/1", "g/0"], [10.5, 10.5], [0.05, 0.05]),
+        # The upper bound also finds a far car with a large error: its own tables would
+        # average that in, the common set leaves it out.
+        "upper": _result(["f/0", "f/1", "g/0", "g/1"], [10.0, 10.0, 10.0, 30.0], [0, 0, 0, 1]),
+    }
+    common = common_set(results)
+    assert {c["cars"] for c in common.values()} == {2}
+    assert common["baseline"]["depth"]["abs_rel"] == pytest.approx((0.2 + 0.3) / 2)
+    assert common["upper"]["depth"]["abs_rel"] == 0.0
+    assert common["proposed"]["viewpoint"]["med_err_deg"] == pytest.approx(math.degrees(0.05))
+    table = common_table({"splits": [{"common": common}]})
+    # Gap closed on AbsRel: (0.25 − 0.05) / (0.25 − 0) = 0.80.
+    row = next(line for line in table.splitlines() if line.startswith("| proposed"))
+    assert row.split("|")[-3].strip() == "0.80"
+
+
+def test_common_table_is_empty_without_common_sets():
+    assert common_table({"splits": [{"results": {}}]}) == ""
