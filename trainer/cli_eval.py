@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.decoding import ModelSpec
+from mapping.decoding import NMS_DEPTH_REL, ModelSpec
 from trainer.data import DatasetError, KittiObjectDataset
 from trainer.engine import DetectorEvaluation, evaluate
 
@@ -92,6 +92,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output directory (default: next to the model)")
     p.add_argument("--score-threshold", type=float, default=0.5)
     p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument(
+        "--nms-depth-rel", type=float, default=NMS_DEPTH_REL,
+        help="depth-aware NMS: overlapping boxes further apart in depth than this fraction are "
+        f"both kept (default {NMS_DEPTH_REL}; 0 or less: plain 2D NMS)",
+    )  # fmt: skip
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-frames", type=int, help="evaluate the first N frames only")
@@ -122,6 +127,7 @@ def main(argv: list[str]) -> int:
     result = evaluate(
         predict, dataset, spec, args.score_threshold, nms_iou=args.nms_iou,
         batch_size=args.batch_size, progress=True,
+        nms_depth_rel=args.nms_depth_rel if args.nms_depth_rel > 0 else None,
     )  # fmt: skip
     model_path = Path(args.model)
     base = model_path if model_path.is_dir() else model_path.parent

@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from mapping import metrics
-from mapping.decoding import ModelSpec, decode
+from mapping.decoding import NMS_DEPTH_REL, ModelSpec, decode
 from mapping.detections import Detection
 from trainer.data import KittiObjectDataset, collate_eval
 
@@ -176,6 +176,7 @@ def evaluate(
     batch_size: int = 8,
     num_workers: int = 0,
     progress: bool = False,
+    nms_depth_rel: float | None = NMS_DEPTH_REL,
 ) -> DetectorEvaluation:
     """Runs a predictor over an evaluation dataset and computes the paper's metrics.
 
@@ -186,6 +187,7 @@ def evaluate(
         score_threshold: operating point for recall/precision and the depth/viewpoint tables.
         curve_threshold: lowest score kept for the AP curve.
         nms_iou: NMS overlap.
+        nms_depth_rel: depth-aware NMS (:func:`mapping.decoding.nms`); None: plain 2D NMS.
     """
     if dataset.train:
         raise ValueError("dataset: expected an evaluation dataset (train=False)")
@@ -198,7 +200,10 @@ def evaluate(
     for batch in tqdm(loader, desc="eval", disable=not progress, leave=False):
         raw = predict(batch["image"].numpy())
         for b, (box, frame) in enumerate(zip(batch["letterbox"], batch["frame"], strict=True)):
-            dets = decode(raw[b], spec, frame.camera, box, curve_threshold, nms_iou)
+            dets = decode(
+                raw[b], spec, frame.camera, box, curve_threshold, nms_iou,
+                nms_depth_rel=nms_depth_rel,
+            )  # fmt: skip
             gts = list(frame.labels)
             curve_frames.append((dets, gts))
             op_frames.append(([d for d in dets if (d.score or 0) >= score_threshold], gts))

@@ -123,6 +123,19 @@ def test_nms_matches_reference(n):
     )
 
 
+def test_depth_aware_nms_keeps_the_car_behind():
+    # A parked car and the one behind it: 0.6 IoU in 2D, 20 % apart in depth.
+    boxes = np.array([[100.0, 50.0, 200.0, 120.0], [120.0, 52.0, 210.0, 118.0],
+                      [102.0, 51.0, 199.0, 121.0]])  # fmt: skip
+    scores = np.array([0.9, 0.8, 0.7])
+    depths = np.array([20.0, 24.0, 20.5])  # the third is the first one found twice
+    assert nms(boxes, scores, 0.5).tolist() == [0]
+    assert nms(boxes, scores, 0.5, depths=depths, depth_rel=0.1).tolist() == [0, 1]
+    assert nms(boxes, scores, 0.5, depths=depths, depth_rel=0.5).tolist() == [0]
+    with pytest.raises(ValueError, match="depths"):
+        nms(boxes, scores, 0.5, depths=depths[:2], depth_rel=0.1)
+
+
 def test_decode_one_car(kitti_camera):
     box = Letterbox.fit(kitti_camera.width, kitti_camera.height, SPEC)
     location, dims, rot = (3.0, 1.6, 17.0), (1.5, 1.7, 4.1), 2.5
