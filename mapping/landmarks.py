@@ -343,10 +343,14 @@ class LandmarkMap:
         # Where the landmark was observed, its label must agree with what was seen there: a
         # fused pose that misses its own detection's 2D box is wrong in this frame (most often
         # a slowly moving car that passed for a static one).
+        own = np.full_like(boxes, np.nan)
         for k, i in enumerate(vis):
-            own = candidates[i][0].observed_box(index) if candidates[i][3] == 0 else None
-            if own is not None and iou_2d(boxes[k : k + 1], own[None])[0, 0] < c.observed_iou:
-                shown[k] = False
+            box = candidates[i][0].observed_box(index) if candidates[i][3] == 0 else None
+            if box is not None:
+                own[k] = box
+        checked = np.isfinite(own[:, 0])
+        if checked.any():
+            shown[checked] &= reproj.paired_iou(boxes[checked], own[checked]) >= c.observed_iou
         vis, boxes, coverage, trunc = vis[shown], boxes[shown], coverage[shown], trunc[shown]
         lms = [candidates[i][0] for i in vis]
         conf = reproj.label_confidence(
