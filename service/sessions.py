@@ -25,6 +25,7 @@ import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
+from concurrent import futures
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -111,6 +112,12 @@ class FrameResult:
     source: str
     model_version: str | None
     replayed: bool  # True: an identical earlier request had already committed this frame
+
+
+def _timed(fn, *args):
+    """(fn(*args), seconds it took)."""
+    start = time.perf_counter()
+    return fn(*args), time.perf_counter() - start
 
 
 _DETECTION_FIELDS = tuple(f.name for f in dataclasses.fields(Detection))
@@ -400,7 +407,7 @@ class SessionService:
         Returns:
             (result, {stage: seconds}) with the stages ``map`` (association, fusion, delta),
             ``commit`` (until the transaction is durable) and ``labels`` (the frame's labels,
-            computed while the commit is written: both only read the updated map).
+            computed in another thread while the commit is written).
         """
         with self._lock(session_id):
             for _ in range(_MAX_COMMIT_RETRIES):
@@ -420,26 +427,24 @@ class SessionService:
                 # Only what this frame changed (the cached map's earlier changes are stored).
                 delta = landmark_map.take_delta()
                 t1 = time.perf_counter()
-                committed = self._io.submit(
-                    self.store.commit_frames,
-                    session_id,
-                    version,
-                    [row],
-                    delta,
-                    landmark_map.revision,
-                )
-                labels = landmark_map.labels_for_frame(row.index)
-                t2 = time.perf_counter()
+                # The frame's labels only read the updated map: compute them while this
+                # thread writes the commit (SQLite and the fsync release the GIL).
+                labels_job = self._io.submit(_timed, landmark_map.labels_for_frame, row.index)
                 try:
-                    new_version = committed.result()
-                except VersionConflict:
+                    new_version = self.store.commit_frames(
+                        session_id, version, [row], delta, landmark_map.revision
+                    )
+                except VersionConflict:  # the map is dropped; redo on fresh state
                     self.metrics.conflicts.inc()
                     continue
                 except NotFound:
                     raise ResourceNotFound(
                         f"unknown session {session_id!r}", "session_id"
                     ) from None
-                t3 = time.perf_counter()
+                finally:
+                    futures.wait([labels_job])
+                t2 = time.perf_counter()
+                labels, labels_s = labels_job.result()
                 self._cache_map(session_id, new_version, landmark_map)
                 result = FrameResult(
                     session_id,
@@ -451,7 +456,7 @@ class SessionService:
                     row.model_version,
                     replayed=False,
                 )
-                return result, {"map": t1 - t0, "labels": t2 - t1, "commit": t3 - t1}
+                return result, {"map": t1 - t0, "commit": t2 - t1, "labels": labels_s}
             else:
                 raise Conflict("the session is too busy; retry the frame", "session_id")
         tenant = self.store.get_session(session_id).tenant

@@ -43,3 +43,33 @@ def test_two_workers_catch_up_from_the_rows_written_since(tmp_path, kitti_camera
     # A fresh process rebuilds the same map from the rows.
     _, cold = SessionService(Store(tmp_path), registry=None)._map(sid)
     assert cold.to_state() == reference.to_state()
+
+
+def test_a_commit_that_loses_the_race_is_redone_on_fresh_state(tmp_path, kitti_camera):
+    """Another worker commits between this one's map update and its commit: VersionConflict,
+    the labels computed meanwhile are dropped, the frame is redone on the new map."""
+    a = SessionService(Store(tmp_path), registry=None)
+    b = SessionService(Store(tmp_path), registry=None)
+    sid = a.create("t", "drive", kitti_camera, {}).id
+    a.add_frame("t", sid, _frame(kitti_camera, 0))
+    real_commit, calls = a.store.commit_frames, []
+
+    def racing_commit(*args, **kwargs):
+        calls.append(args[1])  # the version the map update was computed from
+        if len(calls) == 1:
+            b.add_frame("t", sid, _frame(kitti_camera, 2))  # wins the race
+        return real_commit(*args, **kwargs)
+
+    a.store.commit_frames = racing_commit
+    result = a.add_frame("t", sid, _frame(kitti_camera, 1))
+    assert calls == [1, 2] and not result.replayed
+    reference = LandmarkMap(kitti_camera)
+    for k in (0, 2, 1):
+        f = _frame(kitti_camera, k)
+        reference.add_frame(k, np.asarray(f.T_world_cam).reshape(4, 4), f.detections)
+    assert result.revision == reference.revision
+    assert [d.as_dict() for d in result.labels] == [
+        d.as_dict() for d in reference.labels_for_frame(1)
+    ]
+    assert a.metrics.conflicts._value.get() == 1
+    assert a._map(sid)[1].to_state() == reference.to_state()
