@@ -135,15 +135,29 @@ def mirror_labels(labels: Sequence[Detection], width: int) -> list[Detection]:
 
 
 def _photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Brightness, contrast, per-channel gain, saturation and noise jitter on uint8 BGR."""
-    x = image.astype(np.float32)
-    gray = x.mean(axis=2, keepdims=True)
-    x = gray + (x - gray) * rng.uniform(0.6, 1.4)  # saturation
-    x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean()  # contrast
-    x = x * rng.uniform(0.65, 1.35) * rng.uniform(0.9, 1.1, size=3)  # exposure and white balance
+    """Brightness, contrast, per-channel gain, saturation and noise jitter on uint8 BGR.
+
+    With x the pixel, g its grey level (channel mean), m the image mean, saturation s,
+    contrast c, exposure e and white-balance gain w_ch, the jitter is
+    ``w_ch e (c (g + s (x − g) − m) + m)`` — linear in (b, g, r), so one 3×4 colour
+    transform (cv2.transform, saturating) does it in a single pass; then optional Gaussian
+    noise. The grey-level mean equals the image mean, so m is taken before the transform.
+    """
+    s = rng.uniform(0.6, 1.4)  # saturation
+    c = rng.uniform(0.7, 1.3)  # contrast
+    gain = rng.uniform(0.65, 1.35) * rng.uniform(0.9, 1.1, size=3)  # exposure, white balance
+    m = float(np.mean(cv2.mean(image)[:3]))
+    # x' = gain (c s x + c (1 − s) g + (1 − c) m) with g = (b + g + r) / 3.
+    matrix = np.full((3, 3), c * (1.0 - s) / 3.0) + np.eye(3) * c * s
+    transform = np.concatenate([matrix, np.full((3, 1), (1.0 - c) * m)], axis=1)
+    out = cv2.transform(image, (gain[:, None] * transform).astype(np.float32))
     if rng.uniform() < 0.5:
-        x += rng.standard_normal(x.shape, dtype=np.float32) * np.float32(rng.uniform(1.0, 6.0))
-    return np.clip(x, 0, 255).astype(np.uint8)
+        sigma = rng.uniform(1.0, 6.0)
+        noise = np.empty(image.shape, dtype=np.float32)
+        cv2.setRNGSeed(int(rng.integers(2**31)))
+        cv2.randn(noise, 0.0, sigma)
+        out = cv2.add(out, noise, dtype=cv2.CV_8U)
+    return out
 
 
 def _to_tensor(image_bgr: np.ndarray) -> torch.Tensor:

@@ -153,3 +153,32 @@ def test_bad_directories_name_the_file(tmp_path, fixture_dataset):
     (broken / "calib" / "000000.txt").write_text("P2: 1 0 0 0 0 1 0 0 0 0 1 0\n")
     with pytest.raises(DatasetError, match=r"000000\.txt"):
         KittiObjectDataset(broken, spec)
+
+
+def _photometric_reference(image, rng):
+    """The jitter written out step by step in float (no noise)."""
+    x = image.astype(np.float64)
+    grey = x.mean(axis=2, keepdims=True)
+    x = grey + (x - grey) * rng.uniform(0.6, 1.4)
+    x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean()
+    x = x * rng.uniform(0.65, 1.35) * rng.uniform(0.9, 1.1, size=3)
+    return np.clip(x, 0, 255), rng.uniform() < 0.5
+
+
+def test_photometric_is_the_stepwise_jitter_in_one_transform():
+    from trainer.data import _photometric
+
+    image = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    checked = 0
+    for seed in range(20):
+        expected, noisy = _photometric_reference(image, np.random.default_rng(seed))
+        out = _photometric(image, np.random.default_rng(seed))
+        assert out.dtype == np.uint8 and out.shape == image.shape
+        if noisy:  # the same colour jitter plus zero-mean noise of σ ≤ 6 grey levels
+            assert abs(float(out.astype(float).mean() - expected.mean())) < 1.5
+        else:
+            np.testing.assert_allclose(out, expected, atol=1.0)
+            checked += 1
+    assert checked >= 5
+    again = _photometric(image, np.random.default_rng(3))
+    assert np.array_equal(again, _photometric(image, np.random.default_rng(3)))  # seeded
