@@ -71,6 +71,9 @@ class Landmark:
         # and dropped when rows are removed or reordered: (config key, info, info_unit,
         # w_pos, w_rot). Row-wise and exact: the same numbers as recomputing them.
         self._weight_cache: tuple | None = None
+        # Results that depend only on the fused estimate (e.g. the 2D agreement of an
+        # observation, see LandmarkMap._box_agrees), dropped whenever it is recomputed.
+        self.derived: dict = {}
 
     # -------------------------------------------------------------- observations
 
@@ -191,6 +194,7 @@ class Landmark:
         c = config
         obs = self.obs
         n = len(obs)
+        self.derived = {}
         info, info_unit, w_pos, w_rot = self.cached_weights(c)
         points = obs[:, OBS["loc"]]
         R_all = obs[:, OBS["R"]].reshape(n, 3, 3)

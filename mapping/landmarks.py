@@ -703,6 +703,10 @@ class LandmarkMap:
           interpolation); a frame before the first or after the last observation needs an
           agreeing observation within ``extrapolate_frames`` frames;
 
+        The observations a label leans on (its own, or the nearest agreeing ones before and
+        after) must also agree in 2D: the fused pose seen from their frame overlaps the box
+        detected there by at least ``observed_iou``.
+
         Agreement is judged on the observations nearest in time, not on the landmark as a
         whole: a car that waited at a light and drove off, or two cars that stopped at the same
         place minutes apart, are labelled only where (and next to where) they were seen.
@@ -722,6 +726,12 @@ class LandmarkMap:
         after = agree[(agree > index) & (agree <= index + c.frame_window)] - index
         b = float(before.min()) if before.size else math.inf
         a = float(after.min()) if after.size else math.inf
+        # The observations the label leans on must also agree with the fused pose in 2D.
+        for side in (b, a):
+            if math.isfinite(side) and not self._box_agrees(
+                lm, index - side if side == b else index + side
+            ):
+                return False
         if frames.min() < index < frames.max():
             # Inside the observed span: interpolation only. A hole longer than
             # ``bridge_frames`` is evidence against the landmark there (a car standing there
@@ -738,6 +748,24 @@ class LandmarkMap:
             rate = min(len(lm.observed_frames) / max(span, 1), 1.0)
             return (1.0 - rate) ** hole >= c.hole_probability
         return min(a, b) <= c.extrapolate_frames
+
+    def _box_agrees(self, lm: Landmark, frame: float) -> bool:
+        """Whether the static pose of ``lm``, seen from observed ``frame``, overlaps the 2D
+        box observed there by at least ``observed_iou`` (True when no box is stored)."""
+        frame = int(frame)
+        key = ("box_agrees", frame, self.config.observed_iou)
+        if key not in lm.derived:
+            own = lm.observed_box(frame)
+            if own is None or frame not in self._frames:
+                lm.derived[key] = True
+            else:
+                proj = reproj.project_landmarks(
+                    self.camera, self._frames[frame]["T"], lm.location[None], lm.R[None],
+                    lm.dims[None], self.config.min_depth, unclipped=False,
+                )  # fmt: skip
+                iou = reproj.paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0
+                lm.derived[key] = bool(iou >= self.config.observed_iou)
+        return lm.derived[key]
 
     def _hypothesis_cost(self, T, det_boxes, rows, cam_world, poses, dims, sim) -> np.ndarray:
         """(N, M) association costs of detections vs landmarks at the given (loc, R) poses."""

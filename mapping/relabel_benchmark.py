@@ -183,6 +183,38 @@ def evaluate_all(results: list[SequenceResult]) -> dict[str, dict[str, metrics.E
     return table
 
 
+def equal_recall(
+    results: list[SequenceResult], group: str, target: float, low: float, high: float
+) -> tuple[float, metrics.Evaluation] | None:
+    """Single-frame labels at the highest score threshold in [low, high] whose recall on
+    ``group`` ("static" or "moving") still reaches ``target``: the precision single-frame
+    self-annotation has at the relabel's recall. None when even ``low`` falls short."""
+    keep_moving = group == "moving"
+
+    def at(threshold: float) -> metrics.Evaluation:
+        frames = []
+        for r in results:  # track ids are per sequence: split each sequence on its own
+            kept = [
+                ([d for d in p if (d.score or 0.0) >= threshold], g)
+                for p, g in r.frames["single@low"]
+            ]
+            frames += _split(kept, r.moving_tracks, keep_moving)
+        return metrics.evaluate(frames)
+
+    best = at(low)
+    if best.recall < target:
+        return None
+    lo, hi, found = low, high, low
+    for _ in range(8):  # bisection on the threshold; recall falls as it rises
+        mid = 0.5 * (lo + hi)
+        ev = at(mid)
+        if ev.recall >= target:
+            lo, found, best = mid, mid, ev
+        else:
+            hi = mid
+    return found, best
+
+
 def summary_markdown(table, results: list[SequenceResult]) -> str:
     lines = [
         "| method | recall | precision | static R | static P | moving R | moving P | AP | "
@@ -282,6 +314,22 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     table = evaluate_all(results)
     text = summary_markdown(table, results)
+    for group in ("static", "moving"):
+        ours = table["relabel"][group]
+        match = equal_recall(results, group, ours.recall, args.low, args.high)
+        if match is None:
+            text += (
+                f"{group.capitalize()} cars at the relabel's recall ({ours.recall:.3f}): "
+                f"out of single-frame reach (score ≥ {args.low}: "
+                f"{table['single@low'][group].recall:.3f}).\n"
+            )
+        else:
+            t, ev = match
+            text += (
+                f"{group.capitalize()} cars at equal recall: single-frame at score ≥ {t:.3f} "
+                f"recall {ev.recall:.3f} precision {ev.precision:.3f}; relabel recall "
+                f"{ours.recall:.3f} precision {ours.precision:.3f}.\n"
+            )
     for method, ev in table.items():
         text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {args.sequences})")
     print(text)
