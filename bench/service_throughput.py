@@ -8,7 +8,10 @@ concurrent sessions, next to the raw onnxruntime rate on the same images, in the
 The model is ``--model``, else the shipped ``service/assets/model.onnx``, else an untrained
 ``tiny`` export (same architecture and cost as a trained one, but it detects little, so the map
 has almost nothing to do). Images are a rendered synthetic drive (``trainer.synth``) at KITTI's
-1242×375, sent as JPEG (quality 90) with their poses, one multipart POST per frame.
+1242×375, sent as JPEG (quality 90) with their poses, one multipart POST per frame. By
+default there are as many rendered frames as frames sent, so each session is one real drive
+in order (``--images`` fewer cycles them: the camera jumps back to the start, the map sees the
+same cars again and again, and its cost per frame grows with their observation counts).
 
 What is compared (all on the same images, in this one process and run):
 
@@ -62,6 +65,7 @@ from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 
 KEY = "bench-key"
 TARGET = 0.85
+_RAW_IMAGES = 20  # images the raw rates cycle through
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -105,7 +109,7 @@ class _Raw:
         options.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"])
         self.spec = ModelSpec.from_metadata(self.session.get_modelmeta().custom_metadata_map)
-        self.jpegs = jpegs
+        self.jpegs = jpegs = jpegs[:_RAW_IMAGES]  # (the network's cost is the same for any)
         self.camera = camera
         images = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
         self.inputs = [preprocess(image, self.spec)[0] for image in images]
@@ -273,11 +277,11 @@ def _http_run(server: _Server, camera: dict, jpegs, poses, sessions: int, per_se
             _post(c, sid, 10**6, poses[0], jpegs[0])
     errors: list[BaseException] = []
 
-    def stream(sid: str, offset: int) -> None:
+    def stream(sid: str) -> None:
         try:
             with httpx.Client(base_url=server.url, headers=headers, timeout=60) as c:
                 for k in range(per_session):
-                    i = (k + offset) % len(jpegs)
+                    i = k % len(jpegs)
                     t0 = time.perf_counter()
                     _post(c, sid, k, poses[i], jpegs[i])
                     with lock:
@@ -285,7 +289,7 @@ def _http_run(server: _Server, camera: dict, jpegs, poses, sessions: int, per_se
         except BaseException as exc:  # reported by the main thread
             errors.append(exc)
 
-    threads = [threading.Thread(target=stream, args=(sid, 7 * n)) for n, sid in enumerate(ids)]
+    threads = [threading.Thread(target=stream, args=(sid,)) for sid in ids]
     stages0, server_cpu0 = server.stage_sums(), server.cpu_seconds()
     client_cpu0, start = time.process_time(), time.perf_counter()
     for t in threads:
@@ -314,7 +318,9 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", help="ONNX model (default: the shipped one, else untrained tiny)")
     p.add_argument("--frames", type=int, default=60, help="frames per measurement and session")
-    p.add_argument("--images", type=int, default=20, help="distinct rendered images (cycled)")
+    p.add_argument(
+        "--images", type=int, help="distinct rendered frames, cycled (default: --frames)"
+    )
     p.add_argument("--sessions", default="1,4", help="concurrent sessions to measure")
     p.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads (raw)")
     p.add_argument(
@@ -336,6 +342,7 @@ def main() -> int:
     p.add_argument("--raw-chunks", type=int, default=3, help="raw chunks before and after")
     p.add_argument("--out", help="write the results as JSON here")
     args = p.parse_args()
+    args.images = args.frames if args.images is None else args.images
     try:
         counts = [int(s) for s in args.sessions.split(",")]
         extra = dict(e.split("=", 1) for e in args.env)
