@@ -71,7 +71,7 @@ class ExperimentConfig:
     finetune_epoch_size: int = 320  # images sampled per fine-tuning epoch
     finetune_lr: float = 3e-4  # fine-tuning learning rate (Adam, cosine)
     source_weight: float = 1.0  # sampling weight of the source set when mixing
-    label_weight: float = 1.0  # sampling weight of the pulled label sets (together)
+    label_weight: float = 2.0  # sampling weight of the pulled label sets (together)
     # The method runs the detector at a high threshold (high precision, low recall); naive
     # self-training keeps exactly those detections, the map fuses exactly those: the two label
     # sources differ only by what the map does with them.
@@ -142,13 +142,38 @@ class _Clock:
 # ---------------------------------------------------------------------------------------------
 
 
+def _rendered(folder: Path, domain: str, seed: int, camera, **params) -> bool:
+    """True if ``folder`` holds data rendered by this generator with these settings (a folder
+    left by another version or another preset is rendered again, not silently reused)."""
+    import json
+
+    from trainer.synth.domains import get_domain
+    from trainer.synth.writers import GENERATOR_VERSION
+
+    path = folder / "manifest.json"
+    if not path.is_file():
+        return False
+    manifest = json.loads(path.read_text())
+    want = {
+        "generator": GENERATOR_VERSION,
+        "seed": seed,
+        "domain": json.loads(json.dumps(get_domain(domain).as_dict())),
+        "camera": json.loads(json.dumps(camera.as_dict())),
+        **params,
+    }
+    if all(manifest.get(k) == v for k, v in want.items()):
+        return True
+    shutil.rmtree(folder)
+    return False
+
+
 def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
     """Renders the synthetic world in the layout :func:`_data_dirs` expects."""
     from trainer.synth import kitti_camera
     from trainer.synth.writers import write_dataset, write_sequences
 
     camera = kitti_camera().scaled(cfg.scale)
-    if not (root / "source" / "manifest.json").is_file():
+    if not _rendered(root / "source", "source", cfg.seed, camera, frames=cfg.source_frames):
         say(f"rendering {cfg.source_frames} labeled source images ({camera.width}×{camera.height})")
         write_dataset(
             root / "source",
@@ -165,7 +190,8 @@ def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
             ("eval", cfg.eval_sequences, cfg.eval_frames, 2000),
         ):
             folder = root / f"split{s}" / f"target_{part}"
-            if (folder / "manifest.json").is_file():
+            seed = cfg.seed + offset + 97 * s
+            if _rendered(folder, "target", seed, camera, count=count, frames=frames):
                 continue
             say(f"split {s}: rendering {count} target {part} sequences × {frames} frames")
             write_sequences(
@@ -173,7 +199,7 @@ def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
                 "target",
                 count,
                 frames,
-                cfg.seed + offset + 97 * s,
+                seed,
                 camera,
                 workers=cfg.workers,
                 progress=True,

@@ -36,6 +36,8 @@ BUMPER = (45.0, 45.0, 48.0)
 BELTS = (0.52, 0.56, 0.6)  # belt-line heights (fraction of h) of the mesh templates
 CLEARANCES = (0.16, 0.2, 0.24)  # ground clearances at the mean height (m) of the templates
 _BODY = (-1.0, -1.0, -1.0)  # template colour standing for the body colour
+_HEAD = (-2.0, -2.0, -2.0)  # ... for the headlamps' colour
+_TAIL = (-3.0, -3.0, -3.0)  # ... for the tail lamps' colour
 _TEMPLATES: dict[tuple[bool, float, float], Mesh] = {}
 
 
@@ -102,23 +104,25 @@ def _octagon(centre_x: float, centre_up: float, radius: float, z: float) -> np.n
     )
 
 
-def build_car_mesh(shape: CarShape) -> Mesh:
+def build_car_mesh(shape: CarShape, headlamp=HEADLAMP, tail_lamp=TAIL_LAMP) -> Mesh:
     """The mesh of a car in its object frame (bottom centre at the origin).
 
     Built from a cached template of the car's proportions at the KITTI mean size, scaled per
     axis to ``shape.dims`` (normals transform with the inverse scale), which is ~100× faster
-    than building it face by face.
+    than building it face by face. ``headlamp`` and ``tail_lamp`` are the lamps' BGR colours
+    (a domain's car look; the defaults are the source domain's).
     """
     key = (shape.hatchback, shape.belt, shape.clearance)
     if key not in _TEMPLATES:
         template = CarShape(KITTI_CAR_MEAN, _BODY, shape.hatchback, shape.belt, shape.clearance)
-        _TEMPLATES[key] = build_car_mesh_exact(template)
+        _TEMPLATES[key] = build_car_mesh_exact(template, _HEAD, _TAIL)
     h, w, length = shape.dims
     scale = np.array([length / KITTI_CAR_MEAN[2], h / KITTI_CAR_MEAN[0], w / KITTI_CAR_MEAN[1]])
-    return scaled_mesh(_TEMPLATES[key], scale, {_BODY[0]: shape.colour})
+    colours = {_BODY[0]: shape.colour, _HEAD[0]: headlamp, _TAIL[0]: tail_lamp}
+    return scaled_mesh(_TEMPLATES[key], scale, colours)
 
 
-def build_car_mesh_exact(shape: CarShape) -> Mesh:
+def build_car_mesh_exact(shape: CarShape, headlamp=HEADLAMP, tail_lamp=TAIL_LAMP) -> Mesh:
     """The mesh of a car built face by face at its exact size (slow; see build_car_mesh)."""
     h, w, length = shape.dims
     L, W = length / 2.0 - 0.015, w / 2.0 - 0.015  # decals (≤ 12 mm proud) stay in the box
@@ -151,14 +155,14 @@ def build_car_mesh_exact(shape: CarShape) -> Mesh:
     a, bb, cc, d = front_p[0], front_p[3], front_p[2], front_p[1]  # u across, v up
     mb.decal(_quad_grid(a, bb, cc, d, 0.0, 1.0, 0.0, 0.28), front_n, BUMPER)
     for u0, u1 in ((0.04, 0.27), (0.73, 0.96)):
-        mb.decal(_quad_grid(a, bb, cc, d, u0, u1, 0.58, 0.92), front_n, HEADLAMP, EMISSIVE, 0.01)
+        mb.decal(_quad_grid(a, bb, cc, d, u0, u1, 0.58, 0.92), front_n, headlamp, EMISSIVE, 0.01)
     mb.decal(_quad_grid(a, bb, cc, d, 0.32, 0.68, 0.52, 0.86), front_n, GRILLE, offset=0.01)
     mb.decal(_quad_grid(a, bb, cc, d, 0.36, 0.64, 0.08, 0.24), front_n, PLATE, offset=0.012)
     # Rear: red tail lamps at the upper corners, the plate in the middle.
     a, bb, cc, d = rear_p[1], rear_p[2], rear_p[3], rear_p[0]
     mb.decal(_quad_grid(a, bb, cc, d, 0.0, 1.0, 0.0, 0.25), rear_n, BUMPER)
     for u0, u1 in ((0.02, 0.25), (0.75, 0.98)):
-        mb.decal(_quad_grid(a, bb, cc, d, u0, u1, 0.55, 0.95), rear_n, TAIL_LAMP, EMISSIVE, 0.01)
+        mb.decal(_quad_grid(a, bb, cc, d, u0, u1, 0.55, 0.95), rear_n, tail_lamp, EMISSIVE, 0.01)
     mb.decal(_quad_grid(a, bb, cc, d, 0.36, 0.64, 0.3, 0.55), rear_n, PLATE, offset=0.01)
 
     # Wheels: tyres and rims on both sides, reaching the ground below the body.

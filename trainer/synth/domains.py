@@ -40,6 +40,8 @@ class DomainPreset:
     haze_distance_m: Range = (250.0, 450.0)  # distance at which haze reaches 63 %
     noise_sigma: Range = (2.0, 4.0)  # sensor noise, grey levels (std of a uniform draw)
     blur_sigma_px: Range = (0.5, 0.8)  # Gaussian blur at 1242 px width (scaled with the image)
+    grain_sigma: Range = (0.0, 0.0)  # coarse sensor noise, grey levels (Gaussian std) in 2 px
+    # cells at 1242 px width (scaled with the image like the blur, so it survives downscaling)
     # --- Ground -----------------------------------------------------------------------------
     road_colour: Colour = (88, 90, 92)  # asphalt
     road_patch_colour: Colour = (70, 72, 74)  # repaired asphalt patches
@@ -83,6 +85,8 @@ class DomainPreset:
     lot_prob: float = 0.15  # probability that a building plot is a parking lot instead
     moving_cars_per_100m: float = 2.0  # moving cars per lane and 100 m
     hatchback_share: float = 0.4  # share of hatchbacks/estates (cabin to the rear) vs saloons
+    headlamp_colour: Colour = (215, 235, 245)  # front lamps (self-lit)
+    tail_lamp_colour: Colour = (30, 30, 200)  # rear lamps (self-lit): red
     # --- Camera -----------------------------------------------------------------------------
     camera_height_m: Range = (1.6, 1.75)  # mounting height per sequence/frame
     camera_pitch_deg: Range = (-0.75, 0.75)  # pitch (positive = looking down), per sequence
@@ -103,9 +107,14 @@ class DomainPreset:
 
 SOURCE = DomainPreset(name="source")
 
-# A northern city in autumn under an overcast sky: flat, cooler light, concrete and dark brick,
-# lighter worn asphalt, darker and more saturated cars, more angled/perpendicular parking and
-# more trees; the camera sits 5 cm lower and looks half a degree further down.
+# A northern city in autumn under an overcast sky, seen by a worse camera: flat, cooler light,
+# concrete and dark brick, lighter worn asphalt, darker and more saturated cars with amber
+# (not red) tail lamps, more trees and poles, denser haze, more blur and a coarse sensor grain.
+# The gap is made of appearance that varies from frame to frame (grain and noise make single-
+# frame depth and heading jitter; the weaker front/back cue makes the source model flip some
+# frames of a car, not all), which a map of several frames can average out. The camera is
+# mounted as in ``source``: a calibration offset would bias every frame alike, which no fusion
+# of frames can correct.
 TARGET = DomainPreset(
     name="target",
     sky_zenith=(170, 160, 150),
@@ -115,9 +124,10 @@ TARGET = DomainPreset(
     ambient=(0.65, 0.8),
     exposure=(0.75, 0.95),
     tint=(255, 240, 225),
-    haze_distance_m=(120.0, 220.0),
-    noise_sigma=(3.0, 6.0),
-    blur_sigma_px=(0.6, 1.0),
+    haze_distance_m=(70.0, 120.0),
+    noise_sigma=(4.0, 7.0),
+    blur_sigma_px=(1.0, 1.4),
+    grain_sigma=(14.0, 20.0),
     road_colour=(118, 118, 116),
     road_patch_colour=(80, 82, 84),
     road_patches_per_100m=10.0,
@@ -131,8 +141,8 @@ TARGET = DomainPreset(
     window_colour=(120, 110, 100),
     building_height_m=(10.0, 28.0),
     building_gap_prob=0.15,
-    trees_per_100m=10.0,
-    poles_per_100m=7.0,
+    trees_per_100m=14.0,
+    poles_per_100m=10.0,
     foliage_colour=(40, 110, 170),
     trunk_colour=(40, 45, 55),
     car_palette=(
@@ -145,12 +155,11 @@ TARGET = DomainPreset(
     ),
     car_palette_weights=(0.3, 0.15, 0.1, 0.1, 0.2, 0.15),
     parked_density=0.45,
-    parking_modes=(0.4, 0.3, 0.3),
+    parking_modes=(0.6, 0.2, 0.2),
     lot_prob=0.2,
     moving_cars_per_100m=2.5,
     hatchback_share=0.6,
-    camera_height_m=(1.55, 1.7),
-    camera_pitch_deg=(-0.25, 1.25),
+    tail_lamp_colour=(90, 150, 225),
 )
 
 # Held out for testing generalisation: a warm dusk in a southern town, low orange sun, long

@@ -301,10 +301,20 @@ def render_view(
 
 
 def _postprocess(image: np.ndarray, world: World, camera: Camera, rng) -> np.ndarray:
-    """Mild blur and sensor noise."""
+    """Blur, coarse grain (domains that have it) and sensor noise."""
     sigma = world.lighting.blur_sigma * camera.width / 1242.0
     if sigma > 0.2:
         image = cv2.GaussianBlur(image, (0, 0), sigma)
+    if world.lighting.grain_sigma > 0:
+        # Gaussian noise in cells of 2 px at 1242 px width: the same grain after the network's
+        # resize whatever the rendered size (per-pixel noise averages away when downscaled).
+        cell = max(1.0, 2.0 * camera.width / 1242.0)
+        shape = (int(np.ceil(camera.height / cell)), int(np.ceil(camera.width / cell)), 3)
+        grain = rng.standard_normal(shape, dtype=np.float32) * np.float32(
+            world.lighting.grain_sigma
+        )
+        grain = cv2.resize(grain, (camera.width, camera.height), interpolation=cv2.INTER_NEAREST)
+        image = np.clip(image.astype(np.float32) + grain, 0, 255).astype(np.uint8)
     amp = round(world.lighting.noise_sigma * np.sqrt(3.0))
     if amp > 0:
         # Uniform noise n in [-amp, amp] from random bytes through a lookup table, added with

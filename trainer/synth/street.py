@@ -69,6 +69,8 @@ def _sample_lighting(rng: np.random.Generator, dom: DomainPreset) -> Lighting:
         haze_distance=_uniform(rng, dom.haze_distance_m),
         noise_sigma=_uniform(rng, dom.noise_sigma),
         blur_sigma=_uniform(rng, dom.blur_sigma_px),
+        # Drawn only where a domain has grain, so other domains keep their random streams.
+        grain_sigma=_uniform(rng, dom.grain_sigma) if max(dom.grain_sigma) > 0 else 0.0,
     )
 
 
@@ -123,7 +125,9 @@ class _Builder:
         _, w, length = shape.dims
         thing = Thing(
             kind="car",
-            make_mesh=lambda shape=shape: build_car_mesh(shape),
+            make_mesh=lambda shape=shape: build_car_mesh(
+                shape, dom.headlamp_colour, dom.tail_lamp_colour
+            ),
             position=np.array([xz[0], 0.0, xz[1]]),
             yaw=float(rotation_y_from_heading(psi)),
             half_extent=np.array([length / 2, w / 2]),

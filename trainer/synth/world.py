@@ -130,6 +130,7 @@ class Lighting:
         haze_distance: metres.
         noise_sigma: grey levels.
         blur_sigma: pixels at 1242 px image width.
+        grain_sigma: grey levels of the coarse noise (0: none; see ``DomainPreset``).
     """
 
     sun: np.ndarray
@@ -142,6 +143,7 @@ class Lighting:
     haze_distance: float
     noise_sigma: float
     blur_sigma: float
+    grain_sigma: float = 0.0
 
 
 @dataclass

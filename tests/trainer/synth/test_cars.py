@@ -78,3 +78,23 @@ def test_front_has_headlamps_and_back_has_tail_lamps():
     roof = mesh.normals[:, 1] < -0.99
     top = mesh.centres[:, 1] < -shape.dims[0] + 0.01
     assert np.all(mesh.centres[roof & top, 0] < 0.05)
+
+
+def test_a_domain_recolours_the_lamps_and_the_template_matches_the_exact_mesh():
+    shape = _shapes(1)[0]
+    amber = (90.0, 150.0, 225.0)
+    mesh = build_car_mesh(shape, tail_lamp=amber)
+    exact = build_car_mesh_exact(shape, tail_lamp=amber)
+    for m in (mesh, exact):
+        lamps = m.materials == EMISSIVE
+        assert (lamps & np.all(np.isclose(m.colours, amber), axis=1)).sum() == 2
+        assert not (lamps & np.all(np.isclose(m.colours, TAIL_LAMP), axis=1)).any()
+        assert (lamps & np.all(np.isclose(m.colours, HEADLAMP), axis=1)).sum() == 2
+    # No placeholder colour survives the template's substitution.
+    assert mesh.colours.min() >= 0
+    np.testing.assert_allclose(np.sort(mesh.colours, axis=0), np.sort(exact.colours, axis=0))
+    # The source domain's lamps are the defaults (its images stay what they were).
+    source = get_domain("source")
+    assert tuple(map(float, source.tail_lamp_colour)) == TAIL_LAMP
+    assert tuple(map(float, source.headlamp_colour)) == HEADLAMP
+    assert get_domain("target").tail_lamp_colour != source.tail_lamp_colour
