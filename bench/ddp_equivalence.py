@@ -1,10 +1,14 @@
 """Does data-parallel training (torchrun, 2 processes, gloo) give an equivalent model?
 
-Trains the same preset on the same data three times — one process (seed 0), one process
-(seed 1: the run-to-run noise), two processes under torchrun (seed 0) — evaluates each on the
-same held-out images and prints AP, AbsRel, MedErr and the training speed of each.
+The batch retraining of the self-training loop fine-tunes a trained model, so by default every
+run here starts from the shipped baseline (``--init``; ``--init none`` trains from scratch).
+The same data and recipe are trained in one process with several seeds (their spread is the
+run-to-run noise) and in two processes under torchrun with several seeds; each model is
+evaluated on the same held-out images. Printed: AP, AbsRel, MedErr and training images/s per
+run, the spread of each group, and whether the two-process results lie within the
+one-process noise band (min − spread … max + spread).
 
-    .venv/bin/python bench/ddp_equivalence.py --frames 600 --epochs 3
+    .venv/bin/python bench/ddp_equivalence.py --frames 600 --epochs 2
 
 Renders the data with the synthetic world unless --train/--val are given.
 """
@@ -19,6 +23,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "trainer" / "assets" / "baseline_tiny.pt"
 sys.path.insert(0, str(ROOT))
 
 
@@ -36,6 +41,10 @@ def main() -> int:
     p.add_argument("--epochs", type=int, default=3)
     p.add_argument("--threads", type=int, default=2, help="cores in total for each run")
     p.add_argument("--score-threshold", type=float, default=0.3, help="eval operating point")
+    p.add_argument("--init", default=str(SHIPPED), help="starting checkpoint ('none': scratch)")
+    p.add_argument("--lr", type=float, default=3e-4, help="learning rate (fine-tuning)")
+    p.add_argument("--seeds", default="0,1,2", help="seeds of the one-process runs")
+    p.add_argument("--seeds-ddp", default="0,1", help="seeds of the two-process runs")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
@@ -68,78 +77,63 @@ def main() -> int:
                     ]
                 )
     common = ["train", "--data", str(train), "--epochs", str(args.epochs), "--no-progress"]
-    runs = {
-        "1 process, seed 0": ([py, "-m", "selfsup3d.cli"], 0, args.threads),
-        "1 process, seed 1": ([py, "-m", "selfsup3d.cli"], 1, args.threads),
-        "2 processes (torchrun), seed 0": (
-            [
-                py,
-                "-m",
-                "torch.distributed.run",
-                "--standalone",
-                "--nproc_per_node",
-                "2",
-                "-m",
-                "selfsup3d.cli",
-            ],
-            0,
-            args.threads,
-        ),
-    }
+    common += ["--lr", str(args.lr)]
+    if args.init != "none":
+        common += ["--init", args.init]
+    torchrun = [py, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    runs = [("1 process", [py, "-m", "selfsup3d.cli"], int(x)) for x in args.seeds.split(",")]
+    runs += [("2 processes", [*torchrun, "-m", "selfsup3d.cli"], int(x))
+             for x in args.seeds_ddp.split(",")]  # fmt: skip
     rows = []
-    for name, (launcher, seed, threads) in runs.items():
-        out = args.out / name.split(",")[0].replace(" ", "_").replace("(", "").replace(")", "")
-        out = out.with_name(out.name + f"_s{seed}")
+    for group, launcher, seed in runs:
+        out = args.out / f"{group.replace(' ', '_')}_s{seed}"
         if not (out / "checkpoint.pt").is_file():
-            run(
-                [
-                    *launcher,
-                    *common,
-                    "--out",
-                    str(out),
-                    "--seed",
-                    str(seed),
-                    "--threads",
-                    str(threads),
-                ],
-                env={"OMP_NUM_THREADS": "1"},
-            )
+            cmd = [*launcher, *common, "--out", str(out), "--seed", str(seed)]
+            run([*cmd, "--threads", str(args.threads)], env={"OMP_NUM_THREADS": "1"})
         log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
         speed = sum(r["images"] for r in log) / sum(r["seconds"] for r in log)
         run(
-            [
-                py,
-                "-m",
-                "selfsup3d.cli",
-                "eval",
-                "--model",
-                str(out),
-                "--data",
-                str(val),
-                "--out",
-                str(out / "eval"),
-                "--threads",
-                str(args.threads),
-                "--score-threshold",
-                str(args.score_threshold),
-            ]
-        )
+            [py, "-m", "selfsup3d.cli", "eval", "--model", str(out), "--data", str(val),
+             "--out", str(out / "eval"), "--threads", str(args.threads),
+             "--score-threshold", str(args.score_threshold)]
+        )  # fmt: skip
         ev = json.loads((out / "eval" / "eval.json").read_text())
-        rows.append((name, ev["ap"], ev["depth"]["abs_rel"], ev["viewpoint"]["med_err_deg"], speed))
-    print("\n| run | AP | AbsRel | MedErr (°) | train img/s |")
-    print("|---|---:|---:|---:|---:|")
+        metrics = (ev["ap"], ev["depth"]["abs_rel"], ev["viewpoint"]["med_err_deg"])
+        rows.append((group, seed, *metrics, speed))
 
     def fmt(value, digits: int) -> str:
         return "–" if value is None else f"{value:.{digits}f}"  # None: no match at the threshold
 
-    def delta(a, b):
-        return None if a is None or b is None else abs(a - b)
-
-    for name, ap, absrel, med, speed in rows:
-        print(f"| {name} | {fmt(ap, 3)} | {fmt(absrel, 3)} | {fmt(med, 1)} | {speed:.1f} |")
-    for title, other in (("seed 0 vs seed 1 (noise)", rows[1]), ("1 vs 2 processes", rows[2])):
-        d = [delta(rows[0][k], other[k]) for k in (1, 2, 3)]
-        print(f"|Δ| {title}: AP {fmt(d[0], 3)}, AbsRel {fmt(d[1], 3)}, MedErr {fmt(d[2], 1)}°")
+    print("\n| run | seed | AP | AbsRel | MedErr (°) | train img/s |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for group, seed, ap, absrel, med, speed in rows:
+        print(
+            f"| {group} | {seed} | {fmt(ap, 3)} | {fmt(absrel, 3)} | {fmt(med, 2)} | {speed:.1f} |"
+        )
+    print()
+    names, digits = ("AP", "AbsRel", "MedErr"), (3, 3, 2)
+    one = [r for r in rows if r[0] == "1 process"]
+    two = [r for r in rows if r[0] == "2 processes"]
+    verdicts = []
+    for k, (name, d) in enumerate(zip(names, digits, strict=True)):
+        a = [r[2 + k] for r in one if r[2 + k] is not None]
+        b = [r[2 + k] for r in two if r[2 + k] is not None]
+        if len(a) < 2 or not b:
+            print(f"{name}: not enough finite results")
+            continue
+        spread = max(a) - min(a)
+        lo, hi = min(a) - spread, max(a) + spread
+        inside = all(lo <= x <= hi for x in b)
+        verdicts.append(inside)
+        print(
+            f"{name}: 1 process {fmt(min(a), d)}–{fmt(max(a), d)} (spread {fmt(spread, d)}), "
+            f"2 processes {', '.join(fmt(x, d) for x in b)} → "
+            f"{'within' if inside else 'OUTSIDE'} the noise band [{fmt(lo, d)}, {fmt(hi, d)}]"
+        )
+    s1 = sum(r[5] for r in one) / max(len(one), 1)
+    s2 = sum(r[5] for r in two) / max(len(two), 1)
+    print(f"training speed: 1 process {s1:.1f} img/s, 2 processes {s2:.1f} img/s ({s2 / s1:.2f}×)")
+    print("equivalent" if verdicts and all(verdicts) else "NOT shown equivalent")
     return 0
 
 
