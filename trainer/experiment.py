@@ -71,7 +71,7 @@ class ExperimentConfig:
     finetune_epoch_size: int = 320  # images sampled per fine-tuning epoch
     finetune_lr: float = 3e-4  # fine-tuning learning rate (Adam, cosine)
     source_weight: float = 1.0  # sampling weight of the source set when mixing
-    label_weight: float = 2.0  # sampling weight of the pulled label sets (together)
+    label_weight: float = 1.0  # sampling weight of the pulled label sets (together)
     # The method runs the detector at a high threshold (high precision, low recall); naive
     # self-training keeps exactly those detections, the map fuses exactly those: the two label
     # sources differ only by what the map does with them.
@@ -87,9 +87,15 @@ class ExperimentConfig:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
 
 
+# Map settings for the synthetic target's noisy single-frame estimates (chosen on the label
+# quality of split 0's unlabeled sequences, never on held-out data): a landmark emits labels
+# after 3 observations instead of 5 (the harder domain gives fewer confident ones per car),
+# rejects observations beyond 2σ instead of 3σ, and is hidden when nearer ones cover 60 % of it.
+SYNTHETIC_MAP_OPTIONS = {"min_observations": 3, "outlier_threshold": 2.0, "hide_coverage": 0.6}
+
 PRESETS: dict[str, dict] = {
     # ≤ 15 minutes on a 2-core CPU from a fresh clone, starting from the shipped baseline.
-    "quick": {},
+    "quick": {"map_options": SYNTHETIC_MAP_OPTIONS},
     # For a bigger machine or a GPU: more data, longer fine-tuning, the baseline trained here.
     "full": {
         "source_frames": 4000,
@@ -101,6 +107,7 @@ PRESETS: dict[str, dict] = {
         "finetune_epoch_size": 4000,
         "baseline_epochs": 30,
         "shipped_baseline": False,
+        "map_options": SYNTHETIC_MAP_OPTIONS,
     },
     # The test suite's smoke run: tiny sizes, a couple of minutes.
     "smoke": {
@@ -123,6 +130,8 @@ def make_config(preset: str, out: Path, **overrides) -> ExperimentConfig:
     if preset not in PRESETS:
         raise ValueError(f"preset: unknown {preset!r}; expected one of {sorted(PRESETS)}")
     values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    if values.get("data") is not None and "map_options" not in overrides:
+        values.pop("map_options", None)  # tuned for the synthetic world: real data gets defaults
     return ExperimentConfig(out=Path(out), preset=preset, **values)
 
 

@@ -44,3 +44,12 @@ def test_common_set_compares_the_same_cars():
 
 def test_common_table_is_empty_without_common_sets():
     assert common_table({"splits": [{"results": {}}]}) == ""
+
+
+def test_synthetic_map_settings_stay_with_the_synthetic_world(tmp_path):
+    from trainer.experiment import SYNTHETIC_MAP_OPTIONS, make_config
+
+    assert make_config("quick", tmp_path).map_options == SYNTHETIC_MAP_OPTIONS
+    assert make_config("quick", tmp_path, data=tmp_path).map_options == {}
+    chosen = {"min_observations": 4}
+    assert make_config("quick", tmp_path, data=tmp_path, map_options=chosen).map_options == chosen
