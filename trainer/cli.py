@@ -46,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="selfsup3d train", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="KITTI object layout dir(s), comma-separated")
     p.add_argument("--weights", help="sampling weight per --data dir, comma-separated")
+    p.add_argument(
+        "--complete",
+        help="per --data dir, comma-separated: 1 = every car is labelled (the default), 0 = "
+        "labels are incomplete (self-training labels): its images give no background loss",
+    )
     p.add_argument("--config", default="tiny", help="preset: tiny (default) or paper")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
@@ -138,6 +143,9 @@ def train(args: argparse.Namespace) -> Path:
     weights = [float(w) for w in _split(args.weights)] if args.weights else [1.0] * len(roots)
     if len(weights) != len(roots):
         raise ValueError(f"--weights: expected {len(roots)} numbers (one per --data dir)")
+    complete = [c.strip() for c in _split(args.complete)] if args.complete else ["1"] * len(roots)
+    if len(complete) != len(roots) or not set(complete) <= {"0", "1"}:
+        raise ValueError(f"--complete: expected {len(roots)} values of 0 or 1 (one per --data dir)")
     state = None
     if args.resume and (out / CHECKPOINT_NAME).is_file():
         state = load_checkpoint(out)
@@ -159,7 +167,10 @@ def train(args: argparse.Namespace) -> Path:
         init = load_checkpoint(args.init)
         config.model = dataclasses.replace(init["config"].model)  # same network and anchors
     spec = config.model.spec()
-    datasets = [KittiObjectDataset(r, spec, config.data, train=True) for r in roots]
+    datasets = [
+        KittiObjectDataset(r, spec, config.data, train=True, complete=c == "1")
+        for r, c in zip(roots, complete, strict=True)
+    ]
     if state is None and init is None and config.model.anchors_from_data:
         anchors = kmeans_anchors(datasets, len(config.model.anchors))
         config.model = dataclasses.replace(config.model, anchors=anchors)
@@ -268,6 +279,7 @@ def train(args: argparse.Namespace) -> Path:
                 "epoch": epoch,
                 "data": roots,
                 "data_weights": weights,
+                "data_complete": [c == "1" for c in complete],
                 "data_fingerprint": fingerprint,
             },
         )

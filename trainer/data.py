@@ -175,6 +175,9 @@ class KittiObjectDataset(Dataset):
         train: augment and return targets; else return the deployment preprocessing and the
             frame's metadata (see :func:`collate_eval`).
         frames: only these frame ids (default: all).
+        complete: every car is labelled; False (self-training labels, which miss the cars the
+            detector missed) makes its samples' ``targets["negatives"]`` False: no background
+            loss from them (see :mod:`trainer.losses`).
     """
 
     def __init__(
@@ -184,6 +187,7 @@ class KittiObjectDataset(Dataset):
         config: DataConfig | None = None,
         train: bool = True,
         frames: Sequence[str] | None = None,
+        complete: bool = True,
     ):
         self.root = Path(root)
         self.spec = spec
@@ -194,6 +198,7 @@ class KittiObjectDataset(Dataset):
             wanted = set(frames)
             all_frames = [f for f in all_frames if f.frame_id in wanted]
         self.frames = all_frames
+        self.complete = complete
         self._cache: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
@@ -269,6 +274,7 @@ class KittiObjectDataset(Dataset):
         objects = labels_to_objects(labels, camera, affine, spec)
         objects["box"] = _clip_boxes(objects["box"], spec)
         targets = encode(objects, spec, min_height=cfg.min_height, min_depth=cfg.min_depth)
+        targets["negatives"] = torch.tensor(self.complete)
         others = [d for d in labels if d.type in IGNORE_TYPES]
         other_boxes = np.array([d.bbox for d in others], dtype=np.float64).reshape(-1, 2, 2)
         other_boxes = other_boxes @ affine[:2, :2].T + affine[:2, 2]

@@ -459,6 +459,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
                     label_weight=cfg.label_weight,
                     seed=cfg.seed,
                     threads=cfg.threads,
+                    labels_complete=variant == "upper",  # ground truth labels every car
                 )
                 onnx_path = _export(run, models / f"split{s}-{variant}.onnx")
                 results[variant] = _evaluate(onnx_path, eval_set, cfg)

@@ -52,6 +52,7 @@ def finetune(
     label_weight: float = 1.0,
     seed: int | None = None,
     threads: int | None = None,
+    labels_complete: bool = False,
 ) -> Path:
     """Fine-tunes ``init`` on ``sources`` + ``labels`` (resumes if ``out`` has a checkpoint).
 
@@ -67,6 +68,9 @@ def finetune(
         label_weight: sampling weight of all label folders together.
         seed: seed (default: the preset's).
         threads: torch threads.
+        labels_complete: the label folders label every car (ground truth). False (the
+            default: labels pulled from the service are high-precision, low-recall) — their
+            images give no background loss, so missed cars are not taught as background.
 
     Returns:
         The run directory.
@@ -78,6 +82,8 @@ def finetune(
     weights = [source_weight] * len(sources) + [label_weight / len(labels)] * len(labels)
     argv = ["--data", ",".join(str(p) for p in [*sources, *labels])]
     argv += ["--weights", ",".join(f"{w:g}" for w in weights)]
+    flags = ["1"] * len(sources) + ["1" if labels_complete else "0"] * len(labels)
+    argv += ["--complete", ",".join(flags)]
     argv += ["--init", str(init), "--out", str(out), "--epochs", str(epochs)]
     for flag, value in (
         ("--lr", lr),

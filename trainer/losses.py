@@ -2,7 +2,10 @@
 
 * Objectness: binary cross-entropy; positives are the assigned predictors, negatives all others
   except those whose decoded 2D box overlaps any ground-truth box by more than ``ignore_iou``
-  (YOLOv2's ignore rule). Both sums are divided by the number of positives.
+  (YOLOv2's ignore rule), and none at all in images whose labels are incomplete
+  (``targets["negatives"]`` False: self-training labels leave out the cars the detector
+  missed, which must not be taught as background). Both sums are divided by the number of
+  positives.
 * Centre offset: cross-entropy against the fractional cell offset; 2D box and size: smooth L1
   in log space.
 * Depth and viewpoint carry a learned data uncertainty: ``½ σ⁻² ‖e‖² + ½ log σ²`` with
@@ -78,6 +81,8 @@ def detection_losses(
         else:
             ignore = torch.zeros_like(pos)
         neg = ~pos & ~ignore
+        if "negatives" in targets:  # images with incomplete labels give no background loss
+            neg &= targets["negatives"].view(-1, *([1] * (neg.dim() - 1)))
     bce = F.binary_cross_entropy_with_logits(obj, pos.to(obj.dtype), reduction="none")
     losses = {
         "loss_obj": weights.obj * bce[pos].sum() / n_pos,

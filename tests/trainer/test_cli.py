@@ -76,3 +76,6 @@ def test_bad_input_exits_2(tmp_path, capsys):
     assert selfsup3d(["eval", "--model", str(tmp_path / "nope.onnx"), "--data", "x"]) == 2
     assert "nope.onnx" in capsys.readouterr().err
     assert selfsup3d(["export", "--run", str(tmp_path), "--out", str(tmp_path / "m.onnx")]) == 2
+    bad = ["train", "--data", f"{tmp_path},{tmp_path}", "--complete", "1", "--out", "r"]
+    assert selfsup3d(bad) == 2
+    assert "--complete" in capsys.readouterr().err

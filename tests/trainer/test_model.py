@@ -82,6 +82,22 @@ def test_no_positives_still_trains_objectness():
     losses["loss"].backward()
 
 
+def test_incomplete_labels_give_no_background_loss():
+    config = small_config()
+    torch.manual_seed(0)
+    model = build_model(config.model, config.loss)
+    batch, _, _ = _batch(config)
+    both = model(batch["image"], batch["targets"])
+    batch["targets"]["negatives"] = torch.tensor([True, False])
+    first = model(batch["image"], batch["targets"])
+    batch["targets"]["negatives"] = torch.tensor([False, False])
+    none = model(batch["image"], batch["targets"])
+    assert none["loss_noobj"].item() == 0.0
+    assert 0.0 < first["loss_noobj"].item() < both["loss_noobj"].item()
+    for name in ("loss_obj", "loss_box", "loss_depth", "loss_viewpoint"):  # positives unchanged
+        assert none[name].item() == pytest.approx(both[name].item())
+
+
 def test_overfits_a_fixed_batch():
     """A few dozen Adam steps on two images: loss falls and the cars come out of the decoder."""
     config = small_config()
