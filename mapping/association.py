@@ -235,10 +235,10 @@ def descriptor_similarity_matrix(
 ) -> np.ndarray:
     """:func:`descriptor_similarity` of every (query, bank) pair at once.
 
-    The Hamming distances of all query descriptors to one bank are computed in one step
-    (descriptors viewed as four 64-bit words, ``np.bitwise_count`` of their XOR), so the loop
-    runs over banks, not pairs. The result equals the pairwise function exactly (integer
-    distances, the same tests).
+    The two smallest Hamming distances of every query descriptor to one bank come from one
+    ``cv2.batchDistance`` call (NORM_HAMMING, K=2; it releases the GIL), so the loop runs over
+    banks, not pairs. The result equals the pairwise function exactly (integer distances, the
+    same tests).
 
     Args:
         queries: N arrays (K_i, 32) uint8 (a detection's descriptors; K_i may be 0).
@@ -253,17 +253,16 @@ def descriptor_similarity_matrix(
     if n == 0 or m == 0 or q_sizes.sum() == 0:
         return out
     Q = np.ascontiguousarray(np.concatenate([q for q in queries if len(q)]), dtype=np.uint8)
-    Q64 = Q.view(np.uint64)  # (ΣK, 4)
     nonempty = q_sizes > 0
     starts = np.concatenate([[0], np.cumsum(q_sizes[nonempty])])[:-1]
     for j, bank in enumerate(banks):
         if len(bank) == 0:
             continue
-        B64 = np.ascontiguousarray(bank, dtype=np.uint8).view(np.uint64)  # (L, 4)
-        dist = np.bitwise_count(Q64[:, None, :] ^ B64[None, :, :]).sum(axis=2, dtype=np.int64)
-        if dist.shape[1] >= 2:
-            two = np.partition(dist, 1, axis=1)[:, :2]
-            good = (two[:, 0] <= max_hamming) & (two[:, 0] < ratio * two[:, 1])
+        B = np.ascontiguousarray(bank, dtype=np.uint8)
+        k = 2 if len(B) >= 2 else 1
+        dist, _ = cv2.batchDistance(Q, B, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=k)
+        if k == 2:  # the nearest and second-nearest distances, ascending
+            good = (dist[:, 0] <= max_hamming) & (dist[:, 0] < ratio * dist[:, 1])
         else:
             good = dist[:, 0] <= max_hamming
         out[nonempty, j] = np.add.reduceat(good.astype(np.float64), starts) / q_sizes[nonempty]
