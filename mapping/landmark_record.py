@@ -113,6 +113,11 @@ class Landmark:
     def shares_frames(self, other: Landmark) -> bool:
         return bool(np.intersect1d(self._frames, other._frames).size)
 
+    def observation(self, index: int) -> np.ndarray | None:
+        """The observation row of frame ``index`` (None: not observed there)."""
+        rows = np.flatnonzero(self.obs[:, OBS["frame"]] == index)
+        return self.obs[rows[0]] if rows.size else None
+
     def observed_box(self, index: int) -> np.ndarray | None:
         """(4,) the 2D box of the observation in frame ``index`` (None: none, or not stored)."""
         rows = np.flatnonzero(self.obs[:, OBS["frame"]] == index)

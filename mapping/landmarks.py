@@ -79,6 +79,7 @@ class MapConfig:
     classes: tuple[str, ...] = ("Car",)  # detection types the map takes in
     min_observations: int = 5  # inlier observations a landmark needs before it emits labels
     confirm_score: float = 0.7  # ... and one of them scoring at least this (confirmation)
+    passthrough_score: float = 0.7  # before that, detections this confident label their frame
     max_range: float = 100.0  # metres: landmarks further from the camera take no part
     hash_cell: float = 25.0  # metres: cell size of the spatial hash
     gate_along_abs: float = 2.0  # metres: 3D gate along the viewing ray at depth 0
@@ -304,7 +305,14 @@ class LandmarkMap:
         candidates = []
         for lid in self._nearby(T, cam_world):
             lm = self._landmarks[lid]
-            if lm.n_inliers < c.min_observations or lm.best_score < c.confirm_score:
+            if lm.n_inliers < c.min_observations:
+                # Too young to fuse: a confident detection is still a label in its own frame,
+                # so the map never labels less than single-frame self-annotation does.
+                row = lm.observation(index)
+                if row is not None and row[OBS["score"]] >= c.passthrough_score:
+                    candidates.append((lm, row[OBS["loc"]], row[OBS["R"]].reshape(3, 3), 0))
+                continue
+            if lm.best_score < c.confirm_score:
                 continue
             gap = lm.gap_to(index)
             settled = lm.status != "moving" and self._motion_ruled_out(lm, index, gap)

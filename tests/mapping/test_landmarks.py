@@ -185,10 +185,25 @@ def test_landmarks_saved_without_boxes_still_load(kitti_camera):
 
 def test_single_observations_emit_no_labels(kitti_camera):
     m = LandmarkMap(kitti_camera, MapConfig(min_observations=3))
-    ghost = observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]])
+    ghost = observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]], score=0.6)
     m.add_frame(0, ego_pose(0), ghost)
     m.add_frame(1, ego_pose(1), [])
     assert len(m) == 1 and m.labels_for_frame(0) == [] and m.labels_for_frame(1) == []
+
+
+def test_confident_young_detections_label_their_own_frame(kitti_camera):
+    # Below min_observations a landmark is not fused, but a detection scoring at least
+    # passthrough_score is kept as the label of its own frame (never of another one).
+    m = LandmarkMap(kitti_camera, MapConfig(min_observations=3))
+    seen = observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]], score=0.9)
+    m.add_frame(0, ego_pose(0), seen)
+    m.add_frame(1, ego_pose(1), [])
+    (label,) = m.labels_for_frame(0)
+    np.testing.assert_allclose(label.location, seen[0].location, atol=1e-6)
+    np.testing.assert_allclose(label.bbox, seen[0].bbox, atol=1e-4)
+    assert m.labels_for_frame(1) == []
+    m.config.passthrough_score = 0.95
+    assert m.labels_for_frame(0) == []
 
 
 def test_low_scores_and_other_classes_are_rejected(kitti_camera):
