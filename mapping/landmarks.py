@@ -79,7 +79,7 @@ class MapConfig:
     classes: tuple[str, ...] = ("Car",)  # detection types the map takes in
     min_observations: int = 5  # inlier observations a landmark needs before it emits labels
     confirm_score: float = 0.7  # ... and one of them scoring at least this (confirmation)
-    passthrough_score: float = 0.7  # before that, detections this confident label their frame
+    passthrough_score: float = 0.8  # before that, detections this confident label their frame
     max_range: float = 100.0  # metres: landmarks further from the camera take no part
     hash_cell: float = 25.0  # metres: cell size of the spatial hash
     gate_along_abs: float = 2.0  # metres: 3D gate along the viewing ray at depth 0
