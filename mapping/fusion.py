@@ -61,11 +61,13 @@ def chordal_mean(
         ValueError: on bad shapes, negative or all-zero weights.
     """
     if not validate:
-        M = np.einsum("n,nij->ij", weights, R)
+        M = (weights @ R.reshape(-1, 9)).reshape(3, 3)
         U, _, Vt = np.linalg.svd(M)
-        if np.linalg.det(U @ Vt) < 0:
-            U = U * _FLIP_LAST
-        return U @ Vt
+        Q = U @ Vt
+        (a, b, c), (d, e, f), (g, h, i) = Q.tolist()
+        if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0:  # det(Q)
+            Q = (U * _FLIP_LAST) @ Vt
+        return Q
     R = np.asarray(R, dtype=np.float64)
     if R.ndim != 3 or R.shape[1:] != (3, 3) or R.shape[0] == 0:
         raise ValueError(f"R: expected shape (N, 3, 3) with N ≥ 1, got {R.shape}")
@@ -183,7 +185,7 @@ def resolve_heading_flips(
         flipped (N,) bool, inliers (N,) bool.
     """
     x_axes = R[:, :, 0]  # (N, 3) each object's length axis in the world
-    scatter = np.einsum("n,ni,nj->ij", weights, x_axes, x_axes)
+    scatter = (x_axes * weights[:, None]).T @ x_axes
     _, vecs = np.linalg.eigh(scatter)
     axis = vecs[:, -1]
     cosines = x_axes @ axis
@@ -248,7 +250,9 @@ def fit_constant_velocity(
     powers = np.empty((3, n))
     powers[0], powers[1], powers[2] = 1.0, dt, dt * dt
     m = (powers @ info9).reshape(3, 3, 3)
-    A = np.block([[m[0], m[1]], [m[1], m[2]]])
+    A = np.empty((6, 6))
+    A[:3, :3], A[3:, 3:] = m[0], m[2]
+    A[:3, 3:] = A[3:, :3] = m[1]
     Lp = (info @ points[:, :, None])[:, :, 0]
     b = (powers[:2] @ Lp).ravel()
     try:

@@ -45,6 +45,12 @@ def decode_array(text: str, dtype: str, width: int) -> np.ndarray:
     return np.frombuffer(base64.b64decode(text), dtype=dtype).reshape(-1, width).copy()
 
 
+def _weight_key(c: MapConfig) -> tuple:
+    """The settings the per-observation fusion weights depend on."""
+    return (c.weighting, c.depth_sigma_abs, c.depth_sigma_rel, c.perp_sigma_abs,
+            c.perp_sigma_rel, c.sigma_floor)  # fmt: skip
+
+
 class Landmark:
     """Observations of one object and their fusion (see :mod:`mapping.fusion`)."""
 
@@ -170,8 +176,7 @@ class Landmark:
         identical to ``weights(self.obs[rows], config)``.
         """
         c = config
-        key = (c.weighting, c.depth_sigma_abs, c.depth_sigma_rel, c.perp_sigma_abs,
-               c.perp_sigma_rel, c.sigma_floor)  # fmt: skip
+        key = _weight_key(c)
         cache = self._weight_cache
         n = len(self.obs)
         if cache is None or cache[0] != key or len(cache[3]) > n:
@@ -258,18 +263,35 @@ class Landmark:
             return None
         c = config
         frames = self.obs[:, OBS["frame"]]
-        nearest = frames[np.argmin(np.abs(frames - index))]
-        local = np.abs(frames - nearest) <= c.moving_window
-        obs = self.obs[local]
-        info, info_unit, _, w_rot = self.cached_weights(c, local)
-        fit = fusion.fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
-        if fit is not None:
-            location = fit.at(float(index))
-        else:
-            location = fusion.fuse_position(obs[:, OBS["loc"]], info, info_unit, 1e9, 0)[0]
-        R_local = obs[:, OBS["R"]].reshape(-1, 3, 3)
-        R, _ = self._orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
+        nearest = float(frames[np.argmin(np.abs(frames - index))])
+        # The local fit depends only on the window around ``nearest``: cached until refused.
+        key = ("moving_pose", nearest, c.moving_window, c.axis_tolerance_deg, _weight_key(c))
+        if key not in self.derived:
+            local = np.abs(frames - nearest) <= c.moving_window
+            obs = self.obs[local]
+            info, info_unit, _, w_rot = self.cached_weights(c, local)
+            fit = fusion.fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
+            fixed = None
+            if fit is None:
+                fixed = fusion.fuse_position(obs[:, OBS["loc"]], info, info_unit, 1e9, 0)[0]
+            R_local = obs[:, OBS["R"]].reshape(-1, 3, 3)
+            R, _ = self._orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
+            self.derived[key] = (fit, fixed, R)
+        fit, fixed, R = self.derived[key]
+        location = fit.at(float(index)) if fit is not None else fixed
         return location, R
+
+    def agreeing_frames(self, config: MapConfig) -> np.ndarray:
+        """Frames (ascending) of the observations the fused position keeps as inliers: their
+        normalised residual is at most ``outlier_threshold``. Cached until refused."""
+        c = config
+        key = ("agreeing", c.outlier_threshold, _weight_key(c))
+        if key not in self.derived:
+            _, info_unit, _, _ = self.cached_weights(c)
+            r = self.obs[:, OBS["loc"]] - self.location
+            residual = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
+            self.derived[key] = np.sort(self.obs[residual <= c.outlier_threshold, OBS["frame"]])
+        return self.derived[key]
 
     def nearest_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(location, R) of the observation nearest in time to frame ``index``."""

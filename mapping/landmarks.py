@@ -720,27 +720,22 @@ class LandmarkMap:
         place minutes apart, are labelled only where (and next to where) they were seen.
         """
         c = self.config
-        obs = lm.obs
-        frames = obs[:, OBS["frame"]]
-        near = np.abs(frames - index) <= max(c.frame_window, c.extrapolate_frames)
-        rows = obs[near]
-        _, info_unit, _, _ = lm.cached_weights(c, near)
-        r = rows[:, OBS["loc"]] - lm.location
-        residual = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
-        agree = rows[residual <= c.outlier_threshold, OBS["frame"]]
+        frames = lm.observed_frames
+        agree = lm.agreeing_frames(c)
+        i = int(np.searchsorted(agree, index))
         if gap == 0:
-            return bool(np.any(agree == index))
-        before = index - agree[(agree < index) & (agree >= index - c.frame_window)]
-        after = agree[(agree > index) & (agree <= index + c.frame_window)] - index
-        b = float(before.min()) if before.size else math.inf
-        a = float(after.min()) if after.size else math.inf
+            return bool(i < len(agree) and agree[i] == index)
+        # Nearest agreeing observation on each side (within frame_window).
+        b = float(index - agree[i - 1]) if i > 0 else math.inf
+        j = i + 1 if i < len(agree) and agree[i] == index else i
+        a = float(agree[j] - index) if j < len(agree) else math.inf
+        b = b if b <= c.frame_window else math.inf
+        a = a if a <= c.frame_window else math.inf
         # The observations the label leans on must also agree with the fused pose in 2D.
-        for side in (b, a):
-            if math.isfinite(side) and not self._box_agrees(
-                lm, index - side if side == b else index + side
-            ):
+        for leaned_on, distance in ((index - b, b), (index + a, a)):
+            if math.isfinite(distance) and not self._box_agrees(lm, leaned_on):
                 return False
-        if frames.min() < index < frames.max():
+        if frames[0] < index < frames[-1]:
             # Inside the observed span: interpolation only. A hole longer than
             # ``bridge_frames`` is evidence against the landmark there (a car standing there
             # would have been seen again); most often it is two cars that passed the same
@@ -752,7 +747,7 @@ class LandmarkMap:
                 return False
             # A hole is also too long when the landmark's own detection rate over its span
             # makes missing it that many times in a row improbable.
-            span = self._added_between(int(frames.min()), int(frames.max()))
+            span = self._added_between(int(frames[0]), int(frames[-1]))
             rate = min(len(lm.observed_frames) / max(span, 1), 1.0)
             return (1.0 - rate) ** hole >= c.hole_probability
         return min(a, b) <= c.extrapolate_frames
