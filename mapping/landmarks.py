@@ -17,13 +17,18 @@ Semantics:
 * ``revision`` advances by one on every ``add_frame`` that changes the map. Labels carry the
   revision they were computed at and their landmark id (``Detection.track_id``).
 * A landmark is labelled in a frame only when it has at least ``min_observations`` inlier
-  observations, is visible there (see :mod:`mapping.reprojection`), is not hidden behind
-  nearer landmarks, and its observations support it there: at its static fused pose only when
+  observations, one of them scoring at least ``confirm_score``, is visible there (see
+  :mod:`mapping.reprojection`), is not hidden behind nearer landmarks, overlaps the 2D box
+  detected in that frame by ``observed_iou`` where it was observed there, and its
+  observations support it there (a younger landmark only labels the frames of its own
+  detections scoring at least ``passthrough_score``, with those detections): at its static
+  fused pose only when
   motion is ruled out (the |v| + 2σ bound of its constant-velocity fit, times the frames
   between the label and the observations' mean frame, within ``static_drift_*``) and
   observations that agree with that pose lie within ``frame_window`` frames on both sides with
-  at most ``bridge_frames`` unobserved frames between them (or, before the first or after the
-  last observation, within ``extrapolate_frames``); otherwise like a moving object (below).
+  at most ``bridge_frames`` unobserved frames between them, a run of misses at least
+  ``hole_probability`` likely at the landmark's detection rate (or, before the first or after
+  the last observation, within ``extrapolate_frames``); otherwise like a moving object (below).
 * Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
   ``moving_policy="track"`` they — and landmarks whose motion is neither detected nor ruled
   out — are labelled only in frames within ``moving_max_gap`` of one of
