@@ -196,9 +196,6 @@ class _Server:
     def stage_sums(self) -> dict[str, tuple[float, int]]:
         if self.workers > 1:  # each worker has its own metrics: one /metrics is not all
             return {}
-        return self._stage_sums()
-
-    def _stage_sums(self) -> dict[str, tuple[float, int]]:
         text = httpx.get(self.url + "/metrics", headers={"Authorization": f"Bearer {KEY}"}).text
         return parse_stage_sums(text)
 
