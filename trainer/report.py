@@ -29,18 +29,32 @@ def _f(value, digits: int = 3) -> str:
     return f"{value:.{digits}f}"
 
 
-def _mean(report: dict, variant: str, key: tuple[str, str]) -> float:
+def _mean(report: dict, variant: str, key: tuple[str, str], part: str = "results") -> float:
+    """Mean over splits of ``split[part][variant][key]`` (``part``: "results" or "common")."""
     values = [
-        s["results"][variant][key[0]][key[1]]
+        s[part][variant][key[0]][key[1]]
         for s in report["splits"]
-        if variant in s["results"] and s["results"][variant][key[0]][key[1]] is not None
+        if variant in s.get(part, {}) and s[part][variant][key[0]][key[1]] is not None
     ]
     return float(np.mean(values)) if values else float("nan")
 
 
-def _gap(report: dict, key: tuple[str, str], variant: str) -> float:
-    b, v, u = (_mean(report, x, key) for x in ("baseline", variant, "upper"))
+def _gap(report: dict, key: tuple[str, str], variant: str, part: str = "results") -> float:
+    b, v, u = (_mean(report, x, key, part) for x in ("baseline", variant, "upper"))
     return (b - v) / (b - u) if math.isfinite(b - u) and abs(b - u) > 1e-9 else float("nan")
+
+
+def _table_cells(report: dict, variant: str, part: str = "results") -> str:
+    """The depth, viewpoint and gap-closed cells of ``variant``'s summary row."""
+    return (
+        f"{_f(_mean(report, variant, ('depth', 'delta_1.25'), part))} | "
+        f"{_f(_mean(report, variant, ('depth', 'abs_rel'), part))} | "
+        f"{_f(_mean(report, variant, ('depth', 'rmse'), part), 2)} | "
+        f"{_f(_mean(report, variant, ('viewpoint', 'acc_pi_6'), part))} | "
+        f"{_f(_mean(report, variant, ('viewpoint', 'med_err_deg'), part), 1)} | "
+        f"{_f(_gap(report, ('depth', 'abs_rel'), variant, part), 2)} | "
+        f"{_f(_gap(report, ('viewpoint', 'med_err_deg'), variant, part), 2)} |"
+    )
 
 
 def summary_table(report: dict) -> str:
@@ -53,25 +67,8 @@ def summary_table(report: dict) -> str:
     present = [v for v in NAMES if any(v in s["results"] for s in report["splits"])]
     for v in present:
         ap = np.mean([s["results"][v]["ap"] for s in report["splits"] if v in s["results"]])
-        lines.append(
-            f"| {NAMES[v]} | {_f(ap)} | {_f(_mean(report, v, ('depth', 'delta_1.25')))} | "
-            f"{_f(_mean(report, v, ('depth', 'abs_rel')))} | "
-            f"{_f(_mean(report, v, ('depth', 'rmse')), 2)} | "
-            f"{_f(_mean(report, v, ('viewpoint', 'acc_pi_6')))} | "
-            f"{_f(_mean(report, v, ('viewpoint', 'med_err_deg')), 1)} | "
-            f"{_f(_gap(report, ('depth', 'abs_rel'), v), 2)} | "
-            f"{_f(_gap(report, ('viewpoint', 'med_err_deg'), v), 2)} |"
-        )
+        lines.append(f"| {NAMES[v]} | {_f(ap)} | {_table_cells(report, v)}")
     return "\n".join(lines) + "\n"
-
-
-def _common_mean(report: dict, variant: str, key: tuple[str, str]) -> float:
-    values = [
-        s["common"][variant][key[0]][key[1]]
-        for s in report["splits"]
-        if variant in s.get("common", {}) and s["common"][variant][key[0]][key[1]] is not None
-    ]
-    return float(np.mean(values)) if values else float("nan")
 
 
 def common_table(report: dict) -> str:
@@ -85,21 +82,8 @@ def common_table(report: dict) -> str:
         "gap closed AbsRel | gap closed MedErr |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-
-    def gap(key, v):
-        b, m, u = (_common_mean(report, x, key) for x in ("baseline", v, "upper"))
-        return (b - m) / (b - u) if math.isfinite(b - u) and abs(b - u) > 1e-9 else float("nan")
-
     for v in [v for v in NAMES if all(v in s["common"] for s in report["splits"])]:
-        lines.append(
-            f"| {NAMES[v]} | {_f(_common_mean(report, v, ('depth', 'delta_1.25')))} | "
-            f"{_f(_common_mean(report, v, ('depth', 'abs_rel')))} | "
-            f"{_f(_common_mean(report, v, ('depth', 'rmse')), 2)} | "
-            f"{_f(_common_mean(report, v, ('viewpoint', 'acc_pi_6')))} | "
-            f"{_f(_common_mean(report, v, ('viewpoint', 'med_err_deg')), 1)} | "
-            f"{_f(gap(('depth', 'abs_rel'), v), 2)} | "
-            f"{_f(gap(('viewpoint', 'med_err_deg'), v), 2)} |"
-        )
+        lines.append(f"| {NAMES[v]} | {_table_cells(report, v, 'common')}")
     return "\n".join(lines) + "\n"
 
 
