@@ -60,28 +60,24 @@ def chordal_mean(
     Raises:
         ValueError: on bad shapes, negative or all-zero weights.
     """
-    if not validate:
-        M = (weights @ R.reshape(-1, 9)).reshape(3, 3)
-        U, _, Vt = np.linalg.svd(M)
-        Q = U @ Vt
-        (a, b, c), (d, e, f), (g, h, i) = Q.tolist()
-        if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0:  # det(Q)
-            Q = (U * _FLIP_LAST) @ Vt
-        return Q
-    R = np.asarray(R, dtype=np.float64)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or R.shape[0] == 0:
-        raise ValueError(f"R: expected shape (N, 3, 3) with N ≥ 1, got {R.shape}")
-    w = np.ones(len(R)) if weights is None else np.asarray(weights, dtype=np.float64)
-    if w.shape != (len(R),):
-        raise ValueError(f"weights: expected shape ({len(R)},), got {w.shape}")
-    if np.any(w < 0) or not np.all(np.isfinite(w)):
-        raise ValueError("weights: must be finite and non-negative")
-    if w.sum() <= 0:
-        raise ValueError("weights: must not all be zero")
-    M = np.einsum("n,nij->ij", w, R)
+    if validate:
+        R = np.asarray(R, dtype=np.float64)
+        if R.ndim != 3 or R.shape[1:] != (3, 3) or R.shape[0] == 0:
+            raise ValueError(f"R: expected shape (N, 3, 3) with N ≥ 1, got {R.shape}")
+        weights = np.ones(len(R)) if weights is None else np.asarray(weights, dtype=np.float64)
+        if weights.shape != (len(R),):
+            raise ValueError(f"weights: expected shape ({len(R)},), got {weights.shape}")
+        if np.any(weights < 0) or not np.all(np.isfinite(weights)):
+            raise ValueError("weights: must be finite and non-negative")
+        if weights.sum() <= 0:
+            raise ValueError("weights: must not all be zero")
+    M = (weights @ R.reshape(-1, 9)).reshape(3, 3)
     U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    return U @ D @ Vt
+    Q = U @ Vt
+    (a, b, c), (d, e, f), (g, h, i) = Q.tolist()
+    if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0:  # det(Q)
+        Q = (U * _FLIP_LAST) @ Vt
+    return Q
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ __all__ = [
     "iou_2d",
     "is_rigid",
     "make_transform",
+    "paired_iou",
     "project_boxes",
     "project_points",
     "rot_y",
@@ -357,6 +358,18 @@ def clip_boxes(
     valid = valid & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     boxes[~valid] = np.nan
     return boxes, valid
+
+
+def paired_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
+    """(M,) IoU of ``boxes_a[i]`` with ``boxes_b[i]`` (both (M, 4)): the diagonal of
+    :func:`iou_2d` without the (M, M) matrix; NaN boxes give 0."""
+    w = np.minimum(boxes_a[:, 2], boxes_b[:, 2]) - np.maximum(boxes_a[:, 0], boxes_b[:, 0])
+    h = np.minimum(boxes_a[:, 3], boxes_b[:, 3]) - np.maximum(boxes_a[:, 1], boxes_b[:, 1])
+    inter = np.clip(w, 0, None) * np.clip(h, 0, None)
+    area_a = (boxes_a[:, 2] - boxes_a[:, 0]) * (boxes_a[:, 3] - boxes_a[:, 1])
+    area_b = (boxes_b[:, 2] - boxes_b[:, 0]) * (boxes_b[:, 3] - boxes_b[:, 1])
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
 def iou_2d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:

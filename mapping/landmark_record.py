@@ -126,10 +126,10 @@ class Landmark:
 
     def observed_box(self, index: int) -> np.ndarray | None:
         """(4,) the 2D box of the observation in frame ``index`` (None: none, or not stored)."""
-        rows = np.flatnonzero(self.obs[:, OBS["frame"]] == index)
-        if rows.size == 0:
+        row = self.observation(index)
+        if row is None:
             return None
-        box = self.obs[rows[0], OBS["bbox"]]
+        box = row[OBS["bbox"]]
         return box if np.all(np.isfinite(box)) else None
 
     def gap_to(self, index: int) -> int:

@@ -58,6 +58,7 @@ from mapping.geometry import (
     box_to_world,
     iou_2d,
     is_rigid,
+    paired_iou,
     transform_points,
 )
 from mapping.landmark_record import N_COLUMNS, OBS, Landmark
@@ -363,7 +364,7 @@ class LandmarkMap:
                 own[k] = box
         checked = np.isfinite(own[:, 0])
         if checked.any():
-            shown[checked] &= reproj.paired_iou(boxes[checked], own[checked]) >= c.observed_iou
+            shown[checked] &= paired_iou(boxes[checked], own[checked]) >= c.observed_iou
         vis, boxes, coverage, trunc = vis[shown], boxes[shown], coverage[shown], trunc[shown]
         lms = [candidates[i][0] for i in vis]
         conf = reproj.label_confidence(
@@ -745,7 +746,7 @@ class LandmarkMap:
             # ``bridge_frames`` is evidence against the landmark there (a car standing there
             # would have been seen again); most often it is two cars that passed the same
             # place at different times.
-            if not (a <= c.frame_window and b <= c.frame_window):
+            if not (math.isfinite(a) and math.isfinite(b)):  # both within frame_window
                 return False
             hole = self._added_between(index - int(b) + 1, index + int(a) - 1)
             if hole > c.bridge_frames:
@@ -753,7 +754,7 @@ class LandmarkMap:
             # A hole is also too long when the landmark's own detection rate over its span
             # makes missing it that many times in a row improbable.
             span = self._added_between(int(frames[0]), int(frames[-1]))
-            rate = min(len(lm.observed_frames) / max(span, 1), 1.0)
+            rate = min(len(frames) / max(span, 1), 1.0)
             return (1.0 - rate) ** hole >= c.hole_probability
         return min(a, b) <= c.extrapolate_frames
 
@@ -771,7 +772,7 @@ class LandmarkMap:
                     self.camera, self._frames[frame]["T"], lm.location[None], lm.R[None],
                     lm.dims[None], self.config.min_depth, unclipped=False,
                 )  # fmt: skip
-                iou = reproj.paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0
+                iou = paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0
                 lm.derived[key] = bool(iou >= self.config.observed_iou)
         return lm.derived[key]
 

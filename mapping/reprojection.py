@@ -34,7 +34,6 @@ __all__ = [
     "label_confidence",
     "occlusion_coverage",
     "occlusion_level",
-    "paired_iou",
     "project_landmarks",
     "suppress_duplicates",
     "truncation",
@@ -110,15 +109,6 @@ def project_landmarks(
 
 def _area(boxes: np.ndarray) -> np.ndarray:
     return np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
-
-
-def paired_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(M,) IoU of box ``a[i]`` with box ``b[i]`` ((M, 4) each, x1, y1, x2, y2)."""
-    w = np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0])
-    h = np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1])
-    inter = np.clip(w, 0, None) * np.clip(h, 0, None)
-    union = _area(a) + _area(b) - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
 def truncation(boxes: np.ndarray, boxes_unclipped: np.ndarray) -> np.ndarray:

@@ -79,12 +79,12 @@ def test_suppress_duplicates():
 
 
 def test_paired_iou_is_the_diagonal_of_iou_2d(rng):
-    from mapping.geometry import iou_2d
+    from mapping.geometry import iou_2d, paired_iou
 
     xy = rng.uniform(0, 100, (20, 2))
     a = np.concatenate([xy, xy + rng.uniform(1, 40, (20, 2))], axis=1)
     b = a + rng.normal(0, 10, a.shape)
     b[:, 2:] = np.maximum(b[:, 2:], b[:, :2] + 1)
     b[3] = [500, 500, 510, 510]  # disjoint
-    np.testing.assert_allclose(reproj.paired_iou(a, b), np.diag(iou_2d(a, b)), atol=1e-12)
-    assert reproj.paired_iou(a, b)[3] == 0.0
+    np.testing.assert_allclose(paired_iou(a, b), np.diag(iou_2d(a, b)), atol=1e-12)
+    assert paired_iou(a, b)[3] == 0.0
