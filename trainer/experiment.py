@@ -276,25 +276,24 @@ def _evaluate(model: Path, eval_dir: Path, cfg: ExperimentConfig) -> dict:
     predict, spec, _ = load_predictor(str(model), cfg.threads)
     dataset = KittiObjectDataset(eval_dir, spec, train=False)
     curve, op = [], []
-    difficulty = None
+    # Every image of a set has the same size: KITTI's moderate cars at that scale.
+    difficulty = moderate_for(dataset.frames[0].camera.height) if dataset.frames else MODERATE
     start = time.perf_counter()
     for batch in DataLoader(dataset, batch_size=8, collate_fn=collate_eval):
         raw = predict(batch["image"].numpy())
         for b, (box, frame) in enumerate(zip(batch["letterbox"], batch["frame"], strict=True)):
-            difficulty = difficulty or moderate_for(frame.camera.height)
             dets = decode(raw[b], spec, frame.camera, box, 0.05, 0.5)
             curve.append((dets, list(frame.labels)))
             op.append(([d for d in dets if (d.score or 0) >= cfg.eval_threshold], curve[-1][1]))
     seconds = time.perf_counter() - start
-    difficulty = difficulty or MODERATE
     result = DetectorEvaluation(
         score_threshold=cfg.eval_threshold,
         curve=metrics.evaluate(curve, difficulty=difficulty),
         operating=metrics.evaluate(op, difficulty=difficulty),
         seconds=seconds,
     )
-    pairs: dict[str, list] = {k: [] for k in ("car", "gt_z", "pred_z", "gt_alpha", "pred_alpha")}
-    pairs["err_alpha"] = []
+    keys = ("car", "gt_z", "pred_z", "gt_alpha", "pred_alpha", "err_alpha")
+    pairs: dict[str, list] = {k: [] for k in keys}
     for (preds, gts), frame in zip(op, dataset.frames, strict=True):
         for i, j, _ in metrics.match_frame(preds, gts, difficulty=difficulty).matches:
             pairs["car"].append(f"{frame.frame_id}/{j}")  # the ground-truth car matched
