@@ -151,25 +151,20 @@ class _Clock:
 # ---------------------------------------------------------------------------------------------
 
 
-def _rendered(folder: Path, domain: str, seed: int, camera, **params) -> bool:
+def _rendered(folder: Path, kind: str, domain: str, seed: int, camera, **params) -> bool:
     """True if ``folder`` holds data rendered by this generator with these settings (a folder
     left by another version or another preset is rendered again, not silently reused)."""
     import json
 
     from trainer.synth.domains import get_domain
-    from trainer.synth.writers import GENERATOR_VERSION
+    from trainer.synth.writers import _manifest
 
     path = folder / "manifest.json"
     if not path.is_file():
         return False
     manifest = json.loads(path.read_text())
-    want = {
-        "generator": GENERATOR_VERSION,
-        "seed": seed,
-        "domain": json.loads(json.dumps(get_domain(domain).as_dict())),
-        "camera": json.loads(json.dumps(camera.as_dict())),
-        **params,
-    }
+    # The writer's own manifest for these settings, as read back from JSON (tuples → lists).
+    want = json.loads(json.dumps(_manifest(kind, get_domain(domain), seed, camera, **params)))
     if all(manifest.get(k) == v for k, v in want.items()):
         return True
     shutil.rmtree(folder)
@@ -182,7 +177,9 @@ def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
     from trainer.synth.writers import write_dataset, write_sequences
 
     camera = kitti_camera().scaled(cfg.scale)
-    if not _rendered(root / "source", "source", cfg.seed, camera, frames=cfg.source_frames):
+    if not _rendered(
+        root / "source", "dataset", "source", cfg.seed, camera, frames=cfg.source_frames
+    ):
         say(f"rendering {cfg.source_frames} labeled source images ({camera.width}×{camera.height})")
         write_dataset(
             root / "source",
@@ -200,7 +197,7 @@ def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
         ):
             folder = root / f"split{s}" / f"target_{part}"
             seed = cfg.seed + offset + 97 * s
-            if _rendered(folder, "target", seed, camera, count=count, frames=frames):
+            if _rendered(folder, "sequences", "target", seed, camera, count=count, frames=frames):
                 continue
             say(f"split {s}: rendering {count} target {part} sequences × {frames} frames")
             write_sequences(
