@@ -8,8 +8,9 @@ uncertainties.
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -70,10 +71,15 @@ class Detection:
         return all(math.isfinite(v) for v in values)
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (tuples become lists)."""
-        data = asdict(self)
+        """JSON-ready dict (tuples become lists, ``extra`` deep-copied).
+
+        Field by field rather than :func:`dataclasses.asdict`, whose generic recursion is
+        ≈ 20× slower: the service converts every detection of every frame.
+        """
+        data = {f.name: getattr(self, f.name) for f in fields(self)}
         for key in ("bbox", "dims", "location"):
             data[key] = list(data[key])
+        data["extra"] = copy.deepcopy(data["extra"])
         return data
 
     @classmethod

@@ -16,8 +16,6 @@ changed, not the session size); only a first touch or a re-run reloads the whole
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import hashlib
 import json
 import threading
@@ -118,19 +116,6 @@ def _timed(fn, *args):
     """(fn(*args), seconds it took)."""
     start = time.perf_counter()
     return fn(*args), time.perf_counter() - start
-
-
-_DETECTION_FIELDS = tuple(f.name for f in dataclasses.fields(Detection))
-
-
-def _detection_dict(d: Detection) -> dict[str, Any]:
-    """``d.as_dict()`` without :func:`dataclasses.asdict`'s generic recursion (≈ 20× faster;
-    the same dict: ``tests/service/test_store.py``)."""
-    data = {name: getattr(d, name) for name in _DETECTION_FIELDS}
-    for key in ("bbox", "dims", "location"):
-        data[key] = list(data[key])
-    data["extra"] = copy.deepcopy(data["extra"])
-    return data
 
 
 def _request_hash(index: int, timestamp: float, T: np.ndarray, image_sha: str | None, dets) -> str:
@@ -354,7 +339,7 @@ class SessionService:
             pose=T_world_cam.ravel().tolist(),
             image_sha=image_sha,
             image_ext=ext,
-            detections=[_detection_dict(d) for d in detections],
+            detections=[d.as_dict() for d in detections],
             source=source,
             model_version=version,
             request_hash=request_hash,

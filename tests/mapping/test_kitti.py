@@ -156,6 +156,19 @@ def test_times(tmp_path):
     np.testing.assert_allclose(read_times(tmp_path / "times.txt"), [0.0, 0.1, 0.2])
 
 
+def test_detection_dict_is_asdict():
+    import dataclasses
+
+    d = Detection("Van", 0.25, 1, -0.5, (1.0, 2.0, 30.0, 40.0), (1.5, 1.6, 4.0), (1.0, 1.5, 20.0),
+                  0.3, 0.9, 1.2, 0.1, 7, {"revision": 3, "n_obs": [1, 2]})  # fmt: skip
+    reference = dataclasses.asdict(d)
+    for key in ("bbox", "dims", "location"):
+        reference[key] = list(reference[key])
+    assert d.as_dict() == reference
+    assert list(d.as_dict()) == list(reference)
+    assert d.as_dict()["extra"] is not d.extra  # a copy, like asdict
+
+
 def test_detection_dict_round_trip():
     det = parse_object_line(LINE + " 0.5").with_(sigma_depth=0.7, track_id=3)
     assert Detection.from_dict(det.as_dict()) == det

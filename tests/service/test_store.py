@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 import service.store as store_module
-from mapping.detections import Detection
 from service.errors import InvalidInput
 from service.images import decode_image
-from service.sessions import _detection_dict, parse_pose
+from service.sessions import parse_pose
 from service.store import (
     _SCHEMA,
     SCHEMA_VERSION,
@@ -155,14 +154,6 @@ def test_a_failed_transaction_fails_every_request_of_its_batch(tmp_path, monkeyp
         store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]), 1)
     monkeypatch.undo()
     assert store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]), 1) == 1  # not stuck
-
-
-def test_detection_dict_is_as_dict():
-    d = Detection("Van", 0.25, 1, -0.5, (1.0, 2.0, 30.0, 40.0), (1.5, 1.6, 4.0), (1.0, 1.5, 20.0),
-                  0.3, 0.9, 1.2, 0.1, 7, {"revision": 3, "n_obs": [1, 2]})  # fmt: skip
-    assert _detection_dict(d) == d.as_dict()
-    assert list(_detection_dict(d)) == list(d.as_dict())
-    assert _detection_dict(d)["extra"] is not d.extra  # a copy, like asdict
 
 
 def test_full_delta_replaces_the_map(tmp_path):
