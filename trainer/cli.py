@@ -143,9 +143,10 @@ def train(args: argparse.Namespace) -> Path:
     weights = [float(w) for w in _split(args.weights)] if args.weights else [1.0] * len(roots)
     if len(weights) != len(roots):
         raise ValueError(f"--weights: expected {len(roots)} numbers (one per --data dir)")
-    complete = [c.strip() for c in _split(args.complete)] if args.complete else ["1"] * len(roots)
-    if len(complete) != len(roots) or not set(complete) <= {"0", "1"}:
+    flags = [c.strip() for c in _split(args.complete)] if args.complete else ["1"] * len(roots)
+    if len(flags) != len(roots) or not set(flags) <= {"0", "1"}:
         raise ValueError(f"--complete: expected {len(roots)} values of 0 or 1 (one per --data dir)")
+    complete = [c == "1" for c in flags]
     state = None
     if args.resume and (out / CHECKPOINT_NAME).is_file():
         state = load_checkpoint(out)
@@ -168,7 +169,7 @@ def train(args: argparse.Namespace) -> Path:
         config.model = dataclasses.replace(init["config"].model)  # same network and anchors
     spec = config.model.spec()
     datasets = [
-        KittiObjectDataset(r, spec, config.data, train=True, complete=c == "1")
+        KittiObjectDataset(r, spec, config.data, train=True, complete=c)
         for r, c in zip(roots, complete, strict=True)
     ]
     if state is None and init is None and config.model.anchors_from_data:
@@ -279,7 +280,7 @@ def train(args: argparse.Namespace) -> Path:
                 "epoch": epoch,
                 "data": roots,
                 "data_weights": weights,
-                "data_complete": [c == "1" for c in complete],
+                "data_complete": complete,
                 "data_fingerprint": fingerprint,
             },
         )
