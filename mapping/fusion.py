@@ -16,7 +16,10 @@ Every function here works on the observations of ONE landmark, in the world fram
   far off the axis (> ``axis_tolerance``) are rejected.
 * Dimensions: weighted median per dimension.
 * Motion: a constant-velocity fit with the same weights, and the test that decides whether
-  the static model explains the observations (see :func:`motion_test`).
+  the static model explains the observations (see :func:`motion_test`). Where that fit
+  gives the direction of travel precisely, it is the heading of a moving car
+  (:func:`heading_from_motion`): cars drive forwards, and the direction of a track over
+  several frames is a far better heading than appearance, which confuses front and back.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ __all__ = [
     "chordal_mean",
     "fit_constant_velocity",
     "fuse_position",
+    "heading_from_motion",
     "information_matrices",
     "motion_test",
     "resolve_heading_flips",
@@ -306,3 +310,45 @@ def motion_test(
         z_threshold * sigma_speed * span_frames,
     )
     return displacement > limit
+
+
+def heading_from_motion(
+    R: np.ndarray,
+    velocity: np.ndarray,
+    velocity_sigma: np.ndarray,
+    max_sigma: float,
+    min_z: float = 2.0,
+) -> tuple[np.ndarray, str]:
+    """Turns a moving object's orientation towards its direction of travel.
+
+    The velocity is projected onto the object's ground plane (normal: its y axis, which
+    stays). Cars drive forwards, so:
+
+    * where the direction of travel is precise — angular uncertainty ``|σ_v| / |v|``
+      (small-angle) at most ``max_sigma`` — the length axis (x, forwards) is put along it;
+    * else, where the velocity along the current length axis is significant (``min_z`` σ)
+      and negative, the heading is turned by π (a front/back confusion of appearance);
+    * else the orientation stays. Objects that reverse are the exception this accepts.
+
+    Args:
+        R: (3, 3) object-to-world rotation (object x = length axis, y = down).
+        velocity: (3,) world-frame velocity (any unit of time).
+        velocity_sigma: (3,) its standard deviation per axis (same unit).
+        max_sigma: radians.
+        min_z: significance of the velocity along the length axis for a turn by π.
+
+    Returns:
+        (the orientation, "track" | "flipped" | "kept").
+    """
+    up = R[:, 1]
+    v = velocity - (velocity @ up) * up
+    speed = float(np.sqrt(v @ v))
+    if speed > 0 and float(np.sqrt(velocity_sigma @ velocity_sigma)) <= max_sigma * speed:
+        x = v / speed
+        return np.stack([x, up, np.cross(x, up)], axis=1), "track"
+    x = R[:, 0]
+    along = float(v @ x)
+    sigma_along = float(np.sqrt(np.sum((velocity_sigma * x) ** 2)))
+    if along < 0 and -along >= min_z * sigma_along:
+        return R * _TURN_Y, "flipped"
+    return R, "kept"

@@ -212,6 +212,7 @@ class Landmark:
         tol = math.radians(c.axis_tolerance_deg)
         moving = False
         fit = fusion.fit_constant_velocity(points, frames, info_unit)
+        self.derived[("track_fit", _weight_key(c))] = fit  # what track_fit() would compute
         self.speed_bound = math.inf
         if fit is not None:
             v, sv = fit.velocity, fit.velocity_sigma
@@ -230,6 +231,8 @@ class Landmark:
             self.velocity = fit.velocity
             self.location = fit.position
             self.R, rot_in = self._orientation(R_all, w_rot, tol)
+            if c.motion_heading:
+                self.R = self._heading_from_track(self.R, fit, c)
             inliers = rot_in
             self.anchor = fit.at(float(frames.max()))
         else:
@@ -265,7 +268,9 @@ class Landmark:
         frames = self.obs[:, OBS["frame"]]
         nearest = float(frames[np.argmin(np.abs(frames - index))])
         # The local fit depends only on the window around ``nearest``: cached until refused.
-        key = ("moving_pose", nearest, c.moving_window, c.axis_tolerance_deg, _weight_key(c))
+        key = ("moving_pose", nearest, c.moving_window, c.axis_tolerance_deg, _weight_key(c),
+               c.motion_heading, c.motion_heading_sigma_deg, c.motion_heading_min_ratio,
+               self.status)  # fmt: skip
         if key not in self.derived:
             local = np.abs(frames - nearest) <= c.moving_window
             obs = self.obs[local]
@@ -276,10 +281,47 @@ class Landmark:
                 fixed = fusion.fuse_position(obs[:, OBS["loc"]], info, info_unit, 1e9, 0)[0]
             R_local = obs[:, OBS["R"]].reshape(-1, 3, 3)
             R, _ = self._orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
+            if c.motion_heading and self.status == "moving":
+                # Only where the motion test found motion: a parked car's apparent drift (a
+                # depth scale error times the ego motion) must not turn it.
+                R = self._heading_from_track(R, fit, c)
             self.derived[key] = (fit, fixed, R)
         fit, fixed, R = self.derived[key]
         location = fit.at(float(index)) if fit is not None else fixed
         return location, R
+
+    def _heading_from_track(self, R: np.ndarray, fit, config: MapConfig) -> np.ndarray:
+        """``R`` turned towards the direction of travel (:func:`fusion.heading_from_motion`):
+        from ``fit`` (a local fit) where that settles it, else from the fit of the whole track.
+        The whole track's direction is less local but, over many frames, far more precise."""
+        max_sigma = math.radians(config.motion_heading_sigma_deg)
+        # A parked car whose depth is consistently off by a factor (1 + s) seems to move at
+        # s × the ego speed: slower apparent motion than the bound below says nothing about
+        # its heading.
+        frames, cams = self.obs[:, OBS["frame"]], self.obs[:, OBS["cam"]]
+        span = float(np.ptp(frames)) if len(frames) else 0.0
+        if span <= 0:
+            return R
+        step = cams[np.argmax(frames)] - cams[np.argmin(frames)]
+        min_speed = config.motion_heading_min_ratio * math.sqrt(step @ step) / span
+        track = self.track_fit(config)
+        if track is None or math.sqrt(track.velocity @ track.velocity) < min_speed:
+            return R
+        if fit is not None:
+            turned, how = fusion.heading_from_motion(R, fit.velocity, fit.velocity_sigma, max_sigma)
+            if how != "kept":
+                return turned
+        return fusion.heading_from_motion(R, track.velocity, track.velocity_sigma, max_sigma)[0]
+
+    def track_fit(self, config: MapConfig) -> fusion.MotionFit | None:
+        """The constant-velocity fit of all observations (None: too few). Cached until refused."""
+        key = ("track_fit", _weight_key(config))
+        if key not in self.derived:
+            _, info_unit, _, _ = self.cached_weights(config)
+            self.derived[key] = fusion.fit_constant_velocity(
+                self.obs[:, OBS["loc"]], self.obs[:, OBS["frame"]], info_unit
+            )
+        return self.derived[key]
 
     def agreeing_frames(self, config: MapConfig) -> np.ndarray:
         """Frames (ascending) of the observations the fused position keeps as inliers: their

@@ -34,7 +34,11 @@ Semantics:
   out — are labelled only in frames within ``moving_max_gap`` of one of
   their observations, at the position of a local constant-velocity fit (the ``moving_window``
   observed frames either side), with their heading from the same local observations and their
-  dimensions from all of them; with ``"drop"`` they are not labelled at all.
+  dimensions from all of them; with ``"drop"`` they are not labelled at all. With
+  ``motion_heading``, a moving object faster than ``motion_heading_min_ratio`` × the camera
+  heads where it travels (:func:`mapping.fusion.heading_from_motion`: along the local fit, or
+  the whole track's, where that direction is known to ``motion_heading_sigma_deg``; else
+  only turned by π when its travel runs significantly backwards along its heading).
 * The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
   detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
 """
@@ -113,6 +117,9 @@ class MapConfig:
     moving_policy: str = "track"  # "track": label moving objects where observed; "drop": never
     moving_window: int = 5  # observed frames either side used for a moving object's local fit
     moving_max_gap: int = 1  # moving objects are labelled only this close to an observation
+    motion_heading: bool = True  # a moving object's heading is its direction of travel ...
+    motion_heading_sigma_deg: float = 10.0  # ... where the track gives it this precisely
+    motion_heading_min_ratio: float = 0.3  # ... for objects this much faster than the camera
     min_depth: float = 1.0  # metres: labels need the box centre this far in front of camera 2
     max_truncated: float = 0.7  # labels truncated more than this are not emitted
     hide_coverage: float = 0.9  # a landmark covered this much by nearer ones is not labelled

@@ -157,3 +157,24 @@ def test_cached_weights_equal_recomputed_ones(weighting):
     other = MapConfig(weighting=weighting, depth_sigma_rel=0.2)  # another config: recomputed
     for got, want in zip(a.cached_weights(other), a.weights(a.obs, other), strict=True):
         np.testing.assert_array_equal(got, want)
+
+
+def test_heading_from_motion_follows_precise_travel():
+    R = rot_y(np.array([0.4]))[0]  # heading off the travel by ~0.4 rad
+    v = np.array([0.0, 0.05, 1.0])  # travel along +z (ry = −π/2), a little vertical noise
+    turned, how = fusion.heading_from_motion(R, v, np.array([0.02, 0.02, 0.05]), np.radians(10))
+    assert how == "track"
+    assert yaw_from_rotation(turned) == pytest.approx(-np.pi / 2, abs=1e-9)
+    np.testing.assert_allclose(turned[:, 1], R[:, 1])  # the vertical axis stays
+    np.testing.assert_allclose(turned.T @ turned, np.eye(3), atol=1e-12)
+    assert np.linalg.det(turned) == pytest.approx(1.0)
+
+
+def test_heading_from_motion_only_flips_on_imprecise_but_significant_travel():
+    backwards = rot_y(np.array([np.pi / 2]))[0]  # faces −z while the car travels +z
+    v, vague = np.array([0.0, 0.0, 1.0]), np.array([0.3, 0.0, 0.3])  # direction ±17°, z 3.3
+    turned, how = fusion.heading_from_motion(backwards, v, vague, np.radians(10))
+    assert how == "flipped"
+    assert wrap_angle(yaw_from_rotation(turned) + np.pi / 2) == pytest.approx(0.0, abs=1e-9)
+    same, how = fusion.heading_from_motion(backwards, v, np.array([0.3, 0.0, 0.8]), np.radians(10))
+    assert how == "kept" and same is backwards  # 1.25 σ: not significant

@@ -264,8 +264,8 @@ def test_flipped_headings_are_not_averaged_sideways(kitti_camera):
 
 
 def test_moving_car_is_tracked_not_smeared(kitti_camera):
-    def cars(k):  # a parked car and one overtaking us at +0.8 m/frame relative to the world
-        return [STATIC_CARS[0], (9, np.array([3.5, 1.6, 20.0 + 1.8 * k]), 0.0)]
+    def cars(k):  # a parked car and one overtaking us at +0.8 m/frame, heading where it goes
+        return [STATIC_CARS[0], (9, np.array([3.5, 1.6, 20.0 + 1.8 * k]), -np.pi / 2)]
 
     m = LandmarkMap(kitti_camera, MapConfig())
     for k in range(25):
@@ -279,6 +279,42 @@ def test_moving_car_is_tracked_not_smeared(kitti_camera):
     dropped = LandmarkMap.from_state({**m.to_state(), "config": {
         **m.config.as_dict(), "moving_policy": "drop"}})  # fmt: skip
     assert [d.extra["status"] for d in dropped.labels_for_frame(12)] == ["static"]
+
+
+def _moving_labels(camera, speed, config=None):
+    """Labels of frame 12 for a car driving along +z at ``speed`` m/frame that the detector
+    always sees facing backwards (yaw_world π/2 instead of −π/2), next to a parked one."""
+
+    def cars(k):
+        return [STATIC_CARS[0], (9, np.array([3.5, 1.6, 20.0 + speed * k]), -np.pi / 2)]
+
+    m = LandmarkMap(camera, config or MapConfig())
+    for k in range(25):
+        m.add_frame(
+            k,
+            ego_pose(k),
+            observe(camera, ego_pose(k), cars(k), yaw_offset=lambda t: np.pi if t == 9 else 0.0),
+        )
+    truth = {d.track_id: d for d in observe(camera, ego_pose(12), cars(12))}
+    return {d.extra["status"]: d for d in m.labels_for_frame(12)}, truth
+
+
+def test_moving_car_heads_where_it_travels(kitti_camera):
+    labels, truth = _moving_labels(kitti_camera, 1.8)
+    assert abs(wrap_angle(labels["moving"].rotation_y - truth[9].rotation_y)) < 0.05
+    # The parked car keeps its (correct) appearance heading.
+    assert abs(wrap_angle(labels["static"].rotation_y - truth[1].rotation_y)) < 1e-6
+    # Off: the label keeps the detector's backwards heading.
+    off, _ = _moving_labels(kitti_camera, 1.8, MapConfig(motion_heading=False))
+    assert abs(wrap_angle(off["moving"].rotation_y - truth[9].rotation_y)) > 3.0
+
+
+def test_slow_apparent_motion_does_not_turn_the_heading(kitti_camera):
+    # 0.25 m/frame against a 1 m/frame ego motion: below motion_heading_min_ratio (0.3), the
+    # drift a depth scale error of a parked car would give; the detected heading stays.
+    labels, truth = _moving_labels(kitti_camera, 0.25)
+    assert labels["moving"].extra["status"] == "moving"
+    assert abs(wrap_angle(labels["moving"].rotation_y - truth[9].rotation_y)) > 3.0
 
 
 def test_images_feed_bounded_descriptor_banks(kitti_camera):
