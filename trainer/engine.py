@@ -177,6 +177,7 @@ def evaluate(
     num_workers: int = 0,
     progress: bool = False,
     nms_depth_rel: float | None = NMS_DEPTH_REL,
+    difficulty: metrics.Difficulty = metrics.MODERATE,
 ) -> DetectorEvaluation:
     """Runs a predictor over an evaluation dataset and computes the paper's metrics.
 
@@ -188,6 +189,8 @@ def evaluate(
         curve_threshold: lowest score kept for the AP curve.
         nms_iou: NMS overlap.
         nms_depth_rel: depth-aware NMS (:func:`mapping.decoding.nms`); None: plain 2D NMS.
+        difficulty: which ground truth counts (KITTI moderate at 375 px by default; images
+            at another scale need its heights scaled, see ``trainer.experiment.moderate_for``).
     """
     if dataset.train:
         raise ValueError("dataset: expected an evaluation dataset (train=False)")
@@ -196,6 +199,7 @@ def evaluate(
     )
     curve_frames: list[tuple[list[Detection], list[Detection]]] = []
     op_frames: list[tuple[list[Detection], list[Detection]]] = []
+    frame_ids: list[str] = []
     start = time.perf_counter()
     for batch in tqdm(loader, desc="eval", disable=not progress, leave=False):
         raw = predict(batch["image"].numpy())
@@ -205,27 +209,38 @@ def evaluate(
                 nms_depth_rel=nms_depth_rel,
             )  # fmt: skip
             gts = list(frame.labels)
+            frame_ids.append(frame.frame_id)
             curve_frames.append((dets, gts))
             op_frames.append(([d for d in dets if (d.score or 0) >= score_threshold], gts))
     seconds = time.perf_counter() - start
     return DetectorEvaluation(
         score_threshold=score_threshold,
-        curve=metrics.evaluate(curve_frames),
-        operating=metrics.evaluate(op_frames),
-        pairs=matched_pairs(op_frames),
+        curve=metrics.evaluate(curve_frames, difficulty=difficulty),
+        operating=metrics.evaluate(op_frames, difficulty=difficulty),
+        pairs=matched_pairs(op_frames, difficulty, frame_ids),
         seconds=seconds,
     )
 
 
-def matched_pairs(frames: list[tuple[list[Detection], list[Detection]]]) -> dict[str, np.ndarray]:
-    """Ground-truth depth, depth error and viewpoint error of every match (for plots)."""
-    gt_z, pred_z, err_alpha = [], [], []
-    for preds, gts in frames:
-        m = metrics.match_frame(preds, gts)
-        for i, j, _ in m.matches:
-            gt_z.append(gts[j].depth)
-            pred_z.append(preds[i].depth)
-            err_alpha.append(
-                abs((preds[i].alpha - gts[j].alpha + math.pi) % (2 * math.pi) - math.pi)
-            )
-    return {"gt_z": np.array(gt_z), "pred_z": np.array(pred_z), "err_alpha": np.array(err_alpha)}
+def matched_pairs(
+    frames: list[tuple[list[Detection], list[Detection]]],
+    difficulty: metrics.Difficulty = metrics.MODERATE,
+    frame_ids: list[str] | None = None,
+) -> dict[str, np.ndarray]:
+    """Every match of (predictions, ground truth) frames, one entry per matched car (for plots
+    and car-for-car comparisons): ``car`` (``"<frame id>/<ground-truth index>"``, frame ids
+    from ``frame_ids`` or the frame's position), ``gt_z``, ``pred_z``, ``gt_alpha``,
+    ``pred_alpha``, ``err_alpha`` (absolute, radians)."""
+    keys = ("car", "gt_z", "pred_z", "gt_alpha", "pred_alpha", "err_alpha")
+    out: dict[str, list] = {k: [] for k in keys}
+    for f, (preds, gts) in enumerate(frames):
+        name = frame_ids[f] if frame_ids is not None else str(f)
+        for i, j, _ in metrics.match_frame(preds, gts, difficulty=difficulty).matches:
+            out["car"].append(f"{name}/{j}")
+            out["gt_z"].append(gts[j].depth)
+            out["pred_z"].append(preds[i].depth)
+            out["gt_alpha"].append(gts[j].alpha)
+            out["pred_alpha"].append(preds[i].alpha)
+            err = (preds[i].alpha - gts[j].alpha + math.pi) % (2 * math.pi) - math.pi
+            out["err_alpha"].append(abs(err))
+    return {k: np.array(v) for k, v in out.items()}

@@ -262,47 +262,20 @@ def moderate_for(height: int) -> Difficulty:
 
 def _evaluate(model: Path, eval_dir: Path, cfg: ExperimentConfig) -> dict:
     """The paper's tables for ``model`` on ``eval_dir`` (moderate cars at the images' scale)."""
-    from torch.utils.data import DataLoader
-
-    from mapping import metrics
-    from mapping.decoding import decode
     from trainer.cli_eval import load_predictor
-    from trainer.data import KittiObjectDataset, collate_eval
-    from trainer.engine import DetectorEvaluation
+    from trainer.data import KittiObjectDataset
+    from trainer.engine import evaluate
 
     predict, spec, _ = load_predictor(str(model), cfg.threads)
     dataset = KittiObjectDataset(eval_dir, spec, train=False)
-    curve, op = [], []
     # Every image of a set has the same size: KITTI's moderate cars at that scale.
     difficulty = moderate_for(dataset.frames[0].camera.height) if dataset.frames else MODERATE
-    start = time.perf_counter()
-    for batch in DataLoader(dataset, batch_size=8, collate_fn=collate_eval):
-        raw = predict(batch["image"].numpy())
-        for b, (box, frame) in enumerate(zip(batch["letterbox"], batch["frame"], strict=True)):
-            dets = decode(raw[b], spec, frame.camera, box, 0.05, 0.5)
-            curve.append((dets, list(frame.labels)))
-            op.append(([d for d in dets if (d.score or 0) >= cfg.eval_threshold], curve[-1][1]))
-    seconds = time.perf_counter() - start
-    result = DetectorEvaluation(
-        score_threshold=cfg.eval_threshold,
-        curve=metrics.evaluate(curve, difficulty=difficulty),
-        operating=metrics.evaluate(op, difficulty=difficulty),
-        seconds=seconds,
+    result = evaluate(
+        predict, dataset, spec, score_threshold=cfg.eval_threshold, difficulty=difficulty
     )
-    keys = ("car", "gt_z", "pred_z", "gt_alpha", "pred_alpha", "err_alpha")
-    pairs: dict[str, list] = {k: [] for k in keys}
-    for (preds, gts), frame in zip(op, dataset.frames, strict=True):
-        for i, j, _ in metrics.match_frame(preds, gts, difficulty=difficulty).matches:
-            pairs["car"].append(f"{frame.frame_id}/{j}")  # the ground-truth car matched
-            pairs["gt_z"].append(gts[j].depth)
-            pairs["pred_z"].append(preds[i].depth)
-            pairs["gt_alpha"].append(gts[j].alpha)
-            pairs["pred_alpha"].append(preds[i].alpha)
-            err = (preds[i].alpha - gts[j].alpha + np.pi) % (2 * np.pi) - np.pi
-            pairs["err_alpha"].append(abs(float(err)))
     out = result.as_dict()
     out["tables"] = result.operating.as_dict()
-    out["pairs"] = pairs
+    out["pairs"] = {k: v.tolist() for k, v in result.pairs.items()}
     out["min_height_px"] = difficulty.min_height
     return out
 
