@@ -218,21 +218,18 @@ class Landmark:
             v, sv = fit.velocity, fit.velocity_sigma
             self.speed_bound = math.sqrt(v @ v) + 2 * math.sqrt(sv @ sv)
         if n >= c.min_obs_motion:
-            first, last = np.argmin(frames), np.argmax(frames)
-            step = obs[last, OBS["cam"]] - obs[first, OBS["cam"]]
-            ego = math.sqrt(step @ step)
+            ego, span = self._ego_travel()
             moving = fusion.motion_test(
-                fit, float(np.ptp(frames)), ego, c.motion_min_displacement,
-                c.motion_scale_tolerance, c.motion_z,
-            )  # fmt: skip
+                fit, span, ego, c.motion_min_displacement, c.motion_scale_tolerance, c.motion_z
+            )
         if moving:
             assert fit is not None
             self.status = "moving"
             self.velocity = fit.velocity
             self.location = fit.position
             self.R, rot_in = self._orientation(R_all, w_rot, tol)
-            if c.motion_heading:
-                self.R = self._heading_from_track(self.R, fit, c)
+            if c.motion_heading:  # ``fit`` is the whole track's: no local fit to try first
+                self.R = self._heading_from_track(self.R, None, c)
             inliers = rot_in
             self.anchor = fit.at(float(frames.max()))
         else:
@@ -269,8 +266,7 @@ class Landmark:
         nearest = float(frames[np.argmin(np.abs(frames - index))])
         # The local fit depends only on the window around ``nearest``: cached until refused.
         key = ("moving_pose", nearest, c.moving_window, c.axis_tolerance_deg, _weight_key(c),
-               c.motion_heading, c.motion_heading_sigma_deg, c.motion_heading_min_ratio,
-               self.status)  # fmt: skip
+               c.motion_heading, c.motion_heading_sigma_deg, c.motion_heading_min_ratio)  # fmt: skip
         if key not in self.derived:
             local = np.abs(frames - nearest) <= c.moving_window
             obs = self.obs[local]
@@ -290,20 +286,27 @@ class Landmark:
         location = fit.at(float(index)) if fit is not None else fixed
         return location, R
 
+    def _ego_travel(self) -> tuple[float, float]:
+        """(metres the camera moved, frames) from the first to the last observation."""
+        frames = self.obs[:, OBS["frame"]]
+        if len(frames) == 0:
+            return 0.0, 0.0
+        first, last = np.argmin(frames), np.argmax(frames)
+        step = self.obs[last, OBS["cam"]] - self.obs[first, OBS["cam"]]
+        return math.sqrt(step @ step), float(frames[last] - frames[first])
+
     def _heading_from_track(self, R: np.ndarray, fit, config: MapConfig) -> np.ndarray:
         """``R`` turned towards the direction of travel (:func:`fusion.heading_from_motion`):
-        from ``fit`` (a local fit) where that settles it, else from the fit of the whole track.
-        The whole track's direction is less local but, over many frames, far more precise."""
+        from ``fit`` (a local fit, or None) where that settles it, else from the fit of the
+        whole track, which is less local but, over many frames, far more precise."""
         max_sigma = math.radians(config.motion_heading_sigma_deg)
         # A parked car whose depth is consistently off by a factor (1 + s) seems to move at
         # s × the ego speed: slower apparent motion than the bound below says nothing about
         # its heading.
-        frames, cams = self.obs[:, OBS["frame"]], self.obs[:, OBS["cam"]]
-        span = float(np.ptp(frames)) if len(frames) else 0.0
+        ego, span = self._ego_travel()
         if span <= 0:
             return R
-        step = cams[np.argmax(frames)] - cams[np.argmin(frames)]
-        min_speed = config.motion_heading_min_ratio * math.sqrt(step @ step) / span
+        min_speed = config.motion_heading_min_ratio * ego / span
         track = self.track_fit(config)
         if track is None or math.sqrt(track.velocity @ track.velocity) < min_speed:
             return R
