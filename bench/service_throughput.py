@@ -21,12 +21,13 @@ What is compared (all on the same images, in this one process and run):
   THIS: HTTP frames/s ≥ 0.85 × raw run frames/s.
 * **raw pipeline** — JPEG decode + letterbox + run + decoding/NMS (``mapping.decoding``), one
   thread, back to back: what a client doing its own inference would get.
-* **HTTP** — the whole service, uvicorn in a subprocess with default settings except those
-  named in the header: multipart upload, JSON meta validation, JPEG decode, inference, the
-  landmark-map update (ORB on every detection, association, fusion), the frame's labels, the
-  durable commit (blob fsync + SQLite WAL commit with ``synchronous=FULL`` when fsync is on)
-  and the JSON answer. ``sessions`` client threads each stream their own session, one frame
-  at a time (the next is sent when the previous is acknowledged).
+* **HTTP** — the whole service, ``selfsup3d serve`` in a subprocess with default settings
+  except those named in the header: multipart upload, JSON meta validation, JPEG decode,
+  inference, the landmark-map update (ORB on every detection, association, fusion), the
+  frame's labels, the durable commit (blob fsync + SQLite WAL commit with
+  ``synchronous=FULL`` when fsync is on) and the JSON answer. ``sessions`` client threads
+  each stream their own session, one frame at a time (the next is sent when the previous is
+  acknowledged).
 
 The raw rates are measured in chunks right before and right after each HTTP run and the
 best chunk is reported (the machine may be shared; the best chunk is the least disturbed, so
@@ -42,8 +43,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -54,6 +53,7 @@ import cv2
 import httpx
 import numpy as np
 import onnxruntime as ort
+from prometheus_client.parser import text_string_to_metric_families
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -62,8 +62,8 @@ from mapping.decoding import ModelSpec, decode, preprocess  # noqa: E402
 from mapping.geometry import Camera  # noqa: E402
 from mapping.kitti import read_poses, read_projection  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
+from trainer.service_process import ServiceProcess  # noqa: E402
 
-KEY = "bench-key"
 TARGET = 0.85
 _RAW_IMAGES = 20  # images the raw rates cycle through
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -142,47 +142,17 @@ class _Raw:
         self.run_chunks, self.pipeline_chunks, self.run_cpu_ms = [], [], []
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class _Server:
-    """``uvicorn service.main:create_app`` in a subprocess (one worker, the service's defaults
-    except the environment given)."""
+class _Server(ServiceProcess):
+    """The service as ``selfsup3d serve`` runs it (its defaults except the environment given),
+    started, with the bench's readings of its CPU time and its per-stage histograms."""
 
     def __init__(self, model: Path, data: Path, env_overrides: dict[str, str], workers: int = 1):
-        self.port = _free_port()
-        self.workers = workers
-        env = dict(os.environ)
-        env.update(
-            SELFSUP3D_DATA_DIR=str(data),
-            SELFSUP3D_MODEL_PATH=str(model),
-            SELFSUP3D_API_KEYS=f"{KEY}:bench",
-            **env_overrides,
-        )
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "service.main:create_app", "--factory",
-             "--port", str(self.port), "--log-level", "warning", "--no-access-log",
-             "--workers", str(workers)],
-            cwd=ROOT, env=env,
-        )  # fmt: skip
-        self.url = f"http://127.0.0.1:{self.port}"
-        for _ in range(600):
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"service exited with {self.proc.returncode}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError("service did not become ready")
+        super().__init__(data, model, tenant="bench", env=env_overrides, workers=workers)
+        self.start()
 
     def cpu_seconds(self) -> float:
         """User + system CPU time so far of the server process and its worker processes."""
-        total, parents = 0.0, {self.proc.pid}
+        total, parents = 0.0, {self.pid}
         for stat in Path("/proc").glob("[0-9]*/stat"):
             try:
                 fields = stat.read_text().rsplit(")", 1)[1].split()
@@ -196,12 +166,8 @@ class _Server:
     def stage_sums(self) -> dict[str, tuple[float, int]]:
         if self.workers > 1:  # each worker has its own metrics: one /metrics is not all
             return {}
-        text = httpx.get(self.url + "/metrics", headers={"Authorization": f"Bearer {KEY}"}).text
-        return parse_stage_sums(text)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=30)
+        headers = {"Authorization": f"Bearer {self.api_key}"}
+        return parse_stage_sums(httpx.get(self.url + "/metrics", headers=headers).text)
 
 
 def parse_stage_sums(text: str) -> dict[str, tuple[float, int]]:
@@ -210,36 +176,28 @@ def parse_stage_sums(text: str) -> dict[str, tuple[float, int]]:
     stage ``http``)."""
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
-    for line in text.splitlines():
-        if line.startswith("#") or " " not in line:
+    # By sample name: text without "# TYPE" lines parses as one untyped family per sample.
+    samples = (s for family in text_string_to_metric_families(text) for s in family.samples)
+    for sample in samples:
+        base, _, kind = sample.name.rpartition("_")
+        if kind not in ("sum", "count"):
             continue
-        name, value = line.rsplit(" ", 1)
-        for kind in ("_sum", "_count"):
-            stage = None
-            head = f"selfsup3d_frame_stage_seconds{kind}{{"
-            if name.startswith(head):
-                stage = _label(name, "stage")
-            elif (
-                name.startswith(f"selfsup3d_http_request_seconds{kind}{{")
-                and _label(name, "route") == "/v1/sessions/{session_id}/frames"
-                and _label(name, "method") == "POST"
-            ):
-                stage = "http"
-            if stage is None:
-                continue
-            if kind == "_sum":
-                sums[stage] = float(value)
-            else:
-                counts[stage] = int(float(value))
+        labels = sample.labels
+        if base == "selfsup3d_frame_stage_seconds":
+            stage = labels.get("stage")
+        elif (
+            base == "selfsup3d_http_request_seconds"
+            and labels.get("route") == "/v1/sessions/{session_id}/frames"
+            and labels.get("method") == "POST"
+        ):
+            stage = "http"
+        else:
+            continue
+        if kind == "sum":
+            sums[stage] = float(sample.value)
+        else:
+            counts[stage] = int(sample.value)
     return {k: (sums[k], counts.get(k, 0)) for k in sums}
-
-
-def _label(name: str, label: str) -> str | None:
-    head = f'{label}="'
-    at = name.find(head)
-    if at < 0:
-        return None
-    return name[at + len(head) : name.index('"', at + len(head))]
 
 
 def _stage_means(before, after) -> dict[str, float]:
@@ -263,7 +221,7 @@ def _post(c: httpx.Client, sid: str, index: int, T: np.ndarray, jpeg: bytes) -> 
 
 
 def _http_run(server: _Server, camera: dict, jpegs, poses, sessions: int, per_session: int):
-    headers = {"Authorization": f"Bearer {KEY}"}
+    headers = {"Authorization": f"Bearer {server.api_key}"}
     latencies: list[float] = []
     lock = threading.Lock()
     with httpx.Client(base_url=server.url, headers=headers, timeout=60) as c:

@@ -42,6 +42,7 @@ class ServiceProcess:
         log_path: str | os.PathLike | None = None,
         startup_timeout: float = 60.0,
         env: dict[str, str] | None = None,
+        workers: int = 1,
     ):
         self.data_dir = Path(data_dir)
         self.model = Path(model) if model else None
@@ -52,6 +53,7 @@ class ServiceProcess:
         self.log_path = Path(log_path) if log_path else self.data_dir / "service.log"
         self.startup_timeout = startup_timeout
         self.extra_env = env or {}
+        self.workers = workers
         self._proc: subprocess.Popen | None = None
         self._log = None
 
@@ -62,6 +64,8 @@ class ServiceProcess:
         cmd += ["--log-level", "warning"]
         if self.model is not None:
             cmd += ["--model", str(self.model)]
+        if self.workers != 1:
+            cmd += ["--workers", str(self.workers)]
         env = {
             **os.environ,
             **self.extra_env,
@@ -83,6 +87,11 @@ class ServiceProcess:
             time.sleep(0.2)
         self.stop()
         raise TimeoutError(f"service on {self.url} not ready after {self.startup_timeout} s")
+
+    @property
+    def pid(self) -> int | None:
+        """The server's process id (None before start)."""
+        return None if self._proc is None else self._proc.pid
 
     def stop(self) -> None:
         if self._proc is not None and self._proc.poll() is None:
