@@ -76,7 +76,6 @@ class Detector:
         self.version = version
         self._slots = slots
         self._on_wait = on_wait
-        self._waits = threading.local()
         self._self_test()
 
     def _self_test(self) -> None:
@@ -130,16 +129,11 @@ class Detector:
             nms_iou: non-maximum suppression IoU threshold.
 
         Returns:
-            (detections, seconds spent in onnxruntime — not counting the wait for a slot,
-            which :attr:`last_wait` has for the calling thread).
+            (detections, seconds spent in onnxruntime, seconds waiting for an inference slot
+            before that).
         """
         x, letterbox = preprocess(image_bgr, self.spec)
         raw, wait, elapsed = self._run(x)
-        self._waits.seconds = wait
         detections = decode(raw[0], self.spec, camera, letterbox, score_threshold, nms_iou)
-        return [d for d in detections if d.is_finite() and math.isfinite(d.score or 0.0)], elapsed
-
-    @property
-    def last_wait(self) -> float:
-        """Seconds the calling thread's last :meth:`detect` waited for an inference slot."""
-        return getattr(self._waits, "seconds", 0.0)
+        kept = [d for d in detections if d.is_finite() and math.isfinite(d.score or 0.0)]
+        return kept, elapsed, wait

@@ -154,7 +154,7 @@ class JobRunner:
                 if frame.image_sha is not None:
                     image, _ = decode_image(self.store.get_blob(frame.image_sha))
                 if frame.source == "model" and image is not None:
-                    detections, _ = detector.detect(
+                    detections, *_ = detector.detect(
                         image,
                         camera,
                         float(record.options.get("score_threshold", 0.3)),

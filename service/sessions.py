@@ -23,7 +23,6 @@ import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
-from concurrent import futures
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -321,13 +320,13 @@ class SessionService:
             detections, source, version = list(frame.detections), "precomputed", None
         else:
             detector = self.registry.get(tenant)  # held to the end: a swap cannot drop us
-            detections, run_s = detector.detect(
+            detections, run_s, wait_s = detector.detect(
                 image,
                 camera,
                 float(record.options.get("score_threshold", 0.3)),
                 float(record.options.get("nms_iou", 0.5)),
             )
-            source, version, wait_s = "model", detector.version, detector.last_wait
+            source, version = "model", detector.version
         t_inferred = time.perf_counter()
         if blob is not None:
             blob.result()
@@ -426,10 +425,8 @@ class SessionService:
                     raise ResourceNotFound(
                         f"unknown session {session_id!r}", "session_id"
                     ) from None
-                finally:
-                    futures.wait([labels_job])
-                t2 = time.perf_counter()
                 labels, labels_s = labels_job.result()
+                t2 = time.perf_counter()
                 self._cache_map(session_id, new_version, landmark_map)
                 result = FrameResult(
                     session_id,
