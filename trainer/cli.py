@@ -143,7 +143,7 @@ def train(args: argparse.Namespace) -> Path:
     weights = [float(w) for w in _split(args.weights)] if args.weights else [1.0] * len(roots)
     if len(weights) != len(roots):
         raise ValueError(f"--weights: expected {len(roots)} numbers (one per --data dir)")
-    flags = [c.strip() for c in _split(args.complete)] if args.complete else ["1"] * len(roots)
+    flags = _split(args.complete) if args.complete else ["1"] * len(roots)
     if len(flags) != len(roots) or not set(flags) <= {"0", "1"}:
         raise ValueError(f"--complete: expected {len(roots)} values of 0 or 1 (one per --data dir)")
     complete = [c == "1" for c in flags]

@@ -9,17 +9,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from mapping.decoding import NMS_DEPTH_REL, ModelSpec
+from mapping.geometry import wrap_angle
 from trainer.data import DatasetError, KittiObjectDataset
 from trainer.engine import DetectorEvaluation, evaluate
+from trainer.report import nan_to_none
 
-__all__ = ["load_predictor", "main", "nan_to_none", "plot_error_vs_depth"]
+__all__ = ["load_predictor", "main", "plot_error_vs_depth"]
 
 
 def load_predictor(model: str, threads: int = 2):
@@ -60,7 +61,7 @@ def plot_error_vs_depth(result: DetectorEvaluation, path: Path, title: str) -> N
 
     pairs = result.pairs
     gt, err_z = pairs["gt_z"], np.abs(pairs["pred_z"] - pairs["gt_z"])
-    err_a = np.degrees(pairs["err_alpha"])
+    err_a = np.degrees(np.abs(wrap_angle(pairs["pred_alpha"] - pairs["gt_alpha"])))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     edges = np.arange(0, 70, 10)
     for ax, err, label in (
@@ -101,17 +102,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-frames", type=int, help="evaluate the first N frames only")
     return p
-
-
-def nan_to_none(value):
-    """Non-finite floats → None, recursively (JSON has no NaN or infinity)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: nan_to_none(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [nan_to_none(v) for v in value]
-    return value
 
 
 def main(argv: list[str]) -> int:

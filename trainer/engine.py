@@ -230,8 +230,8 @@ def matched_pairs(
     """Every match of (predictions, ground truth) frames, one entry per matched car (for plots
     and car-for-car comparisons): ``car`` (``"<frame id>/<ground-truth index>"``, frame ids
     from ``frame_ids`` or the frame's position), ``gt_z``, ``pred_z``, ``gt_alpha``,
-    ``pred_alpha``, ``err_alpha`` (absolute, radians)."""
-    keys = ("car", "gt_z", "pred_z", "gt_alpha", "pred_alpha", "err_alpha")
+    ``pred_alpha``."""
+    keys = ("car", "gt_z", "pred_z", "gt_alpha", "pred_alpha")
     out: dict[str, list] = {k: [] for k in keys}
     for f, (preds, gts) in enumerate(frames):
         name = frame_ids[f] if frame_ids is not None else str(f)
@@ -241,6 +241,4 @@ def matched_pairs(
             out["pred_z"].append(preds[i].depth)
             out["gt_alpha"].append(gts[j].alpha)
             out["pred_alpha"].append(preds[i].alpha)
-            err = (preds[i].alpha - gts[j].alpha + math.pi) % (2 * math.pi) - math.pi
-            out["err_alpha"].append(abs(err))
     return {k: np.array(v) for k, v in out.items()}

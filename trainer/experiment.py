@@ -152,22 +152,15 @@ class _Clock:
 
 
 def _rendered(folder: Path, kind: str, domain: str, seed: int, camera, **params) -> bool:
-    """True if ``folder`` holds data rendered by this generator with these settings (a folder
-    left by another version or another preset is rendered again, not silently reused)."""
-    import json
-
+    """True if ``folder`` holds data rendered by this generator with these settings; a folder
+    left by another version or another preset is removed (rendered again, not reused)."""
     from trainer.synth.domains import get_domain
-    from trainer.synth.writers import _manifest
+    from trainer.synth.writers import manifest_matches
 
-    path = folder / "manifest.json"
-    if not path.is_file():
-        return False
-    manifest = json.loads(path.read_text())
-    # The writer's own manifest for these settings, as read back from JSON (tuples → lists).
-    want = json.loads(json.dumps(_manifest(kind, get_domain(domain), seed, camera, **params)))
-    if all(manifest.get(k) == v for k, v in want.items()):
+    if manifest_matches(folder, kind, get_domain(domain), seed, camera, **params):
         return True
-    shutil.rmtree(folder)
+    if (folder / "manifest.json").is_file():
+        shutil.rmtree(folder)
     return False
 
 

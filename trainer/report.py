@@ -12,7 +12,7 @@ import numpy as np
 from mapping.drawing import draw_box_3d
 from mapping.kitti import read_object_labels
 
-__all__ = ["common_table", "summary_table", "write_report"]
+__all__ = ["common_table", "nan_to_none", "summary_table", "write_report"]
 
 NAMES = {
     "baseline": "baseline (source only)",
@@ -249,8 +249,6 @@ def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
 
 def write_report(out: Path, report: dict, data_root: Path) -> None:
     """Writes ``report.md``, ``report.json``, the plots and the label images into ``out``."""
-    from trainer.cli_eval import nan_to_none
-
     (out / "report.json").write_text(json.dumps(nan_to_none(report), indent=1) + "\n")
     cfg = report["config"]
     first = report["splits"][0]["results"]["baseline"] if report["splits"] else {}
@@ -299,3 +297,14 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
     images = _plots(out, report) + _label_images(out, out / "split0")
     md += ["## Figures", ""] + [f"![{n}]({n})" for n in images] + [""]
     (out / "report.md").write_text("\n".join(md), encoding="utf-8")
+
+
+def nan_to_none(value):
+    """Non-finite floats → None, recursively (JSON has no NaN or infinity)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [nan_to_none(v) for v in value]
+    return value

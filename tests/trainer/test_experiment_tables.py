@@ -14,7 +14,7 @@ from trainer.report import common_table
 def _result(cars: list[str], pred_z: list[float], pred_alpha: list[float]) -> dict:
     n = len(cars)
     pairs = {"car": cars, "gt_z": [10.0] * n, "pred_z": pred_z, "gt_alpha": [0.0] * n}
-    return {"pairs": {**pairs, "pred_alpha": pred_alpha, "err_alpha": [abs(a) for a in pred_alpha]}}
+    return {"pairs": {**pairs, "pred_alpha": pred_alpha}}
 
 
 def test_moderate_threshold_scales_with_the_image_height():

@@ -43,7 +43,13 @@ from trainer.synth.scenes import (
     simulate_drive,
 )
 
-__all__ = ["GENERATOR_VERSION", "kitti_calib", "write_dataset", "write_sequences"]
+__all__ = [
+    "GENERATOR_VERSION",
+    "kitti_calib",
+    "manifest_matches",
+    "write_dataset",
+    "write_sequences",
+]
 
 GENERATOR_VERSION = "selfsup3d-synth 1.3"
 # Fast lossless PNG: zlib level 1, Huffman-only, the "up" filter (≈13 ms at 1242×375, about
@@ -96,6 +102,19 @@ def _manifest(kind: str, domain: DomainPreset, seed: int, camera: Camera, **para
         "camera": camera.as_dict(),
         **params,
     }
+
+
+def manifest_matches(
+    folder: str | os.PathLike, kind: str, domain: DomainPreset, seed: int, camera: Camera, **params
+) -> bool:
+    """Whether ``folder`` holds data this generator version wrote with these settings: its
+    ``manifest.json`` has every entry the manifest written now would have, equal as JSON."""
+    path = Path(folder) / "manifest.json"
+    if not path.is_file():
+        return False
+    manifest = json.loads(path.read_text(encoding="utf-8"))
+    want = json.loads(json.dumps(_manifest(kind, domain, seed, camera, **params)))
+    return all(manifest.get(k) == v for k, v in want.items())
 
 
 def _write_json(path: Path, data: dict) -> dict:
