@@ -15,7 +15,17 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Detection", "as_arrays"]
+__all__ = ["UNKNOWN_ALPHA", "Detection", "as_arrays", "heading_known"]
+
+# ``alpha`` of an object whose heading nobody vouches for: KITTI's "unknown" (its DontCare
+# rows carry it). Such an object keeps a ``rotation_y`` (the best estimate, for drawing), but
+# the metrics leave its viewpoint out and training does not learn a viewpoint from it.
+UNKNOWN_ALPHA = -10.0
+
+
+def heading_known(alpha: float | np.ndarray) -> bool | np.ndarray:
+    """Whether ``alpha`` is an angle rather than :data:`UNKNOWN_ALPHA` (elementwise)."""
+    return np.abs(alpha) <= math.pi + 1e-6
 
 
 @dataclass(frozen=True)
@@ -26,7 +36,8 @@ class Detection:
         type: class name ("Car", "Van", "Pedestrian", "DontCare", ...).
         truncated: fraction of the object outside the image, 0..1 (-1 for DontCare).
         occluded: 0 fully visible, 1 partly, 2 largely occluded, 3 unknown (-1 for DontCare).
-        alpha: observation angle, radians in [-π, π).
+        alpha: observation angle, radians in [-π, π); :data:`UNKNOWN_ALPHA` where the heading
+            is not vouched for (``rotation_y`` is then an unvouched estimate).
         bbox: (x1, y1, x2, y2) 2D box in camera-2 pixels.
         dims: (h, w, l) metres.
         location: (x, y, z) bottom-face centre in the camera frame, metres.

@@ -229,7 +229,7 @@ class Landmark:
             self.location = fit.position
             self.R, rot_in = self._orientation(R_all, w_rot, tol)
             if c.motion_heading:  # ``fit`` is the whole track's: no local fit to try first
-                self.R = self._heading_from_track(self.R, None, c)
+                self.R, _ = self._heading_from_track(self.R, None, c)
             inliers = rot_in
             self.anchor = fit.at(float(frames.max()))
         else:
@@ -253,8 +253,12 @@ class Landmark:
         self.mean_depth = float(np.mean(np.abs(obs[:, OBS["depth"]])))
         self.mean_frame = float(frames.mean())
 
-    def moving_pose(self, index: int, config: MapConfig) -> tuple[np.ndarray, np.ndarray] | None:
-        """(location (3,), R (3, 3)) of a moving landmark at frame ``index`` from a local fit.
+    def moving_pose(
+        self, index: int, config: MapConfig
+    ) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """(location (3,), R (3, 3), driven) of a moving landmark at frame ``index`` from a
+        local fit; ``driven``: the heading comes from the direction of travel
+        (:meth:`_heading_from_track`), not from appearance alone.
 
         The window is centred on the observed frame nearest ``index``, so the same code
         interpolates inside the track and extrapolates a frame or two beyond it.
@@ -277,14 +281,15 @@ class Landmark:
                 fixed = fusion.fuse_position(obs[:, OBS["loc"]], info, info_unit, 1e9, 0)[0]
             R_local = obs[:, OBS["R"]].reshape(-1, 3, 3)
             R, _ = self._orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
+            driven = False
             if c.motion_heading and self.status == "moving":
                 # Only where the motion test found motion: a parked car's apparent drift (a
                 # depth scale error times the ego motion) must not turn it.
-                R = self._heading_from_track(R, fit, c)
-            self.derived[key] = (fit, fixed, R)
-        fit, fixed, R = self.derived[key]
+                R, driven = self._heading_from_track(R, fit, c)
+            self.derived[key] = (fit, fixed, R, driven)
+        fit, fixed, R, driven = self.derived[key]
         location = fit.at(float(index)) if fit is not None else fixed
-        return location, R
+        return location, R, driven
 
     def _ego_travel(self) -> tuple[float, float]:
         """(metres the camera moved, frames) from the first to the last observation."""
@@ -295,26 +300,28 @@ class Landmark:
         step = self.obs[last, OBS["cam"]] - self.obs[first, OBS["cam"]]
         return math.sqrt(step @ step), float(frames[last] - frames[first])
 
-    def _heading_from_track(self, R: np.ndarray, fit, config: MapConfig) -> np.ndarray:
+    def _heading_from_track(self, R: np.ndarray, fit, config: MapConfig) -> tuple[np.ndarray, bool]:
         """``R`` turned towards the direction of travel (:func:`fusion.heading_from_motion`):
         from ``fit`` (a local fit, or None) where that settles it, else from the fit of the
-        whole track, which is less local but, over many frames, far more precise."""
+        whole track, which is less local but, over many frames, far more precise. The flag
+        says whether the motion set (or turned) the heading."""
         max_sigma = math.radians(config.motion_heading_sigma_deg)
         # A parked car whose depth is consistently off by a factor (1 + s) seems to move at
         # s × the ego speed: slower apparent motion than the bound below says nothing about
         # its heading.
         ego, span = self._ego_travel()
         if span <= 0:
-            return R
+            return R, False
         min_speed = config.motion_heading_min_ratio * ego / span
         track = self.track_fit(config)
         if track is None or math.sqrt(track.velocity @ track.velocity) < min_speed:
-            return R
+            return R, False
         if fit is not None:
             turned, how = fusion.heading_from_motion(R, fit.velocity, fit.velocity_sigma, max_sigma)
             if how != "kept":
-                return turned
-        return fusion.heading_from_motion(R, track.velocity, track.velocity_sigma, max_sigma)[0]
+                return turned, True
+        turned, how = fusion.heading_from_motion(R, track.velocity, track.velocity_sigma, max_sigma)
+        return turned, how != "kept"
 
     def track_fit(self, config: MapConfig) -> fusion.MotionFit | None:
         """The constant-velocity fit of all observations (None: too few). Cached until refused."""
@@ -348,7 +355,7 @@ class Landmark:
         if self.status == "moving":
             pose = self.moving_pose(index, config)
             if pose is not None:
-                return pose
+                return pose[0], pose[1]
         return self.location, self.R
 
     # -------------------------------------------------------------- serialisation

@@ -39,6 +39,13 @@ Semantics:
   heads where it travels (:func:`mapping.fusion.heading_from_motion`: along the local fit, or
   the whole track's, where that direction is known to ``motion_heading_sigma_deg``; else
   only turned by π when its travel runs significantly backwards along its heading).
+* A label's heading is vouched for where the motion set it (above), or, with
+  ``appearance_heading_views`` > 0, where that many inlier observations agree on it.
+  Elsewhere the label's ``alpha`` is :data:`mapping.detections.UNKNOWN_ALPHA` (its
+  ``rotation_y`` stays, as an estimate). A heading read from appearance is the detector's
+  own reading of the car, and its errors are per car (a parked car seen from similar angles
+  is read the same wrong way in most frames), so fusing views does not remove them and
+  fine-tuning on them teaches the network its own bias.
 * The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
   detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
 """
@@ -55,7 +62,7 @@ import numpy as np
 
 from mapping import association as assoc
 from mapping import reprojection as reproj
-from mapping.detections import Detection
+from mapping.detections import UNKNOWN_ALPHA, Detection
 from mapping.geometry import (
     Camera,
     alpha_from_rotation_y,
@@ -120,6 +127,8 @@ class MapConfig:
     motion_heading: bool = True  # a moving object's heading is its direction of travel ...
     motion_heading_sigma_deg: float = 10.0  # ... where the track gives it this precisely
     motion_heading_min_ratio: float = 0.3  # ... for objects this much faster than the camera
+    appearance_heading_views: int = 0  # inlier views that vouch for a heading read from
+    # appearance alone (0: none do; only the direction of travel vouches for a heading)
     min_depth: float = 1.0  # metres: labels need the box centre this far in front of camera 2
     max_truncated: float = 0.7  # labels truncated more than this are not emitted
     hide_coverage: float = 0.9  # a landmark covered this much by nearer ones is not labelled
@@ -143,6 +152,10 @@ class MapConfig:
         for name in names:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
+        if self.appearance_heading_views < 0:
+            raise ValueError(
+                f"appearance_heading_views: expected ≥ 0, got {self.appearance_heading_views}"
+            )
         for name in ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
@@ -323,7 +336,9 @@ class LandmarkMap:
                 # so the map never labels less than single-frame self-annotation does.
                 row = lm.observation(index)
                 if row is not None and row[OBS["score"]] >= c.passthrough_score:
-                    candidates.append((lm, row[OBS["loc"]], row[OBS["R"]].reshape(3, 3), 0))
+                    R = row[OBS["R"]].reshape(3, 3)
+                    vouched = c.appearance_heading_views == 1
+                    candidates.append((lm, row[OBS["loc"]], R, 0, vouched))
                 continue
             if lm.best_score < c.confirm_score:
                 continue
@@ -332,7 +347,7 @@ class LandmarkMap:
             if settled:
                 if not self._static_support(lm, index, gap):
                     continue
-                location, R = lm.location, lm.R
+                location, R, driven = lm.location, lm.R, False
             else:
                 # Moving, or motion not ruled out: only where observations support it.
                 if c.moving_policy == "drop" and lm.status == "moving":
@@ -342,8 +357,10 @@ class LandmarkMap:
                 pose = lm.moving_pose(index, c)
                 if pose is None:
                     continue
-                location, R = pose
-            candidates.append((lm, location, R, gap))
+                location, R, driven = pose
+            views = c.appearance_heading_views
+            vouched = driven or (views > 0 and lm.n_inliers >= views)
+            candidates.append((lm, location, R, gap, vouched))
         if not candidates:
             return []
         proj = reproj.project_landmarks(
@@ -388,12 +405,14 @@ class LandmarkMap:
             i, lm = vis[k], lms[k]
             loc = proj.location_cam[i]
             ry = float(proj.rotation_y[i])
+            vouched = candidates[i][4]
+            alpha = float(alpha_from_rotation_y(ry, loc[0], loc[2])) if vouched else UNKNOWN_ALPHA
             labels.append(
                 Detection(
                     type=lm.type,
                     truncated=float(trunc[k]),
                     occluded=int(occl[k]),
-                    alpha=float(alpha_from_rotation_y(ry, loc[0], loc[2])),
+                    alpha=alpha,
                     bbox=tuple(float(v) for v in boxes[k]),
                     dims=tuple(float(v) for v in lm.dims),
                     location=tuple(float(v) for v in loc),
@@ -407,6 +426,7 @@ class LandmarkMap:
                         "n_inliers": lm.n_inliers,
                         "status": lm.status,
                         "gap": int(candidates[i][3]),
+                        "heading_vouched": bool(vouched),
                         "coverage": float(coverage[k]),
                     },
                 )

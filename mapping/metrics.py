@@ -14,7 +14,9 @@ Protocol (KITTI-style):
   DontCare the overlap is intersection over the prediction's area, as in the KITTI devkit).
   A prediction shorter than the minimum height that matches nothing is ignored too.
 * Depth errors use ``location[2]`` (z of the box's bottom centre) of each matched pair;
-  viewpoint errors use ``alpha``: the absolute angle difference wrapped to [0, π].
+  viewpoint errors use ``alpha``: the absolute angle difference wrapped to [0, π], over the
+  matched predictions whose heading is known (a map label may carry
+  :data:`mapping.detections.UNKNOWN_ALPHA`); ``viewpoint["count"]`` says how many.
 * AP is the area under the precision/recall curve sampled at 40 recall points (KITTI R40).
 """
 
@@ -28,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapping.detections import Detection
+from mapping.detections import Detection, heading_known
 from mapping.geometry import iou_2d, wrap_angle
 
 __all__ = [
@@ -322,7 +324,7 @@ def evaluate(
         depth_bins: interval edges for the per-interval table (by ground-truth depth).
     """
     scores, is_tp = [], []
-    pz, gz, pa, ga = [], [], [], []
+    pz, gz, pa, ga, az = [], [], [], [], []
     care_depths: list[float] = []
     n_frames = n_gt = n_pred = 0
     group_gt: Counter[str] = Counter()
@@ -338,8 +340,10 @@ def evaluate(
             is_tp.append(True)
             pz.append(preds[i].depth)
             gz.append(gts[j].depth)
-            pa.append(preds[i].alpha)
-            ga.append(gts[j].alpha)
+            if heading_known(preds[i].alpha):
+                pa.append(preds[i].alpha)
+                ga.append(gts[j].alpha)
+                az.append(gts[j].depth)
         for i in m.false_positives:
             scores.append(preds[i].score or 0.0)
             is_tp.append(False)
@@ -350,7 +354,7 @@ def evaluate(
                 group_tp[group_of(gts[j])] += 1
     tp = int(np.sum(is_tp))
     fp = len(is_tp) - tp
-    pz_a, gz_a, pa_a, ga_a = (np.array(x, dtype=np.float64) for x in (pz, gz, pa, ga))
+    pz_a, gz_a, pa_a, ga_a, az_a = (np.array(x, dtype=np.float64) for x in (pz, gz, pa, ga, az))
     care_a = np.array(care_depths, dtype=np.float64)
     per_interval: list[dict[str, float | str]] = []
     for lo, hi in itertools.pairwise(depth_bins):
@@ -359,7 +363,8 @@ def evaluate(
         row: dict[str, float | str] = {"interval": _interval_label(lo, hi), "n_gt": n_bin}
         row["recall"] = float(sel.sum() / n_bin) if n_bin else float("nan")
         row.update(depth_metrics(pz_a[sel], gz_a[sel]))
-        vp = viewpoint_metrics(pa_a[sel], ga_a[sel])
+        sel_a = (az_a >= lo) & (az_a < hi)
+        vp = viewpoint_metrics(pa_a[sel_a], ga_a[sel_a])
         row.update({k: val for k, val in vp.items() if k != "count"})
         per_interval.append(row)
     groups = {

@@ -14,6 +14,13 @@ strays more than ``moving_spread`` metres from its median. Association purity is
 the detections (landmark id vs ground-truth track id of the car each simulated detection came
 from) and on the labels matched to ground truth.
 
+The map runs with :data:`BENCH_CONFIG` (MapConfig defaults, but a heading fused from one or
+more views is vouched for): the simulated detector's heading errors are independent from
+frame to frame, so here the fused appearance heading is what is measured. A real detector's
+are per car, which is why the map's default vouches only for headings from motion.
+"with heading" is the share of true-positive labels that have one; the viewpoint figures are
+over those.
+
 Run: ``selfsup3d bench-relabel`` or ``python bench/relabel_kitti_tracking.py``.
 """
 
@@ -83,6 +90,9 @@ def image_sizes(data: Path) -> dict[str, tuple[int, int]]:
             r["sequence"]: (int(r["width"]), int(r["height"]))
             for r in csv.DictReader(f, delimiter="\t")
         }
+
+
+BENCH_CONFIG = MapConfig(appearance_heading_views=1)
 
 
 def run_sequence(
@@ -218,16 +228,18 @@ def equal_recall(
 def summary_markdown(table, results: list[SequenceResult]) -> str:
     lines = [
         "| method | recall | precision | static R | static P | moving R | moving P | AP | "
-        "δ<1.25 | AbsRel | RMSE | Acc_π/6 | MedErr (°) |",
-        "|---|" + "---:|" * 12,
+        "δ<1.25 | AbsRel | RMSE | with heading | Acc_π/6 | MedErr (°) |",
+        "|---|" + "---:|" * 13,
     ]
     for method, ev in table.items():
         a, s, mv = ev["all"], ev["static"], ev["moving"]
+        with_heading = a.viewpoint["count"] / a.tp if a.tp else float("nan")
         lines.append(
             f"| {method} | {a.recall:.3f} | {a.precision:.3f} | {s.recall:.3f} | "
             f"{s.precision:.3f} | {mv.recall:.3f} | {mv.precision:.3f} | {a.ap:.3f} | "
             f"{a.depth['delta_1.25']:.3f} | {a.depth['abs_rel']:.3f} | {a.depth['rmse']:.2f} | "
-            f"{a.viewpoint['acc_pi_6']:.3f} | {a.viewpoint['med_err_deg']:.1f} |"
+            f"{with_heading:.3f} | {a.viewpoint['acc_pi_6']:.3f} | "
+            f"{a.viewpoint['med_err_deg']:.1f} |"
         )
     obs = [p for r in results for p in r.observation_pairs]
     lab = [p for r in results for p in r.label_pairs]
@@ -288,7 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         names = _parse_sequences(args.sequences)
         config = (
-            MapConfig.from_dict(json.loads(args.config.read_text())) if args.config else MapConfig()
+            MapConfig.from_dict(json.loads(args.config.read_text()))
+            if args.config
+            else BENCH_CONFIG
         )
         sizes = image_sizes(args.data)
         results = []

@@ -27,7 +27,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from mapping.decoding import Letterbox, ModelSpec, letterbox_uint8, preprocess
-from mapping.detections import Detection
+from mapping.detections import Detection, heading_known
 from mapping.geometry import Camera, wrap_angle
 from mapping.kitti import KittiFormatError, read_object_labels, read_projection
 from trainer.coder import encode, labels_to_objects
@@ -128,7 +128,7 @@ def mirror_labels(labels: Sequence[Detection], width: int) -> list[Detection]:
                 bbox=(width - x2, y1, width - x1, y2),
                 location=(-d.location[0], d.location[1], d.location[2]),
                 rotation_y=float(wrap_angle(math.pi - d.rotation_y)),
-                alpha=float(wrap_angle(math.pi - d.alpha)),
+                alpha=float(wrap_angle(math.pi - d.alpha)) if heading_known(d.alpha) else d.alpha,
             )
         )
     return out

@@ -12,6 +12,8 @@
   ``log σ²`` predicted per object (``e`` = log-depth error; for viewpoint the chord error
   ‖(sin, cos) − (sin Δ, cos Δ)‖ of the residual angle). Multibin adds a bin cross-entropy and
   trains the residual of a neighbouring bin too when the angle lies near a bin boundary.
+  Objects labelled with :data:`mapping.detections.UNKNOWN_ALPHA` (a map label whose heading
+  the map does not vouch for) have no viewpoint term; their other terms stay.
 
 Targets (batched, from :func:`trainer.data.collate`): the dense tensors of
 :func:`trainer.coder.encode` with a leading batch axis, ``gt_boxes`` (B, M, 4) network pixels
@@ -127,6 +129,11 @@ def detection_losses(
 def _viewpoint_loss(p: torch.Tensor, alpha: torch.Tensor, spec: ModelSpec) -> torch.Tensor:
     """Viewpoint term for positives p (N, C) with true angles alpha (N,)."""
     ch = spec.channel
+    known = alpha.abs() <= math.pi + 1e-6  # not UNKNOWN_ALPHA: labels vouch for the heading
+    if not bool(known.all()):
+        if not bool(known.any()):
+            return p.sum() * 0.0
+        p, alpha = p[known], alpha[known]
     logvar = p[:, ch("logvar_alpha")]
     if spec.viewpoint == "sincos":
         pred = p[:, [ch("sin"), ch("cos")]]

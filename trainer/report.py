@@ -120,17 +120,19 @@ def _interval_table(results: dict) -> str:
 def _quality_table(quality: dict) -> str:
     lines = [
         "| labels | frames | labels | recall | precision | static recall | moving recall | "
-        "δ<1.25 | AbsRel | RMSE | Acc_π/6 | MedErr (°) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "δ<1.25 | AbsRel | RMSE | with heading | Acc_π/6 | MedErr (°) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for source, q in quality.items():
         g = q.get("groups", {})
+        # Viewpoint figures are over the true positives whose heading the labels vouch for.
+        with_heading = q["viewpoint"].get("count", 0) / q["tp"] if q.get("tp") else None
         lines.append(
             f"| {NAMES.get(source, source)} | {q['n_frames']} | {q['n_pred']} | "
             f"{_f(q['recall'])} | {_f(q['precision'])} | "
             f"{_f(g.get('static', {}).get('recall'))} | {_f(g.get('moving', {}).get('recall'))} | "
             f"{_f(q['depth']['delta_1.25'])} | {_f(q['depth']['abs_rel'])} | "
-            f"{_f(q['depth']['rmse'], 2)} | {_f(q['viewpoint']['acc_pi_6'])} | "
+            f"{_f(q['depth']['rmse'], 2)} | {_f(with_heading)} | {_f(q['viewpoint']['acc_pi_6'])} | "
             f"{_f(q['viewpoint']['med_err_deg'], 1)} |"
         )
     return "\n".join(lines) + "\n"
@@ -288,6 +290,12 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
         if split["label_quality"]:
             md += ["### Label quality on the unlabeled sequences (vs. ground truth)", ""]
             md += [_quality_table(split["label_quality"])]
+            md += [
+                '"with heading": the share of true-positive labels whose heading the labels '
+                "vouch for (the map leaves a parked car's heading unknown unless enough views "
+                "agree on it); Acc_π/6 and MedErr are over those.",
+                "",
+            ]
     if "service_model" in report:
         md += [
             f"The service's active model is now `{report['service_model']['active']}` "

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from mapping.detections import Detection
+from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
 from mapping.geometry import (
     alpha_from_rotation_y,
     box_corners,
@@ -307,6 +307,27 @@ def test_moving_car_heads_where_it_travels(kitti_camera):
     # Off: the label keeps the detector's backwards heading.
     off, _ = _moving_labels(kitti_camera, 1.8, MapConfig(motion_heading=False))
     assert abs(wrap_angle(off["moving"].rotation_y - truth[9].rotation_y)) > 3.0
+
+
+def test_only_headings_the_map_can_vouch_for_have_an_alpha(kitti_camera):
+    # By default only the direction of travel vouches for a heading: the parked car's label
+    # says "unknown" (KITTI's −10) and keeps its estimate in rotation_y.
+    labels, truth = _moving_labels(kitti_camera, 1.8)
+    moving, static = labels["moving"], labels["static"]
+    assert moving.extra["heading_vouched"] and heading_known(moving.alpha)
+    loc = moving.location
+    assert moving.alpha == pytest.approx(alpha_from_rotation_y(moving.rotation_y, loc[0], loc[2]))
+    assert not static.extra["heading_vouched"] and static.alpha == UNKNOWN_ALPHA
+    assert abs(wrap_angle(static.rotation_y - truth[1].rotation_y)) < 1e-6
+    # With appearance_heading_views, enough agreeing views vouch for it too.
+    views, _ = _moving_labels(kitti_camera, 1.8, MapConfig(appearance_heading_views=10))
+    assert views["static"].extra["heading_vouched"]
+    assert views["static"].alpha == pytest.approx(truth[1].alpha, abs=1e-6)
+    few, _ = _moving_labels(kitti_camera, 1.8, MapConfig(appearance_heading_views=100))
+    assert few["static"].alpha == UNKNOWN_ALPHA
+    # A slow mover's heading is its appearance's too: not vouched for.
+    slow, _ = _moving_labels(kitti_camera, 0.25)
+    assert slow["moving"].alpha == UNKNOWN_ALPHA
 
 
 def test_slow_apparent_motion_does_not_turn_the_heading(kitti_camera):

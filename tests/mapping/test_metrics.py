@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mapping.detections import Detection
+from mapping.detections import UNKNOWN_ALPHA, Detection
 from mapping.metrics import (
     MODERATE,
     association_purity,
@@ -116,6 +116,24 @@ def test_evaluate_tables_and_groups():
     md = ev.markdown("demo")
     assert "### demo" in md and "| 40-50 | 1 |" in md
     assert ev.as_dict()["per_interval"][0]["interval"] == "0-10"
+
+
+def test_unknown_headings_count_for_depth_not_viewpoint():
+    frames = [
+        (
+            [car((100, 100, 200, 200), z=10.0, alpha=0.5, score=0.9),
+             car((300, 100, 400, 200), z=22.0, alpha=UNKNOWN_ALPHA, score=0.8)],
+            [car((100, 100, 200, 200), z=10.0, alpha=0.0), car((300, 100, 400, 200), z=20.0)],
+        ),
+    ]  # fmt: skip
+    ev = evaluate(frames)
+    assert ev.tp == 2 and ev.depth["count"] == 2
+    assert ev.viewpoint["count"] == 1
+    assert ev.viewpoint["med_err_deg"] == pytest.approx(math.degrees(0.5))
+    rows = {r["interval"]: r for r in ev.per_interval}
+    assert rows["20-30"]["abs_rel"] == pytest.approx(0.1) and math.isnan(
+        rows["20-30"]["med_err_deg"]
+    )
 
 
 def test_moderate_filter():

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from mapping.decoding import decode_grid
+from mapping.detections import UNKNOWN_ALPHA
 from mapping.geometry import box_corners, project_boxes, project_points
 from trainer.coder import targets_to_raw
 from trainer.config import DataConfig
@@ -47,6 +48,9 @@ def test_mirror_is_the_flipped_image(kitti_camera):
         box_m, _ = project_boxes(cam_m, cm[None], clip=False)
         box, _ = project_boxes(kitti_camera, c[None], clip=False)
         np.testing.assert_allclose(box_m[0, [0, 2]], kitti_camera.width - box[0, [2, 0]], atol=1e-6)
+    # An unknown heading stays unknown (mirroring −10 would make it a real angle).
+    unknown = mirror_labels([cars[0].with_(alpha=UNKNOWN_ALPHA)], kitti_camera.width)[0]
+    assert unknown.alpha == UNKNOWN_ALPHA and unknown.rotation_y == mirrored[0].rotation_y
 
 
 def _sample(ds, index, **aug):

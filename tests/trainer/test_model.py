@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from mapping.decoding import Letterbox, decode
+from mapping.detections import UNKNOWN_ALPHA
 from trainer.coder import encode, labels_to_objects
 from trainer.config import get_config
 from trainer.data import collate
@@ -80,6 +81,30 @@ def test_no_positives_still_trains_objectness():
     losses = model(batch["image"], batch["targets"])
     assert losses["loss_box"].item() == 0.0 and losses["loss_noobj"].item() > 0
     losses["loss"].backward()
+
+
+@pytest.mark.parametrize("viewpoint", ["multibin", "sincos"])
+def test_unknown_headings_have_no_viewpoint_loss(viewpoint):
+    config = small_config(viewpoint=viewpoint)
+    torch.manual_seed(0)
+    model = build_model(config.model, config.loss)
+    batch, _, _ = _batch(config)
+    t = batch["targets"]
+    both = model(batch["image"], t)
+    pos_second = t["pos"][1].clone()
+    t["pos"][1] = False
+    first_only = model(batch["image"], t)
+    t["pos"][1] = pos_second
+    t["t_alpha"][1][pos_second] = UNKNOWN_ALPHA  # the second image's cars: heading unknown
+    unknown = model(batch["image"], t)
+    assert unknown["loss_viewpoint"].item() == pytest.approx(first_only["loss_viewpoint"].item())
+    for name in ("loss_obj", "loss_box", "loss_depth", "loss_dims"):  # the rest is unchanged
+        assert unknown[name].item() == pytest.approx(both[name].item())
+    t["t_alpha"][t["pos"]] = UNKNOWN_ALPHA
+    none = model(batch["image"], t)
+    assert none["loss_viewpoint"].item() == 0.0
+    none["loss"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
 def test_incomplete_labels_give_no_background_loss():
