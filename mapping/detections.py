@@ -23,9 +23,10 @@ __all__ = ["UNKNOWN_ALPHA", "Detection", "as_arrays", "heading_known"]
 UNKNOWN_ALPHA = -10.0
 
 
-def heading_known(alpha: float | np.ndarray) -> bool | np.ndarray:
-    """Whether ``alpha`` is an angle rather than :data:`UNKNOWN_ALPHA` (elementwise)."""
-    return np.abs(alpha) <= math.pi + 1e-6
+def heading_known(alpha):
+    """Whether ``alpha`` is an angle rather than :data:`UNKNOWN_ALPHA` (elementwise for numpy
+    arrays and torch tensors)."""
+    return abs(alpha) <= math.pi + 1e-6
 
 
 @dataclass(frozen=True)

@@ -304,7 +304,8 @@ class Landmark:
         """``R`` turned towards the direction of travel (:func:`fusion.heading_from_motion`):
         from ``fit`` (a local fit, or None) where that settles it, else from the fit of the
         whole track, which is less local but, over many frames, far more precise. The flag
-        says whether the motion set (or turned) the heading."""
+        says whether the direction of travel set the heading; a turn by π alone leaves the
+        axis the detector's reading, which it does not vouch for."""
         max_sigma = math.radians(config.motion_heading_sigma_deg)
         # A parked car whose depth is consistently off by a factor (1 + s) seems to move at
         # s × the ego speed: slower apparent motion than the bound below says nothing about
@@ -316,12 +317,17 @@ class Landmark:
         track = self.track_fit(config)
         if track is None or math.sqrt(track.velocity @ track.velocity) < min_speed:
             return R, False
+        whole = (track.velocity, track.velocity_sigma, max_sigma)
         if fit is not None:
             turned, how = fusion.heading_from_motion(R, fit.velocity, fit.velocity_sigma, max_sigma)
-            if how != "kept":
+            if how == "track":
                 return turned, True
-        turned, how = fusion.heading_from_motion(R, track.velocity, track.velocity_sigma, max_sigma)
-        return turned, how != "kept"
+            if how == "flipped":
+                # The local fit's front/back stands; the whole track may give the direction.
+                along, how = fusion.heading_from_motion(turned, *whole)
+                return (along, True) if how == "track" else (turned, False)
+        turned, how = fusion.heading_from_motion(R, *whole)
+        return turned, how == "track"
 
     def track_fit(self, config: MapConfig) -> fusion.MotionFit | None:
         """The constant-velocity fit of all observations (None: too few). Cached until refused."""

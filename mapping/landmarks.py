@@ -39,7 +39,8 @@ Semantics:
   heads where it travels (:func:`mapping.fusion.heading_from_motion`: along the local fit, or
   the whole track's, where that direction is known to ``motion_heading_sigma_deg``; else
   only turned by π when its travel runs significantly backwards along its heading).
-* A label's heading is vouched for where the motion set it (above), or, with
+* A label's heading is vouched for where it is the direction of travel (above: a precise
+  one; a turn by π alone leaves the detector's axis), or, with
   ``appearance_heading_views`` > 0, where that many inlier observations agree on it.
   Elsewhere the label's ``alpha`` is :data:`mapping.detections.UNKNOWN_ALPHA` (its
   ``rotation_y`` stays, as an estimate). A heading read from appearance is the detector's

@@ -324,7 +324,7 @@ def evaluate(
         depth_bins: interval edges for the per-interval table (by ground-truth depth).
     """
     scores, is_tp = [], []
-    pz, gz, pa, ga, az = [], [], [], [], []
+    pz, gz, pa, ga = [], [], [], []
     care_depths: list[float] = []
     n_frames = n_gt = n_pred = 0
     group_gt: Counter[str] = Counter()
@@ -340,10 +340,8 @@ def evaluate(
             is_tp.append(True)
             pz.append(preds[i].depth)
             gz.append(gts[j].depth)
-            if heading_known(preds[i].alpha):
-                pa.append(preds[i].alpha)
-                ga.append(gts[j].alpha)
-                az.append(gts[j].depth)
+            pa.append(preds[i].alpha)
+            ga.append(gts[j].alpha)
         for i in m.false_positives:
             scores.append(preds[i].score or 0.0)
             is_tp.append(False)
@@ -354,7 +352,8 @@ def evaluate(
                 group_tp[group_of(gts[j])] += 1
     tp = int(np.sum(is_tp))
     fp = len(is_tp) - tp
-    pz_a, gz_a, pa_a, ga_a, az_a = (np.array(x, dtype=np.float64) for x in (pz, gz, pa, ga, az))
+    pz_a, gz_a, pa_a, ga_a = (np.array(x, dtype=np.float64) for x in (pz, gz, pa, ga))
+    known = heading_known(pa_a) & heading_known(ga_a)  # viewpoint only where both have one
     care_a = np.array(care_depths, dtype=np.float64)
     per_interval: list[dict[str, float | str]] = []
     for lo, hi in itertools.pairwise(depth_bins):
@@ -363,8 +362,7 @@ def evaluate(
         row: dict[str, float | str] = {"interval": _interval_label(lo, hi), "n_gt": n_bin}
         row["recall"] = float(sel.sum() / n_bin) if n_bin else float("nan")
         row.update(depth_metrics(pz_a[sel], gz_a[sel]))
-        sel_a = (az_a >= lo) & (az_a < hi)
-        vp = viewpoint_metrics(pa_a[sel_a], ga_a[sel_a])
+        vp = viewpoint_metrics(pa_a[sel & known], ga_a[sel & known])
         row.update({k: val for k, val in vp.items() if k != "count"})
         per_interval.append(row)
     groups = {
@@ -385,7 +383,7 @@ def evaluate(
         recall=tp / n_gt if n_gt else float("nan"),
         precision=tp / (tp + fp) if tp + fp else float("nan"),
         depth=depth_metrics(pz_a, gz_a),
-        viewpoint=viewpoint_metrics(pa_a, ga_a),
+        viewpoint=viewpoint_metrics(pa_a[known], ga_a[known]),
         per_interval=per_interval,
         groups=groups,
     )

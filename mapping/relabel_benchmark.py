@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
     parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
     parser.add_argument("--low", type=float, default=0.3, help="single-frame low threshold")
-    parser.add_argument("--config", type=Path, help="MapConfig JSON (defaults otherwise)")
+    parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
     parser.add_argument(
         "--noise",
         choices=("default", "harsh"),
@@ -299,11 +299,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         names = _parse_sequences(args.sequences)
-        config = (
-            MapConfig.from_dict(json.loads(args.config.read_text()))
-            if args.config
-            else BENCH_CONFIG
-        )
+        config = BENCH_CONFIG
+        if args.config:
+            config = MapConfig.from_dict(
+                {**config.as_dict(), **json.loads(args.config.read_text())}
+            )
         sizes = image_sizes(args.data)
         results = []
         for name in names:

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from mapping.decoding import LOGVAR_CLIP, ModelSpec
+from mapping.detections import heading_known
 from trainer.coder import _wrap, decode_boxes
 from trainer.config import LossConfig
 
@@ -129,7 +130,7 @@ def detection_losses(
 def _viewpoint_loss(p: torch.Tensor, alpha: torch.Tensor, spec: ModelSpec) -> torch.Tensor:
     """Viewpoint term for positives p (N, C) with true angles alpha (N,)."""
     ch = spec.channel
-    known = alpha.abs() <= math.pi + 1e-6  # not UNKNOWN_ALPHA: labels vouch for the heading
+    known = heading_known(alpha)  # labels with UNKNOWN_ALPHA teach no viewpoint
     if not bool(known.all()):
         if not bool(known.any()):
             return p.sum() * 0.0
