@@ -148,8 +148,14 @@ def train(args: argparse.Namespace) -> Path:
         raise ValueError(f"--complete: expected {len(roots)} values of 0 or 1 (one per --data dir)")
     complete = [c == "1" for c in flags]
     state = None
+    fingerprint = data_fingerprint(roots)
     if args.resume and (out / CHECKPOINT_NAME).is_file():
         state = load_checkpoint(out)
+        if state.get("data_fingerprint", fingerprint) != fingerprint:
+            raise ValueError(
+                f"--resume: the --data folders changed since {out / CHECKPOINT_NAME} was "
+                "written; start the run in a new --out"
+            )
         config = state["config"]
         if args.epochs is not None:
             config.optim.epochs = args.epochs
@@ -223,7 +229,6 @@ def train(args: argparse.Namespace) -> Path:
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch = state["epoch"] + 1
-    fingerprint = data_fingerprint(roots)
     flops = forward_flops(net, config.model.input_height, config.model.input_width)
 
     def run_epoch(epoch: int) -> dict[str, float]:

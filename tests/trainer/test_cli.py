@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import onnxruntime as ort
@@ -50,6 +51,18 @@ def test_resume_equals_uninterrupted(fixture_dataset, small_run, tmp_path):
     a, b = load_checkpoint(small_run)["model"], load_checkpoint(out)["model"]
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6, msg=key)
+
+
+def test_resume_refuses_changed_data(fixture_dataset, tmp_path, capsys):
+    data = tmp_path / "data"
+    shutil.copytree(fixture_dataset, data)
+    out = tmp_path / "run"
+    assert _train(data, out, "--epochs", "1") == 0
+    label = sorted((data / "label_2").iterdir())[0]
+    label.write_text(label.read_text() + label.read_text().splitlines()[0] + "\n")
+    assert _train(data, out, "--resume") == 2
+    assert "--resume: the --data folders changed" in capsys.readouterr().err
+    assert load_checkpoint(out)["epoch"] == 0  # the old run is left as it was
 
 
 def test_export_and_eval_torch_and_onnx_agree(small_run, fixture_dataset, tmp_path, capsys):
