@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.decoding import NMS_DEPTH_REL, ModelSpec
+from mapping.detections import heading_known
 from mapping.geometry import wrap_angle
 from trainer.data import DatasetError, KittiObjectDataset
 from trainer.engine import DetectorEvaluation, evaluate
@@ -61,7 +62,9 @@ def plot_error_vs_depth(result: DetectorEvaluation, path: Path, title: str) -> N
 
     pairs = result.pairs
     gt, err_z = pairs["gt_z"], np.abs(pairs["pred_z"] - pairs["gt_z"])
-    err_a = np.degrees(np.abs(wrap_angle(pairs["pred_alpha"] - pairs["gt_alpha"])))
+    pa, ga = np.asarray(pairs["pred_alpha"]), np.asarray(pairs["gt_alpha"])
+    err_a = np.degrees(np.abs(wrap_angle(pa - ga)))
+    err_a[~(heading_known(pa) & heading_known(ga))] = np.nan  # no heading to compare
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     edges = np.arange(0, 70, 10)
     for ax, err, label in (
@@ -71,7 +74,7 @@ def plot_error_vs_depth(result: DetectorEvaluation, path: Path, title: str) -> N
         ax.scatter(gt, err, s=4, alpha=0.3)
         mids, meds = [], []
         for lo in edges:
-            sel = (gt >= lo) & (gt < lo + 10)
+            sel = (gt >= lo) & (gt < lo + 10) & np.isfinite(err)
             if sel.sum() >= 3:
                 mids.append(lo + 5)
                 meds.append(np.median(err[sel]))

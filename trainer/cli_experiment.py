@@ -1,4 +1,5 @@
-"""``selfsup3d experiment``: the self-training study (baseline, naive, proposed, σ, upper).
+"""``selfsup3d experiment``: the self-training study (baseline, naive, naive without headings,
+proposed, σ, upper).
 
 Examples::
 

@@ -5,7 +5,8 @@ A dataset directory holds the KITTI object layout — ``image_2/NNNNNN.png`` (or
 
 Training samples go through: letterbox into the network input (the deployment
 :func:`mapping.decoding.letterbox_uint8`, cached per image), an optional horizontal flip that
-mirrors the world too (``x → −x``, ``rotation_y → π − rotation_y``, ``alpha → π − alpha``,
+mirrors the world too (``x → −x``, ``rotation_y → π − rotation_y``, ``alpha → π − alpha``
+(an unknown ``alpha``, −10, stays),
 principal point and stereo offset mirrored), an optional zoom (which changes the effective focal
 length, so depth stays consistent through the focal normalisation), photometric jitter, and
 target assignment (:func:`trainer.coder.encode`). Augmentation randomness comes from a seed the

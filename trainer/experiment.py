@@ -9,7 +9,10 @@ sequences, rendered with their own seeds — or given with ``data``):
    fleet-side detections into sessions that fuse with the predicted σ;
 3. the trainer pulls each session's labeled dataset from the service and fine-tunes the
    baseline on it mixed with the source set — and, as controls, on the network's own
-   single-frame detections (naive) and on the ground truth (upper bound);
+   single-frame detections (naive), on the same detections with every heading left out
+   (naive, no heading: the map's labels leave most headings out too, so this separates what
+   leaving out a biased heading gains from what the map's boxes and depths gain) and on the
+   ground truth (upper bound);
 4. every model is exported and evaluated on the held-out target sequences; the proposed model
    is uploaded to the service and activated (hot swap).
 
@@ -30,12 +33,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mapping.detections import Detection
+from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
 from mapping.kitti import read_object_labels
 from mapping.metrics import MODERATE, Difficulty
 from service.client import Client
 from trainer.finetune import finetune, pull_sessions
 from trainer.selftrain import (
+    LABEL_SOURCES,
     PosedSequence,
     label_quality,
     load_sequences,
@@ -287,13 +291,13 @@ def common_set(results: dict[str, dict]) -> dict[str, dict]:
     out = {}
     for v, r in results.items():
         rows = [index[v][c] for c in common]
-        pick = {key: [r["pairs"][key][k] for k in rows] for key in r["pairs"]}
+        pick = {key: np.array([r["pairs"][key][k] for k in rows]) for key in r["pairs"]}
+        pa, ga = pick["pred_alpha"], pick["gt_alpha"]
+        known = heading_known(pa) & heading_known(ga)
         out[v] = {
             "cars": len(common),
-            "depth": depth_metrics(np.array(pick["pred_z"]), np.array(pick["gt_z"])),
-            "viewpoint": viewpoint_metrics(
-                np.array(pick["pred_alpha"]), np.array(pick["gt_alpha"])
-            ),
+            "depth": depth_metrics(pick["pred_z"], pick["gt_z"]),
+            "viewpoint": viewpoint_metrics(pa[known], ga[known]),
         }
     return out
 
@@ -316,7 +320,7 @@ def _label_sets(
 ) -> tuple[dict[str, list[Path]], dict[str, list[dict]]]:
     """Streams the sequences through the service; returns (training dirs, labels) per source."""
     options = {"score_threshold": cfg.detector_threshold}
-    dirs: dict[str, list[Path]] = {k: [] for k in ("naive", "proposed", "proposed_sigma", "upper")}
+    dirs: dict[str, list[Path]] = {k: [] for k in LABEL_SOURCES}
     labels: dict[str, list[dict]] = {k: [] for k in dirs}
     for seq in seqs:
         bar = tqdm(total=2 * len(seq), desc=f"stream seq {seq.name}", unit="frame", leave=False)
@@ -351,9 +355,12 @@ def _label_sets(
             k: [d for d in v if (d.score or 0) >= cfg.naive_threshold] for k, v in dets.items()
         }
         labels["naive"].append(naive)
+        labels["naive_no_heading"].append(
+            {k: [d.with_(alpha=UNKNOWN_ALPHA) for d in v] for k, v in naive.items()}
+        )
         if seq.ground_truth is not None:
             labels["upper"].append(seq.ground_truth)
-    for source in ("naive", "upper"):
+    for source in ("naive", "naive_no_heading", "upper"):
         if len(labels[source]) == len(seqs):
             dirs[source] = [
                 write_object_dataset(split_dir / f"labels_{source}", seqs, labels[source])
@@ -383,6 +390,9 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
     models = cfg.out / "models"
     baseline_onnx = _export(baseline, models / "baseline.onnx")
     report: dict = {"config": cfg.as_dict(), "splits": []}
+    # The service's store and the fine-tuning runs belong to this run: a previous run's
+    # activated model or checkpoints must not stand in for this run's.
+    shutil.rmtree(cfg.out / "service", ignore_errors=True)
     with ServiceProcess(cfg.out / "service", model=baseline_onnx) as svc:
         client = Client(svc.url, api_key=svc.api_key)
         say(f"service up at {svc.url}")
@@ -400,15 +410,18 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             quality = {}
             if all(q.ground_truth is not None for q in seqs):
                 difficulty = moderate_for(seqs[0].camera.height)
-                quality = {
-                    k: label_quality(seqs, v, difficulty).as_dict() for k, v in labels.items() if v
+                quality = {  # the control's labels are naive's, less their headings
+                    k: label_quality(seqs, v, difficulty).as_dict()
+                    for k, v in labels.items()
+                    if v and k != "naive_no_heading"
                 }
             results = {"baseline": _evaluate(baseline_onnx, eval_set, cfg)}
             say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
-            for variant in ("naive", "proposed", "proposed_sigma", "upper"):
+            for variant in LABEL_SOURCES:
                 if not dirs[variant]:
                     continue
                 say(f"split {s}: fine-tuning '{variant}' on {len(dirs[variant])} label set(s)")
+                shutil.rmtree(split_dir / "runs" / variant, ignore_errors=True)
                 run = finetune(
                     baseline,
                     [source_dir],

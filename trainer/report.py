@@ -17,6 +17,7 @@ __all__ = ["common_table", "nan_to_none", "summary_table", "write_report"]
 NAMES = {
     "baseline": "baseline (source only)",
     "naive": "naive self-training",
+    "naive_no_heading": "naive, headings left out (control)",
     "proposed": "proposed (map, score-weighted)",
     "proposed_sigma": "proposed + uncertainty (σ-weighted)",
     "upper": "upper bound (ground truth)",
@@ -292,8 +293,9 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
             md += [_quality_table(split["label_quality"])]
             md += [
                 '"with heading": the share of true-positive labels whose heading the labels '
-                "vouch for (the map leaves a parked car's heading unknown unless enough views "
-                "agree on it); Acc_π/6 and MedErr are over those.",
+                "vouch for (by default the map vouches only for a heading its car's motion "
+                "gave; `appearance_heading_views` opts in to fused appearance headings); "
+                "Acc_π/6 and MedErr are over those.",
                 "",
             ]
     if "service_model" in report:

@@ -4,6 +4,8 @@ A label source turns unlabeled posed sequences into a KITTI object-layout traini
 
 * ``naive``: the network's own single-frame detections above a high score threshold (what
   self-training without a map can do; bounded by the network itself);
+* ``naive_no_heading``: the same detections with every heading unknown (a control: the
+  map's labels leave most headings out too);
 * ``proposed``: labels reprojected from the service's landmark map, score-weighted fusion;
 * ``proposed_sigma``: the same map, fused with the network's predicted σ as weights;
 * ``upper``: the sequences' ground truth (the upper bound).
@@ -47,7 +49,7 @@ __all__ = [
     "write_object_dataset",
 ]
 
-LABEL_SOURCES = ("naive", "proposed", "proposed_sigma", "upper")
+LABEL_SOURCES = ("naive", "naive_no_heading", "proposed", "proposed_sigma", "upper")
 
 
 @dataclass

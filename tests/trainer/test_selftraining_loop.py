@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from mapping.detections import UNKNOWN_ALPHA, heading_known
+from mapping.kitti import read_object_labels
 from trainer.experiment import make_config, run_experiment
 
 
@@ -42,7 +44,7 @@ def test_metrics_were_computed_on_held_out_frames(smoke):
     split = report["splits"][0]
     expected = cfg["eval_sequences"] * cfg["eval_frames"]
     assert split["eval_frames"] == expected
-    for variant in ("baseline", "naive", "proposed", "proposed_sigma", "upper"):
+    for variant in ("baseline", "naive", "naive_no_heading", "proposed", "proposed_sigma", "upper"):
         assert split["results"][variant]["tables"]["n_frames"] == expected
     # Moderate cars at the rendered scale (25 px at KITTI's 375 px image height).
     assert split["results"]["baseline"]["min_height_px"] == pytest.approx(25.0 * 0.25, rel=0.01)
@@ -78,6 +80,19 @@ def test_labels_were_pulled_from_the_service(smoke):
     # The ground truth scores perfectly against itself: the label-quality plumbing is honest.
     upper = report["splits"][0]["label_quality"]["upper"]
     assert upper["precision"] == 1.0 and upper["recall"] == 1.0
+
+
+def test_the_control_is_naive_without_headings(smoke):
+    out, _ = smoke
+    split = out / "split0"
+    naive = {p.name: read_object_labels(p) for p in (split / "labels_naive" / "label_2").iterdir()}
+    control_dir = split / "labels_naive_no_heading" / "label_2"
+    control = {p.name: read_object_labels(p) for p in control_dir.iterdir()}
+    assert control.keys() == naive.keys() and any(naive.values())
+    for name, labels in control.items():
+        assert [d.with_(alpha=0.0) for d in labels] == [d.with_(alpha=0.0) for d in naive[name]]
+        assert all(d.alpha == UNKNOWN_ALPHA for d in labels)
+        assert all(heading_known(d.alpha) for d in naive[name])
 
 
 def test_report_files(smoke):
