@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
+from mapping.detections import Detection, heading_known
 from mapping.kitti import read_object_labels
 from mapping.metrics import MODERATE, Difficulty
 from service.client import Client
@@ -44,6 +44,7 @@ from trainer.selftrain import (
     label_quality,
     load_sequences,
     stream_sequence,
+    without_headings,
     write_object_dataset,
 )
 from trainer.service_process import ServiceProcess
@@ -355,9 +356,7 @@ def _label_sets(
             k: [d for d in v if (d.score or 0) >= cfg.naive_threshold] for k, v in dets.items()
         }
         labels["naive"].append(naive)
-        labels["naive_no_heading"].append(
-            {k: [d.with_(alpha=UNKNOWN_ALPHA) for d in v] for k, v in naive.items()}
-        )
+        labels["naive_no_heading"].append(without_headings(naive))
         if seq.ground_truth is not None:
             labels["upper"].append(seq.ground_truth)
     for source in ("naive", "naive_no_heading", "upper"):

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.detections import Detection
+from mapping.detections import UNKNOWN_ALPHA, Detection
 from mapping.geometry import Camera
 from mapping.kitti import (
     read_poses,
@@ -46,6 +46,7 @@ __all__ = [
     "label_quality",
     "load_sequences",
     "stream_sequence",
+    "without_headings",
     "write_object_dataset",
 ]
 
@@ -226,6 +227,11 @@ def write_object_dataset(
             write_object_labels(out / "label_2" / f"{stem}.txt", seq_labels.get(k, []))
             write_calib_file(out / "calib" / f"{stem}.txt", calib)
     return out
+
+
+def without_headings(labels: dict[int, list[Detection]]) -> dict[int, list[Detection]]:
+    """The same labels with every heading unknown (``alpha`` = UNKNOWN_ALPHA)."""
+    return {k: [d.with_(alpha=UNKNOWN_ALPHA) for d in v] for k, v in labels.items()}
 
 
 def label_quality(

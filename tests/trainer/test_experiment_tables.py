@@ -6,9 +6,11 @@ import math
 
 import pytest
 
+from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
 from mapping.metrics import MODERATE
 from trainer.experiment import common_set, moderate_for
 from trainer.report import common_table
+from trainer.selftrain import without_headings
 
 
 def _result(cars: list[str], pred_z: list[float], pred_alpha: list[float]) -> dict:
@@ -53,3 +55,11 @@ def test_synthetic_map_settings_stay_with_the_synthetic_world(tmp_path):
     assert make_config("quick", tmp_path, data=tmp_path).map_options == {}
     chosen = {"min_observations": 4}
     assert make_config("quick", tmp_path, data=tmp_path, map_options=chosen).map_options == chosen
+
+
+def test_the_control_labels_are_naive_without_headings():
+    naive = {3: [Detection(alpha=0.4, rotation_y=0.9, score=0.8)], 4: []}
+    control = without_headings(naive)
+    assert control.keys() == naive.keys() and control[4] == []
+    assert control[3][0].alpha == UNKNOWN_ALPHA and not heading_known(control[3][0].alpha)
+    assert control[3][0].with_(alpha=0.4) == naive[3][0]  # nothing else changes
