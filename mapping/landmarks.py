@@ -21,7 +21,8 @@ Semantics:
   :mod:`mapping.reprojection`), is not hidden behind nearer landmarks, overlaps the 2D box
   detected in that frame by ``observed_iou`` where it was observed there, and its
   observations support it there (a younger landmark only labels the frames of its own
-  detections scoring at least ``passthrough_score``, with those detections): at its static
+  detections scoring at least ``passthrough_score``, or ``passthrough_backed_score`` once it
+  has two inlier observations, with those detections): at its static
   fused pose only when
   motion is ruled out (the |v| + 2σ bound of its constant-velocity fit, times the frames
   between the label and the observations' mean frame, within ``static_drift_*``) and
@@ -98,6 +99,7 @@ class MapConfig:
     min_observations: int = 5  # inlier observations a landmark needs before it emits labels
     confirm_score: float = 0.7  # ... and one of them scoring at least this (confirmation)
     passthrough_score: float = 0.8  # before that, detections this confident label their frame
+    passthrough_backed_score: float | None = None  # ... or this confident, with ≥ 2 inliers
     max_range: float = 100.0  # metres: landmarks further from the camera take no part
     hash_cell: float = 25.0  # metres: cell size of the spatial hash
     gate_along_abs: float = 2.0  # metres: 3D gate along the viewing ray at depth 0
@@ -153,6 +155,9 @@ class MapConfig:
         for name in names:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
+        backed = self.passthrough_backed_score
+        if backed is not None and not 0.0 <= backed <= 1.0:
+            raise ValueError(f"passthrough_backed_score: expected None or 0..1, got {backed}")
         if self.appearance_heading_views < 0:
             raise ValueError(
                 f"appearance_heading_views: expected ≥ 0, got {self.appearance_heading_views}"
@@ -334,9 +339,13 @@ class LandmarkMap:
             lm = self._landmarks[lid]
             if lm.n_inliers < c.min_observations:
                 # Too young to fuse: a confident detection is still a label in its own frame,
-                # so the map never labels less than single-frame self-annotation does.
+                # so the map never labels less than single-frame self-annotation does; so is a
+                # less confident one that a second, agreeing observation backs.
                 row = lm.observation(index)
-                if row is not None and row[OBS["score"]] >= c.passthrough_score:
+                floor = c.passthrough_score
+                if c.passthrough_backed_score is not None and lm.n_inliers >= 2:
+                    floor = min(floor, c.passthrough_backed_score)
+                if row is not None and row[OBS["score"]] >= floor:
                     R = row[OBS["R"]].reshape(3, 3)
                     vouched = c.appearance_heading_views == 1
                     candidates.append((lm, row[OBS["loc"]], R, 0, vouched))

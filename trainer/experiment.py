@@ -44,6 +44,7 @@ from trainer.selftrain import (
     label_quality,
     load_sequences,
     stream_sequence,
+    with_estimated_headings,
     without_headings,
     write_object_dataset,
 )
@@ -93,10 +94,17 @@ class ExperimentConfig:
 
 
 # Map settings for the synthetic target's noisy single-frame estimates (chosen on the label
-# quality of split 0's unlabeled sequences, never on held-out data): a landmark emits labels
+# quality of the splits' unlabeled sequences, never on held-out data): a landmark emits labels
 # after 3 observations instead of 5 (the harder domain gives fewer confident ones per car),
-# rejects observations beyond 2σ instead of 3σ, and is hidden when nearer ones cover 60 % of it.
-SYNTHETIC_MAP_OPTIONS = {"min_observations": 3, "outlier_threshold": 2.0, "hide_coverage": 0.6}
+# rejects observations beyond 2σ instead of 3σ, is hidden when nearer ones cover 60 % of it,
+# and, while younger, also labels its own detections scoring ≥ 0.7 once two observations agree
+# (split 1's moving cars often stay young: without it the map labelled fewer cars than naive).
+SYNTHETIC_MAP_OPTIONS = {
+    "min_observations": 3,
+    "outlier_threshold": 2.0,
+    "hide_coverage": 0.6,
+    "passthrough_backed_score": 0.7,
+}
 
 PRESETS: dict[str, dict] = {
     # ≤ 15 minutes on a 2-core CPU from a fresh clone, starting from the shipped baseline.
@@ -409,11 +417,14 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
             quality = {}
             if all(q.ground_truth is not None for q in seqs):
                 difficulty = moderate_for(seqs[0].camera.height)
-                quality = {  # the control's labels are naive's, less their headings
-                    k: label_quality(seqs, v, difficulty).as_dict()
-                    for k, v in labels.items()
-                    if v and k != "naive_no_heading"
-                }
+                for k, v in labels.items():
+                    if not v or k == "naive_no_heading":  # the control: naive, less headings
+                        continue
+                    quality[k] = label_quality(seqs, v, difficulty).as_dict()
+                    estimated = [with_estimated_headings(x) for x in v]
+                    quality[k]["viewpoint_estimated"] = label_quality(
+                        seqs, estimated, difficulty
+                    ).viewpoint
             results = {"baseline": _evaluate(baseline_onnx, eval_set, cfg)}
             say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
             for variant in LABEL_SOURCES:

@@ -121,8 +121,8 @@ def _interval_table(results: dict) -> str:
 def _quality_table(quality: dict) -> str:
     lines = [
         "| labels | frames | labels | recall | precision | static recall | moving recall | "
-        "δ<1.25 | AbsRel | RMSE | with heading | Acc_π/6 | MedErr (°) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "δ<1.25 | AbsRel | RMSE | with heading | Acc_π/6 | MedErr (°) | MedErr, all estimates (°) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for source, q in quality.items():
         g = q.get("groups", {})
@@ -134,7 +134,8 @@ def _quality_table(quality: dict) -> str:
             f"{_f(g.get('static', {}).get('recall'))} | {_f(g.get('moving', {}).get('recall'))} | "
             f"{_f(q['depth']['delta_1.25'])} | {_f(q['depth']['abs_rel'])} | "
             f"{_f(q['depth']['rmse'], 2)} | {_f(with_heading)} | {_f(q['viewpoint']['acc_pi_6'])} | "
-            f"{_f(q['viewpoint']['med_err_deg'], 1)} |"
+            f"{_f(q['viewpoint']['med_err_deg'], 1)} | "
+            f"{_f(q.get('viewpoint_estimated', {}).get('med_err_deg'), 1)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -295,7 +296,8 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
                 '"with heading": the share of true-positive labels whose heading the labels '
                 "vouch for (by default the map vouches only for a heading its car's motion "
                 "gave; `appearance_heading_views` opts in to fused appearance headings); "
-                "Acc_π/6 and MedErr are over those.",
+                'Acc_π/6 and MedErr are over those; "all estimates" is the MedErr of every label\'s '
+                "heading estimate (its `rotation_y`), vouched for or not.",
                 "",
             ]
     if "service_model" in report:

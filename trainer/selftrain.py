@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.detections import UNKNOWN_ALPHA, Detection
-from mapping.geometry import Camera
+from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
+from mapping.geometry import Camera, alpha_from_rotation_y
 from mapping.kitti import (
     read_poses,
     read_projection,
@@ -46,6 +46,7 @@ __all__ = [
     "label_quality",
     "load_sequences",
     "stream_sequence",
+    "with_estimated_headings",
     "without_headings",
     "write_object_dataset",
 ]
@@ -232,6 +233,22 @@ def write_object_dataset(
 def without_headings(labels: dict[int, list[Detection]]) -> dict[int, list[Detection]]:
     """The same labels with every heading unknown (``alpha`` = UNKNOWN_ALPHA)."""
     return {k: [d.with_(alpha=UNKNOWN_ALPHA) for d in v] for k, v in labels.items()}
+
+
+def with_estimated_headings(labels: dict[int, list[Detection]]) -> dict[int, list[Detection]]:
+    """The same labels with every unknown ``alpha`` replaced by the one its ``rotation_y``
+    implies: the heading estimate a label carries whether or not it vouches for it."""
+    return {
+        k: [
+            d
+            if heading_known(d.alpha)
+            else d.with_(
+                alpha=float(alpha_from_rotation_y(d.rotation_y, d.location[0], d.location[2]))
+            )
+            for d in v
+        ]
+        for k, v in labels.items()
+    }
 
 
 def label_quality(

@@ -206,6 +206,21 @@ def test_confident_young_detections_label_their_own_frame(kitti_camera):
     assert m.labels_for_frame(0) == []
 
 
+def test_a_backed_young_detection_labels_its_frame(kitti_camera):
+    # With passthrough_backed_score, a less confident detection that a second, agreeing
+    # observation backs is a label of its own frame too; alone it is not.
+    config = MapConfig(min_observations=3, passthrough_backed_score=0.7)
+    m = LandmarkMap(kitti_camera, config)
+    m.add_frame(0, ego_pose(0), observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]], score=0.75))
+    assert m.labels_for_frame(0) == []  # one observation: no backing
+    m.add_frame(1, ego_pose(1), observe(kitti_camera, ego_pose(1), [STATIC_CARS[0]], score=0.75))
+    assert [len(m.labels_for_frame(k)) for k in (0, 1)] == [1, 1]
+    m.config.passthrough_backed_score = None
+    assert m.labels_for_frame(1) == []
+    m.config.passthrough_backed_score = 0.8
+    assert m.labels_for_frame(1) == []  # below the backed floor
+
+
 def test_low_scores_and_other_classes_are_rejected(kitti_camera):
     m = LandmarkMap(kitti_camera, MapConfig(score_threshold=0.5))
     dets = observe(kitti_camera, ego_pose(0), STATIC_CARS, score=0.4)

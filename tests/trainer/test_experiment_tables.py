@@ -10,7 +10,7 @@ from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
 from mapping.metrics import MODERATE
 from trainer.experiment import common_set, moderate_for
 from trainer.report import common_table
-from trainer.selftrain import without_headings
+from trainer.selftrain import with_estimated_headings, without_headings
 
 
 def _result(cars: list[str], pred_z: list[float], pred_alpha: list[float]) -> dict:
@@ -63,3 +63,11 @@ def test_the_control_labels_are_naive_without_headings():
     assert control.keys() == naive.keys() and control[4] == []
     assert control[3][0].alpha == UNKNOWN_ALPHA and not heading_known(control[3][0].alpha)
     assert control[3][0].with_(alpha=0.4) == naive[3][0]  # nothing else changes
+
+
+def test_estimated_headings_come_from_rotation_y():
+    known = Detection(alpha=0.3, rotation_y=1.0, location=(2.0, 1.5, 20.0))
+    unknown = Detection(alpha=UNKNOWN_ALPHA, rotation_y=1.0, location=(2.0, 1.5, 20.0))
+    out = with_estimated_headings({0: [known, unknown]})[0]
+    assert out[0] is known  # a vouched heading is kept as it is
+    assert out[1].alpha == pytest.approx(1.0 - math.atan2(2.0, 20.0))
