@@ -21,8 +21,8 @@ Semantics:
   :mod:`mapping.reprojection`), is not hidden behind nearer landmarks, overlaps the 2D box
   detected in that frame by ``observed_iou`` where it was observed there, and its
   observations support it there (a younger landmark only labels the frames of its own
-  detections scoring at least ``passthrough_score``, or ``passthrough_backed_score`` once it
-  has two inlier observations, with those detections): at its static
+  detections scoring at least ``passthrough_score``, or ``passthrough_backed_score`` where
+  such a detection agrees with another inlier observation, with those detections): at its static
   fused pose only when
   motion is ruled out (the |v| + 2σ bound of its constant-velocity fit, times the frames
   between the label and the observations' mean frame, within ``static_drift_*``) and
@@ -158,10 +158,9 @@ class MapConfig:
         backed = self.passthrough_backed_score
         if backed is not None and not 0.0 <= backed <= 1.0:
             raise ValueError(f"passthrough_backed_score: expected None or 0..1, got {backed}")
-        if self.appearance_heading_views < 0:
-            raise ValueError(
-                f"appearance_heading_views: expected ≥ 0, got {self.appearance_heading_views}"
-            )
+        views = self.appearance_heading_views
+        if isinstance(views, bool) or not isinstance(views, int) or views < 0:
+            raise ValueError(f"appearance_heading_views: expected an integer ≥ 0, got {views!r}")
         for name in ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
@@ -340,11 +339,12 @@ class LandmarkMap:
             if lm.n_inliers < c.min_observations:
                 # Too young to fuse: a confident detection is still a label in its own frame,
                 # so the map never labels less than single-frame self-annotation does; so is a
-                # less confident one that a second, agreeing observation backs.
+                # less confident one that agrees with a second observation.
                 row = lm.observation(index)
                 floor = c.passthrough_score
-                if c.passthrough_backed_score is not None and lm.n_inliers >= 2:
-                    floor = min(floor, c.passthrough_backed_score)
+                backed = c.passthrough_backed_score
+                if backed is not None and lm.n_inliers >= 2 and index in lm.agreeing_frames(c):
+                    floor = min(floor, backed)
                 if row is not None and row[OBS["score"]] >= floor:
                     R = row[OBS["R"]].reshape(3, 3)
                     vouched = c.appearance_heading_views == 1

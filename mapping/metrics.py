@@ -182,13 +182,16 @@ def depth_metrics(pred_z: np.ndarray, gt_z: np.ndarray) -> dict[str, float]:
 
 
 def viewpoint_metrics(pred_alpha: np.ndarray, gt_alpha: np.ndarray) -> dict[str, float]:
-    """The paper's viewpoint table: ``acc_pi_4``, ``acc_pi_6``, ``med_err_deg``, ``count``."""
+    """The paper's viewpoint table: ``acc_pi_4``, ``acc_pi_6``, ``med_err_deg``, ``count``,
+    over the pairs whose headings are both known (``count`` of them)."""
     p = np.asarray(pred_alpha, dtype=np.float64)
     g = np.asarray(gt_alpha, dtype=np.float64)
     if p.shape != g.shape or p.ndim != 1:
         raise ValueError(
             f"pred_alpha, gt_alpha: expected equal (N,) shapes, got {p.shape}, {g.shape}"
         )
+    known = heading_known(p) & heading_known(g)
+    p, g = p[known], g[known]
     if p.size == 0:
         nan = float("nan")
         return {"acc_pi_4": nan, "acc_pi_6": nan, "med_err_deg": nan, "count": 0}
@@ -353,7 +356,6 @@ def evaluate(
     tp = int(np.sum(is_tp))
     fp = len(is_tp) - tp
     pz_a, gz_a, pa_a, ga_a = (np.array(x, dtype=np.float64) for x in (pz, gz, pa, ga))
-    known = heading_known(pa_a) & heading_known(ga_a)  # viewpoint only where both have one
     care_a = np.array(care_depths, dtype=np.float64)
     per_interval: list[dict[str, float | str]] = []
     for lo, hi in itertools.pairwise(depth_bins):
@@ -362,7 +364,7 @@ def evaluate(
         row: dict[str, float | str] = {"interval": _interval_label(lo, hi), "n_gt": n_bin}
         row["recall"] = float(sel.sum() / n_bin) if n_bin else float("nan")
         row.update(depth_metrics(pz_a[sel], gz_a[sel]))
-        vp = viewpoint_metrics(pa_a[sel & known], ga_a[sel & known])
+        vp = viewpoint_metrics(pa_a[sel], ga_a[sel])
         row.update({k: val for k, val in vp.items() if k != "count"})
         per_interval.append(row)
     groups = {
@@ -383,7 +385,7 @@ def evaluate(
         recall=tp / n_gt if n_gt else float("nan"),
         precision=tp / (tp + fp) if tp + fp else float("nan"),
         depth=depth_metrics(pz_a, gz_a),
-        viewpoint=viewpoint_metrics(pa_a[known], ga_a[known]),
+        viewpoint=viewpoint_metrics(pa_a, ga_a),
         per_interval=per_interval,
         groups=groups,
     )

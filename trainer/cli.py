@@ -7,7 +7,8 @@ Example::
 
 The run directory gets ``checkpoint.pt`` after every epoch (with the resolved config),
 ``config.json`` and ``metrics.jsonl``; ``--resume`` continues a run from its checkpoint and
-gives the same result as an uninterrupted run.
+gives the same result as an uninterrupted run. It refuses (exit 2) when the ``--data`` folders
+differ from the checkpoint's (their ``manifest.json``, file names or sizes).
 """
 
 from __future__ import annotations
@@ -153,8 +154,8 @@ def train(args: argparse.Namespace) -> Path:
         state = load_checkpoint(out)
         if state.get("data_fingerprint", fingerprint) != fingerprint:
             raise ValueError(
-                f"--resume: the --data folders changed since {out / CHECKPOINT_NAME} was "
-                "written; start the run in a new --out"
+                f"--resume: the --data folders differ from those of {out / CHECKPOINT_NAME} "
+                "(manifest, file names or sizes); start the run in a new --out"
             )
         config = state["config"]
         if args.epochs is not None:

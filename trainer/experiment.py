@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mapping.detections import Detection, heading_known
+from mapping.detections import Detection
 from mapping.kitti import read_object_labels
 from mapping.metrics import MODERATE, Difficulty
 from service.client import Client
@@ -301,12 +301,10 @@ def common_set(results: dict[str, dict]) -> dict[str, dict]:
     for v, r in results.items():
         rows = [index[v][c] for c in common]
         pick = {key: np.array([r["pairs"][key][k] for k in rows]) for key in r["pairs"]}
-        pa, ga = pick["pred_alpha"], pick["gt_alpha"]
-        known = heading_known(pa) & heading_known(ga)
         out[v] = {
             "cars": len(common),
             "depth": depth_metrics(pick["pred_z"], pick["gt_z"]),
-            "viewpoint": viewpoint_metrics(pa[known], ga[known]),
+            "viewpoint": viewpoint_metrics(pick["pred_alpha"], pick["gt_alpha"]),
         }
     return out
 

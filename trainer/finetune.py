@@ -54,7 +54,10 @@ def finetune(
     threads: int | None = None,
     labels_complete: bool = False,
 ) -> Path:
-    """Fine-tunes ``init`` on ``sources`` + ``labels`` (resumes if ``out`` has a checkpoint).
+    """Fine-tunes ``init`` on ``sources`` + ``labels``.
+
+    Resumes if ``out`` has a checkpoint of the same data; a checkpoint of other data (for
+    example labels pulled again at a later map revision) is a ValueError: pick a new ``out``.
 
     Args:
         init: run directory or checkpoint to start from (its network and anchors are kept).
