@@ -211,8 +211,7 @@ class Landmark:
         frames = obs[:, OBS["frame"]]
         tol = math.radians(c.axis_tolerance_deg)
         moving = False
-        fit = fusion.fit_constant_velocity(points, frames, info_unit)
-        self.derived[("track_fit", _weight_key(c))] = fit  # what track_fit() would compute
+        fit = self.track_fit(c)
         self.speed_bound = math.inf
         if fit is not None:
             v, sv = fit.velocity, fit.velocity_sigma

@@ -22,12 +22,12 @@ Semantics:
   detected in that frame by ``observed_iou`` where it was observed there, and its
   observations support it there (a younger landmark only labels the frames of its own
   detections scoring at least ``passthrough_score``, or ``passthrough_backed_score`` where
-  such a detection agrees with another inlier observation, with those detections): at its static
-  fused pose only when
-  motion is ruled out (the |v| + 2σ bound of its constant-velocity fit, times the frames
-  between the label and the observations' mean frame, within ``static_drift_*``) and
-  observations that agree with that pose lie within ``frame_window`` frames on both sides with
-  at most ``bridge_frames`` unobserved frames between them, a run of misses at least
+  such a detection agrees with another inlier observation, with those detections): at its
+  static fused pose only when motion is ruled out (the |v| + 2σ bound of its
+  constant-velocity fit, times the frames between the label and the observations' mean
+  frame, within ``static_drift_*``) and observations that agree with that pose lie within
+  ``frame_window`` frames on both sides with at most ``bridge_frames`` unobserved frames
+  between them, a run of misses at least
   ``hole_probability`` likely at the landmark's detection rate (or, before the first or after
   the last observation, within ``extrapolate_frames``); otherwise like a moving object (below).
 * Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
@@ -347,8 +347,7 @@ class LandmarkMap:
                     floor = min(floor, backed)
                 if row is not None and row[OBS["score"]] >= floor:
                     R = row[OBS["R"]].reshape(3, 3)
-                    vouched = c.appearance_heading_views == 1
-                    candidates.append((lm, row[OBS["loc"]], R, 0, vouched))
+                    candidates.append((lm, row[OBS["loc"]], R, 0, self._vouched(False, 1)))
                 continue
             if lm.best_score < c.confirm_score:
                 continue
@@ -368,9 +367,7 @@ class LandmarkMap:
                 if pose is None:
                     continue
                 location, R, driven = pose
-            views = c.appearance_heading_views
-            vouched = driven or (views > 0 and lm.n_inliers >= views)
-            candidates.append((lm, location, R, gap, vouched))
+            candidates.append((lm, location, R, gap, self._vouched(driven, lm.n_inliers)))
         if not candidates:
             return []
         proj = reproj.project_landmarks(
@@ -443,6 +440,12 @@ class LandmarkMap:
             )
         labels.sort(key=lambda d: d.location[2])
         return labels
+
+    def _vouched(self, driven: bool, views: int) -> bool:
+        """Whether a label's heading is vouched for: set by the direction of travel, or read
+        from appearance in at least ``appearance_heading_views`` (> 0) inlier views."""
+        need = self.config.appearance_heading_views
+        return driven or (need > 0 and views >= need)
 
     def landmarks_json(self) -> list[dict]:
         """The landmarks as JSON-ready dicts (world frame), ordered by id."""

@@ -15,7 +15,7 @@ Protocol (KITTI-style):
   A prediction shorter than the minimum height that matches nothing is ignored too.
 * Depth errors use ``location[2]`` (z of the box's bottom centre) of each matched pair;
   viewpoint errors use ``alpha``: the absolute angle difference wrapped to [0, π], over the
-  matched predictions whose heading is known (a map label may carry
+  matched pairs whose headings are both known (a map label may carry
   :data:`mapping.detections.UNKNOWN_ALPHA`); ``viewpoint["count"]`` says how many.
 * AP is the area under the precision/recall curve sampled at 40 recall points (KITTI R40).
 """
@@ -46,6 +46,7 @@ __all__ = [
     "depth_metrics",
     "evaluate",
     "match_frame",
+    "viewpoint_errors",
     "viewpoint_metrics",
 ]
 
@@ -190,18 +191,24 @@ def viewpoint_metrics(pred_alpha: np.ndarray, gt_alpha: np.ndarray) -> dict[str,
         raise ValueError(
             f"pred_alpha, gt_alpha: expected equal (N,) shapes, got {p.shape}, {g.shape}"
         )
-    known = heading_known(p) & heading_known(g)
-    p, g = p[known], g[known]
-    if p.size == 0:
+    err = viewpoint_errors(p, g)
+    err = err[np.isfinite(err)]
+    if err.size == 0:
         nan = float("nan")
         return {"acc_pi_4": nan, "acc_pi_6": nan, "med_err_deg": nan, "count": 0}
-    err = np.abs(wrap_angle(p - g))
     return {
         "acc_pi_4": float(np.mean(err < np.pi / 4)),
         "acc_pi_6": float(np.mean(err < np.pi / 6)),
         "med_err_deg": float(np.degrees(np.median(err))),
-        "count": int(p.size),
+        "count": int(err.size),
     }
+
+
+def viewpoint_errors(pred_alpha: np.ndarray, gt_alpha: np.ndarray) -> np.ndarray:
+    """|pred − gt| wrapped to [0, π] radians per pair; NaN where either heading is unknown."""
+    p = np.asarray(pred_alpha, dtype=np.float64)
+    g = np.asarray(gt_alpha, dtype=np.float64)
+    return np.where(heading_known(p) & heading_known(g), np.abs(wrap_angle(p - g)), np.nan)
 
 
 def average_precision(

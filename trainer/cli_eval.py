@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.decoding import NMS_DEPTH_REL, ModelSpec
-from mapping.detections import heading_known
-from mapping.geometry import wrap_angle
+from mapping.metrics import viewpoint_errors
 from trainer.data import DatasetError, KittiObjectDataset
 from trainer.engine import DetectorEvaluation, evaluate
 from trainer.report import nan_to_none
@@ -62,9 +61,7 @@ def plot_error_vs_depth(result: DetectorEvaluation, path: Path, title: str) -> N
 
     pairs = result.pairs
     gt, err_z = pairs["gt_z"], np.abs(pairs["pred_z"] - pairs["gt_z"])
-    pa, ga = np.asarray(pairs["pred_alpha"]), np.asarray(pairs["gt_alpha"])
-    err_a = np.degrees(np.abs(wrap_angle(pa - ga)))
-    err_a[~(heading_known(pa) & heading_known(ga))] = np.nan  # no heading to compare
+    err_a = np.degrees(viewpoint_errors(pairs["pred_alpha"], pairs["gt_alpha"]))  # NaN: unknown
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     edges = np.arange(0, 70, 10)
     for ax, err, label in (

@@ -57,12 +57,18 @@ def _batch(config, n_images=2, seed=0):
     return collate(samples), camera, box
 
 
-@pytest.mark.parametrize("viewpoint", ["multibin", "sincos"])
-def test_losses_are_finite_and_have_gradients(viewpoint):
-    config = small_config(viewpoint=viewpoint)
+def _seeded_model_and_batch(**model_fields):
+    """A freshly initialised (seed 0) small model and a two-image batch for it."""
+    config = small_config(**model_fields)
     torch.manual_seed(0)
     model = build_model(config.model, config.loss)
     batch, _, _ = _batch(config)
+    return model, batch
+
+
+@pytest.mark.parametrize("viewpoint", ["multibin", "sincos"])
+def test_losses_are_finite_and_have_gradients(viewpoint):
+    model, batch = _seeded_model_and_batch(viewpoint=viewpoint)
     losses = model(batch["image"], batch["targets"])
     expected = {"loss", "loss_obj", "loss_noobj", "loss_center", "loss_box", "loss_depth"}
     expected |= {"loss_dims", "loss_viewpoint"}
@@ -85,10 +91,7 @@ def test_no_positives_still_trains_objectness():
 
 @pytest.mark.parametrize("viewpoint", ["multibin", "sincos"])
 def test_unknown_headings_have_no_viewpoint_loss(viewpoint):
-    config = small_config(viewpoint=viewpoint)
-    torch.manual_seed(0)
-    model = build_model(config.model, config.loss)
-    batch, _, _ = _batch(config)
+    model, batch = _seeded_model_and_batch(viewpoint=viewpoint)
     t = batch["targets"]
     both = model(batch["image"], t)
     pos_second = t["pos"][1].clone()
@@ -108,10 +111,7 @@ def test_unknown_headings_have_no_viewpoint_loss(viewpoint):
 
 
 def test_incomplete_labels_give_no_background_loss():
-    config = small_config()
-    torch.manual_seed(0)
-    model = build_model(config.model, config.loss)
-    batch, _, _ = _batch(config)
+    model, batch = _seeded_model_and_batch()
     both = model(batch["image"], batch["targets"])
     batch["targets"]["negatives"] = torch.tensor([True, False])
     first = model(batch["image"], batch["targets"])
