@@ -48,7 +48,10 @@ def init_distributed() -> DistInfo:
 
 
 def shutdown(info: DistInfo) -> None:
+    """Leaves the group once every rank is done: a rank that tears gloo down while another
+    still writes its checkpoint can abort ("terminate called without an active exception")."""
     if info.enabled and dist.is_initialized():
+        dist.barrier()
         dist.destroy_process_group()
 
 
