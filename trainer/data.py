@@ -154,16 +154,39 @@ def _photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     out = cv2.transform(image, (gain[:, None] * transform).astype(np.float32))
     if rng.uniform() < 0.5:
         sigma = rng.uniform(1.0, 6.0)
-        noise = np.empty(image.shape, dtype=np.float32)
-        cv2.setRNGSeed(int(rng.integers(2**31)))
-        cv2.randn(noise, 0.0, sigma)
-        out = cv2.add(out, noise, dtype=cv2.CV_8U)
+        noise = _unit_noise(image.size, rng).reshape(image.shape)
+        out = cv2.addWeighted(out, 1.0, noise, sigma, 0.0, dtype=cv2.CV_8U)
     return out
 
 
-def _to_tensor(image_bgr: np.ndarray) -> torch.Tensor:
-    rgb = np.ascontiguousarray(image_bgr[:, :, ::-1].transpose(2, 0, 1))
-    return torch.from_numpy(rgb).float().div_(255.0)
+_NOISE_BANK: list[np.ndarray] = []
+
+
+def _unit_noise(size: int, rng: np.random.Generator) -> np.ndarray:
+    """``size`` standard-normal float32 values: a slice at a random offset of a fixed bank.
+
+    Drawing fresh noise for every image cost more than the rest of the augmentation; a window
+    into a bank four times the image's size is as good a jitter and costs no draw. The bank is
+    the same in every process (seed 0), so samples stay a function of their seed.
+    """
+    need = 4 * size
+    if not _NOISE_BANK or _NOISE_BANK[0].size < need:
+        bank = np.random.default_rng(0).standard_normal(max(need, 1 << 21), dtype=np.float32)
+        _NOISE_BANK[:] = [bank]
+    bank = _NOISE_BANK[0]
+    start = int(rng.integers(0, bank.size - size + 1))
+    return bank[start : start + size]
+
+
+def _to_uint8_tensor(image_bgr: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 BGR → (3, H, W) uint8 RGB, a view of an (H, W, 3) buffer.
+
+    Training batches stay uint8 until the network (:class:`trainer.model.Detector` scales
+    them): a quarter of the bytes through the loader's shared memory, no float pass in the
+    worker, and the stacked batch is already channels-last (see :func:`collate`).
+    """
+    rgb = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB)
+    return torch.from_numpy(rgb).permute(2, 0, 1)
 
 
 class KittiObjectDataset(Dataset):
@@ -246,8 +269,8 @@ class KittiObjectDataset(Dataset):
         box = Letterbox.fit(camera.width, camera.height, spec)
         s = box.scale
         affine = np.array([[s, 0.0, box.pad_x], [0.0, s, box.pad_y], [0.0, 0.0, 1.0]])
-        if rng.uniform() < cfg.flip_prob:
-            image = image[:, ::-1]
+        flip = rng.uniform() < cfg.flip_prob
+        if flip:
             labels = mirror_labels(labels, camera.width)
             camera = mirror_camera(camera)
             affine[0, 2] = spec.input_width - box.pad_x - s * frame.camera.width
@@ -258,11 +281,13 @@ class KittiObjectDataset(Dataset):
             jitter = np.array(
                 [[zoom, 0.0, (1 - zoom) * cu], [0.0, zoom, (1 - zoom) * cv], [0, 0, 1]]
             )
-            pixel = jitter[:2].copy()
-            pixel[:, 2] += 0.5 * (zoom - 1.0)  # continuous → OpenCV pixel-index convention
+            # The image gets flip and zoom in one warp (continuous coordinates: u → W − u).
+            warp = jitter @ np.array([[-1.0, 0.0, spec.input_width], [0, 1, 0], [0, 0, 1]])
+            pixel = (warp if flip else jitter)[:2].copy()
+            pixel[:, 2] += 0.5 * (pixel[:, :2].sum(axis=1) - 1.0)  # → OpenCV pixel indices
             fill = (round(spec.pad_value * 255),) * 3
             image = cv2.warpAffine(
-                np.ascontiguousarray(image),
+                image,
                 pixel,
                 (spec.input_width, spec.input_height),
                 flags=cv2.INTER_LINEAR,
@@ -270,8 +295,10 @@ class KittiObjectDataset(Dataset):
                 borderValue=fill,
             )
             affine = jitter @ affine
+        elif flip:
+            image = cv2.flip(image, 1)
         if cfg.photometric:
-            image = _photometric(np.ascontiguousarray(image), rng)
+            image = _photometric(image, rng)
         objects = labels_to_objects(labels, camera, affine, spec)
         objects["box"] = _clip_boxes(objects["box"], spec)
         targets = encode(objects, spec, min_height=cfg.min_height, min_depth=cfg.min_depth)
@@ -282,7 +309,7 @@ class KittiObjectDataset(Dataset):
         other_boxes = np.concatenate([other_boxes.min(1), other_boxes.max(1)], axis=1)
         gt_boxes = np.concatenate([objects["box"], _clip_boxes(other_boxes, spec)], axis=0)
         return {
-            "image": _to_tensor(np.ascontiguousarray(image)),
+            "image": _to_uint8_tensor(image),
             "targets": targets,
             "gt_boxes": gt_boxes,
         }
@@ -300,8 +327,9 @@ def index_seed(index: int) -> int:
 
 
 def collate(samples: list[dict]) -> dict:
-    """Training batch: images (B, 3, H, W), dense targets (B, …), padded ``gt_boxes``."""
-    images = torch.stack([s["image"] for s in samples])
+    """Training batch: uint8 images (B, 3, H, W) in channels-last memory, dense targets
+    (B, …), padded ``gt_boxes``."""
+    images = torch.stack([s["image"].permute(1, 2, 0) for s in samples]).permute(0, 3, 1, 2)
     targets = {k: torch.stack([s["targets"][k] for s in samples]) for k in samples[0]["targets"]}
     m = max((len(s["gt_boxes"]) for s in samples), default=0)
     gt = torch.zeros(len(samples), m, 4)

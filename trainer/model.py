@@ -155,7 +155,10 @@ class Detector(nn.Module):
             self.head.bias.copy_(bias.view(-1))
 
     def forward(self, image: torch.Tensor, targets: dict[str, torch.Tensor] | None = None):
-        """image: (B, 3, H, W) RGB in [0, 1] → raw (B, rows, cols, K, C), or the loss dict."""
+        """image: (B, 3, H, W) RGB in [0, 1] (float) or 0–255 (uint8, training batches) → raw
+        (B, rows, cols, K, C), or the loss dict."""
+        if image.dtype == torch.uint8:
+            image = image.float().mul_(1.0 / 255.0)
         x = (image - self.mean) / self.std
         y = self.head(self.backbone(x))  # (B, K*C, rows, cols)
         b, _, rows, cols = y.shape
