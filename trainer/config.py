@@ -95,7 +95,7 @@ class OptimConfig:
     lr: float = 1e-3  # peak learning rate
     weight_decay: float = 0.0  # decoupled for adamw, L2 for adam
     batch_size: int = 16  # images per step
-    epochs: int = 6  # passes over the (mixed) training set (tiny: ≈ 15 min at 4000 images)
+    epochs: int = 6  # passes over the (mixed) training set (tiny: ≈ 11–13 min at 5000 images)
     schedule: str = "cosine"  # "cosine" (to lr * final_lr_frac) or "constant"
     warmup_steps: int = 100  # linear warm-up from 0
     final_lr_frac: float = 0.02  # cosine floor as a fraction of lr
