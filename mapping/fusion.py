@@ -24,6 +24,7 @@ Every function here works on the observations of ONE landmark, in the world fram
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,7 @@ import numpy as np
 __all__ = [
     "MotionFit",
     "chordal_mean",
+    "depth_scale_from_parallax",
     "fit_constant_velocity",
     "fuse_position",
     "heading_from_motion",
@@ -270,6 +272,41 @@ def fit_constant_velocity(
     scale = max(1.0, chi2_moving / dof)
     v_sigma = np.sqrt(np.maximum(cov[_V_DIAG, _V_DIAG] * scale, 0.0))
     return MotionFit(p0, v, t_ref, v_sigma, chi2_static, chi2_moving)
+
+
+def depth_scale_from_parallax(
+    tracks: Iterable[tuple[np.ndarray, np.ndarray]], min_travel: float
+) -> tuple[float, int]:
+    """The detector's depth scale, from static objects seen while the camera moved.
+
+    A detector whose depths are off by a factor s places a static object at
+    ``p_i = c_i + s (X − c_i)`` from camera centre ``c_i``. With ``v_i = p_i − c_i``, the
+    deviations from the track means obey ``v_i − v̄ = −s (c_i − c̄)``: regressing the
+    detections on the camera's own travel, which the poses give exactly, measures s without
+    any noise in the regressor (so without attenuation). Each object gives a slope; the result
+    is their median weighted by the travel energy ``Σ‖c_i − c̄‖²``.
+
+    Args:
+        tracks: (camera centres (N, 3), detected positions (N, 3)) per static object, world
+            frame, metres.
+        min_travel: metres: objects whose RMS camera travel is shorter give no slope.
+
+    Returns:
+        (s, number of objects that gave a slope); (1.0, 0) without any.
+    """
+    slopes, energy = [], []
+    for cams, points in tracks:
+        a = cams - cams.mean(axis=0)
+        v = points - cams
+        b = v - v.mean(axis=0)
+        e = float(np.einsum("ij,ij->", a, a))
+        if len(cams) < 2 or e < min_travel**2 * len(cams):
+            continue
+        slopes.append(-float(np.einsum("ij,ij->", a, b)) / e)
+        energy.append(e)
+    if not slopes:
+        return 1.0, 0
+    return float(weighted_median(np.array(slopes), np.array(energy))), len(slopes)
 
 
 def motion_test(

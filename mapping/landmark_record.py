@@ -350,6 +350,23 @@ class Landmark:
             self.derived[key] = np.sort(self.obs[residual <= c.outlier_threshold, OBS["frame"]])
         return self.derived[key]
 
+    def fused_origin(self, config: MapConfig) -> np.ndarray:
+        """Where the fused (static) position is seen from: the inlier observations' camera
+        centres averaged with the fusion's own information weights, so that rescaling the
+        fused position about it equals fusing rescaled observations. Cached until refused."""
+        c = config
+        key = ("origin", c.outlier_threshold, _weight_key(c))
+        if key not in self.derived:
+            info, info_unit, _, _ = self.cached_weights(c)
+            r = self.obs[:, OBS["loc"]] - self.location
+            keep = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r)) <= c.outlier_threshold
+            if not keep.any():
+                keep[:] = True
+            cams = self.obs[keep, OBS["cam"]]
+            b = np.einsum("nij,nj->i", info[keep], cams)
+            self.derived[key] = np.linalg.solve(info[keep].sum(axis=0), b)
+        return self.derived[key]
+
     def nearest_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(location, R) of the observation nearest in time to frame ``index``."""
         row = self.obs[np.argmin(np.abs(self.obs[:, OBS["frame"]] - index))]

@@ -63,6 +63,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from mapping import association as assoc
+from mapping import fusion
 from mapping import reprojection as reproj
 from mapping.detections import UNKNOWN_ALPHA, Detection
 from mapping.geometry import (
@@ -132,6 +133,10 @@ class MapConfig:
     motion_heading_min_ratio: float = 0.3  # ... for objects this much faster than the camera
     appearance_heading_views: int = 0  # inlier views that vouch for a heading read from
     # appearance alone (0: none do; only the direction of travel vouches for a heading)
+    depth_scale_landmarks: int = 0  # static landmarks seen over camera travel that, once this
+    # many, self-calibrate the detector's depth scale from the poses (0: labels keep the
+    # detector's scale; see :meth:`LandmarkMap.depth_scale`)
+    depth_scale_travel: float = 2.0  # metres: RMS camera travel that lets a landmark count
     min_depth: float = 1.0  # metres: labels need the box centre this far in front of camera 2
     max_truncated: float = 0.7  # labels truncated more than this are not emitted
     hide_coverage: float = 0.9  # a landmark covered this much by nearer ones is not labelled
@@ -161,7 +166,12 @@ class MapConfig:
         views = self.appearance_heading_views
         if isinstance(views, bool) or not isinstance(views, int) or views < 0:
             raise ValueError(f"appearance_heading_views: expected an integer ≥ 0, got {views!r}")
-        for name in ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor"):
+        count = self.depth_scale_landmarks
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise ValueError(f"depth_scale_landmarks: expected an integer ≥ 0, got {count!r}")
+        names = ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor",
+                 "depth_scale_travel")  # fmt: skip
+        for name in names:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
 
@@ -229,6 +239,7 @@ class LandmarkMap:
         self.camera = camera
         self.config = config or MapConfig()
         self.revision = 0
+        self._scale: tuple[int, float] = (-1, 1.0)  # (revision, depth scale) cache
         self._next_id = 0
         self._landmarks: dict[int, Landmark] = {}
         self._frames: dict[int, dict] = {}  # index → {"T", "digest", "update"}
@@ -333,6 +344,7 @@ class LandmarkMap:
         c = self.config
         T = self._frames[index]["T"]
         cam_world = transform_points(T, self.camera.center)
+        scale = self.depth_scale()
         candidates = []
         for lid in self._nearby(T, cam_world):
             lm = self._landmarks[lid]
@@ -347,7 +359,8 @@ class LandmarkMap:
                     floor = min(floor, backed)
                 if row is not None and row[OBS["score"]] >= floor:
                     R = row[OBS["R"]].reshape(3, 3)
-                    candidates.append((lm, row[OBS["loc"]], R, 0, self._vouched(False, 1)))
+                    location = _rescaled(row[OBS["loc"]], cam_world, scale)
+                    candidates.append((lm, location, R, 0, self._vouched(False, 1)))
                 continue
             if lm.best_score < c.confirm_score:
                 continue
@@ -357,6 +370,8 @@ class LandmarkMap:
                 if not self._static_support(lm, index, gap):
                     continue
                 location, R, driven = lm.location, lm.R, False
+                if scale != 1.0:
+                    location = _rescaled(location, lm.fused_origin(c), scale)
             else:
                 # Moving, or motion not ruled out: only where observations support it.
                 if c.moving_policy == "drop" and lm.status == "moving":
@@ -367,6 +382,7 @@ class LandmarkMap:
                 if pose is None:
                     continue
                 location, R, driven = pose
+                location = _rescaled(location, cam_world, scale)
             candidates.append((lm, location, R, gap, self._vouched(driven, lm.n_inliers)))
         if not candidates:
             return []
@@ -375,7 +391,7 @@ class LandmarkMap:
             T,
             np.array([x[1] for x in candidates]),
             np.array([x[2] for x in candidates]),
-            np.array([x[0].dims for x in candidates]),
+            np.array([x[0].dims for x in candidates]) / scale,
             c.min_depth,
         )
         vis = np.flatnonzero(proj.visible)
@@ -421,7 +437,7 @@ class LandmarkMap:
                     occluded=int(occl[k]),
                     alpha=alpha,
                     bbox=tuple(float(v) for v in boxes[k]),
-                    dims=tuple(float(v) for v in lm.dims),
+                    dims=tuple(float(v) for v in lm.dims / scale),
                     location=tuple(float(v) for v in loc),
                     rotation_y=ry,
                     score=float(conf[k]),
@@ -435,11 +451,40 @@ class LandmarkMap:
                         "gap": int(candidates[i][3]),
                         "heading_vouched": bool(vouched),
                         "coverage": float(coverage[k]),
+                        "depth_scale": scale,
                     },
                 )
             )
         labels.sort(key=lambda d: d.location[2])
         return labels
+
+    def depth_scale(self) -> float:
+        """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off).
+
+        A detector whose depths are off by a common factor on this domain (other cars, another
+        camera) puts static cars too far or too near by that factor; the camera's travel,
+        which the poses give in metres, shows it (:func:`mapping.fusion.
+        depth_scale_from_parallax` over the static landmarks seen over at least
+        ``depth_scale_travel`` of travel). Labels divide their distance from the camera and
+        their size by it — the image evidence stays as detected (same 2D projection), the
+        metric scale comes from the poses. 1.0 while fewer than ``depth_scale_landmarks``
+        landmarks qualify; clipped to [0.5, 2].
+        """
+        c = self.config
+        if c.depth_scale_landmarks <= 0:
+            return 1.0
+        if self._scale[0] != self.revision:
+            tracks = [
+                (lm.obs[:, OBS["cam"]], lm.obs[:, OBS["loc"]])
+                for lm in self._landmarks.values()
+                if lm.status == "static" and lm.n_inliers >= c.min_observations
+            ]
+            s, n = fusion.depth_scale_from_parallax(tracks, c.depth_scale_travel)
+            self._scale = (
+                self.revision,
+                float(np.clip(s, 0.5, 2.0)) if n >= c.depth_scale_landmarks else 1.0,
+            )
+        return self._scale[1]
 
     def _vouched(self, driven: bool, views: int) -> bool:
         """Whether a label's heading is vouched for: set by the direction of travel, or read
@@ -883,3 +928,8 @@ class LandmarkMap:
             if lm is not None and lm.observed_in(index):
                 lm.remove_frame(index)
                 self._refuse(lid)
+
+
+def _rescaled(location: np.ndarray, origin: np.ndarray, scale: float) -> np.ndarray:
+    """``location`` with its distance from ``origin`` divided by ``scale``."""
+    return location if scale == 1.0 else origin + (np.asarray(location) - origin) / scale

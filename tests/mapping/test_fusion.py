@@ -178,3 +178,24 @@ def test_heading_from_motion_only_flips_on_imprecise_but_significant_travel():
     assert wrap_angle(yaw_from_rotation(turned) + np.pi / 2) == pytest.approx(0.0, abs=1e-9)
     same, how = fusion.heading_from_motion(backwards, v, np.array([0.3, 0.0, 0.8]), np.radians(10))
     assert how == "kept" and same is backwards  # 1.25 σ: not significant
+
+
+def test_depth_scale_from_parallax_measures_a_biased_detector(rng):
+    """Detections s× too far from each camera: the camera's own travel gives s back."""
+    cams = np.stack([np.zeros(20), np.zeros(20), np.arange(20.0)], axis=1)  # 1 m per frame
+    tracks = []
+    for x in (-5.0, 4.0, -3.0, 6.0, 3.5):
+        X = np.array([x, 1.6, 40.0])
+        points = cams + 1.07 * (X - cams)
+        points[:, 2] += rng.normal(0.0, 0.3, 20)  # depth noise, far larger than the lateral
+        points[:, 0] += rng.normal(0.0, 0.05, 20)
+        tracks.append((cams, points))
+    s, n = fusion.depth_scale_from_parallax(tracks, min_travel=2.0)
+    assert n == 5 and s == pytest.approx(1.07, abs=0.02)
+    # A landmark seen without travel tells nothing; none at all gives the identity.
+    still = np.zeros((6, 3))
+    assert fusion.depth_scale_from_parallax([(still, still + np.array([0.0, 0.0, 30.0]))], 2.0) == (
+        1.0,
+        0,
+    )
+    assert fusion.depth_scale_from_parallax([], 2.0) == (1.0, 0)

@@ -399,3 +399,33 @@ def test_world_frame_is_arbitrary(kitti_camera):
     la, lb = a.labels_for_frame(4), b.labels_for_frame(4)
     np.testing.assert_allclose([d.location for d in la], [d.location for d in lb], atol=1e-6)
     assert transform_points(invert_transform(T_new_old), np.zeros(3)).shape == (3,)
+
+
+def test_depth_scale_self_calibrates_from_the_poses(kitti_camera):
+    """A detector 8 % too far (and too large: the same image) on this drive: the map measures
+    the factor from the camera's travel and its labels come out at the true scale."""
+
+    def biased(T, cars):
+        return [d.with_(location=tuple(1.08 * np.array(d.location)), dims=tuple(1.08 * DIMS))
+                for d in observe(kitti_camera, T, cars)]  # fmt: skip
+
+    cars = [*STATIC_CARS, (4, np.array([5.0, 1.6, 30.0]), 1.0)]
+    truth = sorted(observe(kitti_camera, ego_pose(10), cars), key=lambda d: d.location[2])
+    for count in (0, 3):
+        m = LandmarkMap(kitti_camera, MapConfig(depth_scale_landmarks=count))
+        for k in range(20):
+            m.add_frame(k, ego_pose(k), biased(ego_pose(k), cars))
+        assert m.depth_scale() == pytest.approx(1.08 if count else 1.0, abs=1e-9)
+        labels = m.labels_for_frame(10)  # sorted by depth
+        assert len(labels) == len(truth)
+        for lab, gt in zip(labels, truth, strict=True):
+            assert lab.extra["depth_scale"] == m.depth_scale()
+            if count:  # the true position and size, so the true box
+                np.testing.assert_allclose(lab.bbox, gt.bbox, atol=1e-3)
+                np.testing.assert_allclose(lab.location, gt.location, rtol=1e-6, atol=1e-6)
+                np.testing.assert_allclose(lab.dims, DIMS, rtol=1e-6)
+            else:  # the detector's scale (smeared by its apparent motion)
+                assert lab.location[2] / gt.location[2] > 1.04
+                np.testing.assert_allclose(lab.dims, 1.08 * DIMS, rtol=1e-6)
+    with pytest.raises(ValueError, match="depth_scale_landmarks"):
+        MapConfig(depth_scale_landmarks=-1)
