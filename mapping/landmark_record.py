@@ -338,34 +338,32 @@ class Landmark:
             )
         return self.derived[key]
 
-    def agreeing_frames(self, config: MapConfig) -> np.ndarray:
-        """Frames (ascending) of the observations the fused position keeps as inliers: their
-        normalised residual is at most ``outlier_threshold``. Cached until refused."""
+    def _agreeing(self, config: MapConfig) -> np.ndarray:
+        """(N,) bool: the observations the fused position keeps as inliers (normalised
+        residual at most ``outlier_threshold``). Cached until refused."""
         c = config
         key = ("agreeing", c.outlier_threshold, _weight_key(c))
         if key not in self.derived:
             _, info_unit, _, _ = self.cached_weights(c)
             r = self.obs[:, OBS["loc"]] - self.location
             residual = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
-            self.derived[key] = np.sort(self.obs[residual <= c.outlier_threshold, OBS["frame"]])
+            self.derived[key] = residual <= c.outlier_threshold
         return self.derived[key]
+
+    def agreeing_frames(self, config: MapConfig) -> np.ndarray:
+        """Frames (ascending) of the observations the fused position keeps as inliers."""
+        return np.sort(self.obs[self._agreeing(config), OBS["frame"]])
 
     def fused_origin(self, config: MapConfig) -> np.ndarray:
         """Where the fused (static) position is seen from: the inlier observations' camera
         centres averaged with the fusion's own information weights, so that rescaling the
-        fused position about it equals fusing rescaled observations. Cached until refused."""
-        c = config
-        key = ("origin", c.outlier_threshold, _weight_key(c))
-        if key not in self.derived:
-            info, info_unit, _, _ = self.cached_weights(c)
-            r = self.obs[:, OBS["loc"]] - self.location
-            keep = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r)) <= c.outlier_threshold
-            if not keep.any():
-                keep[:] = True
-            cams = self.obs[keep, OBS["cam"]]
-            b = np.einsum("nij,nj->i", info[keep], cams)
-            self.derived[key] = np.linalg.solve(info[keep].sum(axis=0), b)
-        return self.derived[key]
+        fused position about it equals fusing rescaled observations."""
+        keep = self._agreeing(config)
+        if not keep.any():
+            keep = np.ones_like(keep)
+        info = self.cached_weights(config)[0][keep]
+        b = np.einsum("nij,nj->i", info, self.obs[keep, OBS["cam"]])
+        return np.linalg.solve(info.sum(axis=0), b)
 
     def nearest_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(location, R) of the observation nearest in time to frame ``index``."""

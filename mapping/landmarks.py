@@ -163,12 +163,10 @@ class MapConfig:
         backed = self.passthrough_backed_score
         if backed is not None and not 0.0 <= backed <= 1.0:
             raise ValueError(f"passthrough_backed_score: expected None or 0..1, got {backed}")
-        views = self.appearance_heading_views
-        if isinstance(views, bool) or not isinstance(views, int) or views < 0:
-            raise ValueError(f"appearance_heading_views: expected an integer ≥ 0, got {views!r}")
-        count = self.depth_scale_landmarks
-        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
-            raise ValueError(f"depth_scale_landmarks: expected an integer ≥ 0, got {count!r}")
+        for name in ("appearance_heading_views", "depth_scale_landmarks"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name}: expected an integer ≥ 0, got {value!r}")
         names = ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor",
                  "depth_scale_travel")  # fmt: skip
         for name in names:
@@ -386,12 +384,13 @@ class LandmarkMap:
             candidates.append((lm, location, R, gap, self._vouched(driven, lm.n_inliers)))
         if not candidates:
             return []
+        dims = np.array([x[0].dims for x in candidates]) / scale  # labels' sizes
         proj = reproj.project_landmarks(
             self.camera,
             T,
             np.array([x[1] for x in candidates]),
             np.array([x[2] for x in candidates]),
-            np.array([x[0].dims for x in candidates]) / scale,
+            dims,
             c.min_depth,
         )
         vis = np.flatnonzero(proj.visible)
@@ -437,7 +436,7 @@ class LandmarkMap:
                     occluded=int(occl[k]),
                     alpha=alpha,
                     bbox=tuple(float(v) for v in boxes[k]),
-                    dims=tuple(float(v) for v in lm.dims / scale),
+                    dims=tuple(float(v) for v in dims[i]),
                     location=tuple(float(v) for v in loc),
                     rotation_y=ry,
                     score=float(conf[k]),

@@ -281,9 +281,10 @@ class KittiObjectDataset(Dataset):
             jitter = np.array(
                 [[zoom, 0.0, (1 - zoom) * cu], [0.0, zoom, (1 - zoom) * cv], [0, 0, 1]]
             )
-            # The image gets flip and zoom in one warp (continuous coordinates: u → W − u).
-            warp = jitter @ np.array([[-1.0, 0.0, spec.input_width], [0, 1, 0], [0, 0, 1]])
-            pixel = (warp if flip else jitter)[:2].copy()
+            warp = jitter
+            if flip:  # flip and zoom in one warp (continuous coordinates: u → W − u)
+                warp = jitter @ np.array([[-1.0, 0.0, spec.input_width], [0, 1, 0], [0, 0, 1]])
+            pixel = warp[:2].copy()
             pixel[:, 2] += 0.5 * (pixel[:, :2].sum(axis=1) - 1.0)  # → OpenCV pixel indices
             fill = (round(spec.pad_value * 255),) * 3
             image = cv2.warpAffine(
