@@ -350,6 +350,10 @@ class Landmark:
             self.derived[key] = residual <= c.outlier_threshold
         return self.derived[key]
 
+    def agreeing_rows(self, config: MapConfig) -> np.ndarray:
+        """(M, N_COLUMNS) the observations the fused position keeps as inliers."""
+        return self.obs[self._agreeing(config)]
+
     def agreeing_frames(self, config: MapConfig) -> np.ndarray:
         """Frames (ascending) of the observations the fused position keeps as inliers."""
         return np.sort(self.obs[self._agreeing(config), OBS["frame"]])

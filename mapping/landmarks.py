@@ -48,6 +48,9 @@ Semantics:
   own reading of the car, and its errors are per car (a parked car seen from similar angles
   is read the same wrong way in most frames), so fusing views does not remove them and
   fine-tuning on them teaches the network its own bias.
+* With ``depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
+  from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
+  corrected distance, with the fused size.
 * The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
   detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
 """
@@ -70,16 +73,23 @@ from mapping.geometry import (
     Camera,
     alpha_from_rotation_y,
     box_to_world,
+    invert_transform,
     iou_2d,
     is_rigid,
     paired_iou,
     transform_points,
 )
 from mapping.landmark_record import N_COLUMNS, OBS, Landmark
+from mapping.triangulation import depth_ratio, triangulate_box_centres
 
 __all__ = ["FrameUpdate", "LandmarkMap", "MapConfig"]
 
 BEHIND_MARGIN = 10.0  # metres behind the camera a landmark's anchor may be and still count
+_BORDER_PX = 2.0  # pixels: a box this close to the image border may be cut by it
+# How much parked cars' depth factors differ beyond their triangulation's σ: the detector
+# misjudges each car its own way (on the synthetic target the MAD of the logs of a drive's
+# factors is 0.06–0.2 while the fits' σ is 0.02–0.05), so precise fits weigh only a little more.
+_RATIO_SPREAD = 0.1
 STATE_FORMAT = "selfsup3d.landmark_map"
 STATE_VERSION = 1
 
@@ -133,10 +143,14 @@ class MapConfig:
     motion_heading_min_ratio: float = 0.3  # ... for objects this much faster than the camera
     appearance_heading_views: int = 0  # inlier views that vouch for a heading read from
     # appearance alone (0: none do; only the direction of travel vouches for a heading)
-    depth_scale_landmarks: int = 0  # static landmarks seen over camera travel that, once this
-    # many, self-calibrate the detector's depth scale from the poses (0: labels keep the
-    # detector's scale; see :meth:`LandmarkMap.depth_scale`)
-    depth_scale_travel: float = 2.0  # metres: RMS camera travel that lets a landmark count
+    depth_scale_landmarks: int = 0  # static landmarks that, once this many measure it,
+    # self-calibrate the detector's depth scale from the poses (0: labels keep the detector's
+    # scale; see :meth:`LandmarkMap.depth_scale`)
+    depth_scale_method: str = "triangulation"  # how a landmark measures it: "triangulation"
+    # (its detected distances vs. its 2D box centres triangulated over the views) or "travel"
+    # (its detected positions regressed on the camera's travel: a pure factor only)
+    depth_scale_sigma: float = 0.075  # triangulation: relative distance σ a landmark may have
+    depth_scale_travel: float = 2.0  # travel: metres of RMS camera travel a landmark needs
     min_depth: float = 1.0  # metres: labels need the box centre this far in front of camera 2
     max_truncated: float = 0.7  # labels truncated more than this are not emitted
     hide_coverage: float = 0.9  # a landmark covered this much by nearer ones is not labelled
@@ -151,6 +165,11 @@ class MapConfig:
         self.classes = tuple(self.classes)
         if self.weighting not in ("score", "sigma"):
             raise ValueError(f"weighting: expected 'score' or 'sigma', got {self.weighting!r}")
+        if self.depth_scale_method not in ("triangulation", "travel"):
+            raise ValueError(
+                "depth_scale_method: expected 'triangulation' or 'travel', got "
+                f"{self.depth_scale_method!r}"
+            )
         if self.moving_policy not in ("track", "drop"):
             raise ValueError(
                 f"moving_policy: expected 'track' or 'drop', got {self.moving_policy!r}"
@@ -168,7 +187,7 @@ class MapConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name}: expected an integer ≥ 0, got {value!r}")
         names = ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor",
-                 "depth_scale_travel")  # fmt: skip
+                 "depth_scale_sigma", "depth_scale_travel")  # fmt: skip
         for name in names:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
@@ -384,7 +403,7 @@ class LandmarkMap:
             candidates.append((lm, location, R, gap, self._vouched(driven, lm.n_inliers)))
         if not candidates:
             return []
-        dims = np.array([x[0].dims for x in candidates]) / scale  # labels' sizes
+        dims = np.array([x[0].dims for x in candidates])
         proj = reproj.project_landmarks(
             self.camera,
             T,
@@ -460,30 +479,70 @@ class LandmarkMap:
     def depth_scale(self) -> float:
         """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off).
 
-        A detector whose depths are off by a common factor on this domain (other cars, another
-        camera) puts static cars too far or too near by that factor; the camera's travel,
-        which the poses give in metres, shows it (:func:`mapping.fusion.
-        depth_scale_from_parallax` over the static landmarks seen over at least
-        ``depth_scale_travel`` of travel). Labels divide their distance from the camera and
-        their size by it — the image evidence stays as detected (same 2D projection), the
-        metric scale comes from the poses. 1.0 while fewer than ``depth_scale_landmarks``
-        landmarks qualify; clipped to [0.5, 2].
+        A detector can misjudge distance by a factor that every frame of a drive shares (haze
+        or blur that make cars look smaller; another camera): its static cars then sit too far
+        or too near by that factor. Each static landmark with enough inlier views measures it
+        (``depth_scale_method``): "triangulation" compares its detected distances with its 2D
+        box centres triangulated over the views (:mod:`mapping.triangulation`; a landmark
+        counts where that distance is known to ``depth_scale_sigma``), "travel" regresses its
+        detections on the camera's travel (:func:`mapping.fusion.depth_scale_from_parallax`,
+        over at least ``depth_scale_travel``; blind to an offset). The scale is the median of
+        the landmarks' factors (triangulation: weighted by their precision), or 1.0 while fewer
+        than ``depth_scale_landmarks`` (> 0) landmarks measure it; clipped to [0.5, 2].
+
+        Labels divide their distance from the camera by it and keep their size, so their 2D
+        box is that of the car at the corrected distance (a detector that sees a car too far
+        sees it too small).
         """
         c = self.config
         if c.depth_scale_landmarks <= 0:
             return 1.0
         if self._scale[0] != self.revision:
-            tracks = [
-                (lm.obs[:, OBS["cam"]], lm.obs[:, OBS["loc"]])
-                for lm in self._landmarks.values()
+            static = [
+                lm for lm in self._landmarks.values()
                 if lm.status == "static" and lm.n_inliers >= c.min_observations
-            ]
-            s, n = fusion.depth_scale_from_parallax(tracks, c.depth_scale_travel)
+            ]  # fmt: skip
+            if c.depth_scale_method == "travel":
+                tracks = [(lm.obs[:, OBS["cam"]], lm.obs[:, OBS["loc"]]) for lm in static]
+                s, n = fusion.depth_scale_from_parallax(tracks, c.depth_scale_travel)
+            else:
+                ratios = [r for r in map(self._triangulated_ratio, static)
+                          if r is not None and r[1] <= c.depth_scale_sigma]  # fmt: skip
+                n = len(ratios)
+                s = 1.0
+                if n:
+                    log_k, sigma = np.array(ratios).T
+                    weights = 1.0 / (sigma**2 + _RATIO_SPREAD**2)
+                    s = math.exp(fusion.weighted_median(log_k, weights))
             self._scale = (
                 self.revision,
                 float(np.clip(s, 0.5, 2.0)) if n >= c.depth_scale_landmarks else 1.0,
             )
         return self._scale[1]
+
+    def _triangulated_ratio(self, lm: Landmark) -> tuple[float, float] | None:
+        """(log detected / triangulated distance, its relative σ) of a static landmark, from
+        its inlier views whose boxes the image border does not cut; None where fewer than
+        three or the fit fails. Cached on the landmark until its observations change."""
+        key = ("depth_ratio", self.config.outlier_threshold)
+        if key not in lm.derived:
+            rows = lm.agreeing_rows(self.config)
+            box = rows[:, OBS["bbox"]]
+            m, W, H = _BORDER_PX, self.camera.width - 1.0, self.camera.height - 1.0
+            inside = np.all(np.isfinite(box), axis=1) & (box[:, 0] > m) & (box[:, 1] > m)
+            rows = rows[inside & (box[:, 2] < W - m) & (box[:, 3] < H - m)]
+            result = None
+            if len(rows) >= 3:
+                T_cam_world = np.stack(
+                    [invert_transform(self._frames[int(f)]["T"]) for f in rows[:, OBS["frame"]]]
+                )
+                fit = triangulate_box_centres(
+                    self.camera, T_cam_world, rows[:, OBS["bbox"]], lm.R, lm.dims, lm.location
+                )
+                if fit is not None:
+                    result = depth_ratio(rows[:, OBS["cam"]], rows[:, OBS["loc"]], fit)
+            lm.derived[key] = result
+        return lm.derived[key]
 
     def _vouched(self, driven: bool, views: int) -> bool:
         """Whether a label's heading is vouched for: set by the direction of travel, or read

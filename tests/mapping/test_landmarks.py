@@ -401,31 +401,45 @@ def test_world_frame_is_arbitrary(kitti_camera):
     assert transform_points(invert_transform(T_new_old), np.zeros(3)).shape == (3,)
 
 
-def test_depth_scale_self_calibrates_from_the_poses(kitti_camera):
-    """A detector 8 % too far (and too large: the same image) on this drive: the map measures
-    the factor from the camera's travel and its labels come out at the true scale."""
+@pytest.mark.parametrize("method", ["triangulation", "travel"])
+def test_depth_scale_self_calibrates_from_the_poses(kitti_camera, method):
+    """A detector that sees every car of this drive 8 % too far (so too small: a smaller box
+    of the right size of car): the map measures the factor from the poses, and its labels come
+    out at the true distance, with the true box."""
 
     def biased(T, cars):
-        return [d.with_(location=tuple(1.08 * np.array(d.location)), dims=tuple(1.08 * DIMS))
-                for d in observe(kitti_camera, T, cars)]  # fmt: skip
+        dets = []
+        for d in observe(kitti_camera, T, cars):
+            loc = 1.08 * np.array(d.location)
+            box, _ = project_boxes(kitti_camera, box_corners(DIMS, loc, d.rotation_y)[None])
+            dets.append(d.with_(location=tuple(loc), bbox=tuple(box[0])))
+        return dets
 
     cars = [*STATIC_CARS, (4, np.array([5.0, 1.6, 30.0]), 1.0)]
     truth = sorted(observe(kitti_camera, ego_pose(10), cars), key=lambda d: d.location[2])
+    # The travel regression is exact; the triangulation fits box centres, which a farther box
+    # of the same car moves by a fraction of a pixel.
+    tol, px = {"travel": (1e-9, 1e-3), "triangulation": (5e-3, 1.0)}[method]
     for count in (0, 3):
-        m = LandmarkMap(kitti_camera, MapConfig(depth_scale_landmarks=count))
+        config = MapConfig(depth_scale_landmarks=count, depth_scale_method=method)
+        m = LandmarkMap(kitti_camera, config)
         for k in range(20):
             m.add_frame(k, ego_pose(k), biased(ego_pose(k), cars))
-        assert m.depth_scale() == pytest.approx(1.08 if count else 1.0, abs=1e-9)
+        assert m.depth_scale() == pytest.approx(1.08 if count else 1.0, abs=tol)
         labels = m.labels_for_frame(10)  # sorted by depth
         assert len(labels) == len(truth)
         for lab, gt in zip(labels, truth, strict=True):
             assert lab.extra["depth_scale"] == m.depth_scale()
-            if count:  # the true position and size, so the true box
-                np.testing.assert_allclose(lab.bbox, gt.bbox, atol=1e-3)
-                np.testing.assert_allclose(lab.location, gt.location, rtol=1e-6, atol=1e-6)
-                np.testing.assert_allclose(lab.dims, DIMS, rtol=1e-6)
-            else:  # the detector's scale (smeared by its apparent motion)
+            np.testing.assert_allclose(lab.dims, DIMS, rtol=1e-6)
+            if count:  # the true position, so the true box
+                np.testing.assert_allclose(lab.location, gt.location, rtol=tol, atol=1e-6)
+                np.testing.assert_allclose(lab.bbox, gt.bbox, rtol=0, atol=px)
+            else:  # the detector's distance (smeared by its apparent motion), a smaller box
                 assert lab.location[2] / gt.location[2] > 1.04
-                np.testing.assert_allclose(lab.dims, 1.08 * DIMS, rtol=1e-6)
+                assert lab.bbox[3] - lab.bbox[1] < 0.97 * (gt.bbox[3] - gt.bbox[1])
     with pytest.raises(ValueError, match="depth_scale_landmarks"):
         MapConfig(depth_scale_landmarks=-1)
+    with pytest.raises(ValueError, match="depth_scale_method"):
+        MapConfig(depth_scale_method="focal")
+    with pytest.raises(ValueError, match="depth_scale_sigma"):
+        MapConfig(depth_scale_sigma=0.0)
