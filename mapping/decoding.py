@@ -433,9 +433,9 @@ def decode_grid(raw: np.ndarray, spec: ModelSpec) -> dict[str, np.ndarray]:
     }
 
 
-# Depth-aware NMS (see nms()): on held-out synthetic source frames (shipped model) it raised
-# AP from 0.786 to 0.820 at precision 0.950 (plain 2D NMS: 0.962) — parked cars in a row
-# overlap in 2D far beyond 0.5 IoU.
+# Depth-aware NMS (see nms()): on 300 held-out synthetic source frames (shipped model,
+# `selfsup3d eval --nms-depth-rel 0` vs the default) it raises AP from 0.889 to 0.900 at
+# precision 0.955 (plain 2D NMS: 0.976) — parked cars in a row overlap in 2D beyond 0.5 IoU.
 NMS_DEPTH_REL = 0.2
 
 
