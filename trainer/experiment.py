@@ -99,11 +99,15 @@ class ExperimentConfig:
 # rejects observations beyond 2σ instead of 3σ, is hidden when nearer ones cover 60 % of it,
 # and, while younger, also labels its own detections scoring ≥ 0.7 once two observations agree
 # (split 1's moving cars often stay young: without it the map labelled fewer cars than naive).
+# The source model reads the target's cars 4–16 % too far per sequence (haze and grain make
+# them look smaller); the map measures that factor from three or more triangulated parked cars
+# and takes it out of its labels (label AbsRel 0.075 → 0.060 and 0.088 → 0.058).
 SYNTHETIC_MAP_OPTIONS = {
     "min_observations": 3,
     "outlier_threshold": 2.0,
     "hide_coverage": 0.6,
     "passthrough_backed_score": 0.7,
+    "depth_scale_landmarks": 3,
 }
 
 PRESETS: dict[str, dict] = {
