@@ -427,6 +427,10 @@ def test_depth_scale_self_calibrates_from_the_poses(kitti_camera, method):
             m.add_frame(k, ego_pose(k), biased(ego_pose(k), cars))
         assert m.depth_scale() == pytest.approx(1.08 if count else 1.0, abs=tol)
         labels = m.labels_for_frame(10)  # sorted by depth
+        # The scale is a function of the map's state: a reloaded map labels alike.
+        again = LandmarkMap.from_state(json.loads(json.dumps(m.to_state())))
+        assert again.depth_scale() == m.depth_scale()
+        assert [d.location for d in again.labels_for_frame(10)] == [d.location for d in labels]
         assert len(labels) == len(truth)
         for lab, gt in zip(labels, truth, strict=True):
             assert lab.extra["depth_scale"] == m.depth_scale()
