@@ -403,13 +403,12 @@ class LandmarkMap:
             candidates.append((lm, location, R, gap, self._vouched(driven, lm.n_inliers)))
         if not candidates:
             return []
-        dims = np.array([x[0].dims for x in candidates])
         proj = reproj.project_landmarks(
             self.camera,
             T,
             np.array([x[1] for x in candidates]),
             np.array([x[2] for x in candidates]),
-            dims,
+            np.array([x[0].dims for x in candidates]),
             c.min_depth,
         )
         vis = np.flatnonzero(proj.visible)
@@ -455,7 +454,7 @@ class LandmarkMap:
                     occluded=int(occl[k]),
                     alpha=alpha,
                     bbox=tuple(float(v) for v in boxes[k]),
-                    dims=tuple(float(v) for v in dims[i]),
+                    dims=tuple(float(v) for v in lm.dims),
                     location=tuple(float(v) for v in loc),
                     rotation_y=ry,
                     score=float(conf[k]),

@@ -19,16 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from mapping.geometry import Camera
+from mapping.geometry import Camera, box_corners, project_points
 
 __all__ = ["BoxTriangulation", "depth_ratio", "triangulate_box_centres"]
 
-# Corners of a unit box in the object frame (x forwards, y down, z left), bottom face first,
-# scaled by (l, h, w): the same layout as mapping.geometry.box_corners.
-_UNIT_CORNERS = np.array(
-    [[1, 0, 1], [1, 0, -1], [-1, 0, -1], [-1, 0, 1], [1, -2, 1], [1, -2, -1], [-1, -2, -1],
-     [-1, -2, 1]], dtype=np.float64,
-) * 0.5  # fmt: skip
 _RESIDUAL_SCALE = 0.05  # box heights: residuals beyond this count as outliers (soft L1)
 _NOISE_FLOOR = 0.01  # box heights: smallest noise level the covariance is scaled by
 _CHI2_1_MEDIAN = 0.4549  # median of a χ²(1) variable: median squared residual → variance
@@ -54,9 +48,8 @@ def _centres(P: np.ndarray, T_cam_world: np.ndarray, corners_world: np.ndarray) 
     behind a camera give NaN, which the fit treats as a large residual)."""
     corners_cam = np.einsum("nij,kj->nki", T_cam_world[:, :3, :3], corners_world)
     corners_cam += T_cam_world[:, None, :3, 3]
-    uvw = corners_cam @ P[:, :3].T + P[:, 3]  # (N, 8, 3)
-    w = uvw[..., 2:]
-    uv = np.where(w > 1e-6, uvw[..., :2] / np.where(w > 1e-6, w, 1.0), np.nan)
+    uv, w = project_points(P, corners_cam)  # (N, 8, 2), (N, 8)
+    uv[w <= 1e-6] = np.nan
     return 0.5 * (uv.min(axis=1) + uv.max(axis=1))
 
 
@@ -88,24 +81,16 @@ def triangulate_box_centres(
     """
     T_cam_world = np.asarray(T_cam_world, dtype=np.float64)
     boxes = np.asarray(boxes, dtype=np.float64)
-    if (
-        T_cam_world.ndim != 3
-        or T_cam_world.shape[1:] != (4, 4)
-        or boxes.shape
-        != (
-            len(T_cam_world),
-            4,
-        )
-    ):
+    if boxes.ndim != 2 or boxes.shape[1] != 4 or T_cam_world.shape != (len(boxes), 4, 4):
         raise ValueError(
             f"T_cam_world, boxes: expected (N, 4, 4) and (N, 4), got {T_cam_world.shape} "
             f"and {boxes.shape}"
         )
     if len(boxes) < 2:
         return None
-    h, w, length = np.asarray(dims, dtype=np.float64)
-    corners_obj = _UNIT_CORNERS * np.array([length, h, w])
-    corners_rel = corners_obj @ np.asarray(R_world_obj, dtype=np.float64).T  # (8, 3) world
+    corners_obj = box_corners(np.asarray(dims, dtype=np.float64), np.zeros(3), 0.0)  # (8, 3)
+    # The corners in the world frame, relative to the bottom-face centre being fitted.
+    corners_rel = corners_obj @ np.asarray(R_world_obj, dtype=np.float64).T
     observed = 0.5 * (boxes[:, :2] + boxes[:, 2:])
     scale = np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)[:, None]
 

@@ -99,9 +99,9 @@ class ExperimentConfig:
 # rejects observations beyond 2σ instead of 3σ, is hidden when nearer ones cover 60 % of it,
 # and, while younger, also labels its own detections scoring ≥ 0.7 once two observations agree
 # (split 1's moving cars often stay young: without it the map labelled fewer cars than naive).
-# The source model reads the target's cars 4–16 % too far per sequence (haze and grain make
-# them look smaller); the map measures that factor from three or more triangulated parked cars
-# and takes it out of its labels (label AbsRel 0.075 → 0.060 and 0.088 → 0.058).
+# The source model reads the target's cars 2–16 % too far per sequence (mostly the haze: they
+# look smaller); the map measures that factor from three or more triangulated parked cars and
+# takes it out of its labels (label AbsRel 0.075 → 0.060 and 0.088 → 0.060).
 SYNTHETIC_MAP_OPTIONS = {
     "min_observations": 3,
     "outlier_threshold": 2.0,

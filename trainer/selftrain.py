@@ -238,17 +238,14 @@ def without_headings(labels: dict[int, list[Detection]]) -> dict[int, list[Detec
 def with_estimated_headings(labels: dict[int, list[Detection]]) -> dict[int, list[Detection]]:
     """The same labels with every unknown ``alpha`` replaced by the one its ``rotation_y``
     implies: the heading estimate a label carries whether or not it vouches for it."""
-    return {
-        k: [
-            d
-            if heading_known(d.alpha)
-            else d.with_(
-                alpha=float(alpha_from_rotation_y(d.rotation_y, d.location[0], d.location[2]))
-            )
-            for d in v
-        ]
-        for k, v in labels.items()
-    }
+
+    def estimated(d: Detection) -> Detection:
+        if heading_known(d.alpha):
+            return d
+        x, _, z = d.location
+        return d.with_(alpha=float(alpha_from_rotation_y(d.rotation_y, x, z)))
+
+    return {k: [estimated(d) for d in v] for k, v in labels.items()}
 
 
 def label_quality(

@@ -12,6 +12,7 @@ from mapping.geometry import (
     make_transform,
     project_boxes,
     rot_y,
+    transform_points,
 )
 from mapping.triangulation import depth_ratio, triangulate_box_centres
 
@@ -52,7 +53,7 @@ def test_depth_ratio_measures_a_detector_that_puts_the_car_too_far(kitti_camera)
     poses = drive()
     T_cam_world, boxes = observe(kitti_camera, poses, shrink=1 / 1.08)
     fit = triangulate_box_centres(kitti_camera, T_cam_world, boxes, R_CAR, DIMS, CAR)
-    cams = np.array([T[:3, :3] @ kitti_camera.center + T[:3, 3] for T in poses])
+    cams = np.array([transform_points(T, kitti_camera.center) for T in poses])
     detected = cams + 1.08 * (CAR - cams)
     log_k, sigma = depth_ratio(cams, detected, fit)
     assert log_k == pytest.approx(np.log(1.08), abs=1e-6)
@@ -61,7 +62,7 @@ def test_depth_ratio_measures_a_detector_that_puts_the_car_too_far(kitti_camera)
 
 def test_the_reported_sigma_matches_the_scatter_of_noisy_fits(kitti_camera, rng):
     poses = drive()
-    cams = np.array([T[:3, :3] @ kitti_camera.center + T[:3, 3] for T in poses])
+    cams = np.array([transform_points(T, kitti_camera.center) for T in poses])
     errors, sigmas = [], []
     for _ in range(60):
         T_cam_world, boxes = observe(kitti_camera, poses, noise_px=1.0, rng=rng)
