@@ -6,16 +6,25 @@ start-up so a misconfigured service never starts half-working.
 
 from __future__ import annotations
 
+import os
 from functools import cached_property
 from pathlib import Path
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["DEFAULT_MODEL_PATH", "Settings", "parse_api_keys"]
+__all__ = ["DEFAULT_MODEL_PATH", "Settings", "parse_api_keys", "usable_cpus"]
 
 # The shipped default model (written by ``selfsup3d export``); may be absent in a fresh checkout.
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "model.onnx"
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def parse_api_keys(text: str) -> dict[str, str]:
@@ -69,6 +78,14 @@ class Settings(BaseSettings):
     fsync: bool = True
     # SQLite busy timeout: how long a writer waits for another writer's lock, seconds.
     db_timeout_s: float = Field(default=30.0, gt=0)
+    # Admission control of heavy requests (frame POST/PUT, previews, maps, datasets), per
+    # process: at most max_inflight run at once, at most max_queue wait for a slot; more are
+    # refused at once with 503 + Retry-After. Defaults: 2 and 4 per usable CPU.
+    max_inflight: int = Field(default_factory=lambda: 2 * usable_cpus(), ge=1, le=1024)
+    max_queue: int = Field(default_factory=lambda: 4 * usable_cpus(), ge=0, le=100000)
+    # A request that waited longer than this for an admission slot gets a 503 instead of
+    # doing stale work, seconds.
+    queue_timeout_s: float = Field(default=5.0, gt=0)
     # Bind address and port of `selfsup3d serve`.
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)

@@ -60,6 +60,22 @@ class Metrics:
             "Frame commits retried because another worker updated the session first.",
             registry=r,
         )
+        self.dropped = Counter(
+            "selfsup3d_requests_dropped_total",
+            "Heavy requests not run, by reason: queue_full (shed at once, 503), queue_timeout "
+            "(waited too long for a slot, 503), client_gone (the client left before the work "
+            "started; nothing was committed).",
+            ["reason"],
+            registry=r,
+        )
+        self.admission_inflight = Gauge(
+            "selfsup3d_admission_inflight", "Heavy requests holding an admission slot.", registry=r
+        )
+        self.admission_queued = Gauge(
+            "selfsup3d_admission_queued",
+            "Heavy requests waiting for an admission slot.",
+            registry=r,
+        )
         self.jobs = Gauge(
             "selfsup3d_background_jobs", "Background jobs queued or running.", registry=r
         )

@@ -73,13 +73,22 @@ Tenant = Annotated[str, Depends(get_tenant)]
 ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorOut, "description": why}
     for code, why in {
+        400: "Malformed request: the body cannot be parsed (JSON, multipart, a part over "
+        "1 MiB, JSON nested too deeply).",
         401: "Missing or invalid API key.",
         404: "Unknown (or another tenant's) session, frame or model.",
         409: "Conflicts with the current state.",
         413: "Body larger than the configured limit.",
         422: "Invalid input; the error names the field.",
-        503: "Not ready (e.g. no model).",
+        503: "Not ready (e.g. no model), or overloaded: too many requests running and "
+        "waiting (header Retry-After: seconds to wait before retrying).",
     }.items()
+}
+ERRORS[503]["headers"] = {
+    "Retry-After": {
+        "description": "When overloaded: seconds to wait before retrying.",
+        "schema": {"type": "integer"},
+    }
 }
 
 

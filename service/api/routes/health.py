@@ -1,35 +1,34 @@
-"""Health (no key), readiness (no key) and Prometheus metrics (any valid key)."""
+"""Health (no key), readiness (no key) and Prometheus metrics (any valid key).
+
+``/healthz`` and ``/readyz`` are ``async``, take no dependency and touch neither the thread
+pool nor a lock that other requests hold, so they answer under any load: readiness is the
+state cached by :class:`service.readiness.ReadinessWatch` (refreshed in its own thread).
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 
 from service.api.deps import ERRORS, Svc, Tenant
-from service.errors import ServiceError
-from service.models import SHARED_TENANT
 from service.schemas import Health, Readiness
 
 router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", response_model=Health)
-def healthz() -> Health:
-    """The process is up."""
+async def healthz() -> Health:
+    """The process is up (answered on the event loop, whatever the load)."""
     return Health(status="ok")
 
 
 @router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}})
-def readyz(svc: Svc, response: Response) -> Readiness:
-    """Ready when the store answers and the default model is loaded (503 otherwise)."""
-    try:
-        version = svc.registry.active_version(SHARED_TENANT)
-        if version is None:
-            raise ServiceError("no model registered")
-        svc.registry.get(SHARED_TENANT, version)
-    except ServiceError as exc:
+async def readyz(request: Request, response: Response) -> Readiness:
+    """Ready when the store answers and the default model is loaded (503 otherwise); the
+    state of the last check, at most about a second old."""
+    state = request.app.state.readiness.state()
+    if not state.ready:
         response.status_code = 503
-        return Readiness(ready=False, model_version=None, reason=exc.message)
-    return Readiness(ready=True, model_version=version, reason=None)
+    return Readiness(ready=state.ready, model_version=state.model_version, reason=state.reason)
 
 
 @router.get(
