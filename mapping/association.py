@@ -90,9 +90,12 @@ class SpatialHash:
         Sorted, so that the result does not depend on the order of earlier inserts: a map
         rebuilt from its stored state associates exactly like the one that was stored.
         """
-        lo = np.floor((np.asarray(center) - radius) / self.cell_size).astype(int)
-        hi = np.floor((np.asarray(center) + radius) / self.cell_size).astype(int)
-        n_cells = int(np.prod(hi - lo + 1))
+        lo = [math.floor(v) for v in (np.asarray(center) - radius) / self.cell_size]
+        hi = [math.floor(v) for v in (np.asarray(center) + radius) / self.cell_size]
+        # Python integers: the count of cells in the ball's box never overflows, and past
+        # the number of occupied cells the occupied ones are scanned instead, so a query
+        # costs at most the map's size whatever the cell size.
+        n_cells = math.prod(h - lo_ + 1 for lo_, h in zip(lo, hi, strict=True))
         found: list[int] = []
         if n_cells > len(self._cells):
             for (i, j, k), items in self._cells.items():

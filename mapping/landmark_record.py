@@ -16,7 +16,7 @@ import numpy as np
 from mapping import fusion
 
 if TYPE_CHECKING:
-    from mapping.landmarks import MapConfig
+    from mapping.map_config import MapConfig
 
 __all__ = ["OBS", "Landmark", "decode_array", "encode_array"]
 

@@ -61,7 +61,7 @@ import bisect
 import hashlib
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -80,6 +80,7 @@ from mapping.geometry import (
     transform_points,
 )
 from mapping.landmark_record import N_COLUMNS, OBS, Landmark
+from mapping.map_config import MapConfig
 from mapping.triangulation import depth_ratio, triangulate_box_centres
 
 __all__ = ["FrameUpdate", "LandmarkMap", "MapConfig"]
@@ -92,118 +93,6 @@ _BORDER_PX = 2.0  # pixels: a box this close to the image border may be cut by i
 _RATIO_SPREAD = 0.1
 STATE_FORMAT = "selfsup3d.landmark_map"
 STATE_VERSION = 1
-
-
-@dataclass
-class MapConfig:
-    """Settings of the landmark map (JSON round-trip via :meth:`as_dict` / :meth:`from_dict`)."""
-
-    score_threshold: float = 0.3  # detections scoring below are ignored by the map
-    frame_window: int = 15  # static: labelled between agreeing observations this close each side
-    bridge_frames: int = 10  # ... that leave at most this many unobserved frames between them
-    hole_probability: float = 0.01  # ... and whose misses in a row are at least this probable
-    extrapolate_frames: int = 3  # ... or this close to one, with none on the other side
-    static_drift_abs: float = 0.5  # metres: the motion still compatible with the observations
-    static_drift_rel: float = 0.03  # (|v| + 2σ_v) × gap may not exceed abs + rel × depth
-    weighting: str = "score"  # "score" or "sigma": fusion weights (sigma falls back to score)
-    classes: tuple[str, ...] = ("Car",)  # detection types the map takes in
-    min_observations: int = 5  # inlier observations a landmark needs before it emits labels
-    confirm_score: float = 0.7  # ... and one of them scoring at least this (confirmation)
-    passthrough_score: float = 0.8  # before that, detections this confident label their frame
-    passthrough_backed_score: float | None = None  # ... or this confident, with ≥ 2 inliers
-    max_range: float = 100.0  # metres: landmarks further from the camera take no part
-    hash_cell: float = 25.0  # metres: cell size of the spatial hash
-    gate_along_abs: float = 2.0  # metres: 3D gate along the viewing ray at depth 0
-    gate_along_rel: float = 0.25  # growth of that gate per metre of depth
-    gate_perp_abs: float = 0.8  # metres: 3D gate across the ray at depth 0
-    gate_perp_rel: float = 0.02  # growth of that gate per metre of depth
-    iou_weight: float = 1.0  # association cost weight of (1 − IoU)
-    distance_weight: float = 1.0  # association cost weight of the normalised 3D distance
-    descriptor_weight: float = 0.5  # association cost weight of (1 − ORB similarity)
-    iou_min: float = 0.1  # pairs whose landmark is visible need at least this IoU
-    iou_rescue: float = 0.5  # IoU that admits a pair out to twice the 3D gate
-    descriptor_rescue: float = 0.3  # ORB similarity that admits a pair out to twice the gate
-    max_cost: float = 1.3  # assigned pairs costing more start a new landmark instead
-    depth_sigma_abs: float = 0.3  # metres: assumed depth noise at depth 0 (score weighting)
-    depth_sigma_rel: float = 0.08  # assumed depth noise per metre of depth
-    perp_sigma_abs: float = 0.2  # metres: assumed cross-ray position noise at depth 0
-    perp_sigma_rel: float = 0.01  # assumed cross-ray noise per metre of depth
-    sigma_floor: float = 0.05  # metres / radians: smallest σ taken from a detection
-    outlier_threshold: float = 3.0  # normalised residual beyond which an observation is rejected
-    axis_tolerance_deg: float = 45.0  # heading further off the consensus axis is an outlier
-    min_obs_motion: int = 4  # observations before the motion test runs
-    motion_min_displacement: float = 1.5  # metres of apparent travel a moving object needs
-    motion_scale_tolerance: float = 0.15  # depth scale error the static model may explain
-    motion_z: float = 3.0  # significance (σ) of the apparent motion
-    moving_policy: str = "track"  # "track": label moving objects where observed; "drop": never
-    moving_window: int = 5  # observed frames either side used for a moving object's local fit
-    moving_max_gap: int = 1  # moving objects are labelled only this close to an observation
-    motion_heading: bool = True  # a moving object's heading is its direction of travel ...
-    motion_heading_sigma_deg: float = 10.0  # ... where the track gives it this precisely
-    motion_heading_min_ratio: float = 0.3  # ... for objects this much faster than the camera
-    appearance_heading_views: int = 0  # inlier views that vouch for a heading read from
-    # appearance alone (0: none do; only the direction of travel vouches for a heading)
-    depth_scale_landmarks: int = 0  # static landmarks that, once this many measure it,
-    # self-calibrate the detector's depth scale from the poses (0: labels keep the detector's
-    # scale; see :meth:`LandmarkMap.depth_scale`)
-    depth_scale_method: str = "triangulation"  # how a landmark measures it: "triangulation"
-    # (its detected distances vs. its 2D box centres triangulated over the views) or "travel"
-    # (its detected positions regressed on the camera's travel: a pure factor only)
-    depth_scale_sigma: float = 0.075  # triangulation: relative distance σ a landmark may have
-    depth_scale_travel: float = 2.0  # travel: metres of RMS camera travel a landmark needs
-    min_depth: float = 1.0  # metres: labels need the box centre this far in front of camera 2
-    max_truncated: float = 0.7  # labels truncated more than this are not emitted
-    hide_coverage: float = 0.9  # a landmark covered this much by nearer ones is not labelled
-    observed_iou: float = 0.5  # in an observed frame, a label needs this IoU with what was seen
-    nms_iou: float = 0.7  # labels overlapping more keep only the most confident
-    merge_distance_abs: float = 1.0  # metres: never co-observed landmarks this close are merged
-    merge_distance_rel: float = 0.05  # merge distance growth per metre of observation depth
-    orb_features: int = 32  # ORB keypoints per detection crop
-    max_descriptors: int = 64  # ORB descriptors a landmark keeps (most recent)
-
-    def __post_init__(self) -> None:
-        self.classes = tuple(self.classes)
-        if self.weighting not in ("score", "sigma"):
-            raise ValueError(f"weighting: expected 'score' or 'sigma', got {self.weighting!r}")
-        if self.depth_scale_method not in ("triangulation", "travel"):
-            raise ValueError(
-                "depth_scale_method: expected 'triangulation' or 'travel', got "
-                f"{self.depth_scale_method!r}"
-            )
-        if self.moving_policy not in ("track", "drop"):
-            raise ValueError(
-                f"moving_policy: expected 'track' or 'drop', got {self.moving_policy!r}"
-            )
-        names = ("frame_window", "bridge_frames", "min_observations", "min_obs_motion",
-                 "moving_window")  # fmt: skip
-        for name in names:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: expected ≥ 1, got {getattr(self, name)}")
-        backed = self.passthrough_backed_score
-        if backed is not None and not 0.0 <= backed <= 1.0:
-            raise ValueError(f"passthrough_backed_score: expected None or 0..1, got {backed}")
-        for name in ("appearance_heading_views", "depth_scale_landmarks"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name}: expected an integer ≥ 0, got {value!r}")
-        names = ("max_range", "hash_cell", "gate_along_abs", "gate_perp_abs", "sigma_floor",
-                 "depth_scale_sigma", "depth_scale_travel")  # fmt: skip
-        for name in names:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
-
-    def as_dict(self) -> dict:
-        data = asdict(self)
-        data["classes"] = list(self.classes)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: dict) -> MapConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"MapConfig: unknown fields {unknown}")
-        return cls(**data)
 
 
 @dataclass
@@ -793,9 +682,13 @@ class LandmarkMap:
             touched.append(lm.id)
         for lid in touched:
             self._refuse(lid)
+        # Every landmark observed in this frame shares it with the others: none of them can
+        # merge with another (checked by id, so a frame of N co-located detections costs
+        # N hash queries, not N² frame intersections).
+        in_frame = set(touched)
         for lid in touched:
             if lid in self._landmarks:
-                self._try_merge(lid, update)
+                self._try_merge(lid, update, in_frame)
         return update
 
     def _match(self, index, T, dets, rows, cam_world, candidates, descs) -> list[tuple[int, int]]:
@@ -941,20 +834,24 @@ class LandmarkMap:
         self._hash.insert(lid, lm.anchor)
         self._dirty_landmarks.add(lid)
 
-    def _try_merge(self, lid: int, update: FrameUpdate) -> None:
-        """Merges ``lid`` with a never co-observed static landmark at the same place."""
+    def _try_merge(self, lid: int, update: FrameUpdate, in_frame: set[int]) -> None:
+        """Merges ``lid`` with a never co-observed static landmark at the same place.
+
+        ``in_frame``: the landmarks observed in the frame being added (``lid`` among them);
+        they are never merge candidates, and a landmark that absorbs ``lid`` joins them.
+        """
         c = self.config
         lm = self._landmarks[lid]
         if lm.status == "moving":
             return
         radius = c.merge_distance_abs + c.merge_distance_rel * lm.mean_depth
-        for other_id in self._hash.query(lm.anchor, radius):
-            if other_id == lid:
-                continue
-            other = self._landmarks[other_id]
-            if other.status == "moving" or np.linalg.norm(other.location - lm.location) > radius:
-                continue
-            if other.shares_frames(lm):
+        others = [self._landmarks[i] for i in self._hash.query(lm.anchor, radius)]
+        others = [o for o in others if o.id not in in_frame and o.status != "moving"]
+        if not others:
+            return
+        distance = np.linalg.norm(np.array([o.location for o in others]) - lm.location, axis=1)
+        for other, d in zip(others, distance.tolist(), strict=True):
+            if d > radius or other.shares_frames(lm):
                 continue
             if abs(float(other.R[:, 0] @ lm.R[:, 0])) < math.cos(math.radians(45.0)):
                 continue
@@ -975,6 +872,7 @@ class LandmarkMap:
                 f["update"].landmark_ids = [keep.id if x == gone.id else x for x in ids]
                 self._dirty_frames.add(fi)
             update.landmark_ids = [keep.id if x == gone.id else x for x in update.landmark_ids]
+            in_frame.add(keep.id)
             self._refuse(keep.id)
             return
 

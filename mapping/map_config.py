@@ -1,0 +1,314 @@
+"""Settings of the landmark map: :class:`MapConfig`, each field typed, bounded and documented.
+
+Every field is declared with :func:`option`, which records its bounds (or its choices) and
+one line of help next to its default. :meth:`MapConfig.__post_init__` checks every field
+against them — type first (``"1"`` is no number, ``True`` no count, ``"Car"`` no list of
+classes), then the bounds — so a map can never be built from a setting that would make it
+fail or run without end later (a 0.1 mm hash cell, a negative ORB feature count, an
+infinite cost gate). The same table drives the service's typed session options
+(``service.schemas``), so the HTTP contract and the map cannot disagree.
+
+The bounds are generous — they admit every setting that makes sense for a car map — and
+exist to keep each frame's cost bounded, not to tune anything.
+"""
+
+from __future__ import annotations
+
+import math
+import types
+import typing
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from typing import Any
+
+__all__ = ["MapConfig", "OptionSpec", "option", "option_specs"]
+
+
+@dataclass(frozen=True)
+class OptionSpec:
+    """What a :class:`MapConfig` field accepts.
+
+    Attributes:
+        help: one line: what the field does.
+        ge, le: inclusive bounds of a number (None: unbounded on that side).
+        gt: exclusive lower bound of a number (None: none).
+        choices: the accepted strings of a string field.
+        max_items: the most entries of a list field.
+    """
+
+    help: str
+    ge: float | None = None
+    le: float | None = None
+    gt: float | None = None
+    choices: tuple[str, ...] | None = None
+    max_items: int | None = None
+
+
+def option(
+    default: Any,
+    help: str,
+    *,
+    ge: float | None = None,
+    le: float | None = None,
+    gt: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    max_items: int | None = None,
+) -> Any:
+    """A dataclass field with its :class:`OptionSpec` in the field's metadata."""
+    spec = OptionSpec(help, ge, le, gt, choices, max_items)
+    if isinstance(default, tuple):
+        return field(default_factory=lambda: default, metadata={"spec": spec})
+    return field(default=default, metadata={"spec": spec})
+
+
+@dataclass
+class MapConfig:
+    """Settings of the landmark map (JSON round-trip via :meth:`as_dict` / :meth:`from_dict`).
+
+    Raises:
+        ValueError: naming the field, for a value of the wrong type or out of its bounds.
+    """
+
+    score_threshold: float = option(
+        0.3, "detections scoring below are ignored by the map", ge=0.0, le=1.0
+    )
+    frame_window: int = option(
+        15, "static: labelled between agreeing observations this close each side", ge=1, le=10**5
+    )
+    bridge_frames: int = option(
+        10, "... that leave at most this many unobserved frames between them", ge=1, le=10**5
+    )
+    hole_probability: float = option(
+        0.01, "... and whose misses in a row are at least this probable", ge=0.0, le=1.0
+    )
+    extrapolate_frames: int = option(
+        3, "... or this close to one, with none on the other side", ge=0, le=10**5
+    )
+    static_drift_abs: float = option(
+        0.5, "metres: the motion still compatible with the observations", ge=0.0, le=100.0
+    )
+    static_drift_rel: float = option(
+        0.03, "(|v| + 2σ_v) × gap may not exceed abs + rel × depth", ge=0.0, le=1.0
+    )
+    weighting: str = option(
+        "score", "fusion weights: 'score' or 'sigma' (sigma falls back to score)",
+        choices=("score", "sigma"),
+    )  # fmt: skip
+    classes: tuple[str, ...] = option(
+        ("Car",), "detection types the map takes in (a list of names)", max_items=64
+    )
+    min_observations: int = option(
+        5, "inlier observations a landmark needs before it emits labels", ge=1, le=1000
+    )
+    confirm_score: float = option(
+        0.7, "... and one of them scoring at least this (confirmation)", ge=0.0, le=1.0
+    )
+    passthrough_score: float = option(
+        0.8, "before that, detections this confident label their frame (> 1: none do)",
+        ge=0.0, le=2.0,
+    )  # fmt: skip
+    passthrough_backed_score: float | None = option(
+        None, "... or this confident, with ≥ 2 inliers (null: off)", ge=0.0, le=1.0
+    )
+    max_range: float = option(
+        100.0, "metres: landmarks further from the camera take no part", gt=0.0, le=1000.0
+    )
+    hash_cell: float = option(
+        25.0, "metres: cell size of the spatial hash of landmark positions", ge=1.0, le=1000.0
+    )
+    gate_along_abs: float = option(
+        2.0, "metres: 3D gate along the viewing ray at depth 0", gt=0.0, le=100.0
+    )
+    gate_along_rel: float = option(0.25, "growth of that gate per metre of depth", ge=0.0, le=10.0)
+    gate_perp_abs: float = option(
+        0.8, "metres: 3D gate across the ray at depth 0", gt=0.0, le=100.0
+    )
+    gate_perp_rel: float = option(0.02, "growth of that gate per metre of depth", ge=0.0, le=10.0)
+    iou_weight: float = option(1.0, "association cost weight of (1 − IoU)", ge=0.0, le=100.0)
+    distance_weight: float = option(
+        1.0, "association cost weight of the normalised 3D distance", ge=0.0, le=100.0
+    )
+    descriptor_weight: float = option(
+        0.5, "association cost weight of (1 − ORB similarity)", ge=0.0, le=100.0
+    )
+    iou_min: float = option(
+        0.1, "pairs whose landmark is visible need at least this IoU", ge=0.0, le=1.0
+    )
+    iou_rescue: float = option(
+        0.5, "IoU that admits a pair out to twice the 3D gate", ge=0.0, le=1.0
+    )
+    descriptor_rescue: float = option(
+        0.3, "ORB similarity that admits a pair out to twice the gate", ge=0.0, le=1.0
+    )
+    max_cost: float = option(
+        1.3,
+        "assigned pairs costing more start a new landmark instead (< 0: no association)",
+        ge=-1.0,
+        le=1000.0,
+    )
+    depth_sigma_abs: float = option(
+        0.3, "metres: assumed depth noise at depth 0 (score weighting)", gt=0.0, le=100.0
+    )
+    depth_sigma_rel: float = option(0.08, "assumed depth noise per metre of depth", ge=0.0, le=10.0)
+    perp_sigma_abs: float = option(
+        0.2, "metres: assumed cross-ray position noise at depth 0", gt=0.0, le=100.0
+    )
+    perp_sigma_rel: float = option(
+        0.01, "assumed cross-ray noise per metre of depth", ge=0.0, le=10.0
+    )
+    sigma_floor: float = option(
+        0.05, "metres / radians: smallest σ taken from a detection", gt=0.0, le=10.0
+    )
+    outlier_threshold: float = option(
+        3.0, "normalised residual beyond which an observation is rejected", gt=0.0, le=1000.0
+    )
+    axis_tolerance_deg: float = option(
+        45.0, "heading further off the consensus axis is an outlier", ge=0.0, le=180.0
+    )
+    min_obs_motion: int = option(4, "observations before the motion test runs", ge=1, le=1000)
+    motion_min_displacement: float = option(
+        1.5, "metres of apparent travel a moving object needs", ge=0.0, le=1000.0
+    )
+    motion_scale_tolerance: float = option(
+        0.15, "depth scale error the static model may explain", ge=0.0, le=1.0
+    )
+    motion_z: float = option(3.0, "significance (σ) of the apparent motion", gt=0.0, le=100.0)
+    moving_policy: str = option(
+        "track", "'track': label moving objects where observed; 'drop': never",
+        choices=("track", "drop"),
+    )  # fmt: skip
+    moving_window: int = option(
+        5, "observed frames either side used for a moving object's local fit", ge=1, le=1000
+    )
+    moving_max_gap: int = option(
+        1, "moving objects are labelled only this close to an observation", ge=0, le=1000
+    )
+    motion_heading: bool = option(True, "a moving object's heading is its direction of travel")
+    motion_heading_sigma_deg: float = option(
+        10.0, "... where the track gives it this precisely", gt=0.0, le=180.0
+    )
+    motion_heading_min_ratio: float = option(
+        0.3, "... for objects this much faster than the camera", ge=0.0, le=100.0
+    )
+    appearance_heading_views: int = option(
+        0, "inlier views that vouch for a heading read from appearance alone (0: none do; "
+        "only the direction of travel vouches for a heading)", ge=0, le=1000,
+    )  # fmt: skip
+    depth_scale_landmarks: int = option(
+        0, "static landmarks that, once this many measure it, self-calibrate the detector's "
+        "depth scale from the poses (0: labels keep the detector's scale)", ge=0, le=1000,
+    )  # fmt: skip
+    depth_scale_method: str = option(
+        "triangulation", "how a landmark measures the depth scale: 'triangulation' (detected "
+        "distances vs. 2D box centres triangulated over the views) or 'travel' (detected "
+        "positions regressed on the camera's travel: a pure factor only)",
+        choices=("triangulation", "travel"),
+    )  # fmt: skip
+    depth_scale_sigma: float = option(
+        0.075, "triangulation: relative distance σ a landmark may have", gt=0.0, le=10.0
+    )
+    depth_scale_travel: float = option(
+        2.0, "travel: metres of RMS camera travel a landmark needs", gt=0.0, le=1000.0
+    )
+    min_depth: float = option(
+        1.0, "metres: labels need the box centre this far in front of camera 2", ge=0.0, le=100.0
+    )
+    max_truncated: float = option(
+        0.7, "labels truncated more than this are not emitted", ge=0.0, le=1.0
+    )
+    hide_coverage: float = option(
+        0.9, "a landmark covered this much by nearer ones is not labelled", ge=0.0, le=1.0
+    )
+    observed_iou: float = option(
+        0.5, "in an observed frame, a label needs this IoU with what was seen", ge=0.0, le=1.0
+    )
+    nms_iou: float = option(
+        0.7, "labels overlapping more keep only the most confident", ge=0.0, le=1.0
+    )
+    merge_distance_abs: float = option(
+        1.0,
+        "metres: never co-observed landmarks this close are merged (< 0: never)",
+        ge=-1.0,
+        le=100.0,
+    )
+    merge_distance_rel: float = option(
+        0.05, "merge distance growth per metre of observation depth", ge=0.0, le=10.0
+    )
+    orb_features: int = option(32, "ORB keypoints per detection crop", ge=1, le=1000)
+    max_descriptors: int = option(
+        64, "ORB descriptors a landmark keeps (most recent)", ge=1, le=10000
+    )
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in fields(self):
+            value = _checked(f.name, getattr(self, f.name), hints[f.name], f.metadata["spec"])
+            setattr(self, f.name, value)
+
+    def as_dict(self) -> dict:
+        data = asdict(self)
+        data["classes"] = list(self.classes)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> MapConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"MapConfig: unknown fields {unknown}")
+        return cls(**data)
+
+
+def option_specs() -> list[tuple[str, Any, Any, OptionSpec]]:
+    """(name, type, default, spec) of every :class:`MapConfig` field, in declaration order."""
+    hints = typing.get_type_hints(MapConfig)
+    out = []
+    for f in fields(MapConfig):
+        default = f.default if f.default is not MISSING else f.default_factory()
+        out.append((f.name, hints[f.name], default, f.metadata["spec"]))
+    return out
+
+
+def _checked(name: str, value: Any, kind: Any, spec: OptionSpec) -> Any:
+    """``value`` checked against the field's type and spec (numbers normalised)."""
+    optional = isinstance(kind, types.UnionType) and type(None) in typing.get_args(kind)
+    if optional:
+        if value is None:
+            return None
+        kind = next(a for a in typing.get_args(kind) if a is not type(None))
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{name}: expected true or false, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{name}: expected an integer, got {value!r}")
+        _check_bounds(name, value, spec)
+        return int(value)
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{name}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        _check_bounds(name, value, spec)
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str) or (spec.choices and value not in spec.choices):
+            raise ValueError(f"{name}: expected one of {list(spec.choices or ())}, got {value!r}")
+        return value
+    # tuple[str, ...]: a list of names; a bare string is no list of names.
+    if isinstance(value, str) or not isinstance(value, list | tuple):
+        raise ValueError(f"{name}: expected a list of names, got {value!r}")
+    if not all(isinstance(v, str) and 0 < len(v) <= 64 for v in value):
+        raise ValueError(f"{name}: expected names of 1 to 64 characters, got {list(value)!r}")
+    if spec.max_items is not None and len(value) > spec.max_items:
+        raise ValueError(f"{name}: expected at most {spec.max_items} names, got {len(value)}")
+    return tuple(value)
+
+
+def _check_bounds(name: str, value: float, spec: OptionSpec) -> None:
+    if spec.gt is not None and not value > spec.gt:
+        raise ValueError(f"{name}: expected > {spec.gt:g}, got {value!r}")
+    if spec.ge is not None and not value >= spec.ge:
+        raise ValueError(f"{name}: expected ≥ {spec.ge:g}, got {value!r}")
+    if spec.le is not None and not value <= spec.le:
+        raise ValueError(f"{name}: expected ≤ {spec.le:g}, got {value!r}")
