@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import cv2
 import numpy as np
 
@@ -22,6 +24,7 @@ def draw_box_3d(
     thickness: int = 1,
     label: str | None = None,
     near: float = 0.1,
+    label_at: Literal["top", "bottom"] = "top",
 ) -> None:
     """Draws a KITTI box's 12 edges in place, the front face crossed so heading is visible.
 
@@ -33,8 +36,14 @@ def draw_box_3d(
         det: the box (dims, location, rotation_y in the camera frame).
         color: BGR colour.
         thickness: line width in pixels.
-        label: optional text above the box.
+        label: optional text drawn next to the box (see ``label_at``).
+        near: nearest depth drawn, metres.
+        label_at: "top" puts ``label`` above the box's highest corner; "bottom" puts it under
+            the box, left-aligned (clear of a 2D box's own label, which :func:`draw_box_2d`
+            puts above that box).
     """
+    if label_at not in ("top", "bottom"):
+        raise ValueError(f"label_at: expected 'top' or 'bottom', got {label_at!r}")
     corners = box_corners(np.array(det.dims), np.array(det.location), det.rotation_y)
     uv, depth = project_points(camera.P, corners)
     ok = depth > near
@@ -47,18 +56,17 @@ def draw_box_3d(
     if all(p is not None for p in f):
         cv2.line(canvas, f[0], f[2], color, thickness, cv2.LINE_AA)
         cv2.line(canvas, f[1], f[3], color, thickness, cv2.LINE_AA)
-    if label and any(p is not None for p in pts):
-        top = min((p for p in pts if p is not None), key=lambda p: p[1])
-        cv2.putText(
-            canvas,
-            label,
-            (top[0], max(top[1] - 3, 10)),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.35,
-            color,
-            1,
-            cv2.LINE_AA,
-        )
+    visible = [p for p in pts if p is not None]
+    if not label or not visible:
+        return
+    if label_at == "top":
+        top = min(visible, key=lambda p: p[1])
+        origin = (top[0], max(top[1] - 3, 10))
+    else:
+        (_, text_h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)
+        bottom = max(p[1] for p in visible) + thickness + 3 + text_h
+        origin = (min(p[0] for p in visible), min(bottom, canvas.shape[0] - 3))
+    cv2.putText(canvas, label, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.35, color, 1, cv2.LINE_AA)
 
 
 def draw_box_2d(

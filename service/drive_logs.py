@@ -10,18 +10,20 @@ configured total size, so an archive can never write outside its folder or fill 
 
 from __future__ import annotations
 
+import mmap
+import os
 import shutil
 import tarfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
-import cv2
 import numpy as np
 
 from mapping.geometry import Camera
 from mapping.kitti import KittiFormatError, read_poses, read_projection, read_times
 from service.errors import InvalidInput, TooLarge
+from service.images import MAX_IMAGE_SIDE, image_size
 
 __all__ = ["DriveLog", "extract_archive", "find_image", "read_drive_log"]
 
@@ -103,7 +105,7 @@ class DriveLog:
 
     Attributes:
         root: its folder.
-        camera: camera 2 (``P2`` of calib.txt, image size of the first image).
+        camera: camera 2 (``P2`` of calib.txt, the image size all headers declare).
         T_world_cam: (N, 4, 4) poses.
         times: (N,) seconds.
     """
@@ -127,6 +129,9 @@ def find_image(root: Path, index: int) -> Path | None:
 
 def read_drive_log(root: Path) -> DriveLog:
     """Reads and checks a drive log folder (every file present and well-formed).
+
+    Images are checked from their headers alone (one size for all, at most MAX_IMAGE_SIDE a
+    side); they are decoded later, once each, by the job.
 
     Raises:
         InvalidInput: naming the file (``calib.txt``, ``poses.txt``, ``times.txt``,
@@ -153,11 +158,49 @@ def read_drive_log(root: Path) -> DriveLog:
         raise InvalidInput(
             f"missing {len(missing)} image(s), first image_2/{missing[0]:06d}.png", "image_2"
         )
-    first = cv2.imread(str(find_image(root, 0)), cv2.IMREAD_UNCHANGED)
-    if first is None:
-        raise InvalidInput("unreadable image", "image_2/000000")
+    width, height = _image_sizes(root, len(T_world_cam))
     try:
-        camera = Camera(P, first.shape[1], first.shape[0])
+        camera = Camera(P, width, height)
     except ValueError as exc:
         raise InvalidInput(str(exc), "calib.txt") from None
     return DriveLog(root, camera, T_world_cam, times)
+
+
+def _header_size(path: Path, field: str) -> tuple[int, int]:
+    """(width, height) from an image file's header; only the pages the header spans are read."""
+    with open(path, "rb") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            raise InvalidInput("empty image", field)
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            _, width, height = image_size(data, field)
+    return width, height
+
+
+def _image_sizes(root: Path, n: int) -> tuple[int, int]:
+    """The log's image size: every image's header must declare the first one's, ≤ MAX_IMAGE_SIDE.
+
+    Headers only (PNG IHDR / JPEG SOF): no image is decoded here, so a pixel bomb in a log is
+    refused at upload, before a session exists.
+
+    Raises:
+        InvalidInput: naming the image (``image_2/NNNNNN.png``).
+    """
+    size = None
+    for i in range(n):
+        path = find_image(root, i)
+        assert path is not None  # the caller checked every image exists
+        field = f"image_2/{path.name}"
+        width, height = _header_size(path, field)
+        if size is None:
+            if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
+                raise InvalidInput(
+                    f"{width}×{height} image: at most {MAX_IMAGE_SIDE} pixels a side", field
+                )
+            size = (width, height)
+        elif (width, height) != size:
+            raise InvalidInput(
+                f"expected {size[0]}×{size[1]} (the log's first image), got {width}×{height}",
+                field,
+            )
+    assert size is not None  # the caller checked there is at least one pose
+    return size

@@ -19,7 +19,15 @@ from mapping.geometry import Camera
 from mapping.kitti import format_object_line, write_calib_file
 from service.store import FrameRecord
 
-__all__ = ["calib_text", "dataset_tar", "labels_text", "render_preview"]
+__all__ = [
+    "PREVIEW_MAX_SIDE",
+    "calib_text",
+    "dataset_tar",
+    "labels_text",
+    "preview_camera",
+    "preview_reduction",
+    "render_preview",
+]
 
 
 def labels_text(labels: Iterable[Detection]) -> str:
@@ -120,6 +128,37 @@ def dataset_tar(
 
 _LABEL_COLOR = (60, 220, 60)  # BGR green: map labels (3D boxes)
 _DETECTION_COLOR = (0, 200, 255)  # BGR orange: raw detections (2D boxes)
+_CANVAS_GREY = 96
+
+PREVIEW_MAX_SIDE = 2048
+"""Longest side of a preview PNG, pixels. Larger cameras render scaled down: a 16384×16384
+canvas alone would be 805 MB, a 2048×2048 one is 12.6 MB."""
+
+
+def preview_camera(camera: Camera) -> Camera:
+    """The camera of a frame's preview: ``camera`` scaled so its longest side ≤ PREVIEW_MAX_SIDE.
+
+    Returns ``camera`` itself when it already fits.
+    """
+    scale = PREVIEW_MAX_SIDE / max(camera.width, camera.height)
+    if scale >= 1.0:
+        return camera
+    width = max(1, round(camera.width * scale))
+    height = max(1, round(camera.height * scale))
+    return camera.scaled(width / camera.width, height / camera.height)
+
+
+def preview_reduction(camera: Camera) -> int:
+    """The largest OpenCV reduced decode (1, 2, 4 or 8) still at least the preview's size.
+
+    Decoding a stored image with it (``decode_image(..., reduce=k)``) and resizing the rest of
+    the way keeps a JPEG's decode at the preview's scale; a PNG is decoded whole either way.
+    """
+    view = preview_camera(camera)
+    for k in (8, 4, 2):
+        if camera.width // k >= view.width and camera.height // k >= view.height:
+            return k
+    return 1
 
 
 def render_preview(
@@ -130,24 +169,36 @@ def render_preview(
 ) -> bytes:
     """A PNG of the frame with raw detections (2D, orange) and map labels (3D boxes, green).
 
+    The preview has the size of :func:`preview_camera` (the camera's size, scaled down to
+    PREVIEW_MAX_SIDE for large cameras); boxes are drawn on that canvas through the scaled
+    projection. A label's ``L<id>`` tag goes under its box, a detection's score above its box.
+
     Args:
-        image_bgr: (H, W, 3) uint8 image, or None (a grey canvas of the camera's size).
-        camera: the session camera.
+        image_bgr: (h, w, 3) uint8 image of the frame, at the camera's size or reduced (resized
+            to the preview's), or None (a grey canvas).
+        camera: the session camera (detections and labels are in its pixels and frame).
         detections: the frame's raw detections.
         labels: the frame's labels at the current map revision.
 
     Returns:
         PNG bytes.
     """
+    view = preview_camera(camera)
+    size = (view.height, view.width)
     if image_bgr is None:
-        canvas = np.full((camera.height, camera.width, 3), 96, dtype=np.uint8)
+        canvas = np.full((*size, 3), _CANVAS_GREY, dtype=np.uint8)
+    elif image_bgr.shape[:2] != size:
+        canvas = cv2.resize(image_bgr, (view.width, view.height), interpolation=cv2.INTER_AREA)
     else:
         canvas = image_bgr.copy()
+    sx, sy = view.width / camera.width, view.height / camera.height
     for det in detections:
-        draw_box_2d(canvas, det, _DETECTION_COLOR, label=f"{det.score or 0:.2f}")
+        x1, y1, x2, y2 = det.bbox
+        scaled = det.with_(bbox=(x1 * sx, y1 * sy, x2 * sx, y2 * sy))
+        draw_box_2d(canvas, scaled, _DETECTION_COLOR, label=f"{det.score or 0:.2f}")
     for label in labels:
         text = None if label.track_id is None else f"L{label.track_id}"
-        draw_box_3d(canvas, camera, label, _LABEL_COLOR, thickness=2, label=text)
+        draw_box_3d(canvas, view, label, _LABEL_COLOR, thickness=2, label=text, label_at="bottom")
     ok, png = cv2.imencode(".png", canvas)
     assert ok, "PNG encoding of a uint8 BGR image cannot fail"
     return png.tobytes()

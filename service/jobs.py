@@ -85,6 +85,7 @@ class JobRunner:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
     def _run(self, session_id: str) -> None:
+        job: dict[str, Any] = {}
         try:
             record = self.store.get_session(session_id)
             job = record.job or {}
@@ -94,24 +95,30 @@ class JobRunner:
                 self._rerun(record.tenant, session_id, job)
             else:
                 self.store.update_session(session_id, job=None)
-        except NotFound:
-            pass  # deleted while queued or running
+        except NotFound:  # deleted while queued or running: its drive log goes too
+            if job.get("dir"):
+                shutil.rmtree(Path(job["dir"]), ignore_errors=True)
         except ServiceError as exc:
             where = f"{exc.field}: " if exc.field else ""
             self._fail(session_id, f"{where}{exc.message}")
         except Exception as exc:  # a job must never die silently
             log.exception("job of session %s failed", session_id)
-            self._fail(session_id, f"internal error: {type(exc).__name__}: {exc}")
+            # The tenant sees the error class only: messages of OS errors name server paths.
+            self._fail(session_id, f"internal error ({type(exc).__name__})")
         finally:
             with self._guard:
                 self._active.discard(session_id)
             self.sessions.metrics.jobs.dec()
 
     def _fail(self, session_id: str, message: str) -> None:
+        """Marks the session failed and removes its job's extracted drive log, if any."""
         try:
+            job = self.store.get_session(session_id).job or {}
             self.store.update_session(session_id, status="failed", job=None, error=message)
         except NotFound:
-            pass
+            return
+        if job.get("dir"):
+            shutil.rmtree(Path(job["dir"]), ignore_errors=True)
 
     def _drive_log(self, tenant: str, session_id: str, job: dict[str, Any]) -> None:
         root = Path(job["root"])
@@ -152,7 +159,8 @@ class JobRunner:
                     return
                 image = None
                 if frame.image_sha is not None:
-                    image, _ = decode_image(self.store.get_blob(frame.image_sha))
+                    blob = self.store.get_blob(frame.image_sha)
+                    image, _ = decode_image(blob, (camera.width, camera.height))
                 if frame.source == "model" and image is not None:
                     detections, *_ = detector.detect(
                         image,

@@ -5,12 +5,25 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    create_model,
+    model_validator,
+)
 
 from mapping.detections import Detection
 from mapping.geometry import Camera
+from mapping.map_config import OptionSpec, option_specs
+from service.images import MAX_IMAGE_SIDE
 
 __all__ = [
+    "MAX_DETECTIONS",
     "CameraIn",
     "CameraOut",
     "DetectionIn",
@@ -24,6 +37,7 @@ __all__ = [
     "Health",
     "LabelOut",
     "LabelsOut",
+    "MapOptions",
     "MapOut",
     "ModelList",
     "ModelOut",
@@ -34,6 +48,11 @@ __all__ = [
     "SessionOptions",
     "SessionOut",
 ]
+
+
+# Fleet-side detections one frame may carry. A street scene has a few dozen cars; the map
+# update is linear in a frame's detections (≈ 1–4 ms each), so 256 bound a frame to ~1 s.
+MAX_DETECTIONS = 256
 
 
 class _In(BaseModel):
@@ -59,8 +78,8 @@ class CameraIn(_In):
 
     P: list[float] | None = Field(default=None, description="12 numbers, row-major 3×4.")
     K: list[float] | None = Field(default=None, description="9 numbers, row-major 3×3.")
-    width: int = Field(gt=0, le=16384, description="Image width, pixels.")
-    height: int = Field(gt=0, le=16384, description="Image height, pixels.")
+    width: int = Field(gt=0, le=MAX_IMAGE_SIDE, description="Image width, pixels.")
+    height: int = Field(gt=0, le=MAX_IMAGE_SIDE, description="Image height, pixels.")
 
     @model_validator(mode="after")
     def _one_matrix(self) -> CameraIn:
@@ -85,6 +104,35 @@ class CameraOut(BaseModel):
     height: int
 
 
+def _map_option(kind: Any, default: Any, spec: OptionSpec) -> tuple[Any, Any]:
+    """A pydantic (type, Field) pair for one MapConfig field: strict types, its bounds."""
+    numeric = {"ge": spec.ge, "le": spec.le, "gt": spec.gt}
+    bounds = {k: v for k, v in numeric.items() if v is not None}
+    if kind is bool:
+        typed = StrictBool
+    elif kind is int:
+        typed = Annotated[StrictInt, Field(**bounds)]
+    elif kind is float:
+        typed = Annotated[StrictFloat, Field(**bounds)]  # ints pass, strings do not
+    elif kind == float | None:
+        typed = Annotated[StrictFloat, Field(**bounds)] | None
+    elif kind is str:
+        typed = Literal[spec.choices]  # type: ignore[valid-type]
+    else:  # tuple[str, ...]: a list of class names
+        name = Annotated[StrictStr, Field(min_length=1, max_length=64)]
+        typed = Annotated[list[name], Field(min_length=1, max_length=spec.max_items)]
+        default = list(default)
+    return typed, Field(default=default, description=spec.help)
+
+
+MapOptions = create_model(
+    "MapOptions",
+    __base__=_In,
+    __doc__="Landmark-map settings (mapping.map_config.MapConfig): types, defaults, bounds.",
+    **{name: _map_option(kind, default, spec) for name, kind, default, spec in option_specs()},
+)
+
+
 class SessionOptions(_In):
     """Detector and landmark-map settings of a session."""
 
@@ -93,13 +141,14 @@ class SessionOptions(_In):
     frame_window: int | None = Field(
         default=None, ge=1, le=100000, description="MapConfig.frame_window (None: map default)."
     )
-    map: dict[str, Any] = Field(
-        default_factory=dict,
-        description="Further mapping.landmarks.MapConfig fields (association gates, weighting, …).",
+    map: MapOptions = Field(  # type: ignore[valid-type]
+        default_factory=MapOptions,
+        description="Landmark-map settings (association gates, weighting, …); only the "
+        "fields given change from their defaults.",
     )
 
     def as_store(self) -> dict[str, Any]:
-        map_fields = dict(self.map)
+        map_fields = self.map.model_dump(exclude_unset=True)
         if self.frame_window is not None:
             map_fields["frame_window"] = self.frame_window
         return {"score_threshold": self.score_threshold, "nms_iou": self.nms_iou, "map": map_fields}
@@ -244,9 +293,10 @@ class FrameMeta(_In):
     )
     detections: list[DetectionIn] | None = Field(
         default=None,
-        max_length=1000,
+        max_length=MAX_DETECTIONS,
         description="Precomputed (fleet-side) detections; when given the model is not run "
-        "and the image is optional.",
+        "and the image is optional. At most MAX_DETECTIONS: a frame's map update costs about "
+        "1–4 ms per accepted detection, so the cap bounds a frame's cost.",
     )
 
 
@@ -302,6 +352,12 @@ class ModelOut(BaseModel):
     created: float
     active: bool
     shared: bool = Field(description="True for the builtin model, visible to every tenant.")
+    failure: str | None = Field(
+        default=None,
+        description="Why the model was marked failed at run time (it can no longer be "
+        "activated; tenants that had it active went back to their previous model); null: "
+        "it has not failed.",
+    )
 
 
 class ModelList(BaseModel):

@@ -24,6 +24,7 @@ import uuid
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,11 +33,18 @@ import numpy as np
 from mapping.detections import Detection
 from mapping.geometry import Camera, is_rigid
 from mapping.landmarks import LandmarkMap, MapConfig
-from service.errors import Conflict, InvalidInput, ResourceNotFound
+from service.errors import Busy, Conflict, InvalidInput, NotReady, ResourceNotFound
 from service.images import decode_image
 from service.metrics import Metrics
 from service.models import ModelRegistry
-from service.store import FrameRecord, NotFound, SessionRecord, Store, VersionConflict
+from service.store import (
+    BlobMissing,
+    FrameRecord,
+    NotFound,
+    SessionRecord,
+    Store,
+    VersionConflict,
+)
 
 __all__ = [
     "FrameInput",
@@ -152,13 +160,8 @@ def _checked(
         if frame.detections is None:
             raise InvalidInput("an image is required when no detections are given", "image")
         return T_world_cam, None, None, None
-    image, ext = decode_image(frame.image)
-    if image.shape[1] != camera.width or image.shape[0] != camera.height:
-        raise InvalidInput(
-            f"expected {camera.width}×{camera.height} (the session camera), got "
-            f"{image.shape[1]}×{image.shape[0]}",
-            "image",
-        )
+    # The header's size is checked before decoding: a pixel bomb is never allocated.
+    image, ext = decode_image(frame.image, (camera.width, camera.height))
     return T_world_cam, image, ext, hashlib.sha256(frame.image).hexdigest()
 
 
@@ -170,6 +173,7 @@ class SessionService:
         registry: the model registry (hot-swappable active model per tenant).
         metrics: where to count frames and stage latencies.
         map_cache_size: session maps kept in memory (a cache; the store is the truth).
+        lock_timeout_s: longest wait for a session's lock before a request gives up (Busy).
     """
 
     def __init__(
@@ -178,8 +182,10 @@ class SessionService:
         registry: ModelRegistry,
         metrics: Metrics | None = None,
         map_cache_size: int = 64,
+        lock_timeout_s: float = 30.0,
     ):
         self.store = store
+        self.lock_timeout_s = lock_timeout_s
         self.registry = registry
         self.metrics = metrics or Metrics()
         self._locks: dict[str, threading.Lock] = {}
@@ -245,9 +251,28 @@ class SessionService:
 
     # -- the session map (cache validated against the store) --------------------------------
 
-    def _lock(self, session_id: str) -> threading.Lock:
+    @contextmanager
+    def _lock(self, session_id: str) -> Iterator[None]:
+        """Holds the session's lock; waits at most ``lock_timeout_s``, then raises Busy.
+
+        No request waits without limit behind another one of the same session: the holder's
+        own work is bounded (bounded map settings, detections and image size), and a waiter
+        gives up after the timeout with a 503 and Retry-After instead of tying up a worker.
+        """
         with self._locks_guard:
-            return self._locks.setdefault(session_id, threading.Lock())
+            lock = self._locks.setdefault(session_id, threading.Lock())
+        if not lock.acquire(timeout=self.lock_timeout_s):
+            self.metrics.lock_timeouts.inc()
+            raise Busy(
+                f"session is busy with another request for over {self.lock_timeout_s:g} s; "
+                "retry later",
+                "session_id",
+                retry_after_s=max(1, round(self.lock_timeout_s)),
+            )
+        try:
+            yield
+        finally:
+            lock.release()
 
     def _map(self, session_id: str) -> tuple[int, LandmarkMap]:
         """(version, map) at the store's current version. Call with the session lock held."""
@@ -319,13 +344,7 @@ class SessionService:
         if frame.detections is not None:
             detections, source, version = list(frame.detections), "precomputed", None
         else:
-            detector = self.registry.get(tenant)  # held to the end: a swap cannot drop us
-            detections, run_s, wait_s = detector.detect(
-                image,
-                camera,
-                float(record.options.get("score_threshold", 0.3)),
-                float(record.options.get("nms_iou", 0.5)),
-            )
+            detector, (detections, run_s, wait_s) = self._detect(tenant, image, camera, record)
             source, version = "model", detector.version
         t_inferred = time.perf_counter()
         if blob is not None:
@@ -344,7 +363,7 @@ class SessionService:
             request_hash=request_hash,
             created=time.time(),
         )
-        result, spans = self._commit(session_id, row, T_world_cam, detections, image)
+        result, spans = self._commit(session_id, row, T_world_cam, detections, image, frame.image)
         if result.replayed:
             return result
         t_end = time.perf_counter()
@@ -360,6 +379,24 @@ class SessionService:
         stages.labels("total").observe(t_end - t_start)
         self.metrics.frames.labels(source, "committed").inc()
         return result
+
+    def _detect(self, tenant: str, image: np.ndarray, camera: Camera, record: SessionRecord):
+        """(detector, its detect() result) with the tenant's active model.
+
+        The detector is held to the end: a swap cannot drop the frame. A model that fails
+        at run time is marked failed (the tenant's previous model becomes active again) and
+        the frame is detected once more with that one; NotReady when none is left.
+        """
+        threshold = float(record.options.get("score_threshold", 0.3))
+        nms_iou = float(record.options.get("nms_iou", 0.5))
+        for _ in range(3):
+            detector = self.registry.get(tenant)
+            try:
+                return detector, detector.detect(image, camera, threshold, nms_iou)
+            except Exception as exc:  # the image was validated: the model is at fault
+                self.registry.fail(detector.version, exc)
+                self.metrics.model_failures.inc()
+        raise NotReady("the tenant's models failed at run time; upload or activate another")
 
     def _replay(self, tenant: str, session_id: str, index: int, request_hash: str):
         try:
@@ -385,7 +422,7 @@ class SessionService:
             replayed=True,
         )
 
-    def _commit(self, session_id, row, T_world_cam, detections, image):
+    def _commit(self, session_id, row, T_world_cam, detections, image, image_bytes=None):
         """Map update + durable commit under the session lock.
 
         Returns:
@@ -420,6 +457,10 @@ class SessionService:
                     )
                 except VersionConflict:  # the map is dropped; redo on fresh state
                     self.metrics.conflicts.inc()
+                    continue
+                except BlobMissing:  # a deletion removed the same image meanwhile
+                    labels_job.result()
+                    self.store.put_blob(image_bytes)
                     continue
                 except NotFound:
                     raise ResourceNotFound(

@@ -23,7 +23,7 @@ from service.store import (
     decode_state,
     encode_state,
 )
-from tests.service.conftest import image_bytes
+from tests.service.conftest import HEIGHT, WIDTH, image_bytes
 
 # Version 0: the same sessions/frames tables, the whole map state in one column.
 _SCHEMA_V0 = "\n".join(
@@ -207,7 +207,8 @@ def test_state_round_trip():
 
 def test_decode_image_checks(rng):
     png, jpeg = image_bytes(rng), image_bytes(rng, ".jpg")
-    assert decode_image(png)[1] == "png" and decode_image(jpeg)[1] == "jpg"
+    size = (WIDTH, HEIGHT)
+    assert decode_image(png, size)[1] == "png" and decode_image(jpeg, size)[1] == "jpg"
     for bad in (
         b"",
         b"GIF89a....",
@@ -216,7 +217,7 @@ def test_decode_image_checks(rng):
         b"\x89PNG\r\n\x1a\n" + b"0" * 50 + b"IEND",
     ):
         with pytest.raises(InvalidInput) as info:
-            decode_image(bad)
+            decode_image(bad, size)
         assert info.value.field == "image"
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile
@@ -13,7 +14,7 @@ from mapping.detections import Detection
 from mapping.geometry import Camera
 from service.api.deps import ERRORS, Svc, Tenant, detections_out
 from service.errors import InvalidInput
-from service.exports import labels_text, render_preview
+from service.exports import labels_text, preview_reduction, render_preview
 from service.images import decode_image
 from service.schemas import FrameInfo, FrameList, FrameMeta, FrameOut, LabelOut, LabelsOut
 from service.sessions import FrameInput, FrameResult
@@ -45,9 +46,18 @@ def _parse_meta(meta: str) -> FrameMeta:
         raise InvalidInput(first["msg"], where) from None
 
 
+async def _admitted(request: Request, work: Callable[[], FrameResult]) -> FrameOut:
+    """Runs ``work`` in the thread pool once the request has an admission slot (503 when the
+    service is overloaded; nothing runs when the client left while it waited)."""
+    async with request.app.state.admission.slot(gone=request.is_disconnected):
+        result = await run_in_threadpool(work)
+    return _frame_out(result)
+
+
 @router.post("", response_model=FrameOut)
-def add_frame(
+async def add_frame(
     session_id: str,
+    request: Request,
     tenant: Tenant,
     svc: Svc,
     meta: Annotated[
@@ -64,18 +74,22 @@ def add_frame(
     With ``detections`` in ``meta`` the model is not run and the image is optional. Retrying
     the same request is idempotent; frames may arrive in any order.
     """
-    parsed = _parse_meta(meta)
-    data = image.file.read() if image is not None else None
-    frame = FrameInput(
-        index=parsed.index,
-        timestamp=parsed.timestamp,
-        T_world_cam=parsed.T_world_cam,
-        image=data,
-        detections=None
-        if parsed.detections is None
-        else [d.to_detection() for d in parsed.detections],
-    )
-    return _frame_out(svc.sessions.add_frame(tenant, session_id, frame))
+
+    def work() -> FrameResult:
+        parsed = _parse_meta(meta)
+        data = image.file.read() if image is not None else None
+        frame = FrameInput(
+            index=parsed.index,
+            timestamp=parsed.timestamp,
+            T_world_cam=parsed.T_world_cam,
+            image=data,
+            detections=None
+            if parsed.detections is None
+            else [d.to_detection() for d in parsed.detections],
+        )
+        return svc.sessions.add_frame(tenant, session_id, frame)
+
+    return await _admitted(request, work)
 
 
 _IMAGE_BODY = {
@@ -110,9 +124,12 @@ async def put_frame(
 ) -> FrameOut:
     """Adds a frame whose body is the raw image (JPEG or PNG)."""
     data = await request.body()
-    frame = FrameInput(index, timestamp, _pose_query(T_world_cam), image=data)
-    result = await run_in_threadpool(svc.sessions.add_frame, tenant, session_id, frame)
-    return _frame_out(result)
+
+    def work() -> FrameResult:
+        frame = FrameInput(index, timestamp, _pose_query(T_world_cam), image=data)
+        return svc.sessions.add_frame(tenant, session_id, frame)
+
+    return await _admitted(request, work)
 
 
 @router.get("", response_model=FrameList)
@@ -169,17 +186,20 @@ def get_labels(
     responses={200: {"content": {"image/png": {}}, "description": "PNG preview."}},
 )
 def get_preview(session_id: str, index: Index, tenant: Tenant, svc: Svc) -> Response:
-    """The frame with its map labels (3D boxes, green) and raw detections (orange)."""
+    """The frame with its map labels (3D boxes, green) and raw detections (orange).
+
+    Cameras larger than 2048 px on a side (``PREVIEW_MAX_SIDE``) render scaled down to it."""
     record = svc.sessions.get(tenant, session_id)
     frame = svc.sessions.frame(tenant, session_id, index)
     revision, labels = svc.sessions.labels(tenant, session_id, index)
+    camera = Camera.from_dict(record.camera)
     image = None
     if frame.image_sha is not None:
-        image, _ = decode_image(svc.store.get_blob(frame.image_sha))
-    png = render_preview(
-        image,
-        Camera.from_dict(record.camera),
-        [Detection.from_dict(d) for d in frame.detections],
-        labels,
-    )
+        image, _ = decode_image(
+            svc.store.get_blob(frame.image_sha),
+            (camera.width, camera.height),
+            reduce=preview_reduction(camera),
+        )
+    detections = [Detection.from_dict(d) for d in frame.detections]
+    png = render_preview(image, camera, detections, labels)
     return Response(png, media_type="image/png", headers={"X-Map-Revision": str(revision)})
