@@ -298,6 +298,8 @@ def _checked(name: str, value: Any, kind: Any, spec: OptionSpec) -> Any:
     # tuple[str, ...]: a list of names; a bare string is no list of names.
     if isinstance(value, str) or not isinstance(value, list | tuple):
         raise ValueError(f"{name}: expected a list of names, got {value!r}")
+    if not value:
+        raise ValueError(f"{name}: expected at least one name, got none")
     if not all(isinstance(v, str) and 0 < len(v) <= 64 for v in value):
         raise ValueError(f"{name}: expected names of 1 to 64 characters, got {list(value)!r}")
     if spec.max_items is not None and len(value) > spec.max_items:

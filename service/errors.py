@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 __all__ = [
+    "Busy",
     "Conflict",
     "InvalidInput",
     "NotReady",
@@ -39,3 +40,11 @@ class TooLarge(ServiceError):
 
 class NotReady(ServiceError):
     """The service cannot do this yet, e.g. no model is active (→ 503)."""
+
+
+class Busy(NotReady):
+    """The resource is busy now; retry after ``retry_after_s`` seconds (→ 503 + Retry-After)."""
+
+    def __init__(self, message: str, field: str | None = None, retry_after_s: int = 1):
+        super().__init__(message, field)
+        self.retry_after_s = retry_after_s

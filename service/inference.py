@@ -79,13 +79,29 @@ class Detector:
         self._self_test()
 
     def _self_test(self) -> None:
-        x = np.zeros((1, 3, self.spec.input_height, self.spec.input_width), dtype=np.float32)
+        """Runs the whole frame path once — preprocess, the network, decode with the metadata
+        the model declares — on a grey frame of the network's input size, so a model whose
+        output does not match its metadata (one anchor too many, a missing channel) is refused
+        at upload instead of failing every frame later."""
+        spec = self.spec
+        image = np.full((spec.input_height, spec.input_width, 3), 128, dtype=np.uint8)
+        f = float(max(spec.input_width, spec.input_height))
+        camera = Camera.from_K(
+            [f, 0.0, spec.input_width / 2, 0.0, f, spec.input_height / 2, 0.0, 0.0, 1.0],
+            spec.input_width,
+            spec.input_height,
+        )
+        x, letterbox = preprocess(image, spec)
         try:
             raw = self.run(x)
         except Exception as exc:
             raise ModelInvalid(f"model does not run on a blank input: {exc}") from None
         if not np.all(np.isfinite(raw)):
             raise ModelInvalid("model gives non-finite outputs on a blank input")
+        try:
+            decode(raw[0], spec, camera, letterbox, 0.0, 0.5)
+        except Exception as exc:  # the decoder's checks say what does not match
+            raise ModelInvalid(f"model output does not match its metadata: {exc}") from None
 
     def run(self, x: np.ndarray) -> np.ndarray:
         """Runs the network on a preprocessed batch (N, 3, H, W) float32 → raw output."""

@@ -15,17 +15,20 @@ Several worker processes agree on the active model because they read it from the
 from __future__ import annotations
 
 import hashlib
+import logging
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from service.errors import InvalidInput, NotReady, ResourceNotFound
+from service.errors import Conflict, InvalidInput, NotReady, ResourceNotFound
 from service.inference import Detector, ModelInvalid
 from service.store import NotFound, Store
 
 __all__ = ["SHARED_TENANT", "ModelRegistry", "model_version"]
+
+log = logging.getLogger("selfsup3d.service")
 
 SHARED_TENANT = ""  # models owned by no tenant (the builtin one) are visible to all
 
@@ -81,7 +84,10 @@ class ModelRegistry:
         if not path.is_file():
             raise ModelInvalid(f"model file not found: {path}")
         data = path.read_bytes()
-        return self._add(SHARED_TENANT, data, name=f"builtin:{path.name}", field="model_path")
+        row = self._add(SHARED_TENANT, data, name=f"builtin:{path.name}", field="model_path")
+        # Configured again and self-tested: an earlier run-time failure no longer holds.
+        self.store.clear_model_failure(row["version"])
+        return self.describe(SHARED_TENANT, row["version"])
 
     def upload(self, tenant: str, data: bytes, name: str) -> dict[str, Any]:
         """Validates (load + self-test) and stores a model for ``tenant``; does not activate it.
@@ -107,33 +113,48 @@ class ModelRegistry:
             row = self.store.get_model(tenant, version)
         except NotFound:
             raise ResourceNotFound(f"unknown model version {version!r}", "version") from None
-        row = dict(row, active=self.active_version(tenant) == version)
+        return self._row(row, self.active_version(tenant))
+
+    def _row(self, row: dict[str, Any], active: str | None) -> dict[str, Any]:
+        row = dict(row, active=row["version"] == active)
         row["shared"] = row.pop("tenant") == SHARED_TENANT
+        row["failure"] = self.store.model_failure(row["version"])
         return row
 
     def list(self, tenant: str) -> list[dict[str, Any]]:
         active = self.active_version(tenant)
-        rows = []
-        for row in self.store.list_models(tenant):
-            row = dict(row, active=row["version"] == active)
-            row["shared"] = row.pop("tenant") == SHARED_TENANT
-            rows.append(row)
-        return rows
+        return [self._row(row, active) for row in self.store.list_models(tenant)]
 
     def activate(self, tenant: str, version: str) -> dict[str, Any]:
-        """Makes ``version`` the tenant's active model (404 if the tenant cannot see it)."""
+        """Makes ``version`` the tenant's active model (404 if the tenant cannot see it,
+        409 if it failed at run time)."""
         self.describe(tenant, version)
         self.get(tenant, version)  # loadable here before anyone is switched to it
         self.store.set_active_model(tenant, version)
         return self.describe(tenant, version)
 
     def active_version(self, tenant: str) -> str | None:
-        """The tenant's active version; else the newest shared model; None if there is none."""
+        """The tenant's active version; else the newest shared model that has not failed;
+        None if there is none."""
         version = self.store.active_model(tenant)
         if version is not None:
             return version
-        shared = [m for m in self.store.list_models(tenant) if m["tenant"] == SHARED_TENANT]
+        failed = self.store.failed_models()
+        shared = [
+            m for m in self.store.list_models(tenant)
+            if m["tenant"] == SHARED_TENANT and m["version"] not in failed
+        ]  # fmt: skip
         return shared[-1]["version"] if shared else None
+
+    def fail(self, version: str, exc: BaseException) -> None:
+        """Marks ``version`` failed after an error at run time: it is dropped from the cache,
+        and every tenant that had it active goes back to its previous model (see
+        :meth:`service.store.Store.fail_model`). The tenant sees the error's class; the
+        server log has the whole error."""
+        log.error("model %s failed at run time; marked failed", version, exc_info=exc)
+        self.store.fail_model(version, f"failed at run time ({type(exc).__name__})")
+        with self._lock:
+            self._cache.pop(version, None)
 
     def get(self, tenant: str, version: str | None = None) -> Detector:
         """The loaded detector of ``version`` (default: the tenant's active one).
@@ -142,6 +163,10 @@ class ModelRegistry:
             NotReady: no model is registered at all.
             ResourceNotFound: ``version`` is not visible to the tenant.
         """
+        if version is not None:
+            model = self.describe(tenant, version)  # the tenant's, before any cache
+            if model["failure"] is not None:
+                raise Conflict(f"model {version} {model['failure']}", "model_version")
         version = version or self.active_version(tenant)
         if version is None:
             raise NotReady("no model is registered; upload one or configure model_path")
@@ -153,7 +178,11 @@ class ModelRegistry:
         path = self.store.blob_path(model["sha256"])
         try:
             detector = self._load(str(path), version)
-        except ModelInvalid as exc:
-            raise NotReady(f"model {version} cannot be loaded: {exc}", "version") from None
+        except ModelInvalid:
+            # The reason names server paths: it goes to the log, not to the tenant.
+            log.exception("model %s cannot be loaded", version)
+            raise NotReady(
+                f"model {version} cannot be loaded (see the server log)", "version"
+            ) from None
         self._remember(detector)
         return detector

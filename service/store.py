@@ -36,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sqlite3
 import tempfile
 import threading
@@ -49,6 +50,7 @@ from typing import Any
 
 __all__ = [
     "SCHEMA_VERSION",
+    "BlobMissing",
     "FrameRecord",
     "NotFound",
     "SessionRecord",
@@ -59,6 +61,9 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
+# Seconds after which a temporary file of a blob write or an upload is a leftover of a killed
+# process, not a live write (those take seconds) of this or another process.
+_STALE_S = 3600.0
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
@@ -94,6 +99,7 @@ CREATE TABLE IF NOT EXISTS frames (
     created REAL NOT NULL,
     PRIMARY KEY (session_id, idx)
 );
+CREATE INDEX IF NOT EXISTS frames_image ON frames (image_sha);
 CREATE TABLE IF NOT EXISTS map_frames (      -- the map's record of each frame
     session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
     idx INTEGER NOT NULL,
@@ -123,11 +129,31 @@ CREATE TABLE IF NOT EXISTS active_models (
     tenant TEXT PRIMARY KEY,
     version TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS model_activations (   -- every activation, for falling back
+    tenant TEXT NOT NULL,
+    version TEXT NOT NULL,
+    at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS model_activations_tenant ON model_activations (tenant, at);
+CREATE TABLE IF NOT EXISTS model_failures (      -- models that failed at run time
+    version TEXT PRIMARY KEY,
+    error TEXT NOT NULL,
+    at REAL NOT NULL
+);
 """
 
 
 class VersionConflict(RuntimeError):
     """The session changed between reading its state and committing an update."""
+
+
+class BlobMissing(RuntimeError):
+    """A frame to commit names an image blob that is not on disk (a session deletion removed
+    it meanwhile): write the bytes again and retry. ``sha`` is the blob."""
+
+    def __init__(self, sha: str):
+        super().__init__(f"blob {sha} is missing")
+        self.sha = sha
 
 
 class NotFound(KeyError):
@@ -274,6 +300,17 @@ class _CommitRequest:
         self.error: BaseException | None = None
 
 
+def _blob_referenced(conn: sqlite3.Connection, sha: str) -> bool:
+    """Whether a frame or a model still names blob ``sha``."""
+    return any(
+        conn.execute(query, (sha,)).fetchone()
+        for query in (
+            "SELECT 1 FROM frames WHERE image_sha = ? LIMIT 1",
+            "SELECT 1 FROM models WHERE sha256 = ? LIMIT 1",
+        )
+    )
+
+
 def _commit_one(
     conn: sqlite3.Connection,
     session_id: str,
@@ -337,8 +374,45 @@ class Store:
         try:
             conn.execute("PRAGMA journal_mode=WAL")
             self._open_schema(conn)
+            self._sweep(conn)
         finally:
             conn.close()
+
+    def _sweep(self, conn: sqlite3.Connection) -> None:
+        """Cleans up after processes killed mid-write (see :meth:`delete_session`).
+
+        Temporary blob files and upload archives older than :data:`_STALE_S` are removed
+        (a live writer's are seconds old; other processes may share this store). A blob
+        set aside by a deletion that did not commit is put back where rows still name it,
+        else removed.
+        """
+        cutoff = time.time() - _STALE_S
+        leftovers = [
+            *self.blob_dir.glob("*/.tmp-*"),
+            *(self.data_dir / "uploads").glob("*.archive"),
+        ]
+        for path in leftovers:
+            try:
+                if path.stat().st_mtime < cutoff:
+                    path.unlink()
+            except FileNotFoundError:
+                pass
+        # Extracted drive logs whose session is gone or has no job naming them any more.
+        jobs = [r[0] for r in conn.execute("SELECT job FROM sessions WHERE job IS NOT NULL")]
+        live = {Path(d).name for d in (json.loads(j).get("dir") for j in jobs) if d}
+        for folder in (self.data_dir / "logs").glob("*"):
+            try:
+                stale = folder.stat().st_mtime < cutoff
+            except FileNotFoundError:
+                continue
+            if stale and folder.name not in live:
+                shutil.rmtree(folder, ignore_errors=True)
+        for path in self.blob_dir.glob("*/*.trash-*"):
+            sha = path.name.split(".trash-")[0]
+            if _blob_referenced(conn, sha):
+                os.replace(path, self.blob_path(sha))
+            else:
+                path.unlink(missing_ok=True)
 
     @staticmethod
     def _open_schema(conn: sqlite3.Connection) -> None:
@@ -519,12 +593,46 @@ class Store:
                 raise NotFound(session_id)
         return self.get_session(session_id)
 
-    def delete_session(self, session_id: str) -> None:
-        with self._write() as conn:
-            for table in ("frames", "map_frames", "map_landmarks"):
-                conn.execute(f"DELETE FROM {table} WHERE session_id = ?", (session_id,))
-            if conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,)).rowcount == 0:
-                raise NotFound(session_id)
+    def delete_session(self, session_id: str) -> int:
+        """Deletes the session, its frames and map, and the image blobs no row names any more.
+
+        Returns:
+            The number of blobs removed.
+
+        Each orphaned blob is renamed aside inside the deleting transaction and unlinked after
+        it commits. A frame commit checks its image blob exists inside ITS transaction
+        (:class:`BlobMissing` → the writer writes the bytes again), so a concurrent frame of
+        another session with the same image never ends up naming a removed blob; a process
+        killed before the commit leaves the renamed blob for :meth:`_sweep` to restore.
+        """
+        aside: list[Path] = []
+        try:
+            with self._write() as conn:
+                shas = [r[0] for r in conn.execute(
+                    "SELECT DISTINCT image_sha FROM frames "
+                    "WHERE session_id = ? AND image_sha IS NOT NULL", (session_id,),
+                )]  # fmt: skip
+                for table in ("frames", "map_frames", "map_landmarks"):
+                    conn.execute(f"DELETE FROM {table} WHERE session_id = ?", (session_id,))
+                if conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,)).rowcount == 0:
+                    raise NotFound(session_id)
+                for sha in shas:
+                    if _blob_referenced(conn, sha):
+                        continue
+                    path = self.blob_path(sha)
+                    trash = path.with_name(f"{sha}.trash-{os.getpid()}-{time.time_ns()}")
+                    try:
+                        os.replace(path, trash)
+                    except FileNotFoundError:
+                        continue
+                    aside.append(trash)
+        except BaseException:
+            for trash in aside:  # not deleted after all: put the blobs back
+                os.replace(trash, self.blob_path(trash.name.split(".trash-")[0]))
+            raise
+        for trash in aside:
+            trash.unlink(missing_ok=True)
+        return len(aside)
 
     def load_map_parts(
         self, session_id: str
@@ -676,6 +784,9 @@ class Store:
                 for r in batch:
                     conn.execute("SAVEPOINT frame_commit")
                     try:
+                        for f in r.args[2]:
+                            if f.image_sha is not None and not self.blob_path(f.image_sha).exists():
+                                raise BlobMissing(f.image_sha)
                         r.version = _commit_one(conn, *r.args)
                     except Exception as exc:  # this request only; the others go on
                         conn.execute("ROLLBACK TO frame_commit")
@@ -745,6 +856,49 @@ class Store:
                 "ON CONFLICT (tenant) DO UPDATE SET version = excluded.version",
                 (tenant, version),
             )
+            conn.execute(
+                "INSERT INTO model_activations (tenant, version, at) VALUES (?, ?, ?)",
+                (tenant, version, time.time()),
+            )
+
+    def fail_model(self, version: str, error: str) -> None:
+        """Records that ``version`` failed at run time; every tenant that had it active goes
+        back to its latest earlier activation of a model that has not failed (or, with none,
+        to the shared default)."""
+        with self._write() as conn:
+            conn.execute(
+                "INSERT OR IGNORE INTO model_failures (version, error, at) VALUES (?, ?, ?)",
+                (version, error, time.time()),
+            )
+            tenants = [r[0] for r in conn.execute(
+                "SELECT tenant FROM active_models WHERE version = ?", (version,)
+            )]  # fmt: skip
+            for tenant in tenants:
+                row = conn.execute(
+                    "SELECT version FROM model_activations WHERE tenant = ? AND version NOT IN "
+                    "(SELECT version FROM model_failures) ORDER BY at DESC LIMIT 1",
+                    (tenant,),
+                ).fetchone()
+                if row is None:
+                    conn.execute("DELETE FROM active_models WHERE tenant = ?", (tenant,))
+                else:
+                    conn.execute(
+                        "UPDATE active_models SET version = ? WHERE tenant = ?", (row[0], tenant)
+                    )
+
+    def clear_model_failure(self, version: str) -> None:
+        with self._write() as conn:
+            conn.execute("DELETE FROM model_failures WHERE version = ?", (version,))
+
+    def model_failure(self, version: str) -> str | None:
+        """Why ``version`` failed at run time, or None if it has not."""
+        row = self._conn.execute(
+            "SELECT error FROM model_failures WHERE version = ?", (version,)
+        ).fetchone()
+        return row[0] if row else None
+
+    def failed_models(self) -> set[str]:
+        return {r[0] for r in self._conn.execute("SELECT version FROM model_failures")}
 
     def active_model(self, tenant: str) -> str | None:
         row = self._conn.execute(
