@@ -19,9 +19,9 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from trainer.cli import forward_flops
 from trainer.config import get_config
 from trainer.export import export_untrained
+from trainer.flops import forward_flops
 from trainer.model import build_model
 
 

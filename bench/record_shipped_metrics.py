@@ -19,9 +19,9 @@ from pathlib import Path
 import onnx
 
 from selfsup3d.cli import main as selfsup3d
-from trainer.cli_eval import load_predictor
 from trainer.data import KittiObjectDataset
 from trainer.engine import evaluate
+from trainer.predictor import load_predictor
 
 CHECK = {"domain": "source", "frames": 24, "seed": 9001}
 TOLERANCE = {"ap": 0.08, "abs_rel": 0.03, "med_err_deg": 4.0}

@@ -13,8 +13,8 @@ import time
 
 import torch
 
-from trainer.cli import forward_flops
 from trainer.config import get_config
+from trainer.flops import forward_flops
 from trainer.model import build_model
 
 

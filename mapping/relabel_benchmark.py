@@ -26,7 +26,6 @@ Run: ``selfsup3d bench-relabel`` or ``python bench/relabel_kitti_tracking.py``.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import sys
@@ -43,6 +42,7 @@ from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.landmarks import LandmarkMap, MapConfig
 from mapping.simulate import HARSH, NoiseModel, SimulatedDetector
+from selfsup3d.command import ArgumentParser, command
 
 __all__ = ["SequenceResult", "main", "run_sequence"]
 
@@ -279,12 +279,19 @@ def plot(table, path: Path) -> bool:
     return True
 
 
+@command("selfsup3d bench-relabel")
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="selfsup3d bench-relabel", description=__doc__.split("\n")[0]
+    parser = ArgumentParser(
+        prog="selfsup3d bench-relabel",
+        description=__doc__.split("\n")[0],
+        epilog="Without --sequences, every sequence of 0000-0010 that has calib/, poses/ and "
+        "label_02/ files in --data is run, and the others are named and skipped; a sequence "
+        "named in --sequences that lacks one of them is an error (exit 2).",
     )
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
-    parser.add_argument("--sequences", default="0000-0010", help="e.g. 0000-0010 or 0001,0004")
+    parser.add_argument(
+        "--sequences", help="e.g. 0000-0010 or 0001,0004 (default: those of 0000-0010 in --data)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
     parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
@@ -297,35 +304,31 @@ def main(argv: list[str] | None = None) -> int:
         help="simulated detector noise: the documented default or mapping.simulate.HARSH",
     )
     args = parser.parse_args(argv)
-    try:
-        names = _parse_sequences(args.sequences)
-        config = BENCH_CONFIG
-        if args.config:
-            config = MapConfig.from_dict(
-                {**config.as_dict(), **json.loads(args.config.read_text())}
+    names = _available_sequences(args.data, args.sequences)
+    if args.sequences is None:  # named in the report's titles
+        args.sequences = "0000-0010" if len(names) == 11 else ",".join(names)
+    config = BENCH_CONFIG
+    if args.config:
+        config = MapConfig.from_dict({**config.as_dict(), **json.loads(args.config.read_text())})
+    sizes = image_sizes(args.data)
+    results = []
+    for name in names:
+        results.append(
+            run_sequence(
+                args.data,
+                name,
+                args.seed,
+                config,
+                HARSH if args.noise == "harsh" else NoiseModel(),
+                args.high,
+                args.low,
+                sizes.get(name, (1242, 375)),
             )
-        sizes = image_sizes(args.data)
-        results = []
-        for name in names:
-            results.append(
-                run_sequence(
-                    args.data,
-                    name,
-                    args.seed,
-                    config,
-                    HARSH if args.noise == "harsh" else NoiseModel(),
-                    args.high,
-                    args.low,
-                    sizes.get(name, (1242, 375)),
-                )
-            )
-            print(
-                f"sequence {name}: {results[-1].n_frames} frames, {results[-1].n_landmarks} landmarks, {results[-1].map_seconds:.2f} s",
-                file=sys.stderr,
-            )
-    except (OSError, ValueError) as exc:
-        print(f"bench-relabel: {exc}", file=sys.stderr)
-        return 2
+        )
+        print(
+            f"sequence {name}: {results[-1].n_frames} frames, {results[-1].n_landmarks} landmarks, {results[-1].map_seconds:.2f} s",
+            file=sys.stderr,
+        )
     table = evaluate_all(results)
     text = summary_markdown(table, results)
     for group in ("static", "moving"):
@@ -357,6 +360,41 @@ def main(argv: list[str] | None = None) -> int:
     if plot(table, args.out / "per_interval.png"):
         print(f"plot: {args.out / 'per_interval.png'}", file=sys.stderr)
     return 0
+
+
+SEQUENCE_FILES = ("calib", "poses", "label_02")  # each sequence's NNNN.txt in these folders
+
+
+def _available_sequences(data: Path, text: str | None) -> list[str]:
+    """The sequences to run: those named (each must have its files), or by default those of
+    0000–0010 that ``data`` holds, naming the skipped ones on stderr."""
+    if not data.is_dir():
+        raise FileNotFoundError(f"{data}: no such folder (--data: a kitti_tracking folder)")
+    names = _parse_sequences(text or "0000-0010")
+    missing = {
+        name: [
+            f"{sub}/{name}.txt"
+            for sub in SEQUENCE_FILES
+            if not (data / sub / f"{name}.txt").is_file()
+        ]
+        for name in names
+    }
+    lacking = [name for name in names if missing[name]]
+    if text and lacking:
+        name = lacking[0]
+        raise ValueError(f"{data}: sequence {name} has no {', '.join(missing[name])}")
+    found = [name for name in names if not missing[name]]
+    if not found:
+        raise ValueError(
+            f"{data}: none of sequences {names[0]}–{names[-1]} has calib/, poses/ and label_02/ files"
+        )
+    if lacking:
+        print(
+            f"selfsup3d bench-relabel: skipping {len(lacking)} sequence(s) without calib/, poses/ or "
+            f"label_02/ files in {data}: {', '.join(lacking)}",
+            file=sys.stderr,
+        )
+    return found
 
 
 def _parse_sequences(text: str) -> list[str]:

@@ -2,7 +2,8 @@
 
 Each subcommand lives in the package that owns it and is imported only when it is run, so
 ``mapping`` and ``service`` commands work on a machine without torch. A subcommand module
-exposes ``main(argv: list[str]) -> int``.
+exposes ``main(argv: list[str]) -> int``, is named after its command (``cli_<command>``)
+and wraps its ``main`` in :func:`selfsup3d.command.command` (a domain error: exit 2, one line).
 """
 
 from __future__ import annotations
@@ -12,18 +13,18 @@ import sys
 
 # name -> (module that implements it, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "relabel": ("mapping.cli", "Fuse per-frame detections into landmarks; write labels."),
-    "bench-relabel": ("mapping.bench_cli", "Relabel benchmark on KITTI tracking data."),
+    "relabel": ("mapping.cli_relabel", "Fuse per-frame detections into landmarks; write labels."),
+    "bench-relabel": ("mapping.cli_bench_relabel", "Relabel benchmark on KITTI tracking data."),
     "synth": ("trainer.synth.cli", "Render synthetic KITTI-format datasets and sequences."),
-    "train": ("trainer.cli", "Train the detector on KITTI object layout data."),
+    "train": ("trainer.cli_train", "Train the detector on KITTI object layout data."),
     "eval": ("trainer.cli_eval", "Evaluate a model (the paper's depth/viewpoint tables)."),
     "export": ("trainer.cli_export", "Export a trained run to ONNX."),
     "finetune": ("trainer.cli_finetune", "Fine-tune on labels pulled from the service."),
     "experiment": ("trainer.cli_experiment", "Run the self-training experiment."),
     "demo": ("selfsup3d.demo", "The main job (README): run the quick experiment."),
-    "serve": ("service.cli", "Start the labeling service."),
-    "upload": ("service.client_cli", "Upload a drive log to a running service."),
-    "labels": ("service.client_cli_labels", "Download a session's labels from the service."),
+    "serve": ("service.cli_serve", "Start the labeling service."),
+    "upload": ("service.cli_upload", "Upload a drive log to a running service."),
+    "labels": ("service.cli_labels", "Download a session's labels from the service."),
 }
 
 

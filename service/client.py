@@ -22,7 +22,14 @@ from typing import Any
 import httpx
 import numpy as np
 
-__all__ = ["Client", "ServiceHTTPError", "pack_drive_log"]
+__all__ = [
+    "CLIENT_ERRORS",
+    "Client",
+    "ServiceHTTPError",
+    "describe_error",
+    "drive_log_files",
+    "pack_drive_log",
+]
 
 
 class ServiceHTTPError(RuntimeError):
@@ -32,6 +39,23 @@ class ServiceHTTPError(RuntimeError):
         self.status, self.field, self.message = status, field, message
         where = f" field {field!r}:" if field else ""
         super().__init__(f"HTTP {status}:{where} {message}")
+
+
+def describe_error(exc: BaseException) -> str | None:
+    """One line for a command's user: what the service answered, or that it cannot be reached."""
+    if isinstance(exc, ServiceHTTPError):
+        return f"service answered {exc}"
+    if isinstance(exc, httpx.HTTPError):
+        try:
+            where = str(exc.request.url.copy_with(path="/", query=None))
+        except RuntimeError:  # an error raised outside any request
+            where = "the service"
+        return f"cannot reach {where}: {exc}"
+    return None
+
+
+# What a command that talks to the service turns into exit 2 (see selfsup3d.command).
+CLIENT_ERRORS: dict[type[BaseException], int] = {ServiceHTTPError: 2, httpx.HTTPError: 2}
 
 
 def _raise_for(response: httpx.Response) -> httpx.Response:
@@ -46,23 +70,52 @@ def _raise_for(response: httpx.Response) -> httpx.Response:
     raise ServiceHTTPError(response.status_code, field, message)
 
 
+DRIVE_LOG_FILES = ("calib.txt", "poses.txt", "times.txt")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def drive_log_files(log_dir: str | os.PathLike) -> dict[str, Path]:
+    """The files of a drive-log folder by their name in the archive the service reads.
+
+    Two layouts are accepted:
+
+    * the archive's own: ``LOG_DIR/calib.txt``, ``poses.txt``, ``times.txt``, ``image_2/``;
+    * KITTI odometry's (what ``selfsup3d synth sequences`` writes): ``LOG_DIR`` is
+      ``…/sequences/SS`` with ``calib.txt``, ``times.txt`` and ``image_2/``, and its poses
+      are ``…/poses/SS.txt`` beside ``sequences/`` (packed as ``poses.txt``).
+
+    A file missing from both layouts is left out (the service names it). Symbolic links are
+    resolved: the archive holds their targets' bytes, never a link.
+
+    Raises:
+        FileNotFoundError: ``log_dir`` is not a folder.
+    """
+    log_dir = Path(log_dir)
+    if not log_dir.is_dir():
+        what = "is not a folder" if log_dir.exists() else "no such folder"
+        raise FileNotFoundError(f"{log_dir}: {what} (expected a drive log, KITTI odometry layout)")
+    found = {name: log_dir / name for name in DRIVE_LOG_FILES if (log_dir / name).is_file()}
+    odometry_poses = log_dir.resolve().parent.parent / "poses" / f"{log_dir.resolve().name}.txt"
+    if "poses.txt" not in found and odometry_poses.is_file():
+        found["poses.txt"] = odometry_poses
+    images = sorted(
+        p for p in (log_dir / "image_2").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES
+    )
+    found.update({f"image_2/{p.name}": p for p in images if p.is_file()})
+    return {name: path.resolve() for name, path in found.items()}
+
+
 def pack_drive_log(log_dir: str | os.PathLike, archive: str | os.PathLike) -> int:
-    """Tars a KITTI odometry-layout folder (calib.txt, poses.txt, times.txt, image_2/).
+    """Tars a drive-log folder (either layout of :func:`drive_log_files`).
 
     Returns:
         The number of images packed.
     """
-    log_dir = Path(log_dir)
-    images = sorted(
-        p for p in (log_dir / "image_2").glob("*") if p.suffix.lower() in {".png", ".jpg", ".jpeg"}
-    )
-    with tarfile.open(archive, "w") as tar:
-        for name in ("calib.txt", "poses.txt", "times.txt"):
-            if (log_dir / name).is_file():
-                tar.add(log_dir / name, arcname=name)
-        for image in images:
-            tar.add(image, arcname=f"image_2/{image.name}")
-    return len(images)
+    files = drive_log_files(log_dir)
+    with tarfile.open(archive, "w", dereference=True) as tar:
+        for name, path in files.items():
+            tar.add(path, arcname=name, recursive=False)
+    return sum(name.startswith("image_2/") for name in files)
 
 
 class Client:

@@ -76,3 +76,71 @@ def test_mapping_imports_without_torch():
         "    importlib.import_module('mapping.' + m.name)\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+def test_the_shared_command_module_needs_only_the_standard_library():
+    """mapping, service and trainer all import selfsup3d.command: it may import none of them."""
+    assert _imports("selfsup3d/command.py") <= set(sys.stdlib_module_names) | {"__future__"}
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_every_command_exits_2_on_domain_errors_through_the_shared_wrapper(name):
+    import importlib
+
+    module = importlib.import_module(COMMANDS[name][0])
+    wrapped = getattr(module.main, "__wrapped__", None)
+    assert wrapped is not None, f"{name}: main is not wrapped by selfsup3d.command.command"
+    source = Path(module.__file__).read_text(encoding="utf-8")
+    assert "return 2" not in source, f"{name}: its own copy of the error exit"
+    assert "argparse.ArgumentParser(" not in source, f"{name}: use selfsup3d.command.ArgumentParser"
+
+
+def test_wrapper_turns_domain_errors_into_one_line(capsys):
+    from selfsup3d.command import CommandError, command
+
+    @command("selfsup3d x", errors={FloatingPointError: 1})
+    def main(argv):
+        kind = argv[0]
+        if kind == "value":
+            raise ValueError("a.txt:3: bad\nsecond line")
+        if kind == "missing":
+            raise FileNotFoundError(2, "No such file or directory", "b.txt")
+        if kind == "own":
+            raise CommandError("nope", code=3)
+        if kind == "nan":
+            raise FloatingPointError("loss is nan")
+        raise KeyError(kind)  # a bug: not caught
+
+    for argv, code, text in (
+        (["value"], 2, "selfsup3d x: a.txt:3: bad second line"),
+        (["missing"], 2, "selfsup3d x: b.txt: No such file or directory"),
+        (["own"], 3, "selfsup3d x: nope"),
+        (["nan"], 1, "selfsup3d x: loss is nan"),
+    ):
+        assert main(argv) == code
+        assert capsys.readouterr().err == text + "\n"
+    with pytest.raises(KeyError):
+        main(["bug"])
+
+
+def test_unknown_flag_is_named_before_missing_required_ones(capsys):
+    from selfsup3d.command import ArgumentParser
+
+    p = ArgumentParser(prog="selfsup3d t")
+    p.add_argument("--calib", required=True)
+    p.add_argument("--offset", type=float)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--calibration", "f"])
+    err = capsys.readouterr().err
+    assert "unrecognized argument: --calibration" in err and "required" not in err
+    args = p.parse_args(["--cal", "f", "--offset", "-1.5"])  # abbreviations, negative values
+    assert args.calib == "f" and args.offset == -1.5
+
+
+def test_demo_and_experiment_help(capsys):
+    for name in ("demo", "experiment"):
+        with pytest.raises(SystemExit):
+            main([name, "--help"])
+        out = capsys.readouterr().out
+        assert out.startswith(f"usage: selfsup3d {name}")
+        assert "smoke" in out and "poses/SS.txt" in out and "target_train" in out

@@ -49,7 +49,11 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """The checkpoint dict, with ``config`` turned back into a :class:`TrainConfig`."""
     file = resolve_checkpoint(path)
-    state = torch.load(file, map_location="cpu", weights_only=False)
+    try:
+        state = torch.load(file, map_location="cpu", weights_only=False)
+    except Exception as exc:  # whatever unpickling a foreign file raises (UnpicklingError, EOF…)
+        reason = " ".join(str(exc).split())[:120] or type(exc).__name__
+        raise ValueError(f"{file}: not a selfsup3d checkpoint ({reason})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ValueError(f"{file}: not a selfsup3d checkpoint")
     state["config"] = TrainConfig.from_dict(state["config"])

@@ -14,42 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.decoding import NMS_DEPTH_REL, ModelSpec
+from mapping.decoding import NMS_DEPTH_REL
 from mapping.metrics import viewpoint_errors
-from trainer.data import DatasetError, KittiObjectDataset
+from selfsup3d.command import ArgumentParser, command
+from trainer.data import KittiObjectDataset
 from trainer.engine import DetectorEvaluation, evaluate
+from trainer.predictor import load_predictor
 from trainer.report import nan_to_none
 
-__all__ = ["load_predictor", "main", "plot_error_vs_depth"]
-
-
-def load_predictor(model: str, threads: int = 2):
-    """(predict function, spec, description) for a run dir, checkpoint or ONNX file."""
-    path = Path(model)
-    if path.suffix == ".onnx":
-        import onnxruntime as ort
-
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such model")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        spec = ModelSpec.from_metadata(dict(session.get_modelmeta().custom_metadata_map))
-
-        def predict(images: np.ndarray) -> np.ndarray:
-            return session.run([spec.output_name], {spec.input_name: images})[0]
-
-        return predict, spec, f"onnx:{path}"
-    import torch
-
-    from trainer.checkpoint import load_model
-    from trainer.engine import torch_predictor
-
-    torch.set_num_threads(threads)
-    net, config, _ = load_model(path)
-    if config.channels_last:
-        net = net.to(memory_format=torch.channels_last)
-    return torch_predictor(net, config.channels_last), net.spec, f"torch:{path}"
+__all__ = ["main", "plot_error_vs_depth"]
 
 
 def plot_error_vs_depth(result: DetectorEvaluation, path: Path, title: str) -> None:
@@ -87,7 +60,7 @@ def plot_error_vs_depth(result: DetectorEvaluation, path: Path, title: str) -> N
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="selfsup3d eval", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="selfsup3d eval", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", required=True, help="run dir, checkpoint .pt or model .onnx")
     p.add_argument("--data", required=True, help="KITTI object layout directory")
     p.add_argument("--out", help="output directory (default: next to the model)")
@@ -104,14 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@command("selfsup3d eval")
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        predict, spec, what = load_predictor(args.model, args.threads)
-        dataset = KittiObjectDataset(args.data, spec, train=False)
-    except (DatasetError, ValueError, FileNotFoundError) as exc:
-        print(f"selfsup3d eval: {exc}", file=sys.stderr)
-        return 2
+    predict, spec, what = load_predictor(args.model, args.threads)
+    dataset = KittiObjectDataset(args.data, spec, train=False)
     if args.max_frames:
         dataset.frames = dataset.frames[: args.max_frames]
     result = evaluate(

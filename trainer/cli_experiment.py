@@ -3,32 +3,55 @@ proposed, σ, upper).
 
 Examples::
 
-    selfsup3d experiment --preset quick --out runs/experiment        # synthetic world, ~15 min
+    selfsup3d experiment --preset quick --out runs/experiment        # synthetic world
+    selfsup3d experiment --preset smoke --out /tmp/smoke              # a check in 2–3 min
     selfsup3d experiment --preset full --out runs/full                # bigger machine / GPU
     selfsup3d experiment --data /data/kitti_study --out runs/kitti    # your own data
 
-``--data`` points at a folder holding ``source/`` (KITTI object layout: the labeled set) and,
-per split N, ``splitN/target_train/`` and ``splitN/target_eval/`` (KITTI odometry layout:
-``sequences/NN/image_2``, ``sequences/NN/calib.txt``, ``poses/NN.txt``); ground truth for the
-evaluation and the upper bound in ``ground_truth/NN/label_02.txt`` (KITTI tracking format).
+Presets: ``quick`` (the README's ``make demo``: 2 splits of 3 + 3 rendered target sequences ×
+80 frames, 400 source images, fine-tuning the shipped baseline), ``full`` (about 10× the data,
+the baseline trained here: for a bigger machine or a GPU), ``smoke`` (one split, 24 source
+images, one 16-frame sequence, one epoch: a check that the whole loop runs, not a result).
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-__all__ = ["main"]
+from selfsup3d.command import ArgumentParser, command
+
+__all__ = ["build_parser", "main"]
+
+DATA_LAYOUT = """\
+--data DIR layout (without --data the synthetic world is rendered into OUT/data in it):
+  DIR/source/                       the labeled set, KITTI object layout:
+                                    image_2/NNNNNN.png, label_2/NNNNNN.txt, calib/NNNNNN.txt
+  DIR/splitN/target_train/          per split N = 0, 1, ...: the unlabeled sequences,
+  DIR/splitN/target_eval/           and the held-out ones, each in KITTI odometry layout:
+      sequences/SS/image_2/NNNNNN.png, sequences/SS/calib.txt (P2), sequences/SS/times.txt,
+      poses/SS.txt (T_world_cam of camera 0 per frame, 12 numbers a line)
+      ground_truth/SS/label_02.txt  KITTI tracking labels: needed in target_eval/ (evaluation)
+                                    and, in target_train/, for the upper bound and label quality
+"""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "selfsup3d experiment") -> argparse.ArgumentParser:
     from trainer.experiment import PRESETS
 
-    p = argparse.ArgumentParser(prog="selfsup3d experiment", description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    p = ArgumentParser(
+        prog=prog,
+        description=__doc__.split("\n\n")[0],
+        epilog=__doc__.split("\n\n", 2)[2] + "\n" + DATA_LAYOUT,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--preset", default="quick", choices=sorted(PRESETS), help="quick (default), full, smoke"
+    )
     p.add_argument("--out", default="runs/experiment", help="output folder")
-    p.add_argument("--data", type=Path, help="study data folder (default: synthetic world)")
+    p.add_argument(
+        "--data", type=Path, help="study data folder, laid out as below (default: synthetic world)"
+    )
     p.add_argument("--baseline", type=Path, help="baseline run dir / checkpoint")
     p.add_argument("--splits", type=int)
     p.add_argument("--seed", type=int)
@@ -37,31 +60,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str]) -> int:
+def run(args: argparse.Namespace) -> int:
+    """Runs the study the parsed arguments describe and prints its tables."""
     from trainer.experiment import make_config, run_experiment
     from trainer.report import common_table, summary_table
 
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = make_config(
-            args.preset,
-            Path(args.out),
-            data=args.data,
-            baseline=args.baseline,
-            splits=args.splits,
-            seed=args.seed,
-            finetune_epochs=args.finetune_epochs,
-            threads=args.threads,
-        )
-        if cfg.data is not None and not cfg.data.is_dir():
-            raise ValueError(f"--data: {cfg.data} is not a folder")
-        if cfg.baseline is not None and not cfg.baseline.exists():
-            raise ValueError(f"--baseline: {cfg.baseline} does not exist")
-        report = run_experiment(cfg)
-    except ValueError as exc:
-        print(f"selfsup3d experiment: {exc}", file=sys.stderr)
-        return 2
+    cfg = make_config(
+        args.preset,
+        Path(args.out),
+        data=args.data,
+        baseline=args.baseline,
+        splits=args.splits,
+        seed=args.seed,
+        finetune_epochs=args.finetune_epochs,
+        threads=args.threads,
+    )
+    if cfg.data is not None and not cfg.data.is_dir():
+        raise ValueError(f"--data: {cfg.data} is not a folder")
+    if cfg.baseline.path is not None and not cfg.baseline.path.exists():
+        raise ValueError(f"--baseline: {cfg.baseline.path} does not exist")
+    report = run_experiment(cfg)
     print(summary_table(report))
     print(common_table(report))
     print(f"full report: {Path(args.out) / 'report.md'}")
     return 0
+
+
+@command("selfsup3d experiment")
+def main(argv: list[str]) -> int:
+    return run(build_parser().parse_args(argv))

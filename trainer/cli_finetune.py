@@ -14,21 +14,22 @@ to the service and activated (hot swap).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import sys
 from pathlib import Path
 
-import httpx
-
-from service.client import Client, ServiceHTTPError
-from trainer.finetune import finetune, pull_sessions
+from selfsup3d.command import ArgumentParser, CommandError, command
+from service.client import CLIENT_ERRORS, Client, describe_error
+from trainer.finetune import FinetuneConfig, finetune, pull_sessions
+from trainer.fit import export
 
 __all__ = ["main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="selfsup3d finetune", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="selfsup3d finetune", description=__doc__.split("\n\n")[0])
     p.add_argument("--from-server", required=True, metavar="URL", help="service base URL")
     p.add_argument("--sessions", required=True, help="session ids, comma-separated")
     p.add_argument("--api-key", help="Bearer key (default: $SELFSUP3D_API_KEY)")
@@ -45,49 +46,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def finetune_config(args: argparse.Namespace) -> FinetuneConfig:
+    """The fine-tuning settings the flags give."""
+    config = FinetuneConfig(
+        epoch_size=args.epoch_size,
+        source_weight=args.source_weight,
+        label_weight=args.label_weight,
+    )
+    config.train.optim = dataclasses.replace(config.train.optim, epochs=args.epochs, lr=args.lr)
+    return config
+
+
+@command("selfsup3d finetune", errors=CLIENT_ERRORS, describe=describe_error)
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     key = args.api_key or os.environ.get("SELFSUP3D_API_KEY")  # as Client reads it
     if not key:
-        print("selfsup3d finetune: no API key (--api-key or SELFSUP3D_API_KEY)", file=sys.stderr)
-        return 2
+        raise CommandError("no API key (--api-key or SELFSUP3D_API_KEY)")
     if args.activate and not args.export:
-        print("selfsup3d finetune: --activate needs --export", file=sys.stderr)
-        return 2
+        raise CommandError("--activate needs --export")
     sessions = [s for s in args.sessions.split(",") if s]
     sources = [s for s in args.source.split(",") if s]
     out = Path(args.out)
-    try:
-        with Client(args.from_server, api_key=key) as client:
-            pulled = pull_sessions(client, sessions, out / "pulled")
-            run = finetune(
-                args.init,
-                sources,
-                pulled,
-                out,
-                args.epochs,
-                lr=args.lr,
-                epoch_size=args.epoch_size,
-                source_weight=args.source_weight,
-                label_weight=args.label_weight,
-            )
-            if args.export:
-                from trainer.cli_export import main as export_main
-
-                if export_main(["--run", str(run), "--out", args.export]) != 0:
-                    return 2
-                if args.activate:
-                    model = client.upload_model(args.export, name=out.name)
-                    client.activate_model(model["version"])
-                    print(f"activated model {model['version']}", file=sys.stderr)
-    except ServiceHTTPError as exc:
-        print(f"selfsup3d finetune: service answered {exc}", file=sys.stderr)
-        return 2
-    except httpx.HTTPError as exc:
-        print(f"selfsup3d finetune: cannot reach {args.from_server}: {exc}", file=sys.stderr)
-        return 2
-    except (ValueError, FileNotFoundError, OSError) as exc:
-        print(f"selfsup3d finetune: {exc}", file=sys.stderr)
-        return 2
+    with Client(args.from_server, api_key=key) as client:
+        pulled = pull_sessions(client, sessions, out / "pulled")
+        run = finetune(args.init, sources, pulled, out, finetune_config(args))
+        if args.export:
+            export(run, args.export)
+            print(f"wrote {args.export}", file=sys.stderr)
+            if args.activate:
+                model = client.upload_model(args.export, name=out.name)
+                client.activate_model(model["version"])
+                print(f"activated model {model['version']}", file=sys.stderr)
     return 0

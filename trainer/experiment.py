@@ -27,17 +27,24 @@ import dataclasses
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from mapping.detections import Detection
 from mapping.kitti import read_object_labels
+from mapping.landmarks import MapConfig
 from mapping.metrics import MODERATE, Difficulty
 from service.client import Client
-from trainer.finetune import finetune, pull_sessions
+from trainer.checkpoint import CHECKPOINT_NAME
+from trainer.config import TrainConfig, get_config
+from trainer.finetune import FinetuneConfig, finetune, pull_sessions
+from trainer.fit import export, fit
+from trainer.predictor import load_predictor
 from trainer.selftrain import (
     LABEL_SOURCES,
     PosedSequence,
@@ -50,47 +57,99 @@ from trainer.selftrain import (
 )
 from trainer.service_process import ServiceProcess
 
-__all__ = ["PRESETS", "ExperimentConfig", "run_experiment"]
+__all__ = [
+    "PRESETS",
+    "BaselineConfig",
+    "ExperimentConfig",
+    "LabelingConfig",
+    "WorldConfig",
+    "make_config",
+    "run_experiment",
+]
 
 SHIPPED_BASELINE = Path(__file__).resolve().parent / "assets" / "baseline_tiny.pt"
 
 
 @dataclass
-class ExperimentConfig:
-    """Everything the experiment does; the presets below fill it in."""
+class WorldConfig:
+    """The synthetic world the study renders when it is given no ``data``."""
 
-    out: Path  # output folder (data, runs, service store, report)
-    preset: str = "quick"  # name of the preset this came from (recorded in the report)
-    data: Path | None = None  # None: render the synthetic world; else a folder laid out as below
-    splits: int = 2  # independent (train sequences, held-out sequences) splits
-    seed: int = 0  # seed of everything (rendering, training)
-    scale: float = 0.512  # synthetic images: KITTI's 1242×375 camera scaled by this
+    scale: float = 0.512  # images: KITTI's 1242×375 camera scaled by this
     source_frames: int = 400  # labeled source images (mixed into every fine-tuning)
     train_sequences: int = 3  # unlabeled target sequences per split (self-training)
     train_frames: int = 80  # frames per unlabeled sequence
     eval_sequences: int = 3  # held-out target sequences per split (evaluation only)
     eval_frames: int = 80  # frames per held-out sequence
-    baseline: Path | None = None  # run dir / checkpoint of the baseline; None: see below
-    shipped_baseline: bool = True  # without `baseline`: start from the shipped model, not train
-    baseline_epochs: int = 12  # epochs if the baseline has to be trained here
-    finetune_epochs: int = 3  # fine-tuning epochs of every variant
-    finetune_epoch_size: int = 320  # images sampled per fine-tuning epoch
-    finetune_lr: float = 3e-4  # fine-tuning learning rate (Adam, cosine)
-    source_weight: float = 1.0  # sampling weight of the source set when mixing
-    label_weight: float = 1.0  # sampling weight of the pulled label sets (together)
+    workers: int = 2  # rendering processes
+
+
+def _baseline_train() -> TrainConfig:
+    config = get_config("tiny")
+    config.optim.epochs = 12
+    return config
+
+
+@dataclass
+class BaselineConfig:
+    """Where the baseline comes from: a given run, the shipped model, or trained here."""
+
+    path: Path | None = None  # run dir / checkpoint of the baseline; None: see `shipped`
+    shipped: bool = True  # without `path`: start from the shipped model rather than train one
+    train: TrainConfig = field(default_factory=_baseline_train)  # if it is trained here
+
+
+@dataclass
+class LabelingConfig:
+    """How the service turns the unlabeled sequences into labels (and the naive control)."""
+
     # The method runs the detector at a high threshold (high precision, low recall); naive
     # self-training keeps exactly those detections, the map fuses exactly those: the two label
     # sources differ only by what the map does with them.
     detector_threshold: float = 0.6  # score threshold of the service's detector
     naive_threshold: float = 0.6  # naive self-training keeps detections scoring ≥ this
+    map: MapConfig = field(default_factory=MapConfig)  # the sessions' map settings
+
+    def map_options(self, weighting: str) -> dict[str, Any]:
+        """The sessions' ``map`` options: the fields that differ from the map's defaults."""
+        default = MapConfig().as_dict()
+        chosen = {k: v for k, v in self.map.as_dict().items() if v != default[k]}
+        return {**chosen, "weighting": weighting}
+
+
+def _experiment_finetune() -> FinetuneConfig:
+    config = FinetuneConfig(epoch_size=320)
+    config.train.optim = dataclasses.replace(config.train.optim, epochs=3, lr=3e-4)
+    return config
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything the experiment does; :func:`make_config` fills it in from a preset."""
+
+    out: Path  # output folder (data, runs, service store, report)
+    preset: str = "quick"  # name of the preset this came from (recorded in the report)
+    data: Path | None = None  # None: render `world`; else a folder laid out as below
+    splits: int = 2  # independent (train sequences, held-out sequences) splits
+    seed: int = 0  # seed of the rendering (make_config gives the trainings the same)
+    threads: int = 2  # onnxruntime threads (make_config gives the trainings the same)
     eval_threshold: float = 0.5  # operating point of the evaluation tables
-    workers: int = 2  # rendering processes
-    threads: int = 2  # torch / onnxruntime threads
-    map_options: dict = field(default_factory=dict)  # extra MapConfig fields for the sessions
+    world: WorldConfig = field(default_factory=WorldConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    labeling: LabelingConfig = field(default_factory=LabelingConfig)
+    finetune: FinetuneConfig = field(default_factory=_experiment_finetune)  # every variant's
 
     def as_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+        return _jsonable(dataclasses.asdict(self))
+
+
+def _jsonable(value):
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value
 
 
 # Map settings for the synthetic target's noisy single-frame estimates (chosen on the label
@@ -110,46 +169,94 @@ SYNTHETIC_MAP_OPTIONS = {
     "depth_scale_landmarks": 3,
 }
 
-PRESETS: dict[str, dict] = {
-    # ≤ 15 minutes on a 2-core CPU from a fresh clone, starting from the shipped baseline.
-    "quick": {"map_options": SYNTHETIC_MAP_OPTIONS},
-    # For a bigger machine or a GPU: more data, longer fine-tuning, the baseline trained here.
-    "full": {
-        "source_frames": 4000,
-        "train_sequences": 8,
-        "train_frames": 200,
-        "eval_sequences": 4,
-        "eval_frames": 150,
-        "finetune_epochs": 12,
-        "finetune_epoch_size": 4000,
-        "baseline_epochs": 30,
-        "shipped_baseline": False,
-        "map_options": SYNTHETIC_MAP_OPTIONS,
-    },
-    # The test suite's smoke run: tiny sizes, a couple of minutes.
-    "smoke": {
-        "splits": 1,
-        "source_frames": 24,
-        "train_sequences": 1,
-        "train_frames": 16,
-        "eval_sequences": 1,
-        "eval_frames": 8,
-        "finetune_epochs": 1,
-        "finetune_epoch_size": 16,
-        "baseline_epochs": 1,
-        "scale": 0.25,
-        "shipped_baseline": False,
-    },
+
+def _quick(cfg: ExperimentConfig) -> None:
+    """≤ 15 minutes on a 2-core CPU from a fresh clone, starting from the shipped baseline."""
+    cfg.labeling.map = MapConfig.from_dict(SYNTHETIC_MAP_OPTIONS)
+
+
+def _full(cfg: ExperimentConfig) -> None:
+    """For a bigger machine or a GPU: more data, longer fine-tuning, the baseline trained here."""
+    cfg.world = dataclasses.replace(
+        cfg.world,
+        source_frames=4000,
+        train_sequences=8,
+        train_frames=200,
+        eval_sequences=4,
+        eval_frames=150,
+    )
+    cfg.finetune.epoch_size = 4000
+    cfg.finetune.train.optim.epochs = 12
+    cfg.baseline.train.optim.epochs = 30
+    cfg.baseline.shipped = False
+    cfg.labeling.map = MapConfig.from_dict(SYNTHETIC_MAP_OPTIONS)
+
+
+def _smoke(cfg: ExperimentConfig) -> None:
+    """The test suite's smoke run: tiny sizes, one split, a couple of minutes."""
+    cfg.splits = 1
+    cfg.world = dataclasses.replace(
+        cfg.world,
+        source_frames=24,
+        train_sequences=1,
+        train_frames=16,
+        eval_sequences=1,
+        eval_frames=8,
+        scale=0.25,
+    )
+    cfg.finetune.epoch_size = 16
+    cfg.finetune.train.optim.epochs = 1
+    cfg.baseline.train.optim.epochs = 1
+    cfg.baseline.shipped = False
+
+
+PRESETS: dict[str, Callable[[ExperimentConfig], None]] = {
+    "quick": _quick,
+    "full": _full,
+    "smoke": _smoke,
 }
 
 
-def make_config(preset: str, out: Path, **overrides) -> ExperimentConfig:
+def make_config(
+    preset: str,
+    out: Path,
+    *,
+    data: Path | None = None,
+    baseline: Path | None = None,
+    splits: int | None = None,
+    seed: int | None = None,
+    finetune_epochs: int | None = None,
+    threads: int | None = None,
+    workers: int | None = None,
+    map_config: MapConfig | None = None,
+) -> ExperimentConfig:
+    """The preset's configuration with the given overrides (None: the preset's).
+
+    With ``data`` the map keeps its defaults (the presets' map settings are tuned for the
+    synthetic world) unless ``map_config`` is given.
+    """
     if preset not in PRESETS:
         raise ValueError(f"preset: unknown {preset!r}; expected one of {sorted(PRESETS)}")
-    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    if values.get("data") is not None and "map_options" not in overrides:
-        values.pop("map_options", None)  # tuned for the synthetic world: real data gets defaults
-    return ExperimentConfig(out=Path(out), preset=preset, **values)
+    cfg = ExperimentConfig(out=Path(out), preset=preset)
+    PRESETS[preset](cfg)
+    if data is not None:
+        cfg.data = Path(data)
+        cfg.labeling.map = MapConfig()
+    if map_config is not None:
+        cfg.labeling.map = map_config
+    if baseline is not None:
+        cfg.baseline.path = Path(baseline)
+    if splits is not None:
+        cfg.splits = splits
+    if finetune_epochs is not None:
+        cfg.finetune.train.optim.epochs = finetune_epochs
+    if workers is not None:
+        cfg.world.workers = workers
+    cfg.seed = cfg.seed if seed is None else seed
+    cfg.threads = cfg.threads if threads is None else threads
+    for train in (cfg.baseline.train, cfg.finetune.train):
+        train.seed, train.threads = cfg.seed, cfg.threads
+    return cfg
 
 
 class _Clock:
@@ -186,24 +293,26 @@ def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
     from trainer.synth import kitti_camera
     from trainer.synth.writers import write_dataset, write_sequences
 
-    camera = kitti_camera().scaled(cfg.scale)
+    camera = kitti_camera().scaled(cfg.world.scale)
     if not _rendered(
-        root / "source", "dataset", "source", cfg.seed, camera, frames=cfg.source_frames
+        root / "source", "dataset", "source", cfg.seed, camera, frames=cfg.world.source_frames
     ):
-        say(f"rendering {cfg.source_frames} labeled source images ({camera.width}×{camera.height})")
+        say(
+            f"rendering {cfg.world.source_frames} labeled source images ({camera.width}×{camera.height})"
+        )
         write_dataset(
             root / "source",
             "source",
-            cfg.source_frames,
+            cfg.world.source_frames,
             cfg.seed,
             camera,
-            workers=cfg.workers,
+            workers=cfg.world.workers,
             progress=True,
         )
     for s in range(cfg.splits):
         for part, count, frames, offset in (
-            ("train", cfg.train_sequences, cfg.train_frames, 1000),
-            ("eval", cfg.eval_sequences, cfg.eval_frames, 2000),
+            ("train", cfg.world.train_sequences, cfg.world.train_frames, 1000),
+            ("eval", cfg.world.eval_sequences, cfg.world.eval_frames, 2000),
         ):
             folder = root / f"split{s}" / f"target_{part}"
             seed = cfg.seed + offset + 97 * s
@@ -217,7 +326,7 @@ def _render_data(cfg: ExperimentConfig, root: Path, say: _Clock) -> None:
                 frames,
                 seed,
                 camera,
-                workers=cfg.workers,
+                workers=cfg.world.workers,
                 progress=True,
             )
 
@@ -244,21 +353,8 @@ def _data_dirs(root: Path, split: int) -> tuple[Path, Path, Path]:
 
 
 def _train_baseline(run: Path, source: Path, cfg: ExperimentConfig) -> Path:
-    from trainer.cli import build_parser, train
-
-    argv = ["--data", str(source), "--out", str(run), "--epochs", str(cfg.baseline_epochs)]
-    argv += ["--seed", str(cfg.seed), "--threads", str(cfg.threads)]
-    if (run / "checkpoint.pt").is_file():
-        argv.append("--resume")
-    return train(build_parser().parse_args(argv))
-
-
-def _export(run: Path, path: Path) -> Path:
-    from trainer.cli_export import main as export_main
-
-    if export_main(["--run", str(run), "--out", str(path)]) != 0:
-        raise RuntimeError(f"export of {run} failed")
-    return path
+    resume = (run / CHECKPOINT_NAME).is_file()
+    return fit(cfg.baseline.train, [source], run, resume=resume).dir
 
 
 def moderate_for(height: int) -> Difficulty:
@@ -272,7 +368,6 @@ def moderate_for(height: int) -> Difficulty:
 
 def _evaluate(model: Path, eval_dir: Path, cfg: ExperimentConfig) -> dict:
     """The paper's tables for ``model`` on ``eval_dir`` (moderate cars at the images' scale)."""
-    from trainer.cli_eval import load_predictor
     from trainer.data import KittiObjectDataset
     from trainer.engine import evaluate
 
@@ -330,12 +425,18 @@ def _label_sets(
     client: Client, seqs: list[PosedSequence], split_dir: Path, cfg: ExperimentConfig, say: _Clock
 ) -> tuple[dict[str, list[Path]], dict[str, list[dict]]]:
     """Streams the sequences through the service; returns (training dirs, labels) per source."""
-    options = {"score_threshold": cfg.detector_threshold}
+    options = {"score_threshold": cfg.labeling.detector_threshold}
     dirs: dict[str, list[Path]] = {k: [] for k in LABEL_SOURCES}
     labels: dict[str, list[dict]] = {k: [] for k in dirs}
     for seq in seqs:
-        bar = tqdm(total=2 * len(seq), desc=f"stream seq {seq.name}", unit="frame", leave=False)
-        score_opts = {**options, "map": {**cfg.map_options, "weighting": "score"}}
+        bar = tqdm(  # on a terminal only (disable=None); a log gets the stage lines
+            total=2 * len(seq),
+            desc=f"stream seq {seq.name}",
+            unit="frame",
+            leave=False,
+            disable=None,
+        )
+        score_opts = {**options, "map": cfg.labeling.map_options("score")}
         sid, dets = stream_sequence(
             client,
             seq,
@@ -343,7 +444,7 @@ def _label_sets(
             score_opts,
             on_frame=lambda _, bar=bar: bar.update(),
         )
-        sigma_opts = {**options, "map": {**cfg.map_options, "weighting": "sigma"}}
+        sigma_opts = {**options, "map": cfg.labeling.map_options("sigma")}
         sid_sigma, _ = stream_sequence(
             client,
             seq,
@@ -363,7 +464,8 @@ def _label_sets(
             dirs[source].append(pulled)
             labels[source].append(_read_label_dir(pulled, len(seq)))
         naive = {
-            k: [d for d in v if (d.score or 0) >= cfg.naive_threshold] for k, v in dets.items()
+            k: [d for d in v if (d.score or 0) >= cfg.labeling.naive_threshold]
+            for k, v in dets.items()
         }
         labels["naive"].append(naive)
         labels["naive_no_heading"].append(without_headings(naive))
@@ -388,16 +490,17 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         _render_data(cfg, root, say)
     source_dir = _data_dirs(root, 0)[0]
     runs = cfg.out / "runs"
-    if cfg.baseline is not None:
-        baseline = cfg.baseline
-    elif cfg.shipped_baseline and SHIPPED_BASELINE.is_file():
+    if cfg.baseline.path is not None:
+        baseline = cfg.baseline.path
+    elif cfg.baseline.shipped and SHIPPED_BASELINE.is_file():
         baseline = SHIPPED_BASELINE
         say(f"baseline: the shipped model {SHIPPED_BASELINE.name}")
     else:
-        say(f"training the baseline on {source_dir} ({cfg.baseline_epochs} epochs)")
+        epochs = cfg.baseline.train.optim.epochs
+        say(f"training the baseline on {source_dir} ({epochs} epochs)")
         baseline = _train_baseline(runs / "baseline", source_dir, cfg)
     models = cfg.out / "models"
-    baseline_onnx = _export(baseline, models / "baseline.onnx")
+    baseline_onnx = export(baseline, models / "baseline.onnx")
     report: dict = {"config": cfg.as_dict(), "splits": []}
     # The service's store and the fine-tuning runs belong to this run: a previous run's
     # activated model or checkpoints must not stand in for this run's.
@@ -439,16 +542,10 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
                     [source_dir],
                     dirs[variant],
                     split_dir / "runs" / variant,
-                    cfg.finetune_epochs,
-                    lr=cfg.finetune_lr,
-                    epoch_size=cfg.finetune_epoch_size,
-                    source_weight=cfg.source_weight,
-                    label_weight=cfg.label_weight,
-                    seed=cfg.seed,
-                    threads=cfg.threads,
+                    cfg.finetune,
                     labels_complete=variant == "upper",  # ground truth labels every car
                 )
-                onnx_path = _export(run, models / f"split{s}-{variant}.onnx")
+                onnx_path = export(run, models / f"split{s}-{variant}.onnx")
                 results[variant] = _evaluate(onnx_path, eval_set, cfg)
                 say(
                     f"split {s}: {variant}: AP {results[variant]['ap']:.3f}, "

@@ -1,19 +1,25 @@
 """Fine-tuning on labels pulled from the labeling service, mixed with the original labeled set.
 
 One code path for ``selfsup3d finetune`` and the self-training experiment: pull each session's
-KITTI object-layout dataset over HTTP, then train from an initial run on the mix.
+KITTI object-layout dataset over HTTP, then train (:func:`trainer.fit.fit`) from an initial run
+on the mix.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from service.client import Client
+from trainer.checkpoint import CHECKPOINT_NAME
+from trainer.config import TrainConfig, get_config
+from trainer.fit import Run, Source, fit
 
-__all__ = ["finetune", "pull_sessions"]
+__all__ = ["FinetuneConfig", "finetune", "pull_sessions"]
 
 log = logging.getLogger(__name__)
 
@@ -40,20 +46,33 @@ def pull_sessions(
     return folders
 
 
+def _finetune_train() -> TrainConfig:
+    config = get_config("tiny")
+    config.optim = dataclasses.replace(config.optim, epochs=4, lr=3e-4)
+    return config
+
+
+@dataclass
+class FinetuneConfig:
+    """How a run is fine-tuned on labels mixed with its original labeled set."""
+
+    # The training settings (optimiser, epochs, seed, threads, augmentation); the network and
+    # its anchors come from the initial run.
+    train: TrainConfig = field(default_factory=_finetune_train)
+    epoch_size: int | None = None  # images sampled per epoch (None: all, once)
+    source_weight: float = 1.0  # sampling weight of each original labeled folder
+    label_weight: float = 1.0  # sampling weight of all label folders together
+
+
 def finetune(
     init: str | os.PathLike,
     sources: Sequence[str | os.PathLike],
     labels: Sequence[str | os.PathLike],
     out: str | os.PathLike,
-    epochs: int,
-    lr: float | None = None,
-    epoch_size: int | None = None,
-    source_weight: float = 1.0,
-    label_weight: float = 1.0,
-    seed: int | None = None,
-    threads: int | None = None,
+    config: FinetuneConfig | None = None,
     labels_complete: bool = False,
-) -> Path:
+    progress: bool = True,
+) -> Run:
     """Fine-tunes ``init`` on ``sources`` + ``labels``.
 
     Resumes if ``out`` has a checkpoint of the same data; a checkpoint of other data (for
@@ -64,38 +83,26 @@ def finetune(
         sources: the original labeled KITTI object-layout folders.
         labels: pulled (or otherwise produced) label folders.
         out: run directory.
-        epochs: fine-tuning epochs.
-        lr: learning rate (default: the preset's).
-        epoch_size: images sampled per epoch (default: all, once).
-        source_weight: sampling weight of each source folder.
-        label_weight: sampling weight of all label folders together.
-        seed: seed (default: the preset's).
-        threads: torch threads.
+        config: the fine-tuning settings (default: :class:`FinetuneConfig`).
         labels_complete: the label folders label every car (ground truth). False (the
             default: labels pulled from the service are high-precision, low-recall) — their
             images give no background loss, so missed cars are not taught as background.
+        progress: progress bars where stderr is a terminal.
 
     Returns:
-        The run directory.
+        The run.
     """
-    from trainer.cli import build_parser, train
-
+    config = config or FinetuneConfig()
     if not labels:
         raise ValueError("labels: expected at least one label folder")
-    weights = [source_weight] * len(sources) + [label_weight / len(labels)] * len(labels)
-    argv = ["--data", ",".join(str(p) for p in [*sources, *labels])]
-    argv += ["--weights", ",".join(f"{w:g}" for w in weights)]
-    flags = ["1"] * len(sources) + ["1" if labels_complete else "0"] * len(labels)
-    argv += ["--complete", ",".join(flags)]
-    argv += ["--init", str(init), "--out", str(out), "--epochs", str(epochs)]
-    for flag, value in (
-        ("--lr", lr),
-        ("--epoch-size", epoch_size),
-        ("--seed", seed),
-        ("--threads", threads),
-    ):
-        if value is not None:
-            argv += [flag, str(value)]
-    if (Path(out) / "checkpoint.pt").is_file():
-        argv.append("--resume")
-    return train(build_parser().parse_args(argv))
+    mix = [Source(s, config.source_weight) for s in sources]
+    mix += [Source(p, config.label_weight / len(labels), labels_complete) for p in labels]
+    return fit(
+        config.train,
+        mix,
+        out,
+        init=init,
+        resume=(Path(out) / CHECKPOINT_NAME).is_file(),
+        epoch_size=config.epoch_size,
+        progress=progress,
+    )

@@ -9,10 +9,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mapping.detections import UNKNOWN_ALPHA, Detection
 from mapping.drawing import draw_box_3d
 from mapping.kitti import read_object_labels
 
-__all__ = ["common_table", "nan_to_none", "summary_table", "write_report"]
+__all__ = [
+    "common_table",
+    "draw_label",
+    "heading_vouched",
+    "nan_to_none",
+    "summary_table",
+    "write_report",
+]
 
 NAMES = {
     "baseline": "baseline (source only)",
@@ -21,6 +29,16 @@ NAMES = {
     "proposed": "proposed (map, score-weighted)",
     "proposed_sigma": "proposed + uncertainty (σ-weighted)",
     "upper": "upper bound (ground truth)",
+}
+
+# Axis labels of the plots: short enough not to overlap under their bars.
+SHORT_NAMES = {
+    "baseline": "baseline",
+    "naive": "naive",
+    "naive_no_heading": "naive, no heading",
+    "proposed": "proposed",
+    "proposed_sigma": "proposed σ",
+    "upper": "upper bound",
 }
 
 
@@ -169,7 +187,7 @@ def _plots(out: Path, report: dict) -> list[str]:
             vals = [np.nan if x is None else x for x in vals]
             ax.bar(np.arange(len(variants)) + s * width, vals, width, label=f"split {s}")
         ax.set_xticks(np.arange(len(variants)) + width * (len(report["splits"]) - 1) / 2)
-        ax.set_xticklabels(variants, rotation=20)
+        ax.set_xticklabels([SHORT_NAMES.get(v, v) for v in variants], rotation=30, ha="right")
         ax.set_title(label)
         ax.legend()
     fig.tight_layout()
@@ -197,8 +215,65 @@ def _plots(out: Path, report: dict) -> list[str]:
     return names
 
 
+def heading_vouched(det: Detection) -> bool:
+    """Whether a label's heading is vouched for (alpha −10, KITTI's "unknown", says not)."""
+    return det.alpha != UNKNOWN_ALPHA and det.extra.get("heading_vouched", True) is not False
+
+
+def _dashed(canvas, a, b, color, dash: int = 5) -> None:
+    length = float(np.hypot(b[0] - a[0], b[1] - a[1]))
+    steps = max(1, int(length // dash))
+    for i in range(0, steps, 2):
+        t0, t1 = i / steps, min(1.0, (i + 1) / steps)
+        p = (round(a[0] + (b[0] - a[0]) * t0), round(a[1] + (b[1] - a[1]) * t0))
+        q = (round(a[0] + (b[0] - a[0]) * t1), round(a[1] + (b[1] - a[1]) * t1))
+        cv2.line(canvas, p, q, color, 1, cv2.LINE_AA)
+
+
+def draw_label(canvas: np.ndarray, camera, det: Detection, color) -> None:
+    """A label's 3D box: solid with its front face crossed where the heading is vouched for;
+    dashed, without a front, where it is not (its box orientation is the detector's guess)."""
+    if heading_vouched(det):
+        draw_box_3d(canvas, camera, det, color)
+        return
+    from mapping.geometry import BOX_EDGES, box_corners, project_points
+
+    corners = box_corners(np.array(det.dims), np.array(det.location), det.rotation_y)
+    uv, depth = project_points(camera.P, corners)
+    uv = np.clip(np.nan_to_num(uv), -1e4, 1e4)
+    for i, j in BOX_EDGES:
+        if depth[i] > 0.1 and depth[j] > 0.1:
+            _dashed(canvas, tuple(uv[i]), tuple(uv[j]), color)
+
+
+def _text(canvas, text: str, origin, color, scale: float = 0.45) -> None:
+    """Text with a dark outline, legible on sky and road alike."""
+    for c, width in (((0, 0, 0), 3), (color, 1)):
+        cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, c, width, cv2.LINE_AA)
+
+
+def _legend(width: int) -> np.ndarray:
+    """A strip under the panels: what the colours and line styles mean."""
+    strip = np.full((40, width, 3), 32, dtype=np.uint8)
+    x = 6
+    for name, color in (("ground truth", (255, 255, 255)), ("naive", (0, 165, 255)),
+                        ("proposed", (60, 220, 60))):  # fmt: skip
+        cv2.rectangle(strip, (x, 6), (x + 10, 16), color, -1)
+        _text(strip, name, (x + 14, 16), color, 0.4)
+        x += 24 + cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]
+    cv2.line(strip, (6, 30), (30, 30), (220, 220, 220), 1, cv2.LINE_AA)
+    _text(strip, "solid, front crossed: heading vouched for", (36, 34), (220, 220, 220), 0.4)
+    start = 44 + cv2.getTextSize("solid, front crossed: heading vouched for",
+                                 cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]  # fmt: skip
+    _dashed(strip, (start, 30), (start + 24, 30), (220, 220, 220))
+    _text(strip, "dashed: heading not vouched for (alpha -10)", (start + 30, 34),
+          (220, 220, 220), 0.4)  # fmt: skip
+    return strip
+
+
 def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
-    """Frames of split 0 with naive (orange), proposed (green) and true (white) boxes."""
+    """Frames of the first sequence of a split with true (white), naive (orange) and proposed
+    (green) boxes, captioned with split, sequence and frame, and a legend."""
     from mapping.geometry import Camera
     from mapping.kitti import read_projection
 
@@ -206,6 +281,7 @@ def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
     truth = split_dir / "labels_upper"
     if not naive.is_dir() or not proposed or not truth.is_dir():
         return []
+    sequence = proposed[0].name.split("-", 1)[1]
     stems = sorted(p.stem for p in (naive / "label_2").glob("00*.txt"))
     picks = [stems[int(i)] for i in np.linspace(len(stems) * 0.2, len(stems) * 0.8, count)]
     names = []
@@ -231,22 +307,16 @@ def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
             ),
         ):
             canvas = image.copy()
-            for det in labels:
-                if det.type == "Car":
-                    draw_box_3d(canvas, camera, det, color)
-            cv2.putText(
-                canvas,
-                f"{title} ({sum(d.type == 'Car' for d in labels)})",
-                (6, 16),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.5,
-                color,
-                1,
-                cv2.LINE_AA,
-            )
+            cars = [d for d in labels if d.type == "Car"]
+            for det in cars:
+                draw_label(canvas, camera, det, color)
+            unvouched = sum(not heading_vouched(d) for d in cars)
+            caption = f"{split_dir.name}, sequence {sequence}, frame {frame}: {title} "
+            caption += f"({len(cars)} cars, {unvouched} heading(s) not vouched for)"
+            _text(canvas, caption, (6, 16), color)
             panels.append(canvas)
         name = f"labels_{stem}.png"
-        cv2.imwrite(str(out / name), np.vstack(panels))
+        cv2.imwrite(str(out / name), np.vstack([*panels, _legend(image.shape[1])]))
         names.append(name)
     return names
 

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from mapping.cli import main
+from mapping.cli_relabel import main
 from mapping.geometry import Camera
 from mapping.kitti import (
     read_object_labels,
@@ -110,3 +110,49 @@ def test_images_are_used(drive, tmp_path):
         )
     assert main(args(drive, tmp_path / "out", "--images", str(images))) == 0
     assert len(list((tmp_path / "out").glob("*.txt"))) == FRAMES
+
+
+def test_detection_files_without_leading_zeros_are_read(drive, tmp_path):
+    """``0.txt, 1.txt, …`` name the same frames as ``000000.txt, …``: the same labels."""
+    odd = tmp_path / "odd"
+    shutil.copytree(drive, odd)
+    for path in (odd / "dets").glob("*.txt"):
+        path.rename(path.with_name(f"{int(path.stem)}.txt"))
+    assert main(args(drive, tmp_path / "zeros")) == 0
+    assert main(args(odd, tmp_path / "plain")) == 0
+    for k in range(FRAMES):
+        name = f"{k:06d}.txt"
+        assert (tmp_path / "plain" / name).read_text() == (tmp_path / "zeros" / name).read_text()
+    assert json.loads((tmp_path / "plain" / "landmarks.json").read_text())["landmarks"]
+
+
+def test_two_files_of_one_frame_are_refused(drive, tmp_path, capsys):
+    both = tmp_path / "both"
+    shutil.copytree(drive, both)
+    shutil.copy(both / "dets" / "000130.txt", both / "dets" / "130.txt")
+    assert main(args(both, tmp_path / "out")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "frame 130 also has" in err[0]
+
+
+@pytest.mark.parametrize("content", [[], ["000000.json", "readme.md"]])
+def test_a_folder_without_detection_files_exits_2(drive, tmp_path, capsys, content):
+    empty = tmp_path / "empty"
+    shutil.copytree(drive, empty, ignore=shutil.ignore_patterns("dets"))
+    (empty / "dets").mkdir()
+    for name in content:
+        (empty / "dets" / name).write_text("{}")
+    assert main(args(empty, tmp_path / "out")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no detection files NNNNNN.txt" in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_unknown_flag_is_named(drive, tmp_path, capsys):
+    argv = args(drive, tmp_path / "out")
+    argv[argv.index("--calib")] = "--calibration"
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "unrecognized argument: --calibration" in err and "required" not in err

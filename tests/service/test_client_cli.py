@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
+from pathlib import Path
 
 from mapping.kitti import read_object_labels
 from tests.service.conftest import ROOT
@@ -43,3 +45,75 @@ def test_cli_errors_are_one_line_exit_2(server, tmp_path, camera):
     assert r.returncode == 2 and "HTTP 404" in r.stderr and len(r.stderr.splitlines()) == 1
     r = _cli("labels", "s", "--out", str(tmp_path / "x"), "--server", "http://127.0.0.1:9")
     assert r.returncode == 2 and "cannot reach" in r.stderr
+
+
+def _one_line_exit_2(r: subprocess.CompletedProcess) -> str:
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+def test_upload_of_a_missing_folder_says_so(tmp_path):
+    line = _one_line_exit_2(
+        _cli("upload", str(tmp_path / "nope"), "--server", "http://127.0.0.1:9")
+    )
+    assert "nope: no such folder" in line and "calib.txt" not in line
+
+
+def _odometry_layout(tmp_path, camera, n: int) -> Path:
+    """What ``selfsup3d synth sequences`` writes: sequences/00/{…} and poses/00.txt."""
+    seq = make_log(tmp_path / "odometry" / "sequences" / "00", camera, n, seed=5)
+    (tmp_path / "odometry" / "poses").mkdir()
+    (seq / "poses.txt").rename(tmp_path / "odometry" / "poses" / "00.txt")
+    return seq
+
+
+def test_upload_of_kitti_odometry_layout_packs_poses_beside_sequences(server, tmp_path, camera):
+    seq = _odometry_layout(tmp_path, camera, 5)
+    r = _cli("upload", str(seq), "--server", server.url)
+    assert r.returncode == 0, r.stderr
+    assert "5 frames queued" in r.stderr
+    (tmp_path / "odometry" / "poses" / "00.txt").unlink()
+    line = _one_line_exit_2(_cli("upload", str(seq), "--server", server.url))
+    assert "poses.txt: missing" in line
+
+
+def test_upload_packs_the_targets_of_symlinked_images(server, tmp_path, camera):
+    real = make_log(tmp_path / "real", camera, 4, seed=6)
+    linked = tmp_path / "linked"
+    (linked / "image_2").mkdir(parents=True)
+    for name in ("calib.txt", "poses.txt", "times.txt"):
+        (linked / name).symlink_to(real / name)
+    for image in (real / "image_2").iterdir():
+        (linked / "image_2" / image.name).symlink_to(image)
+    r = _cli("upload", str(linked), "--server", server.url)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "labels"
+    assert (
+        _cli("labels", r.stdout.strip(), "--out", str(out), "--server", server.url).returncode == 0
+    )
+    assert (out / "image_2" / "000003.png").read_bytes() == (
+        real / "image_2" / "000003.png"
+    ).read_bytes()
+
+
+def test_serve_on_a_busy_port_is_one_line(tmp_path, model_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        env = dict(os.environ, SELFSUP3D_API_KEYS="k:t", SELFSUP3D_DATA_DIR=str(tmp_path / "d"))
+        r = subprocess.run(
+            [sys.executable, "-m", "selfsup3d.cli", "serve", "--port", str(port),
+             "--model", str(model_path)],
+            cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    line = _one_line_exit_2(r)
+    assert f"127.0.0.1:{port}" in line and "in use" in line
+
+
+def test_unknown_flags_are_named(tmp_path):
+    r = _cli("upload", str(tmp_path), "--servr", "http://127.0.0.1:9")
+    assert r.returncode == 2 and "unrecognized argument: --servr" in r.stderr
+    assert "required" not in r.stderr

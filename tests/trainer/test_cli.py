@@ -92,3 +92,33 @@ def test_bad_input_exits_2(tmp_path, capsys):
     bad = ["train", "--data", f"{tmp_path},{tmp_path}", "--complete", "1", "--out", "r"]
     assert selfsup3d(bad) == 2
     assert "--complete" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "why"),
+    [
+        ("garbage.onnx", b"garbage\n", "not a loadable ONNX model"),
+        ("garbage.pt", b"garbage\n", "not a selfsup3d checkpoint"),
+        ("random.pt", bytes(np.random.default_rng(0).integers(0, 256, 512, dtype=np.uint8)), "not a selfsup3d checkpoint"),
+        ("empty.pt", b"", "not a selfsup3d checkpoint"),
+    ],
+)  # fmt: skip
+def test_a_file_that_is_no_model_exits_2_with_one_line(
+    fixture_dataset, tmp_path, capsys, name, content, why
+):
+    model = tmp_path / name
+    model.write_bytes(content)
+    argv = ["eval", "--model", str(model), "--data", str(fixture_dataset)]
+    assert selfsup3d(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(model) in err[0] and why in err[0], err
+    assert selfsup3d(["export", "--run", str(model), "--out", str(tmp_path / "m.onnx")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_a_torch_file_that_is_no_checkpoint_exits_2(fixture_dataset, tmp_path, capsys):
+    model = tmp_path / "weights.pt"
+    torch.save({"weights": torch.zeros(2)}, model)
+    assert selfsup3d(["eval", "--model", str(model), "--data", str(fixture_dataset)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a selfsup3d checkpoint" in err[0]

@@ -49,12 +49,29 @@ def test_common_table_is_empty_without_common_sets():
 
 
 def test_synthetic_map_settings_stay_with_the_synthetic_world(tmp_path):
+    from mapping.landmarks import MapConfig
     from trainer.experiment import SYNTHETIC_MAP_OPTIONS, make_config
 
-    assert make_config("quick", tmp_path).map_options == SYNTHETIC_MAP_OPTIONS
-    assert make_config("quick", tmp_path, data=tmp_path).map_options == {}
-    chosen = {"min_observations": 4}
-    assert make_config("quick", tmp_path, data=tmp_path, map_options=chosen).map_options == chosen
+    labeling = make_config("quick", tmp_path).labeling
+    assert labeling.map_options("score") == {**SYNTHETIC_MAP_OPTIONS, "weighting": "score"}
+    labeling = make_config("quick", tmp_path, data=tmp_path).labeling
+    assert labeling.map_options("sigma") == {"weighting": "sigma"}
+    chosen = MapConfig(min_observations=4)
+    labeling = make_config("quick", tmp_path, data=tmp_path, map_config=chosen).labeling
+    assert labeling.map_options("score") == {"min_observations": 4, "weighting": "score"}
+
+
+def test_experiment_config_is_typed_and_seeds_its_trainings(tmp_path):
+    from trainer.config import TrainConfig
+    from trainer.experiment import make_config
+
+    cfg = make_config("smoke", tmp_path, seed=7, threads=1, finetune_epochs=2)
+    assert isinstance(cfg.finetune.train, TrainConfig)
+    assert isinstance(cfg.baseline.train, TrainConfig)
+    assert cfg.finetune.train.optim.epochs == 2 and cfg.finetune.epoch_size == 16
+    assert {cfg.seed, cfg.finetune.train.seed, cfg.baseline.train.seed} == {7}
+    assert cfg.baseline.train.threads == cfg.finetune.train.threads == 1
+    assert cfg.as_dict()["world"]["source_frames"] == 24
 
 
 def test_the_control_labels_are_naive_without_headings():
@@ -71,3 +88,23 @@ def test_estimated_headings_come_from_rotation_y():
     out = with_estimated_headings({0: [known, unknown]})[0]
     assert out[0] is known  # a vouched heading is kept as it is
     assert out[1].alpha == pytest.approx(1.0 - math.atan2(2.0, 20.0))
+
+
+def test_label_frames_draw_unvouched_headings_dashed_without_a_front():
+    import numpy as np
+
+    from mapping.detections import UNKNOWN_ALPHA, Detection
+    from mapping.geometry import Camera
+    from trainer.report import draw_label, heading_vouched
+
+    camera = Camera.from_K([400.0, 0, 320, 0, 400.0, 100, 0, 0, 1], 640, 200)
+    car = Detection(alpha=0.3, bbox=(0, 0, 1, 1), dims=(1.5, 1.6, 3.9), location=(1.0, 1.6, 12.0),
+                    rotation_y=0.38)  # fmt: skip
+    unknown = car.with_(alpha=UNKNOWN_ALPHA)
+    assert heading_vouched(car) and not heading_vouched(unknown)
+    assert not heading_vouched(car.with_(extra={"heading_vouched": False}))
+    solid, dashed = (np.zeros((200, 640, 3), np.uint8) for _ in range(2))
+    draw_label(solid, camera, car, (255, 255, 255))
+    draw_label(dashed, camera, unknown, (255, 255, 255))
+    lit_solid, lit_dashed = (int((c > 0).any(axis=2).sum()) for c in (solid, dashed))
+    assert 0 < lit_dashed < 0.7 * lit_solid  # gaps in every edge, and no crossed front face

@@ -38,7 +38,7 @@ def test_fine_tuned_model_changed_and_was_activated(smoke):
 
 def test_metrics_were_computed_on_held_out_frames(smoke):
     out, report = smoke
-    cfg = report["config"]
+    cfg = report["config"]["world"]
     split = report["splits"][0]
     expected = cfg["eval_sequences"] * cfg["eval_frames"]
     assert split["eval_frames"] == expected
@@ -68,7 +68,10 @@ def test_labels_were_pulled_from_the_service(smoke):
     pulled = sorted((out / "split0" / "pulled").iterdir())
     assert [p.name.split("-")[0] for p in pulled] == ["proposed", "proposed_sigma"]
     manifest = json.loads((pulled[0] / "manifest.json").read_text())
-    assert manifest["revision"] >= 1 and len(manifest["frames"]) == report["config"]["train_frames"]
+    assert (
+        manifest["revision"] >= 1
+        and len(manifest["frames"]) == report["config"]["world"]["train_frames"]
+    )
     assert set(report["splits"][0]["label_quality"]) == {
         "naive",
         "proposed",

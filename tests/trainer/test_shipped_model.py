@@ -15,9 +15,9 @@ import pytest
 
 from mapping.decoding import ModelSpec
 from selfsup3d.cli import main as selfsup3d
-from trainer.cli_eval import load_predictor
 from trainer.data import KittiObjectDataset
 from trainer.engine import evaluate
+from trainer.predictor import load_predictor
 
 ASSETS = Path(__file__).resolve().parents[2] / "service" / "assets"
 MODEL, METRICS = ASSETS / "model.onnx", ASSETS / "model_metrics.json"

@@ -12,21 +12,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 
 import cv2
 
+from selfsup3d.command import ArgumentParser, CommandError, command
 from trainer.synth.domains import DOMAINS, get_domain
 from trainer.synth.preview import contact_sheet
 from trainer.synth.scenes import kitti_camera
 from trainer.synth.writers import write_dataset, write_sequences
 
 __all__ = ["main"]
-
-
-class _UsageError(Exception):
-    pass
 
 
 def _positive(name: str):
@@ -51,7 +47,7 @@ def _domain(text: str) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="selfsup3d synth", description="Render synthetic KITTI-format data."
     )
     sub = parser.add_subparsers(dest="command", required=True)
@@ -91,60 +87,52 @@ def _parser() -> argparse.ArgumentParser:
 
 def _camera(args: argparse.Namespace, default=(1242, 375)):
     if (args.width is None) != (args.height is None):
-        raise _UsageError("--width and --height: give both or neither")
+        raise CommandError("--width and --height: give both or neither")
     width, height = (args.width, args.height) if args.width else default
     return kitti_camera(width, height)
 
 
+@command("selfsup3d synth")
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    try:
-        if args.command == "preview":
-            camera = _camera(args, (828, 250))
-            if args.out.suffix.lower() != ".png":
-                raise _UsageError(f"--out: expected a .png file, got {str(args.out)!r}")
-            sheet = contact_sheet(args.domain, args.count, args.seed, camera, args.columns)
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            if not cv2.imwrite(str(args.out), sheet):
-                raise _UsageError(f"--out: cannot write {str(args.out)!r}")
-            print(f"wrote {args.out} ({sheet.shape[1]}×{sheet.shape[0]})")
-            return 0
-        camera = _camera(args)
-        if args.out.exists() and not args.out.is_dir():
-            raise _UsageError(f"--out: {str(args.out)!r} exists and is not a directory")
-        if args.command == "dataset":
-            manifest = write_dataset(
-                args.out,
-                args.domain,
-                args.frames,
-                args.seed,
-                camera,
-                args.workers,
-                progress=not args.no_progress,
-            )
-            counts = manifest["counts"]
-            print(f"wrote {counts['frames']} frames, {counts['cars']} cars to {args.out}")
-        else:
-            if not args.fps > 0:
-                raise _UsageError(f"--fps: expected > 0, got {args.fps}")
-            manifest = write_sequences(
-                args.out,
-                args.domain,
-                args.count,
-                args.frames,
-                args.seed,
-                camera,
-                args.workers,
-                args.fps,
-                progress=not args.no_progress,
-            )
-            print(f"wrote {args.count} sequences × {args.frames} frames to {args.out}")
+    if args.command == "preview":
+        camera = _camera(args, (828, 250))
+        if args.out.suffix.lower() != ".png":
+            raise CommandError(f"--out: expected a .png file, got {str(args.out)!r}")
+        sheet = contact_sheet(args.domain, args.count, args.seed, camera, args.columns)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(args.out), sheet):
+            raise CommandError(f"--out: cannot write {str(args.out)!r}")
+        print(f"wrote {args.out} ({sheet.shape[1]}×{sheet.shape[0]})")
         return 0
-    except _UsageError as exc:
-        print(f"selfsup3d synth: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(
-            f"selfsup3d synth: {exc.filename or args.out}: {exc.strerror or exc}", file=sys.stderr
+    camera = _camera(args)
+    if args.out.exists() and not args.out.is_dir():
+        raise CommandError(f"--out: {str(args.out)!r} exists and is not a directory")
+    if args.command == "dataset":
+        manifest = write_dataset(
+            args.out,
+            args.domain,
+            args.frames,
+            args.seed,
+            camera,
+            args.workers,
+            progress=not args.no_progress,
         )
-        return 2
+        counts = manifest["counts"]
+        print(f"wrote {counts['frames']} frames, {counts['cars']} cars to {args.out}")
+    else:
+        if not args.fps > 0:
+            raise CommandError(f"--fps: expected > 0, got {args.fps}")
+        manifest = write_sequences(
+            args.out,
+            args.domain,
+            args.count,
+            args.frames,
+            args.seed,
+            camera,
+            args.workers,
+            args.fps,
+            progress=not args.no_progress,
+        )
+        print(f"wrote {args.count} sequences × {args.frames} frames to {args.out}")
+    return 0

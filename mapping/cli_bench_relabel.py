@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-from mapping.relabel_benchmark import main as _benchmark_main
+from mapping.relabel_benchmark import main
 
 __all__ = ["main"]
-
-
-def main(argv: list[str]) -> int:
-    return _benchmark_main(argv)

@@ -5,15 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-import httpx
-
-from service.client import Client, ServiceHTTPError
+from selfsup3d.command import ArgumentParser, command
+from service.client import CLIENT_ERRORS, Client, describe_error
 
 __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="selfsup3d labels",
         description="Download a session's labeled dataset in KITTI object layout "
         "(image_2/, label_2/, calib/, manifest.json) into DIR.",
@@ -25,17 +24,11 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+@command("selfsup3d labels", errors=CLIENT_ERRORS, describe=describe_error)
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    try:
-        with Client(args.server, args.api_key) as client:
-            manifest = client.download_dataset(args.session, args.out)
-    except ServiceHTTPError as exc:
-        print(f"selfsup3d labels: {exc}", file=sys.stderr)
-        return 2
-    except httpx.HTTPError as exc:
-        print(f"selfsup3d labels: cannot reach {args.server}: {exc}", file=sys.stderr)
-        return 2
+    with Client(args.server, args.api_key) as client:
+        manifest = client.download_dataset(args.session, args.out)
     print(
         f"{len(manifest['frames'])} frames at map revision {manifest['revision']} → {args.out}",
         file=sys.stderr,

@@ -2,7 +2,8 @@
 
 Inputs: a calib file with ``P2`` (object or odometry style), a KITTI ``poses.txt`` (one
 ``T_world_cam`` line per frame), and a folder of per-frame KITTI detection files
-(``NNNNNN.txt``, 16 fields with the score last; a missing file means no detections).
+(``NNNNNN.txt`` or ``N.txt``, 16 fields with the score last; a missing file means no
+detections, a folder without any is an error).
 Optionally ``--images`` (``NNNNNN.png`` / ``.jpg`` of camera 2, used for ORB descriptors).
 
 Image size: ``--image-size W H`` if given; else read from the first image when ``--images``
@@ -26,13 +27,13 @@ from tqdm import tqdm
 
 from mapping.geometry import Camera
 from mapping.kitti import (
-    KittiFormatError,
     read_object_labels,
     read_poses,
     read_projection,
     write_object_labels,
 )
 from mapping.landmarks import LandmarkMap, MapConfig
+from selfsup3d.command import ArgumentParser, command
 
 __all__ = ["main", "relabel"]
 
@@ -69,6 +70,36 @@ def _image_size(args: argparse.Namespace) -> tuple[int, int]:
     return KITTI_SIZE
 
 
+def _detection_files(detections: Path, poses_path: Path, n_poses: int) -> dict[int, Path]:
+    """Frame index → its detection file (``NNNNNN.txt``; ``N.txt`` without the zeros too).
+
+    Raises:
+        FileNotFoundError: no such folder.
+        ValueError: a file names no frame of the poses, two files name the same frame, or the
+            folder holds no detection file at all (nothing to fuse: a wrong folder, not a
+            drive without cars).
+    """
+    if not detections.is_dir():
+        raise FileNotFoundError(f"{detections}: detections folder not found")
+    files: dict[int, Path] = {}
+    for path in sorted(detections.glob("*.txt")):
+        if not path.stem.isdigit() or int(path.stem) >= n_poses:
+            raise ValueError(f"{path}: no matching line in {poses_path} ({n_poses} poses)")
+        k = int(path.stem)
+        if k in files:
+            raise ValueError(f"{path}: frame {k} also has {files[k].name}; keep one of them")
+        files[k] = path
+    if not files:
+        others = sorted(p.name for p in detections.iterdir())[:3]
+        found = (
+            f" (it holds {', '.join(others)}{', …' if len(others) == 3 else ''})" if others else ""
+        )
+        raise ValueError(
+            f"{detections}: no detection files NNNNNN.txt (KITTI, 16 fields, score last){found}"
+        )
+    return files
+
+
 def relabel(
     calib: Path,
     poses_path: Path,
@@ -88,23 +119,12 @@ def relabel(
     poses = read_poses(poses_path)
     if len(poses) == 0:
         raise ValueError(f"{poses_path}: no poses")
-    if not detections.is_dir():
-        raise FileNotFoundError(f"{detections}: detections folder not found")
-    extra = sorted(
-        p.name
-        for p in detections.glob("*.txt")
-        if not p.stem.isdigit() or int(p.stem) >= len(poses)
-    )
-    if extra:
-        raise ValueError(
-            f"{detections / extra[0]}: no matching line in {poses_path} ({len(poses)} poses)"
-        )
+    files = _detection_files(detections, poses_path, len(poses))
     m = LandmarkMap(camera, config or MapConfig())
-    for k in tqdm(
-        range(len(poses)), desc="relabel", unit="frame", file=sys.stderr, disable=not progress
-    ):
-        path = detections / f"{k:06d}.txt"
-        dets = read_object_labels(path) if path.exists() else []
+    frames = range(len(poses))
+    # A bar on a terminal only (disable=None); a log gets the summary line.
+    for k in tqdm(frames, desc="relabel", unit="frame", disable=None if progress else True):
+        dets = read_object_labels(files[k]) if k in files else []
         image = None
         if images is not None:
             image_path = _image_path(images, k)
@@ -125,8 +145,9 @@ def relabel(
     return m
 
 
+@command("selfsup3d relabel")
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="selfsup3d relabel",
         description="Fuse per-frame KITTI detections into landmarks; write one label file per frame.",
     )
@@ -147,36 +168,27 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--config", type=Path, help="MapConfig as JSON (unknown keys are an error)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    try:
-        config = None
-        if args.config:
-            try:
-                config = MapConfig.from_dict(json.loads(args.config.read_text(encoding="utf-8")))
-            except (json.JSONDecodeError, TypeError) as exc:
-                raise ValueError(f"{args.config}: {exc}") from None
-        if args.images and not args.images.is_dir():
-            raise FileNotFoundError(f"{args.images}: images folder not found")
-        size = _image_size(args)
-        if min(size) <= 0:
-            raise ValueError(f"--image-size: expected positive W H, got {size[0]} {size[1]}")
-        m = relabel(
-            args.calib,
-            args.poses,
-            args.detections,
-            args.out,
-            args.images,
-            size,
-            config,
-            not args.quiet,
-        )
-    except (KittiFormatError, FileNotFoundError, ValueError) as exc:
-        reason = (
-            str(exc)
-            if not isinstance(exc, FileNotFoundError) or not exc.filename
-            else f"{exc.filename}: {exc.strerror}"
-        )
-        print(f"selfsup3d relabel: {reason}", file=sys.stderr)
-        return 2
+    config = None
+    if args.config:
+        try:
+            config = MapConfig.from_dict(json.loads(args.config.read_text(encoding="utf-8")))
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise ValueError(f"{args.config}: {exc}") from None
+    if args.images and not args.images.is_dir():
+        raise FileNotFoundError(f"{args.images}: images folder not found")
+    size = _image_size(args)
+    if min(size) <= 0:
+        raise ValueError(f"--image-size: expected positive W H, got {size[0]} {size[1]}")
+    m = relabel(
+        args.calib,
+        args.poses,
+        args.detections,
+        args.out,
+        args.images,
+        size,
+        config,
+        not args.quiet,
+    )
     print(
         f"wrote {len(m.frame_indices())} label files and landmarks.json ({len(m)} landmarks) to {args.out}",
         file=sys.stderr,
