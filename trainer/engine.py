@@ -79,7 +79,14 @@ def train_one_epoch(
     sums: dict[str, float] = {}
     n_batches = n_images = 0
     start = time.perf_counter()
-    bar = tqdm(loader, desc=f"epoch {epoch}", disable=not progress, leave=False, dynamic_ncols=True)
+    # A bar only on a terminal (None: tqdm checks stderr); a log file gets the epoch lines.
+    bar = tqdm(
+        loader,
+        desc=f"epoch {epoch}",
+        disable=None if progress else True,
+        leave=False,
+        dynamic_ncols=True,
+    )
     for batch in bar:
         images = batch["image"]
         if channels_last:
@@ -201,7 +208,7 @@ def evaluate(
     op_frames: list[tuple[list[Detection], list[Detection]]] = []
     frame_ids: list[str] = []
     start = time.perf_counter()
-    for batch in tqdm(loader, desc="eval", disable=not progress, leave=False):
+    for batch in tqdm(loader, desc="eval", disable=None if progress else True, leave=False):
         raw = predict(batch["image"].numpy())
         for b, (box, frame) in enumerate(zip(batch["letterbox"], batch["frame"], strict=True)):
             dets = decode(

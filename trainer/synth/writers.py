@@ -131,7 +131,13 @@ def _init_worker() -> None:
 
 def _run(fn, tasks: list, sizes: list[int], workers: int, progress: bool, desc: str) -> Iterable:
     """Maps fn over tasks in order, in ``workers`` processes, with a progress bar."""
-    bar = tqdm(total=sum(sizes), desc=desc, unit="frame", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(  # on a terminal only (disable=None): a log file gets no bar
+        total=sum(sizes),
+        desc=desc,
+        unit="frame",
+        disable=None if progress else True,
+        dynamic_ncols=True,
+    )
     try:
         if workers <= 1:
             for task, size in zip(tasks, sizes, strict=True):
