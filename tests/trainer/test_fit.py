@@ -57,3 +57,12 @@ def test_the_cli_gives_what_fit_gives(fixture_dataset, tmp_path):
     a, b = load_checkpoint(run.dir)["model"], load_checkpoint(tmp_path / "cli")["model"]
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+
+def test_a_log_gets_one_line_per_epoch_and_no_progress_bars(fixture_dataset, tmp_path, capfd):
+    """stderr captured (no terminal): no tqdm bar even with progress on, one line per epoch."""
+    fit(_tiny(), [fixture_dataset], tmp_path / "run", epoch_size=16, progress=True)
+    err = capfd.readouterr().err
+    assert "\r" not in err and "it/s" not in err
+    lines = err.strip().splitlines()
+    assert [line.split(":")[0] for line in lines] == ["train", "epoch 0", "epoch 1"]
