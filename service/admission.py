@@ -6,8 +6,10 @@ request takes a slot with ``async with admission.slot(gone=...)`` before it star
 work and gives it back when done:
 
 * at most ``max_inflight`` hold a slot; up to ``max_queue`` more wait in arrival order;
-* beyond that :class:`Shed` (reason ``queue_full``) is raised at once — the caller answers 503
-  with ``Retry-After`` (:attr:`Shed.retry_after_s`, an estimate of when a slot frees up);
+* beyond that — or when the wait a newcomer can expect (the waiters ahead × the mean time a
+  slot is held / ``max_inflight``) exceeds ``queue_timeout_s``, so it would only time out —
+  :class:`Shed` (reason ``queue_full``) is raised at once: the caller answers 503 with
+  ``Retry-After`` (:attr:`Shed.retry_after_s`, an estimate of when a slot frees up);
 * a waiter that has not got a slot after ``queue_timeout_s`` gets :class:`Shed`
   (``queue_timeout``) instead of doing stale work;
 * ``gone`` (e.g. Starlette's ``request.is_disconnected``) is polled while waiting and checked
@@ -112,19 +114,30 @@ class Admission:
             self._hold_s += 0.1 * (held - self._hold_s)
             self._release()
 
+    def saturated(self) -> bool:
+        """Whether a request arriving now would be shed (no free slot, and the queue is full
+        or its expected wait exceeds ``queue_timeout_s``)."""
+        if self._free > 0 and not self._waiters:
+            return False
+        expected_wait_s = self._hold_s * (len(self._waiters) + 1) / self.max_inflight
+        return len(self._waiters) >= self.max_queue or expected_wait_s > self.queue_timeout_s
+
+    def shed_now(self) -> Shed:
+        """Counts a refusal and returns the :class:`Shed` to raise or answer."""
+        self._drop("queue_full")
+        return Shed(
+            "queue_full",
+            f"overloaded: {self.inflight} requests running and {self.queued} waiting; retry later",
+            self.retry_after_s(),
+        )
+
     async def _acquire(self, gone: Callable[[], Awaitable[bool]] | None) -> None:
         if self._free > 0 and not self._waiters:
             self._free -= 1
             self._gauges()
             return
-        if len(self._waiters) >= self.max_queue:
-            self._drop("queue_full")
-            raise Shed(
-                "queue_full",
-                f"overloaded: {self.inflight} requests running and {self.queued} waiting; "
-                "retry later",
-                self.retry_after_s(),
-            )
+        if self.saturated():
+            raise self.shed_now()
         granted: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._waiters.append(granted)
         self._gauges()

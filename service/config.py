@@ -78,14 +78,18 @@ class Settings(BaseSettings):
     fsync: bool = True
     # SQLite busy timeout: how long a writer waits for another writer's lock, seconds.
     db_timeout_s: float = Field(default=30.0, gt=0)
+    # Longest wait for a session's lock behind another request of the same session, seconds;
+    # then 503 with Retry-After (no request waits on a session without limit).
+    lock_timeout_s: float = Field(default=30.0, gt=0)
     # Admission control of heavy requests (frame POST/PUT, previews, maps, datasets), per
     # process: at most max_inflight run at once, at most max_queue wait for a slot; more are
-    # refused at once with 503 + Retry-After. Defaults: 2 and 4 per usable CPU.
-    max_inflight: int = Field(default_factory=lambda: 2 * usable_cpus(), ge=1, le=1024)
+    # refused at once with 503 + Retry-After. Defaults: the usable CPUs (at least 2), and 4
+    # per usable CPU.
+    max_inflight: int = Field(default_factory=lambda: max(2, usable_cpus()), ge=1, le=1024)
     max_queue: int = Field(default_factory=lambda: 4 * usable_cpus(), ge=0, le=100000)
-    # A request that waited longer than this for an admission slot gets a 503 instead of
-    # doing stale work, seconds.
-    queue_timeout_s: float = Field(default=5.0, gt=0)
+    # Longest wait for an admission slot, seconds: a request that waited longer gets a 503
+    # instead of doing stale work, and one that can expect to wait longer is refused at once.
+    queue_timeout_s: float = Field(default=1.0, gt=0)
     # Bind address and port of `selfsup3d serve`.
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)

@@ -33,6 +33,7 @@ from service.api.deps import Services
 from service.api.routes import frames, health, logs, models, sessions
 from service.config import Settings
 from service.errors import (
+    Busy,
     Conflict,
     InvalidInput,
     NotReady,
@@ -53,6 +54,7 @@ __all__ = ["build_services", "create_app"]
 log = logging.getLogger("selfsup3d.service")
 
 _STATUS = {
+    Busy: (503, "busy"),
     InvalidInput: (422, "invalid_input"),
     ResourceNotFound: (404, "not_found"),
     Conflict: (409, "conflict"),
@@ -72,7 +74,7 @@ def build_services(settings: Settings) -> Services:
     if model_path is not None:
         row = registry.register_builtin(model_path)
         log.info("default model %s (%s)", row["version"], model_path)
-    sessions_ = SessionService(store, registry, metrics)
+    sessions_ = SessionService(store, registry, metrics, lock_timeout_s=settings.lock_timeout_s)
     return Services(
         settings, store, metrics, registry, sessions_, JobRunner(sessions_, settings.job_workers)
     )
@@ -172,28 +174,38 @@ class _InternalErrors:
                 await response(scope, receive, send)
 
 
-# Heavy reads that take an admission slot until their response starts (the frame routes take
-# theirs in the route, after the body has been received).
+# Heavy reads that take an admission slot until their response starts; frame uploads, which
+# take theirs in the route once the body is in (service.api.routes.frames).
 _HEAVY_READS = re.compile(r"^/v1/sessions/[^/]+/(map|dataset|frames/[^/]+/preview)/?$")
+_FRAME_WRITES = re.compile(r"^/v1/sessions/[^/]+/frames(/[^/]+)?/?$")
 
 
-class _AdmitHeavyReads:
-    """Pure ASGI middleware: previews, maps and datasets wait for an admission slot (503 +
-    ``Retry-After`` when overloaded) and hold it until their response starts (a dataset's
-    tar streams after the label snapshot, without a slot)."""
+class _Admit:
+    """Pure ASGI middleware of admission control.
+
+    Previews, maps and datasets wait for an admission slot (503 + ``Retry-After`` when
+    overloaded) and hold it until their response starts (a dataset's tar streams after the
+    label snapshot, without a slot). A frame upload that arrives while the service is
+    saturated is refused before its body is read or parsed (the route takes its slot later).
+    """
 
     def __init__(self, app: ASGIApp):
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if (
-            scope["type"] != "http"
-            or scope["method"] not in ("GET", "HEAD")
-            or not _HEAVY_READS.match(scope["path"])
-        ):
+        if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        admission: Admission = scope["app"].state.admission
+        method, path = scope["method"], scope["path"]
+        if method in ("POST", "PUT") and _FRAME_WRITES.match(path):
+            admission: Admission = scope["app"].state.admission
+            if admission.saturated():
+                await _shed_response(admission.shed_now())(scope, receive, send)
+                return
+        if method not in ("GET", "HEAD") or not _HEAVY_READS.match(path):
+            await self.app(scope, receive, send)
+            return
+        admission = scope["app"].state.admission
         buffered: list[Message] = []  # read while polling for a disconnect; replayed
 
         async def gone() -> bool:
@@ -344,7 +356,8 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         status, kind = next(
             (v for cls, v in _STATUS.items() if isinstance(exc, cls)), (500, "internal")
         )
-        return _error(status, kind, exc.message, exc.field)
+        headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, Busy) else None
+        return _error(status, kind, exc.message, exc.field, headers)
 
     @app.exception_handler(ModelInvalid)
     async def _model_invalid(_: Request, exc: ModelInvalid) -> JSONResponse:
@@ -380,8 +393,8 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         log.exception("unhandled error")
         return _error(500, "internal", f"internal error ({type(exc).__name__})", None)
 
-    # Outermost last: metrics → JSON 500s → body limits → admission of heavy reads → routes.
-    app.add_middleware(_AdmitHeavyReads)
+    # Outermost last: metrics → JSON 500s → body limits → admission control → routes.
+    app.add_middleware(_Admit)
     app.add_middleware(_BodyLimit, settings=settings)
     app.add_middleware(_InternalErrors)
 

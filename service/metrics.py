@@ -60,6 +60,16 @@ class Metrics:
             "Frame commits retried because another worker updated the session first.",
             registry=r,
         )
+        self.model_failures = Counter(
+            "selfsup3d_model_failures_total",
+            "Models marked failed after an error at run time (the previous model serves).",
+            registry=r,
+        )
+        self.lock_timeouts = Counter(
+            "selfsup3d_session_lock_timeouts_total",
+            "Requests that gave up waiting for their session's lock (503 + Retry-After).",
+            registry=r,
+        )
         self.dropped = Counter(
             "selfsup3d_requests_dropped_total",
             "Heavy requests not run, by reason: queue_full (shed at once, 503), queue_timeout "
