@@ -4,7 +4,7 @@ proposed, σ, upper).
 Examples::
 
     selfsup3d experiment --preset quick --out runs/experiment        # synthetic world
-    selfsup3d experiment --preset smoke --out /tmp/smoke              # a check in 2–3 min
+    selfsup3d experiment --preset smoke --out /tmp/smoke              # a check that it runs: 1–3 min
     selfsup3d experiment --preset full --out runs/full                # bigger machine / GPU
     selfsup3d experiment --data /data/kitti_study --out runs/kitti    # your own data
 
@@ -24,7 +24,7 @@ from selfsup3d.command import ArgumentParser, command
 __all__ = ["build_parser", "main"]
 
 DATA_LAYOUT = """\
---data DIR layout (without --data the synthetic world is rendered into OUT/data in it):
+--data DIR layout (without --data, the synthetic world is rendered into OUT/data, laid out so):
   DIR/source/                       the labeled set, KITTI object layout:
                                     image_2/NNNNNN.png, label_2/NNNNNN.txt, calib/NNNNNN.txt
   DIR/splitN/target_train/          per split N = 0, 1, ...: the unlabeled sequences,
@@ -41,14 +41,17 @@ def build_parser(prog: str = "selfsup3d experiment") -> argparse.ArgumentParser:
 
     p = ArgumentParser(
         prog=prog,
-        description=__doc__.split("\n\n")[0],
-        epilog=__doc__.split("\n\n", 2)[2] + "\n" + DATA_LAYOUT,
+        description=__doc__.split("\n\n")[0].replace("``", ""),
+        epilog=__doc__.split("\n\n", 2)[2].replace("``", "") + "\n" + DATA_LAYOUT,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--preset", default="quick", choices=sorted(PRESETS), help="quick (default), full, smoke"
+        "--preset",
+        default="quick",
+        choices=sorted(PRESETS),
+        help="quick, full or smoke (default: %(default)s)",
     )
-    p.add_argument("--out", default="runs/experiment", help="output folder")
+    p.add_argument("--out", default="runs/experiment", help="output folder (default: %(default)s)")
     p.add_argument(
         "--data", type=Path, help="study data folder, laid out as below (default: synthetic world)"
     )

@@ -171,7 +171,7 @@ SYNTHETIC_MAP_OPTIONS = {
 
 
 def _quick(cfg: ExperimentConfig) -> None:
-    """≤ 15 minutes on a 2-core CPU from a fresh clone, starting from the shipped baseline."""
+    """The README's `make demo` (≥ 10 min on 2 CPU cores, README), from the shipped baseline."""
     cfg.labeling.map = MapConfig.from_dict(SYNTHETIC_MAP_OPTIONS)
 
 
