@@ -29,7 +29,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from map_scaling import CAMERA, ground_truth, parked_cars, pose
 
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.landmark_map import LandmarkMap
+from mapping.map_config import MapConfig
 from mapping.simulate import SimulatedDetector
 from service.store import FrameRecord, Store, decode_state, encode_state
 

@@ -27,7 +27,8 @@ from mapping.geometry import (
     project_boxes,
     rot_y,
 )
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.landmark_map import LandmarkMap
+from mapping.map_config import MapConfig
 from mapping.simulate import SimulatedDetector
 
 CAMERA = Camera.from_P(np.array([721.5, 0, 609.6, 0, 0, 721.5, 172.9, 0, 0, 0, 1, 0]), 1242, 375)

@@ -8,7 +8,7 @@ the car's distance alone. Fitting one 3D box to those centres over all views is 
 that uses neither the detected depth nor the size of the 2D boxes (a detector that sees cars
 too small shrinks their boxes about the same centre). Comparing the detected distances with the
 triangulated ones then measures the detector's depth factor on this drive
-(:func:`depth_ratio`), which :meth:`mapping.landmarks.LandmarkMap.depth_scale` takes the
+(:func:`depth_ratio`), which :func:`mapping.depth_scale.estimate` takes the
 median of over the drive's static cars.
 """
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from mapping.geometry import Camera, box_corners, project_points
+from mapping.geometry import Camera, box_corners, invert_transform, project_points
 
 __all__ = ["BoxTriangulation", "depth_ratio", "triangulate_box_centres"]
 
@@ -55,7 +55,7 @@ def _centres(P: np.ndarray, T_cam_world: np.ndarray, corners_world: np.ndarray) 
 
 def triangulate_box_centres(
     camera: Camera,
-    T_cam_world: np.ndarray,
+    T_world_cam: np.ndarray,
     boxes: np.ndarray,
     R_world_obj: np.ndarray,
     dims: np.ndarray,
@@ -69,7 +69,7 @@ def triangulate_box_centres(
 
     Args:
         camera: camera 2 (its P; boxes in its pixels).
-        T_cam_world: (N, 4, 4) world → reference-camera transforms of the N views, N ≥ 2.
+        T_world_cam: (N, 4, 4) poses of the reference camera in the N views, N ≥ 2.
         boxes: (N, 4) observed 2D boxes x1, y1, x2, y2, pixels.
         R_world_obj: (3, 3) object orientation (x forwards, y down).
         dims: (3,) h, w, l in metres.
@@ -79,15 +79,16 @@ def triangulate_box_centres(
         The fit, or None where it is undetermined (fewer than 2 views, a box behind the camera
         at the solution, or a singular fit).
     """
-    T_cam_world = np.asarray(T_cam_world, dtype=np.float64)
+    T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
     boxes = np.asarray(boxes, dtype=np.float64)
-    if boxes.ndim != 2 or boxes.shape[1] != 4 or T_cam_world.shape != (len(boxes), 4, 4):
+    if boxes.ndim != 2 or boxes.shape[1] != 4 or T_world_cam.shape != (len(boxes), 4, 4):
         raise ValueError(
-            f"T_cam_world, boxes: expected (N, 4, 4) and (N, 4), got {T_cam_world.shape} "
+            f"T_world_cam, boxes: expected (N, 4, 4) and (N, 4), got {T_world_cam.shape} "
             f"and {boxes.shape}"
         )
     if len(boxes) < 2:
         return None
+    T_cam_world = np.stack([invert_transform(T) for T in T_world_cam])
     corners_obj = box_corners(np.asarray(dims, dtype=np.float64), np.zeros(3), 0.0)  # (8, 3)
     # The corners in the world frame, relative to the bottom-face centre being fitted.
     corners_rel = corners_obj @ np.asarray(R_world_obj, dtype=np.float64).T

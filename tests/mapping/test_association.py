@@ -8,7 +8,7 @@ import pytest
 
 from mapping import association as assoc
 from mapping import metrics
-from mapping.landmarks import MapConfig
+from mapping.map_config import MapConfig
 from mapping.relabel_benchmark import run_sequence
 from mapping.simulate import HARSH, NoiseModel
 

@@ -20,8 +20,9 @@ from mapping.geometry import (
     transform_points,
     wrap_angle,
 )
-from mapping.landmark_record import LEGACY_COLUMNS, decode_array, encode_array
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.landmark import LEGACY_COLUMNS, decode_array, encode_array
+from mapping.landmark_map import LandmarkMap
+from mapping.map_config import MapConfig
 
 DIMS = np.array([1.5, 1.6, 3.9])
 

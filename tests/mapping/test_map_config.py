@@ -10,8 +10,8 @@ import pytest
 from mapping import association as assoc
 from mapping.detections import Detection
 from mapping.geometry import make_transform
-from mapping.landmark_record import Landmark
-from mapping.landmarks import LandmarkMap
+from mapping.landmark import Landmark
+from mapping.landmark_map import LandmarkMap
 from mapping.map_config import MapConfig, option_specs
 
 

@@ -7,7 +7,8 @@ import json
 import pytest
 
 from mapping.kitti import read_poses, read_tracking_labels
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.landmark_map import LandmarkMap
+from mapping.map_config import MapConfig
 from mapping.simulate import SimulatedDetector
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 

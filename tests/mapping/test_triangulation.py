@@ -8,7 +8,6 @@ import pytest
 from mapping.geometry import (
     box_corners,
     box_from_world,
-    invert_transform,
     make_transform,
     project_boxes,
     rot_y,
@@ -27,7 +26,7 @@ def drive(frames: int = 15, step: float = 1.0) -> list[np.ndarray]:
 
 
 def observe(camera, poses, shrink=1.0, noise_px=0.0, rng=None):
-    """(T_cam_world (N, 4, 4), boxes (N, 4)): the car's projected boxes, shrunk about their
+    """(T_world_cam (N, 4, 4), boxes (N, 4)): the car's projected boxes, shrunk about their
     centre by ``shrink`` (a detector that sees the car smaller) and jittered by ``noise_px``."""
     boxes = []
     for T in poses:
@@ -37,22 +36,22 @@ def observe(camera, poses, shrink=1.0, noise_px=0.0, rng=None):
         if noise_px:
             centre = centre + rng.normal(0.0, noise_px, 2)
         boxes.append(np.r_[centre - half, centre + half])
-    return np.stack([invert_transform(T) for T in poses]), np.array(boxes)
+    return np.stack(poses), np.array(boxes)
 
 
 @pytest.mark.parametrize("shrink", [1.0, 0.9])
 def test_exact_box_centres_give_the_car_whatever_the_box_size(kitti_camera, shrink):
-    T_cam_world, boxes = observe(kitti_camera, drive(), shrink)
+    T_world_cam, boxes = observe(kitti_camera, drive(), shrink)
     start = CAR + np.array([1.0, 0.3, 4.0])
-    fit = triangulate_box_centres(kitti_camera, T_cam_world, boxes, R_CAR, DIMS, start)
+    fit = triangulate_box_centres(kitti_camera, T_world_cam, boxes, R_CAR, DIMS, start)
     np.testing.assert_allclose(fit.location_world, CAR, atol=1e-5)
     assert np.all(np.linalg.eigvalsh(fit.covariance) > 0)
 
 
 def test_depth_ratio_measures_a_detector_that_puts_the_car_too_far(kitti_camera):
     poses = drive()
-    T_cam_world, boxes = observe(kitti_camera, poses, shrink=1 / 1.08)
-    fit = triangulate_box_centres(kitti_camera, T_cam_world, boxes, R_CAR, DIMS, CAR)
+    T_world_cam, boxes = observe(kitti_camera, poses, shrink=1 / 1.08)
+    fit = triangulate_box_centres(kitti_camera, T_world_cam, boxes, R_CAR, DIMS, CAR)
     cams = np.array([transform_points(T, kitti_camera.center) for T in poses])
     detected = cams + 1.08 * (CAR - cams)
     log_k, sigma = depth_ratio(cams, detected, fit)
@@ -65,8 +64,8 @@ def test_the_reported_sigma_matches_the_scatter_of_noisy_fits(kitti_camera, rng)
     cams = np.array([transform_points(T, kitti_camera.center) for T in poses])
     errors, sigmas = [], []
     for _ in range(60):
-        T_cam_world, boxes = observe(kitti_camera, poses, noise_px=1.0, rng=rng)
-        fit = triangulate_box_centres(kitti_camera, T_cam_world, boxes, R_CAR, DIMS, CAR)
+        T_world_cam, boxes = observe(kitti_camera, poses, noise_px=1.0, rng=rng)
+        fit = triangulate_box_centres(kitti_camera, T_world_cam, boxes, R_CAR, DIMS, CAR)
         log_k, sigma = depth_ratio(cams, CAR + 0 * cams, fit)  # detected = the true car
         errors.append(log_k)
         sigmas.append(sigma)
@@ -77,16 +76,16 @@ def test_the_reported_sigma_matches_the_scatter_of_noisy_fits(kitti_camera, rng)
 
 def test_a_camera_that_does_not_move_cannot_triangulate(kitti_camera):
     poses = [np.eye(4)] * 10
-    T_cam_world, boxes = observe(kitti_camera, poses)
-    fit = triangulate_box_centres(kitti_camera, T_cam_world, boxes, R_CAR, DIMS, CAR + 2.0)
+    T_world_cam, boxes = observe(kitti_camera, poses)
+    fit = triangulate_box_centres(kitti_camera, T_world_cam, boxes, R_CAR, DIMS, CAR + 2.0)
     cams = np.zeros((10, 3)) + kitti_camera.center
     assert fit is None or depth_ratio(cams, cams + (CAR - cams), fit)[1] > 0.05
 
 
 def test_too_few_views_and_bad_shapes(kitti_camera):
-    T_cam_world, boxes = observe(kitti_camera, drive(1))
-    assert triangulate_box_centres(kitti_camera, T_cam_world, boxes, R_CAR, DIMS, CAR) is None
-    with pytest.raises(ValueError, match="T_cam_world, boxes"):
-        triangulate_box_centres(kitti_camera, T_cam_world, boxes[:, :3], R_CAR, DIMS, CAR)
-    with pytest.raises(ValueError, match="T_cam_world, boxes"):
-        triangulate_box_centres(kitti_camera, T_cam_world[0], boxes, R_CAR, DIMS, CAR)
+    T_world_cam, boxes = observe(kitti_camera, drive(1))
+    assert triangulate_box_centres(kitti_camera, T_world_cam, boxes, R_CAR, DIMS, CAR) is None
+    with pytest.raises(ValueError, match="T_world_cam, boxes"):
+        triangulate_box_centres(kitti_camera, T_world_cam, boxes[:, :3], R_CAR, DIMS, CAR)
+    with pytest.raises(ValueError, match="T_world_cam, boxes"):
+        triangulate_box_centres(kitti_camera, T_world_cam[0], boxes, R_CAR, DIMS, CAR)

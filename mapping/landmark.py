@@ -1,24 +1,30 @@
 """One landmark: its observation table, descriptor bank and fused estimate.
 
-Internal to :mod:`mapping.landmarks` (which owns association and the map); kept apart so
-that each file holds one concept. Observations are rows of a float64 table whose columns
-are named by :data:`OBS`; all positions are in the world frame.
+The entity of :mod:`mapping.landmark_map` (which owns association and the map). Observations
+are rows of a float64 table whose columns are named by :data:`OBS`; all positions are in the
+world frame. A landmark is given the values it fuses with (:class:`FusionSettings`, built
+from the map's :class:`~mapping.map_config.MapConfig` in one place,
+:func:`mapping.landmark_map.fusion_settings`), not the map's whole configuration.
 """
 
 from __future__ import annotations
 
 import base64
 import math
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 
 from mapping import fusion
 
-if TYPE_CHECKING:
-    from mapping.map_config import MapConfig
-
-__all__ = ["OBS", "Landmark", "decode_array", "encode_array"]
+__all__ = [
+    "OBS",
+    "FusionSettings",
+    "Landmark",
+    "ObservationNoise",
+    "decode_array",
+    "encode_array",
+]
 
 # Column slices of the observation table (one row per observation).
 # "bbox" (the detection's 2D box, camera 2 pixels) came last and later: landmarks saved
@@ -45,10 +51,56 @@ def decode_array(text: str, dtype: str, width: int) -> np.ndarray:
     return np.frombuffer(base64.b64decode(text), dtype=dtype).reshape(-1, width).copy()
 
 
-def _weight_key(c: MapConfig) -> tuple:
-    """The settings the per-observation fusion weights depend on."""
-    return (c.weighting, c.depth_sigma_abs, c.depth_sigma_rel, c.perp_sigma_abs,
-            c.perp_sigma_rel, c.sigma_floor)  # fmt: skip
+@dataclass(frozen=True)
+class ObservationNoise:
+    """What an observation weighs in the fusion (see :meth:`Landmark.weights`).
+
+    Attributes:
+        weighting: "score" (weights are detection scores) or "sigma" (the detection's own σ
+            where it has one, else its score).
+        depth_sigma_abs, depth_sigma_rel: assumed depth σ = abs + rel · depth, metres.
+        perp_sigma_abs, perp_sigma_rel: assumed cross-ray σ = abs + rel · depth, metres.
+        sigma_floor: smallest σ taken from a detection (metres / radians).
+    """
+
+    weighting: str
+    depth_sigma_abs: float
+    depth_sigma_rel: float
+    perp_sigma_abs: float
+    perp_sigma_rel: float
+    sigma_floor: float
+
+
+@dataclass(frozen=True)
+class FusionSettings:
+    """The values a landmark fuses its observations with (one field per
+    :class:`~mapping.map_config.MapConfig` field of the same name, which documents it).
+
+    Attributes:
+        noise: the observation noise model.
+        outlier_threshold: normalised residual beyond which an observation is an outlier.
+        axis_tolerance_deg: heading further off the consensus axis is an outlier.
+        min_observations: inlier observations of a "static" (not "tentative") landmark.
+        min_obs_motion: observations before the motion test runs.
+        motion_min_displacement, motion_scale_tolerance, motion_z: the motion test's.
+        moving_window: observed frames either side of a moving landmark's local fit.
+        motion_heading: a moving landmark heads where it travels.
+        motion_heading_sigma_deg, motion_heading_min_ratio: ... where the track gives the
+            direction this precisely, for landmarks this much faster than the camera.
+    """
+
+    noise: ObservationNoise
+    outlier_threshold: float
+    axis_tolerance_deg: float
+    min_observations: int
+    min_obs_motion: int
+    motion_min_displacement: float
+    motion_scale_tolerance: float
+    motion_z: float
+    moving_window: int
+    motion_heading: bool
+    motion_heading_sigma_deg: float
+    motion_heading_min_ratio: float
 
 
 class Landmark:
@@ -74,11 +126,11 @@ class Landmark:
         self.speed_bound = math.inf  # |v| + 2σ of the motion fit, metres/frame (inf: no fit)
         self._frames = np.zeros(0, dtype=np.int64)
         # Per-row fusion weights of ``obs`` (see :meth:`weights`), kept in step with appends
-        # and dropped when rows are removed or reordered: (config key, info, info_unit,
+        # and dropped when rows are removed or reordered: (noise model, info, info_unit,
         # w_pos, w_rot). Row-wise and exact: the same numbers as recomputing them.
         self._weight_cache: tuple | None = None
         # Results that depend only on the fused estimate (e.g. the 2D agreement of an
-        # observation, see LandmarkMap._box_agrees), dropped whenever it is recomputed.
+        # observation, see mapping.labeling), dropped whenever it is recomputed.
         self.derived: dict = {}
 
     # -------------------------------------------------------------- observations
@@ -149,9 +201,9 @@ class Landmark:
 
     # -------------------------------------------------------------- fusion
 
-    def weights(self, obs: np.ndarray, config: MapConfig):
+    def weights(self, obs: np.ndarray, noise: ObservationNoise):
         """Position information (weighted, unit) and rotation weights of ``obs`` rows."""
-        c = config
+        c = noise
         score = np.clip(obs[:, OBS["score"]], 1e-3, None)
         depth = np.abs(obs[:, OBS["depth"]])
         sigma_a = c.depth_sigma_abs + c.depth_sigma_rel * depth
@@ -169,14 +221,13 @@ class Landmark:
         info_unit = fusion.information_matrices(rays, sigma_a, sigma_p, np.ones(len(obs)))
         return info_unit * w_pos[:, None, None], info_unit, w_pos, w_rot
 
-    def cached_weights(self, config: MapConfig, rows: np.ndarray | None = None):
+    def cached_weights(self, noise: ObservationNoise, rows: np.ndarray | None = None):
         """:meth:`weights` of all observations (or of the ``rows`` mask/indices), cached.
 
         Only the rows appended since the previous call are computed; the result is
-        identical to ``weights(self.obs[rows], config)``.
+        identical to ``weights(self.obs[rows], noise)``.
         """
-        c = config
-        key = _weight_key(c)
+        c = key = noise
         cache = self._weight_cache
         n = len(self.obs)
         if cache is None or cache[0] != key or len(cache[3]) > n:
@@ -199,19 +250,19 @@ class Landmark:
         # Weights here are ours (finite, non-negative, not all zero): no re-validation.
         return fusion.chordal_mean(R_fixed[inliers], w[inliers], validate=False), inliers
 
-    def fuse(self, config: MapConfig) -> None:
+    def fuse(self, settings: FusionSettings) -> None:
         """Recomputes the fused estimate and the static/moving status from all observations."""
-        c = config
+        c = settings
         obs = self.obs
         n = len(obs)
         self.derived = {}
-        info, info_unit, w_pos, w_rot = self.cached_weights(c)
+        info, info_unit, w_pos, w_rot = self.cached_weights(c.noise)
         points = obs[:, OBS["loc"]]
         R_all = obs[:, OBS["R"]].reshape(n, 3, 3)
         frames = obs[:, OBS["frame"]]
         tol = math.radians(c.axis_tolerance_deg)
         moving = False
-        fit = self.track_fit(c)
+        fit = self.track_fit(c.noise)
         self.speed_bound = math.inf
         if fit is not None:
             v, sv = fit.velocity, fit.velocity_sigma
@@ -253,7 +304,7 @@ class Landmark:
         self.mean_frame = float(frames.mean())
 
     def moving_pose(
-        self, index: int, config: MapConfig
+        self, index: int, settings: FusionSettings
     ) -> tuple[np.ndarray, np.ndarray, bool] | None:
         """(location (3,), R (3, 3), driven) of a moving landmark at frame ``index`` from a
         local fit; ``driven``: the heading comes from the direction of travel
@@ -264,16 +315,15 @@ class Landmark:
         """
         if len(self._frames) == 0:
             return None
-        c = config
+        c = settings
         frames = self.obs[:, OBS["frame"]]
         nearest = float(frames[np.argmin(np.abs(frames - index))])
         # The local fit depends only on the window around ``nearest``: cached until refused.
-        key = ("moving_pose", nearest, c.moving_window, c.axis_tolerance_deg, _weight_key(c),
-               c.motion_heading, c.motion_heading_sigma_deg, c.motion_heading_min_ratio)  # fmt: skip
+        key = ("moving_pose", nearest, c)
         if key not in self.derived:
             local = np.abs(frames - nearest) <= c.moving_window
             obs = self.obs[local]
-            info, info_unit, _, w_rot = self.cached_weights(c, local)
+            info, info_unit, _, w_rot = self.cached_weights(c.noise, local)
             fit = fusion.fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
             fixed = None
             if fit is None:
@@ -299,21 +349,23 @@ class Landmark:
         step = self.obs[last, OBS["cam"]] - self.obs[first, OBS["cam"]]
         return math.sqrt(step @ step), float(frames[last] - frames[first])
 
-    def _heading_from_track(self, R: np.ndarray, fit, config: MapConfig) -> tuple[np.ndarray, bool]:
+    def _heading_from_track(
+        self, R: np.ndarray, fit, settings: FusionSettings
+    ) -> tuple[np.ndarray, bool]:
         """``R`` turned towards the direction of travel (:func:`fusion.heading_from_motion`):
         from ``fit`` (a local fit, or None) where that settles it, else from the fit of the
         whole track, which is less local but, over many frames, far more precise. The flag
         says whether the direction of travel set the heading; a turn by π alone leaves the
         axis the detector's reading, which it does not vouch for."""
-        max_sigma = math.radians(config.motion_heading_sigma_deg)
+        max_sigma = math.radians(settings.motion_heading_sigma_deg)
         # A parked car whose depth is consistently off by a factor (1 + s) seems to move at
         # s × the ego speed: slower apparent motion than the bound below says nothing about
         # its heading.
         ego, span = self._ego_travel()
         if span <= 0:
             return R, False
-        min_speed = config.motion_heading_min_ratio * ego / span
-        track = self.track_fit(config)
+        min_speed = settings.motion_heading_min_ratio * ego / span
+        track = self.track_fit(settings.noise)
         if track is None or math.sqrt(track.velocity @ track.velocity) < min_speed:
             return R, False
         whole = (track.velocity, track.velocity_sigma, max_sigma)
@@ -328,44 +380,44 @@ class Landmark:
         turned, how = fusion.heading_from_motion(R, *whole)
         return turned, how == "track"
 
-    def track_fit(self, config: MapConfig) -> fusion.MotionFit | None:
+    def track_fit(self, noise: ObservationNoise) -> fusion.MotionFit | None:
         """The constant-velocity fit of all observations (None: too few). Cached until refused."""
-        key = ("track_fit", _weight_key(config))
+        key = ("track_fit", noise)
         if key not in self.derived:
-            _, info_unit, _, _ = self.cached_weights(config)
+            _, info_unit, _, _ = self.cached_weights(noise)
             self.derived[key] = fusion.fit_constant_velocity(
                 self.obs[:, OBS["loc"]], self.obs[:, OBS["frame"]], info_unit
             )
         return self.derived[key]
 
-    def _agreeing(self, config: MapConfig) -> np.ndarray:
+    def _agreeing(self, settings: FusionSettings) -> np.ndarray:
         """(N,) bool: the observations the fused position keeps as inliers (normalised
         residual at most ``outlier_threshold``). Cached until refused."""
-        c = config
-        key = ("agreeing", c.outlier_threshold, _weight_key(c))
+        c = settings
+        key = ("agreeing", c.outlier_threshold, c.noise)
         if key not in self.derived:
-            _, info_unit, _, _ = self.cached_weights(c)
+            _, info_unit, _, _ = self.cached_weights(c.noise)
             r = self.obs[:, OBS["loc"]] - self.location
             residual = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
             self.derived[key] = residual <= c.outlier_threshold
         return self.derived[key]
 
-    def agreeing_rows(self, config: MapConfig) -> np.ndarray:
+    def agreeing_rows(self, settings: FusionSettings) -> np.ndarray:
         """(M, N_COLUMNS) the observations the fused position keeps as inliers."""
-        return self.obs[self._agreeing(config)]
+        return self.obs[self._agreeing(settings)]
 
-    def agreeing_frames(self, config: MapConfig) -> np.ndarray:
+    def agreeing_frames(self, settings: FusionSettings) -> np.ndarray:
         """Frames (ascending) of the observations the fused position keeps as inliers."""
-        return np.sort(self.obs[self._agreeing(config), OBS["frame"]])
+        return np.sort(self.obs[self._agreeing(settings), OBS["frame"]])
 
-    def fused_origin(self, config: MapConfig) -> np.ndarray:
+    def fused_origin(self, settings: FusionSettings) -> np.ndarray:
         """Where the fused (static) position is seen from: the inlier observations' camera
         centres averaged with the fusion's own information weights, so that rescaling the
         fused position about it equals fusing rescaled observations."""
-        keep = self._agreeing(config)
+        keep = self._agreeing(settings)
         if not keep.any():
             keep = np.ones_like(keep)
-        info = self.cached_weights(config)[0][keep]
+        info = self.cached_weights(settings.noise)[0][keep]
         b = np.einsum("nij,nj->i", info, self.obs[keep, OBS["cam"]])
         return np.linalg.solve(info.sum(axis=0), b)
 
@@ -374,10 +426,10 @@ class Landmark:
         row = self.obs[np.argmin(np.abs(self.obs[:, OBS["frame"]] - index))]
         return row[OBS["loc"]], row[OBS["R"]].reshape(3, 3)
 
-    def predict(self, index: int, config: MapConfig) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, index: int, settings: FusionSettings) -> tuple[np.ndarray, np.ndarray]:
         """Expected (location, R) at frame ``index`` for association."""
         if self.status == "moving":
-            pose = self.moving_pose(index, config)
+            pose = self.moving_pose(index, settings)
             if pose is not None:
                 return pose[0], pose[1]
         return self.location, self.R

@@ -1,0 +1,427 @@
+"""The incremental landmark map: detections in, consistent labels for any frame out.
+
+Usage::
+
+    m = LandmarkMap(camera, MapConfig())
+    for k, (T_world_cam, dets) in enumerate(frames):
+        m.add_frame(k, T_world_cam, dets)      # associate → fuse → merge → revision += 1
+    labels = m.labels_for_frame(12)            # at any time, for any added frame
+
+This module holds the map itself: adding a frame, associating its detections with the
+landmarks (:mod:`mapping.association`), fusing them (:class:`mapping.landmark.Landmark`) and
+merging duplicate landmarks. Which landmarks label a frame, and how, is
+:mod:`mapping.labeling`; the detector's depth scale, :mod:`mapping.depth_scale`; state, deltas
+and parts, :mod:`mapping.map_state`; the settings, :mod:`mapping.map_config`.
+
+Semantics:
+
+* Frames may arrive in any order. Adding an index again REPLACES that frame: its previous
+  observations are removed from their landmarks (landmarks left with none are deleted) and the
+  new ones associated. Re-adding identical input (same pose, same detections) is a no-op that
+  leaves the revision unchanged, so retries are idempotent. Descriptor banks are an appearance
+  memory and are not rolled back by a replacement.
+* ``revision`` advances by one on every ``add_frame`` that changes the map. Labels carry the
+  revision they were computed at and their landmark id (``Detection.track_id``).
+* A landmark is labelled in a frame only when it is confirmed, visible there, and its
+  observations support it there (see :mod:`mapping.labeling`).
+* With ``depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
+  from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
+  corrected distance, with the fused size.
+* The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
+  detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+from dataclasses import fields
+
+import numpy as np
+
+from mapping import association as assoc
+from mapping import depth_scale
+from mapping.detections import Detection
+from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
+from mapping.labeling import FrameLabeler
+from mapping.landmark import N_COLUMNS, OBS, FusionSettings, Landmark, ObservationNoise
+from mapping.map_config import MapConfig
+from mapping.map_state import ChangeLog, FrameLog, FrameRecord, FrameUpdate, MapState
+from mapping.reprojection import project_landmarks
+
+__all__ = ["FrameUpdate", "LandmarkMap", "MapConfig", "fusion_settings"]
+
+BEHIND_MARGIN = 10.0  # metres behind the camera a landmark's anchor may be and still count
+
+
+def fusion_settings(config: MapConfig) -> FusionSettings:
+    """The landmarks' :class:`~mapping.landmark.FusionSettings` from the map's settings (the
+    fields of the same names)."""
+    noise = ObservationNoise(**{f.name: getattr(config, f.name) for f in fields(ObservationNoise)})
+    values = {f.name: getattr(config, f.name) for f in fields(FusionSettings) if f.name != "noise"}
+    return FusionSettings(noise=noise, **values)
+
+
+def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> str:
+    h = hashlib.sha1(np.ascontiguousarray(T_world_cam, dtype="<f8").tobytes())
+    for d in detections:
+        h.update(repr((d.type, d.bbox, d.dims, d.location, d.rotation_y, d.score)).encode())
+        h.update(repr((d.sigma_depth, d.sigma_alpha)).encode())
+    h.update(b"image" if image is not None else b"-")
+    return h.hexdigest()
+
+
+class LandmarkMap(MapState):
+    """The incremental map (see the module docstring for its semantics)."""
+
+    def __init__(self, camera: Camera, config: MapConfig | None = None):
+        self.camera = camera
+        self.config = config or MapConfig()
+        self.revision = 0
+        self._settings = fusion_settings(self.config)
+        self._scale: tuple[int, float] = (-1, 1.0)  # (revision, depth scale) cache
+        self._next_id = 0
+        self._landmarks: dict[int, Landmark] = {}
+        self._frames = FrameLog()
+        self._hash = assoc.SpatialHash(self.config.hash_cell)
+        self._changes = ChangeLog()  # what changed since the last take_delta()
+        self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._frames)
+        c = self.config
+        self._weights = assoc.AssociationWeights(
+            c.iou_weight, c.distance_weight, c.descriptor_weight, c.iou_min, c.iou_rescue,
+            c.descriptor_rescue, c.max_cost,
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------ public API
+
+    def frame_indices(self) -> list[int]:
+        """Indices of the frames added so far, ascending."""
+        return self._frames.indices()
+
+    def __len__(self) -> int:
+        return len(self._landmarks)
+
+    def assignments(self, index: int) -> list[int | None]:
+        """Current landmark id of each detection of an added frame (None = ignored).
+
+        Unlike the :class:`FrameUpdate` returned when the frame was added, this follows later
+        merges of duplicate landmarks.
+        """
+        return list(self._frames[self._check_index(index)].update.landmark_ids)
+
+    def add_frame(
+        self,
+        index: int,
+        T_world_cam: np.ndarray,
+        detections: Sequence[Detection],
+        image: np.ndarray | None = None,
+    ) -> FrameUpdate:
+        """Associates one frame's detections with the map and fuses them.
+
+        Args:
+            index: frame index (≥ 0); any order; an index seen before replaces that frame.
+            T_world_cam: (4, 4) rigid pose of the reference camera.
+            detections: the frame's detections (camera frame, KITTI fields, score).
+            image: optional (H, W, 3) uint8 BGR or (H, W) uint8 image of camera 2, used for ORB
+                descriptors on the detection crops.
+
+        Returns:
+            The :class:`FrameUpdate`.
+
+        Raises:
+            ValueError: bad index, non-rigid pose, or an image that is not uint8 (H, W[, 3]).
+        """
+        index = self._check_index(index)
+        T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
+        if T_world_cam.shape != (4, 4) or not is_rigid(T_world_cam, tol=1e-3):
+            raise ValueError(f"frame {index}: T_world_cam must be a rigid (4, 4) transform")
+        if image is not None:
+            image = np.asarray(image)
+            if (
+                image.dtype != np.uint8
+                or image.ndim not in (2, 3)
+                or (image.ndim == 3 and image.shape[2] != 3)
+            ):
+                raise ValueError(
+                    f"frame {index}: image must be uint8 (H, W) or (H, W, 3), "
+                    f"got {image.dtype} {image.shape}"
+                )
+        digest = _digest(T_world_cam, detections, image)
+        old = self._frames.get(index)
+        if old is not None and old.digest == digest:
+            u = old.update
+            return FrameUpdate(index, self.revision, u.associated, u.new, u.rejected,
+                               list(u.landmark_ids), replaced=False, changed=False)  # fmt: skip
+        if old is not None:
+            self._remove_frame_observations(index)
+        update = self._associate_and_fuse(index, T_world_cam, detections, image)
+        update.replaced = old is not None
+        self.revision += 1
+        update.revision = self.revision
+        self._frames.put(index, FrameRecord(T_world_cam.copy(), digest, update))
+        self._changes.frames.add(index)
+        return update
+
+    def labels_for_frame(self, index: int) -> list[Detection]:
+        """Labels for an added frame from every landmark visible there (see
+        :mod:`mapping.labeling`).
+
+        Raises:
+            KeyError: the frame has not been added.
+        """
+        index = self._check_index(index)
+        if index not in self._frames:
+            raise KeyError(f"frame {index} has not been added to the map")
+        T_world_cam = self._frames.pose(index)
+        cam_world = transform_points(T_world_cam, self.camera.center)
+        scale = self.depth_scale()
+        nearby = [self._landmarks[i] for i in self._nearby(T_world_cam, cam_world)]
+        return self._labeler.labels(index, nearby, scale, self.revision)
+
+    def depth_scale(self) -> float:
+        """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off;
+        see :mod:`mapping.depth_scale`). Cached per revision."""
+        if self.config.depth_scale_landmarks <= 0:
+            return 1.0
+        if self._scale[0] != self.revision:
+            s = depth_scale.estimate(
+                self._landmarks.values(), self._frames, self.camera, self.config, self._settings
+            )
+            self._scale = (self.revision, s)
+        return self._scale[1]
+
+    def landmarks_json(self) -> list[dict]:
+        """The landmarks as JSON-ready dicts (world frame), ordered by id."""
+        return [self._landmarks[i].summary() for i in sorted(self._landmarks)]
+
+    # ------------------------------------------------------------------ the landmark index
+
+    def _put_landmark(self, lm: Landmark) -> None:
+        self._landmarks[lm.id] = lm
+        self._hash.insert(lm.id, lm.anchor)
+
+    def _forget_landmark(self, lid: int) -> None:
+        self._landmarks.pop(lid, None)
+        self._hash.remove(lid)
+
+    def _clear_landmarks(self) -> None:
+        self._landmarks.clear()
+        self._hash = assoc.SpatialHash(self.config.hash_cell)
+
+    def _delete_landmark(self, lid: int) -> None:
+        """Deletes a landmark of this map's history (recorded for the next delta)."""
+        del self._landmarks[lid]
+        self._hash.remove(lid)
+        self._changes.landmark_deleted(lid)
+
+    @staticmethod
+    def _check_index(index: int) -> int:
+        if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
+            raise ValueError(f"frame index: expected an integer ≥ 0, got {index!r}")
+        return int(index)
+
+    def _nearby(self, T_world_cam: np.ndarray, cam_world: np.ndarray) -> list[int]:
+        """Landmarks that can take part in a frame: near the camera and not behind it.
+
+        The spatial hash bounds the cost by the map's density, not its size; the depth test
+        drops the half of the neighbourhood behind the camera (with a margin of
+        ``BEHIND_MARGIN`` metres for the extent of a car and one frame of its motion).
+        """
+        ids = self._hash.query(cam_world, self.config.max_range + 10.0)
+        if not ids:
+            return ids
+        anchors = np.array([self._landmarks[i].anchor for i in ids])
+        depth = (anchors - T_world_cam[:3, 3]) @ T_world_cam[:3, 2]  # along the optical axis
+        return [i for i, z in zip(ids, depth.tolist(), strict=True) if z > -BEHIND_MARGIN]
+
+    # ------------------------------------------------------------------ association
+
+    def _gates(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        z = np.abs(depth)
+        return c.gate_along_abs + c.gate_along_rel * z, c.gate_perp_abs + c.gate_perp_rel * z
+
+    def _observations(
+        self, index: int, T_world_cam: np.ndarray, dets: list[Detection], cam_world: np.ndarray
+    ) -> np.ndarray:
+        """(N, N_COLUMNS) observation rows of accepted detections."""
+        n = len(dets)
+        rows = np.full((n, N_COLUMNS), np.nan)
+        if n == 0:
+            return rows
+        loc_cam = np.array([d.location for d in dets], dtype=np.float64)
+        loc_w, R_w = box_to_world(T_world_cam, loc_cam, np.array([d.rotation_y for d in dets]))
+        rows[:, OBS["frame"]] = index
+        rows[:, OBS["score"]] = [1.0 if d.score is None else d.score for d in dets]
+        rows[:, OBS["sigma_depth"]] = [np.nan if d.sigma_depth is None else d.sigma_depth
+                                       for d in dets]  # fmt: skip
+        rows[:, OBS["sigma_alpha"]] = [np.nan if d.sigma_alpha is None else d.sigma_alpha
+                                       for d in dets]  # fmt: skip
+        rows[:, OBS["depth"]] = loc_cam[:, 2]
+        rows[:, OBS["loc"]] = loc_w
+        rows[:, OBS["R"]] = R_w.reshape(n, 9)
+        rows[:, OBS["dims"]] = [d.dims for d in dets]
+        rows[:, OBS["cam"]] = cam_world
+        rows[:, OBS["bbox"]] = [d.bbox for d in dets]
+        return rows
+
+    def _accept(self, det: Detection) -> bool:
+        c = self.config
+        score = 1.0 if det.score is None else det.score
+        return (
+            det.type in c.classes
+            and score >= c.score_threshold
+            and det.is_finite()
+            and all(v > 0 for v in det.dims)
+        )
+
+    def _associate_and_fuse(
+        self, index: int, T_world_cam: np.ndarray, detections: Sequence[Detection], image
+    ) -> FrameUpdate:
+        c = self.config
+        update = FrameUpdate(index, self.revision, landmark_ids=[None] * len(detections))
+        accepted = [i for i, d in enumerate(detections) if self._accept(d)]
+        update.rejected = len(detections) - len(accepted)
+        dets = [detections[i] for i in accepted]
+        cam_world = transform_points(T_world_cam, self.camera.center)
+        rows = self._observations(index, T_world_cam, dets, cam_world)
+        descs = None
+        if image is not None:
+            descs = [assoc.orb_descriptors(image, d.bbox, c.orb_features) for d in dets]
+        candidates = [
+            lid
+            for lid in self._nearby(T_world_cam, cam_world)
+            if not self._landmarks[lid].observed_in(index)
+        ]
+        pairs: list[tuple[int, int]] = []
+        if dets and candidates:
+            pairs = self._match(index, T_world_cam, dets, rows, cam_world, candidates, descs)
+        matched = dict(pairs)
+        touched: list[int] = []
+        for k, i in enumerate(accepted):
+            if k in matched:
+                lm = self._landmarks[candidates[matched[k]]]
+                update.associated += 1
+            else:
+                lm = Landmark(self._next_id, dets[k].type)
+                self._next_id += 1
+                self._landmarks[lm.id] = lm
+                update.new += 1
+            lm.add(rows[k], None if descs is None else descs[k], c.max_descriptors)
+            update.landmark_ids[i] = lm.id
+            touched.append(lm.id)
+        for lid in touched:
+            self._refuse(lid)
+        # Every landmark observed in this frame shares it with the others: none of them can
+        # merge with another (checked by id, so a frame of N co-located detections costs
+        # N hash queries, not N² frame intersections).
+        in_frame = set(touched)
+        for lid in touched:
+            if lid in self._landmarks:
+                self._try_merge(lid, update, in_frame)
+        return update
+
+    def _match(
+        self, index, T_world_cam, dets, rows, cam_world, candidates, descs
+    ) -> list[tuple[int, int]]:
+        """Global assignment of detections to candidate landmarks.
+
+        Each landmark is tried under two hypotheses and the cheaper one counts: its fused
+        pose (a static landmark, or a moving one's local motion fit) and the pose of its
+        observation nearest in time. The second keeps a moving car associated while it has
+        too few observations for the motion test to flag it.
+        """
+        lms = [self._landmarks[lid] for lid in candidates]
+        det_boxes = np.array([d.bbox for d in dets], dtype=np.float64)
+        dims = np.array([lm.dims for lm in lms])
+        sim = None
+        if descs is not None:
+            sim = assoc.descriptor_similarity_matrix(list(descs), [lm.descriptors for lm in lms])
+        fused = [lm.predict(index, self._settings) for lm in lms]
+        nearest = [lm.nearest_pose(index) for lm in lms]
+        # The second hypothesis only matters where it differs from the first.
+        differs = [
+            i for i, (a, b) in enumerate(zip(fused, nearest, strict=True))
+            if np.linalg.norm(a[0] - b[0]) > 0.5
+        ]  # fmt: skip
+        cost = self._hypothesis_cost(T_world_cam, det_boxes, rows, cam_world, fused, dims, sim)
+        if differs:
+            sub_sim = None if sim is None else sim[:, differs]
+            alt = self._hypothesis_cost(
+                T_world_cam, det_boxes, rows, cam_world, [nearest[i] for i in differs],
+                dims[differs], sub_sim,
+            )  # fmt: skip
+            cost[:, differs] = np.minimum(cost[:, differs], alt)
+        return assoc.assign(cost, self.config.max_cost)
+
+    def _hypothesis_cost(
+        self, T_world_cam, det_boxes, rows, cam_world, poses, dims, sim
+    ) -> np.ndarray:
+        """(N, M) association costs of detections vs landmarks at the given (loc, R) poses."""
+        loc_w = np.array([p[0] for p in poses])
+        R_w = np.array([p[1] for p in poses])
+        proj = project_landmarks(self.camera, T_world_cam, loc_w, R_w, dims, 0.1, unclipped=False)
+        iou = iou_2d(det_boxes, np.where(proj.visible[:, None], proj.boxes, np.nan))
+        iou = np.where(proj.visible[None, :], iou, np.nan)  # NaN: no 2D evidence
+        gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
+        dist = assoc.normalised_distances(rows[:, OBS["loc"]], cam_world, loc_w, gate_a, gate_p)
+        return assoc.association_costs(iou, dist, sim, self._weights)
+
+    # ------------------------------------------------------------------ fusion and merging
+
+    def _refuse(self, lid: int) -> None:
+        lm = self._landmarks[lid]
+        if lm.n_obs == 0:
+            self._delete_landmark(lid)
+            return
+        lm.fuse(self._settings)
+        self._hash.insert(lid, lm.anchor)
+        self._changes.landmarks.add(lid)
+
+    def _try_merge(self, lid: int, update: FrameUpdate, in_frame: set[int]) -> None:
+        """Merges ``lid`` with a never co-observed static landmark at the same place.
+
+        ``in_frame``: the landmarks observed in the frame being added (``lid`` among them);
+        they are never merge candidates, and a landmark that absorbs ``lid`` joins them.
+        """
+        c = self.config
+        lm = self._landmarks[lid]
+        if lm.status == "moving":
+            return
+        radius = c.merge_distance_abs + c.merge_distance_rel * lm.mean_depth
+        others = [self._landmarks[i] for i in self._hash.query(lm.anchor, radius)]
+        others = [o for o in others if o.id not in in_frame and o.status != "moving"]
+        if not others:
+            return
+        distance = np.linalg.norm(np.array([o.location for o in others]) - lm.location, axis=1)
+        for other, d in zip(others, distance.tolist(), strict=True):
+            if d > radius or other.shares_frames(lm):
+                continue
+            if abs(float(other.R[:, 0] @ lm.R[:, 0])) < math.cos(math.radians(45.0)):
+                continue
+            keep, gone = (other, lm) if other.n_obs >= lm.n_obs else (lm, other)
+            # Only frames where ``gone`` was observed can name it (each frame's ids are
+            # the landmarks holding its observations), so no scan of the whole map.
+            gone_frames = [int(i) for i in gone.observed_frames]
+            keep.absorb(gone, c.max_descriptors)
+            self._delete_landmark(gone.id)
+            for fi in gone_frames:
+                f = self._frames.get(fi)
+                if f is None or gone.id not in f.update.landmark_ids:
+                    continue
+                ids = f.update.landmark_ids
+                f.update.landmark_ids = [keep.id if x == gone.id else x for x in ids]
+                self._changes.frames.add(fi)
+            update.landmark_ids = [keep.id if x == gone.id else x for x in update.landmark_ids]
+            in_frame.add(keep.id)
+            self._refuse(keep.id)
+            return
+
+    def _remove_frame_observations(self, index: int) -> None:
+        ids = self._frames[index].update.landmark_ids
+        for lid in sorted({x for x in ids if x is not None}):
+            lm = self._landmarks.get(lid)
+            if lm is not None and lm.observed_in(index):
+                lm.remove_frame(index)
+                self._refuse(lid)
