@@ -41,7 +41,7 @@ __all__ = [
 
 
 class ProjectedBoxes:
-    """Landmark boxes seen from one camera pose (arrays over M landmarks).
+    """Landmark boxes seen from one camera pose ``T_world_cam`` (arrays over M landmarks).
 
     Attributes:
         location_cam: (M, 3) bottom centres in the camera frame.
@@ -55,14 +55,13 @@ class ProjectedBoxes:
     def __init__(
         self,
         camera: Camera,
-        T_cam_world: np.ndarray,
+        T_world_cam: np.ndarray,
         location_world: np.ndarray,
         R_world_obj: np.ndarray,
         dims: np.ndarray,
         min_depth: float = 0.5,
         unclipped: bool = True,
     ):
-        T_world_cam = np.linalg.inv(T_cam_world)
         self.location_cam, self.rotation_y = box_from_world(
             T_world_cam, location_world, R_world_obj
         )
@@ -98,7 +97,7 @@ def project_landmarks(
     """
     return ProjectedBoxes(
         camera,
-        np.linalg.inv(T_world_cam),
+        np.asarray(T_world_cam, dtype=np.float64),
         np.asarray(location_world, dtype=np.float64).reshape(-1, 3),
         np.asarray(R_world_obj, dtype=np.float64).reshape(-1, 3, 3),
         np.asarray(dims, dtype=np.float64).reshape(-1, 3),
