@@ -78,6 +78,9 @@ class Settings(BaseSettings):
     fsync: bool = True
     # SQLite busy timeout: how long a writer waits for another writer's lock, seconds.
     db_timeout_s: float = Field(default=30.0, gt=0)
+    # The store's database: unset → the SQLite file under data_dir; postgresql://… → PostgreSQL
+    # (psycopg 3). Secret: it may hold a password.
+    database_url: SecretStr | None = None
     # Longest wait for a session's lock behind another request of the same session, seconds;
     # then 503 with Retry-After (no request waits on a session without limit).
     lock_timeout_s: float = Field(default=30.0, gt=0)

@@ -1,7 +1,8 @@
 """Fixtures of the service tests: an untrained ONNX model, synthetic streams, a live server.
 
 The live server is the real thing: ``uvicorn`` in a subprocess on a free loopback port, a real
-SQLite file under ``tmp_path``, real onnxruntime, real HTTP through httpx.
+SQLite file under ``tmp_path`` (or a PostgreSQL database: ``database_url=...``), real
+onnxruntime, real HTTP through httpx. ``database_url`` runs a store test on both engines.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import pytest
 
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_corners, make_transform, project_boxes
+from tests.service.databases import ENGINES, database
 
 ROOT = Path(__file__).resolve().parents[2]
 KEYS = "key-a:tenant-a,key-b:tenant-b"
@@ -213,3 +215,11 @@ def client_a(server) -> Iterator[httpx.Client]:
 def client_b(server) -> Iterator[httpx.Client]:
     with httpx.Client(base_url=server.url, headers=AUTH_B, timeout=30.0) as c:
         yield c
+
+
+@pytest.fixture(params=ENGINES)
+def database_url(request) -> Iterator[str | None]:
+    """Each store test on both engines: None (SQLite under the data directory) or the URL of
+    a fresh PostgreSQL database (see :mod:`tests.service.databases`)."""
+    with database(request.param) as url:
+        yield url

@@ -1,4 +1,5 @@
-"""kill -9 during a streaming upload: every acknowledged frame and the same labels survive."""
+"""kill -9 during a streaming upload: every acknowledged frame and the same labels survive, on
+both store engines (SQLite under the data directory, PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -22,10 +23,13 @@ def _labels_key(labels: list[dict]) -> list[tuple]:
                   for x in labels)  # fmt: skip
 
 
-def test_kill9_during_streaming_loses_nothing_acknowledged(tmp_path, model_path, camera: Camera):
+def test_kill9_during_streaming_loses_nothing_acknowledged(
+    tmp_path, model_path, camera: Camera, database_url
+):
     stream = synthetic_stream(camera, N_FRAMES, seed=1)
     payloads = [[det_json(d) for d in dets] for dets in stream.detections]
-    server = ServerProcess(tmp_path / "store", model_path).start()
+    engine = {"database_url": database_url} if database_url else {}
+    server = ServerProcess(tmp_path / "store", model_path, **engine).start()
     with Client(server.url, "key-a") as c:
         session_id = c.create_session(CAMERA_JSON)["id"]
     acked: dict[int, dict] = {}
@@ -48,7 +52,7 @@ def test_kill9_during_streaming_loses_nothing_acknowledged(tmp_path, model_path,
     thread.join(timeout=30)
     assert KILL_AFTER <= len(acked) < N_FRAMES
 
-    server = ServerProcess(tmp_path / "store", model_path, port=server.port).start()
+    server = ServerProcess(tmp_path / "store", model_path, port=server.port, **engine).start()
     try:
         with Client(server.url, "key-a") as c:
             session = c.session(session_id)
@@ -81,6 +85,8 @@ def test_kill9_during_streaming_loses_nothing_acknowledged(tmp_path, model_path,
                 r = c.add_frame(session_id, k, stream.poses[k], detections=payloads[k])
                 assert r["replayed"] == (k < len(committed))
             assert c.session(session_id)["map_revision"] == N_FRAMES
+        # on PostgreSQL no SQLite file was made: the rows above came from the database
+        assert (tmp_path / "store" / "selfsup3d.sqlite").exists() == (database_url is None)
     finally:
         server.stop()
 

@@ -1,4 +1,5 @@
-"""Incremental map persistence through the session service: two workers on one store."""
+"""Incremental map persistence through the session service: two workers on one store, on both
+engines (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,15 @@ def _frame(camera, k: int) -> FrameInput:
     return FrameInput(k, 0.1 * k, T.ravel().tolist(), None, observe(camera, T, STATIC_CARS))
 
 
-def test_two_workers_catch_up_from_the_rows_written_since(tmp_path, kitti_camera, monkeypatch):
-    a = SessionService(Store(tmp_path), registry=None)  # precomputed detections: no model
-    b = SessionService(Store(tmp_path), registry=None)  # "another process" on the same files
+def test_two_workers_catch_up_from_the_rows_written_since(
+    tmp_path, kitti_camera, monkeypatch, database_url
+):
+    a = SessionService(
+        Store(tmp_path, database_url=database_url), registry=None
+    )  # precomputed detections: no model
+    b = SessionService(
+        Store(tmp_path, database_url=database_url), registry=None
+    )  # "another process" on the same files
     sid = a.create("t", "drive", kitti_camera, {}).id
     reference = LandmarkMap(kitti_camera)
     full_loads = []
@@ -41,15 +48,17 @@ def test_two_workers_catch_up_from_the_rows_written_since(tmp_path, kitti_camera
     again = b.add_frame("t", sid, _frame(kitti_camera, order[0]))
     assert again.replayed and again.revision == reference.revision
     # A fresh process rebuilds the same map from the rows.
-    _, cold = SessionService(Store(tmp_path), registry=None)._map(sid)
+    _, cold = SessionService(Store(tmp_path, database_url=database_url), registry=None)._map(sid)
     assert cold.to_state() == reference.to_state()
 
 
-def test_a_commit_that_loses_the_race_is_redone_on_fresh_state(tmp_path, kitti_camera):
+def test_a_commit_that_loses_the_race_is_redone_on_fresh_state(
+    tmp_path, kitti_camera, database_url
+):
     """Another worker commits between this one's map update and its commit: VersionConflict,
     the labels computed meanwhile are dropped, the frame is redone on the new map."""
-    a = SessionService(Store(tmp_path), registry=None)
-    b = SessionService(Store(tmp_path), registry=None)
+    a = SessionService(Store(tmp_path, database_url=database_url), registry=None)
+    b = SessionService(Store(tmp_path, database_url=database_url), registry=None)
     sid = a.create("t", "drive", kitti_camera, {}).id
     a.add_frame("t", sid, _frame(kitti_camera, 0))
     real_commit, calls = a.store.commit_frames, []

@@ -1,36 +1,56 @@
-"""The embedded store: version-checked commits, blobs, cascade deletes; images and poses."""
+"""The store on both engines (SQLite, PostgreSQL): version-checked commits, blobs, cascade
+deletes, migrations of stores made by earlier code; images and poses."""
 
 from __future__ import annotations
 
+import json
+import shutil
 import sqlite3
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from sqlalchemy import func, select, text
 
-import service.store as store_module
+import service.store.frame_commits as commits_module
 from service.errors import InvalidInput
 from service.images import decode_image
 from service.sessions import parse_pose
 from service.store import (
-    _SCHEMA,
+    HEAD,
     SCHEMA_VERSION,
     FrameRecord,
     NotFound,
+    SchemaTooNew,
     Store,
     VersionConflict,
     decode_state,
     encode_state,
 )
+from service.store.engine import database_url as resolve_url
+from service.store.tables import map_frames, map_landmarks
 from tests.service.conftest import HEIGHT, WIDTH, image_bytes
 
-# Version 0: the same sessions/frames tables, the whole map state in one column.
-_SCHEMA_V0 = "\n".join(
-    line
-    for line in _SCHEMA.split("CREATE TABLE IF NOT EXISTS map_frames")[0].splitlines()
-    if "map_base" not in line
-)
+DATA = Path(__file__).parent / "data"
+# Version 0 (before the map was stored in parts), as the code of that time created it: the
+# sessions and frames tables, the whole map state in sessions.map_state.
+_SCHEMA_V0 = """
+CREATE TABLE sessions (
+    id TEXT PRIMARY KEY, tenant TEXT NOT NULL, name TEXT NOT NULL, kind TEXT NOT NULL,
+    status TEXT NOT NULL, camera TEXT NOT NULL, options TEXT NOT NULL, created REAL NOT NULL,
+    updated REAL NOT NULL, version INTEGER NOT NULL DEFAULT 0, map_state BLOB,
+    map_revision INTEGER NOT NULL DEFAULT 0, frames_expected INTEGER, job TEXT, error TEXT
+);
+CREATE INDEX sessions_tenant ON sessions (tenant, created);
+CREATE TABLE frames (
+    session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
+    idx INTEGER NOT NULL, timestamp REAL NOT NULL, pose TEXT NOT NULL, image_sha TEXT,
+    image_ext TEXT, detections TEXT NOT NULL, source TEXT NOT NULL, model_version TEXT,
+    request_hash TEXT NOT NULL, created REAL NOT NULL, PRIMARY KEY (session_id, idx)
+);
+"""
 
 
 def _frame(session_id: str, index: int) -> FrameRecord:
@@ -45,8 +65,8 @@ def _delta(m, frames=(), landmarks=(), deleted=()) -> dict:
 
 
 @pytest.mark.parametrize("fsync", [True, False])
-def test_commit_checks_the_version(tmp_path, fsync):
-    store = Store(tmp_path, fsync=fsync)
+def test_commit_checks_the_version(tmp_path, fsync, database_url):
+    store = Store(tmp_path, fsync=fsync, database_url=database_url)
     store.create_session("s", "t", "n", "stream", "open", {"P": [1] * 12}, {}, _delta(0))
     assert store.load_map_parts("s") == (0, {"m": 0}, [], [])
     v1 = store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0], [7, 8]), 1)
@@ -74,7 +94,7 @@ def test_commit_checks_the_version(tmp_path, fsync):
     assert store.load_map_changes("s", 2)[1]["frames"] == []
     assert store.load_map_changes("s", 5) is None  # newer than the store: reload
     # a second Store on the same files (another process) sees the same rows
-    other = Store(tmp_path)
+    other = Store(tmp_path, database_url=database_url)
     assert other.get_frame("s", 0).timestamp == 0.0
     assert other.load_map_parts("s")[3] == [{"id": 8, "v": 2}]
     store.delete_session("s")
@@ -84,19 +104,19 @@ def test_commit_checks_the_version(tmp_path, fsync):
         other.load_map_parts("s")
     with pytest.raises(NotFound):
         store.commit_frames("s", 2, [], _delta(3), 0)
-    with sqlite3.connect(store.db_path) as conn:
-        for table in ("map_frames", "map_landmarks"):
-            assert conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] == 0
+    with store.engine.connect() as conn:
+        for table in (map_frames, map_landmarks):
+            assert conn.execute(select(func.count()).select_from(table)).scalar() == 0
 
 
-def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch):
+def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch, database_url):
     """Group commit: requests queued while one is written go in the next transaction, each
     with its own version check; a conflicting one fails alone; all return only once written."""
-    store = Store(tmp_path)
+    store = Store(tmp_path, database_url=database_url)
     for sid in "abcd":
         store.create_session(sid, "t", "n", "stream", "open", {}, {}, _delta(0))
     entered, release = threading.Event(), threading.Event()
-    real_one, real_batch = store_module._commit_one, store._write_batch
+    real_one, real_batch = commits_module._commit_one, store._write_batch
 
     def slow_one(conn, session_id, *rest):
         if session_id == "a":  # the first writer holds its transaction until released
@@ -110,7 +130,7 @@ def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch):
         batches.append(sorted(r.args[0] for r in batch))
         real_batch(batch)
 
-    monkeypatch.setattr(store_module, "_commit_one", slow_one)
+    monkeypatch.setattr(commits_module, "_commit_one", slow_one)
     monkeypatch.setattr(store, "_write_batch", counting_batch)
     results: dict[str, object] = {}
 
@@ -142,8 +162,8 @@ def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch):
     assert store.load_map_parts("d")[1:] == ({"m": 1}, [{"index": 0, "v": 1}], [{"id": 1, "v": 1}])
 
 
-def test_a_failed_transaction_fails_every_request_of_its_batch(tmp_path, monkeypatch):
-    store = Store(tmp_path)
+def test_a_failed_transaction_fails_every_request_of_its_batch(tmp_path, monkeypatch, database_url):
+    store = Store(tmp_path, database_url=database_url)
     store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
 
     def broken_write():
@@ -156,8 +176,8 @@ def test_a_failed_transaction_fails_every_request_of_its_batch(tmp_path, monkeyp
     assert store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]), 1) == 1  # not stuck
 
 
-def test_full_delta_replaces_the_map(tmp_path):
-    store = Store(tmp_path)
+def test_full_delta_replaces_the_map(tmp_path, database_url):
+    store = Store(tmp_path, database_url=database_url)
     store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
     store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0, 1], [1, 2]), 1)
     full = {**_delta(2, [0], [5]), "full": True}
@@ -174,9 +194,8 @@ def test_a_version_0_database_is_migrated(tmp_path, kitti_camera):
     m = LandmarkMap(kitti_camera)
     for k in range(8):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS))
-    legacy = _SCHEMA_V0.replace("map_header BLOB", "map_state BLOB")
     with sqlite3.connect(tmp_path / "selfsup3d.sqlite") as conn:
-        conn.executescript(legacy)
+        conn.executescript(_SCHEMA_V0)
         conn.execute(
             "INSERT INTO sessions (id, tenant, name, kind, status, camera, options, created, "
             "updated, version, map_state, map_revision) VALUES "
@@ -187,10 +206,144 @@ def test_a_version_0_database_is_migrated(tmp_path, kitti_camera):
     version, header, frames, landmarks = store.load_map_parts("s")
     assert version == 3
     assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == m.to_state()
-    with sqlite3.connect(store.db_path) as conn:
-        assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+    assert _versions(store.db_path) == (SCHEMA_VERSION, HEAD)
     Store(tmp_path)  # opening again is a no-op
     assert store.load_map_parts("s")[0] == 3
+    assert store.get_session("s").map_revision == m.revision
+
+
+def _versions(db_path: Path) -> tuple[int, str | None]:
+    """(PRAGMA user_version, Alembic revision) of a SQLite store."""
+    with sqlite3.connect(db_path) as conn:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master")}
+        revision = None
+        if "alembic_version" in tables:
+            revision = conn.execute("SELECT version_num FROM alembic_version").fetchone()[0]
+        return conn.execute("PRAGMA user_version").fetchone()[0], revision
+
+
+def _canonical(records) -> list[str]:
+    return sorted(json.dumps(r, sort_keys=True) for r in records)
+
+
+@pytest.mark.parametrize("layout", ["complete", "without run-time model tables"])
+def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti_camera, layout):
+    """tests/service/data/store_v1.sqlite was written by the sqlite3 Store before Alembic
+    (user_version 1): session s1 (tenant-a), frames 0 and 1 of STATIC_CARS and their map,
+    the builtin model active for tenant-a. Early version-1 stores lacked the model tables."""
+    from mapping.landmarks import LandmarkMap
+    from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+
+    db = tmp_path / "selfsup3d.sqlite"
+    shutil.copy(DATA / "store_v1.sqlite", db)
+    with sqlite3.connect(db) as conn:
+        if layout != "complete":
+            conn.executescript("DROP TABLE model_activations; DROP TABLE model_failures; "
+                               "DROP INDEX frames_image;")  # fmt: skip
+        raw = {t: _canonical(decode_state(r[0]) for r in conn.execute(f"SELECT state FROM {t}")
+                             if r[0] is not None) for t in ("map_frames", "map_landmarks")}  # fmt: skip
+    assert _versions(db) == (1, None)
+    store = Store(tmp_path)
+    assert _versions(db) == (SCHEMA_VERSION, HEAD)
+    session = store.get_session("s1")
+    assert (session.tenant, session.version, session.map_revision, session.frame_count) == (
+        "tenant-a", 2, 2, 2)  # fmt: skip
+    assert [s.id for s in store.list_sessions("tenant-a")] == ["s1"]
+    reference = LandmarkMap(kitti_camera)
+    for k in (0, 1):
+        detections = observe(kitti_camera, ego_pose(k), STATIC_CARS)
+        reference.add_frame(k, ego_pose(k), detections)
+        frame = store.get_frame("s1", k)
+        assert frame.detections == [d.as_dict() for d in detections]
+        assert np.allclose(np.reshape(frame.pose, (4, 4)), ego_pose(k))
+    version, header, frames, landmarks = store.load_map_parts("s1")
+    assert version == 2 and len(landmarks) == 3
+    assert (_canonical(frames), _canonical(landmarks)) == (raw["map_frames"], raw["map_landmarks"])
+    stored = LandmarkMap.from_parts(header, frames, landmarks)
+    assert stored.to_state() == reference.to_state()
+    for k in (0, 1):  # the labels survive
+        assert [d.as_dict() for d in stored.labels_for_frame(k)] == [
+            d.as_dict() for d in reference.labels_for_frame(k)
+        ]
+    assert store.active_model("tenant-a") == "builtin"
+    store.set_active_model("tenant-a", "builtin")  # the run-time model tables are there
+    store.fail_model("other", "x")
+    assert store.failed_models() == {"other"}
+    assert store.commit_frames("s1", 2, [_frame("s1", 2)], _delta(3, [2]), 3) == 3
+    Store(tmp_path)  # at head: opening again changes nothing
+    assert _versions(db) == (SCHEMA_VERSION, HEAD) and store.session_version("s1") == 3
+
+
+def test_a_newer_schema_is_refused(tmp_path, database_url):
+    store = Store(tmp_path, database_url=database_url)
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+    with store.engine.begin() as conn:
+        conn.execute(text("UPDATE alembic_version SET version_num = '9999'"))
+    with pytest.raises(SchemaTooNew, match="9999 is newer than this service knows"):
+        Store(tmp_path, database_url=database_url)
+    with store.engine.begin() as conn:  # nothing was changed by the refusal
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "9999"
+        assert conn.execute(text("SELECT COUNT(*) FROM sessions")).scalar() == 1
+
+
+def test_a_newer_store_from_before_alembic_is_refused(tmp_path):
+    with sqlite3.connect(tmp_path / "selfsup3d.sqlite") as conn:
+        conn.executescript(_SCHEMA_V0)
+        conn.execute("PRAGMA user_version = 7")
+    with pytest.raises(SchemaTooNew, match="version 7 is newer"):
+        Store(tmp_path)
+
+
+def test_commits_of_one_session_are_ordered_across_stores(tmp_path, database_url):
+    """Two stores ("processes") × two threads commit frames of one session as fast as they
+    can: each commit that succeeds got the next version (the row lock orders them; a loser
+    sees VersionConflict and retries on the fresh version), none is lost or doubled."""
+    stores = [Store(tmp_path, database_url=database_url, fsync=False) for _ in range(2)]
+    stores[0].create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+    versions: list[int] = []
+    conflicts = [0]
+    next_index = iter(range(40))
+    lock = threading.Lock()
+
+    def worker(store: Store) -> None:
+        while True:
+            with lock:
+                k = next(next_index, None)
+            if k is None:
+                return
+            while True:
+                seen = store.session_version("s")
+                try:
+                    v = store.commit_frames("s", seen, [_frame("s", k)], _delta(seen + 1, [k]), k)
+                except VersionConflict:
+                    with lock:
+                        conflicts[0] += 1
+                    continue
+                with lock:
+                    versions.append(v)
+                break
+
+    threads = [threading.Thread(target=worker, args=(s,)) for s in stores for _ in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(60)
+    assert sorted(versions) == list(range(1, 41))
+    assert stores[1].session_version("s") == 40
+    assert stores[1].frame_indices("s") == list(range(40))
+    _, header, frames, _ = stores[0].load_map_parts("s")
+    assert header == {"m": 40} and sorted(f["index"] for f in frames) == list(range(40))
+    changes = stores[1].load_map_changes("s", 39)[1]["frames"]
+    assert len(changes) == 1  # exactly one commit wrote version 40
+
+
+def test_the_database_url_picks_the_engine(tmp_path):
+    assert resolve_url(tmp_path, None).get_backend_name() == "sqlite"
+    url = resolve_url(tmp_path, "postgresql://u:secret@db.example:5432/labels")
+    assert url.drivername == "postgresql+psycopg" and url.database == "labels"
+    with pytest.raises(ValueError, match="expected postgresql") as info:
+        resolve_url(tmp_path, "mysql://u:secret@db.example/labels")
+    assert "secret" not in str(info.value)
 
 
 def test_blobs_are_content_addressed(tmp_path):

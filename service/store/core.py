@@ -1,0 +1,334 @@
+"""The :class:`Store`: sessions, frames, the map in parts and models on one SQLAlchemy Engine
+(SQLite or PostgreSQL, see :mod:`.engine`), bytes in a blob directory (:mod:`.blobs`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from pydantic import SecretStr
+from sqlalchemy import Connection, Row, delete, func, insert, select, update
+
+from . import tables as t
+from .blobs import BlobDir
+from .engine import (
+    WRITE,
+    lock_blobs,
+    make_engine,
+    redacted,
+    snapshot,
+)
+from .engine import database_url as resolve_url
+from .frame_commits import FrameCommits
+from .maps import read_map_changes, read_map_parts, write_map_delta
+from .migrate import upgrade_schema
+from .model_rows import ModelRows
+from .records import FrameRecord, NotFound, SessionRecord
+
+__all__ = ["Store"]
+
+# Seconds after which a temporary file of a blob write or an upload is a leftover of a killed
+# process, not a live write (those take seconds) of this or another process.
+_STALE_S = 3600.0
+
+_frame_count = (
+    select(func.count())
+    .where(t.frames.c.session_id == t.sessions.c.id)
+    .correlate(t.sessions)
+    .scalar_subquery()
+)
+_SESSION = select(
+    *(t.sessions.c[name] for name in (
+        "id", "tenant", "name", "kind", "status", "camera", "options", "created", "updated",
+        "version", "map_revision", "frames_expected", "job", "error")),
+    _frame_count.label("frame_count"),
+)  # fmt: skip
+_FRAME_COLUMNS = (
+    "session_id", "idx", "timestamp", "pose", "image_sha", "image_ext", "detections", "source",
+    "model_version", "request_hash", "created",
+)  # fmt: skip
+_FRAME = select(*(t.frames.c[name] for name in _FRAME_COLUMNS))
+
+
+def _session(row: Row) -> SessionRecord:
+    return SessionRecord(
+        **{
+            **row._asdict(),
+            "camera": json.loads(row.camera),
+            "options": json.loads(row.options),
+            "job": json.loads(row.job) if row.job else None,
+        }
+    )
+
+
+def _frame(row: Row) -> FrameRecord:
+    return FrameRecord(
+        session_id=row.session_id,
+        index=row.idx,
+        timestamp=row.timestamp,
+        pose=json.loads(row.pose),
+        image_sha=row.image_sha,
+        image_ext=row.image_ext,
+        detections=json.loads(row.detections),
+        source=row.source,
+        model_version=row.model_version,
+        request_hash=row.request_hash,
+        created=row.created,
+    )
+
+
+def _blob_referenced(conn: Connection, sha: str) -> bool:
+    """Whether a frame or a model still names blob ``sha``."""
+    return any(
+        conn.execute(select(1).where(column == sha).limit(1)).first()
+        for column in (t.frames.c.image_sha, t.models.c.sha256)
+    )
+
+
+class Store(FrameCommits, ModelRows):
+    """Rows in SQLite (WAL) under ``data_dir`` or in PostgreSQL (``database_url``), blobs
+    under ``data_dir/blobs``; safe to share between threads (one Engine, a pool of
+    connections). Opening migrates the schema to this code's head (:mod:`.migrate`)."""
+
+    def __init__(
+        self,
+        data_dir: str | os.PathLike,
+        timeout_s: float = 30.0,
+        fsync: bool = True,
+        database_url: str | SecretStr | None = None,
+    ):
+        self.data_dir = Path(data_dir)
+        self.fsync = fsync
+        self.blob_dir = self.data_dir / "blobs"
+        self.blobs = BlobDir(self.blob_dir, fsync)
+        url = resolve_url(self.data_dir, database_url)
+        self.url = redacted(url)  # for logs: never the password
+        self.db_path = Path(url.database) if url.get_backend_name() == "sqlite" else None
+        self.engine = make_engine(url, timeout_s, fsync)
+        self._writer = self.engine.execution_options(**WRITE)
+        self._snapshot = snapshot(self.engine)
+        self._init_group_commit()
+        with self._write() as conn:
+            upgrade_schema(conn)
+        self._sweep()
+
+    def close(self) -> None:
+        """Closes the pooled connections (the store is unusable afterwards)."""
+        self.engine.dispose()
+
+    def _sweep(self) -> None:
+        """Cleans up after processes killed mid-write (see :meth:`delete_session`).
+
+        Temporary blob files and upload archives older than :data:`_STALE_S` are removed
+        (a live writer's are seconds old; other processes may share this store). A blob
+        set aside by a deletion that did not commit is put back where rows still name it,
+        else removed. Extracted drive logs no session's job names any more are removed.
+        """
+        cutoff = time.time() - _STALE_S
+        for path in (self.data_dir / "uploads").glob("*.archive"):
+            try:
+                if path.stat().st_mtime < cutoff:
+                    path.unlink()
+            except FileNotFoundError:
+                pass
+        with self.engine.connect() as conn:
+            jobs = conn.execute(select(t.sessions.c.job).where(t.sessions.c.job.is_not(None)))
+            live = {Path(d).name for d in (json.loads(j).get("dir") for j in jobs.scalars()) if d}
+            for folder in (self.data_dir / "logs").glob("*"):
+                try:
+                    stale = folder.stat().st_mtime < cutoff
+                except FileNotFoundError:
+                    continue
+                if stale and folder.name not in live:
+                    shutil.rmtree(folder, ignore_errors=True)
+            self.blobs.sweep(cutoff, lambda sha: _blob_referenced(conn, sha))
+
+    # -- transactions -----------------------------------------------------------------------
+
+    @contextmanager
+    def _write(self) -> Iterator[Connection]:
+        """A write transaction (SQLite: writer-locked from the start), committed on success."""
+        with self._writer.begin() as conn:
+            yield conn
+
+    @contextmanager
+    def _read(self) -> Iterator[Connection]:
+        """A read transaction: one snapshot for all its statements."""
+        with self._snapshot.connect() as conn:
+            yield conn
+
+    # -- blobs ------------------------------------------------------------------------------
+
+    def blob_path(self, sha: str) -> Path:
+        return self.blobs.path(sha)
+
+    def put_blob(self, data: bytes) -> str:
+        """Writes bytes durably (fsync + atomic rename) under their SHA-256; returns the hash."""
+        return self.blobs.put(data)
+
+    def get_blob(self, sha: str) -> bytes:
+        return self.blobs.get(sha)
+
+    # -- sessions ---------------------------------------------------------------------------
+
+    def create_session(
+        self,
+        session_id: str,
+        tenant: str,
+        name: str,
+        kind: str,
+        status: str,
+        camera: dict[str, Any],
+        options: dict[str, Any],
+        map_delta: dict[str, Any],
+        frames_expected: int | None = None,
+        job: dict[str, Any] | None = None,
+    ) -> SessionRecord:
+        """Inserts a session with its initial map (``LandmarkMap.take_delta(full=True)``)."""
+        now = time.time()
+        with self._write() as conn:
+            conn.execute(
+                insert(t.sessions).values(
+                    id=session_id, tenant=tenant, name=name, kind=kind, status=status,
+                    camera=json.dumps(camera), options=json.dumps(options), created=now,
+                    updated=now, version=0, map_revision=0, frames_expected=frames_expected,
+                    job=json.dumps(job) if job else None,
+                )
+            )  # fmt: skip
+            write_map_delta(conn, session_id, {**map_delta, "full": True}, 0)
+        return self.get_session(session_id)
+
+    def get_session(self, session_id: str) -> SessionRecord:
+        with self.engine.connect() as conn:
+            row = conn.execute(_SESSION.where(t.sessions.c.id == session_id)).first()
+        if row is None:
+            raise NotFound(session_id)
+        return _session(row)
+
+    def list_sessions(self, tenant: str) -> list[SessionRecord]:
+        query = _SESSION.where(t.sessions.c.tenant == tenant).order_by(t.sessions.c.created)
+        with self.engine.connect() as conn:
+            return [_session(r) for r in conn.execute(query)]
+
+    def sessions_with_jobs(self) -> list[SessionRecord]:
+        query = _SESSION.where(t.sessions.c.job.is_not(None)).order_by(t.sessions.c.created)
+        with self.engine.connect() as conn:
+            return [_session(r) for r in conn.execute(query)]
+
+    def update_session(self, session_id: str, **fields: Any) -> SessionRecord:
+        """Sets ``status``, ``job``, ``error`` or ``frames_expected`` (no version change)."""
+        allowed = {"status", "job", "error", "frames_expected"}
+        if not fields or set(fields) - allowed:
+            raise ValueError(f"update_session: fields must be among {sorted(allowed)}")
+        values = {k: json.dumps(v) if k == "job" and v is not None else v
+                  for k, v in fields.items()}  # fmt: skip
+        with self._write() as conn:
+            result = conn.execute(
+                update(t.sessions)
+                .where(t.sessions.c.id == session_id)
+                .values(**values, updated=time.time())
+            )
+            if result.rowcount == 0:
+                raise NotFound(session_id)
+        return self.get_session(session_id)
+
+    def delete_session(self, session_id: str) -> int:
+        """Deletes the session, its frames and map, and the image blobs no row names any more.
+
+        Returns:
+            The number of blobs removed.
+
+        Each orphaned blob is renamed aside inside the deleting transaction and unlinked after
+        it commits. A frame commit checks its image blob exists inside ITS transaction
+        (:class:`BlobMissing` → the writer writes the bytes again), and the two are ordered
+        (SQLite: the writer lock; PostgreSQL: :func:`.engine.lock_blobs`), so a concurrent
+        frame of another session with the same image never ends up naming a removed blob; a
+        process killed before the commit leaves the renamed blob for :meth:`_sweep` to restore.
+        """
+        aside: list[Path] = []
+        try:
+            with self._write() as conn:
+                shas = conn.execute(
+                    select(t.frames.c.image_sha)
+                    .distinct()
+                    .where(t.frames.c.session_id == session_id, t.frames.c.image_sha.is_not(None))
+                ).scalars().all()  # fmt: skip
+                lock_blobs(conn, shas, exclusive=True)  # before any row lock (no cycles)
+                for table in (t.frames, t.map_frames, t.map_landmarks):
+                    conn.execute(delete(table).where(table.c.session_id == session_id))
+                gone = conn.execute(delete(t.sessions).where(t.sessions.c.id == session_id))
+                if gone.rowcount == 0:
+                    raise NotFound(session_id)
+                for sha in shas:
+                    if not _blob_referenced(conn, sha) and (trash := self.blobs.set_aside(sha)):
+                        aside.append(trash)
+        except BaseException:
+            for trash in aside:  # not deleted after all: put the blobs back
+                self.blobs.restore(trash)
+            raise
+        for trash in aside:
+            trash.unlink(missing_ok=True)
+        return len(aside)
+
+    def load_map_parts(
+        self, session_id: str
+    ) -> tuple[int, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+        """(version, header, frame records, landmark records) of a session's map.
+
+        Read in one transaction, so the parts are one consistent snapshot.
+        """
+        with self._read() as conn:
+            return read_map_parts(conn, session_id)
+
+    def load_map_changes(self, session_id: str, since: int) -> tuple[int, dict[str, Any]] | None:
+        """What a reader holding the map at version ``since`` lacks, as one map delta.
+
+        Returns:
+            (version, delta) with the latest header, every frame and landmark row written
+            after ``since`` and the landmarks merged away since (``delta`` suits
+            ``LandmarkMap.apply_delta``), read in one snapshot; None when a full rewrite
+            (a re-run) happened after ``since``: then reload with :meth:`load_map_parts`.
+
+        Raises:
+            NotFound: no such session.
+        """
+        with self._read() as conn:
+            return read_map_changes(conn, session_id, since)
+
+    def session_version(self, session_id: str) -> int:
+        with self.engine.connect() as conn:
+            version = conn.execute(
+                select(t.sessions.c.version).where(t.sessions.c.id == session_id)
+            ).scalar()
+        if version is None:
+            raise NotFound(session_id)
+        return int(version)
+
+    # -- frames -----------------------------------------------------------------------------
+
+    def get_frame(self, session_id: str, index: int) -> FrameRecord:
+        query = _FRAME.where(t.frames.c.session_id == session_id, t.frames.c.idx == index)
+        with self.engine.connect() as conn:
+            row = conn.execute(query).first()
+        if row is None:
+            raise NotFound((session_id, index))
+        return _frame(row)
+
+    def iter_frames(self, session_id: str) -> Iterator[FrameRecord]:
+        """All frames of a session in index order (read in one snapshot)."""
+        query = _FRAME.where(t.frames.c.session_id == session_id).order_by(t.frames.c.idx)
+        with self.engine.connect() as conn:
+            rows = conn.execute(query).all()
+        for row in rows:
+            yield _frame(row)
+
+    def frame_indices(self, session_id: str) -> list[int]:
+        query = select(t.frames.c.idx).where(t.frames.c.session_id == session_id)
+        with self.engine.connect() as conn:
+            return list(conn.execute(query.order_by(t.frames.c.idx)).scalars())

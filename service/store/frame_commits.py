@@ -1,0 +1,176 @@
+"""Frame commits of the :class:`~service.store.Store`: one transaction per batch of
+concurrent requests (group commit), each in a savepoint with its own version check."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+from sqlalchemy import Connection, delete, select, update
+
+from . import tables as t
+from .engine import lock_blobs, upsert
+from .maps import write_map_delta
+from .records import BlobMissing, FrameRecord, NotFound, VersionConflict
+
+__all__ = ["FrameCommits"]
+
+
+def _frame_row(f: FrameRecord) -> dict[str, Any]:
+    return {
+        "session_id": f.session_id,
+        "idx": f.index,
+        "timestamp": f.timestamp,
+        "pose": json.dumps(f.pose),
+        "image_sha": f.image_sha,
+        "image_ext": f.image_ext,
+        "detections": json.dumps(f.detections),
+        "source": f.source,
+        "model_version": f.model_version,
+        "request_hash": f.request_hash,
+        "created": f.created,
+    }
+
+
+class _CommitRequest:
+    """One caller's :meth:`Store.commit_frames` waiting to be written (group commit)."""
+
+    __slots__ = ("args", "done", "error", "version")
+
+    def __init__(self, args: tuple):
+        self.args = args
+        self.done = False
+        self.version: int | None = None
+        self.error: BaseException | None = None
+
+
+def _commit_one(
+    conn: Connection,
+    session_id: str,
+    expected_version: int,
+    frames: list[FrameRecord],
+    map_delta: dict[str, Any],
+    map_revision: int,
+    replace_all: bool,
+) -> int:
+    """The writes of one :meth:`Store.commit_frames` request, inside the caller's transaction.
+
+    The session row is locked (``FOR UPDATE``; on SQLite the writer lock is held already)
+    before its version is checked: commits of one session are ordered by the database.
+    """
+    version = conn.execute(
+        select(t.sessions.c.version).where(t.sessions.c.id == session_id).with_for_update()
+    ).scalar()
+    if version is None:
+        raise NotFound(session_id)
+    if version != expected_version:
+        raise VersionConflict(f"{session_id}: version {version} != {expected_version}")
+    if replace_all:
+        conn.execute(delete(t.frames).where(t.frames.c.session_id == session_id))
+    upsert(conn, t.frames, [{**_frame_row(f), "session_id": session_id} for f in frames])
+    write_map_delta(conn, session_id, map_delta, expected_version + 1)
+    conn.execute(
+        update(t.sessions)
+        .where(t.sessions.c.id == session_id)
+        .values(version=t.sessions.c.version + 1, map_revision=map_revision, updated=time.time())
+    )
+    return expected_version + 1
+
+
+class FrameCommits:
+    """``commit_frames``; mixed into the Store (needs its ``_write()`` and ``blobs``)."""
+
+    def _init_group_commit(self) -> None:
+        self._group = threading.Condition()
+        self._queue: list[_CommitRequest] = []  # waiting for the next transaction
+        self._writing = False  # a transaction is being written
+
+    def commit_frames(
+        self,
+        session_id: str,
+        expected_version: int,
+        frames: list[FrameRecord],
+        map_delta: dict[str, Any],
+        map_revision: int,
+        replace_all: bool = False,
+    ) -> int:
+        """Writes frames and the map update they produced in ONE transaction.
+
+        Group commit: commits that threads of this process request while another one is
+        being written are written together, in the next transaction — each inside its own
+        savepoint, with its own version check, so one conflicting request does not affect
+        the others — and share its commit (one fsync for all of them). Every caller
+        returns only once the transaction holding its rows has committed. This also keeps
+        the threads of one process from queueing on SQLite's writer lock (whose busy
+        handler sleeps in steps of milliseconds).
+
+        Args:
+            session_id: the session.
+            expected_version: the session version the map update was computed from.
+            frames: rows to insert or replace.
+            map_delta: the map's ``take_delta()`` for these frames (``full=True`` when the
+                map was rebuilt: its stored parts are replaced).
+            map_revision: the map's revision after these frames.
+            replace_all: delete the session's other frames first (a re-run rewrites them all).
+
+        Returns:
+            The new session version.
+
+        Raises:
+            VersionConflict: the session's version is no longer ``expected_version``.
+            NotFound: the session does not exist (deleted meanwhile).
+        """
+        request = _CommitRequest(
+            (session_id, expected_version, frames, map_delta, map_revision, replace_all)
+        )
+        batch: list[_CommitRequest] = []
+        with self._group:
+            self._queue.append(request)
+            while self._writing and not request.done:
+                self._group.wait()
+            if not request.done:  # lead: write everything queued, this request included
+                self._writing = True
+                batch, self._queue = self._queue, []
+        if batch:
+            try:
+                self._write_batch(batch)
+            finally:
+                with self._group:
+                    for r in batch:
+                        r.done = True
+                    self._writing = False
+                    self._group.notify_all()
+        if request.error is not None:
+            raise request.error
+        return request.version
+
+    def _write_batch(self, batch: list[_CommitRequest]) -> None:
+        """One transaction for ``batch``; sets each request's version or error.
+
+        Blob locks first, then session rows in session order (stable, so one session's
+        requests keep theirs): two processes' batches never wait on each other in a cycle.
+        """
+        try:
+            with self._write() as conn:
+                lock_blobs(conn, [f.image_sha for r in batch for f in r.args[2]
+                                  if f.image_sha is not None], exclusive=False)  # fmt: skip
+                for r in sorted(batch, key=lambda r: r.args[0]):
+                    savepoint = conn.begin_nested()
+                    try:
+                        for f in r.args[2]:
+                            if f.image_sha is not None and not self.blobs.exists(f.image_sha):
+                                raise BlobMissing(f.image_sha)
+                        r.version = _commit_one(conn, *r.args)
+                    except Exception as exc:  # this request only; the others go on
+                        savepoint.rollback()
+                        r.error = exc
+                    else:
+                        savepoint.commit()
+        except BaseException as exc:  # the transaction failed: nothing of it is durable
+            for r in batch:
+                if r.error is None:
+                    r.version, r.error = None, exc
+            if not isinstance(exc, Exception):
+                raise

@@ -1,0 +1,83 @@
+"""The store's record types, errors and the map-part encoding (no database here)."""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = [
+    "BlobMissing",
+    "FrameRecord",
+    "NotFound",
+    "SessionRecord",
+    "VersionConflict",
+    "decode_state",
+    "encode_state",
+]
+
+
+class VersionConflict(RuntimeError):
+    """The session changed between reading its state and committing an update."""
+
+
+class BlobMissing(RuntimeError):
+    """A frame to commit names an image blob that is not on disk (a session deletion removed
+    it meanwhile): write the bytes again and retry. ``sha`` is the blob."""
+
+    def __init__(self, sha: str):
+        super().__init__(f"blob {sha} is missing")
+        self.sha = sha
+
+
+class NotFound(KeyError):
+    """No such row (the caller maps it to its own domain error)."""
+
+
+def encode_state(state: dict[str, Any]) -> bytes:
+    """Map state → compact zlib-compressed JSON bytes."""
+    return zlib.compress(json.dumps(state, separators=(",", ":")).encode(), level=1)
+
+
+def decode_state(blob: bytes) -> dict[str, Any]:
+    """Inverse of :func:`encode_state`."""
+    return json.loads(zlib.decompress(blob))
+
+
+@dataclass(frozen=True)
+class SessionRecord:
+    """One row of ``sessions`` (map not included; see :meth:`Store.load_map_parts`)."""
+
+    id: str
+    tenant: str
+    name: str
+    kind: str
+    status: str
+    camera: dict[str, Any]
+    options: dict[str, Any]
+    created: float
+    updated: float
+    version: int
+    map_revision: int
+    frames_expected: int | None
+    job: dict[str, Any] | None
+    error: str | None
+    frame_count: int
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One row of ``frames``."""
+
+    session_id: str
+    index: int
+    timestamp: float
+    pose: list[float]
+    image_sha: str | None
+    image_ext: str | None
+    detections: list[dict[str, Any]]
+    source: str
+    model_version: str | None
+    request_hash: str
+    created: float

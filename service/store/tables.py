@@ -1,0 +1,133 @@
+"""The store's tables, declared once (SQLAlchemy Core); the same on SQLite and PostgreSQL.
+
+JSON documents (camera, options, poses, detections, job) are TEXT; map parts are zlib(JSON)
+bytes (:func:`service.store.records.encode_state`). Times are seconds since the epoch. These
+declarations are the current head of the Alembic revisions in ``migrations/versions``.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import (
+    BigInteger,
+    Column,
+    Double,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    Table,
+    Text,
+)
+
+__all__ = [
+    "active_models",
+    "frames",
+    "map_frames",
+    "map_landmarks",
+    "metadata",
+    "model_activations",
+    "model_failures",
+    "models",
+    "sessions",
+]
+
+metadata = MetaData()
+
+sessions = Table(
+    "sessions",
+    metadata,
+    Column("id", Text, primary_key=True),
+    Column("tenant", Text, nullable=False),
+    Column("name", Text, nullable=False),
+    Column("kind", Text, nullable=False),  # 'stream' | 'drive_log'
+    Column("status", Text, nullable=False),  # 'open' | 'processing' | 'closed' | 'failed'
+    Column("camera", Text, nullable=False),  # JSON Camera.as_dict()
+    Column("options", Text, nullable=False),  # JSON session options
+    Column("created", Double, nullable=False),
+    Column("updated", Double, nullable=False),
+    # advances on every committed change of frames/map
+    Column("version", Integer, nullable=False, server_default="0"),
+    Column("map_header", LargeBinary),  # zlib(JSON) take_delta()["header"]
+    # version of the last full map write (readers older than it reload)
+    Column("map_base", Integer, nullable=False, server_default="0"),
+    Column("map_revision", Integer, nullable=False, server_default="0"),
+    Column("frames_expected", Integer),  # drive logs: frames in the log
+    Column("job", Text),  # JSON description of a pending background job
+    Column("error", Text),
+    Index("sessions_tenant", "tenant", "created"),
+)
+
+frames = Table(
+    "frames",
+    metadata,
+    Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
+    Column("idx", Integer, primary_key=True),
+    Column("timestamp", Double, nullable=False),
+    Column("pose", Text, nullable=False),  # JSON 16 numbers, row-major T_world_cam
+    Column("image_sha", Text),  # blob name of the image bytes, NULL if none
+    Column("image_ext", Text),  # 'png' | 'jpg'
+    Column("detections", Text, nullable=False),  # JSON list of Detection.as_dict()
+    Column("source", Text, nullable=False),  # 'model' | 'precomputed'
+    Column("model_version", Text),
+    Column("request_hash", Text, nullable=False),  # identifies the request (idempotent retries)
+    Column("created", Double, nullable=False),
+    Index("frames_image", "image_sha"),
+)
+
+map_frames = Table(  # the map's record of each frame
+    "map_frames",
+    metadata,
+    Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
+    Column("idx", Integer, primary_key=True),
+    Column("version", Integer, nullable=False),  # the session version that wrote it
+    Column("state", LargeBinary, nullable=False),  # zlib(JSON) take_delta()["frames"] item
+    Index("map_frames_version", "session_id", "version"),
+    sqlite_with_rowid=False,
+)
+
+map_landmarks = Table(
+    "map_landmarks",
+    metadata,
+    Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
+    Column("landmark_id", Integer, primary_key=True),
+    Column("version", Integer, nullable=False),  # the session version that wrote it
+    Column("state", LargeBinary),  # zlib(JSON) Landmark.to_dict(); NULL: merged away
+    Index("map_landmarks_version", "session_id", "version"),
+    sqlite_with_rowid=False,
+)
+
+models = Table(
+    "models",
+    metadata,
+    Column("tenant", Text, primary_key=True),  # '' = shared by every tenant (the builtin)
+    Column("version", Text, primary_key=True),
+    Column("name", Text, nullable=False),
+    Column("sha256", Text, nullable=False),
+    Column("size", BigInteger, nullable=False),
+    Column("created", Double, nullable=False),
+)
+
+active_models = Table(
+    "active_models",
+    metadata,
+    Column("tenant", Text, primary_key=True),
+    Column("version", Text, nullable=False),
+)
+
+model_activations = Table(  # every activation, for falling back
+    "model_activations",
+    metadata,
+    Column("tenant", Text, nullable=False),
+    Column("version", Text, nullable=False),
+    Column("at", Double, nullable=False),
+    Index("model_activations_tenant", "tenant", "at"),
+)
+
+model_failures = Table(  # models that failed at run time
+    "model_failures",
+    metadata,
+    Column("version", Text, primary_key=True),
+    Column("error", Text, nullable=False),
+    Column("at", Double, nullable=False),
+)
