@@ -246,28 +246,33 @@ def draw_label(canvas: np.ndarray, camera, det: Detection, color) -> None:
             _dashed(canvas, tuple(uv[i]), tuple(uv[j]), color)
 
 
-def _text(canvas, text: str, origin, color, scale: float = 0.45) -> None:
-    """Text with a dark outline, legible on sky and road alike."""
-    for c, width in (((0, 0, 0), 3), (color, 1)):
-        cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, c, width, cv2.LINE_AA)
+def _fit_scale(text: str, width: int, scale: float = 0.45) -> float:
+    """The font scale at which ``text`` fits ``width`` pixels (at most ``scale``)."""
+    text_width = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+    return min(scale, scale * width / max(text_width, 1))
+
+
+def _strip(lines: list[tuple[str, tuple[int, int, int]]], width: int) -> np.ndarray:
+    """A dark strip holding one line of text per entry, each scaled to fit ``width``."""
+    strip = np.full((18 * len(lines) + 4, width, 3), 32, dtype=np.uint8)
+    for i, (text, color) in enumerate(lines):
+        scale = _fit_scale(text, width - 16)
+        cv2.putText(strip, text, (6, 16 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1,
+                    cv2.LINE_AA)  # fmt: skip
+    return strip
 
 
 def _legend(width: int) -> np.ndarray:
     """A strip under the panels: what the colours and line styles mean."""
-    strip = np.full((40, width, 3), 32, dtype=np.uint8)
-    x = 6
-    for name, color in (("ground truth", (255, 255, 255)), ("naive", (0, 165, 255)),
-                        ("proposed", (60, 220, 60))):  # fmt: skip
-        cv2.rectangle(strip, (x, 6), (x + 10, 16), color, -1)
-        _text(strip, name, (x + 14, 16), color, 0.4)
-        x += 24 + cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]
-    cv2.line(strip, (6, 30), (30, 30), (220, 220, 220), 1, cv2.LINE_AA)
-    _text(strip, "solid, front crossed: heading vouched for", (36, 34), (220, 220, 220), 0.4)
-    start = 44 + cv2.getTextSize("solid, front crossed: heading vouched for",
-                                 cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]  # fmt: skip
-    _dashed(strip, (start, 30), (start + 24, 30), (220, 220, 220))
-    _text(strip, "dashed: heading not vouched for (alpha -10)", (start + 30, 34),
-          (220, 220, 220), 0.4)  # fmt: skip
+    grey = (220, 220, 220)
+    strip = _strip(
+        [
+            ("white: ground truth, orange: naive, green: proposed", grey),
+            ("solid box, front face crossed: heading vouched for", grey),
+            ("dashed box, no front: heading not vouched for (alpha -10)", grey),
+        ],
+        width,
+    )
     return strip
 
 
@@ -311,10 +316,10 @@ def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
             for det in cars:
                 draw_label(canvas, camera, det, color)
             unvouched = sum(not heading_vouched(d) for d in cars)
-            caption = f"{split_dir.name}, sequence {sequence}, frame {frame}: {title} "
-            caption += f"({len(cars)} cars, {unvouched} heading(s) not vouched for)"
-            _text(canvas, caption, (6, 16), color)
-            panels.append(canvas)
+            split = split_dir.name.removeprefix("split")
+            caption = f"split {split}, sequence {sequence}, frame {frame}: {title}, "
+            caption += f"{len(cars)} cars ({unvouched} heading(s) not vouched for)"
+            panels += [_strip([(caption, color)], canvas.shape[1]), canvas]
         name = f"labels_{stem}.png"
         cv2.imwrite(str(out / name), np.vstack([*panels, _legend(image.shape[1])]))
         names.append(name)

@@ -98,6 +98,8 @@ def test_report_files(smoke):
     assert "The same cars for every model" in text
     assert (out / "metrics.png").stat().st_size > 1000
     assert (out / "error_vs_depth.png").stat().st_size > 1000
+    frames = sorted(out.glob("labels_*.png"))  # three panels with captions, and a legend
+    assert frames and all(f.name in text for f in frames)
 
 
 def test_finetune_cli_pulls_from_a_live_service_and_activates(smoke, tmp_path, capsys):
