@@ -32,7 +32,8 @@ from mapping.kitti import (
     read_projection,
     write_object_labels,
 )
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.landmark_map import LandmarkMap
+from mapping.map_config import MapConfig
 from selfsup3d.command import ArgumentParser, command
 
 __all__ = ["main", "relabel"]

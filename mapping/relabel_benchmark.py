@@ -2,7 +2,7 @@
 
 For each sequence: the simulated single-frame detector (:mod:`mapping.simulate`) runs on the
 ground truth of every frame; its detections are (a) kept as single-frame self-annotation at a
-high and at a low score threshold and (b) fed through the :class:`~mapping.landmarks.LandmarkMap`,
+high and at a low score threshold and (b) fed through the :class:`~mapping.landmark_map.LandmarkMap`,
 whose reprojected labels are (c) the relabel output. All three are evaluated against the same
 ground truth with :mod:`mapping.metrics` (moderate cars, 2D IoU ≥ 0.5), overall and for
 static / moving cars separately: the other group's ground truth is then an ignored class (it
@@ -20,6 +20,12 @@ frame to frame, so here the fused appearance heading is what is measured. A real
 are per car, which is why the map's default vouches only for headings from motion.
 "with heading" is the share of true-positive labels that have one; the viewpoint figures are
 over those.
+
+The detector's noise model is one of :data:`mapping.simulate.NOISE_MODELS` (``--noise``); the
+"trajectory" model also perturbs the poses the map is given (scale error and drift), while the
+ground truth and the moving/static split keep the bundled poses. ``--split dev`` (0000–0005) is
+for tuning, ``--split heldout`` (0006–0010) for the figures that are reported: the benchmark
+measures how the map generalises, not how well it was fitted.
 
 Run: ``selfsup3d bench-relabel`` or ``python bench/relabel_kitti_tracking.py``.
 """
@@ -40,8 +46,9 @@ from mapping import metrics
 from mapping.detections import Detection
 from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
-from mapping.landmarks import LandmarkMap, MapConfig
-from mapping.simulate import HARSH, NoiseModel, SimulatedDetector
+from mapping.landmark_map import LandmarkMap
+from mapping.map_config import MapConfig
+from mapping.simulate import NOISE_MODELS, NoiseModel, SimulatedDetector, TrajectoryNoise
 from selfsup3d.command import ArgumentParser, command
 
 __all__ = ["SequenceResult", "main", "run_sequence"]
@@ -49,6 +56,8 @@ __all__ = ["SequenceResult", "main", "run_sequence"]
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_tracking"
 METHODS = ("single@high", "single@low", "relabel")
 FP_ATTRIBUTION_IOU = 0.1  # a false positive overlapping a car this much is charged to its group
+# Tune on "dev", report on "heldout".
+SPLITS = {"dev": "0000-0005", "heldout": "0006-0010", "all": "0000-0010"}
 
 
 @dataclass
@@ -104,17 +113,25 @@ def run_sequence(
     high: float,
     low: float,
     size: tuple[int, int] = (1242, 375),
+    trajectory: TrajectoryNoise | None = None,
 ) -> SequenceResult:
-    """Simulates, relabels and collects per-frame predictions/ground truth of one sequence."""
+    """Simulates, relabels and collects per-frame predictions/ground truth of one sequence.
+
+    With ``trajectory``, the map is given the perturbed poses (seeded by ``seed`` and the
+    sequence); the ground truth and the moving tracks keep the bundled ones.
+    """
     camera = Camera.from_P(read_projection(data / "calib" / f"{name}.txt"), *size)
     poses = read_poses(data / "poses" / f"{name}.txt")
     gt = read_tracking_labels(data / "label_02" / f"{name}.txt")
     moving = moving_tracks(gt, poses)
     detector = SimulatedDetector(camera, noise, seed=seed * 1000 + int(name))
     detections = [detector.detect(gt.get(k, [])) for k in range(len(poses))]
+    map_poses = poses
+    if trajectory is not None:
+        map_poses = trajectory.apply(poses, np.random.default_rng([seed, int(name), 1]))
     start = time.perf_counter()
     m = LandmarkMap(camera, config)
-    for k, T in enumerate(poses):
+    for k, T in enumerate(map_poses):
         m.add_frame(k, T, detections[k])
     labels = [m.labels_for_frame(k) for k in range(len(poses))]
     map_seconds = time.perf_counter() - start
@@ -284,13 +301,21 @@ def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(
         prog="selfsup3d bench-relabel",
         description=__doc__.split("\n")[0],
-        epilog="Without --sequences, every sequence of 0000-0010 that has calib/, poses/ and "
+        epilog="Without --sequences, every sequence of the --split that has calib/, poses/ and "
         "label_02/ files in --data is run, and the others are named and skipped; a sequence "
-        "named in --sequences that lacks one of them is an error (exit 2).",
+        "named in --sequences that lacks one of them is an error (exit 2). Tune on "
+        "--split dev, report on --split heldout.",
     )
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
-    parser.add_argument(
-        "--sequences", help="e.g. 0000-0010 or 0001,0004 (default: those of 0000-0010 in --data)"
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
+        "--sequences", help="e.g. 0000-0010 or 0001,0004 (default: those of --split in --data)"
+    )
+    which.add_argument(
+        "--split",
+        choices=tuple(SPLITS),
+        default="all",
+        help="dev = 0000-0005 (for tuning), heldout = 0006-0010 (for reports), all = 0000-0010",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
@@ -299,14 +324,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
     parser.add_argument(
         "--noise",
-        choices=("default", "harsh"),
+        choices=tuple(NOISE_MODELS),
         default="default",
-        help="simulated detector noise: the documented default or mapping.simulate.HARSH",
+        help="simulated noise model (mapping.simulate.NOISE_MODELS): "
+        + "; ".join(f"{k}: {m.help}" for k, m in NOISE_MODELS.items()),
     )
     args = parser.parse_args(argv)
-    names = _available_sequences(args.data, args.sequences)
+    names = _available_sequences(args.data, args.sequences, SPLITS[args.split])
     if args.sequences is None:  # named in the report's titles
-        args.sequences = "0000-0010" if len(names) == 11 else ",".join(names)
+        split = _parse_sequences(SPLITS[args.split])
+        args.sequences = SPLITS[args.split] if names == split else ",".join(names)
+    noise = NOISE_MODELS[args.noise]
     config = BENCH_CONFIG
     if args.config:
         config = MapConfig.from_dict({**config.as_dict(), **json.loads(args.config.read_text())})
@@ -319,10 +347,11 @@ def main(argv: list[str] | None = None) -> int:
                 name,
                 args.seed,
                 config,
-                HARSH if args.noise == "harsh" else NoiseModel(),
+                noise.detector,
                 args.high,
                 args.low,
                 sizes.get(name, (1242, 375)),
+                noise.trajectory,
             )
         )
         print(
@@ -330,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
     table = evaluate_all(results)
-    text = summary_markdown(table, results)
+    text = f"Noise model {args.noise} ({noise.help}); sequences {args.sequences}.\n\n"
+    text += summary_markdown(table, results)
     for group in ("static", "moving"):
         ours = table["relabel"][group]
         match = equal_recall(results, group, ours.recall, args.low, args.high)
@@ -365,12 +395,12 @@ def main(argv: list[str] | None = None) -> int:
 SEQUENCE_FILES = ("calib", "poses", "label_02")  # each sequence's NNNN.txt in these folders
 
 
-def _available_sequences(data: Path, text: str | None) -> list[str]:
+def _available_sequences(data: Path, text: str | None, default: str = "0000-0010") -> list[str]:
     """The sequences to run: those named (each must have its files), or by default those of
-    0000–0010 that ``data`` holds, naming the skipped ones on stderr."""
+    ``default`` that ``data`` holds, naming the skipped ones on stderr."""
     if not data.is_dir():
         raise FileNotFoundError(f"{data}: no such folder (--data: a kitti_tracking folder)")
-    names = _parse_sequences(text or "0000-0010")
+    names = _parse_sequences(text or default)
     missing = {
         name: [
             f"{sub}/{name}.txt"

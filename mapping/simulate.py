@@ -40,10 +40,40 @@ in the world.
 σ_ε − score_flip · flipped − score_occ · o − score_dist · z / 50 + N(0, score_noise²))``: well
 detected, near, unoccluded cars score high, bad estimates score lower.
 
+With ``score_model="calibrated"`` the score instead says how likely the detector was to find
+the car: ``score ~ Beta(κ·p, κ·(1 − p))`` with ``p`` the detection probability above and
+``κ = score_concentration``, so a car found with probability p scores around p (a partly
+occluded car 0.3–0.6, a heavily occluded one, found less than half the time, lower) and the
+score says nothing more about the estimate's error.
+
 **Uncertainties (optional).** With ``predict_sigma``, ``sigma_depth = σ_ε · z`` and
 ``sigma_alpha = σ_yaw`` each times a log-normal factor (``sigma_noise``); a flipped alpha gets
 ``sigma_alpha`` of π/2 half of the time. The σ's thus correlate with the actual error but are
 not oracles.
+
+**Long miss runs (optional).** A car that another one hides is missed for many frames in a row,
+not frame by frame. In each frame a car of occlusion level ``o`` that is not already hidden
+starts a hidden run with probability ``hide_start[o]``; the run lasts a number of frames drawn
+uniformly from ``hide_frames`` (10–40 by default), counted in :meth:`SimulatedDetector.detect`
+calls, during which the car is never detected, whatever its occlusion meanwhile.
+
+**Per-car heading bias (optional).** Each car's alpha is off by its own persistent
+``b_yaw ~ N(0, heading_bias²)`` radians in every frame, on top of the per-frame noise: the
+detector reads a given car the same wrong way from similar angles, which fusing views cannot
+remove.
+
+**Trajectories (separate).** :class:`TrajectoryNoise` perturbs the camera poses the map is given
+(not the detections): a scale error of ±``scale_error`` and a slow heading drift of
+``yaw_drift_deg_per_100m`` degrees per 100 m travelled, integrated along the drive, like a
+visual SLAM trajectory against the LiDAR-based labels.
+
+**Named models.** :data:`NOISE_MODELS` names the models the relabel benchmark runs
+(``--noise``): "default", "harsh", "calibrated", "occlusion-runs", "trajectory" and
+"heading-bias"; each of the last four is the default model with one documented change.
+
+Everything is seeded: the same seed and call sequence give the same detections (and
+:meth:`TrajectoryNoise.apply` the same poses for the same generator). With the optional
+features off, the default model draws exactly the numbers it always drew.
 """
 
 from __future__ import annotations
@@ -55,9 +85,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapping.detections import Detection
-from mapping.geometry import Camera, box_corners, project_boxes, wrap_angle
+from mapping.geometry import Camera, box_corners, project_boxes, rot_y, wrap_angle
 
-__all__ = ["HARSH", "NoiseModel", "SimulatedDetector"]
+__all__ = [
+    "CALIBRATED",
+    "HARSH",
+    "HEADING_BIAS",
+    "NOISE_MODELS",
+    "OCCLUSION_RUNS",
+    "TRAJECTORY",
+    "NamedNoise",
+    "NoiseModel",
+    "SimulatedDetector",
+    "TrajectoryNoise",
+]
 
 
 @dataclass(frozen=True)
@@ -90,6 +131,20 @@ class NoiseModel:
     score_noise: float = 0.6  # σ of logit noise
     predict_sigma: bool = True  # emit sigma_depth / sigma_alpha
     sigma_noise: float = 0.3  # σ of the log-normal factor on the emitted σ's
+    score_model: str = "quality"  # "quality" (the logit above) or "calibrated" (score ≈ p)
+    score_concentration: float = 15.0  # calibrated: κ of the Beta(κp, κ(1 − p)) score
+    hide_start: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # by occlusion level
+    hide_frames: tuple[int, int] = (10, 40)  # frames a hidden run lasts (inclusive range)
+    heading_bias: float = 0.0  # radians: σ of the persistent per-car alpha bias
+
+    def __post_init__(self) -> None:
+        if self.score_model not in ("quality", "calibrated"):
+            raise ValueError(
+                f"score_model: expected 'quality' or 'calibrated', got {self.score_model!r}"
+            )
+        lo, hi = self.hide_frames
+        if not 1 <= lo <= hi:
+            raise ValueError(f"hide_frames: expected 1 ≤ low ≤ high, got {self.hide_frames}")
 
 
 # A harsher setting for robustness checks: 3× the false positives, most of them repeating in
@@ -103,6 +158,84 @@ HARSH = NoiseModel(
     track_bias=0.0225,
     score_noise=1.0,
 )
+
+# Scores calibrated to the detection probability, and occlusion that costs more detections:
+# a partly occluded car is found about half the time (p ≈ 0.47, scores 0.3–0.6), a heavily
+# occluded one a third of the time (p ≈ 0.33, low scores). Misses stay independent per frame.
+CALIBRATED = NoiseModel(score_model="calibrated", miss_occlusion=(0.0, 0.5, 0.65, 0.8))
+
+# Occlusion-driven long miss runs: a partly (heavily) occluded car starts a 10–40-frame run of
+# misses with probability 0.04 (0.08) per frame.
+OCCLUSION_RUNS = NoiseModel(hide_start=(0.0, 0.04, 0.08, 0.08), hide_frames=(10, 40))
+
+# A persistent heading error per car, σ = 0.15 rad (8.6°), on top of the per-frame noise.
+HEADING_BIAS = NoiseModel(heading_bias=0.15)
+
+
+@dataclass(frozen=True)
+class TrajectoryNoise:
+    """A scale error and a slow heading drift of the camera trajectory (see the module docstring).
+
+    Attributes:
+        scale_error: relative scale error; the trajectory is scaled by 1 + scale_error or
+            1 − scale_error (the sign drawn from the generator).
+        yaw_drift_deg_per_100m: heading drift per 100 m travelled, degrees (sign drawn from the
+            generator), about the world's vertical (KITTI camera y) axis.
+    """
+
+    scale_error: float = 0.03
+    yaw_drift_deg_per_100m: float = 1.0
+
+    def apply(self, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The perturbed trajectory.
+
+        Args:
+            T_world_cam: (N, 4, 4) camera poses, in driving order.
+            rng: the generator the signs are drawn from.
+
+        Returns:
+            (N, 4, 4) rigid poses: the first one unchanged; each step between consecutive
+            positions scaled by ``1 ± scale_error`` and turned by the drift accumulated so far;
+            each orientation turned by the same drift.
+        """
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        if T.ndim != 3 or T.shape[1:] != (4, 4):
+            raise ValueError(f"T_world_cam: expected shape (N, 4, 4), got {T.shape}")
+        scale = 1.0 + self.scale_error * float(rng.choice([-1.0, 1.0]))
+        rate = math.radians(self.yaw_drift_deg_per_100m) / 100.0 * float(rng.choice([-1.0, 1.0]))
+        out = T.copy()
+        if len(T) == 0:
+            return out
+        steps = np.diff(T[:, :3, 3], axis=0)  # (N − 1, 3)
+        travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(steps, axis=1))])
+        R_drift = rot_y(rate * travelled)  # (N, 3, 3): the drift accumulated at each pose
+        turned = np.einsum("nij,nj->ni", R_drift[1:], scale * steps)
+        out[1:, :3, 3] = T[0, :3, 3] + np.cumsum(turned, axis=0)
+        out[:, :3, :3] = R_drift @ T[:, :3, :3]
+        return out
+
+
+@dataclass(frozen=True)
+class NamedNoise:
+    """One noise model of the benchmark: the detector's and, optionally, the trajectory's."""
+
+    detector: NoiseModel
+    trajectory: TrajectoryNoise | None = None
+    help: str = ""
+
+
+TRAJECTORY = TrajectoryNoise(scale_error=0.03, yaw_drift_deg_per_100m=1.0)
+
+NOISE_MODELS: dict[str, NamedNoise] = {
+    "default": NamedNoise(NoiseModel(), None, "the documented default model"),
+    "harsh": NamedNoise(HARSH, None, "3x false positives, repeating in place; 2.5x flips"),
+    "calibrated": NamedNoise(CALIBRATED, None, "score ~ detection probability; costly occlusion"),
+    "occlusion-runs": NamedNoise(
+        OCCLUSION_RUNS, None, "occluded cars missed 10-40 frames in a row"
+    ),
+    "trajectory": NamedNoise(NoiseModel(), TRAJECTORY, "poses with ±3 % scale and 1°/100 m drift"),
+    "heading-bias": NamedNoise(HEADING_BIAS, None, "a persistent heading error per car, σ 8.6°"),
+}
 
 
 @dataclass
@@ -122,10 +255,13 @@ class SimulatedDetector:
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
         self._bias: dict[int, float] = {}
+        self._heading_bias: dict[int, float] = {}
+        self._hidden: dict[int, int] = {}  # track → frames of its hidden run still to come
         self._repeating: list[Detection] = []
 
     def detect(self, ground_truth: Sequence[Detection]) -> list[Detection]:
         """Simulated detections (type "Car", with score) for one frame's ground truth."""
+        self._hidden = {k: left - 1 for k, left in self._hidden.items() if left > 1}
         out = [d for g in ground_truth if g.type == "Car" for d in [self._detect_one(g)] if d]
         out += self._false_positives()
         return out
@@ -138,12 +274,25 @@ class SimulatedDetector:
         p /= 1.0 + (max(g.depth, 0.0) / n.far_half) ** n.far_power
         return p * min(max((g.height_px - n.min_height) / n.height_ramp, 0.0), 1.0)
 
+    def _hides(self, g: Detection, key: int) -> bool:
+        """Whether ``g`` is in (or starts) a hidden run this frame (see the module docstring)."""
+        n = self.noise
+        if key in self._hidden:
+            return True
+        if g.depth > 0.5 and self._rng.random() < n.hide_start[min(max(g.occluded, 0), 3)]:
+            self._hidden[key] = int(self._rng.integers(n.hide_frames[0], n.hide_frames[1] + 1))
+            return True
+        return False
+
     def _detect_one(self, g: Detection) -> Detection | None:
         n, rng = self.noise, self._rng
-        if g.depth <= 0.5 or rng.random() >= self._p_detect(g):
+        key = -1 if g.track_id is None else int(g.track_id)
+        if any(n.hide_start) and self._hides(g, key):
+            return None
+        p_detect = self._p_detect(g)
+        if g.depth <= 0.5 or rng.random() >= p_detect:
             return None
         z = g.depth
-        key = -1 if g.track_id is None else int(g.track_id)
         if key not in self._bias:
             self._bias[key] = float(rng.normal(0.0, n.track_bias))
         sigma_rel = n.depth_rel_abs + n.depth_rel_per_m * z
@@ -158,9 +307,12 @@ class SimulatedDetector:
         loc = c + ray * (1.0 + eps)
         sigma_yaw = n.yaw_abs + n.yaw_per_m * z
         flipped = rng.random() < n.p_flip
-        alpha = float(
-            wrap_angle(g.alpha + rng.normal(0.0, sigma_yaw) + (math.pi if flipped else 0))
-        )
+        alpha = g.alpha + rng.normal(0.0, sigma_yaw) + (math.pi if flipped else 0)
+        if n.heading_bias > 0:
+            if key not in self._heading_bias:
+                self._heading_bias[key] = float(rng.normal(0.0, n.heading_bias))
+            alpha += self._heading_bias[key]
+        alpha = float(wrap_angle(alpha))
         rotation_y = float(wrap_angle(alpha + math.atan2(loc[0], loc[2])))
         dims = tuple(float(d * math.exp(rng.normal(0.0, n.dims_rel))) for d in g.dims)
         x1, y1, x2, y2 = g.bbox
@@ -168,14 +320,20 @@ class SimulatedDetector:
         bbox = np.array(g.bbox) + jitter
         bbox[[0, 2]] = np.clip(np.sort(bbox[[0, 2]]), 0, self.camera.width - 1)
         bbox[[1, 3]] = np.clip(np.sort(bbox[[1, 3]]), 0, self.camera.height - 1)
-        logit = (
-            n.score_bias
-            - n.score_depth * abs(eps_frame) / sigma_rel
-            - n.score_flip * flipped
-            - n.score_occ * max(g.occluded, 0)
-            - n.score_dist * z / 50.0
-            + rng.normal(0.0, n.score_noise)
-        )
+        if n.score_model == "calibrated":
+            k = n.score_concentration
+            p = min(max(p_detect, 1e-3), 1.0 - 1e-3)  # Beta needs both shapes > 0
+            score = float(rng.beta(k * p, k * (1.0 - p)))
+        else:
+            logit = (
+                n.score_bias
+                - n.score_depth * abs(eps_frame) / sigma_rel
+                - n.score_flip * flipped
+                - n.score_occ * max(g.occluded, 0)
+                - n.score_dist * z / 50.0
+                + rng.normal(0.0, n.score_noise)
+            )
+            score = 1.0 / (1.0 + math.exp(-logit))
         sigma_depth = sigma_alpha = None
         if n.predict_sigma:
             sigma_depth = float(sigma_rel * z * math.exp(rng.normal(0.0, n.sigma_noise)))
@@ -191,7 +349,7 @@ class SimulatedDetector:
             dims=dims,
             location=tuple(float(v) for v in loc),
             rotation_y=rotation_y,
-            score=float(1.0 / (1.0 + math.exp(-logit))),
+            score=float(score),
             sigma_depth=sigma_depth,
             sigma_alpha=sigma_alpha,
             extra={"gt_track_id": g.track_id},

@@ -1,0 +1,161 @@
+"""mapping.simulate: the benchmark's noise models, each seeded and doing what it documents."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mapping.detections import Detection
+from mapping.geometry import (
+    box_corners,
+    is_rigid,
+    make_transform,
+    project_boxes,
+    rot_y,
+    wrap_angle,
+    yaw_from_rotation,
+)
+from mapping.simulate import (
+    CALIBRATED,
+    HEADING_BIAS,
+    NOISE_MODELS,
+    OCCLUSION_RUNS,
+    NamedNoise,
+    NoiseModel,
+    SimulatedDetector,
+    TrajectoryNoise,
+)
+
+
+def car(camera, track: int, x: float, z: float, occluded: int = 0, ry: float = 0.3) -> Detection:
+    """A ground-truth car at (x, 1.65, z) in the camera frame, with its projected 2D box."""
+    dims, loc = (1.5, 1.6, 3.9), (x, 1.65, z)
+    box, _ = project_boxes(camera, box_corners(np.array(dims), np.array(loc), ry)[None])
+    return Detection(
+        type="Car", occluded=occluded, alpha=float(wrap_angle(ry - math.atan2(x, z))),
+        bbox=tuple(float(v) for v in box[0]), dims=dims, location=loc, rotation_y=ry,
+        track_id=track,
+    )  # fmt: skip
+
+
+def run(camera, noise: NoiseModel, frames: list[list[Detection]], seed: int = 0):
+    det = SimulatedDetector(camera, NoiseModel(**{**noise.__dict__, "fp_rate": 0.0}), seed=seed)
+    return [det.detect(gts) for gts in frames]
+
+
+def test_named_models_are_the_documented_ones():
+    assert set(NOISE_MODELS) == {
+        "default", "harsh", "calibrated", "occlusion-runs", "trajectory", "heading-bias",
+    }  # fmt: skip
+    assert NOISE_MODELS["default"] == NamedNoise(NoiseModel(), None, NOISE_MODELS["default"].help)
+    assert NOISE_MODELS["trajectory"].trajectory is not None
+    assert all(m.trajectory is None for k, m in NOISE_MODELS.items() if k != "trajectory")
+    with pytest.raises(ValueError, match="score_model"):
+        NoiseModel(score_model="oracle")
+    with pytest.raises(ValueError, match="hide_frames"):
+        NoiseModel(hide_frames=(0, 5))
+
+
+@pytest.mark.parametrize("name", sorted(NOISE_MODELS))
+def test_every_model_is_seeded(kitti_camera, name):
+    frames = [[car(kitti_camera, t, -6.0 + 4 * t, 12.0 + 6 * t, t % 3) for t in range(4)]] * 30
+    noise = NOISE_MODELS[name].detector
+    a, b = (SimulatedDetector(kitti_camera, noise, seed=3) for _ in range(2))
+    first = [a.detect(f) for f in frames]
+    assert first == [b.detect(f) for f in frames]
+    other = SimulatedDetector(kitti_camera, noise, seed=4)
+    assert first != [other.detect(f) for f in frames]
+
+
+def test_calibrated_scores_match_the_detection_rate(kitti_camera):
+    """A car found with probability p scores around p, and p falls with occlusion and
+    distance: per (occlusion, distance) cell, mean score ≈ detection rate within 0.05."""
+    cells = [(0, 15.0), (1, 15.0), (2, 15.0), (0, 45.0)]
+    frames = [[car(kitti_camera, k, 0.0, z, o) for k, (o, z) in enumerate(cells)]] * 1500
+    found = run(kitti_camera, CALIBRATED, frames)
+    rates, means = [], []
+    for k in range(len(cells)):
+        scores = [d.score for dets in found for d in dets if d.extra["gt_track_id"] == k]
+        rates.append(len(scores) / len(frames))
+        means.append(float(np.mean(scores)))
+    np.testing.assert_allclose(means, rates, atol=0.05)
+    assert rates[0] > rates[1] > rates[2] and rates[0] > rates[3]
+    assert 0.3 <= means[1] <= 0.6 and rates[2] < 0.5  # partly / heavily occluded
+    # The default model's scores stay high for a hard car: that is what calibration changes.
+    default = run(kitti_camera, NoiseModel(), frames)
+    hard = [d.score for dets in default for d in dets if d.extra["gt_track_id"] == 2]
+    assert np.mean(hard) > means[2] + 0.2
+
+
+def miss_runs(found: list[list[Detection]], track: int) -> list[int]:
+    runs, current = [], 0
+    for dets in found:
+        if any(d.extra["gt_track_id"] == track for d in dets):
+            if current:
+                runs.append(current)
+            current = 0
+        else:
+            current += 1
+    return runs + ([current] if current else [])
+
+
+def test_occlusion_runs_hide_occluded_cars_for_10_to_40_frames(kitti_camera):
+    frames = [[car(kitti_camera, 0, -3.0, 15.0, 0), car(kitti_camera, 1, 3.0, 15.0, 2)]] * 2000
+    found = run(kitti_camera, OCCLUSION_RUNS, frames)
+    occluded, clear = miss_runs(found, 1), miss_runs(found, 0)
+    long = [r for r in occluded if r >= 10]
+    assert len(long) >= 20  # ~0.08 per frame outside the runs
+    # Most long runs are one hidden run (10–40 frames); a few are two back to back.
+    assert 10 <= np.median(long) <= 40
+    assert np.mean([r <= 40 for r in long]) >= 0.7
+    assert max(clear) < 10  # an unoccluded car never starts a run
+    # Without the runs the same occluded car's misses are independent and short.
+    plain = miss_runs(run(kitti_camera, NoiseModel(), frames), 1)
+    assert max(plain) < 10
+
+
+def test_heading_bias_is_persistent_per_car(kitti_camera):
+    cars = [car(kitti_camera, t, -8.0 + 2.0 * t, 20.0, 0, ry=0.1 * t) for t in range(8)]
+    found = run(kitti_camera, NoiseModel(**{**HEADING_BIAS.__dict__, "p_flip": 0.0}), [cars] * 200)
+    bias = []
+    for t, g in enumerate(cars):
+        err = [wrap_angle(d.alpha - g.alpha) for dets in found for d in dets
+               if d.extra["gt_track_id"] == t]  # fmt: skip
+        bias.append(float(np.mean(err)))
+    assert np.std(bias) > 0.5 * HEADING_BIAS.heading_bias  # each car its own bias
+    assert np.max(np.abs(bias)) < 4 * HEADING_BIAS.heading_bias
+    plain = run(kitti_camera, NoiseModel(p_flip=0.0), [cars] * 200)
+    err = [wrap_angle(d.alpha - cars[d.extra["gt_track_id"]].alpha) for x in plain for d in x]
+    assert abs(np.mean(err)) < 0.01  # the default model has no bias
+
+
+def drive(n: int = 200, step: float = 1.0, turn: float = 0.01) -> np.ndarray:
+    """(n, 4, 4) T_world_cam of a camera driving forward, turning slowly."""
+    T, out = np.eye(4), []
+    for _ in range(n):
+        out.append(T.copy())
+        T = T @ make_transform(rot_y(turn), np.array([0.0, 0.0, step]))
+    return np.array(out)
+
+
+def test_trajectory_noise_scales_and_drifts(rng):
+    poses = drive()
+    scaled = TrajectoryNoise(scale_error=0.03, yaw_drift_deg_per_100m=0.0).apply(poses, rng)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    ratio = np.linalg.norm(np.diff(scaled[:, :3, 3], axis=0), axis=1) / steps
+    assert ratio == pytest.approx(np.full_like(ratio, ratio[0]), abs=1e-12)
+    assert abs(ratio[0] - 1.0) == pytest.approx(0.03)
+    np.testing.assert_allclose(scaled[:, :3, :3], poses[:, :3, :3])
+    drifted = TrajectoryNoise(scale_error=0.0, yaw_drift_deg_per_100m=2.0).apply(poses, rng)
+    turned = wrap_angle(yaw_from_rotation(drifted[:, :3, :3]) - yaw_from_rotation(poses[:, :3, :3]))
+    travelled = np.r_[0.0, np.cumsum(steps)]
+    np.testing.assert_allclose(np.abs(turned), np.radians(2.0) * travelled / 100.0, atol=1e-9)
+    assert all(is_rigid(T) for T in drifted)
+    np.testing.assert_array_equal(drifted[0], poses[0])
+    a = TrajectoryNoise().apply(poses, np.random.default_rng(5))
+    np.testing.assert_array_equal(a, TrajectoryNoise().apply(poses, np.random.default_rng(5)))
+    assert TrajectoryNoise().apply(poses[:0], rng).shape == (0, 4, 4)
+    with pytest.raises(ValueError, match="expected shape"):
+        TrajectoryNoise().apply(poses[0], rng)
