@@ -156,8 +156,9 @@ def fit(
         state = load_checkpoint(out)
         if state.get("data_fingerprint", fingerprint) != fingerprint:
             raise ValueError(
-                f"--resume: the --data folders differ from those of {out / CHECKPOINT_NAME} "
-                "(manifest, file names or sizes); start the run in a new --out"
+                f"resume: the training folders (--data) differ from those of "
+                f"{out / CHECKPOINT_NAME} (manifest, file names or sizes); start the run in a "
+                "new run directory (--out)"
             )
         epochs = config.optim.epochs
         config = state["config"]
@@ -356,7 +357,9 @@ def export(
         return out
     roots = list(calib) if calib else list(state.get("data", []))
     if not roots:
-        raise ValueError("--int8: no calibration data (pass --calib DIR)")
+        raise ValueError(
+            "int8: the run records no training folders to calibrate on (pass --calib DIR)"
+        )
     fp32 = out.with_suffix(".fp32.onnx")
     export_onnx(model, config, fp32, data_manifest_sha256=fingerprint)
     quantize_int8(fp32, out, calibration_batches(roots, model.spec, calib_images))

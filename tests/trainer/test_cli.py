@@ -61,7 +61,7 @@ def test_resume_refuses_changed_data(fixture_dataset, tmp_path, capsys):
     label = sorted((data / "label_2").iterdir())[0]
     label.write_text(label.read_text() + label.read_text().splitlines()[0] + "\n")
     assert _train(data, out, "--resume") == 2
-    assert "--resume: the --data folders differ" in capsys.readouterr().err
+    assert "resume: the training folders (--data) differ" in capsys.readouterr().err
     assert load_checkpoint(out)["epoch"] == 0  # the old run is left as it was
 
 
