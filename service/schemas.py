@@ -74,10 +74,28 @@ class ErrorOut(BaseModel):
 
 
 class CameraIn(_In):
-    """The session camera: the 3×4 projection P (KITTI P2) or the 3×3 intrinsics K."""
+    """The session camera: the 3×4 projection P (KITTI P2) or the 3×3 intrinsics K.
 
-    P: list[float] | None = Field(default=None, description="12 numbers, row-major 3×4.")
-    K: list[float] | None = Field(default=None, description="9 numbers, row-major 3×3.")
+    The schema says what the validation checks: exactly one of P and K (``oneOf``), each of
+    its exact length, never null.
+    """
+
+    model_config = ConfigDict(
+        json_schema_extra={"oneOf": [{"required": ["P"]}, {"required": ["K"]}]}
+    )
+
+    # Not Optional: absent means None (the default), but an explicit null is a 422, as the
+    # schema says. The lengths are checked below (the error names the camera).
+    P: list[float] = Field(
+        default=None,
+        description="12 numbers, row-major 3×4.",
+        json_schema_extra={"minItems": 12, "maxItems": 12},
+    )
+    K: list[float] = Field(
+        default=None,
+        description="9 numbers, row-major 3×3.",
+        json_schema_extra={"minItems": 9, "maxItems": 9},
+    )
     width: int = Field(gt=0, le=MAX_IMAGE_SIDE, description="Image width, pixels.")
     height: int = Field(gt=0, le=MAX_IMAGE_SIDE, description="Image height, pixels.")
 

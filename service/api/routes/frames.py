@@ -64,7 +64,8 @@ async def add_frame(
         str,
         Form(
             description="JSON: {index, timestamp, T_world_cam (12 or 16 numbers), "
-            "detections (optional, precomputed)} — see FrameMeta."
+            "detections (optional, precomputed)} — see FrameMeta.",
+            min_length=2,
         ),
     ],
     image: Annotated[UploadFile | None, File(description="JPEG or PNG.")] = None,
@@ -72,7 +73,9 @@ async def add_frame(
     """Adds a frame (multipart). Acknowledged = durable: frame, detections and map update.
 
     With ``detections`` in ``meta`` the model is not run and the image is optional. Retrying
-    the same request is idempotent; frames may arrive in any order.
+    the same request is idempotent; frames may arrive in any order. Under overload it is
+    refused at once (503 + Retry-After); it is dropped, uncommitted, when its client leaves
+    before an admission slot frees up.
     """
 
     def work() -> FrameResult:
@@ -103,6 +106,12 @@ _IMAGE_BODY = {
 }
 
 
+# 12 or 16 decimal numbers separated by commas or spaces (what _pose_query parses), so that the
+# schema promises no more than the route accepts.
+_NUMBER = r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?"
+_POSE_PATTERN = rf"^[ ,]*{_NUMBER}([ ,]+{_NUMBER}){{11}}(([ ,]+{_NUMBER}){{4}})?[ ,]*$"
+
+
 def _pose_query(text: str) -> list[float]:
     try:
         return [float(v) for v in text.replace(" ", ",").split(",") if v]
@@ -118,7 +127,12 @@ async def put_frame(
     tenant: Tenant,
     svc: Svc,
     T_world_cam: Annotated[
-        str, Query(description="12 or 16 comma-separated numbers, row-major.", max_length=2000)
+        str,
+        Query(
+            description="12 or 16 comma-separated numbers, row-major.",
+            max_length=2000,
+            pattern=_POSE_PATTERN,
+        ),
     ],
     timestamp: Annotated[float, Query(allow_inf_nan=False)] = 0.0,
 ) -> FrameOut:
