@@ -149,20 +149,8 @@ def fit(
     roots = [str(s.root) for s in srcs]
     weights = [float(s.weight) for s in srcs]
     complete = [bool(s.complete) for s in srcs]
-    config = copy.deepcopy(config)
-    state = None
     fingerprint = data_fingerprint(roots)
-    if resume and (out / CHECKPOINT_NAME).is_file():
-        state = load_checkpoint(out)
-        if state.get("data_fingerprint", fingerprint) != fingerprint:
-            raise ValueError(
-                f"resume: the training folders (--data) differ from those of "
-                f"{out / CHECKPOINT_NAME} (manifest, file names or sizes); start the run in a "
-                "new run directory (--out)"
-            )
-        epochs = config.optim.epochs
-        config = state["config"]
-        config.optim.epochs = epochs
+    config, state = _resumed(copy.deepcopy(config), out, fingerprint, resume)
     info = init_distributed()
     # Each process of a torchrun group takes its share of the cores and of every batch.
     torch.set_num_threads(max(1, config.threads // info.world))
@@ -170,29 +158,9 @@ def fit(
         raise ValueError(
             f"batch size {config.optim.batch_size} is not divisible by {info.world} processes"
         )
-    _seed_everything(config.seed)
-    initial = None
-    if state is None and init is not None:
-        initial = load_checkpoint(init)
-        config.model = dataclasses.replace(initial["config"].model)  # same network and anchors
+    _seed_everything(config.seed)  # before anything draws: k-means, weights, the data order
+    config, datasets, model = _data_and_model(config, roots, complete, state, init)
     spec = config.model.spec()
-    datasets = [
-        KittiObjectDataset(r, spec, config.data, train=True, complete=c)
-        for r, c in zip(roots, complete, strict=True)
-    ]
-    if state is None and initial is None and config.model.anchors_from_data:
-        anchors = kmeans_anchors(datasets, len(config.model.anchors))
-        config.model = dataclasses.replace(config.model, anchors=anchors)
-        spec = config.model.spec()
-        for ds in datasets:
-            ds.spec = spec
-    model = build_model(config.model, config.loss)
-    if initial is not None:
-        model.load_state_dict(initial["model"])
-    if state is not None:
-        model.load_state_dict(state["model"])
-    if config.channels_last:
-        model = model.to(memory_format=torch.channels_last)
     net = model  # the module itself: what is saved, evaluated and measured
     if info.enabled:
         model = torch.nn.parallel.DistributedDataParallel(model)
@@ -202,19 +170,7 @@ def fit(
     sampler = MixedSampler([len(d) for d in datasets], weights, epoch_size, config.seed)
     if info.enabled:
         sampler = ShardedSampler(sampler, info)
-    loader = DataLoader(
-        mixed,
-        batch_size=optim.batch_size // info.world,
-        sampler=sampler,
-        collate_fn=collate,
-        num_workers=config.data.num_workers,
-        persistent_workers=config.data.num_workers > 0,
-        worker_init_fn=_worker_init if config.data.num_workers > 0 else None,
-        # Not fork: a process that already ran onnxruntime or OpenMP (the experiment evaluates
-        # between fine-tunings) can deadlock a forked worker in its first torch call.
-        multiprocessing_context="forkserver" if config.data.num_workers > 0 else None,
-        drop_last=len(sampler) >= optim.batch_size // info.world,
-    )
+    loader = _loader(mixed, sampler, config, optim.batch_size // info.world)
     steps_per_epoch = max(1, len(loader))
     schedule = lr_lambda(
         optim.epochs * steps_per_epoch, optim.warmup_steps, optim.schedule, optim.final_lr_frac
@@ -293,6 +249,76 @@ def fit(
             print(_epoch_line(epoch, stats, record.get("val")), file=sys.stderr, flush=True)
     shutdown(info)
     return Run(out, config)
+
+
+def _resumed(
+    config: TrainConfig, out: Path, fingerprint: str, resume: bool
+) -> tuple[TrainConfig, dict[str, Any] | None]:
+    """(config, checkpoint state): on ``resume`` of a run with a checkpoint, that checkpoint's
+    config with ``config``'s epochs; else ``config`` and None."""
+    if not (resume and (out / CHECKPOINT_NAME).is_file()):
+        return config, None
+    state = load_checkpoint(out)
+    if state.get("data_fingerprint", fingerprint) != fingerprint:
+        raise ValueError(
+            f"resume: the training folders (--data) differ from those of "
+            f"{out / CHECKPOINT_NAME} (manifest, file names or sizes); start the run in a "
+            "new run directory (--out)"
+        )
+    epochs = config.optim.epochs
+    config = state["config"]
+    config.optim.epochs = epochs
+    return config, state
+
+
+def _data_and_model(
+    config: TrainConfig,
+    roots: list[str],
+    complete: list[bool],
+    state: dict[str, Any] | None,
+    init: PathLike | None,
+) -> tuple[TrainConfig, list[KittiObjectDataset], torch.nn.Module]:
+    """The training datasets and the network, with its anchors and weights: the checkpoint's
+    (resume), the initial run's (``init``) or k-means anchors over the data and fresh weights.
+    """
+    initial = load_checkpoint(init) if state is None and init is not None else None
+    if initial is not None:
+        config.model = dataclasses.replace(initial["config"].model)  # same network and anchors
+    spec = config.model.spec()
+    datasets = [
+        KittiObjectDataset(r, spec, config.data, train=True, complete=c)
+        for r, c in zip(roots, complete, strict=True)
+    ]
+    if state is None and initial is None and config.model.anchors_from_data:
+        anchors = kmeans_anchors(datasets, len(config.model.anchors))
+        config.model = dataclasses.replace(config.model, anchors=anchors)
+        spec = config.model.spec()
+        for ds in datasets:
+            ds.spec = spec
+    model = build_model(config.model, config.loss)
+    for source in (initial, state):
+        if source is not None:
+            model.load_state_dict(source["model"])
+    if config.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    return config, datasets, model
+
+
+def _loader(mixed: MixedDataset, sampler, config: TrainConfig, batch_size: int) -> DataLoader:
+    workers = config.data.num_workers
+    return DataLoader(
+        mixed,
+        batch_size=batch_size,
+        sampler=sampler,
+        collate_fn=collate,
+        num_workers=workers,
+        persistent_workers=workers > 0,
+        worker_init_fn=_worker_init if workers > 0 else None,
+        # Not fork: a process that already ran onnxruntime or OpenMP (the experiment evaluates
+        # between fine-tunings) can deadlock a forked worker in its first torch call.
+        multiprocessing_context="forkserver" if workers > 0 else None,
+        drop_last=len(sampler) >= batch_size,
+    )
 
 
 def _optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
