@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import SecretStr
-from sqlalchemy import Connection, Row, delete, func, insert, select, update
+from sqlalchemy import Connection, Row, bindparam, delete, func, insert, select, update
 
 from . import tables as t
 from .blobs import BlobDir
@@ -22,6 +22,7 @@ from .engine import (
     lock_blobs,
     make_engine,
     redacted,
+    single_reads,
     snapshot,
 )
 from .engine import database_url as resolve_url
@@ -54,6 +55,12 @@ _FRAME_COLUMNS = (
     "model_version", "request_hash", "created",
 )  # fmt: skip
 _FRAME = select(*(t.frames.c[name] for name in _FRAME_COLUMNS))
+# The hot reads of a frame request, built once.
+_SESSION_BY_ID = _SESSION.where(t.sessions.c.id == bindparam("sid"))
+_VERSION = select(t.sessions.c.version).where(t.sessions.c.id == bindparam("sid"))
+_FRAME_BY_KEY = _FRAME.where(
+    t.frames.c.session_id == bindparam("sid"), t.frames.c.idx == bindparam("idx")
+)
 
 
 def _session(row: Row) -> SessionRecord:
@@ -113,6 +120,7 @@ class Store(FrameCommits, ModelRows):
         self.engine = make_engine(url, timeout_s, fsync)
         self._writer = self.engine.execution_options(**WRITE)
         self._snapshot = snapshot(self.engine)
+        self._reader = single_reads(self.engine)
         self._init_group_commit()
         with self._write() as conn:
             upgrade_schema(conn)
@@ -137,7 +145,7 @@ class Store(FrameCommits, ModelRows):
                     path.unlink()
             except FileNotFoundError:
                 pass
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             jobs = conn.execute(select(t.sessions.c.job).where(t.sessions.c.job.is_not(None)))
             live = {Path(d).name for d in (json.loads(j).get("dir") for j in jobs.scalars()) if d}
             for folder in (self.data_dir / "logs").glob("*"):
@@ -205,20 +213,20 @@ class Store(FrameCommits, ModelRows):
         return self.get_session(session_id)
 
     def get_session(self, session_id: str) -> SessionRecord:
-        with self.engine.connect() as conn:
-            row = conn.execute(_SESSION.where(t.sessions.c.id == session_id)).first()
+        with self._reader.connect() as conn:
+            row = conn.execute(_SESSION_BY_ID, {"sid": session_id}).first()
         if row is None:
             raise NotFound(session_id)
         return _session(row)
 
     def list_sessions(self, tenant: str) -> list[SessionRecord]:
         query = _SESSION.where(t.sessions.c.tenant == tenant).order_by(t.sessions.c.created)
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             return [_session(r) for r in conn.execute(query)]
 
     def sessions_with_jobs(self) -> list[SessionRecord]:
         query = _SESSION.where(t.sessions.c.job.is_not(None)).order_by(t.sessions.c.created)
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             return [_session(r) for r in conn.execute(query)]
 
     def update_session(self, session_id: str, **fields: Any) -> SessionRecord:
@@ -302,10 +310,8 @@ class Store(FrameCommits, ModelRows):
             return read_map_changes(conn, session_id, since)
 
     def session_version(self, session_id: str) -> int:
-        with self.engine.connect() as conn:
-            version = conn.execute(
-                select(t.sessions.c.version).where(t.sessions.c.id == session_id)
-            ).scalar()
+        with self._reader.connect() as conn:
+            version = conn.execute(_VERSION, {"sid": session_id}).scalar()
         if version is None:
             raise NotFound(session_id)
         return int(version)
@@ -313,9 +319,8 @@ class Store(FrameCommits, ModelRows):
     # -- frames -----------------------------------------------------------------------------
 
     def get_frame(self, session_id: str, index: int) -> FrameRecord:
-        query = _FRAME.where(t.frames.c.session_id == session_id, t.frames.c.idx == index)
-        with self.engine.connect() as conn:
-            row = conn.execute(query).first()
+        with self._reader.connect() as conn:
+            row = conn.execute(_FRAME_BY_KEY, {"sid": session_id, "idx": index}).first()
         if row is None:
             raise NotFound((session_id, index))
         return _frame(row)
@@ -323,12 +328,12 @@ class Store(FrameCommits, ModelRows):
     def iter_frames(self, session_id: str) -> Iterator[FrameRecord]:
         """All frames of a session in index order (read in one snapshot)."""
         query = _FRAME.where(t.frames.c.session_id == session_id).order_by(t.frames.c.idx)
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             rows = conn.execute(query).all()
         for row in rows:
             yield _frame(row)
 
     def frame_indices(self, session_id: str) -> list[int]:
         query = select(t.frames.c.idx).where(t.frames.c.session_id == session_id)
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             return list(conn.execute(query.order_by(t.frames.c.idx)).scalars())

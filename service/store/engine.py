@@ -7,7 +7,8 @@ so that the same Core statements have the same guarantees on both.
   emitted by an event hook (the SQLAlchemy docs' recipe for pysqlite "Serializable isolation
   / Savepoints / Transactional DDL"), so savepoints and DDL are transactional. Writes go
   through :data:`WRITE` (``BEGIN IMMEDIATE``: the writer lock is taken at the start, a busy
-  writer waits ``timeout_s``); reads are deferred transactions, one WAL snapshot each.
+  writer waits ``timeout_s``); reads of several statements are deferred transactions (one
+  WAL snapshot each), reads of one statement run without BEGIN (:func:`single_reads`).
   ``synchronous=FULL`` with fsync (a commit is on disk when it returns), ``NORMAL`` without
   (safe against process crashes); foreign keys on.
 * **PostgreSQL** (psycopg 3): READ COMMITTED; per-session order comes from ``SELECT … FOR
@@ -19,6 +20,7 @@ so that the same Core statements have the same guarantees on both.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,7 @@ from pydantic import SecretStr
 from sqlalchemy import Connection, Engine, Table, create_engine, event, func, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import URL, make_url
+from sqlalchemy.sql.dml import Insert
 
 __all__ = [
     "WRITE",
@@ -35,6 +38,7 @@ __all__ = [
     "lock_blobs",
     "make_engine",
     "redacted",
+    "single_reads",
     "snapshot",
     "upsert",
 ]
@@ -45,6 +49,11 @@ WRITE = {"selfsup3d_write": True}
 _POOL_SIZE, _MAX_OVERFLOW = 5, 35
 _INSERTS = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
 _SNAPSHOT = {"postgresql": {"isolation_level": "REPEATABLE READ"}}
+# Reads of one statement need no transaction around it (one round trip, no BEGIN/ROLLBACK).
+_SINGLE_READ = {
+    "postgresql": {"isolation_level": "AUTOCOMMIT"},
+    "sqlite": {"selfsup3d_autocommit": True},
+}
 
 
 def database_url(data_dir: Path, url: str | SecretStr | None) -> URL:
@@ -100,10 +109,18 @@ def make_engine(url: URL, timeout_s: float, fsync: bool) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _begin(conn: Connection) -> None:
-        write = conn.get_execution_options().get("selfsup3d_write", False)
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
+        options = conn.get_execution_options()
+        if options.get("selfsup3d_write"):
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+        elif not options.get("selfsup3d_autocommit"):
+            conn.exec_driver_sql("BEGIN")
 
     return engine
+
+
+def single_reads(engine: Engine) -> Engine:
+    """``engine`` for reads of one statement each (SQLite: no BEGIN; PostgreSQL: autocommit)."""
+    return engine.execution_options(**_SINGLE_READ.get(engine.dialect.name, {}))
 
 
 def snapshot(engine: Engine) -> Engine:
@@ -113,12 +130,17 @@ def snapshot(engine: Engine) -> Engine:
 
 def upsert(conn: Connection, table: Table, rows: list[dict[str, Any]]) -> None:
     """Inserts ``rows`` or, where the primary key exists, replaces their other columns."""
-    if not rows:
-        return
-    stmt = _INSERTS[conn.dialect.name](table)
+    if rows:
+        conn.execute(_upsert(conn.dialect.name, table, tuple(rows[0])), rows)
+
+
+@functools.cache
+def _upsert(dialect: str, table: Table, columns: tuple[str, ...]) -> Insert:
+    """The upsert statement, built once (building ``excluded`` costs milliseconds)."""
+    stmt = _INSERTS[dialect](table)
     keys = [c.name for c in table.primary_key.columns]
-    values = {c: stmt.excluded[c] for c in rows[0] if c not in keys}
-    conn.execute(stmt.on_conflict_do_update(index_elements=keys, set_=values), rows)
+    values = {c: stmt.excluded[c] for c in columns if c not in keys}
+    return stmt.on_conflict_do_update(index_elements=keys, set_=values)
 
 
 def insert_ignore(conn: Connection, table: Table, row: dict[str, Any]) -> None:

@@ -8,7 +8,7 @@ import threading
 import time
 from typing import Any
 
-from sqlalchemy import Connection, delete, select, update
+from sqlalchemy import Connection, bindparam, delete, select, update
 
 from . import tables as t
 from .engine import lock_blobs, upsert
@@ -16,6 +16,17 @@ from .maps import write_map_delta
 from .records import BlobMissing, FrameRecord, NotFound, VersionConflict
 
 __all__ = ["FrameCommits"]
+
+
+_LOCK_VERSION = (
+    select(t.sessions.c.version).where(t.sessions.c.id == bindparam("sid")).with_for_update()
+)
+_NEXT_VERSION = (
+    update(t.sessions)
+    .where(t.sessions.c.id == bindparam("sid"))
+    .values(version=t.sessions.c.version + 1, map_revision=bindparam("rev"),
+            updated=bindparam("now"), map_header=bindparam("header"))
+)  # fmt: skip
 
 
 def _frame_row(f: FrameRecord) -> dict[str, Any]:
@@ -60,9 +71,7 @@ def _commit_one(
     The session row is locked (``FOR UPDATE``; on SQLite the writer lock is held already)
     before its version is checked: commits of one session are ordered by the database.
     """
-    version = conn.execute(
-        select(t.sessions.c.version).where(t.sessions.c.id == session_id).with_for_update()
-    ).scalar()
+    version = conn.execute(_LOCK_VERSION, {"sid": session_id}).scalar()
     if version is None:
         raise NotFound(session_id)
     if version != expected_version:
@@ -70,12 +79,9 @@ def _commit_one(
     if replace_all:
         conn.execute(delete(t.frames).where(t.frames.c.session_id == session_id))
     upsert(conn, t.frames, [{**_frame_row(f), "session_id": session_id} for f in frames])
-    write_map_delta(conn, session_id, map_delta, expected_version + 1)
-    conn.execute(
-        update(t.sessions)
-        .where(t.sessions.c.id == session_id)
-        .values(version=t.sessions.c.version + 1, map_revision=map_revision, updated=time.time())
-    )
+    header = write_map_delta(conn, session_id, map_delta, expected_version + 1, header=False)
+    conn.execute(_NEXT_VERSION, {"sid": session_id, "rev": map_revision, "now": time.time(),
+                                 "header": header})  # fmt: skip
     return expected_version + 1
 
 
@@ -156,12 +162,14 @@ class FrameCommits:
             with self._write() as conn:
                 lock_blobs(conn, [f.image_sha for r in batch for f in r.args[2]
                                   if f.image_sha is not None], exclusive=False)  # fmt: skip
+                if len(batch) == 1:  # alone: its failure is the transaction's, no savepoint
+                    self._check_blobs(batch[0].args[2])
+                    batch[0].version = _commit_one(conn, *batch[0].args)
+                    return
                 for r in sorted(batch, key=lambda r: r.args[0]):
                     savepoint = conn.begin_nested()
                     try:
-                        for f in r.args[2]:
-                            if f.image_sha is not None and not self.blobs.exists(f.image_sha):
-                                raise BlobMissing(f.image_sha)
+                        self._check_blobs(r.args[2])
                         r.version = _commit_one(conn, *r.args)
                     except Exception as exc:  # this request only; the others go on
                         savepoint.rollback()
@@ -174,3 +182,9 @@ class FrameCommits:
                     r.version, r.error = None, exc
             if not isinstance(exc, Exception):
                 raise
+
+    def _check_blobs(self, frames: list[FrameRecord]) -> None:
+        """Every image the frames name is on disk (a deletion may have removed it)."""
+        for f in frames:
+            if f.image_sha is not None and not self.blobs.exists(f.image_sha):
+                raise BlobMissing(f.image_sha)

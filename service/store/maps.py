@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import Connection, delete, select, update
+from sqlalchemy import Connection, bindparam, delete, select, update
 
 from .engine import upsert
 from .records import NotFound, decode_state, encode_state
@@ -18,9 +18,36 @@ from .tables import map_frames, map_landmarks, sessions
 
 __all__ = ["read_map_changes", "read_map_parts", "write_map_delta"]
 
+_SET_HEADER = (
+    update(sessions).where(sessions.c.id == bindparam("sid")).values(map_header=bindparam("header"))
+)
+_HEAD = select(sessions.c.version, sessions.c.map_header, sessions.c.map_base).where(
+    sessions.c.id == bindparam("sid")
+)
+_FRAMES_SINCE = (
+    select(map_frames.c.state)
+    .where(map_frames.c.session_id == bindparam("sid"), map_frames.c.version > bindparam("since"))
+    .order_by(map_frames.c.idx)
+)
+_LANDMARKS_SINCE = (
+    select(map_landmarks.c.landmark_id, map_landmarks.c.state)
+    .where(
+        map_landmarks.c.session_id == bindparam("sid"),
+        map_landmarks.c.version > bindparam("since"),
+    )
+    .order_by(map_landmarks.c.landmark_id)
+)
 
-def write_map_delta(conn: Connection, session_id: str, delta: dict[str, Any], version: int) -> None:
-    """Applies ``delta`` inside the caller's transaction, stamped with ``version``."""
+
+def write_map_delta(
+    conn: Connection, session_id: str, delta: dict[str, Any], version: int, header: bool = True
+) -> bytes:
+    """Applies ``delta`` inside the caller's transaction, stamped with ``version``.
+
+    Returns:
+        The encoded header; written to the session row unless ``header=False`` (the caller
+        writes it with its own update of that row).
+    """
     if delta.get("full"):
         conn.execute(delete(map_frames).where(map_frames.c.session_id == session_id))
         conn.execute(delete(map_landmarks).where(map_landmarks.c.session_id == session_id))
@@ -42,11 +69,10 @@ def write_map_delta(conn: Connection, session_id: str, delta: dict[str, Any], ve
     upsert(conn, map_landmarks, tombstones)
     upsert(conn, map_frames, frame_rows)
     upsert(conn, map_landmarks, landmark_rows)
-    conn.execute(
-        update(sessions)
-        .where(sessions.c.id == session_id)
-        .values(map_header=encode_state(delta["header"]))
-    )
+    encoded = encode_state(delta["header"])
+    if header:
+        conn.execute(_SET_HEADER, {"sid": session_id, "header": encoded})
+    return encoded
 
 
 def read_map_parts(
@@ -81,25 +107,14 @@ def read_map_changes(
 ) -> tuple[int, dict[str, Any]] | None:
     """(version, delta of the rows written after ``since``), or None when a full rewrite
     happened after ``since`` (or ``since`` is newer than the store); call in one snapshot."""
-    row = conn.execute(
-        select(sessions.c.version, sessions.c.map_header, sessions.c.map_base).where(
-            sessions.c.id == session_id
-        )
-    ).first()
+    row = conn.execute(_HEAD, {"sid": session_id}).first()
     if row is None:
         raise NotFound(session_id)
     if row.map_base > since or row.version < since:
         return None
-    frames = conn.execute(
-        select(map_frames.c.state)
-        .where(map_frames.c.session_id == session_id, map_frames.c.version > since)
-        .order_by(map_frames.c.idx)
-    ).scalars()
-    landmarks = conn.execute(
-        select(map_landmarks.c.landmark_id, map_landmarks.c.state)
-        .where(map_landmarks.c.session_id == session_id, map_landmarks.c.version > since)
-        .order_by(map_landmarks.c.landmark_id)
-    ).all()
+    params = {"sid": session_id, "since": since}
+    frames = conn.execute(_FRAMES_SINCE, params).scalars()
+    landmarks = conn.execute(_LANDMARKS_SINCE, params).all()
     delta = {
         "header": decode_state(row.map_header),
         "frames": [decode_state(s) for s in frames],

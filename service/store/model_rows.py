@@ -18,7 +18,7 @@ _MODEL_KEYS = ("tenant", "version", "name", "sha256", "size", "created")
 
 
 class ModelRows:
-    """Model queries; mixed into the Store (needs its ``engine`` and ``_write()``)."""
+    """Model queries; mixed into the Store (needs its ``_reader`` and ``_write()``)."""
 
     def add_model(self, tenant: str, version: str, name: str, sha256: str, size: int) -> None:
         with self._write() as conn:
@@ -33,7 +33,7 @@ class ModelRows:
             .where(t.models.c.tenant.in_(["", tenant]))
             .order_by(t.models.c.created)
         )
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             return [r._asdict() for r in conn.execute(query)]
 
     def get_model(self, tenant: str, version: str) -> dict[str, Any]:
@@ -82,14 +82,14 @@ class ModelRows:
     def model_failure(self, version: str) -> str | None:
         """Why ``version`` failed at run time, or None if it has not."""
         query = select(t.model_failures.c.error).where(t.model_failures.c.version == version)
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             return conn.execute(query).scalar()
 
     def failed_models(self) -> set[str]:
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             return set(conn.execute(select(t.model_failures.c.version)).scalars())
 
     def active_model(self, tenant: str) -> str | None:
         query = select(t.active_models.c.version).where(t.active_models.c.tenant == tenant)
-        with self.engine.connect() as conn:
+        with self._reader.connect() as conn:
             return conn.execute(query).scalar()
