@@ -18,6 +18,7 @@ import httpx
 import numpy as np
 import pytest
 
+from service.admission import Admission, ClientGone, Shed
 from tests.service.conftest import (
     AUTH_A,
     CAMERA_JSON,
@@ -59,6 +60,49 @@ def wait_until(condition, timeout: float = 10.0) -> None:
     while not condition():
         assert time.monotonic() < deadline, "condition not reached"
         time.sleep(0.01)
+
+
+def test_admission_is_fifo_bounded_and_a_cancelled_waiter_leaves_no_trace():
+    async def job_gone(gate: Admission) -> None:
+        async def gone() -> bool:
+            return True
+
+        async with gate.slot(gone=gone):
+            raise AssertionError("a gone client's work must not run")
+
+    async def main() -> None:
+        gate = Admission(max_inflight=1, max_queue=3, queue_timeout_s=5.0)
+        order: list[str] = []
+        release = asyncio.Event()
+
+        async def job(name: str, hold: bool = False) -> None:
+            async with gate.slot():
+                order.append(name)
+                if hold:
+                    await release.wait()
+
+        first = asyncio.create_task(job("first", hold=True))
+        await asyncio.sleep(0.01)
+        waiters = [asyncio.create_task(job(name)) for name in ("b", "c")]
+        doomed = asyncio.create_task(job("doomed"))
+        await asyncio.sleep(0.01)
+        assert (gate.inflight, gate.queued) == (1, 3)
+        with pytest.raises(Shed) as shed:  # the queue is full: refused at once
+            async with gate.slot():
+                pass
+        assert shed.value.reason == "queue_full" and shed.value.retry_after_s >= 1
+        doomed.cancel()
+        await asyncio.sleep(0.01)
+        assert gate.queued == 2
+        gone = asyncio.create_task(job_gone(gate))
+        await asyncio.sleep(0.2)
+        assert gone.done() and isinstance(gone.exception(), ClientGone)
+        release.set()
+        await asyncio.gather(first, *waiters)
+        assert order == ["first", "b", "c"]
+        assert (gate.inflight, gate.queued) == (0, 0)
+
+    asyncio.run(main())
 
 
 class HeldApp:
