@@ -110,7 +110,8 @@ class Admission:
                 raise ClientGone
             yield
         finally:
-            held = time.monotonic() - start
+            # one outlier (a large dataset snapshot) moves the estimate by at most queue_timeout_s
+            held = min(time.monotonic() - start, 10 * self.queue_timeout_s)
             self._hold_s += 0.1 * (held - self._hold_s)
             self._release()
 
