@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from functools import cached_property
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -81,6 +82,9 @@ class Settings(BaseSettings):
     # The store's database: unset → the SQLite file under data_dir; postgresql://… → PostgreSQL
     # (psycopg 3). Secret: it may hold a password.
     database_url: SecretStr | None = None
+    # Where blob bytes (images, models) live: 'directory' (data_dir/blobs; a shared volume for
+    # replicas) or 'postgres' (rows of the PostgreSQL database; needs database_url).
+    blob_store: Literal["directory", "postgres"] = "directory"
     # Longest wait for a session's lock behind another request of the same session, seconds;
     # then 503 with Retry-After (no request waits on a session without limit).
     lock_timeout_s: float = Field(default=30.0, gt=0)

@@ -65,7 +65,13 @@ _STATUS = {
 
 def build_services(settings: Settings) -> Services:
     """Opens the store, registers the default model (fail fast if it is broken)."""
-    store = Store(settings.data_dir, settings.db_timeout_s, settings.fsync, settings.database_url)
+    store = Store(
+        settings.data_dir,
+        settings.db_timeout_s,
+        settings.fsync,
+        settings.database_url,
+        settings.blob_store,
+    )
     metrics = Metrics()
     registry = ModelRegistry(
         store, settings.intra_op_threads, settings.inference_slots, metrics.queue_wait

@@ -1,5 +1,5 @@
 """The :class:`Store`: sessions, frames, the map in parts and models on one SQLAlchemy Engine
-(SQLite or PostgreSQL, see :mod:`.engine`), bytes in a blob directory (:mod:`.blobs`)."""
+(SQLite or PostgreSQL, see :mod:`.engine`), bytes in a blob store (:mod:`.blobs`)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pydantic import SecretStr
 from sqlalchemy import Connection, Row, bindparam, delete, func, insert, select, update
 
 from . import tables as t
-from .blobs import BlobDir
+from .blobs import blob_store as make_blob_store
 from .engine import (
     WRITE,
     lock_blobs,
@@ -100,7 +100,7 @@ def _blob_referenced(conn: Connection, sha: str) -> bool:
 
 class Store(FrameCommits, ModelRows):
     """Rows in SQLite (WAL) under ``data_dir`` or in PostgreSQL (``database_url``), blobs
-    under ``data_dir/blobs``; safe to share between threads (one Engine, a pool of
+    under ``data_dir/blobs`` or (``blob_store="postgres"``) in the database; safe to share between threads (one Engine, a pool of
     connections). Opening migrates the schema to this code's head (:mod:`.migrate`)."""
 
     def __init__(
@@ -109,11 +109,11 @@ class Store(FrameCommits, ModelRows):
         timeout_s: float = 30.0,
         fsync: bool = True,
         database_url: str | SecretStr | None = None,
+        blob_store: str = "directory",
     ):
         self.data_dir = Path(data_dir)
         self.fsync = fsync
         self.blob_dir = self.data_dir / "blobs"
-        self.blobs = BlobDir(self.blob_dir, fsync)
         url = resolve_url(self.data_dir, database_url)
         self.url = redacted(url)  # for logs: never the password
         self.db_path = Path(url.database) if url.get_backend_name() == "sqlite" else None
@@ -121,6 +121,7 @@ class Store(FrameCommits, ModelRows):
         self._writer = self.engine.execution_options(**WRITE)
         self._snapshot = snapshot(self.engine)
         self._reader = single_reads(self.engine)
+        self.blobs = make_blob_store(blob_store, self.blob_dir, fsync, self._writer, self._reader)
         self._init_group_commit()
         with self._write() as conn:
             upgrade_schema(conn)
@@ -259,7 +260,7 @@ class Store(FrameCommits, ModelRows):
         frame of another session with the same image never ends up naming a removed blob; a
         process killed before the commit leaves the renamed blob for :meth:`_sweep` to restore.
         """
-        aside: list[Path] = []
+        removed: list = []
         try:
             with self._write() as conn:
                 shas = conn.execute(
@@ -274,15 +275,17 @@ class Store(FrameCommits, ModelRows):
                 if gone.rowcount == 0:
                     raise NotFound(session_id)
                 for sha in shas:
-                    if not _blob_referenced(conn, sha) and (trash := self.blobs.set_aside(sha)):
-                        aside.append(trash)
+                    if not _blob_referenced(conn, sha) and (
+                        removal := self.blobs.remove(conn, sha)
+                    ):
+                        removed.append(removal)
         except BaseException:
-            for trash in aside:  # not deleted after all: put the blobs back
-                self.blobs.restore(trash)
+            for removal in removed:  # not deleted after all: put the blobs back
+                removal.undo()
             raise
-        for trash in aside:
-            trash.unlink(missing_ok=True)
-        return len(aside)
+        for removal in removed:
+            removal.done()
+        return len(removed)
 
     def load_map_parts(
         self, session_id: str

@@ -163,13 +163,13 @@ class FrameCommits:
                 lock_blobs(conn, [f.image_sha for r in batch for f in r.args[2]
                                   if f.image_sha is not None], exclusive=False)  # fmt: skip
                 if len(batch) == 1:  # alone: its failure is the transaction's, no savepoint
-                    self._check_blobs(batch[0].args[2])
+                    self._check_blobs(conn, batch[0].args[2])
                     batch[0].version = _commit_one(conn, *batch[0].args)
                     return
                 for r in sorted(batch, key=lambda r: r.args[0]):
                     savepoint = conn.begin_nested()
                     try:
-                        self._check_blobs(r.args[2])
+                        self._check_blobs(conn, r.args[2])
                         r.version = _commit_one(conn, *r.args)
                     except Exception as exc:  # this request only; the others go on
                         savepoint.rollback()
@@ -183,8 +183,8 @@ class FrameCommits:
             if not isinstance(exc, Exception):
                 raise
 
-    def _check_blobs(self, frames: list[FrameRecord]) -> None:
-        """Every image the frames name is on disk (a deletion may have removed it)."""
+    def _check_blobs(self, conn: Connection, frames: list[FrameRecord]) -> None:
+        """Every image the frames name is stored (a deletion may have removed it)."""
         for f in frames:
-            if f.image_sha is not None and not self.blobs.exists(f.image_sha):
+            if f.image_sha is not None and not self.blobs.exists_in(conn, f.image_sha):
                 raise BlobMissing(f.image_sha)

@@ -22,6 +22,7 @@ from sqlalchemy import (
 
 __all__ = [
     "active_models",
+    "blobs",
     "frames",
     "map_frames",
     "map_landmarks",
@@ -130,4 +131,12 @@ model_failures = Table(  # models that failed at run time
     Column("version", Text, primary_key=True),
     Column("error", Text, nullable=False),
     Column("at", Double, nullable=False),
+)
+
+blobs = Table(  # blob bytes when SELFSUP3D_BLOB_STORE=postgres (else in the blob directory)
+    "blobs",
+    metadata,
+    Column("sha", Text, primary_key=True),  # SHA-256 of data, hex
+    Column("size", BigInteger, nullable=False),
+    Column("data", LargeBinary, nullable=False),
 )

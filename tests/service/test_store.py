@@ -21,6 +21,7 @@ from service.sessions import parse_pose
 from service.store import (
     HEAD,
     SCHEMA_VERSION,
+    BlobMissing,
     FrameRecord,
     NotFound,
     SchemaTooNew,
@@ -32,6 +33,7 @@ from service.store import (
 from service.store.engine import database_url as resolve_url
 from service.store.tables import map_frames, map_landmarks
 from tests.service.conftest import HEIGHT, WIDTH, image_bytes
+from tests.service.databases import database
 
 DATA = Path(__file__).parent / "data"
 # Version 0 (before the map was stored in parts), as the code of that time created it: the
@@ -351,6 +353,45 @@ def test_blobs_are_content_addressed(tmp_path):
     sha = store.put_blob(b"abc")
     assert store.put_blob(b"abc") == sha and store.get_blob(sha) == b"abc"
     assert not list(store.blob_path(sha).parent.glob(".tmp-*"))
+
+
+@pytest.mark.parametrize(
+    ("engine", "blob_store"),
+    [("sqlite", "directory"), ("postgresql", "directory"), ("postgresql", "postgres")],
+)
+def test_deleting_a_session_deletes_the_blobs_only_it_named(tmp_path, engine, blob_store):
+    with database(engine) as url:
+        store = Store(tmp_path, database_url=url, blob_store=blob_store, fsync=False)
+        shared, own, model = (store.put_blob(b) for b in (b"shared", b"own", b"model"))
+        assert store.put_blob(b"own") == own and store.get_blob(own) == b"own"
+        assert store.blob_path(own).read_bytes() == b"own"  # a file, for onnxruntime
+        store.add_model("t", "m1", "m", model, 5)
+        for sid, shas in (("gone", (shared, own, model)), ("kept", (shared,))):
+            store.create_session(sid, "t", "n", "stream", "open", {}, {}, _delta(0))
+            rows = [_frame(sid, k) for k in range(len(shas))]
+            rows = [FrameRecord(**{**r.__dict__, "image_sha": sha, "image_ext": "png"})
+                    for r, sha in zip(rows, shas, strict=True)]  # fmt: skip
+            store.commit_frames(sid, 0, rows, _delta(1, range(len(shas))), 1)
+        assert store.delete_session("gone") == 1  # own: no other frame or model names it
+        assert store.get_blob(shared) == b"shared" and store.get_blob(model) == b"model"
+        with pytest.raises(FileNotFoundError):
+            store.get_blob(own)
+        with pytest.raises(BlobMissing):  # a frame naming the deleted blob must write it again
+            store.commit_frames("kept", 1, [FrameRecord(**{**_frame("kept", 5).__dict__,
+                                "image_sha": own, "image_ext": "png"})], _delta(2, [5]), 2)  # fmt: skip
+        assert store.put_blob(b"own") == own
+        assert store.commit_frames("kept", 1, [FrameRecord(**{**_frame("kept", 5).__dict__,
+                                   "image_sha": own, "image_ext": "png"})], _delta(2, [5]), 2) == 2  # fmt: skip
+        on_disk = {p.name for p in (tmp_path / "blobs").glob("*/*")}
+        assert on_disk == (set() if blob_store == "postgres" else {shared, own, model})
+        store.close()
+
+
+def test_the_postgres_blob_store_needs_postgresql(tmp_path):
+    with pytest.raises(ValueError, match="needs the PostgreSQL engine"):
+        Store(tmp_path, blob_store="postgres")
+    with pytest.raises(ValueError, match="expected one of"):
+        Store(tmp_path, blob_store="s3")
 
 
 def test_state_round_trip():
