@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sqlalchemy import func, select, text
+from sqlalchemy import func, inspect, select, text
 
 import service.store.frame_commits as commits_module
 from service.errors import InvalidInput
@@ -294,6 +294,47 @@ def test_a_newer_store_from_before_alembic_is_refused(tmp_path):
         conn.execute("PRAGMA user_version = 7")
     with pytest.raises(SchemaTooNew, match="version 7 is newer"):
         Store(tmp_path)
+
+
+def test_stores_opened_at_once_migrate_once(tmp_path, database_url):
+    """Processes starting together on a new database (``--workers 4``, replicas): the
+    migration runs once, under the writer lock (SQLite) or an advisory lock (PostgreSQL)."""
+    errors: list[BaseException] = []
+
+    def open_store() -> None:
+        try:
+            Store(tmp_path, database_url=database_url, fsync=False).close()
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=open_store) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(60)
+    assert errors == []
+    store = Store(tmp_path, database_url=database_url)
+    with store.engine.connect() as conn:
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == [
+            HEAD
+        ]
+
+
+def test_the_revisions_downgrade_and_upgrade_again(tmp_path, database_url):
+    from alembic import command
+
+    from service.store.migrate import _config
+
+    store = Store(tmp_path, database_url=database_url)
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+    with store.engine.begin() as conn:
+        command.downgrade(_config(conn), "0001")
+        assert "model_failures" not in inspect(conn).get_table_names()
+    Store(tmp_path, database_url=database_url)  # back to the head, the rows intact
+    assert store.get_session("s").version == 0 and store.failed_models() == set()
+    with store.engine.begin() as conn:
+        command.downgrade(_config(conn), "base")
+        assert inspect(conn).get_table_names() == ["alembic_version"]
 
 
 def test_commits_of_one_session_are_ordered_across_stores(tmp_path, database_url):
