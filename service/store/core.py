@@ -100,8 +100,9 @@ def _blob_referenced(conn: Connection, sha: str) -> bool:
 
 class Store(FrameCommits, ModelRows):
     """Rows in SQLite (WAL) under ``data_dir`` or in PostgreSQL (``database_url``), blobs
-    under ``data_dir/blobs`` or (``blob_store="postgres"``) in the database; safe to share between threads (one Engine, a pool of
-    connections). Opening migrates the schema to this code's head (:mod:`.migrate`)."""
+    under ``data_dir/blobs`` or (``blob_store="postgres"``) in the database; safe to share
+    between threads (one Engine, a pool of connections). Opening migrates the schema to this
+    code's head (:mod:`.migrate`) or raises :class:`~.migrate.SchemaTooNew`."""
 
     def __init__(
         self,
@@ -112,6 +113,7 @@ class Store(FrameCommits, ModelRows):
         blob_store: str = "directory",
     ):
         self.data_dir = Path(data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
         self.fsync = fsync
         self.blob_dir = self.data_dir / "blobs"
         url = resolve_url(self.data_dir, database_url)
@@ -123,9 +125,13 @@ class Store(FrameCommits, ModelRows):
         self._reader = single_reads(self.engine)
         self.blobs = make_blob_store(blob_store, self.blob_dir, fsync, self._writer, self._reader)
         self._init_group_commit()
-        with self._write() as conn:
-            upgrade_schema(conn)
-        self._sweep()
+        try:
+            with self._write() as conn:
+                upgrade_schema(conn)
+            self._sweep()
+        except BaseException:
+            self.engine.dispose()
+            raise
 
     def close(self) -> None:
         """Closes the pooled connections (the store is unusable afterwards)."""
