@@ -40,14 +40,13 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mapping.kitti import read_poses, read_projection  # noqa: E402
+from bench.service_throughput import synthetic_frames  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 from trainer.service_process import ServiceProcess  # noqa: E402
 
@@ -65,18 +64,8 @@ class Outcome:
 
 
 def _frames(tmp: Path, n: int) -> tuple[dict, list[bytes], np.ndarray]:
-    from trainer.synth.writers import write_sequences
-
-    out = tmp / "synth"
-    write_sequences(out, "target", count=1, frames=n, seed=0)
-    seq = out / "sequences" / "00"
-    P = read_projection(seq / "calib.txt", "P2")
-    poses = read_poses(out / "poses" / "00.txt")
-    jpegs = []
-    for path in sorted((seq / "image_2").glob("*.png")):
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        jpegs.append(cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
-    height, width = cv2.imdecode(np.frombuffer(jpegs[0], np.uint8), cv2.IMREAD_COLOR).shape[:2]
+    """(camera JSON, n JPEG frames, their poses) of a rendered synthetic drive."""
+    P, width, height, jpegs, poses = synthetic_frames(tmp, n)
     return {"P": P.ravel().tolist(), "width": width, "height": height}, jpegs, poses
 
 

@@ -84,7 +84,8 @@ def _model(path: str | None, tmp: Path) -> Path:
     return out
 
 
-def _frames(tmp: Path, n: int) -> tuple[np.ndarray, int, int, list[bytes], np.ndarray]:
+def synthetic_frames(tmp: Path, n: int) -> tuple[np.ndarray, int, int, list[bytes], np.ndarray]:
+    """(P, width, height, n JPEG frames, their poses) of a rendered synthetic target drive."""
     from trainer.synth.writers import write_sequences
 
     out = tmp / "synth"
@@ -310,7 +311,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         model = _model(args.model, tmp)
-        P, width, height, jpegs, poses = _frames(tmp, args.images)
+        P, width, height, jpegs, poses = synthetic_frames(tmp, args.images)
         camera = {"P": P.ravel().tolist(), "width": width, "height": height}
         raw = _Raw(model, jpegs, Camera(P, width, height), args.threads)
         chunk = max(10, args.frames // 2)
