@@ -1,5 +1,5 @@
 """kill -9 during a streaming upload: every acknowledged frame and the same labels survive, on
-both store engines (SQLite under the data directory, PostgreSQL)."""
+both store engines (SQLite under the data directory, PostgreSQL); so does a drive-log job."""
 
 from __future__ import annotations
 
@@ -91,11 +91,12 @@ def test_kill9_during_streaming_loses_nothing_acknowledged(
         server.stop()
 
 
-def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera):
+def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera, database_url):
     from tests.service.test_drive_logs import make_log
 
     log = make_log(tmp_path / "drive", camera, 60, seed=2)
-    server = ServerProcess(tmp_path / "store", model_path).start()
+    engine = {"database_url": database_url} if database_url else {}
+    server = ServerProcess(tmp_path / "store", model_path, **engine).start()
     with Client(server.url, "key-a") as c:
         session_id = c.upload_drive_log(log)["id"]
         deadline = time.monotonic() + 120
@@ -104,7 +105,7 @@ def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera):
             time.sleep(0.02)
         assert c.session(session_id)["status"] == "processing"
     server.kill9()
-    server = ServerProcess(tmp_path / "store", model_path, port=server.port).start()
+    server = ServerProcess(tmp_path / "store", model_path, port=server.port, **engine).start()
     try:
         with Client(server.url, "key-a") as c:
             done = c.wait(session_id, timeout=180, poll=0.1)
