@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import SecretStr
 from sqlalchemy import func, inspect, select, text
+from sqlalchemy.engine import make_url
 
 import service.store.frame_commits as commits_module
 from service.errors import InvalidInput
@@ -387,6 +389,11 @@ def test_the_database_url_picks_the_engine(tmp_path):
     with pytest.raises(ValueError, match="expected postgresql") as info:
         resolve_url(tmp_path, "mysql://u:secret@db.example/labels")
     assert "secret" not in str(info.value)
+    with database("postgresql") as url:  # (trust auth: any password is accepted)
+        with_password = make_url(url).set(password="s3cret-pw").render_as_string(False)
+        store = Store(tmp_path, database_url=SecretStr(with_password))
+        assert store.engine.dialect.name == "postgresql" and "s3cret-pw" not in store.url
+        store.close()
 
 
 def test_blobs_are_content_addressed(tmp_path):
