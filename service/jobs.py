@@ -114,11 +114,16 @@ class JobRunner:
         """Marks the session failed and removes its job's extracted drive log, if any."""
         try:
             job = self.store.get_session(session_id).job or {}
-            self.store.update_session(session_id, status="failed", job=None, error=message)
         except NotFound:
             return
+        # The folder goes first: whoever sees the session failed finds it gone (a process
+        # killed in between resumes the job, which fails again on the missing log).
         if job.get("dir"):
             shutil.rmtree(Path(job["dir"]), ignore_errors=True)
+        try:
+            self.store.update_session(session_id, status="failed", job=None, error=message)
+        except NotFound:
+            pass
 
     def _drive_log(self, tenant: str, session_id: str, job: dict[str, Any]) -> None:
         root = Path(job["root"])
