@@ -207,7 +207,10 @@ def test_bad_session_requests_are_422(client_a):
         ({"camera": {"K": K_bad(), "width": 10, "height": 10}}, "camera"),
         ({"camera": {"P": [1.0] * 11, "width": 10, "height": 10}}, "camera"),
         ({"camera": dict(CAMERA_JSON, width=0)}, "camera.width"),
-        ({"camera": CAMERA_JSON, "options": {"map": {"no_such_field": 1}}}, "options.map.no_such_field"),
+        (
+            {"camera": CAMERA_JSON, "options": {"map": {"no_such_field": 1}}},
+            "options.map.no_such_field",
+        ),
         ({"camera": CAMERA_JSON, "options": {"score_threshold": 2}}, "options.score_threshold"),
     ]
     for body, field in cases:
