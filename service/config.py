@@ -74,6 +74,11 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(default=0, ge=0)
     # Background workers that process uploaded drive logs and re-runs.
     job_workers: int = Field(default=1, ge=1)
+    # How long a replica's claim on a background job holds without renewal, seconds (renewed
+    # every third of it): a replica that dies leaves its job to another after at most this.
+    job_lease_s: float = Field(default=30.0, ge=1.0)
+    # How often a replica polls the job queue for jobs queued through other replicas, seconds.
+    job_poll_s: float = Field(default=1.0, gt=0)
     # fsync blobs and SQLite commits (power-loss safe). false: safe against process crashes
     # (kill -9) only, faster on slow disks.
     fsync: bool = True

@@ -1,15 +1,24 @@
 """Background jobs: processing uploaded drive logs and re-running sessions with a new model.
 
-A job is described in the session row (``sessions.job``), so it survives a restart: the runner
-resumes every pending job at start-up, and a drive log skips the frames already committed.
-The session stays ``processing`` while its job runs; frames from clients are refused then.
+A job is described in the session row (``sessions.job``, with its progress) and queued in the
+store's ``jobs`` table (:mod:`service.store.job_rows`). Every replica (process) runs a
+:class:`JobRunner`: it claims queued jobs under a lease, renews the lease while it works, and
+only the owner finishes a job. A replica that dies stops renewing; once its lease expires
+another replica claims the job and resumes it: a drive log skips the frames already committed
+(and a frame committed meanwhile is an idempotent replay of the same request), a re-run
+starts again. The session stays ``processing`` while its job runs; frames from clients are
+refused then. On SQLite the same queue runs in the one process that holds the store.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import socket
 import threading
+import time
+import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -24,37 +33,53 @@ from service.drive_logs import extract_archive, find_image, read_drive_log
 from service.errors import Conflict, ServiceError
 from service.images import decode_image
 from service.sessions import FrameInput, SessionService, build_map_config
-from service.store import NotFound, SessionRecord, VersionConflict
+from service.store import LeaseLost, NotFound, SessionRecord, VersionConflict
 
 __all__ = ["JobRunner"]
 
 log = logging.getLogger("selfsup3d.service.jobs")
 _PROGRESS_EVERY = 10
+# A job claimed this many times without finishing (its replica died each time) fails.
+_MAX_ATTEMPTS = 5
+
+
+class _Stopped(Exception):
+    """The job stops here: this replica shuts down or lost the job's lease."""
 
 
 class JobRunner:
-    """Runs session jobs on a small thread pool.
+    """Claims and runs queued session jobs on a small thread pool.
 
     Args:
-        sessions: the session service (its store holds the job descriptions).
-        workers: concurrent jobs.
+        sessions: the session service (its store holds the queue and the job descriptions).
+        workers: concurrent jobs in this replica.
+        lease_s: how long a claim holds without renewal; renewed every ``lease_s / 3``.
+        poll_s: how often the queue is polled for jobs queued by other replicas (a job
+            queued through this replica is claimed at once).
     """
 
-    def __init__(self, sessions: SessionService, workers: int = 1):
+    def __init__(
+        self,
+        sessions: SessionService,
+        workers: int = 1,
+        lease_s: float = 30.0,
+        poll_s: float = 1.0,
+    ):
         self.sessions = sessions
         self.store = sessions.store
+        self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.lease_s, self.poll_s = lease_s, poll_s
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="selfsup3d-job")
+        self._free = threading.Semaphore(workers)
         self._stop = threading.Event()
-        self._active: set[str] = set()
+        self._wake = threading.Event()
+        self._active: dict[str, threading.Event] = {}  # session id → "lease lost"
         self._guard = threading.Lock()
+        self._loop_thread: threading.Thread | None = None
 
     def submit(self, session_id: str) -> None:
-        with self._guard:
-            if session_id in self._active:
-                return
-            self._active.add(session_id)
-        self.sessions.metrics.jobs.inc()
-        self._pool.submit(self._run, session_id)
+        """Wakes the claim loop: ``session_id``'s job is queued in the store already."""
+        self._wake.set()
 
     def rerun(self, tenant: str, session_id: str, model_version: str | None) -> SessionRecord:
         """Queues a re-run of a session with ``model_version`` (default: the active model).
@@ -65,36 +90,93 @@ class JobRunner:
             NotReady: no model at all.
         """
         record = self.sessions.get(tenant, session_id)
-        if record.status == "processing":
-            raise Conflict("the session is already being processed", "session_id")
         version = self.sessions.registry.get(tenant, model_version).version
         job = {"type": "rerun", "model_version": version, "resume_status": record.status}
-        record = self.store.update_session(session_id, status="processing", job=job)
+        if record.status == "processing" or not self.store.queue_job(session_id, job):
+            raise Conflict("the session is already being processed", "session_id")
         self.submit(session_id)
-        return record
+        return self.store.get_session(session_id)
 
     def resume_pending(self) -> int:
-        """Re-queues the jobs of every session that still has one; returns how many."""
-        pending = self.store.sessions_with_jobs()
-        for record in pending:
-            self.submit(record.id)
-        return len(pending)
+        """Starts claiming jobs (this replica's share of the queue); returns how many jobs
+        the queue holds now, on every replica."""
+        if self._loop_thread is None:
+            self._loop_thread = threading.Thread(
+                target=self._loop, name="selfsup3d-job-claims", daemon=True
+            )
+            self._loop_thread.start()
+        return self.store.pending_jobs()
 
     def shutdown(self) -> None:
+        """Stops claiming, stops the running jobs at their next frame and puts them back in
+        the queue, so another replica (or this one's next start) resumes them."""
         self._stop.set()
+        self._wake.set()
+        if self._loop_thread is not None:
+            self._loop_thread.join()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
-    def _run(self, session_id: str) -> None:
+    # -- the claim loop ---------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        renewed = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                if time.monotonic() - renewed >= self.lease_s / 3:
+                    self._renew()
+                    renewed = time.monotonic()
+                self._claim()
+            except Exception:  # the database may be away for a while: keep trying
+                log.exception("job queue: claim or renewal failed")
+            self._wake.wait(min(self.poll_s, self.lease_s / 3))
+            self._wake.clear()
+
+    def _renew(self) -> None:
+        with self._guard:
+            held = list(self._active)
+        for session_id in self.store.renew_jobs(self.owner, held, self.lease_s):
+            log.warning("job of session %s: lease lost to another replica; stopping", session_id)
+            with self._guard:
+                if session_id in self._active:
+                    self._active[session_id].set()
+
+    def _claim(self) -> None:
+        while not self._stop.is_set() and self._free.acquire(blocking=False):
+            claimed = self.store.claim_job(self.owner, self.lease_s)
+            if claimed is None:
+                self._free.release()
+                return
+            session_id, attempts = claimed
+            with self._guard:
+                self._active[session_id] = threading.Event()
+            self.sessions.metrics.jobs.inc()
+            self._pool.submit(self._run, session_id, attempts)
+
+    def _check(self, session_id: str) -> None:
+        """Raises :class:`_Stopped` when this job must stop (shutdown, lease lost)."""
+        if self._stop.is_set() or self._active[session_id].is_set():
+            raise _Stopped
+
+    # -- one job ----------------------------------------------------------------------------
+
+    def _run(self, session_id: str, attempts: int) -> None:
         job: dict[str, Any] = {}
         try:
             record = self.store.get_session(session_id)
             job = record.job or {}
-            if job.get("type") == "drive_log":
+            if attempts > _MAX_ATTEMPTS:
+                self._fail(session_id, f"the job was interrupted {_MAX_ATTEMPTS} times")
+            elif job.get("type") == "drive_log":
                 self._drive_log(record.tenant, session_id, job)
             elif job.get("type") == "rerun":
                 self._rerun(record.tenant, session_id, job)
             else:
-                self.store.update_session(session_id, job=None)
+                self._finish(session_id)
+        except _Stopped:
+            if not self._active[session_id].is_set():  # shutting down: let another resume
+                self.store.release_job(session_id, self.owner)
+        except LeaseLost:
+            log.warning("job of session %s: finished by another replica", session_id)
         except NotFound:  # deleted while queued or running: its drive log goes too
             if job.get("dir"):
                 shutil.rmtree(Path(job["dir"]), ignore_errors=True)
@@ -107,8 +189,13 @@ class JobRunner:
             self._fail(session_id, f"internal error ({type(exc).__name__})")
         finally:
             with self._guard:
-                self._active.discard(session_id)
+                self._active.pop(session_id, None)
+            self._free.release()
             self.sessions.metrics.jobs.dec()
+            self._wake.set()  # claim the next one
+
+    def _finish(self, session_id: str, **fields: Any) -> None:
+        self.store.finish_job(session_id, self.owner, **fields)
 
     def _fail(self, session_id: str, message: str) -> None:
         """Marks the session failed and removes its job's extracted drive log, if any."""
@@ -121,8 +208,8 @@ class JobRunner:
         if job.get("dir"):
             shutil.rmtree(Path(job["dir"]), ignore_errors=True)
         try:
-            self.store.update_session(session_id, status="failed", job=None, error=message)
-        except NotFound:
+            self._finish(session_id, status="failed", error=message)
+        except (NotFound, LeaseLost):
             pass
 
     def _drive_log(self, tenant: str, session_id: str, job: dict[str, Any]) -> None:
@@ -130,8 +217,7 @@ class JobRunner:
         drive_log = read_drive_log(root)
         done = set(self.store.frame_indices(session_id))
         for i in range(len(drive_log)):
-            if self._stop.is_set():
-                return  # the job stays in the row: resumed at the next start
+            self._check(session_id)  # stopped: the job stays queued, resumed where it stopped
             if i in done:
                 continue
             path = find_image(root, i)
@@ -147,7 +233,7 @@ class JobRunner:
             except ServiceError as exc:
                 exc.field = f"image_2/{path.name}" if exc.field == "image" else exc.field
                 raise
-        self.store.update_session(session_id, status="closed", job=None)
+        self._finish(session_id, status="closed")
         shutil.rmtree(Path(job["dir"]), ignore_errors=True)
 
     def _rerun(self, tenant: str, session_id: str, job: dict[str, Any]) -> None:
@@ -160,8 +246,7 @@ class JobRunner:
             frames = list(self.store.iter_frames(session_id))
             rows = []
             for k, frame in enumerate(frames):
-                if self._stop.is_set():
-                    return
+                self._check(session_id)
                 image = None
                 if frame.image_sha is not None:
                     blob = self.store.get_blob(frame.image_sha)
@@ -189,7 +274,7 @@ class JobRunner:
                 self.sessions.replace_all(session_id, expected, rows, landmark_map)
             except VersionConflict:
                 continue
-            self.store.update_session(session_id, status=job.get("resume_status", "open"), job=None)
+            self._finish(session_id, status=job.get("resume_status", "open"))
             return
         raise ServiceError("the session kept changing during the re-run", "session_id")
 

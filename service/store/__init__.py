@@ -34,6 +34,7 @@ version check.
 """
 
 from .core import Store
+from .job_rows import LeaseLost
 from .migrate import HEAD, SCHEMA_VERSION, SchemaTooNew
 from .records import (
     BlobMissing,
@@ -50,6 +51,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "BlobMissing",
     "FrameRecord",
+    "LeaseLost",
     "NotFound",
     "SchemaTooNew",
     "SessionRecord",

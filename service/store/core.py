@@ -27,6 +27,7 @@ from .engine import (
 )
 from .engine import database_url as resolve_url
 from .frame_commits import FrameCommits
+from .job_rows import JobRows
 from .maps import read_map_changes, read_map_parts, write_map_delta
 from .migrate import upgrade_schema
 from .model_rows import ModelRows
@@ -98,7 +99,7 @@ def _blob_referenced(conn: Connection, sha: str) -> bool:
     )
 
 
-class Store(FrameCommits, ModelRows):
+class Store(FrameCommits, JobRows, ModelRows):
     """Rows in SQLite (WAL) under ``data_dir`` or in PostgreSQL (``database_url``), blobs
     under ``data_dir/blobs`` or (``blob_store="postgres"``) in the database; safe to share
     between threads (one Engine, a pool of connections). Opening migrates the schema to this
@@ -205,7 +206,8 @@ class Store(FrameCommits, ModelRows):
         frames_expected: int | None = None,
         job: dict[str, Any] | None = None,
     ) -> SessionRecord:
-        """Inserts a session with its initial map (``LandmarkMap.take_delta(full=True)``)."""
+        """Inserts a session with its initial map (``LandmarkMap.take_delta(full=True)``);
+        with a ``job``, the job is queued in the same transaction."""
         now = time.time()
         with self._write() as conn:
             conn.execute(
@@ -217,6 +219,10 @@ class Store(FrameCommits, ModelRows):
                 )
             )  # fmt: skip
             write_map_delta(conn, session_id, {**map_delta, "full": True}, 0)
+            if job:
+                conn.execute(
+                    insert(t.jobs).values(session_id=session_id, state="queued", created=now)
+                )
         return self.get_session(session_id)
 
     def get_session(self, session_id: str) -> SessionRecord:
@@ -237,7 +243,10 @@ class Store(FrameCommits, ModelRows):
             return [_session(r) for r in conn.execute(query)]
 
     def update_session(self, session_id: str, **fields: Any) -> SessionRecord:
-        """Sets ``status``, ``job``, ``error`` or ``frames_expected`` (no version change)."""
+        """Sets ``status``, ``job``, ``error`` or ``frames_expected`` (no version change).
+
+        ``job=None`` also removes the session's job from the queue; a job is queued only by
+        :meth:`create_session` and :meth:`queue_job` (a job's progress updates its ``job``)."""
         allowed = {"status", "job", "error", "frames_expected"}
         if not fields or set(fields) - allowed:
             raise ValueError(f"update_session: fields must be among {sorted(allowed)}")
@@ -251,6 +260,8 @@ class Store(FrameCommits, ModelRows):
             )
             if result.rowcount == 0:
                 raise NotFound(session_id)
+            if "job" in fields and fields["job"] is None:
+                conn.execute(delete(t.jobs).where(t.jobs.c.session_id == session_id))
         return self.get_session(session_id)
 
     def delete_session(self, session_id: str) -> int:
@@ -275,7 +286,7 @@ class Store(FrameCommits, ModelRows):
                     .where(t.frames.c.session_id == session_id, t.frames.c.image_sha.is_not(None))
                 ).scalars().all()  # fmt: skip
                 lock_blobs(conn, shas, exclusive=True)  # before any row lock (no cycles)
-                for table in (t.frames, t.map_frames, t.map_landmarks):
+                for table in (t.jobs, t.frames, t.map_frames, t.map_landmarks):
                     conn.execute(delete(table).where(table.c.session_id == session_id))
                 gone = conn.execute(delete(t.sessions).where(t.sessions.c.id == session_id))
                 if gone.rowcount == 0:

@@ -24,6 +24,7 @@ __all__ = [
     "active_models",
     "blobs",
     "frames",
+    "jobs",
     "map_frames",
     "map_landmarks",
     "metadata",
@@ -139,4 +140,17 @@ blobs = Table(  # blob bytes when SELFSUP3D_BLOB_STORE=postgres (else in the blo
     Column("sha", Text, primary_key=True),  # SHA-256 of data, hex
     Column("size", BigInteger, nullable=False),
     Column("data", LargeBinary, nullable=False),
+)
+
+jobs = Table(  # the queue of background jobs (the job itself is described in sessions.job)
+    "jobs",
+    metadata,
+    Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
+    Column("state", Text, nullable=False),  # 'queued' | 'running'
+    Column("owner", Text),  # the replica holding the lease (NULL: queued)
+    Column("lease_until", Double),  # the lease's expiry: past it, another replica may claim
+    Column("heartbeat", Double),  # the owner's last renewal
+    Column("attempts", Integer, nullable=False, server_default="0"),  # claims so far
+    Column("created", Double, nullable=False),
+    Index("jobs_claim", "state", "lease_until"),
 )

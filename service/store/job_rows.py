@@ -1,0 +1,141 @@
+"""The job queue of the :class:`~service.store.Store`: one ``jobs`` row per pending background
+job (its description stays in ``sessions.job``), claimed by one replica under a lease.
+
+A replica claims the oldest queued job, or one whose lease expired (its replica died or
+stalled), in one write transaction: ``SELECT … FOR UPDATE SKIP LOCKED`` on PostgreSQL, so
+replicas claiming at once each get a different job and none waits on another's claim; on
+SQLite the transaction's ``BEGIN IMMEDIATE`` writer lock orders the claims (``FOR UPDATE`` is
+not part of SQLite's SQL and is left out by SQLAlchemy's SQLite dialect). The owner renews its
+lease while it works (:meth:`JobRows.renew_jobs`); only the owner may finish the job
+(:meth:`JobRows.finish_job`), which removes the row and updates the session in one
+transaction. Lease times are the replicas' clocks (keep them in sync; the lease is tens of
+seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+from sqlalchemy import delete, func, insert, or_, select, update
+
+from . import tables as t
+from .records import NotFound
+
+__all__ = ["JobRows", "LeaseLost"]
+
+_j = t.jobs.c
+
+
+class LeaseLost(RuntimeError):
+    """This replica no longer holds the job's lease (another one claimed it)."""
+
+
+class JobRows:
+    """Job-queue queries; mixed into the Store (needs its ``_reader`` and ``_write()``)."""
+
+    def queue_job(self, session_id: str, job: dict[str, Any]) -> bool:
+        """Sets the session ``processing`` with ``job`` and queues it, unless the session is
+        already ``processing`` (checked under the write lock / row lock): returns False then.
+
+        Raises:
+            NotFound: no such session.
+        """
+        now = time.time()
+        with self._write() as conn:
+            status = conn.execute(
+                select(t.sessions.c.status).where(t.sessions.c.id == session_id).with_for_update()
+            ).scalar()
+            if status is None:
+                raise NotFound(session_id)
+            if status == "processing":
+                return False
+            conn.execute(
+                update(t.sessions)
+                .where(t.sessions.c.id == session_id)
+                .values(status="processing", job=json.dumps(job), error=None, updated=now)
+            )
+            conn.execute(delete(t.jobs).where(_j.session_id == session_id))
+            conn.execute(insert(t.jobs).values(session_id=session_id, state="queued", created=now))
+        return True
+
+    def claim_job(self, owner: str, lease_s: float) -> tuple[str, int] | None:
+        """Leases the oldest claimable job to ``owner``: (session id, attempts including this
+        one), or None when no job is queued or expired."""
+        now = time.time()
+        claimable = or_(_j.state == "queued", _j.lease_until < now)
+        with self._write() as conn:
+            row = conn.execute(
+                select(_j.session_id, _j.attempts)
+                .where(claimable)
+                .order_by(_j.created)
+                .limit(1)
+                .with_for_update(skip_locked=True)
+            ).first()
+            if row is None:
+                return None
+            conn.execute(
+                update(t.jobs)
+                .where(_j.session_id == row.session_id)
+                .values(
+                    state="running",
+                    owner=owner,
+                    lease_until=now + lease_s,
+                    heartbeat=now,
+                    attempts=row.attempts + 1,
+                )
+            )
+        return row.session_id, row.attempts + 1
+
+    def renew_jobs(self, owner: str, session_ids: list[str], lease_s: float) -> set[str]:
+        """Extends ``owner``'s leases of ``session_ids``; returns the ids it no longer holds."""
+        if not session_ids:
+            return set()
+        now = time.time()
+        with self._write() as conn:
+            held = set(
+                conn.execute(
+                    update(t.jobs)
+                    .where(_j.session_id.in_(session_ids), _j.owner == owner)
+                    .values(lease_until=now + lease_s, heartbeat=now)
+                    .returning(_j.session_id)
+                ).scalars()
+            )
+        return set(session_ids) - held
+
+    def release_job(self, session_id: str, owner: str) -> None:
+        """Puts ``owner``'s job back in the queue (this replica stops; another may resume it)."""
+        with self._write() as conn:
+            conn.execute(
+                update(t.jobs)
+                .where(_j.session_id == session_id, _j.owner == owner)
+                .values(state="queued", owner=None, lease_until=None)
+            )
+
+    def finish_job(self, session_id: str, owner: str, **fields: Any) -> None:
+        """Removes ``owner``'s job from the queue and sets the session's ``fields`` (``job``
+        becomes NULL), in one transaction.
+
+        Raises:
+            LeaseLost: another replica holds the job now (nothing is changed).
+            NotFound: the session was deleted.
+        """
+        values = {"job": None, **fields, "updated": time.time()}
+        with self._write() as conn:
+            gone = conn.execute(
+                delete(t.jobs).where(_j.session_id == session_id, _j.owner == owner)
+            )
+            if gone.rowcount == 0:
+                exists = conn.execute(
+                    select(t.sessions.c.id).where(t.sessions.c.id == session_id)
+                ).first()
+                if exists is None:
+                    raise NotFound(session_id)
+                raise LeaseLost(session_id)
+            conn.execute(update(t.sessions).where(t.sessions.c.id == session_id).values(**values))
+
+    def pending_jobs(self) -> int:
+        """Jobs in the queue (queued or running, on any replica)."""
+        with self._reader.connect() as conn:
+            return int(conn.execute(select(func.count()).select_from(t.jobs)).scalar())
