@@ -88,15 +88,25 @@ def test_service_image_has_no_torch():
     assert "onnxruntime" in " ".join(EXTRAS["service"])
 
 
-def test_compose_builds_the_images_and_keeps_data_in_a_volume():
+def test_compose_runs_two_replicas_on_one_database_and_one_volume():
     compose = yaml.safe_load((DOCKER / "compose.yaml").read_text(encoding="utf-8"))
-    for service in compose["services"].values():
+    built = {name: spec for name, spec in compose["services"].items() if "build" in spec}
+    for service in built.values():
         context = (DOCKER / service["build"]["context"]).resolve()
         assert context == ROOT
         assert (context / service["build"]["dockerfile"]).is_file()
-    svc = compose["services"]["service"]
-    assert "data:/data" in svc["volumes"] and "data" in compose["volumes"]
-    assert "SELFSUP3D_API_KEYS" in svc["environment"]
+    replicas = [spec for spec in built.values() if spec["build"]["dockerfile"].endswith("service")]
+    assert len(replicas) == 2, "compose must run two service replicas"
+    db = compose["services"]["db"]
+    assert db["image"].startswith("postgres:") and "healthcheck" in db
+    for svc in replicas:  # the same database, the same blob volume, started after the db
+        assert "data:/data" in svc["volumes"] and "data" in compose["volumes"]
+        assert "SELFSUP3D_API_KEYS" in svc["environment"]
+        assert "@db:5432/" in svc["environment"]["SELFSUP3D_DATABASE_URL"]
+        assert svc["depends_on"]["db"]["condition"] == "service_healthy"
+    assert replicas[0]["environment"] == replicas[1]["environment"]
+    ports = {p.split(":")[0] for svc in replicas for p in svc["ports"]}
+    assert len(ports) == 2, "each replica on its own host port"
     dockerfile = dict(instructions(DOCKER / "Dockerfile.service"))
     assert "/data" in dockerfile["VOLUME"] and "serve" in dockerfile["CMD"]
 
@@ -170,7 +180,7 @@ def documented_commands(name: str) -> set[str]:
     commands |= {cmd[1]} if cmd[0] == "selfsup3d" and not cmd[1].startswith("-") else set()
     compose = (DOCKER / "compose.yaml").read_text(encoding="utf-8")
     for service, spec in yaml.safe_load(compose)["services"].items():
-        if spec["build"]["dockerfile"].endswith(name):
+        if "build" in spec and spec["build"]["dockerfile"].endswith(name):
             commands |= set(re.findall(rf"run {service} selfsup3d ([a-z-]+)", compose))
     return commands
 
