@@ -96,6 +96,8 @@ def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera, databas
 
     log = make_log(tmp_path / "drive", camera, 60, seed=2)
     engine = {"database_url": database_url} if database_url else {}
+    # The restarted process is a new lease owner: the killed one's lease must expire first.
+    engine["job_lease_s"] = 2
     server = ServerProcess(tmp_path / "store", model_path, **engine).start()
     with Client(server.url, "key-a") as c:
         session_id = c.upload_drive_log(log)["id"]
