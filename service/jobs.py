@@ -142,7 +142,11 @@ class JobRunner:
 
     def _claim(self) -> None:
         while not self._stop.is_set() and self._free.acquire(blocking=False):
-            claimed = self.store.claim_job(self.owner, self.lease_s)
+            try:
+                claimed = self.store.claim_job(self.owner, self.lease_s)
+            except BaseException:
+                self._free.release()
+                raise
             if claimed is None:
                 self._free.release()
                 return
