@@ -237,11 +237,6 @@ class Store(FrameCommits, JobRows, ModelRows):
         with self._reader.connect() as conn:
             return [_session(r) for r in conn.execute(query)]
 
-    def sessions_with_jobs(self) -> list[SessionRecord]:
-        query = _SESSION.where(t.sessions.c.job.is_not(None)).order_by(t.sessions.c.created)
-        with self._reader.connect() as conn:
-            return [_session(r) for r in conn.execute(query)]
-
     def update_session(self, session_id: str, **fields: Any) -> SessionRecord:
         """Sets ``status``, ``job``, ``error`` or ``frames_expected`` (no version change).
 
