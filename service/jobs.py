@@ -43,6 +43,28 @@ _PROGRESS_EVERY = 10
 _MAX_ATTEMPTS = 5
 
 
+def _dead_local_owner(owner: str, me: str) -> bool:
+    """Whether lease owner ``owner`` (``host:pid:nonce``) was a process of this host that no
+    longer runs: its pid is gone, or it is this process's pid under another nonce (a
+    restarted container reuses its pid). Owners on other hosts wait for their lease."""
+    try:
+        host, pid, _ = owner.rsplit(":", 2)
+        pid_n = int(pid)
+    except ValueError:
+        return False
+    if owner == me or host != socket.gethostname():
+        return False
+    if pid_n == os.getpid():
+        return True
+    try:
+        os.kill(pid_n, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # someone else's live process
+        return False
+    return False
+
+
 class _Stopped(Exception):
     """The job stops here: this replica shuts down or lost the job's lease."""
 
@@ -99,7 +121,16 @@ class JobRunner:
 
     def resume_pending(self) -> int:
         """Starts claiming jobs (this replica's share of the queue); returns how many jobs
-        the queue holds now, on every replica."""
+        the queue holds now, on every replica.
+
+        Jobs leased by a process of this host that is gone (killed, or this container's
+        previous run) go back to the queue at once instead of waiting out their lease."""
+        for session_id, owner in self.store.leased_jobs():
+            if _dead_local_owner(owner, self.owner):
+                log.info(
+                    "job of session %s: its process %s is gone; queued again", session_id, owner
+                )
+                self.store.release_job(session_id, owner)
         if self._loop_thread is None:
             self._loop_thread = threading.Thread(
                 target=self._loop, name="selfsup3d-job-claims", daemon=True

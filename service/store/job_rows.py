@@ -135,6 +135,12 @@ class JobRows:
                 raise LeaseLost(session_id)
             conn.execute(update(t.sessions).where(t.sessions.c.id == session_id).values(**values))
 
+    def leased_jobs(self) -> list[tuple[str, str]]:
+        """(session id, owner) of every job under a lease now."""
+        query = select(_j.session_id, _j.owner).where(_j.owner.is_not(None))
+        with self._reader.connect() as conn:
+            return [(r.session_id, r.owner) for r in conn.execute(query)]
+
     def pending_jobs(self) -> int:
         """Jobs in the queue (queued or running, on any replica)."""
         with self._reader.connect() as conn:

@@ -96,8 +96,9 @@ def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera, databas
 
     log = make_log(tmp_path / "drive", camera, 60, seed=2)
     engine = {"database_url": database_url} if database_url else {}
-    # The restarted process is a new lease owner: the killed one's lease must expire first.
-    engine["job_lease_s"] = 2
+    # A long lease: the restarted process takes the job over at once because the killed
+    # process (same host, pid gone) cannot be holding it, not because the lease expired.
+    engine["job_lease_s"] = 600
     server = ServerProcess(tmp_path / "store", model_path, **engine).start()
     with Client(server.url, "key-a") as c:
         session_id = c.upload_drive_log(log)["id"]
@@ -110,7 +111,7 @@ def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera, databas
     server = ServerProcess(tmp_path / "store", model_path, port=server.port, **engine).start()
     try:
         with Client(server.url, "key-a") as c:
-            done = c.wait(session_id, timeout=180, poll=0.1)
+            done = c.wait(session_id, timeout=180, poll=0.1)  # far less than the lease
             assert done["status"] == "closed" and done["frames"] == 60, done
             assert done["map_revision"] == 60
             indices = c._request("GET", f"/v1/sessions/{session_id}/frames").json()["indices"]

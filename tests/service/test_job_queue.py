@@ -79,3 +79,22 @@ def test_concurrent_claimers_each_get_a_different_job(tmp_path, database_url):
     for th in threads:
         th.join(60)
     assert sorted(claims) == [f"s{k:02d}" for k in range(12)]
+
+
+def test_a_lease_of_a_gone_process_of_this_host_is_recognised():
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from service.jobs import _dead_local_owner
+
+    host, me = socket.gethostname(), f"{socket.gethostname()}:{os.getpid()}:aaaa"
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    assert _dead_local_owner(f"{host}:{gone}:bbbb", me)  # its pid no longer runs
+    assert _dead_local_owner(f"{host}:{os.getpid()}:bbbb", me)  # this pid, an earlier run
+    assert not _dead_local_owner(me, me)
+    assert not _dead_local_owner(f"{host}:{os.getppid()}:bbbb", me)  # alive
+    assert not _dead_local_owner(f"elsewhere:{gone}:bbbb", me)  # another host: its lease
+    assert not _dead_local_owner("garbage", me)
