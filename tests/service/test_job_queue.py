@@ -98,3 +98,18 @@ def test_a_lease_of_a_gone_process_of_this_host_is_recognised():
     assert not _dead_local_owner(f"{host}:{os.getppid()}:bbbb", me)  # alive
     assert not _dead_local_owner(f"elsewhere:{gone}:bbbb", me)  # another host: its lease
     assert not _dead_local_owner("garbage", me)
+
+
+def test_jobs_of_a_store_made_before_the_queue_are_queued_by_the_upgrade(tmp_path, database_url):
+    from alembic import command
+
+    from service.store.migrate import _config
+
+    store = Store(tmp_path, database_url=database_url, fsync=False)
+    _session(store, "a", {"type": "drive_log"})
+    _session(store, "b")
+    with store.engine.begin() as conn:
+        command.downgrade(_config(conn), "0003")  # the layout before 0004: sessions.job only
+    upgraded = Store(tmp_path, database_url=database_url, fsync=False)
+    assert upgraded.pending_jobs() == 1
+    assert upgraded.claim_job("r1", 30.0) == ("a", 1)
