@@ -1,6 +1,7 @@
 """A plain tracking-by-detection baseline, timed against ``relabel`` on the same detections.
 
     python bench/tracking_baseline.py [--split heldout] [--noise default] [--seed 0]
+        [--config fields.json]  # MapConfig fields over the benchmark's, for relabel
 
 The baseline (issue 14 part 5) is what a tracker without the map's machinery does: each
 frame's detections (score ≥ the map's ``score_threshold``) go to world-frame tracks by a
@@ -22,6 +23,7 @@ moderate cars at 2D IoU 0.5 (:mod:`mapping.metrics`).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -36,6 +38,7 @@ from mapping.detections import Detection
 from mapping.geometry import Camera, alpha_from_rotation_y, box_to_world, rot_y, yaw_from_rotation
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.landmark_map import LandmarkMap
+from mapping.map_config import MapConfig
 from mapping.relabel_benchmark import (
     BENCH_CONFIG,
     DEFAULT_DATA,
@@ -149,7 +152,9 @@ class Baseline:
         return out
 
 
-def run(data: Path, names: list[str], noise_name: str, seed: int) -> str:
+def run(
+    data: Path, names: list[str], noise_name: str, seed: int, config: MapConfig = BENCH_CONFIG
+) -> str:
     noise = NOISE_MODELS[noise_name]
     sizes = image_sizes(data)
     cpu = {"baseline": 0.0, "relabel": 0.0}
@@ -169,7 +174,7 @@ def run(data: Path, names: list[str], noise_name: str, seed: int) -> str:
             if method == "baseline":
                 tracker = Baseline(camera, BENCH_CONFIG.score_threshold)
             else:
-                tracker = LandmarkMap(camera, BENCH_CONFIG)
+                tracker = LandmarkMap(camera, config)
             for k, T in enumerate(poses):
                 tracker.add_frame(k, T, detections[k])
             labels = [tracker.labels_for_frame(k) for k in range(len(poses))]
@@ -198,9 +203,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", choices=tuple(SPLITS), default="heldout")
     parser.add_argument("--noise", choices=tuple(NOISE_MODELS), default="default")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
     args = parser.parse_args(argv)
     names = _available_sequences(args.data, None, SPLITS[args.split])
-    print(run(args.data, names, args.noise, args.seed))
+    config = BENCH_CONFIG
+    if args.config:
+        config = MapConfig.from_dict({**config.as_dict(), **json.loads(args.config.read_text())})
+    print(run(args.data, names, args.noise, args.seed, config))
     return 0
 
 

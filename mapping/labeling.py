@@ -46,6 +46,22 @@ fusing views does not remove them and fine-tuning on them teaches the network it
 
 With a depth scale other than 1 (:mod:`mapping.depth_scale`), labels are at the corrected
 distance, with the fused size.
+
+**Existence labels** (``existence_labels``, opt-in): the same steps, but the map's evidence
+(:mod:`mapping.existence`) replaces the absolute score and frame-count thresholds. A landmark
+is a candidate when its existence probability reaches ``existence_threshold`` (or while it is
+young, as above); a young landmark with that existence labels its own detections whatever
+their score. Support (:meth:`FrameLabeler._evidence_support`) bridges an unobserved frame by
+visibility, not by frame count: the landmark must be in view (the visibility step), its
+motion bounded (``speed_bound`` × the frames to the nearest agreeing observation, or a moving
+landmark's local-fit |σ_v| × gap, within ``static_drift_*``), and the misses around the frame
+explained — the geometric mean of P(miss | real) at each missed frame's visibility (occluded
+by nearer landmarks, truncated, far; at the detector's P_D measured on this drive and the
+landmark's own rate) at least ``bridge_miss_probability``; beyond the first or last
+observation at most ``extrapolate_frames`` away, with the run's joint probability at least
+``hole_probability``. A label's confidence is its existence times that geometric mean, and a
+bridged label that a label observed in the frame overlaps (IoU ≥ ``CONTRADICTION_IOU``, same
+depth) is dropped.
 """
 
 from __future__ import annotations
@@ -59,12 +75,15 @@ import numpy as np
 from mapping import reprojection as reproj
 from mapping.depth_scale import rescaled
 from mapping.detections import UNKNOWN_ALPHA, Detection
-from mapping.geometry import Camera, alpha_from_rotation_y, paired_iou, transform_points
+from mapping.existence import ExistenceView
+from mapping.geometry import Camera, alpha_from_rotation_y, iou_2d, paired_iou, transform_points
 from mapping.landmark import OBS, FusionSettings, Landmark
 from mapping.map_config import MapConfig
 from mapping.map_state import FrameLog
 
-__all__ = ["FrameLabeler"]
+__all__ = ["CONTRADICTION_IOU", "FrameLabeler"]
+
+CONTRADICTION_IOU = 0.3  # existence labels: an observed label this close contradicts a bridged one
 
 
 @dataclass
@@ -76,6 +95,7 @@ class _Candidate:
     R_world_obj: np.ndarray  # (3, 3)
     gap: int  # frames to the nearest observation
     vouched: bool  # the heading is vouched for
+    evidence: float = 1.0  # existence labels: how well the map explains the misses around
 
 
 @dataclass
@@ -106,9 +126,15 @@ class FrameLabeler:
         self.config = config
         self.settings = settings
         self.frames = frames
+        self._existence: ExistenceView | None = None
 
     def labels(
-        self, index: int, nearby: Sequence[Landmark], scale: float, revision: int
+        self,
+        index: int,
+        nearby: Sequence[Landmark],
+        scale: float,
+        revision: int,
+        existence: ExistenceView | None = None,
     ) -> list[Detection]:
         """The labels of added frame ``index``, nearest first.
 
@@ -117,15 +143,20 @@ class FrameLabeler:
             nearby: the landmarks that can take part in it, in the map's order.
             scale: the detector's depth scale on the drive (1.0: none).
             revision: the map revision the labels are computed at.
+            existence: the landmarks' existence at that revision (with
+                ``existence_labels``; None: labels by score and frame counts).
         """
+        self._existence = existence
         T_world_cam = self.frames.pose(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
         candidates = []
         for lm in self._candidates(nearby):
             support = self._support(lm, index)
             if support is not None:
-                candidate = self._pose(lm, index, *support, cam_world, scale)
+                kind, gap, evidence = support
+                candidate = self._pose(lm, index, kind, gap, cam_world, scale)
                 if candidate is not None:
+                    candidate.evidence = evidence
                     candidates.append(candidate)
         if not candidates:
             return []
@@ -139,19 +170,31 @@ class FrameLabeler:
     def _candidates(self, nearby: Sequence[Landmark]) -> list[Landmark]:
         """Young landmarks (their own detections may pass through) and confirmed ones."""
         c = self.config
+        if self._existence is not None:
+            return [lm for lm in nearby if lm.n_inliers < c.min_observations or self._exists(lm)]
         return [
             lm for lm in nearby
             if lm.n_inliers < c.min_observations or lm.best_score >= c.confirm_score
         ]  # fmt: skip
 
-    def _support(self, lm: Landmark, index: int) -> tuple[str, int] | None:
-        """(what supports a label of ``lm`` in frame ``index``, gap), None: nothing does.
+    def _exists(self, lm: Landmark) -> bool:
+        """Existence labels: whether ``lm``'s existence reaches ``existence_threshold``."""
+        assert self._existence is not None
+        return self._existence.existence.get(lm.id, 0.0) >= self.config.existence_threshold
+
+    def _support(self, lm: Landmark, index: int) -> tuple[str, int, float] | None:
+        """(what supports a label of ``lm`` in frame ``index``, gap, evidence), None: nothing.
 
         "own": a young landmark's confident detection there; "static": the static pose,
         motion ruled out and observations on both sides (:meth:`_static_support`); "moving":
-        the local motion fit, next to observations.
+        the local motion fit, next to observations. ``evidence`` (existence labels) is how
+        well the map explains the misses the label bridges (1: none bridged).
         """
         c = self.config
+        if self._existence is not None and (
+            lm.n_inliers >= c.min_observations or (lm.n_inliers >= 2 and self._exists(lm))
+        ):
+            return self._evidence_support(lm, index)
         if lm.n_inliers < c.min_observations:
             # Too young to fuse: a confident detection is still a label in its own frame,
             # so the map never labels less than single-frame self-annotation does; so is a
@@ -165,16 +208,95 @@ class FrameLabeler:
                 and index in lm.agreeing_frames(self.settings)
             ):
                 floor = min(floor, backed)
-            return ("own", 0) if row is not None and row[OBS["score"]] >= floor else None
+            return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else None
         gap = lm.gap_to(index)
         if lm.status != "moving" and self._motion_ruled_out(lm, index, gap):
-            return ("static", gap) if self._static_support(lm, index, gap) else None
+            return ("static", gap, 1.0) if self._static_support(lm, index, gap) else None
         # Moving, or motion not ruled out: only where observations support it.
         if c.moving_policy == "drop" and lm.status == "moving":
             return None
         if gap > c.moving_max_gap or not lm.spans(index):
             return None
-        return "moving", gap
+        return "moving", gap, 1.0
+
+    def _evidence_support(self, lm: Landmark, index: int) -> tuple[str, int, float] | None:
+        """:meth:`_support` of a landmark of ``min_observations`` inliers, by evidence.
+
+        It labels only where its existence reaches ``existence_threshold``. A young landmark
+        (at least 2 inliers, fewer than ``min_observations``) labels its own detections,
+        whatever their score, and once the motion test has run (``min_obs_motion``) and found
+        no motion, bridges between agreeing observations. In an observed
+        frame the observation must agree with the label (as without existence). In an
+        unobserved frame the label bridges the run of misses between the nearest agreeing
+        observations (or between the frame and the one observation on one side, no further
+        than ``extrapolate_frames``): it is bridged when the map explains those misses — the
+        geometric mean of P(miss | real) over the frames where the landmark was expected
+        (:class:`mapping.existence.ExistenceView`) is at least ``bridge_miss_probability``;
+        before the first or after the last observation (the car may not have been there yet,
+        or any more), the run's joint probability must also be at least ``hole_probability``.
+        Frames where it was hidden by nearer landmarks, truncated or out of view cost nothing;
+        a miss in clear view at the detector's measured P_D costs much. The label's
+        ``evidence`` is that geometric mean (1 with no expected miss).
+
+        A static landmark (motion ruled out) labels at its fused pose; a moving one (or one
+        whose motion is not ruled out) at its local motion fit, as long as that fit's
+        position uncertainty, |σ_v| × gap, stays within ``static_drift_abs +
+        static_drift_rel · depth``.
+        """
+        c = self.config
+        if not self._exists(lm):
+            return None
+        gap = lm.gap_to(index)
+        if lm.n_inliers < c.min_observations:
+            # Young: its own detections, whatever their score (the evidence vouches for it);
+            # once the motion test has run and found none, the frames between agreeing ones.
+            if gap == 0:
+                return ("own", 0, 1.0) if lm.observation(index) is not None else None
+            if lm.n_obs < c.min_obs_motion or lm.status == "moving":
+                return None
+        static = lm.status != "moving" and self._anchored(lm, index)
+        if static:
+            frames = lm.agreeing_frames(self.settings)
+        else:
+            if c.moving_policy == "drop" and lm.status == "moving":
+                return None
+            frames = lm.observed_frames
+        i = int(np.searchsorted(frames, index))
+        if gap == 0:
+            if static and not (i < len(frames) and frames[i] == index):
+                return None
+            return ("static" if static else "moving"), 0, 1.0
+        before = int(frames[i - 1]) if i > 0 else None
+        after = int(frames[i]) if i < len(frames) else None
+        if before is None and after is None:
+            return None
+        if static:
+            for leaned_on in (before, after):
+                if leaned_on is not None and not self._box_agrees(lm, leaned_on):
+                    return None
+        inside = before is not None and after is not None
+        if inside:
+            first, last = before + 1, after - 1
+        else:
+            near = before if before is not None else after
+            assert near is not None
+            if abs(index - near) > min(c.extrapolate_frames, c.existence_window):
+                return None
+            first, last = (near + 1, index) if near < index else (index, near - 1)
+        if not static:
+            drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
+            if lm.moving_speed_sigma(index, self.settings) * gap > drift:
+                return None
+        assert self._existence is not None
+        log_p, count = self._existence.miss_log_probability(lm.id, first, last)
+        evidence = math.exp(log_p / count) if count else 1.0
+        if evidence < c.bridge_miss_probability:
+            return None
+        if not inside and math.exp(log_p) < c.hole_probability:
+            # Before the first (after the last) detection the car may simply not have been
+            # there yet (any more): the whole run of misses must be probable for a real one.
+            return None
+        return ("static" if static else "moving"), gap, evidence
 
     def _pose(
         self, lm: Landmark, index: int, support: str, gap: int, cam_world: np.ndarray,
@@ -246,7 +368,18 @@ class FrameLabeler:
             np.array([candidates[i].gap for i in vis]),
             c.frame_window,
         )
+        if self._existence is not None:
+            # The evidence's confidence: existence, times how well the bridged misses are
+            # explained (young landmarks' own detections keep the score-based confidence).
+            exist = self._existence.existence
+            conf = np.array([
+                exist.get(lm.id, 0.0) * candidates[i].evidence
+                if lm.n_inliers >= c.min_observations else float(conf[k])
+                for k, (i, lm) in enumerate(zip(vis, lms, strict=True))
+            ])  # fmt: skip
         keep = reproj.suppress_duplicates(boxes, conf, c.nms_iou)
+        if self._existence is not None:
+            keep &= ~self._contradicted(candidates, shown)
         occl = reproj.occlusion_level(coverage)
         labels = []
         for k in np.flatnonzero(keep):
@@ -284,6 +417,37 @@ class FrameLabeler:
         return labels
 
     # ------------------------------------------------------------------ support policy
+
+    def _contradicted(self, candidates: list[_Candidate], shown: _Shown) -> np.ndarray:
+        """(K,) bool: bridged labels (no detection of their own in the frame) that a label
+        observed in the frame overlaps by IoU ≥ ``CONTRADICTION_IOU`` at about the same
+        depth (within 2 m + 10 %): the detector found an object there, and not this one —
+        most often the same car, driven off and now another landmark."""
+        vis = shown.index
+        gap = np.array([candidates[i].gap for i in vis])
+        out = np.zeros(len(vis), dtype=bool)
+        bridged, seen = np.flatnonzero(gap > 0), np.flatnonzero(gap == 0)
+        if bridged.size == 0 or seen.size == 0:
+            return out
+        iou = iou_2d(shown.boxes[bridged], shown.boxes[seen])
+        depth = shown.projection.depth[vis]
+        near = np.abs(depth[bridged][:, None] - depth[seen][None, :]) <= (
+            2.0 + 0.1 * depth[bridged][:, None]
+        )
+        out[bridged] = ((iou >= CONTRADICTION_IOU) & near).any(axis=1)
+        return out
+
+    def _anchored(self, lm: Landmark, index: int) -> bool:
+        """Whether the motion the observations still allow (``speed_bound``, |v| + 2σ) over the
+        frames from the nearest observation agreeing with the fused pose to ``index`` stays
+        within ``static_drift_abs + static_drift_rel · depth``: the car was at the fused pose
+        there, and cannot have left it since."""
+        agree = lm.agreeing_frames(self.settings)
+        if len(agree) == 0:
+            return False
+        c = self.config
+        nearest = float(np.min(np.abs(agree - index)))
+        return lm.speed_bound * nearest <= c.static_drift_abs + c.static_drift_rel * lm.mean_depth
 
     def _vouched(self, driven: bool, views: int) -> bool:
         """Whether a label's heading is vouched for: set by the direction of travel, or read

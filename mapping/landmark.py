@@ -340,6 +340,19 @@ class Landmark:
         location = fit.at(float(index)) if fit is not None else fixed
         return location, R, driven
 
+    def moving_speed_sigma(self, index: int, settings: FusionSettings) -> float:
+        """|σ_v| (metres per frame) of the local fit :meth:`moving_pose` uses at frame
+        ``index`` (inf: no fit): how fast the fit's position uncertainty grows away from its
+        observations."""
+        if self.moving_pose(index, settings) is None:
+            return math.inf
+        frames = self.obs[:, OBS["frame"]]
+        nearest = float(frames[np.argmin(np.abs(frames - index))])
+        fit = self.derived[("moving_pose", nearest, settings)][0]
+        if fit is None:
+            return math.inf
+        return math.sqrt(float(fit.velocity_sigma @ fit.velocity_sigma))
+
     def _ego_travel(self) -> tuple[float, float]:
         """(metres the camera moved, frames) from the first to the last observation."""
         frames = self.obs[:, OBS["frame"]]

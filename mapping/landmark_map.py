@@ -24,6 +24,10 @@ Semantics:
   revision they were computed at and their landmark id (``Detection.track_id``).
 * A landmark is labelled in a frame only when it is confirmed, visible there, and its
   observations support it there (see :mod:`mapping.labeling`).
+* With ``existence_labels`` the map labels by evidence: each landmark's existence probability
+  and the detector's calibration on this drive (:meth:`LandmarkMap.existence`,
+  :mod:`mapping.existence`), derived from the stored observations and frames (nothing more to
+  persist), recomputed once per revision when labels are asked for.
 * With ``depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
   from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
   corrected distance, with the fused size.
@@ -42,6 +46,7 @@ import numpy as np
 
 from mapping import association as assoc
 from mapping import depth_scale
+from mapping import existence as exist
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
 from mapping.labeling import FrameLabeler
@@ -81,6 +86,7 @@ class LandmarkMap(MapState):
         self.revision = 0
         self._settings = fusion_settings(self.config)
         self._scale: tuple[int, float] = (-1, 1.0)  # (revision, depth scale) cache
+        self._existence: tuple[int, exist.ExistenceView | None] = (-1, None)  # likewise
         self._next_id = 0
         self._landmarks: dict[int, Landmark] = {}
         self._frames = FrameLog()
@@ -177,7 +183,36 @@ class LandmarkMap(MapState):
         cam_world = transform_points(T_world_cam, self.camera.center)
         scale = self.depth_scale()
         nearby = [self._landmarks[i] for i in self._nearby(T_world_cam, cam_world)]
-        return self._labeler.labels(index, nearby, scale, self.revision)
+        view = self.existence() if self.config.existence_labels else None
+        return self._labeler.labels(index, nearby, scale, self.revision, view)
+
+    def existence(self) -> exist.ExistenceView:
+        """Every landmark's existence and the detector's calibration on this drive, from the
+        map's own evidence (see :mod:`mapping.existence`). Derived from the observations and
+        the frames alone (nothing of it is stored), so a map rebuilt from its state has the
+        same. Cached per revision; one pass over the frames to compute."""
+        if self._existence[0] != self.revision or self._existence[1] is None:
+            c = self.config
+            lms = [self._landmarks[i] for i in sorted(self._landmarks)]
+            evidence = exist.collect_evidence(
+                self.camera, self._frames, lms, self._settings,
+                window=c.existence_window, min_depth=c.min_depth, max_range=c.max_range,
+                hide_coverage=c.hide_coverage, max_truncated=c.max_truncated,
+            )  # fmt: skip
+            lms = [lm for lm in lms if lm.id in evidence]
+            seed = np.array(
+                [lm.n_inliers >= c.min_observations
+                 for lm in lms], dtype=bool,
+            )  # fmt: skip
+            calibration, r = exist.fit_calibration(
+                [evidence[lm.id] for lm in lms], seed, len(self._frames),
+                float(self.camera.width * self.camera.height), c.existence_prior_strength,
+            )  # fmt: skip
+            existence = {lm.id: float(p) for lm, p in zip(lms, r, strict=True)}
+            view = exist.ExistenceView(calibration, existence, evidence)
+            self._existence = (self.revision, view)
+        assert self._existence[1] is not None
+        return self._existence[1]
 
     def depth_scale(self) -> float:
         """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off;

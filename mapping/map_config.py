@@ -233,6 +233,26 @@ class MapConfig:
     merge_distance_rel: float = option(
         0.05, "merge distance growth per metre of observation depth", ge=0.0, le=10.0
     )
+    existence_labels: bool = option(
+        False, "label by evidence (mapping.existence): landmarks whose existence probability "
+        "reaches existence_threshold label, and misses are bridged where the map explains them "
+        "(false: by confirm_score and bridge_frames)",
+    )  # fmt: skip
+    existence_threshold: float = option(
+        0.95, "existence: the probability a landmark needs to label", ge=0.0, le=1.0
+    )
+    existence_window: int = option(
+        15, "existence: frames before the first / after the last observation where a static "
+        "landmark is expected", ge=0, le=1000,
+    )  # fmt: skip
+    existence_prior_strength: float = option(
+        5.0, "existence: pseudo-counts that shrink a visibility bin's calibration to the pooled",
+        gt=0.0, le=10000.0,
+    )  # fmt: skip
+    bridge_miss_probability: float = option(
+        0.05, "existence: a run of misses is bridged while its per-frame probability under a "
+        "real object (geometric mean) is at least this", ge=0.0, le=1.0,
+    )  # fmt: skip
     orb_features: int = option(32, "ORB keypoints per detection crop", ge=1, le=1000)
     max_descriptors: int = option(
         64, "ORB descriptors a landmark keeps (most recent)", ge=1, le=10000
