@@ -3,7 +3,8 @@ store and the drive logs), as ``docker/compose.yaml`` runs them.
 
 Frames of one session sent alternately to two replicas give exactly the labels of one
 in-process map; a model activated through one replica is served by the other within 2 s; a
-drive log whose replica is killed mid-way is finished by another, each frame committed once.
+drive log or a re-run whose replica is killed mid-way is finished by another, each frame
+committed once; a replica that shuts down hands its job over at once (not after the lease).
 """
 
 from __future__ import annotations
@@ -160,6 +161,82 @@ def test_a_drive_log_whose_replica_dies_is_finished_by_another(
         assert _job_owner(database_url, session_id) is None
         with psycopg.connect(database_url) as conn:
             assert conn.execute("SELECT count(*) FROM jobs").fetchone()[0] == 0
+    finally:
+        for replica in replicas:
+            replica.stop()
+
+
+def _queued(database_url: str, session_id: str) -> bool:
+    with psycopg.connect(database_url) as conn:
+        query = "SELECT 1 FROM jobs WHERE session_id = %s"
+        return conn.execute(query, (session_id,)).fetchone() is not None
+
+
+def _wait_owner(database_url: str, session_id: str, timeout: float = 60.0) -> str:
+    deadline = time.monotonic() + timeout
+    while (owner := _job_owner(database_url, session_id)) is None:
+        assert time.monotonic() < deadline, "no replica claimed the job"
+        time.sleep(0.01)
+    return owner
+
+
+def _replica_of(replicas: list[ServerProcess], owner: str) -> int:
+    return [r.proc.pid for r in replicas].index(int(owner.split(":")[1]))
+
+
+def test_a_replica_that_shuts_down_hands_its_job_over_at_once(
+    tmp_path, model_path, camera, database_url
+):
+    from tests.service.test_drive_logs import make_log
+
+    n, lease_s = 60, 120
+    log = make_log(tmp_path / "drive", camera, n, seed=4)
+    replicas = start_replicas(2, tmp_path / "data", model_path, database_url, job_lease_s=lease_s)
+    try:
+        with Client(replicas[0].url, "key-a") as c:
+            session_id = c.upload_drive_log(log)["id"]
+            deadline = time.monotonic() + 120
+            while c.session(session_id)["frames"] < 5:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+        owner = _replica_of(replicas, _wait_owner(database_url, session_id))
+        stopped = time.monotonic()
+        replicas[owner].stop()  # SIGTERM: the job goes back to the queue
+        assert _queued(database_url, session_id)  # unfinished
+        with Client(replicas[1 - owner].url, "key-a") as c:
+            done = c.wait(session_id, timeout=lease_s / 2, poll=0.1)  # not the lease's expiry
+            assert done["status"] == "closed" and done["frames"] == n == done["map_revision"]
+        assert time.monotonic() - stopped < lease_s / 2
+    finally:
+        for replica in replicas:
+            replica.stop()
+
+
+def test_a_rerun_whose_replica_dies_is_finished_by_another(tmp_path, model_dir, database_url):
+    n = 80
+    replicas = start_replicas(2, tmp_path / "data", model_dir / "model.onnx", database_url)
+    try:
+        a, b = (Client(r.url, "key-a") for r in replicas)
+        rng = np.random.default_rng(5)
+        session_id = a.create_session(CAMERA_JSON)["id"]
+        for k in range(n):
+            a.add_frame(session_id, k, pose_forward(0.5 * k), image=image_bytes(rng))
+        a.close_session(session_id)
+        version = a.upload_model(model_dir / "model_v2.onnx", name="v2")["version"]
+        assert a.rerun(session_id, version)["status"] == "processing"
+        dying = _replica_of(replicas, _wait_owner(database_url, session_id))
+        replicas[dying].kill9()
+        assert _queued(database_url, session_id)  # killed in the middle of the re-run
+        survivor = (a, b)[1 - dying]
+        done = survivor.wait(session_id, timeout=120, poll=0.1)
+        assert done["status"] == "closed" and done["frames"] == n, done
+        for k in (0, n // 2, n - 1):  # every frame detected again by the re-run's model
+            frame = survivor._request("GET", f"/v1/sessions/{session_id}/frames/{k}").json()
+            assert frame["model_version"] == version
+        indices = survivor._request("GET", f"/v1/sessions/{session_id}/frames").json()["indices"]
+        assert indices == list(range(n))
+        a.close()
+        b.close()
     finally:
         for replica in replicas:
             replica.stop()
