@@ -100,7 +100,9 @@ class JobRunner:
         self._loop_thread: threading.Thread | None = None
 
     def submit(self, session_id: str) -> None:
-        """Wakes the claim loop: ``session_id``'s job is queued in the store already."""
+        """Wakes the claim loop (starting it if need be): ``session_id``'s job is queued in
+        the store already."""
+        self._start()
         self._wake.set()
 
     def rerun(self, tenant: str, session_id: str, model_version: str | None) -> SessionRecord:
@@ -131,20 +133,26 @@ class JobRunner:
                     "job of session %s: its process %s is gone; queued again", session_id, owner
                 )
                 self.store.release_job(session_id, owner)
-        if self._loop_thread is None:
-            self._loop_thread = threading.Thread(
-                target=self._loop, name="selfsup3d-job-claims", daemon=True
-            )
-            self._loop_thread.start()
+        self._start()
         return self.store.pending_jobs()
+
+    def _start(self) -> None:
+        with self._guard:
+            if self._loop_thread is None and not self._stop.is_set():
+                self._loop_thread = threading.Thread(
+                    target=self._loop, name="selfsup3d-job-claims", daemon=True
+                )
+                self._loop_thread.start()
 
     def shutdown(self) -> None:
         """Stops claiming, stops the running jobs at their next frame and puts them back in
         the queue, so another replica (or this one's next start) resumes them."""
-        self._stop.set()
+        with self._guard:
+            self._stop.set()
+            thread = self._loop_thread
         self._wake.set()
-        if self._loop_thread is not None:
-            self._loop_thread.join()
+        if thread is not None:
+            thread.join()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
     # -- the claim loop ---------------------------------------------------------------------
