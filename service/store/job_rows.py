@@ -62,9 +62,13 @@ class JobRows:
 
     def claim_job(self, owner: str, lease_s: float) -> tuple[str, int] | None:
         """Leases the oldest claimable job to ``owner``: (session id, attempts including this
-        one), or None when no job is queued or expired."""
+        one), or None when no job is queued or expired (found by a plain read first, so an
+        idle poll takes no write lock)."""
         now = time.time()
         claimable = or_(_j.state == "queued", _j.lease_until < now)
+        with self._reader.connect() as conn:  # polled: no write lock while nothing is due
+            if conn.execute(select(_j.session_id).where(claimable).limit(1)).first() is None:
+                return None
         with self._write() as conn:
             row = conn.execute(
                 select(_j.session_id, _j.attempts)
