@@ -94,48 +94,8 @@ def build_services(settings: Settings) -> Services:
     return Services(settings, store, metrics, registry, sessions_, jobs)
 
 
-def create_app(settings: Settings | None = None, services: Services | None = None) -> FastAPI:
-    """The service application.
-
-    Args:
-        settings: defaults to ``Settings()`` (environment variables).
-        services: prebuilt services (tests); by default the lifespan builds them from settings.
-    """
-    settings = settings or (services.settings if services else Settings())
-    metrics_holder: dict[str, Metrics] = {}
-
-    @asynccontextmanager
-    async def lifespan(app: FastAPI):
-        built = services or build_services(settings)
-        app.state.services = built
-        app.state.admission = Admission(
-            built.settings.max_inflight,
-            built.settings.max_queue,
-            built.settings.queue_timeout_s,
-            built.metrics,
-        )
-        # Admitted work runs in anyio's thread pool: never let its limit queue it again.
-        limiter = anyio.to_thread.current_default_thread_limiter()
-        limiter.total_tokens = max(limiter.total_tokens, built.settings.max_inflight + 16)
-        app.state.readiness = ReadinessWatch(lambda: check_ready(built.registry)).start()
-        metrics_holder["m"] = built.metrics
-        queued = built.jobs.resume_pending()  # claims its share of the shared queue
-        if queued:
-            log.info("%d background job(s) in the queue", queued)
-        try:
-            yield
-        finally:
-            app.state.readiness.stop()
-            built.jobs.shutdown()
-
-    app = FastAPI(
-        title="selfsup3d labeling service",
-        version=__version__,
-        summary="Streams of images + poses in; detections, landmark maps and 3D labels out.",
-        lifespan=lifespan,
-    )
-    for router in (health.router, sessions.router, frames.router, logs.router, models.router):
-        app.include_router(router)
+def _add_error_handlers(app: FastAPI) -> None:
+    """Domain, validation and framework errors → the documented JSON error shape."""
 
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
@@ -180,6 +140,52 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         # Only reached if an exception escapes InternalErrors (it catches them first).
         log.exception("unhandled error")
         return error_response(500, "internal", f"internal error ({type(exc).__name__})", None)
+
+
+def create_app(settings: Settings | None = None, services: Services | None = None) -> FastAPI:
+    """The service application.
+
+    Args:
+        settings: defaults to ``Settings()`` (environment variables).
+        services: prebuilt services (tests); by default the lifespan builds them from settings.
+    """
+    settings = settings or (services.settings if services else Settings())
+    metrics_holder: dict[str, Metrics] = {}
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        built = services or build_services(settings)
+        app.state.services = built
+        app.state.admission = Admission(
+            built.settings.max_inflight,
+            built.settings.max_queue,
+            built.settings.queue_timeout_s,
+            built.metrics,
+        )
+        # Admitted work runs in anyio's thread pool: never let its limit queue it again.
+        limiter = anyio.to_thread.current_default_thread_limiter()
+        limiter.total_tokens = max(limiter.total_tokens, built.settings.max_inflight + 16)
+        app.state.readiness = ReadinessWatch(lambda: check_ready(built.registry)).start()
+        metrics_holder["m"] = built.metrics
+        queued = built.jobs.resume_pending()  # claims its share of the shared queue
+        if queued:
+            log.info("%d background job(s) in the queue", queued)
+        try:
+            yield
+        finally:
+            app.state.readiness.stop()
+            built.jobs.shutdown()
+
+    app = FastAPI(
+        title="selfsup3d labeling service",
+        version=__version__,
+        summary="Streams of images + poses in; detections, landmark maps and 3D labels out.",
+        lifespan=lifespan,
+    )
+    for router in (health.router, sessions.router, frames.router, logs.router, models.router):
+        app.include_router(router)
+
+    _add_error_handlers(app)
 
     # Outermost last: metrics → JSON 500s → body limits → admission control → routes.
     app.add_middleware(Admit)
