@@ -122,6 +122,17 @@ def test_a_model_activated_through_one_replica_is_served_by_the_other_within_2s(
             replica.stop()
 
 
+def _upload_and_wait(replica: ServerProcess, log, frames: int) -> str:
+    """Uploads a drive log through ``replica``; returns its session once ``frames`` are in."""
+    with Client(replica.url, "key-a") as c:
+        session_id = c.upload_drive_log(log)["id"]
+        deadline = time.monotonic() + 120
+        while c.session(session_id)["frames"] < frames:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+    return session_id
+
+
 def _job_owner(database_url: str, session_id: str) -> str | None:
     with psycopg.connect(database_url) as conn:
         row = conn.execute("SELECT owner FROM jobs WHERE session_id = %s", (session_id,)).fetchone()
@@ -137,12 +148,7 @@ def test_a_drive_log_whose_replica_dies_is_finished_by_another(
     log = make_log(tmp_path / "drive", camera, n, seed=2)
     replicas = start_replicas(2, tmp_path / "data", model_path, database_url)
     try:
-        with Client(replicas[0].url, "key-a") as c:
-            session_id = c.upload_drive_log(log)["id"]
-            deadline = time.monotonic() + 120
-            while c.session(session_id)["frames"] < 5:
-                assert time.monotonic() < deadline
-                time.sleep(0.02)
+        session_id = _upload_and_wait(replicas[0], log, frames=5)
         owner = _job_owner(database_url, session_id)
         assert owner is not None
         pids = [r.proc.pid for r in replicas]
@@ -193,12 +199,7 @@ def test_a_replica_that_shuts_down_hands_its_job_over_at_once(
     log = make_log(tmp_path / "drive", camera, n, seed=4)
     replicas = start_replicas(2, tmp_path / "data", model_path, database_url, job_lease_s=lease_s)
     try:
-        with Client(replicas[0].url, "key-a") as c:
-            session_id = c.upload_drive_log(log)["id"]
-            deadline = time.monotonic() + 120
-            while c.session(session_id)["frames"] < 5:
-                assert time.monotonic() < deadline
-                time.sleep(0.02)
+        session_id = _upload_and_wait(replicas[0], log, frames=5)
         owner = _replica_of(replicas, _wait_owner(database_url, session_id))
         stopped = time.monotonic()
         replicas[owner].stop()  # SIGTERM: the job goes back to the queue
