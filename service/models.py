@@ -113,17 +113,20 @@ class ModelRegistry:
             row = self.store.get_model(tenant, version)
         except NotFound:
             raise ResourceNotFound(f"unknown model version {version!r}", "version") from None
-        return self._row(row, self.active_version(tenant))
+        active = self.active_version(tenant)
+        return self._row(row, active, self.store.model_failure(version))
 
-    def _row(self, row: dict[str, Any], active: str | None) -> dict[str, Any]:
-        row = dict(row, active=row["version"] == active)
+    @staticmethod
+    def _row(row: dict[str, Any], active: str | None, failure: str | None) -> dict[str, Any]:
+        row = dict(row, active=row["version"] == active, failure=failure)
         row["shared"] = row.pop("tenant") == SHARED_TENANT
-        row["failure"] = self.store.model_failure(row["version"])
         return row
 
     def list(self, tenant: str) -> list[dict[str, Any]]:
         active = self.active_version(tenant)
-        return [self._row(row, active) for row in self.store.list_models(tenant)]
+        failures = self.store.model_failures()  # one query, not one per model
+        rows = self.store.list_models(tenant)
+        return [self._row(row, active, failures.get(row["version"])) for row in rows]
 
     def activate(self, tenant: str, version: str) -> dict[str, Any]:
         """Makes ``version`` the tenant's active model (404 if the tenant cannot see it,

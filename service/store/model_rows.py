@@ -85,9 +85,14 @@ class ModelRows:
         with self._reader.connect() as conn:
             return conn.execute(query).scalar()
 
-    def failed_models(self) -> set[str]:
+    def model_failures(self) -> dict[str, str]:
+        """{version: why it failed at run time} of every failed model."""
+        query = select(t.model_failures.c.version, t.model_failures.c.error)
         with self._reader.connect() as conn:
-            return set(conn.execute(select(t.model_failures.c.version)).scalars())
+            return dict(conn.execute(query).tuples().all())
+
+    def failed_models(self) -> set[str]:
+        return set(self.model_failures())
 
     def active_model(self, tenant: str) -> str | None:
         query = select(t.active_models.c.version).where(t.active_models.c.tenant == tenant)
