@@ -89,7 +89,7 @@ class ModelRows:
         """{version: why it failed at run time} of every failed model."""
         query = select(t.model_failures.c.version, t.model_failures.c.error)
         with self._reader.connect() as conn:
-            return dict(conn.execute(query).tuples().all())
+            return {version: error for version, error in conn.execute(query)}
 
     def failed_models(self) -> set[str]:
         return set(self.model_failures())
