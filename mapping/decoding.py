@@ -57,6 +57,7 @@ __all__ = [
     "decode",
     "decode_grid",
     "letterbox_camera",
+    "letterbox_warped",
     "nms",
     "preprocess",
     "viewpoint_channels",
@@ -320,9 +321,8 @@ def letterbox_camera(camera: Camera, letterbox: Letterbox, spec: ModelSpec) -> C
 def preprocess(image_bgr: np.ndarray, spec: ModelSpec) -> tuple[np.ndarray, Letterbox]:
     """Letterboxes an OpenCV image into the network input.
 
-    The image is resized by one factor (area interpolation when shrinking; the resized size is
-    rounded to whole pixels, which shifts the far edge of the non-limiting axis by < 0.5 px),
-    centred and padded with ``spec.pad_value``.
+    The image is resized by one factor, centred and padded with ``spec.pad_value``
+    (:func:`letterbox_warped`), then converted to the network's layout.
 
     Args:
         image_bgr: (H, W, 3) uint8 BGR image.
@@ -338,9 +338,44 @@ def preprocess(image_bgr: np.ndarray, spec: ModelSpec) -> tuple[np.ndarray, Lett
         raise ValueError(f"image_bgr: expected dtype uint8, got {image_bgr.dtype}")
     height, width = image_bgr.shape[:2]
     box = Letterbox.fit(width, height, spec)
-    canvas = letterbox_uint8(image_bgr, box, spec)
-    rgb = canvas[:, :, ::-1].astype(np.float32) * np.float32(1.0 / 255.0)
-    return np.ascontiguousarray(rgb.transpose(2, 0, 1)[None]), box
+    canvas = letterbox_warped(image_bgr, box, spec)
+    # BGR → RGB, × 1/255 in float32 and HWC → NCHW in one pass (the same values as
+    # ``canvas[..., ::-1].astype(np.float32) * np.float32(1 / 255)`` transposed).
+    return cv2.dnn.blobFromImage(canvas, 1.0 / 255.0, swapRB=True, crop=False), box
+
+
+def letterbox_warped(image_bgr: np.ndarray, box: Letterbox, spec: ModelSpec) -> np.ndarray:
+    """The letterbox of :func:`preprocess`: (H, W, 3) uint8 → (input_height, input_width, 3).
+
+    Where the image shrinks by about 2× or more, it is first shrunk by the nearest whole
+    factor k with area interpolation (OpenCV's integer fast path; the last H mod k rows and
+    W mod k columns are dropped), then mapped to the exact letterbox (scale and padding) by
+    one bilinear warp, which scales by between 0.67 and 1.5. Training samples are made
+    alike — :func:`letterbox_uint8`, then a bilinear zoom warp (:mod:`trainer.data`). On held-out synthetic target drives (two
+    seeds × 3 × 80 frames, shipped ``tiny``, ``bench/letterbox_accuracy.py``) its AP is
+    within 0.01 of :func:`letterbox_uint8`'s (0.528 / 0.636 against 0.537 / 0.639), its
+    MedErr 0.7–1.5° lower, at a quarter of the cost (0.9 against 3.5–4.5 ms for 1242×375 →
+    640×192). Otherwise: :func:`letterbox_uint8`.
+    """
+    k = round(1.0 / box.scale)
+    if k < 2:
+        return letterbox_uint8(image_bgr, box, spec)
+    height, width = image_bgr.shape[:2]
+    hk, wk = height // k, width // k
+    small = cv2.resize(image_bgr[: hk * k, : wk * k], (wk, hk), interpolation=cv2.INTER_AREA)
+    # Continuous coordinates (pixel centres at half-integers): u_net = s·u_small + pad, so in
+    # OpenCV's pixel indices i_net = s·i_small + (s / 2 + pad − 1 / 2).
+    s = box.scale * k
+    warp = np.array([[s, 0.0, 0.5 * s - 0.5 + box.pad_x], [0.0, s, 0.5 * s - 0.5 + box.pad_y]])
+    fill = (round(spec.pad_value * 255.0),) * 3
+    return cv2.warpAffine(
+        small,
+        warp,
+        (spec.input_width, spec.input_height),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=fill,
+    )
 
 
 def letterbox_uint8(image_bgr: np.ndarray, box: Letterbox, spec: ModelSpec) -> np.ndarray:
@@ -364,45 +399,60 @@ def _softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return e / e.sum(axis=axis, keepdims=True)
 
 
-def decode_grid(raw: np.ndarray, spec: ModelSpec) -> dict[str, np.ndarray]:
-    """Applies the output activations to every predictor, in network-input space.
-
-    Args:
-        raw: (rows, cols, K, C) or (1, rows, cols, K, C) one image's output.
-        spec: the model's spec.
-
-    Returns:
-        dict of arrays over the P = rows·cols·K predictors (row-major over rows, cols, K):
-        ``score`` (P,), ``class_id`` (P,) int, ``center`` (P, 2) projected 3D centre (net px),
-        ``box`` (P, 4) x1, y1, x2, y2 (net px), ``z_norm`` (P,) metres at ``focal_ref``,
-        ``dims`` (P, 3) h, w, l metres, ``alpha`` (P,) radians, ``logvar_depth`` (P,),
-        ``logvar_alpha`` (P,).
-    """
-    raw = np.asarray(raw, dtype=np.float64)
+def _flat_output(raw: np.ndarray, spec: ModelSpec) -> np.ndarray:
+    """(rows, cols, K, C) or (1, rows, cols, K, C) → (P, C) float64, shape checked."""
+    raw = np.asarray(raw)
     if raw.ndim == 5 and raw.shape[0] == 1:
         raw = raw[0]
     if raw.shape != spec.output_shape:
         raise ValueError(
             f"raw: expected shape {spec.output_shape} (or with batch 1), got {raw.shape}"
         )
-    rows, cols, n_anchors, _ = raw.shape
+    return raw.reshape(-1, raw.shape[-1])
+
+
+def _scores(r: np.ndarray, spec: ModelSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(score (P,), class_id (P,)) of (P, C) raw predictors."""
+    ch = spec.channels
+    score = _sigmoid(r[:, ch.index("obj")].astype(np.float64))
+    n_classes = len(spec.class_names)
+    if n_classes == 1:
+        return score, np.zeros(len(r), dtype=np.int64)
+    probs = _softmax(r[:, [ch.index(f"cls{c}") for c in range(n_classes)]].astype(np.float64))
+    return score * probs.max(axis=1), probs.argmax(axis=1)
+
+
+def decode_grid(
+    raw: np.ndarray, spec: ModelSpec, select: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """Applies the output activations to every predictor, in network-input space.
+
+    Args:
+        raw: (rows, cols, K, C) or (1, rows, cols, K, C) one image's output.
+        spec: the model's spec.
+        select: indices (into the P predictors) to decode; None: all. The result is the
+            rows ``select`` of the full one (each predictor is decoded on its own).
+
+    Returns:
+        dict of arrays over the P = rows·cols·K predictors (row-major over rows, cols, K), or
+        over ``select``:
+        ``score`` (P,), ``class_id`` (P,) int, ``center`` (P, 2) projected 3D centre (net px),
+        ``box`` (P, 4) x1, y1, x2, y2 (net px), ``z_norm`` (P,) metres at ``focal_ref``,
+        ``dims`` (P, 3) h, w, l metres, ``alpha`` (P,) radians, ``logvar_depth`` (P,),
+        ``logvar_alpha`` (P,).
+    """
+    r = _flat_output(raw, spec)
+    rows, cols, n_anchors, _ = spec.output_shape
+    p = np.arange(len(r)) if select is None else np.asarray(select, dtype=np.int64)
+    r = r[p].astype(np.float64)  # (P', C)
+    ii, jj, kk = np.unravel_index(p, (rows, cols, n_anchors))
     ch = {name: i for i, name in enumerate(spec.channels)}
     anchors = np.array(spec.anchors)
-    ii, jj, kk = np.meshgrid(np.arange(rows), np.arange(cols), np.arange(n_anchors), indexing="ij")
-    ii, jj, kk = ii.ravel(), jj.ravel(), kk.ravel()
-    r = raw.reshape(-1, raw.shape[-1])  # (P, C)
 
     def ex(name: str) -> np.ndarray:
         return np.exp(np.clip(r[:, ch[name]], -EXP_CLIP, EXP_CLIP))
 
-    score = _sigmoid(r[:, ch["obj"]])
-    n_classes = len(spec.class_names)
-    if n_classes > 1:
-        probs = _softmax(r[:, [ch[f"cls{c}"] for c in range(n_classes)]])
-        class_id = probs.argmax(axis=1)
-        score = score * probs.max(axis=1)
-    else:
-        class_id = np.zeros(len(r), dtype=np.int64)
+    score, class_id = _scores(r, spec)
     u = (jj + _sigmoid(r[:, ch["cx"]])) * spec.stride
     v = (ii + _sigmoid(r[:, ch["cy"]])) * spec.stride
     ref = spec.box_ref * spec.focal_ref / anchors[kk]
@@ -518,10 +568,12 @@ def decode(
         image), 3D boxes in the camera frame, ``alpha``/``rotation_y``, ``score``,
         ``sigma_depth`` (metres) and ``sigma_alpha`` (radians).
     """
-    grid = decode_grid(raw, spec)
-    sel = np.where(grid["score"] >= score_threshold)[0]
-    if sel.size == 0:
+    # Only the predictors above the threshold are decoded (a few of the thousands).
+    candidates = np.flatnonzero(_scores(_flat_output(raw, spec), spec)[0] >= score_threshold)
+    if candidates.size == 0:
         return []
+    grid = decode_grid(raw, spec, candidates)  # indexed 0..len(candidates) - 1 below
+    sel = np.arange(len(candidates))
     # Class-aware NMS: offset each class's boxes so that they never overlap another's.
     offset = grid["class_id"][sel, None] * (4.0 * (spec.input_width + spec.input_height))
     z = grid["z_norm"][sel]
