@@ -272,6 +272,12 @@ def descriptor_similarity_matrix(
     return out
 
 
+RESCUE_REACH = 2.0
+"""Normalised 3D distance beyond which no evidence admits a pair (:func:`association_costs`):
+a pair farther than this is infeasible whatever its IoU or descriptor similarity, so the
+similarity of such a pair need not be computed."""
+
+
 @dataclass(frozen=True)
 class AssociationWeights:
     """Weights and gates of the association cost (see the module docstring)."""
@@ -306,15 +312,15 @@ def association_costs(
     seen = np.isfinite(iou)
     iou = np.where(seen, iou, 0.0)
     cost = weights.iou * np.where(seen, 1.0 - iou, 0.5) + weights.distance * np.minimum(
-        distance, 2.0
+        distance, RESCUE_REACH
     )
-    admissible = (distance <= 1.0) | ((iou >= weights.iou_rescue) & (distance <= 2.0))
+    admissible = (distance <= 1.0) | ((iou >= weights.iou_rescue) & (distance <= RESCUE_REACH))
     admissible &= ~seen | (iou >= weights.iou_min)
     if similarity is not None:
         known = np.isfinite(similarity)
         sim = np.where(known, similarity, 0.0)
         cost = cost + np.where(known, weights.descriptor * (1.0 - sim), 0.0)
-        admissible |= known & (sim >= weights.descriptor_rescue) & (distance <= 2.0)
+        admissible |= known & (sim >= weights.descriptor_rescue) & (distance <= RESCUE_REACH)
     return np.where(admissible, cost, _INFEASIBLE)
 
 

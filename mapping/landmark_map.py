@@ -370,9 +370,6 @@ class LandmarkMap(MapState):
         lms = [self._landmarks[lid] for lid in candidates]
         det_boxes = np.array([d.bbox for d in dets], dtype=np.float64)
         dims = np.array([lm.dims for lm in lms])
-        sim = None
-        if descs is not None:
-            sim = assoc.descriptor_similarity_matrix(list(descs), [lm.descriptors for lm in lms])
         fused = [lm.predict(index, self._settings) for lm in lms]
         nearest = [lm.nearest_pose(index) for lm in lms]
         # The second hypothesis only matters where it differs from the first.
@@ -380,20 +377,34 @@ class LandmarkMap(MapState):
             i for i, (a, b) in enumerate(zip(fused, nearest, strict=True))
             if np.linalg.norm(a[0] - b[0]) > 0.5
         ]  # fmt: skip
-        cost = self._hypothesis_cost(T_world_cam, det_boxes, rows, cam_world, fused, dims, sim)
+        evidence = [self._evidence(T_world_cam, det_boxes, rows, cam_world, fused, dims)]
+        reach = (evidence[0][1] <= assoc.RESCUE_REACH).any(axis=0)
+        if differs:
+            evidence.append(
+                self._evidence(T_world_cam, det_boxes, rows, cam_world,
+                               [nearest[i] for i in differs], dims[differs])
+            )  # fmt: skip
+            reach[differs] |= (evidence[1][1] <= assoc.RESCUE_REACH).any(axis=0)
+        sim = None
+        if descs is not None:
+            # Descriptors only decide pairs within reach; the others are infeasible anyway.
+            sim = np.full((len(dets), len(lms)), np.nan)
+            near = np.flatnonzero(reach)
+            if near.size:
+                banks = [lms[j].descriptors for j in near]
+                sim[:, near] = assoc.descriptor_similarity_matrix(list(descs), banks)
+        cost = assoc.association_costs(*evidence[0], sim, self._weights)
         if differs:
             sub_sim = None if sim is None else sim[:, differs]
-            alt = self._hypothesis_cost(
-                T_world_cam, det_boxes, rows, cam_world, [nearest[i] for i in differs],
-                dims[differs], sub_sim,
-            )  # fmt: skip
+            alt = assoc.association_costs(*evidence[1], sub_sim, self._weights)
             cost[:, differs] = np.minimum(cost[:, differs], alt)
         return assoc.assign(cost, self.config.max_cost)
 
-    def _hypothesis_cost(
-        self, T_world_cam, det_boxes, rows, cam_world, poses, dims, sim
-    ) -> np.ndarray:
-        """(N, M) association costs of detections vs landmarks at the given (loc, R) poses."""
+    def _evidence(
+        self, T_world_cam, det_boxes, rows, cam_world, poses, dims
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(IoU, normalised 3D distance), both (N, M), of detections vs landmarks at the given
+        (loc, R) poses (see :func:`~mapping.association.association_costs`)."""
         loc_w = np.array([p[0] for p in poses])
         R_w = np.array([p[1] for p in poses])
         proj = project_landmarks(self.camera, T_world_cam, loc_w, R_w, dims, 0.1, unclipped=False)
@@ -401,7 +412,7 @@ class LandmarkMap(MapState):
         iou = np.where(proj.visible[None, :], iou, np.nan)  # NaN: no 2D evidence
         gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
         dist = assoc.normalised_distances(rows[:, OBS["loc"]], cam_world, loc_w, gate_a, gate_p)
-        return assoc.association_costs(iou, dist, sim, self._weights)
+        return iou, dist
 
     # ------------------------------------------------------------------ fusion and merging
 
