@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -47,6 +48,11 @@ class ModelRegistry:
         slots: concurrent onnxruntime runs allowed in this process.
         on_wait: queue-depth callback, see :class:`~service.inference.Detector`.
         cache_size: loaded models kept in memory.
+        active_ttl_s: how long a frame may be detected with the tenant's active version as
+            read from the store before it is read again (0: every frame reads it). Changes
+            made through this registry take effect at once; those made through another
+            replica within this time. Reading it costs up to three queries, once per frame
+            otherwise.
     """
 
     def __init__(
@@ -56,6 +62,7 @@ class ModelRegistry:
         slots: int = 2,
         on_wait: Callable[[int], None] | None = None,
         cache_size: int = 4,
+        active_ttl_s: float = 1.0,
     ):
         self.store = store
         self._threads = intra_op_threads
@@ -64,6 +71,15 @@ class ModelRegistry:
         self._cache: OrderedDict[str, Detector] = OrderedDict()
         self._cache_size = cache_size
         self._lock = threading.Lock()
+        self._active_ttl_s = active_ttl_s
+        self._active: dict[str, tuple[float, str | None]] = {}  # tenant → (read at, version)
+        self._generation = 0  # bumped by every change made here: older reads are not kept
+
+    def _changed(self) -> None:
+        """Forgets the active versions read from the store (after a change made here)."""
+        with self._lock:
+            self._active.clear()
+            self._generation += 1
 
     def _load(self, data: bytes | str, version: str) -> Detector:
         return Detector(data, version, self._threads, self._slots, self._on_wait)
@@ -87,6 +103,7 @@ class ModelRegistry:
         row = self._add(SHARED_TENANT, data, name=f"builtin:{path.name}", field="model_path")
         # Configured again and self-tested: an earlier run-time failure no longer holds.
         self.store.clear_model_failure(row["version"])
+        self._changed()
         return self.describe(SHARED_TENANT, row["version"])
 
     def upload(self, tenant: str, data: bytes, name: str) -> dict[str, Any]:
@@ -105,6 +122,7 @@ class ModelRegistry:
         detector = self._load(data, version)  # raises ModelInvalid before anything is stored
         sha = self.store.put_blob(data)
         self.store.add_model(tenant, version, name, sha, len(data))
+        self._changed()
         self._remember(detector)
         return self.describe(tenant, version)
 
@@ -134,6 +152,7 @@ class ModelRegistry:
         self.describe(tenant, version)
         self.get(tenant, version)  # loadable here before anyone is switched to it
         self.store.set_active_model(tenant, version)
+        self._changed()
         return self.describe(tenant, version)
 
     def active_version(self, tenant: str) -> str | None:
@@ -149,6 +168,19 @@ class ModelRegistry:
         ]  # fmt: skip
         return shared[-1]["version"] if shared else None
 
+    def _active_version_cached(self, tenant: str) -> str | None:
+        """:meth:`active_version`, as read at most ``active_ttl_s`` ago."""
+        now = time.monotonic()
+        with self._lock:
+            hit, generation = self._active.get(tenant), self._generation
+        if hit is not None and now - hit[0] < self._active_ttl_s:
+            return hit[1]
+        version = self.active_version(tenant)
+        with self._lock:
+            if generation == self._generation:  # no change here while it was read
+                self._active[tenant] = (now, version)
+        return version
+
     def fail(self, version: str, exc: BaseException) -> None:
         """Marks ``version`` failed after an error at run time: it is dropped from the cache,
         and every tenant that had it active goes back to its previous model (see
@@ -158,6 +190,7 @@ class ModelRegistry:
         self.store.fail_model(version, f"failed at run time ({type(exc).__name__})")
         with self._lock:
             self._cache.pop(version, None)
+        self._changed()
 
     def get(self, tenant: str, version: str | None = None) -> Detector:
         """The loaded detector of ``version`` (default: the tenant's active one).
@@ -170,7 +203,7 @@ class ModelRegistry:
             model = self.describe(tenant, version)  # the tenant's, before any cache
             if model["failure"] is not None:
                 raise Conflict(f"model {version} {model['failure']}", "model_version")
-        version = version or self.active_version(tenant)
+        version = version or self._active_version_cached(tenant)
         if version is None:
             raise NotReady("no model is registered; upload one or configure model_path")
         with self._lock:

@@ -57,3 +57,33 @@ def test_upload_activate_and_rerun(server, model_dir):
             raise AssertionError("unknown model accepted")
         except ServiceHTTPError as exc:
             assert exc.status == 404 and exc.field == "version"
+
+
+def test_active_version_is_read_once_per_ttl_and_at_once_after_a_local_change(tmp_path, model_dir):
+    """Two registries on one store stand for two replicas: a change made through one is
+    what the other serves once its cached read is older than ``active_ttl_s``; the one
+    that made it serves it at once. Within the TTL, frames read no model rows."""
+    import time
+
+    from service.models import ModelRegistry
+    from service.store import Store
+
+    store = Store(tmp_path / "store", fsync=False)
+    here = ModelRegistry(store, slots=1, active_ttl_s=0.5)
+    there = ModelRegistry(store, slots=1, active_ttl_s=0.5)
+    builtin = here.register_builtin(model_dir / "model.onnx")["version"]
+    assert there.get("t").version == builtin
+    v2 = here.upload("t", (model_dir / "model_v2.onnx").read_bytes(), "v2")["version"]
+
+    reads = []
+    original = store.active_model
+    store.active_model = lambda tenant: reads.append(tenant) or original(tenant)
+    here.activate("t", v2)
+    assert here.get("t").version == v2  # at once where it was changed
+    assert there.get("t").version == builtin  # the other still serves its cached read
+    reads.clear()
+    for _ in range(20):
+        there.get("t")
+    assert reads == []
+    time.sleep(0.6)
+    assert there.get("t").version == v2  # ... until its TTL has passed
