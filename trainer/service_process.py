@@ -32,6 +32,8 @@ class ServiceProcess:
     Attributes:
         url: base URL, e.g. ``http://127.0.0.1:54321``.
         api_key: the (random) key of the tenant ``experiment``.
+        cpus: CPU cores the service and every thread it starts are pinned to (None: any),
+            as ``taskset`` would (benchmarks of replicas).
     """
 
     def __init__(
@@ -43,6 +45,7 @@ class ServiceProcess:
         startup_timeout: float = 60.0,
         env: dict[str, str] | None = None,
         workers: int = 1,
+        cpus: set[int] | None = None,
     ):
         self.data_dir = Path(data_dir)
         self.model = Path(model) if model else None
@@ -54,6 +57,7 @@ class ServiceProcess:
         self.startup_timeout = startup_timeout
         self.extra_env = env or {}
         self.workers = workers
+        self.cpus = cpus
         self._proc: subprocess.Popen | None = None
         self._log = None
 
@@ -72,7 +76,13 @@ class ServiceProcess:
             "SELFSUP3D_API_KEYS": f"{self.api_key}:{self.tenant}",
         }
         self._log = open(self.log_path, "ab")  # closed in stop()
-        self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        pin = None
+        if self.cpus:  # in the child before exec: every thread it starts inherits it
+            cpus = set(self.cpus)
+            pin = lambda: os.sched_setaffinity(0, cpus)  # noqa: E731
+        self._proc = subprocess.Popen(
+            cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env, preexec_fn=pin
+        )
         deadline = time.monotonic() + self.startup_timeout
         while time.monotonic() < deadline:
             if self._proc.poll() is not None:

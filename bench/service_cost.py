@@ -1,0 +1,339 @@
+"""What a frame costs the service beyond the network, and what a second replica adds, in one run.
+
+    .venv/bin/python bench/service_cost.py                    # all four parts, shipped model
+    .venv/bin/python bench/service_cost.py --frames 120 --skip-replicas
+    .venv/bin/python bench/service_cost.py --postgres postgresql://postgres@127.0.0.1:5432/postgres
+
+One rendered synthetic target drive (``trainer.synth``, 1242×375, JPEG quality 90, its
+poses), the shipped ``tiny`` model, everything measured in this one run:
+
+* **(a) the network alone** — ``InferenceSession.run`` on preprocessed inputs, batch 1: with
+  onnxruntime's defaults (all cores, spinning: the issue's reference) and with the service's
+  own session options (:class:`service.inference.Detector`). CPU ms per frame of this
+  process. The smaller of the two is "the network's CPU" in the ratios below.
+* **(b) the in-process pipeline** — a frame request's work in a loop, one thread, no HTTP and
+  no store: JPEG decode, inference with pre/post-processing, the landmark-map update (ORB on
+  every detection, association, fusion, ``take_delta``) and the frame's labels. Also with
+  fleet-side detections (the same detections, no image): the map update and labels alone.
+* **(c) the service over HTTP** — ``selfsup3d serve`` in a subprocess (SQLite, fsync on),
+  1 and 4 sessions streaming one frame at a time each, with images and with fleet-side
+  detections (each session's frames are those the model gave for the images). Server CPU
+  per frame is the server process's CPU time over the run divided by the frames.
+* **(d) replicas** — 1 replica pinned to one core against 2 replicas pinned to one core
+  each (``sched_setaffinity`` before exec, as ``taskset -c``), on one PostgreSQL database
+  (created here, dropped after) and one blob directory; 2 sessions per replica, with images.
+  The load generator is this process, sending pre-encoded frames. PostgreSQL's share is the
+  CPU time of its processes over the run against everything measured.
+
+Targets (from the fleet issue): server CPU per image frame ≤ 2.5× the network's; HTTP
+frames/s at 1 session ≥ 0.85× (b), with images and with detections; 2 replicas ≥ 1.7× 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import onnxruntime as ort
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from service_throughput import synthetic_frames  # noqa: E402
+
+from mapping.decoding import preprocess  # noqa: E402
+from mapping.detections import Detection  # noqa: E402
+from mapping.geometry import Camera  # noqa: E402
+from mapping.landmarks import LandmarkMap, MapConfig  # noqa: E402
+from service.config import DEFAULT_MODEL_PATH  # noqa: E402
+from service.images import decode_image  # noqa: E402
+from service.inference import Detector  # noqa: E402
+from trainer.service_process import ServiceProcess  # noqa: E402
+
+CPU_TARGET, HTTP_TARGET, SCALING_TARGET = 2.5, 0.85, 1.7
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _proc_cpu(match) -> float:
+    """CPU seconds (user + system) so far of the processes for which ``match(pid, ppid,
+    name)`` holds."""
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # the process ended meanwhile
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        if match(int(stat.parent.name), int(fields[1]), name):
+            total += (int(fields[11]) + int(fields[12])) / _CLK_TCK
+    return total
+
+
+def _tree_cpu(pids: set[int]) -> float:
+    return _proc_cpu(lambda pid, ppid, _: pid in pids or ppid in pids)
+
+
+def _postgres_cpu() -> float:
+    return _proc_cpu(lambda _pid, _ppid, name: name.startswith("postgres"))
+
+
+# -- (a) and (b) ---------------------------------------------------------------------------
+
+
+def network_alone(model: Path, detector: Detector, inputs: list[np.ndarray], n: int) -> dict:
+    """CPU ms per run: onnxruntime defaults, and the service's own options."""
+    default = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    name = detector.spec.input_name
+    out = {}
+    for label, run in (
+        ("onnxruntime defaults", lambda x: default.run(None, {name: x})),
+        ("service options", detector.run),
+    ):
+        for x in inputs[:3]:
+            run(x)
+        best = []
+        for _ in range(3):  # the least disturbed of three chunks
+            cpu = time.process_time()
+            for k in range(n):
+                run(inputs[k % len(inputs)])
+            best.append((time.process_time() - cpu) / n * 1e3)
+        out[label] = min(best)
+    return out
+
+
+def pipeline(camera: Camera, jpegs, poses, detector: Detector, detections=None) -> dict:
+    """(b): frames/s and CPU ms per frame of a frame request's work, in a loop."""
+    landmark_map = LandmarkMap(camera, MapConfig())
+    found = []
+    start, cpu = time.perf_counter(), time.process_time()
+    for k, T in enumerate(poses):
+        if detections is None:
+            image, _ = decode_image(jpegs[k], (camera.width, camera.height))
+            dets, *_ = detector.detect(image, camera, 0.3, 0.5)
+        else:
+            image, dets = None, detections[k]
+        landmark_map.add_frame(k, T, dets, image)
+        landmark_map.take_delta()
+        landmark_map.labels_for_frame(k)
+        found.append(dets)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    return {"fps": len(poses) / wall, "cpu_ms": cpu / len(poses) * 1e3, "detections": found}
+
+
+# -- (c) and (d): clients ------------------------------------------------------------------
+
+
+def _payload(k: int, T: np.ndarray, jpeg: bytes | None, dets) -> dict:
+    meta = {"index": k, "T_world_cam": T.ravel().tolist()}
+    if dets is not None:
+        meta["detections"] = [_wire(d) for d in dets]
+        return {"data": {"meta": json.dumps(meta)}}
+    return {"data": {"meta": json.dumps(meta)}, "files": {"image": ("f.jpg", jpeg, "image/jpeg")}}
+
+
+def _wire(d: Detection) -> dict:
+    keys = ("type", "truncated", "occluded", "alpha", "bbox", "dims", "location", "rotation_y",
+            "score", "sigma_depth", "sigma_alpha")  # fmt: skip
+    data = d.as_dict()
+    return {k: data[k] for k in keys if data[k] is not None}
+
+
+def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None) -> dict:
+    """``sessions`` client threads, session s on ``servers[s % len(servers)]``, each sending
+    its frames one at a time (the next when the previous is acknowledged)."""
+    clients = []
+    for s in range(sessions):
+        server = servers[s % len(servers)]
+        headers = {"Authorization": f"Bearer {server.api_key}"}
+        c = httpx.Client(base_url=server.url, headers=headers, timeout=120)
+        sid = c.post("/v1/sessions", json={"camera": camera_json}).raise_for_status().json()["id"]
+        clients.append((c, sid))
+    errors: list[BaseException] = []
+    latencies: list[float] = []
+
+    def run(c: httpx.Client, sid: str) -> None:
+        try:
+            for k, T in enumerate(poses):
+                dets = None if detections is None else detections[k]
+                t0 = time.perf_counter()
+                r = c.post(f"/v1/sessions/{sid}/frames", **_payload(k, T, jpegs[k], dets))
+                r.raise_for_status()
+                latencies.append(time.perf_counter() - t0)
+        except BaseException as exc:  # reported by the caller
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=cs) for cs in clients]
+    pids = {s.pid for s in servers}
+    server0, pg0, client0 = _tree_cpu(pids), _postgres_cpu(), time.process_time()
+    start = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - start
+    server, pg = _tree_cpu(pids) - server0, _postgres_cpu() - pg0
+    client = time.process_time() - client0
+    for c, _ in clients:
+        c.close()
+    if errors:
+        raise RuntimeError(f"a client stream failed: {errors[0]!r}")
+    n = len(latencies)
+    return {
+        "fps": n / wall,
+        "server_cpu_ms": server / n * 1e3,
+        "client_cpu_ms": client / n * 1e3,
+        "postgres_cpu_ms": pg / n * 1e3,
+        "p50_ms": float(np.percentile(latencies, 50) * 1e3),
+    }
+
+
+@contextmanager
+def postgres_database(admin_url: str):
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    name = f"selfsup3d_bench_{uuid.uuid4().hex[:10]}"
+    with psycopg.connect(admin_url, autocommit=True, connect_timeout=5) as admin:
+        admin.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with psycopg.connect(admin_url, autocommit=True) as admin:
+            admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def replicas(model: Path, tmp: Path, url: str, count: int, env: dict) -> list[ServiceProcess]:
+    """``count`` replicas on one database and blob directory, replica k pinned to core k."""
+    started = []
+    try:
+        for k in range(count):
+            env_k = {**env, "SELFSUP3D_DATABASE_URL": url, "SELFSUP3D_INTRA_OP_THREADS": "1"}
+            p = ServiceProcess(tmp / "shared", model, tenant="bench", env=env_k, cpus={k},
+                               log_path=tmp / f"replica{count}-{k}.log")  # fmt: skip
+            started.append(p.start())
+    except BaseException:
+        for p in started:
+            p.stop()
+        raise
+    return started
+
+
+# -- report --------------------------------------------------------------------------------
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", help="ONNX model (default: the shipped one)")
+    p.add_argument("--frames", type=int, default=80, help="frames per session")
+    p.add_argument("--sessions", default="1,4", help="concurrent sessions for (c)")
+    p.add_argument(
+        "--postgres",
+        default=os.environ.get(
+            "SELFSUP3D_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/postgres"
+        ),
+        help="PostgreSQL admin URL for (d) (a database is created and dropped)",
+    )
+    p.add_argument("--skip-replicas", action="store_true", help="leave out (d)")
+    p.add_argument("--out", help="write the figures as JSON here")
+    args = p.parse_args()
+    model = Path(args.model) if args.model else DEFAULT_MODEL_PATH
+    if not model.is_file():
+        p.error(f"--model: no such file: {model}")
+    counts = [int(s) for s in args.sessions.split(",")]
+    cores = len(os.sched_getaffinity(0))
+    results: dict = {"cores": cores}
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        P, width, height, jpegs, poses = synthetic_frames(tmp, args.frames)
+        camera = Camera(P, width, height)
+        camera_json = {"P": P.ravel().tolist(), "width": width, "height": height}
+        detector = Detector(str(model), "bench")
+        images = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs[:10]]
+        inputs = [preprocess(image, detector.spec)[0] for image in images]
+
+        results["a"] = network_alone(model, detector, inputs, 40)
+        b_img = pipeline(camera, jpegs, poses, detector)
+        b_det = pipeline(camera, jpegs, poses, detector, b_img.pop("detections"))
+        b_det.pop("detections")
+        detections = pipeline(camera, jpegs, poses, detector)["detections"]
+        results["b"] = {"images": b_img, "detections": b_det}
+        results["c"] = {}
+        server = ServiceProcess(tmp / "store", model, tenant="bench").start()
+        try:
+            for n in counts:
+                results["c"][f"images, {n}"] = stream([server], camera_json, jpegs, poses, n)
+                results["c"][f"detections, {n}"] = stream(
+                    [server], camera_json, jpegs, poses, n, detections
+                )
+        finally:
+            server.stop()
+        if not args.skip_replicas and cores >= 2:
+            results["d"] = {}
+            with postgres_database(args.postgres) as url:
+                for count in (1, 2):
+                    started = replicas(model, tmp / f"r{count}", url, count, {})
+                    try:
+                        results["d"][count] = stream(started, camera_json, jpegs, poses, 2 * count)
+                    finally:
+                        for r in started:
+                            r.stop()
+    report(results, model, width, height, args.frames)
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=1, default=str), encoding="utf-8")
+    return 0
+
+
+def report(r: dict, model: Path, width: int, height: int, frames: int) -> None:
+    net = min(r["a"].values())
+    print(f"model {model.name}, {width}×{height} JPEG q90, {frames} frames per session, "
+          f"{r['cores']} cores\n")  # fmt: skip
+    print("| part | what | frames/s | CPU ms/frame | × network CPU |")
+    print("| --- | --- | ---: | ---: | ---: |")
+    for label, ms in r["a"].items():
+        print(f"| (a) | network alone, {label} | – | {ms:.1f} | {ms / net:.2f} |")
+    for label, row in r["b"].items():
+        print(f"| (b) | in-process pipeline, {label} | {row['fps']:.1f} | {row['cpu_ms']:.1f} | "
+              f"{row['cpu_ms'] / net:.2f} |")  # fmt: skip
+    for label, row in r["c"].items():
+        print(f"| (c) | HTTP, {label} session(s) | {row['fps']:.1f} | "
+              f"{row['server_cpu_ms']:.1f} (+{row['client_cpu_ms']:.1f} client) | "
+              f"{row['server_cpu_ms'] / net:.2f} |")  # fmt: skip
+    for count, row in r.get("d", {}).items():
+        total = row["server_cpu_ms"] + row["client_cpu_ms"] + row["postgres_cpu_ms"]
+        print(f"| (d) | {count} replica(s) on {count} core(s), PostgreSQL, {2 * int(count)} "
+              f"sessions | {row['fps']:.1f} | {row['server_cpu_ms']:.1f} (PostgreSQL "
+              f"{row['postgres_cpu_ms']:.1f} = {row['postgres_cpu_ms'] / total:.0%} of all, "
+              f"client {row['client_cpu_ms']:.1f}) | {row['server_cpu_ms'] / net:.2f} |")  # fmt: skip
+    print()
+    server = r["c"].get("images, 1", {}).get("server_cpu_ms")
+    if server is not None:
+        ratio = server / net
+        print(f"target: server CPU per image frame ≤ {CPU_TARGET}× the network's: "
+              f"{ratio:.2f}× — {'met' if ratio <= CPU_TARGET else 'NOT met'}")  # fmt: skip
+    for kind in ("images", "detections"):
+        c, b = r["c"].get(f"{kind}, 1"), r["b"][kind]
+        if c is not None:
+            ratio = c["fps"] / b["fps"]
+            print(f"target: HTTP frames/s ≥ {HTTP_TARGET}× (b), 1 session, {kind}: "
+                  f"{ratio:.2f}× — {'met' if ratio >= HTTP_TARGET else 'NOT met'}")  # fmt: skip
+    if "d" in r:
+        ratio = r["d"][2]["fps"] / r["d"][1]["fps"]
+        print(f"target: 2 replicas ≥ {SCALING_TARGET}× 1 replica: {ratio:.2f}× — "
+              f"{'met' if ratio >= SCALING_TARGET else 'NOT met'}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
