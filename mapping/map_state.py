@@ -1,8 +1,8 @@
 """The landmark map's state: the frames it has taken in, its stored parts and their deltas.
 
 A map is stored as three kinds of parts: a small header (format, camera, config, revision, id
-counter), one record per frame (pose, digest, the landmark id of each detection) and one
-record per landmark (:meth:`mapping.landmark.Landmark.to_dict`, observations included).
+counter), one record per frame (``T_world_cam``, digest, the landmark id of each detection)
+and one record per landmark (:meth:`mapping.landmark.Landmark.to_dict`, observations included).
 :class:`MapState` gives :class:`mapping.landmark_map.LandmarkMap` its persistence over those
 parts: the whole state (:meth:`~MapState.to_state` / :meth:`~MapState.from_state`), what
 changed since the last look (:meth:`~MapState.take_delta`), a map rebuilt from its parts
@@ -33,7 +33,9 @@ __all__ = [
 ]
 
 STATE_FORMAT = "selfsup3d.landmark_map"
-STATE_VERSION = 1
+# 2: a frame record's pose is "T_world_cam" (was "T"); version-1 states still load.
+STATE_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 
 
 @dataclass
@@ -66,7 +68,8 @@ class FrameRecord:
     """One added frame: its pose, the digest of its input and what adding it did.
 
     Attributes:
-        T_world_cam: (4, 4) pose of the reference camera.
+        T_world_cam: (4, 4) pose of the reference camera (stored as its top 3×4 rows,
+            row-major, under ``"T_world_cam"``).
         digest: hash of the input (pose, detections, whether an image came with them).
         update: the :class:`FrameUpdate`, its landmark ids kept current through merges.
     """
@@ -79,7 +82,7 @@ class FrameRecord:
         u = self.update
         return {
             "index": index,
-            "T": self.T_world_cam[:3].ravel().tolist(),
+            "T_world_cam": self.T_world_cam[:3].ravel().tolist(),
             "digest": self.digest,
             "associated": u.associated,
             "new": u.new,
@@ -89,9 +92,11 @@ class FrameRecord:
 
     @classmethod
     def from_dict(cls, data: dict, revision: int) -> tuple[int, FrameRecord]:
-        """(index, record) of a frame dict of :meth:`as_dict`."""
+        """(index, record) of a frame dict of :meth:`as_dict` (or of a version-1 state, whose
+        pose is ``"T"``)."""
         T_world_cam = np.eye(4)
-        T_world_cam[:3] = np.asarray(data["T"], dtype=np.float64).reshape(3, 4)
+        values = data["T_world_cam"] if "T_world_cam" in data else data["T"]
+        T_world_cam[:3] = np.asarray(values, dtype=np.float64).reshape(3, 4)
         index = int(data["index"])
         update = FrameUpdate(
             index, revision, data["associated"], data["new"], data["rejected"],
@@ -161,14 +166,15 @@ class ChangeLog:
 
 
 def check_header(header: dict) -> dict:
-    """``header`` itself, once it is known to be a landmark-map header of this version.
+    """``header`` itself, once it is known to be a landmark-map header of a version this code
+    reads (:data:`STATE_VERSION` or an older one).
 
     Raises:
         ValueError: another format, or an unsupported version.
     """
-    if header.get("format") != STATE_FORMAT or header.get("version") != STATE_VERSION:
+    if header.get("format") != STATE_FORMAT or header.get("version") not in _READABLE_VERSIONS:
         raise ValueError(
-            f"state: expected format {STATE_FORMAT!r} version {STATE_VERSION}, got "
+            f"state: expected format {STATE_FORMAT!r} version {STATE_VERSION} (or older), got "
             f"{header.get('format')!r} version {header.get('version')!r}"
         )
     return header
