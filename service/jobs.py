@@ -308,8 +308,8 @@ class JobRunner:
                     )
                 else:
                     detections = [Detection.from_dict(d) for d in frame.detections]
-                T = np.asarray(frame.pose, dtype=np.float64).reshape(4, 4)
-                landmark_map.add_frame(frame.index, T, detections, image)
+                T_world_cam = np.asarray(frame.T_world_cam, dtype=np.float64).reshape(4, 4)
+                landmark_map.add_frame(frame.index, T_world_cam, detections, image)
                 rows.append(frame)
                 if k % _PROGRESS_EVERY == 0:
                     self.store.update_session(session_id, job=dict(job, done=k, total=len(frames)))

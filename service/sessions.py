@@ -126,6 +126,8 @@ def _timed(fn, *args):
 
 
 def _request_hash(index: int, timestamp: float, T: np.ndarray, image_sha: str | None, dets) -> str:
+    # The keys are part of every stored request hash: renaming one ("pose") would turn an
+    # identical retry of a frame committed before into a 409.
     payload = {
         "index": index,
         "timestamp": timestamp,
@@ -354,7 +356,7 @@ class SessionService:
             session_id=session_id,
             index=frame.index,
             timestamp=float(frame.timestamp),
-            pose=T_world_cam.ravel().tolist(),
+            T_world_cam=T_world_cam.ravel().tolist(),
             image_sha=image_sha,
             image_ext=ext,
             detections=[d.as_dict() for d in detections],

@@ -52,7 +52,7 @@ _SESSION = select(
     _frame_count.label("frame_count"),
 )  # fmt: skip
 _FRAME_COLUMNS = (
-    "session_id", "idx", "timestamp", "pose", "image_sha", "image_ext", "detections", "source",
+    "session_id", "idx", "timestamp", "T_world_cam", "image_sha", "image_ext", "detections", "source",
     "model_version", "request_hash", "created",
 )  # fmt: skip
 _FRAME = select(*(t.frames.c[name] for name in _FRAME_COLUMNS))
@@ -80,7 +80,7 @@ def _frame(row: Row) -> FrameRecord:
         session_id=row.session_id,
         index=row.idx,
         timestamp=row.timestamp,
-        pose=json.loads(row.pose),
+        T_world_cam=json.loads(row.T_world_cam),
         image_sha=row.image_sha,
         image_ext=row.image_ext,
         detections=json.loads(row.detections),

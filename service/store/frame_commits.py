@@ -34,7 +34,7 @@ def _frame_row(f: FrameRecord) -> dict[str, Any]:
         "session_id": f.session_id,
         "idx": f.index,
         "timestamp": f.timestamp,
-        "pose": json.dumps(f.pose),
+        "T_world_cam": json.dumps(f.T_world_cam),
         "image_sha": f.image_sha,
         "image_ext": f.image_ext,
         "detections": json.dumps(f.detections),

@@ -4,17 +4,27 @@ A delta is ``LandmarkMap.take_delta()``. Rows are stamped with the session versi
 them; a merged-away landmark keeps a tombstone (NULL state) so readers catching up see the
 deletion; a full delta replaces every row and moves ``sessions.map_base`` (readers older than
 that reload everything).
+
+A frame's pose is stored once, in its ``frames`` row (``T_world_cam``): the map's frame records
+are written without it and get it back from that row when they are read. That way round
+because the pose is read with its frame (``GET …/frames/{index}``, re-runs, the dataset)
+without decoding map parts, while a map frame record is written again whenever a merge renames
+one of its landmark ids (most of a delta's frame records): without the pose those rewrites are
+smaller, and a map load (cold or catching up) finds each pose by the ``frames`` primary key in
+the same snapshot. The frame row and its first map record are committed together, so every
+stored map frame has its row.
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
-from sqlalchemy import Connection, bindparam, delete, select, update
+from sqlalchemy import Connection, and_, bindparam, delete, select, update
 
 from .engine import upsert
 from .records import NotFound, decode_state, encode_state
-from .tables import map_frames, map_landmarks, sessions
+from .tables import frames, map_frames, map_landmarks, sessions
 
 __all__ = ["read_map_changes", "read_map_parts", "write_map_delta"]
 
@@ -24,11 +34,37 @@ _SET_HEADER = (
 _HEAD = select(sessions.c.version, sessions.c.map_header, sessions.c.map_base).where(
     sessions.c.id == bindparam("sid")
 )
-_FRAMES_SINCE = (
-    select(map_frames.c.state)
-    .where(map_frames.c.session_id == bindparam("sid"), map_frames.c.version > bindparam("since"))
-    .order_by(map_frames.c.idx)
+# Map frame records with the pose of their frame row (NULL only for a legacy record whose
+# row is missing: it kept its own pose, see migration 0005).
+_FRAME_PARTS = select(map_frames.c.state, frames.c.T_world_cam).select_from(
+    map_frames.outerjoin(
+        frames,
+        and_(frames.c.session_id == map_frames.c.session_id, frames.c.idx == map_frames.c.idx),
+    )
 )
+_FRAMES_SINCE = _FRAME_PARTS.where(
+    map_frames.c.session_id == bindparam("sid"), map_frames.c.version > bindparam("since")
+).order_by(map_frames.c.idx)
+_ALL_FRAMES = _FRAME_PARTS.where(map_frames.c.session_id == bindparam("sid")).order_by(
+    map_frames.c.idx
+)
+_POSE_KEYS = ("T_world_cam", "T")  # "T": map states of version 1
+
+
+def _frame_part(record: dict[str, Any]) -> bytes:
+    """A map frame record as stored: without its pose (the frames row holds it)."""
+    return encode_state({k: v for k, v in record.items() if k not in _POSE_KEYS})
+
+
+def _frame_record(state: bytes, T_world_cam: str | None) -> dict[str, Any]:
+    """A stored map frame record with its pose: the top 3×4 of the frame row's 4×4."""
+    record = decode_state(state)
+    if T_world_cam is not None:
+        record.pop("T", None)
+        record["T_world_cam"] = json.loads(T_world_cam)[:12]
+    return record
+
+
 _LANDMARKS_SINCE = (
     select(map_landmarks.c.landmark_id, map_landmarks.c.state)
     .where(
@@ -58,7 +94,7 @@ def write_map_delta(
     ]
     frame_rows = [
         {"session_id": session_id, "idx": int(f["index"]), "version": version,
-         "state": encode_state(f)}
+         "state": _frame_part(f)}
         for f in delta["frames"]
     ]  # fmt: skip
     landmark_rows = [
@@ -84,11 +120,7 @@ def read_map_parts(
     ).first()
     if row is None:
         raise NotFound(session_id)
-    frames = conn.execute(
-        select(map_frames.c.state)
-        .where(map_frames.c.session_id == session_id)
-        .order_by(map_frames.c.idx)
-    ).scalars()
+    frame_rows = conn.execute(_ALL_FRAMES, {"sid": session_id}).all()
     landmarks = conn.execute(
         select(map_landmarks.c.state)
         .where(map_landmarks.c.session_id == session_id, map_landmarks.c.state.is_not(None))
@@ -97,7 +129,7 @@ def read_map_parts(
     return (
         row.version,
         decode_state(row.map_header),
-        [decode_state(s) for s in frames],
+        [_frame_record(*r) for r in frame_rows],
         [decode_state(s) for s in landmarks],
     )
 
@@ -113,11 +145,11 @@ def read_map_changes(
     if row.map_base > since or row.version < since:
         return None
     params = {"sid": session_id, "since": since}
-    frames = conn.execute(_FRAMES_SINCE, params).scalars()
+    frame_rows = conn.execute(_FRAMES_SINCE, params).all()
     landmarks = conn.execute(_LANDMARKS_SINCE, params).all()
     delta = {
         "header": decode_state(row.map_header),
-        "frames": [decode_state(s) for s in frames],
+        "frames": [_frame_record(*r) for r in frame_rows],
         "landmarks": [decode_state(r.state) for r in landmarks if r.state is not None],
         "deleted_landmarks": [r.landmark_id for r in landmarks if r.state is None],
         "full": False,

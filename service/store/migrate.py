@@ -3,7 +3,9 @@
 The revisions: ``0001`` is the layout of ``PRAGMA user_version`` 1 (a version-0 SQLite
 database, with the whole map state in ``sessions.map_state``, is split into map parts);
 ``0002`` adds the run-time model tables and the ``frames_image`` index; ``0003`` the
-``blobs`` table (blob bytes in the database); ``0004`` the ``jobs`` queue. On SQLite each
+``blobs`` table (blob bytes in the database); ``0004`` the ``jobs`` queue; ``0005`` renames
+``frames.pose`` to ``T_world_cam`` and drops the pose from the map's frame records (stored
+once, in the frame row). On SQLite each
 revision also sets ``PRAGMA user_version`` to its number, so code from before Alembic
 refuses a database it does not know.
 
@@ -28,9 +30,9 @@ from sqlalchemy import Connection, func, inspect, select
 __all__ = ["HEAD", "SCHEMA_VERSION", "SchemaTooNew", "upgrade_schema"]
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
-HEAD = "0004"
+HEAD = "0005"
 # PRAGMA user_version of a SQLite store at HEAD (the revision's number).
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 _LEGACY_STAMP = {1: "0001"}  # user_version of a pre-Alembic store → its revision
 _MIGRATION_LOCK = -17  # advisory lock key (blob locks use non-negative keys)
 

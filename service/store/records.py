@@ -73,7 +73,7 @@ class FrameRecord:
     session_id: str
     index: int
     timestamp: float
-    pose: list[float]
+    T_world_cam: list[float]  # 16 numbers, row-major (4, 4): the frame's one stored pose
     image_sha: str | None
     image_ext: str | None
     detections: list[dict[str, Any]]

@@ -1,6 +1,6 @@
 """The store's tables, declared once (SQLAlchemy Core); the same on SQLite and PostgreSQL.
 
-JSON documents (camera, options, poses, detections, job) are TEXT; map parts are zlib(JSON)
+JSON documents (camera, options, frame poses ``T_world_cam``, detections, job) are TEXT; map parts are zlib(JSON)
 bytes (:func:`service.store.records.encode_state`). Times are seconds since the epoch. These
 declarations are the current head of the Alembic revisions in ``migrations/versions``.
 """
@@ -66,7 +66,9 @@ frames = Table(
     Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
     Column("idx", Integer, primary_key=True),
     Column("timestamp", Double, nullable=False),
-    Column("pose", Text, nullable=False),  # JSON 16 numbers, row-major T_world_cam
+    # JSON 16 numbers, row-major (4, 4): the one stored copy of the frame's pose (map_frames
+    # parts omit it, see maps.py). Mixed case, so hand-written PostgreSQL SQL quotes it.
+    Column("T_world_cam", Text, nullable=False),
     Column("image_sha", Text),  # blob name of the image bytes, NULL if none
     Column("image_ext", Text),  # 'png' | 'jpg'
     Column("detections", Text, nullable=False),  # JSON list of Detection.as_dict()

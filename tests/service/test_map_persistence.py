@@ -3,11 +3,15 @@ engines (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
+from sqlalchemy import inspect, select
 
 from mapping.landmarks import LandmarkMap
 from service.sessions import FrameInput, SessionService
-from service.store import Store
+from service.store import Store, decode_state
+from service.store.tables import frames, map_frames
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
 
@@ -82,3 +86,36 @@ def test_a_commit_that_loses_the_race_is_redone_on_fresh_state(
     ]
     assert a.metrics.conflicts._value.get() == 1
     assert a._map(sid)[1].to_state() == reference.to_state()
+
+
+def test_the_pose_is_stored_once_in_the_frame_row(tmp_path, kitti_camera, database_url):
+    """The frames row holds T_world_cam; the map's frame rows hold no pose, and a map read
+    back from the rows (a cold load, a catch-up) has every pose and the same labels."""
+    a = SessionService(Store(tmp_path, database_url=database_url), registry=None)
+    b = SessionService(Store(tmp_path, database_url=database_url), registry=None)
+    sid = a.create("t", "drive", kitti_camera, {}).id
+    reference = LandmarkMap(kitti_camera)
+    for k in range(8):
+        f = _frame(kitti_camera, k)
+        a.add_frame("t", sid, f)
+        reference.add_frame(k, ego_pose(k), f.detections)
+        if k == 3:
+            b._map(sid)  # b holds the map at frame 3 and catches up from the rows below
+    with a.store.engine.connect() as conn:
+        columns = {c["name"] for c in inspect(conn).get_columns("frames")}
+        poses = dict(conn.execute(select(frames.c.idx, frames.c.T_world_cam)).all())
+        records = [decode_state(s) for s in conn.execute(select(map_frames.c.state)).scalars()]
+    assert "T_world_cam" in columns and "pose" not in columns
+    assert {k: json.loads(v) for k, v in poses.items()} == {
+        k: ego_pose(k).ravel().tolist() for k in range(8)
+    }
+    assert len(records) == 8 and not any({"T", "T_world_cam"} & set(r) for r in records)
+    assert a.store.get_frame(sid, 5).T_world_cam == ego_pose(5).ravel().tolist()
+    cold_service = SessionService(Store(tmp_path, database_url=database_url), registry=None)
+    for _, landmark_map in (cold_service._map(sid), b._map(sid)):  # cold; caught up
+        assert landmark_map.to_state() == reference.to_state()
+        for k in range(8):
+            assert np.array_equal(landmark_map._frames.pose(k), ego_pose(k))
+            assert [d.as_dict() for d in landmark_map.labels_for_frame(k)] == [
+                d.as_dict() for d in reference.labels_for_frame(k)
+            ]

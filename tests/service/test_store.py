@@ -62,8 +62,16 @@ def _frame(session_id: str, index: int) -> FrameRecord:
                        [], "precomputed", None, f"h{index}", 0.0)  # fmt: skip
 
 
+_EYE = np.eye(4)[:3].ravel().tolist()  # _frame's pose, as the map's frame records carry it
+
+
+def _f(index: int, m: int) -> dict:
+    """A map frame record of _delta (with its frame's pose, as the map writes it)."""
+    return {"index": index, "v": m, "T_world_cam": _EYE}
+
+
 def _delta(m, frames=(), landmarks=(), deleted=()) -> dict:
-    return {"header": {"m": m}, "frames": [{"index": i, "v": m} for i in frames],
+    return {"header": {"m": m}, "frames": [_f(i, m) for i in frames],
             "landmarks": [{"id": i, "v": m} for i in landmarks],
             "deleted_landmarks": list(deleted), "full": False}  # fmt: skip
 
@@ -78,7 +86,7 @@ def test_commit_checks_the_version(tmp_path, fsync, database_url):
     assert store.load_map_parts("s") == (
         1,
         {"m": 1},
-        [{"index": 0, "v": 1}],
+        [_f(0, 1)],
         [{"id": 7, "v": 1}, {"id": 8, "v": 1}],
     )
     with pytest.raises(VersionConflict):  # a writer that read version 0 lost the race
@@ -89,11 +97,11 @@ def test_commit_checks_the_version(tmp_path, fsync, database_url):
     v2 = store.commit_frames("s", 1, [_frame("s", 1)], _delta(2, [1], [8], [7]), 2)
     _, header, frames, landmarks = store.load_map_parts("s")
     assert v2 == 2 and header == {"m": 2}
-    assert frames == [{"index": 0, "v": 1}, {"index": 1, "v": 2}]
+    assert frames == [_f(0, 1), _f(1, 2)]
     assert landmarks == [{"id": 8, "v": 2}]
     # A reader at version 1 gets only what was written after it, deletions included.
     assert store.load_map_changes("s", 1) == (2, {"header": {"m": 2},
-        "frames": [{"index": 1, "v": 2}], "landmarks": [{"id": 8, "v": 2}],
+        "frames": [_f(1, 2)], "landmarks": [{"id": 8, "v": 2}],
         "deleted_landmarks": [7], "full": False})  # fmt: skip
     assert store.load_map_changes("s", 2)[1]["frames"] == []
     assert store.load_map_changes("s", 5) is None  # newer than the store: reload
@@ -163,7 +171,7 @@ def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch, databas
     assert isinstance(results["c"], VersionConflict)
     assert [store.frame_indices(s) for s in "abcd"] == [[0], [0], [], [0]]
     assert store.load_map_parts("c") == (0, {"m": 0}, [], [])
-    assert store.load_map_parts("d")[1:] == ({"m": 1}, [{"index": 0, "v": 1}], [{"id": 1, "v": 1}])
+    assert store.load_map_parts("d")[1:] == ({"m": 1}, [_f(0, 1)], [{"id": 1, "v": 1}])
 
 
 def test_a_failed_transaction_fails_every_request_of_its_batch(tmp_path, monkeypatch, database_url):
@@ -186,7 +194,7 @@ def test_full_delta_replaces_the_map(tmp_path, database_url):
     store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0, 1], [1, 2]), 1)
     full = {**_delta(2, [0], [5]), "full": True}
     store.commit_frames("s", 1, [_frame("s", 0)], full, 2, replace_all=True)
-    assert store.load_map_parts("s") == (2, {"m": 2}, [{"index": 0, "v": 2}], [{"id": 5, "v": 2}])
+    assert store.load_map_parts("s") == (2, {"m": 2}, [_f(0, 2)], [{"id": 5, "v": 2}])
     assert store.load_map_changes("s", 1) is None  # rewritten since: a catch-up cannot know
     assert store.load_map_changes("s", 2)[0] == 2
 
@@ -226,6 +234,12 @@ def _versions(db_path: Path) -> tuple[int, str | None]:
         return conn.execute("PRAGMA user_version").fetchone()[0], revision
 
 
+def _stored_map_frames(store: Store) -> list[dict]:
+    """The map frame records as the store holds them."""
+    with store.engine.connect() as conn:
+        return [decode_state(s) for s in conn.execute(select(map_frames.c.state)).scalars()]
+
+
 def _canonical(records) -> list[str]:
     return sorted(json.dumps(r, sort_keys=True) for r in records)
 
@@ -259,10 +273,17 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
         reference.add_frame(k, ego_pose(k), detections)
         frame = store.get_frame("s1", k)
         assert frame.detections == [d.as_dict() for d in detections]
-        assert np.allclose(np.reshape(frame.pose, (4, 4)), ego_pose(k))
+        assert np.allclose(np.reshape(frame.T_world_cam, (4, 4)), ego_pose(k))
     version, header, frames, landmarks = store.load_map_parts("s1")
     assert version == 2 and len(landmarks) == 3
-    assert (_canonical(frames), _canonical(landmarks)) == (raw["map_frames"], raw["map_landmarks"])
+    # The map's frame records lost their pose ("T") to the frame rows; read, they have it back.
+    assert not any({"T", "T_world_cam"} & set(r) for r in _stored_map_frames(store))
+    renamed = [{("T_world_cam" if k == "T" else k): v for k, v in json.loads(r).items()}
+               for r in raw["map_frames"]]  # fmt: skip
+    assert (_canonical(frames), _canonical(landmarks)) == (
+        _canonical(renamed),
+        raw["map_landmarks"],
+    )
     stored = LandmarkMap.from_parts(header, frames, landmarks)
     assert stored.to_state() == reference.to_state()
     for k in (0, 1):  # the labels survive
@@ -475,3 +496,40 @@ def test_parse_pose():
         with pytest.raises(InvalidInput) as info:
             parse_pose(bad)
         assert info.value.field == "T_world_cam"
+
+
+def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_camera, database_url):
+    """0005 on both engines: a store at 0004 (``frames.pose``, the map's frame records with
+    their pose under "T") upgrades to ``frames.T_world_cam`` and records without a pose, and
+    the map reads back the same; the downgrade restores the old layout."""
+    from alembic import command
+
+    from mapping.landmarks import LandmarkMap
+    from service.sessions import FrameInput, SessionService
+    from service.store.migrate import _config
+    from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+
+    service = SessionService(Store(tmp_path, database_url=database_url), registry=None)
+    sid = service.create("t", "drive", kitti_camera, {}).id
+    for k in range(6):
+        detections = observe(kitti_camera, ego_pose(k), STATIC_CARS)
+        service.add_frame("t", sid, FrameInput(k, 0.1 * k, ego_pose(k).ravel().tolist(), None,
+                                                detections))  # fmt: skip
+    reference = service._map(sid)[1].to_state()
+    store = service.store
+    with store._write() as conn:
+        command.downgrade(_config(conn), "0004")
+    with store.engine.connect() as conn:
+        assert "pose" in {c["name"] for c in inspect(conn).get_columns("frames")}
+    old = _stored_map_frames(store)
+    assert len(old) == 6 and all(r["T"] == ego_pose(r["index"])[:3].ravel().tolist() for r in old)
+    store.close()
+    upgraded = Store(tmp_path, database_url=database_url)
+    with upgraded.engine.connect() as conn:
+        columns = {c["name"] for c in inspect(conn).get_columns("frames")}
+        revision = conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+    assert revision == HEAD == "0005" and "T_world_cam" in columns and "pose" not in columns
+    assert not any({"T", "T_world_cam"} & set(r) for r in _stored_map_frames(upgraded))
+    assert upgraded.get_frame(sid, 4).T_world_cam == ego_pose(4).ravel().tolist()
+    _, header, frames, landmarks = upgraded.load_map_parts(sid)
+    assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == reference

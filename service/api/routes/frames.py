@@ -159,7 +159,7 @@ def get_frame(session_id: str, index: Index, tenant: Tenant, svc: Svc) -> FrameI
         session_id=session_id,
         index=index,
         timestamp=frame.timestamp,
-        T_world_cam=frame.pose,
+        T_world_cam=frame.T_world_cam,
         has_image=frame.image_sha is not None,
         source=frame.source,
         model_version=frame.model_version,
