@@ -194,16 +194,22 @@ class Client:
         T_world_cam: np.ndarray | Sequence[float],
         timestamp: float = 0.0,
         image: bytes | None = None,
-        detections: list[dict[str, Any]] | None = None,
+        detections: Sequence[dict[str, Any]] | None = None,
     ) -> dict[str, Any]:
-        """Adds one frame (multipart); ``detections`` are KITTI dicts with a score."""
-        meta = {
+        """Adds one frame (multipart).
+
+        ``detections``: fleet-side detections in the service's one wire form of a detection
+        (``DetectionWire`` of the OpenAPI: KITTI fields, score, σ), e.g. the ``detections`` of
+        an earlier answer, which validate as they are. (This client imports nothing of the
+        service, so the trainer can use it alone: it passes the dicts through.)
+        """
+        meta: dict[str, Any] = {
             "index": int(index),
             "timestamp": float(timestamp),
             "T_world_cam": np.asarray(T_world_cam, dtype=np.float64).ravel().tolist(),
         }
         if detections is not None:
-            meta["detections"] = detections
+            meta["detections"] = list(detections)
         files = {"image": ("image", image, "application/octet-stream")} if image else None
         return self._request(
             "POST",
@@ -211,6 +217,10 @@ class Client:
             data={"meta": json.dumps(meta)},
             files=files,
         ).json()
+
+    def frame(self, session_id: str, index: int) -> dict[str, Any]:
+        """A committed frame (``FrameInfo``): ``T_world_cam``, its detections, its model."""
+        return self._request("GET", f"/v1/sessions/{session_id}/frames/{index}").json()
 
     def labels(self, session_id: str, index: int, kitti: bool = False) -> dict[str, Any] | str:
         params = {"format": "kitti" if kitti else "json"}

@@ -18,11 +18,13 @@ import json
 import logging
 import sys
 from contextlib import asynccontextmanager
+from typing import Any
 
 import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -55,6 +57,7 @@ from service.middleware import (
 )
 from service.models import ModelRegistry
 from service.readiness import ReadinessWatch, check_ready
+from service.schemas import FrameMeta
 from service.sessions import SessionService
 from service.store import Store
 
@@ -186,6 +189,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         app.include_router(router)
 
     _add_error_handlers(app)
+    _document_form_json(app, FrameMeta)
 
     # Outermost last: metrics → JSON 500s → body limits → admission control → routes.
     app.add_middleware(Admit)
@@ -205,6 +209,36 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
 
     app.add_middleware(_LazyMetrics)
     return app
+
+
+def _without_nulls(value: Any) -> Any:
+    """``value`` with its None-valued keys dropped, recursively (as FastAPI writes the schema)."""
+    if isinstance(value, dict):
+        return {k: _without_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_without_nulls(v) for v in value]
+    return value
+
+
+def _document_form_json(app: FastAPI, *models: type[BaseModel]) -> None:
+    """Adds ``models`` (JSON carried in a form field, e.g. a frame's ``meta``) and the models
+    they use to the OpenAPI components, so that the contract describes them. A model that
+    they and a route both use must come out the same: one schema per model, in and out."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = generate()
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for model in models:
+                top = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                for name, sub in {**top.pop("$defs", {}), model.__name__: top}.items():
+                    sub = _without_nulls(sub)
+                    if components.setdefault(name, sub) != sub:
+                        raise RuntimeError(f"OpenAPI: two different schemas named {name}")
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def openapi_json() -> str:

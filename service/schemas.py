@@ -26,8 +26,7 @@ __all__ = [
     "MAX_DETECTIONS",
     "CameraIn",
     "CameraOut",
-    "DetectionIn",
-    "DetectionOut",
+    "DetectionWire",
     "ErrorBody",
     "ErrorOut",
     "FrameInfo",
@@ -199,13 +198,28 @@ class SessionList(BaseModel):
     sessions: list[SessionOut]
 
 
-class DetectionIn(_In):
-    """A KITTI object (15 fields) plus score and optional σ — fleet-side detections."""
+class DetectionWire(_In):
+    """One detection on the wire, in both directions: a KITTI object (15 fields), score, σ.
+
+    The fleet's precomputed detections (``FrameMeta.detections``) and every detection the
+    service answers (``FrameOut.detections``, ``FrameInfo.detections``; labels extend it as
+    :class:`LabelOut`) are this one model, so a returned detection posted back as a fleet-side
+    detection validates and gives the same detection. :meth:`of` and :meth:`to_detection` are
+    the one mapping to and from :class:`mapping.detections.Detection`.
+
+    The bounds are those of the input. Answers are built with :meth:`of`, unvalidated: what the
+    service itself produced is not checked again. Decoded boxes are clipped to the image,
+    labels' unknown heading is ``alpha`` −10 and a non-finite σ or score is answered as null,
+    all inside the bounds; only a broken model's boxes (sizes beyond 100 m, locations beyond
+    10 km) would not validate as input.
+    """
 
     type: str = Field(default="Car", min_length=1, max_length=64, pattern=r"^\S+$")
     truncated: float = Field(default=0.0, ge=0.0, le=1.0)
     occluded: int = Field(default=0, ge=0, le=3)
-    alpha: float = Field(ge=-10.0, le=10.0)
+    alpha: float = Field(
+        ge=-10.0, le=10.0, description="Radians in [-π, π); −10: heading unknown (KITTI)."
+    )
     bbox: list[Annotated[float, Field(ge=-1e5, le=1e5)]] = Field(
         min_length=4, max_length=4, description="x1, y1, x2, y2 pixels."
     )
@@ -216,15 +230,38 @@ class DetectionIn(_In):
         min_length=3, max_length=3, description="x, y, z metres (camera frame)."
     )
     rotation_y: float = Field(ge=-10.0, le=10.0)
-    score: float = Field(default=1.0, ge=0.0, le=1.0)
-    sigma_depth: float | None = Field(default=None, gt=0.0)
-    sigma_alpha: float | None = Field(default=None, gt=0.0)
+    score: float | None = Field(
+        default=1.0, ge=0.0, le=1.0, description="Confidence; null: none (the map counts 1)."
+    )
+    sigma_depth: float | None = Field(default=None, gt=0.0, description="σ of depth, metres.")
+    sigma_alpha: float | None = Field(default=None, gt=0.0, description="σ of alpha, radians.")
 
     @model_validator(mode="after")
-    def _sane(self) -> DetectionIn:
+    def _sane(self) -> DetectionWire:
         if self.bbox[2] < self.bbox[0] or self.bbox[3] < self.bbox[1]:
             raise ValueError("bbox: expected x1 <= x2 and y1 <= y2")
         return self
+
+    @classmethod
+    def _fields_of(cls, det: Detection) -> dict[str, Any]:
+        return {
+            "type": det.type,
+            "truncated": float(det.truncated),
+            "occluded": int(det.occluded),
+            "alpha": float(det.alpha),
+            "bbox": [float(v) for v in det.bbox],
+            "dims": [float(v) for v in det.dims],
+            "location": [float(v) for v in det.location],
+            "rotation_y": float(det.rotation_y),
+            "score": _finite(det.score),
+            "sigma_depth": _finite(det.sigma_depth),
+            "sigma_alpha": _finite(det.sigma_alpha),
+        }
+
+    @classmethod
+    def of(cls, det: Detection) -> DetectionWire:
+        """The wire form of ``det`` (not validated: see the class docstring)."""
+        return cls.model_construct(**cls._fields_of(det))
 
     def to_detection(self) -> Detection:
         return Detection(
@@ -246,46 +283,18 @@ def _finite(value: float | None) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
-class DetectionOut(BaseModel):
-    type: str
-    truncated: float
-    occluded: int
-    alpha: float
-    bbox: list[float]
-    dims: list[float]
-    location: list[float]
-    rotation_y: float
-    score: float | None
-    sigma_depth: float | None
-    sigma_alpha: float | None
-
-    @classmethod
-    def of(cls, det: Detection) -> DetectionOut:
-        return cls(
-            type=det.type,
-            truncated=det.truncated,
-            occluded=det.occluded,
-            alpha=det.alpha,
-            bbox=list(det.bbox),
-            dims=list(det.dims),
-            location=list(det.location),
-            rotation_y=det.rotation_y,
-            score=_finite(det.score),
-            sigma_depth=_finite(det.sigma_depth),
-            sigma_alpha=_finite(det.sigma_alpha),
-        )
-
-
-class LabelOut(DetectionOut):
-    """A map label: ``track_id`` is the landmark id; ``extra`` holds revision, n_obs, …"""
+class LabelOut(DetectionWire):
+    """A map label: a :class:`DetectionWire` plus ``track_id`` (the landmark id) and ``extra``
+    (revision, n_obs, …)."""
 
     track_id: int | None
     extra: dict[str, Any]
 
     @classmethod
     def of(cls, det: Detection) -> LabelOut:
-        base = DetectionOut.of(det).model_dump()
-        return cls(**base, track_id=det.track_id, extra=_json_safe(det.extra))
+        return cls.model_construct(
+            **cls._fields_of(det), track_id=det.track_id, extra=_json_safe(det.extra)
+        )
 
 
 def _json_safe(value: Any) -> Any:
@@ -309,7 +318,7 @@ class FrameMeta(_In):
     T_world_cam: list[float] = Field(
         min_length=12, max_length=16, description="12 (3×4) or 16 (4×4) numbers, row-major."
     )
-    detections: list[DetectionIn] | None = Field(
+    detections: list[DetectionWire] | None = Field(
         default=None,
         max_length=MAX_DETECTIONS,
         description="Precomputed (fleet-side) detections; when given the model is not run "
@@ -325,7 +334,7 @@ class FrameOut(BaseModel):
     source: Literal["model", "precomputed"]
     model_version: str | None
     replayed: bool = Field(description="True when this repeats an already committed request.")
-    detections: list[DetectionOut]
+    detections: list[DetectionWire]
     labels: list[LabelOut]
 
 
@@ -337,7 +346,7 @@ class FrameInfo(BaseModel):
     has_image: bool
     source: Literal["model", "precomputed"]
     model_version: str | None
-    detections: list[DetectionOut]
+    detections: list[DetectionWire]
 
 
 class FrameList(BaseModel):

@@ -14,7 +14,7 @@ from service.config import Settings
 from service.jobs import JobRunner
 from service.metrics import Metrics
 from service.models import ModelRegistry
-from service.schemas import CameraOut, DetectionOut, ErrorOut, ModelOut, SessionOut
+from service.schemas import CameraOut, DetectionWire, ErrorOut, ModelOut, SessionOut
 from service.sessions import SessionService
 from service.store import SessionRecord, Store
 
@@ -124,5 +124,5 @@ def model_out(row: dict[str, Any]) -> ModelOut:
     return ModelOut(**{k: row[k] for k in ModelOut.model_fields})
 
 
-def detections_out(detections: list[Detection]) -> list[DetectionOut]:
-    return [DetectionOut.of(d) for d in detections]
+def detections_out(detections: list[Detection]) -> list[DetectionWire]:
+    return [DetectionWire.of(d) for d in detections]

@@ -66,6 +66,10 @@ async def add_frame(
             description="JSON: {index, timestamp, T_world_cam (12 or 16 numbers), "
             "detections (optional, precomputed)} — see FrameMeta.",
             min_length=2,
+            json_schema_extra={
+                "contentMediaType": "application/json",
+                "contentSchema": {"$ref": "#/components/schemas/FrameMeta"},
+            },
         ),
     ],
     image: Annotated[UploadFile | None, File(description="JPEG or PNG.")] = None,
