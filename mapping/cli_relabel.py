@@ -117,12 +117,12 @@ def relabel(
         KittiFormatError, FileNotFoundError, ValueError: on bad input (messages name the file).
     """
     camera = Camera.from_P(read_projection(calib), *image_size)
-    poses = read_poses(poses_path)
-    if len(poses) == 0:
+    T_world_cam = read_poses(poses_path)  # (N, 4, 4)
+    if len(T_world_cam) == 0:
         raise ValueError(f"{poses_path}: no poses")
-    files = _detection_files(detections, poses_path, len(poses))
+    files = _detection_files(detections, poses_path, len(T_world_cam))
     m = LandmarkMap(camera, config or MapConfig())
-    frames = range(len(poses))
+    frames = range(len(T_world_cam))
     # A bar on a terminal only (disable=None); a log gets the summary line.
     for k in tqdm(frames, desc="relabel", unit="frame", disable=None if progress else True):
         dets = read_object_labels(files[k]) if k in files else []
@@ -131,11 +131,11 @@ def relabel(
             image_path = _image_path(images, k)
             image = _read_image(image_path) if image_path else None
         try:
-            m.add_frame(k, poses[k], dets, image)
+            m.add_frame(k, T_world_cam[k], dets, image)
         except ValueError as exc:
             raise ValueError(f"{poses_path}:{k + 1}: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
-    for k in range(len(poses)):
+    for k in range(len(T_world_cam)):
         write_object_labels(out / f"{k:06d}.txt", m.labels_for_frame(k), with_score=True)
     payload = {
         "revision": m.revision,
