@@ -92,7 +92,7 @@ def triangulated_ratio(
         rows = rows[inside & (box[:, 2] < W - m) & (box[:, 3] < H - m)]
         result = None
         if len(rows) >= 3:
-            T_world_cam = np.stack([frames.pose(int(f)) for f in rows[:, OBS["frame"]]])
+            T_world_cam = np.stack([frames.T_world_cam(int(f)) for f in rows[:, OBS["frame"]]])
             fit = triangulate_box_centres(
                 camera, T_world_cam, rows[:, OBS["bbox"]], lm.R, lm.dims, lm.location
             )

@@ -388,7 +388,7 @@ def collect_evidence(
                 pose = lms[i].moving_pose(k, settings)
                 if pose is not None:
                     loc_k[j], R_k[j] = pose[0], pose[1]
-        T_world_cam = frames.pose(k)
+        T_world_cam = frames.T_world_cam(k)
         proj = reproj.project_landmarks(camera, T_world_cam, loc_k, R_k, dims[active], min_depth)
         vis = np.flatnonzero(proj.visible & (proj.depth <= max_range))
         if vis.size == 0:

@@ -147,7 +147,7 @@ class FrameLabeler:
                 ``existence_labels``; None: labels by score and frame counts).
         """
         self._existence = existence
-        T_world_cam = self.frames.pose(index)
+        T_world_cam = self.frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
         candidates = []
         for lm in self._candidates(nearby):
@@ -536,7 +536,7 @@ class FrameLabeler:
                 lm.derived[key] = True
             else:
                 proj = reproj.project_landmarks(
-                    self.camera, self.frames.pose(frame), lm.location[None], lm.R[None],
+                    self.camera, self.frames.T_world_cam(frame), lm.location[None], lm.R[None],
                     lm.dims[None], self.config.min_depth, unclipped=False,
                 )  # fmt: skip
                 iou = paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0

@@ -179,7 +179,7 @@ class LandmarkMap(MapState):
         index = self._check_index(index)
         if index not in self._frames:
             raise KeyError(f"frame {index} has not been added to the map")
-        T_world_cam = self._frames.pose(index)
+        T_world_cam = self._frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
         scale = self.depth_scale()
         nearby = [self._landmarks[i] for i in self._nearby(T_world_cam, cam_world)]

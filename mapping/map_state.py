@@ -124,7 +124,7 @@ class FrameLog:
     def __getitem__(self, index: int) -> FrameRecord:
         return self._records[index]
 
-    def pose(self, index: int) -> np.ndarray:
+    def T_world_cam(self, index: int) -> np.ndarray:
         """(4, 4) ``T_world_cam`` of an added frame."""
         return self._records[index].T_world_cam
 
