@@ -57,7 +57,6 @@ __all__ = [
     "decode",
     "decode_grid",
     "letterbox_camera",
-    "letterbox_warped",
     "nms",
     "preprocess",
     "viewpoint_channels",
@@ -321,8 +320,9 @@ def letterbox_camera(camera: Camera, letterbox: Letterbox, spec: ModelSpec) -> C
 def preprocess(image_bgr: np.ndarray, spec: ModelSpec) -> tuple[np.ndarray, Letterbox]:
     """Letterboxes an OpenCV image into the network input.
 
-    The image is resized by one factor, centred and padded with ``spec.pad_value``
-    (:func:`letterbox_warped`), then converted to the network's layout.
+    The image is resized by one factor (area interpolation when shrinking; the resized size is
+    rounded to whole pixels, which shifts the far edge of the non-limiting axis by < 0.5 px),
+    centred and padded with ``spec.pad_value`` (:func:`letterbox_uint8`, as in training).
 
     Args:
         image_bgr: (H, W, 3) uint8 BGR image.
@@ -338,44 +338,10 @@ def preprocess(image_bgr: np.ndarray, spec: ModelSpec) -> tuple[np.ndarray, Lett
         raise ValueError(f"image_bgr: expected dtype uint8, got {image_bgr.dtype}")
     height, width = image_bgr.shape[:2]
     box = Letterbox.fit(width, height, spec)
-    canvas = letterbox_warped(image_bgr, box, spec)
+    canvas = letterbox_uint8(image_bgr, box, spec)
     # BGR → RGB, × 1/255 in float32 and HWC → NCHW in one pass (the same values as
     # ``canvas[..., ::-1].astype(np.float32) * np.float32(1 / 255)`` transposed).
     return cv2.dnn.blobFromImage(canvas, 1.0 / 255.0, swapRB=True, crop=False), box
-
-
-def letterbox_warped(image_bgr: np.ndarray, box: Letterbox, spec: ModelSpec) -> np.ndarray:
-    """The letterbox of :func:`preprocess`: (H, W, 3) uint8 → (input_height, input_width, 3).
-
-    Where the image shrinks by about 2× or more, it is first shrunk by the nearest whole
-    factor k with area interpolation (OpenCV's integer fast path; the last H mod k rows and
-    W mod k columns are dropped), then mapped to the exact letterbox (scale and padding) by
-    one bilinear warp, which scales by between 0.67 and 1.5. Training samples are made
-    alike — :func:`letterbox_uint8`, then a bilinear zoom warp (:mod:`trainer.data`). On held-out synthetic target drives (two
-    seeds × 3 × 80 frames, shipped ``tiny``, ``bench/letterbox_accuracy.py``) its AP is
-    within 0.01 of :func:`letterbox_uint8`'s (0.528 / 0.636 against 0.537 / 0.639), its
-    MedErr 0.7–1.5° lower, at a quarter of the cost (0.9 against 3.5–4.5 ms for 1242×375 →
-    640×192). Otherwise: :func:`letterbox_uint8`.
-    """
-    k = round(1.0 / box.scale)
-    if k < 2:
-        return letterbox_uint8(image_bgr, box, spec)
-    height, width = image_bgr.shape[:2]
-    hk, wk = height // k, width // k
-    small = cv2.resize(image_bgr[: hk * k, : wk * k], (wk, hk), interpolation=cv2.INTER_AREA)
-    # Continuous coordinates (pixel centres at half-integers): u_net = s·u_small + pad, so in
-    # OpenCV's pixel indices i_net = s·i_small + (s / 2 + pad − 1 / 2).
-    s = box.scale * k
-    warp = np.array([[s, 0.0, 0.5 * s - 0.5 + box.pad_x], [0.0, s, 0.5 * s - 0.5 + box.pad_y]])
-    fill = (round(spec.pad_value * 255.0),) * 3
-    return cv2.warpAffine(
-        small,
-        warp,
-        (spec.input_width, spec.input_height),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=fill,
-    )
 
 
 def letterbox_uint8(image_bgr: np.ndarray, box: Letterbox, spec: ModelSpec) -> np.ndarray:

@@ -219,42 +219,12 @@ def test_decode_grid_of_selected_predictors_equals_those_rows(viewpoint, classes
         np.testing.assert_array_equal(part[key], values[select], err_msg=key)
 
 
-def test_letterbox_warped_keeps_the_letterbox_geometry():
-    """Each source point lands where the Letterbox says; the padding is the fill value."""
-    from mapping.decoding import letterbox_uint8, letterbox_warped
-
-    image = np.zeros((375, 1242, 3), dtype=np.uint8)
-    spots = [(100.0, 50.0), (620.0, 187.0), (1200.0, 330.0)]
-    for u, v in spots:  # 4×4 white squares centred at (u, v) in continuous coordinates
-        image[int(v) - 2 : int(v) + 2, int(u) - 2 : int(u) + 2] = 255
-    box = Letterbox.fit(1242, 375, SPEC)
-    warped = letterbox_warped(image, box, SPEC)
-    assert warped.shape == (192, 640, 3) and warped.dtype == np.uint8
-    for u, v in spots:
-        cu, cv = box.to_network(np.array([u, v]))
-        y0, x0 = int(cv) - 4, int(cu) - 4
-        patch = warped[y0 : y0 + 8, x0 : x0 + 8, 0].astype(np.float64)
-        ys, xs = np.mgrid[y0 : y0 + 8, x0 : x0 + 8] + 0.5  # pixel centres
-        centroid = (np.sum(xs * patch) / patch.sum(), np.sum(ys * patch) / patch.sum())
-        np.testing.assert_allclose(centroid, (cu, cv), atol=0.25)
-    fill = round(SPEC.pad_value * 255)
-    assert (warped[:, : box.pad_x - 1] == fill).all() and (
-        warped[:, -box.pad_x + 1 :] == fill
-    ).all()
-    # Without a whole-factor shrink (scale ≥ 2/3) it is letterbox_uint8 itself.
-    small = image[::3, ::3].copy()
-    near = Letterbox.fit(small.shape[1], small.shape[0], SPEC)
-    np.testing.assert_array_equal(
-        letterbox_warped(small, near, SPEC), letterbox_uint8(small, near, SPEC)
-    )
-
-
 def test_preprocess_is_the_canvas_in_rgb_nchw_over_255():
-    from mapping.decoding import letterbox_warped
+    from mapping.decoding import letterbox_uint8
 
     image = np.random.default_rng(1).integers(0, 256, (375, 1242, 3), dtype=np.uint8)
     x, box = preprocess(image, SPEC)
-    canvas = letterbox_warped(image, box, SPEC)
+    canvas = letterbox_uint8(image, box, SPEC)
     ref = (canvas[:, :, ::-1].astype(np.float32) * np.float32(1.0 / 255.0)).transpose(2, 0, 1)
     np.testing.assert_array_equal(x[0], ref)
     assert x.flags.c_contiguous
