@@ -184,7 +184,10 @@ def depth_metrics(pred_z: np.ndarray, gt_z: np.ndarray) -> dict[str, float]:
 
 def viewpoint_metrics(pred_alpha: np.ndarray, gt_alpha: np.ndarray) -> dict[str, float]:
     """The paper's viewpoint table: ``acc_pi_4``, ``acc_pi_6``, ``med_err_deg``, ``count``,
-    over the pairs whose headings are both known (``count`` of them)."""
+    over the pairs whose headings are both known (``count`` of them); and, to tell a wrong
+    heading from a car read front to back, ``med_err_folded_deg`` (the median of
+    min(e, π − e): the error of the car's axis, front and back alike) and ``flip_rate`` (the
+    share of errors beyond π / 2)."""
     p = np.asarray(pred_alpha, dtype=np.float64)
     g = np.asarray(gt_alpha, dtype=np.float64)
     if p.shape != g.shape or p.ndim != 1:
@@ -195,11 +198,14 @@ def viewpoint_metrics(pred_alpha: np.ndarray, gt_alpha: np.ndarray) -> dict[str,
     err = err[np.isfinite(err)]
     if err.size == 0:
         nan = float("nan")
-        return {"acc_pi_4": nan, "acc_pi_6": nan, "med_err_deg": nan, "count": 0}
+        return {"acc_pi_4": nan, "acc_pi_6": nan, "med_err_deg": nan,
+                "med_err_folded_deg": nan, "flip_rate": nan, "count": 0}  # fmt: skip
     return {
         "acc_pi_4": float(np.mean(err < np.pi / 4)),
         "acc_pi_6": float(np.mean(err < np.pi / 6)),
         "med_err_deg": float(np.degrees(np.median(err))),
+        "med_err_folded_deg": float(np.degrees(np.median(np.minimum(err, np.pi - err)))),
+        "flip_rate": float(np.mean(err > np.pi / 2)),
         "count": int(err.size),
     }
 

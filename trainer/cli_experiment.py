@@ -66,7 +66,7 @@ def build_parser(prog: str = "selfsup3d experiment") -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Runs the study the parsed arguments describe and prints its tables."""
     from trainer.experiment import make_config, run_experiment
-    from trainer.report import common_table, summary_table
+    from trainer.report import common_table, split_gap_table, summary_table
 
     cfg = make_config(
         args.preset,
@@ -84,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--baseline: {cfg.baseline.path} does not exist")
     report = run_experiment(cfg)
     print(summary_table(report))
+    print(split_gap_table(report))
     print(common_table(report))
     print(f"full report: {Path(args.out) / 'report.md'}")
     return 0

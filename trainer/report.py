@@ -18,6 +18,7 @@ __all__ = [
     "draw_label",
     "heading_vouched",
     "nan_to_none",
+    "split_gap_table",
     "summary_table",
     "write_report",
 ]
@@ -76,6 +77,48 @@ def _table_cells(report: dict, variant: str, part: str = "results") -> str:
     )
 
 
+def _split_gap(results: dict, key: tuple[str, str], variant: str) -> float:
+    """The share of one split's baseline → upper-bound gap that ``variant`` closes."""
+    try:
+        b, v, u = (results[x][key[0]][key[1]] for x in ("baseline", variant, "upper"))
+    except KeyError:
+        return float("nan")
+    if None in (b, v, u) or not math.isfinite(b - u) or abs(b - u) <= 1e-9:
+        return float("nan")
+    return (b - v) / (b - u)
+
+
+def split_gap_table(report: dict) -> str:
+    """Per split, the gap each fine-tuned model closes, MedErr also with π flips folded (so
+    that a reader sees which part of a heading gap is front/back and which is the axis)."""
+    lines = [
+        "| split | model | gap closed AbsRel | gap closed MedErr | baseline → upper MedErr (°) "
+        "| gap closed MedErr π-folded | baseline → upper MedErr π-folded (°) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    folded = ("viewpoint", "med_err_folded_deg")
+    for split in report["splits"]:
+        r = split["results"]
+        if "baseline" not in r or "upper" not in r:
+            continue
+        span = (
+            f"{_f(r['baseline']['viewpoint']['med_err_deg'], 1)} → "
+            f"{_f(r['upper']['viewpoint']['med_err_deg'], 1)}"
+        )
+        span_folded = (
+            f"{_f(r['baseline']['viewpoint'].get('med_err_folded_deg'), 1)} → "
+            f"{_f(r['upper']['viewpoint'].get('med_err_folded_deg'), 1)}"
+        )
+        for v in (v for v in NAMES if v not in ("baseline", "upper") and v in r):
+            lines.append(
+                f"| {split['split']} | {NAMES[v]} | "
+                f"{_f(_split_gap(r, ('depth', 'abs_rel'), v), 2)} | "
+                f"{_f(_split_gap(r, ('viewpoint', 'med_err_deg'), v), 2)} | {span} | "
+                f"{_f(_split_gap(r, folded, v), 2)} | {span_folded} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def summary_table(report: dict) -> str:
     """Mean over splits of the headline figures, and the share of the gap each closes."""
     lines = [
@@ -109,8 +152,8 @@ def common_table(report: dict) -> str:
 def _model_table(results: dict) -> str:
     lines = [
         "| model | AP | recall | precision | δ<1.25 | AbsRel | SqRel | RMSE | RMSElog | "
-        "Acc_π/4 | Acc_π/6 | MedErr (°) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "Acc_π/4 | Acc_π/6 | MedErr (°) | MedErr π-folded (°) | flipped |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for v, r in results.items():
         d, vp = r["depth"], r["viewpoint"]
@@ -118,7 +161,8 @@ def _model_table(results: dict) -> str:
             f"| {NAMES.get(v, v)} | {_f(r['ap'])} | {_f(r['recall'])} | {_f(r['precision'])} | "
             f"{_f(d['delta_1.25'])} | {_f(d['abs_rel'])} | {_f(d['sq_rel'])} | "
             f"{_f(d['rmse'], 2)} | {_f(d['rmse_log'])} | {_f(vp['acc_pi_4'])} | "
-            f"{_f(vp['acc_pi_6'])} | {_f(vp['med_err_deg'], 1)} |"
+            f"{_f(vp['acc_pi_6'])} | {_f(vp['med_err_deg'], 1)} | "
+            f"{_f(vp.get('med_err_folded_deg'), 1)} | {_f(vp.get('flip_rate'))} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -346,6 +390,13 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
         "",
         summary_table(report),
         "Gap closed = (baseline − model) / (baseline − upper bound).",
+        "",
+        "### Per split",
+        "",
+        split_gap_table(report),
+        "MedErr π-folded is the median of min(e, 180° − e): a car read front to back counts "
+        'by its axis error only; "flipped" (per split tables) is the share of errors '
+        "beyond 90°.",
         "",
     ]
     common = common_table(report)

@@ -52,6 +52,19 @@ def test_viewpoint_metrics_wrap_around():
     assert m["acc_pi_4"] == pytest.approx(3 / 4)  # 0.2 rad, 40°, 20° < 45°
     assert m["acc_pi_6"] == pytest.approx(2 / 4)  # 0.2 rad (11.5°), 20°
     assert m["med_err_deg"] == pytest.approx((20 + 40) / 2)  # errors 11.5°, 20°, 40°, 100°
+    # Folded: 11.5°, 20°, 40°, 80° (100° is an axis 80° off, read front to back).
+    assert m["med_err_folded_deg"] == pytest.approx((20 + 40) / 2)
+    assert m["flip_rate"] == pytest.approx(1 / 4)
+
+
+def test_viewpoint_metrics_fold_front_back_flips():
+    """Cars read front to back (error π − ε) have a folded error of ε."""
+    gt = np.radians([10.0, 50.0, -70.0, 120.0])
+    pred = np.angle(np.exp(1j * (gt + np.pi + np.radians([2.0, -3.0, 4.0, 0.0]))))  # in (−π, π]
+    m = viewpoint_metrics(pred, gt)
+    assert m["med_err_deg"] == pytest.approx(180 - 2.5)
+    assert m["med_err_folded_deg"] == pytest.approx(2.5)
+    assert m["flip_rate"] == 1.0
 
 
 def test_match_frame_greedy_ignores_and_false_positives():

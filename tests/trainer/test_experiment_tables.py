@@ -108,3 +108,25 @@ def test_label_frames_draw_unvouched_headings_dashed_without_a_front():
     draw_label(dashed, camera, unknown, (255, 255, 255))
     lit_solid, lit_dashed = (int((c > 0).any(axis=2).sum()) for c in (solid, dashed))
     assert 0 < lit_dashed < 0.7 * lit_solid  # gaps in every edge, and no crossed front face
+
+
+def test_split_gap_table_shows_each_split_and_the_folded_heading_gap():
+    from trainer.report import split_gap_table
+
+    def result(abs_rel, med, folded):
+        return {"depth": {"abs_rel": abs_rel},
+                "viewpoint": {"med_err_deg": med, "med_err_folded_deg": folded}}  # fmt: skip
+
+    report = {"splits": [
+        {"split": 0, "results": {"baseline": result(0.2, 90.0, 10.0),
+                                 "proposed": result(0.1, 50.0, 6.0),
+                                 "upper": result(0.0, 10.0, 2.0)}},
+        {"split": 1, "results": {"baseline": result(0.1, 8.0, 8.0),
+                                 "naive": result(0.12, 8.0, 8.0),
+                                 "upper": result(0.1, 8.0, 8.0)}},
+    ]}  # fmt: skip
+    rows = [line.split(" | ") for line in split_gap_table(report).splitlines()[2:]]
+    assert rows[0][:4] == ["| 0", "proposed (map, score-weighted)", "0.50", "0.50"]
+    assert rows[0][5] == "0.50" and rows[0][4] == "90.0 → 10.0"
+    # No gap to close (baseline = upper bound): no share, not a division by zero.
+    assert rows[1][2:4] == ["–", "–"]
