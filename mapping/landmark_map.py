@@ -80,6 +80,10 @@ def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> 
 class LandmarkMap(MapState):
     """The incremental map (see the module docstring for its semantics)."""
 
+    # Normalised distance within which a detection's descriptors are compared with a
+    # landmark's: beyond it no evidence admits the pair (association_costs).
+    descriptor_reach = assoc.RESCUE_REACH
+
     def __init__(self, camera: Camera, config: MapConfig | None = None):
         self.camera = camera
         self.config = config or MapConfig()
@@ -378,13 +382,13 @@ class LandmarkMap(MapState):
             if np.linalg.norm(a[0] - b[0]) > 0.5
         ]  # fmt: skip
         evidence = [self._evidence(T_world_cam, det_boxes, rows, cam_world, fused, dims)]
-        reach = (evidence[0][1] <= assoc.RESCUE_REACH).any(axis=0)
+        reach = (evidence[0][1] <= self.descriptor_reach).any(axis=0)
         if differs:
             evidence.append(
                 self._evidence(T_world_cam, det_boxes, rows, cam_world,
                                [nearest[i] for i in differs], dims[differs])
             )  # fmt: skip
-            reach[differs] |= (evidence[1][1] <= assoc.RESCUE_REACH).any(axis=0)
+            reach[differs] |= (evidence[1][1] <= self.descriptor_reach).any(axis=0)
         sim = None
         if descs is not None:
             # Descriptors only decide pairs within reach; the others are infeasible anyway.

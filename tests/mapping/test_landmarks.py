@@ -365,6 +365,36 @@ def test_images_feed_bounded_descriptor_banks(kitti_camera):
     assert all(0 < len(b) <= math.ceil(40 * 32 / 3) * 4 for b in banks)
 
 
+def test_descriptors_are_compared_only_with_landmarks_within_reach(kitti_camera, monkeypatch):
+    """Pairs beyond the rescue reach are infeasible whatever their descriptors, so those
+    landmarks' banks are never matched; the map is the same as with every bank matched."""
+    import mapping.association as assoc
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (375, 1242, 3), dtype=np.uint8)
+    track, loc, yaw = STATIC_CARS[0]
+    near, far = [(track, loc, yaw)], [(track + 10, loc + np.array([0.0, 0.0, 30.0]), yaw)]
+    frames = [(k, observe(kitti_camera, ego_pose(k), near if k % 2 else far)) for k in range(8)]
+    with monkeypatch.context() as everywhere:  # every bank matched, as before the reach test
+        everywhere.setattr(LandmarkMap, "descriptor_reach", math.inf)
+        full = LandmarkMap(kitti_camera, MapConfig())
+        for k, dets in frames:
+            full.add_frame(k, ego_pose(k), dets, image)
+    banks_seen = []
+    original = assoc.descriptor_similarity_matrix
+    monkeypatch.setattr(
+        assoc,
+        "descriptor_similarity_matrix",
+        lambda q, b, *a, **kw: banks_seen.append(len(b)) or original(q, b, *a, **kw),
+    )
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k, dets in frames:
+        m.add_frame(k, ego_pose(k), dets, image)
+    assert m.to_state() == full.to_state()
+    # Two landmarks 30 m apart: each frame's detection reaches only its own.
+    assert banks_seen and max(banks_seen) == 1
+
+
 def test_bad_input_raises_clear_errors(kitti_camera):
     m = LandmarkMap(kitti_camera)
     bad = np.eye(4)
