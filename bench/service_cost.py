@@ -51,43 +51,22 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from service_throughput import synthetic_frames  # noqa: E402
+from service_throughput import proc_cpu_seconds, synthetic_frames, tree_cpu_seconds  # noqa: E402
 
 from mapping.decoding import preprocess  # noqa: E402
-from mapping.detections import Detection  # noqa: E402
 from mapping.geometry import Camera  # noqa: E402
 from mapping.landmarks import LandmarkMap, MapConfig  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 from service.images import decode_image  # noqa: E402
 from service.inference import Detector  # noqa: E402
+from service.schemas import DetectionWire  # noqa: E402
 from trainer.service_process import ServiceProcess  # noqa: E402
 
 CPU_TARGET, HTTP_TARGET, SCALING_TARGET = 2.5, 0.85, 1.7
-_CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _proc_cpu(match) -> float:
-    """CPU seconds (user + system) so far of the processes for which ``match(pid, ppid,
-    name)`` holds."""
-    total = 0.0
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:  # the process ended meanwhile
-            continue
-        name = text[text.index("(") + 1 : text.rindex(")")]
-        fields = text.rsplit(")", 1)[1].split()
-        if match(int(stat.parent.name), int(fields[1]), name):
-            total += (int(fields[11]) + int(fields[12])) / _CLK_TCK
-    return total
-
-
-def _tree_cpu(pids: set[int]) -> float:
-    return _proc_cpu(lambda pid, ppid, _: pid in pids or ppid in pids)
 
 
 def _postgres_cpu() -> float:
-    return _proc_cpu(lambda _pid, _ppid, name: name.startswith("postgres"))
+    return proc_cpu_seconds(lambda _pid, _ppid, name: name.startswith("postgres"))
 
 
 # -- (a) and (b) ---------------------------------------------------------------------------
@@ -139,16 +118,9 @@ def pipeline(camera: Camera, jpegs, poses, detector: Detector, detections=None) 
 def _payload(k: int, T: np.ndarray, jpeg: bytes | None, dets) -> dict:
     meta = {"index": k, "T_world_cam": T.ravel().tolist()}
     if dets is not None:
-        meta["detections"] = [_wire(d) for d in dets]
+        meta["detections"] = [DetectionWire.of(d).model_dump() for d in dets]
         return {"data": {"meta": json.dumps(meta)}}
     return {"data": {"meta": json.dumps(meta)}, "files": {"image": ("f.jpg", jpeg, "image/jpeg")}}
-
-
-def _wire(d: Detection) -> dict:
-    keys = ("type", "truncated", "occluded", "alpha", "bbox", "dims", "location", "rotation_y",
-            "score", "sigma_depth", "sigma_alpha")  # fmt: skip
-    data = d.as_dict()
-    return {k: data[k] for k in keys if data[k] is not None}
 
 
 def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None) -> dict:
@@ -177,14 +149,14 @@ def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None) -
 
     threads = [threading.Thread(target=run, args=cs) for cs in clients]
     pids = {s.pid for s in servers}
-    server0, pg0, client0 = _tree_cpu(pids), _postgres_cpu(), time.process_time()
+    server0, pg0, client0 = tree_cpu_seconds(pids), _postgres_cpu(), time.process_time()
     start = time.perf_counter()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     wall = time.perf_counter() - start
-    server, pg = _tree_cpu(pids) - server0, _postgres_cpu() - pg0
+    server, pg = tree_cpu_seconds(pids) - server0, _postgres_cpu() - pg0
     client = time.process_time() - client0
     for c, _ in clients:
         c.close()
@@ -266,9 +238,9 @@ def main() -> int:
 
         results["a"] = network_alone(model, detector, inputs, 40)
         b_img = pipeline(camera, jpegs, poses, detector)
-        b_det = pipeline(camera, jpegs, poses, detector, b_img.pop("detections"))
+        detections = b_img.pop("detections")  # the model's, sent as fleet-side ones below
+        b_det = pipeline(camera, jpegs, poses, detector, detections)
         b_det.pop("detections")
-        detections = pipeline(camera, jpegs, poses, detector)["detections"]
         results["b"] = {"images": b_img, "detections": b_det}
         results["c"] = {}
         server = ServiceProcess(tmp / "store", model, tenant="bench").start()

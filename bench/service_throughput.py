@@ -47,6 +47,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -143,6 +144,27 @@ class _Raw:
         self.run_chunks, self.pipeline_chunks, self.run_cpu_ms = [], [], []
 
 
+def proc_cpu_seconds(match: Callable[[int, int, str], bool]) -> float:
+    """User + system CPU seconds so far of the processes for which ``match(pid, ppid, name)``
+    holds (from /proc; a process that ends meanwhile is skipped)."""
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        if match(int(stat.parent.name), int(fields[1]), name):
+            total += (int(fields[11]) + int(fields[12])) / _CLK_TCK
+    return total
+
+
+def tree_cpu_seconds(pids: set[int]) -> float:
+    """:func:`proc_cpu_seconds` of ``pids`` and their children (uvicorn's workers)."""
+    return proc_cpu_seconds(lambda pid, ppid, _: pid in pids or ppid in pids)
+
+
 class _Server(ServiceProcess):
     """The service as ``selfsup3d serve`` runs it (its defaults except the environment given),
     started, with the bench's readings of its CPU time and its per-stage histograms."""
@@ -153,16 +175,7 @@ class _Server(ServiceProcess):
 
     def cpu_seconds(self) -> float:
         """User + system CPU time so far of the server process and its worker processes."""
-        total, parents = 0.0, {self.pid}
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:  # the process ended meanwhile
-                continue
-            pid, ppid = int(stat.parent.name), int(fields[1])
-            if pid in parents or ppid in parents:
-                total += (int(fields[11]) + int(fields[12])) / _CLK_TCK
-        return total
+        return tree_cpu_seconds({self.pid})
 
     def stage_sums(self) -> dict[str, tuple[float, int]]:
         if self.workers > 1:  # each worker has its own metrics: one /metrics is not all
