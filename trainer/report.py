@@ -59,9 +59,16 @@ def _mean(report: dict, variant: str, key: tuple[str, str], part: str = "results
     return float(np.mean(values)) if values else float("nan")
 
 
+def _closed(b: float | None, v: float | None, u: float | None) -> float:
+    """The share (b − v) / (b − u) of the baseline → upper-bound gap a model closes; NaN
+    where a value is missing or there is no gap."""
+    if None in (b, v, u) or not math.isfinite(b - u) or abs(b - u) <= 1e-9:
+        return float("nan")
+    return (b - v) / (b - u)
+
+
 def _gap(report: dict, key: tuple[str, str], variant: str, part: str = "results") -> float:
-    b, v, u = (_mean(report, x, key, part) for x in ("baseline", variant, "upper"))
-    return (b - v) / (b - u) if math.isfinite(b - u) and abs(b - u) > 1e-9 else float("nan")
+    return _closed(*(_mean(report, x, key, part) for x in ("baseline", variant, "upper")))
 
 
 def _table_cells(report: dict, variant: str, part: str = "results") -> str:
@@ -80,12 +87,9 @@ def _table_cells(report: dict, variant: str, part: str = "results") -> str:
 def _split_gap(results: dict, key: tuple[str, str], variant: str) -> float:
     """The share of one split's baseline → upper-bound gap that ``variant`` closes."""
     try:
-        b, v, u = (results[x][key[0]][key[1]] for x in ("baseline", variant, "upper"))
+        return _closed(*(results[x][key[0]][key[1]] for x in ("baseline", variant, "upper")))
     except KeyError:
         return float("nan")
-    if None in (b, v, u) or not math.isfinite(b - u) or abs(b - u) <= 1e-9:
-        return float("nan")
-    return (b - v) / (b - u)
 
 
 def split_gap_table(report: dict) -> str:
