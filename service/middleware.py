@@ -104,14 +104,9 @@ def gone_response() -> JSONResponse:
     )
 
 
-class InternalErrors:
-    """Pure ASGI middleware: an unexpected exception becomes the JSON 500 here.
-
-    Starlette's outermost ``ServerErrorMiddleware`` re-raises after its handler, and uvicorn
-    then closes the keep-alive connection, so the client's next request on it fails. Nothing
-    re-raises from here; a response that had already started is cut short (uvicorn closes
-    that connection, as it must).
-    """
+class _HttpMiddleware:
+    """A pure ASGI middleware of HTTP requests: :meth:`http` handles them; anything else
+    (lifespan, websockets) passes straight through to ``app``."""
 
     def __init__(self, app: ASGIApp):
         self.app = app
@@ -120,6 +115,22 @@ class InternalErrors:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        await self.http(scope, receive, send)
+
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
+        raise NotImplementedError
+
+
+class InternalErrors(_HttpMiddleware):
+    """Pure ASGI middleware: an unexpected exception becomes the JSON 500 here.
+
+    Starlette's outermost ``ServerErrorMiddleware`` re-raises after its handler, and uvicorn
+    then closes the keep-alive connection, so the client's next request on it fails. Nothing
+    re-raises from here; a response that had already started is cut short (uvicorn closes
+    that connection, as it must).
+    """
+
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         started = False
 
         async def sending(message: Message) -> None:
@@ -148,7 +159,7 @@ _HEAVY_READS = re.compile(r"^/v1/sessions/[^/]+/(map|dataset|frames/[^/]+/previe
 _FRAME_WRITES = re.compile(r"^/v1/sessions/[^/]+/frames(/[^/]+)?/?$")
 
 
-class Admit:
+class Admit(_HttpMiddleware):
     """Pure ASGI middleware of admission control.
 
     Previews, maps and datasets wait for an admission slot (503 + ``Retry-After`` when
@@ -157,13 +168,7 @@ class Admit:
     saturated is refused before its body is read or parsed (the route takes its slot later).
     """
 
-    def __init__(self, app: ASGIApp):
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         method, path = scope["method"], scope["path"]
         if method in ("POST", "PUT") and _FRAME_WRITES.match(path):
             admission: Admission = scope["app"].state.admission
@@ -204,7 +209,7 @@ class Admit:
             await self.app(scope, replayed, sending)
 
 
-class BodyLimit:
+class BodyLimit(_HttpMiddleware):
     """Pure ASGI middleware: 413 for bodies over the limit of their route, while streaming.
 
     A declared ``Content-Length`` over the limit is refused before anything is read; otherwise
@@ -212,7 +217,7 @@ class BodyLimit:
     """
 
     def __init__(self, app: ASGIApp, settings: Settings):
-        self.app = app
+        super().__init__(app)
         self.settings = settings
 
     def _limit(self, path: str) -> int:
@@ -222,10 +227,7 @@ class BodyLimit:
             return self.settings.max_model_bytes
         return self.settings.max_body_bytes
 
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         limit = self._limit(scope["path"])
         declared = dict(scope["headers"]).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
@@ -246,17 +248,14 @@ class BodyLimit:
         await self.app(scope, limited, send)
 
 
-class RequestMetrics:
+class RequestMetrics(_HttpMiddleware):
     """Pure ASGI middleware: per-route request counts and latency histograms."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics):
-        self.app = app
+        super().__init__(app)
         self.metrics = metrics
 
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         start = time.perf_counter()
         status = [500]
 
