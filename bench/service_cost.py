@@ -23,7 +23,11 @@ poses), the shipped ``tiny`` model, everything measured in this one run:
   each (``sched_setaffinity`` before exec, as ``taskset -c``), on one PostgreSQL database
   (created here, dropped after) and one blob directory; 2 sessions per replica, with images.
   The load generator is this process, sending pre-encoded frames. PostgreSQL's share is the
-  CPU time of its processes over the run against everything measured.
+  CPU time of its processes over the run against everything measured. **The machine's own
+  ceiling** for the same question is measured in the same run: (b)'s pipeline with images,
+  in a process pinned to one core, alone and then as two such processes on one core each
+  (no HTTP, no store, no client): what two cores give this work on this machine, against
+  which the replicas' ratio is read.
 
 Targets (from the fleet issue): server CPU per image frame ≤ 2.5× the network's; HTTP
 frames/s at 1 session ≥ 0.85× (b), with images and with detections; 2 replicas ≥ 1.7× 1.
@@ -34,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -110,6 +115,51 @@ def pipeline(camera: Camera, jpegs, poses, detector: Detector, detections=None) 
         found.append(dets)
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     return {"fps": len(poses) / wall, "cpu_ms": cpu / len(poses) * 1e3, "detections": found}
+
+
+def _write_frames(folder: Path, P: np.ndarray, width: int, height: int, jpegs, poses) -> None:
+    """The drive as files, for the pipeline processes of :func:`two_core_ceiling`."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for k, jpeg in enumerate(jpegs):
+        (folder / f"{k:06d}.jpg").write_bytes(jpeg)
+    np.savez(folder / "drive.npz", P=P, size=np.array([width, height]), poses=np.asarray(poses))
+
+
+def pipeline_worker(folder: Path, model: Path, cpu: int, passes: int) -> dict:
+    """(b) with images in this process, pinned to core ``cpu`` (one inference thread)."""
+    os.sched_setaffinity(0, {cpu})
+    drive = np.load(folder / "drive.npz")
+    camera = Camera(drive["P"], *(int(v) for v in drive["size"]))
+    jpegs = [path.read_bytes() for path in sorted(folder.glob("*.jpg"))]
+    detector = Detector(str(model), "bench", intra_op_threads=1)
+    pipeline(camera, jpegs[:5], drive["poses"][:5], detector)  # warm-up
+    runs = [pipeline(camera, jpegs, drive["poses"], detector) for _ in range(passes)]
+    frames = passes * len(jpegs)
+    seconds = sum(frames / passes / r["fps"] for r in runs)
+    return {"fps": frames / seconds, "cpu_ms": float(np.mean([r["cpu_ms"] for r in runs]))}
+
+
+def two_core_ceiling(folder: Path, model: Path, passes: int = 2) -> dict:
+    """(b)'s images pipeline pinned to one core alone, then two such processes on cores 0
+    and 1 at once: frames/s of each, and what the second core adds."""
+
+    def start(cpu: int) -> subprocess.Popen:
+        argv = [sys.executable, __file__, "--pipeline-worker", str(folder), "--model",
+                str(model), "--worker-cpu", str(cpu), "--worker-passes", str(passes)]  # fmt: skip
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        return subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=env)
+
+    def result(proc: subprocess.Popen) -> dict:
+        out, _ = proc.communicate()
+        if proc.returncode != 0:
+            raise RuntimeError(f"a pipeline process failed (exit {proc.returncode})")
+        return json.loads(out.strip().splitlines()[-1])
+
+    alone = result(start(0))
+    pair = [start(0), start(1)]
+    both = [result(p) for p in pair]
+    total = sum(r["fps"] for r in both)
+    return {"alone": alone, "pair": both, "fps_pair": total, "ratio": total / alone["fps"]}
 
 
 # -- (c) and (d): clients ------------------------------------------------------------------
@@ -220,7 +270,15 @@ def main() -> int:
     )
     p.add_argument("--skip-replicas", action="store_true", help="leave out (d)")
     p.add_argument("--out", help="write the figures as JSON here")
+    p.add_argument("--pipeline-worker", type=Path, help=argparse.SUPPRESS)
+    p.add_argument("--worker-cpu", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--worker-passes", type=int, default=2, help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.pipeline_worker is not None:  # one process of two_core_ceiling()
+        worker = pipeline_worker(args.pipeline_worker, Path(args.model), args.worker_cpu,
+                                 args.worker_passes)  # fmt: skip
+        print(json.dumps(worker))
+        return 0
     model = Path(args.model) if args.model else DEFAULT_MODEL_PATH
     if not model.is_file():
         p.error(f"--model: no such file: {model}")
@@ -253,6 +311,8 @@ def main() -> int:
         finally:
             server.stop()
         if not args.skip_replicas and cores >= 2:
+            _write_frames(tmp / "drive", P, width, height, jpegs, poses)
+            results["ceiling"] = two_core_ceiling(tmp / "drive", model)
             results["d"] = {}
             with postgres_database(args.postgres) as url:
                 for count in (1, 2):
@@ -289,6 +349,11 @@ def report(r: dict, model: Path, width: int, height: int, frames: int) -> None:
               f"sessions | {row['fps']:.1f} | {row['server_cpu_ms']:.1f} (PostgreSQL "
               f"{row['postgres_cpu_ms']:.1f} = {row['postgres_cpu_ms'] / total:.0%} of all, "
               f"client {row['client_cpu_ms']:.1f}) | {row['server_cpu_ms'] / net:.2f} |")  # fmt: skip
+    if "ceiling" in r:
+        ce = r["ceiling"]
+        print(f"| ceiling | (b) images pinned to 1 core, alone / two processes on 2 cores | "
+              f"{ce['alone']['fps']:.1f} / {ce['fps_pair']:.1f} | {ce['alone']['cpu_ms']:.1f} / "
+              f"{np.mean([x['cpu_ms'] for x in ce['pair']]):.1f} | – |")  # fmt: skip
     print()
     server = r["c"].get("images, 1", {}).get("server_cpu_ms")
     if server is not None:
@@ -305,6 +370,12 @@ def report(r: dict, model: Path, width: int, height: int, frames: int) -> None:
         ratio = r["d"][2]["fps"] / r["d"][1]["fps"]
         print(f"target: 2 replicas ≥ {SCALING_TARGET}× 1 replica: {ratio:.2f}× — "
               f"{'met' if ratio >= SCALING_TARGET else 'NOT met'}")  # fmt: skip
+        if "ceiling" in r:
+            ceiling = r["ceiling"]["ratio"]
+            print(
+                f"  this machine's own ceiling for it (two pinned pipelines, no HTTP, store or "
+                f"client): {ceiling:.2f}×; the replicas reach {ratio / ceiling:.0%} of it"
+            )
 
 
 if __name__ == "__main__":
