@@ -53,6 +53,16 @@ others, is measured as such on the drive being labelled, not assumed.
 :class:`ExistenceView` holds the result for one map revision: each landmark's existence and,
 for bridging (:mod:`mapping.labeling`), the probability under R of the misses between two
 frames — how well the map explains a run of missed frames.
+
+**Tried and left out: clutter as a chain.** The "harsh" detector's artefacts repeat for a
+few frames and vanish, so its clutter landmarks (hits in a run, then misses in clear view)
+reach existence ≥ 0.95 here: 202 of the 514 false labels on the dev sequences, where the
+default label policy has 105 false labels in all. Modelling clutter's hits as a two-state
+chain (after a hit, a hit with ``r_C``; after a miss, with ``q_C``) keeps those out, but EM
+cannot tell ``r_C`` from a real car's run of hits: weighted by responsibility it measures
+0.57–0.68 on detectors that never repeat (dev recall 0.838 → 0.763 default, 0.650 → 0.619
+calibrated), and from confident clutter alone it never leaves 0 (harsh precision 0.873 →
+0.699). An estimate of ``r_C`` independent of the mixture is what that would need.
 """
 
 from __future__ import annotations
