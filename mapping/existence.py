@@ -59,10 +59,11 @@ few frames and vanish, so its clutter landmarks (hits in a run, then misses in c
 reach existence ≥ 0.95 here: 202 of the 514 false labels on the dev sequences, where the
 default label policy has 105 false labels in all. Modelling clutter's hits as a two-state
 chain (after a hit, a hit with ``r_C``; after a miss, with ``q_C``) keeps those out, but EM
-cannot tell ``r_C`` from a real car's run of hits: weighted by responsibility it measures
-0.57–0.68 on detectors that never repeat (dev recall 0.838 → 0.763 default, 0.650 → 0.619
-calibrated), and from confident clutter alone it never leaves 0 (harsh precision 0.873 →
-0.699). An estimate of ``r_C`` independent of the mixture is what that would need.
+cannot tell ``r_C`` from a real car's run of hits. Weighted by responsibility, or from the
+landmarks below 0.5, it measures up to 0.57–0.68 on detectors that never repeat (dev recall,
+calibrated: 0.650 → 0.474 weighted, 0.619 below 0.5; default: 0.838 → 0.763 below 0.5); from
+the landmarks below 0.1 it never leaves 0 (harsh precision 0.873 → 0.699). An estimate of
+``r_C`` independent of the mixture is what that would need.
 """
 
 from __future__ import annotations
