@@ -134,9 +134,11 @@ def pipeline_worker(folder: Path, model: Path, cpu: int, passes: int) -> dict:
     detector = Detector(str(model), "bench", intra_op_threads=1)
     pipeline(camera, jpegs[:5], drive["poses"][:5], detector)  # warm-up
     runs = [pipeline(camera, jpegs, drive["poses"], detector) for _ in range(passes)]
-    frames = passes * len(jpegs)
-    seconds = sum(frames / passes / r["fps"] for r in runs)
-    return {"fps": frames / seconds, "cpu_ms": float(np.mean([r["cpu_ms"] for r in runs]))}
+    seconds = sum(len(jpegs) / r["fps"] for r in runs)
+    return {
+        "fps": passes * len(jpegs) / seconds,
+        "cpu_ms": float(np.mean([r["cpu_ms"] for r in runs])),
+    }
 
 
 def two_core_ceiling(folder: Path, model: Path, passes: int = 2) -> dict:
