@@ -538,13 +538,11 @@ def decode(
     candidates = np.flatnonzero(_scores(_flat_output(raw, spec), spec)[0] >= score_threshold)
     if candidates.size == 0:
         return []
-    grid = decode_grid(raw, spec, candidates)  # indexed 0..len(candidates) - 1 below
-    sel = np.arange(len(candidates))
+    grid = decode_grid(raw, spec, candidates)  # over the candidates, in their order
     # Class-aware NMS: offset each class's boxes so that they never overlap another's.
-    offset = grid["class_id"][sel, None] * (4.0 * (spec.input_width + spec.input_height))
-    z = grid["z_norm"][sel]
-    boxes = grid["box"][sel] + offset
-    kept = sel[nms(boxes, grid["score"][sel], nms_iou, max_detections, z, nms_depth_rel)]
+    offset = grid["class_id"][:, None] * (4.0 * (spec.input_width + spec.input_height))
+    boxes = grid["box"] + offset
+    kept = nms(boxes, grid["score"], nms_iou, max_detections, grid["z_norm"], nms_depth_rel)
     if kept.size == 0:
         return []
     f_net = camera.fx * letterbox.scale
