@@ -105,13 +105,9 @@ def split_gap_table(report: dict) -> str:
         r = split["results"]
         if "baseline" not in r or "upper" not in r:
             continue
-        span = (
-            f"{_f(r['baseline']['viewpoint']['med_err_deg'], 1)} → "
-            f"{_f(r['upper']['viewpoint']['med_err_deg'], 1)}"
-        )
-        span_folded = (
-            f"{_f(r['baseline']['viewpoint'].get('med_err_folded_deg'), 1)} → "
-            f"{_f(r['upper']['viewpoint'].get('med_err_folded_deg'), 1)}"
+        span, span_folded = (
+            " → ".join(_f(r[x]["viewpoint"].get(metric), 1) for x in ("baseline", "upper"))
+            for metric in ("med_err_deg", "med_err_folded_deg")
         )
         for v in (v for v in NAMES if v not in ("baseline", "upper") and v in r):
             lines.append(
