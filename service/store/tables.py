@@ -1,8 +1,9 @@
 """The store's tables, declared once (SQLAlchemy Core); the same on SQLite and PostgreSQL.
 
-JSON documents (camera, options, frame poses ``T_world_cam``, detections, job) are TEXT; map parts are zlib(JSON)
-bytes (:func:`service.store.records.encode_state`). Times are seconds since the epoch. These
-declarations are the current head of the Alembic revisions in ``migrations/versions``.
+JSON documents (camera, options, frame poses ``T_world_cam``, detections, job) are TEXT; map
+parts are zlib(JSON) bytes (:func:`service.store.records.encode_state`). Times are seconds
+since the epoch. These declarations are the current head of the Alembic revisions in
+``migrations/versions``.
 """
 
 from __future__ import annotations

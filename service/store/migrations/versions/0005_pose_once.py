@@ -25,6 +25,8 @@ depends_on = None
 _BATCH = 500  # map frame records rewritten per statement round
 
 
+# The map-part encoding as of this revision (service.store.records.encode_state): a
+# revision keeps its own copy, so that later changes to the store's code cannot change it.
 def _encode(state: dict) -> bytes:
     return zlib.compress(json.dumps(state, separators=(",", ":")).encode(), level=1)
 
