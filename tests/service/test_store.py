@@ -3,6 +3,7 @@ deletes, migrations of stores made by earlier code; images and poses."""
 
 from __future__ import annotations
 
+import base64
 import json
 import shutil
 import sqlite3
@@ -240,6 +241,26 @@ def _stored_map_frames(store: Store) -> list[dict]:
         return [decode_state(s) for s in conn.execute(select(map_frames.c.state)).scalars()]
 
 
+def _assert_alike(a, b, where: str = "state") -> None:
+    """a == b, but floats (and the base64 float64 ``obs`` arrays of map states) to 1e-9."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            if key == "obs" and isinstance(a[key], str):
+                x, y = (np.frombuffer(base64.b64decode(v)) for v in (a[key], b[key]))
+                assert x.shape == y.shape and np.allclose(x, y, 1e-9, 1e-9, True), where
+            else:
+                _assert_alike(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_alike(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert np.isclose(a, b, 1e-9, 1e-9, equal_nan=True), where
+    else:
+        assert a == b, where
+
+
 def _canonical(records) -> list[str]:
     return sorted(json.dumps(r, sort_keys=True) for r in records)
 
@@ -285,11 +306,13 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
         raw["map_landmarks"],
     )
     stored = LandmarkMap.from_parts(header, frames, landmarks)
-    assert stored.to_state() == reference.to_state()
+    # The stored map was computed on another machine: equal up to the last bits of its floats.
+    _assert_alike(stored.to_state(), reference.to_state())
     for k in (0, 1):  # the labels survive
-        assert [d.as_dict() for d in stored.labels_for_frame(k)] == [
-            d.as_dict() for d in reference.labels_for_frame(k)
-        ]
+        _assert_alike(
+            [d.as_dict() for d in stored.labels_for_frame(k)],
+            [d.as_dict() for d in reference.labels_for_frame(k)],
+        )
     assert store.active_model("tenant-a") == "builtin"
     store.set_active_model("tenant-a", "builtin")  # the run-time model tables are there
     store.fail_model("other", "x")
