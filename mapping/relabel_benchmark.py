@@ -72,6 +72,7 @@ class SequenceResult:
     map_seconds: float
     n_frames: int
     n_landmarks: int
+    road: dict | None = None  # with road_heading_prior: the drive's calibration of it
 
 
 def moving_tracks(
@@ -150,8 +151,9 @@ def run_sequence(
         label_pairs += [
             ((name, labels[k][i].track_id), (name, gts[j].track_id)) for i, j, _ in match.matches
         ]
+    road = m.road_headings().summary() if config.road_heading_prior else None
     return SequenceResult(
-        name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m)
+        name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m), road
     )
 
 
@@ -327,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
         choices=tuple(NOISE_MODELS),
         default="default",
         help="simulated noise model (mapping.simulate.NOISE_MODELS): "
-        + "; ".join(f"{k}: {m.help}" for k, m in NOISE_MODELS.items()),
+        # argparse formats help with %: a literal one is written %%.
+        + "; ".join(f"{k}: {m.help}" for k, m in NOISE_MODELS.items()).replace("%", "%%"),
     )
     args = parser.parse_args(argv)
     names = _available_sequences(args.data, args.sequences, SPLITS[args.split])
@@ -354,10 +357,11 @@ def main(argv: list[str] | None = None) -> int:
                 noise.trajectory,
             )
         )
-        print(
-            f"sequence {name}: {results[-1].n_frames} frames, {results[-1].n_landmarks} landmarks, {results[-1].map_seconds:.2f} s",
-            file=sys.stderr,
-        )
+        r = results[-1]
+        line = f"sequence {name}: {r.n_frames} frames, {r.n_landmarks} landmarks"
+        if r.road is not None:
+            line += f" (road heading: {r.road})"
+        print(f"{line}, {r.map_seconds:.2f} s", file=sys.stderr)
     table = evaluate_all(results)
     text = f"Noise model {args.noise} ({noise.help}); sequences {args.sequences}.\n\n"
     text += summary_markdown(table, results)

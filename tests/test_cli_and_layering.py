@@ -137,6 +137,16 @@ def test_unknown_flag_is_named_before_missing_required_ones(capsys):
     assert args.calib == "f" and args.offset == -1.5
 
 
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_every_command_prints_its_help(capsys, name):
+    """A help text with a stray % makes argparse print its own state instead of the help."""
+    with pytest.raises(SystemExit) as exit_:
+        main([name, "--help"])
+    out = capsys.readouterr().out
+    assert exit_.value.code == 0 and out.startswith(f"usage: selfsup3d {name}")
+    assert "option_strings" not in out
+
+
 def test_demo_and_experiment_help(capsys):
     for name in ("demo", "experiment"):
         with pytest.raises(SystemExit):
