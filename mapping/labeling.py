@@ -38,8 +38,10 @@ Support, in detail:
 
 A label's heading is vouched for where it is the direction of travel (above: a precise one; a
 turn by π alone leaves the detector's axis), or, with ``appearance_heading_views`` > 0, where
-that many inlier observations agree on it. Elsewhere the label's ``alpha`` is
-:data:`mapping.detections.UNKNOWN_ALPHA` (its ``rotation_y`` stays, as an estimate). A
+that many inlier observations agree on it, or, with ``road_heading_prior``, where a static
+landmark lines up with the road (:mod:`mapping.road_heading`: it then heads along the road).
+Elsewhere the label's ``alpha`` is :data:`mapping.detections.UNKNOWN_ALPHA` (its
+``rotation_y`` stays, as an estimate). A
 heading read from appearance is the detector's own reading of the car, and its errors are per
 car (a parked car seen from similar angles is read the same wrong way in most frames), so
 fusing views does not remove them and fine-tuning on them teaches the network its own bias.
@@ -127,6 +129,7 @@ class FrameLabeler:
         self.settings = settings
         self.frames = frames
         self._existence: ExistenceView | None = None
+        self._road: dict[int, np.ndarray] = {}
 
     def labels(
         self,
@@ -135,6 +138,7 @@ class FrameLabeler:
         scale: float,
         revision: int,
         existence: ExistenceView | None = None,
+        road: dict[int, np.ndarray] | None = None,
     ) -> list[Detection]:
         """The labels of added frame ``index``, nearest first.
 
@@ -145,8 +149,11 @@ class FrameLabeler:
             revision: the map revision the labels are computed at.
             existence: the landmarks' existence at that revision (with
                 ``existence_labels``; None: labels by score and frame counts).
+            road: with ``road_heading_prior``, the static landmarks that line up with the
+                road, by id, and their heading along it (:mod:`mapping.road_heading`).
         """
         self._existence = existence
+        self._road = road or {}
         T_world_cam = self.frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
         candidates = []
@@ -311,6 +318,9 @@ class FrameLabeler:
             location = lm.location
             if scale != 1.0:
                 location = rescaled(location, lm.fused_origin(self.settings), scale)
+            road = self._road.get(lm.id)
+            if road is not None:  # lines up with the road: heads along it, vouched for
+                return _Candidate(lm, location, road, gap, True)
             return _Candidate(lm, location, lm.R, gap, self._vouched(False, lm.n_inliers))
         pose = lm.moving_pose(index, self.settings)
         if pose is None:

@@ -31,6 +31,9 @@ Semantics:
 * With ``depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
   from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
   corrected distance, with the fused size.
+* With ``road_heading_prior`` a parked car that lines up with the road heads along it, vouched
+  for (:meth:`LandmarkMap.road_headings`, :mod:`mapping.road_heading`), calibrated on the
+  drive once per revision when labels are asked for.
 * The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
   detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
 """
@@ -45,7 +48,7 @@ from dataclasses import fields
 import numpy as np
 
 from mapping import association as assoc
-from mapping import depth_scale
+from mapping import depth_scale, road_heading
 from mapping import existence as exist
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
@@ -91,6 +94,7 @@ class LandmarkMap(MapState):
         self._settings = fusion_settings(self.config)
         self._scale: tuple[int, float] = (-1, 1.0)  # (revision, depth scale) cache
         self._existence: tuple[int, exist.ExistenceView | None] = (-1, None)  # likewise
+        self._road: tuple[int, road_heading.RoadHeadings | None] = (-1, None)  # likewise
         self._next_id = 0
         self._landmarks: dict[int, Landmark] = {}
         self._frames = FrameLog()
@@ -188,7 +192,8 @@ class LandmarkMap(MapState):
         scale = self.depth_scale()
         nearby = [self._landmarks[i] for i in self._nearby(T_world_cam, cam_world)]
         view = self.existence() if self.config.existence_labels else None
-        return self._labeler.labels(index, nearby, scale, self.revision, view)
+        road = self.road_headings().rotations if self.config.road_heading_prior else None
+        return self._labeler.labels(index, nearby, scale, self.revision, view, road)
 
     def existence(self) -> exist.ExistenceView:
         """Every landmark's existence and the detector's calibration on this drive, from the
@@ -217,6 +222,23 @@ class LandmarkMap(MapState):
             self._existence = (self.revision, view)
         assert self._existence[1] is not None
         return self._existence[1]
+
+    def road_headings(self) -> road_heading.RoadHeadings:
+        """The road heading prior on this drive: which parked cars line up with the road, and
+        the calibration behind it (see :mod:`mapping.road_heading`; empty while
+        ``road_heading_prior`` is off). Derived from the landmarks and frames, cached per
+        revision."""
+        if not self.config.road_heading_prior:
+            return road_heading.RoadHeadings()
+        if self._road[0] != self.revision or self._road[1] is None:
+            c = self.config
+            fit = road_heading.road_headings(
+                (self._landmarks[i] for i in sorted(self._landmarks)), self._frames,
+                c.min_observations, c.road_heading_landmarks, c.road_heading_posterior,
+            )  # fmt: skip
+            self._road = (self.revision, fit)
+        assert self._road[1] is not None
+        return self._road[1]
 
     def depth_scale(self) -> float:
         """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off;

@@ -193,6 +193,19 @@ class MapConfig:
         0, "inlier views that vouch for a heading read from appearance alone (0: none do; "
         "only the direction of travel vouches for a heading)", ge=0, le=1000,
     )  # fmt: skip
+    road_heading_prior: bool = option(
+        False, "a parked car that lines up with the road (along or across the camera's travel "
+        "near it, calibrated on the drive: mapping.road_heading) heads along the road, vouched "
+        "for",
+    )  # fmt: skip
+    road_heading_posterior: float = option(
+        0.8, "road heading: the posterior of lining up with the road a parked car needs",
+        ge=0.0, le=1.0,
+    )  # fmt: skip
+    road_heading_landmarks: int = option(
+        5, "road heading: parked cars with a direction of travel the drive needs to calibrate "
+        "the prior (fewer: no prior)", ge=1, le=1000,
+    )  # fmt: skip
     depth_scale_landmarks: int = option(
         0, "static landmarks that, once this many measure it, self-calibrate the detector's "
         "depth scale from the poses (0: labels keep the detector's scale)", ge=0, le=1000,

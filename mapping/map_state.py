@@ -146,6 +146,12 @@ class FrameLog:
         f = self._sorted
         return bisect.bisect_right(f, last) - bisect.bisect_left(f, first)
 
+    def span_between(self, first: int, last: int) -> tuple[int, int] | None:
+        """(lowest, highest) index added within [first, last] (None: none added there)."""
+        f = self._sorted
+        lo, hi = bisect.bisect_left(f, first), bisect.bisect_right(f, last)
+        return (f[lo], f[hi - 1]) if hi > lo else None
+
 
 class ChangeLog:
     """What changed since the last :meth:`MapState.take_delta`: frames, landmarks, deletions."""
