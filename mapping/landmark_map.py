@@ -235,6 +235,7 @@ class LandmarkMap(MapState):
             fit = road_heading.road_headings(
                 (self._landmarks[i] for i in sorted(self._landmarks)), self._frames,
                 c.min_observations, c.road_heading_landmarks, c.road_heading_posterior,
+                c.road_heading_front_back,
             )  # fmt: skip
             self._road = (self.revision, fit)
         assert self._road[1] is not None

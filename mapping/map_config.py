@@ -202,6 +202,10 @@ class MapConfig:
         0.8, "road heading: the posterior of lining up with the road a parked car needs",
         ge=0.0, le=1.0,
     )  # fmt: skip
+    road_heading_front_back: float = option(
+        0.9, "road heading: the score-weighted share of a parked car's views that must read the "
+        "same end as its front for the prior to vouch for it", ge=0.0, le=1.0,
+    )  # fmt: skip
     road_heading_landmarks: int = option(
         5, "road heading: parked cars with a direction of travel the drive needs to calibrate "
         "the prior (fewer: no prior)", ge=1, le=1000,

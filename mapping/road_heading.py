@@ -24,7 +24,11 @@ little to calibrate on and the prior stays off for the drive.
 A detector with small heading errors gives a narrow σ, so only cars that truly line up are
 taken; one with large per-car errors widens σ, and fewer angled cars stay apart from the
 aligned ones (the posterior says so). The front/back reading stays the detector's (its fused
-reading over the views): the road says which axis, not which end.
+reading over the views): the road says which axis, not which end. So the prior vouches only
+for a car whose views agree on that end (:func:`front_back_share` ≥
+``road_heading_front_back``): a detector that reads cars front to back in some views but not
+in others (as the self-training study's source model does on the target drives) then leaves
+those cars unvouched, rather than teaching the network their majority reading.
 """
 
 from __future__ import annotations
@@ -39,7 +43,14 @@ from mapping.geometry import rot_y, wrap_angle, yaw_from_rotation
 from mapping.landmark import OBS, Landmark
 from mapping.map_state import FrameLog
 
-__all__ = ["RoadHeadings", "fit_alignment", "road_headings", "snap_to_road", "travel_yaw"]
+__all__ = [
+    "RoadHeadings",
+    "fit_alignment",
+    "front_back_share",
+    "road_headings",
+    "snap_to_road",
+    "travel_yaw",
+]
 
 TRAVEL_HALF_WINDOW = 10  # frames either side of the nearest view over which the travel counts
 MIN_TRAVEL_M = 2.0  # metres the camera must travel there for a direction (else: it stood)
@@ -95,6 +106,19 @@ def travel_yaw(lm: Landmark, frames: FrameLog) -> float | None:
     return math.atan2(-step[2], step[0])
 
 
+def front_back_share(lm: Landmark) -> float:
+    """The score-weighted share of the landmark's observations along its fused length axis
+    (within 45° of it either way) that point the fused way rather than the opposite one
+    (1.0: every view reads the same end as the front; nan: no observation along the axis)."""
+    x_axes = lm.obs[:, OBS["R"]].reshape(-1, 3, 3)[:, :, 0]
+    cosines = x_axes @ lm.R[:, 0]
+    along = np.abs(cosines) >= math.cos(_HALF_RANGE)
+    weights = lm.obs[along, OBS["score"]]
+    if weights.sum() <= 0:
+        return math.nan
+    return float(weights[cosines[along] > 0].sum() / weights.sum())
+
+
 def snap_to_road(yaw: float, road_yaw: float) -> tuple[float, float]:
     """(the road direction nearest ``yaw`` — along, against or across ``road_yaw`` —, the
     absolute deviation from it, radians in [0, π/4])."""
@@ -139,6 +163,7 @@ def road_headings(
     min_observations: int,
     min_landmarks: int,
     min_posterior: float,
+    min_front_back: float = 0.0,
 ) -> RoadHeadings:
     """The prior over a map's static landmarks (see the module docstring).
 
@@ -148,8 +173,10 @@ def road_headings(
         min_observations: inlier observations a static landmark needs to take part.
         min_landmarks: static landmarks with a direction of travel needed to calibrate.
         min_posterior: the posterior of being aligned a landmark needs to be snapped.
+        min_front_back: the :func:`front_back_share` a snapped landmark needs to be vouched
+            for (fewer: it takes part in the calibration but keeps its appearance heading).
     """
-    ids, yaws, roads = [], [], []
+    ids, yaws, roads, ends = [], [], [], []
     for lm in landmarks:
         if lm.status != "static" or lm.n_inliers < min_observations:
             continue
@@ -158,13 +185,14 @@ def road_headings(
             ids.append(lm.id)
             yaws.append(float(yaw_from_rotation(lm.R)))
             roads.append(road)
+            ends.append(front_back_share(lm))
     if len(ids) < max(min_landmarks, 1):
         return RoadHeadings(count=len(ids))
     snapped, deviation = np.array([snap_to_road(y, r) for y, r in zip(yaws, roads, strict=True)]).T
     sigma, share, post = fit_alignment(deviation)
     rotations = {
         lid: rot_y(float(s))
-        for lid, s, p in zip(ids, snapped, post, strict=True)
-        if p >= min_posterior
+        for lid, s, p, end in zip(ids, snapped, post, ends, strict=True)
+        if p >= min_posterior and end >= min_front_back
     }  # fmt: skip
     return RoadHeadings(rotations, math.degrees(sigma), share, len(ids))

@@ -12,7 +12,7 @@ from mapping.landmark import OBS, Landmark
 from mapping.landmark_map import LandmarkMap
 from mapping.map_config import MapConfig
 from mapping.map_state import FrameLog, FrameRecord, FrameUpdate
-from mapping.road_heading import fit_alignment, snap_to_road, travel_yaw
+from mapping.road_heading import fit_alignment, front_back_share, snap_to_road, travel_yaw
 from tests.mapping.test_landmarks import ego_pose, observe
 
 ROAD = -math.pi / 2  # the yaw of travel along world +z (ego_pose)
@@ -125,6 +125,26 @@ def test_parked_cars_that_line_up_head_along_the_road(kitti_camera):
                 assert lab.alpha != UNKNOWN_ALPHA and lab.extra["heading_vouched"]
                 assert math.cos(lab.rotation_y - truth[track]) == pytest.approx(1.0, abs=1e-9)
     assert seen == set(truth)
+
+
+def test_a_car_whose_views_disagree_on_its_front_is_not_vouched_for(kitti_camera):
+    # Track 3 lines up with the road, but the detector reads it back to front in every third
+    # frame: the road gives its axis, not which end is its front.
+    m = LandmarkMap(kitti_camera, MapConfig(road_heading_prior=True))
+    for k in range(45):
+
+        def off(t, k=k):
+            flip = math.pi if t == 3 and k % 3 == 0 else 0.0
+            return math.radians(READ_OFF[t]) + flip
+
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), PARKED, yaw_offset=off))
+    fit = m.road_headings()
+    assert fit.count == 8 and len(fit.rotations) == 5
+    assert {_track_of(m, lid) for lid in fit.rotations} == {1, 2, 4, 5, 6}
+    three = next(lm for lm in m._landmarks.values() if _track_of(m, lm.id) == 3)
+    assert front_back_share(three) == pytest.approx(2 / 3, abs=0.05)
+    labels = [lab for k in (0, 10, 20) for lab in m.labels_for_frame(k)]
+    assert all(lab.alpha == UNKNOWN_ALPHA for lab in labels if _track_of(m, lab.track_id) == 3)
 
 
 def test_without_the_prior_no_parked_heading_is_vouched_for(kitti_camera):
