@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.geometry import box_to_world
+from mapping.geometry import box_to_world, yaw_from_rotation
 from mapping.kitti import read_poses, read_tracking_labels
 from mapping.relabel_benchmark import moving_tracks
+from mapping.road_heading import TRAVEL_HALF_WINDOW, travel_direction
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_tracking"
 
@@ -34,7 +35,7 @@ def _axis_deviation(a: float, b: float) -> float:
     return float(np.degrees(d))
 
 
-def parked_deviations(data: Path, name: str, half_window: int = 10) -> list[float]:
+def parked_deviations(data: Path, name: str, half_window: int = TRAVEL_HALF_WINDOW) -> list[float]:
     """Axis deviation (degrees) of each parked car of a sequence from the travel direction."""
     poses = read_poses(data / "poses" / f"{name}.txt")
     labels = read_tracking_labels(data / "label_02" / f"{name}.txt")
@@ -48,20 +49,18 @@ def parked_deviations(data: Path, name: str, half_window: int = 10) -> list[floa
                 continue
             _, R = box_to_world(poses[frame], np.array([d.location]), np.array([d.rotation_y]))
             # World frame = the first camera's: x right, y down, z forward; heading about y.
-            yaw = float(np.arctan2(-R[0, 2, 0], R[0, 0, 0]))
+            yaw = float(yaw_from_rotation(R[0]))
             distance = float(np.linalg.norm(d.location))
             tracks.setdefault(d.track_id, []).append((frame, yaw, distance))
-    centres = poses[:, :3, 3]  # camera origins in the world
     out = []
     for obs in tracks.values():
         frames = np.array([o[0] for o in obs])
         yaws = np.array([o[1] for o in obs])
         nearest = int(frames[np.argmin([o[2] for o in obs])])
         lo, hi = max(0, nearest - half_window), min(len(poses) - 1, nearest + half_window)
-        travel = centres[hi] - centres[lo]
-        if np.hypot(travel[0], travel[2]) < 2.0:  # the camera stood still: no direction
+        travel_yaw = travel_direction(poses[lo], poses[hi])  # as the map's prior takes it
+        if travel_yaw is None:  # the camera stood still: no direction
             continue
-        travel_yaw = float(np.arctan2(-travel[2], travel[0]))
         # A track's heading: the circular median of its axis (doubled angles).
         doubled = np.angle(np.median(np.cos(2 * yaws)) + 1j * np.median(np.sin(2 * yaws)))
         out.append(_axis_deviation(doubled / 2, travel_yaw))

@@ -192,7 +192,7 @@ class LandmarkMap(MapState):
         scale = self.depth_scale()
         nearby = [self._landmarks[i] for i in self._nearby(T_world_cam, cam_world)]
         view = self.existence() if self.config.existence_labels else None
-        road = self.road_headings().rotations if self.config.road_heading_prior else None
+        road = self.road_headings().rotations  # empty while the prior is off
         return self._labeler.labels(index, nearby, scale, self.revision, view, road)
 
     def existence(self) -> exist.ExistenceView:

@@ -49,6 +49,7 @@ __all__ = [
     "front_back_share",
     "road_headings",
     "snap_to_road",
+    "travel_direction",
     "travel_yaw",
 ]
 
@@ -100,7 +101,14 @@ def travel_yaw(lm: Landmark, frames: FrameLog) -> float | None:
     span = frames.span_between(nearest - TRAVEL_HALF_WINDOW, nearest + TRAVEL_HALF_WINDOW)
     if span is None:
         return None
-    step = frames.T_world_cam(span[1])[:3, 3] - frames.T_world_cam(span[0])[:3, 3]
+    return travel_direction(frames.T_world_cam(span[0]), frames.T_world_cam(span[1]))
+
+
+def travel_direction(T_from: np.ndarray, T_to: np.ndarray) -> float | None:
+    """Yaw of the camera's displacement from pose ``T_from`` to pose ``T_to`` (4×4
+    ``T_world_cam``) on the ground plane; None where it is shorter than :data:`MIN_TRAVEL_M`
+    (the camera stood)."""
+    step = T_to[:3, 3] - T_from[:3, 3]
     if math.hypot(step[0], step[2]) < MIN_TRAVEL_M:
         return None
     return math.atan2(-step[2], step[0])
