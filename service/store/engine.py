@@ -21,6 +21,8 @@ so that the same Core statements have the same guarantees on both.
 from __future__ import annotations
 
 import functools
+import sqlite3
+import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -94,7 +96,6 @@ def make_engine(url: URL, timeout_s: float, fsync: bool) -> Engine:
         url, connect_args={"timeout": timeout_s, "check_same_thread": False}, **pool
     )
     pragmas = (
-        "PRAGMA journal_mode=WAL",  # persistent: a no-op once the file is in WAL mode
         f"PRAGMA synchronous={'FULL' if fsync else 'NORMAL'}",
         "PRAGMA foreign_keys=ON",
     )
@@ -103,6 +104,7 @@ def make_engine(url: URL, timeout_s: float, fsync: bool) -> Engine:
     def _connect(dbapi_connection, _record) -> None:
         dbapi_connection.isolation_level = None  # no implicit BEGIN/COMMIT by pysqlite
         cursor = dbapi_connection.cursor()
+        _wal_mode(cursor, timeout_s)
         for pragma in pragmas:
             cursor.execute(pragma)
         cursor.close()
@@ -116,6 +118,25 @@ def make_engine(url: URL, timeout_s: float, fsync: bool) -> Engine:
             conn.exec_driver_sql("BEGIN")
 
     return engine
+
+
+def _wal_mode(cursor, timeout_s: float) -> None:
+    """Puts the SQLite file in WAL mode (persistent: once it is, only a read of the mode).
+
+    Switching the mode takes the file's exclusive lock without SQLite's busy handler, so a
+    process that opens a new store while another is creating it (replicas or ``--workers``
+    starting together) sees "database is locked" at once: retried here until ``timeout_s``.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if cursor.execute("PRAGMA journal_mode").fetchone()[0] != "wal":
+                cursor.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() >= deadline:
+                raise
+            time.sleep(0.01)
 
 
 def single_reads(engine: Engine) -> Engine:
