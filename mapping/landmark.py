@@ -125,6 +125,10 @@ class Landmark:
         self.velocity = np.zeros(3)
         self.speed_bound = math.inf  # |v| + 2σ of the motion fit, metres/frame (inf: no fit)
         self._frames = np.zeros(0, dtype=np.int64)
+        # Leading rows of ``obs`` that the map's stored copy already holds (see
+        # :meth:`to_dict`): appends leave them as they are; a removal or a merge rewrites
+        # them all (0).
+        self.obs_stored = 0
         # Per-row fusion weights of ``obs`` (see :meth:`weights`), kept in step with appends
         # and dropped when rows are removed or reordered: (noise model, info, info_unit,
         # w_pos, w_rot). Row-wise and exact: the same numbers as recomputing them.
@@ -148,6 +152,7 @@ class Landmark:
 
     def remove_frame(self, index: int) -> None:
         self.obs = self.obs[self.obs[:, OBS["frame"]] != index]
+        self.obs_stored = 0
         self._weight_cache = None
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
 
@@ -155,6 +160,7 @@ class Landmark:
         """Takes over the observations and descriptors of ``other``."""
         self.obs = np.vstack([self.obs, other.obs])
         self.obs = self.obs[np.argsort(self.obs[:, OBS["frame"]], kind="stable")]
+        self.obs_stored = 0
         self._weight_cache = None
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
         self.descriptors = np.vstack([self.descriptors, other.descriptors])[-max_descriptors:]
@@ -469,12 +475,24 @@ class Landmark:
             "frames": [int(self._frames[0]), int(self._frames[-1])] if self.n_obs else [],
         }
 
-    def to_dict(self) -> dict:
-        """Complete state: observations and descriptors as base64, fused values as lists."""
+    def to_dict(self, obs_from: int = 0) -> dict:
+        """The state: observations and descriptors as base64, fused values as lists.
+
+        Args:
+            obs_from: 0 (the default): complete, every observation row. ``k`` > 0: only the
+                rows from ``k`` on, and ``"obs_from": k``; for a receiver that holds this
+                landmark's first ``k`` rows already (:meth:`from_dict` with ``held``), so
+                that a landmark observed in thousands of frames costs each new frame its
+                new rows, not all of them.
+        """
+        if not 0 <= obs_from <= len(self.obs):
+            raise ValueError(f"obs_from: expected 0..{len(self.obs)}, got {obs_from}")
+        partial = {"obs_from": int(obs_from)} if obs_from else {}
         return {
             "id": self.id,
             "type": self.type,
-            "obs": encode_array(self.obs, "<f8"),
+            "obs": encode_array(self.obs[obs_from:], "<f8"),
+            **partial,
             "obs_columns": N_COLUMNS,
             "descriptors": encode_array(self.descriptors, "u1"),
             "status": self.status,
@@ -492,7 +510,19 @@ class Landmark:
         }
 
     @classmethod
-    def from_dict(cls, data: dict) -> Landmark:
+    def from_dict(cls, data: dict, held: Landmark | None = None) -> Landmark:
+        """Inverse of :meth:`to_dict`.
+
+        Args:
+            data: a :meth:`to_dict` dict.
+            held: this landmark as the receiver holds it; needed for a partial ``data``
+                (``"obs_from": k``), whose observations are ``held``'s first ``k`` rows and
+                then its own.
+
+        Raises:
+            ValueError: unsupported columns, or a partial ``data`` that ``held`` cannot
+                complete.
+        """
         lm = cls(int(data["id"]), data["type"])
         width = int(data.get("obs_columns", LEGACY_COLUMNS))
         if width not in (N_COLUMNS, LEGACY_COLUMNS):
@@ -500,7 +530,17 @@ class Landmark:
         obs = decode_array(data["obs"], "<f8", width)
         if width < N_COLUMNS:
             obs = np.hstack([obs, np.full((len(obs), N_COLUMNS - width), np.nan)])
+        start = int(data.get("obs_from", 0))
+        if start:
+            if held is None or held.id != lm.id or len(held.obs) < start:
+                have = "none" if held is None else f"{len(held.obs)} rows of {held.id}"
+                raise ValueError(
+                    f"landmark {lm.id}: its observations continue from row {start}, "
+                    f"but the map holds {have}"
+                )
+            obs = np.vstack([held.obs[:start], obs])
         lm.obs = obs
+        lm.obs_stored = len(obs)
         lm.descriptors = decode_array(data["descriptors"], "u1", 32)
         lm._frames = np.sort(lm.obs[:, OBS["frame"]].astype(np.int64))
         lm.status = data["status"]

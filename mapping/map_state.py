@@ -240,6 +240,12 @@ class MapState:
         the number of frames or landmarks. Frames are never deleted (a re-added index replaces
         its record). Ids are never reused, so a deleted landmark stays deleted.
 
+        A landmark record carries only the observation rows added since the previous delta
+        (``"obs_from": k``: the receiver keeps its first ``k`` rows, see
+        :meth:`Landmark.to_dict <mapping.landmark.Landmark.to_dict>`), unless its rows were
+        removed or reordered (a replaced frame, a merge) or ``full``: then all of them. So
+        a landmark tracked for thousands of frames costs each delta its new rows.
+
         Args:
             full: return every frame and landmark (``"full": True``: the receiver drops
                 what it held first), e.g. for a map rebuilt from scratch.
@@ -254,10 +260,14 @@ class MapState:
         delta = {
             "header": self._header(),
             "frames": [self._frames[i].as_dict(i) for i in frames],
-            "landmarks": [self._landmarks[i].to_dict() for i in landmarks],
+            "landmarks": [],
             "deleted_landmarks": [] if full else sorted(changes.deleted),
             "full": bool(full),
         }
+        for i in landmarks:
+            lm = self._landmarks[i]
+            delta["landmarks"].append(lm.to_dict(0 if full else lm.obs_stored))
+            lm.obs_stored = lm.n_obs
         changes.clear()
         return delta
 
@@ -304,7 +314,7 @@ class MapState:
         for f in frames:
             self._frames.put(*FrameRecord.from_dict(f, self.revision))
         for data in landmarks:
-            self._put_landmark(Landmark.from_dict(data))
+            self._put_landmark(Landmark.from_dict(data, self._landmarks.get(int(data["id"]))))
 
     def _header(self) -> dict:
         return {

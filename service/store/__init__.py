@@ -12,9 +12,10 @@ detections and the map state it produced — all written in one transaction.
 
 The landmark map is stored in parts (see :meth:`mapping.landmarks.LandmarkMap.take_delta`
 and :mod:`.maps`): a small header on the session row, one row per map frame (``map_frames``)
-and one per landmark (``map_landmarks``). A frame commit upserts only what that frame changed
-and deletes merged-away landmarks (a tombstone row), so its cost does not grow with the
-length of the session. Map rows carry the session version that wrote them: a reader whose
+one per landmark (``map_landmarks``) and the landmarks' observation rows in appended runs
+(``map_observations``). A frame commit upserts only what that frame changed — the rows a
+landmark gained, not all of its rows — and deletes merged-away landmarks (a tombstone row),
+so its cost grows neither with the length of the session nor with that of a track. Map rows carry the session version that wrote them: a reader whose
 cached map is at version ``v`` catches up with the rows written after ``v``
 (:meth:`Store.load_map_changes`) instead of reloading everything
 (:meth:`Store.load_map_parts`, one snapshot).

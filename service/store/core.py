@@ -281,7 +281,7 @@ class Store(FrameCommits, JobRows, ModelRows):
                     .where(t.frames.c.session_id == session_id, t.frames.c.image_sha.is_not(None))
                 ).scalars().all()  # fmt: skip
                 lock_blobs(conn, shas, exclusive=True)  # before any row lock (no cycles)
-                for table in (t.jobs, t.frames, t.map_frames, t.map_landmarks):
+                for table in (t.jobs, t.frames, t.map_frames, t.map_landmarks, t.map_observations):
                     conn.execute(delete(table).where(table.c.session_id == session_id))
                 gone = conn.execute(delete(t.sessions).where(t.sessions.c.id == session_id))
                 if gone.rowcount == 0:

@@ -13,18 +13,32 @@ one of its landmark ids (most of a delta's frame records): without the pose thos
 smaller, and a map load (cold or catching up) finds each pose by the ``frames`` primary key in
 the same snapshot. The frame row and its first map record are committed together, so every
 stored map frame has its row.
+
+A landmark's part holds its fused values and ``"obs_rows"``, the number of its observation
+rows; the rows are in ``map_observations``, in runs keyed by their first row. A delta's
+landmark record that continues the stored rows (``"obs_from": k``, see
+``Landmark.to_dict``) appends one run at row ``k``; one with all its rows (new, or its rows
+removed or reordered by a replaced frame or a merge) replaces its runs. So a frame costs
+the rows it added, not every row of every landmark it observed: a car followed for 3,000
+frames cost each frame about 70 KB of encoding and writing before. Reads join the runs back
+into whole records (all of them for a load; for a reader catching up, the runs written
+after its version, which continue the rows it holds).
 """
 
 from __future__ import annotations
 
+import base64
 import json
+from collections import defaultdict
 from typing import Any
 
 from sqlalchemy import Connection, and_, bindparam, delete, select, update
 
+from mapping.landmark import LEGACY_COLUMNS
+
 from .engine import upsert
 from .records import NotFound, decode_state, encode_state
-from .tables import frames, map_frames, map_landmarks, sessions
+from .tables import frames, map_frames, map_landmarks, map_observations, sessions
 
 __all__ = ["read_map_changes", "read_map_parts", "write_map_delta"]
 
@@ -49,6 +63,55 @@ _ALL_FRAMES = _FRAME_PARTS.where(map_frames.c.session_id == bindparam("sid")).or
     map_frames.c.idx
 )
 _POSE_KEYS = ("T_world_cam", "T")  # "T": map states of version 1
+_ALL_RUNS = (
+    select(map_observations.c.landmark_id, map_observations.c.rows)
+    .where(map_observations.c.session_id == bindparam("sid"))
+    .order_by(map_observations.c.landmark_id, map_observations.c.first_row)
+)
+_RUNS_SINCE = (
+    select(map_observations.c.landmark_id, map_observations.c.rows)
+    .where(
+        map_observations.c.session_id == bindparam("sid"),
+        map_observations.c.version > bindparam("since"),
+    )
+    .order_by(map_observations.c.landmark_id, map_observations.c.first_row)
+)
+
+
+def _landmark_part(record: dict[str, Any]) -> tuple[dict[str, Any], int, bytes]:
+    """(the part as stored, the first row of its new run, the run's bytes) of a delta's
+    landmark record (one without observation rows is stored as it is)."""
+    if "obs" not in record:
+        return record, 0, b""
+    part = {k: v for k, v in record.items() if k not in ("obs", "obs_from")}
+    first = int(record.get("obs_from", 0))
+    rows = base64.b64decode(record["obs"])
+    part["obs_rows"] = first + len(rows) // (8 * int(part.get("obs_columns", LEGACY_COLUMNS)))
+    return part, first, rows
+
+
+def _landmark_record(part: dict[str, Any], rows: bytes) -> dict[str, Any]:
+    """A stored part with the observation rows read for it: the whole record when ``rows``
+    are all of them, else one that continues the rows a reader holds (``"obs_from"``)."""
+    total = part.pop("obs_rows", None)
+    if total is None:  # a part of a delta with its rows inside (none the store writes now)
+        return part
+    width = int(part.get("obs_columns", LEGACY_COLUMNS))
+    first = total - len(rows) // (8 * width)
+    if first < 0 or len(rows) % (8 * width):
+        raise ValueError(f"landmark {part.get('id')}: its stored observation rows are corrupt")
+    record = {**part, "obs": base64.b64encode(rows).decode("ascii")}
+    if first:
+        record["obs_from"] = first
+    return record
+
+
+def _runs(conn: Connection, query, params: dict[str, Any]) -> dict[int, bytes]:
+    """Observation bytes per landmark, its runs joined in row order."""
+    runs: dict[int, list[bytes]] = defaultdict(list)
+    for lid, rows in conn.execute(query, params):
+        runs[lid].append(rows)
+    return {lid: b"".join(parts) for lid, parts in runs.items()}
 
 
 def _frame_part(record: dict[str, Any]) -> bytes:
@@ -84,9 +147,10 @@ def write_map_delta(
         The encoded header; written to the session row unless ``header=False`` (the caller
         writes it with its own update of that row).
     """
-    if delta.get("full"):
-        conn.execute(delete(map_frames).where(map_frames.c.session_id == session_id))
-        conn.execute(delete(map_landmarks).where(map_landmarks.c.session_id == session_id))
+    full = bool(delta.get("full"))
+    if full:
+        for table in (map_frames, map_landmarks, map_observations):
+            conn.execute(delete(table).where(table.c.session_id == session_id))
         conn.execute(update(sessions).where(sessions.c.id == session_id).values(map_base=version))
     tombstones = [
         {"session_id": session_id, "landmark_id": int(lid), "version": version, "state": None}
@@ -97,14 +161,31 @@ def write_map_delta(
          "state": _frame_part(f)}
         for f in delta["frames"]
     ]  # fmt: skip
-    landmark_rows = [
-        {"session_id": session_id, "landmark_id": int(lm["id"]), "version": version,
-         "state": encode_state(lm)}
-        for lm in delta["landmarks"]
-    ]  # fmt: skip
+    landmark_rows, runs = [], []
+    rewritten = [int(lid) for lid in delta["deleted_landmarks"]]  # their runs go
+    for record in delta["landmarks"]:
+        part, first, rows = _landmark_part(record)
+        lid = int(record["id"])
+        landmark_rows.append(
+            {"session_id": session_id, "landmark_id": lid, "version": version,
+             "state": encode_state(part)}
+        )  # fmt: skip
+        if first == 0:
+            rewritten.append(lid)
+        if rows:
+            runs.append({"session_id": session_id, "landmark_id": lid, "first_row": first,
+                         "version": version, "rows": rows})  # fmt: skip
+    if rewritten and not full:
+        conn.execute(
+            delete(map_observations).where(
+                map_observations.c.session_id == session_id,
+                map_observations.c.landmark_id.in_(rewritten),
+            )
+        )
     upsert(conn, map_landmarks, tombstones)
     upsert(conn, map_frames, frame_rows)
     upsert(conn, map_landmarks, landmark_rows)
+    upsert(conn, map_observations, runs)
     encoded = encode_state(delta["header"])
     if header:
         conn.execute(_SET_HEADER, {"sid": session_id, "header": encoded})
@@ -122,15 +203,16 @@ def read_map_parts(
         raise NotFound(session_id)
     frame_rows = conn.execute(_ALL_FRAMES, {"sid": session_id}).all()
     landmarks = conn.execute(
-        select(map_landmarks.c.state)
+        select(map_landmarks.c.landmark_id, map_landmarks.c.state)
         .where(map_landmarks.c.session_id == session_id, map_landmarks.c.state.is_not(None))
         .order_by(map_landmarks.c.landmark_id)
-    ).scalars()
+    ).all()
+    runs = _runs(conn, _ALL_RUNS, {"sid": session_id})
     return (
         row.version,
         decode_state(row.map_header),
         [_frame_record(*r) for r in frame_rows],
-        [decode_state(s) for s in landmarks],
+        [_landmark_record(decode_state(s), runs.get(lid, b"")) for lid, s in landmarks],
     )
 
 
@@ -147,10 +229,15 @@ def read_map_changes(
     params = {"sid": session_id, "since": since}
     frame_rows = conn.execute(_FRAMES_SINCE, params).all()
     landmarks = conn.execute(_LANDMARKS_SINCE, params).all()
+    runs = _runs(conn, _RUNS_SINCE, params)
     delta = {
         "header": decode_state(row.map_header),
         "frames": [_frame_record(*r) for r in frame_rows],
-        "landmarks": [decode_state(r.state) for r in landmarks if r.state is not None],
+        "landmarks": [
+            _landmark_record(decode_state(r.state), runs.get(r.landmark_id, b""))
+            for r in landmarks
+            if r.state is not None
+        ],
         "deleted_landmarks": [r.landmark_id for r in landmarks if r.state is None],
         "full": False,
     }

@@ -28,6 +28,7 @@ __all__ = [
     "jobs",
     "map_frames",
     "map_landmarks",
+    "map_observations",
     "metadata",
     "model_activations",
     "model_failures",
@@ -97,8 +98,22 @@ map_landmarks = Table(
     Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
     Column("landmark_id", Integer, primary_key=True),
     Column("version", Integer, nullable=False),  # the session version that wrote it
-    Column("state", LargeBinary),  # zlib(JSON) Landmark.to_dict(); NULL: merged away
+    # zlib(JSON) Landmark.to_dict() without its observation rows ("obs_rows": how many it
+    # has, in map_observations); NULL: merged away
+    Column("state", LargeBinary),
     Index("map_landmarks_version", "session_id", "version"),
+    sqlite_with_rowid=False,
+)
+
+map_observations = Table(  # a landmark's observation rows, in appended runs (see maps.py)
+    "map_observations",
+    metadata,
+    Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
+    Column("landmark_id", Integer, primary_key=True),
+    Column("first_row", Integer, primary_key=True),  # the run's first row in the landmark's
+    Column("version", Integer, nullable=False),  # the session version that wrote it
+    Column("rows", LargeBinary, nullable=False),  # little-endian float64, obs_columns wide
+    Index("map_observations_version", "session_id", "version"),
     sqlite_with_rowid=False,
 )
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from mapping.kitti import read_poses, read_tracking_labels
+from mapping.landmark import N_COLUMNS, decode_array, encode_array
 from mapping.landmark_map import LandmarkMap
 from mapping.map_config import MapConfig
 from mapping.simulate import SimulatedDetector
@@ -33,6 +35,12 @@ class PartStore:
         for f in delta["frames"]:
             self.frames[f["index"]] = json.dumps(f)
         for lm in delta["landmarks"]:
+            start = lm.pop("obs_from", 0)
+            if start:  # continues the rows stored: keep the first ``start`` of them
+                held = json.loads(self.landmarks[lm["id"]])
+                rows = decode_array(held["obs"], "<f8", N_COLUMNS)[:start]
+                new = decode_array(lm["obs"], "<f8", N_COLUMNS)
+                lm["obs"] = encode_array(np.vstack([rows, new]), "<f8")
             self.landmarks[lm["id"]] = json.dumps(lm)
         self.sizes.append(len(delta["frames"]) + len(delta["landmarks"]))
 
@@ -144,3 +152,23 @@ def test_a_merge_rewrites_old_frames_in_the_delta(kitti_camera):
     store.apply(delta)
     _check_consistent(m)
     assert store.load().to_state() == m.to_state()
+
+
+def test_a_landmark_record_carries_only_its_new_rows(kitti_camera):
+    """A landmark seen in frame after frame sends each delta its new row, not all of them;
+    a receiver without its earlier rows refuses such a record."""
+    m = LandmarkMap(kitti_camera, MapConfig())
+    follower = LandmarkMap(kitti_camera, MapConfig())
+    follower.apply_delta(m.take_delta(full=True))
+    for k in range(12):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS))
+        delta = json.loads(json.dumps(m.take_delta()))
+        if k >= 1:
+            assert [lm["obs_from"] for lm in delta["landmarks"]] == [k] * len(STATIC_CARS)
+            assert all(len(decode_array(lm["obs"], "<f8", N_COLUMNS)) == 1
+                       for lm in delta["landmarks"])  # fmt: skip
+        follower.apply_delta(delta)
+    assert follower.to_state() == m.to_state()
+    stranger = LandmarkMap(kitti_camera, MapConfig())
+    with pytest.raises(ValueError, match="continue from row 11"):
+        stranger.apply_delta(delta)

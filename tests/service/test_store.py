@@ -551,7 +551,7 @@ def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_cam
     with upgraded.engine.connect() as conn:
         columns = {c["name"] for c in inspect(conn).get_columns("frames")}
         revision = conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
-    assert revision == HEAD == "0005" and "T_world_cam" in columns and "pose" not in columns
+    assert revision == HEAD and "T_world_cam" in columns and "pose" not in columns
     assert not any({"T", "T_world_cam"} & set(r) for r in _stored_map_frames(upgraded))
     assert upgraded.get_frame(sid, 4).T_world_cam == ego_pose(4).ravel().tolist()
     _, header, frames, landmarks = upgraded.load_map_parts(sid)
