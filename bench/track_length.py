@@ -1,0 +1,168 @@
+"""What a frame costs the map and the store against the length of the tracks it extends.
+
+    python bench/track_length.py [--frames 3000] [--at 100,300,1000,3000] [--window 50]
+
+A drive the fleet records all day: the camera follows a lead car 15 m ahead for the whole
+drive (one landmark observed in every frame) and passes parked cars, 20 m apart on both
+sides (each observed for about 55 frames). Every frame goes through one
+:class:`~mapping.landmark_map.LandmarkMap` (``add_frame``, ``labels_for_frame``,
+``take_delta``) and is committed to a SQLite store (fsync off: the CPU, not the disk) twice,
+into two sessions, interleaved frame by frame:
+
+* **runs** — the delta as the map gives it: a landmark that gained observations sends its
+  new rows, which the store appends as a run (``map_observations``);
+* **whole** — the same delta with every touched landmark's complete record
+  (``Landmark.to_dict()``, all its rows), which the store writes as one run, plus the JSON +
+  zlib encoding of each such record that the store did before: what each frame cost before
+  the rows were appended.
+
+Prints, in windows of ``--window`` frames ending at each ``--at`` frame: the map's CPU per
+frame, and for each way of storing it the CPU of encoding and committing and the bytes the
+commit wrote (landmark parts and observation runs), and the ratio whole / runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sqlalchemy import func, select  # noqa: E402
+
+from mapping.detections import Detection  # noqa: E402
+from mapping.geometry import (  # noqa: E402
+    Camera,
+    alpha_from_rotation_y,
+    box_corners,
+    box_from_world,
+    make_transform,
+    project_boxes,
+    rot_y,
+)
+from mapping.landmark_map import LandmarkMap  # noqa: E402
+from mapping.map_config import MapConfig  # noqa: E402
+from service.store import FrameRecord, Store, encode_state  # noqa: E402
+from service.store.tables import map_landmarks, map_observations  # noqa: E402
+
+CAMERA = Camera.from_K(np.array([700.0, 0, 620, 0, 700, 187, 0, 0, 1]), 1242, 375)
+DIMS = np.array([1.5, 1.6, 3.9])
+SPEED = 1.0  # metres per frame, along world +z
+
+
+def detections(k: int, rng: np.random.Generator) -> list[Detection]:
+    """The lead car and the parked cars in view at frame ``k`` (camera frame, noisy depth)."""
+    T = make_transform(np.eye(3), np.array([0.0, 0.0, SPEED * k]))
+    cars = [(np.array([0.3, 1.6, SPEED * k + 15.0]), 0.0)]
+    first = int((SPEED * k) // 20.0) * 20.0
+    for z in np.arange(first, first + 80.0, 20.0):
+        cars += [(np.array([-4.5, 1.6, z]), np.pi / 2), (np.array([4.5, 1.6, z + 10]), -np.pi / 2)]
+    out = []
+    for loc_w, yaw in cars:
+        loc, ry = box_from_world(T, loc_w[None], rot_y(np.array([yaw])))
+        z = float(loc[0, 2])
+        if not 4.0 < z < 70.0:
+            continue
+        loc = loc[0] * (1.0 + rng.normal(0.0, 0.02))
+        box, valid = project_boxes(CAMERA, box_corners(DIMS, loc, float(ry[0]))[None])
+        if not valid[0]:
+            continue
+        out.append(Detection(
+            alpha=float(alpha_from_rotation_y(float(ry[0]), loc[0], loc[2])),
+            bbox=tuple(float(v) for v in box[0]), dims=tuple(DIMS),
+            location=tuple(float(v) for v in loc), rotation_y=float(ry[0]), score=0.9,
+        ))  # fmt: skip
+    return out
+
+
+def _row(session_id: str, k: int, T: np.ndarray) -> FrameRecord:
+    return FrameRecord(session_id, k, 0.1 * k, T.ravel().tolist(), None, None, [],
+                       "precomputed", None, f"h{k}", 0.0)  # fmt: skip
+
+
+def written(store: Store, session_id: str, version: int) -> int:
+    """Bytes of landmark parts and observation runs the commit of ``version`` wrote."""
+    total = 0
+    with store.engine.connect() as conn:
+        for table, column in ((map_landmarks, map_landmarks.c.state),
+                              (map_observations, map_observations.c.rows)):  # fmt: skip
+            total += conn.execute(
+                select(func.coalesce(func.sum(func.length(column)), 0)).where(
+                    table.c.session_id == session_id, table.c.version == version
+                )
+            ).scalar()
+    return int(total)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--frames", type=int, default=3000)
+    p.add_argument("--at", default="100,300,1000,3000", help="frames that end a window")
+    p.add_argument("--window", type=int, default=50, help="frames averaged per window")
+    args = p.parse_args()
+    ends = sorted(int(v) for v in args.at.split(",") if int(v) <= args.frames)
+    rng = np.random.default_rng(0)
+    m = LandmarkMap(CAMERA, MapConfig())
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(Path(tmp), fsync=False)
+        initial = m.take_delta(full=True)
+        version = {}
+        for sid in ("runs", "whole"):
+            store.create_session(sid, "t", sid, "stream", "open", CAMERA.as_dict(), {}, initial)
+            version[sid] = store.session_version(sid)
+        sums: dict[str, float] = {}
+        print(f"{args.frames} frames; windows of {args.window} frames; SQLite, fsync off\n")
+        print("| frames | lead car's observations | map CPU ms/frame | runs: store CPU ms "
+              "| runs: KB written | whole: store CPU ms | whole: KB written | whole / runs "
+              "CPU | whole / runs KB |")  # fmt: skip
+        print("|" + " ---: |" * 9)
+        for k in range(args.frames):
+            T = make_transform(np.eye(3), np.array([0.0, 0.0, SPEED * k]))
+            dets = detections(k, rng)
+            t0 = time.process_time()
+            m.add_frame(k, T, dets)
+            m.labels_for_frame(k)
+            touched = sorted(m._changes.landmarks)
+            t1 = time.process_time()
+            delta = m.take_delta()
+            version["runs"] = store.commit_frames(
+                "runs", version["runs"], [_row("runs", k, T)], delta, m.revision
+            )
+            t2 = time.process_time()
+            # Before: the delta held each touched landmark's complete record.
+            whole = {**delta, "landmarks": [m._landmarks[i].to_dict() for i in touched]}
+            _ = [encode_state(lm) for lm in whole["landmarks"]]  # as the store encoded them
+            version["whole"] = store.commit_frames(
+                "whole", version["whole"], [_row("whole", k, T)], whole, m.revision
+            )
+            t3 = time.process_time()
+            sample = {
+                "map": t1 - t0,
+                "runs_cpu": t2 - t1,
+                "whole_cpu": t3 - t2,
+                "runs_bytes": written(store, "runs", version["runs"]),
+                "whole_bytes": written(store, "whole", version["whole"]),
+            }
+            if ends and k + 1 > ends[0] - args.window:
+                for key, value in sample.items():
+                    sums[key] = sums.get(key, 0.0) + value
+            if ends and k + 1 == ends[0]:
+                a = {key: v / min(args.window, k + 1) for key, v in sums.items()}
+                lead = max(lm.n_obs for lm in m._landmarks.values())
+                print(f"| {k + 1} | {lead} | {1e3 * a['map']:.2f} | {1e3 * a['runs_cpu']:.2f} | "
+                      f"{a['runs_bytes'] / 1e3:.1f} | {1e3 * a['whole_cpu']:.2f} | "
+                      f"{a['whole_bytes'] / 1e3:.1f} | {a['whole_cpu'] / a['runs_cpu']:.1f}× | "
+                      f"{a['whole_bytes'] / a['runs_bytes']:.1f}× |", flush=True)  # fmt: skip
+                sums = {}
+                ends.pop(0)
+        store.close()
+
+
+if __name__ == "__main__":
+    main()
