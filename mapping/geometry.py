@@ -53,9 +53,15 @@ BOX_EDGES = np.array(
 )
 
 
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
+
+
 def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) -> None:
     """Raises ValueError unless ``array`` has ``shape`` (None = any size) in its last axes."""
     tail = array.shape[array.ndim - len(shape) :] if array.ndim >= len(shape) else None
+    if tail == shape:  # the common case, checked first: this runs on every geometry call
+        return
     if tail is None or any(s is not None and s != t for s, t in zip(shape, tail, strict=True)):
         want = "(..., " + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {array.shape}")
@@ -99,9 +105,10 @@ def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
+    # np.allclose(a, b, atol=tol) without its overhead: |a − b| ≤ tol + 1e-5 |b|.
     return bool(
-        np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=tol)
-        and np.allclose(R @ R.T, np.eye(3), atol=tol)
+        np.all(np.abs(T[3] - _LAST_ROW) <= tol + 1e-5 * _LAST_ROW)
+        and np.all(np.abs(R @ R.T - _EYE3) <= tol + 1e-5 * _EYE3)
         and abs(np.linalg.det(R) - 1.0) < tol
     )
 

@@ -129,6 +129,7 @@ class Landmark:
         # :meth:`to_dict`): appends leave them as they are; a removal or a merge rewrites
         # them all (0).
         self.obs_stored = 0
+        self._row_of: dict[int, int] | None = None  # frame → its (first) row; None: unbuilt
         # Per-row fusion weights of ``obs`` (see :meth:`weights`), kept in step with appends
         # and dropped when rows are removed or reordered: (noise model, info, info_unit,
         # w_pos, w_rot). Row-wise and exact: the same numbers as recomputing them.
@@ -146,6 +147,8 @@ class Landmark:
     def add(self, row: np.ndarray, descriptors: np.ndarray | None, max_descriptors: int) -> None:
         self.obs = np.vstack([self.obs, row[None]])  # appended: the weight cache stays valid
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
+        if self._row_of is not None:
+            self._row_of.setdefault(int(row[OBS["frame"]]), len(self.obs) - 1)
         if descriptors is not None and len(descriptors):
             bank = np.vstack([self.descriptors, descriptors])
             self.descriptors = bank[-max_descriptors:]
@@ -153,6 +156,7 @@ class Landmark:
     def remove_frame(self, index: int) -> None:
         self.obs = self.obs[self.obs[:, OBS["frame"]] != index]
         self.obs_stored = 0
+        self._row_of = None
         self._weight_cache = None
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
 
@@ -161,6 +165,7 @@ class Landmark:
         self.obs = np.vstack([self.obs, other.obs])
         self.obs = self.obs[np.argsort(self.obs[:, OBS["frame"]], kind="stable")]
         self.obs_stored = 0
+        self._row_of = None
         self._weight_cache = None
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
         self.descriptors = np.vstack([self.descriptors, other.descriptors])[-max_descriptors:]
@@ -179,8 +184,12 @@ class Landmark:
 
     def observation(self, index: int) -> np.ndarray | None:
         """The observation row of frame ``index`` (None: not observed there)."""
-        rows = np.flatnonzero(self.obs[:, OBS["frame"]] == index)
-        return self.obs[rows[0]] if rows.size else None
+        if self._row_of is None:
+            self._row_of = {}
+            for i, frame in enumerate(self.obs[:, OBS["frame"]].tolist()):
+                self._row_of.setdefault(int(frame), i)
+        i = self._row_of.get(index)
+        return None if i is None else self.obs[i]
 
     def observed_box(self, index: int) -> np.ndarray | None:
         """(4,) the 2D box of the observation in frame ``index`` (None: none, or not stored)."""
