@@ -19,11 +19,15 @@ into two sessions, interleaved frame by frame:
 Prints, in windows of ``--window`` frames ending at each ``--at`` frame: the map's CPU per
 frame, and for each way of storing it the CPU of encoding and committing and the bytes the
 commit wrote (landmark parts and observation runs), and the ratio whole / runs.
+``--config`` sets map options: the opt-in evidence-based existence
+(``{"existence_labels": true}``) recomputes every landmark's evidence over every frame at
+each revision, so its map CPU grows with the drive.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -105,10 +109,15 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=3000)
     p.add_argument("--at", default="100,300,1000,3000", help="frames that end a window")
     p.add_argument("--window", type=int, default=50, help="frames averaged per window")
+    p.add_argument("--config", default="{}", help="MapConfig fields (JSON) over the defaults")
     args = p.parse_args()
+    try:
+        config = MapConfig.from_dict({**MapConfig().as_dict(), **json.loads(args.config)})
+    except (ValueError, TypeError) as exc:
+        p.error(f"--config: {exc}")
     ends = sorted(int(v) for v in args.at.split(",") if int(v) <= args.frames)
     rng = np.random.default_rng(0)
-    m = LandmarkMap(CAMERA, MapConfig())
+    m = LandmarkMap(CAMERA, config)
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(Path(tmp), fsync=False)
         initial = m.take_delta(full=True)
@@ -117,7 +126,8 @@ def main() -> None:
             store.create_session(sid, "t", sid, "stream", "open", CAMERA.as_dict(), {}, initial)
             version[sid] = store.session_version(sid)
         sums: dict[str, float] = {}
-        print(f"{args.frames} frames; windows of {args.window} frames; SQLite, fsync off\n")
+        print(f"{args.frames} frames; windows of {args.window} frames; SQLite, fsync off; "
+              f"map config {args.config}\n")  # fmt: skip
         print("| frames | lead car's observations | map CPU ms/frame | runs: store CPU ms "
               "| runs: KB written | whole: store CPU ms | whole: KB written | whole / runs "
               "CPU | whole / runs KB |")  # fmt: skip
