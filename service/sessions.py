@@ -286,13 +286,16 @@ class SessionService:
         if cached is not None and cached[0] < version:
             # Another worker committed: apply only what changed since our copy.
             changes = self.store.load_map_changes(session_id, cached[0])
+            self._maps.pop(session_id, None)
             if changes is not None:
                 new_version, delta = changes
-                landmark_map = cached[1]
-                self._maps.pop(session_id, None)
-                landmark_map.apply_delta(delta)
-                self._cache_map(session_id, new_version, landmark_map)
-                return new_version, landmark_map
+                try:
+                    cached[1].apply_delta(delta)
+                except ValueError:  # the copy cannot take it (rows it lacks): reload below
+                    pass
+                else:
+                    self._cache_map(session_id, new_version, cached[1])
+                    return new_version, cached[1]
         version, header, frames, landmarks = self.store.load_map_parts(session_id)
         landmark_map = LandmarkMap.from_parts(header, frames, landmarks)
         self._cache_map(session_id, version, landmark_map)

@@ -83,6 +83,14 @@ def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
         assert service._map(sid)[1].to_state() == reference
     _, header, frames, landmarks = store_b.load_map_parts(sid)
     assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == reference
+    # A cached copy that lacks rows a partial record continues (here: cut short by hand)
+    # cannot take the delta: the service reloads the map instead of failing the frame.
+    _, cached = b._map(sid)
+    cached._landmarks[lead.id].obs = cached._landmarks[lead.id].obs[:10]
+    frame = _frame(kitti_camera, FRAMES)
+    a.add_frame("t", sid, frame)
+    direct.add_frame(FRAMES, ego_pose(FRAMES), frame.detections)
+    assert b._map(sid)[1].to_state() == direct.to_state()
     a.store.close()
     b.store.close()
 
