@@ -4,15 +4,20 @@ get the map back exactly, and a revision-5 store upgrades to the runs and back."
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 from sqlalchemy import func, inspect, select
 
+from bench.track_length import written
 from mapping.landmark_map import LandmarkMap
 from mapping.map_config import MapConfig
 from service.sessions import FrameInput, SessionService
 from service.store import FrameRecord, Store, decode_state
 from service.store.tables import map_landmarks, map_observations
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.service.conftest import ROOT
 
 FRAMES = 240
 
@@ -27,20 +32,6 @@ def _frame(camera, k: int) -> FrameInput:
     return FrameInput(k, 0.1 * k, T.ravel().tolist(), None, observe(camera, T, _lead_car(k)))
 
 
-def _written_at(store: Store, session_id: str, version: int) -> int:
-    """Bytes of the map's landmark parts and observation runs written at ``version``."""
-    with store.engine.connect() as conn:
-        total = 0
-        for table, column in ((map_landmarks, map_landmarks.c.state),
-                              (map_observations, map_observations.c.rows)):  # fmt: skip
-            total += conn.execute(
-                select(func.coalesce(func.sum(func.length(column)), 0)).where(
-                    table.c.session_id == session_id, table.c.version == version
-                )
-            ).scalar()
-    return int(total)
-
-
 def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
     tmp_path, kitti_camera, database_url
 ):
@@ -53,16 +44,16 @@ def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
     a, b = SessionService(store_a, registry=None), SessionService(store_b, registry=None)
     sid = a.create("t", "drive", kitti_camera, {}).id
     direct = LandmarkMap(kitti_camera, MapConfig())
-    written = []
+    per_frame = []
     for k in range(FRAMES):
         frame = _frame(kitti_camera, k)
         (a if k % 2 == 0 else b).add_frame("t", sid, frame)
         direct.add_frame(k, ego_pose(k), frame.detections)
-        written.append(_written_at(store_a, sid, store_a.session_version(sid)))
+        per_frame.append(written(store_a, sid, store_a.session_version(sid)))
     lead = max(direct._landmarks.values(), key=lambda lm: lm.n_obs)
     assert lead.n_obs >= FRAMES - 5  # one landmark followed all along
     # Flat, not linear in the track: the last frames write about what the early ones did.
-    assert np.mean(written[-20:]) < 1.5 * np.mean(written[20:40])
+    assert np.mean(per_frame[-20:]) < 1.5 * np.mean(per_frame[20:40])
     with store_a.engine.connect() as conn:
         runs = conn.execute(
             select(func.count()).where(
@@ -170,3 +161,17 @@ def test_a_revision_5_store_upgrades_to_observation_runs(tmp_path, kitti_camera,
     service._maps.clear()
     assert service._map(sid)[1].to_state() == direct.to_state()
     upgraded.close()
+
+
+def test_the_track_length_bench_prints_runs_against_whole_records():
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "track_length.py"), "--frames", "80", "--at", "40,80",
+         "--window", "10"],
+        capture_output=True, text=True, timeout=300, check=True,
+    ).stdout  # fmt: skip
+    rows = [
+        line for line in out.splitlines() if line.startswith("| 40 ") or line.startswith("| 80 ")
+    ]
+    assert len(rows) == 2
+    ratio_kb = [float(r.split("|")[-2].strip().rstrip("×")) for r in rows]
+    assert ratio_kb[1] > ratio_kb[0] > 1.0  # whole records grow with the track, runs do not
