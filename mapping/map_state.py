@@ -2,7 +2,8 @@
 
 A map is stored as three kinds of parts: a small header (format, camera, config, revision, id
 counter), one record per frame (``T_world_cam``, digest, the landmark id of each detection)
-and one record per landmark (:meth:`mapping.landmark.Landmark.to_dict`, observations included).
+and one record per landmark (:meth:`mapping.landmark.Landmark.to_dict`, observations included;
+a delta's record carries only the observation rows added since the previous delta).
 :class:`MapState` gives :class:`mapping.landmark_map.LandmarkMap` its persistence over those
 parts: the whole state (:meth:`~MapState.to_state` / :meth:`~MapState.from_state`), what
 changed since the last look (:meth:`~MapState.take_delta`), a map rebuilt from its parts
