@@ -368,7 +368,10 @@ class SessionService:
             request_hash=request_hash,
             created=time.time(),
         )
-        result, spans = self._commit(session_id, row, T_world_cam, detections, image, frame.image)
+        # A background job's frames need no labels in their answer (nobody reads it): they are
+        # computed when asked for, once per map revision, not at every frame of the drive.
+        result, spans = self._commit(session_id, row, T_world_cam, detections, image, frame.image,
+                                     with_labels=not background)  # fmt: skip
         if result.replayed:
             return result
         t_end = time.perf_counter()
@@ -427,13 +430,16 @@ class SessionService:
             replayed=True,
         )
 
-    def _commit(self, session_id, row, T_world_cam, detections, image, image_bytes=None):
+    def _commit(
+        self, session_id, row, T_world_cam, detections, image, image_bytes=None, with_labels=True
+    ):
         """Map update + durable commit under the session lock.
 
         Returns:
             (result, {stage: seconds}) with the stages ``map`` (association, fusion, delta),
             ``commit`` (until the transaction is durable) and ``labels`` (the frame's labels,
-            computed in another thread while the commit is written).
+            computed in another thread while the commit is written; with ``with_labels``
+            false none are computed, and the result has no labels).
         """
         with self._lock(session_id):
             for _ in range(_MAX_COMMIT_RETRIES):
@@ -455,7 +461,9 @@ class SessionService:
                 t1 = time.perf_counter()
                 # The frame's labels only read the updated map: compute them while this
                 # thread writes the commit (SQLite and the fsync release the GIL).
-                labels_job = self._io.submit(_timed, landmark_map.labels_for_frame, row.index)
+                labels_job = None
+                if with_labels:
+                    labels_job = self._io.submit(_timed, landmark_map.labels_for_frame, row.index)
                 try:
                     new_version = self.store.commit_frames(
                         session_id, version, [row], delta, landmark_map.revision
@@ -464,14 +472,15 @@ class SessionService:
                     self.metrics.conflicts.inc()
                     continue
                 except BlobMissing:  # a deletion removed the same image meanwhile
-                    labels_job.result()
+                    if labels_job is not None:
+                        labels_job.result()
                     self.store.put_blob(image_bytes)
                     continue
                 except NotFound:
                     raise ResourceNotFound(
                         f"unknown session {session_id!r}", "session_id"
                     ) from None
-                labels, labels_s = labels_job.result()
+                labels, labels_s = labels_job.result() if labels_job is not None else ([], None)
                 t2 = time.perf_counter()
                 self._cache_map(session_id, new_version, landmark_map)
                 result = FrameResult(
@@ -484,7 +493,10 @@ class SessionService:
                     row.model_version,
                     replayed=False,
                 )
-                return result, {"map": t1 - t0, "commit": t2 - t1, "labels": labels_s}
+                spans = {"map": t1 - t0, "commit": t2 - t1}
+                if labels_s is not None:
+                    spans["labels"] = labels_s
+                return result, spans
             else:
                 raise Conflict("the session is too busy; retry the frame", "session_id")
         tenant = self.store.get_session(session_id).tenant

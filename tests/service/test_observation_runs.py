@@ -175,3 +175,34 @@ def test_the_track_length_bench_prints_runs_against_whole_records():
     assert len(rows) == 2
     ratio_kb = [float(r.split("|")[-2].strip().rstrip("×")) for r in rows]
     assert ratio_kb[1] > ratio_kb[0] > 1.0  # whole records grow with the track, runs do not
+
+
+def test_background_frames_leave_labels_for_when_they_are_asked(
+    tmp_path, kitti_camera, monkeypatch
+):
+    """A drive-log job's frames (``background=True``) compute no labels at commit (nobody
+    reads that answer; with ``existence_labels`` each would re-collect the whole drive's
+    evidence); asked for afterwards, they are the labels a streamed session gives."""
+    calls = []
+    real = LandmarkMap.labels_for_frame
+
+    def counted(self, index):
+        calls.append(index)
+        return real(self, index)
+
+    monkeypatch.setattr(LandmarkMap, "labels_for_frame", counted)
+    service = SessionService(Store(tmp_path, fsync=False), registry=None)
+    job = service.create("t", "job", kitti_camera, {}).id
+    stream = service.create("t", "stream", kitti_camera, {}).id
+    for k in range(20):
+        service.add_frame("t", job, _frame(kitti_camera, k), background=True)
+    assert calls == []
+    for k in range(20):
+        streamed = service.add_frame("t", stream, _frame(kitti_camera, k))
+    assert len(calls) == 20
+    for k in (0, 9, 19):
+        asked = service.labels("t", job, k)[1]
+        again = service.labels("t", stream, k)[1]
+        assert [d.as_dict() for d in asked] == [d.as_dict() for d in again]
+    assert [d.as_dict() for d in streamed.labels] == [d.as_dict() for d in again]
+    service.store.close()
