@@ -4,7 +4,7 @@
 
 A drive the fleet records all day: the camera follows a lead car 15 m ahead for the whole
 drive (one landmark observed in every frame) and passes parked cars, 20 m apart on both
-sides (each observed for about 55 frames). Every frame goes through one
+sides (each observed for about 57 frames). Every frame goes through one
 :class:`~mapping.landmark_map.LandmarkMap` (``add_frame``, ``labels_for_frame``,
 ``take_delta``) and is committed to a SQLite store (fsync off: the CPU, not the disk) twice,
 into two sessions, interleaved frame by frame:
@@ -40,48 +40,30 @@ sys.path.insert(0, str(ROOT))
 
 from sqlalchemy import func, select  # noqa: E402
 
+from bench.map_scaling import CAMERA, ground_truth, pose  # noqa: E402
 from mapping.detections import Detection  # noqa: E402
-from mapping.geometry import (  # noqa: E402
-    Camera,
-    alpha_from_rotation_y,
-    box_corners,
-    box_from_world,
-    make_transform,
-    project_boxes,
-    rot_y,
-)
 from mapping.landmark_map import LandmarkMap  # noqa: E402
 from mapping.map_config import MapConfig  # noqa: E402
 from service.store import FrameRecord, Store, encode_state  # noqa: E402
 from service.store.tables import map_landmarks, map_observations  # noqa: E402
 
-CAMERA = Camera.from_K(np.array([700.0, 0, 620, 0, 700, 187, 0, 0, 1]), 1242, 375)
-DIMS = np.array([1.5, 1.6, 3.9])
-SPEED = 1.0  # metres per frame, along world +z
+
+def cars(k: int) -> np.ndarray:
+    """(N, 4: x, y, z, yaw, world) the lead car 15 m ahead at frame ``k`` and the parked cars
+    near the camera, 20 m apart on each side (the camera drives 1 m a frame along +z)."""
+    first = (k // 20) * 20.0
+    parked = [[side, 1.6, z + offset, yaw] for z in np.arange(first, first + 80.0, 20.0)
+              for side, offset, yaw in ((-4.5, 0.0, np.pi / 2), (4.5, 10.0, -np.pi / 2))]  # fmt: skip
+    return np.array([[0.3, 1.6, k + 15.0, 0.0], *parked])
 
 
 def detections(k: int, rng: np.random.Generator) -> list[Detection]:
-    """The lead car and the parked cars in view at frame ``k`` (camera frame, noisy depth)."""
-    T = make_transform(np.eye(3), np.array([0.0, 0.0, SPEED * k]))
-    cars = [(np.array([0.3, 1.6, SPEED * k + 15.0]), 0.0)]
-    first = int((SPEED * k) // 20.0) * 20.0
-    for z in np.arange(first, first + 80.0, 20.0):
-        cars += [(np.array([-4.5, 1.6, z]), np.pi / 2), (np.array([4.5, 1.6, z + 10]), -np.pi / 2)]
+    """The cars in view at frame ``k``, each placed 2 % (σ) too near or far along its ray,
+    score 0.9."""
     out = []
-    for loc_w, yaw in cars:
-        loc, ry = box_from_world(T, loc_w[None], rot_y(np.array([yaw])))
-        z = float(loc[0, 2])
-        if not 4.0 < z < 70.0:
-            continue
-        loc = loc[0] * (1.0 + rng.normal(0.0, 0.02))
-        box, valid = project_boxes(CAMERA, box_corners(DIMS, loc, float(ry[0]))[None])
-        if not valid[0]:
-            continue
-        out.append(Detection(
-            alpha=float(alpha_from_rotation_y(float(ry[0]), loc[0], loc[2])),
-            bbox=tuple(float(v) for v in box[0]), dims=tuple(DIMS),
-            location=tuple(float(v) for v in loc), rotation_y=float(ry[0]), score=0.9,
-        ))  # fmt: skip
+    for d in ground_truth(pose(k), cars(k)):
+        factor = 1.0 + rng.normal(0.0, 0.02)
+        out.append(d.with_(location=tuple(factor * v for v in d.location), score=0.9))
     return out
 
 
@@ -133,7 +115,7 @@ def main() -> None:
               "CPU | whole / runs KB |")  # fmt: skip
         print("|" + " ---: |" * 9)
         for k in range(args.frames):
-            T = make_transform(np.eye(3), np.array([0.0, 0.0, SPEED * k]))
+            T = pose(k)
             dets = detections(k, rng)
             t0 = time.process_time()
             m.add_frame(k, T, dets)
