@@ -20,7 +20,7 @@ landmark record that continues the stored rows (``"obs_from": k``, see
 ``Landmark.to_dict``) appends one run at row ``k``; one with all its rows (new, or its rows
 removed or reordered by a replaced frame or a merge) replaces its runs. So a frame costs
 the rows it added, not every row of every landmark it observed: a car followed for 3,000
-frames cost each frame about 70 KB of encoding and writing before. Reads join the runs back
+frames cost each frame about 670 KB of encoding and writing before. Reads join the runs back
 into whole records (all of them for a load; for a reader catching up, the runs written
 after its version, which continue the rows it holds).
 """
@@ -63,19 +63,13 @@ _ALL_FRAMES = _FRAME_PARTS.where(map_frames.c.session_id == bindparam("sid")).or
     map_frames.c.idx
 )
 _POSE_KEYS = ("T_world_cam", "T")  # "T": map states of version 1
-_ALL_RUNS = (
+# A session's observation runs, per landmark in row order (all, or those written since).
+_RUNS = (
     select(map_observations.c.landmark_id, map_observations.c.rows)
     .where(map_observations.c.session_id == bindparam("sid"))
     .order_by(map_observations.c.landmark_id, map_observations.c.first_row)
 )
-_RUNS_SINCE = (
-    select(map_observations.c.landmark_id, map_observations.c.rows)
-    .where(
-        map_observations.c.session_id == bindparam("sid"),
-        map_observations.c.version > bindparam("since"),
-    )
-    .order_by(map_observations.c.landmark_id, map_observations.c.first_row)
-)
+_RUNS_SINCE = _RUNS.where(map_observations.c.version > bindparam("since"))
 
 
 def _landmark_part(record: dict[str, Any]) -> tuple[dict[str, Any], int, bytes]:
@@ -207,7 +201,7 @@ def read_map_parts(
         .where(map_landmarks.c.session_id == session_id, map_landmarks.c.state.is_not(None))
         .order_by(map_landmarks.c.landmark_id)
     ).all()
-    runs = _runs(conn, _ALL_RUNS, {"sid": session_id})
+    runs = _runs(conn, _RUNS, {"sid": session_id})
     return (
         row.version,
         decode_state(row.map_header),

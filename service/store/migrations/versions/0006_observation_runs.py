@@ -1,7 +1,7 @@
 """A landmark's observation rows move out of its map part into ``map_observations``.
 
 Every frame that observes a landmark rewrote its whole part, every observation row included:
-a car followed for 3,000 frames cost its 3,000th frame about 70 KB of encoding and writing.
+a car followed for 3,000 frames cost its 3,000th frame about 670 KB of encoding and writing.
 Its part (``map_landmarks.state``) now holds the fused values and ``"obs_rows"``, the number
 of its rows; the rows themselves are in runs keyed by their first row, and a frame appends
 only its new ones (see :mod:`service.store.maps`). This revision moves each stored part's
