@@ -24,6 +24,7 @@ Every function here works on the observations of ONE landmark, in the world fram
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -191,13 +192,13 @@ def resolve_heading_flips(
     _, vecs = np.linalg.eigh(scatter)
     axis = vecs[:, -1]
     cosines = x_axes @ axis
-    if np.sum(weights * np.sign(cosines)) < 0:
+    if weights @ np.sign(cosines) < 0:
         axis, cosines = -axis, -cosines
     flipped = cosines < 0
     R_fixed = R.copy()
     if flipped.any():
         R_fixed[flipped] = R[flipped] * _TURN_Y  # R · rot_y(π): columns x and z negated
-    inliers = np.abs(cosines) >= np.cos(axis_tolerance)
+    inliers = np.abs(cosines) >= math.cos(axis_tolerance)
     return R_fixed, flipped, inliers
 
 
@@ -241,7 +242,7 @@ def fit_constant_velocity(
     Returns:
         The fit, or None when fewer than 3 observations or fewer than 2 distinct frames.
     """
-    if len(points) < 3 or np.ptp(times) <= 0:
+    if len(points) < 3 or times.max() <= times.min():
         return None
     n = len(points)
     info9 = info.reshape(n, 9)

@@ -53,6 +53,11 @@ BOX_EDGES = np.array(
 )
 
 
+# box_corners' corners in the object frame, as multiples of (l/2, h, w/2).
+_CORNER_X = np.array([1.0, 1, -1, -1, 1, 1, -1, -1])
+_CORNER_Y = np.array([0.0, 0, 0, 0, -1, -1, -1, -1])
+_CORNER_Z = np.array([1.0, -1, -1, 1, 1, -1, -1, 1])
+
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 _EYE3 = np.eye(3)
 
@@ -295,12 +300,15 @@ def box_corners(dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) 
             f"dims, location, rotation_y: expected the same N, got "
             f"{len(dims)}, {len(location)}, {len(rotation_y)}"
         )
-    h, w, length = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
-    x = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5 * length
-    y = np.array([0, 0, 0, 0, -1, -1, -1, -1]) * h
-    z = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * 0.5 * w
-    corners_obj = np.stack([x, y, z], axis=-1)  # (N, 8, 3)
-    corners = np.einsum("nij,nkj->nki", rot_y(rotation_y), corners_obj) + location[:, None, :]
+    x = _CORNER_X * (0.5 * dims[:, 2:3])  # (N, 8) in the object frame
+    y = _CORNER_Y * dims[:, 0:1]
+    z = _CORNER_Z * (0.5 * dims[:, 1:2])
+    c, s = np.cos(rotation_y)[:, None], np.sin(rotation_y)[:, None]
+    corners = np.empty((len(dims), 8, 3))
+    # rot_y(ry) @ (x, y, z): (c x + s z, y, −s x + c z), then the location.
+    corners[..., 0] = c * x + s * z + location[:, 0:1]
+    corners[..., 1] = y + location[:, 1:2]
+    corners[..., 2] = c * z - s * x + location[:, 2:3]
     return corners[0] if single else corners
 
 
@@ -334,6 +342,12 @@ def project_boxes(
     P = camera.P
     # Depth in front of camera 2 is the homogeneous w of the projection.
     depth = corners_cam @ P[2, :3] + P[2, 3]  # (N, 8)
+    if depth.min() > near:  # the common case: every corner in front, no edge to cut
+        uv, _ = project_points(P, corners_cam)
+        lo, hi = uv.min(axis=1), uv.max(axis=1)
+        boxes = np.concatenate([lo, hi], axis=1)
+        valid = np.ones(n, dtype=bool)
+        return clip_boxes(camera, boxes, valid) if clip else (boxes, valid)
     a, b = BOX_EDGES[:, 0], BOX_EDGES[:, 1]
     da, db = depth[:, a] - near, depth[:, b] - near  # (N, 12)
     crosses = (da > 0) != (db > 0)
@@ -359,11 +373,11 @@ def clip_boxes(
 
     Returns new (boxes, valid): boxes wholly outside the image become invalid (NaN).
     """
-    boxes = boxes.copy()
-    boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0.0, camera.width - 1.0)
-    boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0.0, camera.height - 1.0)
+    w, h = camera.width - 1.0, camera.height - 1.0
+    boxes = np.clip(boxes, 0.0, np.array([w, h, w, h]))  # a new array; NaN stays NaN
     valid = valid & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
-    boxes[~valid] = np.nan
+    if not valid.all():
+        boxes[~valid] = np.nan
     return boxes, valid
 
 
@@ -425,10 +439,17 @@ def box_from_world(
     Returns:
         location_cam: (N, 3); rotation_y: (N,).
     """
-    T_cam_world = invert_transform(T_world_cam)
-    location_cam = transform_points(T_cam_world, location_world)
-    R_cam_obj = T_cam_world[:3, :3] @ np.asarray(R_world_obj, dtype=np.float64)
-    return location_cam, yaw_from_rotation(R_cam_obj)
+    T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
+    _check_shape("T_world_cam", T_world_cam, (4, 4))
+    location_world = np.asarray(location_world, dtype=np.float64)
+    _check_shape("location_world", location_world, (3,))
+    R_world_obj = np.asarray(R_world_obj, dtype=np.float64)
+    _check_shape("R_world_obj", R_world_obj, (3, 3))
+    R_wc, t_wc = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    location_cam = (location_world - t_wc) @ R_wc  # R_wcᵀ (p − t), row-wise
+    # The heading needs only the object's x axis in the camera frame: R_wcᵀ x_world.
+    x_cam = R_world_obj[..., :, 0] @ R_wc
+    return location_cam, wrap_angle(np.arctan2(-x_cam[..., 2], x_cam[..., 0]))
 
 
 @dataclass(frozen=True)
