@@ -12,7 +12,7 @@ into two sessions, interleaved frame by frame:
 * **runs** — the delta as the map gives it: a landmark that gained observations sends its
   new rows, which the store appends as a run (``map_observations``);
 * **whole** — the same delta with every touched landmark's complete record
-  (``Landmark.to_dict()``, all its rows), which the store writes as one run, plus the JSON +
+  (``mapping.landmark_record.to_record``, all its rows), which the store writes as one run, plus the JSON +
   zlib encoding of each such record that the store did before: what each frame cost before
   the rows were appended.
 
@@ -43,6 +43,7 @@ from sqlalchemy import func, select  # noqa: E402
 from bench.map_scaling import CAMERA, ground_truth, pose  # noqa: E402
 from mapping.detections import Detection  # noqa: E402
 from mapping.landmark_map import LandmarkMap  # noqa: E402
+from mapping.landmark_record import to_record  # noqa: E402
 from mapping.map_config import MapConfig  # noqa: E402
 from service.store import FrameRecord, Store, encode_state  # noqa: E402
 from service.store.tables import map_landmarks, map_observations  # noqa: E402
@@ -128,7 +129,7 @@ def main() -> None:
             )
             t2 = time.process_time()
             # Before: the delta held each touched landmark's complete record.
-            whole = {**delta, "landmarks": [m._landmarks[i].to_dict() for i in touched]}
+            whole = {**delta, "landmarks": [to_record(m._landmarks[i]) for i in touched]}
             _ = [encode_state(lm) for lm in whole["landmarks"]]  # as the store encoded them
             version["whole"] = store.commit_frames(
                 "whole", version["whole"], [_row("whole", k, T)], whole, m.revision

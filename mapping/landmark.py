@@ -9,7 +9,6 @@ from the map's :class:`~mapping.map_config.MapConfig` in one place,
 
 from __future__ import annotations
 
-import base64
 import math
 from dataclasses import dataclass
 
@@ -22,8 +21,6 @@ __all__ = [
     "FusionSettings",
     "Landmark",
     "ObservationNoise",
-    "decode_array",
-    "encode_array",
 ]
 
 # Column slices of the observation table (one row per observation).
@@ -39,16 +36,6 @@ for _name, _width in _COLUMNS:
     _start += _width
 N_COLUMNS = _start
 _SIGMA_ALPHA_REF = 0.1  # radians: σ_alpha that weighs like score 1 in "sigma" weighting
-
-
-def encode_array(array: np.ndarray, dtype: str) -> str:
-    """Base64 of the little-endian bytes of ``array`` as ``dtype``."""
-    return base64.b64encode(np.ascontiguousarray(array, dtype=dtype).tobytes()).decode("ascii")
-
-
-def decode_array(text: str, dtype: str, width: int) -> np.ndarray:
-    """Inverse of :func:`encode_array` → (N, width)."""
-    return np.frombuffer(base64.b64decode(text), dtype=dtype).reshape(-1, width).copy()
 
 
 @dataclass(frozen=True)
@@ -126,7 +113,7 @@ class Landmark:
         self.speed_bound = math.inf  # |v| + 2σ of the motion fit, metres/frame (inf: no fit)
         self._frames = np.zeros(0, dtype=np.int64)
         # Leading rows of ``obs`` that the map's stored copy already holds (see
-        # :meth:`to_dict`): appends leave them as they are; a removal or a merge rewrites
+        # :func:`mapping.landmark_record.to_record`): appends leave them as they are; a removal or a merge rewrites
         # them all (0).
         self.obs_stored = 0
         self._row_of: dict[int, int] | None = None  # frame → its (first) row; None: unbuilt
@@ -169,6 +156,17 @@ class Landmark:
         self._weight_cache = None
         self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
         self.descriptors = np.vstack([self.descriptors, other.descriptors])[-max_descriptors:]
+
+    def load(self, obs: np.ndarray, descriptors: np.ndarray) -> None:
+        """Sets the observation table and descriptor bank of a stored landmark (all rows
+        count as stored; see :mod:`mapping.landmark_record`)."""
+        self.obs = obs
+        self.obs_stored = len(obs)
+        self._row_of = None
+        self._weight_cache = None
+        self._frames = np.sort(obs[:, OBS["frame"]].astype(np.int64))
+        self.mean_frame = float(obs[:, OBS["frame"]].mean()) if len(obs) else 0.0
+        self.descriptors = descriptors
 
     @property
     def observed_frames(self) -> np.ndarray:
@@ -461,113 +459,3 @@ class Landmark:
             if pose is not None:
                 return pose[0], pose[1]
         return self.location, self.R
-
-    # -------------------------------------------------------------- serialisation
-
-    def summary(self) -> dict:
-        """JSON-ready description of the fused landmark (world frame)."""
-        yaw = math.atan2(-self.R[2, 0], self.R[0, 0])
-        return {
-            "id": self.id,
-            "type": self.type,
-            "status": self.status,
-            "location_world": self.location.tolist(),
-            "R_world_obj": self.R.ravel().tolist(),
-            "yaw_world": yaw,
-            "dims": self.dims.tolist(),
-            "velocity_world_per_frame": self.velocity.tolist(),
-            "n_obs": self.n_obs,
-            "n_inliers": self.n_inliers,
-            "quality": self.quality,
-            "best_score": self.best_score,
-            "agreement": self.agreement,
-            "frames": [int(self._frames[0]), int(self._frames[-1])] if self.n_obs else [],
-        }
-
-    def to_dict(self, obs_from: int = 0) -> dict:
-        """The state: observations and descriptors as base64, fused values as lists.
-
-        Args:
-            obs_from: 0 (the default): complete, every observation row. ``k`` > 0: only the
-                rows from ``k`` on, and ``"obs_from": k``; for a receiver that holds this
-                landmark's first ``k`` rows already (:meth:`from_dict` with ``held``), so
-                that a landmark observed in thousands of frames costs each new frame its
-                new rows, not all of them.
-        """
-        if not 0 <= obs_from <= len(self.obs):
-            raise ValueError(f"obs_from: expected 0..{len(self.obs)}, got {obs_from}")
-        partial = {"obs_from": int(obs_from)} if obs_from else {}
-        return {
-            "id": self.id,
-            "type": self.type,
-            "obs": encode_array(self.obs[obs_from:], "<f8"),
-            **partial,
-            "obs_columns": N_COLUMNS,
-            "descriptors": encode_array(self.descriptors, "u1"),
-            "status": self.status,
-            "location": self.location.tolist(),
-            "R": self.R.ravel().tolist(),
-            "dims": self.dims.tolist(),
-            "anchor": self.anchor.tolist(),
-            "velocity": self.velocity.tolist(),
-            "n_inliers": self.n_inliers,
-            "quality": self.quality,
-            "best_score": self.best_score,
-            "agreement": self.agreement,
-            "mean_depth": self.mean_depth,
-            "speed_bound": None if math.isinf(self.speed_bound) else self.speed_bound,
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict, held: Landmark | None = None) -> Landmark:
-        """Inverse of :meth:`to_dict`.
-
-        Args:
-            data: a :meth:`to_dict` dict.
-            held: this landmark as the receiver holds it; needed for a partial ``data``
-                (``"obs_from": k``), whose observations are ``held``'s first ``k`` rows and
-                then its own.
-
-        Raises:
-            ValueError: unsupported columns, or a partial ``data`` that ``held`` cannot
-                complete.
-        """
-        lm = cls(int(data["id"]), data["type"])
-        width = int(data.get("obs_columns", LEGACY_COLUMNS))
-        if width not in (N_COLUMNS, LEGACY_COLUMNS):
-            raise ValueError(f"landmark {data['id']}: obs_columns {width} is not supported")
-        obs = decode_array(data["obs"], "<f8", width)
-        if width < N_COLUMNS:
-            obs = np.hstack([obs, np.full((len(obs), N_COLUMNS - width), np.nan)])
-        start = int(data.get("obs_from", 0))
-        if start:
-            if held is None or held.id != lm.id or len(held.obs) < start:
-                have = "none" if held is None else f"{len(held.obs)} rows of {held.id}"
-                raise ValueError(
-                    f"landmark {lm.id}: its observations continue from row {start}, "
-                    f"but the map holds {have}"
-                )
-            obs = np.vstack([held.obs[:start], obs])
-        lm.obs = obs
-        lm.obs_stored = len(obs)
-        lm.descriptors = decode_array(data["descriptors"], "u1", 32)
-        lm._frames = np.sort(lm.obs[:, OBS["frame"]].astype(np.int64))
-        lm.status = data["status"]
-        lm.location = np.array(data["location"], dtype=np.float64)
-        lm.R = np.array(data["R"], dtype=np.float64).reshape(3, 3)
-        lm.dims = np.array(data["dims"], dtype=np.float64)
-        lm.anchor = np.array(data["anchor"], dtype=np.float64)
-        lm.velocity = np.array(data["velocity"], dtype=np.float64)
-        lm.n_inliers = int(data["n_inliers"])
-        lm.quality = float(data["quality"])
-        # Maps saved before best_score existed: the best score of all observations.
-        best = data.get("best_score")
-        scores = lm.obs[:, OBS["score"]]
-        lm.best_score = float(best) if best is not None else float(scores.max(initial=0.0))
-        lm.agreement = float(data["agreement"])
-        lm.mean_depth = float(data["mean_depth"])
-        lm.mean_frame = float(lm.obs[:, OBS["frame"]].mean()) if len(lm.obs) else 0.0
-        bound = data.get("speed_bound")
-        lm.speed_bound = math.inf if bound is None else float(bound)
-        lm._weight_cache = None
-        return lm

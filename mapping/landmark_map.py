@@ -48,7 +48,7 @@ from dataclasses import fields
 import numpy as np
 
 from mapping import association as assoc
-from mapping import depth_scale, road_heading
+from mapping import depth_scale, landmark_record, road_heading
 from mapping import existence as exist
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
@@ -255,7 +255,7 @@ class LandmarkMap(MapState):
 
     def landmarks_json(self) -> list[dict]:
         """The landmarks as JSON-ready dicts (world frame), ordered by id."""
-        return [self._landmarks[i].summary() for i in sorted(self._landmarks)]
+        return [landmark_record.summary(self._landmarks[i]) for i in sorted(self._landmarks)]
 
     # ------------------------------------------------------------------ the landmark index
 

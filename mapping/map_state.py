@@ -2,7 +2,7 @@
 
 A map is stored as three kinds of parts: a small header (format, camera, config, revision, id
 counter), one record per frame (``T_world_cam``, digest, the landmark id of each detection)
-and one record per landmark (:meth:`mapping.landmark.Landmark.to_dict`, observations included;
+and one record per landmark (:func:`mapping.landmark_record.to_record`, observations included;
 a delta's record carries only the observation rows added since the previous delta).
 :class:`MapState` gives :class:`mapping.landmark_map.LandmarkMap` its persistence over those
 parts: the whole state (:meth:`~MapState.to_state` / :meth:`~MapState.from_state`), what
@@ -20,6 +20,7 @@ import numpy as np
 
 from mapping.geometry import Camera
 from mapping.landmark import Landmark
+from mapping.landmark_record import from_record, to_record
 from mapping.map_config import MapConfig
 
 __all__ = [
@@ -217,7 +218,7 @@ class MapState:
         return {
             **self._header(),
             "frames": [self._frames[i].as_dict(i) for i in self._frames.indices()],
-            "landmarks": [self._landmarks[i].to_dict() for i in sorted(self._landmarks)],
+            "landmarks": [to_record(self._landmarks[i]) for i in sorted(self._landmarks)],
         }
 
     @classmethod
@@ -243,7 +244,7 @@ class MapState:
 
         A landmark record carries only the observation rows added since the previous delta
         (``"obs_from": k``: the receiver keeps its first ``k`` rows, see
-        :meth:`Landmark.to_dict <mapping.landmark.Landmark.to_dict>`), unless its rows were
+        :func:`~mapping.landmark_record.to_record`), unless its rows were
         removed or reordered (a replaced frame, a merge) or ``full``: then all of them. So
         a landmark tracked for thousands of frames costs each delta its new rows.
 
@@ -267,7 +268,7 @@ class MapState:
         }
         for i in landmarks:
             lm = self._landmarks[i]
-            delta["landmarks"].append(lm.to_dict(0 if full else lm.obs_stored))
+            delta["landmarks"].append(to_record(lm, 0 if full else lm.obs_stored))
             lm.obs_stored = lm.n_obs
         changes.clear()
         return delta
@@ -315,7 +316,7 @@ class MapState:
         for f in frames:
             self._frames.put(*FrameRecord.from_dict(f, self.revision))
         for data in landmarks:
-            self._put_landmark(Landmark.from_dict(data, self._landmarks.get(int(data["id"]))))
+            self._put_landmark(from_record(data, self._landmarks.get(int(data["id"]))))
 
     def _header(self) -> dict:
         return {

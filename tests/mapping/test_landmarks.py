@@ -20,8 +20,9 @@ from mapping.geometry import (
     transform_points,
     wrap_angle,
 )
-from mapping.landmark import LEGACY_COLUMNS, decode_array, encode_array
+from mapping.landmark import LEGACY_COLUMNS
 from mapping.landmark_map import LandmarkMap
+from mapping.landmark_record import decode_array, encode_array
 from mapping.map_config import MapConfig
 
 DIMS = np.array([1.5, 1.6, 3.9])

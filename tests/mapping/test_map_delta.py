@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from mapping.kitti import read_poses, read_tracking_labels
-from mapping.landmark import N_COLUMNS, decode_array, encode_array
+from mapping.landmark import N_COLUMNS
 from mapping.landmark_map import LandmarkMap
+from mapping.landmark_record import decode_array, encode_array
 from mapping.map_config import MapConfig
 from mapping.simulate import SimulatedDetector
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
