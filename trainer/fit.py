@@ -145,12 +145,8 @@ def fit(
         NonFiniteLossError: a NaN/Inf loss.
     """
     out = Path(out)
-    srcs = _as_sources(sources)
-    roots = [str(s.root) for s in srcs]
-    weights = [float(s.weight) for s in srcs]
-    complete = [bool(s.complete) for s in srcs]
-    fingerprint = data_fingerprint(roots)
-    config, state = _resumed(copy.deepcopy(config), out, fingerprint, resume)
+    data = _Data.of(_as_sources(sources))
+    config, state = _resumed(copy.deepcopy(config), out, data.fingerprint, resume)
     info = init_distributed()
     # Each process of a torchrun group takes its share of the cores and of every batch.
     torch.set_num_threads(max(1, config.threads // info.world))
@@ -159,96 +155,149 @@ def fit(
             f"batch size {config.optim.batch_size} is not divisible by {info.world} processes"
         )
     _seed_everything(config.seed)  # before anything draws: k-means, weights, the data order
-    config, datasets, model = _data_and_model(config, roots, complete, state, init)
-    spec = config.model.spec()
-    net = model  # the module itself: what is saved, evaluated and measured
-    if info.enabled:
-        model = torch.nn.parallel.DistributedDataParallel(model)
-    optim = config.optim
-    optimizer = _optimizer(model, config)
-    mixed = MixedDataset(datasets)
-    sampler = MixedSampler([len(d) for d in datasets], weights, epoch_size, config.seed)
-    if info.enabled:
-        sampler = ShardedSampler(sampler, info)
-    loader = _loader(mixed, sampler, config, optim.batch_size // info.world)
-    steps_per_epoch = max(1, len(loader))
-    schedule = lr_lambda(
-        optim.epochs * steps_per_epoch, optim.warmup_steps, optim.schedule, optim.final_lr_frac
-    )
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
-    start_epoch = 0
-    if state is not None:
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        start_epoch = state["epoch"] + 1
-    flops = forward_flops(net, config.model.input_height, config.model.input_width)
+    config, datasets, model = _data_and_model(config, data.roots, data.complete, state, init)
+    training = _Training.start(config, datasets, model, data, epoch_size, state, info)
+    training.progress = info.main and progress
+    if not info.main:  # the other processes of a torchrun group only compute
+        for epoch in range(training.start_epoch, config.optim.epochs):
+            training.run_epoch(epoch)
+    else:
+        _train_and_record(training, out, val, val_every)
+    shutdown(info)
+    return Run(out, config)
 
-    def run_epoch(epoch: int) -> dict[str, float]:
-        """One epoch of this process; losses averaged and images summed over the group."""
-        sampler.set_epoch(epoch)
-        stats = train_one_epoch(
-            model,
-            loader,
-            optimizer,
-            scheduler,
-            epoch,
-            channels_last=config.channels_last,
-            grad_clip=optim.grad_clip,
-            progress=info.main and progress,
+
+@dataclass(frozen=True)
+class _Data:
+    """The training folders of a run, as its checkpoint records them."""
+
+    roots: list[str]
+    weights: list[float]
+    complete: list[bool]
+    fingerprint: str  # of their manifests, file names and sizes (``resume`` checks it)
+
+    @classmethod
+    def of(cls, sources: list[Source]) -> _Data:
+        roots = [str(s.root) for s in sources]
+        return cls(roots, [float(s.weight) for s in sources],
+                   [bool(s.complete) for s in sources], data_fingerprint(roots))  # fmt: skip
+
+
+@dataclass
+class _Training:
+    """What one process of a run trains with: the model, its optimiser, schedule and loader."""
+
+    config: TrainConfig
+    info: Any  # trainer.distributed's process-group info
+    model: torch.nn.Module  # what the step runs (DistributedDataParallel in a group)
+    net: torch.nn.Module  # the module itself: what is saved, evaluated and measured
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    sampler: Any
+    loader: DataLoader
+    images: int  # in the mixed training set
+    data: _Data
+    start_epoch: int
+    flops: float  # forward FLOPs per image
+    progress: bool = True
+
+    @classmethod
+    def start(cls, config, datasets, model, data: _Data, epoch_size, state, info) -> _Training:
+        """Builds the optimiser, schedule and loader; on resume, restores their state."""
+        net = model
+        if info.enabled:
+            model = torch.nn.parallel.DistributedDataParallel(model)
+        optim = config.optim
+        optimizer = _optimizer(model, config)
+        mixed = MixedDataset(datasets)
+        sampler = MixedSampler([len(d) for d in datasets], data.weights, epoch_size, config.seed)
+        if info.enabled:
+            sampler = ShardedSampler(sampler, info)
+        loader = _loader(mixed, sampler, config, optim.batch_size // info.world)
+        steps_per_epoch = max(1, len(loader))
+        schedule = lr_lambda(
+            optim.epochs * steps_per_epoch, optim.warmup_steps, optim.schedule, optim.final_lr_frac
         )
-        stats = mean_over_ranks(info, stats)
-        stats["images"] *= info.world
-        stats["images_per_s"] *= info.world  # every process ran the same number of images
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+        start_epoch = 0
+        if state is not None:
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            start_epoch = state["epoch"] + 1
+        flops = forward_flops(net, config.model.input_height, config.model.input_width)
+        return cls(config, info, model, net, optimizer, scheduler, sampler, loader, len(mixed),
+                   data, start_epoch, flops)  # fmt: skip
+
+    def run_epoch(self, epoch: int) -> dict[str, float]:
+        """One epoch of this process; losses averaged and images summed over the group."""
+        self.sampler.set_epoch(epoch)
+        stats = train_one_epoch(
+            self.model,
+            self.loader,
+            self.optimizer,
+            self.scheduler,
+            epoch,
+            channels_last=self.config.channels_last,
+            grad_clip=self.config.optim.grad_clip,
+            progress=self.progress,
+        )
+        stats = mean_over_ranks(self.info, stats)
+        stats["images"] *= self.info.world
+        stats["images_per_s"] *= self.info.world  # every process ran the same number of images
         return stats
 
-    if not info.main:  # the other processes of a torchrun group only compute
-        for epoch in range(start_epoch, optim.epochs):
-            run_epoch(epoch)
-        shutdown(info)
-        return Run(out, config)
+    def checkpoint(self, epoch: int) -> dict[str, Any]:
+        """The checkpoint after ``epoch``: everything ``resume`` needs."""
+        d = self.data
+        return {
+            "config": self.config.to_dict(),
+            "model": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "epoch": epoch,
+            "data": d.roots,
+            "data_weights": d.weights,
+            "data_complete": d.complete,
+            "data_fingerprint": d.fingerprint,
+        }
+
+
+def _train_and_record(training: _Training, out: Path, val: PathLike | None, val_every: int):
+    """The main process's epochs: ``config.json``, then per epoch a ``metrics.jsonl`` record
+    (with validation where due), the checkpoint and a log line."""
+    config, info = training.config, training.info
+    spec = config.model.spec()
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     print(
-        f"train: {len(mixed)} images from {len(roots)} dir(s), {count_parameters(model):,} "
-        f"parameters, {flops / 1e9:.2f} GFLOP/image forward, anchors {list(spec.anchors)}, "
-        f"epochs {start_epoch}..{optim.epochs - 1}"
+        f"train: {training.images} images from {len(training.data.roots)} dir(s), "
+        f"{count_parameters(training.model):,} parameters, "
+        f"{training.flops / 1e9:.2f} GFLOP/image forward, anchors {list(spec.anchors)}, "
+        f"epochs {training.start_epoch}..{config.optim.epochs - 1}"
         + (f", {info.world} processes" if info.enabled else ""),
         file=sys.stderr,
     )
     val_set = KittiObjectDataset(val, spec, config.data, train=False) if val else None
     with (out / "metrics.jsonl").open("a") as log:
-        for epoch in range(start_epoch, optim.epochs):
-            stats = run_epoch(epoch)
-            stats["train_gflop_per_s"] = 3.0 * flops * stats["images_per_s"] / 1e9
+        for epoch in range(training.start_epoch, config.optim.epochs):
+            stats = training.run_epoch(epoch)
+            stats["train_gflop_per_s"] = 3.0 * training.flops * stats["images_per_s"] / 1e9
             record = {
                 "epoch": epoch,
-                "lr": scheduler.get_last_lr()[0],
+                "lr": training.scheduler.get_last_lr()[0],
                 "time": time.time(),
                 **stats,
             }
-            last = epoch == optim.epochs - 1
+            last = epoch == config.optim.epochs - 1
             if val_set is not None and (last or (val_every and (epoch + 1) % val_every == 0)):
-                result = evaluate(torch_predictor(net, config.channels_last), val_set, spec)
+                result = evaluate(
+                    torch_predictor(training.net, config.channels_last), val_set, spec
+                )
                 record["val"] = result.as_dict()
             log.write(json.dumps(record) + "\n")
             log.flush()
-            save_checkpoint(
-                out / CHECKPOINT_NAME,
-                {
-                    "config": config.to_dict(),
-                    "model": net.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(),
-                    "epoch": epoch,
-                    "data": roots,
-                    "data_weights": weights,
-                    "data_complete": complete,
-                    "data_fingerprint": fingerprint,
-                },
-            )
+            save_checkpoint(out / CHECKPOINT_NAME, training.checkpoint(epoch))
             print(_epoch_line(epoch, stats, record.get("val")), file=sys.stderr, flush=True)
-    shutdown(info)
-    return Run(out, config)
 
 
 def _resumed(
