@@ -377,9 +377,8 @@ def collect_evidence(
         landmark id → :class:`Evidence`.
     """
     lms = [lm for lm in landmarks if lm.n_obs]
-    out = {lm.id: Evidence() for lm in lms}
     if not lms:
-        return out
+        return {}
     moving = np.array([lm.status == "moving" for lm in lms])
     first = np.array([lm.observed_frames[0] for lm in lms])
     last = np.array([lm.observed_frames[-1] for lm in lms])
@@ -399,16 +398,13 @@ def collect_evidence(
                 pose = lms[i].moving_pose(k, settings)
                 if pose is not None:
                     loc_k[j], R_k[j] = pose[0], pose[1]
-        T_world_cam = frames.T_world_cam(k)
-        proj = reproj.project_landmarks(camera, T_world_cam, loc_k, R_k, dims[active], min_depth)
+        proj = reproj.project_landmarks(
+            camera, frames.T_world_cam(k), loc_k, R_k, dims[active], min_depth
+        )
         vis = np.flatnonzero(proj.visible & (proj.depth <= max_range))
         if vis.size == 0:
             continue
-        boxes = proj.boxes[vis]
-        coverage = reproj.occlusion_coverage(boxes, proj.depth[vis])
-        trunc = reproj.truncation(boxes, proj.boxes_unclipped[vis])
-        bins = visibility_bins(proj.depth[vis], coverage, trunc)
-        expected = (coverage < hide_coverage) & (trunc <= max_truncated)
+        bins, expected = _visibility(proj, vis, hide_coverage, max_truncated)
         for j, v in enumerate(vis):
             lm = lms[active[v]]
             row = lm.observation(k)
@@ -416,19 +412,31 @@ def collect_evidence(
                 hits[lm.id].append((bins[j], row[OBS["score"]]))
             elif expected[j]:
                 miss[lm.id].append((k, bins[j]))
-    for lm in lms:
-        ev = out[lm.id]
-        box = lm.obs[:, OBS["bbox"]]
-        area = (box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])
-        area = area[np.isfinite(area)]
-        ev.box_area = float(area.mean()) if len(area) else math.nan
-        if hits[lm.id]:
-            hb, hs = zip(*hits[lm.id], strict=True)
-            ev.hit_bins, ev.hit_scores = np.array(hb, dtype=np.int64), np.array(hs)
-        if miss[lm.id]:
-            mf, mb = zip(*miss[lm.id], strict=True)
-            ev.miss_frames, ev.miss_bins = (
-                np.array(mf, dtype=np.int64),
-                np.array(mb, dtype=np.int64),
-            )
-    return out
+    return {lm.id: _evidence(lm, hits[lm.id], miss[lm.id]) for lm in lms}
+
+
+def _visibility(proj, vis: np.ndarray, hide_coverage: float, max_truncated: float):
+    """(visibility bins, expected) of the visible landmarks ``vis`` of one frame's
+    projection: expected where neither hidden by nearer ones nor truncated too much."""
+    boxes = proj.boxes[vis]
+    coverage = reproj.occlusion_coverage(boxes, proj.depth[vis])
+    trunc = reproj.truncation(boxes, proj.boxes_unclipped[vis])
+    bins = visibility_bins(proj.depth[vis], coverage, trunc)
+    return bins, (coverage < hide_coverage) & (trunc <= max_truncated)
+
+
+def _evidence(lm: Landmark, hits: list, misses: list) -> Evidence:
+    """One landmark's :class:`Evidence` from its (bin, score) hits and (frame, bin) misses."""
+    ev = Evidence()
+    box = lm.obs[:, OBS["bbox"]]
+    area = (box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])
+    area = area[np.isfinite(area)]
+    ev.box_area = float(area.mean()) if len(area) else math.nan
+    if hits:
+        hb, hs = zip(*hits, strict=True)
+        ev.hit_bins, ev.hit_scores = np.array(hb, dtype=np.int64), np.array(hs)
+    if misses:
+        mf, mb = zip(*misses, strict=True)
+        ev.miss_frames = np.array(mf, dtype=np.int64)
+        ev.miss_bins = np.array(mb, dtype=np.int64)
+    return ev
