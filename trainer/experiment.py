@@ -489,16 +489,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
     if cfg.data is None:
         _render_data(cfg, root, say)
     source_dir = _data_dirs(root, 0)[0]
-    runs = cfg.out / "runs"
-    if cfg.baseline.path is not None:
-        baseline = cfg.baseline.path
-    elif cfg.baseline.shipped and SHIPPED_BASELINE.is_file():
-        baseline = SHIPPED_BASELINE
-        say(f"baseline: the shipped model {SHIPPED_BASELINE.name}")
-    else:
-        epochs = cfg.baseline.train.optim.epochs
-        say(f"training the baseline on {source_dir} ({epochs} epochs)")
-        baseline = _train_baseline(runs / "baseline", source_dir, cfg)
+    baseline = _baseline(cfg, source_dir, say)
     models = cfg.out / "models"
     baseline_onnx = export(baseline, models / "baseline.onnx")
     report: dict = {"config": cfg.as_dict(), "splits": []}
@@ -509,58 +500,8 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
         client = Client(svc.url, api_key=svc.api_key)
         say(f"service up at {svc.url}")
         for s in range(cfg.splits):
-            _, train_dir, eval_dir = _data_dirs(root, s)
-            split_dir = cfg.out / f"split{s}"
-            seqs, held_out = load_sequences(train_dir), load_sequences(eval_dir)
-            if any(q.ground_truth is None for q in held_out):
-                raise ValueError(f"{eval_dir}: held-out sequences need ground_truth/ to evaluate")
-            eval_set = write_object_dataset(
-                split_dir / "eval", held_out, [q.ground_truth for q in held_out]
-            )
-            say(f"split {s}: streaming {len(seqs)} sequences into the service")
-            dirs, labels = _label_sets(client, seqs, split_dir, cfg, say)
-            quality = {}
-            if all(q.ground_truth is not None for q in seqs):
-                difficulty = moderate_for(seqs[0].camera.height)
-                for k, v in labels.items():
-                    if not v or k == "naive_no_heading":  # the control: naive, less headings
-                        continue
-                    quality[k] = label_quality(seqs, v, difficulty).as_dict()
-                    estimated = [with_estimated_headings(x) for x in v]
-                    quality[k]["viewpoint_estimated"] = label_quality(
-                        seqs, estimated, difficulty
-                    ).viewpoint
-            results = {"baseline": _evaluate(baseline_onnx, eval_set, cfg)}
-            say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
-            for variant in LABEL_SOURCES:
-                if not dirs[variant]:
-                    continue
-                say(f"split {s}: fine-tuning '{variant}' on {len(dirs[variant])} label set(s)")
-                shutil.rmtree(split_dir / "runs" / variant, ignore_errors=True)
-                run = finetune(
-                    baseline,
-                    [source_dir],
-                    dirs[variant],
-                    split_dir / "runs" / variant,
-                    cfg.finetune,
-                    labels_complete=variant == "upper",  # ground truth labels every car
-                )
-                onnx_path = export(run, models / f"split{s}-{variant}.onnx")
-                results[variant] = _evaluate(onnx_path, eval_set, cfg)
-                say(
-                    f"split {s}: {variant}: AP {results[variant]['ap']:.3f}, "
-                    f"AbsRel {results[variant]['depth']['abs_rel']:.3f}, "
-                    f"MedErr {results[variant]['viewpoint']['med_err_deg']:.1f}°"
-                )
-            report["splits"].append(
-                {
-                    "split": s,
-                    "results": results,
-                    "label_quality": quality,
-                    "common": common_set(results),
-                    "eval_frames": sum(len(q) for q in held_out),
-                }
-            )
+            split = _Split(cfg, root, s, baseline, baseline_onnx, source_dir, say)
+            report["splits"].append(split.run(client))
         proposed = models / "split0-proposed.onnx"
         if proposed.is_file():
             uploaded = client.upload_model(proposed, name="split0-proposed")
@@ -571,3 +512,93 @@ def run_experiment(cfg: ExperimentConfig) -> dict:
     write_report(cfg.out, report, root)
     say(f"report: {cfg.out / 'report.md'}")
     return report
+
+
+def _baseline(cfg: ExperimentConfig, source_dir: Path, say) -> Path:
+    """The baseline run or checkpoint: given, the shipped model, or trained here."""
+    if cfg.baseline.path is not None:
+        return cfg.baseline.path
+    if cfg.baseline.shipped and SHIPPED_BASELINE.is_file():
+        say(f"baseline: the shipped model {SHIPPED_BASELINE.name}")
+        return SHIPPED_BASELINE
+    epochs = cfg.baseline.train.optim.epochs
+    say(f"training the baseline on {source_dir} ({epochs} epochs)")
+    return _train_baseline(cfg.out / "runs" / "baseline", source_dir, cfg)
+
+
+@dataclass
+class _Split:
+    """One split of the study: its label sets, their quality, and the fine-tuned models."""
+
+    cfg: ExperimentConfig
+    root: Path
+    index: int
+    baseline: Path
+    baseline_onnx: Path
+    source_dir: Path
+    say: Any
+
+    def run(self, client: Client) -> dict:
+        """Streams the split's training sequences, fine-tunes each variant, evaluates all."""
+        cfg, s, say = self.cfg, self.index, self.say
+        _, train_dir, eval_dir = _data_dirs(self.root, s)
+        split_dir = cfg.out / f"split{s}"
+        seqs, held_out = load_sequences(train_dir), load_sequences(eval_dir)
+        if any(q.ground_truth is None for q in held_out):
+            raise ValueError(f"{eval_dir}: held-out sequences need ground_truth/ to evaluate")
+        eval_set = write_object_dataset(
+            split_dir / "eval", held_out, [q.ground_truth for q in held_out]
+        )
+        say(f"split {s}: streaming {len(seqs)} sequences into the service")
+        dirs, labels = _label_sets(client, seqs, split_dir, cfg, say)
+        quality = _label_quality(seqs, labels)
+        results = {"baseline": _evaluate(self.baseline_onnx, eval_set, cfg)}
+        say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
+        for variant in LABEL_SOURCES:
+            if dirs[variant]:
+                results[variant] = self._finetuned(variant, dirs[variant], split_dir, eval_set)
+        return {
+            "split": s,
+            "results": results,
+            "label_quality": quality,
+            "common": common_set(results),
+            "eval_frames": sum(len(q) for q in held_out),
+        }
+
+    def _finetuned(self, variant: str, label_dirs, split_dir: Path, eval_set: Path) -> dict:
+        """Fine-tunes the baseline on ``variant``'s labels, exports and evaluates it."""
+        cfg, s, say = self.cfg, self.index, self.say
+        say(f"split {s}: fine-tuning '{variant}' on {len(label_dirs)} label set(s)")
+        shutil.rmtree(split_dir / "runs" / variant, ignore_errors=True)
+        run = finetune(
+            self.baseline,
+            [self.source_dir],
+            label_dirs,
+            split_dir / "runs" / variant,
+            cfg.finetune,
+            labels_complete=variant == "upper",  # ground truth labels every car
+        )
+        onnx_path = export(run, cfg.out / "models" / f"split{s}-{variant}.onnx")
+        result = _evaluate(onnx_path, eval_set, cfg)
+        say(
+            f"split {s}: {variant}: AP {result['ap']:.3f}, "
+            f"AbsRel {result['depth']['abs_rel']:.3f}, "
+            f"MedErr {result['viewpoint']['med_err_deg']:.1f}°"
+        )
+        return result
+
+
+def _label_quality(seqs, labels: dict[str, list]) -> dict:
+    """Each label set's quality against the training sequences' ground truth (where they
+    have it), with its viewpoint also as the estimated headings would give it."""
+    quality: dict = {}
+    if not all(q.ground_truth is not None for q in seqs):
+        return quality
+    difficulty = moderate_for(seqs[0].camera.height)
+    for k, v in labels.items():
+        if not v or k == "naive_no_heading":  # the control: naive, less headings
+            continue
+        quality[k] = label_quality(seqs, v, difficulty).as_dict()
+        estimated = [with_estimated_headings(x) for x in v]
+        quality[k]["viewpoint_estimated"] = label_quality(seqs, estimated, difficulty).viewpoint
+    return quality
