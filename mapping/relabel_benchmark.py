@@ -300,39 +300,7 @@ def plot(table, path: Path) -> bool:
 
 @command("selfsup3d bench-relabel")
 def main(argv: list[str] | None = None) -> int:
-    parser = ArgumentParser(
-        prog="selfsup3d bench-relabel",
-        description=__doc__.split("\n")[0],
-        epilog="Without --sequences, every sequence of the --split that has calib/, poses/ and "
-        "label_02/ files in --data is run, and the others are named and skipped; a sequence "
-        "named in --sequences that lacks one of them is an error (exit 2). Tune on "
-        "--split dev, report on --split heldout.",
-    )
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
-    which = parser.add_mutually_exclusive_group()
-    which.add_argument(
-        "--sequences", help="e.g. 0000-0010 or 0001,0004 (default: those of --split in --data)"
-    )
-    which.add_argument(
-        "--split",
-        choices=tuple(SPLITS),
-        default="all",
-        help="dev = 0000-0005 (for tuning), heldout = 0006-0010 (for reports), all = 0000-0010",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
-    parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
-    parser.add_argument("--low", type=float, default=0.3, help="single-frame low threshold")
-    parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
-    parser.add_argument(
-        "--noise",
-        choices=tuple(NOISE_MODELS),
-        default="default",
-        help="simulated noise model (mapping.simulate.NOISE_MODELS): "
-        # argparse formats help with %: a literal one is written %%.
-        + "; ".join(f"{k}: {m.help}" for k, m in NOISE_MODELS.items()).replace("%", "%%"),
-    )
-    args = parser.parse_args(argv)
+    args = _parser().parse_args(argv)
     names = _available_sequences(args.data, args.sequences, SPLITS[args.split])
     if args.sequences is None:  # named in the report's titles
         split = _parse_sequences(SPLITS[args.split])
@@ -365,22 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     table = evaluate_all(results)
     text = f"Noise model {args.noise} ({noise.help}); sequences {args.sequences}.\n\n"
     text += summary_markdown(table, results)
-    for group in ("static", "moving"):
-        ours = table["relabel"][group]
-        match = equal_recall(results, group, ours.recall, args.low, args.high)
-        if match is None:
-            text += (
-                f"{group.capitalize()} cars at the relabel's recall ({ours.recall:.3f}): "
-                f"out of single-frame reach (score ≥ {args.low}: "
-                f"{table['single@low'][group].recall:.3f}).\n"
-            )
-        else:
-            t, ev = match
-            text += (
-                f"{group.capitalize()} cars at equal recall: single-frame at score ≥ {t:.3f} "
-                f"recall {ev.recall:.3f} precision {ev.precision:.3f}; relabel recall "
-                f"{ours.recall:.3f} precision {ours.precision:.3f}.\n"
-            )
+    text += _equal_recall_lines(table, results, args.low, args.high)
     for method, ev in table.items():
         text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {args.sequences})")
     print(text)
@@ -394,6 +347,64 @@ def main(argv: list[str] | None = None) -> int:
     if plot(table, args.out / "per_interval.png"):
         print(f"plot: {args.out / 'per_interval.png'}", file=sys.stderr)
     return 0
+
+
+def _parser() -> ArgumentParser:
+    parser = ArgumentParser(
+        prog="selfsup3d bench-relabel",
+        description=__doc__.split("\n")[0],
+        epilog="Without --sequences, every sequence of the --split that has calib/, poses/ and "
+        "label_02/ files in --data is run, and the others are named and skipped; a sequence "
+        "named in --sequences that lacks one of them is an error (exit 2). Tune on "
+        "--split dev, report on --split heldout.",
+    )
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
+        "--sequences", help="e.g. 0000-0010 or 0001,0004 (default: those of --split in --data)"
+    )
+    which.add_argument(
+        "--split",
+        choices=tuple(SPLITS),
+        default="all",
+        help="dev = 0000-0005 (for tuning), heldout = 0006-0010 (for reports), all = 0000-0010",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
+    parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
+    parser.add_argument("--low", type=float, default=0.3, help="single-frame low threshold")
+    parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
+    parser.add_argument(
+        "--noise",
+        choices=tuple(NOISE_MODELS),
+        default="default",
+        help="simulated noise model (mapping.simulate.NOISE_MODELS): "
+        # argparse formats help with %: a literal one is written %%.
+        + "; ".join(f"{k}: {m.help}" for k, m in NOISE_MODELS.items()).replace("%", "%%"),
+    )
+    return parser
+
+
+def _equal_recall_lines(table, results: list[SequenceResult], low: float, high: float) -> str:
+    """Per group: single-frame labels at the threshold that matches the relabel's recall."""
+    text = ""
+    for group in ("static", "moving"):
+        ours = table["relabel"][group]
+        match = equal_recall(results, group, ours.recall, low, high)
+        if match is None:
+            text += (
+                f"{group.capitalize()} cars at the relabel's recall ({ours.recall:.3f}): "
+                f"out of single-frame reach (score ≥ {low}: "
+                f"{table['single@low'][group].recall:.3f}).\n"
+            )
+        else:
+            t, ev = match
+            text += (
+                f"{group.capitalize()} cars at equal recall: single-frame at score ≥ {t:.3f} "
+                f"recall {ev.recall:.3f} precision {ev.precision:.3f}; relabel recall "
+                f"{ours.recall:.3f} precision {ours.precision:.3f}.\n"
+            )
+    return text
 
 
 SEQUENCE_FILES = ("calib", "poses", "label_02")  # each sequence's NNNN.txt in these folders
