@@ -336,6 +336,12 @@ class FrameOut(BaseModel):
     replayed: bool = Field(description="True when this repeats an already committed request.")
     detections: list[DetectionWire]
     labels: list[LabelOut]
+    labels_deferred: bool = Field(
+        default=False,
+        description="True: the session's map options (existence_labels) make labels cost "
+        "more the longer the session, so they are not computed with each frame; ask for them "
+        "with GET …/frames/{index}/labels (computed once per map revision).",
+    )
 
 
 class FrameInfo(BaseModel):

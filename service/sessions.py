@@ -117,6 +117,20 @@ class FrameResult:
     source: str
     model_version: str | None
     replayed: bool  # True: an identical earlier request had already committed this frame
+    labels_deferred: bool = False  # True: not computed with the frame (see defers_labels)
+
+
+def defers_labels(config: MapConfig) -> bool:
+    """Whether a streamed frame's answer leaves its labels out (``labels_deferred``).
+
+    With ``existence_labels`` every revision's labels re-collect each landmark's evidence
+    over every frame of the session, so computing them with each frame would make a frame
+    cost more the longer the session (727 ms of CPU at frame 600 of
+    ``bench/track_length.py``'s drive, against 8.5 without). Such a session's frames are
+    committed with the map update alone; their labels are computed when asked for
+    (``GET …/labels``), once per map revision.
+    """
+    return config.existence_labels
 
 
 def _timed(fn, *args):
@@ -417,7 +431,12 @@ class SessionService:
                 "(retries must repeat the same request)",
                 "index",
             )
-        revision, labels = self.labels(tenant, session_id, index)
+        record = self.get(tenant, session_id)
+        deferred = defers_labels(build_map_config(record.options))
+        if deferred:
+            revision, labels = record.map_revision, []
+        else:
+            revision, labels = self.labels(tenant, session_id, index)
         self.metrics.frames.labels(existing.source, "replayed").inc()
         return FrameResult(
             session_id,
@@ -428,6 +447,7 @@ class SessionService:
             existing.source,
             existing.model_version,
             replayed=True,
+            labels_deferred=deferred,
         )
 
     def _commit(
@@ -462,7 +482,8 @@ class SessionService:
                 # The frame's labels only read the updated map: compute them while this
                 # thread writes the commit (SQLite and the fsync release the GIL).
                 labels_job = None
-                if with_labels:
+                deferred = with_labels and defers_labels(landmark_map.config)
+                if with_labels and not deferred:
                     labels_job = self._io.submit(_timed, landmark_map.labels_for_frame, row.index)
                 try:
                     new_version = self.store.commit_frames(
@@ -492,6 +513,7 @@ class SessionService:
                     row.source,
                     row.model_version,
                     replayed=False,
+                    labels_deferred=deferred,
                 )
                 spans = {"map": t1 - t0, "commit": t2 - t1}
                 if labels_s is not None:

@@ -130,6 +130,30 @@ def test_precomputed_stream_gives_labels_json_kitti_map(client_a, camera):
     assert landmarks["revision"] == revisions[-1] and len(landmarks["landmarks"]) >= 1
 
 
+def test_existence_labels_are_deferred_to_when_they_are_asked(client_a, camera):
+    """With existence_labels a frame's answer carries no labels (they re-collect the whole
+    session's evidence at every revision); asked for, they are those of the final map, and
+    a default session's frames still answer with theirs."""
+    stream = synthetic_stream(camera, 12)
+    sid = new_session(client_a, map={"existence_labels": True})
+    plain = new_session(client_a)
+    for k in range(12):
+        dets = [det_json(d) for d in stream.detections[k]]
+        answer = post_frame(client_a, sid, k, stream.poses[k], detections=dets).json()
+        assert answer["labels_deferred"] is True and answer["labels"] == []
+        other = post_frame(client_a, plain, k, stream.poses[k], detections=dets).json()
+        assert other["labels_deferred"] is False
+    assert len(other["labels"]) >= 1
+    replay = post_frame(client_a, sid, 11, stream.poses[11], detections=dets).json()
+    assert replay["replayed"] and replay["labels_deferred"] and replay["labels"] == []
+    assert replay["revision"] == answer["revision"]
+    labels = client_a.get(f"/v1/sessions/{sid}/frames/11/labels").json()
+    assert labels["revision"] == answer["revision"] and len(labels["labels"]) >= 1
+    gt = np.array([d.location for d in stream.detections[11]])
+    for label in labels["labels"]:
+        assert np.min(np.linalg.norm(gt - np.array(label["location"]), axis=1)) < 0.05
+
+
 def test_retry_is_idempotent_and_conflicting_rewrite_is_409(client_a, camera):
     stream = synthetic_stream(camera, 3)
     sid = new_session(client_a)

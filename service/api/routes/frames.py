@@ -34,6 +34,7 @@ def _frame_out(result: FrameResult) -> FrameOut:
         replayed=result.replayed,
         detections=detections_out(result.detections),
         labels=[LabelOut.of(d) for d in result.labels],
+        labels_deferred=result.labels_deferred,
     )
 
 
