@@ -308,29 +308,10 @@ def write_sequences(
     calib = kitti_calib(camera)
     odometry_calib = {k: calib[k] for k in ("P0", "P1", "P2", "P3")}
     odometry_calib["Tr"] = TR_VELO_TO_CAM
-    sequences_info = []
-    for seq in range(count):
-        seq_dir, gt_dir = out / "sequences" / f"{seq:02d}", out / "ground_truth" / f"{seq:02d}"
-        (seq_dir / "image_2").mkdir(parents=True, exist_ok=True)
-        (gt_dir / "label_2").mkdir(parents=True, exist_ok=True)
-        (out / "poses").mkdir(parents=True, exist_ok=True)
-        drive = _drive(dom, seed, seq, frames, fps)
-        T0_inv = invert_transform(drive.T_world_cam[0])
-        T_first_cam = T0_inv @ drive.T_world_cam
-        T_first_cam[0] = np.eye(4)
-        write_poses(out / "poses" / f"{seq:02d}.txt", T_first_cam)
-        (seq_dir / "times.txt").write_text(
-            "".join(f"{t:.6e}\n" for t in drive.times), encoding="utf-8"
-        )
-        write_calib_file(seq_dir / "calib.txt", odometry_calib)
-        tracks = {
-            str(c.track_id): {"moving": c.motion is not None, "dims": list(c.shape.dims)}
-            for c in drive.world.cars
-        }
-        _write_json(gt_dir / "tracks.json", {"tracks": tracks})
-        sequences_info.append(
-            {"sequence": f"{seq:02d}", "frames": frames, "distance_m": _path_length(drive)}
-        )
+    sequences_info = [
+        _write_sequence_files(out, dom, seed, seq, frames, fps, odometry_calib)
+        for seq in range(count)
+    ]
     chunk = 10
     tasks = [
         (
@@ -352,13 +333,7 @@ def write_sequences(
     desc = f"synth {dom.name} sequences"
     for seq, indices, chunk_lines in _run(_sequence_task, tasks, sizes, workers, progress, desc):
         lines[seq].update(zip(indices, chunk_lines, strict=True))
-    n_labels = 0
-    for seq in range(count):
-        all_lines = [line for k in sorted(lines[seq]) for line in lines[seq][k]]
-        n_labels += len(all_lines)
-        (out / "ground_truth" / f"{seq:02d}" / "label_02.txt").write_text(
-            "".join(line + "\n" for line in all_lines), encoding="utf-8"
-        )
+    n_labels = sum(_write_tracking_labels(out, seq, lines[seq]) for seq in range(count))
     manifest = _manifest(
         "sequences",
         dom,
@@ -374,6 +349,38 @@ def write_sequences(
         counts={"labels": n_labels},
     )
     return _write_json(out / "manifest.json", manifest)
+
+
+def _write_sequence_files(out: Path, dom, seed: int, seq: int, frames: int, fps: float,
+                          odometry_calib: dict) -> dict:  # fmt: skip
+    """A sequence's folders, poses (relative to its first frame), times, calibration and
+    tracks; returns its manifest entry."""
+    seq_dir, gt_dir = out / "sequences" / f"{seq:02d}", out / "ground_truth" / f"{seq:02d}"
+    (seq_dir / "image_2").mkdir(parents=True, exist_ok=True)
+    (gt_dir / "label_2").mkdir(parents=True, exist_ok=True)
+    (out / "poses").mkdir(parents=True, exist_ok=True)
+    drive = _drive(dom, seed, seq, frames, fps)
+    T0_inv = invert_transform(drive.T_world_cam[0])
+    T_first_cam = T0_inv @ drive.T_world_cam
+    T_first_cam[0] = np.eye(4)
+    write_poses(out / "poses" / f"{seq:02d}.txt", T_first_cam)
+    (seq_dir / "times.txt").write_text("".join(f"{t:.6e}\n" for t in drive.times), encoding="utf-8")
+    write_calib_file(seq_dir / "calib.txt", odometry_calib)
+    tracks = {
+        str(c.track_id): {"moving": c.motion is not None, "dims": list(c.shape.dims)}
+        for c in drive.world.cars
+    }
+    _write_json(gt_dir / "tracks.json", {"tracks": tracks})
+    return {"sequence": f"{seq:02d}", "frames": frames, "distance_m": _path_length(drive)}
+
+
+def _write_tracking_labels(out: Path, seq: int, lines: dict[int, list[str]]) -> int:
+    """A sequence's KITTI tracking ground truth (frame by frame); returns its label count."""
+    all_lines = [line for k in sorted(lines) for line in lines[k]]
+    (out / "ground_truth" / f"{seq:02d}" / "label_02.txt").write_text(
+        "".join(line + "\n" for line in all_lines), encoding="utf-8"
+    )
+    return len(all_lines)
 
 
 def _path_length(drive) -> float:
