@@ -236,10 +236,33 @@ def render_view(
     identity = np.eye(4)
     for layer in world.ground:
         draw_mesh(view, layer, identity, image, None, max_distance=2.0 * max_distance)
-    eye = view.centre_world
-    eye_xz = eye[[0, 2]]
+    eye_xz = view.centre_world[[0, 2]]
+    items = _things_in_view(world, t, view, max_distance)
+    # Ground shadows under cars.
+    shadows = [
+        rect_footprint(p, y, th.half_extent + 0.12) for th, p, y, _, _ in items if th.kind == "car"
+    ]
+    if shadows:
+        shade_colour = np.asarray(world.domain.road_colour, float) * 0.35
+        mesh = build_ground_quads(np.array(shadows), np.tile(shade_colour, (len(shadows), 1)), 0.0)
+        draw_mesh(view, mesh, identity, image, None)
+    order = painter_order(
+        [it[3] for it in items], np.array([it[4] for it in items]).reshape(-1, 4), eye_xz
+    )
+    cars = _draw_things(view, items, order, image, ids)
+    image = _postprocess(image, world, camera, rng)
+    frame = Frame(image=image, instance_ids=ids, labels=[], T_world_cam=view.T_world_cam)
+    frame.cars_world = {c.track_id: (c.position, c.yaw) for c in cars}
+    frame.car_meshes = {it[0].track_id: it[0].mesh for it in items if it[0].kind == "car"}
+    frame.labels, frame.visible_fraction = kitti_labels(view, cars, ids, labels)
+    frame.silhouette_px = {c.track_id: c.silhouette_px for c in cars}
+    return frame
 
-    # Objects in view, with their poses at time t.
+
+def _things_in_view(world: World, t: float, view: View, max_distance: float) -> list[tuple]:
+    """(thing, position, yaw, footprint, screen box) of the objects on the road at time t
+    that are near enough and on screen."""
+    eye_xz = view.centre_world[[0, 2]]
     things = [th for th in world.things if th.is_on_road(world.road, t)]
     poses = [th.pose_at(world.road, t) for th in things]
     positions = np.array([p for p, _ in poses]).reshape(-1, 3)
@@ -253,22 +276,17 @@ def render_view(
     tops = np.array([th.shape.dims[0] if th.shape is not None else 30.0 for th in things])[idx]
     boxes = _screen_boxes(view, footprints, tops - positions[idx, 1])
     seen = ~np.isnan(boxes[:, 0])
-    items = [
+    return [
         (things[i], positions[i], float(yaws[i]), footprints[j], boxes[j])
         for j, i in enumerate(idx)
         if seen[j]
     ]
-    # Ground shadows under cars.
-    shadows = [
-        rect_footprint(p, y, th.half_extent + 0.12) for th, p, y, _, _ in items if th.kind == "car"
-    ]
-    if shadows:
-        shade_colour = np.asarray(world.domain.road_colour, float) * 0.35
-        mesh = build_ground_quads(np.array(shadows), np.tile(shade_colour, (len(shadows), 1)), 0.0)
-        draw_mesh(view, mesh, identity, image, None)
-    order = painter_order(
-        [it[3] for it in items], np.array([it[4] for it in items]).reshape(-1, 4), eye_xz
-    )
+
+
+def _draw_things(view: View, items: list[tuple], order, image, ids) -> list[CarView]:
+    """Draws ``items`` far to near (``order``) into ``image`` and ``ids``; returns each car's
+    view (its screen box and silhouette in pixels)."""
+    camera = view.camera
     cars: list[CarView] = []
     lod_px = 8.0 * camera.height / 375.0  # objects lower than this are drawn without decals
     for k in order:
@@ -290,14 +308,7 @@ def render_view(
                     thing.track_id, thing.shape.dims, position, yaw, (x0, y0, x1, y1), silhouette
                 )
             )
-
-    image = _postprocess(image, world, camera, rng)
-    frame = Frame(image=image, instance_ids=ids, labels=[], T_world_cam=view.T_world_cam)
-    frame.cars_world = {c.track_id: (c.position, c.yaw) for c in cars}
-    frame.car_meshes = {it[0].track_id: it[0].mesh for it in items if it[0].kind == "car"}
-    frame.labels, frame.visible_fraction = kitti_labels(view, cars, ids, labels)
-    frame.silhouette_px = {c.track_id: c.silhouette_px for c in cars}
-    return frame
+    return cars
 
 
 def _postprocess(image: np.ndarray, world: World, camera: Camera, rng) -> np.ndarray:
