@@ -176,6 +176,30 @@ def draw_mesh(
     """
     if len(mesh.faces) == 0:
         return 0
+    todo = _faces_to_draw(view, mesh, T_world_obj, image is not None, offset, max_distance,
+                          details)  # fmt: skip
+    if todo is None:
+        return 0
+    return _fill_faces(view, mesh, todo, image, ids, instance_id)
+
+
+@dataclass
+class _Faces:
+    """The faces of one mesh to draw, and what drawing them needs (see :func:`draw_mesh`)."""
+
+    candidates: list[int]  # face indices, in the mesh's order
+    simple: list[bool]  # per face: wholly in front and inside the guard band
+    fixed: np.ndarray  # (V, 2) int32 fixed-point pixel coordinates of such faces' vertices
+    verts: np.ndarray  # (V, 3) camera frame (for faces that need clipping)
+    w: np.ndarray  # (V,) depths
+    offset: np.ndarray  # (2,) pixel offset
+    limit: float  # guard band, pixels
+    colours: np.ndarray | None  # (F, 3) shaded colours (None: no image)
+
+
+def _faces_to_draw(view: View, mesh: Mesh, T_world_obj, shaded: bool, offset, max_distance,
+                   details: bool) -> _Faces | None:  # fmt: skip
+    """The front-facing faces with a vertex in front of the near plane (None: none)."""
     camera, near = view.camera, view.near
     T_cam_obj = view.T_cam_world @ T_world_obj
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
@@ -189,9 +213,9 @@ def draw_mesh(
     if max_distance is not None:
         facing &= distance < max_distance
     if not np.any(facing) or w.max() <= near:
-        return 0
+        return None
     colours = None
-    if image is not None:
+    if shaded:
         normals_world = mesh.normals @ (T_world_obj[:3, :3]).T
         colours = shade(normals_world, mesh.colours, mesh.materials, view.lighting, distance)
     front = w > near
@@ -200,7 +224,7 @@ def draw_mesh(
     all_front = np.logical_and.reduceat(front_flat, mesh.starts)
     candidates = np.nonzero(facing & any_front & (mesh.writes_id | details))[0]
     if len(candidates) == 0:
-        return 0
+        return None
     offset = np.asarray(offset, dtype=np.float64)
     uv = uv - offset
     limit = 8.0 * max(camera.width, camera.height)
@@ -211,19 +235,23 @@ def draw_mesh(
     simple = np.logical_and.reduceat(inside[mesh.flat], mesh.starts) & all_front
     fixed = np.zeros((len(w), 2), dtype=np.int32)
     fixed[inside] = np.round(uv[inside] * SCALE).astype(np.int32)
-    P = camera.P
-    batches = mesh.batches
-    faces = mesh.faces
+    return _Faces(candidates.tolist(), simple.tolist(), fixed, verts, w, offset, limit, colours)
+
+
+def _fill_faces(view: View, mesh: Mesh, todo: _Faces, image, ids, instance_id: int) -> int:
+    """Fills the faces, one OpenCV call per batch of faces of one colour; returns how many."""
+    camera, near, P = view.camera, view.near, view.camera.P
+    batches, faces, colours = mesh.batches, mesh.faces, todo.colours
+    cand, simple_l = todo.candidates, todo.simple
     drawn = 0
     polys: list[np.ndarray] = []
-    cand = candidates.tolist()
-    simple_l = simple.tolist()
     for n, k in enumerate(cand):
         idx = faces[k]
         if simple_l[k]:
-            polys.append(fixed[idx])
+            polys.append(todo.fixed[idx])
         else:
-            pts = _clip_face(verts[idx], w[idx], near, P, offset, limit, camera)
+            pts = _clip_face(todo.verts[idx], todo.w[idx], near, P, todo.offset, todo.limit,
+                             camera)  # fmt: skip
             if pts is not None:
                 polys.append(pts)
         if n + 1 < len(cand) and batches[cand[n + 1]] == batches[k]:
