@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import types
 import typing
-from dataclasses import MISSING, asdict, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
 
 __all__ = ["MapConfig", "OptionSpec", "option", "option_specs"]
@@ -282,7 +282,9 @@ class MapConfig:
             setattr(self, f.name, value)
 
     def as_dict(self) -> dict:
-        data = asdict(self)
+        # Field by field (every value is a scalar, None or the ``classes`` tuple), not
+        # dataclasses.asdict, whose recursion costs 10× more: each map delta carries it.
+        data = {f.name: getattr(self, f.name) for f in _FIELDS}
         data["classes"] = list(self.classes)
         return data
 
@@ -293,6 +295,9 @@ class MapConfig:
         if unknown:
             raise ValueError(f"MapConfig: unknown fields {unknown}")
         return cls(**data)
+
+
+_FIELDS = fields(MapConfig)
 
 
 def option_specs() -> list[tuple[str, Any, Any, OptionSpec]]:
