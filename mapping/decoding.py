@@ -489,21 +489,30 @@ def nms(
             raise ValueError(f"depths: expected {len(boxes)} values, got {len(depths)}")
     order = np.argsort(-scores, kind="stable")
     area = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
+    # Every pair's IoU at once, in score order (the same arithmetic as pair by pair), then
+    # the greedy pass over the rows: one vectorised step instead of one per kept box.
+    b = boxes[order]
+    ix1 = np.maximum(b[:, None, 0], b[None, :, 0])
+    iy1 = np.maximum(b[:, None, 1], b[None, :, 1])
+    ix2 = np.minimum(b[:, None, 2], b[None, :, 2])
+    iy2 = np.minimum(b[:, None, 3], b[None, :, 3])
+    inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
+    a = area[order]
+    union = a[:, None] + a[None, :] - inter
+    iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    suppress = iou > iou_threshold
+    if depth_rel is not None and depths is not None:
+        d = depths[order]
+        suppress &= np.abs(d[None, :] - d[:, None]) <= depth_rel * np.abs(d)[:, None]
+    gone = np.zeros(len(order), dtype=bool)
     keep: list[int] = []
-    while order.size and (max_keep is None or len(keep) < max_keep):
-        i, rest = order[0], order[1:]
-        keep.append(int(i))
-        ix1 = np.maximum(boxes[i, 0], boxes[rest, 0])
-        iy1 = np.maximum(boxes[i, 1], boxes[rest, 1])
-        ix2 = np.minimum(boxes[i, 2], boxes[rest, 2])
-        iy2 = np.minimum(boxes[i, 3], boxes[rest, 3])
-        inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
-        union = area[i] + area[rest] - inter
-        iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
-        suppress = iou > iou_threshold
-        if depth_rel is not None and depths is not None:
-            suppress &= np.abs(depths[rest] - depths[i]) <= depth_rel * abs(depths[i])
-        order = rest[~suppress]
+    for k in range(len(order)):
+        if gone[k]:
+            continue
+        if max_keep is not None and len(keep) >= max_keep:
+            break
+        keep.append(int(order[k]))
+        gone |= suppress[k]
     return np.array(keep, dtype=np.int64)
 
 
