@@ -88,6 +88,7 @@ __all__ = [
     "Evidence",
     "ExistenceView",
     "collect_evidence",
+    "existence_view",
     "fit_calibration",
     "visibility_bins",
 ]
@@ -343,6 +344,28 @@ class ExistenceView:
         i = int(np.searchsorted(ev.miss_frames, first, side="left"))
         j = int(np.searchsorted(ev.miss_frames, last, side="right"))
         return float(cum[j] - cum[i]), j - i
+
+
+def existence_view(
+    camera: Camera, frames, landmarks: list[Landmark], settings: FusionSettings, config
+) -> ExistenceView:
+    """Every landmark's existence and the detector's calibration on this drive, from the
+    landmarks' evidence over the frames (``config``: the map's
+    :class:`~mapping.map_config.MapConfig`; landmarks in id order)."""
+    c = config
+    evidence = collect_evidence(
+        camera, frames, landmarks, settings,
+        window=c.existence_window, min_depth=c.min_depth, max_range=c.max_range,
+        hide_coverage=c.hide_coverage, max_truncated=c.max_truncated,
+    )  # fmt: skip
+    lms = [lm for lm in landmarks if lm.id in evidence]
+    seed = np.array([lm.n_inliers >= c.min_observations for lm in lms], dtype=bool)
+    calibration, r = fit_calibration(
+        [evidence[lm.id] for lm in lms], seed, len(frames),
+        float(camera.width * camera.height), c.existence_prior_strength,
+    )  # fmt: skip
+    existence = {lm.id: float(p) for lm, p in zip(lms, r, strict=True)}
+    return ExistenceView(calibration, existence, evidence)
 
 
 def collect_evidence(

@@ -201,24 +201,9 @@ class LandmarkMap(MapState):
         the frames alone (nothing of it is stored), so a map rebuilt from its state has the
         same. Cached per revision; one pass over the frames to compute."""
         if self._existence[0] != self.revision or self._existence[1] is None:
-            c = self.config
             lms = [self._landmarks[i] for i in sorted(self._landmarks)]
-            evidence = exist.collect_evidence(
-                self.camera, self._frames, lms, self._settings,
-                window=c.existence_window, min_depth=c.min_depth, max_range=c.max_range,
-                hide_coverage=c.hide_coverage, max_truncated=c.max_truncated,
-            )  # fmt: skip
-            lms = [lm for lm in lms if lm.id in evidence]
-            seed = np.array(
-                [lm.n_inliers >= c.min_observations
-                 for lm in lms], dtype=bool,
-            )  # fmt: skip
-            calibration, r = exist.fit_calibration(
-                [evidence[lm.id] for lm in lms], seed, len(self._frames),
-                float(self.camera.width * self.camera.height), c.existence_prior_strength,
-            )  # fmt: skip
-            existence = {lm.id: float(p) for lm, p in zip(lms, r, strict=True)}
-            view = exist.ExistenceView(calibration, existence, evidence)
+            view = exist.existence_view(self.camera, self._frames, lms, self._settings,
+                                        self.config)  # fmt: skip
             self._existence = (self.revision, view)
         assert self._existence[1] is not None
         return self._existence[1]
