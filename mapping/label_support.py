@@ -49,6 +49,7 @@ depth) is dropped.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -64,28 +65,18 @@ __all__ = ["CONTRADICTION_IOU", "LabelSupport", "contradicted"]
 CONTRADICTION_IOU = 0.3  # existence labels: an observed label this close contradicts a bridged one
 
 
+@dataclass
 class LabelSupport:
-    """The support step (module docstring) for one map.
+    """The support step (module docstring) for one map: its camera, settings and frames, as
+    :class:`~mapping.labeling.FrameLabeler` is given them, and ``existence``: with
+    ``existence_labels``, the landmarks' existence at the revision being labelled (None:
+    support by score and frame counts)."""
 
-    Args:
-        camera: camera 2 and its image size.
-        config: the map's settings.
-        settings: the landmarks' fusion settings (from the same config).
-        frames: the map's frames (their poses, and which indices have been added).
-
-    Attributes:
-        existence: with ``existence_labels``, the landmarks' existence at the revision being
-            labelled (None: support by score and frame counts).
-    """
-
-    def __init__(
-        self, camera: Camera, config: MapConfig, settings: FusionSettings, frames: FrameLog
-    ):
-        self.camera = camera
-        self.config = config
-        self.settings = settings
-        self.frames = frames
-        self.existence: ExistenceView | None = None
+    camera: Camera
+    config: MapConfig
+    settings: FusionSettings
+    frames: FrameLog
+    existence: ExistenceView | None = None
 
     def exists(self, lm: Landmark) -> bool:
         """Existence labels: whether ``lm``'s existence reaches ``existence_threshold``."""
