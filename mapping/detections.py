@@ -29,6 +29,11 @@ def heading_known(alpha):
     return abs(alpha) <= math.pi + 1e-6
 
 
+def _plain(value: Any) -> Any:
+    """A NumPy scalar as the Python number of the same value; anything else as it is."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 @dataclass(frozen=True)
 class Detection:
     """A KITTI object (15 fields) with an optional score and uncertainties.
@@ -86,11 +91,12 @@ class Detection:
         """JSON-ready dict (tuples become lists, ``extra`` deep-copied).
 
         Field by field rather than :func:`dataclasses.asdict`, whose generic recursion is
-        ≈ 20× slower: the service converts every detection of every frame.
+        ≈ 20× slower: the service converts every detection of every frame. NumPy scalars
+        (an ``np.int64`` track id) become the Python number of the same value.
         """
-        data = {f.name: getattr(self, f.name) for f in fields(self)}
+        data = {f.name: _plain(getattr(self, f.name)) for f in fields(self)}
         for key in ("bbox", "dims", "location"):
-            data[key] = list(data[key])
+            data[key] = [_plain(v) for v in data[key]]
         data["extra"] = copy.deepcopy(data["extra"])
         return data
 

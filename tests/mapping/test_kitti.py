@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -173,3 +175,16 @@ def test_detection_dict_round_trip():
     det = parse_object_line(LINE + " 0.5").with_(sigma_depth=0.7, track_id=3)
     assert Detection.from_dict(det.as_dict()) == det
     assert as_arrays([])["bbox"].shape == (0, 4)
+
+
+def test_a_detection_of_numpy_scalars_is_json_ready():
+    """``as_dict`` is JSON-ready whatever the numbers' types (a track id from a NumPy array
+    is an ``np.int64``, which ``json`` refuses); Python values are left as they are."""
+    d = Detection(
+        occluded=np.int32(1), bbox=(np.float32(1.5), 2, 3.0, 4), score=np.float32(0.5),
+        track_id=np.int64(3),
+    )  # fmt: skip
+    data = json.loads(json.dumps(d.as_dict()))
+    assert data["track_id"] == 3 and data["occluded"] == 1 and data["score"] == 0.5
+    assert data["bbox"] == [1.5, 2, 3.0, 4] and isinstance(d.as_dict()["bbox"][1], int)
+    assert Detection.from_dict(data) == Detection.from_dict(d.as_dict())
