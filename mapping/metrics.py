@@ -370,16 +370,7 @@ def evaluate(
     fp = len(is_tp) - tp
     pz_a, gz_a, pa_a, ga_a = (np.array(x, dtype=np.float64) for x in (pz, gz, pa, ga))
     care_a = np.array(care_depths, dtype=np.float64)
-    per_interval: list[dict[str, float | str]] = []
-    for lo, hi in itertools.pairwise(depth_bins):
-        sel = (gz_a >= lo) & (gz_a < hi)
-        n_bin = int(np.sum((care_a >= lo) & (care_a < hi)))
-        row: dict[str, float | str] = {"interval": _interval_label(lo, hi), "n_gt": n_bin}
-        row["recall"] = float(sel.sum() / n_bin) if n_bin else float("nan")
-        row.update(depth_metrics(pz_a[sel], gz_a[sel]))
-        vp = viewpoint_metrics(pa_a[sel], ga_a[sel])
-        row.update({k: val for k, val in vp.items() if k != "count"})
-        per_interval.append(row)
+    per_interval = _per_interval(pz_a, gz_a, pa_a, ga_a, care_a, depth_bins)
     groups = {
         name: {
             "n_gt": group_gt[name],
@@ -402,6 +393,21 @@ def evaluate(
         per_interval=per_interval,
         groups=groups,
     )
+
+
+def _per_interval(pz, gz, pa, ga, care_depths, depth_bins) -> list[dict[str, float | str]]:
+    """Recall, depth and viewpoint metrics of the matches per ground-truth depth interval."""
+    rows: list[dict[str, float | str]] = []
+    for lo, hi in itertools.pairwise(depth_bins):
+        sel = (gz >= lo) & (gz < hi)
+        n_bin = int(np.sum((care_depths >= lo) & (care_depths < hi)))
+        row: dict[str, float | str] = {"interval": _interval_label(lo, hi), "n_gt": n_bin}
+        row["recall"] = float(sel.sum() / n_bin) if n_bin else float("nan")
+        row.update(depth_metrics(pz[sel], gz[sel]))
+        vp = viewpoint_metrics(pa[sel], ga[sel])
+        row.update({k: val for k, val in vp.items() if k != "count"})
+        rows.append(row)
+    return rows
 
 
 def association_purity(assignments: Iterable[tuple[int, int]]) -> float:
