@@ -47,6 +47,14 @@ def main() -> int:
     p.add_argument("--seeds-ddp", default="0,1", help="seeds of the two-process runs")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    train, val = _datasets(args)
+    rows = _train_and_evaluate(args, train, val)
+    _report(rows)
+    return 0
+
+
+def _datasets(args) -> tuple[Path, Path]:
+    """The training and validation folders: given, or rendered once into ``--out``."""
     py = sys.executable
     train, val = args.train, args.val
     if train is None or val is None:
@@ -76,6 +84,12 @@ def main() -> int:
                         "2",
                     ]
                 )
+    return train, val
+
+
+def _train_and_evaluate(args, train: Path, val: Path) -> list[tuple]:
+    """(group, seed, AP, AbsRel, MedErr, train img/s) of each run (trained once, then kept)."""
+    py = sys.executable
     common = ["train", "--data", str(train), "--epochs", str(args.epochs), "--no-progress"]
     common += ["--lr", str(args.lr)]
     if args.init != "none":
@@ -100,6 +114,12 @@ def main() -> int:
         ev = json.loads((out / "eval" / "eval.json").read_text())
         metrics = (ev["ap"], ev["depth"]["abs_rel"], ev["viewpoint"]["med_err_deg"])
         rows.append((group, seed, *metrics, speed))
+
+    return rows
+
+
+def _report(rows: list[tuple]) -> None:
+    """The table, each metric's noise band over the one-process seeds, and the verdict."""
 
     def fmt(value, digits: int) -> str:
         return "–" if value is None else f"{value:.{digits}f}"  # None: no match at the threshold
@@ -134,7 +154,6 @@ def main() -> int:
     s2 = sum(r[5] for r in two) / max(len(two), 1)
     print(f"training speed: 1 process {s1:.1f} img/s, 2 processes {s2:.1f} img/s ({s2 / s1:.2f}×)")
     print("equivalent" if verdicts and all(verdicts) else "NOT shown equivalent")
-    return 0
 
 
 if __name__ == "__main__":
