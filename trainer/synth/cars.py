@@ -151,6 +151,14 @@ def build_car_mesh_exact(shape: CarShape, headlamp=HEADLAMP, tail_lamp=TAIL_LAMP
     side_pos_n = body[n + 1][1]  # z = +W cap
     side_neg_n = body[n][1]  # z = -W cap
 
+    _lamps_and_plates(mb, front_p, front_n, rear_p, rear_n, headlamp, tail_lamp)
+    _wheels(mb, shape, L, W, c, b, front_n, rear_n, side_pos_n, side_neg_n)
+    _cabin(mb, shape, L, W, b, colour)
+    return mb.build()
+
+
+def _lamps_and_plates(mb: MeshBuilder, front_p, front_n, rear_p, rear_n, headlamp, tail_lamp):
+    """The decals of the body's front (x = +L) and rear (x = −L) faces."""
     # Front: headlamps at the upper corners, a grille between them, a plate below.
     a, bb, cc, d = front_p[0], front_p[3], front_p[2], front_p[1]  # u across, v up
     mb.decal(_quad_grid(a, bb, cc, d, 0.0, 1.0, 0.0, 0.28), front_n, BUMPER)
@@ -165,6 +173,11 @@ def build_car_mesh_exact(shape: CarShape, headlamp=HEADLAMP, tail_lamp=TAIL_LAMP
         mb.decal(_quad_grid(a, bb, cc, d, u0, u1, 0.55, 0.95), rear_n, tail_lamp, EMISSIVE, 0.01)
     mb.decal(_quad_grid(a, bb, cc, d, 0.36, 0.64, 0.3, 0.55), rear_n, PLATE, offset=0.01)
 
+
+def _wheels(mb: MeshBuilder, shape: CarShape, L, W, c, b, front_n, rear_n, side_pos_n,
+            side_neg_n) -> None:  # fmt: skip
+    """Tyres and rims on both sides, and the tyres seen below the front and rear bumpers."""
+    length = shape.dims[2]
     # Wheels: tyres and rims on both sides, reaching the ground below the body.
     radius = min(0.33, 0.42 * b)
     overhang_front, overhang_rear = 0.2 * length, 0.18 * length
@@ -179,6 +192,10 @@ def build_car_mesh_exact(shape: CarShape, headlamp=HEADLAMP, tail_lamp=TAIL_LAMP
             quad = np.array([[x, 0.0, z0], [x, 0.0, z1], [x, -c, z1], [x, -c, z0]])
             mb.decal(quad, face_n, TYRE, offset=-0.05, inside=False)
 
+
+def _cabin(mb: MeshBuilder, shape: CarShape, L, W, b, colour) -> None:
+    """The cabin on the body top, with its windscreen, rear window and side windows."""
+    h, _, length = shape.dims
     # Cabin: a frustum on the body top, set back from the front; roof narrower than the base.
     if shape.hatchback:
         x_rear, x_front = -L + 0.1, L - 0.36 * length
@@ -206,4 +223,3 @@ def build_car_mesh_exact(shape: CarShape, headlamp=HEADLAMP, tail_lamp=TAIL_LAMP
         p, sn = cabin[k]
         mb.decal(_quad_grid(*p[[0, 1, 2, 3]], 0.04, 0.47, 0.1, 0.86), sn, glass, GLASS)
         mb.decal(_quad_grid(*p[[0, 1, 2, 3]], 0.53, 0.93, 0.1, 0.86), sn, glass, GLASS)
-    return mb.build()
