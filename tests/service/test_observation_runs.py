@@ -206,3 +206,19 @@ def test_background_frames_leave_labels_for_when_they_are_asked(
         assert [d.as_dict() for d in asked] == [d.as_dict() for d in again]
     assert [d.as_dict() for d in streamed.labels] == [d.as_dict() for d in again]
     service.store.close()
+
+
+def test_the_session_frame_cost_bench_defers_existence_labels():
+    def run(config: str) -> str:
+        return subprocess.run(
+            [sys.executable, str(ROOT / "bench" / "session_frame_cost.py"), "--frames", "40",
+             "--at", "20,40", "--window", "10", "--config", config],
+            capture_output=True, text=True, timeout=300, check=True,
+        ).stdout  # fmt: skip
+
+    deferred, computed = run('{"existence_labels": true}'), run("{}")
+    assert "labels in the answers: deferred" in deferred
+    assert "labels in the answers: computed" in computed
+    for out in (deferred, computed):
+        assert sum(line.startswith(("| 20 ", "| 40 ")) for line in out.splitlines()) == 2
+        assert "asked for afterwards" in out and "(0 labels)" not in out
