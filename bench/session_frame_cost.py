@@ -14,8 +14,6 @@ asking for the last frame's labels once afterwards (``GET …/frames/{k}/labels`
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import tempfile
 import time
@@ -26,25 +24,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.track_length import CAMERA, detections, pose  # noqa: E402
-from mapping.map_config import MapConfig  # noqa: E402
+from bench.track_length import CAMERA, detections, drive_arguments, pose  # noqa: E402
 from service.sessions import FrameInput, SessionService  # noqa: E402
 from service.store import Store  # noqa: E402
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--frames", type=int, default=300)
-    p.add_argument("--at", default="100,200,300", help="frames that end a window")
-    p.add_argument("--window", type=int, default=20, help="frames averaged per window")
-    p.add_argument("--config", default='{"existence_labels": true}', help="map options (JSON)")
-    args = p.parse_args()
-    try:
-        options = json.loads(args.config)
-        MapConfig.from_dict({**MapConfig().as_dict(), **options})
-    except (ValueError, TypeError) as exc:
-        p.error(f"--config: {exc}")
-    ends = sorted(int(v) for v in args.at.split(",") if 0 < int(v) <= args.frames)
+    args, options, _, ends = drive_arguments(
+        __doc__.split("\n")[0], 300, "100,200,300", 20, '{"existence_labels": true}'
+    )
     rng = np.random.default_rng(0)
     cpu: list[float] = []
     deferred = set()

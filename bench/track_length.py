@@ -87,18 +87,27 @@ def written(store: Store, session_id: str, version: int) -> int:
     return int(total)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--frames", type=int, default=3000)
-    p.add_argument("--at", default="100,300,1000,3000", help="frames that end a window")
-    p.add_argument("--window", type=int, default=50, help="frames averaged per window")
-    p.add_argument("--config", default="{}", help="MapConfig fields (JSON) over the defaults")
+def drive_arguments(description: str, frames: int, at: str, window: int, config: str = "{}"):
+    """(args, map options, their MapConfig, the window ends) of a bench over this drive:
+    ``--frames``, ``--at`` (frames that end a window), ``--window`` and ``--config`` (map
+    options as JSON; a bad one exits 2 naming it)."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--frames", type=int, default=frames)
+    p.add_argument("--at", default=at, help="frames that end a window")
+    p.add_argument("--window", type=int, default=window, help="frames averaged per window")
+    p.add_argument("--config", default=config, help="MapConfig fields (JSON) over the defaults")
     args = p.parse_args()
     try:
-        config = MapConfig.from_dict({**MapConfig().as_dict(), **json.loads(args.config)})
-    except (ValueError, TypeError) as exc:
+        options = json.loads(args.config)
+        map_config = MapConfig.from_dict(options)
+    except (ValueError, TypeError, AttributeError) as exc:
         p.error(f"--config: {exc}")
-    ends = sorted(int(v) for v in args.at.split(",") if int(v) <= args.frames)
+    ends = sorted(int(v) for v in args.at.split(",") if 0 < int(v) <= args.frames)
+    return args, options, map_config, ends
+
+
+def main() -> None:
+    args, _, config, ends = drive_arguments(__doc__.split("\n")[0], 3000, "100,300,1000,3000", 50)
     rng = np.random.default_rng(0)
     m = LandmarkMap(CAMERA, config)
     with tempfile.TemporaryDirectory() as tmp:
