@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 
 from mapping.detections import Detection
-from mapping.geometry import Camera, wrap_angle
+from mapping.geometry import Camera, iou_2d, wrap_angle
 
 __all__ = [
     "NMS_DEPTH_REL",
@@ -488,35 +488,23 @@ def nms(
         if len(depths) != len(boxes):
             raise ValueError(f"depths: expected {len(boxes)} values, got {len(depths)}")
     order = np.argsort(-scores, kind="stable")
-    area = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
     if depth_rel is None:
         depths = None
     if len(order) <= _NMS_MATRIX_MAX:
-        keep = _nms_matrix(boxes, area, order, iou_threshold, max_keep, depths, depth_rel)
+        keep = _nms_matrix(boxes, order, iou_threshold, max_keep, depths, depth_rel)
     else:
-        keep = _nms_greedy(boxes, area, order, iou_threshold, max_keep, depths, depth_rel)
+        keep = _nms_greedy(boxes, order, iou_threshold, max_keep, depths, depth_rel)
     return np.array(keep, dtype=np.int64)
 
 
 _NMS_MATRIX_MAX = 256  # boxes up to which NMS takes every pair's IoU at once (≤ 0.5 MB a matrix)
 
 
-def _pair_iou(b: np.ndarray, area: np.ndarray, others: np.ndarray, others_area: np.ndarray):
-    """IoU of boxes ``b`` (…, 4) with ``others`` (…, 4), broadcast (0 where the union is 0)."""
-    ix1 = np.maximum(b[..., 0], others[..., 0])
-    iy1 = np.maximum(b[..., 1], others[..., 1])
-    ix2 = np.minimum(b[..., 2], others[..., 2])
-    iy2 = np.minimum(b[..., 3], others[..., 3])
-    inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
-    union = area + others_area - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
-
-
-def _nms_matrix(boxes, area, order, iou_threshold, max_keep, depths, depth_rel) -> list[int]:
+def _nms_matrix(boxes, order, iou_threshold, max_keep, depths, depth_rel) -> list[int]:
     """Greedy NMS from every pair's IoU at once (few boxes): the same keeps as
     :func:`_nms_greedy`, in one vectorised step instead of one per kept box."""
-    b, a = boxes[order], area[order]
-    suppress = _pair_iou(b[:, None], a[:, None], b[None, :], a[None, :]) > iou_threshold
+    b = boxes[order]
+    suppress = iou_2d(b, b) > iou_threshold
     if depths is not None:
         d = depths[order]
         suppress &= np.abs(d[None, :] - d[:, None]) <= depth_rel * np.abs(d)[:, None]
@@ -532,13 +520,13 @@ def _nms_matrix(boxes, area, order, iou_threshold, max_keep, depths, depth_rel) 
     return keep
 
 
-def _nms_greedy(boxes, area, order, iou_threshold, max_keep, depths, depth_rel) -> list[int]:
+def _nms_greedy(boxes, order, iou_threshold, max_keep, depths, depth_rel) -> list[int]:
     """Greedy NMS one kept box at a time (memory linear in the boxes)."""
     keep: list[int] = []
     while order.size and (max_keep is None or len(keep) < max_keep):
         i, rest = order[0], order[1:]
         keep.append(int(i))
-        suppress = _pair_iou(boxes[i], area[i], boxes[rest], area[rest]) > iou_threshold
+        suppress = iou_2d(boxes[i : i + 1], boxes[rest])[0] > iou_threshold
         if depths is not None:
             suppress &= np.abs(depths[rest] - depths[i]) <= depth_rel * abs(depths[i])
         order = rest[~suppress]
