@@ -427,7 +427,8 @@ def collect_evidence(
         vis = np.flatnonzero(proj.visible & (proj.depth <= max_range))
         if vis.size == 0:
             continue
-        bins, expected = _visibility(proj, vis, hide_coverage, max_truncated)
+        coverage, trunc, expected = reproj.shown_boxes(proj, vis, hide_coverage, max_truncated)
+        bins = visibility_bins(proj.depth[vis], coverage, trunc)
         for j, v in enumerate(vis):
             lm = lms[active[v]]
             row = lm.observation(k)
@@ -436,16 +437,6 @@ def collect_evidence(
             elif expected[j]:
                 miss[lm.id].append((k, bins[j]))
     return {lm.id: _evidence(lm, hits[lm.id], miss[lm.id]) for lm in lms}
-
-
-def _visibility(proj, vis: np.ndarray, hide_coverage: float, max_truncated: float):
-    """(visibility bins, expected) of the visible landmarks ``vis`` of one frame's
-    projection: expected where neither hidden by nearer ones nor truncated too much."""
-    boxes = proj.boxes[vis]
-    coverage = reproj.occlusion_coverage(boxes, proj.depth[vis])
-    trunc = reproj.truncation(boxes, proj.boxes_unclipped[vis])
-    bins = visibility_bins(proj.depth[vis], coverage, trunc)
-    return bins, (coverage < hide_coverage) & (trunc <= max_truncated)
 
 
 def _evidence(lm: Landmark, hits: list, misses: list) -> Evidence:

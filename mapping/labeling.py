@@ -195,9 +195,7 @@ class FrameLabeler:
         if vis.size == 0:
             return None
         boxes = proj.boxes[vis]
-        coverage = reproj.occlusion_coverage(boxes, proj.depth[vis])
-        trunc = reproj.truncation(boxes, proj.boxes_unclipped[vis])
-        shown = (coverage < c.hide_coverage) & (trunc <= c.max_truncated)
+        coverage, trunc, shown = reproj.shown_boxes(proj, vis, c.hide_coverage, c.max_truncated)
         # Where the landmark was observed, its label must agree with what was seen there: a
         # fused pose that misses its own detection's 2D box is wrong in this frame (most often
         # a slowly moving car that passed for a static one).

@@ -35,6 +35,7 @@ __all__ = [
     "occlusion_coverage",
     "occlusion_level",
     "project_landmarks",
+    "shown_boxes",
     "suppress_duplicates",
     "truncation",
 ]
@@ -104,6 +105,19 @@ def project_landmarks(
         min_depth,
         unclipped,
     )
+
+
+def shown_boxes(
+    proj: ProjectedBoxes, vis: np.ndarray, hide_coverage: float, max_truncated: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(coverage, truncation, shown) of the visible landmarks ``vis`` of a projection: the
+    fraction of each box covered by the nearer ones among them (:func:`occlusion_coverage`),
+    its KITTI truncation (:func:`truncation`), and whether it is shown: covered less than
+    ``hide_coverage`` and truncated at most ``max_truncated``."""
+    boxes = proj.boxes[vis]
+    coverage = occlusion_coverage(boxes, proj.depth[vis])
+    trunc = truncation(boxes, proj.boxes_unclipped[vis])
+    return coverage, trunc, (coverage < hide_coverage) & (trunc <= max_truncated)
 
 
 def _area(boxes: np.ndarray) -> np.ndarray:
