@@ -149,7 +149,12 @@ def yaw_from_rotation(R: np.ndarray) -> np.ndarray | float:
     """
     R = np.asarray(R, dtype=np.float64)
     _check_shape("R", R, (3, 3))
-    return wrap_angle(np.arctan2(-R[..., 2, 0], R[..., 0, 0]))
+    return _heading(R[..., :, 0])
+
+
+def _heading(x_axis: np.ndarray) -> np.ndarray | float:
+    """:func:`yaw_from_rotation` from the object's x axis (..., 3) alone."""
+    return wrap_angle(np.arctan2(-x_axis[..., 2], x_axis[..., 0]))
 
 
 def yaw_from_rotation_folded(R: np.ndarray) -> np.ndarray | float:
@@ -448,8 +453,7 @@ def box_from_world(
     R_wc, t_wc = T_world_cam[:3, :3], T_world_cam[:3, 3]
     location_cam = (location_world - t_wc) @ R_wc  # R_wcᵀ (p − t), row-wise
     # The heading needs only the object's x axis in the camera frame: R_wcᵀ x_world.
-    x_cam = R_world_obj[..., :, 0] @ R_wc
-    return location_cam, wrap_angle(np.arctan2(-x_cam[..., 2], x_cam[..., 0]))
+    return location_cam, _heading(R_world_obj[..., :, 0] @ R_wc)
 
 
 @dataclass(frozen=True)
