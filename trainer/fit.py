@@ -156,8 +156,8 @@ def fit(
         )
     _seed_everything(config.seed)  # before anything draws: k-means, weights, the data order
     config, datasets, model = _data_and_model(config, data.roots, data.complete, state, init)
-    training = _Training.start(config, datasets, model, data, epoch_size, state, info)
-    training.progress = info.main and progress
+    training = _Training.start(config, datasets, model, data, epoch_size, state, info,
+                               progress=info.main and progress)  # fmt: skip
     if not info.main:  # the other processes of a torchrun group only compute
         for epoch in range(training.start_epoch, config.optim.epochs):
             training.run_epoch(epoch)
@@ -199,10 +199,11 @@ class _Training:
     data: _Data
     start_epoch: int
     flops: float  # forward FLOPs per image
-    progress: bool = True
+    progress: bool  # a progress bar where stderr is a terminal
 
     @classmethod
-    def start(cls, config, datasets, model, data: _Data, epoch_size, state, info) -> _Training:
+    def start(cls, config, datasets, model, data: _Data, epoch_size, state, info, *,
+              progress: bool) -> _Training:  # fmt: skip
         """Builds the optimiser, schedule and loader; on resume, restores their state."""
         net = model
         if info.enabled:
@@ -226,7 +227,7 @@ class _Training:
             start_epoch = state["epoch"] + 1
         flops = forward_flops(net, config.model.input_height, config.model.input_width)
         return cls(config, info, model, net, optimizer, scheduler, sampler, loader, len(mixed),
-                   data, start_epoch, flops)  # fmt: skip
+                   data, start_epoch, flops, progress)  # fmt: skip
 
     def run_epoch(self, epoch: int) -> dict[str, float]:
         """One epoch of this process; losses averaged and images summed over the group."""
