@@ -12,9 +12,9 @@ into two sessions, interleaved frame by frame:
 * **runs** — the delta as the map gives it: a landmark that gained observations sends its
   new rows, which the store appends as a run (``map_observations``);
 * **whole** — the same delta with every touched landmark's complete record
-  (``mapping.landmark_record.to_record``, all its rows), which the store writes as one run, plus the JSON +
-  zlib encoding of each such record that the store did before: what each frame cost before
-  the rows were appended.
+  (``mapping.landmark_record.to_record``, all its rows), which the store writes as one
+  run, plus the JSON + zlib encoding of each such record that the store did before: what
+  each frame cost before the rows were appended.
 
 Prints, in windows of ``--window`` frames ending at each ``--at`` frame: the map's CPU per
 frame, and for each way of storing it the CPU of encoding and committing and the bytes the

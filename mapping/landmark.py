@@ -113,8 +113,8 @@ class Landmark:
         self.speed_bound = math.inf  # |v| + 2σ of the motion fit, metres/frame (inf: no fit)
         self._frames = np.zeros(0, dtype=np.int64)
         # Leading rows of ``obs`` that the map's stored copy already holds (see
-        # :func:`mapping.landmark_record.to_record`): appends leave them as they are; a removal or a merge rewrites
-        # them all (0).
+        # :func:`mapping.landmark_record.to_record`): appends leave them as they are; a
+        # removal or a merge rewrites them all (0).
         self.obs_stored = 0
         self._row_of: dict[int, int] | None = None  # frame → its (first) row; None: unbuilt
         # Per-row fusion weights of ``obs`` (see :meth:`weights`), kept in step with appends
