@@ -1,7 +1,7 @@
 """What a streamed frame costs a session against the session's length, for a map config.
 
     python bench/session_frame_cost.py [--frames 300] [--at 100,200,300] [--window 20]
-        [--config '{"existence_labels": true}']
+        [--config '{"existence": {"enabled": true}}']
 
 The drive of ``bench/track_length.py`` (a lead car followed, parked cars passed, 2 % depth
 noise) goes frame by frame through :class:`service.sessions.SessionService` in this process
@@ -31,7 +31,7 @@ from service.store import Store  # noqa: E402
 
 def main() -> int:
     args, options, _, ends = drive_arguments(
-        __doc__.split("\n")[0], 300, "100,200,300", 20, '{"existence_labels": true}'
+        __doc__.split("\n")[0], 300, "100,200,300", 20, '{"existence": {"enabled": true}}'
     )
     rng = np.random.default_rng(0)
     cpu: list[float] = []

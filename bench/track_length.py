@@ -20,7 +20,7 @@ Prints, in windows of ``--window`` frames ending at each ``--at`` frame: the map
 frame, and for each way of storing it the CPU of encoding and committing and the bytes the
 commit wrote (landmark parts and observation runs), and the ratio whole / runs.
 ``--config`` sets map options: the opt-in evidence-based existence
-(``{"existence_labels": true}``) recomputes every landmark's evidence over every frame at
+(``{"existence": {"enabled": true}}``) recomputes every landmark's evidence over every frame at
 each revision, so its map CPU grows with the drive.
 """
 

@@ -172,7 +172,7 @@ def run(
         for method in ("baseline", "relabel"):
             start = time.process_time()
             if method == "baseline":
-                tracker = Baseline(camera, BENCH_CONFIG.score_threshold)
+                tracker = Baseline(camera, BENCH_CONFIG.association.score_threshold)
             else:
                 tracker = LandmarkMap(camera, config)
             for k, T in enumerate(poses):
@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     names = _available_sequences(args.data, None, SPLITS[args.split])
     config = BENCH_CONFIG
     if args.config:
-        config = MapConfig.from_dict({**config.as_dict(), **json.loads(args.config.read_text())})
+        config = config.updated(json.loads(args.config.read_text()))
     print(run(args.data, names, args.noise, args.seed, config))
     return 0
 

@@ -52,29 +52,29 @@ def estimate(
         landmarks: every landmark of the map.
         frames: the map's frames (their poses place the views).
         camera: camera 2 and its image size.
-        config: the map's settings (``depth_scale_*``, ``min_observations``).
+        config: the map's settings (``calibration.depth_scale_*``, ``labels.min_observations``).
         settings: the landmarks' fusion settings.
     """
     c = config
-    if c.depth_scale_landmarks <= 0:
+    if c.calibration.depth_scale_landmarks <= 0:
         return 1.0
     static = [
         lm for lm in landmarks
-        if lm.status == "static" and lm.n_inliers >= c.min_observations
+        if lm.status == "static" and lm.n_inliers >= c.labels.min_observations
     ]  # fmt: skip
-    if c.depth_scale_method == "travel":
+    if c.calibration.depth_scale_method == "travel":
         tracks = [(lm.obs[:, OBS["cam"]], lm.obs[:, OBS["loc"]]) for lm in static]
-        s, n = fusion.depth_scale_from_parallax(tracks, c.depth_scale_travel)
+        s, n = fusion.depth_scale_from_parallax(tracks, c.calibration.depth_scale_travel)
     else:
         ratios = [triangulated_ratio(lm, frames, camera, settings) for lm in static]
-        ratios = [r for r in ratios if r is not None and r[1] <= c.depth_scale_sigma]
+        ratios = [r for r in ratios if r is not None and r[1] <= c.calibration.depth_scale_sigma]
         n = len(ratios)
         s = 1.0
         if n:
             log_k, sigma = np.array(ratios).T
             weights = 1.0 / (sigma**2 + _RATIO_SPREAD**2)
             s = math.exp(fusion.weighted_median(log_k, weights))
-    return float(np.clip(s, 0.5, 2.0)) if n >= c.depth_scale_landmarks else 1.0
+    return float(np.clip(s, 0.5, 2.0)) if n >= c.calibration.depth_scale_landmarks else 1.0
 
 
 def triangulated_ratio(

@@ -352,17 +352,18 @@ def existence_view(
     """Every landmark's existence and the detector's calibration on this drive, from the
     landmarks' evidence over the frames (``config``: the map's
     :class:`~mapping.map_config.MapConfig`; landmarks in id order)."""
-    c = config
+    labels = config.labels
     evidence = collect_evidence(
         camera, frames, landmarks, settings,
-        window=c.existence_window, min_depth=c.min_depth, max_range=c.max_range,
-        hide_coverage=c.hide_coverage, max_truncated=c.max_truncated,
+        window=config.existence.window, min_depth=labels.min_depth,
+        max_range=config.association.max_range, hide_coverage=labels.hide_coverage,
+        max_truncated=labels.max_truncated,
     )  # fmt: skip
     lms = [lm for lm in landmarks if lm.id in evidence]
-    seed = np.array([lm.n_inliers >= c.min_observations for lm in lms], dtype=bool)
+    seed = np.array([lm.n_inliers >= labels.min_observations for lm in lms], dtype=bool)
     calibration, r = fit_calibration(
         [evidence[lm.id] for lm in lms], seed, len(frames),
-        float(camera.width * camera.height), c.existence_prior_strength,
+        float(camera.width * camera.height), config.existence.prior_strength,
     )  # fmt: skip
     existence = {lm.id: float(p) for lm, p in zip(lms, r, strict=True)}
     return ExistenceView(calibration, existence, evidence)

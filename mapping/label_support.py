@@ -19,19 +19,19 @@ Support, in detail:
   landmark's detection rate (or, before the first or after the last observation, within
   ``extrapolate_frames``); otherwise like a moving object (below).
 * Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
-  ``moving_policy="track"`` they — and landmarks whose motion is neither detected nor ruled
-  out — are labelled only in frames within ``moving_max_gap`` of one of their observations,
-  at the position of a local constant-velocity fit (the ``moving_window`` observed frames
+  ``motion.policy="track"`` they — and landmarks whose motion is neither detected nor ruled
+  out — are labelled only in frames within ``motion.max_gap`` of one of their observations,
+  at the position of a local constant-velocity fit (the ``motion.window`` observed frames
   either side), with their heading from the same local observations and their dimensions
-  from all of them; with ``"drop"`` they are not labelled at all. With ``motion_heading``, a
-  moving object faster than ``motion_heading_min_ratio`` × the camera heads where it travels
+  from all of them; with ``"drop"`` they are not labelled at all. With ``motion.heading``, a
+  moving object faster than ``motion.heading_min_ratio`` × the camera heads where it travels
   (:func:`mapping.fusion.heading_from_motion`: along the local fit, or the whole track's,
-  where that direction is known to ``motion_heading_sigma_deg``; else only turned by π when
+  where that direction is known to ``motion.heading_sigma_deg``; else only turned by π when
   its travel runs significantly backwards along its heading).
 
-**Existence labels** (``existence_labels``, opt-in): the same steps, but the map's evidence
+**Existence labels** (``existence.enabled``, opt-in): the same steps, but the map's evidence
 (:mod:`mapping.existence`) replaces the absolute score and frame-count thresholds. A landmark
-is a candidate when its existence probability reaches ``existence_threshold`` (or while it is
+is a candidate when its existence probability reaches ``existence.threshold`` (or while it is
 young, as above); a young landmark with that existence labels its own detections whatever
 their score. Support (:meth:`LabelSupport._evidence_support`) bridges an unobserved frame by
 visibility, not by frame count: the landmark must be in view (the visibility step), its
@@ -69,7 +69,7 @@ CONTRADICTION_IOU = 0.3  # existence labels: an observed label this close contra
 class LabelSupport:
     """The support step (module docstring) for one map: its camera, settings and frames, as
     :class:`~mapping.labeling.FrameLabeler` is given them, and ``existence``: with
-    ``existence_labels``, the landmarks' existence at the revision being labelled (None:
+    ``existence.enabled``, the landmarks' existence at the revision being labelled (None:
     support by score and frame counts)."""
 
     camera: Camera
@@ -79,9 +79,9 @@ class LabelSupport:
     existence: ExistenceView | None = None
 
     def exists(self, lm: Landmark) -> bool:
-        """Existence labels: whether ``lm``'s existence reaches ``existence_threshold``."""
+        """Existence labels: whether ``lm``'s existence reaches ``existence.threshold``."""
         assert self.existence is not None
-        return self.existence.existence.get(lm.id, 0.0) >= self.config.existence_threshold
+        return self.existence.existence.get(lm.id, 0.0) >= self.config.existence.threshold
 
     def support(self, lm: Landmark, index: int) -> tuple[str, int, float] | None:
         """(what supports a label of ``lm`` in frame ``index``, gap, evidence), None: nothing.
@@ -93,16 +93,16 @@ class LabelSupport:
         """
         c = self.config
         if self.existence is not None and (
-            lm.n_inliers >= c.min_observations or (lm.n_inliers >= 2 and self.exists(lm))
+            lm.n_inliers >= c.labels.min_observations or (lm.n_inliers >= 2 and self.exists(lm))
         ):
             return self._evidence_support(lm, index)
-        if lm.n_inliers < c.min_observations:
+        if lm.n_inliers < c.labels.min_observations:
             # Too young to fuse: a confident detection is still a label in its own frame,
             # so the map never labels less than single-frame self-annotation does; so is a
             # less confident one that agrees with a second observation.
             row = lm.observation(index)
-            floor = c.passthrough_score
-            backed = c.passthrough_backed_score
+            floor = c.labels.passthrough_score
+            backed = c.labels.passthrough_backed_score
             if (
                 backed is not None
                 and lm.n_inliers >= 2
@@ -114,19 +114,19 @@ class LabelSupport:
         if lm.status != "moving" and self._motion_ruled_out(lm, index, gap):
             return ("static", gap, 1.0) if self._static_support(lm, index, gap) else None
         # Moving, or motion not ruled out: only where observations support it.
-        if c.moving_policy == "drop" and lm.status == "moving":
+        if c.motion.policy == "drop" and lm.status == "moving":
             return None
-        if gap > c.moving_max_gap or not lm.spans(index):
+        if gap > c.motion.max_gap or not lm.spans(index):
             return None
         return "moving", gap, 1.0
 
     def _evidence_support(self, lm: Landmark, index: int) -> tuple[str, int, float] | None:
         """:meth:`_support` of a landmark of ``min_observations`` inliers, by evidence.
 
-        It labels only where its existence reaches ``existence_threshold``. A young landmark
+        It labels only where its existence reaches ``existence.threshold``. A young landmark
         (at least 2 inliers, fewer than ``min_observations``) labels its own detections,
-        whatever their score, and once the motion test has run (``min_obs_motion``) and found
-        no motion, bridges between agreeing observations. In an observed
+        whatever their score, and once the motion test has run (``motion.min_observations``)
+        and found no motion, bridges between agreeing observations. In an observed
         frame the observation must agree with the label (as without existence). In an
         unobserved frame the label bridges the run of misses between the nearest agreeing
         observations (or between the frame and the one observation on one side, no further
@@ -148,18 +148,18 @@ class LabelSupport:
         if not self.exists(lm):
             return None
         gap = lm.gap_to(index)
-        if lm.n_inliers < c.min_observations:
+        if lm.n_inliers < c.labels.min_observations:
             # Young: its own detections, whatever their score (the evidence vouches for it);
             # once the motion test has run and found none, the frames between agreeing ones.
             if gap == 0:
                 return ("own", 0, 1.0) if lm.observation(index) is not None else None
-            if lm.n_obs < c.min_obs_motion or lm.status == "moving":
+            if lm.n_obs < c.motion.min_observations or lm.status == "moving":
                 return None
         static = lm.status != "moving" and self._anchored(lm, index)
         if static:
             frames = lm.agreeing_frames(self.settings)
         else:
-            if c.moving_policy == "drop" and lm.status == "moving":
+            if c.motion.policy == "drop" and lm.status == "moving":
                 return None
             frames = lm.observed_frames
         i = int(np.searchsorted(frames, index))
@@ -181,19 +181,19 @@ class LabelSupport:
         else:
             near = before if before is not None else after
             assert near is not None
-            if abs(index - near) > min(c.extrapolate_frames, c.existence_window):
+            if abs(index - near) > min(c.labels.extrapolate_frames, c.existence.window):
                 return None
             first, last = (near + 1, index) if near < index else (index, near - 1)
         if not static:
-            drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
+            drift = c.motion.static_drift_abs + c.motion.static_drift_rel * lm.mean_depth
             if lm.moving_speed_sigma(index, self.settings) * gap > drift:
                 return None
         assert self.existence is not None
         log_p, count = self.existence.miss_log_probability(lm.id, first, last)
         evidence = math.exp(log_p / count) if count else 1.0
-        if evidence < c.bridge_miss_probability:
+        if evidence < c.existence.bridge_miss_probability:
             return None
-        if not inside and math.exp(log_p) < c.hole_probability:
+        if not inside and math.exp(log_p) < c.labels.hole_probability:
             # Before the first (after the last) detection the car may simply not have been
             # there yet (any more): the whole run of misses must be probable for a real one.
             return None
@@ -209,7 +209,10 @@ class LabelSupport:
             return False
         c = self.config
         nearest = float(np.min(np.abs(agree - index)))
-        return lm.speed_bound * nearest <= c.static_drift_abs + c.static_drift_rel * lm.mean_depth
+        return (
+            lm.speed_bound * nearest
+            <= c.motion.static_drift_abs + c.motion.static_drift_rel * lm.mean_depth
+        )
 
     def _motion_ruled_out(self, lm: Landmark, index: int, gap: int) -> bool:
         """Whether the static pose of ``lm`` may label frame ``index``.
@@ -223,7 +226,7 @@ class LabelSupport:
         """
         c = self.config
         horizon = max(float(gap), abs(index - lm.mean_frame))
-        drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
+        drift = c.motion.static_drift_abs + c.motion.static_drift_rel * lm.mean_depth
         return lm.speed_bound * horizon <= drift
 
     def _static_support(self, lm: Landmark, index: int, gap: int) -> bool:
@@ -258,8 +261,8 @@ class LabelSupport:
         b = float(index - agree[i - 1]) if i > 0 else math.inf
         j = i + 1 if i < len(agree) and agree[i] == index else i
         a = float(agree[j] - index) if j < len(agree) else math.inf
-        b = b if b <= c.frame_window else math.inf
-        a = a if a <= c.frame_window else math.inf
+        b = b if b <= c.labels.frame_window else math.inf
+        a = a if a <= c.labels.frame_window else math.inf
         # The observations the label leans on must also agree with the fused pose in 2D.
         for leaned_on, distance in ((index - b, b), (index + a, a)):
             if math.isfinite(distance) and not self._box_agrees(lm, leaned_on):
@@ -272,20 +275,20 @@ class LabelSupport:
             if not (math.isfinite(a) and math.isfinite(b)):  # both within frame_window
                 return False
             hole = self.frames.added_between(index - int(b) + 1, index + int(a) - 1)
-            if hole > c.bridge_frames:
+            if hole > c.labels.bridge_frames:
                 return False
             # A hole is also too long when the landmark's own detection rate over its span
             # makes missing it that many times in a row improbable.
             span = self.frames.added_between(int(frames[0]), int(frames[-1]))
             rate = min(len(frames) / max(span, 1), 1.0)
-            return (1.0 - rate) ** hole >= c.hole_probability
-        return min(a, b) <= c.extrapolate_frames
+            return (1.0 - rate) ** hole >= c.labels.hole_probability
+        return min(a, b) <= c.labels.extrapolate_frames
 
     def _box_agrees(self, lm: Landmark, frame: float) -> bool:
         """Whether the static pose of ``lm``, seen from observed ``frame``, overlaps the 2D
         box observed there by at least ``observed_iou`` (True when no box is stored)."""
         frame = int(frame)
-        key = ("box_agrees", frame, self.config.observed_iou)
+        key = ("box_agrees", frame, self.config.labels.observed_iou)
         if key not in lm.derived:
             own = lm.observed_box(frame)
             if own is None or frame not in self.frames:
@@ -293,10 +296,10 @@ class LabelSupport:
             else:
                 proj = reproj.project_landmarks(
                     self.camera, self.frames.T_world_cam(frame), lm.location[None], lm.R[None],
-                    lm.dims[None], self.config.min_depth, unclipped=False,
+                    lm.dims[None], self.config.labels.min_depth, unclipped=False,
                 )  # fmt: skip
                 iou = paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0
-                lm.derived[key] = bool(iou >= self.config.observed_iou)
+                lm.derived[key] = bool(iou >= self.config.labels.observed_iou)
         return lm.derived[key]
 
 

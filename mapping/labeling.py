@@ -28,7 +28,7 @@ fusing views does not remove them and fine-tuning on them teaches the network it
 With a depth scale other than 1 (:mod:`mapping.depth_scale`), labels are at the corrected
 distance, with the fused size.
 
-**Existence labels** (``existence_labels``, opt-in): the same steps, but the map's evidence
+**Existence labels** (``existence.enabled``, opt-in): the same steps, but the map's evidence
 (:mod:`mapping.existence`) replaces the absolute score and frame-count thresholds in the
 candidate and support steps (:mod:`mapping.label_support`). A label's confidence is its
 existence times how well the map explains the misses it bridges, and a bridged label that a
@@ -116,7 +116,7 @@ class FrameLabeler:
             scale: the detector's depth scale on the drive (1.0: none).
             revision: the map revision the labels are computed at.
             existence: the landmarks' existence at that revision (with
-                ``existence_labels``; None: labels by score and frame counts).
+                ``existence.enabled``; None: labels by score and frame counts).
             road: with ``road_heading_prior``, the static landmarks that line up with the
                 road, by id, and their heading along it (:mod:`mapping.road_heading`).
         """
@@ -147,11 +147,13 @@ class FrameLabeler:
         c = self.config
         if self._existence is not None:
             return [
-                lm for lm in nearby if lm.n_inliers < c.min_observations or self._support.exists(lm)
+                lm
+                for lm in nearby
+                if lm.n_inliers < c.labels.min_observations or self._support.exists(lm)
             ]
         return [
             lm for lm in nearby
-            if lm.n_inliers < c.min_observations or lm.best_score >= c.confirm_score
+            if lm.n_inliers < c.labels.min_observations or lm.best_score >= c.labels.confirm_score
         ]  # fmt: skip
 
     def _pose(
@@ -189,13 +191,15 @@ class FrameLabeler:
             np.array([x.location_world for x in candidates]),
             np.array([x.R_world_obj for x in candidates]),
             np.array([x.landmark.dims for x in candidates]),
-            c.min_depth,
+            c.labels.min_depth,
         )
         vis = np.flatnonzero(proj.visible)
         if vis.size == 0:
             return None
         boxes = proj.boxes[vis]
-        coverage, trunc, shown = reproj.shown_boxes(proj, vis, c.hide_coverage, c.max_truncated)
+        coverage, trunc, shown = reproj.shown_boxes(
+            proj, vis, c.labels.hide_coverage, c.labels.max_truncated
+        )
         # Where the landmark was observed, its label must agree with what was seen there: a
         # fused pose that misses its own detection's 2D box is wrong in this frame (most often
         # a slowly moving car that passed for a static one).
@@ -206,7 +210,7 @@ class FrameLabeler:
                 own[k] = box
         checked = np.isfinite(own[:, 0])
         if checked.any():
-            shown[checked] &= paired_iou(boxes[checked], own[checked]) >= c.observed_iou
+            shown[checked] &= paired_iou(boxes[checked], own[checked]) >= c.labels.observed_iou
         return _Shown(proj, vis[shown], boxes[shown], coverage[shown], trunc[shown])
 
     def _emit(
@@ -223,7 +227,7 @@ class FrameLabeler:
             np.array([lm.n_inliers for lm in lms]),
             np.array([lm.agreement for lm in lms]),
             np.array([candidates[i].gap for i in vis]),
-            c.frame_window,
+            c.labels.frame_window,
         )
         if self._existence is not None:
             # The evidence's confidence: existence, times how well the bridged misses are
@@ -231,10 +235,10 @@ class FrameLabeler:
             exist = self._existence.existence
             conf = np.array([
                 exist.get(lm.id, 0.0) * candidates[i].evidence
-                if lm.n_inliers >= c.min_observations else float(conf[k])
+                if lm.n_inliers >= c.labels.min_observations else float(conf[k])
                 for k, (i, lm) in enumerate(zip(vis, lms, strict=True))
             ])  # fmt: skip
-        keep = reproj.suppress_duplicates(boxes, conf, c.nms_iou)
+        keep = reproj.suppress_duplicates(boxes, conf, c.labels.nms_iou)
         if self._existence is not None:
             gap = np.array([candidates[i].gap for i in vis])
             keep &= ~contradicted(gap, boxes, proj.depth[vis])
@@ -277,5 +281,5 @@ class FrameLabeler:
     def _vouched(self, driven: bool, views: int) -> bool:
         """Whether a label's heading is vouched for: set by the direction of travel, or read
         from appearance in at least ``appearance_heading_views`` (> 0) inlier views."""
-        need = self.config.appearance_heading_views
+        need = self.config.fusion.appearance_heading_views
         return driven or (need > 0 and views >= need)

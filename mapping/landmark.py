@@ -60,8 +60,10 @@ class ObservationNoise:
 
 @dataclass(frozen=True)
 class FusionSettings:
-    """The values a landmark fuses its observations with (one field per
-    :class:`~mapping.map_config.MapConfig` field of the same name, which documents it).
+    """The values a landmark fuses its observations with, from the map's
+    :class:`~mapping.map_config.MapConfig` (which documents each): its ``fusion`` group, the
+    labels' ``min_observations`` and the ``motion`` group (``min_obs_motion`` is
+    ``motion.min_observations``, ``motion_z`` is ``motion.z``, and so on).
 
     Attributes:
         noise: the observation noise model.

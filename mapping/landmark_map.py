@@ -24,7 +24,7 @@ Semantics:
   revision they were computed at and their landmark id (``Detection.track_id``).
 * A landmark is labelled in a frame only when it is confirmed, visible there, and its
   observations support it there (see :mod:`mapping.labeling`).
-* With ``existence_labels`` the map labels by evidence: each landmark's existence probability
+* With ``existence.enabled`` the map labels by evidence: each landmark's existence probability
   and the detector's calibration on this drive (:meth:`LandmarkMap.existence`,
   :mod:`mapping.existence`), derived from the stored observations and frames (nothing more to
   persist), recomputed once per revision when labels are asked for.
@@ -43,7 +43,6 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Sequence
-from dataclasses import fields
 
 import numpy as np
 
@@ -64,11 +63,24 @@ BEHIND_MARGIN = 10.0  # metres behind the camera a landmark's anchor may be and 
 
 
 def fusion_settings(config: MapConfig) -> FusionSettings:
-    """The landmarks' :class:`~mapping.landmark.FusionSettings` from the map's settings (the
-    fields of the same names)."""
-    noise = ObservationNoise(**{f.name: getattr(config, f.name) for f in fields(ObservationNoise)})
-    values = {f.name: getattr(config, f.name) for f in fields(FusionSettings) if f.name != "noise"}
-    return FusionSettings(noise=noise, **values)
+    """The landmarks' :class:`~mapping.landmark.FusionSettings` from the map's settings."""
+    f, motion = config.fusion, config.motion
+    noise = ObservationNoise(f.weighting, f.depth_sigma_abs, f.depth_sigma_rel,
+                             f.perp_sigma_abs, f.perp_sigma_rel, f.sigma_floor)  # fmt: skip
+    return FusionSettings(
+        noise=noise,
+        outlier_threshold=f.outlier_threshold,
+        axis_tolerance_deg=f.axis_tolerance_deg,
+        min_observations=config.labels.min_observations,
+        min_obs_motion=motion.min_observations,
+        motion_min_displacement=motion.min_displacement,
+        motion_scale_tolerance=motion.scale_tolerance,
+        motion_z=motion.z,
+        moving_window=motion.window,
+        motion_heading=motion.heading,
+        motion_heading_sigma_deg=motion.heading_sigma_deg,
+        motion_heading_min_ratio=motion.heading_min_ratio,
+    )
 
 
 def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> str:
@@ -98,10 +110,10 @@ class LandmarkMap(MapState):
         self._next_id = 0
         self._landmarks: dict[int, Landmark] = {}
         self._frames = FrameLog()
-        self._hash = assoc.SpatialHash(self.config.hash_cell)
+        self._hash = assoc.SpatialHash(self.config.association.hash_cell)
         self._changes = ChangeLog()  # what changed since the last take_delta()
         self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._frames)
-        c = self.config
+        c = self.config.association
         self._weights = assoc.AssociationWeights(
             c.iou_weight, c.distance_weight, c.descriptor_weight, c.iou_min, c.iou_rescue,
             c.descriptor_rescue, c.max_cost,
@@ -191,7 +203,7 @@ class LandmarkMap(MapState):
         cam_world = transform_points(T_world_cam, self.camera.center)
         scale = self.depth_scale()
         nearby = [self._landmarks[i] for i in self._nearby(T_world_cam, cam_world)]
-        view = self.existence() if self.config.existence_labels else None
+        view = self.existence() if self.config.existence.enabled else None
         road = self.road_headings().rotations  # empty while the prior is off
         return self._labeler.labels(index, nearby, scale, self.revision, view, road)
 
@@ -211,16 +223,16 @@ class LandmarkMap(MapState):
     def road_headings(self) -> road_heading.RoadHeadings:
         """The road heading prior on this drive: which parked cars line up with the road, and
         the calibration behind it (see :mod:`mapping.road_heading`; empty while
-        ``road_heading_prior`` is off). Derived from the landmarks and frames, cached per
-        revision."""
-        if not self.config.road_heading_prior:
+        ``calibration.road_heading_prior`` is off). Derived from the landmarks and frames,
+        cached per revision."""
+        c = self.config.calibration
+        if not c.road_heading_prior:
             return road_heading.RoadHeadings()
         if self._road[0] != self.revision or self._road[1] is None:
-            c = self.config
             fit = road_heading.road_headings(
                 (self._landmarks[i] for i in sorted(self._landmarks)), self._frames,
-                c.min_observations, c.road_heading_landmarks, c.road_heading_posterior,
-                c.road_heading_front_back,
+                self.config.labels.min_observations, c.road_heading_landmarks,
+                c.road_heading_posterior, c.road_heading_front_back,
             )  # fmt: skip
             self._road = (self.revision, fit)
         assert self._road[1] is not None
@@ -229,7 +241,7 @@ class LandmarkMap(MapState):
     def depth_scale(self) -> float:
         """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off;
         see :mod:`mapping.depth_scale`). Cached per revision."""
-        if self.config.depth_scale_landmarks <= 0:
+        if self.config.calibration.depth_scale_landmarks <= 0:
             return 1.0
         if self._scale[0] != self.revision:
             s = depth_scale.estimate(
@@ -254,7 +266,7 @@ class LandmarkMap(MapState):
 
     def _clear_landmarks(self) -> None:
         self._landmarks.clear()
-        self._hash = assoc.SpatialHash(self.config.hash_cell)
+        self._hash = assoc.SpatialHash(self.config.association.hash_cell)
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
@@ -275,7 +287,7 @@ class LandmarkMap(MapState):
         drops the half of the neighbourhood behind the camera (with a margin of
         ``BEHIND_MARGIN`` metres for the extent of a car and one frame of its motion).
         """
-        ids = self._hash.query(cam_world, self.config.max_range + 10.0)
+        ids = self._hash.query(cam_world, self.config.association.max_range + 10.0)
         if not ids:
             return ids
         anchors = np.array([self._landmarks[i].anchor for i in ids])
@@ -285,7 +297,7 @@ class LandmarkMap(MapState):
     # ------------------------------------------------------------------ association
 
     def _gates(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c = self.config
+        c = self.config.association
         z = np.abs(depth)
         return c.gate_along_abs + c.gate_along_rel * z, c.gate_perp_abs + c.gate_perp_rel * z
 
@@ -314,7 +326,7 @@ class LandmarkMap(MapState):
         return rows
 
     def _accept(self, det: Detection) -> bool:
-        c = self.config
+        c = self.config.association
         score = 1.0 if det.score is None else det.score
         return (
             det.type in c.classes
@@ -326,7 +338,7 @@ class LandmarkMap(MapState):
     def _associate_and_fuse(
         self, index: int, T_world_cam: np.ndarray, detections: Sequence[Detection], image
     ) -> FrameUpdate:
-        c = self.config
+        c = self.config.association
         update = FrameUpdate(index, self.revision, landmark_ids=[None] * len(detections))
         accepted = [i for i, d in enumerate(detections) if self._accept(d)]
         update.rejected = len(detections) - len(accepted)
@@ -410,7 +422,7 @@ class LandmarkMap(MapState):
             sub_sim = None if sim is None else sim[:, differs]
             alt = assoc.association_costs(*evidence[1], sub_sim, self._weights)
             cost[:, differs] = np.minimum(cost[:, differs], alt)
-        return assoc.assign(cost, self.config.max_cost)
+        return assoc.assign(cost, self.config.association.max_cost)
 
     def _evidence(
         self, T_world_cam, det_boxes, rows, cam_world, poses, dims
@@ -443,7 +455,7 @@ class LandmarkMap(MapState):
         ``in_frame``: the landmarks observed in the frame being added (``lid`` among them);
         they are never merge candidates, and a landmark that absorbs ``lid`` joins them.
         """
-        c = self.config
+        c = self.config.association
         lm = self._landmarks[lid]
         if lm.status == "moving":
             return

@@ -290,6 +290,16 @@ class MapState:
         m._load(header, frames, landmarks)
         return m
 
+    def _same_config(self, stored: dict) -> bool:
+        """Whether a header's config is this map's (a header written before the config had
+        groups holds its flat form)."""
+        if stored == self.config.as_dict():
+            return True
+        try:
+            return MapConfig.from_dict(stored) == self.config
+        except ValueError:
+            return False
+
     def apply_delta(self, delta: dict) -> None:
         """Brings this map up to date with a later :meth:`take_delta` of another copy.
 
@@ -301,7 +311,7 @@ class MapState:
             ValueError: a bad header, or one of another camera or configuration.
         """
         header = check_header(delta["header"])
-        if header["camera"] != self.camera.as_dict() or header["config"] != self.config.as_dict():
+        if header["camera"] != self.camera.as_dict() or not self._same_config(header["config"]):
             raise ValueError("delta: camera or config differ from this map's")
         if delta.get("full"):
             self._frames.clear()

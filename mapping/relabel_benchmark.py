@@ -47,7 +47,7 @@ from mapping.detections import Detection
 from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
+from mapping.map_config import FusionOptions, MapConfig
 from mapping.simulate import NOISE_MODELS, NoiseModel, SimulatedDetector, TrajectoryNoise
 from selfsup3d.command import ArgumentParser, command
 
@@ -102,7 +102,7 @@ def image_sizes(data: Path) -> dict[str, tuple[int, int]]:
         }
 
 
-BENCH_CONFIG = MapConfig(appearance_heading_views=1)
+BENCH_CONFIG = MapConfig(fusion=FusionOptions(appearance_heading_views=1))
 
 
 def run_sequence(
@@ -151,7 +151,7 @@ def run_sequence(
         label_pairs += [
             ((name, labels[k][i].track_id), (name, gts[j].track_id)) for i, j, _ in match.matches
         ]
-    road = m.road_headings().summary() if config.road_heading_prior else None
+    road = m.road_headings().summary() if config.calibration.road_heading_prior else None
     return SequenceResult(
         name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m), road
     )
@@ -308,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     noise = NOISE_MODELS[args.noise]
     config = BENCH_CONFIG
     if args.config:
-        config = MapConfig.from_dict({**config.as_dict(), **json.loads(args.config.read_text())})
+        config = config.updated(json.loads(args.config.read_text()))
     sizes = image_sizes(args.data)
     results = []
     for name in names:

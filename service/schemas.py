@@ -19,7 +19,7 @@ from pydantic import (
 
 from mapping.detections import Detection
 from mapping.geometry import Camera
-from mapping.map_config import OptionSpec, option_specs
+from mapping.map_config import FLAT_NAMES, GROUPS, OptionSpec, option_specs
 from service.images import MAX_IMAGE_SIDE
 
 __all__ = [
@@ -142,11 +142,47 @@ def _map_option(kind: Any, default: Any, spec: OptionSpec) -> tuple[Any, Any]:
     return typed, Field(default=default, description=spec.help)
 
 
+def _group_model(key: str, group: type) -> type[BaseModel]:
+    """The typed options of one MapConfig group (``map.<key>``)."""
+    return create_model(  # type: ignore[call-overload, no-any-return]
+        f"Map{key.capitalize()}Options",
+        __base__=_In,
+        __doc__=" ".join((group.__doc__ or "").split()),
+        **{
+            name: _map_option(kind, default, spec)
+            for name, kind, default, spec in option_specs(group)
+        },
+    )
+
+
+class _MapOptionsBase(_In):
+    @model_validator(mode="before")
+    @classmethod
+    def _flat_names(cls, data: Any) -> Any:
+        """The flat names of the map's settings before they had groups (for example
+        ``{"existence_labels": true}``, now ``{"existence": {"enabled": true}}``) still work."""
+        if not isinstance(data, dict) or not any(k in FLAT_NAMES for k in data):
+            return data
+        out: dict[str, Any] = {k: v for k, v in data.items() if k not in FLAT_NAMES}
+        for key, value in data.items():
+            if key not in FLAT_NAMES:
+                continue
+            group, name = FLAT_NAMES[key]
+            nested = out.setdefault(group, {})
+            if not isinstance(nested, dict) or name in nested:
+                raise ValueError(f"{key}: given twice (also as {group}.{name})")
+            out[group] = {**nested, name: value}
+        return out
+
+
+_GROUP_MODELS = {key: _group_model(key, group) for key, group in GROUPS.items()}
+
 MapOptions = create_model(
     "MapOptions",
-    __base__=_In,
-    __doc__="Landmark-map settings (mapping.map_config.MapConfig): types, defaults, bounds.",
-    **{name: _map_option(kind, default, spec) for name, kind, default, spec in option_specs()},
+    __base__=_MapOptionsBase,
+    __doc__="Landmark-map settings (mapping.map_config.MapConfig), by group: types, defaults, "
+    "bounds. The flat names of earlier versions (such as existence_labels) are accepted too.",
+    **{key: (model, Field(default_factory=model)) for key, model in _GROUP_MODELS.items()},
 )
 
 
@@ -156,18 +192,21 @@ class SessionOptions(_In):
     score_threshold: float = Field(default=0.3, ge=0.0, le=1.0, description="Detector threshold.")
     nms_iou: float = Field(default=0.5, gt=0.0, le=1.0, description="Detector NMS IoU.")
     frame_window: int | None = Field(
-        default=None, ge=1, le=100000, description="MapConfig.frame_window (None: map default)."
+        default=None,
+        ge=1,
+        le=100000,
+        description="MapConfig.labels.frame_window (None: map default).",
     )
     map: MapOptions = Field(  # type: ignore[valid-type]
         default_factory=MapOptions,
-        description="Landmark-map settings (association gates, weighting, …); only the "
-        "fields given change from their defaults.",
+        description="Landmark-map settings by group (association gates, fusion weighting, "
+        "…); only the fields given change from their defaults.",
     )
 
     def as_store(self) -> dict[str, Any]:
         map_fields = self.map.model_dump(exclude_unset=True)
         if self.frame_window is not None:
-            map_fields["frame_window"] = self.frame_window
+            map_fields.setdefault("labels", {})["frame_window"] = self.frame_window
         return {"score_threshold": self.score_threshold, "nms_iou": self.nms_iou, "map": map_fields}
 
 
@@ -338,7 +377,7 @@ class FrameOut(BaseModel):
     labels: list[LabelOut]
     labels_deferred: bool = Field(
         default=False,
-        description="True: the session's map options (existence_labels) make labels cost "
+        description="True: the session's map options (existence.enabled) make labels cost "
         "more the longer the session, so they are not computed with each frame; ask for them "
         "with GET …/frames/{index}/labels (computed once per map revision).",
     )

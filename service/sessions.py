@@ -123,14 +123,14 @@ class FrameResult:
 def defers_labels(config: MapConfig) -> bool:
     """Whether a streamed frame's answer leaves its labels out (``labels_deferred``).
 
-    With ``existence_labels`` every revision's labels re-collect each landmark's evidence
+    With ``existence.enabled`` every revision's labels re-collect each landmark's evidence
     over every frame of the session, so computing them with each frame would make a frame
     cost more the longer the session (727 ms of CPU at frame 600 of
     ``bench/track_length.py``'s drive, against 8.5 without). Such a session's frames are
     committed with the map update alone; their labels are computed when asked for
     (``GET …/labels``), once per map revision.
     """
-    return config.existence_labels
+    return config.existence.enabled
 
 
 def _timed(fn, *args):

@@ -112,8 +112,13 @@ class LabelingConfig:
     def map_options(self, weighting: str) -> dict[str, Any]:
         """The sessions' ``map`` options: the fields that differ from the map's defaults."""
         default = MapConfig().as_dict()
-        chosen = {k: v for k, v in self.map.as_dict().items() if v != default[k]}
-        return {**chosen, "weighting": weighting}
+        chosen: dict[str, dict[str, Any]] = {}
+        for group, values in self.map.as_dict().items():
+            changed = {k: v for k, v in values.items() if v != default[group][k]}
+            if changed:
+                chosen[group] = changed
+        chosen["fusion"] = {**chosen.get("fusion", {}), "weighting": weighting}
+        return chosen
 
 
 def _experiment_finetune() -> FinetuneConfig:
@@ -162,11 +167,9 @@ def _jsonable(value):
 # look smaller); the map measures that factor from three or more triangulated parked cars and
 # takes it out of its labels (label AbsRel 0.075 → 0.060 and 0.088 → 0.060).
 SYNTHETIC_MAP_OPTIONS = {
-    "min_observations": 3,
-    "outlier_threshold": 2.0,
-    "hide_coverage": 0.6,
-    "passthrough_backed_score": 0.7,
-    "depth_scale_landmarks": 3,
+    "fusion": {"outlier_threshold": 2.0},
+    "labels": {"min_observations": 3, "hide_coverage": 0.6, "passthrough_backed_score": 0.7},
+    "calibration": {"depth_scale_landmarks": 3},
 }
 
 

@@ -421,7 +421,7 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
             md += [
                 '"with heading": the share of true-positive labels whose heading the labels '
                 "vouch for (by default the map vouches only for a heading its car's motion "
-                "gave; `appearance_heading_views` opts in to fused appearance headings); "
+                "gave; `fusion.appearance_heading_views` opts in to fused appearance headings); "
                 'Acc_π/6 and MedErr are over those; "all estimates" is the MedErr of every label\'s '
                 "heading estimate (its `rotation_y`), vouched for or not.",
                 "",

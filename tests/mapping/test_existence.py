@@ -9,7 +9,7 @@ import pytest
 
 from mapping import existence as ex
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
+from mapping.map_config import ExistenceOptions, MapConfig
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
 CLEAR = int(ex.visibility_bins([10.0], [0.0], [0.0])[0])
@@ -89,7 +89,7 @@ def test_fit_calibration_checks_its_arguments():
 
 
 def _existence_map(camera, frames, dropped=()):
-    m = LandmarkMap(camera, MapConfig(existence_labels=True))
+    m = LandmarkMap(camera, MapConfig(existence=ExistenceOptions(enabled=True)))
     for k in frames:
         dets = [] if k in dropped else observe(camera, ego_pose(k), STATIC_CARS)
         m.add_frame(k, ego_pose(k), dets)

@@ -127,10 +127,10 @@ def test_fit_needs_three_observations():
 def test_cached_weights_equal_recomputed_ones(weighting):
     from mapping.landmark import N_COLUMNS, OBS, Landmark
     from mapping.landmark_map import fusion_settings
-    from mapping.map_config import MapConfig
+    from mapping.map_config import FusionOptions, MapConfig
 
     rng = np.random.default_rng(0)
-    config = fusion_settings(MapConfig(weighting=weighting)).noise
+    config = fusion_settings(MapConfig(fusion=FusionOptions(weighting=weighting))).noise
 
     def row(frame):
         r = np.zeros(N_COLUMNS)
@@ -155,7 +155,9 @@ def test_cached_weights_equal_recomputed_ones(weighting):
     a.absorb(b, 8)  # rows removed and reordered: the cache is rebuilt
     for got, want in zip(a.cached_weights(config), a.weights(a.obs, config), strict=True):
         np.testing.assert_array_equal(got, want)
-    other = fusion_settings(MapConfig(weighting=weighting, depth_sigma_rel=0.2)).noise  # recomputed
+    other = fusion_settings(
+        MapConfig(fusion=FusionOptions(weighting=weighting, depth_sigma_rel=0.2))
+    ).noise  # recomputed
     for got, want in zip(a.cached_weights(other), a.weights(a.obs, other), strict=True):
         np.testing.assert_array_equal(got, want)
 

@@ -23,7 +23,14 @@ from mapping.geometry import (
 from mapping.landmark import LEGACY_COLUMNS
 from mapping.landmark_map import LandmarkMap
 from mapping.landmark_record import decode_array, encode_array
-from mapping.map_config import MapConfig
+from mapping.map_config import (
+    AssociationOptions,
+    CalibrationOptions,
+    FusionOptions,
+    LabelOptions,
+    MapConfig,
+    MotionOptions,
+)
 
 DIMS = np.array([1.5, 1.6, 3.9])
 
@@ -54,6 +61,11 @@ def observe(camera, T_world_cam, cars, score=0.9, yaw_offset=None):
 
 STATIC_CARS = [(1, np.array([-4.0, 1.6, 25.0]), 0.3), (2, np.array([4.0, 1.6, 40.0]), 2.8),
                (3, np.array([-4.5, 1.6, 55.0]), -1.2)]  # fmt: skip
+
+
+def reconfigured(m: LandmarkMap, **groups: dict) -> LandmarkMap:
+    """The same map, rebuilt from its state, under settings changed by group."""
+    return LandmarkMap.from_state({**m.to_state(), "config": m.config.updated(groups).as_dict()})
 
 
 def run(camera, frames, config=None, cars=STATIC_CARS, **kw):
@@ -91,7 +103,9 @@ def test_static_cars_one_landmark_each_and_exact_labels(kitti_camera):
 def test_gap_reassociates_and_labels_missed_frames(kitti_camera):
     # hole_probability=0: ten misses in a row are improbable for a car seen in every other
     # frame (test_long_holes_are_not_bridged); here the bridge itself is under test.
-    m = LandmarkMap(kitti_camera, MapConfig(frame_window=15, hole_probability=0.0))
+    m = LandmarkMap(
+        kitti_camera, MapConfig(labels=LabelOptions(frame_window=15, hole_probability=0.0))
+    )
     car = [STATIC_CARS[1]]
     for k in list(range(10)) + list(range(20, 30)):  # missed in frames 10..19
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car))
@@ -108,7 +122,7 @@ def test_gap_reassociates_and_labels_missed_frames(kitti_camera):
         m.add_frame(k, ego_pose(k), [])
     assert m.labels_for_frame(29) and not m.labels_for_frame(31) and not m.labels_for_frame(39)
     # With a looser drift allowance the same landmark extrapolates a few frames, no further.
-    m.config.static_drift_abs = 5.0
+    m = reconfigured(m, motion={"static_drift_abs": 5.0})
     assert m.labels_for_frame(31) and not m.labels_for_frame(39)
 
 
@@ -122,27 +136,26 @@ def test_long_holes_are_not_bridged(kitti_camera):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car) if seen else [])
     assert len(m) == 1 and m.labels_for_frame(9) and m.labels_for_frame(22)
     assert not m.labels_for_frame(15)
-    assert MapConfig().bridge_frames < 12
-    m.config.bridge_frames = 12
-    m.config.hole_probability = 0.0
+    assert MapConfig().labels.bridge_frames < 12
+    m = reconfigured(m, labels={"bridge_frames": 12, "hole_probability": 0.0})
     assert m.labels_for_frame(15)  # the same hole, bridged when both limits allow it
     # A hole of 4 frames is improbable for a landmark seen in 26 of its 30 frames ...
     dense = LandmarkMap(kitti_camera, MapConfig())
     for k in range(30):
         seen = not 12 <= k < 16
         dense.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car) if seen else [])
-    assert (4 / 30) ** 4 < MapConfig().hole_probability and not dense.labels_for_frame(13)
+    assert (4 / 30) ** 4 < MapConfig().labels.hole_probability and not dense.labels_for_frame(13)
     # ... but frames not added yet are no evidence: streamed without 12, 14 and 15.
     sparse = LandmarkMap(kitti_camera, MapConfig())
     for k in [k for k in range(30) if not 12 <= k < 16]:
         sparse.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car))
     sparse.add_frame(13, ego_pose(13), [])
-    assert 1 / 27 >= MapConfig().hole_probability and len(sparse.labels_for_frame(13)) == 1
+    assert 1 / 27 >= MapConfig().labels.hole_probability and len(sparse.labels_for_frame(13)) == 1
 
 
 def test_confirmation_needs_one_confident_observation(kitti_camera):
     car = [STATIC_CARS[0]]
-    m = LandmarkMap(kitti_camera, MapConfig(confirm_score=0.7))
+    m = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(confirm_score=0.7)))
     for k in range(8):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car, score=0.5))
     assert len(m) == 1 and m.labels_for_frame(5) == []  # eight weak sightings: unconfirmed
@@ -164,8 +177,7 @@ def test_observed_frames_need_their_own_box(kitti_camera):
         m.add_frame(k, ego_pose(k), dets)
     assert len(m) == 1 and m.assignments(6) == m.assignments(5)
     assert m.labels_for_frame(5) and m.labels_for_frame(6) == []
-    m.config.observed_iou = 0.0
-    assert len(m.labels_for_frame(6)) == 1
+    assert len(reconfigured(m, labels={"observed_iou": 0.0}).labels_for_frame(6)) == 1
 
 
 def test_landmarks_saved_without_boxes_still_load(kitti_camera):
@@ -186,7 +198,7 @@ def test_landmarks_saved_without_boxes_still_load(kitti_camera):
 
 
 def test_single_observations_emit_no_labels(kitti_camera):
-    m = LandmarkMap(kitti_camera, MapConfig(min_observations=3))
+    m = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(min_observations=3)))
     ghost = observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]], score=0.6)
     m.add_frame(0, ego_pose(0), ghost)
     m.add_frame(1, ego_pose(1), [])
@@ -196,7 +208,7 @@ def test_single_observations_emit_no_labels(kitti_camera):
 def test_confident_young_detections_label_their_own_frame(kitti_camera):
     # Below min_observations a landmark is not fused, but a detection scoring at least
     # passthrough_score is kept as the label of its own frame (never of another one).
-    m = LandmarkMap(kitti_camera, MapConfig(min_observations=3))
+    m = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(min_observations=3)))
     seen = observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]], score=0.9)
     m.add_frame(0, ego_pose(0), seen)
     m.add_frame(1, ego_pose(1), [])
@@ -204,27 +216,25 @@ def test_confident_young_detections_label_their_own_frame(kitti_camera):
     np.testing.assert_allclose(label.location, seen[0].location, atol=1e-6)
     np.testing.assert_allclose(label.bbox, seen[0].bbox, atol=1e-4)
     assert m.labels_for_frame(1) == []
-    m.config.passthrough_score = 0.95
-    assert m.labels_for_frame(0) == []
+    assert reconfigured(m, labels={"passthrough_score": 0.95}).labels_for_frame(0) == []
 
 
 def test_a_backed_young_detection_labels_its_frame(kitti_camera):
     # With passthrough_backed_score, a less confident detection that a second, agreeing
     # observation backs is a label of its own frame too; alone it is not.
-    config = MapConfig(min_observations=3, passthrough_backed_score=0.7)
+    config = MapConfig(labels=LabelOptions(min_observations=3, passthrough_backed_score=0.7))
     m = LandmarkMap(kitti_camera, config)
     m.add_frame(0, ego_pose(0), observe(kitti_camera, ego_pose(0), [STATIC_CARS[0]], score=0.75))
     assert m.labels_for_frame(0) == []  # one observation: no backing
     m.add_frame(1, ego_pose(1), observe(kitti_camera, ego_pose(1), [STATIC_CARS[0]], score=0.75))
     assert [len(m.labels_for_frame(k)) for k in (0, 1)] == [1, 1]
-    m.config.passthrough_backed_score = None
-    assert m.labels_for_frame(1) == []
-    m.config.passthrough_backed_score = 0.8
-    assert m.labels_for_frame(1) == []  # below the backed floor
+    assert reconfigured(m, labels={"passthrough_backed_score": None}).labels_for_frame(1) == []
+    below = reconfigured(m, labels={"passthrough_backed_score": 0.8})
+    assert below.labels_for_frame(1) == []  # below the backed floor
 
 
 def test_low_scores_and_other_classes_are_rejected(kitti_camera):
-    m = LandmarkMap(kitti_camera, MapConfig(score_threshold=0.5))
+    m = LandmarkMap(kitti_camera, MapConfig(association=AssociationOptions(score_threshold=0.5)))
     dets = observe(kitti_camera, ego_pose(0), STATIC_CARS, score=0.4)
     dets.append(dets[0].with_(type="Pedestrian", score=0.9))
     u = m.add_frame(0, ego_pose(0), dets)
@@ -293,8 +303,7 @@ def test_moving_car_is_tracked_not_smeared(kitti_camera):
     truth = {d.track_id: d for d in observe(kitti_camera, ego_pose(12), cars(12))}
     np.testing.assert_allclose(labels["moving"].location, truth[9].location, atol=0.05)
     # Not labelled far from its observations (policy "track"), never with "drop".
-    dropped = LandmarkMap.from_state({**m.to_state(), "config": {
-        **m.config.as_dict(), "moving_policy": "drop"}})  # fmt: skip
+    dropped = reconfigured(m, motion={"policy": "drop"})
     assert [d.extra["status"] for d in dropped.labels_for_frame(12)] == ["static"]
 
 
@@ -322,7 +331,7 @@ def test_moving_car_heads_where_it_travels(kitti_camera):
     # The parked car keeps its (correct) appearance heading.
     assert abs(wrap_angle(labels["static"].rotation_y - truth[1].rotation_y)) < 1e-6
     # Off: the label keeps the detector's backwards heading.
-    off, _ = _moving_labels(kitti_camera, 1.8, MapConfig(motion_heading=False))
+    off, _ = _moving_labels(kitti_camera, 1.8, MapConfig(motion=MotionOptions(heading=False)))
     assert abs(wrap_angle(off["moving"].rotation_y - truth[9].rotation_y)) > 3.0
 
 
@@ -336,11 +345,15 @@ def test_only_headings_the_map_can_vouch_for_have_an_alpha(kitti_camera):
     assert moving.alpha == pytest.approx(alpha_from_rotation_y(moving.rotation_y, loc[0], loc[2]))
     assert not static.extra["heading_vouched"] and static.alpha == UNKNOWN_ALPHA
     assert abs(wrap_angle(static.rotation_y - truth[1].rotation_y)) < 1e-6
-    # With appearance_heading_views, enough agreeing views vouch for it too.
-    views, _ = _moving_labels(kitti_camera, 1.8, MapConfig(appearance_heading_views=10))
+    # With fusion.appearance_heading_views, enough agreeing views vouch for it too.
+    views, _ = _moving_labels(
+        kitti_camera, 1.8, MapConfig(fusion=FusionOptions(appearance_heading_views=10))
+    )
     assert views["static"].extra["heading_vouched"]
     assert views["static"].alpha == pytest.approx(truth[1].alpha, abs=1e-6)
-    few, _ = _moving_labels(kitti_camera, 1.8, MapConfig(appearance_heading_views=100))
+    few, _ = _moving_labels(
+        kitti_camera, 1.8, MapConfig(fusion=FusionOptions(appearance_heading_views=100))
+    )
     assert few["static"].alpha == UNKNOWN_ALPHA
     # A slow mover's heading is its appearance's too: not vouched for.
     slow, _ = _moving_labels(kitti_camera, 0.25)
@@ -348,7 +361,7 @@ def test_only_headings_the_map_can_vouch_for_have_an_alpha(kitti_camera):
 
 
 def test_slow_apparent_motion_does_not_turn_the_heading(kitti_camera):
-    # 0.25 m/frame against a 1 m/frame ego motion: below motion_heading_min_ratio (0.3), the
+    # 0.25 m/frame against a 1 m/frame ego motion: below motion.heading_min_ratio (0.3), the
     # drift a depth scale error of a parked car would give; the detected heading stays.
     labels, truth = _moving_labels(kitti_camera, 0.25)
     assert labels["moving"].extra["status"] == "moving"
@@ -358,7 +371,7 @@ def test_slow_apparent_motion_does_not_turn_the_heading(kitti_camera):
 def test_images_feed_bounded_descriptor_banks(kitti_camera):
     rng = np.random.default_rng(0)
     image = rng.integers(0, 255, (375, 1242, 3), dtype=np.uint8)
-    m = LandmarkMap(kitti_camera, MapConfig(max_descriptors=40))
+    m = LandmarkMap(kitti_camera, MapConfig(association=AssociationOptions(max_descriptors=40)))
     for k in range(6):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS), image)
     assert len(m) == 3
@@ -409,11 +422,11 @@ def test_bad_input_raises_clear_errors(kitti_camera):
     with pytest.raises(KeyError, match="not been added"):
         m.labels_for_frame(3)
     with pytest.raises(ValueError, match="weighting"):
-        MapConfig(weighting="median")
+        FusionOptions(weighting="median")
 
 
 def test_config_round_trip():
-    c = MapConfig(score_threshold=0.42, classes=("Car", "Van"))
+    c = MapConfig(association=AssociationOptions(score_threshold=0.42, classes=("Car", "Van")))
     assert MapConfig.from_dict(json.loads(json.dumps(c.as_dict()))) == c
     with pytest.raises(ValueError, match="unknown"):
         MapConfig.from_dict({"nope": 1})
@@ -453,7 +466,8 @@ def test_depth_scale_self_calibrates_from_the_poses(kitti_camera, method):
     # of the same car moves by a fraction of a pixel.
     tol, px = {"travel": (1e-9, 1e-3), "triangulation": (5e-3, 1.0)}[method]
     for count in (0, 3):
-        config = MapConfig(depth_scale_landmarks=count, depth_scale_method=method)
+        calibration = CalibrationOptions(depth_scale_landmarks=count, depth_scale_method=method)
+        config = MapConfig(calibration=calibration)
         m = LandmarkMap(kitti_camera, config)
         for k in range(20):
             m.add_frame(k, ego_pose(k), biased(ego_pose(k), cars))
@@ -474,8 +488,8 @@ def test_depth_scale_self_calibrates_from_the_poses(kitti_camera, method):
                 assert lab.location[2] / gt.location[2] > 1.04
                 assert lab.bbox[3] - lab.bbox[1] < 0.97 * (gt.bbox[3] - gt.bbox[1])
     with pytest.raises(ValueError, match="depth_scale_landmarks"):
-        MapConfig(depth_scale_landmarks=-1)
+        CalibrationOptions(depth_scale_landmarks=-1)
     with pytest.raises(ValueError, match="depth_scale_method"):
-        MapConfig(depth_scale_method="focal")
+        CalibrationOptions(depth_scale_method="focal")
     with pytest.raises(ValueError, match="depth_scale_sigma"):
-        MapConfig(depth_scale_sigma=0.0)
+        CalibrationOptions(depth_scale_sigma=0.0)

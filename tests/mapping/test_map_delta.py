@@ -11,7 +11,7 @@ from mapping.kitti import read_poses, read_tracking_labels
 from mapping.landmark import N_COLUMNS
 from mapping.landmark_map import LandmarkMap
 from mapping.landmark_record import decode_array, encode_array
-from mapping.map_config import MapConfig
+from mapping.map_config import AssociationOptions, LabelOptions, MapConfig
 from mapping.simulate import SimulatedDetector
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
@@ -128,14 +128,18 @@ def test_full_delta_and_headers(kitti_tracking_dir, kitti_camera):
     assert empty["header"]["revision"] == m.revision
     with pytest.raises(ValueError, match="format"):
         LandmarkMap.from_parts({"format": "other"}, [], [])
-    other = LandmarkMap(kitti_camera, MapConfig(frame_window=3))
+    other = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(frame_window=3)))
     with pytest.raises(ValueError, match="config"):
         other.apply_delta(m.take_delta())
 
 
 def test_a_merge_rewrites_old_frames_in_the_delta(kitti_camera):
     # Duplicates first (association and merging off), then a normal map merges them.
-    split = MapConfig(max_cost=-1.0, merge_distance_abs=-1.0, merge_distance_rel=0.0)
+    split = MapConfig(
+        association=AssociationOptions(
+            max_cost=-1.0, merge_distance_abs=-1.0, merge_distance_rel=0.0
+        )
+    )
     m = LandmarkMap(kitti_camera, split)
     for k in range(3):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS[:1]))

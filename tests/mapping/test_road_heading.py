@@ -10,7 +10,7 @@ import pytest
 from mapping.detections import UNKNOWN_ALPHA
 from mapping.landmark import OBS, Landmark
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
+from mapping.map_config import CalibrationOptions, MapConfig
 from mapping.map_state import FrameLog, FrameRecord, FrameUpdate
 from mapping.road_heading import fit_alignment, front_back_share, snap_to_road, travel_yaw
 from tests.mapping.test_landmarks import ego_pose, observe
@@ -98,7 +98,7 @@ READ_OFF = {1: 3.0, 2: -2.0, 3: 1.5, 4: -3.5, 5: 2.5, 6: -1.0, 7: 2.0, 8: -2.0} 
 
 
 def _parked_map(camera, prior: bool) -> LandmarkMap:
-    m = LandmarkMap(camera, MapConfig(road_heading_prior=prior))
+    m = LandmarkMap(camera, MapConfig(calibration=CalibrationOptions(road_heading_prior=prior)))
     for k in range(45):
         dets = observe(camera, ego_pose(k), PARKED, yaw_offset=lambda t: math.radians(READ_OFF[t]))
         m.add_frame(k, ego_pose(k), dets)
@@ -130,7 +130,9 @@ def test_parked_cars_that_line_up_head_along_the_road(kitti_camera):
 def test_a_car_whose_views_disagree_on_its_front_is_not_vouched_for(kitti_camera):
     # Track 3 lines up with the road, but the detector reads it back to front in every third
     # frame: the road gives its axis, not which end is its front.
-    m = LandmarkMap(kitti_camera, MapConfig(road_heading_prior=True))
+    m = LandmarkMap(
+        kitti_camera, MapConfig(calibration=CalibrationOptions(road_heading_prior=True))
+    )
     for k in range(45):
 
         def off(t, k=k):
@@ -155,7 +157,12 @@ def test_without_the_prior_no_parked_heading_is_vouched_for(kitti_camera):
 
 
 def test_too_few_parked_cars_calibrate_nothing(kitti_camera):
-    m = LandmarkMap(kitti_camera, MapConfig(road_heading_prior=True, road_heading_landmarks=9))
+    m = LandmarkMap(
+        kitti_camera,
+        MapConfig(
+            calibration=CalibrationOptions(road_heading_prior=True, road_heading_landmarks=9)
+        ),
+    )
     for k in range(45):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), PARKED))
     fit = m.road_headings()

@@ -61,7 +61,10 @@ def test_session_lifecycle(client_a):
     sid = new_session(client_a, score_threshold=0.4, frame_window=7)
     s = client_a.get(f"/v1/sessions/{sid}").json()
     assert s["status"] == "open" and s["frames"] == 0
-    assert s["options"]["score_threshold"] == 0.4 and s["options"]["map"]["frame_window"] == 7
+    assert (
+        s["options"]["score_threshold"] == 0.4
+        and s["options"]["map"]["labels"]["frame_window"] == 7
+    )
     assert s["camera"]["P"][:3] == CAMERA_JSON["K"][:3]
     assert sid in [x["id"] for x in client_a.get("/v1/sessions").json()["sessions"]]
     assert client_a.post(f"/v1/sessions/{sid}/close").json()["status"] == "closed"
@@ -131,11 +134,11 @@ def test_precomputed_stream_gives_labels_json_kitti_map(client_a, camera):
 
 
 def test_existence_labels_are_deferred_to_when_they_are_asked(client_a, camera):
-    """With existence_labels a frame's answer carries no labels (they re-collect the whole
+    """With existence.enabled a frame's answer carries no labels (they re-collect the whole
     session's evidence at every revision); asked for, they are those of the final map, and
     a default session's frames still answer with theirs."""
     stream = synthetic_stream(camera, 12)
-    sid = new_session(client_a, map={"existence_labels": True})
+    sid = new_session(client_a, map={"existence": {"enabled": True}})
     plain = new_session(client_a)
     for k in range(12):
         dets = [det_json(d) for d in stream.detections[k]]

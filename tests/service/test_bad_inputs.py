@@ -32,19 +32,25 @@ def error_of_response(r: httpx.Response) -> dict:
 # (map options, the field the 422 names). Each was a 201 and then a 500 on every frame (or a
 # frame that never returned: hash_cell), or a session that silently labelled nothing.
 BAD_MAP_OPTIONS = [
-    ({"hash_cell": 0.0001}, "options.map.hash_cell"),
-    ({"iou_min": "x"}, "options.map.iou_min"),
-    ({"min_depth": "1"}, "options.map.min_depth"),
-    ({"max_cost": "inf"}, "options.map.max_cost"),
-    ({"score_threshold": None}, "options.map.score_threshold"),
-    ({"orb_features": -5}, "options.map.orb_features"),
-    ({"classes": "Car"}, "options.map.classes"),
-    ({"classes": []}, "options.map.classes"),
-    ({"weighting": "mean"}, "options.map.weighting"),
-    ({"max_range": 1e12}, "options.map.max_range"),
-    ({"frame_window": 0}, "options.map.frame_window"),
-    ({"min_observations": True}, "options.map.min_observations"),
-    ({"motion_heading": "yes"}, "options.map.motion_heading"),
+    ({"association": {"hash_cell": 0.0001}}, "options.map.association.hash_cell"),
+    ({"association": {"iou_min": "x"}}, "options.map.association.iou_min"),
+    ({"labels": {"min_depth": "1"}}, "options.map.labels.min_depth"),
+    ({"association": {"max_cost": "inf"}}, "options.map.association.max_cost"),
+    ({"association": {"score_threshold": None}}, "options.map.association.score_threshold"),
+    ({"association": {"orb_features": -5}}, "options.map.association.orb_features"),
+    ({"association": {"classes": "Car"}}, "options.map.association.classes"),
+    ({"association": {"classes": []}}, "options.map.association.classes"),
+    ({"fusion": {"weighting": "mean"}}, "options.map.fusion.weighting"),
+    ({"association": {"max_range": 1e12}}, "options.map.association.max_range"),
+    ({"labels": {"frame_window": 0}}, "options.map.labels.frame_window"),
+    ({"labels": {"min_observations": True}}, "options.map.labels.min_observations"),
+    ({"motion": {"heading": "yes"}}, "options.map.motion.heading"),
+    ({"motion": {"nope": 1}}, "options.map.motion.nope"),
+    ({"motion": 3}, "options.map.motion"),
+    # The flat names of earlier versions are read into their groups, and named there.
+    ({"motion_heading": "yes"}, "options.map.motion.heading"),
+    ({"hash_cell": 0.0001}, "options.map.association.hash_cell"),
+    ({"motion_z": 2.0, "motion": {"z": 2.5}}, "options.map"),  # the same field twice
 ]
 
 
@@ -56,21 +62,31 @@ def test_a_bad_map_option_is_a_422_naming_it(client_a, options, field):
 
 
 def test_map_options_are_typed_in_the_contract(client_a):
-    schema = client_a.get("/openapi.json").json()["components"]["schemas"]["MapOptions"]
-    hash_cell = schema["properties"]["hash_cell"]
+    schemas = client_a.get("/openapi.json").json()["components"]["schemas"]
+    groups = schemas["MapOptions"]["properties"]
+    assert list(groups) == ["association", "fusion", "motion", "existence", "labels",
+                            "calibration"]  # fmt: skip
+    assert schemas["MapOptions"]["additionalProperties"] is False
+    association = schemas["MapAssociationOptions"]
+    hash_cell = association["properties"]["hash_cell"]
     assert hash_cell["type"] == "number" and hash_cell["minimum"] >= 1.0
     assert hash_cell["default"] == 25.0 and hash_cell["description"]
-    assert schema["properties"]["classes"]["type"] == "array"
-    assert schema["additionalProperties"] is False
+    assert association["properties"]["classes"]["type"] == "array"
+    assert association["additionalProperties"] is False
+    assert schemas["MapMotionOptions"]["properties"]["z"]["exclusiveMinimum"] == 0.0
 
 
 def test_good_map_options_are_stored_with_their_defaults(client_a):
-    body = {"camera": CAMERA_JSON, "options": {"map": {"hash_cell": 10, "classes": ["Car", "Van"]}}}
+    body = {"camera": CAMERA_JSON,
+            "options": {"map": {"association": {"hash_cell": 10, "classes": ["Car", "Van"]},
+                                "motion_z": 2.5}}}  # fmt: skip
     r = client_a.post("/v1/sessions", json=body)
     assert r.status_code == 201, r.text
     stored = r.json()["options"]["map"]
-    assert stored["hash_cell"] == 10.0 and stored["classes"] == ["Car", "Van"]
-    assert stored["min_observations"] == 5  # the default, stored explicitly
+    assert stored["association"]["hash_cell"] == 10.0
+    assert stored["association"]["classes"] == ["Car", "Van"]
+    assert stored["motion"]["z"] == 2.5  # given by its old flat name
+    assert stored["labels"]["min_observations"] == 5  # the default, stored explicitly
 
 
 def _same_car(n: int) -> list[dict]:

@@ -181,7 +181,7 @@ def test_background_frames_leave_labels_for_when_they_are_asked(
     tmp_path, kitti_camera, monkeypatch
 ):
     """A drive-log job's frames (``background=True``) compute no labels at commit (nobody
-    reads that answer; with ``existence_labels`` each would re-collect the whole drive's
+    reads that answer; with ``existence.enabled`` each would re-collect the whole drive's
     evidence); asked for afterwards, they are the labels a streamed session gives."""
     calls = []
     real = LandmarkMap.labels_for_frame
@@ -216,7 +216,7 @@ def test_the_session_frame_cost_bench_defers_existence_labels():
             capture_output=True, text=True, timeout=300, check=True,
         ).stdout  # fmt: skip
 
-    deferred, computed = run('{"existence_labels": true}'), run("{}")
+    deferred, computed = run('{"existence": {"enabled": true}}'), run("{}")
     assert "labels in the answers: deferred" in deferred
     assert "labels in the answers: computed" in computed
     for out in (deferred, computed):

@@ -49,16 +49,20 @@ def test_common_table_is_empty_without_common_sets():
 
 
 def test_synthetic_map_settings_stay_with_the_synthetic_world(tmp_path):
-    from mapping.landmarks import MapConfig
+    from mapping.map_config import LabelOptions, MapConfig
     from trainer.experiment import SYNTHETIC_MAP_OPTIONS, make_config
 
     labeling = make_config("quick", tmp_path).labeling
-    assert labeling.map_options("score") == {**SYNTHETIC_MAP_OPTIONS, "weighting": "score"}
+    fusion = {**SYNTHETIC_MAP_OPTIONS["fusion"], "weighting": "score"}
+    assert labeling.map_options("score") == {**SYNTHETIC_MAP_OPTIONS, "fusion": fusion}
     labeling = make_config("quick", tmp_path, data=tmp_path).labeling
-    assert labeling.map_options("sigma") == {"weighting": "sigma"}
-    chosen = MapConfig(min_observations=4)
+    assert labeling.map_options("sigma") == {"fusion": {"weighting": "sigma"}}
+    chosen = MapConfig(labels=LabelOptions(min_observations=4))
     labeling = make_config("quick", tmp_path, data=tmp_path, map_config=chosen).labeling
-    assert labeling.map_options("score") == {"min_observations": 4, "weighting": "score"}
+    assert labeling.map_options("score") == {
+        "labels": {"min_observations": 4},
+        "fusion": {"weighting": "score"},
+    }
 
 
 def test_experiment_config_is_typed_and_seeds_its_trainings(tmp_path):
