@@ -111,6 +111,10 @@ class LandmarkMap(MapState):
         self._landmarks: dict[int, Landmark] = {}
         self._frames = FrameLog()
         self._hash = assoc.SpatialHash(self.config.association.hash_cell)
+        # Moving landmarks' observed frame spans (first, last): their anchor is where they
+        # were last seen, which for a long track is far from where they were in its early
+        # frames, so the spatial hash alone would leave them out of those frames' labels.
+        self._tracks: dict[int, tuple[int, int]] = {}
         self._changes = ChangeLog()  # what changed since the last take_delta()
         self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._frames)
         c = self.config.association
@@ -202,7 +206,8 @@ class LandmarkMap(MapState):
         T_world_cam = self._frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
         scale = self.depth_scale()
-        nearby = [self._landmarks[i] for i in self._nearby(T_world_cam, cam_world)]
+        ids = self._nearby(T_world_cam, cam_world)
+        nearby = [self._landmarks[i] for i in ids + self._tracks_at(index, set(ids))]
         view = self.existence() if self.config.existence.enabled else None
         road = self.road_headings().rotations  # empty while the prior is off
         return self._labeler.labels(index, nearby, scale, self.revision, view, road)
@@ -258,20 +263,33 @@ class LandmarkMap(MapState):
 
     def _put_landmark(self, lm: Landmark) -> None:
         self._landmarks[lm.id] = lm
+        self._index(lm)
+
+    def _index(self, lm: Landmark) -> None:
+        """Files ``lm`` (just fused or loaded) in the spatial hash, and its frame span in
+        ``_tracks`` while it is moving."""
         self._hash.insert(lm.id, lm.anchor)
+        frames = lm.observed_frames
+        if lm.status == "moving" and len(frames):
+            self._tracks[lm.id] = (int(frames[0]), int(frames[-1]))
+        else:
+            self._tracks.pop(lm.id, None)
 
     def _forget_landmark(self, lid: int) -> None:
         self._landmarks.pop(lid, None)
         self._hash.remove(lid)
+        self._tracks.pop(lid, None)
 
     def _clear_landmarks(self) -> None:
         self._landmarks.clear()
         self._hash = assoc.SpatialHash(self.config.association.hash_cell)
+        self._tracks.clear()
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
         del self._landmarks[lid]
         self._hash.remove(lid)
+        self._tracks.pop(lid, None)
         self._changes.landmark_deleted(lid)
 
     @staticmethod
@@ -293,6 +311,16 @@ class LandmarkMap(MapState):
         anchors = np.array([self._landmarks[i].anchor for i in ids])
         depth = (anchors - T_world_cam[:3, 3]) @ T_world_cam[:3, 2]  # along the optical axis
         return [i for i, z in zip(ids, depth.tolist(), strict=True) if z > -BEHIND_MARGIN]
+
+    def _tracks_at(self, index: int, found: set[int]) -> list[int]:
+        """Moving landmarks not in ``found`` whose observed span, widened by the frames a
+        moving landmark may be labelled beyond it, holds frame ``index`` (in id order)."""
+        reach = max(self.config.motion.max_gap, self.config.labels.extrapolate_frames)
+        return sorted(
+            lid
+            for lid, (first, last) in self._tracks.items()
+            if first - reach <= index <= last + reach and lid not in found
+        )
 
     # ------------------------------------------------------------------ association
 
@@ -446,7 +474,7 @@ class LandmarkMap(MapState):
             self._delete_landmark(lid)
             return
         lm.fuse(self._settings)
-        self._hash.insert(lid, lm.anchor)
+        self._index(lm)
         self._changes.landmarks.add(lid)
 
     def _try_merge(self, lid: int, update: FrameUpdate, in_frame: set[int]) -> None:

@@ -360,6 +360,26 @@ def test_only_headings_the_map_can_vouch_for_have_an_alpha(kitti_camera):
     assert slow["moving"].alpha == UNKNOWN_ALPHA
 
 
+def test_a_long_moving_track_labels_its_first_frames_too(kitti_camera):
+    # A car driving 15 m ahead of the camera for 250 frames (250 m): once the drive is in,
+    # its landmark's anchor (where it was last seen) is 250 m from where the camera was at
+    # the start, beyond the neighbourhood the spatial hash returns. Its first frames still
+    # have their label, where it was then; so does the map reloaded from its state.
+    def lead(k):
+        return [(9, np.array([0.5, 1.6, 15.0 + k]), -np.pi / 2)]
+
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in range(250):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), lead(k)))
+    assert [lm["status"] for lm in m.landmarks_json()] == ["moving"]
+    again = LandmarkMap.from_state(json.loads(json.dumps(m.to_state())))
+    for k in (0, 1, 120, 249):
+        truth = observe(kitti_camera, ego_pose(k), lead(k))[0]
+        for labels in (m.labels_for_frame(k), again.labels_for_frame(k)):
+            assert len(labels) == 1, k
+            np.testing.assert_allclose(labels[0].location, truth.location, atol=0.05)
+
+
 def test_slow_apparent_motion_does_not_turn_the_heading(kitti_camera):
     # 0.25 m/frame against a 1 m/frame ego motion: below motion.heading_min_ratio (0.3), the
     # drift a depth scale error of a parked car would give; the detected heading stays.
