@@ -376,9 +376,10 @@ class LandmarkMap(MapState):
         descs = None
         if image is not None:
             descs = [assoc.orb_descriptors(image, d.bbox, c.orb_features) for d in dets]
+        near = self._nearby(T_world_cam, cam_world)
         candidates = [
             lid
-            for lid in self._nearby(T_world_cam, cam_world)
+            for lid in near + self._tracks_at(index, set(near))
             if not self._landmarks[lid].observed_in(index)
         ]
         pairs: list[tuple[int, int]] = []

@@ -364,14 +364,15 @@ def test_a_long_moving_track_labels_its_first_frames_too(kitti_camera):
     # A car driving 15 m ahead of the camera for 250 frames (250 m): once the drive is in,
     # its landmark's anchor (where it was last seen) is 250 m from where the camera was at
     # the start, beyond the neighbourhood the spatial hash returns. Its first frames still
-    # have their label, where it was then; so does the map reloaded from its state.
+    # have their label, where it was then; so does the map reloaded from its state. A frame
+    # of the start that comes in last (out of order) joins the track, not a new landmark.
     def lead(k):
         return [(9, np.array([0.5, 1.6, 15.0 + k]), -np.pi / 2)]
 
     m = LandmarkMap(kitti_camera, MapConfig())
-    for k in range(250):
+    for k in [*range(1, 250), 0]:
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), lead(k)))
-    assert [lm["status"] for lm in m.landmarks_json()] == ["moving"]
+    assert [(lm["status"], lm["n_obs"]) for lm in m.landmarks_json()] == [("moving", 250)]
     again = LandmarkMap.from_state(json.loads(json.dumps(m.to_state())))
     for k in (0, 1, 120, 249):
         truth = observe(kitti_camera, ego_pose(k), lead(k))[0]
