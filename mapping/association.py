@@ -34,6 +34,7 @@ from scipy.optimize import linear_sum_assignment
 
 __all__ = [
     "AssociationWeights",
+    "SpanIndex",
     "SpatialHash",
     "assign",
     "association_costs",
@@ -110,6 +111,48 @@ class SpatialHash:
                     if items:
                         found.extend(items)
         return sorted(found)
+
+
+class SpanIndex:
+    """Ids by the frames they span (``[first, last]``, both included), bucketed in blocks of
+    ``block`` frames: a query for one frame reads one block, not every span."""
+
+    def __init__(self, block: int = 64):
+        if block < 1:
+            raise ValueError(f"block: expected ≥ 1, got {block}")
+        self.block = int(block)
+        self._blocks: dict[int, set[int]] = {}
+        self._spans: dict[int, tuple[int, int]] = {}
+
+    def __len__(self) -> int:
+        return len(self._spans)
+
+    def insert(self, item: int, first: int, last: int) -> None:
+        """Adds ``item`` over frames ``first..last``, or moves it there."""
+        span = (int(first), int(last))
+        if self._spans.get(item) == span:
+            return
+        self.remove(item)
+        self._spans[item] = span
+        for b in range(span[0] // self.block, span[1] // self.block + 1):
+            self._blocks.setdefault(b, set()).add(item)
+
+    def remove(self, item: int) -> None:
+        """Removes ``item`` (no error if absent)."""
+        span = self._spans.pop(item, None)
+        if span is None:
+            return
+        for b in range(span[0] // self.block, span[1] // self.block + 1):
+            block = self._blocks[b]
+            block.discard(item)
+            if not block:
+                del self._blocks[b]
+
+    def query(self, frame: int) -> list[int]:
+        """The items whose span holds ``frame``, sorted."""
+        spans = self._spans
+        items = self._blocks.get(int(frame) // self.block, ())
+        return sorted(i for i in items if spans[i][0] <= frame <= spans[i][1])
 
 
 def normalised_distances(

@@ -111,10 +111,11 @@ class LandmarkMap(MapState):
         self._landmarks: dict[int, Landmark] = {}
         self._frames = FrameLog()
         self._hash = assoc.SpatialHash(self.config.association.hash_cell)
-        # Moving landmarks' observed frame spans (first, last): their anchor is where they
-        # were last seen, which for a long track is far from where they were in its early
-        # frames, so the spatial hash alone would leave them out of those frames' labels.
-        self._tracks: dict[int, tuple[int, int]] = {}
+        # Moving landmarks by their observed frames, widened by the frames a moving landmark
+        # may be labelled beyond them: their anchor is where they were last seen, which for a
+        # long track is far from where they were in its early frames, so the spatial hash
+        # alone would leave them out of those frames' labels (and association).
+        self._tracks = assoc.SpanIndex()
         self._changes = ChangeLog()  # what changed since the last take_delta()
         self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._frames)
         c = self.config.association
@@ -271,25 +272,26 @@ class LandmarkMap(MapState):
         self._hash.insert(lm.id, lm.anchor)
         frames = lm.observed_frames
         if lm.status == "moving" and len(frames):
-            self._tracks[lm.id] = (int(frames[0]), int(frames[-1]))
+            reach = max(self.config.motion.max_gap, self.config.labels.extrapolate_frames)
+            self._tracks.insert(lm.id, int(frames[0]) - reach, int(frames[-1]) + reach)
         else:
-            self._tracks.pop(lm.id, None)
+            self._tracks.remove(lm.id)
 
     def _forget_landmark(self, lid: int) -> None:
         self._landmarks.pop(lid, None)
         self._hash.remove(lid)
-        self._tracks.pop(lid, None)
+        self._tracks.remove(lid)
 
     def _clear_landmarks(self) -> None:
         self._landmarks.clear()
         self._hash = assoc.SpatialHash(self.config.association.hash_cell)
-        self._tracks.clear()
+        self._tracks = assoc.SpanIndex()
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
         del self._landmarks[lid]
         self._hash.remove(lid)
-        self._tracks.pop(lid, None)
+        self._tracks.remove(lid)
         self._changes.landmark_deleted(lid)
 
     @staticmethod
@@ -313,14 +315,9 @@ class LandmarkMap(MapState):
         return [i for i, z in zip(ids, depth.tolist(), strict=True) if z > -BEHIND_MARGIN]
 
     def _tracks_at(self, index: int, found: set[int]) -> list[int]:
-        """Moving landmarks not in ``found`` whose observed span, widened by the frames a
-        moving landmark may be labelled beyond it, holds frame ``index`` (in id order)."""
-        reach = max(self.config.motion.max_gap, self.config.labels.extrapolate_frames)
-        return sorted(
-            lid
-            for lid, (first, last) in self._tracks.items()
-            if first - reach <= index <= last + reach and lid not in found
-        )
+        """Moving landmarks not in ``found`` whose observed frames, widened by the frames a
+        moving landmark may be labelled beyond them, hold frame ``index`` (in id order)."""
+        return [lid for lid in self._tracks.query(index) if lid not in found]
 
     # ------------------------------------------------------------------ association
 

@@ -147,3 +147,22 @@ def test_descriptor_similarity_matrix_equals_pairwise():
     np.testing.assert_allclose(got[~np.isnan(got)], want[~np.isnan(want)], rtol=0, atol=1e-12)
     assert np.nanmax(got) > 0.5 and np.nanmin(got) < 0.5  # both regimes exercised
     assert descriptor_similarity_matrix([], banks).shape == (0, 5)
+
+
+def test_span_index_finds_the_spans_that_hold_a_frame():
+    index = assoc.SpanIndex(block=10)
+    index.insert(3, -5, 4)  # widened before the first frame
+    index.insert(1, 8, 31)  # over four blocks
+    index.insert(2, 30, 30)
+    assert index.query(0) == [3] and index.query(9) == [1] and index.query(30) == [1, 2]
+    assert index.query(-5) == [3] and index.query(5) == [] and index.query(32) == []
+    index.insert(1, 8, 45)  # a track that grew
+    assert index.query(40) == [1] and len(index) == 3
+    index.insert(1, 20, 21)  # moved: its old blocks forget it
+    assert index.query(9) == [] and index.query(40) == []
+    index.remove(2)
+    index.remove(99)  # absent: no error
+    assert index.query(30) == [] and index.query(21) == [1] and len(index) == 2
+    index.remove(1)
+    index.remove(3)
+    assert not index._blocks  # every emptied block is dropped
