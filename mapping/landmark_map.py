@@ -9,9 +9,10 @@ Usage::
 
 This module holds the map itself: adding a frame, associating its detections with the
 landmarks (:mod:`mapping.association`), fusing them (:class:`mapping.landmark.Landmark`) and
-merging duplicate landmarks. Which landmarks label a frame, and how, is
-:mod:`mapping.labeling`; the detector's depth scale, :mod:`mapping.depth_scale`; state, deltas
-and parts, :mod:`mapping.map_state`; the settings, :mod:`mapping.map_config`.
+merging duplicate landmarks. Which landmarks can take part in a frame is
+:mod:`mapping.landmark_index`; which of them label it, and how, :mod:`mapping.labeling`; the
+detector's depth scale, :mod:`mapping.depth_scale`; state, deltas and parts,
+:mod:`mapping.map_state`; the settings, :mod:`mapping.map_config`.
 
 Semantics:
 
@@ -28,10 +29,10 @@ Semantics:
   and the detector's calibration on this drive (:meth:`LandmarkMap.existence`,
   :mod:`mapping.existence`), derived from the stored observations and frames (nothing more to
   persist), recomputed once per revision when labels are asked for.
-* With ``depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
+* With ``calibration.depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
   from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
   corrected distance, with the fused size.
-* With ``road_heading_prior`` a parked car that lines up with the road heads along it, vouched
+* With ``calibration.road_heading_prior`` a parked car that lines up with the road heads along it, vouched
   for (:meth:`LandmarkMap.road_headings`, :mod:`mapping.road_heading`), calibrated on the
   drive once per revision when labels are asked for.
 * The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
@@ -53,13 +54,12 @@ from mapping.detections import Detection
 from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
 from mapping.labeling import FrameLabeler
 from mapping.landmark import N_COLUMNS, OBS, FusionSettings, Landmark, ObservationNoise
+from mapping.landmark_index import LandmarkIndex
 from mapping.map_config import MapConfig
 from mapping.map_state import ChangeLog, FrameLog, FrameRecord, FrameUpdate, MapState
 from mapping.reprojection import project_landmarks
 
 __all__ = ["FrameUpdate", "LandmarkMap", "MapConfig", "fusion_settings"]
-
-BEHIND_MARGIN = 10.0  # metres behind the camera a landmark's anchor may be and still count
 
 
 def fusion_settings(config: MapConfig) -> FusionSettings:
@@ -110,12 +110,12 @@ class LandmarkMap(MapState):
         self._next_id = 0
         self._landmarks: dict[int, Landmark] = {}
         self._frames = FrameLog()
-        self._hash = assoc.SpatialHash(self.config.association.hash_cell)
-        # Moving landmarks by their observed frames, widened by the frames a moving landmark
-        # may be labelled beyond them: their anchor is where they were last seen, which for a
-        # long track is far from where they were in its early frames, so the spatial hash
-        # alone would leave them out of those frames' labels (and association).
-        self._tracks = assoc.SpanIndex()
+        c = self.config
+        self._index = LandmarkIndex(
+            c.association.hash_cell,
+            c.association.max_range,
+            max(c.motion.max_gap, c.labels.extrapolate_frames),
+        )
         self._changes = ChangeLog()  # what changed since the last take_delta()
         self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._frames)
         c = self.config.association
@@ -207,8 +207,8 @@ class LandmarkMap(MapState):
         T_world_cam = self._frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
         scale = self.depth_scale()
-        ids = self._nearby(T_world_cam, cam_world)
-        nearby = [self._landmarks[i] for i in ids + self._tracks_at(index, set(ids))]
+        ids = self._index.in_frame(index, T_world_cam, cam_world, self._landmarks)
+        nearby = [self._landmarks[i] for i in ids]
         view = self.existence() if self.config.existence.enabled else None
         road = self.road_headings().rotations  # empty while the prior is off
         return self._labeler.labels(index, nearby, scale, self.revision, view, road)
@@ -264,34 +264,20 @@ class LandmarkMap(MapState):
 
     def _put_landmark(self, lm: Landmark) -> None:
         self._landmarks[lm.id] = lm
-        self._index(lm)
-
-    def _index(self, lm: Landmark) -> None:
-        """Files ``lm`` (just fused or loaded) in the spatial hash, and its frame span in
-        ``_tracks`` while it is moving."""
-        self._hash.insert(lm.id, lm.anchor)
-        frames = lm.observed_frames
-        if lm.status == "moving" and len(frames):
-            reach = max(self.config.motion.max_gap, self.config.labels.extrapolate_frames)
-            self._tracks.insert(lm.id, int(frames[0]) - reach, int(frames[-1]) + reach)
-        else:
-            self._tracks.remove(lm.id)
+        self._index.file(lm)
 
     def _forget_landmark(self, lid: int) -> None:
         self._landmarks.pop(lid, None)
-        self._hash.remove(lid)
-        self._tracks.remove(lid)
+        self._index.remove(lid)
 
     def _clear_landmarks(self) -> None:
         self._landmarks.clear()
-        self._hash = assoc.SpatialHash(self.config.association.hash_cell)
-        self._tracks = assoc.SpanIndex()
+        self._index.clear()
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
         del self._landmarks[lid]
-        self._hash.remove(lid)
-        self._tracks.remove(lid)
+        self._index.remove(lid)
         self._changes.landmark_deleted(lid)
 
     @staticmethod
@@ -299,25 +285,6 @@ class LandmarkMap(MapState):
         if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
             raise ValueError(f"frame index: expected an integer ≥ 0, got {index!r}")
         return int(index)
-
-    def _nearby(self, T_world_cam: np.ndarray, cam_world: np.ndarray) -> list[int]:
-        """Landmarks that can take part in a frame: near the camera and not behind it.
-
-        The spatial hash bounds the cost by the map's density, not its size; the depth test
-        drops the half of the neighbourhood behind the camera (with a margin of
-        ``BEHIND_MARGIN`` metres for the extent of a car and one frame of its motion).
-        """
-        ids = self._hash.query(cam_world, self.config.association.max_range + 10.0)
-        if not ids:
-            return ids
-        anchors = np.array([self._landmarks[i].anchor for i in ids])
-        depth = (anchors - T_world_cam[:3, 3]) @ T_world_cam[:3, 2]  # along the optical axis
-        return [i for i, z in zip(ids, depth.tolist(), strict=True) if z > -BEHIND_MARGIN]
-
-    def _tracks_at(self, index: int, found: set[int]) -> list[int]:
-        """Moving landmarks not in ``found`` whose observed frames, widened by the frames a
-        moving landmark may be labelled beyond them, hold frame ``index`` (in id order)."""
-        return [lid for lid in self._tracks.query(index) if lid not in found]
 
     # ------------------------------------------------------------------ association
 
@@ -373,10 +340,9 @@ class LandmarkMap(MapState):
         descs = None
         if image is not None:
             descs = [assoc.orb_descriptors(image, d.bbox, c.orb_features) for d in dets]
-        near = self._nearby(T_world_cam, cam_world)
         candidates = [
             lid
-            for lid in near + self._tracks_at(index, set(near))
+            for lid in self._index.in_frame(index, T_world_cam, cam_world, self._landmarks)
             if not self._landmarks[lid].observed_in(index)
         ]
         pairs: list[tuple[int, int]] = []
@@ -472,7 +438,7 @@ class LandmarkMap(MapState):
             self._delete_landmark(lid)
             return
         lm.fuse(self._settings)
-        self._index(lm)
+        self._index.file(lm)
         self._changes.landmarks.add(lid)
 
     def _try_merge(self, lid: int, update: FrameUpdate, in_frame: set[int]) -> None:
@@ -486,7 +452,7 @@ class LandmarkMap(MapState):
         if lm.status == "moving":
             return
         radius = c.merge_distance_abs + c.merge_distance_rel * lm.mean_depth
-        others = [self._landmarks[i] for i in self._hash.query(lm.anchor, radius)]
+        others = [self._landmarks[i] for i in self._index.near(lm.anchor, radius)]
         others = [o for o in others if o.id not in in_frame and o.status != "moving"]
         if not others:
             return
