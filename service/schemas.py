@@ -169,7 +169,9 @@ class _MapOptionsBase(_In):
                 continue
             group, name = FLAT_NAMES[key]
             nested = out.setdefault(group, {})
-            if not isinstance(nested, dict) or name in nested:
+            if not isinstance(nested, dict):
+                raise ValueError(f"{group}: expected an object of {group} options")
+            if name in nested:
                 raise ValueError(f"{key}: given twice (also as {group}.{name})")
             out[group] = {**nested, name: value}
         return out

@@ -51,6 +51,7 @@ BAD_MAP_OPTIONS = [
     ({"motion_heading": "yes"}, "options.map.motion.heading"),
     ({"hash_cell": 0.0001}, "options.map.association.hash_cell"),
     ({"motion_z": 2.0, "motion": {"z": 2.5}}, "options.map"),  # the same field twice
+    ({"motion_z": 2.0, "motion": 3}, "options.map"),
 ]
 
 
