@@ -34,7 +34,7 @@ import functools
 import math
 import types
 import typing
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "MapConfig",
     "MotionOptions",
     "OptionSpec",
+    "grouped",
     "option",
     "option_specs",
 ]
@@ -407,49 +408,50 @@ class MapConfig:
 
     def updated(self, data: dict) -> MapConfig:
         """This config with the fields ``data`` gives (as in :meth:`from_dict`) changed."""
-        if not isinstance(data, dict):
-            raise ValueError(f"MapConfig: expected an object, got {data!r}")
-        changes: dict[str, dict[str, Any]] = {name: {} for name in GROUPS}
-        given: dict[tuple[str, str], str] = {}
-
-        def put(group: str, name: str, value: Any, spelled: str) -> None:
-            if (group, name) in given:
-                raise ValueError(
-                    f"{group}.{name}: given twice (as {given[group, name]} and {spelled})"
-                )
-            given[group, name] = spelled
-            changes[group][name] = value
-
-        unknown = []
-        for key, value in data.items():
-            if key in GROUPS:
-                if not isinstance(value, dict):
-                    raise ValueError(f"{key}: expected an object of {key} options, got {value!r}")
-                names = GROUPS[key]._names()
-                unknown += [f"{key}.{k}" for k in value if k not in names]
-                for k, v in value.items():
-                    put(key, k, v, f"{key}.{k}")
-            elif key in FLAT_NAMES:
-                put(*FLAT_NAMES[key], value, key)
-            else:
-                unknown.append(key)
+        changes = grouped(data)
+        unknown = sorted(
+            f"{group}.{name}"
+            for group, values in changes.items()
+            if group in GROUPS
+            for name in values
+            if name not in GROUPS[group]._names()
+        )
+        unknown += sorted(group for group in changes if group not in GROUPS)
         if unknown:
             raise ValueError(f"MapConfig: unknown fields {sorted(unknown)}")
         groups = {}
-        for name, kind in GROUPS.items():
+        for name in GROUPS:
             current = getattr(self, name)
-            if not changes[name]:
-                groups[name] = current
-                continue
-            try:
-                groups[name] = kind(**{**_values(current), **changes[name]})
+            try:  # replace() runs the group's checks on the new values
+                groups[name] = replace(current, **changes[name]) if name in changes else current
             except ValueError as exc:
                 raise ValueError(f"{name}.{exc}") from None
         return MapConfig(**groups)
 
 
-def _values(group: _Group) -> dict[str, Any]:
-    return {name: getattr(group, name) for name in group._names()}
+def grouped(data: dict) -> dict[str, Any]:
+    """``data`` (groups, old flat names of :data:`FLAT_NAMES`, or both) in the grouped form:
+    each flat name moved into its group. Other keys are left as they are.
+
+    Raises:
+        ValueError: ``data`` or a group in it is no object, or a field is given twice.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"MapConfig: expected an object, got {data!r}")
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in GROUPS and not isinstance(value, dict):
+            raise ValueError(f"{key}: expected an object of {key} options, got {value!r}")
+        if key not in FLAT_NAMES:
+            out[key] = dict(value) if key in GROUPS else value
+    for key, value in data.items():
+        if key in FLAT_NAMES:
+            group, name = FLAT_NAMES[key]
+            nested = out.setdefault(group, {})
+            if name in nested:
+                raise ValueError(f"{group}.{name}: given twice (as {key} and {group}.{name})")
+            nested[name] = value
+    return out
 
 
 GROUPS: dict[str, type] = {

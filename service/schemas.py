@@ -19,7 +19,7 @@ from pydantic import (
 
 from mapping.detections import Detection
 from mapping.geometry import Camera
-from mapping.map_config import FLAT_NAMES, GROUPS, OptionSpec, option_specs
+from mapping.map_config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
 from service.images import MAX_IMAGE_SIDE
 
 __all__ = [
@@ -163,18 +163,7 @@ class _MapOptionsBase(_In):
         ``{"existence_labels": true}``, now ``{"existence": {"enabled": true}}``) still work."""
         if not isinstance(data, dict) or not any(k in FLAT_NAMES for k in data):
             return data
-        out: dict[str, Any] = {k: v for k, v in data.items() if k not in FLAT_NAMES}
-        for key, value in data.items():
-            if key not in FLAT_NAMES:
-                continue
-            group, name = FLAT_NAMES[key]
-            nested = out.setdefault(group, {})
-            if not isinstance(nested, dict):
-                raise ValueError(f"{group}: expected an object of {group} options")
-            if name in nested:
-                raise ValueError(f"{key}: given twice (also as {group}.{name})")
-            out[group] = {**nested, name: value}
-        return out
+        return grouped(data)
 
 
 _GROUP_MODELS = {key: _group_model(key, group) for key, group in GROUPS.items()}
