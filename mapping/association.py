@@ -127,22 +127,27 @@ class SpanIndex:
     def __len__(self) -> int:
         return len(self._spans)
 
+    def _range(self, span: tuple[int, int] | None) -> range:
+        return range(0) if span is None else range(span[0] // self.block, span[1] // self.block + 1)
+
     def insert(self, item: int, first: int, last: int) -> None:
-        """Adds ``item`` over frames ``first..last``, or moves it there."""
+        """Adds ``item`` over frames ``first..last``, or moves it there (a track that grows
+        by a frame touches at most the one block it grows into)."""
         span = (int(first), int(last))
-        if self._spans.get(item) == span:
-            return
-        self.remove(item)
+        old = self._range(self._spans.get(item))
         self._spans[item] = span
-        for b in range(span[0] // self.block, span[1] // self.block + 1):
-            self._blocks.setdefault(b, set()).add(item)
+        new = self._range(span)
+        self._leave(item, (b for b in old if b not in new))
+        for b in new:
+            if b not in old:
+                self._blocks.setdefault(b, set()).add(item)
 
     def remove(self, item: int) -> None:
         """Removes ``item`` (no error if absent)."""
-        span = self._spans.pop(item, None)
-        if span is None:
-            return
-        for b in range(span[0] // self.block, span[1] // self.block + 1):
+        self._leave(item, self._range(self._spans.pop(item, None)))
+
+    def _leave(self, item: int, blocks) -> None:
+        for b in blocks:
             block = self._blocks[b]
             block.discard(item)
             if not block:

@@ -77,5 +77,8 @@ class LandmarkIndex:
             anchors = np.array([landmarks[i].anchor for i in ids])
             depth = (anchors - T_world_cam[:3, 3]) @ T_world_cam[:3, 2]  # along the optical axis
             ids = [i for i, z in zip(ids, depth.tolist(), strict=True) if z > -BEHIND_MARGIN]
+        tracks = self._tracks.query(index)
+        if not tracks:
+            return ids
         found = set(ids)
-        return ids + [lid for lid in self._tracks.query(index) if lid not in found]
+        return ids + [lid for lid in tracks if lid not in found]
