@@ -17,6 +17,11 @@ Measured 2026-12-17 on the 2-core box (shared, load ≈ 1.7; tiny, 0.90 GFLOP/im
 only 28–32 img/s = 47–54 % of peak (NCHW ≈ NHWC); ``selfsup3d train`` 1 worker 18.7 img/s = 31 %
 (epoch 0, PNG decode) and 26.9 img/s = 44 % (epoch 1, cached); 2 workers no faster (17.2, 20.0),
 same losses; the loader alone 63 img/s (PNG decode) and 305 img/s (cached), 1 worker.
+
+Measured 2026-12-24 on a slower 2-core box (peak 46–69 GFLOP/s, drifting within the hour), the
+same data, ``--epochs 3 --workers 0 1`` then ``--workers 1 0``: 1 worker 52 / 69 / 69 % of peak
+in epochs 0 / 1 / 2, and 49 / 72 / 88 % in the second run; 0 workers 47 / 61 / 65 % and
+53 / 60 / 59 %; the loader alone, 1 worker, 39–48 img/s (PNG decode), 200–222 img/s (cached).
 """
 
 from __future__ import annotations
