@@ -44,6 +44,19 @@ observation at most ``extrapolate_frames`` away, with the run's joint probabilit
 ``hole_probability``. A label's confidence is its existence times that geometric mean, and a
 bridged label that a label observed in the frame overlaps (IoU ≥ ``CONTRADICTION_IOU``, same
 depth) is dropped.
+
+**Tried and left out: a lower confirmation score for parked cars the camera's travel
+verifies.** Under the calibrated-score detector most unconfirmed parked cars have no
+detection at ``confirm_score`` (0.7). Confirming at 0.5 a static landmark whose
+observations' interquartile camera travel exceeds what the motion test resolves (so that an
+object fixed in the image would have been found moving) raised calibrated static recall from
+0.427 to 0.564 on the dev sequences and from 0.634 to 0.669 held out, with the other noise
+models unchanged, but cost harsh precision 0.971 → 0.965 (dev) and 0.946 → 0.936 (held out).
+Every label it added in error came from a clutter landmark: a run of image-locked false
+positives joined by false detections elsewhere in time, whose mixed positions fit neither
+the static nor the moving model and so pass as "not moving". Requiring motion to be ruled
+out over the landmark's span as well removes those, and with them every real car the rule
+had added (their speed bounds, 0.2–0.6 m per frame, are as loose as the clutter's).
 """
 
 from __future__ import annotations
