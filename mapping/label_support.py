@@ -57,6 +57,14 @@ positives joined by false detections elsewhere in time, whose mixed positions fi
 the static nor the moving model and so pass as "not moving". Requiring motion to be ruled
 out over the landmark's span as well removes those, and with them every real car the rule
 had added (their speed bounds, 0.2–0.6 m per frame, are as loose as the clutter's).
+
+**Tried and left out: the motion bound split along and across the viewing ray.** Those loose
+speed bounds are mostly depth noise along the ray, which moves the box little. Ruling motion
+out across the ray with ``static_drift_*`` and along it within 10 % of the depth (from the
+whole track's velocity covariance) raised static recall on the dev sequences by 0.02–0.04
+(calibrated 0.427 → 0.463, harsh 0.822 → 0.859, default 0.865 → 0.894), but cost precision
+0.003–0.009 on every noise model and moving-car recall up to 0.010. Within 5 % of the depth
+it changed little (static +0.004–0.008).
 """
 
 from __future__ import annotations
