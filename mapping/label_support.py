@@ -63,8 +63,13 @@ speed bounds are mostly depth noise along the ray, which moves the box little. R
 out across the ray with ``static_drift_*`` and along it within 10 % of the depth (from the
 whole track's velocity covariance) raised static recall on the dev sequences by 0.02–0.04
 (calibrated 0.427 → 0.463, harsh 0.822 → 0.859, default 0.865 → 0.894), but cost precision
-0.003–0.009 on every noise model and moving-car recall up to 0.010. Within 5 % of the depth
-it changed little (static +0.004–0.008).
+0.003–0.009 on every noise model and moving-car recall up to 0.010. Almost all the false
+labels it added on the dev sequences (33 of 41, default noise) were parked cars extrapolated
+a few frames past their first or last detection into frames where the ground truth no longer
+holds them. Applied only inside the observed span, precision held, but static recall rose by
+0.007–0.02 while moving-car recall fell by 0.009–0.015: a car the motion test has not
+flagged is better labelled by its local fit than at its fused pose. All-car recall stayed
+flat. Within 5 % of the depth it changed little (static +0.004–0.008).
 """
 
 from __future__ import annotations
