@@ -325,6 +325,7 @@ class LandmarkMap(MapState):
             and score >= c.score_threshold
             and det.is_finite()
             and all(v > 0 for v in det.dims)
+            and det.location[2] > 0  # in front of the camera (camera frame, z ahead)
         )
 
     def _associate_and_fuse(

@@ -257,7 +257,8 @@ class DetectionWire(_In):
         min_length=3, max_length=3, description="h, w, l metres."
     )
     location: list[Annotated[float, Field(ge=-1e4, le=1e4)]] = Field(
-        min_length=3, max_length=3, description="x, y, z metres (camera frame)."
+        min_length=3, max_length=3,
+        description="x, y, z metres (camera frame: the bottom centre; z > 0, ahead).",
     )
     rotation_y: float = Field(ge=-10.0, le=10.0)
     score: float | None = Field(
@@ -270,6 +271,10 @@ class DetectionWire(_In):
     def _sane(self) -> DetectionWire:
         if self.bbox[2] < self.bbox[0] or self.bbox[3] < self.bbox[1]:
             raise ValueError("bbox: expected x1 <= x2 and y1 <= y2")
+        if self.location[2] <= 0.0:  # a camera sees nothing behind it (camera frame, z ahead)
+            raise ValueError(
+                f"location: z (depth ahead of the camera) must be > 0, got {self.location[2]}"
+            )
         return self
 
     @classmethod

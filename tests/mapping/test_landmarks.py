@@ -241,6 +241,15 @@ def test_low_scores_and_other_classes_are_rejected(kitti_camera):
     assert u.rejected == len(dets) and u.new == 0 and u.landmark_ids == [None] * len(dets)
 
 
+def test_detections_behind_the_camera_are_rejected(kitti_camera):
+    m = LandmarkMap(kitti_camera, MapConfig())
+    dets = observe(kitti_camera, ego_pose(0), STATIC_CARS, score=0.9)
+    behind = [d.with_(location=(d.location[0], d.location[1], -d.location[2])) for d in dets]
+    u = m.add_frame(0, ego_pose(0), behind + dets[:1])
+    assert u.rejected == len(behind) and u.new == 1
+    assert u.landmark_ids == [None] * len(behind) + [u.landmark_ids[-1]]
+
+
 def test_out_of_order_and_idempotent_replacement(kitti_camera):
     order = np.random.default_rng(0).permutation(20).tolist()
     shuffled, _ = run(kitti_camera, order)

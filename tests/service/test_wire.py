@@ -79,6 +79,10 @@ def test_input_bounds_still_name_the_field(client_a):
     r = post_frame(client_a, sid, 0, np.eye(4), detections=[{**bad, "score": 0.5}])
     assert r.status_code == 422 and error_of(r)["field"] == "meta.detections.0"  # x1 > x2
     assert "bbox" in error_of(r)["message"]
+    behind = {**bad, "score": 0.5, "bbox": [0, 0, 1, 1], "location": [0, 1.6, -10]}
+    r = post_frame(client_a, sid, 0, np.eye(4), detections=[behind])
+    assert r.status_code == 422 and error_of(r)["field"] == "meta.detections.0"  # behind
+    assert "location" in error_of(r)["message"]
 
 
 def test_the_models_detections_posted_back_give_the_same_detections(client_a, rng):
