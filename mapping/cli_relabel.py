@@ -194,4 +194,20 @@ def main(argv: list[str]) -> int:
         f"wrote {len(m.frame_indices())} label files and landmarks.json ({len(m)} landmarks) to {args.out}",
         file=sys.stderr,
     )
+    print(_intake(m), file=sys.stderr)
     return 0
+
+
+def _intake(m: LandmarkMap) -> str:
+    """One line: how many of the detections read the map took in, and why it ignores any."""
+    ids = [lid for k in m.frame_indices() for lid in m.assignments(k)]
+    taken = sum(lid is not None for lid in ids)
+    line = f"the map took in {taken} of {len(ids)} detections"
+    if taken < len(ids):
+        c = m.config.association
+        line += (
+            f"; it ignores those scoring below association.score_threshold ({c.score_threshold}), "
+            f"of types other than association.classes ({', '.join(c.classes)}), with non-positive "
+            "dimensions or behind the camera (location z <= 0)"
+        )
+    return line

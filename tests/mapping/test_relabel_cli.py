@@ -156,3 +156,20 @@ def test_an_unknown_flag_is_named(drive, tmp_path, capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err
     assert "unrecognized argument: --calibration" in err and "required" not in err
+
+
+def test_the_summary_says_how_many_detections_the_map_took_in(drive, tmp_path, capsys):
+    assert main(args(drive, tmp_path / "out")) == 0
+    read = sum(len(read_object_labels(p)) for p in (drive / "dets").glob("*.txt"))
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("the map took in ") and line.split(" of ")[1].startswith(f"{read} ")
+    # Detections written behind the camera (z flipped, a sign error upstream) are all
+    # ignored, and the line says why instead of a bare "(0 landmarks)".
+    flipped = tmp_path / "flipped"
+    shutil.copytree(drive, flipped)
+    for p in (flipped / "dets").glob("*.txt"):
+        dets = read_object_labels(p)
+        write_object_labels(p, [d.with_(location=(*d.location[:2], -d.location[2])) for d in dets])
+    assert main(args(flipped, tmp_path / "out2")) == 0
+    err = capsys.readouterr().err
+    assert f"the map took in 0 of {read} detections" in err and "behind the camera" in err
