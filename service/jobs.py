@@ -30,7 +30,7 @@ from mapping.detections import Detection
 from mapping.geometry import Camera
 from mapping.landmarks import LandmarkMap
 from service.drive_logs import extract_archive, find_image, read_drive_log
-from service.errors import Conflict, ServiceError
+from service.errors import Conflict, ResourceNotFound, ServiceError
 from service.images import decode_image
 from service.sessions import FrameInput, SessionService, build_map_config
 from service.store import LeaseLost, NotFound, SessionRecord, VersionConflict
@@ -114,7 +114,10 @@ class JobRunner:
             NotReady: no model at all.
         """
         record = self.sessions.get(tenant, session_id)
-        version = self.sessions.registry.get(tenant, model_version).version
+        try:
+            version = self.sessions.registry.get(tenant, model_version).version
+        except ResourceNotFound as exc:  # named as the request names it
+            raise ResourceNotFound(exc.message, "model_version") from None
         job = {"type": "rerun", "model_version": version, "resume_status": record.status}
         if record.status == "processing" or not self.store.queue_job(session_id, job):
             raise Conflict("the session is already being processed", "session_id")

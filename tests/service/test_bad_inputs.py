@@ -140,6 +140,7 @@ def test_another_tenants_model_cannot_rerun_my_session(client_a, client_b, model
     sid = client_b.post("/v1/sessions", json={"camera": CAMERA_JSON}).json()["id"]
     r = client_b.post(f"/v1/sessions/{sid}/rerun", json={"model_version": version})
     assert r.status_code == 404, r.text
+    assert error_of_response(r)["field"] == "model_version"  # as the request names it
     assert client_b.get(f"/v1/sessions/{sid}").json()["status"] == "open"
     r = client_b.post(f"/v1/models/{version}/activate")
     assert r.status_code == 404
