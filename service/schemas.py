@@ -257,7 +257,8 @@ class DetectionWire(_In):
         min_length=3, max_length=3, description="h, w, l metres."
     )
     location: list[Annotated[float, Field(ge=-1e4, le=1e4)]] = Field(
-        min_length=3, max_length=3,
+        min_length=3,
+        max_length=3,
         description="x, y, z metres (camera frame: the bottom centre; z > 0, ahead).",
     )
     rotation_y: float = Field(ge=-10.0, le=10.0)
