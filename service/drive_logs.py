@@ -152,7 +152,17 @@ def read_drive_log(root: Path) -> DriveLog:
     if len(T_world_cam) == 0:
         raise InvalidInput("no poses", "poses.txt")
     if len(times) != len(T_world_cam):
-        raise InvalidInput(f"{len(times)} timestamps for {len(T_world_cam)} poses", "times.txt")
+        # The file that disagrees with the images is the one at fault (a truncated poses.txt
+        # beside complete images and times is poses.txt's error, not times.txt's).
+        images = sum(
+            find_image(root, i) is not None for i in range(max(len(times), len(T_world_cam)))
+        )
+        odd = "poses.txt" if images == len(times) else "times.txt"
+        raise InvalidInput(
+            f"{len(T_world_cam)} poses and {len(times)} timestamps (image_2 holds {images} "
+            "of those frames)",
+            odd,
+        )
     missing = [i for i in range(len(T_world_cam)) if find_image(root, i) is None]
     if missing:
         raise InvalidInput(

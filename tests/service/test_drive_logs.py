@@ -85,6 +85,13 @@ def test_read_drive_log_names_the_missing_or_bad_file(tmp_path, camera):
     with pytest.raises(InvalidInput) as info:
         read_drive_log(root)
     assert info.value.field == "times.txt"
+    # A short poses.txt beside complete images and times is poses.txt's fault.
+    short = make_log(tmp_path / "log3", camera, 3)
+    lines = (short / "poses.txt").read_text().splitlines()
+    (short / "poses.txt").write_text(lines[0] + "\n")
+    with pytest.raises(InvalidInput) as info:
+        read_drive_log(short)
+    assert info.value.field == "poses.txt" and "1 poses and 3 timestamps" in info.value.message
     (root / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 2 0\n" * 3)  # R not a rotation
     with pytest.raises(InvalidInput) as info:
         read_drive_log(root)
