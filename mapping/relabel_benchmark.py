@@ -446,11 +446,18 @@ def _parse_sequences(text: str) -> list[str]:
     names: list[str] = []
     for part in text.split(","):
         part = part.strip()
-        if "-" in part:
-            lo, hi = part.split("-")
-            names += [f"{i:04d}" for i in range(int(lo), int(hi) + 1)]
-        elif part:
-            names.append(f"{int(part):04d}")
+        bounds = part.split("-")
+        if not all(b.strip().isdigit() for b in bounds) or len(bounds) > 2:
+            if part:
+                raise ValueError(
+                    f"--sequences: {part!r} is not a sequence number or a range "
+                    "(e.g. 0000-0010 or 0001,0004)"
+                )
+            continue
+        lo, hi = int(bounds[0]), int(bounds[-1])
+        if hi < lo:
+            raise ValueError(f"--sequences: empty range {part!r}")
+        names += [f"{i:04d}" for i in range(lo, hi + 1)]
     if not names:
         raise ValueError(f"--sequences: no sequences in {text!r}")
     return names

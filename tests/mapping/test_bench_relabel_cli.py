@@ -48,3 +48,14 @@ def test_split_and_sequences_exclude_each_other(kitti_tracking_dir, tmp_path, ca
     with pytest.raises(SystemExit) as exit_:
         main([*argv, "--out", str(tmp_path)])
     assert exit_.value.code == 2 and "not allowed with" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("text", "says"),
+    [("0000-zz", "'0000-zz' is not a sequence number or a range"), ("0003-0001", "empty range")],
+)
+def test_a_malformed_sequences_flag_is_named(kitti_tracking_dir, tmp_path, capsys, text, says):
+    argv = ["--data", str(kitti_tracking_dir), "--sequences", text, "--out", str(tmp_path)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--sequences: " in err[0] and says in err[0]
