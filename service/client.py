@@ -135,6 +135,12 @@ class Client:
         timeout: float = 60.0,
         retries: int = 3,
     ):
+        try:
+            url = httpx.URL(base_url)
+        except httpx.InvalidURL:
+            url = None
+        if url is None or url.scheme not in ("http", "https") or not url.host:
+            raise ValueError(f"server: expected a URL like http://127.0.0.1:8000, got {base_url!r}")
         api_key = api_key if api_key is not None else os.environ.get("SELFSUP3D_API_KEY", "")
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self._http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout)

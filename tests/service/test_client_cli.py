@@ -54,6 +54,13 @@ def _one_line_exit_2(r: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
+def test_a_server_that_is_no_url_is_named(tmp_path):
+    line = _one_line_exit_2(
+        _cli("labels", "s", "--out", str(tmp_path), "--server", "localhost:8000")
+    )
+    assert "expected a URL like http://" in line and "'localhost:8000'" in line
+
+
 def test_upload_of_a_missing_folder_says_so(tmp_path):
     line = _one_line_exit_2(
         _cli("upload", str(tmp_path / "nope"), "--server", "http://127.0.0.1:9")
