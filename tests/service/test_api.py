@@ -221,6 +221,22 @@ def test_bad_images_are_422(client_a, rng):
     assert client_a.get(f"/v1/sessions/{sid}").json()["frames"] == 0
 
 
+def test_a_second_image_or_meta_part_is_422_not_ignored(client_a, rng):
+    sid = new_session(client_a)
+    meta = json.dumps({"index": 0, "T_world_cam": np.eye(4).ravel().tolist()})
+    png = ("f.png", image_bytes(rng), "image/png")
+    r = client_a.post(
+        f"/v1/sessions/{sid}/frames", data={"meta": meta}, files=[("image", png), ("image", png)]
+    )
+    assert r.status_code == 422 and error_of(r)["field"] == "image", r.text
+    r = client_a.post(
+        f"/v1/sessions/{sid}/frames", files=[("meta", (None, meta)), ("meta", (None, meta))]
+    )
+    assert r.status_code == 422 and error_of(r)["field"] == "meta", r.text
+    assert client_a.get(f"/v1/sessions/{sid}").json()["frames"] == 0
+    assert post_frame(client_a, sid, 0, np.eye(4), image=png[1]).status_code == 200
+
+
 def test_unknown_session_and_frame_are_404(client_a):
     assert client_a.get("/v1/sessions/nope").status_code == 404
     sid = new_session(client_a)

@@ -83,6 +83,11 @@ async def add_frame(
     before an admission slot frees up.
     """
 
+    form = await request.form()  # already parsed for the parameters above: no second read
+    for name in ("meta", "image"):
+        if len(parts := form.getlist(name)) > 1:
+            raise InvalidInput(f"one {name} part per frame, got {len(parts)}", name)
+
     def work() -> FrameResult:
         parsed = _parse_meta(meta)
         data = image.file.read() if image is not None else None
