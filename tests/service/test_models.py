@@ -56,7 +56,7 @@ def test_upload_activate_and_rerun(server, model_dir):
             a.rerun(session["id"], model_version="0000000000000000")
             raise AssertionError("unknown model accepted")
         except ServiceHTTPError as exc:
-            assert exc.status == 404 and exc.field == "version"
+            assert exc.status == 404 and exc.field == "model_version"  # the body names it so
 
 
 def test_active_version_is_read_once_per_ttl_and_at_once_after_a_local_change(tmp_path, model_dir):
