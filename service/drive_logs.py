@@ -168,6 +168,13 @@ def read_drive_log(root: Path) -> DriveLog:
         raise InvalidInput(
             f"missing {len(missing)} image(s), first image_2/{missing[0]:06d}.png", "image_2"
         )
+    beyond = find_image(root, len(T_world_cam))
+    if beyond is not None:  # the frames after the last pose would be dropped without a word
+        raise InvalidInput(
+            f"{len(T_world_cam)} poses, but image_2 also holds {beyond.relative_to(root)} "
+            "(one pose per image)",
+            "poses.txt",
+        )
     width, height = _image_sizes(root, len(T_world_cam))
     try:
         camera = Camera(P, width, height)

@@ -92,6 +92,12 @@ def test_read_drive_log_names_the_missing_or_bad_file(tmp_path, camera):
     with pytest.raises(InvalidInput) as info:
         read_drive_log(short)
     assert info.value.field == "poses.txt" and "1 poses and 3 timestamps" in info.value.message
+    # An image beyond the last pose would be dropped without a word: refused instead.
+    extra = make_log(tmp_path / "log4", camera, 3)
+    (extra / "image_2" / "000003.png").write_bytes((extra / "image_2" / "000002.png").read_bytes())
+    with pytest.raises(InvalidInput) as info:
+        read_drive_log(extra)
+    assert info.value.field == "poses.txt" and "image_2/000003.png" in info.value.message
     (root / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 2 0\n" * 3)  # R not a rotation
     with pytest.raises(InvalidInput) as info:
         read_drive_log(root)
