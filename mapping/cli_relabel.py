@@ -32,7 +32,7 @@ from mapping.kitti import (
     read_projection,
     write_object_labels,
 )
-from mapping.landmark_map import LandmarkMap
+from mapping.landmark_map import LandmarkMap, intake_rule
 from mapping.map_config import MapConfig
 from selfsup3d.command import ArgumentParser, command
 
@@ -204,10 +204,5 @@ def _intake(m: LandmarkMap) -> str:
     taken = sum(lid is not None for lid in ids)
     line = f"the map took in {taken} of {len(ids)} detections"
     if taken < len(ids):
-        c = m.config.association
-        line += (
-            f"; it ignores those scoring below association.score_threshold ({c.score_threshold}), "
-            f"of types other than association.classes ({', '.join(c.classes)}), with non-positive "
-            "dimensions or behind the camera (location z <= 0)"
-        )
+        line += f"; it ignores {intake_rule(m.config)}"
     return line

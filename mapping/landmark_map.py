@@ -59,7 +59,7 @@ from mapping.map_config import MapConfig
 from mapping.map_state import ChangeLog, FrameLog, FrameRecord, FrameUpdate, MapState
 from mapping.reprojection import project_landmarks
 
-__all__ = ["FrameUpdate", "LandmarkMap", "MapConfig", "fusion_settings"]
+__all__ = ["FrameUpdate", "LandmarkMap", "MapConfig", "fusion_settings", "intake_rule"]
 
 
 def fusion_settings(config: MapConfig) -> FusionSettings:
@@ -80,6 +80,16 @@ def fusion_settings(config: MapConfig) -> FusionSettings:
         motion_heading=motion.heading,
         motion_heading_sigma_deg=motion.heading_sigma_deg,
         motion_heading_min_ratio=motion.heading_min_ratio,
+    )
+
+
+def intake_rule(config: MapConfig) -> str:
+    """The detections :meth:`LandmarkMap._accept` ignores, in words, for users' messages."""
+    c = config.association
+    return (
+        f"detections scoring below association.score_threshold ({c.score_threshold}), of "
+        f"types other than association.classes ({', '.join(c.classes)}), non-finite, with "
+        "non-positive dimensions or behind the camera (location z <= 0)"
     )
 
 
@@ -318,6 +328,7 @@ class LandmarkMap(MapState):
         return rows
 
     def _accept(self, det: Detection) -> bool:
+        """Whether the map takes ``det`` in (:func:`intake_rule` says it in words)."""
         c = self.config.association
         score = 1.0 if det.score is None else det.score
         return (
