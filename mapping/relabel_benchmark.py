@@ -446,14 +446,14 @@ def _parse_sequences(text: str) -> list[str]:
     names: list[str] = []
     for part in text.split(","):
         part = part.strip()
-        bounds = part.split("-")
-        if not all(b.strip().isdigit() for b in bounds) or len(bounds) > 2:
-            if part:
-                raise ValueError(
-                    f"--sequences: {part!r} is not a sequence number or a range "
-                    "(e.g. 0000-0010 or 0001,0004)"
-                )
+        if not part:
             continue
+        bounds = part.split("-")
+        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
+            raise ValueError(
+                f"--sequences: {part!r} is not a sequence number or a range "
+                "(e.g. 0000-0010 or 0001,0004)"
+            )
         lo, hi = int(bounds[0]), int(bounds[-1])
         if hi < lo:
             raise ValueError(f"--sequences: empty range {part!r}")
