@@ -62,14 +62,19 @@ calls, during which the car is never detected, whatever its occlusion meanwhile.
 detector reads a given car the same wrong way from similar angles, which fusing views cannot
 remove.
 
+**Score scale (optional).** Every emitted score is multiplied by ``score_factor`` (≤ 1): a
+detector whose scores run lower for the same cars (a class probability times a centre-ness or
+an IoU estimate), which thresholds stated for another detector's scores would misread.
+
 **Trajectories (separate).** :class:`TrajectoryNoise` perturbs the camera poses the map is given
 (not the detections): a scale error of ±``scale_error`` and a slow heading drift of
 ``yaw_drift_deg_per_100m`` degrees per 100 m travelled, integrated along the drive, like a
 visual SLAM trajectory against the LiDAR-based labels.
 
 **Named models.** :data:`NOISE_MODELS` names the models the relabel benchmark runs
-(``--noise``): "default", "harsh", "calibrated", "occlusion-runs", "trajectory" and
-"heading-bias"; each of the last four is the default model with one documented change.
+(``--noise``): "default", "harsh", "calibrated", "occlusion-runs", "trajectory",
+"heading-bias" and "low-scores"; each of the last five is the default model with one
+documented change.
 
 Everything is seeded: the same seed and call sequence give the same detections (and
 :meth:`TrajectoryNoise.apply` the same poses for the same generator). With the optional
@@ -91,6 +96,7 @@ __all__ = [
     "CALIBRATED",
     "HARSH",
     "HEADING_BIAS",
+    "LOW_SCORES",
     "NOISE_MODELS",
     "OCCLUSION_RUNS",
     "TRAJECTORY",
@@ -136,6 +142,7 @@ class NoiseModel:
     hide_start: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # by occlusion level
     hide_frames: tuple[int, int] = (10, 40)  # frames a hidden run lasts (inclusive range)
     heading_bias: float = 0.0  # radians: σ of the persistent per-car alpha bias
+    score_factor: float = 1.0  # every emitted score times this (a lower-running score scale)
 
     def __post_init__(self) -> None:
         if self.score_model not in ("quality", "calibrated"):
@@ -145,6 +152,8 @@ class NoiseModel:
         lo, hi = self.hide_frames
         if not 1 <= lo <= hi:
             raise ValueError(f"hide_frames: expected 1 ≤ low ≤ high, got {self.hide_frames}")
+        if not 0.0 < self.score_factor <= 1.0:
+            raise ValueError(f"score_factor: expected in (0, 1], got {self.score_factor}")
 
 
 # A harsher setting for robustness checks: 3× the false positives, most of them repeating in
@@ -170,6 +179,10 @@ OCCLUSION_RUNS = NoiseModel(hide_start=(0.0, 0.04, 0.08, 0.08), hide_frames=(10,
 
 # A persistent heading error per car, σ = 0.15 rad (8.6°), on top of the per-frame noise.
 HEADING_BIAS = NoiseModel(heading_bias=0.15)
+
+# Scores that run lower: the default model's times 0.6, so that its best cars score about 0.55,
+# like a detector that multiplies a class probability by a centre-ness or an IoU estimate.
+LOW_SCORES = NoiseModel(score_factor=0.6)
 
 
 @dataclass(frozen=True)
@@ -235,6 +248,7 @@ NOISE_MODELS: dict[str, NamedNoise] = {
     ),
     "trajectory": NamedNoise(NoiseModel(), TRAJECTORY, "poses with ±3 % scale and 1°/100 m drift"),
     "heading-bias": NamedNoise(HEADING_BIAS, None, "a persistent heading error per car, σ 8.6°"),
+    "low-scores": NamedNoise(LOW_SCORES, None, "every score x0.6 (best cars about 0.55)"),
 }
 
 
@@ -264,6 +278,9 @@ class SimulatedDetector:
         self._hidden = {k: left - 1 for k, left in self._hidden.items() if left > 1}
         out = [d for g in ground_truth if g.type == "Car" for d in [self._detect_one(g)] if d]
         out += self._false_positives()
+        factor = self.noise.score_factor
+        if factor != 1.0:  # on what is emitted (repeating false positives keep their own)
+            out = [d.with_(score=(d.score or 0.0) * factor) for d in out]
         return out
 
     def _p_detect(self, g: Detection) -> float:

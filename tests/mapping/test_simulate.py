@@ -48,6 +48,7 @@ def run(camera, noise: NoiseModel, frames: list[list[Detection]], seed: int = 0)
 def test_named_models_are_the_documented_ones():
     assert set(NOISE_MODELS) == {
         "default", "harsh", "calibrated", "occlusion-runs", "trajectory", "heading-bias",
+        "low-scores",
     }  # fmt: skip
     assert NOISE_MODELS["default"] == NamedNoise(NoiseModel(), None, NOISE_MODELS["default"].help)
     assert NOISE_MODELS["trajectory"].trajectory is not None
@@ -56,6 +57,26 @@ def test_named_models_are_the_documented_ones():
         NoiseModel(score_model="oracle")
     with pytest.raises(ValueError, match="hide_frames"):
         NoiseModel(hide_frames=(0, 5))
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="score_factor"):
+            NoiseModel(score_factor=bad)
+
+
+def test_low_scores_are_the_default_models_times_the_factor(kitti_camera):
+    """The same seed draws the same detections, false positives (repeating ones too) included;
+    only the emitted scores are multiplied."""
+    frames = [[car(kitti_camera, t, -6.0 + 4 * t, 12.0 + 6 * t, t % 3) for t in range(4)]] * 30
+    base = NoiseModel(fp_rate=1.0, fp_repeat=0.6)
+    low = NoiseModel(fp_rate=1.0, fp_repeat=0.6, score_factor=0.6)
+    a, b = (
+        SimulatedDetector(kitti_camera, base, seed=3),
+        SimulatedDetector(kitti_camera, low, seed=3),
+    )
+    for f in frames:
+        da, db = a.detect(f), b.detect(f)
+        assert [d.with_(score=None) for d in da] == [d.with_(score=None) for d in db]
+        np.testing.assert_allclose([0.6 * d.score for d in da], [d.score for d in db])
+    assert NOISE_MODELS["low-scores"].detector.score_factor == 0.6
 
 
 @pytest.mark.parametrize("name", sorted(NOISE_MODELS))
