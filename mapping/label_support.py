@@ -10,7 +10,8 @@ Support, in detail:
 * A young landmark only labels the frames of its own detections scoring at least
   ``passthrough_score``, or ``passthrough_backed_score`` where such a detection agrees with
   another inlier observation, with those detections: the map never labels less than
-  single-frame self-annotation does.
+  single-frame self-annotation does. Both scores, like ``confirm_score``, are scaled to the
+  drive's own scores where they run lower (``score_scale``, :mod:`mapping.score_scale`).
 * A confirmed landmark labels at its static fused pose only when motion is ruled out (the
   |v| + 2σ bound of its constant-velocity fit, times the frames between the label and the
   observations' mean frame, within ``static_drift_*``) and observations that agree with that
@@ -103,6 +104,7 @@ class LabelSupport:
     settings: FusionSettings
     frames: FrameLog
     existence: ExistenceView | None = None
+    score_scale: float = 1.0  # the factor on the score thresholds (mapping.score_scale)
 
     def exists(self, lm: Landmark) -> bool:
         """Existence labels: whether ``lm``'s existence reaches ``existence.threshold``."""
@@ -128,13 +130,15 @@ class LabelSupport:
             # less confident one that agrees with a second observation.
             row = lm.observation(index)
             floor = c.labels.passthrough_score
+            if floor <= 1.0:  # above 1 it turns passing through off, at any scale
+                floor *= self.score_scale
             backed = c.labels.passthrough_backed_score
             if (
                 backed is not None
                 and lm.n_inliers >= 2
                 and index in lm.agreeing_frames(self.settings)
             ):
-                floor = min(floor, backed)
+                floor = min(floor, backed * self.score_scale)
             return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else None
         gap = lm.gap_to(index)
         if lm.status != "moving" and self._motion_ruled_out(lm, index, gap):

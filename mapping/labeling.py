@@ -4,7 +4,8 @@
 
 1. **candidates** — landmarks that may label at all: a young one (fewer than
    ``min_observations`` inlier observations) or a confirmed one (one inlier observation
-   scoring at least ``confirm_score``);
+   scoring at least ``confirm_score``, times the drive's score scale:
+   :mod:`mapping.score_scale`);
 2. **support** — whether the landmark's observations support a label in this frame, and as
    what: its own detection there (a young landmark), its static pose, or its motion;
 3. **pose** — where the label stands (world frame) and whether its heading is vouched for;
@@ -98,6 +99,7 @@ class FrameLabeler:
         self._support = LabelSupport(camera, config, settings, frames)
         self._existence: ExistenceView | None = None
         self._road: dict[int, np.ndarray] = {}
+        self._score_scale = 1.0
 
     def labels(
         self,
@@ -107,6 +109,7 @@ class FrameLabeler:
         revision: int,
         existence: ExistenceView | None = None,
         road: dict[int, np.ndarray] | None = None,
+        score_scale: float = 1.0,
     ) -> list[Detection]:
         """The labels of added frame ``index``, nearest first.
 
@@ -119,8 +122,11 @@ class FrameLabeler:
                 ``existence.enabled``; None: labels by score and frame counts).
             road: with ``road_heading_prior``, the static landmarks that line up with the
                 road, by id, and their heading along it (:mod:`mapping.road_heading`).
+            score_scale: the factor on the score thresholds on the drive
+                (:mod:`mapping.score_scale`; 1.0: as configured).
         """
         self._existence = self._support.existence = existence
+        self._score_scale = self._support.score_scale = score_scale
         self._road = road or {}
         T_world_cam = self.frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
@@ -151,9 +157,10 @@ class FrameLabeler:
                 for lm in nearby
                 if lm.n_inliers < c.labels.min_observations or self._support.exists(lm)
             ]
+        confirm = c.labels.confirm_score * self._score_scale
         return [
             lm for lm in nearby
-            if lm.n_inliers < c.labels.min_observations or lm.best_score >= c.labels.confirm_score
+            if lm.n_inliers < c.labels.min_observations or lm.best_score >= confirm
         ]  # fmt: skip
 
     def _pose(
@@ -272,6 +279,7 @@ class FrameLabeler:
                         "heading_vouched": bool(vouched),
                         "coverage": float(coverage[k]),
                         "depth_scale": scale,
+                        "score_scale": self._score_scale,
                     },
                 )
             )

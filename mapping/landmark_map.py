@@ -11,7 +11,8 @@ This module holds the map itself: adding a frame, associating its detections wit
 landmarks (:mod:`mapping.association`), fusing them (:class:`mapping.landmark.Landmark`) and
 merging duplicate landmarks. Which landmarks can take part in a frame is
 :mod:`mapping.landmark_index`; which of them label it, and how, :mod:`mapping.labeling`; the
-detector's depth scale, :mod:`mapping.depth_scale`; state, deltas and parts,
+detector's depth scale, :mod:`mapping.depth_scale`; its score scale, :mod:`mapping.score_scale`;
+state, deltas and parts,
 :mod:`mapping.map_state`; the settings, :mod:`mapping.map_config`.
 
 Semantics:
@@ -32,6 +33,9 @@ Semantics:
 * With ``calibration.depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
   from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
   corrected distance, with the fused size.
+* With ``calibration.score_scale_landmarks`` > 0 (the default: 3) the label policy's score
+  thresholds follow the drive's own top score where it runs below ``score_reference``
+  (:meth:`LandmarkMap.score_scale`), so a detector whose scores run lower still confirms.
 * With ``calibration.road_heading_prior`` a parked car that lines up with the road heads along it, vouched
   for (:meth:`LandmarkMap.road_headings`, :mod:`mapping.road_heading`), calibrated on the
   drive once per revision when labels are asked for.
@@ -48,7 +52,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from mapping import association as assoc
-from mapping import depth_scale, landmark_record, road_heading
+from mapping import depth_scale, landmark_record, road_heading, score_scale
 from mapping import existence as exist
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
@@ -115,6 +119,8 @@ class LandmarkMap(MapState):
         self.revision = 0
         self._settings = fusion_settings(self.config)
         self._scale: tuple[int, float] = (-1, 1.0)  # (revision, depth scale) cache
+        self._score_scale: tuple[int, float] = (-1, 1.0)  # likewise, the score scale
+        self._established = score_scale.BestScores()  # landmarks with min_observations inliers
         self._existence: tuple[int, exist.ExistenceView | None] = (-1, None)  # likewise
         self._road: tuple[int, road_heading.RoadHeadings | None] = (-1, None)  # likewise
         self._next_id = 0
@@ -221,7 +227,9 @@ class LandmarkMap(MapState):
         nearby = [self._landmarks[i] for i in ids]
         view = self.existence() if self.config.existence.enabled else None
         road = self.road_headings().rotations  # empty while the prior is off
-        return self._labeler.labels(index, nearby, scale, self.revision, view, road)
+        return self._labeler.labels(
+            index, nearby, scale, self.revision, view, road, self.score_scale()
+        )
 
     def existence(self) -> exist.ExistenceView:
         """Every landmark's existence and the detector's calibration on this drive, from the
@@ -266,28 +274,53 @@ class LandmarkMap(MapState):
             self._scale = (self.revision, s)
         return self._scale[1]
 
+    def score_scale(self) -> float:
+        """The factor on the label policy's score thresholds on this drive, self-calibrated
+        from the established landmarks' scores (1.0: off, or the detector's scores suit the
+        thresholds; see :mod:`mapping.score_scale`). Cached per revision."""
+        c = self.config.calibration
+        if c.score_scale_landmarks <= 0:
+            return 1.0
+        if self._score_scale[0] != self.revision:
+            best = self._established.values()
+            s = score_scale.estimate(best, c.score_scale_landmarks, c.score_reference)
+            self._score_scale = (self.revision, s)
+        return self._score_scale[1]
+
     def landmarks_json(self) -> list[dict]:
         """The landmarks as JSON-ready dicts (world frame), ordered by id."""
         return [landmark_record.summary(self._landmarks[i]) for i in sorted(self._landmarks)]
 
     # ------------------------------------------------------------------ the landmark index
 
+    def _file(self, lm: Landmark) -> None:
+        """Files a new or re-fused landmark: in the neighbour index, and among the established
+        landmarks whose best scores measure the drive's score scale."""
+        self._index.file(lm)
+        if lm.n_inliers >= self.config.labels.min_observations:
+            self._established.set(lm.id, lm.best_score)
+        else:
+            self._established.remove(lm.id)
+
     def _put_landmark(self, lm: Landmark) -> None:
         self._landmarks[lm.id] = lm
-        self._index.file(lm)
+        self._file(lm)
 
     def _forget_landmark(self, lid: int) -> None:
         self._landmarks.pop(lid, None)
         self._index.remove(lid)
+        self._established.remove(lid)
 
     def _clear_landmarks(self) -> None:
         self._landmarks.clear()
         self._index.clear()
+        self._established.clear()
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
         del self._landmarks[lid]
         self._index.remove(lid)
+        self._established.remove(lid)
         self._changes.landmark_deleted(lid)
 
     @staticmethod
@@ -450,7 +483,7 @@ class LandmarkMap(MapState):
             self._delete_landmark(lid)
             return
         lm.fuse(self._settings)
-        self._index.file(lm)
+        self._file(lm)
         self._changes.landmarks.add(lid)
 
     def _try_merge(self, lid: int, update: FrameUpdate, in_frame: set[int]) -> None:

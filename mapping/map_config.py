@@ -330,7 +330,8 @@ class LabelOptions(_Group):
 @dataclass(frozen=True)
 class CalibrationOptions(_Group):
     """What the map calibrates from the drive itself: the detector's depth scale
-    (:mod:`mapping.depth_scale`) and the road's heading (:mod:`mapping.road_heading`)."""
+    (:mod:`mapping.depth_scale`), its score scale (:mod:`mapping.score_scale`) and the road's
+    heading (:mod:`mapping.road_heading`)."""
 
     depth_scale_landmarks: int = option(
         0, "static landmarks that, once this many measure it, self-calibrate the detector's "
@@ -348,6 +349,15 @@ class CalibrationOptions(_Group):
     depth_scale_travel: float = option(
         2.0, "with 'travel': the metres of RMS camera travel a landmark needs", gt=0.0, le=1000.0
     )
+    score_scale_landmarks: int = option(
+        3, "established landmarks (labels.min_observations inliers) that, once this many "
+        "exist, scale the label policy's score thresholds down to the drive's own scores "
+        "(mapping.score_scale; 0: the thresholds stay as given)", ge=0, le=1000,
+    )  # fmt: skip
+    score_reference: float = option(
+        0.85, "the drive's top score (the upper quartile of the established landmarks' best "
+        "scores) below which the thresholds are scaled by top score / this", gt=0.0, le=1.0,
+    )  # fmt: skip
     road_heading_prior: bool = option(
         False, "a parked car that lines up with the road (along or across the camera's travel "
         "near it, calibrated on the drive: mapping.road_heading) heads along the road, vouched "
