@@ -195,6 +195,15 @@ def main(argv: list[str]) -> int:
         file=sys.stderr,
     )
     print(_intake(m), file=sys.stderr)
+    if (scale := m.score_scale()) < 1.0:
+        c = m.config.labels
+        print(
+            f"this drive's detections score lower than the label thresholds assume: confirm_score "
+            f"{c.confirm_score:g} and passthrough_score {c.passthrough_score:g} were applied at "
+            f"{scale:.2f}x ({c.confirm_score * scale:.2f}, {c.passthrough_score * scale:.2f}; "
+            "calibration.score_scale_landmarks 0 turns this off)",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -173,3 +173,28 @@ def test_the_summary_says_how_many_detections_the_map_took_in(drive, tmp_path, c
     assert main(args(flipped, tmp_path / "out2")) == 0
     err = capsys.readouterr().err
     assert f"the map took in 0 of {read} detections" in err and "behind the camera" in err
+
+
+def test_detections_that_score_lower_are_labelled_and_the_summary_says_how(drive, tmp_path, capsys):
+    """The same detections at 0.6× their scores (a detector whose scores run lower): the map
+    scales its thresholds to the drive, labels the same cars, and says so in one line."""
+    assert main(args(drive, tmp_path / "out")) == 0
+    assert "score lower" not in capsys.readouterr().err
+    low = tmp_path / "low"
+    shutil.copytree(drive, low)
+    for p in (low / "dets").glob("*.txt"):
+        write_object_labels(p, [d.with_(score=0.6 * d.score) for d in read_object_labels(p)])
+
+    def cars(out):
+        return sum(len(read_object_labels(p)) for p in out.glob("0*.txt"))
+
+    assert main(args(low, tmp_path / "low_out")) == 0
+    err = capsys.readouterr().err
+    assert "this drive's detections score lower than the label thresholds assume" in err
+    assert cars(tmp_path / "low_out") >= 0.8 * cars(tmp_path / "out") > 0
+    config = tmp_path / "off.json"
+    config.write_text(json.dumps({"calibration": {"score_scale_landmarks": 0}}))
+    assert main(args(low, tmp_path / "off_out", "--config", str(config))) == 0
+    assert (
+        cars(tmp_path / "off_out") == 0
+    )  # none reaches confirm_score 0.7 or passthrough_score 0.8
