@@ -196,15 +196,22 @@ def main(argv: list[str]) -> int:
     )
     print(_intake(m), file=sys.stderr)
     if (scale := m.score_scale()) < 1.0:
-        c = m.config.labels
-        print(
-            f"this drive's detections score lower than the label thresholds assume: confirm_score "
-            f"{c.confirm_score:g} and passthrough_score {c.passthrough_score:g} were applied at "
-            f"{scale:.2f}x ({c.confirm_score * scale:.2f}, {c.passthrough_score * scale:.2f}; "
-            "calibration.score_scale_landmarks 0 turns this off)",
-            file=sys.stderr,
-        )
+        print(_scaled(m.config, scale), file=sys.stderr)
     return 0
+
+
+def _scaled(config: MapConfig, scale: float) -> str:
+    """One line: the label thresholds as the drive's score scale applied them."""
+    c = config.labels
+    applied = [f"confirm_score {c.confirm_score:g} as {c.confirm_score * scale:.2f}"]
+    if c.passthrough_score <= 1.0:  # above 1: off, and not scaled
+        applied.append(
+            f"passthrough_score {c.passthrough_score:g} as {c.passthrough_score * scale:.2f}"
+        )
+    return (
+        f"this drive's detections score lower than the label thresholds assume ({scale:.2f}x): "
+        f"{', '.join(applied)} (calibration.score_scale_landmarks 0 turns this off)"
+    )
 
 
 def _intake(m: LandmarkMap) -> str:
