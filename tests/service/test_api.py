@@ -133,6 +133,28 @@ def test_precomputed_stream_gives_labels_json_kitti_map(client_a, camera):
     assert landmarks["revision"] == revisions[-1] and len(landmarks["landmarks"]) >= 1
 
 
+def test_fleet_detections_that_score_lower_still_label_over_http(client_a, camera):
+    """The same stream at 0.6× its scores (0.54, below confirm_score 0.7 and passthrough 0.8):
+    the session's map scales its thresholds to the drive and labels the same cars, saying so
+    in each label; with the calibration turned off in the session's map options, it labels
+    none once they are established."""
+    stream = synthetic_stream(camera, 12)
+    sids = {"plain": new_session(client_a), "low": new_session(client_a),
+            "off": new_session(client_a, map={"calibration": {"score_scale_landmarks": 0}})}  # fmt: skip
+    for k in range(12):
+        for name, sid in sids.items():
+            factor = 1.0 if name == "plain" else 0.6
+            dets = [{**det_json(d), "score": factor * d.score} for d in stream.detections[k]]
+            assert post_frame(client_a, sid, k, stream.poses[k], detections=dets).status_code == 200
+    labels = {name: client_a.get(f"/v1/sessions/{sid}/frames/6/labels").json()["labels"]
+              for name, sid in sids.items()}  # fmt: skip
+    assert len(labels["plain"]) >= 1 and labels["off"] == []
+    assert np.allclose([x["location"] for x in labels["low"]],
+                       [x["location"] for x in labels["plain"]], atol=1e-9)  # fmt: skip
+    assert all(x["extra"]["score_scale"] == 1.0 for x in labels["plain"])
+    assert all(x["extra"]["score_scale"] < 1.0 for x in labels["low"])
+
+
 def test_existence_labels_are_deferred_to_when_they_are_asked(client_a, camera):
     """With existence.enabled a frame's answer carries no labels (they re-collect the whole
     session's evidence at every revision); asked for, they are those of the final map, and
