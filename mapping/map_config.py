@@ -126,8 +126,10 @@ class AssociationOptions(_Group):
     fragments."""
 
     score_threshold: float = option(
-        0.3, "detections scoring below are ignored by the map", ge=0.0, le=1.0
-    )
+        0.3, "detections scoring below are ignored by the map (as given: the score "
+        "self-calibration, calibration.score_scale_landmarks, scales only the label policy's "
+        "thresholds)", ge=0.0, le=1.0,
+    )  # fmt: skip
     classes: tuple[str, ...] = option(
         ("Car",), "detection types the map takes in (a list of names)", max_items=64
     )
