@@ -34,6 +34,7 @@ from mapping.kitti import (
 )
 from mapping.landmark_map import LandmarkMap, intake_rule
 from mapping.map_config import MapConfig
+from mapping.score_scale import thresholds
 from selfsup3d.command import ArgumentParser, command
 
 __all__ = ["main", "relabel"]
@@ -202,12 +203,10 @@ def main(argv: list[str]) -> int:
 
 def _scaled(config: MapConfig, scale: float) -> str:
     """One line: the label thresholds as the drive's score scale applied them."""
-    c = config.labels
-    applied = [f"confirm_score {c.confirm_score:g} as {c.confirm_score * scale:.2f}"]
-    if c.passthrough_score <= 1.0:  # above 1: off, and not scaled
-        applied.append(
-            f"passthrough_score {c.passthrough_score:g} as {c.passthrough_score * scale:.2f}"
-        )
+    c, t = config.labels, thresholds(config.labels, scale)
+    applied = [f"confirm_score {c.confirm_score:g} as {t.confirm:.2f}"]
+    if t.passthrough <= 1.0:  # in effect (above 1: off)
+        applied.append(f"passthrough_score {c.passthrough_score:g} as {t.passthrough:.2f}")
     return (
         f"this drive's detections score lower than the label thresholds assume ({scale:.2f}x): "
         f"{', '.join(applied)} (calibration.score_scale_landmarks 0 turns this off)"

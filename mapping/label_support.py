@@ -76,7 +76,7 @@ flat. Within 5 % of the depth it changed little (static +0.004–0.008).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -86,6 +86,7 @@ from mapping.geometry import Camera, iou_2d, paired_iou
 from mapping.landmark import OBS, FusionSettings, Landmark
 from mapping.map_config import MapConfig
 from mapping.map_state import FrameLog
+from mapping.score_scale import Thresholds, thresholds
 
 __all__ = ["CONTRADICTION_IOU", "LabelSupport", "contradicted"]
 
@@ -104,7 +105,10 @@ class LabelSupport:
     settings: FusionSettings
     frames: FrameLog
     existence: ExistenceView | None = None
-    score_scale: float = 1.0  # the factor on the score thresholds (mapping.score_scale)
+    thresholds: Thresholds = field(init=False)  # the score thresholds on the drive
+
+    def __post_init__(self) -> None:
+        self.thresholds = thresholds(self.config.labels)
 
     def exists(self, lm: Landmark) -> bool:
         """Existence labels: whether ``lm``'s existence reaches ``existence.threshold``."""
@@ -129,16 +133,14 @@ class LabelSupport:
             # so the map never labels less than single-frame self-annotation does; so is a
             # less confident one that agrees with a second observation.
             row = lm.observation(index)
-            floor = c.labels.passthrough_score
-            if floor <= 1.0:  # above 1 it turns passing through off, at any scale
-                floor *= self.score_scale
-            backed = c.labels.passthrough_backed_score
+            floor = self.thresholds.passthrough
+            backed = self.thresholds.passthrough_backed
             if (
                 backed is not None
                 and lm.n_inliers >= 2
                 and index in lm.agreeing_frames(self.settings)
             ):
-                floor = min(floor, backed * self.score_scale)
+                floor = min(floor, backed)
             return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else None
         gap = lm.gap_to(index)
         if lm.status != "moving" and self._motion_ruled_out(lm, index, gap):

@@ -52,6 +52,7 @@ from mapping.label_support import LabelSupport, contradicted
 from mapping.landmark import OBS, FusionSettings, Landmark
 from mapping.map_config import MapConfig
 from mapping.map_state import FrameLog
+from mapping.score_scale import thresholds
 
 __all__ = ["FrameLabeler"]
 
@@ -99,7 +100,7 @@ class FrameLabeler:
         self._support = LabelSupport(camera, config, settings, frames)
         self._existence: ExistenceView | None = None
         self._road: dict[int, np.ndarray] = {}
-        self._score_scale = 1.0
+        self._thresholds = thresholds(config.labels)
 
     def labels(
         self,
@@ -126,7 +127,7 @@ class FrameLabeler:
                 (:mod:`mapping.score_scale`; 1.0: as configured).
         """
         self._existence = self._support.existence = existence
-        self._score_scale = self._support.score_scale = score_scale
+        self._thresholds = self._support.thresholds = thresholds(self.config.labels, score_scale)
         self._road = road or {}
         T_world_cam = self.frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
@@ -157,7 +158,7 @@ class FrameLabeler:
                 for lm in nearby
                 if lm.n_inliers < c.labels.min_observations or self._support.exists(lm)
             ]
-        confirm = c.labels.confirm_score * self._score_scale
+        confirm = self._thresholds.confirm
         return [
             lm for lm in nearby
             if lm.n_inliers < c.labels.min_observations or lm.best_score >= confirm
@@ -279,7 +280,7 @@ class FrameLabeler:
                         "heading_vouched": bool(vouched),
                         "coverage": float(coverage[k]),
                         "depth_scale": scale,
-                        "score_scale": self._score_scale,
+                        "score_scale": self._thresholds.scale,
                     },
                 )
             )

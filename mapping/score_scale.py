@@ -29,10 +29,34 @@ of 0.85 leaves those runs as they were. The map's intake threshold
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BestScores", "estimate"]
+from mapping.map_config import LabelOptions
+
+__all__ = ["BestScores", "Thresholds", "estimate", "thresholds"]
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """The label policy's score thresholds as a drive's score scale applies them."""
+
+    scale: float  # the factor (0, 1] of :func:`estimate`
+    confirm: float  # labels.confirm_score × scale
+    passthrough: float  # labels.passthrough_score × scale; above 1: pass-through off, unscaled
+    passthrough_backed: float | None  # labels.passthrough_backed_score × scale (None: off)
+
+
+def thresholds(labels: LabelOptions, scale: float = 1.0) -> Thresholds:
+    """``labels``' score thresholds at ``scale`` (1.0: as configured)."""
+    passthrough = labels.passthrough_score
+    if passthrough <= 1.0:  # above 1 it turns passing through off, at any scale
+        passthrough *= scale
+    backed = labels.passthrough_backed_score
+    return Thresholds(
+        scale, labels.confirm_score * scale, passthrough, None if backed is None else backed * scale
+    )
 
 
 class BestScores:
@@ -92,7 +116,7 @@ def estimate(best_scores: np.ndarray, min_landmarks: int, reference: float) -> f
             (``calibration.score_reference``).
     """
     n = len(best_scores)
-    if min_landmarks <= 0 or reference <= 0 or n < min_landmarks or n == 0:
+    if min_landmarks <= 0 or reference <= 0 or n < min_landmarks:
         return 1.0
     # The upper quartile (linear interpolation, as np.percentile(…, 75)) by one partition.
     pos = 0.75 * (n - 1)
