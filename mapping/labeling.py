@@ -5,7 +5,8 @@
 1. **candidates** — landmarks that may label at all: a young one (fewer than
    ``min_observations`` inlier observations) or a confirmed one (one inlier observation
    scoring at least ``confirm_score``, times the drive's score scale:
-   :mod:`mapping.score_scale`);
+   :mod:`mapping.score_scale`; the support step also asks for such an observation in the
+   run of observations around the frame);
 2. **support** — whether the landmark's observations support a label in this frame, and as
    what: its own detection there (a young landmark), its static pose, or its motion;
 3. **pose** — where the label stands (world frame) and whether its heading is vouched for;

@@ -24,8 +24,9 @@ Semantics:
   memory and are not rolled back by a replacement.
 * ``revision`` advances by one on every ``add_frame`` that changes the map. Labels carry the
   revision they were computed at and their landmark id (``Detection.track_id``).
-* A landmark is labelled in a frame only when it is confirmed, visible there, and its
-  observations support it there (see :mod:`mapping.labeling`).
+* A landmark is labelled in a frame only when it is confirmed (by an observation of its run
+  of observations around the frame), visible there, and its observations support it there
+  (see :mod:`mapping.labeling`).
 * With ``existence.enabled`` the map labels by evidence: each landmark's existence probability
   and the detector's calibration on this drive (:meth:`LandmarkMap.existence`,
   :mod:`mapping.existence`), derived from the stored observations and frames (nothing more to

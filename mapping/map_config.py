@@ -303,7 +303,11 @@ class LabelOptions(_Group):
         5, "inlier observations a landmark needs before it emits labels", ge=1, le=1000
     )
     confirm_score: float = option(
-        0.7, "... and one of them scoring at least this (confirmation)", ge=0.0, le=1.0
+        0.7,
+        "... and one of them scoring at least this (confirmation), in the run of "
+        "observations around the frame (successive ones within frame_window)",
+        ge=0.0,
+        le=1.0,
     )
     passthrough_score: float = option(
         0.8, "before that, detections this confident label their frame (> 1: none do)",

@@ -20,7 +20,8 @@ from mapping.geometry import (
     transform_points,
     wrap_angle,
 )
-from mapping.landmark import LEGACY_COLUMNS
+from mapping.label_support import confirmed_near
+from mapping.landmark import LEGACY_COLUMNS, N_COLUMNS, OBS, Landmark
 from mapping.landmark_map import LandmarkMap
 from mapping.landmark_record import decode_array, encode_array
 from mapping.map_config import (
@@ -163,6 +164,38 @@ def test_confirmation_needs_one_confident_observation(kitti_camera):
     assert len(m.labels_for_frame(5)) == 1  # one confident one confirms the whole landmark
     restored = LandmarkMap.from_state(m.to_state())
     assert restored.labels_for_frame(5) == m.labels_for_frame(5)
+
+
+def test_a_confident_run_does_not_confirm_another_run_of_the_landmark(kitti_camera):
+    # The camera waits; the same place is detected weakly for 8 frames (a detector's
+    # artefact), not at all for longer than frame_window, then confidently for 8 frames.
+    car = [STATIC_CARS[0]]
+    config = MapConfig(labels=LabelOptions(confirm_score=0.7, frame_window=15))
+    m = LandmarkMap(kitti_camera, config)
+    for k in [*range(8), *range(30, 38)]:
+        score = 0.5 if k < 8 else 0.9
+        m.add_frame(k, ego_pose(k, speed=0.0), observe(kitti_camera, ego_pose(0), car, score))
+    assert len(m) == 1  # one landmark, seen in two runs
+    assert m.labels_for_frame(5) == [] and m.labels_for_frame(7) == []
+    assert len(m.labels_for_frame(30)) == len(m.labels_for_frame(34)) == 1
+    # Within frame_window, one run: the confident sightings confirm the weak ones.
+    near = reconfigured(m, labels={"frame_window": 30})
+    assert len(near.labels_for_frame(5)) == 1
+    restored = LandmarkMap.from_state(m.to_state())
+    assert restored.labels_for_frame(5) == [] and restored.labels_for_frame(34)
+
+
+def test_confirmed_near_reads_the_runs_in_frame_order():
+    lm = Landmark(0)
+    for frame, score in [(30, 0.9), (0, 0.5), (31, 0.9), (1, 0.5)]:  # a late frame's rows
+        row = np.zeros(N_COLUMNS)
+        row[OBS["frame"]], row[OBS["score"]] = frame, score
+        lm.add(row, None, 8)
+    assert confirmed_near(lm, 31, 0.7, 15) and confirmed_near(lm, 20, 0.7, 15)
+    assert not confirmed_near(lm, 1, 0.7, 15)  # the weak run alone is near frame 1
+    assert confirmed_near(lm, 1, 0.7, 30)  # one run
+    assert not confirmed_near(lm, 60, 0.7, 15)  # no observation within the window
+    assert not confirmed_near(Landmark(1), 0, 0.0, 15)
 
 
 def test_observed_frames_need_their_own_box(kitti_camera):
