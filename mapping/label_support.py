@@ -12,10 +12,11 @@ Support, in detail:
   another inlier observation, with those detections: the map never labels less than
   single-frame self-annotation does. Both scores, like ``confirm_score``, are scaled to the
   drive's own scores where they run lower (``score_scale``, :mod:`mapping.score_scale`).
-* A confirmed landmark labels a frame only where the run of its observations around the
-  frame (successive observations within ``frame_window`` frames of each other) holds one
-  scoring at least ``confirm_score`` (:func:`confirmed_near`): a confident sighting confirms
-  its own run, not another run of the same landmark far away in time.
+* An established landmark labels a frame only where the run of its observations around the
+  frame (successive observations within ``frame_window`` frames of each other) is confirmed
+  (:mod:`mapping.confirmation`): by an observation scoring at least ``confirm_score``, or,
+  parked, by views that follow a point fixed in the world rather than in the image. A
+  confident sighting confirms its own run, not another run of the landmark far away in time.
 * A confirmed landmark labels at its static fused pose only when motion is ruled out (the
   |v| + 2σ bound of its constant-velocity fit, times the frames between the label and the
   observations' mean frame, within ``static_drift_*``) and observations that agree with that
@@ -75,20 +76,6 @@ holds them. Applied only inside the observed span, precision held, but static re
 0.007–0.02 while moving-car recall fell by 0.009–0.015: a car the motion test has not
 flagged is better labelled by its local fit than at its fused pose. All-car recall stayed
 flat. Within 5 % of the depth it changed little (static +0.004–0.008).
-
-**Confirmation per run, measured.** Under the harsh detector (a false positive repeats in
-place for a few frames with probability 0.6) most false labels came from landmarks that
-mixed such runs with a real car's detections: held out (0006-0010), 177 of 253 false labels
-(0006 alone gave 124). 0006's camera stands still for its first 200 frames, so an artefact
-fixed in the image is fixed in the world too, and cars that later pass the same place
-confirmed it. Confirming per run (a gap of more than ``frame_window`` starts a new run) moved
-held-out recall / precision from 0.838 / 0.946 to 0.836 / 0.966 (harsh) and from
-0.896 / 0.996 to 0.895 / 0.998 (default); under occlusion runs (a car hidden 10-40 frames)
-recall fell 0.647 → 0.636, as a parked car that reappears after a longer hide must confirm
-again. The window is ``frame_window``'s, not a new one: on the dev sequences 0000-0005,
-where the rule was tried first, gaps of 5 / 15 / 30 / 60 frames gave harsh precision
-0.988 / 0.981 / 0.980 / 0.977 at recall 0.826 / 0.832 / 0.836 / 0.836 (0.971 / 0.837 with
-one confirmation for the whole landmark).
 """
 
 from __future__ import annotations
@@ -98,6 +85,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapping import confirmation
 from mapping import reprojection as reproj
 from mapping.existence import ExistenceView
 from mapping.geometry import Camera, iou_2d, paired_iou
@@ -106,7 +94,7 @@ from mapping.map_config import MapConfig
 from mapping.map_state import FrameLog
 from mapping.score_scale import Thresholds, thresholds
 
-__all__ = ["CONTRADICTION_IOU", "LabelSupport", "confirmed_near", "contradicted"]
+__all__ = ["CONTRADICTION_IOU", "LabelSupport", "contradicted"]
 
 CONTRADICTION_IOU = 0.3  # existence labels: an observed label this close contradicts a bridged one
 
@@ -160,7 +148,9 @@ class LabelSupport:
             ):
                 floor = min(floor, backed)
             return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else None
-        if not confirmed_near(lm, index, self.thresholds.confirm, c.labels.frame_window):
+        if not confirmation.confirmed(
+            lm, index, self.thresholds.confirm, c, self.settings, self.frames.T_world_cam
+        ):
             return None
         gap = lm.gap_to(index)
         if lm.status != "moving" and self._motion_ruled_out(lm, index, gap):
@@ -353,33 +343,6 @@ class LabelSupport:
                 iou = paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0
                 lm.derived[key] = bool(iou >= self.config.labels.observed_iou)
         return lm.derived[key]
-
-
-def confirmed_near(lm: Landmark, index: int, confirm: float, window: int) -> bool:
-    """Whether a run of ``lm``'s observations within ``window`` frames of ``index`` holds one
-    scoring at least ``confirm``.
-
-    A run is a stretch of observations whose successive frames lie at most ``window`` apart
-    (``labels.frame_window``: as far as a static label may lean on an observation). A
-    landmark confirmed in one run does not vouch for another: the same place can hold a
-    run of a detector's artefacts at one time and a real car at another, or a car can be
-    joined by false detections after it left, and a real car's confident detection must
-    not turn the other run into labels.
-    """
-    if lm.n_obs == 0:
-        return False
-    key = ("runs", window, lm.n_obs)
-    runs = lm.derived.get(key)
-    if runs is None:
-        order = np.argsort(lm.obs[:, OBS["frame"]], kind="stable")
-        frames = lm.obs[order, OBS["frame"]]
-        new_run = np.r_[True, np.diff(frames) > window]  # the first observation of each run
-        best = np.maximum.reduceat(lm.obs[order, OBS["score"]], np.flatnonzero(new_run))
-        runs = lm.derived[key] = (frames, np.cumsum(new_run) - 1, best)
-    frames, run_of, best = runs
-    lo = int(np.searchsorted(frames, index - window, "left"))
-    hi = int(np.searchsorted(frames, index + window, "right"))
-    return lo < hi and bool(np.any(best[run_of[lo] : run_of[hi - 1] + 1] >= confirm))
 
 
 def contradicted(gap: np.ndarray, boxes: np.ndarray, depth: np.ndarray) -> np.ndarray:

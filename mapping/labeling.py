@@ -3,10 +3,11 @@
 :meth:`FrameLabeler.labels` runs, for the landmarks near the frame's camera:
 
 1. **candidates** — landmarks that may label at all: a young one (fewer than
-   ``min_observations`` inlier observations) or a confirmed one (one inlier observation
-   scoring at least ``confirm_score``, times the drive's score scale:
-   :mod:`mapping.score_scale`; the support step also asks for such an observation in the
-   run of observations around the frame);
+   ``min_observations`` inlier observations) or one that may be confirmed (one inlier
+   observation scoring at least ``confirm_score``, times the drive's score scale:
+   :mod:`mapping.score_scale`; or, with ``parallax_confirmation``, a parked one); the support
+   step asks the run of observations around the frame to be confirmed
+   (:mod:`mapping.confirmation`);
 2. **support** — whether the landmark's observations support a label in this frame, and as
    what: its own detection there (a young landmark), its static pose, or its motion;
 3. **pose** — where the label stands (world frame) and whether its heading is vouched for;
@@ -151,7 +152,8 @@ class FrameLabeler:
     # ------------------------------------------------------------------ steps
 
     def _candidates(self, nearby: Sequence[Landmark]) -> list[Landmark]:
-        """Young landmarks (their own detections may pass through) and confirmed ones."""
+        """Young landmarks (their own detections may pass through) and ones that may be
+        confirmed (:mod:`mapping.confirmation`)."""
         c = self.config
         if self._existence is not None:
             return [
@@ -160,9 +162,11 @@ class FrameLabeler:
                 if lm.n_inliers < c.labels.min_observations or self._support.exists(lm)
             ]
         confirm = self._thresholds.confirm
+        parallax = c.labels.parallax_confirmation
         return [
             lm for lm in nearby
             if lm.n_inliers < c.labels.min_observations or lm.best_score >= confirm
+            or (parallax and lm.status == "static")
         ]  # fmt: skip
 
     def _pose(

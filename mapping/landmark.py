@@ -418,7 +418,7 @@ class Landmark:
             )
         return self.derived[key]
 
-    def _agreeing(self, settings: FusionSettings) -> np.ndarray:
+    def agreeing_mask(self, settings: FusionSettings) -> np.ndarray:
         """(N,) bool: the observations the fused position keeps as inliers (normalised
         residual at most ``outlier_threshold``). Cached until refused."""
         c = settings
@@ -432,17 +432,17 @@ class Landmark:
 
     def agreeing_rows(self, settings: FusionSettings) -> np.ndarray:
         """(M, N_COLUMNS) the observations the fused position keeps as inliers."""
-        return self.obs[self._agreeing(settings)]
+        return self.obs[self.agreeing_mask(settings)]
 
     def agreeing_frames(self, settings: FusionSettings) -> np.ndarray:
         """Frames (ascending) of the observations the fused position keeps as inliers."""
-        return np.sort(self.obs[self._agreeing(settings), OBS["frame"]])
+        return np.sort(self.obs[self.agreeing_mask(settings), OBS["frame"]])
 
     def fused_origin(self, settings: FusionSettings) -> np.ndarray:
         """Where the fused (static) position is seen from: the inlier observations' camera
         centres averaged with the fusion's own information weights, so that rescaling the
         fused position about it equals fusing rescaled observations."""
-        keep = self._agreeing(settings)
+        keep = self.agreeing_mask(settings)
         if not keep.any():
             keep = np.ones_like(keep)
         info = self.cached_weights(settings.noise)[0][keep]

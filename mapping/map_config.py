@@ -303,12 +303,14 @@ class LabelOptions(_Group):
         5, "inlier observations a landmark needs before it emits labels", ge=1, le=1000
     )
     confirm_score: float = option(
-        0.7,
-        "... and one of them scoring at least this (confirmation), in the run of "
-        "observations around the frame (successive ones within frame_window)",
-        ge=0.0,
-        le=1.0,
-    )
+        0.7, "... and one of them scoring at least this (confirmation), in the run of "
+        "observations around the frame (successive ones within frame_window)", ge=0.0, le=1.0,
+    )  # fmt: skip
+    parallax_confirmation: bool = option(
+        True, "... or, for a parked car, min_observations of the run's views that follow a "
+        "point fixed in the world, not one fixed in the image (mapping.confirmation; off "
+        "for a detector that keeps reading static non-cars as cars at low scores)",
+    )  # fmt: skip
     passthrough_score: float = option(
         0.8, "before that, detections this confident label their frame (> 1: none do)",
         ge=0.0, le=2.0,

@@ -20,8 +20,7 @@ from mapping.geometry import (
     transform_points,
     wrap_angle,
 )
-from mapping.label_support import confirmed_near
-from mapping.landmark import LEGACY_COLUMNS, N_COLUMNS, OBS, Landmark
+from mapping.landmark import LEGACY_COLUMNS
 from mapping.landmark_map import LandmarkMap
 from mapping.landmark_record import decode_array, encode_array
 from mapping.map_config import (
@@ -156,7 +155,8 @@ def test_long_holes_are_not_bridged(kitti_camera):
 
 def test_confirmation_needs_one_confident_observation(kitti_camera):
     car = [STATIC_CARS[0]]
-    m = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(confirm_score=0.7)))
+    labels = LabelOptions(confirm_score=0.7, parallax_confirmation=False)
+    m = LandmarkMap(kitti_camera, MapConfig(labels=labels))
     for k in range(8):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car, score=0.5))
     assert len(m) == 1 and m.labels_for_frame(5) == []  # eight weak sightings: unconfirmed
@@ -164,6 +164,24 @@ def test_confirmation_needs_one_confident_observation(kitti_camera):
     assert len(m.labels_for_frame(5)) == 1  # one confident one confirms the whole landmark
     restored = LandmarkMap.from_state(m.to_state())
     assert restored.labels_for_frame(5) == m.labels_for_frame(5)
+
+
+def test_parallax_confirms_a_parked_car_seen_weakly_and_not_an_image_fixed_artefact(
+    kitti_camera,
+):
+    # Weak sightings only (0.5 < confirm_score 0.7) while the camera drives 1.5 m a frame.
+    car = [(1, np.array([-4.0, 1.6, 30.0]), 0.3)]
+    frames = range(16)
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in frames:
+        m.add_frame(k, ego_pose(k, 1.5), observe(kitti_camera, ego_pose(k, 1.5), car, 0.5))
+    assert len(m) == 1 and len(m.labels_for_frame(6)) == 1  # its views follow the world
+    assert reconfigured(m, labels={"parallax_confirmation": False}).labels_for_frame(6) == []
+    # The same weak detection at the same place in every image: it drives with the camera.
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in frames:
+        m.add_frame(k, ego_pose(k, 1.5), observe(kitti_camera, ego_pose(0), car, 0.5))
+    assert len(m) == 1 and all(m.labels_for_frame(k) == [] for k in frames)
 
 
 def test_a_confident_run_does_not_confirm_another_run_of_the_landmark(kitti_camera):
@@ -183,19 +201,6 @@ def test_a_confident_run_does_not_confirm_another_run_of_the_landmark(kitti_came
     assert len(near.labels_for_frame(5)) == 1
     restored = LandmarkMap.from_state(m.to_state())
     assert restored.labels_for_frame(5) == [] and restored.labels_for_frame(34)
-
-
-def test_confirmed_near_reads_the_runs_in_frame_order():
-    lm = Landmark(0)
-    for frame, score in [(30, 0.9), (0, 0.5), (31, 0.9), (1, 0.5)]:  # a late frame's rows
-        row = np.zeros(N_COLUMNS)
-        row[OBS["frame"]], row[OBS["score"]] = frame, score
-        lm.add(row, None, 8)
-    assert confirmed_near(lm, 31, 0.7, 15) and confirmed_near(lm, 20, 0.7, 15)
-    assert not confirmed_near(lm, 1, 0.7, 15)  # the weak run alone is near frame 1
-    assert confirmed_near(lm, 1, 0.7, 30)  # one run
-    assert not confirmed_near(lm, 60, 0.7, 15)  # no observation within the window
-    assert not confirmed_near(Landmark(1), 0, 0.0, 15)
 
 
 def test_observed_frames_need_their_own_box(kitti_camera):

@@ -192,9 +192,16 @@ def test_detections_that_score_lower_are_labelled_and_the_summary_says_how(drive
     err = capsys.readouterr().err
     assert "this drive's detections score lower than the label thresholds assume" in err
     assert cars(tmp_path / "low_out") >= 0.8 * cars(tmp_path / "out") > 0
+    # With the thresholds as given, none reaches confirm_score 0.7 or passthrough_score 0.8:
+    # only the parked cars that parallax confirms are labelled, and without it none.
     config = tmp_path / "off.json"
     config.write_text(json.dumps({"calibration": {"score_scale_landmarks": 0}}))
     assert main(args(low, tmp_path / "off_out", "--config", str(config))) == 0
-    assert (
-        cars(tmp_path / "off_out") == 0
-    )  # none reaches confirm_score 0.7 or passthrough_score 0.8
+    config.write_text(
+        json.dumps({
+            "calibration": {"score_scale_landmarks": 0},
+            "labels": {"parallax_confirmation": False},
+        })
+    )  # fmt: skip
+    assert main(args(low, tmp_path / "off_out2", "--config", str(config))) == 0
+    assert cars(tmp_path / "out") > cars(tmp_path / "off_out") > cars(tmp_path / "off_out2") == 0
