@@ -94,12 +94,16 @@ def _split_gap(results: dict, key: tuple[str, str], variant: str) -> float:
 
 def split_gap_table(report: dict) -> str:
     """Per split, the gap each fine-tuned model closes, MedErr also with π flips folded (so
-    that a reader sees which part of a heading gap is front/back and which is the axis)."""
+    that a reader sees which part of a heading gap is front/back and which is the axis), and
+    both gaps again over the cars every model detects (``common``: a model that detects more,
+    harder cars is judged on a harder set in its own tables)."""
     lines = [
         "| split | model | gap closed AbsRel | gap closed MedErr | baseline → upper MedErr (°) "
-        "| gap closed MedErr π-folded | baseline → upper MedErr π-folded (°) |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| gap closed MedErr π-folded | baseline → upper MedErr π-folded (°) "
+        "| same cars: gap closed AbsRel / MedErr |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
+    depth, heading = ("depth", "abs_rel"), ("viewpoint", "med_err_deg")
     folded = ("viewpoint", "med_err_folded_deg")
     for split in report["splits"]:
         r = split["results"]
@@ -109,12 +113,13 @@ def split_gap_table(report: dict) -> str:
             " → ".join(_f(r[x]["viewpoint"].get(metric), 1) for x in ("baseline", "upper"))
             for metric in ("med_err_deg", "med_err_folded_deg")
         )
+        common = split.get("common") or {}
         for v in (v for v in NAMES if v not in ("baseline", "upper") and v in r):
+            same = " / ".join(_f(_split_gap(common, key, v), 2) for key in (depth, heading))
             lines.append(
-                f"| {split['split']} | {NAMES[v]} | "
-                f"{_f(_split_gap(r, ('depth', 'abs_rel'), v), 2)} | "
-                f"{_f(_split_gap(r, ('viewpoint', 'med_err_deg'), v), 2)} | {span} | "
-                f"{_f(_split_gap(r, folded, v), 2)} | {span_folded} |"
+                f"| {split['split']} | {NAMES[v]} | {_f(_split_gap(r, depth, v), 2)} | "
+                f"{_f(_split_gap(r, heading, v), 2)} | {span} | "
+                f"{_f(_split_gap(r, folded, v), 2)} | {span_folded} | {same} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -124,7 +124,10 @@ def test_split_gap_table_shows_each_split_and_the_folded_heading_gap():
     report = {"splits": [
         {"split": 0, "results": {"baseline": result(0.2, 90.0, 10.0),
                                  "proposed": result(0.1, 50.0, 6.0),
-                                 "upper": result(0.0, 10.0, 2.0)}},
+                                 "upper": result(0.0, 10.0, 2.0)},
+         "common": {"baseline": result(0.2, 20.0, 10.0),  # the cars every model detects
+                    "proposed": result(0.05, 15.0, 6.0),
+                    "upper": result(0.0, 0.0, 2.0)}},
         {"split": 1, "results": {"baseline": result(0.1, 8.0, 8.0),
                                  "naive": result(0.12, 8.0, 8.0),
                                  "upper": result(0.1, 8.0, 8.0)}},
@@ -132,5 +135,6 @@ def test_split_gap_table_shows_each_split_and_the_folded_heading_gap():
     rows = [line.split(" | ") for line in split_gap_table(report).splitlines()[2:]]
     assert rows[0][:4] == ["| 0", "proposed (map, score-weighted)", "0.50", "0.50"]
     assert rows[0][5] == "0.50" and rows[0][4] == "90.0 → 10.0"
+    assert rows[0][7] == "0.75 / 0.25 |"  # over the same cars
     # No gap to close (baseline = upper bound): no share, not a division by zero.
-    assert rows[1][2:4] == ["–", "–"]
+    assert rows[1][2:4] == ["–", "–"] and rows[1][7] == "– / – |"
