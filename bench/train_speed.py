@@ -22,6 +22,12 @@ Measured 2026-12-24 on a slower 2-core box (peak 46–69 GFLOP/s, drifting withi
 same data, ``--epochs 3 --workers 0 1`` then ``--workers 1 0``: 1 worker 52 / 69 / 69 % of peak
 in epochs 0 / 1 / 2, and 49 / 72 / 88 % in the second run; 0 workers 47 / 61 / 65 % and
 53 / 60 / 59 %; the loader alone, 1 worker, 39–48 img/s (PNG decode), 200–222 img/s (cached).
+
+Measured 2026-12-24 on a 2-core AMD EPYC with AVX-512 (peak 216–236 GFLOP/s), the same data and
+runs: 1 worker 64 / 90 / 96 % and 68 / 107 / 106 %; 0 workers 90 / 99 / 100 % and
+88 / 117 / 109 %; the loader alone, 1 worker, 155–157 img/s (PNG decode), 855–926 img/s
+(cached). Above 100 %: the 3 × forward convention overcounts the backward pass (the first
+layer needs no input gradient), and oneDNN's convolutions outrun ``torch.matmul`` there.
 """
 
 from __future__ import annotations
