@@ -8,7 +8,7 @@ confirmed
 
 * **by score**: one of its observations scores at least ``labels.confirm_score`` (times the
   drive's score scale, :mod:`mapping.score_scale`); or
-* **by parallax** (``labels.parallax_confirmation``, static landmarks): its observations that
+* **by parallax** (``labels.parallax_confirmation``, opt-in, static landmarks): its observations that
   agree with the fused pose (at least ``labels.min_observations`` of them) follow a point
   fixed in the world rather than one fixed in the image (:func:`follows_world`).
 
@@ -32,8 +32,10 @@ does not move cannot tell the two apart (every ``d`` is 0), and such a run still
 confident detection.
 
 Parallax cannot tell a parked car from a static object that the detector keeps reading as a
-car (a kiosk, a hedge): such an object is fixed in the world too. Where a detector has such
-recurring confusions at low scores, turn ``parallax_confirmation`` off.
+car (a kiosk, a hedge, a car-shaped bin): such an object is fixed in the world too, and only
+the confirmation score keeps it out. That is why parallax is opt-in: it suits a detector whose
+false positives come and go or stay fixed in the image, and whose low scores are real cars
+it sees badly (occluded, far), as the calibrated-score model's are.
 
 **Measured** (``selfsup3d bench-relabel --split dev|heldout --noise NAME``; recall /
 precision). *Per run.* Under the harsh detector (a false positive repeats in place for a few
@@ -59,6 +61,13 @@ at the same recall (1.5-10 m: harsh precision 0.957-0.976 at calibrated static r
 0.570-0.587) or less recall (20 m: 0.979 at 0.489). Moving landmarks are confirmed by score
 alone (a lead car keeps its place in the image too): per run, held-out calibrated moving
 recall fell 0.837 → 0.823.
+
+*Parallax against world-fixed decoys* (an ad-hoc variant of the benchmark, not in
+``bench-relabel``): one decoy every 40 m of the drive, 4-10 m to a side, detected like a car
+but 0.6 times as often and at 0.6 times the score. Held out, parallax confirmation labelled
+them: precision 0.730 against 0.995 without it (calibrated), 0.762 against 0.993 (default
+noise); on the dev sequences with one decoy every 100 m, found 0.3 times as often, 0.909
+against 0.962 (calibrated). Hence opt-in.
 """
 
 from __future__ import annotations

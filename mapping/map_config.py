@@ -307,9 +307,9 @@ class LabelOptions(_Group):
         "observations around the frame (successive ones within frame_window)", ge=0.0, le=1.0,
     )  # fmt: skip
     parallax_confirmation: bool = option(
-        True, "... or, for a parked car, min_observations of the run's views that follow a "
-        "point fixed in the world, not one fixed in the image (mapping.confirmation; off "
-        "for a detector that keeps reading static non-cars as cars at low scores)",
+        False, "... or, for a parked car, min_observations of the run's views that follow a "
+        "point fixed in the world, not one fixed in the image (mapping.confirmation; it "
+        "also confirms static non-cars that the detector keeps reading as cars)",
     )  # fmt: skip
     passthrough_score: float = option(
         0.8, "before that, detections this confident label their frame (> 1: none do)",

@@ -155,8 +155,7 @@ def test_long_holes_are_not_bridged(kitti_camera):
 
 def test_confirmation_needs_one_confident_observation(kitti_camera):
     car = [STATIC_CARS[0]]
-    labels = LabelOptions(confirm_score=0.7, parallax_confirmation=False)
-    m = LandmarkMap(kitti_camera, MapConfig(labels=labels))
+    m = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(confirm_score=0.7)))
     for k in range(8):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), car, score=0.5))
     assert len(m) == 1 and m.labels_for_frame(5) == []  # eight weak sightings: unconfirmed
@@ -172,13 +171,15 @@ def test_parallax_confirms_a_parked_car_seen_weakly_and_not_an_image_fixed_artef
     # Weak sightings only (0.5 < confirm_score 0.7) while the camera drives 1.5 m a frame.
     car = [(1, np.array([-4.0, 1.6, 30.0]), 0.3)]
     frames = range(16)
-    m = LandmarkMap(kitti_camera, MapConfig())
+    parallax = MapConfig(labels=LabelOptions(parallax_confirmation=True))
+    m = LandmarkMap(kitti_camera, parallax)
     for k in frames:
         m.add_frame(k, ego_pose(k, 1.5), observe(kitti_camera, ego_pose(k, 1.5), car, 0.5))
     assert len(m) == 1 and len(m.labels_for_frame(6)) == 1  # its views follow the world
     assert reconfigured(m, labels={"parallax_confirmation": False}).labels_for_frame(6) == []
+    assert MapConfig().labels.parallax_confirmation is False  # opt-in
     # The same weak detection at the same place in every image: it drives with the camera.
-    m = LandmarkMap(kitti_camera, MapConfig())
+    m = LandmarkMap(kitti_camera, parallax)
     for k in frames:
         m.add_frame(k, ego_pose(k, 1.5), observe(kitti_camera, ego_pose(0), car, 0.5))
     assert len(m) == 1 and all(m.labels_for_frame(k) == [] for k in frames)

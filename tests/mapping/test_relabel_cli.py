@@ -192,16 +192,18 @@ def test_detections_that_score_lower_are_labelled_and_the_summary_says_how(drive
     err = capsys.readouterr().err
     assert "this drive's detections score lower than the label thresholds assume" in err
     assert cars(tmp_path / "low_out") >= 0.8 * cars(tmp_path / "out") > 0
-    # With the thresholds as given, none reaches confirm_score 0.7 or passthrough_score 0.8:
-    # only the parked cars that parallax confirms are labelled, and without it none.
+    # With the thresholds as given, none reaches confirm_score 0.7 or passthrough_score 0.8;
+    # with parallax confirmation (opt-in), the parked cars it confirms are labelled.
     config = tmp_path / "off.json"
     config.write_text(json.dumps({"calibration": {"score_scale_landmarks": 0}}))
     assert main(args(low, tmp_path / "off_out", "--config", str(config))) == 0
     config.write_text(
         json.dumps({
             "calibration": {"score_scale_landmarks": 0},
-            "labels": {"parallax_confirmation": False},
+            "labels": {"parallax_confirmation": True},
         })
     )  # fmt: skip
-    assert main(args(low, tmp_path / "off_out2", "--config", str(config))) == 0
-    assert cars(tmp_path / "out") > cars(tmp_path / "off_out") > cars(tmp_path / "off_out2") == 0
+    assert main(args(low, tmp_path / "parallax_out", "--config", str(config))) == 0
+    assert (
+        cars(tmp_path / "out") > cars(tmp_path / "parallax_out") > cars(tmp_path / "off_out") == 0
+    )
