@@ -94,7 +94,8 @@ def test_kill9_during_streaming_loses_nothing_acknowledged(
 def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera, database_url):
     from tests.service.test_drive_logs import make_log
 
-    log = make_log(tmp_path / "drive", camera, 60, seed=2)
+    n = 300  # so that the job is still running when the process dies, on a fast machine too
+    log = make_log(tmp_path / "drive", camera, n, seed=2)
     engine = {"database_url": database_url} if database_url else {}
     # A long lease: the restarted process takes the job over at once because the killed
     # process (same host, pid gone) cannot be holding it, not because the lease expired.
@@ -112,9 +113,9 @@ def test_drive_log_job_resumes_after_kill9(tmp_path, model_path, camera, databas
     try:
         with Client(server.url, "key-a") as c:
             done = c.wait(session_id, timeout=180, poll=0.1)  # far less than the lease
-            assert done["status"] == "closed" and done["frames"] == 60, done
-            assert done["map_revision"] == 60
+            assert done["status"] == "closed" and done["frames"] == n, done
+            assert done["map_revision"] == n
             indices = c._request("GET", f"/v1/sessions/{session_id}/frames").json()["indices"]
-            assert indices == list(range(60))
+            assert indices == list(range(n))
     finally:
         server.stop()

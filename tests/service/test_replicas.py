@@ -144,7 +144,7 @@ def test_a_drive_log_whose_replica_dies_is_finished_by_another(
 ):
     from tests.service.test_drive_logs import make_log
 
-    n = 60
+    n = 300  # so that the job is still running when its replica dies, on a fast machine too
     log = make_log(tmp_path / "drive", camera, n, seed=2)
     replicas = start_replicas(2, tmp_path / "data", model_path, database_url)
     try:
@@ -195,7 +195,9 @@ def test_a_replica_that_shuts_down_hands_its_job_over_at_once(
 ):
     from tests.service.test_drive_logs import make_log
 
-    n, lease_s = 60, 120
+    # Enough frames that the job cannot finish between the 5th and the shutdown, however
+    # fast the machine (60 did, on a fast one).
+    n, lease_s = 600, 120
     log = make_log(tmp_path / "drive", camera, n, seed=4)
     replicas = start_replicas(2, tmp_path / "data", model_path, database_url, job_lease_s=lease_s)
     try:
