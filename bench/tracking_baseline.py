@@ -47,7 +47,7 @@ from mapping.relabel_benchmark import (
     image_sizes,
 )
 from mapping.reprojection import project_landmarks
-from mapping.simulate import NOISE_MODELS, SimulatedDetector
+from mapping.simulate import NOISE_MODELS, drive_detections
 
 
 @dataclass
@@ -163,11 +163,10 @@ def run(
     for name in names:
         camera = Camera.from_P(read_projection(data / "calib" / f"{name}.txt"), *sizes[name])
         poses = read_poses(data / "poses" / f"{name}.txt")
-        if noise.trajectory is not None:
-            poses = noise.trajectory.apply(poses, np.random.default_rng([seed, int(name), 1]))
         gt = read_tracking_labels(data / "label_02" / f"{name}.txt")
-        detector = SimulatedDetector(camera, noise.detector, seed=seed * 1000 + int(name))
-        detections = [detector.detect(gt.get(k, [])) for k in range(len(poses))]
+        detections = drive_detections(camera, poses, gt, noise, seed * 1000 + int(name))
+        if noise.trajectory is not None:  # the map's poses; the camera saw with the true ones
+            poses = noise.trajectory.apply(poses, np.random.default_rng([seed, int(name), 1]))
         n_frames += len(poses)
         for method in ("baseline", "relabel"):
             start = time.process_time()

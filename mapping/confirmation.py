@@ -62,12 +62,11 @@ at the same recall (1.5-10 m: harsh precision 0.957-0.976 at calibrated static r
 alone (a lead car keeps its place in the image too): per run, held-out calibrated moving
 recall fell 0.837 → 0.823.
 
-*Parallax against world-fixed decoys* (an ad-hoc variant of the benchmark, not in
-``bench-relabel``): one decoy every 40 m of the drive, 4-10 m to a side, detected like a car
-but 0.6 times as often and at 0.6 times the score. Held out, parallax confirmation labelled
-them: precision 0.730 against 0.995 without it (calibrated), 0.762 against 0.993 (default
-noise); on the dev sequences with one decoy every 100 m, found 0.3 times as often, 0.909
-against 0.962 (calibrated). Hence opt-in.
+*Parallax against world-fixed decoys* (``--noise decoys``, :mod:`mapping.decoys`: one static
+non-car every 40 m of the drive, 4-10 m to a side, read as a car 0.6 times as often and at 0.6
+times the score). Parallax confirmation labelled them: held-out precision 0.753 against 0.997
+without it, dev 0.811 against 0.997. Hence opt-in. (An earlier ad-hoc version, with the
+calibrated detector: 0.730 against 0.995 held out.)
 """
 
 from __future__ import annotations

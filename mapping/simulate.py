@@ -71,9 +71,13 @@ an IoU estimate), which thresholds stated for another detector's scores would mi
 ``yaw_drift_deg_per_100m`` degrees per 100 m travelled, integrated along the drive, like a
 visual SLAM trajectory against the LiDAR-based labels.
 
+**World-fixed decoys (separate).** :class:`mapping.decoys.Decoys` places static non-cars along
+the drive that :meth:`SimulatedDetector.detect_decoys` reads as cars, less often and at lower
+scores than a car there, with no ground-truth track; :func:`drive_detections` runs a drive.
+
 **Named models.** :data:`NOISE_MODELS` names the models the relabel benchmark runs
 (``--noise``): "default", "harsh", "calibrated", "occlusion-runs", "trajectory",
-"heading-bias" and "low-scores"; each of the last five is the default model with one
+"heading-bias", "low-scores" and "decoys"; each of the last six is the default model with one
 documented change.
 
 Everything is seeded: the same seed and call sequence give the same detections (and
@@ -89,6 +93,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapping.decoys import Decoys
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_corners, project_boxes, rot_y, wrap_angle
 
@@ -104,6 +109,7 @@ __all__ = [
     "NoiseModel",
     "SimulatedDetector",
     "TrajectoryNoise",
+    "drive_detections",
 ]
 
 
@@ -230,11 +236,13 @@ class TrajectoryNoise:
 
 @dataclass(frozen=True)
 class NamedNoise:
-    """One noise model of the benchmark: the detector's and, optionally, the trajectory's."""
+    """One noise model of the benchmark: the detector's and, optionally, the trajectory's and
+    world-fixed decoys (:mod:`mapping.decoys`)."""
 
     detector: NoiseModel
     trajectory: TrajectoryNoise | None = None
     help: str = ""
+    decoys: Decoys | None = None
 
 
 TRAJECTORY = TrajectoryNoise(scale_error=0.03, yaw_drift_deg_per_100m=1.0)
@@ -249,7 +257,36 @@ NOISE_MODELS: dict[str, NamedNoise] = {
     "trajectory": NamedNoise(NoiseModel(), TRAJECTORY, "poses with ±3 % scale and 1°/100 m drift"),
     "heading-bias": NamedNoise(HEADING_BIAS, None, "a persistent heading error per car, σ 8.6°"),
     "low-scores": NamedNoise(LOW_SCORES, None, "every score x0.6 (best cars about 0.55)"),
+    "decoys": NamedNoise(
+        NoiseModel(),
+        None,
+        "static non-cars read as cars (one per 40 m, 0.6x as often and as "
+        "confident as a car there)",
+        Decoys(),
+    ),
 }
+
+
+def drive_detections(
+    camera: Camera,
+    T_world_cam: np.ndarray,
+    ground_truth: dict[int, list[Detection]],
+    noise: NamedNoise,
+    seed: int,
+) -> list[list[Detection]]:
+    """A simulated detector's detections in every frame of a drive (the ground truth by frame
+    index), with the noise model's decoys where it has them (placed from ``[seed, 2]``)."""
+    detector = SimulatedDetector(camera, noise.detector, seed=seed)
+    decoys = noise.decoys
+    placed = decoys.place(T_world_cam, np.random.default_rng([seed, 2])) if decoys else None
+    out = []
+    for k, T in enumerate(T_world_cam):
+        detections = detector.detect(ground_truth.get(k, []))
+        if decoys is not None and placed is not None:
+            seen = decoys.in_view(camera, T, placed)
+            detections += detector.detect_decoys(seen, decoys.rate, decoys.score)
+        out.append(detections)
+    return out
 
 
 @dataclass
@@ -281,6 +318,21 @@ class SimulatedDetector:
         factor = self.noise.score_factor
         if factor != 1.0:  # on what is emitted (repeating false positives keep their own)
             out = [d.with_(score=(d.score or 0.0) * factor) for d in out]
+        return out
+
+    def detect_decoys(
+        self, decoys: Sequence[Detection], rate: float, score: float
+    ) -> list[Detection]:
+        """Objects that are not cars, read as cars (:mod:`mapping.decoys`): each detected like a
+        car at its place, ``rate`` times as often and at ``score`` times the score, with no
+        ground-truth track (every label of one is a false positive). Keyed apart from the
+        cars' tracks, so they keep their own persistent biases."""
+        out = []
+        for g in decoys:
+            d = self._detect_one(g.with_(track_id=-2 - int(g.track_id or 0)))
+            if d is not None and self._rng.random() < rate:
+                factor = score * self.noise.score_factor
+                out.append(d.with_(score=(d.score or 0.0) * factor, extra={"gt_track_id": None}))
         return out
 
     def _p_detect(self, g: Detection) -> float:

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from mapping.decoys import Decoys
 from mapping.detections import Detection
 from mapping.geometry import (
     box_corners,
@@ -26,6 +27,7 @@ from mapping.simulate import (
     NoiseModel,
     SimulatedDetector,
     TrajectoryNoise,
+    drive_detections,
 )
 
 
@@ -48,11 +50,12 @@ def run(camera, noise: NoiseModel, frames: list[list[Detection]], seed: int = 0)
 def test_named_models_are_the_documented_ones():
     assert set(NOISE_MODELS) == {
         "default", "harsh", "calibrated", "occlusion-runs", "trajectory", "heading-bias",
-        "low-scores",
+        "low-scores", "decoys",
     }  # fmt: skip
     assert NOISE_MODELS["default"] == NamedNoise(NoiseModel(), None, NOISE_MODELS["default"].help)
     assert NOISE_MODELS["trajectory"].trajectory is not None
     assert all(m.trajectory is None for k, m in NOISE_MODELS.items() if k != "trajectory")
+    assert all(m.decoys is None for k, m in NOISE_MODELS.items() if k != "decoys")
     with pytest.raises(ValueError, match="score_model"):
         NoiseModel(score_model="oracle")
     with pytest.raises(ValueError, match="hide_frames"):
@@ -180,3 +183,32 @@ def test_trajectory_noise_scales_and_drifts(rng):
     assert TrajectoryNoise().apply(poses[:0], rng).shape == (0, 4, 4)
     with pytest.raises(ValueError, match="expected shape"):
         TrajectoryNoise().apply(poses[0], rng)
+
+
+def test_decoys_stand_still_in_the_world_and_score_lower(kitti_camera):
+    """One decoy every 40 m of a straight 300 m drive, each seen from the frames it is in view
+    of, at one place in the world; read as a car less often and less confidently, with no
+    ground-truth track. Without decoys, a drive's detections are the detector's frame by frame."""
+    T = np.stack([make_transform(np.eye(3), np.array([0.0, 0.0, 1.5 * k])) for k in range(200)])
+    decoys = Decoys()
+    placed = decoys.place(T, np.random.default_rng(0))
+    assert len(placed) == 7 and np.array_equal(placed, decoys.place(T, np.random.default_rng(0)))
+    assert np.all(np.abs(placed[:, 0]) >= 4.0) and np.all(np.abs(placed[:, 0]) <= 10.0)
+    seen = [decoys.in_view(kitti_camera, T[k], placed) for k in range(len(T))]
+    assert all(3.0 <= d.location[2] <= 60.0 for frame in seen for d in frame)
+    k = next(k for k, frame in enumerate(seen) if frame)
+    d = seen[k][0]
+    world = T[k] @ np.array([*d.location, 1.0])
+    np.testing.assert_allclose(world[:3], placed[d.track_id, :3], atol=1e-9)
+    frames = {k: [car(kitti_camera, 1, -3.0, 15.0)] for k in range(len(T))}
+    noise = NamedNoise(NoiseModel(fp_rate=0.0, score_model="calibrated"), decoys=decoys)
+    with_decoys = drive_detections(kitti_camera, T, frames, noise, seed=5)
+    plain = drive_detections(kitti_camera, T, frames, NamedNoise(noise.detector), seed=5)
+    detector = SimulatedDetector(kitti_camera, noise.detector, seed=5)
+    assert plain == [detector.detect(frames[k]) for k in range(len(T))]
+    read = [d for frame in with_decoys for d in frame if d.extra["gt_track_id"] is None]
+    cars = sum(map(len, with_decoys)) - len(read)
+    assert read and abs(cars - sum(map(len, plain))) <= 0.1 * cars  # the car, as often
+    in_view = sum(map(len, seen))
+    assert len(read) < 0.8 * in_view  # 0.6× as often as a car (found ≤ 0.93 of the time)
+    assert max(d.score for d in read) <= 0.6  # 0.6× a calibrated score
