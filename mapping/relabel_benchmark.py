@@ -23,7 +23,9 @@ over those.
 
 The detector's noise model is one of :data:`mapping.simulate.NOISE_MODELS` (``--noise``); the
 "trajectory" model also perturbs the poses the map is given (scale error and drift), while the
-ground truth and the moving/static split keep the bundled poses. ``--split dev`` (0000–0005) is
+ground truth and the moving/static split keep the bundled poses; the "decoys" model adds
+static non-cars that the detector reads as cars (:mod:`mapping.decoys`), whose every label is
+a false positive. ``--split dev`` (0000–0005) is
 for tuning, ``--split heldout`` (0006–0010) for the figures that are reported: the benchmark
 measures how the map generalises, not how well it was fitted.
 
