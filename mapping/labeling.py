@@ -102,7 +102,6 @@ class FrameLabeler:
         self._support = LabelSupport(camera, config, settings, frames)
         self._existence: ExistenceView | None = None
         self._road: dict[int, np.ndarray] = {}
-        self._thresholds = thresholds(config.labels)
 
     def labels(
         self,
@@ -129,7 +128,7 @@ class FrameLabeler:
                 (:mod:`mapping.score_scale`; 1.0: as configured).
         """
         self._existence = self._support.existence = existence
-        self._thresholds = self._support.thresholds = thresholds(self.config.labels, score_scale)
+        self._support.thresholds = thresholds(self.config.labels, score_scale)
         self._road = road or {}
         T_world_cam = self.frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
@@ -161,7 +160,7 @@ class FrameLabeler:
                 for lm in nearby
                 if lm.n_inliers < c.labels.min_observations or self._support.exists(lm)
             ]
-        confirm = self._thresholds.confirm
+        confirm = self._support.thresholds.confirm
         parallax = c.labels.parallax_confirmation
         return [
             lm for lm in nearby
@@ -285,7 +284,7 @@ class FrameLabeler:
                         "heading_vouched": bool(vouched),
                         "coverage": float(coverage[k]),
                         "depth_scale": scale,
-                        "score_scale": self._thresholds.scale,
+                        "score_scale": self._support.thresholds.scale,
                     },
                 )
             )
