@@ -76,9 +76,9 @@ from collections.abc import Callable
 import numpy as np
 
 from mapping.landmark import OBS, FusionSettings, Landmark
-from mapping.map_config import MapConfig
+from mapping.map_config import LabelOptions, MapConfig
 
-__all__ = ["Runs", "confirmed", "follows_world", "runs"]
+__all__ = ["Runs", "confirmed", "follows_world", "may_confirm", "runs"]
 
 
 class Runs:
@@ -118,6 +118,17 @@ def runs(lm: Landmark, window: int) -> Runs:
     return lm.derived[key]
 
 
+def may_confirm(lm: Landmark, confirm: float, labels: LabelOptions) -> bool:
+    """Whether some run of established ``lm`` can be confirmed at all: one of its inlier
+    observations scores at least ``confirm``, or parallax may confirm it (a parked car, with
+    ``labels.parallax_confirmation``). The labeler's cheap first cut before :func:`confirmed`."""
+    return lm.best_score >= confirm or _by_parallax(lm, labels)
+
+
+def _by_parallax(lm: Landmark, labels: LabelOptions) -> bool:
+    return labels.parallax_confirmation and lm.status == "static"
+
+
 def confirmed(
     lm: Landmark,
     index: int,
@@ -143,7 +154,7 @@ def confirmed(
     near = r.near(index)
     if any(r.best[k] >= confirm for k in near):
         return True
-    if not config.labels.parallax_confirmation or lm.status != "static":
+    if not _by_parallax(lm, config.labels):
         return False
     agreeing = lm.agreeing_mask(settings)
     for k in near:

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping import confirmation
 from mapping import reprojection as reproj
 from mapping.depth_scale import rescaled
 from mapping.detections import UNKNOWN_ALPHA, Detection
@@ -161,11 +162,10 @@ class FrameLabeler:
                 if lm.n_inliers < c.labels.min_observations or self._support.exists(lm)
             ]
         confirm = self._support.thresholds.confirm
-        parallax = c.labels.parallax_confirmation
         return [
             lm for lm in nearby
-            if lm.n_inliers < c.labels.min_observations or lm.best_score >= confirm
-            or (parallax and lm.status == "static")
+            if lm.n_inliers < c.labels.min_observations
+            or confirmation.may_confirm(lm, confirm, c.labels)
         ]  # fmt: skip
 
     def _pose(
