@@ -45,7 +45,6 @@ from pathlib import Path
 import numpy as np
 
 from mapping import metrics
-from mapping.decoys import Decoys
 from mapping.detections import Detection
 from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
@@ -54,8 +53,6 @@ from mapping.map_config import FusionOptions, MapConfig
 from mapping.simulate import (
     NOISE_MODELS,
     NamedNoise,
-    NoiseModel,
-    TrajectoryNoise,
     drive_detections,
 )
 from selfsup3d.command import ArgumentParser, command
@@ -119,29 +116,26 @@ def run_sequence(
     name: str,
     seed: int,
     config: MapConfig,
-    noise: NoiseModel,
+    noise: NamedNoise,
     high: float,
     low: float,
     size: tuple[int, int] = (1242, 375),
-    trajectory: TrajectoryNoise | None = None,
-    decoys: Decoys | None = None,
 ) -> SequenceResult:
     """Simulates, relabels and collects per-frame predictions/ground truth of one sequence.
 
-    With ``trajectory``, the map is given the perturbed poses (seeded by ``seed`` and the
-    sequence); the ground truth and the moving tracks keep the bundled ones. With ``decoys``,
-    the detector also reads world-fixed non-cars as cars (:mod:`mapping.decoys`).
+    With the noise model's ``trajectory``, the map is given the perturbed poses (seeded by
+    ``seed`` and the sequence); the ground truth and the moving tracks keep the bundled ones.
+    With its ``decoys``, the detector also reads world-fixed non-cars as cars
+    (:mod:`mapping.decoys`).
     """
     camera = Camera.from_P(read_projection(data / "calib" / f"{name}.txt"), *size)
     poses = read_poses(data / "poses" / f"{name}.txt")
     gt = read_tracking_labels(data / "label_02" / f"{name}.txt")
     moving = moving_tracks(gt, poses)
-    detections = drive_detections(
-        camera, poses, gt, NamedNoise(noise, decoys=decoys), seed * 1000 + int(name)
-    )
+    detections = drive_detections(camera, poses, gt, noise, seed * 1000 + int(name))
     map_poses = poses
-    if trajectory is not None:
-        map_poses = trajectory.apply(poses, np.random.default_rng([seed, int(name), 1]))
+    if noise.trajectory is not None:
+        map_poses = noise.trajectory.apply(poses, np.random.default_rng([seed, int(name), 1]))
     start = time.perf_counter()
     m = LandmarkMap(camera, config)
     for k, T in enumerate(map_poses):
@@ -330,12 +324,10 @@ def main(argv: list[str] | None = None) -> int:
                 name,
                 args.seed,
                 config,
-                noise.detector,
+                noise,
                 args.high,
                 args.low,
                 sizes.get(name, (1242, 375)),
-                noise.trajectory,
-                noise.decoys,
             )
         )
         r = results[-1]

@@ -278,11 +278,12 @@ def drive_detections(
     index), with the noise model's decoys where it has them (placed from ``[seed, 2]``)."""
     detector = SimulatedDetector(camera, noise.detector, seed=seed)
     decoys = noise.decoys
-    placed = decoys.place(T_world_cam, np.random.default_rng([seed, 2])) if decoys else None
+    if decoys is not None:
+        placed = decoys.place(T_world_cam, np.random.default_rng([seed, 2]))
     out = []
     for k, T in enumerate(T_world_cam):
         detections = detector.detect(ground_truth.get(k, []))
-        if decoys is not None and placed is not None:
+        if decoys is not None:
             seen = decoys.in_view(camera, T, placed)
             detections += detector.detect_decoys(seen, decoys.rate, decoys.score)
         out.append(detections)

@@ -10,7 +10,7 @@ from mapping import association as assoc
 from mapping import metrics
 from mapping.map_config import MapConfig
 from mapping.relabel_benchmark import run_sequence
-from mapping.simulate import HARSH, NoiseModel
+from mapping.simulate import HARSH, NamedNoise, NoiseModel
 
 
 def test_spatial_hash_query_is_superset_of_ball(rng):
@@ -116,7 +116,7 @@ def test_association_purity_on_real_sequence_0000(kitti_tracking_dir, noise, see
     the thresholds leave margin for other seeds.
     """
     for seed in seeds:
-        r = run_sequence(kitti_tracking_dir, "0000", seed, MapConfig(), noise, 0.7, 0.3)
+        r = run_sequence(kitti_tracking_dir, "0000", seed, MapConfig(), NamedNoise(noise), 0.7, 0.3)
         pairs = r.observation_pairs
         assert len(pairs) > 100
         purity = metrics.association_purity(pairs)
