@@ -308,6 +308,7 @@ class LandmarkMap(MapState):
         self._file(lm)
 
     def _forget_landmark(self, lid: int) -> None:
+        """Drops a landmark from the map and from both indexes (nothing recorded)."""
         self._landmarks.pop(lid, None)
         self._index.remove(lid)
         self._established.remove(lid)
@@ -319,9 +320,7 @@ class LandmarkMap(MapState):
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
-        del self._landmarks[lid]
-        self._index.remove(lid)
-        self._established.remove(lid)
+        self._forget_landmark(lid)
         self._changes.landmark_deleted(lid)
 
     @staticmethod

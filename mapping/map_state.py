@@ -192,8 +192,8 @@ class MapState:
     """Persistence of a landmark map over its parts (a base of
     :class:`~mapping.landmark_map.LandmarkMap`, whose attributes below it reads and writes).
 
-    The host keeps its landmarks' neighbour index in step through :meth:`_put_landmark`,
-    :meth:`_forget_landmark` and :meth:`_clear_landmarks`.
+    The host keeps its landmarks' indexes (neighbours, established scores) in step through
+    :meth:`_put_landmark`, :meth:`_forget_landmark` and :meth:`_clear_landmarks`.
     """
 
     camera: Camera
