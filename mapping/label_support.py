@@ -26,10 +26,14 @@ Support, in detail:
   ``extrapolate_frames``); otherwise like a moving object (below).
 * Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
   ``motion.policy="track"`` they — and landmarks whose motion is neither detected nor ruled
-  out — are labelled only in frames within ``motion.max_gap`` of one of their observations,
-  at the position of a local constant-velocity fit (the ``motion.window`` observed frames
-  either side), with their heading from the same local observations and their dimensions
-  from all of them; with ``"drop"`` they are not labelled at all. With ``motion.heading``, a
+  out — are labelled only inside their observed span, in frames within ``motion.max_gap`` of
+  one of their observations or, with ``motion.fit_bridging``, farther while the local fit's
+  position uncertainty (|σ_v| × frames to the nearest observation) stays within
+  ``static_drift_*`` (the bound existence labels use; a car followed closely bridges a few
+  missed frames, a loosely fitted one none), at the position of a local constant-velocity
+  fit (the ``motion.window`` observed frames either side), with their heading from the same
+  local observations and their dimensions from all of them; with ``"drop"`` they are not
+  labelled at all. With ``motion.heading``, a
   moving object faster than ``motion.heading_min_ratio`` × the camera heads where it travels
   (:func:`mapping.fusion.heading_from_motion`: along the local fit, or the whole track's,
   where that direction is known to ``motion.heading_sigma_deg``; else only turned by π when
@@ -158,7 +162,11 @@ class LabelSupport:
         # Moving, or motion not ruled out: only where observations support it.
         if c.motion.policy == "drop" and lm.status == "moving":
             return None
-        if gap > c.motion.max_gap or not lm.spans(index):
+        if not lm.spans(index):
+            return None
+        if gap > c.motion.max_gap and not (
+            c.motion.fit_bridging and self._fit_holds(lm, index, gap)
+        ):
             return None
         return "moving", gap, 1.0
 
@@ -226,10 +234,8 @@ class LabelSupport:
             if abs(index - near) > min(c.labels.extrapolate_frames, c.existence.window):
                 return None
             first, last = (near + 1, index) if near < index else (index, near - 1)
-        if not static:
-            drift = c.motion.static_drift_abs + c.motion.static_drift_rel * lm.mean_depth
-            if lm.moving_speed_sigma(index, self.settings) * gap > drift:
-                return None
+        if not static and not self._fit_holds(lm, index, gap):
+            return None
         assert self.existence is not None
         log_p, count = self.existence.miss_log_probability(lm.id, first, last)
         evidence = math.exp(log_p / count) if count else 1.0
@@ -240,6 +246,14 @@ class LabelSupport:
             # there yet (any more): the whole run of misses must be probable for a real one.
             return None
         return ("static" if static else "moving"), gap, evidence
+
+    def _fit_holds(self, lm: Landmark, index: int, gap: int) -> bool:
+        """Whether the local motion fit of ``lm`` still places it in frame ``index``, ``gap``
+        frames from its nearest observation: the fit's position uncertainty there, |σ_v| ×
+        gap, stays within ``static_drift_abs + static_drift_rel · depth``."""
+        c = self.config.motion
+        drift = c.static_drift_abs + c.static_drift_rel * lm.mean_depth
+        return lm.moving_speed_sigma(index, self.settings) * gap <= drift
 
     def _anchored(self, lm: Landmark, index: int) -> bool:
         """Whether the motion the observations still allow (``speed_bound``, |v| + 2σ) over the

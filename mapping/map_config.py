@@ -247,6 +247,11 @@ class MotionOptions(_Group):
     max_gap: int = option(
         1, "moving objects are labelled only this close to an observation", ge=0, le=1000
     )
+    fit_bridging: bool = option(
+        True, "... or farther, inside their observed span, while the local fit's position "
+        "uncertainty (|σ_v| × frames to the nearest observation) stays within "
+        "static_drift_abs + static_drift_rel × depth",
+    )  # fmt: skip
     heading: bool = option(True, "a moving object's heading is its direction of travel")
     heading_sigma_deg: float = option(
         10.0, "... where the track gives it this precisely", gt=0.0, le=180.0

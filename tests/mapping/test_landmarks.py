@@ -429,6 +429,33 @@ def test_a_long_moving_track_labels_its_first_frames_too(kitti_camera):
             np.testing.assert_allclose(labels[0].location, truth.location, atol=0.05)
 
 
+def _overtaker_missed(camera, missed: range) -> LandmarkMap:
+    """The map of a car overtaking at 1.8 m/frame, detected in frames 0–29 but not ``missed``."""
+    m = LandmarkMap(camera, MapConfig())
+    for k in range(30):
+        dets = observe(camera, ego_pose(k), [(9, np.array([3.5, 1.6, 20.0 + 1.8 * k]), -np.pi / 2)])
+        m.add_frame(k, ego_pose(k), [] if k in missed else dets)
+    return m
+
+
+def test_a_moving_car_is_bridged_while_its_fit_holds(kitti_camera):
+    # 10 missed frames: frame 11 lies 2 frames from the nearest detection (beyond
+    # motion.max_gap, 1), frames 14 and 15 lie 5 frames from one.
+    m = _overtaker_missed(kitti_camera, range(10, 20))
+    assert [lm["status"] for lm in m.landmarks_json()] == ["moving"]
+    (label,) = m.labels_for_frame(11)  # the exact track's local fit places it there
+    truth = observe(kitti_camera, ego_pose(11), [(9, np.array([3.5, 1.6, 39.8]), -np.pi / 2)])
+    np.testing.assert_allclose(label.location, truth[0].location, atol=0.05)
+    # Five frames out, |σ_v| × 5 exceeds static_drift_abs + static_drift_rel × depth ...
+    assert [len(m.labels_for_frame(k)) for k in (14, 15)] == [0, 0]
+    # ... unless that allows metres.
+    lenient = reconfigured(m, motion={"static_drift_abs": 5.0})
+    assert [len(lenient.labels_for_frame(k)) for k in (14, 15)] == [1, 1]
+    # Off: only within max_gap of a detection.
+    off = reconfigured(m, motion={"fit_bridging": False})
+    assert [len(off.labels_for_frame(k)) for k in (10, 11, 18, 19)] == [1, 0, 0, 1]
+
+
 def test_slow_apparent_motion_does_not_turn_the_heading(kitti_camera):
     # 0.25 m/frame against a 1 m/frame ego motion: below motion.heading_min_ratio (0.3), the
     # drift a depth scale error of a parked car would give; the detected heading stays.
