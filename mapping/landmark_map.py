@@ -10,9 +10,9 @@ Usage::
 This module holds the map itself: adding a frame, associating its detections with the
 landmarks (:mod:`mapping.association`), fusing them (:class:`mapping.landmark.Landmark`) and
 merging duplicate landmarks. Which landmarks can take part in a frame is
-:mod:`mapping.landmark_index`; which of them label it, and how, :mod:`mapping.labeling`; the
-detector's depth scale, :mod:`mapping.depth_scale`; its score scale, :mod:`mapping.score_scale`;
-state, deltas and parts,
+:mod:`mapping.landmark_index`; which of them label it, and how, :mod:`mapping.labeling`; what
+the map measures of its drive (the detector's depth and score scales, existence, the road
+heading prior), :mod:`mapping.drive_calibration`; state, deltas and parts,
 :mod:`mapping.map_state`; the settings, :mod:`mapping.map_config`.
 
 Semantics:
@@ -53,9 +53,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from mapping import association as assoc
-from mapping import depth_scale, landmark_record, road_heading, score_scale
 from mapping import existence as exist
+from mapping import landmark_record, road_heading
 from mapping.detections import Detection
+from mapping.drive_calibration import DriveCalibration
 from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
 from mapping.labeling import FrameLabeler
 from mapping.landmark import N_COLUMNS, OBS, FusionSettings, Landmark, ObservationNoise
@@ -119,14 +120,12 @@ class LandmarkMap(MapState):
         self.config = config or MapConfig()
         self.revision = 0
         self._settings = fusion_settings(self.config)
-        self._scale: tuple[int, float] = (-1, 1.0)  # (revision, depth scale) cache
-        self._score_scale: tuple[int, float] = (-1, 1.0)  # likewise, the score scale
-        self._established = score_scale.BestScores()  # landmarks with min_observations inliers
-        self._existence: tuple[int, exist.ExistenceView | None] = (-1, None)  # likewise
-        self._road: tuple[int, road_heading.RoadHeadings | None] = (-1, None)  # likewise
         self._next_id = 0
         self._landmarks: dict[int, Landmark] = {}
         self._frames = FrameLog()
+        self._calibration = DriveCalibration(
+            self.camera, self.config, self._settings, self._frames, self._landmarks
+        )
         c = self.config
         self._index = LandmarkIndex(
             c.association.hash_cell,
@@ -234,59 +233,25 @@ class LandmarkMap(MapState):
 
     def existence(self) -> exist.ExistenceView:
         """Every landmark's existence and the detector's calibration on this drive, from the
-        map's own evidence (see :mod:`mapping.existence`). Derived from the observations and
-        the frames alone (nothing of it is stored), so a map rebuilt from its state has the
-        same. Cached per revision; one pass over the frames to compute."""
-        if self._existence[0] != self.revision or self._existence[1] is None:
-            lms = [self._landmarks[i] for i in sorted(self._landmarks)]
-            view = exist.existence_view(self.camera, self._frames, lms, self._settings,
-                                        self.config)  # fmt: skip
-            self._existence = (self.revision, view)
-        assert self._existence[1] is not None
-        return self._existence[1]
+        map's own evidence (see :mod:`mapping.existence`). Cached per revision."""
+        return self._calibration.existence(self.revision)
 
     def road_headings(self) -> road_heading.RoadHeadings:
         """The road heading prior on this drive: which parked cars line up with the road, and
         the calibration behind it (see :mod:`mapping.road_heading`; empty while
-        ``calibration.road_heading_prior`` is off). Derived from the landmarks and frames,
-        cached per revision."""
-        c = self.config.calibration
-        if not c.road_heading_prior:
-            return road_heading.RoadHeadings()
-        if self._road[0] != self.revision or self._road[1] is None:
-            fit = road_heading.road_headings(
-                (self._landmarks[i] for i in sorted(self._landmarks)), self._frames,
-                self.config.labels.min_observations, c.road_heading_landmarks,
-                c.road_heading_posterior, c.road_heading_front_back,
-            )  # fmt: skip
-            self._road = (self.revision, fit)
-        assert self._road[1] is not None
-        return self._road[1]
+        ``calibration.road_heading_prior`` is off). Cached per revision."""
+        return self._calibration.road_headings(self.revision)
 
     def depth_scale(self) -> float:
         """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off;
         see :mod:`mapping.depth_scale`). Cached per revision."""
-        if self.config.calibration.depth_scale_landmarks <= 0:
-            return 1.0
-        if self._scale[0] != self.revision:
-            s = depth_scale.estimate(
-                self._landmarks.values(), self._frames, self.camera, self.config, self._settings
-            )
-            self._scale = (self.revision, s)
-        return self._scale[1]
+        return self._calibration.depth_scale(self.revision)
 
     def score_scale(self) -> float:
         """The factor on the label policy's score thresholds on this drive, self-calibrated
         from the established landmarks' scores (1.0: off, or the detector's scores suit the
         thresholds; see :mod:`mapping.score_scale`). Cached per revision."""
-        c = self.config.calibration
-        if c.score_scale_landmarks <= 0:
-            return 1.0
-        if self._score_scale[0] != self.revision:
-            best = self._established.values()
-            s = score_scale.estimate(best, c.score_scale_landmarks, c.score_reference)
-            self._score_scale = (self.revision, s)
-        return self._score_scale[1]
+        return self._calibration.score_scale(self.revision)
 
     def landmarks_json(self) -> list[dict]:
         """The landmarks as JSON-ready dicts (world frame), ordered by id."""
@@ -298,10 +263,7 @@ class LandmarkMap(MapState):
         """Files a new or re-fused landmark: in the neighbour index, and among the established
         landmarks whose best scores measure the drive's score scale."""
         self._index.file(lm)
-        if lm.n_inliers >= self.config.labels.min_observations:
-            self._established.set(lm.id, lm.best_score)
-        else:
-            self._established.remove(lm.id)
+        self._calibration.file(lm)
 
     def _put_landmark(self, lm: Landmark) -> None:
         self._landmarks[lm.id] = lm
@@ -311,12 +273,12 @@ class LandmarkMap(MapState):
         """Drops a landmark from the map and from both indexes (nothing recorded)."""
         self._landmarks.pop(lid, None)
         self._index.remove(lid)
-        self._established.remove(lid)
+        self._calibration.established.remove(lid)
 
     def _clear_landmarks(self) -> None:
         self._landmarks.clear()
         self._index.clear()
-        self._established.clear()
+        self._calibration.established.clear()
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""

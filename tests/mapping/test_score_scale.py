@@ -64,14 +64,20 @@ def test_the_map_keeps_its_established_landmarks_in_step(kitti_camera):
         n = m.config.labels.min_observations
         return {i: lm.best_score for i, lm in m._landmarks.items() if lm.n_inliers >= n}
 
-    assert m._established.as_dict() == established(m) and len(m._established) == 3
+    assert (
+        m._calibration.established.as_dict() == established(m)
+        and len(m._calibration.established) == 3
+    )
     for k in range(12):  # every frame replaced by one without detections: none left
         m.add_frame(k, ego_pose(k), [])
-    assert m._established.as_dict() == established(m) == {}
+    assert m._calibration.established.as_dict() == established(m) == {}
     again = LandmarkMap.from_state(
         json.loads(json.dumps(_drive(kitti_camera, MapConfig(), 0.54).to_state()))
     )
-    assert again._established.as_dict() == established(again) and len(again._established) == 3
+    assert (
+        again._calibration.established.as_dict() == established(again)
+        and len(again._calibration.established) == 3
+    )
 
 
 def test_a_detector_with_lower_scores_labels_the_same_cars(kitti_camera):
@@ -128,5 +134,5 @@ def test_established_landmarks_stay_in_step_on_a_real_drive(kitti_tracking_dir, 
         if k == 130:
             m.add_frame(120, poses[120], dets[121])  # a replaced frame
         expected = {i: lm.best_score for i, lm in m._landmarks.items() if lm.n_inliers >= n}
-        assert m._established.as_dict() == expected, k
-    assert len(m._established) >= 5
+        assert m._calibration.established.as_dict() == expected, k
+    assert len(m._calibration.established) >= 5

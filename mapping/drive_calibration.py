@@ -1,0 +1,115 @@
+"""What a map measures of its drive from its own landmarks, each cached per map revision.
+
+:class:`DriveCalibration` holds the four self-calibrations :class:`~mapping.landmark_map.LandmarkMap`
+labels with; each is derived from the landmarks and the frames alone (nothing of it is stored,
+so a map rebuilt from its state has the same), and computed again only when the map's revision
+has moved since:
+
+* the detector's **depth scale** (:mod:`mapping.depth_scale`: parked cars triangulated from
+  the poses);
+* its **score scale** (:mod:`mapping.score_scale`: the established landmarks' best scores,
+  kept in one array as the map re-fuses them, so reading it does not visit every landmark);
+* the landmarks' **existence** (:mod:`mapping.existence`: hits and explained misses);
+* the **road heading prior** (:mod:`mapping.road_heading`: which parked cars line up with the
+  road).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from mapping import depth_scale, road_heading, score_scale
+from mapping import existence as exist
+from mapping.geometry import Camera
+from mapping.landmark import FusionSettings, Landmark
+from mapping.map_config import MapConfig
+from mapping.map_state import FrameLog
+
+__all__ = ["DriveCalibration"]
+
+
+class DriveCalibration:
+    """The self-calibrations of one map (module docstring).
+
+    Args:
+        camera: the map's camera.
+        config: its settings.
+        settings: its landmarks' fusion settings.
+        frames: its frames (read, never changed here).
+        landmarks: its landmarks by id (read, never changed here).
+    """
+
+    def __init__(
+        self,
+        camera: Camera,
+        config: MapConfig,
+        settings: FusionSettings,
+        frames: FrameLog,
+        landmarks: Mapping[int, Landmark],
+    ):
+        self.camera, self.config, self._settings = camera, config, settings
+        self._frames, self._landmarks = frames, landmarks
+        self.established = score_scale.BestScores()  # landmarks with min_observations inliers
+        self._depth: tuple[int, float] = (-1, 1.0)  # (revision, value) caches
+        self._score: tuple[int, float] = (-1, 1.0)
+        self._existence: tuple[int, exist.ExistenceView | None] = (-1, None)
+        self._road: tuple[int, road_heading.RoadHeadings | None] = (-1, None)
+
+    def file(self, lm: Landmark) -> None:
+        """Counts a new or re-fused landmark among the established ones (whose best scores
+        measure the score scale) while it has ``labels.min_observations`` inliers."""
+        if lm.n_inliers >= self.config.labels.min_observations:
+            self.established.set(lm.id, lm.best_score)
+        else:
+            self.established.remove(lm.id)
+
+    def _in_id_order(self) -> list[Landmark]:
+        return [self._landmarks[i] for i in sorted(self._landmarks)]
+
+    def existence(self, revision: int) -> exist.ExistenceView:
+        """Every landmark's existence and the detector's calibration on this drive (one pass
+        over the frames to compute)."""
+        if self._existence[0] != revision or self._existence[1] is None:
+            view = exist.existence_view(self.camera, self._frames, self._in_id_order(),
+                                        self._settings, self.config)  # fmt: skip
+            self._existence = (revision, view)
+        assert self._existence[1] is not None
+        return self._existence[1]
+
+    def road_headings(self, revision: int) -> road_heading.RoadHeadings:
+        """The road heading prior on this drive (empty while
+        ``calibration.road_heading_prior`` is off)."""
+        c = self.config.calibration
+        if not c.road_heading_prior:
+            return road_heading.RoadHeadings()
+        if self._road[0] != revision or self._road[1] is None:
+            fit = road_heading.road_headings(
+                self._in_id_order(), self._frames, self.config.labels.min_observations,
+                c.road_heading_landmarks, c.road_heading_posterior, c.road_heading_front_back,
+            )  # fmt: skip
+            self._road = (revision, fit)
+        assert self._road[1] is not None
+        return self._road[1]
+
+    def depth_scale(self, revision: int) -> float:
+        """The detector's depth scale on this drive (1.0: off)."""
+        if self.config.calibration.depth_scale_landmarks <= 0:
+            return 1.0
+        if self._depth[0] != revision:
+            s = depth_scale.estimate(self._landmarks.values(), self._frames, self.camera,
+                                     self.config, self._settings)  # fmt: skip
+            self._depth = (revision, s)
+        return self._depth[1]
+
+    def score_scale(self, revision: int) -> float:
+        """The factor on the label policy's score thresholds on this drive (1.0: off, or the
+        detector's scores suit the thresholds)."""
+        c = self.config.calibration
+        if c.score_scale_landmarks <= 0:
+            return 1.0
+        if self._score[0] != revision:
+            s = score_scale.estimate(
+                self.established.values(), c.score_scale_landmarks, c.score_reference
+            )
+            self._score = (revision, s)
+        return self._score[1]
