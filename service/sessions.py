@@ -18,13 +18,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import threading
 import time
 import uuid
-from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,10 +30,11 @@ import numpy as np
 from mapping.detections import Detection
 from mapping.geometry import Camera, is_rigid
 from mapping.landmarks import LandmarkMap, MapConfig
-from service.errors import Busy, Conflict, InvalidInput, NotReady, ResourceNotFound
+from service.errors import Conflict, InvalidInput, NotReady, ResourceNotFound
 from service.images import decode_image
 from service.metrics import Metrics
 from service.models import ModelRegistry
+from service.session_maps import SessionMaps
 from service.store import (
     BlobMissing,
     FrameRecord,
@@ -201,13 +199,9 @@ class SessionService:
         lock_timeout_s: float = 30.0,
     ):
         self.store = store
-        self.lock_timeout_s = lock_timeout_s
         self.registry = registry
         self.metrics = metrics or Metrics()
-        self._locks: dict[str, threading.Lock] = {}
-        self._locks_guard = threading.Lock()
-        self._maps: OrderedDict[str, tuple[int, LandmarkMap]] = OrderedDict()
-        self._map_cache_size = map_cache_size
+        self._maps = SessionMaps(store, self.metrics, map_cache_size, lock_timeout_s)
         self._io = ThreadPoolExecutor(max_workers=8, thread_name_prefix="selfsup3d-blob")
 
     # -- sessions ---------------------------------------------------------------------------
@@ -261,65 +255,9 @@ class SessionService:
 
     def delete(self, tenant: str, session_id: str) -> None:
         self.get(tenant, session_id)
-        with self._lock(session_id):
+        with self._maps.lock(session_id):
             self.store.delete_session(session_id)
-            self._maps.pop(session_id, None)
-
-    # -- the session map (cache validated against the store) --------------------------------
-
-    @contextmanager
-    def _lock(self, session_id: str) -> Iterator[None]:
-        """Holds the session's lock; waits at most ``lock_timeout_s``, then raises Busy.
-
-        No request waits without limit behind another one of the same session: the holder's
-        own work is bounded (bounded map settings, detections and image size), and a waiter
-        gives up after the timeout with a 503 and Retry-After instead of tying up a worker.
-        """
-        with self._locks_guard:
-            lock = self._locks.setdefault(session_id, threading.Lock())
-        if not lock.acquire(timeout=self.lock_timeout_s):
-            self.metrics.lock_timeouts.inc()
-            raise Busy(
-                f"session is busy with another request for over {self.lock_timeout_s:g} s; "
-                "retry later",
-                "session_id",
-                retry_after_s=max(1, round(self.lock_timeout_s)),
-            )
-        try:
-            yield
-        finally:
-            lock.release()
-
-    def _map(self, session_id: str) -> tuple[int, LandmarkMap]:
-        """(version, map) at the store's current version. Call with the session lock held."""
-        version = self.store.session_version(session_id)
-        cached = self._maps.get(session_id)
-        if cached is not None and cached[0] == version:
-            self._maps.move_to_end(session_id)
-            return cached
-        if cached is not None and cached[0] < version:
-            # Another worker committed: apply only what changed since our copy.
-            changes = self.store.load_map_changes(session_id, cached[0])
-            self._maps.pop(session_id, None)
-            if changes is not None:
-                new_version, delta = changes
-                try:
-                    cached[1].apply_delta(delta)
-                except ValueError:  # the copy cannot take it (rows it lacks): reload below
-                    pass
-                else:
-                    self._cache_map(session_id, new_version, cached[1])
-                    return new_version, cached[1]
-        version, header, frames, landmarks = self.store.load_map_parts(session_id)
-        landmark_map = LandmarkMap.from_parts(header, frames, landmarks)
-        self._cache_map(session_id, version, landmark_map)
-        return version, landmark_map
-
-    def _cache_map(self, session_id: str, version: int, landmark_map: LandmarkMap) -> None:
-        self._maps[session_id] = (version, landmark_map)
-        self._maps.move_to_end(session_id)
-        while len(self._maps) > self._map_cache_size:
-            self._maps.popitem(last=False)
+            self._maps.drop(session_id)
 
     # -- frames -----------------------------------------------------------------------------
 
@@ -461,7 +399,7 @@ class SessionService:
             computed in another thread while the commit is written; with ``with_labels``
             false none are computed, and the result has no labels).
         """
-        with self._lock(session_id):
+        with self._maps.lock(session_id):
             for _ in range(_MAX_COMMIT_RETRIES):
                 try:
                     existing = self.store.get_frame(session_id, row.index)
@@ -469,8 +407,8 @@ class SessionService:
                     existing = None
                 if existing is not None:  # a concurrent identical request won the race
                     break
-                version, landmark_map = self._map(session_id)
-                self._maps.pop(session_id, None)  # mutated below: only re-cached on success
+                version, landmark_map = self._maps.get(session_id)
+                self._maps.drop(session_id)  # mutated below: only re-cached on success
                 t0 = time.perf_counter()
                 try:
                     landmark_map.add_frame(row.index, T_world_cam, detections, image)
@@ -503,7 +441,7 @@ class SessionService:
                     ) from None
                 labels, labels_s = labels_job.result() if labels_job is not None else ([], None)
                 t2 = time.perf_counter()
-                self._cache_map(session_id, new_version, landmark_map)
+                self._maps.put(session_id, new_version, landmark_map)
                 result = FrameResult(
                     session_id,
                     row.index,
@@ -539,8 +477,8 @@ class SessionService:
     def labels(self, tenant: str, session_id: str, index: int) -> tuple[int, list[Detection]]:
         """(map revision, labels) of a frame at the session's current map."""
         self.frame(tenant, session_id, index)
-        with self._lock(session_id):
-            _, landmark_map = self._map(session_id)
+        with self._maps.lock(session_id):
+            _, landmark_map = self._maps.get(session_id)
             return landmark_map.revision, landmark_map.labels_for_frame(index)
 
     def all_labels(
@@ -548,8 +486,8 @@ class SessionService:
     ) -> tuple[int, list[FrameRecord], dict[int, list[Detection]]]:
         """One consistent snapshot: (revision, frames, labels of every frame)."""
         self.get(tenant, session_id)
-        with self._lock(session_id):
-            _, landmark_map = self._map(session_id)
+        with self._maps.lock(session_id):
+            _, landmark_map = self._maps.get(session_id)
             frames = list(self.store.iter_frames(session_id))
             labels = {f.index: landmark_map.labels_for_frame(f.index) for f in frames}
             return landmark_map.revision, frames, labels
@@ -557,8 +495,8 @@ class SessionService:
     def landmarks(self, tenant: str, session_id: str) -> tuple[int, list[dict[str, Any]]]:
         """(map revision, the landmark map as JSON-ready dicts)."""
         self.get(tenant, session_id)
-        with self._lock(session_id):
-            _, landmark_map = self._map(session_id)
+        with self._maps.lock(session_id):
+            _, landmark_map = self._maps.get(session_id)
             return landmark_map.revision, landmark_map.landmarks_json()
 
     def replace_all(
@@ -569,8 +507,8 @@ class SessionService:
         landmark_map: LandmarkMap,
     ) -> None:
         """Commits a re-run: every frame's new detections and the rebuilt map, atomically."""
-        with self._lock(session_id):
-            self._maps.pop(session_id, None)
+        with self._maps.lock(session_id):
+            self._maps.drop(session_id)
             new_version = self.store.commit_frames(
                 session_id,
                 expected_version,
@@ -579,7 +517,7 @@ class SessionService:
                 landmark_map.revision,
                 replace_all=True,
             )
-            self._cache_map(session_id, new_version, landmark_map)
+            self._maps.put(session_id, new_version, landmark_map)
 
     def iter_frame_images(
         self, frames: Sequence[FrameRecord]

@@ -156,7 +156,7 @@ def test_no_request_waits_on_a_busy_session_without_limit(tmp_path, camera):
     # GET …/map and DELETE once waited for ever behind a frame that never ended.
     sessions = SessionService(Store(tmp_path, fsync=False), registry=None, lock_timeout_s=0.2)
     sid = sessions.create("t", "s", camera, {"map": {}}).id
-    with sessions._lock(sid):  # another request holds the session
+    with sessions._maps.lock(sid):  # another request holds the session
         start = time.perf_counter()
         with pytest.raises(Busy) as info:
             sessions.landmarks("t", sid)

@@ -58,11 +58,14 @@ def test_a_session_stored_with_flat_map_options_runs_as_a_grouped_one(
         # Alternately through two services: each catches up with the other's deltas.
         answers = [(a if k % 2 else b).add_frame("t", sid, frame) for sid in (old, new.id)]
         assert answers[0].labels == answers[1].labels
-    assert a._map(old)[1].config == config
+    assert a._maps.get(old)[1].config == config
     for k in (0, 6, 11):
         assert a.labels("t", old, k)[1] == b.labels("t", new.id, k)[1]
         assert len(a.labels("t", old, k)[1]) == len(STATIC_CARS)
-    assert a._map(old)[1].to_state()["landmarks"] == b._map(new.id)[1].to_state()["landmarks"]
+    assert (
+        a._maps.get(old)[1].to_state()["landmarks"]
+        == b._maps.get(new.id)[1].to_state()["landmarks"]
+    )
 
 
 def test_flat_options_given_twice_are_refused(kitti_camera, tmp_path):

@@ -45,14 +45,16 @@ def test_two_workers_catch_up_from_the_rows_written_since(
             d.as_dict() for d in reference.labels_for_frame(k)
         ]
     assert full_loads == [sid]  # one cold load; every later miss was an incremental catch-up
-    _, b_map = b._map(sid)
-    _, a_map = a._map(sid)
+    _, b_map = b._maps.get(sid)
+    _, a_map = a._maps.get(sid)
     assert b_map.to_state() == a_map.to_state() == reference.to_state()
     # A retry is answered from the store on either worker.
     again = b.add_frame("t", sid, _frame(kitti_camera, order[0]))
     assert again.replayed and again.revision == reference.revision
     # A fresh process rebuilds the same map from the rows.
-    _, cold = SessionService(Store(tmp_path, database_url=database_url), registry=None)._map(sid)
+    _, cold = SessionService(Store(tmp_path, database_url=database_url), registry=None)._maps.get(
+        sid
+    )
     assert cold.to_state() == reference.to_state()
 
 
@@ -85,7 +87,7 @@ def test_a_commit_that_loses_the_race_is_redone_on_fresh_state(
         d.as_dict() for d in reference.labels_for_frame(1)
     ]
     assert a.metrics.conflicts._value.get() == 1
-    assert a._map(sid)[1].to_state() == reference.to_state()
+    assert a._maps.get(sid)[1].to_state() == reference.to_state()
 
 
 def test_the_pose_is_stored_once_in_the_frame_row(tmp_path, kitti_camera, database_url):
@@ -100,7 +102,7 @@ def test_the_pose_is_stored_once_in_the_frame_row(tmp_path, kitti_camera, databa
         a.add_frame("t", sid, f)
         reference.add_frame(k, ego_pose(k), f.detections)
         if k == 3:
-            b._map(sid)  # b holds the map at frame 3 and catches up from the rows below
+            b._maps.get(sid)  # b holds the map at frame 3 and catches up from the rows below
     with a.store.engine.connect() as conn:
         columns = {c["name"] for c in inspect(conn).get_columns("frames")}
         poses = dict(conn.execute(select(frames.c.idx, frames.c.T_world_cam)).all())
@@ -112,7 +114,7 @@ def test_the_pose_is_stored_once_in_the_frame_row(tmp_path, kitti_camera, databa
     assert len(records) == 8 and not any({"T", "T_world_cam"} & set(r) for r in records)
     assert a.store.get_frame(sid, 5).T_world_cam == ego_pose(5).ravel().tolist()
     cold_service = SessionService(Store(tmp_path, database_url=database_url), registry=None)
-    for _, landmark_map in (cold_service._map(sid), b._map(sid)):  # cold; caught up
+    for _, landmark_map in (cold_service._maps.get(sid), b._maps.get(sid)):  # cold; caught up
         assert landmark_map.to_state() == reference.to_state()
         for k in range(8):
             assert np.array_equal(landmark_map._frames.T_world_cam(k), ego_pose(k))

@@ -71,17 +71,17 @@ def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
     assert runs > FRAMES // 2 and "obs" not in part and part["obs_rows"] == lead.n_obs
     reference = direct.to_state()
     for service in (a, b):
-        assert service._map(sid)[1].to_state() == reference
+        assert service._maps.get(sid)[1].to_state() == reference
     _, header, frames, landmarks = store_b.load_map_parts(sid)
     assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == reference
     # A cached copy that lacks rows a partial record continues (here: cut short by hand)
     # cannot take the delta: the service reloads the map instead of failing the frame.
-    _, cached = b._map(sid)
+    _, cached = b._maps.get(sid)
     cached._landmarks[lead.id].obs = cached._landmarks[lead.id].obs[:10]
     frame = _frame(kitti_camera, FRAMES)
     a.add_frame("t", sid, frame)
     direct.add_frame(FRAMES, ego_pose(FRAMES), frame.detections)
-    assert b._map(sid)[1].to_state() == direct.to_state()
+    assert b._maps.get(sid)[1].to_state() == direct.to_state()
     a.store.close()
     b.store.close()
 
@@ -132,7 +132,7 @@ def test_a_revision_5_store_upgrades_to_observation_runs(tmp_path, kitti_camera,
     sid = service.create("t", "drive", kitti_camera, {}).id
     for k in range(12):
         service.add_frame("t", sid, _frame(kitti_camera, k))
-    reference = service._map(sid)[1].to_state()
+    reference = service._maps.get(sid)[1].to_state()
     store = service.store
     with store._write() as conn:
         command.downgrade(_config(conn), "0005")
@@ -159,7 +159,7 @@ def test_a_revision_5_store_upgrades_to_observation_runs(tmp_path, kitti_camera,
         service.add_frame("t", sid, frame)
         direct.add_frame(k, ego_pose(k), frame.detections)
     service._maps.clear()
-    assert service._map(sid)[1].to_state() == direct.to_state()
+    assert service._maps.get(sid)[1].to_state() == direct.to_state()
     upgraded.close()
 
 

@@ -538,7 +538,7 @@ def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_cam
         detections = observe(kitti_camera, ego_pose(k), STATIC_CARS)
         service.add_frame("t", sid, FrameInput(k, 0.1 * k, ego_pose(k).ravel().tolist(), None,
                                                 detections))  # fmt: skip
-    reference = service._map(sid)[1].to_state()
+    reference = service._maps.get(sid)[1].to_state()
     store = service.store
     with store._write() as conn:
         command.downgrade(_config(conn), "0004")
