@@ -62,6 +62,71 @@ def _labels_hash(per_frame: list[list[dict]]) -> str:
     return hashlib.sha256(repr([labels_key(x) for x in per_frame]).encode()).hexdigest()
 
 
+def _stream_session(client, session_id, stream, acked, total, errors, s: int) -> None:
+    """Sends session ``s``'s frames, spread over the replicas; records each answer."""
+    try:
+        for k in range(N_FRAMES):
+            meta = {"index": k, "timestamp": 0.1 * k,
+                    "T_world_cam": stream.poses[k].ravel().tolist(),
+                    "detections": [det_json(d) for d in stream.detections[k]]}  # fmt: skip
+            client._next = s + k  # spread the frames of a session over the replicas
+            answer = client.request(
+                "POST", f"/v1/sessions/{session_id}/frames", data={"meta": json.dumps(meta)}
+            ).json()
+            acked[k] = answer
+            total.release()
+    except BaseException as exc:
+        errors.append(exc)
+
+
+def _chaos(replicas, model_path, total, kills, errors) -> None:
+    """Kills -9 a seeded choice of replica past each of ``KILL_AT`` acknowledged frames, at a
+    seeded moment, and restarts it on its port."""
+    rng = np.random.default_rng(0)
+    try:
+        seen = 0
+        for threshold in KILL_AT:
+            while seen < threshold:
+                if not total.acquire(timeout=REQUEST_DEADLINE_S):
+                    raise TimeoutError("the stream stalled")
+                seen += 1
+            time.sleep(float(rng.uniform(0.0, 0.3)))  # a random moment past the threshold
+            victim = int(rng.integers(len(replicas)))
+            replicas[victim].kill9()
+            kills.append(victim)
+            replicas[victim] = ServerProcess(
+                replicas[victim].data_dir, model_path, port=replicas[victim].port,
+                log=replicas[victim].log, **replicas[victim].env,
+            )  # fmt: skip
+            replicas[victim].start()
+    except BaseException as exc:
+        errors.append(exc)
+
+
+def _check_session(reader, sid: str, stream, acked: dict[int, dict], camera) -> None:
+    """Every frame acknowledged is stored, once, as acknowledged, and the served labels are
+    those of one map that saw the same frames in one process."""
+    assert sorted(acked) == list(range(N_FRAMES))  # every frame acknowledged
+    session = reader.request("GET", f"/v1/sessions/{sid}").json()
+    indices = reader.request("GET", f"/v1/sessions/{sid}/frames").json()["indices"]
+    assert indices == list(range(N_FRAMES)) and session["frames"] == N_FRAMES
+    assert session["map_revision"] == N_FRAMES  # one revision a frame: none twice
+    for k in (0, N_FRAMES // 2, N_FRAMES - 1):  # acknowledged = what is stored
+        frame = reader.request("GET", f"/v1/sessions/{sid}/frames/{k}").json()
+        assert frame["detections"] == acked[k]["detections"]
+    reference = LandmarkMap(camera, MapConfig())
+    for k in range(N_FRAMES):
+        reference.add_frame(k, stream.poses[k], stream.detections[k])
+    expected = [
+        [Detection.as_dict(d) for d in reference.labels_for_frame(k)] for k in range(N_FRAMES)
+    ]
+    served = [
+        reader.request("GET", f"/v1/sessions/{sid}/frames/{k}/labels").json()["labels"]
+        for k in range(N_FRAMES)
+    ]
+    assert _labels_hash(served) == _labels_hash(expected), f"session {sid}"
+
+
 def test_replicas_killed_at_random_lose_no_acknowledged_frame(
     tmp_path,
     model_path,
@@ -75,54 +140,21 @@ def test_replicas_killed_at_random_lose_no_acknowledged_frame(
     acked: list[dict[int, dict]] = [{} for _ in range(N_SESSIONS)]
     errors: list[BaseException] = []
     total = threading.Semaphore(0)  # one release per acknowledged frame
+    kills: list[int] = []
     clients = [FailoverClient(urls, first=s) for s in range(N_SESSIONS)]
     session_ids = [
         c.request("POST", "/v1/sessions", json={"name": f"s{s}", "camera": CAMERA_JSON})
         .json()["id"]
         for s, c in enumerate(clients)
     ]  # fmt: skip
-
-    def stream_session(s: int) -> None:
-        try:
-            client, stream = clients[s], streams[s]
-            for k in range(N_FRAMES):
-                meta = {"index": k, "timestamp": 0.1 * k,
-                        "T_world_cam": stream.poses[k].ravel().tolist(),
-                        "detections": [det_json(d) for d in stream.detections[k]]}  # fmt: skip
-                client._next = s + k  # spread the frames of a session over the replicas
-                answer = client.request(
-                    "POST", f"/v1/sessions/{session_ids[s]}/frames", data={"meta": json.dumps(meta)}
-                ).json()
-                acked[s][k] = answer
-                total.release()
-        except BaseException as exc:
-            errors.append(exc)
-
-    rng = np.random.default_rng(0)
-    kills: list[int] = []
-
-    def chaos() -> None:
-        try:
-            seen = 0
-            for threshold in KILL_AT:
-                while seen < threshold:
-                    if not total.acquire(timeout=REQUEST_DEADLINE_S):
-                        raise TimeoutError("the stream stalled")
-                    seen += 1
-                time.sleep(float(rng.uniform(0.0, 0.3)))  # a random moment past the threshold
-                victim = int(rng.integers(len(replicas)))
-                replicas[victim].kill9()
-                kills.append(victim)
-                replicas[victim] = ServerProcess(
-                    replicas[victim].data_dir, model_path, port=replicas[victim].port,
-                    log=replicas[victim].log, **replicas[victim].env,
-                )  # fmt: skip
-                replicas[victim].start()
-        except BaseException as exc:
-            errors.append(exc)
-
-    threads = [threading.Thread(target=stream_session, args=(s,)) for s in range(N_SESSIONS)]
-    threads.append(threading.Thread(target=chaos))
+    threads = [
+        threading.Thread(target=_stream_session, args=(clients[s], session_ids[s], streams[s],
+                                                       acked[s], total, errors, s))
+        for s in range(N_SESSIONS)
+    ]  # fmt: skip
+    threads.append(
+        threading.Thread(target=_chaos, args=(replicas, model_path, total, kills, errors))
+    )
     try:
         for th in threads:
             th.start()
@@ -131,31 +163,8 @@ def test_replicas_killed_at_random_lose_no_acknowledged_frame(
         assert not errors, errors
         assert len(kills) == len(KILL_AT)
         assert sum(c.moves for c in clients) > 0, "no request had to move to another replica"
-
-        reader = clients[0]
         for s in range(N_SESSIONS):
-            sid = session_ids[s]
-            assert sorted(acked[s]) == list(range(N_FRAMES))  # every frame acknowledged
-            session = reader.request("GET", f"/v1/sessions/{sid}").json()
-            indices = reader.request("GET", f"/v1/sessions/{sid}/frames").json()["indices"]
-            assert indices == list(range(N_FRAMES)) and session["frames"] == N_FRAMES
-            assert session["map_revision"] == N_FRAMES  # one revision a frame: none twice
-            for k in (0, N_FRAMES // 2, N_FRAMES - 1):  # acknowledged = what is stored
-                frame = reader.request("GET", f"/v1/sessions/{sid}/frames/{k}").json()
-                assert frame["detections"] == acked[s][k]["detections"]
-
-            reference = LandmarkMap(camera, MapConfig())
-            for k in range(N_FRAMES):
-                reference.add_frame(k, streams[s].poses[k], streams[s].detections[k])
-            expected = [
-                [Detection.as_dict(d) for d in reference.labels_for_frame(k)]
-                for k in range(N_FRAMES)
-            ]
-            served = [
-                reader.request("GET", f"/v1/sessions/{sid}/frames/{k}/labels").json()["labels"]
-                for k in range(N_FRAMES)
-            ]
-            assert _labels_hash(served) == _labels_hash(expected), f"session {s}"
+            _check_session(clients[0], session_ids[s], streams[s], acked[s], camera)
         assert time.monotonic() - started < 120, "the chaos test must stay under 2 min"
     finally:
         for c in clients:
