@@ -29,12 +29,11 @@ Support, in detail:
   out — are labelled only inside their observed span, in frames within ``motion.max_gap`` of
   one of their observations or, with ``motion.fit_bridging``, farther while the local fit's
   position uncertainty (|σ_v| × frames to the nearest observation) stays within
-  ``static_drift_*`` (the bound existence labels use; a car followed closely bridges a few
-  missed frames, a loosely fitted one none), at the position of a local constant-velocity
-  fit (the ``motion.window`` observed frames either side), with their heading from the same
-  local observations and their dimensions from all of them; with ``"drop"`` they are not
-  labelled at all. With ``motion.heading``, a
-  moving object faster than ``motion.heading_min_ratio`` × the camera heads where it travels
+  ``static_drift_*`` (the bound existence labels use), at the position of a local
+  constant-velocity fit (the ``motion.window`` observed frames either side), with their
+  heading from the same local observations and their dimensions from all of them; with
+  ``"drop"`` they are not labelled at all. With ``motion.heading``, a moving object faster
+  than ``motion.heading_min_ratio`` × the camera heads where it travels
   (:func:`mapping.fusion.heading_from_motion`: along the local fit, or the whole track's,
   where that direction is known to ``motion.heading_sigma_deg``; else only turned by π when
   its travel runs significantly backwards along its heading).
