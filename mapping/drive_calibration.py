@@ -16,7 +16,8 @@ has moved since:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 from mapping import depth_scale, road_heading, score_scale
 from mapping import existence as exist
@@ -49,19 +50,36 @@ class DriveCalibration:
     ):
         self.camera, self.config, self._settings = camera, config, settings
         self._frames, self._landmarks = frames, landmarks
-        self.established = score_scale.BestScores()  # landmarks with min_observations inliers
-        self._depth: tuple[int, float] = (-1, 1.0)  # (revision, value) caches
-        self._score: tuple[int, float] = (-1, 1.0)
-        self._existence: tuple[int, exist.ExistenceView | None] = (-1, None)
-        self._road: tuple[int, road_heading.RoadHeadings | None] = (-1, None)
+        self._established = score_scale.BestScores()  # landmarks with min_observations inliers
+        self._cache: dict[str, tuple[int, Any]] = {}  # name → (revision, value)
+
+    @property
+    def established(self) -> score_scale.BestScores:
+        """The best inlier score of each established landmark (what the score scale reads)."""
+        return self._established
 
     def file(self, lm: Landmark) -> None:
         """Counts a new or re-fused landmark among the established ones (whose best scores
         measure the score scale) while it has ``labels.min_observations`` inliers."""
         if lm.n_inliers >= self.config.labels.min_observations:
-            self.established.set(lm.id, lm.best_score)
+            self._established.set(lm.id, lm.best_score)
         else:
-            self.established.remove(lm.id)
+            self._established.remove(lm.id)
+
+    def forget(self, lid: int) -> None:
+        """Drops a landmark the map no longer holds."""
+        self._established.remove(lid)
+
+    def clear(self) -> None:
+        """Drops every landmark (the map is being rebuilt)."""
+        self._established.clear()
+
+    def _at(self, name: str, revision: int, compute: Callable[[], Any]) -> Any:
+        """``compute()``'s value at ``revision``, computed once per revision."""
+        cached = self._cache.get(name)
+        if cached is None or cached[0] != revision:
+            cached = self._cache[name] = (revision, compute())
+        return cached[1]
 
     def _in_id_order(self) -> list[Landmark]:
         return [self._landmarks[i] for i in sorted(self._landmarks)]
@@ -69,12 +87,9 @@ class DriveCalibration:
     def existence(self, revision: int) -> exist.ExistenceView:
         """Every landmark's existence and the detector's calibration on this drive (one pass
         over the frames to compute)."""
-        if self._existence[0] != revision or self._existence[1] is None:
-            view = exist.existence_view(self.camera, self._frames, self._in_id_order(),
-                                        self._settings, self.config)  # fmt: skip
-            self._existence = (revision, view)
-        assert self._existence[1] is not None
-        return self._existence[1]
+        return self._at("existence", revision, lambda: exist.existence_view(
+            self.camera, self._frames, self._in_id_order(), self._settings, self.config,
+        ))  # fmt: skip
 
     def road_headings(self, revision: int) -> road_heading.RoadHeadings:
         """The road heading prior on this drive (empty while
@@ -82,24 +97,18 @@ class DriveCalibration:
         c = self.config.calibration
         if not c.road_heading_prior:
             return road_heading.RoadHeadings()
-        if self._road[0] != revision or self._road[1] is None:
-            fit = road_heading.road_headings(
-                self._in_id_order(), self._frames, self.config.labels.min_observations,
-                c.road_heading_landmarks, c.road_heading_posterior, c.road_heading_front_back,
-            )  # fmt: skip
-            self._road = (revision, fit)
-        assert self._road[1] is not None
-        return self._road[1]
+        return self._at("road", revision, lambda: road_heading.road_headings(
+            self._in_id_order(), self._frames, self.config.labels.min_observations,
+            c.road_heading_landmarks, c.road_heading_posterior, c.road_heading_front_back,
+        ))  # fmt: skip
 
     def depth_scale(self, revision: int) -> float:
         """The detector's depth scale on this drive (1.0: off)."""
         if self.config.calibration.depth_scale_landmarks <= 0:
             return 1.0
-        if self._depth[0] != revision:
-            s = depth_scale.estimate(self._landmarks.values(), self._frames, self.camera,
-                                     self.config, self._settings)  # fmt: skip
-            self._depth = (revision, s)
-        return self._depth[1]
+        return self._at("depth", revision, lambda: depth_scale.estimate(
+            self._landmarks.values(), self._frames, self.camera, self.config, self._settings,
+        ))  # fmt: skip
 
     def score_scale(self, revision: int) -> float:
         """The factor on the label policy's score thresholds on this drive (1.0: off, or the
@@ -107,9 +116,6 @@ class DriveCalibration:
         c = self.config.calibration
         if c.score_scale_landmarks <= 0:
             return 1.0
-        if self._score[0] != revision:
-            s = score_scale.estimate(
-                self.established.values(), c.score_scale_landmarks, c.score_reference
-            )
-            self._score = (revision, s)
-        return self._score[1]
+        return self._at("score", revision, lambda: score_scale.estimate(
+            self._established.values(), c.score_scale_landmarks, c.score_reference,
+        ))  # fmt: skip

@@ -273,12 +273,12 @@ class LandmarkMap(MapState):
         """Drops a landmark from the map and from both indexes (nothing recorded)."""
         self._landmarks.pop(lid, None)
         self._index.remove(lid)
-        self._calibration.established.remove(lid)
+        self._calibration.forget(lid)
 
     def _clear_landmarks(self) -> None:
         self._landmarks.clear()
         self._index.clear()
-        self._calibration.established.clear()
+        self._calibration.clear()
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
