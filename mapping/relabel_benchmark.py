@@ -25,7 +25,9 @@ The detector's noise model is one of :data:`mapping.simulate.NOISE_MODELS` (``--
 "trajectory" model also perturbs the poses the map is given (scale error and drift), while the
 ground truth and the moving/static split keep the bundled poses; the "decoys" model adds
 static non-cars that the detector reads as cars (:mod:`mapping.decoys`), whose every label is
-a false positive. ``--split dev`` (0000–0005) is
+a false positive; the "bursty" model is another detector altogether
+(:mod:`mapping.bursty_detector`), for reporting how the map does on a detector its settings
+were not chosen on. ``--split dev`` (0000–0005) is
 for tuning, ``--split heldout`` (0006–0010) for the figures that are reported: the benchmark
 measures how the map generalises, not how well it was fitted.
 

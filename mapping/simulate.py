@@ -77,8 +77,10 @@ scores than a car there, with no ground-truth track; :func:`drive_detections` ru
 
 **Named models.** :data:`NOISE_MODELS` names the models the relabel benchmark runs
 (``--noise``): "default", "harsh", "calibrated", "occlusion-runs", "trajectory",
-"heading-bias", "low-scores" and "decoys"; each of the last six is the default model with one
-documented change.
+"heading-bias", "low-scores", "decoys" and "bursty"; "harsh" through "decoys" are each the
+default model with one documented change. "bursty" is another detector altogether
+(:mod:`mapping.bursty_detector`), built apart from this one so that it reports how the map does
+on a detector its settings were not chosen on.
 
 Everything is seeded: the same seed and call sequence give the same detections (and
 :meth:`TrajectoryNoise.apply` the same poses for the same generator). With the optional
@@ -93,6 +95,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapping.bursty_detector import BurstyModel
 from mapping.decoys import Decoys
 from mapping.detections import Detection
 from mapping.geometry import Camera, box_corners, project_boxes, rot_y, wrap_angle
@@ -160,6 +163,10 @@ class NoiseModel:
             raise ValueError(f"hide_frames: expected 1 ≤ low ≤ high, got {self.hide_frames}")
         if not 0.0 < self.score_factor <= 1.0:
             raise ValueError(f"score_factor: expected in (0, 1], got {self.score_factor}")
+
+    def build(self, camera: Camera, seed: int) -> SimulatedDetector:
+        """The detector these parameters describe, seeded."""
+        return SimulatedDetector(camera, self, seed=seed)
 
 
 # A harsher setting for robustness checks: 3× the false positives, most of them repeating in
@@ -236,10 +243,11 @@ class TrajectoryNoise:
 
 @dataclass(frozen=True)
 class NamedNoise:
-    """One noise model of the benchmark: the detector's and, optionally, the trajectory's and
-    world-fixed decoys (:mod:`mapping.decoys`)."""
+    """One noise model of the benchmark: the detector's (this module's, or the independent
+    :mod:`mapping.bursty_detector`) and, optionally, the trajectory's and world-fixed decoys
+    (:mod:`mapping.decoys`, this module's detector only)."""
 
-    detector: NoiseModel
+    detector: NoiseModel | BurstyModel
     trajectory: TrajectoryNoise | None = None
     help: str = ""
     decoys: Decoys | None = None
@@ -264,6 +272,12 @@ NOISE_MODELS: dict[str, NamedNoise] = {
         "confident as a car there)",
         Decoys(),
     ),
+    "bursty": NamedNoise(
+        BurstyModel(),
+        None,
+        "an independently built detector (mapping.bursty_detector): misses in runs, "
+        "heavy-tailed depth, scores from visibility, mean car sizes, duplicates",
+    ),
 }
 
 
@@ -276,9 +290,11 @@ def drive_detections(
 ) -> list[list[Detection]]:
     """A simulated detector's detections in every frame of a drive (the ground truth by frame
     index), with the noise model's decoys where it has them (placed from ``[seed, 2]``)."""
-    detector = SimulatedDetector(camera, noise.detector, seed=seed)
+    detector = noise.detector.build(camera, seed)
     decoys = noise.decoys
     if decoys is not None:
+        if not isinstance(detector, SimulatedDetector):
+            raise ValueError("decoys: only mapping.simulate's detector reads decoys")
         placed = decoys.place(T_world_cam, np.random.default_rng([seed, 2]))
     out = []
     for k, T in enumerate(T_world_cam):

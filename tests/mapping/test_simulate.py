@@ -50,7 +50,7 @@ def run(camera, noise: NoiseModel, frames: list[list[Detection]], seed: int = 0)
 def test_named_models_are_the_documented_ones():
     assert set(NOISE_MODELS) == {
         "default", "harsh", "calibrated", "occlusion-runs", "trajectory", "heading-bias",
-        "low-scores", "decoys",
+        "low-scores", "decoys", "bursty",
     }  # fmt: skip
     assert NOISE_MODELS["default"] == NamedNoise(NoiseModel(), None, NOISE_MODELS["default"].help)
     assert NOISE_MODELS["trajectory"].trajectory is not None
@@ -86,10 +86,10 @@ def test_low_scores_are_the_default_models_times_the_factor(kitti_camera):
 def test_every_model_is_seeded(kitti_camera, name):
     frames = [[car(kitti_camera, t, -6.0 + 4 * t, 12.0 + 6 * t, t % 3) for t in range(4)]] * 30
     noise = NOISE_MODELS[name].detector
-    a, b = (SimulatedDetector(kitti_camera, noise, seed=3) for _ in range(2))
+    a, b = (noise.build(kitti_camera, 3) for _ in range(2))
     first = [a.detect(f) for f in frames]
     assert first == [b.detect(f) for f in frames]
-    other = SimulatedDetector(kitti_camera, noise, seed=4)
+    other = noise.build(kitti_camera, 4)
     assert first != [other.detect(f) for f in frames]
 
 
