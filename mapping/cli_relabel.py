@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from mapping.detection_folder import detection_files
 from mapping.geometry import Camera
 from mapping.kitti import (
     read_object_labels,
@@ -72,36 +73,6 @@ def _image_size(args: argparse.Namespace) -> tuple[int, int]:
     return KITTI_SIZE
 
 
-def _detection_files(detections: Path, poses_path: Path, n_poses: int) -> dict[int, Path]:
-    """Frame index → its detection file (``NNNNNN.txt``; ``N.txt`` without the zeros too).
-
-    Raises:
-        FileNotFoundError: no such folder.
-        ValueError: a file names no frame of the poses, two files name the same frame, or the
-            folder holds no detection file at all (nothing to fuse: a wrong folder, not a
-            drive without cars).
-    """
-    if not detections.is_dir():
-        raise FileNotFoundError(f"{detections}: detections folder not found")
-    files: dict[int, Path] = {}
-    for path in sorted(detections.glob("*.txt")):
-        if not path.stem.isdigit() or int(path.stem) >= n_poses:
-            raise ValueError(f"{path}: no matching line in {poses_path} ({n_poses} poses)")
-        k = int(path.stem)
-        if k in files:
-            raise ValueError(f"{path}: frame {k} also has {files[k].name}; keep one of them")
-        files[k] = path
-    if not files:
-        others = sorted(p.name for p in detections.iterdir())[:3]
-        found = (
-            f" (it holds {', '.join(others)}{', …' if len(others) == 3 else ''})" if others else ""
-        )
-        raise ValueError(
-            f"{detections}: no detection files NNNNNN.txt (KITTI, 16 fields, score last){found}"
-        )
-    return files
-
-
 def relabel(
     calib: Path,
     poses_path: Path,
@@ -121,7 +92,7 @@ def relabel(
     T_world_cam = read_poses(poses_path)  # (N, 4, 4)
     if len(T_world_cam) == 0:
         raise ValueError(f"{poses_path}: no poses")
-    files = _detection_files(detections, poses_path, len(T_world_cam))
+    files = detection_files(detections, poses_path, len(T_world_cam))
     m = LandmarkMap(camera, config or MapConfig())
     frames = range(len(T_world_cam))
     # A bar on a terminal only (disable=None); a log gets the summary line.
