@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 
-from mapping.relabel_benchmark import main
+from mapping.cli_bench_relabel import main
 
 if __name__ == "__main__":
     raise SystemExit(main(sys.argv[1:]))

@@ -34,6 +34,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from mapping import metrics
+from mapping.cli_bench_relabel import available_sequences
 from mapping.detections import Detection
 from mapping.geometry import Camera, alpha_from_rotation_y, box_to_world, rot_y, yaw_from_rotation
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
@@ -43,7 +44,6 @@ from mapping.relabel_benchmark import (
     BENCH_CONFIG,
     DEFAULT_DATA,
     SPLITS,
-    _available_sequences,
     image_sizes,
 )
 from mapping.reprojection import project_landmarks
@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
     args = parser.parse_args(argv)
-    names = _available_sequences(args.data, None, SPLITS[args.split])
+    names = available_sequences(args.data, None, SPLITS[args.split])
     config = BENCH_CONFIG
     if args.config:
         config = config.updated(json.loads(args.config.read_text()))

@@ -1,7 +1,203 @@
-"""``selfsup3d bench-relabel``: the relabel benchmark (see :mod:`mapping.relabel_benchmark`)."""
+"""``selfsup3d bench-relabel``: the relabel benchmark (:mod:`mapping.relabel_benchmark`) from the
+command line: which sequences, which detector (a simulated noise model, or a real detector's
+detection files with ``--detections``), which map settings, and where the report goes."""
 
 from __future__ import annotations
 
-from mapping.relabel_benchmark import main
+import json
+import sys
+from pathlib import Path
 
-__all__ = ["main"]
+from mapping.relabel_benchmark import (
+    BENCH_CONFIG,
+    DEFAULT_DATA,
+    SPLITS,
+    equal_recall_lines,
+    evaluate_all,
+    image_sizes,
+    plot,
+    run_sequence,
+    summary_markdown,
+)
+from mapping.simulate import NOISE_MODELS
+from selfsup3d.command import ArgumentParser, command
+
+__all__ = ["available_sequences", "main"]
+
+
+@command("selfsup3d bench-relabel")
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.detections is not None and args.noise is not None:
+        raise ValueError("--noise: not with --detections (the detections are a real detector's)")
+    names = available_sequences(args.data, args.sequences, SPLITS[args.split])
+    if args.detections is not None:
+        names = _with_detections(args.detections, names, explicit=args.sequences is not None)
+    if args.sequences is None:  # named in the report's titles
+        split = _parse_sequences(SPLITS[args.split])
+        args.sequences = SPLITS[args.split] if names == split else ",".join(names)
+    noise = None if args.detections is not None else NOISE_MODELS[args.noise or "default"]
+    config = BENCH_CONFIG
+    if args.config:
+        config = config.updated(json.loads(args.config.read_text()))
+    sizes = image_sizes(args.data)
+    results = []
+    for name in names:
+        results.append(
+            run_sequence(
+                args.data,
+                name,
+                args.seed,
+                config,
+                noise,
+                args.high,
+                args.low,
+                sizes.get(name, (1242, 375)),
+                None if args.detections is None else args.detections / name,
+            )
+        )
+        r = results[-1]
+        line = f"sequence {name}: {r.n_frames} frames, {r.n_landmarks} landmarks"
+        if r.road is not None:
+            line += f" (road heading: {r.road})"
+        print(f"{line}, {r.map_seconds:.2f} s", file=sys.stderr)
+    table = evaluate_all(results)
+    source = (
+        f"Detections from {args.detections}" if noise is None
+        else f"Noise model {args.noise or 'default'} ({noise.help})"
+    )  # fmt: skip
+    text = f"{source}; sequences {args.sequences}.\n\n"
+    text += summary_markdown(table, results)
+    text += equal_recall_lines(table, results, args.low, args.high)
+    for method, ev in table.items():
+        text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {args.sequences})")
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "report.md").write_text(text, encoding="utf-8")
+    (args.out / "results.json").write_text(
+        json.dumps(
+            {m: {g: e.as_dict() for g, e in ev.items()} for m, ev in table.items()}, indent=1
+        )
+    )
+    if plot(table, args.out / "per_interval.png"):
+        print(f"plot: {args.out / 'per_interval.png'}", file=sys.stderr)
+    return 0
+
+
+def _parser() -> ArgumentParser:
+    parser = ArgumentParser(
+        prog="selfsup3d bench-relabel",
+        description=__doc__.split("\n")[0],
+        epilog="Without --sequences, every sequence of the --split that has calib/, poses/ and "
+        "label_02/ files in --data is run, and the others are named and skipped; a sequence "
+        "named in --sequences that lacks one of them is an error (exit 2). Tune on "
+        "--split dev, report on --split heldout.",
+    )
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
+        "--sequences", help="e.g. 0000-0010 or 0001,0004 (default: those of --split in --data)"
+    )
+    which.add_argument(
+        "--split",
+        choices=tuple(SPLITS),
+        default="all",
+        help="dev = 0000-0005 (for tuning), heldout = 0006-0010 (for reports), all = 0000-0010",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
+    parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
+    parser.add_argument("--low", type=float, default=0.3, help="single-frame low threshold")
+    parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
+    parser.add_argument(
+        "--detections",
+        type=Path,
+        help="a real detector's detections instead of a simulated one's: DIR/SEQUENCE/NNNNNN.txt "
+        "(KITTI object lines, score last; the layout of relabel --detections) for each sequence",
+    )
+    parser.add_argument(
+        "--noise",
+        choices=tuple(NOISE_MODELS),
+        help="simulated noise model (default: default; mapping.simulate.NOISE_MODELS): "
+        # argparse formats help with %: a literal one is written %%.
+        + "; ".join(f"{k}: {m.help}" for k, m in NOISE_MODELS.items()).replace("%", "%%"),
+    )
+    return parser
+
+
+def _with_detections(folder: Path, names: list[str], explicit: bool) -> list[str]:
+    """The sequences of ``names`` that ``folder`` holds detections for (``folder/NNNN/``); a
+    sequence named explicitly without them is an error, others are named and skipped."""
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such folder (--detections)")
+    lacking = [name for name in names if not (folder / name).is_dir()]
+    if lacking and explicit:
+        raise ValueError(
+            f"{folder}: no detections of sequence {lacking[0]} ({folder / lacking[0]})"
+        )
+    found = [name for name in names if name not in lacking]
+    if not found:
+        raise ValueError(f"{folder}: no sequence folder NNNN/ of {', '.join(names)}")
+    if lacking:
+        print(
+            f"selfsup3d bench-relabel: skipping {len(lacking)} sequence(s) without detections in "
+            f"{folder}: {', '.join(lacking)}",
+            file=sys.stderr,
+        )
+    return found
+
+
+SEQUENCE_FILES = ("calib", "poses", "label_02")  # each sequence's NNNN.txt in these folders
+
+
+def available_sequences(data: Path, text: str | None, default: str = "0000-0010") -> list[str]:
+    """The sequences to run: those named (each must have its files), or by default those of
+    ``default`` that ``data`` holds, naming the skipped ones on stderr."""
+    if not data.is_dir():
+        raise FileNotFoundError(f"{data}: no such folder (--data: a kitti_tracking folder)")
+    names = _parse_sequences(text or default)
+    missing = {
+        name: [
+            f"{sub}/{name}.txt"
+            for sub in SEQUENCE_FILES
+            if not (data / sub / f"{name}.txt").is_file()
+        ]
+        for name in names
+    }
+    lacking = [name for name in names if missing[name]]
+    if text and lacking:
+        name = lacking[0]
+        raise ValueError(f"{data}: sequence {name} has no {', '.join(missing[name])}")
+    found = [name for name in names if not missing[name]]
+    if not found:
+        raise ValueError(
+            f"{data}: none of sequences {names[0]}–{names[-1]} has calib/, poses/ and label_02/ files"
+        )
+    if lacking:
+        print(
+            f"selfsup3d bench-relabel: skipping {len(lacking)} sequence(s) without calib/, poses/ or "
+            f"label_02/ files in {data}: {', '.join(lacking)}",
+            file=sys.stderr,
+        )
+    return found
+
+
+def _parse_sequences(text: str) -> list[str]:
+    names: list[str] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        bounds = part.split("-")
+        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
+            raise ValueError(
+                f"--sequences: {part!r} is not a sequence number or a range "
+                "(e.g. 0000-0010 or 0001,0004)"
+            )
+        lo, hi = int(bounds[0]), int(bounds[-1])
+        if hi < lo:
+            raise ValueError(f"--sequences: empty range {part!r}")
+        names += [f"{i:04d}" for i in range(lo, hi + 1)]
+    if not names:
+        raise ValueError(f"--sequences: no sequences in {text!r}")
+    return names

@@ -27,18 +27,18 @@ ground truth and the moving/static split keep the bundled poses; the "decoys" mo
 static non-cars that the detector reads as cars (:mod:`mapping.decoys`), whose every label is
 a false positive; the "bursty" model is another detector altogether
 (:mod:`mapping.bursty_detector`), for reporting how the map does on a detector its settings
-were not chosen on. ``--split dev`` (0000–0005) is
+were not chosen on. With ``--detections`` a real detector's detection files replace the
+simulated detector. ``--split dev`` (0000–0005) is
 for tuning, ``--split heldout`` (0006–0010) for the figures that are reported: the benchmark
 measures how the map generalises, not how well it was fitted.
 
-Run: ``selfsup3d bench-relabel`` or ``python bench/relabel_kitti_tracking.py``.
+Run: ``selfsup3d bench-relabel`` (:mod:`mapping.cli_bench_relabel`) or
+``python bench/relabel_kitti_tracking.py``.
 """
 
 from __future__ import annotations
 
 import csv
-import json
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -47,19 +47,26 @@ from pathlib import Path
 import numpy as np
 
 from mapping import metrics
+from mapping.detection_folder import read_detection_folder
 from mapping.detections import Detection
 from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.landmark_map import LandmarkMap
 from mapping.map_config import FusionOptions, MapConfig
 from mapping.simulate import (
-    NOISE_MODELS,
     NamedNoise,
     drive_detections,
 )
-from selfsup3d.command import ArgumentParser, command
 
-__all__ = ["SequenceResult", "main", "run_sequence"]
+__all__ = [
+    "BENCH_CONFIG",
+    "SPLITS",
+    "SequenceResult",
+    "equal_recall_lines",
+    "evaluate_all",
+    "run_sequence",
+    "summary_markdown",
+]
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_tracking"
 METHODS = ("single@high", "single@low", "relabel")
@@ -118,26 +125,38 @@ def run_sequence(
     name: str,
     seed: int,
     config: MapConfig,
-    noise: NamedNoise,
+    noise: NamedNoise | None,
     high: float,
     low: float,
     size: tuple[int, int] = (1242, 375),
+    detections_dir: Path | None = None,
 ) -> SequenceResult:
-    """Simulates, relabels and collects per-frame predictions/ground truth of one sequence.
+    """Simulates (or reads), relabels and collects per-frame predictions/ground truth of one
+    sequence.
 
     With the noise model's ``trajectory``, the map is given the perturbed poses (seeded by
     ``seed`` and the sequence); the ground truth and the moving tracks keep the bundled ones.
     With its ``decoys``, the detector also reads world-fixed non-cars as cars
-    (:mod:`mapping.decoys`).
+    (:mod:`mapping.decoys`). With ``detections_dir`` (a folder of the sequence's detection files,
+    :mod:`mapping.detection_folder`) a real detector's detections replace the simulated ones,
+    and ``noise`` is not used; each detection's ground-truth track (for association purity)
+    is the car it matches in its frame (2D IoU ≥ 0.5).
     """
     camera = Camera.from_P(read_projection(data / "calib" / f"{name}.txt"), *size)
-    poses = read_poses(data / "poses" / f"{name}.txt")
+    poses_path = data / "poses" / f"{name}.txt"
+    poses = read_poses(poses_path)
     gt = read_tracking_labels(data / "label_02" / f"{name}.txt")
     moving = moving_tracks(gt, poses)
-    detections = drive_detections(camera, poses, gt, noise, seed * 1000 + int(name))
     map_poses = poses
-    if noise.trajectory is not None:
-        map_poses = noise.trajectory.apply(poses, np.random.default_rng([seed, int(name), 1]))
+    if detections_dir is not None:
+        found = read_detection_folder(detections_dir, poses_path, len(poses))
+        detections = [_with_tracks(d, gt.get(k, [])) for k, d in enumerate(found)]
+    else:
+        assert noise is not None
+        detections = drive_detections(camera, poses, gt, noise, seed * 1000 + int(name))
+        if noise.trajectory is not None:
+            rng = np.random.default_rng([seed, int(name), 1])
+            map_poses = noise.trajectory.apply(poses, rng)
     start = time.perf_counter()
     m = LandmarkMap(camera, config)
     for k, T in enumerate(map_poses):
@@ -163,6 +182,15 @@ def run_sequence(
     return SequenceResult(
         name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m), road
     )
+
+
+def _with_tracks(detections: list[Detection], gts: list[Detection]) -> list[Detection]:
+    """``detections`` with the ground-truth track each matches (``extra["gt_track_id"]``)."""
+    match = metrics.match_frame(detections, gts)
+    track = {i: gts[j].track_id for i, j, _ in match.matches}
+    return [
+        d.with_(extra={**d.extra, "gt_track_id": track.get(i)}) for i, d in enumerate(detections)
+    ]
 
 
 def fp_group(pred: Detection, gts: Sequence[Detection], moving: set[int]) -> str:
@@ -306,93 +334,7 @@ def plot(table, path: Path) -> bool:
     return True
 
 
-@command("selfsup3d bench-relabel")
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    names = _available_sequences(args.data, args.sequences, SPLITS[args.split])
-    if args.sequences is None:  # named in the report's titles
-        split = _parse_sequences(SPLITS[args.split])
-        args.sequences = SPLITS[args.split] if names == split else ",".join(names)
-    noise = NOISE_MODELS[args.noise]
-    config = BENCH_CONFIG
-    if args.config:
-        config = config.updated(json.loads(args.config.read_text()))
-    sizes = image_sizes(args.data)
-    results = []
-    for name in names:
-        results.append(
-            run_sequence(
-                args.data,
-                name,
-                args.seed,
-                config,
-                noise,
-                args.high,
-                args.low,
-                sizes.get(name, (1242, 375)),
-            )
-        )
-        r = results[-1]
-        line = f"sequence {name}: {r.n_frames} frames, {r.n_landmarks} landmarks"
-        if r.road is not None:
-            line += f" (road heading: {r.road})"
-        print(f"{line}, {r.map_seconds:.2f} s", file=sys.stderr)
-    table = evaluate_all(results)
-    text = f"Noise model {args.noise} ({noise.help}); sequences {args.sequences}.\n\n"
-    text += summary_markdown(table, results)
-    text += _equal_recall_lines(table, results, args.low, args.high)
-    for method, ev in table.items():
-        text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {args.sequences})")
-    print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "report.md").write_text(text, encoding="utf-8")
-    (args.out / "results.json").write_text(
-        json.dumps(
-            {m: {g: e.as_dict() for g, e in ev.items()} for m, ev in table.items()}, indent=1
-        )
-    )
-    if plot(table, args.out / "per_interval.png"):
-        print(f"plot: {args.out / 'per_interval.png'}", file=sys.stderr)
-    return 0
-
-
-def _parser() -> ArgumentParser:
-    parser = ArgumentParser(
-        prog="selfsup3d bench-relabel",
-        description=__doc__.split("\n")[0],
-        epilog="Without --sequences, every sequence of the --split that has calib/, poses/ and "
-        "label_02/ files in --data is run, and the others are named and skipped; a sequence "
-        "named in --sequences that lacks one of them is an error (exit 2). Tune on "
-        "--split dev, report on --split heldout.",
-    )
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
-    which = parser.add_mutually_exclusive_group()
-    which.add_argument(
-        "--sequences", help="e.g. 0000-0010 or 0001,0004 (default: those of --split in --data)"
-    )
-    which.add_argument(
-        "--split",
-        choices=tuple(SPLITS),
-        default="all",
-        help="dev = 0000-0005 (for tuning), heldout = 0006-0010 (for reports), all = 0000-0010",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))
-    parser.add_argument("--high", type=float, default=0.7, help="single-frame high threshold")
-    parser.add_argument("--low", type=float, default=0.3, help="single-frame low threshold")
-    parser.add_argument("--config", type=Path, help="MapConfig fields (JSON) over BENCH_CONFIG")
-    parser.add_argument(
-        "--noise",
-        choices=tuple(NOISE_MODELS),
-        default="default",
-        help="simulated noise model (mapping.simulate.NOISE_MODELS): "
-        # argparse formats help with %: a literal one is written %%.
-        + "; ".join(f"{k}: {m.help}" for k, m in NOISE_MODELS.items()).replace("%", "%%"),
-    )
-    return parser
-
-
-def _equal_recall_lines(table, results: list[SequenceResult], low: float, high: float) -> str:
+def equal_recall_lines(table, results: list[SequenceResult], low: float, high: float) -> str:
     """Per group: single-frame labels at the threshold that matches the relabel's recall."""
     text = ""
     for group in ("static", "moving"):
@@ -412,59 +354,3 @@ def _equal_recall_lines(table, results: list[SequenceResult], low: float, high: 
                 f"{ours.recall:.3f} precision {ours.precision:.3f}.\n"
             )
     return text
-
-
-SEQUENCE_FILES = ("calib", "poses", "label_02")  # each sequence's NNNN.txt in these folders
-
-
-def _available_sequences(data: Path, text: str | None, default: str = "0000-0010") -> list[str]:
-    """The sequences to run: those named (each must have its files), or by default those of
-    ``default`` that ``data`` holds, naming the skipped ones on stderr."""
-    if not data.is_dir():
-        raise FileNotFoundError(f"{data}: no such folder (--data: a kitti_tracking folder)")
-    names = _parse_sequences(text or default)
-    missing = {
-        name: [
-            f"{sub}/{name}.txt"
-            for sub in SEQUENCE_FILES
-            if not (data / sub / f"{name}.txt").is_file()
-        ]
-        for name in names
-    }
-    lacking = [name for name in names if missing[name]]
-    if text and lacking:
-        name = lacking[0]
-        raise ValueError(f"{data}: sequence {name} has no {', '.join(missing[name])}")
-    found = [name for name in names if not missing[name]]
-    if not found:
-        raise ValueError(
-            f"{data}: none of sequences {names[0]}–{names[-1]} has calib/, poses/ and label_02/ files"
-        )
-    if lacking:
-        print(
-            f"selfsup3d bench-relabel: skipping {len(lacking)} sequence(s) without calib/, poses/ or "
-            f"label_02/ files in {data}: {', '.join(lacking)}",
-            file=sys.stderr,
-        )
-    return found
-
-
-def _parse_sequences(text: str) -> list[str]:
-    names: list[str] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        bounds = part.split("-")
-        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
-            raise ValueError(
-                f"--sequences: {part!r} is not a sequence number or a range "
-                "(e.g. 0000-0010 or 0001,0004)"
-            )
-        lo, hi = int(bounds[0]), int(bounds[-1])
-        if hi < lo:
-            raise ValueError(f"--sequences: empty range {part!r}")
-        names += [f"{i:04d}" for i in range(lo, hi + 1)]
-    if not names:
-        raise ValueError(f"--sequences: no sequences in {text!r}")
-    return names

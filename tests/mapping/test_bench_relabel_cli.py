@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from mapping.cli_bench_relabel import main
+from mapping.geometry import Camera
+from mapping.kitti import read_poses, read_projection, read_tracking_labels, write_object_labels
+from mapping.simulate import NOISE_MODELS, drive_detections
 
 
 def test_sequences_without_calib_are_named_and_skipped(kitti_tracking_dir, tmp_path, capsys):
@@ -59,3 +64,57 @@ def test_a_malformed_sequences_flag_is_named(kitti_tracking_dir, tmp_path, capsy
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--sequences: " in err[0] and says in err[0]
+
+
+def _write_detections(folder, detections) -> None:
+    """A drive's detections as relabel reads them: NNNNNN.txt per frame (frames without
+    detections get no file)."""
+    folder.mkdir(parents=True)
+    for k, dets in enumerate(detections):
+        if dets:
+            write_object_labels(folder / f"{k:06d}.txt", dets, with_score=True)
+
+
+def test_a_real_detectors_detections_replace_the_simulated_ones(
+    kitti_tracking_dir, tmp_path, capsys
+):
+    """The simulated detector's own detections, written as files (six decimals), give the
+    simulated run's counts, and each detection's track comes from the car it matches, so
+    association purity is measured too."""
+    camera = Camera.from_P(read_projection(kitti_tracking_dir / "calib" / "0000.txt"), 1242, 375)
+    poses = read_poses(kitti_tracking_dir / "poses" / "0000.txt")
+    gt = read_tracking_labels(kitti_tracking_dir / "label_02" / "0000.txt")
+    # The benchmark's seed for sequence 0000 at --seed 0 is 0 * 1000 + 0.
+    _write_detections(tmp_path / "dets" / "0000",
+                      drive_detections(camera, poses, gt, NOISE_MODELS["harsh"], 0))  # fmt: skip
+    common = ["--data", str(kitti_tracking_dir), "--sequences", "0000"]
+    assert main([*common, "--noise", "harsh", "--out", str(tmp_path / "sim")]) == 0
+    assert (
+        main([*common, "--detections", str(tmp_path / "dets"), "--out", str(tmp_path / "files")])
+        == 0
+    )
+    sim, files = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("sim", "files"))
+    for method in ("single@high", "single@low", "relabel"):
+        for key in ("tp", "fp", "n_gt"):
+            assert files[method]["all"][key] == sim[method]["all"][key]
+    assert files["relabel"]["all"]["tp"] > 0
+    report = (tmp_path / "files" / "report.md").read_text()
+    assert report.startswith(f"Detections from {tmp_path / 'dets'}; sequences 0000.")
+    purity = float(report.split("Association purity: detections ")[1].split()[0])
+    assert 0.9 < purity <= 1.0
+
+
+def test_detections_with_noise_or_without_the_sequence_exit_2(kitti_tracking_dir, tmp_path, capsys):
+    (tmp_path / "dets" / "0003").mkdir(parents=True)
+    common = ["--data", str(kitti_tracking_dir), "--out", str(tmp_path / "out")]
+    dets = ["--detections", str(tmp_path / "dets")]
+    assert main([*common, *dets, "--noise", "harsh"]) == 2
+    assert "--noise: not with --detections" in capsys.readouterr().err
+    assert main([*common, *dets, "--sequences", "0000"]) == 2
+    assert "no detections of sequence 0000" in capsys.readouterr().err
+    assert main([*common, *dets]) == 2  # the split's only sequence here, 0000, has none
+    assert "no sequence folder NNNN/" in capsys.readouterr().err
+    (tmp_path / "dets" / "0000").mkdir()
+    assert main([*common, *dets, "--sequences", "0000"]) == 2  # a folder without files
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no detection files NNNNNN.txt" in err[0]
