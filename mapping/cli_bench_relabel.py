@@ -15,6 +15,7 @@ from mapping.relabel_benchmark import (
     equal_recall_lines,
     evaluate_all,
     image_sizes,
+    misses_table,
     plot,
     run_sequence,
     summary_markdown,
@@ -69,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     text = f"{source}; sequences {args.sequences}.\n\n"
     text += summary_markdown(table, results)
     text += equal_recall_lines(table, results, args.low, args.high)
+    misses, missed = misses_table(results)
+    text += "\n" + misses
     for method, ev in table.items():
         text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {args.sequences})")
     print(text)
@@ -79,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             {m: {g: e.as_dict() for g, e in ev.items()} for m, ev in table.items()}, indent=1
         )
     )
+    (args.out / "misses.json").write_text(json.dumps(missed, indent=1))
     if plot(table, args.out / "per_interval.png"):
         print(f"plot: {args.out / 'per_interval.png'}", file=sys.stderr)
     return 0

@@ -97,9 +97,28 @@ from mapping.map_config import MapConfig
 from mapping.map_state import FrameLog
 from mapping.score_scale import Thresholds, thresholds
 
-__all__ = ["CONTRADICTION_IOU", "LabelSupport", "contradicted"]
+__all__ = ["CONTRADICTION_IOU", "REFUSALS", "LabelSupport", "contradicted"]
 
 CONTRADICTION_IOU = 0.3  # existence labels: an observed label this close contradicts a bridged one
+
+# Why the support step refuses a landmark a frame (:meth:`LabelSupport.refusal`), worded for
+# people: the relabel benchmark counts its missed cars by them.
+YOUNG = "young: no own detection there at passthrough_score"
+UNCONFIRMED = "unconfirmed: no detection at confirm_score in its run"
+NOT_EXISTING = "existence below existence.threshold"
+DISAGREES = "its detection there disagrees with its pose"
+HOLE = "static: missed too long between agreeing observations"
+BEYOND_SPAN = "before its first or after its last observation"
+OUTSIDE_SPAN = "motion not ruled out: outside its observed span"
+FAR_FROM_OBSERVATIONS = "motion not ruled out: too far from its observations"
+MISSES_UNEXPLAINED = "existence: misses around the frame not explained"
+DROPPED_MOVING = "moving, and motion.policy is drop"
+REFUSALS = (
+    YOUNG, UNCONFIRMED, NOT_EXISTING, DISAGREES, HOLE, BEYOND_SPAN, OUTSIDE_SPAN,
+    FAR_FROM_OBSERVATIONS, MISSES_UNEXPLAINED, DROPPED_MOVING,
+)  # fmt: skip
+
+Support = tuple[str, int, float]  # (what supports the label, gap, evidence)
 
 
 @dataclass
@@ -124,14 +143,19 @@ class LabelSupport:
         assert self.existence is not None
         return self.existence.existence.get(lm.id, 0.0) >= self.config.existence.threshold
 
-    def support(self, lm: Landmark, index: int) -> tuple[str, int, float] | None:
+    def support(self, lm: Landmark, index: int) -> Support | None:
         """(what supports a label of ``lm`` in frame ``index``, gap, evidence), None: nothing.
 
         "own": a young landmark's confident detection there; "static": the static pose,
-        motion ruled out and observations on both sides (:meth:`_static_support`); "moving":
+        motion ruled out and observations on both sides (:meth:`_static_refusal`); "moving":
         the local motion fit, next to observations. ``evidence`` (existence labels) is how
         well the map explains the misses the label bridges (1: none bridged).
         """
+        decided = self.decide(lm, index)
+        return None if isinstance(decided, str) else decided
+
+    def decide(self, lm: Landmark, index: int) -> Support | str:
+        """:meth:`support`, or why there is none (one of :data:`REFUSALS`)."""
         c = self.config
         if self.existence is not None and (
             lm.n_inliers >= c.labels.min_observations or (lm.n_inliers >= 2 and self.exists(lm))
@@ -150,26 +174,27 @@ class LabelSupport:
                 and index in lm.agreeing_frames(self.settings)
             ):
                 floor = min(floor, backed)
-            return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else None
+            return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else YOUNG
         if not confirmation.confirmed(
             lm, index, self.thresholds.confirm, c, self.settings, self.frames.T_world_cam
         ):
-            return None
+            return UNCONFIRMED
         gap = lm.gap_to(index)
         if lm.status != "moving" and self._motion_ruled_out(lm, index, gap):
-            return ("static", gap, 1.0) if self._static_support(lm, index, gap) else None
+            refused = self._static_refusal(lm, index, gap)
+            return ("static", gap, 1.0) if refused is None else refused
         # Moving, or motion not ruled out: only where observations support it.
         if c.motion.policy == "drop" and lm.status == "moving":
-            return None
+            return DROPPED_MOVING
         if not lm.spans(index):
-            return None
+            return OUTSIDE_SPAN
         if gap > c.motion.max_gap and not (
             c.motion.fit_bridging and self._fit_holds(lm, index, gap)
         ):
-            return None
+            return FAR_FROM_OBSERVATIONS
         return "moving", gap, 1.0
 
-    def _evidence_support(self, lm: Landmark, index: int) -> tuple[str, int, float] | None:
+    def _evidence_support(self, lm: Landmark, index: int) -> Support | str:
         """:meth:`_support` of a landmark of ``min_observations`` inliers, by evidence.
 
         It labels only where its existence reaches ``existence.threshold``. A young landmark
@@ -195,35 +220,35 @@ class LabelSupport:
         """
         c = self.config
         if not self.exists(lm):
-            return None
+            return NOT_EXISTING
         gap = lm.gap_to(index)
         if lm.n_inliers < c.labels.min_observations:
             # Young: its own detections, whatever their score (the evidence vouches for it);
             # once the motion test has run and found none, the frames between agreeing ones.
             if gap == 0:
-                return ("own", 0, 1.0) if lm.observation(index) is not None else None
+                return ("own", 0, 1.0) if lm.observation(index) is not None else YOUNG
             if lm.n_obs < c.motion.min_observations or lm.status == "moving":
-                return None
+                return YOUNG
         static = lm.status != "moving" and self._anchored(lm, index)
         if static:
             frames = lm.agreeing_frames(self.settings)
         else:
             if c.motion.policy == "drop" and lm.status == "moving":
-                return None
+                return DROPPED_MOVING
             frames = lm.observed_frames
         i = int(np.searchsorted(frames, index))
         if gap == 0:
             if static and not (i < len(frames) and frames[i] == index):
-                return None
+                return DISAGREES
             return ("static" if static else "moving"), 0, 1.0
         before = int(frames[i - 1]) if i > 0 else None
         after = int(frames[i]) if i < len(frames) else None
         if before is None and after is None:
-            return None
+            return DISAGREES  # no observation agrees with the fused pose
         if static:
             for leaned_on in (before, after):
                 if leaned_on is not None and not self._box_agrees(lm, leaned_on):
-                    return None
+                    return DISAGREES
         inside = before is not None and after is not None
         if inside:
             first, last = before + 1, after - 1
@@ -231,19 +256,19 @@ class LabelSupport:
             near = before if before is not None else after
             assert near is not None
             if abs(index - near) > min(c.labels.extrapolate_frames, c.existence.window):
-                return None
+                return BEYOND_SPAN
             first, last = (near + 1, index) if near < index else (index, near - 1)
         if not static and not self._fit_holds(lm, index, gap):
-            return None
+            return FAR_FROM_OBSERVATIONS
         assert self.existence is not None
         log_p, count = self.existence.miss_log_probability(lm.id, first, last)
         evidence = math.exp(log_p / count) if count else 1.0
         if evidence < c.existence.bridge_miss_probability:
-            return None
+            return MISSES_UNEXPLAINED
         if not inside and math.exp(log_p) < c.labels.hole_probability:
             # Before the first (after the last) detection the car may simply not have been
             # there yet (any more): the whole run of misses must be probable for a real one.
-            return None
+            return BEYOND_SPAN
         return ("static" if static else "moving"), gap, evidence
 
     def _fit_holds(self, lm: Landmark, index: int, gap: int) -> bool:
@@ -284,8 +309,9 @@ class LabelSupport:
         drift = c.motion.static_drift_abs + c.motion.static_drift_rel * lm.mean_depth
         return lm.speed_bound * horizon <= drift
 
-    def _static_support(self, lm: Landmark, index: int, gap: int) -> bool:
-        """Whether observations support labelling static landmark ``lm`` at its fused pose.
+    def _static_refusal(self, lm: Landmark, index: int, gap: int) -> str | None:
+        """Whether observations support labelling static landmark ``lm`` at its fused pose
+        (None), or why not.
 
         An observation "agrees" when the fused position would keep it as an inlier: its
         normalised residual (the fusion's ray-anisotropic noise model, see
@@ -311,7 +337,7 @@ class LabelSupport:
         agree = lm.agreeing_frames(self.settings)
         i = int(np.searchsorted(agree, index))
         if gap == 0:
-            return bool(i < len(agree) and agree[i] == index)
+            return None if i < len(agree) and agree[i] == index else DISAGREES
         # Nearest agreeing observation on each side (within frame_window).
         b = float(index - agree[i - 1]) if i > 0 else math.inf
         j = i + 1 if i < len(agree) and agree[i] == index else i
@@ -321,23 +347,23 @@ class LabelSupport:
         # The observations the label leans on must also agree with the fused pose in 2D.
         for leaned_on, distance in ((index - b, b), (index + a, a)):
             if math.isfinite(distance) and not self._box_agrees(lm, leaned_on):
-                return False
+                return DISAGREES
         if frames[0] < index < frames[-1]:
             # Inside the observed span: interpolation only. A hole longer than
             # ``bridge_frames`` is evidence against the landmark there (a car standing there
             # would have been seen again); most often it is two cars that passed the same
             # place at different times.
             if not (math.isfinite(a) and math.isfinite(b)):  # both within frame_window
-                return False
+                return HOLE
             hole = self.frames.added_between(index - int(b) + 1, index + int(a) - 1)
             if hole > c.labels.bridge_frames:
-                return False
+                return HOLE
             # A hole is also too long when the landmark's own detection rate over its span
             # makes missing it that many times in a row improbable.
             span = self.frames.added_between(int(frames[0]), int(frames[-1]))
             rate = min(len(frames) / max(span, 1), 1.0)
-            return (1.0 - rate) ** hole >= c.labels.hole_probability
-        return min(a, b) <= c.labels.extrapolate_frames
+            return None if (1.0 - rate) ** hole >= c.labels.hole_probability else HOLE
+        return None if min(a, b) <= c.labels.extrapolate_frames else BEYOND_SPAN
 
     def _box_agrees(self, lm: Landmark, frame: float) -> bool:
         """Whether the static pose of ``lm``, seen from observed ``frame``, overlaps the 2D

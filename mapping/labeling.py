@@ -16,7 +16,9 @@
 5. **emit** — confidence, duplicate suppression and the KITTI records.
 
 The support step is :class:`mapping.label_support.LabelSupport` (its rules are documented
-there).
+there). Asked to (``fates``), the steps also record what became of each landmark near the
+frame: labelled, or the step and rule that left it out (:data:`FATES`); the relabel benchmark
+counts its missed cars by them (:mod:`mapping.missed_cars`).
 
 A label's heading is vouched for where it is the direction of travel (a precise one; a
 turn by π alone leaves the detector's axis), or, with ``appearance_heading_views`` > 0, where
@@ -51,13 +53,32 @@ from mapping.depth_scale import rescaled
 from mapping.detections import UNKNOWN_ALPHA, Detection
 from mapping.existence import ExistenceView
 from mapping.geometry import Camera, alpha_from_rotation_y, paired_iou, transform_points
-from mapping.label_support import LabelSupport, contradicted
+from mapping.label_support import (
+    DISAGREES,
+    NOT_EXISTING,
+    REFUSALS,
+    UNCONFIRMED,
+    LabelSupport,
+    contradicted,
+)
 from mapping.landmark import OBS, FusionSettings, Landmark
 from mapping.map_config import MapConfig
 from mapping.map_state import FrameLog
 from mapping.score_scale import thresholds
 
-__all__ = ["FrameLabeler"]
+__all__ = ["FATES", "LABELLED", "NOT_IN_VIEW", "FrameLabeler"]
+
+# What became of a landmark in a frame's labels (``FrameLabeler.labels(fates=...)``): labelled,
+# one of the support step's refusals (:data:`mapping.label_support.REFUSALS`), or one of these.
+LABELLED = "labelled"
+NOT_IN_VIEW = "not in view"
+NO_POSE = "no motion fit there"
+HIDDEN = "hidden behind nearer landmarks"
+TRUNCATED = "truncated by the image border"
+DUPLICATE = "suppressed: duplicate of a more confident label"
+CONTRADICTED = "dropped: a detection there is another object"
+FATES = (LABELLED, NOT_IN_VIEW, NO_POSE, HIDDEN, TRUNCATED, DUPLICATE, CONTRADICTED,
+         *REFUSALS)  # fmt: skip
 
 
 @dataclass
@@ -113,6 +134,7 @@ class FrameLabeler:
         existence: ExistenceView | None = None,
         road: dict[int, np.ndarray] | None = None,
         score_scale: float = 1.0,
+        fates: dict[int, str] | None = None,
     ) -> list[Detection]:
         """The labels of added frame ``index``, nearest first.
 
@@ -127,6 +149,8 @@ class FrameLabeler:
                 road, by id, and their heading along it (:mod:`mapping.road_heading`).
             score_scale: the factor on the score thresholds on the drive
                 (:mod:`mapping.score_scale`; 1.0: as configured).
+            fates: filled, when given, with what became of each of ``nearby`` (by id): one
+                of :data:`FATES` (the relabel benchmark counts its missed cars by them).
         """
         self._existence = self._support.existence = existence
         self._support.thresholds = thresholds(self.config.labels, score_scale)
@@ -134,20 +158,28 @@ class FrameLabeler:
         T_world_cam = self.frames.T_world_cam(index)
         cam_world = transform_points(T_world_cam, self.camera.center)
         candidates = []
+        if fates is not None:
+            refused = NOT_EXISTING if self._existence is not None else UNCONFIRMED
+            fates.update((lm.id, refused) for lm in nearby)
         for lm in self._candidates(nearby):
-            support = self._support.support(lm, index)
-            if support is not None:
-                kind, gap, evidence = support
-                candidate = self._pose(lm, index, kind, gap, cam_world, scale)
-                if candidate is not None:
-                    candidate.evidence = evidence
-                    candidates.append(candidate)
+            support = self._support.decide(lm, index)
+            if isinstance(support, str):
+                if fates is not None:
+                    fates[lm.id] = support
+                continue
+            kind, gap, evidence = support
+            candidate = self._pose(lm, index, kind, gap, cam_world, scale)
+            if candidate is not None:
+                candidate.evidence = evidence
+                candidates.append(candidate)
+            elif fates is not None:
+                fates[lm.id] = NO_POSE
         if not candidates:
             return []
-        shown = self._visibility(index, T_world_cam, candidates)
+        shown = self._visibility(index, T_world_cam, candidates, fates)
         if shown is None:
             return []
-        return self._emit(candidates, shown, scale, revision)
+        return self._emit(candidates, shown, scale, revision, fates)
 
     # ------------------------------------------------------------------ steps
 
@@ -193,9 +225,14 @@ class FrameLabeler:
         return _Candidate(lm, location, R, gap, self._vouched(driven, lm.n_inliers))
 
     def _visibility(
-        self, index: int, T_world_cam: np.ndarray, candidates: list[_Candidate]
+        self,
+        index: int,
+        T_world_cam: np.ndarray,
+        candidates: list[_Candidate],
+        fates: dict[int, str] | None = None,
     ) -> _Shown | None:
-        """The candidates shown in the frame (None: none in view)."""
+        """The candidates shown in the frame (None: none in view); ``fates`` as in
+        :meth:`labels`."""
         c = self.config
         proj = reproj.project_landmarks(
             self.camera,
@@ -206,6 +243,8 @@ class FrameLabeler:
             c.labels.min_depth,
         )
         vis = np.flatnonzero(proj.visible)
+        if fates is not None:
+            fates.update((x.landmark.id, NOT_IN_VIEW) for x in candidates)
         if vis.size == 0:
             return None
         boxes = proj.boxes[vis]
@@ -221,14 +260,30 @@ class FrameLabeler:
             if box is not None:
                 own[k] = box
         checked = np.isfinite(own[:, 0])
+        agrees = np.ones(len(vis), dtype=bool)
         if checked.any():
-            shown[checked] &= paired_iou(boxes[checked], own[checked]) >= c.labels.observed_iou
+            agrees[checked] = paired_iou(boxes[checked], own[checked]) >= c.labels.observed_iou
+        if fates is not None:
+            for k, i in enumerate(vis):
+                fates[candidates[i].landmark.id] = (
+                    HIDDEN if coverage[k] >= c.labels.hide_coverage
+                    else TRUNCATED if trunc[k] > c.labels.max_truncated
+                    else DISAGREES if not agrees[k]
+                    else LABELLED
+                )  # fmt: skip
+        shown &= agrees
         return _Shown(proj, vis[shown], boxes[shown], coverage[shown], trunc[shown])
 
     def _emit(
-        self, candidates: list[_Candidate], shown: _Shown, scale: float, revision: int
+        self,
+        candidates: list[_Candidate],
+        shown: _Shown,
+        scale: float,
+        revision: int,
+        fates: dict[int, str] | None = None,
     ) -> list[Detection]:
-        """The KITTI records of the shown candidates, duplicates suppressed, nearest first."""
+        """The KITTI records of the shown candidates, duplicates suppressed, nearest first;
+        ``fates`` as in :meth:`labels`."""
         c = self.config
         proj, vis, boxes, coverage, trunc = (
             shown.projection, shown.index, shown.boxes, shown.coverage, shown.truncation
@@ -251,9 +306,14 @@ class FrameLabeler:
                 for k, (i, lm) in enumerate(zip(vis, lms, strict=True))
             ])  # fmt: skip
         keep = reproj.suppress_duplicates(boxes, conf, c.labels.nms_iou)
+        if fates is not None:
+            fates.update((lm.id, DUPLICATE) for lm, k in zip(lms, keep, strict=True) if not k)
         if self._existence is not None:
             gap = np.array([candidates[i].gap for i in vis])
-            keep &= ~contradicted(gap, boxes, proj.depth[vis])
+            dropped = keep & contradicted(gap, boxes, proj.depth[vis])
+            keep &= ~dropped
+            if fates is not None:
+                fates.update((lm.id, CONTRADICTED) for lm, k in zip(lms, dropped, strict=True) if k)
         occl = reproj.occlusion_level(coverage)
         labels = []
         for k in np.flatnonzero(keep):

@@ -210,9 +210,10 @@ class LandmarkMap(MapState):
         self._changes.frames.add(index)
         return update
 
-    def labels_for_frame(self, index: int) -> list[Detection]:
+    def labels_for_frame(self, index: int, fates: dict[int, str] | None = None) -> list[Detection]:
         """Labels for an added frame from every landmark visible there (see
-        :mod:`mapping.labeling`).
+        :mod:`mapping.labeling`); ``fates``, when given, is filled with what became of each
+        landmark near the frame (by id: labelled, or why not, :data:`mapping.labeling.FATES`).
 
         Raises:
             KeyError: the frame has not been added.
@@ -228,7 +229,7 @@ class LandmarkMap(MapState):
         view = self.existence() if self.config.existence.enabled else None
         road = self.road_headings().rotations  # empty while the prior is off
         return self._labeler.labels(
-            index, nearby, scale, self.revision, view, road, self.score_scale()
+            index, nearby, scale, self.revision, view, road, self.score_scale(), fates
         )
 
     def existence(self) -> exist.ExistenceView:

@@ -40,8 +40,9 @@ from __future__ import annotations
 
 import csv
 import time
+from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,7 @@ from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.landmark_map import LandmarkMap
 from mapping.map_config import FusionOptions, MapConfig
+from mapping.missed_cars import missed_cars, misses_markdown
 from mapping.simulate import (
     NamedNoise,
     drive_detections,
@@ -64,6 +66,7 @@ __all__ = [
     "SequenceResult",
     "equal_recall_lines",
     "evaluate_all",
+    "misses_table",
     "run_sequence",
     "summary_markdown",
 ]
@@ -88,6 +91,8 @@ class SequenceResult:
     n_frames: int
     n_landmarks: int
     road: dict | None = None  # with road_heading_prior: the drive's calibration of it
+    missed: Counter = field(default_factory=Counter)  # (group, reason) → missed cars
+    care: Counter = field(default_factory=Counter)  # group → evaluated cars
 
 
 def moving_tracks(
@@ -161,7 +166,8 @@ def run_sequence(
     m = LandmarkMap(camera, config)
     for k, T in enumerate(map_poses):
         m.add_frame(k, T, detections[k])
-    labels = [m.labels_for_frame(k) for k in range(len(poses))]
+    fates: list[dict[int, str]] = [{} for _ in range(len(poses))]
+    labels = [m.labels_for_frame(k, fates[k]) for k in range(len(poses))]
     map_seconds = time.perf_counter() - start
     frames: dict[str, list] = {key: [] for key in METHODS}
     obs_pairs, label_pairs = [], []
@@ -179,9 +185,12 @@ def run_sequence(
             ((name, labels[k][i].track_id), (name, gts[j].track_id)) for i, j, _ in match.matches
         ]
     road = m.road_headings().summary() if config.calibration.road_heading_prior else None
+    assignments = [m.assignments(k) for k in range(len(poses))]
+    missed, care = missed_cars(detections, assignments, gt, labels, fates, moving)
     return SequenceResult(
-        name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m), road
-    )
+        name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m), road,
+        missed, care,
+    )  # fmt: skip
 
 
 def _with_tracks(detections: list[Detection], gts: list[Detection]) -> list[Detection]:
@@ -354,3 +363,14 @@ def equal_recall_lines(table, results: list[SequenceResult], low: float, high: f
                 f"{ours.recall:.3f} precision {ours.precision:.3f}.\n"
             )
     return text
+
+
+def misses_table(results: list[SequenceResult]) -> tuple[str, dict]:
+    """The relabel's missed cars by reason over every sequence (:mod:`mapping.missed_cars`):
+    (markdown, {group: {reason: count}, "evaluated": {group: count}})."""
+    missed = sum((r.missed for r in results), Counter())
+    care = sum((r.care for r in results), Counter())
+    out: dict = {"evaluated": dict(care)}
+    for (group, reason), n in missed.items():
+        out.setdefault(group, {})[reason] = n
+    return misses_markdown(missed, care), out
