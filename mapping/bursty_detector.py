@@ -46,8 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import Camera, box_corners, project_boxes, wrap_angle
+from mapping.detections import Detection, seen_box
+from mapping.geometry import Camera, wrap_angle
 
 __all__ = ["VISIBLE", "BurstyDetector", "BurstyModel"]
 
@@ -178,20 +178,7 @@ class BurstyDetector:
             z = float(rng.uniform(6.0, 50.0))
             x = (float(rng.uniform(0.05, 0.95)) * cam.width - cam.K[0, 2]) * z / cam.fx
             ry = float(rng.uniform(-math.pi, math.pi))
-            corners = box_corners(np.array(CLUTTER_DIMS), np.array([x, 1.65, z]), ry)[None]
-            box, valid = project_boxes(cam, corners)
-            if not valid[0]:
-                continue
-            out.append(
-                Detection(
-                    type="Car",
-                    alpha=float(wrap_angle(ry - math.atan2(x, z))),
-                    bbox=tuple(float(v) for v in box[0]),
-                    dims=CLUTTER_DIMS,
-                    location=(x, 1.65, z),
-                    rotation_y=ry,
-                    score=float(rng.beta(2.0, 4.0)),
-                    extra={"gt_track_id": None},
-                )
-            )
+            d = seen_box(cam, CLUTTER_DIMS, (x, 1.65, z), ry, extra={"gt_track_id": None})
+            if d is not None:
+                out.append(d.with_(score=float(rng.beta(2.0, 4.0))))
         return out

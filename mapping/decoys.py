@@ -20,13 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.detections import Detection
+from mapping.detections import Detection, seen_box
 from mapping.geometry import (
     Camera,
-    alpha_from_rotation_y,
-    box_corners,
     box_from_world,
-    project_boxes,
     rot_y,
 )
 
@@ -82,26 +79,12 @@ class Decoys:
         """The decoys of ``placed`` in view of one frame, as the objects the detector sees
         (camera frame, unoccluded, untruncated; ``track_id`` is the decoy's index)."""
         out = []
-        dims = np.array(DECOY_DIMS)
         for i, (*X, yaw) in enumerate(placed):
             loc, ry = box_from_world(T_world_cam, np.array(X), rot_y(yaw))
             ry = float(ry)
             if not 3.0 <= loc[2] <= self.max_depth:
                 continue
-            box, valid = project_boxes(camera, box_corners(dims, loc, ry)[None])
-            if not valid[0]:
-                continue
-            out.append(
-                Detection(
-                    type="Car",
-                    truncated=0.0,
-                    occluded=0,
-                    alpha=float(alpha_from_rotation_y(ry, loc[0], loc[2])),
-                    bbox=tuple(float(v) for v in box[0]),
-                    dims=DECOY_DIMS,
-                    location=tuple(float(v) for v in loc),
-                    rotation_y=ry,
-                    track_id=i,
-                )
-            )
+            d = seen_box(camera, DECOY_DIMS, loc, ry, truncated=0.0, occluded=0, track_id=i)
+            if d is not None:
+                out.append(d)
         return out

@@ -134,3 +134,31 @@ def as_arrays(detections: list[Detection]) -> dict[str, np.ndarray]:
         "sigma_depth": opt([d.sigma_depth for d in detections]),
         "sigma_alpha": opt([d.sigma_alpha for d in detections]),
     }
+
+
+def seen_box(camera, dims, location, rotation_y: float, **fields: Any) -> Detection | None:
+    """A 3D box in the camera frame as a detection of it: its projected 2D box (near-plane
+    clipped, clipped to the image) and its ``alpha``, with ``fields`` (``type`` "Car" unless
+    given); None when it projects outside the image.
+
+    Args:
+        camera: a :class:`mapping.geometry.Camera`.
+        dims: (h, w, l) metres.
+        location: (x, y, z) bottom centre, camera frame, metres.
+        rotation_y: heading, radians.
+    """
+    from mapping.geometry import alpha_from_rotation_y, box_corners, project_boxes
+
+    loc = tuple(float(v) for v in location)
+    corners = box_corners(np.asarray(dims, dtype=np.float64), np.asarray(loc), rotation_y)[None]
+    box, valid = project_boxes(camera, corners)
+    if not valid[0]:
+        return None
+    return Detection(
+        **{"type": "Car", **fields},
+        alpha=float(alpha_from_rotation_y(rotation_y, loc[0], loc[2])),
+        bbox=tuple(float(v) for v in box[0]),
+        dims=tuple(float(v) for v in dims),
+        location=loc,
+        rotation_y=float(rotation_y),
+    )

@@ -97,8 +97,8 @@ import numpy as np
 
 from mapping.bursty_detector import BurstyModel
 from mapping.decoys import Decoys
-from mapping.detections import Detection
-from mapping.geometry import Camera, box_corners, project_boxes, rot_y, wrap_angle
+from mapping.detections import Detection, seen_box
+from mapping.geometry import Camera, rot_y, wrap_angle
 
 __all__ = [
     "CALIBRATED",
@@ -463,23 +463,14 @@ class SimulatedDetector:
                 float(rng.uniform(3.5, 4.5)),
             )
             ry = float(rng.uniform(-math.pi, math.pi))
-            loc = (x, 1.65, z)
-            corners = box_corners(np.array(dims), np.array(loc), ry)[None]
-            box, valid = project_boxes(cam, corners)
-            if not valid[0]:
+            d = seen_box(cam, dims, (x, 1.65, z), ry, extra={"gt_track_id": None})
+            if d is None:
                 continue
             out.append(
-                Detection(
-                    type="Car",
-                    alpha=float(wrap_angle(ry - math.atan2(x, z))),
-                    bbox=tuple(float(v) for v in box[0]),
-                    dims=dims,
-                    location=loc,
-                    rotation_y=ry,
+                d.with_(
                     score=float(rng.beta(2.0, 5.0)),
                     sigma_depth=0.1 * z if n.predict_sigma else None,
                     sigma_alpha=0.5 if n.predict_sigma else None,
-                    extra={"gt_track_id": None},
                 )
             )
         self._repeating = out if n.fp_repeat > 0 else []
