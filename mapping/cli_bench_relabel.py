@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
 def _parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog="selfsup3d bench-relabel",
-        description=__doc__.split("\n")[0],
+        description="The relabel benchmark on real KITTI tracking ground truth and camera "
+        "trajectories, with a simulated detector or your own detections.",
         epilog="Without --sequences, every sequence of the --split that has calib/, poses/ and "
         "label_02/ files in --data is run, and the others are named and skipped; a sequence "
         "named in --sequences that lacks one of them is an error (exit 2). Tune on "

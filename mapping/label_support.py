@@ -101,7 +101,7 @@ __all__ = ["CONTRADICTION_IOU", "REFUSALS", "LabelSupport", "contradicted"]
 
 CONTRADICTION_IOU = 0.3  # existence labels: an observed label this close contradicts a bridged one
 
-# Why the support step refuses a landmark a frame (:meth:`LabelSupport.refusal`), worded for
+# Why the support step refuses a landmark a frame (:meth:`LabelSupport.support`), worded for
 # people: the relabel benchmark counts its missed cars by them.
 YOUNG = "young: no own detection there at passthrough_score"
 UNCONFIRMED = "unconfirmed: no detection at confirm_score in its run"
@@ -143,19 +143,15 @@ class LabelSupport:
         assert self.existence is not None
         return self.existence.existence.get(lm.id, 0.0) >= self.config.existence.threshold
 
-    def support(self, lm: Landmark, index: int) -> Support | None:
-        """(what supports a label of ``lm`` in frame ``index``, gap, evidence), None: nothing.
+    def support(self, lm: Landmark, index: int) -> Support | str:
+        """(what supports a label of ``lm`` in frame ``index``, gap, evidence), or why nothing
+        does (one of :data:`REFUSALS`).
 
         "own": a young landmark's confident detection there; "static": the static pose,
         motion ruled out and observations on both sides (:meth:`_static_refusal`); "moving":
         the local motion fit, next to observations. ``evidence`` (existence labels) is how
         well the map explains the misses the label bridges (1: none bridged).
         """
-        decided = self.decide(lm, index)
-        return None if isinstance(decided, str) else decided
-
-    def decide(self, lm: Landmark, index: int) -> Support | str:
-        """:meth:`support`, or why there is none (one of :data:`REFUSALS`)."""
         c = self.config
         if self.existence is not None and (
             lm.n_inliers >= c.labels.min_observations or (lm.n_inliers >= 2 and self.exists(lm))

@@ -162,7 +162,7 @@ class FrameLabeler:
             refused = NOT_EXISTING if self._existence is not None else UNCONFIRMED
             fates.update((lm.id, refused) for lm in nearby)
         for lm in self._candidates(nearby):
-            support = self._support.decide(lm, index)
+            support = self._support.support(lm, index)
             if isinstance(support, str):
                 if fates is not None:
                     fates[lm.id] = support
