@@ -17,8 +17,8 @@ with ``VISIBLE`` = (1.0, 0.6, 0.3, 0.15), the share of a car an occlusion level 
   in the previous frame stays missed with probability ``stay`` first: misses come in runs (a
   passing occluder, a stretch of glare), unlike :mod:`mapping.simulate`'s independent misses.
 * **Scores from visibility alone**: ``clip(score_base + score_gain · q + N(0, score_noise²))``.
-  They say how visible the car is, not how good the estimate is, and a well-seen car scores
-  about 0.95 at best, a half-hidden one about 0.5.
+  They say how visible the car is, not how good the estimate is: a well-seen car scores
+  about 0.95, a partly occluded one about 0.65, a largely occluded one about 0.45.
 * **Heavy-tailed depth.** The location moves along the viewing ray by a relative error
   ``b_car + depth_rel · (1 + z / 30) · T₃`` (``T₃`` Student's t with 3 degrees of freedom: now
   and then an error several times the usual one), with a persistent per-car bias
