@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from mapping.geometry import Camera, alpha_from_rotation_y, box_corners, project_boxes
+
 __all__ = ["UNKNOWN_ALPHA", "Detection", "as_arrays", "heading_known"]
 
 # ``alpha`` of an object whose heading nobody vouches for: KITTI's "unknown" (its DontCare
@@ -136,19 +138,17 @@ def as_arrays(detections: list[Detection]) -> dict[str, np.ndarray]:
     }
 
 
-def seen_box(camera, dims, location, rotation_y: float, **fields: Any) -> Detection | None:
+def seen_box(camera: Camera, dims, location, rotation_y: float, **fields: Any) -> Detection | None:
     """A 3D box in the camera frame as a detection of it: its projected 2D box (near-plane
     clipped, clipped to the image) and its ``alpha``, with ``fields`` (``type`` "Car" unless
     given); None when it projects outside the image.
 
     Args:
-        camera: a :class:`mapping.geometry.Camera`.
+        camera: camera 2 and its image size.
         dims: (h, w, l) metres.
         location: (x, y, z) bottom centre, camera frame, metres.
         rotation_y: heading, radians.
     """
-    from mapping.geometry import alpha_from_rotation_y, box_corners, project_boxes
-
     loc = tuple(float(v) for v in location)
     corners = box_corners(np.asarray(dims, dtype=np.float64), np.asarray(loc), rotation_y)[None]
     box, valid = project_boxes(camera, corners)

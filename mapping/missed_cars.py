@@ -38,7 +38,7 @@ def missed_cars(
     detections: Sequence[Sequence[Detection]],
     assignments: Sequence[Sequence[int | None]],
     gt: dict[int, list[Detection]],
-    labels: Sequence[Sequence[Detection]],
+    matches: Sequence[metrics.FrameMatch],
     fates: Sequence[dict[int, str]],
     moving: set[int],
 ) -> tuple[Counter, Counter]:
@@ -50,7 +50,8 @@ def missed_cars(
         assignments: per frame, the landmark of each detection (None: not taken in), after
             the drive (:meth:`mapping.landmark_map.LandmarkMap.assignments`).
         gt: the ground truth by frame.
-        labels: per frame, the relabel's labels.
+        matches: per frame, the relabel's labels matched to that frame's ground truth
+            (:func:`mapping.metrics.match_frame`).
         fates: per frame, what became of each landmark near it (``labels_for_frame(fates=)``).
         moving: the ground-truth tracks that move (the "moving" group; the others "static").
 
@@ -66,9 +67,8 @@ def missed_cars(
                 seen.setdefault(track, []).append((k, lid))
     missed: Counter = Counter()
     care: Counter = Counter()
-    for k, frame_labels in enumerate(labels):
+    for k, match in enumerate(matches):
         gts = gt.get(k, [])
-        match = metrics.match_frame(frame_labels, gts)
         for j in match.care:
             care["moving" if gts[j].track_id in moving else "static"] += 1
         for j in match.missed:

@@ -171,22 +171,23 @@ def run_sequence(
     map_seconds = time.perf_counter() - start
     frames: dict[str, list] = {key: [] for key in METHODS}
     obs_pairs, label_pairs = [], []
+    assignments = [m.assignments(k) for k in range(len(poses))]
+    matches = [metrics.match_frame(labels[k], gt.get(k, [])) for k in range(len(poses))]
     for k in range(len(poses)):
         gts = gt.get(k, [])
         dets = detections[k]
         frames["single@high"].append(([d for d in dets if (d.score or 0) >= high], gts))
         frames["single@low"].append(([d for d in dets if (d.score or 0) >= low], gts))
         frames["relabel"].append((labels[k], gts))
-        for d, lid in zip(dets, m.assignments(k), strict=True):
+        for d, lid in zip(dets, assignments[k], strict=True):
             if lid is not None and d.extra.get("gt_track_id") is not None:
                 obs_pairs.append(((name, lid), (name, d.extra["gt_track_id"])))
-        match = metrics.match_frame(labels[k], gts)
         label_pairs += [
-            ((name, labels[k][i].track_id), (name, gts[j].track_id)) for i, j, _ in match.matches
+            ((name, labels[k][i].track_id), (name, gts[j].track_id))
+            for i, j, _ in matches[k].matches
         ]
     road = m.road_headings().summary() if config.calibration.road_heading_prior else None
-    assignments = [m.assignments(k) for k in range(len(poses))]
-    missed, care = missed_cars(detections, assignments, gt, labels, fates, moving)
+    missed, care = missed_cars(detections, assignments, gt, matches, fates, moving)
     return SequenceResult(
         name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m), road,
         missed, care,

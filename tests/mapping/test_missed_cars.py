@@ -6,7 +6,7 @@ import json
 from collections import Counter
 
 from mapping import label_support as support
-from mapping import labeling
+from mapping import labeling, metrics
 from mapping.cli_bench_relabel import main
 from mapping.detections import Detection
 from mapping.landmark_map import LandmarkMap
@@ -66,7 +66,8 @@ def test_the_tally_names_each_missed_car_by_what_the_map_did():
     assignments = [[None, 7, 8]]
     labels = [[_car(None, (650.0, 100.0, 720.0, 180.0)).with_(extra={})]]
     fates = [{7: support.UNCONFIRMED, 8: labeling.LABELLED}]
-    missed, care = missed_cars(detections, assignments, gt, labels, fates, moving={4})
+    matches = [metrics.match_frame(labels[0], gt[0])]
+    missed, care = missed_cars(detections, assignments, gt, matches, fates, moving={4})
     assert care == Counter({"static": 3, "moving": 1})
     assert missed == Counter({
         ("static", NEVER_DETECTED): 1, ("static", NEVER_TAKEN_IN): 1,
