@@ -37,7 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.sequences is None:  # named in the report's titles
         split = _parse_sequences(SPLITS[args.split])
         args.sequences = SPLITS[args.split] if names == split else ",".join(names)
-    noise = None if args.detections is not None else NOISE_MODELS[args.noise or "default"]
+    if args.detections is None:
+        args.noise = args.noise or "default"
+    noise = None if args.detections is not None else NOISE_MODELS[args.noise]
     config = BENCH_CONFIG
     if args.config:
         config = config.updated(json.loads(args.config.read_text()))
@@ -65,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     table = evaluate_all(results)
     source = (
         f"Detections from {args.detections}" if noise is None
-        else f"Noise model {args.noise or 'default'} ({noise.help})"
+        else f"Noise model {args.noise} ({noise.help})"
     )  # fmt: skip
     text = f"{source}; sequences {args.sequences}.\n\n"
     text += summary_markdown(table, results)
