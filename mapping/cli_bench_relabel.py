@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.high,
                 args.low,
                 sizes.get(name, (1242, 375)),
-                None if args.detections is None else args.detections / name,
+                None if args.detections is None else _sequence_detections(args.detections, name),
             )
         )
         r = results[-1]
@@ -119,8 +119,9 @@ def _parser() -> ArgumentParser:
     parser.add_argument(
         "--detections",
         type=Path,
-        help="a real detector's detections instead of a simulated one's: DIR/SEQUENCE/NNNNNN.txt "
-        "(KITTI object lines, score last; the layout of relabel --detections) for each sequence",
+        help="a real detector's detections instead of a simulated one's, for each sequence: "
+        "DIR/SEQUENCE/NNNNNN.txt (KITTI object lines, score last) or DIR/SEQUENCE.txt (KITTI "
+        "tracking layout), as relabel --detections reads them",
     )
     parser.add_argument(
         "--noise",
@@ -132,19 +133,32 @@ def _parser() -> ArgumentParser:
     return parser
 
 
+def _sequence_detections(folder: Path, name: str) -> Path | None:
+    """Sequence ``name``'s detections in ``folder``: its folder ``NNNN/`` of per-frame files,
+    or its KITTI tracking-layout file ``NNNN.txt`` (None: neither)."""
+    for path in (folder / name, folder / f"{name}.txt"):
+        if path.exists():
+            return path
+    return None
+
+
 def _with_detections(folder: Path, names: list[str], explicit: bool) -> list[str]:
-    """The sequences of ``names`` that ``folder`` holds detections for (``folder/NNNN/``); a
-    sequence named explicitly without them is an error, others are named and skipped."""
+    """The sequences of ``names`` that ``folder`` holds detections for (``folder/NNNN/`` or
+    ``folder/NNNN.txt``); a sequence named explicitly without them is an error, others are
+    named and skipped."""
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder (--detections)")
-    lacking = [name for name in names if not (folder / name).is_dir()]
+    lacking = [name for name in names if _sequence_detections(folder, name) is None]
     if lacking and explicit:
         raise ValueError(
-            f"{folder}: no detections of sequence {lacking[0]} ({folder / lacking[0]})"
+            f"{folder}: no detections of sequence {lacking[0]} "
+            f"({folder / lacking[0]}/ or {folder / lacking[0]}.txt)"
         )
     found = [name for name in names if name not in lacking]
     if not found:
-        raise ValueError(f"{folder}: no sequence folder NNNN/ of {', '.join(names)}")
+        raise ValueError(
+            f"{folder}: no sequence folder NNNN/ or tracking file NNNN.txt of {', '.join(names)}"
+        )
     if lacking:
         print(
             f"selfsup3d bench-relabel: skipping {len(lacking)} sequence(s) without detections in "

@@ -1,9 +1,10 @@
 """``selfsup3d relabel``: fuse per-frame detections into landmarks and write consistent labels.
 
 Inputs: a calib file with ``P2`` (object or odometry style), a KITTI ``poses.txt`` (one
-``T_world_cam`` line per frame), and a folder of per-frame KITTI detection files
-(``NNNNNN.txt`` or ``N.txt``, 16 fields with the score last; a missing file means no
-detections, a folder without any is an error).
+``T_world_cam`` line per frame), and the detections: a folder of per-frame KITTI detection
+files (``NNNNNN.txt`` or ``N.txt``, 16 fields with the score last; a missing file means no
+detections, a folder without any is an error) or one file in KITTI tracking layout (``frame
+track_id`` before each object's fields; :mod:`mapping.detection_files`).
 Optionally ``--images`` (``NNNNNN.png`` / ``.jpg`` of camera 2, used for ORB descriptors).
 
 Image size: ``--image-size W H`` if given; else read from the first image when ``--images``
@@ -25,10 +26,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mapping.detection_folder import detection_files
+from mapping.detection_files import detection_reader
 from mapping.geometry import Camera
 from mapping.kitti import (
-    read_object_labels,
     read_poses,
     read_projection,
     write_object_labels,
@@ -92,12 +92,12 @@ def relabel(
     T_world_cam = read_poses(poses_path)  # (N, 4, 4)
     if len(T_world_cam) == 0:
         raise ValueError(f"{poses_path}: no poses")
-    files = detection_files(detections, poses_path, len(T_world_cam))
+    read = detection_reader(detections, poses_path, len(T_world_cam))
     m = LandmarkMap(camera, config or MapConfig())
     frames = range(len(T_world_cam))
     # A bar on a terminal only (disable=None); a log gets the summary line.
     for k in tqdm(frames, desc="relabel", unit="frame", disable=None if progress else True):
-        dets = read_object_labels(files[k]) if k in files else []
+        dets = read(k)
         image = None
         if images is not None:
             image_path = _image_path(images, k)
@@ -128,7 +128,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument(
         "--poses", type=Path, required=True, help="poses.txt (T_world_cam per line)"
     )
-    parser.add_argument("--detections", type=Path, required=True, help="folder of NNNNNN.txt")
+    parser.add_argument(
+        "--detections",
+        type=Path,
+        required=True,
+        help="folder of NNNNNN.txt (KITTI object lines, score last), or one file in KITTI "
+        "tracking layout (frame, track_id, then the object's fields)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--images", type=Path, help="folder of camera-2 images NNNNNN.png/.jpg")
     parser.add_argument(

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +37,7 @@ __all__ = [
     "write_calib_file",
     "write_object_labels",
     "write_poses",
+    "write_tracking_labels",
 ]
 
 OBJECT_FIELDS = (
@@ -150,6 +151,21 @@ def read_tracking_labels(path: str | os.PathLike) -> dict[int, list[Detection]]:
         det = parse_object_line(" ".join(tokens[2:]), path, n).with_(track_id=int(track))
         frames.setdefault(int(frame), []).append(det)
     return frames
+
+
+def write_tracking_labels(
+    path: str | os.PathLike,
+    frames: dict[int, Sequence[Detection]],
+    with_score: bool | None = None,
+) -> None:
+    """Writes KITTI tracking labels (what :func:`read_tracking_labels` reads): a line per
+    object, ``frame track_id`` (−1 without one) and its object fields, by frame."""
+    lines = [
+        f"{k} {-1 if d.track_id is None else int(d.track_id)} {format_object_line(d, with_score)}"
+        for k in sorted(frames)
+        for d in frames[k]
+    ]
+    Path(path).write_text("".join(line + "\n" for line in lines), encoding="utf-8")
 
 
 def read_calib_file(path: str | os.PathLike) -> dict[str, np.ndarray]:

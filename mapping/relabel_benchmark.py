@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping import metrics
-from mapping.detection_folder import read_detection_folder
+from mapping.detection_files import read_drive_detections
 from mapping.detections import Detection
 from mapping.geometry import Camera, iou_2d, transform_points
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
@@ -143,7 +143,7 @@ def run_sequence(
     ``seed`` and the sequence); the ground truth and the moving tracks keep the bundled ones.
     With its ``decoys``, the detector also reads world-fixed non-cars as cars
     (:mod:`mapping.decoys`). With ``detections_dir`` (a folder of the sequence's detection files,
-    :mod:`mapping.detection_folder`) a real detector's detections replace the simulated ones,
+    :mod:`mapping.detection_files`) a real detector's detections replace the simulated ones,
     and ``noise`` is not used; each detection's ground-truth track (for association purity)
     is the car it matches in its frame (2D IoU ≥ 0.5).
     """
@@ -154,7 +154,7 @@ def run_sequence(
     moving = moving_tracks(gt, poses)
     map_poses = poses
     if detections_dir is not None:
-        found = read_detection_folder(detections_dir, poses_path, len(poses))
+        found = read_drive_detections(detections_dir, poses_path, len(poses))
         detections = [_with_tracks(d, gt.get(k, [])) for k, d in enumerate(found)]
     else:
         assert noise is not None

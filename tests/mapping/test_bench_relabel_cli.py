@@ -8,7 +8,13 @@ import pytest
 
 from mapping.cli_bench_relabel import main
 from mapping.geometry import Camera
-from mapping.kitti import read_poses, read_projection, read_tracking_labels, write_object_labels
+from mapping.kitti import (
+    read_poses,
+    read_projection,
+    read_tracking_labels,
+    write_object_labels,
+    write_tracking_labels,
+)
 from mapping.simulate import NOISE_MODELS, drive_detections
 
 
@@ -66,27 +72,32 @@ def test_a_malformed_sequences_flag_is_named(kitti_tracking_dir, tmp_path, capsy
     assert len(err) == 1 and "--sequences: " in err[0] and says in err[0]
 
 
-def _write_detections(folder, detections) -> None:
-    """A drive's detections as relabel reads them: NNNNNN.txt per frame (frames without
-    detections get no file)."""
+def _write_detections(folder, name, detections, layout) -> None:
+    """A drive's detections as relabel reads them: ``folder/NAME/NNNNNN.txt`` per frame
+    (frames without detections get no file), or one tracking-layout ``folder/NAME.txt``."""
     folder.mkdir(parents=True)
+    if layout == "tracking":
+        write_tracking_labels(folder / f"{name}.txt", dict(enumerate(detections)), True)
+        return
+    (folder / name).mkdir()
     for k, dets in enumerate(detections):
         if dets:
-            write_object_labels(folder / f"{k:06d}.txt", dets, with_score=True)
+            write_object_labels(folder / name / f"{k:06d}.txt", dets, with_score=True)
 
 
+@pytest.mark.parametrize("layout", ["folder", "tracking"])
 def test_a_real_detectors_detections_replace_the_simulated_ones(
-    kitti_tracking_dir, tmp_path, capsys
+    kitti_tracking_dir, tmp_path, capsys, layout
 ):
-    """The simulated detector's own detections, written as files (six decimals), give the
-    simulated run's counts, and each detection's track comes from the car it matches, so
-    association purity is measured too."""
+    """The simulated detector's own detections, written as files (six decimals; per frame
+    or as one tracking-layout file), give the simulated run's counts, and each detection's
+    track comes from the car it matches, so association purity is measured too."""
     camera = Camera.from_P(read_projection(kitti_tracking_dir / "calib" / "0000.txt"), 1242, 375)
     poses = read_poses(kitti_tracking_dir / "poses" / "0000.txt")
     gt = read_tracking_labels(kitti_tracking_dir / "label_02" / "0000.txt")
     # The benchmark's seed for sequence 0000 at --seed 0 is 0 * 1000 + 0.
-    _write_detections(tmp_path / "dets" / "0000",
-                      drive_detections(camera, poses, gt, NOISE_MODELS["harsh"], 0))  # fmt: skip
+    detections = drive_detections(camera, poses, gt, NOISE_MODELS["harsh"], 0)
+    _write_detections(tmp_path / "dets", "0000", detections, layout)
     common = ["--data", str(kitti_tracking_dir), "--sequences", "0000"]
     assert main([*common, "--noise", "harsh", "--out", str(tmp_path / "sim")]) == 0
     assert (
@@ -113,7 +124,7 @@ def test_detections_with_noise_or_without_the_sequence_exit_2(kitti_tracking_dir
     assert main([*common, *dets, "--sequences", "0000"]) == 2
     assert "no detections of sequence 0000" in capsys.readouterr().err
     assert main([*common, *dets]) == 2  # the split's only sequence here, 0000, has none
-    assert "no sequence folder NNNN/" in capsys.readouterr().err
+    assert "no sequence folder NNNN/ or tracking file NNNN.txt" in capsys.readouterr().err
     (tmp_path / "dets" / "0000").mkdir()
     assert main([*common, *dets, "--sequences", "0000"]) == 2  # a folder without files
     err = capsys.readouterr().err.strip().splitlines()

@@ -22,6 +22,7 @@ from mapping.kitti import (
     write_calib_file,
     write_object_labels,
     write_poses,
+    write_tracking_labels,
 )
 
 LINE = "Car 0.00 1 -1.57 100.0 120.0 200.0 180.0 1.50 1.60 3.90 -2.0 1.65 15.0 -1.70"
@@ -130,6 +131,24 @@ def test_tracking_labels_real(kitti_tracking_dir):
     assert any(d.type == "DontCare" and d.track_id == -1 for d in first)
     van = next(d for d in first if d.track_id == 0)
     assert van.type == "Van" and van.location[2] == pytest.approx(13.410495)
+
+
+def test_tracking_labels_round_trip(tmp_path, kitti_tracking_dir):
+    """The real file written back reads as the same objects (its six decimals, and scores
+    when asked for); a detection without a track is written as track −1."""
+    frames = read_tracking_labels(kitti_tracking_dir / "label_02" / "0000.txt")
+    write_tracking_labels(tmp_path / "t.txt", frames)
+    again = read_tracking_labels(tmp_path / "t.txt")
+    assert sorted(again) == sorted(frames)
+    for k in frames:
+        assert [format_object_line(d) for d in again[k]] == [
+            format_object_line(d) for d in frames[k]
+        ]
+        assert [d.track_id for d in again[k]] == [d.track_id for d in frames[k]]
+    scored = {5: [parse_object_line(LINE).with_(score=0.25)]}
+    write_tracking_labels(tmp_path / "s.txt", scored, with_score=True)
+    (back,) = read_tracking_labels(tmp_path / "s.txt")[5]
+    assert back.track_id == -1 and back.score == pytest.approx(0.25)
 
 
 def test_static_car_is_static_in_the_world(kitti_tracking_dir):

@@ -16,6 +16,7 @@ from mapping.kitti import (
     read_projection,
     read_tracking_labels,
     write_object_labels,
+    write_tracking_labels,
 )
 from mapping.simulate import SimulatedDetector
 
@@ -207,3 +208,58 @@ def test_detections_that_score_lower_are_labelled_and_the_summary_says_how(drive
     assert (
         cars(tmp_path / "out") > cars(tmp_path / "parallax_out") > cars(tmp_path / "off_out") == 0
     )
+
+
+def _tracking_file(drive, path, frames=None):
+    """The drive's per-frame detection files as one KITTI tracking-layout file."""
+    frames = frames or {
+        int(p.stem): read_object_labels(p) for p in sorted((drive / "dets").glob("*.txt"))
+    }
+    tracked = {k: [d.with_(track_id=i) for i, d in enumerate(dets)] for k, dets in frames.items()}
+    write_tracking_labels(path, tracked, with_score=True)
+    return path
+
+
+def test_a_tracking_layout_file_gives_the_folders_labels(drive, tmp_path):
+    """One file of ``frame track_id …`` lines (a tracker's output, KITTI tracking labels) is
+    read as the same detections as the per-frame folder: byte-identical labels."""
+    tracking = _tracking_file(drive, tmp_path / "tracked.txt")
+    assert main(args(drive, tmp_path / "folder")) == 0
+    argv = args(drive, tmp_path / "file")
+    argv[argv.index("--detections") + 1] = str(tracking)
+    assert main(argv) == 0
+    for k in range(FRAMES):
+        name = f"{k:06d}.txt"
+        assert (tmp_path / "file" / name).read_text() == (tmp_path / "folder" / name).read_text()
+    assert sum(1 for p in (tmp_path / "file").glob("0*.txt") if p.read_text()) > 0
+
+
+@pytest.mark.parametrize(
+    "content, says",
+    [
+        (None, f"frame {FRAMES + 3} has no matching line"),  # a frame beyond the poses
+        ("", "no detections (KITTI tracking layout"),
+        ("3 0 Car 0 0 x\n", "tracked.txt:1"),
+    ],
+)
+def test_a_bad_tracking_file_exits_2_naming_it(drive, tmp_path, capsys, content, says):
+    path = tmp_path / "tracked.txt"
+    if content is None:
+        _tracking_file(drive, path, {3: read_object_labels(drive / "dets" / "000130.txt"),
+                                     FRAMES + 3: read_object_labels(drive / "dets" / "000131.txt")})  # fmt: skip
+    else:
+        path.write_text(content)
+    argv = args(drive, tmp_path / "out")
+    argv[argv.index("--detections") + 1] = str(path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tracked.txt" in err[0] and says in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_detections_path_exits_2(drive, tmp_path, capsys):
+    argv = args(drive, tmp_path / "out")
+    argv[argv.index("--detections") + 1] = str(tmp_path / "nowhere")
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nowhere: not found" in err[0]
