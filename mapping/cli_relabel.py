@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ from mapping.kitti import (
     read_projection,
     write_object_labels,
 )
-from mapping.landmark_map import LandmarkMap, intake_rule
+from mapping.landmark_map import LandmarkMap, intake_refusal
 from mapping.map_config import MapConfig
 from mapping.score_scale import thresholds
 from selfsup3d.command import ArgumentParser, command
@@ -82,8 +83,11 @@ def relabel(
     image_size: tuple[int, int] = KITTI_SIZE,
     config: MapConfig | None = None,
     progress: bool = True,
+    ignored: Counter[str] | None = None,
 ) -> LandmarkMap:
-    """Runs the relabel pipeline (see the module docstring) and returns the map.
+    """Runs the relabel pipeline (see the module docstring) and returns the map; ``ignored``,
+    when given, counts the detections the map did not take in, by why
+    (:func:`~mapping.landmark_map.intake_refusal`).
 
     Raises:
         KittiFormatError, FileNotFoundError, ValueError: on bad input (messages name the file).
@@ -98,6 +102,8 @@ def relabel(
     # A bar on a terminal only (disable=None); a log gets the summary line.
     for k in tqdm(frames, desc="relabel", unit="frame", disable=None if progress else True):
         dets = read(k)
+        if ignored is not None:
+            ignored.update(r for d in dets if (r := intake_refusal(d, m.config)) is not None)
         image = None
         if images is not None:
             image_path = _image_path(images, k)
@@ -158,6 +164,7 @@ def main(argv: list[str]) -> int:
     size = _image_size(args)
     if min(size) <= 0:
         raise ValueError(f"--image-size: expected positive W H, got {size[0]} {size[1]}")
+    ignored: Counter[str] = Counter()
     m = relabel(
         args.calib,
         args.poses,
@@ -167,12 +174,13 @@ def main(argv: list[str]) -> int:
         size,
         config,
         not args.quiet,
+        ignored,
     )
     print(
         f"wrote {len(m.frame_indices())} label files and landmarks.json ({len(m)} landmarks) to {args.out}",
         file=sys.stderr,
     )
-    print(_intake(m), file=sys.stderr)
+    print(_intake(m, ignored), file=sys.stderr)
     if (scale := m.score_scale()) < 1.0:
         print(_scaled(m.config, scale), file=sys.stderr)
     return 0
@@ -190,11 +198,13 @@ def _scaled(config: MapConfig, scale: float) -> str:
     )
 
 
-def _intake(m: LandmarkMap) -> str:
-    """One line: how many of the detections read the map took in, and why it ignores any."""
+def _intake(m: LandmarkMap, ignored: Counter[str]) -> str:
+    """One line: how many of the detections read the map took in, and why it ignored the
+    others (how many by each rule, most first)."""
     ids = [lid for k in m.frame_indices() for lid in m.assignments(k)]
     taken = sum(lid is not None for lid in ids)
     line = f"the map took in {taken} of {len(ids)} detections"
-    if taken < len(ids):
-        line += f"; it ignores {intake_rule(m.config)}"
+    if ignored:
+        reasons = ", ".join(f"{n} {why}" for why, n in ignored.most_common())
+        line += f"; it ignored {reasons}"
     return line

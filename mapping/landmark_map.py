@@ -65,7 +65,13 @@ from mapping.map_config import MapConfig
 from mapping.map_state import ChangeLog, FrameLog, FrameRecord, FrameUpdate, MapState
 from mapping.reprojection import project_landmarks
 
-__all__ = ["FrameUpdate", "LandmarkMap", "MapConfig", "fusion_settings", "intake_rule"]
+__all__ = [
+    "FrameUpdate",
+    "LandmarkMap",
+    "MapConfig",
+    "fusion_settings",
+    "intake_refusal",
+]
 
 
 def fusion_settings(config: MapConfig) -> FusionSettings:
@@ -89,14 +95,22 @@ def fusion_settings(config: MapConfig) -> FusionSettings:
     )
 
 
-def intake_rule(config: MapConfig) -> str:
-    """The detections :meth:`LandmarkMap._accept` ignores, in words, for users' messages."""
+def intake_refusal(det: Detection, config: MapConfig) -> str | None:
+    """Why the map does not take ``det`` in, in words (None: it does); the first rule it
+    breaks (its class, its score, finite values, positive dimensions, in front of the camera)."""
     c = config.association
-    return (
-        f"detections scoring below association.score_threshold ({c.score_threshold}), of "
-        f"types other than association.classes ({', '.join(c.classes)}), non-finite, with "
-        "non-positive dimensions or behind the camera (location z <= 0)"
-    )
+    score = 1.0 if det.score is None else det.score
+    if det.type not in c.classes:
+        return f"of types other than association.classes ({', '.join(c.classes)})"
+    if score < c.score_threshold:
+        return f"scoring below association.score_threshold ({c.score_threshold})"
+    if not det.is_finite():
+        return "non-finite"
+    if not all(v > 0 for v in det.dims):
+        return "with non-positive dimensions"
+    if not det.location[2] > 0:  # in front of the camera (camera frame, z ahead)
+        return "behind the camera (location z <= 0)"
+    return None
 
 
 def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> str:
@@ -324,16 +338,8 @@ class LandmarkMap(MapState):
         return rows
 
     def _accept(self, det: Detection) -> bool:
-        """Whether the map takes ``det`` in (:func:`intake_rule` says it in words)."""
-        c = self.config.association
-        score = 1.0 if det.score is None else det.score
-        return (
-            det.type in c.classes
-            and score >= c.score_threshold
-            and det.is_finite()
-            and all(v > 0 for v in det.dims)
-            and det.location[2] > 0  # in front of the camera (camera frame, z ahead)
-        )
+        """Whether the map takes ``det`` in (:func:`intake_refusal` says why not)."""
+        return intake_refusal(det, self.config) is None
 
     def _associate_and_fuse(
         self, index: int, T_world_cam: np.ndarray, detections: Sequence[Detection], image

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -173,7 +174,29 @@ def test_the_summary_says_how_many_detections_the_map_took_in(drive, tmp_path, c
         write_object_labels(p, [d.with_(location=(*d.location[:2], -d.location[2])) for d in dets])
     assert main(args(flipped, tmp_path / "out2")) == 0
     err = capsys.readouterr().err
-    assert f"the map took in 0 of {read} detections" in err and "behind the camera" in err
+    assert f"the map took in 0 of {read} detections; it ignored " in err
+    assert _ignored(err.strip().splitlines()[-1])["behind the camera (location z <= 0)"] > 0
+    # Each rule counts what it refused (a detection by the first rule it breaks): here the
+    # first detection of 20 frames turned into a van, the others given score 0.1.
+    mixed = tmp_path / "mixed"
+    shutil.copytree(drive, mixed)
+    vans = low = 0
+    for p in sorted((mixed / "dets").glob("*.txt"))[-20:]:
+        dets = read_object_labels(p)
+        vans, low = vans + min(len(dets), 1), low + max(len(dets) - 1, 0)
+        changed = [d.with_(type="Van") for d in dets[:1]] + [d.with_(score=0.1) for d in dets[1:]]
+        write_object_labels(p, changed)
+    assert vans > 0 and low > 0
+    assert main(args(mixed, tmp_path / "out3")) == 0
+    ignored = _ignored(capsys.readouterr().err.strip().splitlines()[-1])
+    assert ignored["of types other than association.classes (Car)"] == vans
+    assert ignored["scoring below association.score_threshold (0.3)"] >= low
+
+
+def _ignored(line: str) -> dict[str, int]:
+    """The summary line's counts of ignored detections, by rule."""
+    counts = line.split("; it ignored ")[1]
+    return {why: int(n) for n, why in re.findall(r"(\d+) ([^,]+(?:\([^)]*\))?)(?:, |$)", counts)}
 
 
 def test_detections_that_score_lower_are_labelled_and_the_summary_says_how(drive, tmp_path, capsys):
