@@ -451,7 +451,8 @@ class Landmark:
 
     def nearest_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(location, R) of the observation nearest in time to frame ``index``."""
-        row = self.obs[np.argmin(np.abs(self.obs[:, OBS["frame"]] - index))]
+        obs = self.obs
+        row = obs[0] if len(obs) == 1 else obs[np.argmin(np.abs(obs[:, OBS["frame"]] - index))]
         return row[OBS["loc"]], row[OBS["R"]].reshape(3, 3)
 
     def predict(self, index: int, settings: FusionSettings) -> tuple[np.ndarray, np.ndarray]:

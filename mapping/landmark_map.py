@@ -403,17 +403,18 @@ class LandmarkMap(MapState):
         fused = [lm.predict(index, self._settings) for lm in lms]
         nearest = [lm.nearest_pose(index) for lm in lms]
         # The second hypothesis only matters where it differs from the first.
-        differs = [
-            i for i, (a, b) in enumerate(zip(fused, nearest, strict=True))
-            if np.linalg.norm(a[0] - b[0]) > 0.5
-        ]  # fmt: skip
-        evidence = [self._evidence(T_world_cam, det_boxes, rows, cam_world, fused, dims)]
+        apart = np.array([a[0] for a in fused]) - np.array([b[0] for b in nearest])
+        differs = np.flatnonzero(np.sqrt(np.einsum("mi,mi->m", apart, apart)) > 0.5).tolist()
+        # Both hypotheses' poses in one projection: the first M columns, then ``differs``.
+        m = len(lms)
+        iou, dist = self._evidence(
+            T_world_cam, det_boxes, rows, cam_world,
+            fused + [nearest[i] for i in differs], np.concatenate([dims, dims[differs]]),
+        )  # fmt: skip
+        evidence = [(iou[:, :m], dist[:, :m])]
         reach = (evidence[0][1] <= self.descriptor_reach).any(axis=0)
         if differs:
-            evidence.append(
-                self._evidence(T_world_cam, det_boxes, rows, cam_world,
-                               [nearest[i] for i in differs], dims[differs])
-            )  # fmt: skip
+            evidence.append((iou[:, m:], dist[:, m:]))
             reach[differs] |= (evidence[1][1] <= self.descriptor_reach).any(axis=0)
         sim = None
         if descs is not None:
