@@ -44,7 +44,8 @@ __all__ = [
 ]
 
 
-_EYE3_TINY = 1e-12 * np.eye(3)
+_EYE3 = np.eye(3)
+_EYE3_TINY = 1e-12 * _EYE3
 _FLIP_LAST = np.array([1.0, 1.0, -1.0])  # U · diag(1, 1, −1) as a column scaling
 _EYE6_TINY = 1e-9 * np.eye(6)
 _V_DIAG = np.array([3, 4, 5])  # the velocity block's diagonal in the 6×6 covariance
@@ -124,7 +125,7 @@ def information_matrices(
     uu = rays[:, :, None] * rays[:, None, :]
     inv_a = 1.0 / np.square(sigma_along)
     inv_p = 1.0 / np.square(sigma_perp)
-    info = uu * (inv_a - inv_p)[:, None, None] + np.eye(3) * inv_p[:, None, None]
+    info = uu * (inv_a - inv_p)[:, None, None] + _EYE3 * inv_p[:, None, None]
     return info * weights[:, None, None]
 
 
@@ -164,7 +165,7 @@ def fuse_position(
             # Too few survive: keep the best half instead of trusting the gate.
             new = res <= np.quantile(res, 0.5)
         if np.array_equal(new, inliers):
-            break
+            return p, inliers, res  # the residuals to this p
         inliers = new
         p = _solve_weighted(info[inliers], points[inliers])
     r = points - p
@@ -212,7 +213,6 @@ class MotionFit:
         t_ref: reference frame index (weighted mean of the fitted frames).
         velocity_sigma: (3,) standard deviation of the velocity, scaled by the empirical
             residual level when that exceeds the model's.
-        chi2_static: Σ rᵀΛr of the static (weighted mean) model.
         chi2_moving: Σ rᵀΛr of the constant-velocity model.
     """
 
@@ -220,7 +220,6 @@ class MotionFit:
     velocity: np.ndarray
     t_ref: float
     velocity_sigma: np.ndarray
-    chi2_static: float
     chi2_moving: float
 
     def at(self, t: float | np.ndarray) -> np.ndarray:
@@ -266,13 +265,10 @@ def fit_constant_velocity(
     p0, v = x[:3], x[3:]
     r_mov = points - (p0 + dt[:, None] * v)
     chi2_moving = float(np.einsum("ni,nij,nj->", r_mov, info, r_mov))
-    p_static = np.linalg.solve(A[:3, :3] + _EYE3_TINY, b[:3])
-    r_sta = points - p_static
-    chi2_static = float(np.einsum("ni,nij,nj->", r_sta, info, r_sta))
     dof = max(3 * len(points) - 6, 1)
     scale = max(1.0, chi2_moving / dof)
     v_sigma = np.sqrt(np.maximum(cov[_V_DIAG, _V_DIAG] * scale, 0.0))
-    return MotionFit(p0, v, t_ref, v_sigma, chi2_static, chi2_moving)
+    return MotionFit(p0, v, t_ref, v_sigma, chi2_moving)
 
 
 def depth_scale_from_parallax(

@@ -219,7 +219,7 @@ class Landmark:
     def weights(self, obs: np.ndarray, noise: ObservationNoise):
         """Position information (weighted, unit) and rotation weights of ``obs`` rows."""
         c = noise
-        score = np.clip(obs[:, OBS["score"]], 1e-3, None)
+        score = np.maximum(obs[:, OBS["score"]], 1e-3)  # np.clip(…, 1e-3, None), cheaper
         depth = np.abs(obs[:, OBS["depth"]])
         sigma_a = c.depth_sigma_abs + c.depth_sigma_rel * depth
         sigma_p = c.perp_sigma_abs + c.perp_sigma_rel * depth
@@ -232,7 +232,8 @@ class Landmark:
             ref = np.maximum(np.where(has_a, sa, 1.0), c.sigma_floor)
             w_rot = np.where(has_a, (_SIGMA_ALPHA_REF / ref) ** 2, w_rot)
         rays = obs[:, OBS["loc"]] - obs[:, OBS["cam"]]
-        rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-9)
+        # np.linalg.norm(rays, axis=1, keepdims=True) without its generic dispatch
+        rays /= np.maximum(np.sqrt(np.add.reduce(rays * rays, axis=1, keepdims=True)), 1e-9)
         info_unit = fusion.information_matrices(rays, sigma_a, sigma_p, np.ones(len(obs)))
         return info_unit * w_pos[:, None, None], info_unit, w_pos, w_rot
 
@@ -312,7 +313,8 @@ class Landmark:
         self.dims = fusion.weighted_median(dims_src, w_in)
         self.n_inliers = int(inliers.sum())
         scores = obs[:, OBS["score"]]
-        self.quality = float(np.average(scores[inliers], weights=w_in)) if inliers.any() else 0.0
+        # np.average(scores[inliers], weights=w_in) without its checks: the same arithmetic
+        self.quality = float((scores[inliers] * w_in).sum() / w_in.sum()) if inliers.any() else 0.0
         self.best_score = float(scores[inliers].max()) if inliers.any() else 0.0
         self.agreement = self.n_inliers / n
         self.mean_depth = float(np.mean(np.abs(obs[:, OBS["depth"]])))
