@@ -183,7 +183,7 @@ def normalised_distances(
     rays = rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-9)
     delta = landmark_points[None, :, :] - det_points[:, None, :]  # (N, M, 3)
     along = np.einsum("nmi,ni->nm", delta, rays)
-    perp_sq = np.clip(np.einsum("nmi,nmi->nm", delta, delta) - along**2, 0.0, None)
+    perp_sq = np.maximum(np.einsum("nmi,nmi->nm", delta, delta) - along**2, 0.0)
     return np.sqrt((along / gate_along[:, None]) ** 2 + perp_sq / gate_perp[:, None] ** 2)
 
 

@@ -101,8 +101,8 @@ class Runs:
 
     def near(self, index: int) -> range:
         """The runs with an observation within ``window`` frames of ``index``."""
-        lo = int(np.searchsorted(self.frames, index - self.window, "left"))
-        hi = int(np.searchsorted(self.frames, index + self.window, "right"))
+        lo = int(self.frames.searchsorted(index - self.window, "left"))
+        hi = int(self.frames.searchsorted(index + self.window, "right"))
         return range(self.run_of[lo], self.run_of[hi - 1] + 1) if lo < hi else range(0)
 
     def rows_of(self, run: int) -> np.ndarray:

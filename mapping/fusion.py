@@ -379,7 +379,10 @@ def heading_from_motion(
     speed = float(np.sqrt(v @ v))
     if speed > 0 and float(np.sqrt(velocity_sigma @ velocity_sigma)) <= max_sigma * speed:
         x = v / speed
-        return np.stack([x, up, np.cross(x, up)], axis=1), "track"
+        # The columns x, up and x × up (np.cross's arithmetic, without its generic dispatch).
+        (a0, a1, a2), (b0, b1, b2) = x.tolist(), up.tolist()
+        z = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+        return np.array([x, up, z]).T.copy(), "track"
     x = R[:, 0]
     along = float(v @ x)
     sigma_along = float(np.sqrt(np.sum((velocity_sigma * x) ** 2)))

@@ -391,7 +391,7 @@ def paired_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     :func:`iou_2d` without the (M, M) matrix; NaN boxes give 0."""
     w = np.minimum(boxes_a[:, 2], boxes_b[:, 2]) - np.maximum(boxes_a[:, 0], boxes_b[:, 0])
     h = np.minimum(boxes_a[:, 3], boxes_b[:, 3]) - np.maximum(boxes_a[:, 1], boxes_b[:, 1])
-    inter = np.clip(w, 0, None) * np.clip(h, 0, None)
+    inter = np.maximum(w, 0) * np.maximum(h, 0)
     area_a = (boxes_a[:, 2] - boxes_a[:, 0]) * (boxes_a[:, 3] - boxes_a[:, 1])
     area_b = (boxes_b[:, 2] - boxes_b[:, 0]) * (boxes_b[:, 3] - boxes_b[:, 1])
     union = area_a + area_b - inter
@@ -406,7 +406,7 @@ def iou_2d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     iy1 = np.maximum(boxes_a[:, None, 1], boxes_b[None, :, 1])
     ix2 = np.minimum(boxes_a[:, None, 2], boxes_b[None, :, 2])
     iy2 = np.minimum(boxes_a[:, None, 3], boxes_b[None, :, 3])
-    inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
+    inter = np.maximum(ix2 - ix1, 0) * np.maximum(iy2 - iy1, 0)
     area_a = (boxes_a[:, 2] - boxes_a[:, 0]) * (boxes_a[:, 3] - boxes_a[:, 1])
     area_b = (boxes_b[:, 2] - boxes_b[:, 0]) * (boxes_b[:, 3] - boxes_b[:, 1])
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -232,7 +232,7 @@ class LabelSupport:
             if c.motion.policy == "drop" and lm.status == "moving":
                 return DROPPED_MOVING
             frames = lm.observed_frames
-        i = int(np.searchsorted(frames, index))
+        i = int(frames.searchsorted(index))
         if gap == 0:
             if static and not (i < len(frames) and frames[i] == index):
                 return DISAGREES
@@ -331,7 +331,7 @@ class LabelSupport:
         c = self.config
         frames = lm.observed_frames
         agree = lm.agreeing_frames(self.settings)
-        i = int(np.searchsorted(agree, index))
+        i = int(agree.searchsorted(index))
         if gap == 0:
             return None if i < len(agree) and agree[i] == index else DISAGREES
         # Nearest agreeing observation on each side (within frame_window).

@@ -176,7 +176,7 @@ class Landmark:
         return self._frames
 
     def observed_in(self, index: int) -> bool:
-        i = np.searchsorted(self._frames, index)
+        i = self._frames.searchsorted(index)
         return bool(i < len(self._frames) and self._frames[i] == index)
 
     def shares_frames(self, other: Landmark) -> bool:
@@ -203,7 +203,7 @@ class Landmark:
         """Frames between ``index`` and the nearest observation (large if none)."""
         if len(self._frames) == 0:
             return 1 << 30
-        i = np.searchsorted(self._frames, index)
+        i = self._frames.searchsorted(index)
         best = 1 << 30
         if i < len(self._frames):
             best = int(self._frames[i] - index)
@@ -334,7 +334,7 @@ class Landmark:
             return None
         c = settings
         frames = self.obs[:, OBS["frame"]]
-        nearest = float(frames[np.argmin(np.abs(frames - index))])
+        nearest = float(frames[np.abs(frames - index).argmin()])
         # The local fit depends only on the window around ``nearest``: cached until refused.
         key = ("moving_pose", nearest, c)
         if key not in self.derived:
@@ -364,7 +364,7 @@ class Landmark:
         if self.moving_pose(index, settings) is None:
             return math.inf
         frames = self.obs[:, OBS["frame"]]
-        nearest = float(frames[np.argmin(np.abs(frames - index))])
+        nearest = float(frames[np.abs(frames - index).argmin()])
         fit = self.derived[("moving_pose", nearest, settings)][0]
         if fit is None:
             return math.inf
@@ -454,7 +454,7 @@ class Landmark:
     def nearest_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(location, R) of the observation nearest in time to frame ``index``."""
         obs = self.obs
-        row = obs[0] if len(obs) == 1 else obs[np.argmin(np.abs(obs[:, OBS["frame"]] - index))]
+        row = obs[0] if len(obs) == 1 else obs[np.abs(obs[:, OBS["frame"]] - index).argmin()]
         return row[OBS["loc"]], row[OBS["R"]].reshape(3, 3)
 
     def predict(self, index: int, settings: FusionSettings) -> tuple[np.ndarray, np.ndarray]:
