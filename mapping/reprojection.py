@@ -18,6 +18,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from mapping.geometry import (
@@ -147,9 +149,7 @@ def occlusion_coverage(boxes: np.ndarray, depths: np.ndarray, samples: int = 12)
     coverage = np.zeros(m)
     if m < 2:
         return coverage
-    g = (np.arange(samples) + 0.5) / samples
-    gx, gy = np.meshgrid(g, g)
-    gx, gy = gx.ravel(), gy.ravel()
+    gx, gy = _sample_grid(samples)
     for i in range(m):
         nearer = boxes[depths < depths[i]]
         if len(nearer) == 0:
@@ -164,6 +164,16 @@ def occlusion_coverage(boxes: np.ndarray, depths: np.ndarray, samples: int = 12)
         )
         coverage[i] = float(np.mean(inside.any(axis=1)))
     return coverage
+
+
+@functools.cache
+def _sample_grid(samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) of a ``samples`` × ``samples`` grid of cell centres in the unit square, flat."""
+    g = (np.arange(samples) + 0.5) / samples
+    gx, gy = np.meshgrid(g, g)
+    gx, gy = gx.ravel(), gy.ravel()
+    gx.flags.writeable = gy.flags.writeable = False  # shared by every call
+    return gx, gy
 
 
 def occlusion_level(coverage: np.ndarray) -> np.ndarray:
