@@ -42,6 +42,7 @@ __all__ = [
     "rot_y",
     "rotation_y_from_alpha",
     "transform_points",
+    "world_boxes_in_camera",
     "wrap_angle",
     "yaw_from_rotation",
     "yaw_from_rotation_folded",
@@ -269,7 +270,12 @@ def project_points(P: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, n
     """
     points_cam = np.asarray(points_cam, dtype=np.float64)
     _check_shape("points_cam", points_cam, (3,))
-    h = points_cam @ np.asarray(P, dtype=np.float64)[:, :3].T + np.asarray(P)[:, 3]
+    return _project(np.asarray(P, dtype=np.float64), points_cam)
+
+
+def _project(P: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_points` of float64 arrays, unchecked."""
+    h = points_cam @ P[:, :3].T + P[:, 3]
     w = h[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = h[..., :2] / w[..., None]
@@ -305,6 +311,12 @@ def box_corners(dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) 
             f"dims, location, rotation_y: expected the same N, got "
             f"{len(dims)}, {len(location)}, {len(rotation_y)}"
         )
+    corners = _corners(dims, location, rotation_y)
+    return corners[0] if single else corners
+
+
+def _corners(dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) -> np.ndarray:
+    """:func:`box_corners` of (N, 3), (N, 3), (N,) float64 arrays, unchecked: (N, 8, 3)."""
     x = _CORNER_X * (0.5 * dims[:, 2:3])  # (N, 8) in the object frame
     y = _CORNER_Y * dims[:, 0:1]
     z = _CORNER_Z * (0.5 * dims[:, 1:2])
@@ -314,7 +326,7 @@ def box_corners(dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) 
     corners[..., 0] = c * x + s * z + location[:, 0:1]
     corners[..., 1] = y + location[:, 1:2]
     corners[..., 2] = c * z - s * x + location[:, 2:3]
-    return corners[0] if single else corners
+    return corners
 
 
 def project_boxes(
@@ -341,18 +353,21 @@ def project_boxes(
     _check_shape("corners_cam", corners_cam, (8, 3))
     if near <= 0:
         raise ValueError(f"near: expected > 0, got {near}")
-    n = corners_cam.shape[0]
-    if n == 0:
+    if corners_cam.shape[0] == 0:
         return np.zeros((0, 4)), np.zeros(0, dtype=bool)
-    P = camera.P
+    boxes, valid = _boxes(camera.P, corners_cam, near)
+    return clip_boxes(camera, boxes, valid) if clip else (boxes, valid)
+
+
+def _boxes(P: np.ndarray, corners_cam: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_boxes` of (N ≥ 1, 8, 3) float64 corners, unchecked and unclipped."""
+    n = corners_cam.shape[0]
     # Depth in front of camera 2 is the homogeneous w of the projection.
     depth = corners_cam @ P[2, :3] + P[2, 3]  # (N, 8)
     if depth.min() > near:  # the common case: every corner in front, no edge to cut
-        uv, _ = project_points(P, corners_cam)
+        uv, _ = _project(P, corners_cam)
         lo, hi = uv.min(axis=1), uv.max(axis=1)
-        boxes = np.concatenate([lo, hi], axis=1)
-        valid = np.ones(n, dtype=bool)
-        return clip_boxes(camera, boxes, valid) if clip else (boxes, valid)
+        return np.concatenate([lo, hi], axis=1), np.ones(n, dtype=bool)
     a, b = BOX_EDGES[:, 0], BOX_EDGES[:, 1]
     da, db = depth[:, a] - near, depth[:, b] - near  # (N, 12)
     crosses = (da > 0) != (db > 0)
@@ -361,14 +376,14 @@ def project_boxes(
     cut = corners_cam[:, a] + t[..., None] * (corners_cam[:, b] - corners_cam[:, a])  # (N,12,3)
     points = np.concatenate([corners_cam, cut], axis=1)  # (N, 20, 3)
     keep = np.concatenate([depth > near, crosses], axis=1)  # (N, 20)
-    uv, _ = project_points(P, points)
+    uv, _ = _project(P, points)
     lo = np.where(keep[..., None], uv, np.inf).min(axis=1)  # (N, 2)
     hi = np.where(keep[..., None], uv, -np.inf).max(axis=1)
     x1, y1, x2, y2 = lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]
     boxes = np.stack([x1, y1, x2, y2], axis=1)
     valid = keep.any(axis=1)
     boxes[~valid] = np.nan
-    return clip_boxes(camera, boxes, valid) if clip else (boxes, valid)
+    return boxes, valid
 
 
 def clip_boxes(
@@ -450,6 +465,46 @@ def box_from_world(
     _check_shape("location_world", location_world, (3,))
     R_world_obj = np.asarray(R_world_obj, dtype=np.float64)
     _check_shape("R_world_obj", R_world_obj, (3, 3))
+    return _from_world(T_world_cam, location_world, R_world_obj)
+
+
+def world_boxes_in_camera(
+    camera: Camera,
+    T_world_cam: np.ndarray,
+    location_world: np.ndarray,
+    R_world_obj: np.ndarray,
+    dims: np.ndarray,
+    near: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World-frame boxes seen from the frame whose pose is ``T_world_cam``: their KITTI
+    (location, rotation_y) there and their unclipped, near-plane-cut 2D boxes — what
+    :func:`box_from_world`, :func:`box_corners` and :func:`project_boxes` (``clip=False``)
+    give, with their checks left to the caller.
+
+    Args:
+        camera: camera 2.
+        T_world_cam: (4, 4) float64.
+        location_world: (N, 3) float64 bottom centres.
+        R_world_obj: (N, 3, 3) float64 orientations.
+        dims: (N, 3) float64 (h, w, l).
+        near: metres (> 0).
+
+    Returns:
+        location_cam (N, 3), rotation_y (N,), boxes (N, 4) unclipped (NaN: wholly behind the
+        near plane), in_front (N,) bool.
+    """
+    location_cam, rotation_y = _from_world(T_world_cam, location_world, R_world_obj)
+    rotation_y = np.asarray(rotation_y, dtype=np.float64).reshape(-1)
+    if len(dims) == 0:
+        return location_cam, rotation_y, np.zeros((0, 4)), np.zeros(0, dtype=bool)
+    boxes, in_front = _boxes(camera.P, _corners(dims, location_cam, rotation_y), near)
+    return location_cam, rotation_y, boxes, in_front
+
+
+def _from_world(
+    T_world_cam: np.ndarray, location_world: np.ndarray, R_world_obj: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`box_from_world` of float64 arrays, unchecked."""
     R_wc, t_wc = T_world_cam[:3, :3], T_world_cam[:3, 3]
     location_cam = (location_world - t_wc) @ R_wc  # R_wcᵀ (p − t), row-wise
     # The heading needs only the object's x axis in the camera frame: R_wcᵀ x_world.

@@ -22,14 +22,7 @@ import functools
 
 import numpy as np
 
-from mapping.geometry import (
-    Camera,
-    box_corners,
-    box_from_world,
-    clip_boxes,
-    iou_2d,
-    project_boxes,
-)
+from mapping.geometry import Camera, clip_boxes, iou_2d, world_boxes_in_camera
 
 __all__ = [
     "ProjectedBoxes",
@@ -65,14 +58,12 @@ class ProjectedBoxes:
         min_depth: float = 0.5,
         unclipped: bool = True,
     ):
-        self.location_cam, self.rotation_y = box_from_world(
-            T_world_cam, location_world, R_world_obj
+        # project_landmarks has shaped the arrays: no checks again per box.
+        self.location_cam, self.rotation_y, raw, front = world_boxes_in_camera(
+            camera, T_world_cam, location_world, R_world_obj, dims
         )
-        self.rotation_y = np.asarray(self.rotation_y, dtype=np.float64).reshape(-1)
-        corners = box_corners(dims, self.location_cam, self.rotation_y).reshape(-1, 8, 3)
         centre = self.location_cam - np.array([0.0, 0.5, 0.0]) * dims[:, :1]
         self.depth = centre @ camera.P[2, :3] + camera.P[2, 3]
-        raw, front = project_boxes(camera, corners, clip=False)
         self.boxes, valid = clip_boxes(camera, raw, front)
         self.boxes_unclipped = raw if unclipped else None
         self.visible = valid & (self.depth >= min_depth)
