@@ -135,11 +135,16 @@ def _parser() -> ArgumentParser:
 
 def _sequence_detections(folder: Path, name: str) -> Path | None:
     """Sequence ``name``'s detections in ``folder``: its folder ``NNNN/`` of per-frame files,
-    or its KITTI tracking-layout file ``NNNN.txt`` (None: neither)."""
-    for path in (folder / name, folder / f"{name}.txt"):
-        if path.exists():
-            return path
-    return None
+    or its KITTI tracking-layout file ``NNNN.txt`` (None: neither).
+
+    Raises:
+        ValueError: both are there (which one holds the detector's output is not ours to
+            guess).
+    """
+    found = [path for path in (folder / name, folder / f"{name}.txt") if path.exists()]
+    if len(found) == 2:
+        raise ValueError(f"{folder}: both {name}/ and {name}.txt hold detections; keep one")
+    return found[0] if found else None
 
 
 def _with_detections(folder: Path, names: list[str], explicit: bool) -> list[str]:

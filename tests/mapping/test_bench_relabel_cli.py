@@ -129,3 +129,7 @@ def test_detections_with_noise_or_without_the_sequence_exit_2(kitti_tracking_dir
     assert main([*common, *dets, "--sequences", "0000"]) == 2  # a folder without files
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no detection files NNNNNN.txt" in err[0]
+    (tmp_path / "dets" / "0000.txt").write_text("")  # and a tracking file beside it
+    assert main([*common, *dets, "--sequences", "0000"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "both 0000/ and 0000.txt hold detections" in err[0]
