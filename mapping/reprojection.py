@@ -137,24 +137,30 @@ def occlusion_coverage(boxes: np.ndarray, depths: np.ndarray, samples: int = 12)
         (M,) coverage in [0, 1].
     """
     m = len(boxes)
-    coverage = np.zeros(m)
     if m < 2:
-        return coverage
+        return np.zeros(m)
     gx, gy = _sample_grid(samples)
-    for i in range(m):
-        nearer = boxes[depths < depths[i]]
-        if len(nearer) == 0:
-            continue
-        x = boxes[i, 0] + gx * (boxes[i, 2] - boxes[i, 0])
-        y = boxes[i, 1] + gy * (boxes[i, 3] - boxes[i, 1])
+    x = boxes[:, 0:1] + gx * (boxes[:, 2:3] - boxes[:, 0:1])  # (M, S) sample points
+    y = boxes[:, 1:2] + gy * (boxes[:, 3:4] - boxes[:, 1:2])
+    nearer = depths[None, :] < depths[:, None]  # (M, M): box j is nearer than box i
+    coverage = np.empty(m)
+    # A block of boxes' samples against every nearer box at once, (B, S, M) booleans, the
+    # block bounded so that a crowded frame stays within a few MB.
+    block = max(1, _COVERAGE_CELLS // (len(gx) * m))
+    for lo in range(0, m, block):
+        sl = slice(lo, lo + block)
         inside = (
-            (x[:, None] >= nearer[None, :, 0])
-            & (x[:, None] <= nearer[None, :, 2])
-            & (y[:, None] >= nearer[None, :, 1])
-            & (y[:, None] <= nearer[None, :, 3])
+            (x[sl, :, None] >= boxes[None, None, :, 0])
+            & (x[sl, :, None] <= boxes[None, None, :, 2])
+            & (y[sl, :, None] >= boxes[None, None, :, 1])
+            & (y[sl, :, None] <= boxes[None, None, :, 3])
+            & nearer[sl, None, :]
         )
-        coverage[i] = float(np.mean(inside.any(axis=1)))
+        coverage[sl] = inside.any(axis=2).mean(axis=1)
     return coverage
+
+
+_COVERAGE_CELLS = 1 << 20  # booleans per block of occlusion_coverage's comparisons
 
 
 @functools.cache
