@@ -23,6 +23,7 @@ from mapping.geometry import (
     rot_y,
     rotation_y_from_alpha,
     transform_points,
+    world_boxes_in_camera,
     wrap_angle,
     yaw_from_rotation,
     yaw_from_rotation_folded,
@@ -239,3 +240,29 @@ def test_real_labels_alpha_and_2d_boxes(kitti_tracking_dir, kitti_camera):
     assert valid.all()
     assert np.median(iou[untruncated]) > 0.88
     assert np.mean(iou > 0.7) > 0.95
+
+
+def test_world_boxes_in_camera_is_the_checked_functions(kitti_camera, rng):
+    """The unchecked projection gives what box_from_world, box_corners and project_boxes
+    (unclipped) give, for boxes in front, straddling the near plane, behind, and none."""
+    T = make_transform(rot_y(0.2), np.array([1.0, 0.0, 3.0]))
+    n = 30
+    loc_cam = np.c_[rng.uniform(-15, 15, n), np.full(n, 1.6), rng.uniform(-6, 40, n)]
+    ry = rng.uniform(-np.pi, np.pi, n)
+    loc_w = loc_cam @ T[:3, :3].T + T[:3, 3]
+    R_w = T[:3, :3] @ rot_y(ry)
+    dims = np.tile([1.5, 1.6, 3.9], (n, 1)) * rng.uniform(0.8, 1.2, (n, 1))
+    loc, yaw, boxes, front = world_boxes_in_camera(kitti_camera, T, loc_w, R_w, dims)
+    ref_loc, ref_yaw = box_from_world(T, loc_w, R_w)
+    ref_boxes, ref_front = project_boxes(
+        kitti_camera, box_corners(dims, ref_loc, ref_yaw), clip=False
+    )
+    np.testing.assert_array_equal(loc, ref_loc)
+    np.testing.assert_array_equal(yaw, ref_yaw)
+    np.testing.assert_array_equal(boxes, ref_boxes)
+    np.testing.assert_array_equal(front, ref_front)
+    assert not front.all() and front.any()  # some wholly behind the near plane
+    empty = world_boxes_in_camera(
+        kitti_camera, T, np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
+    )
+    assert [a.shape for a in empty] == [(0, 3), (0,), (0, 4), (0,)]

@@ -61,6 +61,31 @@ def test_occlusion_coverage_and_levels():
     assert reproj.occlusion_coverage(boxes[:1], depth[:1]).tolist() == [0.0]
 
 
+def _coverage_one_by_one(boxes, depths, samples=12):
+    """The coverage's definition, box by box: the share of a box's sample grid inside any
+    nearer box."""
+    g = (np.arange(samples) + 0.5) / samples
+    gx, gy = (a.ravel() for a in np.meshgrid(g, g))
+    out = np.zeros(len(boxes))
+    for i, b in enumerate(boxes):
+        nearer = boxes[depths < depths[i]]
+        x, y = b[0] + gx * (b[2] - b[0]), b[1] + gy * (b[3] - b[1])
+        inside = [((x >= n[0]) & (x <= n[2]) & (y >= n[1]) & (y <= n[3])) for n in nearer]
+        out[i] = np.mean(np.any(inside, axis=0)) if len(nearer) else 0.0
+    return out
+
+
+@pytest.mark.parametrize("m", [2, 9, 80])  # 80 boxes take several blocks of comparisons
+def test_occlusion_coverage_is_its_definition(rng, m, monkeypatch):
+    monkeypatch.setattr(reproj, "_COVERAGE_CELLS", 20_000)
+    xy = rng.uniform(0, 800, (m, 2))
+    boxes = np.c_[xy, xy + rng.uniform(5, 300, (m, 2))]
+    depths = rng.choice(rng.uniform(2, 60, 4), m)  # ties: equal depths do not cover each other
+    np.testing.assert_array_equal(
+        reproj.occlusion_coverage(boxes, depths), _coverage_one_by_one(boxes, depths)
+    )
+
+
 def test_label_confidence_is_monotone_and_bounded():
     c = reproj.label_confidence
     assert c(0.9, 10, 1.0, 0, 15) > c(0.9, 2, 1.0, 0, 15)  # more observations
