@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.detections import Detection, seen_box
-from mapping.geometry import Camera, wrap_angle
+from mapping.geometry import Camera, rotation_y_from_alpha, wrap_angle
 
 __all__ = ["VISIBLE", "BurstyDetector", "BurstyModel"]
 
@@ -166,7 +166,7 @@ class BurstyDetector:
             bbox=tuple(float(v) for v in box),
             dims=dims,
             location=tuple(float(v) for v in loc),
-            rotation_y=float(wrap_angle(alpha + math.atan2(loc[0], loc[2]))),
+            rotation_y=float(rotation_y_from_alpha(alpha, loc[0], loc[2])),
             score=score,
             extra={"gt_track_id": None if g is None else g.track_id},
         )

@@ -32,8 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.detections is not None and args.noise is not None:
         raise ValueError("--noise: not with --detections (the detections are a real detector's)")
     names = available_sequences(args.data, args.sequences, SPLITS[args.split])
+    files: dict[str, Path] = {}  # sequence → its detections (with --detections)
     if args.detections is not None:
-        names = _with_detections(args.detections, names, explicit=args.sequences is not None)
+        files = _with_detections(args.detections, names, explicit=args.sequences is not None)
+        names = list(files)
     if args.sequences is None:  # named in the report's titles
         split = _parse_sequences(SPLITS[args.split])
         args.sequences = SPLITS[args.split] if names == split else ",".join(names)
@@ -56,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.high,
                 args.low,
                 sizes.get(name, (1242, 375)),
-                None if args.detections is None else _sequence_detections(args.detections, name),
+                files.get(name),
             )
         )
         r = results[-1]
@@ -147,19 +149,20 @@ def _sequence_detections(folder: Path, name: str) -> Path | None:
     return found[0] if found else None
 
 
-def _with_detections(folder: Path, names: list[str], explicit: bool) -> list[str]:
-    """The sequences of ``names`` that ``folder`` holds detections for (``folder/NNNN/`` or
-    ``folder/NNNN.txt``); a sequence named explicitly without them is an error, others are
-    named and skipped."""
+def _with_detections(folder: Path, names: list[str], explicit: bool) -> dict[str, Path]:
+    """The sequences of ``names`` that ``folder`` holds detections for, each with its
+    detections (``folder/NNNN/`` or ``folder/NNNN.txt``), in the order of ``names``; a
+    sequence named explicitly without them is an error, others are named and skipped."""
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder (--detections)")
-    lacking = [name for name in names if _sequence_detections(folder, name) is None]
+    paths = {name: _sequence_detections(folder, name) for name in names}
+    lacking = [name for name in names if paths[name] is None]
     if lacking and explicit:
         raise ValueError(
             f"{folder}: no detections of sequence {lacking[0]} "
             f"({folder / lacking[0]}/ or {folder / lacking[0]}.txt)"
         )
-    found = [name for name in names if name not in lacking]
+    found = {name: path for name, path in paths.items() if path is not None}
     if not found:
         raise ValueError(
             f"{folder}: no sequence folder NNNN/ or tracking file NNNN.txt of {', '.join(names)}"

@@ -134,7 +134,7 @@ def run_sequence(
     high: float,
     low: float,
     size: tuple[int, int] = (1242, 375),
-    detections_dir: Path | None = None,
+    detections_path: Path | None = None,
 ) -> SequenceResult:
     """Simulates (or reads), relabels and collects per-frame predictions/ground truth of one
     sequence.
@@ -142,8 +142,9 @@ def run_sequence(
     With the noise model's ``trajectory``, the map is given the perturbed poses (seeded by
     ``seed`` and the sequence); the ground truth and the moving tracks keep the bundled ones.
     With its ``decoys``, the detector also reads world-fixed non-cars as cars
-    (:mod:`mapping.decoys`). With ``detections_dir`` (a folder of the sequence's detection files,
-    :mod:`mapping.detection_files`) a real detector's detections replace the simulated ones,
+    (:mod:`mapping.decoys`). With ``detections_path`` (the sequence's detection files: a folder of
+    per-frame files or one tracking-layout file, :mod:`mapping.detection_files`) a real
+    detector's detections replace the simulated ones,
     and ``noise`` is not used; each detection's ground-truth track (for association purity)
     is the car it matches in its frame (2D IoU ≥ 0.5).
     """
@@ -153,8 +154,8 @@ def run_sequence(
     gt = read_tracking_labels(data / "label_02" / f"{name}.txt")
     moving = moving_tracks(gt, poses)
     map_poses = poses
-    if detections_dir is not None:
-        found = read_drive_detections(detections_dir, poses_path, len(poses))
+    if detections_path is not None:
+        found = read_drive_detections(detections_path, poses_path, len(poses))
         detections = [_with_tracks(d, gt.get(k, [])) for k, d in enumerate(found)]
     else:
         assert noise is not None
