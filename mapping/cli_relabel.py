@@ -102,16 +102,20 @@ def relabel(
     # A bar on a terminal only (disable=None); a log gets the summary line.
     for k in tqdm(frames, desc="relabel", unit="frame", disable=None if progress else True):
         dets = read(k)
-        if ignored is not None:
-            ignored.update(r for d in dets if (r := intake_refusal(d, m.config)) is not None)
         image = None
         if images is not None:
             image_path = _image_path(images, k)
             image = _read_image(image_path) if image_path else None
         try:
-            m.add_frame(k, T_world_cam[k], dets, image)
+            update = m.add_frame(k, T_world_cam[k], dets, image)
         except ValueError as exc:
             raise ValueError(f"{poses_path}:{k + 1}: {exc}") from None
+        if ignored is not None and update.rejected:  # why, for the ones the map left out
+            ignored.update(
+                intake_refusal(d, m.config)
+                for d, lid in zip(dets, update.landmark_ids, strict=True)
+                if lid is None
+            )
     out.mkdir(parents=True, exist_ok=True)
     for k in range(len(T_world_cam)):
         write_object_labels(out / f"{k:06d}.txt", m.labels_for_frame(k), with_score=True)
