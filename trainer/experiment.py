@@ -19,6 +19,26 @@ sequences, rendered with their own seeds — or given with ``data``):
 The report (``report.md``, ``report.json``, PNG plots, a few frames with labels drawn) gives the
 paper's depth and viewpoint tables, the per-interval tables, detection AP and the quality of
 each label source against ground truth.
+
+**Tried and left out (quick preset, seed 0, throw-away scripts): more data, and a second
+round.**
+
+* A second round of self-training. The round-1 proposed model detects the unlabeled sequences
+  again, at the same threshold, into new sessions. The baseline is then fine-tuned on those
+  labels.
+  * The labels' recall doubles: 0.296 → 0.565 on split 0, 0.144 → 0.413 on split 1.
+  * Their precision falls a little (0.911 → 0.850, 0.855 → 0.822), at the same AbsRel.
+  * Yet the model is worse. AbsRel gap closed: 0.66 → 0.41 and 0.56 → 0.47. MedErr's:
+    0.20 → −0.22 and 0.90 → 0.95. Split 1's AP: 0.494 → 0.453.
+* Three times the unlabeled frames (240 a sequence) and twice the held-out frames did not
+  help either. Proposed closed 0.39 / 0.31 (split 0) and 0.60 / 0.45 (split 1) of the
+  AbsRel / MedErr gaps. The map labelled 0.160 and 0.143 of the cars, against naive's 0.147
+  and 0.128.
+* What limits the labels, in the 240-frame run (split 0, shares of the parked cars' frames):
+  * 37 % belong to cars the baseline never detects at the service's threshold;
+  * 20 % lie outside the frames a car was detected in. There the map does not extrapolate,
+    as the car's motion is not ruled out. Ruling motion out always, and extrapolating up to
+    30 frames, added 0.10 of recall (0.176 → 0.272), but at precision 0.75 against 0.84.
 """
 
 from __future__ import annotations
