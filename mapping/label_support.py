@@ -26,14 +26,20 @@ Support, in detail:
   ``extrapolate_frames``); otherwise like a moving object (below).
 * Moving objects (see :func:`mapping.fusion.motion_test`) never become static landmarks. With
   ``motion.policy="track"`` they — and landmarks whose motion is neither detected nor ruled
-  out — are labelled only inside their observed span, in frames within ``motion.max_gap`` of
-  one of their observations or, with ``motion.fit_bridging``, farther while the local fit's
-  position uncertainty (|σ_v| × frames to the nearest observation) stays within
-  ``static_drift_*`` (the bound existence labels use), at the position of a local
-  constant-velocity fit (the ``motion.window`` observed frames either side), with their
-  heading from the same local observations and their dimensions from all of them; with
-  ``"drop"`` they are not labelled at all. With ``motion.heading``, a moving object faster
-  than ``motion.heading_min_ratio`` × the camera heads where it travels
+  out — are labelled at the position of a local constant-velocity fit (the ``motion.window``
+  observed frames either side), with their heading from the same local observations and
+  their dimensions from all of them:
+
+  * inside their observed span, in frames within ``motion.max_gap`` of one of their
+    observations or, with ``motion.fit_bridging``, farther while the local fit's position
+    uncertainty (|σ_v| × frames to the nearest observation) stays within ``static_drift_*``
+    (the bound existence labels use);
+  * with ``motion.fit_extrapolation``, past their first or last observation while that bound
+    holds, and no further than ``labels.extrapolate_frames`` (as far as a parked car's label
+    reaches).
+
+  With ``"drop"`` they are not labelled at all. With ``motion.heading``, a moving object
+  faster than ``motion.heading_min_ratio`` × the camera heads where it travels
   (:func:`mapping.fusion.heading_from_motion`: along the local fit, or the whole track's,
   where that direction is known to ``motion.heading_sigma_deg``; else only turned by π when
   its travel runs significantly backwards along its heading).
@@ -183,6 +189,14 @@ class LabelSupport:
         if c.motion.policy == "drop" and lm.status == "moving":
             return DROPPED_MOVING
         if not lm.spans(index):
+            # Past the track's ends only along its local fit, as far as the fit holds, and no
+            # further than a parked car's label reaches past its first or last observation.
+            if (
+                c.motion.fit_extrapolation
+                and gap <= c.labels.extrapolate_frames
+                and self._fit_holds(lm, index, gap)
+            ):
+                return "moving", gap, 1.0
             return OUTSIDE_SPAN
         if gap > c.motion.max_gap and not (
             c.motion.fit_bridging and self._fit_holds(lm, index, gap)

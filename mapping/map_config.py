@@ -252,6 +252,10 @@ class MotionOptions(_Group):
         "uncertainty (|σ_v| × frames to the nearest observation) stays within "
         "static_drift_abs + static_drift_rel × depth",
     )  # fmt: skip
+    fit_extrapolation: bool = option(
+        True, "... and past the first or last observation, no further than "
+        "labels.extrapolate_frames, while that bound holds",
+    )  # fmt: skip
     heading: bool = option(True, "a moving object's heading is its direction of travel")
     heading_sigma_deg: float = option(
         10.0, "... where the track gives it this precisely", gt=0.0, le=180.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Container
 
 import numpy as np
 import pytest
@@ -116,13 +117,20 @@ def test_gap_reassociates_and_labels_missed_frames(kitti_camera):
     assert len(labels) == 1  # a label where the detector saw nothing
     truth = observe(kitti_camera, ego_pose(15), car)[0]
     np.testing.assert_allclose(labels[0].location, truth.location, atol=1e-6)
-    # Beyond the observed range: not here, because the motion 18 observations at ~26 m still
-    # allow over the ≥ 16 frames to their mean frame is not ruled out (static_drift_*).
+    # Beyond the observed range the motion 18 observations at ~26 m still allow over the
+    # ≥ 16 frames to their mean frame is not ruled out (static_drift_*): not at the fused
+    # pose, but a few frames along the local fit of the last views, where it still holds.
     for k in range(30, 40):
         m.add_frame(k, ego_pose(k), [])
-    assert m.labels_for_frame(29) and not m.labels_for_frame(31) and not m.labels_for_frame(39)
+    (label,) = m.labels_for_frame(31)
+    assert label.extra["gap"] == 2
+    truth = observe(kitti_camera, ego_pose(31), car)[0]
+    np.testing.assert_allclose(label.location, truth.location, atol=1e-6)
+    assert not m.labels_for_frame(39)
+    off = reconfigured(m, motion={"fit_extrapolation": False})
+    assert off.labels_for_frame(29) and not off.labels_for_frame(31)
     # With a looser drift allowance the same landmark extrapolates a few frames, no further.
-    m = reconfigured(m, motion={"static_drift_abs": 5.0})
+    m = reconfigured(off, motion={"static_drift_abs": 5.0})
     assert m.labels_for_frame(31) and not m.labels_for_frame(39)
 
 
@@ -429,7 +437,7 @@ def test_a_long_moving_track_labels_its_first_frames_too(kitti_camera):
             np.testing.assert_allclose(labels[0].location, truth.location, atol=0.05)
 
 
-def _overtaker_missed(camera, missed: range) -> LandmarkMap:
+def _overtaker_missed(camera, missed: Container[int]) -> LandmarkMap:
     """The map of a car overtaking at 1.8 m/frame, detected in frames 0–29 but not ``missed``."""
     m = LandmarkMap(camera, MapConfig())
     for k in range(30):
@@ -454,6 +462,35 @@ def test_a_moving_car_is_bridged_while_its_fit_holds(kitti_camera):
     # Off: only within max_gap of a detection.
     off = reconfigured(m, motion={"fit_bridging": False})
     assert [len(off.labels_for_frame(k)) for k in (10, 11, 18, 19)] == [1, 0, 0, 1]
+
+
+def test_a_moving_car_is_extrapolated_past_its_track_ends_while_its_fit_holds(kitti_camera):
+    # Detected in frames 5–24 only. Past each end its local fit labels the frames where its
+    # position uncertainty (|σ_v| × frames out) stays within static_drift_abs +
+    # static_drift_rel × depth: two frames before the track, one after it (the fit at the
+    # end has fewer views on one side) ...
+    m = _overtaker_missed(kitti_camera, {*range(5), *range(25, 30)})
+    assert [lm["status"] for lm in m.landmarks_json()] == ["moving"]
+
+    def labelled(m: LandmarkMap) -> list[int]:
+        return [k for k in range(30) if m.labels_for_frame(k)]
+
+    assert labelled(m) == list(range(3, 26))
+    # ... and with a bound of metres, labels.extrapolate_frames (3) each side, where it was.
+    lenient = reconfigured(m, motion={"static_drift_abs": 5.0})
+    assert labelled(lenient) == list(range(2, 28))
+    for k in (2, 27):
+        (label,) = lenient.labels_for_frame(k)
+        car = [(9, np.array([3.5, 1.6, 20.0 + 1.8 * k]), -np.pi / 2)]
+        np.testing.assert_allclose(
+            label.location, observe(kitti_camera, ego_pose(k), car)[0].location, atol=0.05
+        )
+    one = reconfigured(m, motion={"static_drift_abs": 5.0}, labels={"extrapolate_frames": 1})
+    assert labelled(one) == list(range(4, 26))
+    assert labelled(reconfigured(m, motion={"fit_extrapolation": False})) == list(range(5, 25))
+    fates: dict[int, str] = {}
+    m.labels_for_frame(1, fates)
+    assert set(fates.values()) == {"motion not ruled out: outside its observed span"}
 
 
 def test_slow_apparent_motion_does_not_turn_the_heading(kitti_camera):
