@@ -185,9 +185,16 @@ def _jsonable(value):
 # (split 1's moving cars often stay young: without it the map labelled fewer cars than naive).
 # The source model reads the target's cars 2–16 % too far per sequence (mostly the haze: they
 # look smaller); the map measures that factor from three or more triangulated parked cars and
-# takes it out of its labels (label AbsRel 0.075 → 0.060 and 0.088 → 0.060).
+# takes it out of its labels (label AbsRel 0.075 → 0.060 and 0.088 → 0.060). Moving
+# landmarks are not labelled past their track's ends (motion.fit_extrapolation): on the
+# splits' unlabeled sequences (seeds 0–2) that added 0.014–0.026 of recall but cost
+# 0.006–0.021 of precision in 5 of the 6 splits: about 3 in 4 of the labels it added were
+# right, fewer than of the map's other labels, and half of the false ones extended landmarks
+# of the source model's false detections (on real KITTI trajectories with the simulated
+# detectors, about 9 in 10 were right).
 SYNTHETIC_MAP_OPTIONS = {
     "fusion": {"outlier_threshold": 2.0},
+    "motion": {"fit_extrapolation": False},
     "labels": {"min_observations": 3, "hide_coverage": 0.6, "passthrough_backed_score": 0.7},
     "calibration": {"depth_scale_landmarks": 3},
 }
