@@ -201,7 +201,7 @@ SYNTHETIC_MAP_OPTIONS = {
 
 
 def _quick(cfg: ExperimentConfig) -> None:
-    """The README's `make demo` (5–10 min on 2 CPU cores by machine, README), from the shipped baseline."""
+    """The README's `make demo` (4–10 min on 2 CPU cores by machine, README), from the shipped baseline."""
     cfg.labeling.map = MapConfig.from_dict(SYNTHETIC_MAP_OPTIONS)
 
 
