@@ -39,6 +39,7 @@ __all__ = [
     "heading_from_motion",
     "information_matrices",
     "motion_test",
+    "normalised_residuals",
     "resolve_heading_flips",
     "weighted_median",
 ]
@@ -158,8 +159,7 @@ def fuse_position(
     inliers = np.ones(len(points), dtype=bool)
     p = _solve_weighted(info, points)
     for _ in range(iterations):
-        r = points - p
-        res = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
+        res = normalised_residuals(points, p, info_unit)
         new = res <= reject
         if new.sum() < max(2, (len(points) + 1) // 2):
             # Too few survive: keep the best half instead of trusting the gate.
@@ -168,9 +168,13 @@ def fuse_position(
             return p, inliers, res  # the residuals to this p
         inliers = new
         p = _solve_weighted(info[inliers], points[inliers])
+    return p, inliers, normalised_residuals(points, p, info_unit)
+
+
+def normalised_residuals(points: np.ndarray, p: np.ndarray, info_unit: np.ndarray) -> np.ndarray:
+    """(N,) ``sqrt(rᵀ Λ r)`` of each point's residual ``r`` to ``p``."""
     r = points - p
-    res = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
-    return p, inliers, res
+    return np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
 
 
 def resolve_heading_flips(

@@ -427,8 +427,9 @@ class Landmark:
         key = ("agreeing", c.outlier_threshold, c.noise)
         if key not in self.derived:
             _, info_unit, _, _ = self.cached_weights(c.noise)
-            r = self.obs[:, OBS["loc"]] - self.location
-            residual = np.sqrt(np.einsum("ni,nij,nj->n", r, info_unit, r))
+            residual = fusion.normalised_residuals(
+                self.obs[:, OBS["loc"]], self.location, info_unit
+            )
             self.derived[key] = residual <= c.outlier_threshold
         return self.derived[key]
 
