@@ -34,7 +34,6 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from mapping import metrics
-from mapping.cli_bench_relabel import available_sequences
 from mapping.detections import Detection
 from mapping.geometry import Camera, alpha_from_rotation_y, box_to_world, rot_y, yaw_from_rotation
 from mapping.kitti import read_poses, read_projection, read_tracking_labels
@@ -44,6 +43,7 @@ from mapping.relabel_benchmark import (
     BENCH_CONFIG,
     DEFAULT_DATA,
     SPLITS,
+    available_sequences,
     image_sizes,
 )
 from mapping.reprojection import project_landmarks

@@ -12,10 +12,12 @@ from mapping.relabel_benchmark import (
     BENCH_CONFIG,
     DEFAULT_DATA,
     SPLITS,
+    available_sequences,
     equal_recall_lines,
     evaluate_all,
     image_sizes,
     misses_table,
+    parse_sequences,
     plot,
     run_sequence,
     summary_markdown,
@@ -23,7 +25,7 @@ from mapping.relabel_benchmark import (
 from mapping.simulate import NOISE_MODELS
 from selfsup3d.command import ArgumentParser, command
 
-__all__ = ["available_sequences", "main"]
+__all__ = ["main"]
 
 
 @command("selfsup3d bench-relabel")
@@ -36,32 +38,30 @@ def main(argv: list[str] | None = None) -> int:
     if args.detections is not None:
         files = _with_detections(args.detections, names, explicit=args.sequences is not None)
         names = list(files)
-    if args.sequences is None:  # named in the report's titles
-        split = _parse_sequences(SPLITS[args.split])
-        args.sequences = SPLITS[args.split] if names == split else ",".join(names)
-    if args.detections is None:
-        args.noise = args.noise or "default"
-    noise = None if args.detections is not None else NOISE_MODELS[args.noise]
+    title = args.sequences  # the sequences, as the report's titles name them
+    if title is None:
+        split = SPLITS[args.split]
+        title = split if names == parse_sequences(split) else ",".join(names)
+    noise_name = None if args.detections is not None else args.noise or "default"
+    noise = None if noise_name is None else NOISE_MODELS[noise_name]
     config = BENCH_CONFIG
     if args.config:
         config = config.updated(json.loads(args.config.read_text()))
     sizes = image_sizes(args.data)
     results = []
     for name in names:
-        results.append(
-            run_sequence(
-                args.data,
-                name,
-                args.seed,
-                config,
-                noise,
-                args.high,
-                args.low,
-                sizes.get(name, (1242, 375)),
-                files.get(name),
-            )
+        r = run_sequence(
+            args.data,
+            name,
+            args.seed,
+            config,
+            noise,
+            args.high,
+            args.low,
+            sizes.get(name, (1242, 375)),
+            files.get(name),
         )
-        r = results[-1]
+        results.append(r)
         line = f"sequence {name}: {r.n_frames} frames, {r.n_landmarks} landmarks"
         if r.road is not None:
             line += f" (road heading: {r.road})"
@@ -69,15 +69,15 @@ def main(argv: list[str] | None = None) -> int:
     table = evaluate_all(results)
     source = (
         f"Detections from {args.detections}" if noise is None
-        else f"Noise model {args.noise} ({noise.help})"
+        else f"Noise model {noise_name} ({noise.help})"
     )  # fmt: skip
-    text = f"{source}; sequences {args.sequences}.\n\n"
+    text = f"{source}; sequences {title}.\n\n"
     text += summary_markdown(table, results)
     text += equal_recall_lines(table, results, args.low, args.high)
     misses, missed = misses_table(results)
     text += "\n" + misses
     for method, ev in table.items():
-        text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {args.sequences})")
+        text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {title})")
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.md").write_text(text, encoding="utf-8")
@@ -174,59 +174,3 @@ def _with_detections(folder: Path, names: list[str], explicit: bool) -> dict[str
             file=sys.stderr,
         )
     return found
-
-
-SEQUENCE_FILES = ("calib", "poses", "label_02")  # each sequence's NNNN.txt in these folders
-
-
-def available_sequences(data: Path, text: str | None, default: str = "0000-0010") -> list[str]:
-    """The sequences to run: those named (each must have its files), or by default those of
-    ``default`` that ``data`` holds, naming the skipped ones on stderr."""
-    if not data.is_dir():
-        raise FileNotFoundError(f"{data}: no such folder (--data: a kitti_tracking folder)")
-    names = _parse_sequences(text or default)
-    missing = {
-        name: [
-            f"{sub}/{name}.txt"
-            for sub in SEQUENCE_FILES
-            if not (data / sub / f"{name}.txt").is_file()
-        ]
-        for name in names
-    }
-    lacking = [name for name in names if missing[name]]
-    if text and lacking:
-        name = lacking[0]
-        raise ValueError(f"{data}: sequence {name} has no {', '.join(missing[name])}")
-    found = [name for name in names if not missing[name]]
-    if not found:
-        raise ValueError(
-            f"{data}: none of sequences {names[0]}–{names[-1]} has calib/, poses/ and label_02/ files"
-        )
-    if lacking:
-        print(
-            f"selfsup3d bench-relabel: skipping {len(lacking)} sequence(s) without calib/, poses/ or "
-            f"label_02/ files in {data}: {', '.join(lacking)}",
-            file=sys.stderr,
-        )
-    return found
-
-
-def _parse_sequences(text: str) -> list[str]:
-    names: list[str] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        bounds = part.split("-")
-        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
-            raise ValueError(
-                f"--sequences: {part!r} is not a sequence number or a range "
-                "(e.g. 0000-0010 or 0001,0004)"
-            )
-        lo, hi = int(bounds[0]), int(bounds[-1])
-        if hi < lo:
-            raise ValueError(f"--sequences: empty range {part!r}")
-        names += [f"{i:04d}" for i in range(lo, hi + 1)]
-    if not names:
-        raise ValueError(f"--sequences: no sequences in {text!r}")
-    return names

@@ -39,6 +39,7 @@ Run: ``selfsup3d bench-relabel`` (:mod:`mapping.cli_bench_relabel`) or
 from __future__ import annotations
 
 import csv
+import sys
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -64,9 +65,11 @@ __all__ = [
     "BENCH_CONFIG",
     "SPLITS",
     "SequenceResult",
+    "available_sequences",
     "equal_recall_lines",
     "evaluate_all",
     "misses_table",
+    "parse_sequences",
     "run_sequence",
     "summary_markdown",
 ]
@@ -376,3 +379,61 @@ def misses_table(results: list[SequenceResult]) -> tuple[str, dict]:
     for (group, reason), n in missed.items():
         out.setdefault(group, {})[reason] = n
     return misses_markdown(missed, care), out
+
+
+SEQUENCE_FILES = ("calib", "poses", "label_02")  # each sequence's NNNN.txt in these folders
+
+
+def available_sequences(data: Path, text: str | None, default: str = "0000-0010") -> list[str]:
+    """The sequences to run: those named (each must have its files), or by default those of
+    ``default`` that ``data`` holds, naming the skipped ones on stderr."""
+    if not data.is_dir():
+        raise FileNotFoundError(f"{data}: no such folder (--data: a kitti_tracking folder)")
+    names = parse_sequences(text or default)
+    missing = {
+        name: [
+            f"{sub}/{name}.txt"
+            for sub in SEQUENCE_FILES
+            if not (data / sub / f"{name}.txt").is_file()
+        ]
+        for name in names
+    }
+    lacking = [name for name in names if missing[name]]
+    if text and lacking:
+        name = lacking[0]
+        raise ValueError(f"{data}: sequence {name} has no {', '.join(missing[name])}")
+    found = [name for name in names if not missing[name]]
+    if not found:
+        raise ValueError(
+            f"{data}: none of sequences {names[0]}–{names[-1]} has calib/, poses/ and label_02/ files"
+        )
+    if lacking:
+        print(
+            f"selfsup3d bench-relabel: skipping {len(lacking)} sequence(s) without calib/, poses/ or "
+            f"label_02/ files in {data}: {', '.join(lacking)}",
+            file=sys.stderr,
+        )
+    return found
+
+
+def parse_sequences(text: str) -> list[str]:
+    """Sequence names (``NNNN``) of ``text``: numbers and ranges, comma-separated
+    (``0000-0010``, ``0001,0004``)."""
+    names: list[str] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        bounds = part.split("-")
+        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
+            raise ValueError(
+                f"--sequences: {part!r} is not a sequence number or a range "
+                "(e.g. 0000-0010 or 0001,0004)"
+            )
+        lo, hi = int(bounds[0]), int(bounds[-1])
+        if hi < lo:
+            raise ValueError(f"--sequences: empty range {part!r}")
+        names += [f"{i:04d}" for i in range(lo, hi + 1)]
+    if not names:
+        raise ValueError(f"--sequences: no sequences in {text!r}")
+    return names
