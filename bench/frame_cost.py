@@ -21,10 +21,11 @@ import time
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import Camera, make_transform
-from mapping.landmarks import LandmarkMap
-from mapping.map_config import MapConfig
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import make_transform
+from mapping.landmark_map import LandmarkMap
+from mapping.map.config import MapConfig
 
 CAMERA = Camera.from_K(np.array([700.0, 0, 620, 0, 700, 187, 0, 0, 1]), 1242, 375)
 

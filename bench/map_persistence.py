@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=1 python bench/map_persistence.py [--frames 5000] [--checkpoints 100 1000 5000]
 
 A long drive (1 m/frame past a parked car every 8 m on both sides, the simulated noisy
-detector of :mod:`mapping.simulate`) is replayed through the real :class:`service.store.Store`:
+detector of :mod:`mapping.benchmark.simulate`) is replayed through the real :class:`service.store.Store`:
 every frame is committed with its frame row and the map's ``take_delta()``, exactly as the
 service does. At each checkpoint the next few frames are also persisted the old way — the
 whole ``to_state()`` as zlib JSON in the session row, in a transaction with the frame row, in
@@ -29,9 +29,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from map_scaling import CAMERA, ground_truth, parked_cars, pose
 
+from mapping.benchmark.simulate import SimulatedDetector
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
-from mapping.simulate import SimulatedDetector
+from mapping.map.config import MapConfig
 from service.store import FrameRecord, Store, decode_state, encode_state
 
 _OLD_SCHEMA = """

@@ -6,7 +6,7 @@
    dozen near any camera position), then a drive past 10 cars is timed frame by frame
    (``add_frame`` + ``labels_for_frame``). Per-frame cost should not depend on N.
 2. A 1000-frame drive (no images) past a parked car every 8 m on both sides, with the
-   simulated detector of :mod:`mapping.simulate`: total add_frame + labels time on one core.
+   simulated detector of :mod:`mapping.benchmark.simulate`: total add_frame + labels time on one core.
 """
 
 from __future__ import annotations
@@ -17,19 +17,13 @@ import time
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import (
-    Camera,
-    alpha_from_rotation_y,
-    box_corners,
-    box_from_world,
-    make_transform,
-    project_boxes,
-    rot_y,
-)
+from mapping.benchmark.simulate import SimulatedDetector
+from mapping.contracts.detections import Detection
+from mapping.geometry.boxes import box_corners, box_from_world, project_boxes
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import alpha_from_rotation_y, make_transform, rot_y
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
-from mapping.simulate import SimulatedDetector
+from mapping.map.config import MapConfig
 
 CAMERA = Camera.from_P(np.array([721.5, 0, 609.6, 0, 0, 721.5, 172.9, 0, 0, 0, 1, 0]), 1242, 375)
 DIMS = np.array([1.5, 1.6, 3.9])

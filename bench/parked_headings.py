@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.geometry import box_to_world, yaw_from_rotation
-from mapping.kitti import read_poses, read_tracking_labels
-from mapping.relabel_benchmark import moving_tracks
-from mapping.road_heading import TRAVEL_HALF_WINDOW, travel_direction
+from mapping.benchmark.relabel_benchmark import moving_tracks
+from mapping.contracts.kitti import read_poses, read_tracking_labels
+from mapping.geometry.boxes import box_to_world
+from mapping.geometry.transforms import yaw_from_rotation
+from mapping.labels.road_heading import TRAVEL_HALF_WINDOW, travel_direction
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_tracking"
 

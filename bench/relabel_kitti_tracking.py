@@ -5,14 +5,14 @@
 
 Prints markdown tables (single-frame self-annotation at a high and a low score threshold vs.
 the relabel output) and writes report.md, results.json and per_interval.png to --out. The
-logic lives in :mod:`mapping.relabel_benchmark` (also ``selfsup3d bench-relabel``).
+logic lives in :mod:`mapping.benchmark.relabel_benchmark` (also ``selfsup3d bench-relabel``).
 """
 
 from __future__ import annotations
 
 import sys
 
-from mapping.cli_bench_relabel import main
+from mapping.benchmark.cli_bench_relabel import main
 
 if __name__ == "__main__":
     raise SystemExit(main(sys.argv[1:]))

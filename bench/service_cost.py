@@ -58,9 +58,10 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from service_throughput import proc_cpu_seconds, synthetic_frames, tree_cpu_seconds  # noqa: E402
 
-from mapping.decoding import preprocess  # noqa: E402
-from mapping.geometry import Camera  # noqa: E402
-from mapping.landmarks import LandmarkMap, MapConfig  # noqa: E402
+from mapping.contracts.decoding import preprocess  # noqa: E402
+from mapping.geometry.camera import Camera  # noqa: E402
+from mapping.landmark_map import LandmarkMap  # noqa: E402
+from mapping.map.config import MapConfig  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 from service.images import decode_image  # noqa: E402
 from service.inference import Detector  # noqa: E402

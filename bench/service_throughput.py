@@ -19,7 +19,7 @@ What is compared (all on the same images, in this one process and run):
   (1, 3, H, W) inputs, batch 1, back to back, onnxruntime's default options (intra-op threads:
   ``--threads``, 0 = all cores; spinning on). Nothing but the network. THE TARGET IS AGAINST
   THIS: HTTP frames/s ≥ 0.85 × raw run frames/s.
-* **raw pipeline** — JPEG decode + letterbox + run + decoding/NMS (``mapping.decoding``), one
+* **raw pipeline** — JPEG decode + letterbox + run + decoding/NMS (``mapping.contracts.decoding``), one
   thread, back to back: what a client doing its own inference would get.
 * **HTTP** — the whole service, ``selfsup3d serve`` in a subprocess with default settings
   except those named in the header: multipart upload, JSON meta validation, JPEG decode,
@@ -59,9 +59,10 @@ from prometheus_client.parser import text_string_to_metric_families
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mapping.decoding import ModelSpec, decode, preprocess  # noqa: E402
-from mapping.geometry import Camera  # noqa: E402
-from mapping.kitti import read_poses, read_projection  # noqa: E402
+from mapping.contracts.decoding import decode, preprocess  # noqa: E402
+from mapping.contracts.kitti import read_poses, read_projection  # noqa: E402
+from mapping.contracts.model_spec import ModelSpec  # noqa: E402
+from mapping.geometry.camera import Camera  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 from trainer.service_process import ServiceProcess  # noqa: E402
 

@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=1 python bench/store_engines.py [--frames 300] [--postgres URL]
 
 One simulated drive (a parked car every 8 m on both sides, the noisy detector of
-:mod:`mapping.simulate`) is run through the landmark map once; its frame rows and map deltas
+:mod:`mapping.benchmark.simulate`) is run through the landmark map once; its frame rows and map deltas
 (``take_delta()``, what the service commits per frame) are then replayed through the real
 :class:`service.store.Store` on each engine, with fsync on and off (SQLite ``synchronous``
 FULL/NORMAL, PostgreSQL ``synchronous_commit`` on/off). Timed: ``commit_frames`` alone, one
@@ -30,8 +30,9 @@ from sqlalchemy.engine import make_url
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from map_scaling import CAMERA, ground_truth, parked_cars, pose
 
-from mapping.landmarks import LandmarkMap, MapConfig
-from mapping.simulate import SimulatedDetector
+from mapping.benchmark.simulate import SimulatedDetector
+from mapping.landmark_map import LandmarkMap
+from mapping.map.config import MapConfig
 from service.store import FrameRecord, Store
 
 

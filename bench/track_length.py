@@ -12,7 +12,7 @@ into two sessions, interleaved frame by frame:
 * **runs** — the delta as the map gives it: a landmark that gained observations sends its
   new rows, which the store appends as a run (``map_observations``);
 * **whole** — the same delta with every touched landmark's complete record
-  (``mapping.landmark_record.to_record``, all its rows), which the store writes as one
+  (``mapping.map.landmark_record.to_record``, all its rows), which the store writes as one
   run, plus the JSON + zlib encoding of each such record that the store did before: what
   each frame cost before the rows were appended.
 
@@ -41,10 +41,10 @@ sys.path.insert(0, str(ROOT))
 from sqlalchemy import func, select  # noqa: E402
 
 from bench.map_scaling import CAMERA, ground_truth, pose  # noqa: E402
-from mapping.detections import Detection  # noqa: E402
+from mapping.contracts.detections import Detection  # noqa: E402
 from mapping.landmark_map import LandmarkMap  # noqa: E402
-from mapping.landmark_record import to_record  # noqa: E402
-from mapping.map_config import MapConfig  # noqa: E402
+from mapping.map.config import MapConfig  # noqa: E402
+from mapping.map.landmark_record import to_record  # noqa: E402
 from service.store import FrameRecord, Store, encode_state  # noqa: E402
 from service.store.tables import map_landmarks, map_observations  # noqa: E402
 

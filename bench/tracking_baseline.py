@@ -17,7 +17,7 @@ Both run in one process, one sequence after the other, on the same detections (n
 the baseline (associate + fuse every frame, then label every frame) and
 :class:`mapping.landmark_map.LandmarkMap` with the benchmark's configuration (``add_frame`` and
 ``labels_for_frame``). CPU time is :func:`time.process_time`; quality is recall/precision of
-moderate cars at 2D IoU 0.5 (:mod:`mapping.metrics`).
+moderate cars at 2D IoU 0.5 (:mod:`mapping.evaluation.metrics`).
 """
 
 from __future__ import annotations
@@ -33,21 +33,23 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from mapping import metrics
-from mapping.detections import Detection
-from mapping.geometry import Camera, alpha_from_rotation_y, box_to_world, rot_y, yaw_from_rotation
-from mapping.kitti import read_poses, read_projection, read_tracking_labels
-from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
-from mapping.relabel_benchmark import (
+from mapping.benchmark.relabel_benchmark import (
     BENCH_CONFIG,
     DEFAULT_DATA,
     SPLITS,
     available_sequences,
     image_sizes,
 )
-from mapping.reprojection import project_landmarks
-from mapping.simulate import NOISE_MODELS, drive_detections
+from mapping.benchmark.simulate import NOISE_MODELS, drive_detections
+from mapping.contracts.detections import Detection
+from mapping.contracts.kitti import read_poses, read_projection, read_tracking_labels
+from mapping.evaluation import metrics
+from mapping.geometry.boxes import box_to_world
+from mapping.geometry.camera import Camera
+from mapping.geometry.reprojection import project_landmarks
+from mapping.geometry.transforms import alpha_from_rotation_y, rot_y, yaw_from_rotation
+from mapping.landmark_map import LandmarkMap
+from mapping.map.config import MapConfig
 
 
 @dataclass

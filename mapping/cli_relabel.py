@@ -4,7 +4,7 @@ Inputs: a calib file with ``P2`` (object or odometry style), a KITTI ``poses.txt
 ``T_world_cam`` line per frame), and the detections: a folder of per-frame KITTI detection
 files (``NNNNNN.txt`` or ``N.txt``, 16 fields with the score last; a missing file means no
 detections, a folder without any is an error) or one file in KITTI tracking layout (``frame
-track_id`` before each object's fields; :mod:`mapping.detection_files`).
+track_id`` before each object's fields; :mod:`mapping.contracts.detection_files`).
 Optionally ``--images`` (``NNNNNN.png`` / ``.jpg`` of camera 2, used for ORB descriptors).
 
 Image size: ``--image-size W H`` if given; else read from the first image when ``--images``
@@ -27,16 +27,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mapping.detection_files import detection_reader
-from mapping.geometry import Camera
-from mapping.kitti import (
-    read_poses,
-    read_projection,
-    write_object_labels,
-)
+from mapping.contracts.detection_files import detection_reader
+from mapping.contracts.kitti import read_poses, read_projection, write_object_labels
+from mapping.geometry.camera import Camera
+from mapping.labels.score_scale import thresholds
 from mapping.landmark_map import LandmarkMap, intake_refusal
-from mapping.map_config import MapConfig
-from mapping.score_scale import thresholds
+from mapping.map.config import MapConfig
 from selfsup3d.command import ArgumentParser, command
 
 __all__ = ["main", "relabel"]

@@ -8,12 +8,12 @@ Usage::
     labels = m.labels_for_frame(12)            # at any time, for any added frame
 
 This module holds the map itself: adding a frame, associating its detections with the
-landmarks (:mod:`mapping.association`), fusing them (:class:`mapping.landmark.Landmark`) and
+landmarks (:mod:`mapping.map.association`), fusing them (:class:`mapping.map.landmark.Landmark`) and
 merging duplicate landmarks. Which landmarks can take part in a frame is
-:mod:`mapping.landmark_index`; which of them label it, and how, :mod:`mapping.labeling`; what
+:mod:`mapping.map.landmark_index`; which of them label it, and how, :mod:`mapping.labels.labeling`; what
 the map measures of its drive (the detector's depth and score scales, existence, the road
-heading prior), :mod:`mapping.drive_calibration`; state, deltas and parts,
-:mod:`mapping.map_state`; the settings, :mod:`mapping.map_config`.
+heading prior), :mod:`mapping.labels.drive_calibration`; state, deltas and parts,
+:mod:`mapping.map.state`; the settings, :mod:`mapping.map.config`.
 
 Semantics:
 
@@ -26,10 +26,10 @@ Semantics:
   revision they were computed at and their landmark id (``Detection.track_id``).
 * A landmark is labelled in a frame only when it is confirmed (by an observation of its run
   of observations around the frame), visible there, and its observations support it there
-  (see :mod:`mapping.labeling`).
+  (see :mod:`mapping.labels.labeling`).
 * With ``existence.enabled`` the map labels by evidence: each landmark's existence probability
   and the detector's calibration on this drive (:meth:`LandmarkMap.existence`,
-  :mod:`mapping.existence`), derived from the stored observations and frames (nothing more to
+  :mod:`mapping.labels.existence`), derived from the stored observations and frames (nothing more to
   persist), recomputed once per revision when labels are asked for.
 * With ``calibration.depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
   from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
@@ -38,7 +38,7 @@ Semantics:
   thresholds follow the drive's own top score where it runs below ``score_reference``
   (:meth:`LandmarkMap.score_scale`), so a detector whose scores run lower still confirms.
 * With ``calibration.road_heading_prior`` a parked car that lines up with the road heads along it, vouched
-  for (:meth:`LandmarkMap.road_headings`, :mod:`mapping.road_heading`), calibrated on the
+  for (:meth:`LandmarkMap.road_headings`, :mod:`mapping.labels.road_heading`), calibrated on the
   drive once per revision when labels are asked for.
 * The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
   detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
@@ -52,18 +52,21 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mapping import association as assoc
-from mapping import existence as exist
-from mapping import landmark_record, road_heading
-from mapping.detections import Detection
-from mapping.drive_calibration import DriveCalibration
-from mapping.geometry import Camera, box_to_world, iou_2d, is_rigid, transform_points
-from mapping.labeling import FrameLabeler
-from mapping.landmark import N_COLUMNS, OBS, FusionSettings, Landmark, ObservationNoise
-from mapping.landmark_index import LandmarkIndex
-from mapping.map_config import MapConfig
-from mapping.map_state import ChangeLog, FrameLog, FrameRecord, FrameUpdate, MapState
-from mapping.reprojection import project_landmarks
+from mapping.contracts.detections import Detection
+from mapping.geometry.boxes import box_to_world, iou_2d
+from mapping.geometry.camera import Camera
+from mapping.geometry.reprojection import project_landmarks
+from mapping.geometry.transforms import is_rigid, transform_points
+from mapping.labels import existence as exist
+from mapping.labels import road_heading
+from mapping.labels.drive_calibration import DriveCalibration
+from mapping.labels.labeling import FrameLabeler
+from mapping.map import association as assoc
+from mapping.map import landmark_record
+from mapping.map.config import MapConfig
+from mapping.map.landmark import N_COLUMNS, OBS, FusionSettings, Landmark, ObservationNoise
+from mapping.map.landmark_index import LandmarkIndex
+from mapping.map.state import ChangeLog, FrameLog, FrameRecord, FrameUpdate, MapState
 
 __all__ = [
     "FrameUpdate",
@@ -75,7 +78,7 @@ __all__ = [
 
 
 def fusion_settings(config: MapConfig) -> FusionSettings:
-    """The landmarks' :class:`~mapping.landmark.FusionSettings` from the map's settings."""
+    """The landmarks' :class:`~mapping.map.landmark.FusionSettings` from the map's settings."""
     f, motion = config.fusion, config.motion
     noise = ObservationNoise(f.weighting, f.depth_sigma_abs, f.depth_sigma_rel,
                              f.perp_sigma_abs, f.perp_sigma_rel, f.sigma_floor)  # fmt: skip
@@ -226,8 +229,8 @@ class LandmarkMap(MapState):
 
     def labels_for_frame(self, index: int, fates: dict[int, str] | None = None) -> list[Detection]:
         """Labels for an added frame from every landmark visible there (see
-        :mod:`mapping.labeling`); ``fates``, when given, is filled with what became of each
-        landmark near the frame (by id: labelled, or why not, :data:`mapping.labeling.FATES`).
+        :mod:`mapping.labels.labeling`); ``fates``, when given, is filled with what became of each
+        landmark near the frame (by id: labelled, or why not, :data:`mapping.labels.labeling.FATES`).
 
         Raises:
             KeyError: the frame has not been added.
@@ -248,24 +251,24 @@ class LandmarkMap(MapState):
 
     def existence(self) -> exist.ExistenceView:
         """Every landmark's existence and the detector's calibration on this drive, from the
-        map's own evidence (see :mod:`mapping.existence`). Cached per revision."""
+        map's own evidence (see :mod:`mapping.labels.existence`). Cached per revision."""
         return self._calibration.existence(self.revision)
 
     def road_headings(self) -> road_heading.RoadHeadings:
         """The road heading prior on this drive: which parked cars line up with the road, and
-        the calibration behind it (see :mod:`mapping.road_heading`; empty while
+        the calibration behind it (see :mod:`mapping.labels.road_heading`; empty while
         ``calibration.road_heading_prior`` is off). Cached per revision."""
         return self._calibration.road_headings(self.revision)
 
     def depth_scale(self) -> float:
         """The detector's depth scale on this drive, self-calibrated from the poses (1.0: off;
-        see :mod:`mapping.depth_scale`). Cached per revision."""
+        see :mod:`mapping.labels.depth_scale`). Cached per revision."""
         return self._calibration.depth_scale(self.revision)
 
     def score_scale(self) -> float:
         """The factor on the label policy's score thresholds on this drive, self-calibrated
         from the established landmarks' scores (1.0: off, or the detector's scores suit the
-        thresholds; see :mod:`mapping.score_scale`). Cached per revision."""
+        thresholds; see :mod:`mapping.labels.score_scale`). Cached per revision."""
         return self._calibration.score_scale(self.revision)
 
     def landmarks_json(self) -> list[dict]:
@@ -435,7 +438,7 @@ class LandmarkMap(MapState):
         self, T_world_cam, det_boxes, rows, cam_world, poses, dims
     ) -> tuple[np.ndarray, np.ndarray]:
         """(IoU, normalised 3D distance), both (N, M), of detections vs landmarks at the given
-        (loc, R) poses (see :func:`~mapping.association.association_costs`)."""
+        (loc, R) poses (see :func:`~mapping.map.association.association_costs`)."""
         loc_w = np.array([p[0] for p in poses])
         R_w = np.array([p[1] for p in poses])
         proj = project_landmarks(self.camera, T_world_cam, loc_w, R_w, dims, 0.1, unclipped=False)

@@ -14,7 +14,10 @@ import sys
 # name -> (module that implements it, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "relabel": ("mapping.cli_relabel", "Fuse per-frame detections into landmarks; write labels."),
-    "bench-relabel": ("mapping.cli_bench_relabel", "Relabel benchmark on KITTI tracking data."),
+    "bench-relabel": (
+        "mapping.benchmark.cli_bench_relabel",
+        "Relabel benchmark on KITTI tracking data.",
+    ),
     "synth": ("trainer.synth.cli", "Render synthetic KITTI-format datasets and sequences."),
     "train": ("trainer.cli_train", "Train the detector on KITTI object layout data."),
     "eval": ("trainer.cli_eval", "Evaluate a model (the paper's depth/viewpoint tables)."),

@@ -20,8 +20,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from mapping.geometry import Camera
-from mapping.kitti import KittiFormatError, read_poses, read_projection, read_times
+from mapping.contracts.kitti import KittiFormatError, read_poses, read_projection, read_times
+from mapping.geometry.camera import Camera
 from service.errors import InvalidInput, TooLarge
 from service.images import MAX_IMAGE_SIDE, image_size
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.drawing import draw_box_2d, draw_box_3d
-from mapping.geometry import Camera
-from mapping.kitti import format_object_line, write_calib_file
+from mapping.contracts.detections import Detection
+from mapping.contracts.kitti import format_object_line, write_calib_file
+from mapping.evaluation.drawing import draw_box_2d, draw_box_3d
+from mapping.geometry.camera import Camera
 from service.store import FrameRecord
 
 __all__ = [

@@ -1,7 +1,7 @@
-"""The onnxruntime wrapper: one loaded model, its :class:`~mapping.decoding.ModelSpec`, and a
+"""The onnxruntime wrapper: one loaded model, its :class:`~mapping.contracts.model_spec.ModelSpec`, and a
 ``detect`` that goes from a BGR image to KITTI-frame detections.
 
-Pre- and post-processing are :func:`mapping.decoding.preprocess` / :func:`mapping.decoding.decode`
+Pre- and post-processing are :func:`mapping.contracts.decoding.preprocess` / :func:`mapping.contracts.decoding.decode`
 (the ONNX contract shared with the trainer); this module only runs the network.
 """
 
@@ -15,9 +15,10 @@ from collections.abc import Callable
 import numpy as np
 import onnxruntime as ort
 
-from mapping.decoding import ModelSpec, decode, preprocess
-from mapping.detections import Detection
-from mapping.geometry import Camera
+from mapping.contracts.decoding import decode, preprocess
+from mapping.contracts.detections import Detection
+from mapping.contracts.model_spec import ModelSpec
+from mapping.geometry.camera import Camera
 
 __all__ = ["Detector", "ModelInvalid"]
 

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import Camera
-from mapping.landmarks import LandmarkMap
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
+from mapping.landmark_map import LandmarkMap
 from service.drive_logs import extract_archive, find_image, read_drive_log
 from service.errors import Conflict, ResourceNotFound, ServiceError
 from service.images import decode_image

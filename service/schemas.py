@@ -17,9 +17,9 @@ from pydantic import (
     model_validator,
 )
 
-from mapping.detections import Detection
-from mapping.geometry import Camera
-from mapping.map_config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
+from mapping.map.config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
 from service.images import MAX_IMAGE_SIDE
 
 __all__ = [
@@ -171,7 +171,7 @@ _GROUP_MODELS = {key: _group_model(key, group) for key, group in GROUPS.items()}
 MapOptions = create_model(
     "MapOptions",
     __base__=_MapOptionsBase,
-    __doc__="Landmark-map settings (mapping.map_config.MapConfig), by group: types, defaults, "
+    __doc__="Landmark-map settings (mapping.map.config.MapConfig), by group: types, defaults, "
     "bounds. The flat names of earlier versions (such as existence_labels) are accepted too.",
     **{key: (model, Field(default_factory=model)) for key, model in _GROUP_MODELS.items()},
 )
@@ -235,7 +235,7 @@ class DetectionWire(_In):
     service answers (``FrameOut.detections``, ``FrameInfo.detections``; labels extend it as
     :class:`LabelOut`) are this one model, so a returned detection posted back as a fleet-side
     detection validates and gives the same detection. :meth:`of` and :meth:`to_detection` are
-    the one mapping to and from :class:`mapping.detections.Detection`.
+    the one mapping to and from :class:`mapping.contracts.detections.Detection`.
 
     The bounds are those of the input. Answers are built with :meth:`of`, unvalidated: what the
     service itself produced is not checked again. Decoded boxes are clipped to the image,

@@ -15,7 +15,7 @@ from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from mapping.landmarks import LandmarkMap
+from mapping.landmark_map import LandmarkMap
 from service.errors import Busy
 from service.metrics import Metrics
 from service.store import Store

@@ -27,9 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import Camera, is_rigid
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import is_rigid
+from mapping.landmark_map import LandmarkMap
+from mapping.map.config import MapConfig
 from service.errors import Conflict, InvalidInput, NotReady, ResourceNotFound
 from service.images import decode_image
 from service.metrics import Metrics

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapping.geometry import Camera
-from mapping.kitti import read_projection
+from mapping.contracts.kitti import read_projection
+from mapping.geometry.camera import Camera
 
 DATA_DIR = Path(__file__).parent / "data"
 KITTI_TRACKING = DATA_DIR / "kitti_tracking"

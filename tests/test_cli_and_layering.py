@@ -72,8 +72,8 @@ def test_mapping_imports_without_torch():
         "            raise ImportError('blocked: ' + name)\n"
         "sys.meta_path.insert(0, Block())\n"
         "import mapping\n"
-        "for m in pkgutil.iter_modules(mapping.__path__):\n"
-        "    importlib.import_module('mapping.' + m.name)\n"
+        "for m in pkgutil.walk_packages(mapping.__path__, 'mapping.'):\n"
+        "    importlib.import_module(m.name)\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.decoding import NMS_DEPTH_REL
-from mapping.metrics import viewpoint_errors
+from mapping.contracts.decoding import NMS_DEPTH_REL
+from mapping.evaluation.metrics import viewpoint_errors
 from selfsup3d.command import ArgumentParser, command
 from trainer.data import KittiObjectDataset
 from trainer.engine import DetectorEvaluation, evaluate

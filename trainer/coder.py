@@ -1,7 +1,7 @@
 """The one box coder (torch): ground truth → dense targets, and raw output → boxes.
 
 Shared by training (targets, the loss's ignore mask), evaluation and export tests. Its numpy
-twin for deployment is :func:`mapping.decoding.decode_grid`; ``tests/trainer/test_coder.py``
+twin for deployment is :func:`mapping.contracts.decoding.decode_grid`; ``tests/trainer/test_coder.py``
 keeps the two equal and checks ``decode(encode(x)) ≈ x``.
 
 Objects in *network space* (what :func:`encode` takes) are dicts of arrays:
@@ -17,9 +17,10 @@ import math
 import numpy as np
 import torch
 
-from mapping.decoding import EXP_CLIP, LOGVAR_CLIP, ModelSpec
-from mapping.detections import Detection
-from mapping.geometry import Camera, project_points
+from mapping.contracts.decoding import EXP_CLIP, LOGVAR_CLIP
+from mapping.contracts.detections import Detection
+from mapping.contracts.model_spec import ModelSpec
+from mapping.geometry.camera import Camera, project_points
 
 __all__ = ["decode", "decode_boxes", "encode", "labels_to_objects", "targets_to_raw"]
 
@@ -190,7 +191,7 @@ def _wrap(angle: torch.Tensor) -> torch.Tensor:
 
 
 def decode(raw: torch.Tensor, spec: ModelSpec) -> dict[str, torch.Tensor]:
-    """Torch twin of :func:`mapping.decoding.decode_grid`, batched.
+    """Torch twin of :func:`mapping.contracts.decoding.decode_grid`, batched.
 
     Args:
         raw: (B, rows, cols, K, C) network output.

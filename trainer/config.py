@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from mapping.decoding import ModelSpec
+from mapping.contracts.model_spec import ModelSpec
 
 __all__ = [
     "KITTI_FOCAL",
@@ -71,7 +71,7 @@ class ModelConfig:
     pad_value: float = 0.5  # letterbox fill, [0, 1]
 
     def spec(self) -> ModelSpec:
-        """The decoder's view of this model (see :mod:`mapping.decoding`)."""
+        """The decoder's view of this model (see :mod:`mapping.contracts.decoding`)."""
         return ModelSpec(
             input_width=self.input_width,
             input_height=self.input_height,

@@ -4,7 +4,7 @@ A dataset directory holds the KITTI object layout — ``image_2/NNNNNN.png`` (or
 ``label_2/NNNNNN.txt``, ``calib/NNNNNN.txt`` (``P2``) — directly or under ``training/``.
 
 Training samples go through: letterbox into the network input (the deployment
-:func:`mapping.decoding.letterbox_uint8`, cached per image), an optional horizontal flip that
+:func:`mapping.contracts.decoding.letterbox_uint8`, cached per image), an optional horizontal flip that
 mirrors the world too (``x → −x``, ``rotation_y → π − rotation_y``, ``alpha → π − alpha``
 (an unknown ``alpha``, −10, stays),
 principal point and stereo offset mirrored), an optional zoom (which changes the effective focal
@@ -27,10 +27,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from mapping.decoding import Letterbox, ModelSpec, letterbox_uint8, preprocess
-from mapping.detections import Detection, heading_known
-from mapping.geometry import Camera, wrap_angle
-from mapping.kitti import KittiFormatError, read_object_labels, read_projection
+from mapping.contracts.decoding import Letterbox, letterbox_uint8, preprocess
+from mapping.contracts.detections import Detection, heading_known
+from mapping.contracts.kitti import KittiFormatError, read_object_labels, read_projection
+from mapping.contracts.model_spec import ModelSpec
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import wrap_angle
 from trainer.coder import encode, labels_to_objects
 from trainer.config import DataConfig
 

@@ -3,7 +3,7 @@
 ``train_one_epoch`` is a plain loop over a DataLoader of :func:`trainer.data.collate` batches;
 ``evaluate`` runs any raw-output predictor (the torch model, or an onnxruntime session) over a
 :class:`trainer.data.KittiObjectDataset` in evaluation mode, decodes with the deployment decoder
-(:func:`mapping.decoding.decode`) and scores with :mod:`mapping.metrics`.
+(:func:`mapping.contracts.decoding.decode`) and scores with :mod:`mapping.evaluation.metrics`.
 """
 
 from __future__ import annotations
@@ -18,9 +18,10 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from mapping import metrics
-from mapping.decoding import NMS_DEPTH_REL, ModelSpec, decode
-from mapping.detections import Detection
+from mapping.contracts.decoding import NMS_DEPTH_REL, decode
+from mapping.contracts.detections import Detection
+from mapping.contracts.model_spec import ModelSpec
+from mapping.evaluation import metrics
 from trainer.data import KittiObjectDataset, collate_eval
 
 __all__ = [
@@ -195,7 +196,7 @@ def evaluate(
         score_threshold: operating point for recall/precision and the depth/viewpoint tables.
         curve_threshold: lowest score kept for the AP curve.
         nms_iou: NMS overlap.
-        nms_depth_rel: depth-aware NMS (:func:`mapping.decoding.nms`); None: plain 2D NMS.
+        nms_depth_rel: depth-aware NMS (:func:`mapping.contracts.decoding.nms`); None: plain 2D NMS.
         difficulty: which ground truth counts (KITTI moderate at 375 px by default; images
             at another scale need its heights scaled, see ``trainer.experiment.moderate_for``).
     """

@@ -55,10 +55,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mapping.detections import Detection
-from mapping.kitti import read_object_labels
-from mapping.landmarks import MapConfig
-from mapping.metrics import MODERATE, Difficulty
+from mapping.contracts.detections import Detection
+from mapping.contracts.kitti import read_object_labels
+from mapping.evaluation.metrics import MODERATE, Difficulty
+from mapping.map.config import MapConfig
 from service.client import Client
 from trainer.checkpoint import CHECKPOINT_NAME
 from trainer.config import TrainConfig, get_config
@@ -422,7 +422,7 @@ def common_set(results: dict[str, dict]) -> dict[str, dict]:
     model that detects more (harder, farther) cars is judged on a harder set. Over the common
     set the models are compared car for car.
     """
-    from mapping.metrics import depth_metrics, viewpoint_metrics
+    from mapping.evaluation.metrics import depth_metrics, viewpoint_metrics
 
     index = {v: {c: k for k, c in enumerate(r["pairs"]["car"])} for v, r in results.items()}
     common = sorted(set.intersection(*(set(i) for i in index.values()))) if index else []

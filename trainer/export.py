@@ -1,7 +1,7 @@
 """ONNX export of the detector: one function, fixed names, dynamic batch, full metadata.
 
 The exported graph has input ``image`` float32 (N, 3, H, W) RGB in [0, 1] and output ``raw``
-float32 (N, H/stride, W/stride, K, C) — the layout of :mod:`mapping.decoding`. Its
+float32 (N, H/stride, W/stride, K, C) — the layout of :mod:`mapping.contracts.decoding`. Its
 ``metadata_props`` hold :meth:`ModelSpec.as_metadata` plus ``config`` (the resolved
 :class:`TrainConfig` JSON), ``config_sha256``, ``data_manifest_sha256`` (hash of the training data
 manifest; empty for an untrained model) and ``producer_version``.
@@ -23,7 +23,7 @@ import numpy as np
 import onnx
 import torch
 
-from mapping.decoding import ModelSpec
+from mapping.contracts.model_spec import ModelSpec
 from trainer.config import TrainConfig, get_config
 from trainer.model import Detector, build_model
 
@@ -88,7 +88,9 @@ def export(
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, str(value)
-    proto.doc_string = "selfsup3d anchor-distance monocular 3D detector (see mapping.decoding)"
+    proto.doc_string = (
+        "selfsup3d anchor-distance monocular 3D detector (see mapping.contracts.decoding)"
+    )
     onnx.checker.check_model(proto, full_check=True)
     onnx.save(proto, str(path))
     return spec

@@ -12,7 +12,7 @@
   ``log σ²`` predicted per object (``e`` = log-depth error; for viewpoint the chord error
   ‖(sin, cos) − (sin Δ, cos Δ)‖ of the residual angle). Multibin adds a bin cross-entropy and
   trains the residual of a neighbouring bin too when the angle lies near a bin boundary.
-  Objects labelled with :data:`mapping.detections.UNKNOWN_ALPHA` (a map label whose heading
+  Objects labelled with :data:`mapping.contracts.detections.UNKNOWN_ALPHA` (a map label whose heading
   the map does not vouch for) have no viewpoint term; their other terms stay.
 
 Targets (batched, from :func:`trainer.data.collate`): the dense tensors of
@@ -27,8 +27,9 @@ import math
 import torch
 import torch.nn.functional as F
 
-from mapping.decoding import LOGVAR_CLIP, ModelSpec
-from mapping.detections import heading_known
+from mapping.contracts.decoding import LOGVAR_CLIP
+from mapping.contracts.detections import heading_known
+from mapping.contracts.model_spec import ModelSpec
 from trainer.coder import _wrap, decode_boxes
 from trainer.config import LossConfig
 

@@ -2,7 +2,7 @@
 
 ``Detector(config)(image)`` maps a float32 ``(B, 3, H, W)`` RGB image in [0, 1] (mean/std
 normalisation is inside) to the raw output ``(B, H/stride, W/stride, K, C)`` described in
-:mod:`mapping.decoding`. With ``targets`` it returns the ``loss_*`` dict of
+:mod:`mapping.contracts.decoding`. With ``targets`` it returns the ``loss_*`` dict of
 :func:`trainer.losses.detection_losses` instead.
 """
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.decoding import ModelSpec
+from mapping.contracts.model_spec import ModelSpec
 
 __all__ = ["load_predictor"]
 
@@ -19,7 +19,7 @@ def load_predictor(
     """(predict function, spec, description) for a run dir, checkpoint or ONNX file.
 
     ``predict`` maps (B, 3, H, W) float32 images to the raw output (see
-    :mod:`mapping.decoding`).
+    :mod:`mapping.contracts.decoding`).
 
     Raises:
         FileNotFoundError: no such model.

@@ -9,9 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapping.detections import UNKNOWN_ALPHA, Detection
-from mapping.drawing import draw_box_3d
-from mapping.kitti import read_object_labels
+from mapping.contracts.detections import UNKNOWN_ALPHA, Detection
+from mapping.contracts.kitti import read_object_labels
+from mapping.evaluation.drawing import draw_box_3d
 
 __all__ = [
     "common_table",
@@ -285,7 +285,8 @@ def draw_label(canvas: np.ndarray, camera, det: Detection, color) -> None:
     if heading_vouched(det):
         draw_box_3d(canvas, camera, det, color)
         return
-    from mapping.geometry import BOX_EDGES, box_corners, project_points
+    from mapping.geometry.boxes import BOX_EDGES, box_corners
+    from mapping.geometry.camera import project_points
 
     corners = box_corners(np.array(det.dims), np.array(det.location), det.rotation_y)
     uv, depth = project_points(camera.P, corners)
@@ -328,8 +329,8 @@ def _legend(width: int) -> np.ndarray:
 def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
     """Frames of the first sequence of a split with true (white), naive (orange) and proposed
     (green) boxes, captioned with split, sequence and frame, and a legend."""
-    from mapping.geometry import Camera
-    from mapping.kitti import read_projection
+    from mapping.contracts.kitti import read_projection
+    from mapping.geometry.camera import Camera
 
     naive, proposed = split_dir / "labels_naive", sorted((split_dir / "pulled").glob("proposed-*"))
     truth = split_dir / "labels_upper"

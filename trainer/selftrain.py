@@ -27,9 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
-from mapping.geometry import Camera, alpha_from_rotation_y
-from mapping.kitti import (
+from mapping.contracts.detections import UNKNOWN_ALPHA, Detection, heading_known
+from mapping.contracts.kitti import (
     read_poses,
     read_projection,
     read_times,
@@ -37,7 +36,9 @@ from mapping.kitti import (
     write_calib_file,
     write_object_labels,
 )
-from mapping.metrics import MODERATE, Difficulty, Evaluation, evaluate
+from mapping.evaluation.metrics import MODERATE, Difficulty, Evaluation, evaluate
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import alpha_from_rotation_y
 from service.client import Client
 
 __all__ = [

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from mapping.detections import Detection
+from mapping.contracts.detections import Detection
 from service.config import Settings
 from service.jobs import JobRunner
 from service.metrics import Metrics

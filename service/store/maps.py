@@ -17,7 +17,7 @@ stored map frame has its row.
 A landmark's part holds its fused values and ``"obs_rows"``, the number of its observation
 rows; the rows are in ``map_observations``, in runs keyed by their first row. A delta's
 landmark record that continues the stored rows (``"obs_from": k``, see
-``mapping.landmark_record.to_record``) appends one run at row ``k``; one with all its rows (new, or its rows
+``mapping.map.landmark_record.to_record``) appends one run at row ``k``; one with all its rows (new, or its rows
 removed or reordered by a replaced frame or a merge) replaces its runs. So a frame costs
 the rows it added, not every row of every landmark it observed: a car followed for 3,000
 frames cost each frame about 670 KB of encoding and writing before. Reads join the runs back
@@ -34,7 +34,7 @@ from typing import Any
 
 from sqlalchemy import Connection, and_, bindparam, delete, select, update
 
-from mapping.landmark import LEGACY_COLUMNS
+from mapping.map.landmark import LEGACY_COLUMNS
 
 from .engine import upsert
 from .records import NotFound, decode_state, encode_state

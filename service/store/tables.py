@@ -98,7 +98,7 @@ map_landmarks = Table(
     Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
     Column("landmark_id", Integer, primary_key=True),
     Column("version", Integer, nullable=False),  # the session version that wrote it
-    # zlib(JSON) mapping.landmark_record.to_record() without its observation rows ("obs_rows": how many it
+    # zlib(JSON) mapping.map.landmark_record.to_record() without its observation rows ("obs_rows": how many it
     # has, in map_observations); NULL: merged away
     Column("state", LargeBinary),
     Index("map_landmarks_version", "session_id", "version"),

@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from mapping import association as assoc
-from mapping import metrics
-from mapping.map_config import MapConfig
-from mapping.relabel_benchmark import run_sequence
-from mapping.simulate import HARSH, NamedNoise, NoiseModel
+from mapping.benchmark.relabel_benchmark import run_sequence
+from mapping.benchmark.simulate import HARSH, NamedNoise, NoiseModel
+from mapping.evaluation import metrics
+from mapping.map import association as assoc
+from mapping.map.config import MapConfig
 
 
 def test_spatial_hash_query_is_superset_of_ball(rng):
@@ -126,7 +126,7 @@ def test_association_purity_on_real_sequence_0000(kitti_tracking_dir, noise, see
 
 
 def test_descriptor_similarity_matrix_equals_pairwise():
-    from mapping.association import descriptor_similarity, descriptor_similarity_matrix
+    from mapping.map.association import descriptor_similarity, descriptor_similarity_matrix
 
     rng = np.random.default_rng(0)
     base = rng.integers(0, 256, size=(40, 32), dtype=np.uint8)

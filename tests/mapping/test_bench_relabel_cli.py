@@ -6,16 +6,16 @@ import json
 
 import pytest
 
-from mapping.cli_bench_relabel import main
-from mapping.geometry import Camera
-from mapping.kitti import (
+from mapping.benchmark.cli_bench_relabel import main
+from mapping.benchmark.simulate import NOISE_MODELS, drive_detections
+from mapping.contracts.kitti import (
     read_poses,
     read_projection,
     read_tracking_labels,
     write_object_labels,
     write_tracking_labels,
 )
-from mapping.simulate import NOISE_MODELS, drive_detections
+from mapping.geometry.camera import Camera
 
 
 def test_sequences_without_calib_are_named_and_skipped(kitti_tracking_dir, tmp_path, capsys):

@@ -1,13 +1,13 @@
-"""mapping.bursty_detector: the independent detector does what its docstring says."""
+"""mapping.benchmark.bursty_detector: the independent detector does what its docstring says."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mapping.bursty_detector import MEAN_DIMS, BurstyDetector, BurstyModel
-from mapping.decoys import Decoys
-from mapping.simulate import (
+from mapping.benchmark.bursty_detector import MEAN_DIMS, BurstyDetector, BurstyModel
+from mapping.benchmark.decoys import Decoys
+from mapping.benchmark.simulate import (
     NOISE_MODELS,
     NamedNoise,
     NoiseModel,
@@ -31,7 +31,7 @@ def test_misses_come_in_runs(kitti_camera):
     p = QUIET.p_max * det.visibility(g) ** QUIET.q_power
     assert after_hit.mean() == pytest.approx(1 - p, abs=0.04)
     assert after_miss.mean() == pytest.approx(QUIET.stay + (1 - QUIET.stay) * (1 - p), abs=0.04)
-    # mapping.simulate's detector misses independently: no such runs.
+    # mapping.benchmark.simulate's detector misses independently: no such runs.
     sim = SimulatedDetector(kitti_camera, NoiseModel(fp_rate=0.0))
     hits = np.array([bool(sim.detect([g])) for _ in range(4000)])
     assert abs((~hits[1:][~hits[:-1]]).mean() - (~hits[1:][hits[:-1]]).mean()) < 0.05

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.confirmation import follows_world, runs
-from mapping.fusion import information_matrices
-from mapping.geometry import make_transform
-from mapping.landmark import N_COLUMNS, OBS, Landmark
+from mapping.geometry.transforms import make_transform
+from mapping.labels.confirmation import follows_world, runs
+from mapping.map.fusion import information_matrices
+from mapping.map.landmark import N_COLUMNS, OBS, Landmark
 
 Z = 3.0
 

@@ -1,4 +1,4 @@
-"""mapping.decoding: the ONNX contract's numpy side (spec, letterbox, decode, NMS)."""
+"""mapping.contracts.decoding: the ONNX contract's numpy side (spec, letterbox, decode, NMS)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from mapping.decoding import Letterbox, ModelSpec, decode, decode_grid, nms, preprocess
-from mapping.geometry import Camera, alpha_from_rotation_y
+from mapping.contracts.decoding import Letterbox, decode, decode_grid, nms, preprocess
+from mapping.contracts.model_spec import ModelSpec
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import alpha_from_rotation_y
 
 SPEC = ModelSpec(
     input_width=640,
@@ -102,7 +104,7 @@ def test_preprocess_letterbox():
 
 
 def _nms_reference(boxes, scores, thr):
-    from mapping.geometry import iou_2d
+    from mapping.geometry.boxes import iou_2d
 
     keep = []
     for i in np.argsort(-scores, kind="stable"):
@@ -220,7 +222,7 @@ def test_decode_grid_of_selected_predictors_equals_those_rows(viewpoint, classes
 
 
 def test_preprocess_is_the_canvas_in_rgb_nchw_over_255():
-    from mapping.decoding import letterbox_uint8
+    from mapping.contracts.decoding import letterbox_uint8
 
     image = np.random.default_rng(1).integers(0, 256, (375, 1242, 3), dtype=np.uint8)
     x, box = preprocess(image, SPEC)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.drawing import draw_box_2d, draw_box_3d
-from mapping.geometry import box_corners, project_boxes
+from mapping.contracts.detections import Detection
+from mapping.evaluation.drawing import draw_box_2d, draw_box_3d
+from mapping.geometry.boxes import box_corners, project_boxes
 
 
 def test_draw_box_3d_stays_inside_its_projection(kitti_camera):

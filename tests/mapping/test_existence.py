@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from mapping import existence as ex
+from mapping.labels import existence as ex
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import ExistenceOptions, MapConfig
+from mapping.map.config import ExistenceOptions, MapConfig
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
 CLEAR = int(ex.visibility_bins([10.0], [0.0], [0.0])[0])

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mapping import fusion
-from mapping.geometry import rot_y, wrap_angle, yaw_from_rotation
+from mapping.geometry.transforms import rot_y, wrap_angle, yaw_from_rotation
+from mapping.map import fusion
 
 
 def test_chordal_mean_matches_scipy(rng):
@@ -125,9 +125,9 @@ def test_fit_needs_three_observations():
 
 @pytest.mark.parametrize("weighting", ["score", "sigma"])
 def test_cached_weights_equal_recomputed_ones(weighting):
-    from mapping.landmark import N_COLUMNS, OBS, Landmark
     from mapping.landmark_map import fusion_settings
-    from mapping.map_config import FusionOptions, MapConfig
+    from mapping.map.config import FusionOptions, MapConfig
+    from mapping.map.landmark import N_COLUMNS, OBS, Landmark
 
     rng = np.random.default_rng(0)
     config = fusion_settings(MapConfig(fusion=FusionOptions(weighting=weighting))).noise

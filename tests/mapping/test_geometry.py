@@ -7,28 +7,29 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mapping.geometry import (
+from mapping.contracts.kitti import read_tracking_labels
+from mapping.geometry.boxes import (
     Box3D,
-    Camera,
-    alpha_from_rotation_y,
     box_corners,
     box_from_world,
     box_to_world,
-    invert_transform,
     iou_2d,
+    project_boxes,
+    world_boxes_in_camera,
+)
+from mapping.geometry.camera import Camera, project_points
+from mapping.geometry.transforms import (
+    alpha_from_rotation_y,
+    invert_transform,
     is_rigid,
     make_transform,
-    project_boxes,
-    project_points,
     rot_y,
     rotation_y_from_alpha,
     transform_points,
-    world_boxes_in_camera,
     wrap_angle,
     yaw_from_rotation,
     yaw_from_rotation_folded,
 )
-from mapping.kitti import read_tracking_labels
 
 KITTI_P2 = np.array(
     [[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791], [0, 0, 1, 0.00274]]

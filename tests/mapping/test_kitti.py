@@ -7,9 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from mapping.detections import Detection, as_arrays
-from mapping.geometry import is_rigid, transform_points
-from mapping.kitti import (
+from mapping.contracts.detections import Detection, as_arrays
+from mapping.contracts.kitti import (
     KittiFormatError,
     format_object_line,
     parse_object_line,
@@ -24,6 +23,7 @@ from mapping.kitti import (
     write_poses,
     write_tracking_labels,
 )
+from mapping.geometry.transforms import is_rigid, transform_points
 
 LINE = "Car 0.00 1 -1.57 100.0 120.0 200.0 180.0 1.50 1.60 3.90 -2.0 1.65 15.0 -1.70"
 

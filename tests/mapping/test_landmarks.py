@@ -9,22 +9,18 @@ from collections.abc import Container
 import numpy as np
 import pytest
 
-from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
-from mapping.geometry import (
+from mapping.contracts.detections import UNKNOWN_ALPHA, Detection, heading_known
+from mapping.geometry.boxes import box_corners, box_from_world, project_boxes
+from mapping.geometry.transforms import (
     alpha_from_rotation_y,
-    box_corners,
-    box_from_world,
     invert_transform,
     make_transform,
-    project_boxes,
     rot_y,
     transform_points,
     wrap_angle,
 )
-from mapping.landmark import LEGACY_COLUMNS
 from mapping.landmark_map import LandmarkMap
-from mapping.landmark_record import decode_array, encode_array
-from mapping.map_config import (
+from mapping.map.config import (
     AssociationOptions,
     CalibrationOptions,
     FusionOptions,
@@ -32,6 +28,8 @@ from mapping.map_config import (
     MapConfig,
     MotionOptions,
 )
+from mapping.map.landmark import LEGACY_COLUMNS
+from mapping.map.landmark_record import decode_array, encode_array
 
 DIMS = np.array([1.5, 1.6, 3.9])
 
@@ -515,7 +513,7 @@ def test_images_feed_bounded_descriptor_banks(kitti_camera):
 def test_descriptors_are_compared_only_with_landmarks_within_reach(kitti_camera, monkeypatch):
     """Pairs beyond the rescue reach are infeasible whatever their descriptors, so those
     landmarks' banks are never matched; the map is the same as with every bank matched."""
-    import mapping.association as assoc
+    import mapping.map.association as assoc
 
     rng = np.random.default_rng(0)
     image = rng.integers(0, 255, (375, 1242, 3), dtype=np.uint8)

@@ -8,12 +8,12 @@ import time
 import numpy as np
 import pytest
 
-from mapping import association as assoc
-from mapping.detections import Detection
-from mapping.geometry import make_transform
-from mapping.landmark import Landmark
+from mapping.contracts.detections import Detection
+from mapping.geometry.transforms import make_transform
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import FLAT_NAMES, GROUPS, LabelOptions, MapConfig, option_specs
+from mapping.map import association as assoc
+from mapping.map.config import FLAT_NAMES, GROUPS, LabelOptions, MapConfig, option_specs
+from mapping.map.landmark import Landmark
 
 
 @pytest.mark.parametrize(

@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from mapping.kitti import read_poses, read_tracking_labels
-from mapping.landmark import N_COLUMNS
+from mapping.benchmark.simulate import SimulatedDetector
+from mapping.contracts.kitti import read_poses, read_tracking_labels
 from mapping.landmark_map import LandmarkMap
-from mapping.landmark_record import decode_array, encode_array
-from mapping.map_config import AssociationOptions, LabelOptions, MapConfig
-from mapping.simulate import SimulatedDetector
+from mapping.map.config import AssociationOptions, LabelOptions, MapConfig
+from mapping.map.landmark import N_COLUMNS
+from mapping.map.landmark_record import decode_array, encode_array
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mapping.landmark_map import LandmarkMap
-from mapping.map_state import STATE_VERSION
+from mapping.map.state import STATE_VERSION
 from tests.mapping.test_landmarks import ego_pose, run
 
 

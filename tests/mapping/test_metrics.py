@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from mapping.detections import UNKNOWN_ALPHA, Detection
-from mapping.metrics import (
+from mapping.contracts.detections import UNKNOWN_ALPHA, Detection
+from mapping.evaluation.metrics import (
     MODERATE,
     association_purity,
     average_precision,

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 from collections import Counter
 
-from mapping import label_support as support
-from mapping import labeling, metrics
-from mapping.cli_bench_relabel import main
-from mapping.detections import Detection
+from mapping.benchmark.cli_bench_relabel import main
+from mapping.benchmark.missed_cars import NEVER_DETECTED, NEVER_TAKEN_IN, OFF_TARGET, missed_cars
+from mapping.contracts.detections import Detection
+from mapping.evaluation import metrics
+from mapping.labels import labeling
+from mapping.labels import support as support
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
-from mapping.missed_cars import NEVER_DETECTED, NEVER_TAKEN_IN, OFF_TARGET, missed_cars
+from mapping.map.config import MapConfig
 
 from .test_landmarks import STATIC_CARS, ego_pose, observe
 

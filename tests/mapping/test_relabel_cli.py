@@ -9,9 +9,9 @@ import shutil
 import numpy as np
 import pytest
 
+from mapping.benchmark.simulate import SimulatedDetector
 from mapping.cli_relabel import main
-from mapping.geometry import Camera
-from mapping.kitti import (
+from mapping.contracts.kitti import (
     read_object_labels,
     read_poses,
     read_projection,
@@ -19,7 +19,7 @@ from mapping.kitti import (
     write_object_labels,
     write_tracking_labels,
 )
-from mapping.simulate import SimulatedDetector
+from mapping.geometry.camera import Camera
 
 FRAMES = 154  # the whole sequence: its cars appear from frame ~110 on
 

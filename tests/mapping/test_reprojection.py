@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mapping import reprojection as reproj
-from mapping.geometry import box_corners, make_transform, project_boxes, rot_y
+from mapping.geometry import reprojection as reproj
+from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.transforms import make_transform, rot_y
 
 
 def test_project_landmarks_matches_geometry_and_visibility(kitti_camera):
@@ -104,7 +105,7 @@ def test_suppress_duplicates():
 
 
 def test_paired_iou_is_the_diagonal_of_iou_2d(rng):
-    from mapping.geometry import iou_2d, paired_iou
+    from mapping.geometry.boxes import iou_2d, paired_iou
 
     xy = rng.uniform(0, 100, (20, 2))
     a = np.concatenate([xy, xy + rng.uniform(1, 40, (20, 2))], axis=1)

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from mapping.detections import UNKNOWN_ALPHA
-from mapping.landmark import OBS, Landmark
+from mapping.contracts.detections import UNKNOWN_ALPHA
+from mapping.labels.road_heading import fit_alignment, front_back_share, snap_to_road, travel_yaw
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import CalibrationOptions, MapConfig
-from mapping.map_state import FrameLog, FrameRecord, FrameUpdate
-from mapping.road_heading import fit_alignment, front_back_share, snap_to_road, travel_yaw
+from mapping.map.config import CalibrationOptions, MapConfig
+from mapping.map.landmark import OBS, Landmark
+from mapping.map.state import FrameLog, FrameRecord, FrameUpdate
 from tests.mapping.test_landmarks import ego_pose, observe
 
 ROAD = -math.pi / 2  # the yaw of travel along world +z (ego_pose)

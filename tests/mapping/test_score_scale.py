@@ -1,4 +1,4 @@
-"""The label policy's score thresholds follow the drive's own score scale (mapping.score_scale)."""
+"""The label policy's score thresholds follow the drive's own score scale (mapping.labels.score_scale)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from mapping import score_scale
-from mapping.kitti import read_poses, read_tracking_labels
+from mapping.benchmark.simulate import HARSH, SimulatedDetector
+from mapping.contracts.kitti import read_poses, read_tracking_labels
+from mapping.labels import score_scale
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import CalibrationOptions, LabelOptions, MapConfig
-from mapping.simulate import HARSH, SimulatedDetector
+from mapping.map.config import CalibrationOptions, LabelOptions, MapConfig
 from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
 

@@ -1,4 +1,4 @@
-"""mapping.simulate: the benchmark's noise models, each seeded and doing what it documents."""
+"""mapping.benchmark.simulate: the benchmark's noise models, each seeded and doing what it documents."""
 
 from __future__ import annotations
 
@@ -7,18 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from mapping.decoys import Decoys
-from mapping.detections import Detection
-from mapping.geometry import (
-    box_corners,
-    is_rigid,
-    make_transform,
-    project_boxes,
-    rot_y,
-    wrap_angle,
-    yaw_from_rotation,
-)
-from mapping.simulate import (
+from mapping.benchmark.decoys import Decoys
+from mapping.benchmark.simulate import (
     CALIBRATED,
     HEADING_BIAS,
     NOISE_MODELS,
@@ -28,6 +18,15 @@ from mapping.simulate import (
     SimulatedDetector,
     TrajectoryNoise,
     drive_detections,
+)
+from mapping.contracts.detections import Detection
+from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.transforms import (
+    is_rigid,
+    make_transform,
+    rot_y,
+    wrap_angle,
+    yaw_from_rotation,
 )
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from bench.tracking_baseline import Baseline, run
-from mapping.geometry import make_transform
-from mapping.simulate import NoiseModel, SimulatedDetector
+from mapping.benchmark.simulate import NoiseModel, SimulatedDetector
+from mapping.geometry.transforms import make_transform
 from tests.mapping.test_simulate import car
 
 

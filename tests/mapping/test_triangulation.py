@@ -1,19 +1,13 @@
-"""mapping.triangulation: a parked car's position from its 2D box centres and the poses."""
+"""mapping.geometry.triangulation: a parked car's position from its 2D box centres and the poses."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mapping.geometry import (
-    box_corners,
-    box_from_world,
-    make_transform,
-    project_boxes,
-    rot_y,
-    transform_points,
-)
-from mapping.triangulation import depth_ratio, triangulate_box_centres
+from mapping.geometry.boxes import box_corners, box_from_world, project_boxes
+from mapping.geometry.transforms import make_transform, rot_y, transform_points
+from mapping.geometry.triangulation import depth_ratio, triangulate_box_centres
 
 DIMS = np.array([1.5, 1.6, 3.9])
 CAR = np.array([-4.0, 1.6, 25.0])  # bottom centre, world frame

@@ -22,8 +22,10 @@ import httpx
 import numpy as np
 import pytest
 
-from mapping.detections import Detection
-from mapping.geometry import Camera, box_corners, make_transform, project_boxes
+from mapping.contracts.detections import Detection
+from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import make_transform
 from tests.service.databases import ENGINES, database
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from mapping.kitti import parse_object_line, read_projection
+from mapping.contracts.kitti import parse_object_line, read_projection
 from tests.service.conftest import (
     CAMERA_JSON,
     HEIGHT,

@@ -15,7 +15,7 @@ import numpy as np
 import onnx
 import pytest
 
-from mapping.detections import Detection
+from mapping.contracts.detections import Detection
 from service.errors import Busy
 from service.schemas import MAX_DETECTIONS
 from service.sessions import SessionService

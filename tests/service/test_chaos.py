@@ -15,8 +15,9 @@ import time
 import httpx
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.contracts.detections import Detection
+from mapping.landmark_map import LandmarkMap
+from mapping.map.config import MapConfig
 from tests.service.conftest import AUTH_A, CAMERA_JSON, ServerProcess, det_json, synthetic_stream
 from tests.service.test_replicas import database_url, labels_key, start_replicas  # noqa: F401
 

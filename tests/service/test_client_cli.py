@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mapping.kitti import read_object_labels
+from mapping.contracts.kitti import read_object_labels
 from tests.service.conftest import ROOT
 from tests.service.test_drive_logs import make_log
 

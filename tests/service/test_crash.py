@@ -9,9 +9,10 @@ import time
 import httpx
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import Camera
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
+from mapping.landmark_map import LandmarkMap
+from mapping.map.config import MapConfig
 from service.client import Client
 from tests.service.conftest import CAMERA_JSON, ServerProcess, det_json, synthetic_stream
 

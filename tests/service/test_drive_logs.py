@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from mapping.kitti import write_calib_file, write_poses
+from mapping.contracts.kitti import write_calib_file, write_poses
 from service.client import Client, pack_drive_log
 from service.drive_logs import extract_archive, read_drive_log
 from service.errors import InvalidInput, TooLarge

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import FLAT_NAMES, MapConfig
+from mapping.map.config import FLAT_NAMES, MapConfig
 from service.errors import InvalidInput
 from service.sessions import FrameInput, SessionService
 from service.store import Store

@@ -20,9 +20,10 @@ import httpx
 import numpy as np
 import pytest
 
-from mapping.detections import Detection
-from mapping.geometry import Camera, box_corners, project_boxes
-from mapping.kitti import write_calib_file, write_poses
+from mapping.contracts.detections import Detection
+from mapping.contracts.kitti import write_calib_file, write_poses
+from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.camera import Camera
 from service.errors import InvalidInput
 from service.exports import (
     PREVIEW_MAX_SIDE,

@@ -8,7 +8,7 @@ import json
 import numpy as np
 from sqlalchemy import inspect, select
 
-from mapping.landmarks import LandmarkMap
+from mapping.landmark_map import LandmarkMap
 from service.sessions import FrameInput, SessionService
 from service.store import Store, decode_state
 from service.store.tables import frames, map_frames

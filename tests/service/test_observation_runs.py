@@ -12,7 +12,7 @@ from sqlalchemy import func, inspect, select
 
 from bench.track_length import written
 from mapping.landmark_map import LandmarkMap
-from mapping.map_config import MapConfig
+from mapping.map.config import MapConfig
 from service.sessions import FrameInput, SessionService
 from service.store import FrameRecord, Store, decode_state
 from service.store.tables import map_landmarks, map_observations

@@ -16,8 +16,9 @@ import numpy as np
 import psycopg
 import pytest
 
-from mapping.detections import Detection
-from mapping.landmarks import LandmarkMap, MapConfig
+from mapping.contracts.detections import Detection
+from mapping.landmark_map import LandmarkMap
+from mapping.map.config import MapConfig
 from service.client import Client
 from tests.service.conftest import (
     CAMERA_JSON,

@@ -201,7 +201,7 @@ def test_full_delta_replaces_the_map(tmp_path, database_url):
 
 
 def test_a_version_0_database_is_migrated(tmp_path, kitti_camera):
-    from mapping.landmarks import LandmarkMap
+    from mapping.landmark_map import LandmarkMap
     from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
     m = LandmarkMap(kitti_camera)
@@ -270,7 +270,7 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
     """tests/service/data/store_v1.sqlite was written by the sqlite3 Store before Alembic
     (user_version 1): session s1 (tenant-a), frames 0 and 1 of STATIC_CARS and their map,
     the builtin model active for tenant-a. Early version-1 stores lacked the model tables."""
-    from mapping.landmarks import LandmarkMap
+    from mapping.landmark_map import LandmarkMap
     from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
 
     db = tmp_path / "selfsup3d.sqlite"
@@ -527,7 +527,7 @@ def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_cam
     the map reads back the same; the downgrade restores the old layout."""
     from alembic import command
 
-    from mapping.landmarks import LandmarkMap
+    from mapping.landmark_map import LandmarkMap
     from service.sessions import FrameInput, SessionService
     from service.store.migrate import _config
     from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from mapping.detections import UNKNOWN_ALPHA, Detection
+from mapping.contracts.detections import UNKNOWN_ALPHA, Detection
 from service.client import Client
 from service.config import Settings
 from service.main import create_app, openapi_json

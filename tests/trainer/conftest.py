@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from mapping.detections import Detection
-from mapping.geometry import Camera, alpha_from_rotation_y, box_corners, project_boxes
+from mapping.contracts.detections import Detection
+from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import alpha_from_rotation_y
 from trainer.config import TrainConfig, get_config
 
 # One thread: multi-threaded OpenMP degrades badly when the CI machine is oversubscribed.
@@ -63,7 +65,7 @@ FIXTURE_CAMERA = Camera.from_K([400.0, 0, 320, 0, 400.0, 100, 0, 0, 1], 640, 200
 def _draw_car(image: np.ndarray, camera: Camera, car: Detection, colour) -> None:
     import cv2
 
-    from mapping.geometry import project_points
+    from mapping.geometry.camera import project_points
 
     corners = box_corners(np.array(car.dims), np.array(car.location), car.rotation_y)
     uv, _ = project_points(camera.P, corners)
@@ -82,7 +84,7 @@ def write_fixture_dataset(root, n_frames: int, seed: int = 0, cars_per_frame: in
     """A KITTI object layout directory of drawn scenes: grey road, sky, boxy two-tone cars."""
     import cv2
 
-    from mapping.kitti import write_calib_file, write_object_labels
+    from mapping.contracts.kitti import write_calib_file, write_object_labels
 
     rng = np.random.default_rng(seed)
     camera = FIXTURE_CAMERA

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from mapping.decoding import Letterbox, decode, decode_grid, letterbox_camera
-from mapping.geometry import Camera, wrap_angle
+from mapping.contracts.decoding import Letterbox, decode, decode_grid, letterbox_camera
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import wrap_angle
 from trainer.coder import decode as decode_torch
 from trainer.coder import encode, labels_to_objects, targets_to_raw
 

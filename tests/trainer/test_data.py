@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from mapping.decoding import decode_grid
-from mapping.detections import UNKNOWN_ALPHA
-from mapping.geometry import box_corners, project_boxes, project_points
+from mapping.contracts.decoding import decode_grid
+from mapping.contracts.detections import UNKNOWN_ALPHA
+from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.camera import project_points
 from trainer.coder import targets_to_raw
 from trainer.config import DataConfig
 from trainer.data import (

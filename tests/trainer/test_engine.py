@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from mapping.decoding import Letterbox
+from mapping.contracts.decoding import Letterbox
 from trainer.coder import encode, labels_to_objects, targets_to_raw
 from trainer.data import KittiObjectDataset
 from trainer.engine import NonFiniteLossError, evaluate, lr_lambda, train_one_epoch

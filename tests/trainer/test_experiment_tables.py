@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from mapping.detections import UNKNOWN_ALPHA, Detection, heading_known
-from mapping.metrics import MODERATE
+from mapping.contracts.detections import UNKNOWN_ALPHA, Detection, heading_known
+from mapping.evaluation.metrics import MODERATE
 from trainer.experiment import common_set, moderate_for
 from trainer.report import common_table
 from trainer.selftrain import with_estimated_headings, without_headings
@@ -49,7 +49,7 @@ def test_common_table_is_empty_without_common_sets():
 
 
 def test_synthetic_map_settings_stay_with_the_synthetic_world(tmp_path):
-    from mapping.map_config import LabelOptions, MapConfig
+    from mapping.map.config import LabelOptions, MapConfig
     from trainer.experiment import SYNTHETIC_MAP_OPTIONS, make_config
 
     labeling = make_config("quick", tmp_path).labeling
@@ -97,8 +97,8 @@ def test_estimated_headings_come_from_rotation_y():
 def test_label_frames_draw_unvouched_headings_dashed_without_a_front():
     import numpy as np
 
-    from mapping.detections import UNKNOWN_ALPHA, Detection
-    from mapping.geometry import Camera
+    from mapping.contracts.detections import UNKNOWN_ALPHA, Detection
+    from mapping.geometry.camera import Camera
     from trainer.report import draw_label, heading_vouched
 
     camera = Camera.from_K([400.0, 0, 320, 0, 400.0, 100, 0, 0, 1], 640, 200)

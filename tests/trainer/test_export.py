@@ -10,7 +10,8 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from mapping.decoding import ModelSpec, decode, preprocess
+from mapping.contracts.decoding import decode, preprocess
+from mapping.contracts.model_spec import ModelSpec
 from trainer.config import TrainConfig
 from trainer.export import export, export_untrained, read_metadata
 from trainer.model import build_model

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from mapping.decoding import Letterbox, decode
-from mapping.detections import UNKNOWN_ALPHA
+from mapping.contracts.decoding import Letterbox, decode
+from mapping.contracts.detections import UNKNOWN_ALPHA
 from trainer.coder import encode, labels_to_objects
 from trainer.config import get_config
 from trainer.data import collate
@@ -40,7 +40,7 @@ def test_paper_preset_input_is_padded_to_multiple_of_32():
 
 
 def _batch(config, n_images=2, seed=0):
-    from mapping.geometry import Camera
+    from mapping.geometry.camera import Camera
 
     spec = config.model.spec()
     camera = Camera.from_K([300.0, 0, 200, 0, 300.0, 75, 0, 0, 1], 400, 150)

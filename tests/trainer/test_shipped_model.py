@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from mapping.decoding import ModelSpec
+from mapping.contracts.model_spec import ModelSpec
 from selfsup3d.cli import main as selfsup3d
 from trainer.data import KittiObjectDataset
 from trainer.engine import evaluate

@@ -1,7 +1,7 @@
 """KITTI labels from a rendering: 2D boxes, truncation and occlusion measured on instance ids.
 
 * ``bbox``: the label's 3D box projected (near-plane clipped) and clipped to the image, as in
-  KITTI — :func:`mapping.geometry.project_boxes` of the label itself, so a consumer that
+  KITTI — :func:`mapping.geometry.boxes.project_boxes` of the label itself, so a consumer that
   projects the label gets the same box.
 * ``truncated``: the share of the projected 3D box's area outside the image,
   ``1 − area(clipped box) / area(unclipped box)``.
@@ -11,7 +11,7 @@
   ``v ≥ 0.9`` → 0, ``0.5 ≤ v < 0.9`` → 1, ``v < 0.5`` → 2 (thresholds in :class:`LabelConfig`);
   3 (unknown) is never written.
 * ``location``/``rotation_y``: the car's bottom centre and heading in the camera frame
-  (:func:`mapping.geometry.box_from_world`), ``alpha`` from them.
+  (:func:`mapping.geometry.boxes.box_from_world`), ``alpha`` from them.
 
 Cars too small (2D box lower than ``dontcare_height_px``), too far (``dontcare_depth_m``) or
 almost hidden (visible fraction below ``dontcare_visible``) or truncated beyond
@@ -25,14 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import (
-    alpha_from_rotation_y,
-    box_corners,
-    box_from_world,
-    project_boxes,
-    rot_y,
-)
+from mapping.contracts.detections import Detection
+from mapping.geometry.boxes import box_corners, box_from_world, project_boxes
+from mapping.geometry.transforms import alpha_from_rotation_y, rot_y
 
 __all__ = ["CarView", "LabelConfig", "kitti_labels"]
 

@@ -10,8 +10,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import BOX_EDGES, Camera, box_corners, project_points
+from mapping.contracts.detections import Detection
+from mapping.geometry.boxes import BOX_EDGES, box_corners
+from mapping.geometry.camera import Camera, project_points
 from trainer.synth.domains import DomainPreset, get_domain
 from trainer.synth.scenes import frame_seed, kitti_camera, render_labeled_frame
 

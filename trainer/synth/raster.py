@@ -1,8 +1,8 @@
 """Rasterising meshes: near-plane clipping, projection, flat shading, haze, instance ids.
 
-Vertices are projected with :func:`mapping.geometry.project_points` (the camera's full ``P``).
+Vertices are projected with :func:`mapping.geometry.camera.project_points` (the camera's full ``P``).
 Faces that cross the near plane are clipped against it in 3D first (Sutherland–Hodgman against
-``w = P[2] · [p; 1] ≥ near``, the same depth that :func:`mapping.geometry.project_boxes` clips
+``w = P[2] · [p; 1] ≥ near``, the same depth that :func:`mapping.geometry.boxes.project_boxes` clips
 at); faces whose projections reach far outside the image are clipped to a guard band, so
 the fixed-point coordinates handed to OpenCV stay small. Faces are filled with
 ``cv2.fillConvexPoly`` at 1/16-pixel precision (OpenCV's pixel centres are integers, like
@@ -17,7 +17,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from mapping.geometry import Camera, invert_transform, project_points
+from mapping.geometry.camera import Camera, project_points
+from mapping.geometry.transforms import invert_transform
 from trainer.synth.mesh import EMISSIVE, GLASS, Mesh
 from trainer.synth.world import Lighting
 

@@ -22,8 +22,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import Camera, make_transform, rot_y
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import make_transform, rot_y
 from trainer.synth.labels import CarView, LabelConfig, kitti_labels
 from trainer.synth.mesh import Mesh
 from trainer.synth.props import build_ground_quads

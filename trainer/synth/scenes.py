@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.detections import Detection
-from mapping.geometry import Camera
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
 from trainer.synth.domains import DomainPreset, get_domain
 from trainer.synth.render import Frame, LabelConfig, camera_pose, render_view
 from trainer.synth.street import generate_world

@@ -14,7 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
-from mapping.geometry import rot_y
+from mapping.geometry.transforms import rot_y
 from trainer.synth.cars import CarShape
 from trainer.synth.domains import DomainPreset
 from trainer.synth.mesh import Mesh

@@ -28,8 +28,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from mapping.geometry import Camera, invert_transform
-from mapping.kitti import format_object_line, write_calib_file, write_object_labels, write_poses
+from mapping.contracts.kitti import (
+    format_object_line,
+    write_calib_file,
+    write_object_labels,
+    write_poses,
+)
+from mapping.geometry.camera import Camera
+from mapping.geometry.transforms import invert_transform
 from trainer.synth.domains import DomainPreset, get_domain
 from trainer.synth.labels import LabelConfig
 from trainer.synth.render import Frame

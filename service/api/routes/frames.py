@@ -10,8 +10,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse
 from pydantic import ValidationError
 
-from mapping.detections import Detection
-from mapping.geometry import Camera
+from mapping.contracts.detections import Detection
+from mapping.geometry.camera import Camera
 from service.api.deps import ERRORS, Svc, Tenant, detections_out
 from service.errors import InvalidInput
 from service.exports import labels_text, preview_reduction, render_preview

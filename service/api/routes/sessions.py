@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from fastapi.responses import StreamingResponse
 
-from mapping.geometry import Camera
+from mapping.geometry.camera import Camera
 from service.api.deps import ERRORS, Svc, Tenant, session_out
 from service.exports import dataset_tar
 from service.schemas import MapOut, RerunRequest, SessionCreate, SessionList, SessionOut

@@ -8,7 +8,7 @@ import sys
 import cv2
 import pytest
 
-from mapping.kitti import read_object_labels
+from mapping.contracts.kitti import read_object_labels
 from trainer.synth.cli import main
 
 

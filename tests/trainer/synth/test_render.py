@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.geometry import box_corners, project_boxes
+from mapping.geometry.boxes import box_corners, project_boxes
 from trainer.synth.raster import View, clip_polygon, draw_mesh
 from trainer.synth.render import painter_order
 from trainer.synth.world import rect_footprint
@@ -147,7 +147,7 @@ def _dummy_lighting():
 
 
 def _pose(position, yaw):
-    from mapping.geometry import make_transform, rot_y
+    from mapping.geometry.transforms import make_transform, rot_y
 
     return make_transform(rot_y(yaw), position)
 

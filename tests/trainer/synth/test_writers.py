@@ -8,8 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from mapping.geometry import invert_transform, is_rigid, transform_points
-from mapping.kitti import (
+from mapping.contracts.kitti import (
     read_calib_file,
     read_object_labels,
     read_poses,
@@ -17,6 +16,7 @@ from mapping.kitti import (
     read_times,
     read_tracking_labels,
 )
+from mapping.geometry.transforms import invert_transform, is_rigid, transform_points
 from trainer.synth import kitti_camera
 from trainer.synth.scenes import render_dataset_frame
 from trainer.synth.writers import write_dataset, write_sequences

@@ -1,0 +1,1 @@
+"""Geometry: transforms, the camera, 3D boxes, reprojection of landmarks, triangulation."""

@@ -1,0 +1,121 @@
+"""What a map measures of its drive from its own landmarks, each cached per map revision.
+
+:class:`DriveCalibration` holds the four self-calibrations :class:`~mapping.landmark_map.LandmarkMap`
+labels with; each is derived from the landmarks and the frames alone (nothing of it is stored,
+so a map rebuilt from its state has the same), and computed again only when the map's revision
+has moved since:
+
+* the detector's **depth scale** (:mod:`mapping.labels.depth_scale`: parked cars triangulated from
+  the poses);
+* its **score scale** (:mod:`mapping.labels.score_scale`: the established landmarks' best scores,
+  kept in one array as the map re-fuses them, so reading it does not visit every landmark);
+* the landmarks' **existence** (:mod:`mapping.labels.existence`: hits and explained misses);
+* the **road heading prior** (:mod:`mapping.labels.road_heading`: which parked cars line up with the
+  road).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from mapping.geometry.camera import Camera
+from mapping.labels import depth_scale, road_heading, score_scale
+from mapping.labels import existence as exist
+from mapping.map.config import MapConfig
+from mapping.map.landmark import FusionSettings, Landmark
+from mapping.map.state import FrameLog
+
+__all__ = ["DriveCalibration"]
+
+
+class DriveCalibration:
+    """The self-calibrations of one map (module docstring).
+
+    Args:
+        camera: the map's camera.
+        config: its settings.
+        settings: its landmarks' fusion settings.
+        frames: its frames (read, never changed here).
+        landmarks: its landmarks by id (read, never changed here).
+    """
+
+    def __init__(
+        self,
+        camera: Camera,
+        config: MapConfig,
+        settings: FusionSettings,
+        frames: FrameLog,
+        landmarks: Mapping[int, Landmark],
+    ):
+        self.camera, self.config, self._settings = camera, config, settings
+        self._frames, self._landmarks = frames, landmarks
+        self._established = score_scale.BestScores()  # landmarks with min_observations inliers
+        self._cache: dict[str, tuple[int, Any]] = {}  # name → (revision, value)
+
+    @property
+    def established(self) -> score_scale.BestScores:
+        """The best inlier score of each established landmark (what the score scale reads)."""
+        return self._established
+
+    def file(self, lm: Landmark) -> None:
+        """Counts a new or re-fused landmark among the established ones (whose best scores
+        measure the score scale) while it has ``labels.min_observations`` inliers."""
+        if lm.n_inliers >= self.config.labels.min_observations:
+            self._established.set(lm.id, lm.best_score)
+        else:
+            self._established.remove(lm.id)
+
+    def forget(self, lid: int) -> None:
+        """Drops a landmark the map no longer holds."""
+        self._established.remove(lid)
+
+    def clear(self) -> None:
+        """Drops every landmark (the map is being rebuilt)."""
+        self._established.clear()
+
+    def _at(self, name: str, revision: int, compute: Callable[[], Any]) -> Any:
+        """``compute()``'s value at ``revision``, computed once per revision."""
+        cached = self._cache.get(name)
+        if cached is None or cached[0] != revision:
+            cached = self._cache[name] = (revision, compute())
+        return cached[1]
+
+    def _in_id_order(self) -> list[Landmark]:
+        return [self._landmarks[i] for i in sorted(self._landmarks)]
+
+    def existence(self, revision: int) -> exist.ExistenceView:
+        """Every landmark's existence and the detector's calibration on this drive (one pass
+        over the frames to compute)."""
+        return self._at("existence", revision, lambda: exist.existence_view(
+            self.camera, self._frames, self._in_id_order(), self._settings, self.config,
+        ))  # fmt: skip
+
+    def road_headings(self, revision: int) -> road_heading.RoadHeadings:
+        """The road heading prior on this drive (empty while
+        ``calibration.road_heading_prior`` is off)."""
+        c = self.config.calibration
+        if not c.road_heading_prior:
+            return road_heading.RoadHeadings()
+        return self._at("road", revision, lambda: road_heading.road_headings(
+            self._in_id_order(), self._frames, self.config.labels.min_observations,
+            c.road_heading_landmarks, c.road_heading_posterior, c.road_heading_front_back,
+        ))  # fmt: skip
+
+    def depth_scale(self, revision: int) -> float:
+        """The detector's depth scale on this drive (1.0: off)."""
+        if self.config.calibration.depth_scale_landmarks <= 0:
+            return 1.0
+        return self._at("depth", revision, lambda: depth_scale.estimate(
+            self._landmarks.values(), self._frames, self.camera, self.config, self._settings,
+        ))  # fmt: skip
+
+    def score_scale(self, revision: int) -> float:
+        """The factor on the label policy's score thresholds on this drive (1.0: off, or the
+        detector's scores suit the thresholds)."""
+        c = self.config.calibration
+        if c.score_scale_landmarks <= 0:
+            return 1.0
+        return self._at("score", revision, lambda: score_scale.estimate(
+            self._established.values(), c.score_scale_landmarks, c.score_reference,
+        ))  # fmt: skip

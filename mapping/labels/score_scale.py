@@ -1,0 +1,127 @@
+"""The detector's score scale on one drive, self-calibrated from the map's established landmarks.
+
+The label policy's score thresholds (``labels.confirm_score``, ``labels.passthrough_score``,
+``labels.passthrough_backed_score``) are absolute: they suit a detector whose well-seen cars
+score about 0.9 at best. Detectors differ: a score that multiplies a class probability by a
+centre-ness or an IoU estimate, a model run on a domain it was not trained on, or a calibrated
+detector with a cautious top end reach 0.5–0.7 for the same cars. With the simulated
+detector's scores times 0.6, not one landmark reaches ``confirm_score`` 0.7, and ``relabel``
+labelled nothing on the dev sequences (recall 0.000, against 0.876 with the scores as they are).
+
+The drive measures its own scale. A landmark with at least ``labels.min_observations`` inlier
+observations is established by geometry alone: association and fusion do not depend on a
+global factor on the scores (their weights are relative), so which landmarks are established
+is the same for any such factor. The drive's **top score** is the upper quartile of those
+landmarks' best inlier scores: what the detector gives the cars it sees well, whatever the
+hard ones (occluded, far) and the odd clutter landmark score. Where it is below
+``calibration.score_reference``, every threshold of the label policy is multiplied by top
+score / ``score_reference``; it is never raised, so a detector whose scores suit the
+thresholds labels exactly as before. With fewer than ``calibration.score_scale_landmarks``
+(> 0) established landmarks the scale is 1.
+
+On the relabel benchmark's dev sequences (0000–0005, the tuning split) the top score is
+0.91–1.00 per sequence under each of the simulated noise models (the median best score,
+0.82–0.99, moves more with the hard cars and the clutter), so the default ``score_reference``
+of 0.85 leaves those runs as they were. The map's intake threshold
+(``association.score_threshold``) applies before any landmark exists and is not scaled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.map.config import LabelOptions
+
+__all__ = ["BestScores", "Thresholds", "estimate", "thresholds"]
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """The label policy's score thresholds as a drive's score scale applies them."""
+
+    scale: float  # the factor (0, 1] of :func:`estimate`
+    confirm: float  # labels.confirm_score × scale
+    passthrough: float  # labels.passthrough_score × scale; above 1: pass-through off, unscaled
+    passthrough_backed: float | None  # labels.passthrough_backed_score × scale (None: off)
+
+
+def thresholds(labels: LabelOptions, scale: float = 1.0) -> Thresholds:
+    """``labels``' score thresholds at ``scale`` (1.0: as configured)."""
+    passthrough = labels.passthrough_score
+    if passthrough <= 1.0:  # above 1 it turns passing through off, at any scale
+        passthrough *= scale
+    backed = labels.passthrough_backed_score
+    return Thresholds(
+        scale, labels.confirm_score * scale, passthrough, None if backed is None else backed * scale
+    )
+
+
+class BestScores:
+    """The best inlier score of each established landmark, by id, in one dense array: the map
+    updates a landmark's entry as it re-fuses it (O(1)), and :func:`estimate` reads them all
+    without a pass over the map's landmarks (a frame's cost stays flat in their number)."""
+
+    def __init__(self) -> None:
+        self._values = np.empty(64)
+        self._slot: dict[int, int] = {}  # id → index into _values
+        self._ids: list[int] = []  # index → id
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def as_dict(self) -> dict[int, float]:
+        return {lid: float(self._values[k]) for lid, k in self._slot.items()}
+
+    def values(self) -> np.ndarray:
+        """(N,) a view of the scores, in no particular order."""
+        return self._values[: len(self._ids)]
+
+    def set(self, lid: int, score: float) -> None:
+        k = self._slot.get(lid)
+        if k is None:
+            k = len(self._ids)
+            if k == len(self._values):
+                self._values = np.concatenate([self._values, np.empty(k)])
+            self._slot[lid] = k
+            self._ids.append(lid)
+        self._values[k] = score
+
+    def remove(self, lid: int) -> None:
+        k = self._slot.pop(lid, None)
+        if k is None:
+            return
+        last = self._ids.pop()
+        if last != lid:  # the last entry fills the hole
+            self._values[k] = self._values[len(self._ids)]
+            self._ids[k] = last
+            self._slot[last] = k
+
+    def clear(self) -> None:
+        self._slot.clear()
+        self._ids.clear()
+
+
+def estimate(best_scores: np.ndarray, min_landmarks: int, reference: float) -> float:
+    """The factor (0, 1] on the label policy's score thresholds (1.0: off, or too few measure it).
+
+    Args:
+        best_scores: (N,) the best inlier score of each established landmark (one with at
+            least ``labels.min_observations`` inlier observations).
+        min_landmarks: established landmarks needed (``calibration.score_scale_landmarks``;
+            0: off).
+        reference: the top score below which the thresholds are scaled
+            (``calibration.score_reference``).
+    """
+    n = len(best_scores)
+    if min_landmarks <= 0 or reference <= 0 or n < min_landmarks:
+        return 1.0
+    # The upper quartile (linear interpolation, as np.percentile(…, 75)) by one partition.
+    pos = 0.75 * (n - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(best_scores, (lo, hi))
+    top = float(part[lo] + (pos - lo) * (part[hi] - part[lo]))
+    return float(min(1.0, max(top, 1e-3) / reference))
