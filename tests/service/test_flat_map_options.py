@@ -11,7 +11,7 @@ from mapping.map.config import FLAT_NAMES, MapConfig
 from service.errors import InvalidInput
 from service.sessions import FrameInput, SessionService
 from service.store import Store
-from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 # Non-default settings in three groups, by their old names.
 FLAT = {"min_observations": 3, "motion_z": 2.5, "gate_perp_abs": 1.0}

@@ -12,7 +12,7 @@ from mapping.landmark_map import LandmarkMap
 from service.sessions import FrameInput, SessionService
 from service.store import Store, decode_state
 from service.store.tables import frames, map_frames
-from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 
 def _frame(camera, k: int) -> FrameInput:

@@ -16,7 +16,7 @@ from mapping.map.config import MapConfig
 from service.sessions import FrameInput, SessionService
 from service.store import FrameRecord, Store, decode_state
 from service.store.tables import map_landmarks, map_observations
-from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 from tests.service.conftest import ROOT
 
 FRAMES = 240

@@ -202,7 +202,7 @@ def test_full_delta_replaces_the_map(tmp_path, database_url):
 
 def test_a_version_0_database_is_migrated(tmp_path, kitti_camera):
     from mapping.landmark_map import LandmarkMap
-    from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+    from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
     m = LandmarkMap(kitti_camera)
     for k in range(8):
@@ -271,7 +271,7 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
     (user_version 1): session s1 (tenant-a), frames 0 and 1 of STATIC_CARS and their map,
     the builtin model active for tenant-a. Early version-1 stores lacked the model tables."""
     from mapping.landmark_map import LandmarkMap
-    from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+    from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
     db = tmp_path / "selfsup3d.sqlite"
     shutil.copy(DATA / "store_v1.sqlite", db)
@@ -530,7 +530,7 @@ def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_cam
     from mapping.landmark_map import LandmarkMap
     from service.sessions import FrameInput, SessionService
     from service.store.migrate import _config
-    from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+    from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
     service = SessionService(Store(tmp_path, database_url=database_url), registry=None)
     sid = service.create("t", "drive", kitti_camera, {}).id

@@ -10,7 +10,7 @@ import pytest
 
 from mapping.landmark_map import LandmarkMap
 from mapping.map.state import STATE_VERSION
-from tests.mapping.test_landmarks import ego_pose, run
+from tests.mapping.drives import ego_pose, run
 
 
 def _as_version_1(state: dict) -> dict:

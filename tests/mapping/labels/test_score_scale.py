@@ -12,7 +12,7 @@ from mapping.contracts.kitti import read_poses, read_tracking_labels
 from mapping.labels import score_scale
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import CalibrationOptions, LabelOptions, MapConfig
-from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 
 def _drive(camera, config, score, frames=12):

@@ -13,7 +13,7 @@ from mapping.landmark_map import LandmarkMap
 from mapping.map.config import CalibrationOptions, MapConfig
 from mapping.map.landmark import OBS, Landmark
 from mapping.map.state import FrameLog, FrameRecord, FrameUpdate
-from tests.mapping.test_landmarks import ego_pose, observe
+from tests.mapping.drives import ego_pose, observe
 
 ROAD = -math.pi / 2  # the yaw of travel along world +z (ego_pose)
 

@@ -10,7 +10,7 @@ import pytest
 from mapping.labels import existence as ex
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import ExistenceOptions, MapConfig
-from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 CLEAR = int(ex.visibility_bins([10.0], [0.0], [0.0])[0])
 HIDDEN = int(ex.visibility_bins([10.0], [0.8], [0.0])[0])

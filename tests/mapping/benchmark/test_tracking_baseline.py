@@ -7,7 +7,7 @@ import numpy as np
 from bench.tracking_baseline import Baseline, run
 from mapping.benchmark.simulate import NoiseModel, SimulatedDetector
 from mapping.geometry.transforms import make_transform
-from tests.mapping.test_simulate import car
+from tests.mapping.benchmark.test_simulate import car
 
 
 def test_baseline_keeps_one_track_per_parked_car_and_labels_its_span(kitti_camera):

@@ -13,7 +13,7 @@ from mapping.landmark_map import LandmarkMap
 from mapping.map.config import AssociationOptions, LabelOptions, MapConfig
 from mapping.map.landmark import N_COLUMNS
 from mapping.map.landmark_record import decode_array, encode_array
-from tests.mapping.test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 
 class PartStore:

@@ -13,8 +13,7 @@ from mapping.labels import labeling
 from mapping.labels import support as support
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import MapConfig
-
-from .test_landmarks import STATIC_CARS, ego_pose, observe
+from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 
 def test_each_landmark_near_a_frame_gets_its_fate(kitti_camera):
