@@ -130,7 +130,7 @@ def main() -> None:
             t0 = time.process_time()
             m.add_frame(k, T, dets)
             m.labels_for_frame(k)
-            touched = sorted(m._changes.landmarks)
+            touched = sorted(m.state.changes.landmarks)
             t1 = time.process_time()
             delta = m.take_delta()
             version["runs"] = store.commit_frames(
@@ -138,7 +138,7 @@ def main() -> None:
             )
             t2 = time.process_time()
             # Before: the delta held each touched landmark's complete record.
-            whole = {**delta, "landmarks": [to_record(m._landmarks[i]) for i in touched]}
+            whole = {**delta, "landmarks": [to_record(m.state.landmarks[i]) for i in touched]}
             _ = [encode_state(lm) for lm in whole["landmarks"]]  # as the store encoded them
             version["whole"] = store.commit_frames(
                 "whole", version["whole"], [_row("whole", k, T)], whole, m.revision
@@ -156,7 +156,7 @@ def main() -> None:
                     sums[key] = sums.get(key, 0.0) + value
             if ends and k + 1 == ends[0]:
                 a = {key: v / min(args.window, k + 1) for key, v in sums.items()}
-                lead = max(lm.n_obs for lm in m._landmarks.values())
+                lead = max(lm.n_obs for lm in m.state.landmarks.values())
                 print(f"| {k + 1} | {lead} | {1e3 * a['map']:.2f} | {1e3 * a['runs_cpu']:.2f} | "
                       f"{a['runs_bytes'] / 1e3:.1f} | {1e3 * a['whole_cpu']:.2f} | "
                       f"{a['whole_bytes'] / 1e3:.1f} | {a['whole_cpu'] / a['runs_cpu']:.1f}× | "

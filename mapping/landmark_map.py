@@ -64,9 +64,11 @@ from mapping.labels.labeling import FrameLabeler
 from mapping.map import association as assoc
 from mapping.map import landmark_record
 from mapping.map.config import MapConfig
-from mapping.map.landmark import N_COLUMNS, OBS, FusionSettings, Landmark, ObservationNoise
+from mapping.map.estimate import FusionSettings
+from mapping.map.landmark import Landmark
 from mapping.map.landmark_index import LandmarkIndex
-from mapping.map.state import ChangeLog, FrameLog, FrameRecord, FrameUpdate, MapState
+from mapping.map.observations import N_COLUMNS, OBS, ObservationNoise
+from mapping.map.state import FrameRecord, FrameUpdate, MapState, Reindex, check_header
 
 __all__ = [
     "FrameUpdate",
@@ -78,7 +80,7 @@ __all__ = [
 
 
 def fusion_settings(config: MapConfig) -> FusionSettings:
-    """The landmarks' :class:`~mapping.map.landmark.FusionSettings` from the map's settings."""
+    """The landmarks' :class:`~mapping.map.estimate.FusionSettings` from the map's settings."""
     f, motion = config.fusion, config.motion
     noise = ObservationNoise(f.weighting, f.depth_sigma_abs, f.depth_sigma_rel,
                              f.perp_sigma_abs, f.perp_sigma_rel, f.sigma_floor)  # fmt: skip
@@ -125,7 +127,7 @@ def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> 
     return h.hexdigest()
 
 
-class LandmarkMap(MapState):
+class LandmarkMap:
     """The incremental map (see the module docstring for its semantics)."""
 
     # Normalised distance within which a detection's descriptors are compared with a
@@ -135,13 +137,11 @@ class LandmarkMap(MapState):
     def __init__(self, camera: Camera, config: MapConfig | None = None):
         self.camera = camera
         self.config = config or MapConfig()
-        self.revision = 0
         self._settings = fusion_settings(self.config)
-        self._next_id = 0
-        self._landmarks: dict[int, Landmark] = {}
-        self._frames = FrameLog()
+        # The map's data and its persistence; the indexes below are kept in step with it.
+        self._state = MapState(self.camera, self.config)
         self._calibration = DriveCalibration(
-            self.camera, self.config, self._settings, self._frames, self._landmarks
+            self.camera, self.config, self._settings, self._state.frames, self._state.landmarks
         )
         c = self.config
         self._index = LandmarkIndex(
@@ -149,22 +149,80 @@ class LandmarkMap(MapState):
             c.association.max_range,
             max(c.motion.max_gap, c.labels.extrapolate_frames),
         )
-        self._changes = ChangeLog()  # what changed since the last take_delta()
-        self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._frames)
+        self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._state.frames)
         c = self.config.association
         self._weights = assoc.AssociationWeights(
             c.iou_weight, c.distance_weight, c.descriptor_weight, c.iou_min, c.iou_rescue,
             c.descriptor_rescue, c.max_cost,
         )  # fmt: skip
 
+    @property
+    def state(self) -> MapState:
+        """The map's data (frames, landmarks by id, revision): to read, not to change."""
+        return self._state
+
+    @property
+    def revision(self) -> int:
+        """Advances by one with every change of the map."""
+        return self._state.revision
+
+    # ------------------------------------------------------------------ state and deltas
+
+    def to_state(self) -> dict:
+        """The complete map state, JSON-serialisable (see :meth:`MapState.to_state`)."""
+        return self._state.to_state()
+
+    @classmethod
+    def from_state(cls, state: dict) -> LandmarkMap:
+        """Rebuilds a map from :meth:`to_state`; the result behaves identically.
+
+        Raises:
+            ValueError: not a landmark-map state, or an unsupported version.
+        """
+        check_header(state)
+        return cls.from_parts(state, state["frames"], state["landmarks"])
+
+    @classmethod
+    def from_parts(
+        cls, header: dict, frames: Sequence[dict], landmarks: Sequence[dict]
+    ) -> LandmarkMap:
+        """Rebuilds a map from its stored parts (see :meth:`take_delta`).
+
+        Args:
+            header: the ``header`` of the latest delta (or a :meth:`to_state` dict).
+            frames: every frame record, any order.
+            landmarks: every landmark record, any order.
+
+        Raises:
+            ValueError: not a landmark-map header, or an unsupported version.
+        """
+        m = cls(Camera.from_dict(check_header(header)["camera"]),
+                MapConfig.from_dict(header["config"]))  # fmt: skip
+        m._reindex(m._state.load(header, frames, landmarks))
+        return m
+
+    def take_delta(self, full: bool = False) -> dict:
+        """What changed since the previous call, then forgets it (see
+        :meth:`MapState.take_delta`)."""
+        return self._state.take_delta(full)
+
+    def apply_delta(self, delta: dict) -> None:
+        """Brings this map up to date with a later :meth:`take_delta` of another copy (see
+        :meth:`MapState.apply_delta`).
+
+        Raises:
+            ValueError: a bad header, or one of another camera or configuration.
+        """
+        self._reindex(self._state.apply_delta(delta))
+
     # ------------------------------------------------------------------ public API
 
     def frame_indices(self) -> list[int]:
         """Indices of the frames added so far, ascending."""
-        return self._frames.indices()
+        return self._state.frames.indices()
 
     def __len__(self) -> int:
-        return len(self._landmarks)
+        return len(self._state.landmarks)
 
     def assignments(self, index: int) -> list[int | None]:
         """Current landmark id of each detection of an added frame (None = ignored).
@@ -172,7 +230,7 @@ class LandmarkMap(MapState):
         Unlike the :class:`FrameUpdate` returned when the frame was added, this follows later
         merges of duplicate landmarks.
         """
-        return list(self._frames[self._check_index(index)].update.landmark_ids)
+        return list(self._state.frames[self._check_index(index)].update.landmark_ids)
 
     def add_frame(
         self,
@@ -212,7 +270,7 @@ class LandmarkMap(MapState):
                     f"got {image.dtype} {image.shape}"
                 )
         digest = _digest(T_world_cam, detections, image)
-        old = self._frames.get(index)
+        old = self._state.frames.get(index)
         if old is not None and old.digest == digest:
             u = old.update
             return FrameUpdate(index, self.revision, u.associated, u.new, u.rejected,
@@ -221,10 +279,10 @@ class LandmarkMap(MapState):
             self._remove_frame_observations(index)
         update = self._associate_and_fuse(index, T_world_cam, detections, image)
         update.replaced = old is not None
-        self.revision += 1
-        update.revision = self.revision
-        self._frames.put(index, FrameRecord(T_world_cam.copy(), digest, update))
-        self._changes.frames.add(index)
+        self._state.revision += 1
+        update.revision = self._state.revision
+        self._state.frames.put(index, FrameRecord(T_world_cam.copy(), digest, update))
+        self._state.changes.frames.add(index)
         return update
 
     def labels_for_frame(self, index: int, fates: dict[int, str] | None = None) -> list[Detection]:
@@ -236,18 +294,12 @@ class LandmarkMap(MapState):
             KeyError: the frame has not been added.
         """
         index = self._check_index(index)
-        if index not in self._frames:
+        if index not in self._state.frames:
             raise KeyError(f"frame {index} has not been added to the map")
-        T_world_cam = self._frames.T_world_cam(index)
-        cam_world = transform_points(T_world_cam, self.camera.center)
-        scale = self.depth_scale()
-        ids = self._index.in_frame(index, T_world_cam, cam_world, self._landmarks)
-        nearby = [self._landmarks[i] for i in ids]
-        view = self.existence() if self.config.existence.enabled else None
-        road = self.road_headings().rotations  # empty while the prior is off
-        return self._labeler.labels(
-            index, nearby, scale, self.revision, view, road, self.score_scale(), fates
-        )
+        frame = self._labeler.context(index, self.revision, self._calibration.at(self.revision))
+        ids = self._index.in_frame(index, frame.T_world_cam, frame.cam_world, self._state.landmarks)
+        nearby = [self._state.landmarks[i] for i in ids]
+        return self._labeler.labels(frame, nearby, fates)
 
     def existence(self) -> exist.ExistenceView:
         """Every landmark's existence and the detector's calibration on this drive, from the
@@ -273,7 +325,9 @@ class LandmarkMap(MapState):
 
     def landmarks_json(self) -> list[dict]:
         """The landmarks as JSON-ready dicts (world frame), ordered by id."""
-        return [landmark_record.summary(self._landmarks[i]) for i in sorted(self._landmarks)]
+        return [
+            landmark_record.summary(self._state.landmarks[i]) for i in sorted(self._state.landmarks)
+        ]
 
     # ------------------------------------------------------------------ the landmark index
 
@@ -283,25 +337,27 @@ class LandmarkMap(MapState):
         self._index.file(lm)
         self._calibration.file(lm)
 
-    def _put_landmark(self, lm: Landmark) -> None:
-        self._landmarks[lm.id] = lm
-        self._file(lm)
-
     def _forget_landmark(self, lid: int) -> None:
         """Drops a landmark from the map and from both indexes (nothing recorded)."""
-        self._landmarks.pop(lid, None)
+        self._state.landmarks.pop(lid, None)
         self._index.remove(lid)
         self._calibration.forget(lid)
 
-    def _clear_landmarks(self) -> None:
-        self._landmarks.clear()
-        self._index.clear()
-        self._calibration.clear()
+    def _reindex(self, reindex: Reindex) -> None:
+        """Keeps both indexes in step with what a load or a delta did to the landmarks."""
+        if reindex.cleared:
+            self._index.clear()
+            self._calibration.clear()
+        for lid in reindex.forgotten:
+            self._index.remove(lid)
+            self._calibration.forget(lid)
+        for lm in reindex.put:
+            self._file(lm)
 
     def _delete_landmark(self, lid: int) -> None:
         """Deletes a landmark of this map's history (recorded for the next delta)."""
         self._forget_landmark(lid)
-        self._changes.landmark_deleted(lid)
+        self._state.changes.landmark_deleted(lid)
 
     @staticmethod
     def _check_index(index: int) -> int:
@@ -359,8 +415,8 @@ class LandmarkMap(MapState):
             descs = [assoc.orb_descriptors(image, d.bbox, c.orb_features) for d in dets]
         candidates = [
             lid
-            for lid in self._index.in_frame(index, T_world_cam, cam_world, self._landmarks)
-            if not self._landmarks[lid].observed_in(index)
+            for lid in self._index.in_frame(index, T_world_cam, cam_world, self._state.landmarks)
+            if not self._state.landmarks[lid].observed_in(index)
         ]
         pairs: list[tuple[int, int]] = []
         if dets and candidates:
@@ -369,12 +425,10 @@ class LandmarkMap(MapState):
         touched: list[int] = []
         for k, i in enumerate(accepted):
             if k in matched:
-                lm = self._landmarks[candidates[matched[k]]]
+                lm = self._state.landmarks[candidates[matched[k]]]
                 update.associated += 1
             else:
-                lm = Landmark(self._next_id, dets[k].type)
-                self._next_id += 1
-                self._landmarks[lm.id] = lm
+                lm = self._state.new_landmark(dets[k].type)
                 update.new += 1
             lm.add(rows[k], None if descs is None else descs[k], c.max_descriptors)
             update.landmark_ids[i] = lm.id
@@ -386,7 +440,7 @@ class LandmarkMap(MapState):
         # N hash queries, not N² frame intersections).
         in_frame = set(touched)
         for lid in touched:
-            if lid in self._landmarks:
+            if lid in self._state.landmarks:
                 self._try_merge(lid, update, in_frame)
         return update
 
@@ -400,7 +454,7 @@ class LandmarkMap(MapState):
         observation nearest in time. The second keeps a moving car associated while it has
         too few observations for the motion test to flag it.
         """
-        lms = [self._landmarks[lid] for lid in candidates]
+        lms = [self._state.landmarks[lid] for lid in candidates]
         det_boxes = np.array([d.bbox for d in dets], dtype=np.float64)
         dims = np.array([lm.dims for lm in lms])
         fused = [lm.predict(index, self._settings) for lm in lms]
@@ -451,13 +505,13 @@ class LandmarkMap(MapState):
     # ------------------------------------------------------------------ fusion and merging
 
     def _refuse(self, lid: int) -> None:
-        lm = self._landmarks[lid]
+        lm = self._state.landmarks[lid]
         if lm.n_obs == 0:
             self._delete_landmark(lid)
             return
         lm.fuse(self._settings)
         self._file(lm)
-        self._changes.landmarks.add(lid)
+        self._state.changes.landmarks.add(lid)
 
     def _try_merge(self, lid: int, update: FrameUpdate, in_frame: set[int]) -> None:
         """Merges ``lid`` with a never co-observed static landmark at the same place.
@@ -466,11 +520,11 @@ class LandmarkMap(MapState):
         they are never merge candidates, and a landmark that absorbs ``lid`` joins them.
         """
         c = self.config.association
-        lm = self._landmarks[lid]
+        lm = self._state.landmarks[lid]
         if lm.status == "moving":
             return
         radius = c.merge_distance_abs + c.merge_distance_rel * lm.mean_depth
-        others = [self._landmarks[i] for i in self._index.near(lm.anchor, radius)]
+        others = [self._state.landmarks[i] for i in self._index.near(lm.anchor, radius)]
         others = [o for o in others if o.id not in in_frame and o.status != "moving"]
         if not others:
             return
@@ -487,21 +541,21 @@ class LandmarkMap(MapState):
             keep.absorb(gone, c.max_descriptors)
             self._delete_landmark(gone.id)
             for fi in gone_frames:
-                f = self._frames.get(fi)
+                f = self._state.frames.get(fi)
                 if f is None or gone.id not in f.update.landmark_ids:
                     continue
                 ids = f.update.landmark_ids
                 f.update.landmark_ids = [keep.id if x == gone.id else x for x in ids]
-                self._changes.frames.add(fi)
+                self._state.changes.frames.add(fi)
             update.landmark_ids = [keep.id if x == gone.id else x for x in update.landmark_ids]
             in_frame.add(keep.id)
             self._refuse(keep.id)
             return
 
     def _remove_frame_observations(self, index: int) -> None:
-        ids = self._frames[index].update.landmark_ids
+        ids = self._state.frames[index].update.landmark_ids
         for lid in sorted({x for x in ids if x is not None}):
-            lm = self._landmarks.get(lid)
+            lm = self._state.landmarks.get(lid)
             if lm is not None and lm.observed_in(index):
                 lm.remove_frame(index)
                 self._refuse(lid)

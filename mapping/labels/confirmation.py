@@ -75,8 +75,11 @@ from collections.abc import Callable
 
 import numpy as np
 
+from mapping.labels.estimate_cache import EstimateCache
 from mapping.map.config import LabelOptions, MapConfig
-from mapping.map.landmark import OBS, FusionSettings, Landmark
+from mapping.map.estimate import FusionSettings
+from mapping.map.landmark import Landmark
+from mapping.map.observations import OBS
 
 __all__ = ["Runs", "confirmed", "follows_world", "may_confirm", "runs"]
 
@@ -110,12 +113,12 @@ class Runs:
         return self.rows[self.run_of == run]
 
 
-def runs(lm: Landmark, window: int) -> Runs:
-    """``lm``'s runs at gaps of more than ``window`` frames (cached with its fused estimate)."""
-    key = ("runs", window, lm.n_obs)
-    if key not in lm.derived:
-        lm.derived[key] = Runs(lm, window)
-    return lm.derived[key]
+def runs(lm: Landmark, window: int, cache: EstimateCache | None = None) -> Runs:
+    """``lm``'s runs at gaps of more than ``window`` frames (kept in ``cache``, if given, with
+    its fused estimate)."""
+    if cache is None:
+        return Runs(lm, window)
+    return cache.get(lm, ("runs", window, lm.n_obs), lambda: Runs(lm, window))
 
 
 def may_confirm(lm: Landmark, confirm: float, labels: LabelOptions) -> bool:
@@ -136,6 +139,7 @@ def confirmed(
     config: MapConfig,
     settings: FusionSettings,
     T_world_cam: Callable[[int], np.ndarray],
+    cache: EstimateCache,
 ) -> bool:
     """Whether a run of ``lm``'s observations around frame ``index`` is confirmed, by score
     (an observation scoring at least ``confirm``) or by parallax (module docstring).
@@ -147,10 +151,11 @@ def confirmed(
         config: the map's settings.
         settings: the fusion's settings (which observations agree with the fused pose).
         T_world_cam: the pose of an added frame, by index.
+        cache: where the runs and the parallax tests are kept with the fused estimate.
     """
     if lm.n_obs == 0:
         return False
-    r = runs(lm, config.labels.frame_window)
+    r = runs(lm, config.labels.frame_window, cache)
     near = r.near(index)
     if any(r.best[k] >= confirm for k in near):
         return True
@@ -158,17 +163,18 @@ def confirmed(
         return False
     agreeing = lm.agreeing_mask(settings)
     for k in near:
-        key = ("parallax", r.window, lm.n_obs, k)
-        if key not in lm.derived:
+
+        def parallax(k: int = k) -> bool:
             rows = r.rows_of(k)
             rows = rows[agreeing[rows]]
-            lm.derived[key] = len(rows) >= config.labels.min_observations and follows_world(
+            return len(rows) >= config.labels.min_observations and follows_world(
                 lm.obs[rows, OBS["loc"]],
                 lm.cached_weights(settings.noise, rows)[1],
                 np.stack([T_world_cam(int(f)) for f in lm.obs[rows, OBS["frame"]]]),
                 config.motion.z,
             )
-        if lm.derived[key]:
+
+        if cache.get(lm, ("parallax", r.window, lm.n_obs, k), parallax):
             return True
     return False
 

@@ -6,7 +6,7 @@ that factor. Each static landmark with enough inlier views measures it
 (``depth_scale_method``): "triangulation" compares its detected distances with its 2D box
 centres triangulated over the views (:mod:`mapping.geometry.triangulation`; a landmark counts where
 that distance is known to ``depth_scale_sigma``), "travel" regresses its detections on the
-camera's travel (:func:`mapping.map.fusion.depth_scale_from_parallax`, over at least
+camera's travel (:func:`mapping.map.motion.depth_scale_from_parallax`, over at least
 ``depth_scale_travel``; blind to an offset). The scale is the median of the landmarks'
 factors (triangulation: weighted by their precision), or 1.0 while fewer than
 ``depth_scale_landmarks`` (> 0) landmarks measure it; clipped to [0.5, 2].
@@ -25,9 +25,12 @@ import numpy as np
 
 from mapping.geometry.camera import Camera
 from mapping.geometry.triangulation import depth_ratio, triangulate_box_centres
-from mapping.map import fusion
+from mapping.labels.estimate_cache import EstimateCache
+from mapping.map import fusion, motion
 from mapping.map.config import MapConfig
-from mapping.map.landmark import OBS, FusionSettings, Landmark
+from mapping.map.estimate import FusionSettings
+from mapping.map.landmark import Landmark
+from mapping.map.observations import OBS
 from mapping.map.state import FrameLog
 
 __all__ = ["estimate", "rescaled", "triangulated_ratio"]
@@ -45,6 +48,7 @@ def estimate(
     camera: Camera,
     config: MapConfig,
     settings: FusionSettings,
+    cache: EstimateCache | None = None,
 ) -> float:
     """The depth scale measured by the map's landmarks (1.0: off, or too few measure it).
 
@@ -54,6 +58,7 @@ def estimate(
         camera: camera 2 and its image size.
         config: the map's settings (``calibration.depth_scale_*``, ``labels.min_observations``).
         settings: the landmarks' fusion settings.
+        cache: where each landmark's triangulated ratio is kept with its fused estimate.
     """
     c = config
     if c.calibration.depth_scale_landmarks <= 0:
@@ -64,9 +69,9 @@ def estimate(
     ]  # fmt: skip
     if c.calibration.depth_scale_method == "travel":
         tracks = [(lm.obs[:, OBS["cam"]], lm.obs[:, OBS["loc"]]) for lm in static]
-        s, n = fusion.depth_scale_from_parallax(tracks, c.calibration.depth_scale_travel)
+        s, n = motion.depth_scale_from_parallax(tracks, c.calibration.depth_scale_travel)
     else:
-        ratios = [triangulated_ratio(lm, frames, camera, settings) for lm in static]
+        ratios = [triangulated_ratio(lm, frames, camera, settings, cache) for lm in static]
         ratios = [r for r in ratios if r is not None and r[1] <= c.calibration.depth_scale_sigma]
         n = len(ratios)
         s = 1.0
@@ -78,28 +83,33 @@ def estimate(
 
 
 def triangulated_ratio(
-    lm: Landmark, frames: FrameLog, camera: Camera, settings: FusionSettings
+    lm: Landmark,
+    frames: FrameLog,
+    camera: Camera,
+    settings: FusionSettings,
+    cache: EstimateCache | None = None,
 ) -> tuple[float, float] | None:
     """(log detected / triangulated distance, its relative σ) of a static landmark, from its
     inlier views whose boxes the image border does not cut; None where fewer than three or
-    the fit fails. Cached on the landmark until its observations change."""
-    key = ("depth_ratio", settings.outlier_threshold)
-    if key not in lm.derived:
+    the fit fails. Kept in ``cache``, if given, until the landmark is fused again."""
+
+    def ratio() -> tuple[float, float] | None:
         rows = lm.agreeing_rows(settings)
         box = rows[:, OBS["bbox"]]
         m, W, H = _BORDER_PX, camera.width - 1.0, camera.height - 1.0
         inside = np.all(np.isfinite(box), axis=1) & (box[:, 0] > m) & (box[:, 1] > m)
         rows = rows[inside & (box[:, 2] < W - m) & (box[:, 3] < H - m)]
-        result = None
-        if len(rows) >= 3:
-            T_world_cam = np.stack([frames.T_world_cam(int(f)) for f in rows[:, OBS["frame"]]])
-            fit = triangulate_box_centres(
-                camera, T_world_cam, rows[:, OBS["bbox"]], lm.R, lm.dims, lm.location
-            )
-            if fit is not None:
-                result = depth_ratio(rows[:, OBS["cam"]], rows[:, OBS["loc"]], fit)
-        lm.derived[key] = result
-    return lm.derived[key]
+        if len(rows) < 3:
+            return None
+        T_world_cam = np.stack([frames.T_world_cam(int(f)) for f in rows[:, OBS["frame"]]])
+        fit = triangulate_box_centres(
+            camera, T_world_cam, rows[:, OBS["bbox"]], lm.R, lm.dims, lm.location
+        )
+        return None if fit is None else depth_ratio(rows[:, OBS["cam"]], rows[:, OBS["loc"]], fit)
+
+    if cache is None:
+        return ratio()
+    return cache.get(lm, ("depth_ratio", settings.outlier_threshold), ratio)
 
 
 def rescaled(location: np.ndarray, origin: np.ndarray, scale: float) -> np.ndarray:

@@ -17,16 +17,39 @@ has moved since:
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from mapping.geometry.camera import Camera
 from mapping.labels import depth_scale, road_heading, score_scale
 from mapping.labels import existence as exist
+from mapping.labels.estimate_cache import EstimateCache
 from mapping.map.config import MapConfig
-from mapping.map.landmark import FusionSettings, Landmark
+from mapping.map.estimate import FusionSettings
+from mapping.map.landmark import Landmark
 from mapping.map.state import FrameLog
 
-__all__ = ["DriveCalibration"]
+__all__ = ["Calibrations", "DriveCalibration"]
+
+
+@dataclass(frozen=True)
+class Calibrations:
+    """What a map measured of its drive at one revision, as its labels use it.
+
+    Attributes:
+        depth_scale: the detector's depth scale (1.0: off).
+        score_scale: the factor on the label policy's score thresholds (1.0: off).
+        existence: every landmark's existence (None: ``existence.enabled`` is off).
+        road: the parked landmarks that line up with the road, by id, and their heading
+            along it (empty: ``calibration.road_heading_prior`` is off).
+    """
+
+    depth_scale: float = 1.0
+    score_scale: float = 1.0
+    existence: exist.ExistenceView | None = None
+    road: Mapping[int, np.ndarray] = field(default_factory=dict)
 
 
 class DriveCalibration:
@@ -52,6 +75,7 @@ class DriveCalibration:
         self._frames, self._landmarks = frames, landmarks
         self._established = score_scale.BestScores()  # landmarks with min_observations inliers
         self._cache: dict[str, tuple[int, Any]] = {}  # name → (revision, value)
+        self._derived = EstimateCache()  # per landmark: what the calibrations derive from it
 
     @property
     def established(self) -> score_scale.BestScores:
@@ -73,6 +97,14 @@ class DriveCalibration:
     def clear(self) -> None:
         """Drops every landmark (the map is being rebuilt)."""
         self._established.clear()
+
+    def at(self, revision: int) -> Calibrations:
+        """All four at ``revision`` (each computed once per revision, and only where on)."""
+        existence = self.existence(revision) if self.config.existence.enabled else None
+        return Calibrations(
+            self.depth_scale(revision), self.score_scale(revision), existence,
+            self.road_headings(revision).rotations,
+        )  # fmt: skip
 
     def _at(self, name: str, revision: int, compute: Callable[[], Any]) -> Any:
         """``compute()``'s value at ``revision``, computed once per revision."""
@@ -108,6 +140,7 @@ class DriveCalibration:
             return 1.0
         return self._at("depth", revision, lambda: depth_scale.estimate(
             self._landmarks.values(), self._frames, self.camera, self.config, self._settings,
+            self._derived,
         ))  # fmt: skip
 
     def score_scale(self, revision: int) -> float:

@@ -78,7 +78,9 @@ from scipy.special import betaln
 
 from mapping.geometry import reprojection as reproj
 from mapping.geometry.camera import Camera
-from mapping.map.landmark import OBS, FusionSettings, Landmark
+from mapping.map.estimate import FusionSettings
+from mapping.map.landmark import Landmark
+from mapping.map.observations import OBS
 
 __all__ = [
     "DEPTH_EDGES",

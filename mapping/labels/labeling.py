@@ -54,7 +54,8 @@ from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import alpha_from_rotation_y, transform_points
 from mapping.labels import confirmation
 from mapping.labels.depth_scale import rescaled
-from mapping.labels.existence import ExistenceView
+from mapping.labels.drive_calibration import Calibrations
+from mapping.labels.frame_context import FrameContext
 from mapping.labels.score_scale import thresholds
 from mapping.labels.support import (
     DISAGREES,
@@ -65,7 +66,9 @@ from mapping.labels.support import (
     contradicted,
 )
 from mapping.map.config import MapConfig
-from mapping.map.landmark import OBS, FusionSettings, Landmark
+from mapping.map.estimate import FusionSettings
+from mapping.map.landmark import Landmark
+from mapping.map.observations import OBS
 from mapping.map.state import FrameLog
 
 __all__ = ["FATES", "LABELLED", "NOT_IN_VIEW", "FrameLabeler"]
@@ -124,53 +127,42 @@ class FrameLabeler:
         self.settings = settings
         self.frames = frames
         self._support = LabelSupport(camera, config, settings, frames)
-        self._existence: ExistenceView | None = None
-        self._road: dict[int, np.ndarray] = {}
+
+    def context(self, index: int, revision: int, drive: Calibrations) -> FrameContext:
+        """The :class:`~mapping.labels.frame_context.FrameContext` of added frame ``index``
+        at ``revision``, with the drive's calibrations at that revision."""
+        T_world_cam = self.frames.T_world_cam(index)
+        cam_world = transform_points(T_world_cam, self.camera.center)
+        th = thresholds(self.config.labels, drive.score_scale)
+        return FrameContext(index, T_world_cam, cam_world, revision, drive, th)
 
     def labels(
         self,
-        index: int,
+        frame: FrameContext,
         nearby: Sequence[Landmark],
-        scale: float,
-        revision: int,
-        existence: ExistenceView | None = None,
-        road: dict[int, np.ndarray] | None = None,
-        score_scale: float = 1.0,
         fates: dict[int, str] | None = None,
     ) -> list[Detection]:
-        """The labels of added frame ``index``, nearest first.
+        """The labels of ``frame``, nearest first.
 
         Args:
-            index: an added frame.
+            frame: the frame (:meth:`context`).
             nearby: the landmarks that can take part in it, in the map's order.
-            scale: the detector's depth scale on the drive (1.0: none).
-            revision: the map revision the labels are computed at.
-            existence: the landmarks' existence at that revision (with
-                ``existence.enabled``; None: labels by score and frame counts).
-            road: with ``road_heading_prior``, the static landmarks that line up with the
-                road, by id, and their heading along it (:mod:`mapping.labels.road_heading`).
-            score_scale: the factor on the score thresholds on the drive
-                (:mod:`mapping.labels.score_scale`; 1.0: as configured).
             fates: filled, when given, with what became of each of ``nearby`` (by id): one
                 of :data:`FATES` (the relabel benchmark counts its missed cars by them).
         """
-        self._existence = self._support.existence = existence
-        self._support.thresholds = thresholds(self.config.labels, score_scale)
-        self._road = road or {}
-        T_world_cam = self.frames.T_world_cam(index)
-        cam_world = transform_points(T_world_cam, self.camera.center)
+        existence = frame.drive.existence
         candidates = []
         if fates is not None:
-            refused = NOT_EXISTING if self._existence is not None else UNCONFIRMED
+            refused = NOT_EXISTING if existence is not None else UNCONFIRMED
             fates.update((lm.id, refused) for lm in nearby)
-        for lm in self._candidates(nearby):
-            support = self._support.support(lm, index)
+        for lm in self._candidates(nearby, frame):
+            support = self._support.support(lm, frame)
             if isinstance(support, str):
                 if fates is not None:
                     fates[lm.id] = support
                 continue
             kind, gap, evidence = support
-            candidate = self._pose(lm, index, kind, gap, cam_world, scale)
+            candidate = self._pose(lm, frame, kind, gap)
             if candidate is not None:
                 candidate.evidence = evidence
                 candidates.append(candidate)
@@ -178,35 +170,34 @@ class FrameLabeler:
                 fates[lm.id] = NO_POSE
         if not candidates:
             return []
-        shown = self._visibility(index, T_world_cam, candidates, fates)
+        shown = self._visibility(frame.index, frame.T_world_cam, candidates, fates)
         if shown is None:
             return []
-        return self._emit(candidates, shown, scale, revision, fates)
+        return self._emit(candidates, shown, frame, fates)
 
     # ------------------------------------------------------------------ steps
 
-    def _candidates(self, nearby: Sequence[Landmark]) -> list[Landmark]:
+    def _candidates(self, nearby: Sequence[Landmark], frame: FrameContext) -> list[Landmark]:
         """Young landmarks (their own detections may pass through) and ones that may be
         confirmed (:mod:`mapping.labels.confirmation`)."""
         c = self.config
-        if self._existence is not None:
+        existence = frame.drive.existence
+        if existence is not None:
             return [
                 lm
                 for lm in nearby
-                if lm.n_inliers < c.labels.min_observations or self._support.exists(lm)
+                if lm.n_inliers < c.labels.min_observations or self._support.exists(lm, existence)
             ]
-        confirm = self._support.thresholds.confirm
+        confirm = frame.thresholds.confirm
         return [
             lm for lm in nearby
             if lm.n_inliers < c.labels.min_observations
             or confirmation.may_confirm(lm, confirm, c.labels)
         ]  # fmt: skip
 
-    def _pose(
-        self, lm: Landmark, index: int, support: str, gap: int, cam_world: np.ndarray,
-        scale: float,
-    ) -> _Candidate | None:  # fmt: skip
-        """The pose ``lm`` labels frame ``index`` with, under ``support``."""
+    def _pose(self, lm: Landmark, frame: FrameContext, support: str, gap: int) -> _Candidate | None:
+        """The pose ``lm`` labels ``frame`` with, under ``support``."""
+        index, cam_world, scale = frame.index, frame.cam_world, frame.drive.depth_scale
         if support == "own":
             row = lm.observation(index)
             location = rescaled(row[OBS["loc"]], cam_world, scale)
@@ -215,7 +206,7 @@ class FrameLabeler:
             location = lm.location
             if scale != 1.0:
                 location = rescaled(location, lm.fused_origin(self.settings), scale)
-            road = self._road.get(lm.id)
+            road = frame.drive.road.get(lm.id)
             if road is not None:  # lines up with the road: heads along it, vouched for
                 return _Candidate(lm, location, road, gap, True)
             return _Candidate(lm, location, lm.R, gap, self._vouched(False, lm.n_inliers))
@@ -280,8 +271,7 @@ class FrameLabeler:
         self,
         candidates: list[_Candidate],
         shown: _Shown,
-        scale: float,
-        revision: int,
+        frame: FrameContext,
         fates: dict[int, str] | None = None,
     ) -> list[Detection]:
         """The KITTI records of the shown candidates, duplicates suppressed, nearest first;
@@ -298,10 +288,11 @@ class FrameLabeler:
             np.array([candidates[i].gap for i in vis]),
             c.labels.frame_window,
         )
-        if self._existence is not None:
+        existence = frame.drive.existence
+        if existence is not None:
             # The evidence's confidence: existence, times how well the bridged misses are
             # explained (young landmarks' own detections keep the score-based confidence).
-            exist = self._existence.existence
+            exist = existence.existence
             conf = np.array([
                 exist.get(lm.id, 0.0) * candidates[i].evidence
                 if lm.n_inliers >= c.labels.min_observations else float(conf[k])
@@ -310,7 +301,7 @@ class FrameLabeler:
         keep = reproj.suppress_duplicates(boxes, conf, c.labels.nms_iou)
         if fates is not None:
             fates.update((lm.id, DUPLICATE) for lm, k in zip(lms, keep, strict=True) if not k)
-        if self._existence is not None:
+        if existence is not None:
             gap = np.array([candidates[i].gap for i in vis])
             dropped = keep & contradicted(gap, boxes, proj.depth[vis])
             keep &= ~dropped
@@ -338,15 +329,15 @@ class FrameLabeler:
                     track_id=lm.id,
                     extra={
                         "landmark_id": lm.id,
-                        "revision": revision,
+                        "revision": frame.revision,
                         "n_obs": lm.n_obs,
                         "n_inliers": lm.n_inliers,
                         "status": lm.status,
                         "gap": int(candidates[i].gap),
                         "heading_vouched": bool(vouched),
                         "coverage": float(coverage[k]),
-                        "depth_scale": scale,
-                        "score_scale": self._support.thresholds.scale,
+                        "depth_scale": frame.drive.depth_scale,
+                        "score_scale": frame.thresholds.scale,
                     },
                 )
             )

@@ -40,7 +40,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapping.geometry.transforms import rot_y, wrap_angle, yaw_from_rotation
-from mapping.map.landmark import OBS, Landmark
+from mapping.map.landmark import Landmark
+from mapping.map.observations import OBS
 from mapping.map.state import FrameLog
 
 __all__ = [

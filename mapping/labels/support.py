@@ -24,7 +24,7 @@ Support, in detail:
   unobserved frames between them, a run of misses at least ``hole_probability`` likely at the
   landmark's detection rate (or, before the first or after the last observation, within
   ``extrapolate_frames``); otherwise like a moving object (below).
-* Moving objects (see :func:`mapping.map.fusion.motion_test`) never become static landmarks. With
+* Moving objects (see :func:`mapping.map.motion.motion_test`) never become static landmarks. With
   ``motion.policy="track"`` they — and landmarks whose motion is neither detected nor ruled
   out — are labelled at the position of a local constant-velocity fit (the ``motion.window``
   observed frames either side), with their heading from the same local observations and
@@ -40,7 +40,7 @@ Support, in detail:
 
   With ``"drop"`` they are not labelled at all. With ``motion.heading``, a moving object
   faster than ``motion.heading_min_ratio`` × the camera heads where it travels
-  (:func:`mapping.map.fusion.heading_from_motion`: along the local fit, or the whole track's,
+  (:func:`mapping.map.motion.heading_from_motion`: along the local fit, or the whole track's,
   where that direction is known to ``motion.heading_sigma_deg``; else only turned by π when
   its travel runs significantly backwards along its heading).
 
@@ -98,10 +98,13 @@ from mapping.geometry import reprojection as reproj
 from mapping.geometry.boxes import iou_2d, paired_iou
 from mapping.geometry.camera import Camera
 from mapping.labels import confirmation
+from mapping.labels.estimate_cache import EstimateCache
 from mapping.labels.existence import ExistenceView
-from mapping.labels.score_scale import Thresholds, thresholds
+from mapping.labels.frame_context import FrameContext
 from mapping.map.config import MapConfig
-from mapping.map.landmark import OBS, FusionSettings, Landmark
+from mapping.map.estimate import FusionSettings
+from mapping.map.landmark import Landmark
+from mapping.map.observations import OBS
 from mapping.map.state import FrameLog
 
 __all__ = ["CONTRADICTION_IOU", "REFUSALS", "LabelSupport", "contradicted"]
@@ -131,27 +134,21 @@ Support = tuple[str, int, float]  # (what supports the label, gap, evidence)
 @dataclass
 class LabelSupport:
     """The support step (module docstring) for one map: its camera, settings and frames, as
-    :class:`~mapping.labels.labeling.FrameLabeler` is given them, and ``existence``: with
-    ``existence.enabled``, the landmarks' existence at the revision being labelled (None:
-    support by score and frame counts)."""
+    :class:`~mapping.labels.labeling.FrameLabeler` is given them, and the cache of what it
+    derives from the landmarks' estimates."""
 
     camera: Camera
     config: MapConfig
     settings: FusionSettings
     frames: FrameLog
-    existence: ExistenceView | None = None
-    thresholds: Thresholds = field(init=False)  # the score thresholds on the drive
+    cache: EstimateCache = field(default_factory=EstimateCache)
 
-    def __post_init__(self) -> None:
-        self.thresholds = thresholds(self.config.labels)
-
-    def exists(self, lm: Landmark) -> bool:
+    def exists(self, lm: Landmark, existence: ExistenceView) -> bool:
         """Existence labels: whether ``lm``'s existence reaches ``existence.threshold``."""
-        assert self.existence is not None
-        return self.existence.existence.get(lm.id, 0.0) >= self.config.existence.threshold
+        return existence.existence.get(lm.id, 0.0) >= self.config.existence.threshold
 
-    def support(self, lm: Landmark, index: int) -> Support | str:
-        """(what supports a label of ``lm`` in frame ``index``, gap, evidence), or why nothing
+    def support(self, lm: Landmark, frame: FrameContext) -> Support | str:
+        """(what supports a label of ``lm`` in ``frame``, gap, evidence), or why nothing
         does (one of :data:`REFUSALS`).
 
         "own": a young landmark's confident detection there; "static": the static pose,
@@ -160,17 +157,18 @@ class LabelSupport:
         well the map explains the misses the label bridges (1: none bridged).
         """
         c = self.config
-        if self.existence is not None and (
-            lm.n_inliers >= c.labels.min_observations or (lm.n_inliers >= 2 and self.exists(lm))
+        index, existence, th = frame.index, frame.drive.existence, frame.thresholds
+        if existence is not None and (
+            lm.n_inliers >= c.labels.min_observations
+            or (lm.n_inliers >= 2 and self.exists(lm, existence))
         ):
-            return self._evidence_support(lm, index)
+            return self._evidence_support(lm, index, existence)
         if lm.n_inliers < c.labels.min_observations:
             # Too young to fuse: a confident detection is still a label in its own frame,
             # so the map never labels less than single-frame self-annotation does; so is a
             # less confident one that agrees with a second observation.
             row = lm.observation(index)
-            floor = self.thresholds.passthrough
-            backed = self.thresholds.passthrough_backed
+            floor, backed = th.passthrough, th.passthrough_backed
             if (
                 backed is not None
                 and lm.n_inliers >= 2
@@ -179,7 +177,7 @@ class LabelSupport:
                 floor = min(floor, backed)
             return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else YOUNG
         if not confirmation.confirmed(
-            lm, index, self.thresholds.confirm, c, self.settings, self.frames.T_world_cam
+            lm, index, th.confirm, c, self.settings, self.frames.T_world_cam, self.cache
         ):
             return UNCONFIRMED
         gap = lm.gap_to(index)
@@ -205,7 +203,9 @@ class LabelSupport:
             return FAR_FROM_OBSERVATIONS
         return "moving", gap, 1.0
 
-    def _evidence_support(self, lm: Landmark, index: int) -> Support | str:
+    def _evidence_support(
+        self, lm: Landmark, index: int, existence: ExistenceView
+    ) -> Support | str:
         """:meth:`_support` of a landmark of ``min_observations`` inliers, by evidence.
 
         It labels only where its existence reaches ``existence.threshold``. A young landmark
@@ -230,7 +230,7 @@ class LabelSupport:
         static_drift_rel · depth``.
         """
         c = self.config
-        if not self.exists(lm):
+        if not self.exists(lm, existence):
             return NOT_EXISTING
         gap = lm.gap_to(index)
         if lm.n_inliers < c.labels.min_observations:
@@ -271,8 +271,7 @@ class LabelSupport:
             first, last = (near + 1, index) if near < index else (index, near - 1)
         if not static and not self._fit_holds(lm, index, gap):
             return FAR_FROM_OBSERVATIONS
-        assert self.existence is not None
-        log_p, count = self.existence.miss_log_probability(lm.id, first, last)
+        log_p, count = existence.miss_log_probability(lm.id, first, last)
         evidence = math.exp(log_p / count) if count else 1.0
         if evidence < c.existence.bridge_miss_probability:
             return MISSES_UNEXPLAINED
@@ -380,19 +379,19 @@ class LabelSupport:
         """Whether the static pose of ``lm``, seen from observed ``frame``, overlaps the 2D
         box observed there by at least ``observed_iou`` (True when no box is stored)."""
         frame = int(frame)
-        key = ("box_agrees", frame, self.config.labels.observed_iou)
-        if key not in lm.derived:
+
+        def agrees() -> bool:
             own = lm.observed_box(frame)
             if own is None or frame not in self.frames:
-                lm.derived[key] = True
-            else:
-                proj = reproj.project_landmarks(
-                    self.camera, self.frames.T_world_cam(frame), lm.location[None], lm.R[None],
-                    lm.dims[None], self.config.labels.min_depth, unclipped=False,
-                )  # fmt: skip
-                iou = paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0
-                lm.derived[key] = bool(iou >= self.config.labels.observed_iou)
-        return lm.derived[key]
+                return True
+            proj = reproj.project_landmarks(
+                self.camera, self.frames.T_world_cam(frame), lm.location[None], lm.R[None],
+                lm.dims[None], self.config.labels.min_depth, unclipped=False,
+            )  # fmt: skip
+            iou = paired_iou(proj.boxes, own[None])[0] if proj.visible[0] else 0.0
+            return bool(iou >= self.config.labels.observed_iou)
+
+        return self.cache.get(lm, ("box_agrees", frame, self.config.labels.observed_iou), agrees)
 
 
 def contradicted(gap: np.ndarray, boxes: np.ndarray, depth: np.ndarray) -> np.ndarray:

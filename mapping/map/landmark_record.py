@@ -13,7 +13,9 @@ import math
 
 import numpy as np
 
-from mapping.map.landmark import LEGACY_COLUMNS, N_COLUMNS, OBS, Landmark
+from mapping.map.estimate import Estimate
+from mapping.map.landmark import Landmark
+from mapping.map.observations import LEGACY_COLUMNS, N_COLUMNS, OBS
 
 __all__ = ["decode_array", "encode_array", "from_record", "summary", "to_record"]
 
@@ -114,21 +116,25 @@ def from_record(data: dict, held: Landmark | None = None) -> Landmark:
                 f"but the map holds {have}"
             )
         obs = np.vstack([held.obs[:start], obs])
-    lm.load(obs, decode_array(data["descriptors"], "u1", 32))
-    lm.status = data["status"]
-    lm.location = np.array(data["location"], dtype=np.float64)
-    lm.R = np.array(data["R"], dtype=np.float64).reshape(3, 3)
-    lm.dims = np.array(data["dims"], dtype=np.float64)
-    lm.anchor = np.array(data["anchor"], dtype=np.float64)
-    lm.velocity = np.array(data["velocity"], dtype=np.float64)
-    lm.n_inliers = int(data["n_inliers"])
-    lm.quality = float(data["quality"])
     # Maps saved before best_score existed: the best score of all observations.
     best = data.get("best_score")
-    scores = lm.obs[:, OBS["score"]]
-    lm.best_score = float(best) if best is not None else float(scores.max(initial=0.0))
-    lm.agreement = float(data["agreement"])
-    lm.mean_depth = float(data["mean_depth"])
     bound = data.get("speed_bound")
-    lm.speed_bound = math.inf if bound is None else float(bound)
+    estimate = Estimate(
+        status=data["status"],
+        location=np.array(data["location"], dtype=np.float64),
+        R=np.array(data["R"], dtype=np.float64).reshape(3, 3),
+        dims=np.array(data["dims"], dtype=np.float64),
+        anchor=np.array(data["anchor"], dtype=np.float64),
+        velocity=np.array(data["velocity"], dtype=np.float64),
+        n_inliers=int(data["n_inliers"]),
+        quality=float(data["quality"]),
+        best_score=float(best)
+        if best is not None
+        else float(obs[:, OBS["score"]].max(initial=0.0)),
+        agreement=float(data["agreement"]),
+        mean_depth=float(data["mean_depth"]),
+        mean_frame=float(obs[:, OBS["frame"]].mean()) if len(obs) else 0.0,
+        speed_bound=math.inf if bound is None else float(bound),
+    )
+    lm.load(obs, decode_array(data["descriptors"], "u1", 32), estimate)
     return lm

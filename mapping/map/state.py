@@ -4,10 +4,10 @@ A map is stored as three kinds of parts: a small header (format, camera, config,
 counter), one record per frame (``T_world_cam``, digest, the landmark id of each detection)
 and one record per landmark (:func:`mapping.map.landmark_record.to_record`, observations included;
 a delta's record carries only the observation rows added since the previous delta).
-:class:`MapState` gives :class:`mapping.landmark_map.LandmarkMap` its persistence over those
-parts: the whole state (:meth:`~MapState.to_state` / :meth:`~MapState.from_state`), what
-changed since the last look (:meth:`~MapState.take_delta`), a map rebuilt from its parts
-(:meth:`~MapState.from_parts`) and a copy brought up to date (:meth:`~MapState.apply_delta`).
+:class:`MapState`, a component of :class:`mapping.landmark_map.LandmarkMap`, holds the map's
+data and its persistence over those parts: the whole state (:meth:`~MapState.to_state`), what
+changed since the last look (:meth:`~MapState.take_delta`), parts taken in
+(:meth:`~MapState.load`) and a copy brought up to date (:meth:`~MapState.apply_delta`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ __all__ = [
     "FrameRecord",
     "FrameUpdate",
     "MapState",
+    "Reindex",
     "check_header",
 ]
 
@@ -188,55 +189,62 @@ def check_header(header: dict) -> dict:
     return header
 
 
-class MapState:
-    """Persistence of a landmark map over its parts (a base of
-    :class:`~mapping.landmark_map.LandmarkMap`, whose attributes below it reads and writes).
+@dataclass
+class Reindex:
+    """What a load or a delta did to the landmarks, for the indexes their owner keeps in step:
+    every landmark was dropped first (``cleared``), then ``forgotten`` went, ``put`` came."""
 
-    The host keeps its landmarks' indexes (neighbours, established scores) in step through
-    :meth:`_put_landmark`, :meth:`_forget_landmark` and :meth:`_clear_landmarks`.
+    cleared: bool = False
+    forgotten: list[int] = field(default_factory=list)
+    put: list[Landmark] = field(default_factory=list)
+
+
+class MapState:
+    """The data of a landmark map and its persistence over parts.
+
+    A component that :class:`~mapping.landmark_map.LandmarkMap` owns: the frames, the
+    landmarks by id, the revision, the next landmark id and what changed since the last
+    :meth:`take_delta`. It knows nothing of the map's indexes: :meth:`load` and
+    :meth:`apply_delta` return a :class:`Reindex` for the owner to apply.
+
+    Attributes:
+        camera, config: the map's camera and settings (written to the header).
+        revision: advances with every change of the map.
+        next_id: the id of the next new landmark (ids are never reused).
+        frames: the frames taken in.
+        landmarks: the landmarks by id.
+        changes: what changed since the last :meth:`take_delta`.
     """
 
-    camera: Camera
-    config: MapConfig
-    revision: int
-    _next_id: int
-    _frames: FrameLog
-    _landmarks: dict[int, Landmark]
-    _changes: ChangeLog
+    def __init__(self, camera: Camera, config: MapConfig) -> None:
+        self.camera, self.config = camera, config
+        self.revision = 0
+        self.next_id = 0
+        self.frames = FrameLog()
+        self.landmarks: dict[int, Landmark] = {}
+        self.changes = ChangeLog()
 
-    def _put_landmark(self, lm: Landmark) -> None:
-        raise NotImplementedError  # the host's: store and index ``lm``
-
-    def _forget_landmark(self, lid: int) -> None:
-        raise NotImplementedError  # the host's: drop ``lid`` (if held) and its index entry
-
-    def _clear_landmarks(self) -> None:
-        raise NotImplementedError  # the host's: drop every landmark and the index
+    def new_landmark(self, type_: str) -> Landmark:
+        """A landmark with the next id, held (not yet in any delta: it has no observation)."""
+        lm = Landmark(self.next_id, type_)
+        self.next_id += 1
+        self.landmarks[lm.id] = lm
+        return lm
 
     def to_state(self) -> dict:
         """The complete map state, JSON-serialisable (arrays as base64)."""
         return {
-            **self._header(),
-            "frames": [self._frames[i].as_dict(i) for i in self._frames.indices()],
-            "landmarks": [to_record(self._landmarks[i]) for i in sorted(self._landmarks)],
+            **self.header(),
+            "frames": [self.frames[i].as_dict(i) for i in self.frames.indices()],
+            "landmarks": [to_record(self.landmarks[i]) for i in sorted(self.landmarks)],
         }
-
-    @classmethod
-    def from_state(cls, state: dict):
-        """Rebuilds a map from :meth:`to_state`; the result behaves identically.
-
-        Raises:
-            ValueError: not a landmark-map state, or an unsupported version.
-        """
-        check_header(state)
-        return cls.from_parts(state, state["frames"], state["landmarks"])
 
     def take_delta(self, full: bool = False) -> dict:
         """What changed since the previous call (or since construction), then forgets it.
 
         Upserting ``frames`` and ``landmarks`` by key, deleting ``deleted_landmarks`` and
         replacing the header — delta after delta, in order — keeps a copy whose
-        :meth:`from_parts` equals this map (``to_state()`` identical). A delta holds only what
+        :meth:`load` equals this map (``to_state()`` identical). A delta holds only what
         ``add_frame`` touched: the added frame, frames whose assignments a merge rewrote, and
         the landmarks that gained, lost or merged observations — its size does not grow with
         the number of frames or landmarks. Frames are never deleted (a re-added index replaces
@@ -256,41 +264,24 @@ class MapState:
             ``{"header": dict, "frames": [dict], "landmarks": [dict],
             "deleted_landmarks": [int], "full": bool}``, JSON-serialisable.
         """
-        changes = self._changes
-        frames = self._frames.indices() if full else sorted(changes.frames)
-        landmarks = sorted(self._landmarks) if full else sorted(changes.landmarks)
+        changes = self.changes
+        frames = self.frames.indices() if full else sorted(changes.frames)
+        landmarks = sorted(self.landmarks) if full else sorted(changes.landmarks)
         delta = {
-            "header": self._header(),
-            "frames": [self._frames[i].as_dict(i) for i in frames],
+            "header": self.header(),
+            "frames": [self.frames[i].as_dict(i) for i in frames],
             "landmarks": [],
             "deleted_landmarks": [] if full else sorted(changes.deleted),
             "full": bool(full),
         }
         for i in landmarks:
-            lm = self._landmarks[i]
+            lm = self.landmarks[i]
             delta["landmarks"].append(to_record(lm, 0 if full else lm.obs_stored))
             lm.obs_stored = lm.n_obs
         changes.clear()
         return delta
 
-    @classmethod
-    def from_parts(cls, header: dict, frames: Sequence[dict], landmarks: Sequence[dict]):
-        """Rebuilds a map from its stored parts (see :meth:`take_delta`).
-
-        Args:
-            header: the ``header`` of the latest delta (or a :meth:`to_state` dict).
-            frames: every frame record, any order.
-            landmarks: every landmark record, any order.
-
-        Raises:
-            ValueError: not a landmark-map header, or an unsupported version.
-        """
-        m = cls(Camera.from_dict(check_header(header)["camera"]),
-                MapConfig.from_dict(header["config"]))  # fmt: skip
-        m._load(header, frames, landmarks)
-        return m
-
-    def _same_config(self, stored: dict) -> bool:
+    def same_config(self, stored: dict) -> bool:
         """Whether a header's config is this map's (a header written before the config had
         groups holds its flat form)."""
         if stored == self.config.as_dict():
@@ -300,40 +291,48 @@ class MapState:
         except ValueError:
             return False
 
-    def apply_delta(self, delta: dict) -> None:
-        """Brings this map up to date with a later :meth:`take_delta` of another copy.
+    def apply_delta(self, delta: dict) -> Reindex:
+        """Brings this state up to date with a later :meth:`take_delta` of another copy.
 
         For a reader that holds the map at an earlier point of the same history (e.g. a
         worker whose cached map another worker has moved on): applying the deltas of the
-        commits it missed, in order, gives the same map as :meth:`from_parts` would.
+        commits it missed, in order, gives the same map as loading its parts would.
 
         Raises:
             ValueError: a bad header, or one of another camera or configuration.
         """
         header = check_header(delta["header"])
-        if header["camera"] != self.camera.as_dict() or not self._same_config(header["config"]):
+        if header["camera"] != self.camera.as_dict() or not self.same_config(header["config"]):
             raise ValueError("delta: camera or config differ from this map's")
-        if delta.get("full"):
-            self._frames.clear()
-            self._clear_landmarks()
+        reindex = Reindex(cleared=bool(delta.get("full")))
+        if reindex.cleared:
+            self.frames.clear()
+            self.landmarks.clear()
         for lid in delta["deleted_landmarks"]:
-            self._forget_landmark(int(lid))
-        self._load(header, delta["frames"], delta["landmarks"])
+            self.landmarks.pop(int(lid), None)
+            reindex.forgotten.append(int(lid))
+        reindex.put = self.load(header, delta["frames"], delta["landmarks"]).put
+        return reindex
 
-    def _load(self, header: dict, frames: Sequence[dict], landmarks: Sequence[dict]) -> None:
+    def load(self, header: dict, frames: Sequence[dict], landmarks: Sequence[dict]) -> Reindex:
+        """Takes in stored parts (see :meth:`take_delta`) over what this state holds."""
         self.revision = int(header["revision"])
-        self._next_id = int(header["next_id"])
+        self.next_id = int(header["next_id"])
         for f in frames:
-            self._frames.put(*FrameRecord.from_dict(f, self.revision))
+            self.frames.put(*FrameRecord.from_dict(f, self.revision))
+        put = []
         for data in landmarks:
-            self._put_landmark(from_record(data, self._landmarks.get(int(data["id"]))))
+            lm = from_record(data, self.landmarks.get(int(data["id"])))
+            self.landmarks[lm.id] = lm
+            put.append(lm)
+        return Reindex(put=put)
 
-    def _header(self) -> dict:
+    def header(self) -> dict:
         return {
             "format": STATE_FORMAT,
             "version": STATE_VERSION,
             "camera": self.camera.as_dict(),
             "config": self.config.as_dict(),
             "revision": self.revision,
-            "next_id": self._next_id,
+            "next_id": self.next_id,
         }

@@ -34,7 +34,7 @@ from typing import Any
 
 from sqlalchemy import Connection, and_, bindparam, delete, select, update
 
-from mapping.map.landmark import LEGACY_COLUMNS
+from mapping.map.observations import LEGACY_COLUMNS
 
 from .engine import upsert
 from .records import NotFound, decode_state, encode_state

@@ -28,8 +28,8 @@ from mapping.map.config import (
     MapConfig,
     MotionOptions,
 )
-from mapping.map.landmark import LEGACY_COLUMNS
 from mapping.map.landmark_record import decode_array, encode_array
+from mapping.map.observations import LEGACY_COLUMNS
 from tests.mapping.drives import DIMS, STATIC_CARS, ego_pose, observe, reconfigured, run
 
 

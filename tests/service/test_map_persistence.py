@@ -117,7 +117,7 @@ def test_the_pose_is_stored_once_in_the_frame_row(tmp_path, kitti_camera, databa
     for _, landmark_map in (cold_service._maps.get(sid), b._maps.get(sid)):  # cold; caught up
         assert landmark_map.to_state() == reference.to_state()
         for k in range(8):
-            assert np.array_equal(landmark_map._frames.T_world_cam(k), ego_pose(k))
+            assert np.array_equal(landmark_map.state.frames.T_world_cam(k), ego_pose(k))
             assert [d.as_dict() for d in landmark_map.labels_for_frame(k)] == [
                 d.as_dict() for d in reference.labels_for_frame(k)
             ]

@@ -50,7 +50,7 @@ def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
         (a if k % 2 == 0 else b).add_frame("t", sid, frame)
         direct.add_frame(k, ego_pose(k), frame.detections)
         per_frame.append(written(store_a, sid, store_a.session_version(sid)))
-    lead = max(direct._landmarks.values(), key=lambda lm: lm.n_obs)
+    lead = max(direct.state.landmarks.values(), key=lambda lm: lm.n_obs)
     assert lead.n_obs >= FRAMES - 5  # one landmark followed all along
     # Flat, not linear in the track: the last frames write about what the early ones did.
     assert np.mean(per_frame[-20:]) < 1.5 * np.mean(per_frame[20:40])
@@ -77,7 +77,7 @@ def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
     # A cached copy that lacks rows a partial record continues (here: cut short by hand)
     # cannot take the delta: the service reloads the map instead of failing the frame.
     _, cached = b._maps.get(sid)
-    cached._landmarks[lead.id].obs = cached._landmarks[lead.id].obs[:10]
+    cached.state.landmarks[lead.id].obs = cached.state.landmarks[lead.id].obs[:10]
     frame = _frame(kitti_camera, FRAMES)
     a.add_frame("t", sid, frame)
     direct.add_frame(FRAMES, ego_pose(FRAMES), frame.detections)

@@ -7,7 +7,8 @@ import numpy as np
 from mapping.geometry.transforms import make_transform
 from mapping.labels.confirmation import follows_world, runs
 from mapping.map.fusion import information_matrices
-from mapping.map.landmark import N_COLUMNS, OBS, Landmark
+from mapping.map.landmark import Landmark
+from mapping.map.observations import N_COLUMNS, OBS
 
 Z = 3.0
 

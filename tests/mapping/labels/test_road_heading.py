@@ -11,7 +11,8 @@ from mapping.contracts.detections import UNKNOWN_ALPHA
 from mapping.labels.road_heading import fit_alignment, front_back_share, snap_to_road, travel_yaw
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import CalibrationOptions, MapConfig
-from mapping.map.landmark import OBS, Landmark
+from mapping.map.landmark import Landmark
+from mapping.map.observations import OBS
 from mapping.map.state import FrameLog, FrameRecord, FrameUpdate
 from tests.mapping.drives import ego_pose, observe
 
@@ -143,7 +144,7 @@ def test_a_car_whose_views_disagree_on_its_front_is_not_vouched_for(kitti_camera
     fit = m.road_headings()
     assert fit.count == 8 and len(fit.rotations) == 5
     assert {_track_of(m, lid) for lid in fit.rotations} == {1, 2, 4, 5, 6}
-    three = next(lm for lm in m._landmarks.values() if _track_of(m, lm.id) == 3)
+    three = next(lm for lm in m.state.landmarks.values() if _track_of(m, lm.id) == 3)
     assert front_back_share(three) == pytest.approx(2 / 3, abs=0.05)
     labels = [lab for k in (0, 10, 20) for lab in m.labels_for_frame(k)]
     assert all(lab.alpha == UNKNOWN_ALPHA for lab in labels if _track_of(m, lab.track_id) == 3)

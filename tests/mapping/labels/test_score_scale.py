@@ -62,7 +62,7 @@ def test_the_map_keeps_its_established_landmarks_in_step(kitti_camera):
 
     def established(m):
         n = m.config.labels.min_observations
-        return {i: lm.best_score for i, lm in m._landmarks.items() if lm.n_inliers >= n}
+        return {i: lm.best_score for i, lm in m.state.landmarks.items() if lm.n_inliers >= n}
 
     assert (
         m._calibration.established.as_dict() == established(m)
@@ -133,6 +133,6 @@ def test_established_landmarks_stay_in_step_on_a_real_drive(kitti_tracking_dir, 
         m.add_frame(k, T, dets[k])
         if k == 130:
             m.add_frame(120, poses[120], dets[121])  # a replaced frame
-        expected = {i: lm.best_score for i, lm in m._landmarks.items() if lm.n_inliers >= n}
+        expected = {i: lm.best_score for i, lm in m.state.landmarks.items() if lm.n_inliers >= n}
         assert m._calibration.established.as_dict() == expected, k
     assert len(m._calibration.established) >= 5

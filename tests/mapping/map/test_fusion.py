@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mapping.geometry.transforms import rot_y, wrap_angle, yaw_from_rotation
-from mapping.map import fusion
+from mapping.map import fusion, motion
 
 
 def test_chordal_mean_matches_scipy(rng):
@@ -98,10 +98,10 @@ def test_motion_test_static_vs_moving(rng):
     moving = np.array([3.0, 0.0, 40.0]) + np.outer(t, [0.0, 0.0, 0.8]) + rng.normal(0, 0.3, (20, 3))
     for points, expected in ((static, False), (moving, True)):
         info = _info(points, cams, 1.0, 0.3)
-        fit = fusion.fit_constant_velocity(points, t, info)
+        fit = motion.fit_constant_velocity(points, t, info)
         assert fit is not None
-        assert fusion.motion_test(fit, 19.0, 19.0, 1.5, 0.15) is expected
-    fit = fusion.fit_constant_velocity(moving, t, _info(moving, cams, 1.0, 0.3))
+        assert motion.motion_test(fit, 19.0, 19.0, 1.5, 0.15) is expected
+    fit = motion.fit_constant_velocity(moving, t, _info(moving, cams, 1.0, 0.3))
     np.testing.assert_allclose(fit.velocity, [0, 0, 0.8], atol=0.1)
     np.testing.assert_allclose(fit.at(10.0), [3.0, 0.0, 48.0], atol=0.5)
 
@@ -112,14 +112,14 @@ def test_motion_test_tolerates_depth_scale_bias():
     cams = np.stack([np.zeros(30), np.zeros(30), 1.0 * t], axis=1)
     target = np.array([4.0, 0.0, 45.0])
     points = cams + (target - cams) * 0.9
-    fit = fusion.fit_constant_velocity(points, t, _info(points, cams, 1.0, 0.3))
-    assert not fusion.motion_test(fit, 29.0, 29.0, 1.5, 0.15)
+    fit = motion.fit_constant_velocity(points, t, _info(points, cams, 1.0, 0.3))
+    assert not motion.motion_test(fit, 29.0, 29.0, 1.5, 0.15)
 
 
 def test_fit_needs_three_observations():
     pts = np.zeros((2, 3))
     assert (
-        fusion.fit_constant_velocity(pts, np.array([0.0, 1.0]), np.stack([np.eye(3)] * 2)) is None
+        motion.fit_constant_velocity(pts, np.array([0.0, 1.0]), np.stack([np.eye(3)] * 2)) is None
     )
 
 
@@ -127,7 +127,8 @@ def test_fit_needs_three_observations():
 def test_cached_weights_equal_recomputed_ones(weighting):
     from mapping.landmark_map import fusion_settings
     from mapping.map.config import FusionOptions, MapConfig
-    from mapping.map.landmark import N_COLUMNS, OBS, Landmark
+    from mapping.map.landmark import Landmark
+    from mapping.map.observations import N_COLUMNS, OBS, weights
 
     rng = np.random.default_rng(0)
     config = fusion_settings(MapConfig(fusion=FusionOptions(weighting=weighting))).noise
@@ -148,24 +149,24 @@ def test_cached_weights_equal_recomputed_ones(weighting):
             a.cached_weights(config)  # grows the cache in steps
         b.add(row(10 + k), None, 8)
     mask = np.arange(6) % 2 == 0
-    for got, want in zip(a.cached_weights(config, mask), a.weights(a.obs[mask], config),
+    for got, want in zip(a.cached_weights(config, mask), weights(a.obs[mask], config),
                          strict=True):  # fmt: skip
         np.testing.assert_array_equal(got, want)
     a.remove_frame(3)
     a.absorb(b, 8)  # rows removed and reordered: the cache is rebuilt
-    for got, want in zip(a.cached_weights(config), a.weights(a.obs, config), strict=True):
+    for got, want in zip(a.cached_weights(config), weights(a.obs, config), strict=True):
         np.testing.assert_array_equal(got, want)
     other = fusion_settings(
         MapConfig(fusion=FusionOptions(weighting=weighting, depth_sigma_rel=0.2))
     ).noise  # recomputed
-    for got, want in zip(a.cached_weights(other), a.weights(a.obs, other), strict=True):
+    for got, want in zip(a.cached_weights(other), weights(a.obs, other), strict=True):
         np.testing.assert_array_equal(got, want)
 
 
 def test_heading_from_motion_follows_precise_travel():
     R = rot_y(np.array([0.4]))[0]  # heading off the travel by ~0.4 rad
     v = np.array([0.0, 0.05, 1.0])  # travel along +z (ry = −π/2), a little vertical noise
-    turned, how = fusion.heading_from_motion(R, v, np.array([0.02, 0.02, 0.05]), np.radians(10))
+    turned, how = motion.heading_from_motion(R, v, np.array([0.02, 0.02, 0.05]), np.radians(10))
     assert how == "track"
     assert yaw_from_rotation(turned) == pytest.approx(-np.pi / 2, abs=1e-9)
     np.testing.assert_allclose(turned[:, 1], R[:, 1])  # the vertical axis stays
@@ -176,10 +177,10 @@ def test_heading_from_motion_follows_precise_travel():
 def test_heading_from_motion_only_flips_on_imprecise_but_significant_travel():
     backwards = rot_y(np.array([np.pi / 2]))[0]  # faces −z while the car travels +z
     v, vague = np.array([0.0, 0.0, 1.0]), np.array([0.3, 0.0, 0.3])  # direction ±17°, z 3.3
-    turned, how = fusion.heading_from_motion(backwards, v, vague, np.radians(10))
+    turned, how = motion.heading_from_motion(backwards, v, vague, np.radians(10))
     assert how == "flipped"
     assert wrap_angle(yaw_from_rotation(turned) + np.pi / 2) == pytest.approx(0.0, abs=1e-9)
-    same, how = fusion.heading_from_motion(backwards, v, np.array([0.3, 0.0, 0.8]), np.radians(10))
+    same, how = motion.heading_from_motion(backwards, v, np.array([0.3, 0.0, 0.8]), np.radians(10))
     assert how == "kept" and same is backwards  # 1.25 σ: not significant
 
 
@@ -193,12 +194,12 @@ def test_depth_scale_from_parallax_measures_a_biased_detector(rng):
         points[:, 2] += rng.normal(0.0, 0.3, 20)  # depth noise, far larger than the lateral
         points[:, 0] += rng.normal(0.0, 0.05, 20)
         tracks.append((cams, points))
-    s, n = fusion.depth_scale_from_parallax(tracks, min_travel=2.0)
+    s, n = motion.depth_scale_from_parallax(tracks, min_travel=2.0)
     assert n == 5 and s == pytest.approx(1.07, abs=0.02)
     # A landmark seen without travel tells nothing; none at all gives the identity.
     still = np.zeros((6, 3))
-    assert fusion.depth_scale_from_parallax([(still, still + np.array([0.0, 0.0, 30.0]))], 2.0) == (
+    assert motion.depth_scale_from_parallax([(still, still + np.array([0.0, 0.0, 30.0]))], 2.0) == (
         1.0,
         0,
     )
-    assert fusion.depth_scale_from_parallax([], 2.0) == (1.0, 0)
+    assert motion.depth_scale_from_parallax([], 2.0) == (1.0, 0)

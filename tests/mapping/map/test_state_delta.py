@@ -11,8 +11,8 @@ from mapping.benchmark.simulate import SimulatedDetector
 from mapping.contracts.kitti import read_poses, read_tracking_labels
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import AssociationOptions, LabelOptions, MapConfig
-from mapping.map.landmark import N_COLUMNS
 from mapping.map.landmark_record import decode_array, encode_array
+from mapping.map.observations import N_COLUMNS
 from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 
@@ -65,7 +65,7 @@ def _check_consistent(m: LandmarkMap) -> None:
     for index in m.frame_indices():
         for lid in m.assignments(index):
             if lid is not None:
-                assert m._landmarks[lid].observed_in(index), (index, lid)
+                assert m.state.landmarks[lid].observed_in(index), (index, lid)
 
 
 def test_deltas_in_order_reproduce_the_map(kitti_tracking_dir, kitti_camera, rng):
