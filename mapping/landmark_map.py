@@ -145,7 +145,6 @@ class LandmarkMap:
         )
         c = self.config
         self._index = LandmarkIndex(
-            c.association.hash_cell,
             c.association.max_range,
             max(c.motion.max_gap, c.labels.extrapolate_frames),
         )

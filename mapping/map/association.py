@@ -17,9 +17,8 @@ twice the gate (the 2D cue is reliable where depth is not), or when the descript
 and it is inside twice the gate. Inadmissible pairs get a prohibitive cost; assigned pairs
 above ``max_cost`` are discarded.
 
-Only landmarks near the camera take part: :class:`SpatialHash` buckets landmark positions in
-cubic cells and answers radius queries by visiting the cells that overlap the query ball, so
-the cost of a frame does not depend on how many landmarks are elsewhere in the map.
+Only landmarks near the camera take part (:mod:`mapping.map.landmark_index`), so the cost of
+a frame does not depend on how many landmarks are elsewhere in the map.
 """
 
 from __future__ import annotations
@@ -34,8 +33,6 @@ from scipy.optimize import linear_sum_assignment
 
 __all__ = [
     "AssociationWeights",
-    "SpanIndex",
-    "SpatialHash",
     "assign",
     "association_costs",
     "descriptor_similarity",
@@ -46,118 +43,6 @@ __all__ = [
 
 _INFEASIBLE = 1e6
 ORB_CROP_SIZE = 64  # px: shorter side of the crops ORB describes (see orb_descriptors)
-
-
-class SpatialHash:
-    """Landmark ids bucketed by world position in cubic cells of ``cell_size`` metres."""
-
-    def __init__(self, cell_size: float = 25.0):
-        if cell_size <= 0:
-            raise ValueError(f"cell_size: expected > 0, got {cell_size}")
-        self.cell_size = float(cell_size)
-        self._cells: dict[tuple[int, int, int], set[int]] = {}
-        self._where: dict[int, tuple[int, int, int]] = {}
-
-    def _key(self, position: np.ndarray) -> tuple[int, int, int]:
-        c = np.floor(np.asarray(position, dtype=np.float64) / self.cell_size).astype(int)
-        return int(c[0]), int(c[1]), int(c[2])
-
-    def __len__(self) -> int:
-        return len(self._where)
-
-    def insert(self, item: int, position: np.ndarray) -> None:
-        """Adds or moves ``item`` to ``position`` (3,)."""
-        key = self._key(position)
-        old = self._where.get(item)
-        if old == key:
-            return
-        if old is not None:
-            self.remove(item)
-        self._cells.setdefault(key, set()).add(item)
-        self._where[item] = key
-
-    def remove(self, item: int) -> None:
-        """Removes ``item`` (no error if absent)."""
-        key = self._where.pop(item, None)
-        if key is not None:
-            cell = self._cells[key]
-            cell.discard(item)
-            if not cell:
-                del self._cells[key]
-
-    def query(self, center: np.ndarray, radius: float) -> list[int]:
-        """Items whose cell overlaps the ball (a superset of the items within ``radius``).
-
-        Sorted, so that the result does not depend on the order of earlier inserts: a map
-        rebuilt from its stored state associates exactly like the one that was stored.
-        """
-        lo = [math.floor(v) for v in (np.asarray(center) - radius) / self.cell_size]
-        hi = [math.floor(v) for v in (np.asarray(center) + radius) / self.cell_size]
-        # Python integers: the count of cells in the ball's box never overflows, and past
-        # the number of occupied cells the occupied ones are scanned instead, so a query
-        # costs at most the map's size whatever the cell size.
-        n_cells = math.prod(h - lo_ + 1 for lo_, h in zip(lo, hi, strict=True))
-        found: list[int] = []
-        if n_cells > len(self._cells):
-            for (i, j, k), items in self._cells.items():
-                if lo[0] <= i <= hi[0] and lo[1] <= j <= hi[1] and lo[2] <= k <= hi[2]:
-                    found.extend(items)
-            return sorted(found)
-        cells = self._cells
-        for i in range(lo[0], hi[0] + 1):
-            for j in range(lo[1], hi[1] + 1):
-                for k in range(lo[2], hi[2] + 1):
-                    items = cells.get((i, j, k))
-                    if items:
-                        found.extend(items)
-        return sorted(found)
-
-
-class SpanIndex:
-    """Ids by the frames they span (``[first, last]``, both included), bucketed in blocks of
-    ``block`` frames: a query for one frame reads one block, not every span."""
-
-    def __init__(self, block: int = 64):
-        if block < 1:
-            raise ValueError(f"block: expected ≥ 1, got {block}")
-        self.block = int(block)
-        self._blocks: dict[int, set[int]] = {}
-        self._spans: dict[int, tuple[int, int]] = {}
-
-    def __len__(self) -> int:
-        return len(self._spans)
-
-    def _range(self, span: tuple[int, int] | None) -> range:
-        return range(0) if span is None else range(span[0] // self.block, span[1] // self.block + 1)
-
-    def insert(self, item: int, first: int, last: int) -> None:
-        """Adds ``item`` over frames ``first..last``, or moves it there (a track that grows
-        by a frame touches at most the one block it grows into)."""
-        span = (int(first), int(last))
-        old = self._range(self._spans.get(item))
-        self._spans[item] = span
-        new = self._range(span)
-        self._leave(item, (b for b in old if b not in new))
-        for b in new:
-            if b not in old:
-                self._blocks.setdefault(b, set()).add(item)
-
-    def remove(self, item: int) -> None:
-        """Removes ``item`` (no error if absent)."""
-        self._leave(item, self._range(self._spans.pop(item, None)))
-
-    def _leave(self, item: int, blocks) -> None:
-        for b in blocks:
-            block = self._blocks[b]
-            block.discard(item)
-            if not block:
-                del self._blocks[b]
-
-    def query(self, frame: int) -> list[int]:
-        """The items whose span holds ``frame``, sorted."""
-        spans = self._spans
-        items = self._blocks.get(int(frame) // self.block, ())
-        return sorted(i for i in items if spans[i][0] <= frame <= spans[i][1])
 
 
 def normalised_distances(

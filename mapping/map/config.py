@@ -137,7 +137,11 @@ class AssociationOptions(_Group):
         100.0, "metres: landmarks further from the camera take no part", gt=0.0, le=1000.0
     )
     hash_cell: float = option(
-        25.0, "metres: cell size of the spatial hash of landmark positions", ge=1.0, le=1000.0
+        25.0,
+        "unused since the map's neighbour index became a k-d tree (it needs no cell "
+        "size); still read, so that stored settings and clients that set it keep working",
+        ge=1.0,
+        le=1000.0,
     )
     gate_along_abs: float = option(
         2.0, "metres: 3D gate along the viewing ray at depth 0", gt=0.0, le=100.0

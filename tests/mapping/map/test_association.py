@@ -13,30 +13,6 @@ from mapping.map import association as assoc
 from mapping.map.config import MapConfig
 
 
-def test_spatial_hash_query_is_superset_of_ball(rng):
-    h = assoc.SpatialHash(10.0)
-    points = rng.uniform(-200, 200, (500, 3))
-    for i, p in enumerate(points):
-        h.insert(i, p)
-    h.insert(3, np.array([1000.0, 0, 0]))  # moving an item updates its cell
-    points[3] = [1000.0, 0, 0]
-    h.remove(7)
-    centre = np.array([10.0, -5.0, 20.0])
-    found = set(h.query(centre, 35.0))
-    inside = {i for i, p in enumerate(points) if np.linalg.norm(p - centre) <= 35.0 and i != 7}
-    assert inside <= found
-    assert 7 not in found and 3 not in found
-    # The superset is bounded by the cells overlapping the ball's bounding cube.
-    cube = {i for i, p in enumerate(points) if np.all(np.abs(p - centre) <= 35.0 + 10.0)}
-    assert found <= cube
-    assert len(h) == 499
-
-
-def test_spatial_hash_rejects_bad_cell():
-    with pytest.raises(ValueError, match="cell_size"):
-        assoc.SpatialHash(0.0)
-
-
 def test_normalised_distance_is_anisotropic():
     det = np.array([[0.0, 0.0, 20.0]])
     cam = np.zeros(3)
@@ -147,22 +123,3 @@ def test_descriptor_similarity_matrix_equals_pairwise():
     np.testing.assert_allclose(got[~np.isnan(got)], want[~np.isnan(want)], rtol=0, atol=1e-12)
     assert np.nanmax(got) > 0.5 and np.nanmin(got) < 0.5  # both regimes exercised
     assert descriptor_similarity_matrix([], banks).shape == (0, 5)
-
-
-def test_span_index_finds_the_spans_that_hold_a_frame():
-    index = assoc.SpanIndex(block=10)
-    index.insert(3, -5, 4)  # widened before the first frame
-    index.insert(1, 8, 31)  # over four blocks
-    index.insert(2, 30, 30)
-    assert index.query(0) == [3] and index.query(9) == [1] and index.query(30) == [1, 2]
-    assert index.query(-5) == [3] and index.query(5) == [] and index.query(32) == []
-    index.insert(1, 8, 45)  # a track that grew
-    assert index.query(40) == [1] and len(index) == 3
-    index.insert(1, 20, 21)  # moved: its old blocks forget it
-    assert index.query(9) == [] and index.query(40) == []
-    index.remove(2)
-    index.remove(99)  # absent: no error
-    assert index.query(30) == [] and index.query(21) == [1] and len(index) == 2
-    index.remove(1)
-    index.remove(3)
-    assert not index._blocks  # every emptied block is dropped

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -11,7 +10,6 @@ import pytest
 from mapping.contracts.detections import Detection
 from mapping.geometry.transforms import make_transform
 from mapping.landmark_map import LandmarkMap
-from mapping.map import association as assoc
 from mapping.map.config import FLAT_NAMES, GROUPS, LabelOptions, MapConfig, option_specs
 from mapping.map.landmark import Landmark
 
@@ -107,18 +105,6 @@ def test_a_map_saved_with_a_flat_config_loads_and_takes_deltas(kitti_camera):
     m.add_frame(1, T, _same_car(1))
     old.apply_delta(m.take_delta())  # a delta of the grouped config applies to it
     assert old.to_state() == m.to_state()
-
-
-def test_spatial_hash_query_with_a_tiny_cell_ends():
-    # A 0.1 mm cell over a 110 m ball is ~10^19 cells: the count overflowed int64 and the loop
-    # ran for ever. Now the query scans the occupied cells instead.
-    h = assoc.SpatialHash(1e-4)
-    for i in range(50):
-        h.insert(i, np.array([i * 3.0, 0.0, 0.0]))
-    start = time.perf_counter()
-    found = h.query(np.zeros(3), 110.0)
-    assert time.perf_counter() - start < 5.0
-    assert found == list(range(37))
 
 
 def _same_car(n: int) -> list[Detection]:
