@@ -73,7 +73,7 @@ __all__ = [
     "summary_markdown",
 ]
 
-DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_tracking"
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "kitti_tracking"
 METHODS = ("single@high", "single@low", "relabel")
 FP_ATTRIBUTION_IOU = 0.1  # a false positive overlapping a car this much is charged to its group
 # Tune on "dev", report on "heldout".
