@@ -138,7 +138,11 @@ def write_object_labels(
 
 
 def read_tracking_labels(path: str | os.PathLike) -> dict[int, list[Detection]]:
-    """Reads KITTI tracking labels: frame index → objects (``track_id`` set; -1 = DontCare)."""
+    """Reads KITTI tracking labels: frame index → objects (``track_id`` set; -1 = DontCare).
+
+    ``truncated`` is the file's truncation level (0, 1, 2), not the object labels' fraction;
+    :mod:`mapping.evaluation.kitti_sets` reads it against the KITTI devkit's limits.
+    """
     frames: dict[int, list[Detection]] = {}
     for n, text in _lines(path):
         tokens = text.split()

@@ -8,7 +8,8 @@ Protocol (KITTI-style):
 * Predictions are matched to ground truth per frame, greedily in descending score, by 2D IoU
   ≥ ``iou_threshold`` (0.5 for cars by default).
 * Ground truth that counts ("care"): class in ``classes`` and inside the difficulty filter
-  (:data:`MODERATE`: box height ≥ 25 px, occlusion ≤ 2, truncation ≤ 0.5). Other ground
+  (:data:`MODERATE`: box height ≥ 25 px, occlusion ≤ 2, truncation ≤ 0.5; KITTI tracking
+  labels give truncation as a level, read in :mod:`mapping.evaluation.kitti_sets`). Other ground
   truth — other classes such as Van, cars outside the filter, and ``DontCare`` regions — is
   "ignored": a prediction that overlaps it is neither a true nor a false positive (for
   DontCare the overlap is intersection over the prediction's area, as in the KITTI devkit).
@@ -61,7 +62,8 @@ class Difficulty:
 
     min_height: float = 25.0  # minimum 2D box height, pixels
     max_occluded: int = 2  # maximum KITTI occlusion level (0..3)
-    max_truncated: float = 0.5  # maximum truncation fraction
+    # Maximum truncation: a fraction; a level on KITTI tracking labels (evaluation.kitti_sets).
+    max_truncated: float = 0.5
 
     def admits(self, det: Detection) -> bool:
         return (
