@@ -1,7 +1,8 @@
 """Why the relabel missed ground-truth cars: each missed car of a frame, by the map's own account.
 
-For every car of the evaluated set (:data:`mapping.evaluation.metrics.MODERATE`) that no label of its frame
-matches, the relabel benchmark asks what the map did about it:
+For every car of a scored set (:data:`mapping.evaluation.kitti_sets.SETS`: the matches passed
+in say which cars count) that no label of its frame matches, the relabel benchmark asks what
+the map did about it:
 
 * **never detected** — the detector never reported the car in the drive (no detection
   matched its track);

@@ -4,11 +4,12 @@ For each sequence: the simulated single-frame detector (:mod:`mapping.benchmark.
 ground truth of every frame; its detections are (a) kept as single-frame self-annotation at a
 high and at a low score threshold and (b) fed through the :class:`~mapping.landmark_map.LandmarkMap`,
 whose reprojected labels are (c) the relabel output. All three are evaluated against the same
-ground truth with :mod:`mapping.evaluation.metrics` (moderate cars, 2D IoU ≥ 0.5), overall and for
-static / moving cars separately: the other group's ground truth is then an ignored class (it
-neither rewards nor penalises), and each false positive is charged to exactly one group — the
-group of the car it overlaps most (IoU ≥ 0.1), or the static group when it overlaps no car
-(see :func:`fp_group`). Group precisions are therefore TP_g / (TP_g + FP_g) with the FP_g
+ground truth with :mod:`mapping.evaluation.metrics` (2D IoU ≥ 0.5) on each scored set of cars
+(:mod:`mapping.evaluation.kitti_sets`: all in view, KITTI easy, moderate, hard;
+:mod:`mapping.benchmark.set_scores`), overall and for static / moving cars separately: the
+other group's ground truth is then an ignored class (it neither rewards nor penalises), and
+each false positive is charged to exactly one group — the group of the car it overlaps most
+(IoU ≥ 0.1), or the static group when it overlaps no car (see :func:`fp_group`). Group precisions are therefore TP_g / (TP_g + FP_g) with the FP_g
 summing to the overall FP count. A ground-truth track is moving when its world-frame position
 strays more than ``moving_spread`` metres from its median. Association purity is measured on
 the detections (landmark id vs ground-truth track id of the car each simulated detection came
@@ -54,6 +55,7 @@ from mapping.contracts.detection_files import read_drive_detections
 from mapping.contracts.detections import Detection
 from mapping.contracts.kitti import read_poses, read_projection, read_tracking_labels
 from mapping.evaluation import metrics
+from mapping.evaluation.kitti_sets import SETS
 from mapping.geometry.boxes import iou_2d
 from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import transform_points
@@ -67,8 +69,10 @@ __all__ = [
     "available_sequences",
     "equal_recall_lines",
     "evaluate_all",
+    "methods_markdown",
     "misses_table",
     "parse_sequences",
+    "run_lines",
     "run_sequence",
     "summary_markdown",
 ]
@@ -95,6 +99,8 @@ class SequenceResult:
     road: dict | None = None  # with road_heading_prior: the drive's calibration of it
     missed: Counter = field(default_factory=Counter)  # (group, reason) → missed cars
     care: Counter = field(default_factory=Counter)  # group → evaluated cars
+    # Per scored set (mapping.evaluation.kitti_sets.SETS): (missed, care) as above.
+    set_misses: dict[str, tuple[Counter, Counter]] = field(default_factory=dict)
 
 
 def moving_tracks(
@@ -191,9 +197,16 @@ def run_sequence(
         ]
     road = m.road_headings().summary() if config.calibration.road_heading_prior else None
     missed, care = missed_cars(detections, assignments, gt, matches, fates, moving)
+    set_misses = {}
+    for key, gt_set in SETS.items():
+        set_matches = [
+            metrics.match_frame(labels[k], gt.get(k, []), difficulty=gt_set.difficulty)
+            for k in range(len(poses))
+        ]
+        set_misses[key] = missed_cars(detections, assignments, gt, set_matches, fates, moving)
     return SequenceResult(
         name, frames, moving, obs_pairs, label_pairs, map_seconds, len(poses), len(m), road,
-        missed, care,
+        missed, care, set_misses,
     )  # fmt: skip
 
 
@@ -224,8 +237,8 @@ def fp_group(pred: Detection, gts: Sequence[Detection], moving: set[int]) -> str
     return "static"
 
 
-def _split(frames, moving: set[int], keep_moving: bool):
-    """One group's view of the frames.
+def _split(frames, moving: set[int], keep_moving: bool, difficulty=metrics.MODERATE):
+    """One group's view of the frames (with ``difficulty``: the ground truth that counts).
 
     Ground truth of the other group becomes an ignored class (a label matching it neither
     rewards nor penalises), and false positives charged to the other group
@@ -234,7 +247,7 @@ def _split(frames, moving: set[int], keep_moving: bool):
     out = []
     want = "moving" if keep_moving else "static"
     for preds, gts in frames:
-        match = metrics.match_frame(preds, gts)
+        match = metrics.match_frame(preds, gts, difficulty=difficulty)
         other_fp = {i for i in match.false_positives if fp_group(preds[i], gts, moving) != want}
         new = []
         for g in gts:
@@ -246,27 +259,39 @@ def _split(frames, moving: set[int], keep_moving: bool):
     return out
 
 
-def evaluate_all(results: list[SequenceResult]) -> dict[str, dict[str, metrics.Evaluation]]:
-    """method → {"all", "static", "moving"} → Evaluation over every sequence."""
+def evaluate_all(
+    results: list[SequenceResult], difficulty: metrics.Difficulty = metrics.MODERATE
+) -> dict[str, dict[str, metrics.Evaluation]]:
+    """method → {"all", "static", "moving"} → Evaluation over every sequence, of the ground
+    truth that ``difficulty`` admits (a set's: :attr:`GroundTruthSet.difficulty
+    <mapping.evaluation.kitti_sets.GroundTruthSet.difficulty>`; by default
+    :data:`~mapping.evaluation.metrics.MODERATE`, on tracking labels KITTI hard)."""
     table: dict[str, dict[str, metrics.Evaluation]] = {}
     for method in METHODS:
         every = [f for r in results for f in r.frames[method]]
-        static = [f for r in results for f in _split(r.frames[method], r.moving_tracks, False)]
-        moving = [f for r in results for f in _split(r.frames[method], r.moving_tracks, True)]
-        table[method] = {
-            "all": metrics.evaluate(every),
-            "static": metrics.evaluate(static),
-            "moving": metrics.evaluate(moving),
-        }
+        groups = {"all": every}
+        for group in ("static", "moving"):
+            groups[group] = [
+                f
+                for r in results
+                for f in _split(r.frames[method], r.moving_tracks, group == "moving", difficulty)
+            ]
+        table[method] = {g: metrics.evaluate(f, difficulty=difficulty) for g, f in groups.items()}
     return table
 
 
 def equal_recall(
-    results: list[SequenceResult], group: str, target: float, low: float, high: float
+    results: list[SequenceResult],
+    group: str,
+    target: float,
+    low: float,
+    high: float,
+    difficulty: metrics.Difficulty = metrics.MODERATE,
 ) -> tuple[float, metrics.Evaluation] | None:
     """Single-frame labels at the highest score threshold in [low, high] whose recall on
-    ``group`` ("static" or "moving") still reaches ``target``: the precision single-frame
-    self-annotation has at the relabel's recall. None when even ``low`` falls short."""
+    ``group`` ("static" or "moving") of the cars ``difficulty`` admits still reaches
+    ``target``: the precision single-frame self-annotation has at the relabel's recall. None
+    when even ``low`` falls short."""
     keep_moving = group == "moving"
 
     def at(threshold: float) -> metrics.Evaluation:
@@ -276,8 +301,8 @@ def equal_recall(
                 ([d for d in p if (d.score or 0.0) >= threshold], g)
                 for p, g in r.frames["single@low"]
             ]
-            frames += _split(kept, r.moving_tracks, keep_moving)
-        return metrics.evaluate(frames)
+            frames += _split(kept, r.moving_tracks, keep_moving, difficulty)
+        return metrics.evaluate(frames, difficulty=difficulty)
 
     best = at(low)
     if best.recall < target:
@@ -294,33 +319,44 @@ def equal_recall(
 
 
 def summary_markdown(table, results: list[SequenceResult]) -> str:
+    """:func:`methods_markdown` of ``table`` and :func:`run_lines` of ``results``."""
+    return methods_markdown(table) + "\n" + run_lines(results)
+
+
+def methods_markdown(table) -> str:
+    """A row per method of :func:`evaluate_all`'s table: cars, recall and precision overall
+    and per group, AP, depth and viewpoint figures."""
     lines = [
-        "| method | recall | precision | static R | static P | moving R | moving P | AP | "
+        "| method | cars | recall | precision | static R | static P | moving R | moving P | AP | "
         "δ<1.25 | AbsRel | RMSE | with heading | Acc_π/6 | MedErr (°) |",
-        "|---|" + "---:|" * 13,
+        "|---|" + "---:|" * 14,
     ]
     for method, ev in table.items():
         a, s, mv = ev["all"], ev["static"], ev["moving"]
         with_heading = a.viewpoint["count"] / a.tp if a.tp else float("nan")
         lines.append(
-            f"| {method} | {a.recall:.3f} | {a.precision:.3f} | {s.recall:.3f} | "
+            f"| {method} | {a.n_gt} | {a.recall:.3f} | {a.precision:.3f} | {s.recall:.3f} | "
             f"{s.precision:.3f} | {mv.recall:.3f} | {mv.precision:.3f} | {a.ap:.3f} | "
             f"{a.depth['delta_1.25']:.3f} | {a.depth['abs_rel']:.3f} | {a.depth['rmse']:.2f} | "
             f"{with_heading:.3f} | {a.viewpoint['acc_pi_6']:.3f} | "
             f"{a.viewpoint['med_err_deg']:.1f} |"
         )
+    return "\n".join(lines) + "\n"
+
+
+def run_lines(results: list[SequenceResult]) -> str:
+    """Association purity (of the detections, and of the labels matched to
+    :data:`metrics.MODERATE <mapping.evaluation.metrics.MODERATE>` cars) and the map's time."""
     obs = [p for r in results for p in r.observation_pairs]
     lab = [p for r in results for p in r.label_pairs]
     frames = sum(r.n_frames for r in results)
     secs = sum(r.map_seconds for r in results)
-    lines += [
-        "",
+    return (
         f"Association purity: detections {metrics.association_purity(obs):.4f} "
-        f"({len(obs)} detections), labels {metrics.association_purity(lab):.4f} ({len(lab)}).",
+        f"({len(obs)} detections), labels {metrics.association_purity(lab):.4f} ({len(lab)}).\n"
         f"Map time: {secs:.2f} s for {frames} frames ({1000 * secs / max(frames, 1):.2f} ms/frame, "
-        f"add_frame + labels_for_frame, no images).",
-    ]
-    return "\n".join(lines) + "\n"
+        f"add_frame + labels_for_frame, no images).\n"
+    )
 
 
 def plot(table, path: Path) -> bool:
@@ -347,12 +383,22 @@ def plot(table, path: Path) -> bool:
     return True
 
 
-def equal_recall_lines(table, results: list[SequenceResult], low: float, high: float) -> str:
-    """Per group: single-frame labels at the threshold that matches the relabel's recall."""
+def equal_recall_lines(
+    table,
+    results: list[SequenceResult],
+    low: float,
+    high: float,
+    difficulty: metrics.Difficulty = metrics.MODERATE,
+) -> str:
+    """Per group: single-frame labels at the threshold that matches the relabel's recall
+    (``table``: :func:`evaluate_all` at the same ``difficulty``)."""
     text = ""
     for group in ("static", "moving"):
         ours = table["relabel"][group]
-        match = equal_recall(results, group, ours.recall, low, high)
+        if not ours.n_gt:
+            text += f"{group.capitalize()} cars at the relabel's recall: none evaluated.\n"
+            continue
+        match = equal_recall(results, group, ours.recall, low, high, difficulty)
         if match is None:
             text += (
                 f"{group.capitalize()} cars at the relabel's recall ({ours.recall:.3f}): "
@@ -369,11 +415,14 @@ def equal_recall_lines(table, results: list[SequenceResult], low: float, high: f
     return text
 
 
-def misses_table(results: list[SequenceResult]) -> tuple[str, dict]:
+def misses_table(results: list[SequenceResult], key: str | None = None) -> tuple[str, dict]:
     """The relabel's missed cars by reason over every sequence (:mod:`mapping.benchmark.missed_cars`):
-    (markdown, {group: {reason: count}, "evaluated": {group: count}})."""
-    missed = sum((r.missed for r in results), Counter())
-    care = sum((r.care for r in results), Counter())
+    (markdown, {group: {reason: count}, "evaluated": {group: count}}), of scored set ``key``
+    (:data:`mapping.evaluation.kitti_sets.SETS`; None: of :data:`metrics.MODERATE
+    <mapping.evaluation.metrics.MODERATE>`, as :func:`evaluate_all` by default)."""
+    tallies = [(r.missed, r.care) if key is None else r.set_misses[key] for r in results]
+    missed = sum((m for m, _ in tallies), Counter())
+    care = sum((c for _, c in tallies), Counter())
     out: dict = {"evaluated": dict(care)}
     for (group, reason), n in missed.items():
         out.setdefault(group, {})[reason] = n
