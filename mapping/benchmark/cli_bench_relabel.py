@@ -1,6 +1,11 @@
 """``selfsup3d bench-relabel``: the relabel benchmark (:mod:`mapping.benchmark.relabel_benchmark`) from the
 command line: which sequences, which detector (a simulated noise model, or a real detector's
-detection files with ``--detections``), which map settings, and where the report goes."""
+detection files with ``--detections``), which map settings, and where the report goes.
+
+The report scores every set of :data:`mapping.evaluation.kitti_sets.SETS`
+(:mod:`mapping.benchmark.set_scores`), the headline set (``--headline``, all in view by
+default) first: an overview of the relabel per set, then each set's section; ``results.json``
+and ``misses.json`` hold every set."""
 
 from __future__ import annotations
 
@@ -13,16 +18,22 @@ from mapping.benchmark.relabel_benchmark import (
     DEFAULT_DATA,
     SPLITS,
     available_sequences,
-    equal_recall_lines,
-    evaluate_all,
     image_sizes,
-    misses_table,
     parse_sequences,
     plot,
+    run_lines,
     run_sequence,
-    summary_markdown,
+)
+from mapping.benchmark.set_scores import (
+    misses_json,
+    overview_markdown,
+    results_json,
+    score_sets,
+    set_markdown,
+    sets_note,
 )
 from mapping.benchmark.simulate import NOISE_MODELS
+from mapping.evaluation.kitti_sets import HEADLINE, SETS
 from selfsup3d.command import ArgumentParser, command
 
 __all__ = ["main"]
@@ -66,28 +77,27 @@ def main(argv: list[str] | None = None) -> int:
         if r.road is not None:
             line += f" (road heading: {r.road})"
         print(f"{line}, {r.map_seconds:.2f} s", file=sys.stderr)
-    table = evaluate_all(results)
+    sets = {args.headline: SETS[args.headline]} | SETS  # the headline first
+    scores = score_sets(results, sets)
     source = (
         f"Detections from {args.detections}" if noise is None
         else f"Noise model {noise_name} ({noise.help})"
     )  # fmt: skip
-    text = f"{source}; sequences {title}.\n\n"
-    text += summary_markdown(table, results)
-    text += equal_recall_lines(table, results, args.low, args.high)
-    misses, missed = misses_table(results)
-    text += "\n" + misses
-    for method, ev in table.items():
-        text += "\n" + ev["all"].markdown(f"{method} (all cars, sequences {title})")
+    text = f"{source}; sequences {title}.\n\n{sets_note(scores)}\n{overview_markdown(scores)}"
+    for s in scores.values():
+        text += "\n" + set_markdown(s, results, args.low, args.high)
+    text += "\n" + run_lines(results)
+    headline = scores[args.headline]
+    for method, ev in headline.table.items():
+        text += "\n" + ev["all"].markdown(
+            f"{method} ({headline.gt_set.title}, all cars, sequences {title})"
+        )
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.md").write_text(text, encoding="utf-8")
-    (args.out / "results.json").write_text(
-        json.dumps(
-            {m: {g: e.as_dict() for g, e in ev.items()} for m, ev in table.items()}, indent=1
-        )
-    )
-    (args.out / "misses.json").write_text(json.dumps(missed, indent=1))
-    if plot(table, args.out / "per_interval.png"):
+    (args.out / "results.json").write_text(json.dumps(results_json(scores), indent=1))
+    (args.out / "misses.json").write_text(json.dumps(misses_json(scores), indent=1))
+    if plot(headline.table, args.out / "per_interval.png"):
         print(f"plot: {args.out / 'per_interval.png'}", file=sys.stderr)
     return 0
 
@@ -100,7 +110,15 @@ def _parser() -> ArgumentParser:
         epilog="Without --sequences, every sequence of the --split that has calib/, poses/ and "
         "label_02/ files in --data is run, and the others are named and skipped; a sequence "
         "named in --sequences that lacks one of them is an error (exit 2). Tune on "
-        "--split dev, report on --split heldout.",
+        "--split dev, report on --split heldout. The report scores cars (Van and DontCare "
+        "ignored) in four sets: all in view (box >= 25 px, occlusion <= 2, any truncation), "
+        "KITTI easy, moderate and hard (40 / 25 / 25 px, occlusion <= 0 / 1 / 2, truncation "
+        "<= 0.15 / 0.30 / 0.50), each overall and for static and moving cars apart, with the "
+        "share of ground-truth tracks labelled in >= 90 % of their frames in the set (IoU "
+        ">= 0.5 and 0.7) and the missed cars by the map's reason; results.json and "
+        "misses.json hold every set. KITTI tracking labels give truncation as a level: level 0 "
+        "is within every set's limit, levels 1 and 2 (truncated by the image border) within "
+        "all in view's only (mapping/evaluation/kitti_sets.py).",
     )
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
     which = parser.add_mutually_exclusive_group()
@@ -112,6 +130,13 @@ def _parser() -> ArgumentParser:
         choices=tuple(SPLITS),
         default="all",
         help="dev = 0000-0005 (for tuning), heldout = 0006-0010 (for reports), all = 0000-0010",
+    )
+    parser.add_argument(
+        "--headline",
+        choices=tuple(SETS),
+        default=HEADLINE,
+        help="the set the report leads with, whose per-interval tables and plot it gives "
+        f"(default: {HEADLINE}, every car in view: the set to tune on)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_relabel"))

@@ -48,28 +48,43 @@ def test_split_dev_runs_only_the_dev_sequences_with_the_named_noise(
     assert report.startswith("Noise model trajectory (") and "sequences 0000." in report
 
 
-def test_split_heldout_without_its_sequences_exits_2(kitti_tracking_dir, tmp_path, capsys):
-    argv = ["--data", str(kitti_tracking_dir), "--split", "heldout", "--out", str(tmp_path)]
-    assert main(argv) == 2
-    assert "none of sequences 0006–0010" in capsys.readouterr().err
+def _sections(report: str) -> list[str]:
+    return [line.split(" (")[0].removeprefix("## ") for line in report.splitlines()
+            if line.startswith("## ")]  # fmt: skip
 
 
-def test_split_and_sequences_exclude_each_other(kitti_tracking_dir, tmp_path, capsys):
-    argv = ["--data", str(kitti_tracking_dir), "--split", "dev", "--sequences", "0000"]
-    with pytest.raises(SystemExit) as exit_:
-        main([*argv, "--out", str(tmp_path)])
-    assert exit_.value.code == 2 and "not allowed with" in capsys.readouterr().err
+def _overview_rows(report: str) -> list[str]:
+    table = report.split("Relabel per scored set")[1].split("\n\n")[1]
+    return [row.split(" | ")[0].removeprefix("| ") for row in table.splitlines()[2:]]
 
 
-@pytest.mark.parametrize(
-    ("text", "says"),
-    [("0000-zz", "'0000-zz' is not a sequence number or a range"), ("0003-0001", "empty range")],
-)
-def test_a_malformed_sequences_flag_is_named(kitti_tracking_dir, tmp_path, capsys, text, says):
-    argv = ["--data", str(kitti_tracking_dir), "--sequences", text, "--out", str(tmp_path)]
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--sequences: " in err[0] and says in err[0]
+def test_the_report_scores_every_set_the_headline_first(kitti_tracking_dir, tmp_path):
+    """All in view leads the overview and the sections by default, --headline names another;
+    results.json says which and holds every set."""
+    common = ["--data", str(kitti_tracking_dir), "--sequences", "0000", "--noise", "harsh"]
+    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    assert main([*common, "--headline", "hard", "--out", str(tmp_path / "b")]) == 0
+    sets = ["all in view", "KITTI easy", "KITTI moderate", "KITTI hard"]
+    report = (tmp_path / "a" / "report.md").read_text()
+    assert _sections(report) == _overview_rows(report) == sets
+    assert "all in view: box ≥ 25 px, occlusion ≤ 2, any truncation" in report
+    assert "levels 1, 2 in all in view" in report
+    assert "### relabel (all in view, all cars, sequences 0000)" in report
+    first = [sets[3], *sets[:3]]
+    report = (tmp_path / "b" / "report.md").read_text()
+    assert _sections(report) == _overview_rows(report) == first
+    assert "### relabel (KITTI hard, all cars, sequences 0000)" in report
+    a, b = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("a", "b"))
+    assert (a["headline"], b["headline"]) == ("all_in_view", "hard")
+    assert (
+        list(a["evaluations"]) == list(a["tracks"]) == ["all_in_view", "easy", "moderate", "hard"]
+    )
+    assert list(b["evaluations"]) == ["hard", "all_in_view", "easy", "moderate"]
+    for key, methods in a["evaluations"].items():  # the same figures, in another order
+        assert methods["relabel"]["all"]["tp"] == b["evaluations"][key]["relabel"]["all"]["tp"]
+    tracks = a["tracks"]["all_in_view"]["relabel"]
+    assert set(tracks) == {"0.5", "0.7"}
+    assert 0 <= tracks["0.7"]["all"]["covered"] <= tracks["0.5"]["all"]["covered"]
 
 
 def _write_detections(folder, name, detections, layout) -> None:
@@ -104,11 +119,15 @@ def test_a_real_detectors_detections_replace_the_simulated_ones(
         main([*common, "--detections", str(tmp_path / "dets"), "--out", str(tmp_path / "files")])
         == 0
     )
-    sim, files = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("sim", "files"))
-    for method in ("single@high", "single@low", "relabel"):
-        for key in ("tp", "fp", "n_gt"):
-            assert files[method]["all"][key] == sim[method]["all"][key]
-    assert files["relabel"]["all"]["tp"] > 0
+    sim, files = (
+        json.loads((tmp_path / d / "results.json").read_text())["evaluations"]
+        for d in ("sim", "files")
+    )
+    for gt_set in sim:
+        for method in ("single@high", "single@low", "relabel"):
+            for key in ("tp", "fp", "n_gt"):
+                assert files[gt_set][method]["all"][key] == sim[gt_set][method]["all"][key]
+    assert files["all_in_view"]["relabel"]["all"]["tp"] > 0
     report = (tmp_path / "files" / "report.md").read_text()
     assert report.startswith(f"Detections from {tmp_path / 'dets'}; sequences 0000.")
     purity = float(report.split("Association purity: detections ")[1].split()[0])

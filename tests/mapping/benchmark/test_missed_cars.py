@@ -9,6 +9,7 @@ from mapping.benchmark.cli_bench_relabel import main
 from mapping.benchmark.missed_cars import NEVER_DETECTED, NEVER_TAKEN_IN, OFF_TARGET, missed_cars
 from mapping.contracts.detections import Detection
 from mapping.evaluation import metrics
+from mapping.evaluation.kitti_sets import SETS
 from mapping.labels import labeling
 from mapping.labels import support as support
 from mapping.landmark_map import LandmarkMap
@@ -75,12 +76,18 @@ def test_the_tally_names_each_missed_car_by_what_the_map_did():
     })  # fmt: skip
 
 
-def test_bench_relabel_accounts_for_every_missed_car(kitti_tracking_dir, tmp_path):
+def test_bench_relabel_accounts_for_every_missed_car_of_every_set(kitti_tracking_dir, tmp_path):
     argv = ["--data", str(kitti_tracking_dir), "--sequences", "0000", "--noise", "calibrated"]
     assert main([*argv, "--out", str(tmp_path)]) == 0
-    results = json.loads((tmp_path / "results.json").read_text())["relabel"]["all"]
-    misses = json.loads((tmp_path / "misses.json").read_text())
-    missed = sum(n for group in ("static", "moving") for n in misses.get(group, {}).values())
-    assert missed == results["n_gt"] - results["tp"] > 0
-    assert sum(misses["evaluated"].values()) == results["n_gt"]
-    assert "Missed cars by the map's reason" in (tmp_path / "report.md").read_text()
+    evaluations = json.loads((tmp_path / "results.json").read_text())["evaluations"]
+    by_set = json.loads((tmp_path / "misses.json").read_text())
+    assert list(by_set) == list(evaluations) == list(SETS)
+    for key, misses in by_set.items():
+        results = evaluations[key]["relabel"]["all"]
+        missed = sum(n for group in ("static", "moving") for n in misses.get(group, {}).values())
+        assert missed == results["n_gt"] - results["tp"], key
+        assert sum(misses["evaluated"].values()) == results["n_gt"], key
+    assert sum(by_set["all_in_view"]["static"].values()) > 0
+    # All in view holds the cars the others do and more (truncated ones, those in part hidden).
+    assert by_set["all_in_view"]["evaluated"]["static"] > by_set["hard"]["evaluated"]["static"]
+    assert (tmp_path / "report.md").read_text().count("Missed cars by the map's reason") == 4
