@@ -30,6 +30,7 @@ from tqdm import tqdm
 from mapping.contracts.detection_files import detection_reader
 from mapping.contracts.kitti import read_poses, read_projection, write_object_labels
 from mapping.geometry.camera import Camera
+from mapping.labels.difficulty import DIFFICULTIES, select
 from mapping.labels.score_scale import thresholds
 from mapping.landmark_map import LandmarkMap, intake_refusal
 from mapping.map.config import MapConfig
@@ -80,10 +81,12 @@ def relabel(
     config: MapConfig | None = None,
     progress: bool = True,
     ignored: Counter[str] | None = None,
+    difficulty: str = "all",
 ) -> LandmarkMap:
     """Runs the relabel pipeline (see the module docstring) and returns the map; ``ignored``,
     when given, counts the detections the map did not take in, by why
-    (:func:`~mapping.landmark_map.intake_refusal`).
+    (:func:`~mapping.landmark_map.intake_refusal`); the label files hold the labels within
+    ``difficulty`` (:mod:`mapping.labels.difficulty`).
 
     Raises:
         KittiFormatError, FileNotFoundError, ValueError: on bad input (messages name the file).
@@ -114,7 +117,8 @@ def relabel(
             )
     out.mkdir(parents=True, exist_ok=True)
     for k in range(len(T_world_cam)):
-        write_object_labels(out / f"{k:06d}.txt", m.labels_for_frame(k), with_score=True)
+        labels = select(m.labels_for_frame(k), difficulty)
+        write_object_labels(out / f"{k:06d}.txt", labels, with_score=True)
     payload = {
         "revision": m.revision,
         "config": m.config.as_dict(),
@@ -151,6 +155,13 @@ def main(argv: list[str]) -> int:
         help="default: first image, else 1242 375",
     )
     parser.add_argument("--config", type=Path, help="MapConfig as JSON (unknown keys are an error)")
+    parser.add_argument(
+        "--difficulty",
+        choices=list(DIFFICULTIES),
+        default="all",
+        help="write the labels of this KITTI difficulty (every label carries its truncated and "
+        "occluded fields; default: all)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     config = None
@@ -175,6 +186,7 @@ def main(argv: list[str]) -> int:
         config,
         not args.quiet,
         ignored,
+        args.difficulty,
     )
     print(
         f"wrote {len(m.frame_indices())} label files and landmarks.json ({len(m)} landmarks) to {args.out}",

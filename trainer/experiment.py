@@ -192,12 +192,17 @@ def _jsonable(value):
 # right, fewer than of the map's other labels, and half of the false ones extended landmarks
 # of the source model's false detections (on real KITTI trajectories with the simulated
 # detectors, about 9 in 10 were right).
+# It keeps the labels' earlier truncation limit (0.7; the map's default is now 1, every car in
+# view): the study's labels stay those its tables were measured with.
 SYNTHETIC_MAP_OPTIONS = {
     "fusion": {"outlier_threshold": 2.0},
     "motion": {"fit_extrapolation": False},
-    "labels": {"min_observations": 3, "hide_coverage": 0.6, "passthrough_backed_score": 0.7},
+    "labels": {
+        "min_observations": 3, "hide_coverage": 0.6, "passthrough_backed_score": 0.7,
+        "max_truncated": 0.7,
+    },
     "calibration": {"depth_scale_landmarks": 3},
-}
+}  # fmt: skip
 
 
 def _quick(cfg: ExperimentConfig) -> None:

@@ -98,7 +98,9 @@ import numpy as np
 from mapping.benchmark.bursty_detector import BurstyModel
 from mapping.benchmark.decoys import Decoys
 from mapping.contracts.detections import Detection, seen_box
+from mapping.geometry.boxes import box_corners, clip_boxes, project_boxes
 from mapping.geometry.camera import Camera
+from mapping.geometry.reprojection import truncation
 from mapping.geometry.transforms import rot_y, wrap_angle
 
 __all__ = [
@@ -290,7 +292,13 @@ def drive_detections(
     seed: int,
 ) -> list[list[Detection]]:
     """A simulated detector's detections in every frame of a drive (the ground truth by frame
-    index), with the noise model's decoys where it has them (placed from ``[seed, 2]``)."""
+    index, KITTI tracking labels), with the noise model's decoys where it has them (placed from
+    ``[seed, 2]``).
+
+    The detector sees each car's truncation as the fraction of its projected 3D box outside
+    the image (:func:`truncation_fractions`), not as the tracking label's level (0, 1, 2),
+    which read as a fraction would hide every truncated car from it.
+    """
     detector = noise.detector.build(camera, seed)
     decoys = noise.decoys
     if decoys is not None:
@@ -299,11 +307,32 @@ def drive_detections(
         placed = decoys.place(T_world_cam, np.random.default_rng([seed, 2]))
     out = []
     for k, T in enumerate(T_world_cam):
-        detections = detector.detect(ground_truth.get(k, []))
+        detections = detector.detect(truncation_fractions(camera, ground_truth.get(k, [])))
         if decoys is not None:
             seen = decoys.in_view(camera, T, placed)
             detections += detector.detect_decoys(seen, decoys.rate, decoys.score)
         out.append(detections)
+    return out
+
+
+def truncation_fractions(camera: Camera, cars: Sequence[Detection]) -> list[Detection]:
+    """``cars`` with ``truncated`` the fraction of each one's projected 3D box outside the image
+    (:func:`mapping.geometry.reprojection.truncation`: 1 − clipped / unclipped area, after the
+    near-plane cut), as map labels measure it; DontCare regions and boxes behind the camera
+    keep theirs."""
+    boxes = [(i, d) for i, d in enumerate(cars) if d.type != "DontCare" and d.depth > 0.1]
+    if not boxes:
+        return list(cars)
+    corners = box_corners(
+        np.array([d.dims for _, d in boxes]), np.array([d.location for _, d in boxes]),
+        np.array([d.rotation_y for _, d in boxes]),
+    )  # fmt: skip
+    unclipped, valid = project_boxes(camera, corners, clip=False)
+    clipped, inside = clip_boxes(camera, unclipped, valid)
+    fraction = np.where(inside, truncation(np.nan_to_num(clipped), unclipped), 1.0)
+    out = list(cars)
+    for (i, d), t in zip(boxes, fraction.tolist(), strict=True):
+        out[i] = d.with_(truncated=float(t))
     return out
 
 

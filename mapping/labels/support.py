@@ -332,7 +332,9 @@ class LabelSupport:
           sides within ``frame_window`` frames that leave at most ``bridge_frames``
           unobserved frames between them (the object was there before and after:
           interpolation); a frame before the first or after the last observation needs an
-          agreeing observation within ``extrapolate_frames`` frames;
+          agreeing observation within ``extrapolate_frames`` frames, or within
+          ``frame_window`` while the car leaves the image (:meth:`_leaving_view`: cut by the
+          border more than wherever it was found);
 
         The observations a label leans on (its own, or the nearest agreeing ones before and
         after) must also agree in 2D: the fused pose seen from their frame overlaps the box
@@ -373,7 +375,44 @@ class LabelSupport:
             span = self.frames.added_between(int(frames[0]), int(frames[-1]))
             rate = min(len(frames) / max(span, 1), 1.0)
             return None if (1.0 - rate) ** hole >= c.labels.hole_probability else HOLE
-        return None if min(a, b) <= c.labels.extrapolate_frames else BEYOND_SPAN
+        if min(a, b) <= c.labels.extrapolate_frames:
+            return None
+        if math.isinf(min(a, b)):
+            return BEYOND_SPAN
+        # Further out only while the car leaves the image: every frame past the first
+        # extrapolate_frames cuts it more than any frame the detector found it in did, so
+        # the misses are the border's doing (and the label says how truncated it is).
+        nearest = index - int(b) if b <= a else index + int(a)
+        return None if self._leaving_view(lm, nearest, index) else BEYOND_SPAN
+
+    def _truncation_at(self, lm: Landmark, frame: int) -> float:
+        """KITTI ``truncated`` of ``lm``'s fused box seen from added ``frame`` (1: out of view)."""
+
+        def compute() -> float:
+            proj = reproj.project_landmarks(
+                self.camera, self.frames.T_world_cam(frame), lm.location[None], lm.R[None],
+                lm.dims[None], self.config.labels.min_depth,
+            )  # fmt: skip
+            if not proj.visible[0]:
+                return 1.0
+            assert proj.boxes_unclipped is not None
+            return float(reproj.truncation(proj.boxes, proj.boxes_unclipped)[0])
+
+        return self.cache.get(lm, ("truncation", frame), compute)
+
+    def _leaving_view(self, lm: Landmark, nearest: int, index: int) -> bool:
+        """Whether static ``lm``, last (or first) seen in ``nearest``, is cut by the image
+        border in every added frame from ``extrapolate_frames`` past ``nearest`` to ``index``
+        more than in any frame whose observation agrees with its fused pose: the detector,
+        which found it only as far as that, was not expected to find it there."""
+        agree = lm.agreeing_frames(self.settings)
+        seen = self.cache.get(
+            lm, ("seen_truncation",), lambda: max(self._truncation_at(lm, int(f)) for f in agree)
+        )
+        step = 1 if index > nearest else -1
+        start = nearest + step * (self.config.labels.extrapolate_frames + 1)
+        lo, hi = min(start, index), max(start, index)
+        return all(self._truncation_at(lm, f) > seen for f in range(lo, hi + 1) if f in self.frames)
 
     def _box_agrees(self, lm: Landmark, frame: float) -> bool:
         """Whether the static pose of ``lm``, seen from observed ``frame``, overlaps the 2D

@@ -335,11 +335,13 @@ class LabelOptions(_Group):
         1.0, "metres: labels need the box centre this far in front of camera 2", ge=0.0, le=100.0
     )
     max_truncated: float = option(
-        0.7, "labels truncated more than this are not emitted", ge=0.0, le=1.0
-    )
+        1.0, "labels truncated more than this are not emitted (1: every car in view; each "
+        "label's truncated field says how much, for the consumer to choose)", ge=0.0, le=1.0,
+    )  # fmt: skip
     hide_coverage: float = option(
-        0.9, "a landmark covered this much by nearer ones is not labelled", ge=0.0, le=1.0
-    )
+        1.0, "a landmark covered this much by nearer ones is not labelled (1: only one "
+        "covered wholly; each label's occluded field says how much)", ge=0.0, le=1.0,
+    )  # fmt: skip
     observed_iou: float = option(
         0.5, "in an observed frame, a label needs this IoU with what was seen", ge=0.0, le=1.0
     )

@@ -286,3 +286,20 @@ def test_missing_detections_path_exits_2(drive, tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nowhere: not found" in err[0]
+
+
+def test_difficulty_writes_the_labels_of_that_level(drive, tmp_path, capsys):
+    every, easy = tmp_path / "all", tmp_path / "easy"
+    assert main(args(drive, every)) == 0
+    assert main(args(drive, easy, "--difficulty", "easy")) == 0
+    n_all = n_easy = 0
+    for k in range(FRAMES):
+        labels = read_object_labels(every / f"{k:06d}.txt")
+        kept = read_object_labels(easy / f"{k:06d}.txt")
+        n_all, n_easy = n_all + len(labels), n_easy + len(kept)
+        want = [d for d in labels if d.height_px >= 40 and d.occluded == 0 and d.truncated <= 0.15]
+        assert [d.bbox for d in kept] == [d.bbox for d in want]
+    assert 0 < n_easy < n_all  # the drive has hard cars too
+    with pytest.raises(SystemExit):
+        main(args(drive, tmp_path / "x", "--difficulty", "extreme"))
+    assert "invalid choice: 'extreme'" in capsys.readouterr().err

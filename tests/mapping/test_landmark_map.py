@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from mapping.contracts.detections import UNKNOWN_ALPHA, heading_known
-from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.boxes import box_corners, clip_boxes, project_boxes
+from mapping.geometry.reprojection import truncation
 from mapping.geometry.transforms import (
     alpha_from_rotation_y,
     invert_transform,
@@ -583,3 +584,43 @@ def test_depth_scale_self_calibrates_from_the_poses(kitti_camera, method):
         CalibrationOptions(depth_scale_method="focal")
     with pytest.raises(ValueError, match="depth_scale_sigma"):
         CalibrationOptions(depth_scale_sigma=0.0)
+
+
+def _truncation(camera, det) -> float:
+    corners = box_corners(np.array(det.dims), np.array(det.location), det.rotation_y)[None]
+    unclipped, valid = project_boxes(camera, corners, clip=False)
+    clipped, _ = clip_boxes(camera, unclipped, valid)
+    return float(truncation(clipped, unclipped)[0])
+
+
+def test_a_parked_car_leaving_the_image_is_labelled_truncated_where_the_detector_lost_it(
+    kitti_camera,
+):
+    """A parked car the camera drives slowly past: the detector finds it while at most 30 %
+    of it is cut off by the image border; the map labels it on until it leaves the image,
+    with its box clipped to the image and ``truncated`` saying how much is cut off. (Motion
+    is ruled out over the whole drive here, so that the border alone decides.)"""
+    car = [(1, np.array([-5.0, 1.6, 20.0]), 0.0)]
+    config = MapConfig(motion=MotionOptions(static_drift_abs=5.0))
+    m = LandmarkMap(kitti_camera, config)
+    cut: dict[int, float] = {}
+    for k in range(60):
+        T = ego_pose(k, speed=0.4)
+        found = observe(kitti_camera, T, car)
+        cut[k] = _truncation(kitti_camera, found[0]) if found else 1.0
+        m.add_frame(k, T, [d for d in found if cut[k] <= 0.3])
+    last = max(k for k, t in cut.items() if t <= 0.3)
+    beyond = [k for k in range(last + 4, 60) if cut[k] < 0.97]  # past extrapolate_frames
+    assert len(beyond) >= 3
+    for k in beyond:
+        (label,) = m.labels_for_frame(k)
+        assert label.truncated == pytest.approx(cut[k], abs=0.05) and label.truncated > 0.3
+        x1, y1, x2, y2 = label.bbox
+        assert 0 <= x1 < x2 <= kitti_camera.width - 1 and 0 <= y1 < y2 <= kitti_camera.height - 1
+    # A car missed in clear view is not labelled past extrapolate_frames: the border, not the
+    # detector, must explain the misses.
+    clear = LandmarkMap(kitti_camera, config)
+    for k in range(60):
+        T = ego_pose(k, speed=0.4)
+        clear.add_frame(k, T, observe(kitti_camera, T, car) if k <= last - 8 else [])
+    assert clear.labels_for_frame(last - 5) and not clear.labels_for_frame(last - 4)

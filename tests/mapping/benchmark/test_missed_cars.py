@@ -13,7 +13,7 @@ from mapping.evaluation.kitti_sets import SETS
 from mapping.labels import labeling
 from mapping.labels import support as support
 from mapping.landmark_map import LandmarkMap
-from mapping.map.config import MapConfig
+from mapping.map.config import LabelOptions, MapConfig
 from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 
@@ -42,15 +42,19 @@ def test_each_landmark_near_a_frame_gets_its_fate(kitti_camera):
 
 
 def test_a_hidden_landmark_is_named_as_such(kitti_camera):
-    """Two parked cars one behind the other on one line of sight: the far one is hidden."""
+    """Two parked cars one behind the other on one line of sight: the far one is hidden where
+    labels.hide_coverage says so; by default it is labelled, largely occluded."""
     near = (1, STATIC_CARS[0][1] * [1.0, 1.0, 1.0], 0.3)
     far = (2, STATIC_CARS[0][1] * [2.0, 1.0, 2.0], 0.3)
-    m = LandmarkMap(kitti_camera, MapConfig())
+    m = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(hide_coverage=0.9)))
+    by_default = LandmarkMap(kitti_camera, MapConfig())
     for k in range(10):
         m.add_frame(k, ego_pose(0.0), observe(kitti_camera, ego_pose(0.0), [near, far]))
+        by_default.add_frame(k, ego_pose(0.0), observe(kitti_camera, ego_pose(0.0), [near, far]))
     fates: dict[int, str] = {}
     m.labels_for_frame(5, fates)
     assert sorted(fates.values()) == sorted([labeling.LABELLED, labeling.HIDDEN])
+    assert [d.occluded for d in by_default.labels_for_frame(5)] == [0, 2]
 
 
 def _car(track, box=(100.0, 100.0, 200.0, 180.0), score=0.9):

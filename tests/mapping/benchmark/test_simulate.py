@@ -21,6 +21,7 @@ from mapping.benchmark.simulate import (
 )
 from mapping.contracts.detections import Detection
 from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import (
     is_rigid,
     make_transform,
@@ -211,3 +212,25 @@ def test_decoys_stand_still_in_the_world_and_score_lower(kitti_camera):
     in_view = sum(map(len, seen))
     assert len(read) < 0.8 * in_view  # 0.6× as often as a car (found ≤ 0.93 of the time)
     assert max(d.score for d in read) <= 0.6  # 0.6× a calibrated score
+
+
+def test_the_detector_sees_truncation_as_the_fraction_outside_the_image(kitti_tracking_dir):
+    """KITTI tracking labels store truncation as a level (0, 1, 2); read as a fraction a
+    truncated car (level ≥ 1) would never be detected. drive_detections hands the detector
+    each car's measured fraction instead."""
+    from mapping.benchmark.simulate import NOISE_MODELS, drive_detections, truncation_fractions
+    from mapping.contracts.kitti import read_poses, read_projection, read_tracking_labels
+
+    camera = Camera(read_projection(kitti_tracking_dir / "calib" / "0000.txt"), 1242, 375)
+    gt = read_tracking_labels(kitti_tracking_dir / "label_02" / "0000.txt")
+    poses = read_poses(kitti_tracking_dir / "poses" / "0000.txt")
+    by_level: dict[int, list[float]] = {0: [], 1: [], 2: []}
+    for cars in gt.values():
+        for level, seen in zip(cars, truncation_fractions(camera, cars), strict=True):
+            if level.type == "Car":
+                by_level[int(level.truncated)].append(seen.truncated)
+    # Level 0 is within the image (but for a few), level 1 cut by its border.
+    assert np.percentile(by_level[0], 90) < 0.15 and np.percentile(by_level[1], 10) > 0.3
+    found = drive_detections(camera, poses, gt, NOISE_MODELS["default"], 0)
+    truncated = [d for frame in found for d in frame if d.truncated > 0.3]
+    assert truncated and all(0.0 <= d.truncated <= 1.0 for frame in found for d in frame)
