@@ -22,6 +22,7 @@ import numpy as np
 
 from mapping.contracts.kitti import KittiFormatError, read_poses, read_projection, read_times
 from mapping.geometry.camera import Camera
+from service.cameras import CameraInvalid, checked_camera
 from service.errors import InvalidInput, TooLarge
 from service.images import MAX_IMAGE_SIDE, image_size
 
@@ -177,9 +178,9 @@ def read_drive_log(root: Path) -> DriveLog:
         )
     width, height = _image_sizes(root, len(T_world_cam))
     try:
-        camera = Camera(P, width, height)
-    except ValueError as exc:
-        raise InvalidInput(str(exc), "calib.txt") from None
+        camera = checked_camera(width, height, P=P)
+    except CameraInvalid as exc:  # the request's camera.P, named as the file names it
+        raise InvalidInput(f"calib.txt: field 'P2': {exc.message}", "calib.txt") from None
     return DriveLog(root, camera, T_world_cam, times)
 
 

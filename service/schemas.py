@@ -16,10 +16,12 @@ from pydantic import (
     create_model,
     model_validator,
 )
+from pydantic_core import PydanticCustomError, ValidationError
 
 from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
 from mapping.map.config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
+from service.cameras import CameraInvalid, checked_camera
 from service.images import MAX_IMAGE_SIDE
 
 __all__ = [
@@ -76,7 +78,10 @@ class CameraIn(_In):
     """The session camera: the 3×4 projection P (KITTI P2) or the 3×3 intrinsics K.
 
     The schema says what the validation checks: exactly one of P and K (``oneOf``), each of
-    its exact length, never null.
+    its exact length, never null. Beyond the schema, the matrix must be a pinhole camera's
+    (``service.cameras``): finite, the last row 0 0 1 (P: 0 0 1 t3, its left 3×3 block upper
+    triangular), fx and fy giving a field of view of 10° to 170° across the image's longer
+    side, the principal point inside the image; else a 422 on camera.P or camera.K.
     """
 
     model_config = ConfigDict(
@@ -102,17 +107,19 @@ class CameraIn(_In):
     def _one_matrix(self) -> CameraIn:
         if (self.P is None) == (self.K is None):
             raise ValueError("give exactly one of P (12 numbers) or K (9 numbers)")
-        if self.P is not None and len(self.P) != 12:
-            raise ValueError(f"P: expected 12 numbers, got {len(self.P)}")
-        if self.K is not None and len(self.K) != 9:
-            raise ValueError(f"K: expected 9 numbers, got {len(self.K)}")
-        self.to_camera()
+        try:
+            self.to_camera()
+        except CameraInvalid as exc:  # named as camera.P / camera.K
+            raise ValidationError.from_exception_data(
+                "CameraIn",
+                [{"type": PydanticCustomError("camera", "{why}", {"why": exc.message}),
+                  "loc": (exc.field,), "input": getattr(self, exc.field)}],
+            ) from None  # fmt: skip
         return self
 
     def to_camera(self) -> Camera:
-        if self.P is not None:
-            return Camera.from_P(self.P, self.width, self.height)
-        return Camera.from_K(self.K, self.width, self.height)
+        """The camera, checked (:func:`service.cameras.checked_camera`)."""
+        return checked_camera(self.width, self.height, P=self.P, K=self.K)
 
 
 class CameraOut(BaseModel):

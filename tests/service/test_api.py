@@ -269,8 +269,9 @@ def test_unknown_session_and_frame_are_404(client_a):
 
 def test_bad_session_requests_are_422(client_a):
     cases = [
-        ({"camera": {"K": K_bad(), "width": 10, "height": 10}}, "camera"),
-        ({"camera": {"P": [1.0] * 11, "width": 10, "height": 10}}, "camera"),
+        ({"camera": {"K": K_bad(), "width": 10, "height": 10}}, "camera.K"),
+        ({"camera": {"P": [1.0] * 11, "width": 10, "height": 10}}, "camera.P"),
+        ({"camera": {"width": 10, "height": 10}}, "camera"),
         ({"camera": dict(CAMERA_JSON, width=0)}, "camera.width"),
         (
             {"camera": CAMERA_JSON, "options": {"map": {"no_such_field": 1}}},
