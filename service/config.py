@@ -14,10 +14,19 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["DEFAULT_MODEL_PATH", "Settings", "parse_api_keys", "usable_cpus"]
+__all__ = [
+    "DEFAULT_MAX_IMAGE_PIXELS",
+    "DEFAULT_MODEL_PATH",
+    "Settings",
+    "parse_api_keys",
+    "usable_cpus",
+]
 
 # The shipped default model (written by ``selfsup3d export``); may be absent in a fresh checkout.
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "model.onnx"
+# Pixels a frame may have by default: 4096×4096 (16.8 MP; 50 MB as BGR, the decode's peak
+# about twice that). A fleet camera is 1–8 MP; 16384² (268 MP) let a 33 KB PNG cost 1.5 GB.
+DEFAULT_MAX_IMAGE_PIXELS = 4096 * 4096
 
 
 def usable_cpus() -> int:
@@ -68,6 +77,9 @@ class Settings(BaseSettings):
     max_model_bytes: int = Field(default=512 * 2**20, gt=0)
     # Largest total size of the files extracted from one drive-log archive, bytes (zip bombs).
     max_extracted_bytes: int = Field(default=32 * 2**30, gt=0)
+    # Most pixels (width × height) a session camera's frames may have: a larger camera is a
+    # 422 at session creation (a drive log's, at upload). Each side is at most 16384 anyway.
+    max_image_pixels: int = Field(default=DEFAULT_MAX_IMAGE_PIXELS, ge=1, le=16384 * 16384)
     # Concurrent onnxruntime runs in this process; further frames wait (the queue-depth gauge).
     inference_slots: int = Field(default=1, ge=1)
     # onnxruntime intra-op threads per run (0 = onnxruntime's default).

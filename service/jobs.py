@@ -29,6 +29,7 @@ import numpy as np
 from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
 from mapping.landmark_map import LandmarkMap
+from service.cameras import check_pixels
 from service.drive_logs import extract_archive, find_image, read_drive_log
 from service.errors import Conflict, ResourceNotFound, ServiceError
 from service.images import decode_image
@@ -333,6 +334,7 @@ def ingest_drive_log(
     name: str,
     options: dict[str, Any],
     max_extracted_bytes: int,
+    max_image_pixels: int | None = None,
 ) -> Any:
     """Extracts and validates an uploaded drive log, creates its session, queues its job.
 
@@ -344,6 +346,7 @@ def ingest_drive_log(
         name: session name.
         options: session options (see :class:`service.schemas.SessionOptions`).
         max_extracted_bytes: limit on the extracted size.
+        max_image_pixels: the most pixels its images may have (None: no limit).
 
     Returns:
         The new session's :class:`~service.store.SessionRecord` (status ``processing``).
@@ -354,6 +357,11 @@ def ingest_drive_log(
     try:
         root = extract_archive(archive, work_dir, max_extracted_bytes)
         drive_log = read_drive_log(root)
+        if max_image_pixels is not None:
+            first = find_image(root, 0)
+            assert first is not None  # read_drive_log checked every image exists
+            camera = drive_log.camera
+            check_pixels(camera.width, camera.height, max_image_pixels, f"image_2/{first.name}")
     except BaseException:
         shutil.rmtree(work_dir, ignore_errors=True)
         raise

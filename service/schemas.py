@@ -81,7 +81,9 @@ class CameraIn(_In):
     its exact length, never null. Beyond the schema, the matrix must be a pinhole camera's
     (``service.cameras``): finite, the last row 0 0 1 (P: 0 0 1 t3, its left 3×3 block upper
     triangular), fx and fy giving a field of view of 10° to 170° across the image's longer
-    side, the principal point inside the image; else a 422 on camera.P or camera.K.
+    side, the principal point inside the image; else a 422 on camera.P or camera.K. A camera
+    of more pixels than the service's limit (default 4096×4096) is a 422 on camera.width
+    (or camera.height).
     """
 
     model_config = ConfigDict(

@@ -24,6 +24,7 @@ from mapping.contracts.detections import Detection
 from mapping.contracts.kitti import write_calib_file, write_poses
 from mapping.geometry.boxes import box_corners, project_boxes
 from mapping.geometry.camera import Camera
+from service.config import DEFAULT_MAX_IMAGE_PIXELS
 from service.errors import InvalidInput
 from service.exports import (
     PREVIEW_MAX_SIDE,
@@ -271,11 +272,57 @@ def test_png_past_opencvs_pixel_limit_is_422_not_500(server, client_a):
     r = post_frame(client_a, session, 0, data)
     assert r.status_code == 422, r.text
     assert r.json()["error"]["field"] == "image"
-    # Also with a camera that matches the first 16384 px of it: never a 500.
-    big = dict(CAMERA_JSON, width=16384, height=16384)
-    r = post_frame(client_a, new_session(client_a, big), 0, crafted_png(16384, 16384))
+    # Also with a camera as large as the pixel budget allows: never a 500.
+    big = _camera_of_size(4096, 4096)
+    r = post_frame(client_a, new_session(client_a, big), 0, crafted_png(4096, 4096))
     assert r.status_code == 422, r.text
     assert r.json()["error"]["field"] == "image"
+
+
+def _camera_of_size(width: int, height: int) -> dict:
+    """The test camera's lens (its field of view across the longer side) at another size."""
+    f = K[0] / WIDTH * max(width, height)
+    return {"K": [f, 0.0, width / 2, 0.0, f, height / 2, 0.0, 0.0, 1.0], "width": width,
+            "height": height}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("size", "field"),
+    [((16384, 16384), "camera.width"), ((4097, 4096), "camera.width"),
+     ((2048, 8193), "camera.height")],
+)  # fmt: skip
+def test_a_camera_over_the_pixel_budget_is_refused_at_creation(client_a, size, field):
+    # A 16384² camera let a 33 KB PNG cost +1.5 GB a frame (805 MB of BGR alone).
+    r = client_a.post("/v1/sessions", json={"camera": _camera_of_size(*size)})
+    assert r.status_code == 422, r.text
+    error = r.json()["error"]
+    assert error["field"] == field, error
+    assert "MP" in error["message"] and "SELFSUP3D_MAX_IMAGE_PIXELS" in error["message"]
+
+
+def test_a_camera_at_the_pixel_budget_is_accepted(client_a):
+    assert DEFAULT_MAX_IMAGE_PIXELS == 4096 * 4096
+    r = client_a.post("/v1/sessions", json={"camera": _camera_of_size(4096, 4096)})
+    assert r.status_code == 201, r.text
+
+
+def test_a_drive_log_over_the_pixel_budget_is_refused_at_upload(server, client_a, tmp_path):
+    big = crafted_png(4097, 4096, zeros_idat(4097, 4096))
+    members = _log_members(tmp_path, big)
+    for i in (1, 2):
+        members[f"image_2/{i:06d}.png"] = big
+    lens = _camera_of_size(4097, 4096)
+    write_calib_file(
+        tmp_path / "calib.txt", {"P2": Camera.from_K(np.array(lens["K"]), 4097, 4096).P}
+    )
+    members["calib.txt"] = (tmp_path / "calib.txt").read_bytes()
+    before = _sessions(client_a)
+    r = client_a.post("/v1/logs", params={"name": "big"}, content=_tar(members))
+    assert r.status_code == 422, r.text
+    error = r.json()["error"]
+    assert error["field"] == "image_2/000000.png", error
+    assert "SELFSUP3D_MAX_IMAGE_PIXELS" in error["message"], error
+    assert _sessions(client_a) == before
 
 
 def _log_members(tmp_path: Path, first_image: bytes, n: int = 3) -> dict[str, bytes]:
@@ -334,8 +381,8 @@ def test_drive_log_with_a_bad_image_header_is_refused_at_upload(
 
 
 def test_large_camera_preview_is_scaled_down_and_cheap(server, client_a, camera):
-    side = 16384
-    scale = side / WIDTH  # the test camera's intrinsics scaled: the same boxes, 51.2× larger
+    side = 4096  # the largest square camera of the default pixel budget
+    scale = side / WIDTH  # the test camera's intrinsics scaled: the same boxes, 12.8× larger
     big_K = [v * scale for v in K[:6]] + [0.0, 0.0, 1.0]
     session = new_session(client_a, {"K": big_K, "width": side, "height": side})
     stream = synthetic_stream(camera, 12)

@@ -63,5 +63,6 @@ async def upload_drive_log(
         name,
         options.as_store(),
         svc.settings.max_extracted_bytes,
+        svc.settings.max_image_pixels,
     )
     return session_out(record)

@@ -7,6 +7,7 @@ from fastapi.responses import StreamingResponse
 
 from mapping.geometry.camera import Camera
 from service.api.deps import ERRORS, Svc, Tenant, session_out
+from service.cameras import check_pixels
 from service.exports import dataset_tar
 from service.schemas import MapOut, RerunRequest, SessionCreate, SessionList, SessionOut
 
@@ -16,6 +17,7 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"], responses=ERRORS)
 @router.post("", status_code=201, response_model=SessionOut)
 def create_session(body: SessionCreate, tenant: Tenant, svc: Svc) -> SessionOut:
     """Creates a streaming session for one camera."""
+    check_pixels(body.camera.width, body.camera.height, svc.settings.max_image_pixels)
     record = svc.sessions.create(
         tenant, body.name, body.camera.to_camera(), body.options.as_store()
     )
