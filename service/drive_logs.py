@@ -24,6 +24,7 @@ from mapping.contracts.kitti import KittiFormatError, read_poses, read_projectio
 from mapping.geometry.camera import Camera
 from service.cameras import CameraInvalid, checked_camera
 from service.errors import InvalidInput, TooLarge
+from service.image_guard import check_decode_cost
 from service.images import MAX_IMAGE_SIDE, image_size
 
 __all__ = ["DriveLog", "extract_archive", "find_image", "read_drive_log"]
@@ -185,20 +186,24 @@ def read_drive_log(root: Path) -> DriveLog:
 
 
 def _header_size(path: Path, field: str) -> tuple[int, int]:
-    """(width, height) from an image file's header; only the pages the header spans are read."""
+    """(width, height) from an image file's header, once its structure is checked for what
+    no camera writes (:func:`service.image_guard.check_decode_cost`: a JPEG's markers are
+    walked, its scans' data skipped by a search; a PNG's IHDR alone)."""
     with open(path, "rb") as f:
         if os.fstat(f.fileno()).st_size == 0:
             raise InvalidInput("empty image", field)
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            _, width, height = image_size(data, field)
+            ext, width, height = image_size(data, field)
+            check_decode_cost(data, ext, width, height, field)
     return width, height
 
 
 def _image_sizes(root: Path, n: int) -> tuple[int, int]:
     """The log's image size: every image's header must declare the first one's, ≤ MAX_IMAGE_SIDE.
 
-    Headers only (PNG IHDR / JPEG SOF): no image is decoded here, so a pixel bomb in a log is
-    refused at upload, before a session exists.
+    Headers and markers only (PNG IHDR / JPEG SOF, its scans counted): no image is decoded
+    here, so a pixel bomb or a scan bomb in a log is refused at upload, before a session
+    exists.
 
     Raises:
         InvalidInput: naming the image (``image_2/NNNNNN.png``).

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from service.errors import InvalidInput
+from service.image_guard import check_decode_cost
 
 __all__ = ["MAX_IMAGE_SIDE", "decode_image", "image_extension", "image_size"]
 
@@ -113,7 +114,8 @@ def decode_image(
 
     The header's size is checked against ``expected_size`` before anything is decoded. OpenCV
     decodes a truncated JPEG into a partly grey image without an error, so the end markers are
-    checked too (JPEG EOI ``FFD9``; PNG ``IEND`` chunk).
+    checked too (JPEG EOI ``FFD9``; PNG ``IEND`` chunk); and so is what the decode would cost
+    (:func:`service.image_guard.check_decode_cost`: a JPEG's scans and segments, bytes a pixel).
 
     Args:
         data: the file's bytes.
@@ -124,8 +126,8 @@ def decode_image(
             resized, W // reduce wide).
 
     Raises:
-        InvalidInput: naming ``field`` for an empty, unknown, truncated, wrongly sized or
-            undecodable image.
+        InvalidInput: naming ``field`` for an empty, unknown, truncated, wrongly sized,
+            too costly or undecodable image.
     """
     if reduce not in _REDUCED:
         raise ValueError(f"reduce: expected 1, 2, 4 or 8, got {reduce}")
@@ -139,6 +141,7 @@ def decode_image(
         raise InvalidInput("truncated JPEG (no end-of-image marker)", field)
     if ext == "png" and b"IEND" not in tail:
         raise InvalidInput("truncated PNG (no IEND chunk)", field)
+    check_decode_cost(data, ext, width, height, field)  # what no camera writes: never decoded
     try:
         image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _REDUCED[reduce])
     except cv2.error:  # e.g. past CV_IO_MAX_IMAGE_PIXELS
