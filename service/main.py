@@ -48,6 +48,7 @@ from service.metrics import Metrics
 from service.middleware import (
     Admit,
     BodyLimit,
+    HeadAsGet,
     InternalErrors,
     RequestMetrics,
     error_response,
@@ -191,10 +192,11 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     _add_error_handlers(app)
     _document_form_json(app, FrameMeta)
 
-    # Outermost last: metrics → JSON 500s → body limits → admission control → routes.
+    # Outermost last: metrics → HEAD as GET → JSON 500s → body limits → admission → routes.
     app.add_middleware(Admit)
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(InternalErrors)
+    app.add_middleware(HeadAsGet)
 
     class _LazyMetrics:
         def __init__(self, inner: ASGIApp):

@@ -1,6 +1,7 @@
 """The service's pure ASGI middleware and its error answers, in the documented shape
 ``{"error": {"type", "field", "message"}}``.
 
+* :class:`HeadAsGet`: HEAD answered wherever GET is (as GET, without the body);
 * :class:`InternalErrors`: an unexpected exception becomes the JSON 500 here, so the
   keep-alive connection survives it;
 * :class:`Admit`: admission control of heavy reads (previews, maps, datasets) and the early
@@ -29,6 +30,7 @@ from service.metrics import Metrics
 __all__ = [
     "Admit",
     "BodyLimit",
+    "HeadAsGet",
     "InternalErrors",
     "RequestMetrics",
     "error_response",
@@ -119,6 +121,34 @@ class _HttpMiddleware:
 
     async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         raise NotImplementedError
+
+
+class HeadAsGet(_HttpMiddleware):
+    """Pure ASGI middleware: HEAD is answered wherever GET is, as GET with the body left out
+    (its headers, ``Content-Length`` included, are GET's).
+
+    FastAPI's routes answer HEAD with a 405 (a load balancer's HEAD health check saw the
+    service down). The request goes on as GET in a copy of the scope, so the server, which
+    holds the original, still knows it answers a HEAD; where GET is not served either, the
+    405's ``Allow`` has no HEAD.
+    """
+
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["method"] != "HEAD":
+            await self.app(scope, receive, send)
+            return
+        as_get = dict(scope, method="GET")
+
+        async def headless(message: Message) -> None:
+            if message["type"] == "http.response.body":
+                message = {**message, "body": b""}
+            await send(message)
+
+        try:
+            await self.app(as_get, receive, headless)
+        finally:
+            if "route" in as_get:  # for the request metrics, outside
+                scope["route"] = as_get["route"]
 
 
 class InternalErrors(_HttpMiddleware):

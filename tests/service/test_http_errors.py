@@ -62,6 +62,44 @@ def test_options_lists_every_method_of_the_path(client_a, sid, path, methods):
     assert methods <= {m.strip() for m in r.headers["Allow"].split(",")}, r.headers["Allow"]
 
 
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/healthz",
+        "/readyz",
+        "/metrics",
+        "/openapi.json",
+        "/v1/sessions",
+        "/v1/sessions/{sid}",
+        "/v1/sessions/{sid}/frames",
+        "/v1/sessions/{sid}/map",
+        "/v1/models",
+    ],
+)
+def test_head_answers_wherever_get_does(client_a, sid, path):
+    # A load balancer's HEAD health check saw 405 (the service down) though Allow listed HEAD.
+    url = path.format(sid=sid)
+    get, head = client_a.get(url), client_a.head(url)
+    assert get.status_code == 200, get.text
+    assert head.status_code == 200, (head.status_code, head.text)
+    assert head.content == b""
+    assert head.headers["content-type"] == get.headers["content-type"]
+    if path != "/metrics":  # its counters move between the two requests
+        assert int(head.headers["content-length"]) == len(get.content)
+
+
+def test_head_is_refused_as_get_is(server, client_a, sid):
+    assert httpx.head(server.url + "/v1/sessions").status_code == 401  # no key, as GET
+    assert client_a.head(f"/v1/sessions/{sid}/frames/7").status_code == 404
+    r = client_a.head("/v1/logs")  # POST only: HEAD is not allowed where GET is not
+    assert r.status_code == 405 and r.content == b""
+    assert "HEAD" not in r.headers["Allow"] and "POST" in r.headers["Allow"]
+    with httpx.stream("HEAD", f"{server.url}/healthz") as r:  # and keeps the connection
+        assert r.status_code == 200 and r.read() == b""
+    metrics = client_a.get("/metrics").text  # counted as HEAD, under its route
+    assert 'selfsup3d_http_requests_total{method="HEAD",route="/healthz",status="200"}' in metrics
+
+
 def test_bad_multipart_is_400(client_a, sid):
     url = f"/v1/sessions/{sid}/frames"
     r = client_a.post(url, content=b"abc", headers={"Content-Type": "multipart/form-data"})
