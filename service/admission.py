@@ -9,7 +9,8 @@ work and gives it back when done:
 * beyond that — or when the wait a newcomer can expect (the waiters ahead × the mean time a
   slot is held / ``max_inflight``) exceeds ``queue_timeout_s``, so it would only time out —
   :class:`Shed` (reason ``queue_full``) is raised at once: the caller answers 503 with
-  ``Retry-After`` (:attr:`Shed.retry_after_s`, an estimate of when a slot frees up);
+  ``Retry-After`` (:attr:`Shed.retry_after_s`, see :meth:`Admission.retry_after_s`: the
+  measured drain time of the queue, 1–30 s);
 * a waiter that has not got a slot after ``queue_timeout_s`` gets :class:`Shed`
   (``queue_timeout``) instead of doing stale work;
 * ``gone`` (e.g. Starlette's ``request.is_disconnected``) is polled while waiting and checked
@@ -33,7 +34,9 @@ from service.metrics import Metrics
 __all__ = ["Admission", "ClientGone", "Shed"]
 
 _POLL_S = 0.05  # how often a waiter checks whether its client is still there
-_MAX_RETRY_AFTER_S = 60
+_MAX_RETRY_AFTER_S = 30
+# How long the drain time of the last overload is remembered after it drained, s.
+_DRAIN_MEMORY_S = 60.0
 
 
 class Shed(Exception):
@@ -58,6 +61,7 @@ class Admission:
         max_queue: requests that may wait for a slot, ≥ 0.
         queue_timeout_s: longest wait for a slot, seconds (> 0).
         metrics: where the counters and gauges go (optional).
+        clock: monotonic seconds (tests pass their own).
     """
 
     def __init__(
@@ -66,6 +70,7 @@ class Admission:
         max_queue: int,
         queue_timeout_s: float,
         metrics: Metrics | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ):
         if max_inflight < 1 or max_queue < 0 or not queue_timeout_s > 0:
             raise ValueError(
@@ -78,7 +83,11 @@ class Admission:
         self.metrics = metrics
         self._free = max_inflight
         self._waiters: deque[asyncio.Future[None]] = deque()
+        self._clock = clock
         self._hold_s = 0.05  # moving average of how long a slot is held (Retry-After)
+        self._overloaded_since: float | None = None  # the first refusal since the last drain
+        self._drain_s = 0.0  # how long the last overload took to drain (moving average)
+        self._drained_at = -math.inf  # when it drained
 
     @property
     def inflight(self) -> int:
@@ -89,9 +98,26 @@ class Admission:
         return len(self._waiters)
 
     def retry_after_s(self) -> int:
-        """Whole seconds until the queue ahead has probably drained (1 … 60)."""
+        """Whole seconds until the queue has probably drained (1 … 30): the longest of
+
+        * the wait the queue ahead implies (the requests ahead × the mean time a slot is held
+          / ``max_inflight``) — bounded by the queue's limits, under a second or so;
+        * how long the gate has been refusing requests without draining (from its first
+          refusal, until every waiter is served and a slot is free): an overload that has
+          lasted 20 s is not over in 1;
+        * how long the last overload took to drain (a moving average of the last ones),
+          for a minute after it drained.
+
+        Before, the first alone made every ``Retry-After`` 1 however long the queue stayed
+        full, and refused clients came straight back.
+        """
+        now = self._clock()
         ahead = self.inflight + self.queued + 1
         estimate = self._hold_s * ahead / self.max_inflight
+        if self._overloaded_since is not None:
+            estimate = max(estimate, now - self._overloaded_since)
+        if now - self._drained_at <= _DRAIN_MEMORY_S:
+            estimate = max(estimate, self._drain_s)
         return int(min(_MAX_RETRY_AFTER_S, max(1, math.ceil(estimate))))
 
     @asynccontextmanager
@@ -103,7 +129,7 @@ class Admission:
             ClientGone: ``gone()`` said the client left before the slot was used.
         """
         await self._acquire(gone)
-        start = time.monotonic()
+        start = self._clock()
         try:
             if gone is not None and await gone():
                 self._drop("client_gone")
@@ -111,7 +137,7 @@ class Admission:
             yield
         finally:
             # one outlier (a large dataset snapshot) moves the estimate by at most queue_timeout_s
-            held = min(time.monotonic() - start, 10 * self.queue_timeout_s)
+            held = min(self._clock() - start, 10 * self.queue_timeout_s)
             self._hold_s += 0.1 * (held - self._hold_s)
             self._release()
 
@@ -142,10 +168,10 @@ class Admission:
         granted: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._waiters.append(granted)
         self._gauges()
-        deadline = time.monotonic() + self.queue_timeout_s
+        deadline = self._clock() + self.queue_timeout_s
         try:
             while not granted.done():
-                remaining = deadline - time.monotonic()
+                remaining = deadline - self._clock()
                 if remaining <= 0:
                     self._drop("queue_timeout")
                     raise Shed(
@@ -174,9 +200,17 @@ class Admission:
                 self._gauges()
                 return
         self._free += 1
+        if self._overloaded_since is not None:  # drained: every waiter served, a slot free
+            now = self._clock()
+            took = now - self._overloaded_since
+            recent = now - self._drained_at <= _DRAIN_MEMORY_S
+            self._drain_s = self._drain_s + 0.5 * (took - self._drain_s) if recent else took
+            self._drained_at, self._overloaded_since = now, None
         self._gauges()
 
     def _drop(self, reason: str) -> None:
+        if reason != "client_gone" and self._overloaded_since is None:
+            self._overloaded_since = self._clock()  # an overload starts
         if self.metrics is not None:
             self.metrics.dropped.labels(reason).inc()
 

@@ -201,6 +201,74 @@ def test_a_request_that_waited_too_long_is_503_and_not_run(tmp_path, model_path)
         assert c.send(frame_request(url, sid, 0)).status_code == 200  # a free slot: runs
 
 
+def test_retry_after_follows_how_long_the_queue_stays_full(tmp_path, model_path):
+    # Before: 1 however long the overload lasted (the estimate was the queue ahead alone,
+    # which the queue's bounds keep under a second), so refused clients came back at once.
+    held = HeldApp(tmp_path, model_path, max_inflight=1, max_queue=0, queue_timeout_s=60)
+    with serving(held.app) as url, httpx.Client(base_url=url, headers=AUTH_A, timeout=60) as c:
+        sid = c.post("/v1/sessions", json={"camera": CAMERA_JSON}).json()["id"]
+        holder = held.hold(url)
+        first = c.send(frame_request(url, sid, 0))
+        assert_shed(first)
+        assert int(first.headers["Retry-After"]) == 1
+        time.sleep(3.2)
+        later = c.send(frame_request(url, sid, 0))
+        assert_shed(later)
+        assert int(later.headers["Retry-After"]) >= 3, later.headers["Retry-After"]
+        preview = c.get(f"/v1/sessions/{sid}/map")  # a heavy read is told the same
+        assert_shed(preview)
+        assert int(preview.headers["Retry-After"]) >= 3
+        held.released.set()
+        holder.join(timeout=30)
+        # Drained after ≈ 3.3 s: an overload soon after starts from that measured time.
+        held.released.clear()
+        holder = held.hold(url)
+        again = c.send(frame_request(url, sid, 0))
+        assert_shed(again)
+        assert int(again.headers["Retry-After"]) >= 3, again.headers["Retry-After"]
+        held.released.set()
+        holder.join(timeout=30)
+        assert c.send(frame_request(url, sid, 0)).status_code == 200
+
+
+def test_retry_after_is_bounded_and_forgets_an_old_overload():
+    now = [1000.0]
+
+    async def main() -> None:
+        gate = Admission(max_inflight=1, max_queue=0, queue_timeout_s=1.0, clock=lambda: now[0])
+        release = asyncio.Event()
+
+        async def hold() -> None:
+            async with gate.slot():
+                await release.wait()
+
+        holder = asyncio.create_task(hold())
+        await asyncio.sleep(0)
+        assert gate.saturated() and gate.shed_now().retry_after_s == 1
+        now[0] += 12.3
+        assert gate.shed_now().retry_after_s == 13  # saturated for 12.3 s so far
+        now[0] += 100.0
+        assert gate.shed_now().retry_after_s == 30  # bounded
+        release.set()
+        await holder  # drained, 112.3 s after the first refusal
+        assert not gate.saturated()
+        release.clear()
+        holder = asyncio.create_task(hold())
+        await asyncio.sleep(0)
+        assert gate.shed_now().retry_after_s == 30  # the last overload's drain time, bounded
+        release.set()
+        await holder
+        now[0] += 61.0  # a minute later the last overload no longer counts
+        release.clear()
+        holder = asyncio.create_task(hold())
+        await asyncio.sleep(0)
+        assert gate.shed_now().retry_after_s <= 3  # the queue ahead alone
+        release.set()
+        await holder
+
+    asyncio.run(main())
+
+
 @pytest.fixture(scope="module")
 def tiny_server(tmp_path_factory, model_path):
     proc = ServerProcess(
