@@ -17,12 +17,18 @@ work and gives it back when done:
   once more when the slot is granted: a request whose client has left raises
   :class:`ClientGone` and its work never starts.
 
+Background jobs take the same slots from their worker threads (:class:`ThreadGate`, from
+:meth:`Admission.thread_gate`): a job's frame waits in the same line as the requests, without
+a timeout and without being refused, so a drive log's decodes and inference never run beside
+the ``max_inflight`` requests already admitted.
+
 Every refusal is counted in ``selfsup3d_requests_dropped_total{reason}``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import math
 import time
 from collections import deque
@@ -31,7 +37,7 @@ from contextlib import asynccontextmanager
 
 from service.metrics import Metrics
 
-__all__ = ["Admission", "ClientGone", "Shed"]
+__all__ = ["Admission", "ClientGone", "Shed", "ThreadGate"]
 
 _POLL_S = 0.05  # how often a waiter checks whether its client is still there
 _MAX_RETRY_AFTER_S = 30
@@ -141,6 +147,37 @@ class Admission:
             self._hold_s += 0.1 * (held - self._hold_s)
             self._release()
 
+    def thread_gate(self) -> ThreadGate:
+        """The gate's slots for worker threads; call it on the gate's event loop."""
+        return ThreadGate(self, asyncio.get_running_loop())
+
+    async def _acquire_in_line(self) -> None:
+        """A slot as soon as those ahead in line have had theirs: no refusal, no timeout (a
+        background job's frame; cancelled when the job stops waiting)."""
+        if self._free > 0 and not self._waiters:
+            self._free -= 1
+            self._gauges()
+            return
+        granted: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._waiters.append(granted)
+        self._gauges()
+        try:
+            await granted
+        except BaseException:
+            if granted.done() and not granted.cancelled():
+                self._release()  # handed a slot just now: pass it on
+            else:
+                granted.cancel()
+                if granted in self._waiters:
+                    self._waiters.remove(granted)
+                self._gauges()
+            raise
+
+    def _release_held(self, held_s: float) -> None:
+        """Gives back a slot held ``held_s`` seconds by a thread (on the event loop)."""
+        self._hold_s += 0.1 * (min(held_s, 10 * self.queue_timeout_s) - self._hold_s)
+        self._release()
+
     def saturated(self) -> bool:
         """Whether a request arriving now would be shed (no free slot, and the queue is full
         or its expected wait exceeds ``queue_timeout_s``)."""
@@ -218,3 +255,48 @@ class Admission:
         if self.metrics is not None:
             self.metrics.admission_inflight.set(self.inflight)
             self.metrics.admission_queued.set(self.queued)
+
+
+class ThreadGate:
+    """An :class:`Admission`'s slots for worker threads (background jobs), which block where
+    requests await. One slot per :meth:`acquire`, given back with :meth:`release`.
+
+    Args:
+        admission: the gate.
+        loop: the event loop it runs on.
+    """
+
+    def __init__(self, admission: Admission, loop: asyncio.AbstractEventLoop):
+        self.admission = admission
+        self.loop = loop
+
+    def acquire(self, stopped: Callable[[], bool], poll_s: float = 0.1) -> float | None:
+        """Blocks until a slot is this thread's, in line with the requests; returns when it
+        was granted (the gate's clock, for :meth:`release`), or None when ``stopped()``
+        turned true first (polled every ``poll_s``; no slot is held then)."""
+        try:
+            waiting = asyncio.run_coroutine_threadsafe(self.admission._acquire_in_line(), self.loop)
+        except RuntimeError:  # the loop is closed: the process is stopping
+            return None
+        while True:
+            try:
+                waiting.result(timeout=poll_s)
+                return self.admission._clock()
+            except concurrent.futures.TimeoutError:
+                if not stopped():
+                    continue
+            waiting.cancel()  # the coroutine passes on a slot it was handed meanwhile
+            try:
+                waiting.result(timeout=poll_s)  # granted before the cancel took
+            except (concurrent.futures.CancelledError, concurrent.futures.TimeoutError):
+                return None
+            self.release(self.admission._clock())
+            return None
+
+    def release(self, since: float) -> None:
+        """Gives back a slot granted at ``since``; a no-op once the loop is closed."""
+        held_s = self.admission._clock() - since
+        try:
+            self.loop.call_soon_threadsafe(self.admission._release_held, held_s)
+        except RuntimeError:  # the loop is closed: the process is stopping
+            pass

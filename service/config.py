@@ -91,6 +91,12 @@ class Settings(BaseSettings):
     job_lease_s: float = Field(default=30.0, ge=1.0)
     # How often a replica polls the job queue for jobs queued through other replicas, seconds.
     job_poll_s: float = Field(default=1.0, gt=0)
+    # Frames of a drive log after which its worker goes to another tenant's waiting job (the
+    # log is queued again and resumes at its next frame).
+    job_slice_frames: int = Field(default=50, ge=1)
+    # Seconds a job runs on one claim: then a drive log yields as after a slice, and a re-run
+    # (which starts again when resumed, so cannot yield) fails with an error saying so.
+    job_budget_s: float = Field(default=3600.0, gt=0)
     # fsync blobs and SQLite commits (power-loss safe). false: safe against process crashes
     # (kill -9) only, faster on slow disks.
     fsync: bool = True

@@ -8,6 +8,13 @@ another replica claims the job and resumes it: a drive log skips the frames alre
 (and a frame committed meanwhile is an idempotent replay of the same request), a re-run
 starts again. The session stays ``processing`` while its job runs; frames from clients are
 refused then. On SQLite the same queue runs in the one process that holds the store.
+
+Every tenant is served: the claims go round the tenants (:mod:`service.store.job_rows`), and
+a drive log gives its worker back after a slice (``slice_frames`` frames, or ``budget_s``
+seconds) when another tenant's job is waiting, re-queued to resume at its next frame. A
+re-run, which starts again when resumed, cannot yield: past ``budget_s`` it fails, saying so.
+A job's frame takes an admission slot (:class:`service.admission.ThreadGate`) as a request
+does, so background decodes and inference wait in the same line as requests.
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +36,7 @@ import numpy as np
 from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
 from mapping.landmark_map import LandmarkMap
+from service.admission import ThreadGate
 from service.cameras import check_pixels
 from service.drive_logs import extract_archive, find_image, read_drive_log
 from service.errors import Conflict, ResourceNotFound, ServiceError
@@ -70,6 +78,21 @@ class _Stopped(Exception):
     """The job stops here: this replica shuts down or lost the job's lease."""
 
 
+class _Yielded(Exception):
+    """The job's slice is over and another tenant's job waits: it goes back in the queue."""
+
+
+@dataclass
+class _Claim:
+    """What this replica knows of one job it holds."""
+
+    lost: threading.Event = field(default_factory=threading.Event)  # lease lost to another
+    kind: str = ""  # 'drive_log' | 'rerun'
+    started: float = field(default_factory=time.monotonic)  # the slice's start
+    frames: int = 0  # frames begun in the slice
+    slot: float | None = None  # when its admission slot was granted (None: holds none)
+
+
 class JobRunner:
     """Claims and runs queued session jobs on a small thread pool.
 
@@ -79,6 +102,12 @@ class JobRunner:
         lease_s: how long a claim holds without renewal; renewed every ``lease_s / 3``.
         poll_s: how often the queue is polled for jobs queued by other replicas (a job
             queued through this replica is claimed at once).
+        slice_frames: frames of a drive log after which it yields to another tenant's job.
+        budget_s: seconds a claim runs before a drive log yields to another tenant's job,
+            or a re-run fails.
+
+    Attributes:
+        gate: admission slots a job's frame takes (set by the app; None: none taken).
     """
 
     def __init__(
@@ -87,16 +116,20 @@ class JobRunner:
         workers: int = 1,
         lease_s: float = 30.0,
         poll_s: float = 1.0,
+        slice_frames: int = 50,
+        budget_s: float = 3600.0,
     ):
         self.sessions = sessions
         self.store = sessions.store
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.lease_s, self.poll_s = lease_s, poll_s
+        self.slice_frames, self.budget_s = slice_frames, budget_s
+        self.gate: ThreadGate | None = None
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="selfsup3d-job")
         self._free = threading.Semaphore(workers)
         self._stop = threading.Event()
         self._wake = threading.Event()
-        self._active: dict[str, threading.Event] = {}  # session id → "lease lost"
+        self._active: dict[str, _Claim] = {}  # session id → the job held
         self._guard = threading.Lock()
         self._loop_thread: threading.Thread | None = None
 
@@ -181,7 +214,7 @@ class JobRunner:
             log.warning("job of session %s: lease lost to another replica; stopping", session_id)
             with self._guard:
                 if session_id in self._active:
-                    self._active[session_id].set()
+                    self._active[session_id].lost.set()
 
     def _claim(self) -> None:
         while not self._stop.is_set() and self._free.acquire(blocking=False):
@@ -195,22 +228,57 @@ class JobRunner:
                 return
             session_id, attempts = claimed
             with self._guard:
-                self._active[session_id] = threading.Event()
+                self._active[session_id] = _Claim()
             self.sessions.metrics.jobs.inc()
             self._pool.submit(self._run, session_id, attempts)
 
     def _check(self, session_id: str) -> None:
-        """Raises :class:`_Stopped` when this job must stop (shutdown, lease lost)."""
-        if self._stop.is_set() or self._active[session_id].is_set():
+        """Called before each frame of a job: gives back the last frame's admission slot,
+        ends the slice (a drive log yields, a re-run past its budget fails) and waits for a
+        slot for this frame.
+
+        Raises:
+            _Stopped: this job must stop (shutdown, lease lost).
+            _Yielded: a drive log's slice is over and another tenant's job waits.
+            ServiceError: a re-run ran past ``budget_s``.
+        """
+        claim = self._active[session_id]
+        self._release_slot(claim)
+        if self._stop.is_set() or claim.lost.is_set():
             raise _Stopped
+        elapsed = time.monotonic() - claim.started
+        if claim.kind == "drive_log" and (
+            claim.frames >= self.slice_frames or elapsed >= self.budget_s
+        ):
+            if self.store.other_tenant_waiting(session_id):
+                raise _Yielded
+            claim.frames, claim.started = 0, time.monotonic()  # nobody waits: a new slice
+        elif claim.kind == "rerun" and elapsed >= self.budget_s:
+            raise ServiceError(
+                f"the re-run ran past its budget of {self.budget_s:g} s after "
+                f"{claim.frames} frames (SELFSUP3D_JOB_BUDGET_S); a re-run starts again "
+                "when resumed, so it cannot yield"
+            )
+        claim.frames += 1
+        if self.gate is not None:
+            claim.slot = self.gate.acquire(lambda: self._stop.is_set() or claim.lost.is_set())
+            if claim.slot is None:
+                raise _Stopped
+
+    def _release_slot(self, claim: _Claim) -> None:
+        if claim.slot is not None and self.gate is not None:
+            self.gate.release(claim.slot)
+        claim.slot = None
 
     # -- one job ----------------------------------------------------------------------------
 
     def _run(self, session_id: str, attempts: int) -> None:
         job: dict[str, Any] = {}
+        claim = self._active[session_id]
         try:
             record = self.store.get_session(session_id)
             job = record.job or {}
+            claim.kind, claim.started = str(job.get("type", "")), time.monotonic()
             if attempts > _MAX_ATTEMPTS:
                 self._fail(session_id, f"the job was interrupted {_MAX_ATTEMPTS} times")
             elif job.get("type") == "drive_log":
@@ -219,8 +287,13 @@ class JobRunner:
                 self._rerun(record.tenant, session_id, job)
             else:
                 self._finish(session_id)
+        except _Yielded:
+            self._release_slot(claim)
+            if self.store.yield_job(session_id, self.owner):
+                log.info("job of session %s: yields after %d frames", session_id, claim.frames)
         except _Stopped:
-            if not self._active[session_id].is_set():  # shutting down: let another resume
+            self._release_slot(claim)
+            if not claim.lost.is_set():  # shutting down: let another resume
                 self.store.release_job(session_id, self.owner)
         except LeaseLost:
             log.warning("job of session %s: finished by another replica", session_id)
@@ -235,6 +308,7 @@ class JobRunner:
             # The tenant sees the error class only: messages of OS errors name server paths.
             self._fail(session_id, f"internal error ({type(exc).__name__})")
         finally:
+            self._release_slot(claim)
             with self._guard:
                 self._active.pop(session_id, None)
             self._free.release()
@@ -264,9 +338,9 @@ class JobRunner:
         drive_log = read_drive_log(root)
         done = set(self.store.frame_indices(session_id))
         for i in range(len(drive_log)):
-            self._check(session_id)  # stopped: the job stays queued, resumed where it stopped
             if i in done:
                 continue
+            self._check(session_id)  # stopped or yielded: queued, resumed at this frame
             path = find_image(root, i)
             assert path is not None  # read_drive_log checked every image exists
             frame = FrameInput(

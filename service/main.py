@@ -94,7 +94,14 @@ def build_services(settings: Settings) -> Services:
         row = registry.register_builtin(model_path)
         log.info("default model %s (%s)", row["version"], model_path)
     sessions_ = SessionService(store, registry, metrics, lock_timeout_s=settings.lock_timeout_s)
-    jobs = JobRunner(sessions_, settings.job_workers, settings.job_lease_s, settings.job_poll_s)
+    jobs = JobRunner(
+        sessions_,
+        settings.job_workers,
+        settings.job_lease_s,
+        settings.job_poll_s,
+        settings.job_slice_frames,
+        settings.job_budget_s,
+    )
     return Services(settings, store, metrics, registry, sessions_, jobs)
 
 
@@ -171,6 +178,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         limiter.total_tokens = max(limiter.total_tokens, built.settings.max_inflight + 16)
         app.state.readiness = ReadinessWatch(lambda: check_ready(built.registry)).start()
         metrics_holder["m"] = built.metrics
+        built.jobs.gate = app.state.admission.thread_gate()  # a job's frames take slots too
         queued = built.jobs.resume_pending()  # claims its share of the shared queue
         if queued:
             log.info("%d background job(s) in the queue", queued)

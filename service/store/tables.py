@@ -167,7 +167,9 @@ jobs = Table(  # the queue of background jobs (the job itself is described in se
     Column("state", Text, nullable=False),  # 'queued' | 'running'
     Column("owner", Text),  # the replica holding the lease (NULL: queued)
     Column("lease_until", Double),  # the lease's expiry: past it, another replica may claim
-    Column("heartbeat", Double),  # the owner's last renewal
+    # When the job's tenant was last served (the claims serve the least recent first): the
+    # claim, its owner's renewals, a yield; when a job ends, its tenant's queued jobs.
+    Column("heartbeat", Double),
     Column("attempts", Integer, nullable=False, server_default="0"),  # claims so far
     Column("created", Double, nullable=False),
     Index("jobs_claim", "state", "lease_until"),
