@@ -70,7 +70,7 @@ def _allowed_methods(app: FastAPI, path: str) -> list[str]:
             regex = re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template))
             methods = {m.upper() for m in operations if m.upper() in _METHODS}
             if "GET" in methods:
-                methods.add("HEAD")  # Starlette answers HEAD wherever GET is served
+                methods.add("HEAD")  # HeadAsGet answers HEAD wherever GET is served
             table.append((re.compile(f"^{regex}/?$"), methods))
         app.state.allowed_methods = table
     return sorted({m for regex, methods in table if regex.match(path) for m in methods})
