@@ -14,10 +14,19 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["DEFAULT_MODEL_PATH", "Settings", "parse_api_keys", "usable_cpus"]
+__all__ = [
+    "DEFAULT_MAX_IMAGE_PIXELS",
+    "DEFAULT_MODEL_PATH",
+    "Settings",
+    "parse_api_keys",
+    "usable_cpus",
+]
 
 # The shipped default model (written by ``selfsup3d export``); may be absent in a fresh checkout.
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "model.onnx"
+# Pixels a frame may have by default: 4096×4096 (16.8 MP; 50 MB as BGR, the decode's peak
+# about twice that). A fleet camera is 1–8 MP; 16384² (268 MP) let a 33 KB PNG cost 1.5 GB.
+DEFAULT_MAX_IMAGE_PIXELS = 4096 * 4096
 
 
 def usable_cpus() -> int:
@@ -68,6 +77,9 @@ class Settings(BaseSettings):
     max_model_bytes: int = Field(default=512 * 2**20, gt=0)
     # Largest total size of the files extracted from one drive-log archive, bytes (zip bombs).
     max_extracted_bytes: int = Field(default=32 * 2**30, gt=0)
+    # Most pixels (width × height) a session camera's frames may have: a larger camera is a
+    # 422 at session creation (a drive log's, at upload). Each side is at most 16384 anyway.
+    max_image_pixels: int = Field(default=DEFAULT_MAX_IMAGE_PIXELS, ge=1, le=16384 * 16384)
     # Concurrent onnxruntime runs in this process; further frames wait (the queue-depth gauge).
     inference_slots: int = Field(default=1, ge=1)
     # onnxruntime intra-op threads per run (0 = onnxruntime's default).
@@ -79,6 +91,12 @@ class Settings(BaseSettings):
     job_lease_s: float = Field(default=30.0, ge=1.0)
     # How often a replica polls the job queue for jobs queued through other replicas, seconds.
     job_poll_s: float = Field(default=1.0, gt=0)
+    # Frames of a drive log after which its worker goes to another tenant's waiting job (the
+    # log is queued again and resumes at its next frame).
+    job_slice_frames: int = Field(default=50, ge=1)
+    # Seconds a job runs on one claim: then a drive log yields as after a slice, and a re-run
+    # (which starts again when resumed, so cannot yield) fails with an error saying so.
+    job_budget_s: float = Field(default=3600.0, gt=0)
     # fsync blobs and SQLite commits (power-loss safe). false: safe against process crashes
     # (kill -9) only, faster on slow disks.
     fsync: bool = True

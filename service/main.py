@@ -48,6 +48,7 @@ from service.metrics import Metrics
 from service.middleware import (
     Admit,
     BodyLimit,
+    HeadAsGet,
     InternalErrors,
     RequestMetrics,
     error_response,
@@ -93,7 +94,14 @@ def build_services(settings: Settings) -> Services:
         row = registry.register_builtin(model_path)
         log.info("default model %s (%s)", row["version"], model_path)
     sessions_ = SessionService(store, registry, metrics, lock_timeout_s=settings.lock_timeout_s)
-    jobs = JobRunner(sessions_, settings.job_workers, settings.job_lease_s, settings.job_poll_s)
+    jobs = JobRunner(
+        sessions_,
+        settings.job_workers,
+        settings.job_lease_s,
+        settings.job_poll_s,
+        settings.job_slice_frames,
+        settings.job_budget_s,
+    )
     return Services(settings, store, metrics, registry, sessions_, jobs)
 
 
@@ -170,6 +178,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         limiter.total_tokens = max(limiter.total_tokens, built.settings.max_inflight + 16)
         app.state.readiness = ReadinessWatch(lambda: check_ready(built.registry)).start()
         metrics_holder["m"] = built.metrics
+        built.jobs.gate = app.state.admission.thread_gate()  # a job's frames take slots too
         queued = built.jobs.resume_pending()  # claims its share of the shared queue
         if queued:
             log.info("%d background job(s) in the queue", queued)
@@ -191,10 +200,11 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     _add_error_handlers(app)
     _document_form_json(app, FrameMeta)
 
-    # Outermost last: metrics → JSON 500s → body limits → admission control → routes.
+    # Outermost last: metrics → HEAD as GET → JSON 500s → body limits → admission → routes.
     app.add_middleware(Admit)
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(InternalErrors)
+    app.add_middleware(HeadAsGet)
 
     class _LazyMetrics:
         def __init__(self, inner: ASGIApp):
