@@ -10,36 +10,31 @@ Usage::
 This module holds the map itself: adding a frame, associating its detections with the
 landmarks (:mod:`mapping.map.association`), fusing them (:class:`mapping.map.landmark.Landmark`) and
 merging duplicate landmarks. Which landmarks can take part in a frame is
-:mod:`mapping.map.landmark_index`; which of them label it, and how, :mod:`mapping.labels.labeling`; what
-the map measures of its drive (the detector's depth and score scales, existence, the road
-heading prior), :mod:`mapping.labels.drive_calibration`; state, deltas and parts,
+:mod:`mapping.map.landmark_index`; which of them label it, and how, :mod:`mapping.labels.labeling`;
+what the map measures of its drive (depth and score scales, existence, the road heading
+prior), :mod:`mapping.labels.drive_calibration`; state, deltas and parts,
 :mod:`mapping.map.state`; the settings, :mod:`mapping.map.config`.
 
 Semantics:
 
 * Frames may arrive in any order. Adding an index again REPLACES that frame: its previous
   observations are removed from their landmarks (landmarks left with none are deleted) and the
-  new ones associated. Re-adding identical input (same pose, same detections) is a no-op that
-  leaves the revision unchanged, so retries are idempotent. Descriptor banks are an appearance
-  memory and are not rolled back by a replacement.
+  new ones associated. Re-adding identical input is a no-op that leaves the revision unchanged,
+  so retries are idempotent. Descriptor banks (appearance memory) are not rolled back.
 * ``revision`` advances by one on every ``add_frame`` that changes the map. Labels carry the
   revision they were computed at and their landmark id (``Detection.track_id``).
-* A landmark is labelled in a frame only when it is confirmed (by an observation of its run
-  of observations around the frame), visible there, and its observations support it there
-  (see :mod:`mapping.labels.labeling`).
-* With ``existence.enabled`` the map labels by evidence: each landmark's existence probability
-  and the detector's calibration on this drive (:meth:`LandmarkMap.existence`,
-  :mod:`mapping.labels.existence`), derived from the stored observations and frames (nothing more to
-  persist), recomputed once per revision when labels are asked for.
-* With ``calibration.depth_scale_landmarks`` > 0 the map measures the detector's depth factor on the drive
-  from its triangulated parked cars (:meth:`LandmarkMap.depth_scale`), and labels are at the
-  corrected distance, with the fused size.
-* With ``calibration.score_scale_landmarks`` > 0 (the default: 3) the label policy's score
-  thresholds follow the drive's own top score where it runs below ``score_reference``
-  (:meth:`LandmarkMap.score_scale`), so a detector whose scores run lower still confirms.
-* With ``calibration.road_heading_prior`` a parked car that lines up with the road heads along it, vouched
-  for (:meth:`LandmarkMap.road_headings`, :mod:`mapping.labels.road_heading`), calibrated on the
-  drive once per revision when labels are asked for.
+* A landmark is labelled in a frame only when the run of its observations around the frame is
+  confirmed, it is visible there, and its observations support it there
+  (:mod:`mapping.labels.labeling`).
+* What the map measures of its drive comes from the stored observations and frames (nothing
+  more to persist), once per revision when labels are asked for: existence
+  (``existence.enabled``, :meth:`LandmarkMap.existence`); the detector's depth factor from its
+  triangulated parked cars (``calibration.depth_scale_landmarks`` > 0,
+  :meth:`LandmarkMap.depth_scale`; labels at the corrected distance, with the fused size); the
+  score scale that the label thresholds follow where the drive's top score runs below
+  ``score_reference`` (``calibration.score_scale_landmarks``, default 3,
+  :meth:`LandmarkMap.score_scale`); and, with ``calibration.road_heading_prior``, parked cars
+  that line up with the road heading along it, vouched for (:meth:`LandmarkMap.road_headings`).
 * The world frame is any fixed frame; poses are ``T_world_cam`` of KITTI's reference camera,
   detections are KITTI camera-frame boxes, images are camera 2's (see :mod:`mapping.geometry`).
 """

@@ -1,90 +1,43 @@
 """A simulated single-frame monocular 3D detector: ground truth in, realistic detections out.
 
 Used by the relabel benchmark and tests, where real images (and so a real network) are not
-available. The noise model follows what monocular 3D detectors get wrong; every number is a
-field of :class:`NoiseModel`. For a ground-truth car at depth ``z`` (metres), occlusion level
-``o`` (0..3), truncation ``t`` (0..1) and 2D box height ``h`` (pixels):
+available. The noise follows what monocular 3D detectors get wrong; every number is a field of
+:class:`NoiseModel`. For a car at depth ``z`` (metres), occlusion level ``o`` (0..3), truncation
+``t`` (0..1) and 2D box height ``h`` (pixels):
 
-**Misses.** It is detected with probability::
+* **Misses**, independent per frame: it is detected with probability ``p = p_max ·
+  (1 − miss_occlusion[o]) · (1 − t)^truncation_power / (1 + (z / far_half)^far_power) ·
+  clip((h − min_height) / height_ramp, 0, 1)``.
+* **Depth along the viewing ray** from camera 2's centre ``c``: ``X' = c + (X − c)(1 + ε)``,
+  ``ε = b_track + N(0, (depth_rel_abs + depth_rel_per_m · z)²)`` (≈ 3 % at 5 m, 9 % at 40 m),
+  with a persistent per-track bias ``b_track ~ N(0, track_bias²)`` that averaging cannot
+  remove; a lateral error of ``lateral_px`` pixels turns the ray.
+* **Viewpoint**: ``alpha`` gets N(0, σ_yaw²), σ_yaw = ``yaw_abs + yaw_per_m · z``, and is turned
+  by π with probability ``p_flip`` (front/back confusion); ``rotation_y`` follows. Dimensions
+  get log-normal noise ``dims_rel``, 2D box corners Gaussian noise of ``bbox_rel`` × box size.
+* **False positives**: Poisson(``fp_rate``) per frame, uniform in the image at 5–60 m on the
+  ground, car-sized, scoring Beta(2, 5). With ``fp_repeat`` each comes back in the next frame
+  with that probability at the same camera-frame place (score ±0.05): an artefact tied to the
+  image, which the moving camera does not see as static in the world.
+* **Scores** correlate with quality: ``sigmoid(score_bias − score_depth · |ε_frame| / σ_ε −
+  score_flip · flipped − score_occ · o − score_dist · z / 50 + N(0, score_noise²))``. With
+  ``score_model="calibrated"`` instead ``score ~ Beta(κp, κ(1 − p))``, κ = ``score_concentration``:
+  the score says how likely the car was found, nothing about the estimate's error. Every score
+  is then times ``score_factor`` (≤ 1: a detector whose scores run lower).
+* **Uncertainties** (``predict_sigma``): ``sigma_depth = σ_ε · z``, ``sigma_alpha = σ_yaw``, each
+  times a log-normal factor (``sigma_noise``); a flipped alpha gets π/2 half of the time.
+* **Long miss runs**: a car of occlusion ``o`` not already hidden starts a hidden run with
+  probability ``hide_start[o]`` per frame, lasting a uniform draw from ``hide_frames`` frames
+  (:meth:`SimulatedDetector.detect` calls), undetected throughout.
+* **Per-car heading bias**: a persistent ``b_yaw ~ N(0, heading_bias²)`` on each car's alpha.
 
-    p = p_max · (1 − miss_occlusion[o]) · (1 − t)^truncation_power
-          · 1 / (1 + (z / far_half)^far_power) · clip((h − min_height) / height_ramp, 0, 1)
-
-so misses grow with occlusion, truncation, distance and smallness. Detection is independent
-per frame (a car missed in one frame may be found in the next).
-
-**Depth along the viewing ray.** The box location ``X`` (bottom centre) moves along the ray
-from camera 2's centre ``c``: ``X' = c + (X − c)(1 + ε)`` with
-``ε = b_track + N(0, (depth_rel_abs + depth_rel_per_m · z)²)``, i.e. a relative error whose
-spread grows with distance (≈ 3 % at 5 m, 9 % at 40 m by default), plus a small persistent
-per-track bias ``b_track ~ N(0, track_bias²)`` that no amount of averaging removes (real
-detectors err consistently on a given car). A small lateral error (``lateral_px`` pixels)
-turns the ray.
-
-**Viewpoint.** ``alpha`` (what a monocular network sees) gets Gaussian noise with
-σ = ``yaw_abs + yaw_per_m · z`` radians; with probability ``p_flip`` it is turned by π (the
-front/back confusion). ``rotation_y`` follows from the noisy alpha and location.
-
-**Dimensions and 2D box.** Dimensions get log-normal relative noise (``dims_rel``); the 2D box
-corners get Gaussian noise of ``bbox_rel`` × box size.
-
-**False positives.** A Poisson number (mean ``fp_rate``) per frame, placed uniformly in the
-image at 5–60 m on the ground with car-like dimensions; their scores are Beta(2, 5)-distributed
-(mostly low, sometimes high). With ``fp_repeat`` > 0 each false positive comes back in the next
-frame with that probability, at the same camera-frame place (jittered by ``bbox_rel``) and
-score ±0.05: a detector artefact tied to the image (a reflection, a poster, a shadow) that
-repeats for a geometric number of frames and that, seen from the moving camera, is not static
-in the world.
-
-**Scores correlate with quality.** ``score = sigmoid(score_bias − score_depth · |ε_frame| /
-σ_ε − score_flip · flipped − score_occ · o − score_dist · z / 50 + N(0, score_noise²))``: well
-detected, near, unoccluded cars score high, bad estimates score lower.
-
-With ``score_model="calibrated"`` the score instead says how likely the detector was to find
-the car: ``score ~ Beta(κ·p, κ·(1 − p))`` with ``p`` the detection probability above and
-``κ = score_concentration``, so a car found with probability p scores around p (a partly
-occluded car 0.3–0.6, a heavily occluded one, found less than half the time, lower) and the
-score says nothing more about the estimate's error.
-
-**Uncertainties (optional).** With ``predict_sigma``, ``sigma_depth = σ_ε · z`` and
-``sigma_alpha = σ_yaw`` each times a log-normal factor (``sigma_noise``); a flipped alpha gets
-``sigma_alpha`` of π/2 half of the time. The σ's thus correlate with the actual error but are
-not oracles.
-
-**Long miss runs (optional).** A car that another one hides is missed for many frames in a row,
-not frame by frame. In each frame a car of occlusion level ``o`` that is not already hidden
-starts a hidden run with probability ``hide_start[o]``; the run lasts a number of frames drawn
-uniformly from ``hide_frames`` (10–40 by default), counted in :meth:`SimulatedDetector.detect`
-calls, during which the car is never detected, whatever its occlusion meanwhile.
-
-**Per-car heading bias (optional).** Each car's alpha is off by its own persistent
-``b_yaw ~ N(0, heading_bias²)`` radians in every frame, on top of the per-frame noise: the
-detector reads a given car the same wrong way from similar angles, which fusing views cannot
-remove.
-
-**Score scale (optional).** Every emitted score is multiplied by ``score_factor`` (≤ 1): a
-detector whose scores run lower for the same cars (a class probability times a centre-ness or
-an IoU estimate), which thresholds stated for another detector's scores would misread.
-
-**Trajectories (separate).** :class:`TrajectoryNoise` perturbs the camera poses the map is given
-(not the detections): a scale error of ±``scale_error`` and a slow heading drift of
-``yaw_drift_deg_per_100m`` degrees per 100 m travelled, integrated along the drive, like a
-visual SLAM trajectory against the LiDAR-based labels.
-
-**World-fixed decoys (separate).** :class:`mapping.benchmark.decoys.Decoys` places static non-cars along
-the drive that :meth:`SimulatedDetector.detect_decoys` reads as cars, less often and at lower
-scores than a car there, with no ground-truth track; :func:`drive_detections` runs a drive.
-
-**Named models.** :data:`NOISE_MODELS` names the models the relabel benchmark runs
-(``--noise``): "default", "harsh", "calibrated", "occlusion-runs", "trajectory",
-"heading-bias", "low-scores", "decoys" and "bursty"; "harsh" through "decoys" are each the
-default model with one documented change. "bursty" is another detector altogether
-(:mod:`mapping.benchmark.bursty_detector`), built apart from this one so that it reports how the map does
-on a detector its settings were not chosen on.
-
-Everything is seeded: the same seed and call sequence give the same detections (and
-:meth:`TrajectoryNoise.apply` the same poses for the same generator). With the optional
-features off, the default model draws exactly the numbers it always drew.
+:class:`TrajectoryNoise` perturbs the camera poses instead (a scale error, a heading drift per
+100 m); :class:`mapping.benchmark.decoys.Decoys` adds static non-cars that
+:meth:`SimulatedDetector.detect_decoys` reads as cars; :func:`drive_detections` runs a drive.
+:data:`NOISE_MODELS` names the benchmark's models (``--noise``): "default", then "harsh" through
+"decoys", each the default with one documented change, and "bursty", another detector altogether
+(:mod:`mapping.benchmark.bursty_detector`). Everything is seeded; with the optional features off
+the default model draws exactly the numbers it always drew.
 """
 
 from __future__ import annotations

@@ -14,13 +14,10 @@ keeps the level as the file has it. :data:`TRUNCATION_LEVEL_FRACTION` says, per 
 largest fraction a car of that level can have, and a set admits the levels whose fraction is
 within its limit (:func:`max_truncation_level`): level 0 (within the image, at most 0.15) in
 every set, levels 1 and 2 (truncated: beyond 0.5, hard's limit) in all in view only — as the
-KITTI tracking devkit, which scores truncation level 0 only. Measured on 0000–0010 as the
-share of each car's projected 3D box outside the image (computed as map labels' is): level 0
-(12,402 cars) median 0.00, 96 % within 0.15; level 1 (941, every one touching the image
-border) 5th percentile 0.53, median 0.83; level 2 (385) 61 % beyond 0.5, and 127 of the others
-inside the image, nearly all largely occluded, 32 m away on average. :data:`mapping.evaluation.metrics.MODERATE`,
-the set the benchmark scored before (its 0.5 compared with the levels as if they were
-fractions), admits on tracking labels exactly the cars :data:`HARD` does.
+KITTI tracking devkit, which scores truncation level 0 only (the levels' fractions as
+measured on 0000–0010: ``bench/RESULTS.md``). :data:`mapping.evaluation.metrics.MODERATE`, the
+set the benchmark scored before (its 0.5 compared with the levels as if they were fractions),
+admits on tracking labels exactly the cars :data:`HARD` does.
 """
 
 from __future__ import annotations

@@ -8,65 +8,32 @@ confirmed
 
 * **by score**: one of its observations scores at least ``labels.confirm_score`` (times the
   drive's score scale, :mod:`mapping.labels.score_scale`); or
-* **by parallax** (``labels.parallax_confirmation``, opt-in, static landmarks): its observations that
-  agree with the fused pose (at least ``labels.min_observations`` of them) follow a point
+* **by parallax** (``labels.parallax_confirmation``, opt-in, static landmarks): its observations
+  that agree with the fused pose (at least ``labels.min_observations`` of them) follow a point
   fixed in the world rather than one fixed in the image (:func:`follows_world`).
 
 A confident sighting confirms its own run, not another run of the same landmark far away in
-time: one place can hold a run of a detector's artefacts at one time and a real car at
-another (a waiting camera sees both), or a car can be joined by false detections after it
-left, and the real car's confident detection must not turn the other run into labels.
+time: one place can hold a detector's artefacts at one time and a real car at another (a
+waiting camera sees both), or a car can be joined by false detections after it left, and the
+real car's confident detection must not turn the other run into labels.
 
-Parallax is the camera's own motion used as the test. A detector's artefact tied to the image
-(a reflection, a smudge, a repeated false positive) stays where it is in the image while the
-camera travels, so it drifts through the world with the camera; a parked car stays put in
-the world while its image moves. For each pair of successive agreeing observations ``i, j``
-the test compares two predictions of observation ``j`` from observation ``i``: the same world
-point, and the same point in the camera's frame carried along with the camera (its pose at
-``j``). With ``S = Σ_i + Σ_j`` (the fusion's ray-anisotropic position covariances,
-:mod:`mapping.map.fusion`), each pair gives ``d = |r_image|²_S − |r_world|²_S``, the log-likelihood
-ratio (times two) in favour of the world. The run follows the world when ``Σ d ≥ motion.z²``
-and the median pair favours it (``median d > 0``), so that two image-fixed artefacts that
-happen to meet in the world once do not pass on the strength of that one pair. A camera that
-does not move cannot tell the two apart (every ``d`` is 0), and such a run still needs a
-confident detection.
+Parallax uses the camera's own motion. An artefact tied to the image (a reflection, a repeated
+false positive) drifts through the world with the camera; a parked car stays put while its
+image moves. For each pair of successive agreeing observations ``i, j`` the test predicts
+observation ``j`` from ``i`` twice: the same world point, and the same point in the camera's
+frame carried along with the camera (its pose at ``j``). With ``S = Σ_i + Σ_j`` (the fusion's
+ray-anisotropic position covariances, :mod:`mapping.map.fusion`), each pair gives
+``d = |r_image|²_S − |r_world|²_S``, twice the log-likelihood ratio in favour of the world.
+The run follows the world when ``Σ d ≥ motion.z²`` and the median pair favours it
+(``median d > 0``), so that two image-fixed artefacts that meet in the world once do not pass
+on that one pair. A camera that does not move cannot tell the two apart (every ``d`` is 0):
+such a run still needs a confident detection. Moving landmarks are confirmed by score alone
+(a lead car keeps its place in the image too).
 
-Parallax cannot tell a parked car from a static object that the detector keeps reading as a
-car (a kiosk, a hedge, a car-shaped bin): such an object is fixed in the world too, and only
-the confirmation score keeps it out. That is why parallax is opt-in: it suits a detector whose
-false positives come and go or stay fixed in the image, and whose low scores are real cars
-it sees badly (occluded, far), as the calibrated-score model's are.
-
-**Measured** (``selfsup3d bench-relabel --split dev|heldout --noise NAME``; recall /
-precision). *Per run.* Under the harsh detector (a false positive repeats in place for a few
-frames with probability 0.6) most false labels came from landmarks that mixed such runs with
-a real car's detections: held out (0006-0010), 177 of 253 false labels (0006 alone gave
-124). 0006's camera stands still for its first 200 frames, so an artefact fixed in the image
-is fixed in the world too, and cars that later pass the same place confirmed it. Confirming
-per run moved held-out harsh from 0.838 / 0.946 to 0.836 / 0.966 and default from
-0.896 / 0.996 to 0.895 / 0.998, and cost the occlusion-run model 0.011 of recall (a parked
-car that reappears after a longer hide must confirm again). The window is ``frame_window``'s,
-not a new one: on the dev sequences 0000-0005, where the rule was tried first, gaps of
-5 / 15 / 30 / 60 frames gave harsh precision 0.988 / 0.981 / 0.980 / 0.977 at recall
-0.826 / 0.832 / 0.836 / 0.836 (0.971 / 0.837 with one confirmation for the whole landmark).
-
-*Parallax* (tried on the dev sequences first, then held out once). Under the calibrated
-detector (a car found with probability p scores about p) most parked cars had no detection
-at ``confirm_score``. Dev static recall 0.427 → 0.574 (all cars 0.572 → 0.650, precision
-0.999); held out 0.631 → 0.671 (0.695 → 0.721, precision 0.996), the other models within
-+0.007 of recall and at the same precision (harsh 0.966). Without the median guard the
-summed ratio alone let pairs of harsh's image-fixed runs through (dev harsh precision 0.981 →
-0.973); a camera-travel threshold over the run instead of the ratio gave more false labels
-at the same recall (1.5-10 m: harsh precision 0.957-0.976 at calibrated static recall
-0.570-0.587) or less recall (20 m: 0.979 at 0.489). Moving landmarks are confirmed by score
-alone (a lead car keeps its place in the image too): per run, held-out calibrated moving
-recall fell 0.837 → 0.823.
-
-*Parallax against world-fixed decoys* (``--noise decoys``, :mod:`mapping.benchmark.decoys`: one static
-non-car every 40 m of the drive, 4-10 m to a side, read as a car 0.6 times as often and at 0.6
-times the score). Parallax confirmation labelled them: held-out precision 0.753 against 0.997
-without it, dev 0.811 against 0.997. Hence opt-in. (An earlier ad-hoc version, with the
-calibrated detector: 0.730 against 0.995 held out.)
+Parallax cannot tell a parked car from a static object the detector keeps reading as a car (a
+kiosk, a hedge): only the confirmation score keeps those out. Hence opt-in: it suits a detector
+whose false positives come and go or stay fixed in the image, and whose low scores are real
+cars it sees badly, as the calibrated-score model's are. Measurements: ``bench/RESULTS.md``.
 """
 
 from __future__ import annotations

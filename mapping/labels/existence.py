@@ -1,69 +1,43 @@
 """Landmark existence from evidence: an IPDA-style probability that a landmark is a real car.
 
-A landmark's evidence is what the detector did in every frame where the map expected to see
-it (:func:`collect_evidence`): the frames it was detected in (a *hit*, with the detection's
-score) and the frames it was in view but not detected (a *miss*), each with the
-**visibility bin** of the landmark there — its distance, the share of its 2D box covered by
-nearer landmarks (occlusion) and its truncation by the image border, all from the map's own
-geometry (:func:`visibility_bins`). Frames where the landmark is out of view, covered by more
-than ``hide_coverage`` or truncated by more than ``max_truncated`` are not expected at all: a
-miss there says nothing.
+A landmark's evidence is what the detector did in every frame where the map expected to see it
+(:func:`collect_evidence`): a *hit* (detected, with its score) or a *miss* (in view, not
+detected), each with its **visibility bin** there — distance, share of its 2D box covered by
+nearer landmarks, truncation by the image border, all from the map's own geometry
+(:func:`visibility_bins`). Frames where it is out of view, covered by more than
+``hide_coverage`` or truncated by more than ``max_truncated`` are not expected: a miss there
+says nothing.
 
-**Two hypotheses.** A landmark is either a real object (R) or clutter (C: false detections
-that associated into a landmark). Its first detection started it under either hypothesis (the
-prior π stands for it); the evidence is what followed: ``h`` further hits and ``m`` misses.
-
-* Under R, in a frame of visibility bin ``v`` the detector fires with probability ``P_D(v)``,
-  scaled per landmark: a real car's own rate ρ varies about the mean ``P̄_D`` of its expected
-  frames (a car that something the map does not hold keeps hiding is missed more often than
-  its visibility says), ρ ~ Beta(κ_R P̄_D, κ_R (1 − P̄_D)), so hits and misses are
-  beta-binomial. Its scores follow ``f_R(s | v)``.
-* Under C, another detection lands in its gate in an expected frame with probability
-  ``q_C = 1 − (1 − λ · 2A)(1 − r_C)``: by chance (λ the clutter density per frame and pixel²,
-  A the landmark's mean box area) or because the detector repeats an artefact (``r_C``).
-  Its scores follow ``f_C(s)``.
-
-The posterior log-odds of existence is::
+**Two hypotheses**: a real object (R) or clutter (C: false detections associated into a
+landmark). Its first detection started it under either (the prior π); the evidence is the
+``h`` further hits and ``m`` misses. Under R the detector fires in bin ``v`` with probability
+``P_D(v)``, scaled by the car's own rate ρ ~ Beta(κ_R P̄_D, κ_R (1 − P̄_D)) about the mean
+``P̄_D`` of its expected frames (something the map does not hold may keep hiding it), so hits
+and misses are beta-binomial; scores follow ``f_R(s | v)``. Under C another detection lands in
+its gate in an expected frame with probability ``q_C = 1 − (1 − λ · 2A)(1 − r_C)``: by chance
+(λ clutter per frame and pixel², A the mean box area) or as a repeated artefact (``r_C``);
+scores follow ``f_C(s)``. The posterior log-odds, and the existence ``sigmoid(L)``::
 
     L = logit(π) + log BetaBin(h, m; κ_R P̄_D, κ_R (1 − P̄_D)) − [h log q_C + m log(1 − q_C)]
                  + mean over hits of log(f_R(s | v) / f_C(s))
 
-and the existence is ``sigmoid(L)``. A miss in poor visibility (behind a nearer landmark,
-far, truncated) lowers ``P̄_D`` and costs little; a miss in clear view costs much. One car's
-scores are strongly correlated from frame to frame (the same occlusion, distance, look), so
-together they count as one calibrated likelihood ratio — the mean — not as h independent ones.
+A miss in poor visibility lowers ``P̄_D`` and costs little; one in clear view costs much. One
+car's scores are strongly correlated from frame to frame, so together they count as one
+likelihood ratio (the mean), not h independent ones.
 
-**Calibration from the drive itself.** Nothing of it is given; :func:`fit_calibration`
-measures it on the map's own landmarks:
-
-* λ and ``f_C`` from the landmarks that one detection started and no other joined (per frame
-  and image area; their score histogram);
-* ``P_D(v)``, ``f_R(s | v)``, κ_R, ``r_C`` and π by EM over the two-hypothesis mixture,
-  starting from the landmarks with at least ``min_observations`` inlier observations
-  (responsibility 0.9, the others 0.2). The M-step counts hits and misses per visibility
-  bin and score histograms (``SCORE_BINS`` bins over [0, 1]) weighted by each landmark's
-  responsibility, each bin shrunk towards the pooled estimate by ``prior_strength``
-  pseudo-counts (a sparse bin falls back on the drive's average); κ_R by moments (the spread
-  of the real landmarks' rates beyond the binomial one); ``r_C`` as the rate at which the
-  clutter-weighted landmarks were detected again. The E-step is the log-odds above.
-
-A detector whose score collapses under occlusion, or that misses half the parked cars behind
-others, is measured as such on the drive being labelled, not assumed.
+**Calibration from the drive itself** (:func:`fit_calibration`): λ and ``f_C`` from the
+landmarks that one detection started and no other joined; ``P_D(v)``, ``f_R(s | v)``, κ_R,
+``r_C`` and π by EM over the mixture, starting from the landmarks with at least
+``min_observations`` inliers (responsibility 0.9, the others 0.2). The M-step counts hits and
+misses per bin and score histograms (``SCORE_BINS`` over [0, 1]) weighted by responsibility,
+each bin shrunk towards the pooled estimate by ``prior_strength`` pseudo-counts; κ_R by
+moments; ``r_C`` as the rate at which clutter-weighted landmarks were detected again. The
+E-step is the log-odds above. So a detector whose score collapses under occlusion is measured
+as such on the drive being labelled, not assumed.
 
 :class:`ExistenceView` holds the result for one map revision: each landmark's existence and,
 for bridging (:mod:`mapping.labels.labeling`), the probability under R of the misses between two
-frames — how well the map explains a run of missed frames.
-
-**Tried and left out: clutter as a chain.** The "harsh" detector's artefacts repeat for a
-few frames and vanish, so its clutter landmarks (hits in a run, then misses in clear view)
-reach existence ≥ 0.95 here: 202 of the 514 false labels on the dev sequences, where the
-default label policy has 105 false labels in all. Modelling clutter's hits as a two-state
-chain (after a hit, a hit with ``r_C``; after a miss, with ``q_C``) keeps those out, but EM
-cannot tell ``r_C`` from a real car's run of hits. Weighted by responsibility, or from the
-landmarks below 0.5, it measures up to 0.57–0.68 on detectors that never repeat (dev recall,
-calibrated: 0.650 → 0.474 weighted, 0.619 below 0.5; default: 0.838 → 0.763 below 0.5); from
-the landmarks below 0.1 it never leaves 0 (harsh precision 0.873 → 0.699). An estimate of
-``r_C`` independent of the mixture is what that would need.
+frames. What was tried and left out: ``bench/RESULTS.md``.
 """
 
 from __future__ import annotations

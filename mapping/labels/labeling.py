@@ -20,24 +20,21 @@ there). Asked to (``fates``), the steps also record what became of each landmark
 frame: labelled, or the step and rule that left it out (:data:`FATES`); the relabel benchmark
 counts its missed cars by them (:mod:`mapping.benchmark.missed_cars`).
 
-A label's heading is vouched for where it is the direction of travel (a precise one; a
-turn by π alone leaves the detector's axis), or, with ``appearance_heading_views`` > 0, where
-that many inlier observations agree on it, or, with ``road_heading_prior``, where a static
-landmark lines up with the road (:mod:`mapping.labels.road_heading`: it then heads along the road).
+A label's heading is vouched for where it is the direction of travel (a precise one; a turn
+by π alone leaves the detector's axis), or, with ``appearance_heading_views`` > 0, where that
+many inlier observations agree on it, or, with ``road_heading_prior``, where a static landmark
+lines up with the road (:mod:`mapping.labels.road_heading`: it then heads along the road).
 Elsewhere the label's ``alpha`` is :data:`mapping.contracts.detections.UNKNOWN_ALPHA` (its
-``rotation_y`` stays, as an estimate). A
-heading read from appearance is the detector's own reading of the car, and its errors are per
-car (a parked car seen from similar angles is read the same wrong way in most frames), so
-fusing views does not remove them and fine-tuning on them teaches the network its own bias.
+``rotation_y`` stays, as an estimate). A heading read from appearance is the detector's own
+reading of the car, and its errors are per car (a parked car seen from similar angles is read
+the same wrong way in most frames), so fusing views does not remove them and fine-tuning on
+them teaches the network its own bias.
 
 With a depth scale other than 1 (:mod:`mapping.labels.depth_scale`), labels are at the corrected
-distance, with the fused size.
-
-**Existence labels** (``existence.enabled``, opt-in): the same steps, but the map's evidence
+distance, with the fused size. With ``existence.enabled`` (opt-in) the map's evidence
 (:mod:`mapping.labels.existence`) replaces the absolute score and frame-count thresholds in the
-candidate and support steps (:mod:`mapping.labels.support`). A label's confidence is its
-existence times how well the map explains the misses it bridges, and a bridged label that a
-label observed in the frame overlaps is dropped (:func:`mapping.labels.support.contradicted`).
+candidate and support steps (:mod:`mapping.labels.support`; a bridged label that an observed
+one overlaps is dropped: :func:`mapping.labels.support.contradicted`).
 """
 
 from __future__ import annotations

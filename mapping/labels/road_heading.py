@@ -2,13 +2,12 @@
 
 A parked car's heading read from appearance is the detector's own reading, with its per-car
 errors, so by default the map vouches for no parked car's heading (:mod:`mapping.labels.labeling`).
-Most parked cars, though, line up with the road: along the kerb, or across it in bays. On the
-real KITTI tracking ground truth, 75 % of parked cars lie within 10° of the camera's direction
-of travel near them, and 14 % within 10° of its perpendicular (``bench/parked_headings.py``).
-The poses give that direction: the camera's travel over the frames around the one where it
-saw the car nearest (:func:`travel_yaw`). The car's fused appearance heading then says which
-of the four road directions it faces (along, against, across either way: the nearest), or
-that it faces none of them (an angled bay, a lot, a car left askew).
+Most parked cars, though, line up with the road: along the kerb, or across it in bays (as
+measured on KITTI tracking: ``bench/RESULTS.md``). The poses give that direction: the camera's
+travel over the frames around the one where it saw the car nearest (:func:`travel_yaw`). The
+car's fused appearance heading then says which of the four road directions it faces (along,
+against, across either way: the nearest), or that it faces none of them (an angled bay, a lot,
+a car left askew).
 
 Which it is, is calibrated on the drive itself, not by a fixed tolerance. Each static
 landmark's deviation ``d`` ∈ [0°, 45°] from its nearest road direction is taken as a draw of

@@ -4,9 +4,8 @@ The label policy's score thresholds (``labels.confirm_score``, ``labels.passthro
 ``labels.passthrough_backed_score``) are absolute: they suit a detector whose well-seen cars
 score about 0.9 at best. Detectors differ: a score that multiplies a class probability by a
 centre-ness or an IoU estimate, a model run on a domain it was not trained on, or a calibrated
-detector with a cautious top end reach 0.5–0.7 for the same cars. With the simulated
-detector's scores times 0.6, not one landmark reaches ``confirm_score`` 0.7, and ``relabel``
-labelled nothing on the dev sequences (recall 0.000, against 0.876 with the scores as they are).
+detector with a cautious top end reach 0.5–0.7 for the same cars, and thresholds stated for
+another detector's scores then leave the drive unlabelled (measured: ``bench/RESULTS.md``).
 
 The drive measures its own scale. A landmark with at least ``labels.min_observations`` inlier
 observations is established by geometry alone: association and fusion do not depend on a
@@ -19,11 +18,10 @@ score / ``score_reference``; it is never raised, so a detector whose scores suit
 thresholds labels exactly as before. With fewer than ``calibration.score_scale_landmarks``
 (> 0) established landmarks the scale is 1.
 
-On the relabel benchmark's dev sequences (0000–0005, the tuning split) the top score is
-0.91–1.00 per sequence under each of the simulated noise models (the median best score,
-0.82–0.99, moves more with the hard cars and the clutter), so the default ``score_reference``
-of 0.85 leaves those runs as they were. The map's intake threshold
-(``association.score_threshold``) applies before any landmark exists and is not scaled.
+The default ``score_reference`` (0.85) sits below the top score the simulated noise models
+give on the tuning split, so it leaves those runs as they were (``bench/RESULTS.md``). The
+map's intake threshold (``association.score_threshold``) applies before any landmark exists
+and is not scaled.
 """
 
 from __future__ import annotations

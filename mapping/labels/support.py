@@ -3,88 +3,40 @@
 :class:`LabelSupport` is the support step of :class:`mapping.labels.labeling.FrameLabeler`: for a
 landmark and an added frame it answers "own" (its own detection there), "static" (its fused
 pose) or "moving" (its local motion fit), with the frames to its nearest observation, or
-nothing.
-
-Support, in detail:
+nothing. The rules:
 
 * A young landmark only labels the frames of its own detections scoring at least
-  ``passthrough_score``, or ``passthrough_backed_score`` where such a detection agrees with
-  another inlier observation, with those detections: the map never labels less than
-  single-frame self-annotation does. Both scores, like ``confirm_score``, are scaled to the
-  drive's own scores where they run lower (``score_scale``, :mod:`mapping.labels.score_scale`).
+  ``passthrough_score`` (``passthrough_backed_score`` where another inlier observation agrees):
+  the map never labels less than single-frame self-annotation does. Both scores, like
+  ``confirm_score``, follow the drive's score scale (:mod:`mapping.labels.score_scale`).
 * An established landmark labels a frame only where the run of its observations around the
-  frame (successive observations within ``frame_window`` frames of each other) is confirmed
-  (:mod:`mapping.labels.confirmation`): by an observation scoring at least ``confirm_score``, or,
-  parked, by views that follow a point fixed in the world rather than in the image. A
-  confident sighting confirms its own run, not another run of the landmark far away in time.
+  frame is confirmed (:mod:`mapping.labels.confirmation`).
 * A confirmed landmark labels at its static fused pose only when motion is ruled out (the
   |v| + 2σ bound of its constant-velocity fit, times the frames between the label and the
   observations' mean frame, within ``static_drift_*``) and observations that agree with that
   pose lie within ``frame_window`` frames on both sides with at most ``bridge_frames``
   unobserved frames between them, a run of misses at least ``hole_probability`` likely at the
   landmark's detection rate (or, before the first or after the last observation, within
-  ``extrapolate_frames``); otherwise like a moving object (below).
-* Moving objects (see :func:`mapping.map.motion.motion_test`) never become static landmarks. With
-  ``motion.policy="track"`` they — and landmarks whose motion is neither detected nor ruled
-  out — are labelled at the position of a local constant-velocity fit (the ``motion.window``
-  observed frames either side), with their heading from the same local observations and
-  their dimensions from all of them:
+  ``extrapolate_frames``); otherwise like a moving object.
+* Moving objects (:func:`mapping.map.motion.motion_test`) never become static landmarks. With
+  ``motion.policy="track"`` they, and landmarks whose motion is neither detected nor ruled
+  out, are labelled at a local constant-velocity fit (``motion.window`` observed frames either
+  side; heading from the same observations, dimensions from all of them): inside their
+  observed span within ``motion.max_gap`` of an observation or, with ``motion.fit_bridging``,
+  farther while the fit's position uncertainty (|σ_v| × frames to the nearest observation)
+  stays within ``static_drift_*``; with ``motion.fit_extrapolation``, past their first or last
+  observation while that bound holds, up to ``labels.extrapolate_frames``. With ``"drop"``
+  they are not labelled. With ``motion.heading``, one faster than ``motion.heading_min_ratio``
+  × the camera heads where it travels (:func:`mapping.map.motion.heading_from_motion`).
 
-  * inside their observed span, in frames within ``motion.max_gap`` of one of their
-    observations or, with ``motion.fit_bridging``, farther while the local fit's position
-    uncertainty (|σ_v| × frames to the nearest observation) stays within ``static_drift_*``
-    (the bound existence labels use);
-  * with ``motion.fit_extrapolation``, past their first or last observation while that bound
-    holds, and no further than ``labels.extrapolate_frames`` (as far as a parked car's label
-    reaches).
-
-  With ``"drop"`` they are not labelled at all. With ``motion.heading``, a moving object
-  faster than ``motion.heading_min_ratio`` × the camera heads where it travels
-  (:func:`mapping.map.motion.heading_from_motion`: along the local fit, or the whole track's,
-  where that direction is known to ``motion.heading_sigma_deg``; else only turned by π when
-  its travel runs significantly backwards along its heading).
-
-**Existence labels** (``existence.enabled``, opt-in): the same steps, but the map's evidence
-(:mod:`mapping.labels.existence`) replaces the absolute score and frame-count thresholds. A landmark
-is a candidate when its existence probability reaches ``existence.threshold`` (or while it is
-young, as above); a young landmark with that existence labels its own detections whatever
-their score. Support (:meth:`LabelSupport._evidence_support`) bridges an unobserved frame by
-visibility, not by frame count: the landmark must be in view (the visibility step), its
-motion bounded (``speed_bound`` × the frames to the nearest agreeing observation, or a moving
-landmark's local-fit |σ_v| × gap, within ``static_drift_*``), and the misses around the frame
-explained — the geometric mean of P(miss | real) at each missed frame's visibility (occluded
-by nearer landmarks, truncated, far; at the detector's P_D measured on this drive and the
-landmark's own rate) at least ``bridge_miss_probability``; beyond the first or last
-observation at most ``extrapolate_frames`` away, with the run's joint probability at least
-``hole_probability``. A label's confidence is its existence times that geometric mean, and a
-bridged label that a label observed in the frame overlaps (IoU ≥ ``CONTRADICTION_IOU``, same
-depth) is dropped.
-
-**Tried and left out: a lower confirmation score for parked cars the camera's travel
-verifies.** Under the calibrated-score detector most unconfirmed parked cars have no
-detection at ``confirm_score`` (0.7). Confirming at 0.5 a static landmark whose
-observations' interquartile camera travel exceeds what the motion test resolves (so that an
-object fixed in the image would have been found moving) raised calibrated static recall from
-0.427 to 0.564 on the dev sequences and from 0.634 to 0.669 held out, with the other noise
-models unchanged, but cost harsh precision 0.971 → 0.965 (dev) and 0.946 → 0.936 (held out).
-Every label it added in error came from a clutter landmark: a run of image-locked false
-positives joined by false detections elsewhere in time, whose mixed positions fit neither
-the static nor the moving model and so pass as "not moving". Requiring motion to be ruled
-out over the landmark's span as well removes those, and with them every real car the rule
-had added (their speed bounds, 0.2–0.6 m per frame, are as loose as the clutter's).
-
-**Tried and left out: the motion bound split along and across the viewing ray.** Those loose
-speed bounds are mostly depth noise along the ray, which moves the box little. Ruling motion
-out across the ray with ``static_drift_*`` and along it within 10 % of the depth (from the
-whole track's velocity covariance) raised static recall on the dev sequences by 0.02–0.04
-(calibrated 0.427 → 0.463, harsh 0.822 → 0.859, default 0.865 → 0.894), but cost precision
-0.003–0.009 on every noise model and moving-car recall up to 0.010. Almost all the false
-labels it added on the dev sequences (33 of 41, default noise) were parked cars extrapolated
-a few frames past their first or last detection into frames where the ground truth no longer
-holds them. Applied only inside the observed span, precision held, but static recall rose by
-0.007–0.02 while moving-car recall fell by 0.009–0.015: a car the motion test has not
-flagged is better labelled by its local fit than at its fused pose. All-car recall stayed
-flat. Within 5 % of the depth it changed little (static +0.004–0.008).
+**Existence labels** (``existence.enabled``, opt-in): the map's evidence
+(:mod:`mapping.labels.existence`) replaces the score and frame-count thresholds. A landmark is a
+candidate when its existence reaches ``existence.threshold`` (or while young, labelling its own
+detections whatever their score). An unobserved frame is bridged by visibility, not frame
+count (:meth:`LabelSupport._evidence_support`): the landmark in view, its motion bounded, and
+the misses explained (the geometric mean of P(miss | real) at least ``bridge_miss_probability``).
+A label's confidence is its existence times that mean; a bridged label that a label observed in
+the frame overlaps (IoU ≥ ``CONTRADICTION_IOU``, same depth) is dropped.
 """
 
 from __future__ import annotations
