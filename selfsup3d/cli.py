@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("trainer.cli_export", "Export a trained run to ONNX."),
     "finetune": ("trainer.cli_finetune", "Fine-tune on labels pulled from the service."),
     "experiment": ("trainer.cli_experiment", "Run the self-training experiment."),
-    "demo": ("selfsup3d.demo", "The main job (README): run the quick experiment."),
+    "demo": ("trainer.cli_demo", "The main job (README): run the quick experiment."),
     "serve": ("service.cli_serve", "Start the labeling service."),
     "upload": ("service.cli_upload", "Upload a drive log to a running service."),
     "labels": ("service.cli_labels", "Download a session's labels from the service."),

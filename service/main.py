@@ -26,7 +26,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service import __version__
 from service.admission import Admission, ClientGone, Shed
@@ -75,8 +74,14 @@ _STATUS = {
 }
 
 
-def build_services(settings: Settings) -> Services:
-    """Opens the store, registers the default model (fail fast if it is broken)."""
+def build_services(settings: Settings, metrics: Metrics | None = None) -> Services:
+    """Opens the store, registers the default model (fail fast if it is broken).
+
+    Args:
+        settings: the service's settings.
+        metrics: where the services count (default: a new :class:`Metrics`); the app passes
+            the one its request metrics already use.
+    """
     store = Store(
         settings.data_dir,
         settings.db_timeout_s,
@@ -84,7 +89,7 @@ def build_services(settings: Settings) -> Services:
         settings.database_url,
         settings.blob_store,
     )
-    metrics = Metrics()
+    metrics = metrics or Metrics()
     registry = ModelRegistry(
         store, settings.intra_op_threads, settings.inference_slots, metrics.queue_wait
     )
@@ -153,11 +158,12 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         services: prebuilt services (tests); by default the lifespan builds them from settings.
     """
     settings = settings or (services.settings if services else Settings())
-    metrics_holder: dict[str, Metrics] = {}
+    # Built before the app, so that the request metrics count from the first request on.
+    metrics = services.metrics if services else Metrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        built = services or build_services(settings)
+        built = services or build_services(settings, metrics)
         app.state.services = built
         app.state.admission = Admission(
             built.settings.max_inflight,
@@ -169,7 +175,6 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         limiter = anyio.to_thread.current_default_thread_limiter()
         limiter.total_tokens = max(limiter.total_tokens, built.settings.max_inflight + 16)
         app.state.readiness = ReadinessWatch(lambda: check_ready(built.registry)).start()
-        metrics_holder["m"] = built.metrics
         queued = built.jobs.resume_pending()  # claims its share of the shared queue
         if queued:
             log.info("%d background job(s) in the queue", queued)
@@ -195,19 +200,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     app.add_middleware(Admit)
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(InternalErrors)
-
-    class _LazyMetrics:
-        def __init__(self, inner: ASGIApp):
-            self.inner = inner
-
-        async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-            m = metrics_holder.get("m")
-            if m is None or scope["type"] != "http":
-                await self.inner(scope, receive, send)
-                return
-            await RequestMetrics(self.inner, m)(scope, receive, send)
-
-    app.add_middleware(_LazyMetrics)
+    app.add_middleware(RequestMetrics, metrics=metrics)
     return app
 
 

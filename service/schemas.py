@@ -21,6 +21,7 @@ from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
 from mapping.map.config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
 from service.images import MAX_IMAGE_SIDE
+from service.store import SessionRecord
 
 __all__ = [
     "MAX_DETECTIONS",
@@ -222,6 +223,34 @@ class SessionOut(BaseModel):
     job: dict[str, Any] | None
     map_revision: int
     error: str | None
+
+    @classmethod
+    def of(cls, record: SessionRecord) -> SessionOut:
+        """The answer for a stored session (its job's server paths left out)."""
+        job = record.job
+        progress = None
+        if job and job.get("type") == "drive_log" and record.frames_expected:
+            progress = min(1.0, record.frame_count / record.frames_expected)
+        elif job and job.get("total"):
+            progress = min(1.0, job.get("done", 0) / job["total"])
+        elif record.kind == "drive_log" and record.status == "closed":
+            progress = 1.0
+        return cls(
+            id=record.id,
+            name=record.name,
+            kind=record.kind,
+            status=record.status,
+            camera=CameraOut(**record.camera),
+            options=record.options,
+            created=record.created,
+            updated=record.updated,
+            frames=record.frame_count,
+            frames_expected=record.frames_expected,
+            progress=progress,
+            job={k: v for k, v in job.items() if k not in {"root", "dir"}} if job else None,
+            map_revision=record.map_revision,
+            error=record.error,
+        )
 
 
 class SessionList(BaseModel):

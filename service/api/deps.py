@@ -14,9 +14,9 @@ from service.config import Settings
 from service.jobs import JobRunner
 from service.metrics import Metrics
 from service.models import ModelRegistry
-from service.schemas import CameraOut, DetectionWire, ErrorOut, ModelOut, SessionOut
+from service.schemas import DetectionWire, ErrorOut, ModelOut
 from service.sessions import SessionService
-from service.store import SessionRecord, Store
+from service.store import Store
 
 __all__ = [
     "ERRORS",
@@ -25,7 +25,6 @@ __all__ = [
     "Tenant",
     "detections_out",
     "model_out",
-    "session_out",
 ]
 
 
@@ -90,34 +89,6 @@ ERRORS[503]["headers"] = {
         "schema": {"type": "integer"},
     }
 }
-
-
-def session_out(record: SessionRecord) -> SessionOut:
-    progress = None
-    if record.job and record.job.get("type") == "drive_log" and record.frames_expected:
-        progress = min(1.0, record.frame_count / record.frames_expected)
-    elif record.job and record.job.get("total"):
-        progress = min(1.0, record.job.get("done", 0) / record.job["total"])
-    elif record.kind == "drive_log" and record.status == "closed":
-        progress = 1.0
-    return SessionOut(
-        id=record.id,
-        name=record.name,
-        kind=record.kind,
-        status=record.status,
-        camera=CameraOut(**record.camera),
-        options=record.options,
-        created=record.created,
-        updated=record.updated,
-        frames=record.frame_count,
-        frames_expected=record.frames_expected,
-        progress=progress,
-        job={k: v for k, v in record.job.items() if k not in {"root", "dir"}}
-        if record.job
-        else None,
-        map_revision=record.map_revision,
-        error=record.error,
-    )
 
 
 def model_out(row: dict[str, Any]) -> ModelOut:

@@ -9,7 +9,7 @@ import anyio
 from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
-from service.api.deps import ERRORS, Svc, Tenant, session_out
+from service.api.deps import ERRORS, Svc, Tenant
 from service.jobs import ingest_drive_log
 from service.schemas import SessionOptions, SessionOut
 
@@ -64,4 +64,4 @@ async def upload_drive_log(
         options.as_store(),
         svc.settings.max_extracted_bytes,
     )
-    return session_out(record)
+    return SessionOut.of(record)

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Response
 from fastapi.responses import StreamingResponse
 
 from mapping.geometry.camera import Camera
-from service.api.deps import ERRORS, Svc, Tenant, session_out
+from service.api.deps import ERRORS, Svc, Tenant
 from service.exports import dataset_tar
 from service.schemas import MapOut, RerunRequest, SessionCreate, SessionList, SessionOut
 
@@ -19,24 +19,24 @@ def create_session(body: SessionCreate, tenant: Tenant, svc: Svc) -> SessionOut:
     record = svc.sessions.create(
         tenant, body.name, body.camera.to_camera(), body.options.as_store()
     )
-    return session_out(record)
+    return SessionOut.of(record)
 
 
 @router.get("", response_model=SessionList)
 def list_sessions(tenant: Tenant, svc: Svc) -> SessionList:
-    return SessionList(sessions=[session_out(r) for r in svc.sessions.list(tenant)])
+    return SessionList(sessions=[SessionOut.of(r) for r in svc.sessions.list(tenant)])
 
 
 @router.get("/{session_id}", response_model=SessionOut)
 def get_session(session_id: str, tenant: Tenant, svc: Svc) -> SessionOut:
     """The session, with the progress of its background job (drive logs, re-runs)."""
-    return session_out(svc.sessions.get(tenant, session_id))
+    return SessionOut.of(svc.sessions.get(tenant, session_id))
 
 
 @router.post("/{session_id}/close", response_model=SessionOut)
 def close_session(session_id: str, tenant: Tenant, svc: Svc) -> SessionOut:
     """No more frames; labels, map and dataset stay available."""
-    return session_out(svc.sessions.close(tenant, session_id))
+    return SessionOut.of(svc.sessions.close(tenant, session_id))
 
 
 @router.delete("/{session_id}", status_code=204, response_class=Response)
@@ -87,4 +87,4 @@ def get_dataset(session_id: str, tenant: Tenant, svc: Svc) -> StreamingResponse:
 def rerun_session(session_id: str, body: RerunRequest, tenant: Tenant, svc: Svc) -> SessionOut:
     """Re-runs every image of the session with a model (default: the active one) in the
     background and rebuilds the map; precomputed detections are kept."""
-    return session_out(svc.jobs.rerun(tenant, session_id, body.model_version))
+    return SessionOut.of(svc.jobs.rerun(tenant, session_id, body.model_version))
