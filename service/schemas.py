@@ -17,7 +17,7 @@ from pydantic import (
     model_validator,
 )
 
-from mapping.contracts.detections import Detection
+from mapping.contracts.detections import WIRE_FIELDS, Detection
 from mapping.geometry.camera import Camera
 from mapping.map.config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
 from service.images import MAX_IMAGE_SIDE
@@ -308,40 +308,12 @@ class DetectionWire(_In):
         return self
 
     @classmethod
-    def _fields_of(cls, det: Detection) -> dict[str, Any]:
-        return {
-            "type": det.type,
-            "truncated": float(det.truncated),
-            "occluded": int(det.occluded),
-            "alpha": float(det.alpha),
-            "bbox": [float(v) for v in det.bbox],
-            "dims": [float(v) for v in det.dims],
-            "location": [float(v) for v in det.location],
-            "rotation_y": float(det.rotation_y),
-            "score": _finite(det.score),
-            "sigma_depth": _finite(det.sigma_depth),
-            "sigma_alpha": _finite(det.sigma_alpha),
-        }
-
-    @classmethod
     def of(cls, det: Detection) -> DetectionWire:
         """The wire form of ``det`` (not validated: see the class docstring)."""
-        return cls.model_construct(**cls._fields_of(det))
+        return cls.model_construct(**det.as_wire())
 
     def to_detection(self) -> Detection:
-        return Detection(
-            type=self.type,
-            truncated=self.truncated,
-            occluded=self.occluded,
-            alpha=self.alpha,
-            bbox=tuple(self.bbox),
-            dims=tuple(self.dims),
-            location=tuple(self.location),
-            rotation_y=self.rotation_y,
-            score=self.score,
-            sigma_depth=self.sigma_depth,
-            sigma_alpha=self.sigma_alpha,
-        )
+        return Detection.from_wire({name: getattr(self, name) for name in WIRE_FIELDS})
 
 
 def _finite(value: float | None) -> float | None:
@@ -358,7 +330,7 @@ class LabelOut(DetectionWire):
     @classmethod
     def of(cls, det: Detection) -> LabelOut:
         return cls.model_construct(
-            **cls._fields_of(det), track_id=det.track_id, extra=_json_safe(det.extra)
+            **det.as_wire(), track_id=det.track_id, extra=_json_safe(det.extra)
         )
 
 

@@ -134,11 +134,6 @@ def load_sequences(root: str | os.PathLike) -> list[PosedSequence]:
     return sequences
 
 
-def _detection_from_json(d: dict) -> Detection:
-    """A detection or label from the service's JSON (its ``extra`` metadata dropped)."""
-    return Detection.from_dict({k: v for k, v in d.items() if k != "extra"})
-
-
 def stream_sequence(
     client: Client,
     seq: PosedSequence,
@@ -168,7 +163,7 @@ def stream_sequence(
     for k, path in enumerate(seq.images):
         dets = None
         if detections is not None:
-            dets = [_json_detection(d) for d in detections.get(k, [])]
+            dets = [d.as_wire() for d in detections.get(k, [])]
         reply = client.add_frame(
             session["id"],
             k,
@@ -177,30 +172,11 @@ def stream_sequence(
             image=path.read_bytes(),
             detections=dets,
         )
-        recorded[k] = [_detection_from_json(d) for d in reply["detections"]]
+        recorded[k] = [Detection.from_wire(d) for d in reply["detections"]]
         if on_frame:
             on_frame(k)
     client.close_session(session["id"])
     return session["id"], recorded
-
-
-def _json_detection(d: Detection) -> dict:
-    out = {
-        "type": d.type,
-        "truncated": min(max(d.truncated, 0.0), 1.0),
-        "occluded": min(max(d.occluded, 0), 3),
-        "alpha": d.alpha,
-        "bbox": list(d.bbox),
-        "dims": list(d.dims),
-        "location": list(d.location),
-        "rotation_y": d.rotation_y,
-        "score": 1.0 if d.score is None else d.score,
-    }
-    if d.sigma_depth is not None and d.sigma_depth > 0:
-        out["sigma_depth"] = d.sigma_depth
-    if d.sigma_alpha is not None and d.sigma_alpha > 0:
-        out["sigma_alpha"] = d.sigma_alpha
-    return out
 
 
 def write_object_dataset(

@@ -19,7 +19,7 @@ from mapping.geometry.boxes import box_corners, project_boxes
 from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import alpha_from_rotation_y
 
-__all__ = ["UNKNOWN_ALPHA", "Detection", "as_arrays", "heading_known"]
+__all__ = ["UNKNOWN_ALPHA", "WIRE_FIELDS", "Detection", "as_arrays", "heading_known"]
 
 # ``alpha`` of an object whose heading nobody vouches for: KITTI's "unknown" (its DontCare
 # rows carry it). Such an object keeps a ``rotation_y`` (the best estimate, for drawing), but
@@ -36,6 +36,27 @@ def heading_known(alpha):
 def _plain(value: Any) -> Any:
     """A NumPy scalar as the Python number of the same value; anything else as it is."""
     return value.item() if isinstance(value, np.generic) else value
+
+
+# The kinds of the record's fields, the one definition its two JSON forms are derived from:
+# the stored form (:meth:`Detection.as_dict`: every field, values as they are) and the wire
+# form (:meth:`Detection.as_wire`: :data:`WIRE_FIELDS`, JSON numbers, non-finite optionals
+# as null), which the service's ``DetectionWire`` and the trainer's uploads use.
+_VECTORS = frozenset({"bbox", "dims", "location"})
+_OPTIONAL = frozenset({"score", "sigma_depth", "sigma_alpha"})
+_INTEGERS = frozenset({"occluded"})
+_TEXT = frozenset({"type"})
+_NOT_ON_THE_WIRE = frozenset({"track_id", "extra"})
+
+
+def _wire_value(name: str, value: Any) -> Any:
+    if name in _VECTORS:
+        return [float(v) for v in value]
+    if name in _OPTIONAL:
+        return None if value is None or not math.isfinite(value) else float(value)
+    if name in _TEXT:
+        return str(value)
+    return int(value) if name in _INTEGERS else float(value)
 
 
 @dataclass(frozen=True)
@@ -99,7 +120,7 @@ class Detection:
         (an ``np.int64`` track id) become the Python number of the same value.
         """
         data = {f.name: _plain(getattr(self, f.name)) for f in fields(self)}
-        for key in ("bbox", "dims", "location"):
+        for key in _VECTORS:
             data[key] = [_plain(v) for v in data[key]]
         data["extra"] = copy.deepcopy(data["extra"])
         return data
@@ -107,10 +128,26 @@ class Detection:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Detection:
         data = dict(data)
-        for key in ("bbox", "dims", "location"):
+        for key in _VECTORS:
             if key in data:
                 data[key] = tuple(float(v) for v in data[key])
         return cls(**data)
+
+    def as_wire(self) -> dict[str, Any]:
+        """The wire form: :data:`WIRE_FIELDS` in order, as JSON numbers (vectors as lists,
+        ``occluded`` an int); a non-finite score or σ is None (JSON has no Inf)."""
+        return {name: _wire_value(name, getattr(self, name)) for name in WIRE_FIELDS}
+
+    @classmethod
+    def from_wire(cls, data: dict[str, Any]) -> Detection:
+        """The detection of a wire form (:meth:`as_wire`); other keys (a label's
+        ``track_id`` and ``extra``) are ignored, absent fields take their defaults."""
+        return cls.from_dict({k: data[k] for k in WIRE_FIELDS if k in data})
+
+
+WIRE_FIELDS: tuple[str, ...] = tuple(
+    f.name for f in fields(Detection) if f.name not in _NOT_ON_THE_WIRE
+)
 
 
 def as_arrays(detections: list[Detection]) -> dict[str, np.ndarray]:

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from mapping.contracts.detections import UNKNOWN_ALPHA, Detection
+from mapping.contracts.detections import UNKNOWN_ALPHA, WIRE_FIELDS, Detection
 from service.client import Client
 from service.config import Settings
 from service.main import create_app, openapi_json
@@ -121,3 +121,39 @@ def test_a_streams_answers_posted_back_give_the_same_detections_and_labels(serve
     labels_b = [client.labels(b, k)["labels"] for k in range(10)]
     assert labels_a == labels_b and any(labels_a)
     assert client.frame(b, 3)["T_world_cam"] == np.ravel(stream.poses[3]).tolist()
+
+
+@pytest.mark.parametrize("det", EDGE_CASES)
+def test_the_three_uses_of_the_wire_form_agree(det, tmp_path, camera):
+    """The service's DetectionWire, the record's stored form and the trainer's uploads all
+    derive from Detection.as_wire / from_wire (WIRE_FIELDS): the same fields, the same
+    values, and each reads back the same detection."""
+    from trainer import selftrain
+
+    assert tuple(DetectionWire.model_fields) == WIRE_FIELDS
+    wire = det.as_wire()
+    assert DetectionWire.of(det).model_dump() == wire == json.loads(json.dumps(wire))
+    assert DetectionWire.model_validate(wire).to_detection() == _finite(det)
+    stored = _finite(det).as_dict()
+    assert {k: stored[k] for k in WIRE_FIELDS} == wire
+    assert Detection.from_dict(det.as_dict()) == det == Detection.from_wire(det.as_dict())
+
+    sent = []
+
+    class FakeClient:  # what the trainer posts, and the service's answer: the same form
+        def create_session(self, **_):
+            return {"id": "s"}
+
+        def add_frame(self, sid, k, T, timestamp, image, detections):
+            sent.append(detections)
+            return {
+                "detections": [DetectionWire.model_validate(d).model_dump() for d in detections]
+            }
+
+        def close_session(self, sid):
+            pass
+
+    (tmp_path / "0.png").write_bytes(image_bytes(np.random.default_rng(0)))
+    seq = selftrain.PosedSequence("s", [tmp_path / "0.png"], np.eye(4)[None], camera, np.zeros(1))
+    _, recorded = selftrain.stream_sequence(FakeClient(), seq, "n", {}, {0: [det]})
+    assert sent == [[wire]] and recorded[0] == [_finite(det)]
