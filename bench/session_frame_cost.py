@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.track_length import CAMERA, detections, drive_arguments, pose  # noqa: E402
+from service.schemas import SessionOptions  # noqa: E402
 from service.sessions import FrameInput, SessionService  # noqa: E402
 from service.store import Store  # noqa: E402
 
@@ -38,7 +39,9 @@ def main() -> int:
     deferred = set()
     with tempfile.TemporaryDirectory() as tmp:
         service = SessionService(Store(Path(tmp), fsync=False), registry=None)
-        sid = service.create("bench", "stream", CAMERA, {"map": options}).id
+        sid = service.create(
+            "bench", "stream", CAMERA, SessionOptions.model_validate({"map": options})
+        ).id
         for k in range(args.frames):
             frame = FrameInput(k, 0.1 * k, pose(k).ravel().tolist(), None, detections(k, rng))
             start = time.process_time()

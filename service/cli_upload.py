@@ -33,7 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--server", required=True, help="service URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--api-key", help="bearer key (default: $SELFSUP3D_API_KEY)")
     p.add_argument("--name", default="", help="session name (default: the folder name)")
-    p.add_argument("--score-threshold", type=float, default=0.3)
+    p.add_argument(
+        "--score-threshold", type=float, help="detector threshold (default: the service's)"
+    )
     p.add_argument("--no-wait", action="store_true", help="return once the upload is accepted")
     return p
 

@@ -264,9 +264,14 @@ class Client:
     # -- drive logs and datasets ------------------------------------------------------------
 
     def upload_drive_log(
-        self, log_dir: str | os.PathLike, name: str = "", score_threshold: float = 0.3
+        self, log_dir: str | os.PathLike, name: str = "", score_threshold: float | None = None
     ) -> dict[str, Any]:
-        """Packs a drive-log folder into a tar and uploads it (streamed from a temp file)."""
+        """Packs a drive-log folder into a tar and uploads it (streamed from a temp file).
+
+        ``score_threshold``: the detector's (None: the service's default)."""
+        params: dict[str, Any] = {"name": name or Path(log_dir).name}
+        if score_threshold is not None:
+            params["score_threshold"] = score_threshold
         with tempfile.TemporaryDirectory() as tmp:
             archive = Path(tmp) / "log.tar"
             pack_drive_log(log_dir, archive)
@@ -274,7 +279,7 @@ class Client:
                 return self._request(
                     "POST",
                     "/v1/logs",
-                    params={"name": name or Path(log_dir).name, "score_threshold": score_threshold},
+                    params=params,
                     content=f,
                     headers={"Content-Type": "application/x-tar"},
                 ).json()

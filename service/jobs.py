@@ -32,7 +32,8 @@ from mapping.landmark_map import LandmarkMap
 from service.drive_logs import extract_archive, find_image, read_drive_log
 from service.errors import Conflict, ResourceNotFound, ServiceError
 from service.images import decode_image
-from service.sessions import FrameInput, SessionService, build_map_config
+from service.schemas import SessionOptions
+from service.sessions import FrameInput, SessionService
 from service.store import LeaseLost, NotFound, SessionRecord, VersionConflict
 
 __all__ = ["JobRunner"]
@@ -288,7 +289,8 @@ class JobRunner:
             record = self.store.get_session(session_id)
             expected = record.version
             camera = Camera.from_dict(record.camera)
-            landmark_map = LandmarkMap(camera, build_map_config(record.options))
+            options = SessionOptions.from_store(record.options)
+            landmark_map = LandmarkMap(camera, options.map_config())
             frames = list(self.store.iter_frames(session_id))
             rows = []
             for k, frame in enumerate(frames):
@@ -301,8 +303,8 @@ class JobRunner:
                     detections, *_ = detector.detect(
                         image,
                         camera,
-                        float(record.options.get("score_threshold", 0.3)),
-                        float(record.options.get("nms_iou", 0.5)),
+                        options.score_threshold,
+                        options.nms_iou,
                     )
                     frame = replace(
                         frame,
@@ -331,7 +333,7 @@ def ingest_drive_log(
     archive: Path,
     work_dir: Path,
     name: str,
-    options: dict[str, Any],
+    options: SessionOptions,
     max_extracted_bytes: int,
 ) -> Any:
     """Extracts and validates an uploaded drive log, creates its session, queues its job.
@@ -342,7 +344,7 @@ def ingest_drive_log(
         archive: the uploaded archive file (deleted afterwards).
         work_dir: a fresh folder for the extracted log (removed when the job finishes).
         name: session name.
-        options: session options (see :class:`service.schemas.SessionOptions`).
+        options: the session's options.
         max_extracted_bytes: limit on the extracted size.
 
     Returns:

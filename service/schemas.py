@@ -13,13 +13,15 @@ from pydantic import (
     StrictFloat,
     StrictInt,
     StrictStr,
+    ValidationError,
     create_model,
     model_validator,
 )
 
 from mapping.contracts.detections import WIRE_FIELDS, Detection
 from mapping.geometry.camera import Camera
-from mapping.map.config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
+from mapping.map.config import FLAT_NAMES, GROUPS, MapConfig, OptionSpec, grouped, option_specs
+from service.errors import InvalidInput
 from service.images import MAX_IMAGE_SIDE
 from service.store import SessionRecord
 
@@ -35,6 +37,7 @@ __all__ = [
     "FrameMeta",
     "FrameOut",
     "Health",
+    "JobOut",
     "LabelOut",
     "LabelsOut",
     "MapOptions",
@@ -179,15 +182,21 @@ MapOptions = create_model(
 
 
 class SessionOptions(_In):
-    """Detector and landmark-map settings of a session."""
+    """Detector and landmark-map settings of a session: the one typed form of a session's
+    options, in requests, answers and the service's own code (read from the store with
+    :meth:`from_store`). Strict types: ``"score_threshold": true`` is a 422 on
+    ``options.score_threshold``, not 1.0."""
 
-    score_threshold: float = Field(default=0.3, ge=0.0, le=1.0, description="Detector threshold.")
-    nms_iou: float = Field(default=0.5, gt=0.0, le=1.0, description="Detector NMS IoU.")
-    frame_window: int | None = Field(
+    score_threshold: StrictFloat = Field(
+        default=0.3, ge=0.0, le=1.0, description="Detector threshold."
+    )
+    nms_iou: StrictFloat = Field(default=0.5, gt=0.0, le=1.0, description="Detector NMS IoU.")
+    frame_window: StrictInt | None = Field(
         default=None,
         ge=1,
         le=100000,
-        description="MapConfig.labels.frame_window (None: map default).",
+        description="Shorthand for map.labels.frame_window (None: as map gives it). Answers "
+        "give it in map.labels.",
     )
     map: MapOptions = Field(  # type: ignore[valid-type]
         default_factory=MapOptions,
@@ -195,11 +204,49 @@ class SessionOptions(_In):
         "…); only the fields given change from their defaults.",
     )
 
-    def as_store(self) -> dict[str, Any]:
-        map_fields = self.map.model_dump(exclude_unset=True)
+    def map_config(self) -> MapConfig:
+        """The session's :class:`MapConfig`: the map fields given, ``frame_window`` in them.
+
+        Raises:
+            InvalidInput: on ``options.map``, for settings the map's own checks refuse.
+        """
+        fields = self.map.model_dump(exclude_unset=True)
         if self.frame_window is not None:
-            map_fields.setdefault("labels", {})["frame_window"] = self.frame_window
-        return {"score_threshold": self.score_threshold, "nms_iou": self.nms_iou, "map": map_fields}
+            fields.setdefault("labels", {})["frame_window"] = self.frame_window
+        try:
+            return MapConfig.from_dict(fields)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise InvalidInput(f"invalid map settings: {exc}", "options.map") from None
+
+    def as_store(self, config: MapConfig | None = None) -> dict[str, Any]:
+        """The stored form: the detector's settings and the whole map config (``config``,
+        default :meth:`map_config`)."""
+        config = config or self.map_config()
+        return {"score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
+                "map": config.as_dict()}  # fmt: skip
+
+    @classmethod
+    def from_store(cls, stored: dict[str, Any]) -> SessionOptions:
+        """The options of a stored session. Older stored forms load too: their map settings
+        by the flat names of before the groups, a missing field at its default.
+
+        Raises:
+            InvalidInput: on ``options``, for a stored form that no longer validates.
+        """
+        known = {k: stored[k] for k in ("score_threshold", "nms_iou", "map") if k in stored}
+        try:
+            return cls.model_validate(known)
+        except ValidationError as exc:
+            raise InvalidInput(f"stored options do not validate: {exc}", "options") from None
+
+
+class JobOut(BaseModel):
+    """A session's background job: a drive log being processed or a re-run."""
+
+    type: Literal["drive_log", "rerun"]
+    model_version: str | None = Field(default=None, description="Re-runs: the model used.")
+    done: int | None = Field(default=None, description="Re-runs: frames done so far.")
+    total: int | None = Field(default=None, description="Re-runs: frames to do.")
 
 
 class SessionCreate(_In):
@@ -214,13 +261,13 @@ class SessionOut(BaseModel):
     kind: Literal["stream", "drive_log"]
     status: Literal["open", "processing", "closed", "failed"]
     camera: CameraOut
-    options: dict[str, Any]
+    options: SessionOptions
     created: float = Field(description="Unix time, seconds.")
     updated: float
     frames: int = Field(description="Frames committed.")
     frames_expected: int | None = Field(description="Drive logs: frames in the log.")
     progress: float | None = Field(description="Background job progress in [0, 1], if any.")
-    job: dict[str, Any] | None
+    job: JobOut | None
     map_revision: int
     error: str | None
 
@@ -241,13 +288,13 @@ class SessionOut(BaseModel):
             kind=record.kind,
             status=record.status,
             camera=CameraOut(**record.camera),
-            options=record.options,
+            options=SessionOptions.from_store(record.options),
             created=record.created,
             updated=record.updated,
             frames=record.frame_count,
             frames_expected=record.frames_expected,
             progress=progress,
-            job={k: v for k, v in job.items() if k not in {"root", "dir"}} if job else None,
+            job=JobOut.model_validate(job) if job else None,
             map_revision=record.map_revision,
             error=record.error,
         )

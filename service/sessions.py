@@ -36,6 +36,7 @@ from service.errors import Conflict, InvalidInput, NotReady, ResourceNotFound
 from service.images import decode_image
 from service.metrics import Metrics
 from service.models import ModelRegistry
+from service.schemas import SessionOptions
 from service.session_maps import SessionMaps
 from service.store import (
     BlobMissing,
@@ -50,7 +51,6 @@ __all__ = [
     "FrameInput",
     "FrameResult",
     "SessionService",
-    "build_map_config",
     "parse_pose",
 ]
 
@@ -76,14 +76,6 @@ def parse_pose(values: Sequence[float], field: str = "T_world_cam") -> np.ndarra
     if np.abs(T[:3, 3]).max() > _MAX_TRANSLATION:
         raise InvalidInput(f"translation beyond ±{_MAX_TRANSLATION:g} m", field)
     return T
-
-
-def build_map_config(options: dict[str, Any]) -> MapConfig:
-    """The session's :class:`MapConfig` from its stored options (``options['map']``)."""
-    try:
-        return MapConfig.from_dict(dict(options.get("map") or {}))
-    except (TypeError, ValueError, KeyError) as exc:
-        raise InvalidInput(f"invalid map settings: {exc}", "options.map") from None
 
 
 @dataclass(frozen=True)
@@ -213,15 +205,19 @@ class SessionService:
         tenant: str,
         name: str,
         camera: Camera,
-        options: dict[str, Any],
+        options: SessionOptions | None = None,
         kind: str = "stream",
         status: str = "open",
         frames_expected: int | None = None,
         job: dict[str, Any] | None = None,
     ) -> SessionRecord:
-        """Creates a session; ``options['map']`` must be valid :class:`MapConfig` fields."""
-        config = build_map_config(options)
-        options = dict(options, map=config.as_dict())
+        """Creates a session (``options``: default :class:`SessionOptions`).
+
+        Raises:
+            InvalidInput: on ``options.map``, for settings the map's checks refuse.
+        """
+        options = options or SessionOptions()
+        config = options.map_config()
         initial = LandmarkMap(camera, config).take_delta(full=True)
         return self.store.create_session(
             uuid.uuid4().hex,
@@ -230,7 +226,7 @@ class SessionService:
             kind,
             status,
             camera.as_dict(),
-            options,
+            options.as_store(config),
             initial,
             frames_expected,
             job,
@@ -349,12 +345,13 @@ class SessionService:
         at run time is marked failed (the tenant's previous model becomes active again) and
         the frame is detected once more with that one; NotReady when none is left.
         """
-        threshold = float(record.options.get("score_threshold", 0.3))
-        nms_iou = float(record.options.get("nms_iou", 0.5))
+        options = SessionOptions.from_store(record.options)
         for _ in range(3):
             detector = self.registry.get(tenant)
             try:
-                return detector, detector.detect(image, camera, threshold, nms_iou)
+                return detector, detector.detect(
+                    image, camera, options.score_threshold, options.nms_iou
+                )
             except Exception as exc:  # the image was validated: the model is at fault
                 self.registry.fail(detector.version, exc)
                 self.metrics.model_failures.inc()
@@ -372,7 +369,7 @@ class SessionService:
                 "index",
             )
         record = self.get(tenant, session_id)
-        deferred = defers_labels(build_map_config(record.options))
+        deferred = defers_labels(SessionOptions.from_store(record.options).map_config())
         if deferred:
             revision, labels = record.map_revision, []
         else:

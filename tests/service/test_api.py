@@ -277,6 +277,11 @@ def test_bad_session_requests_are_422(client_a):
             "options.map.no_such_field",
         ),
         ({"camera": CAMERA_JSON, "options": {"score_threshold": 2}}, "options.score_threshold"),
+        # Strict types, as the map's options: true is no threshold (it was read as 1.0 and
+        # dropped every detection), a string is no number, 7.0 is no count.
+        ({"camera": CAMERA_JSON, "options": {"score_threshold": True}}, "options.score_threshold"),
+        ({"camera": CAMERA_JSON, "options": {"nms_iou": "0.5"}}, "options.nms_iou"),
+        ({"camera": CAMERA_JSON, "options": {"frame_window": 7.0}}, "options.frame_window"),
     ]
     for body, field in cases:
         r = client_a.post("/v1/sessions", json=body)

@@ -155,7 +155,7 @@ def test_the_service_still_answers_after_the_corpus(client_a):
 def test_no_request_waits_on_a_busy_session_without_limit(tmp_path, camera):
     # GET …/map and DELETE once waited for ever behind a frame that never ended.
     sessions = SessionService(Store(tmp_path, fsync=False), registry=None, lock_timeout_s=0.2)
-    sid = sessions.create("t", "s", camera, {"map": {}}).id
+    sid = sessions.create("t", "s", camera).id
     with sessions._maps.lock(sid):  # another request holds the session
         start = time.perf_counter()
         with pytest.raises(Busy) as info:

@@ -5,10 +5,11 @@ a second service catches up on are those of the same session created today."""
 from __future__ import annotations
 
 import pytest
+from pydantic import ValidationError
 
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import FLAT_NAMES, MapConfig
-from service.errors import InvalidInput
+from service.schemas import SessionOptions
 from service.sessions import FrameInput, SessionService
 from service.store import Store
 from tests.mapping.drives import STATIC_CARS, ego_pose, observe
@@ -37,18 +38,12 @@ def test_a_session_stored_with_flat_map_options_runs_as_a_grouped_one(
         "old", "t", "old", "stream", "open", kitti_camera.as_dict(),
         {"score_threshold": 0.3, "nms_iou": 0.5, "map": _flat(config)}, initial,
     ).id  # fmt: skip
-    new = a.create(
-        "t",
-        "new",
-        kitti_camera,
-        {
-            "map": {
-                "labels": {"min_observations": 3},
-                "motion": {"z": 2.5},
-                "association": {"gate_perp_abs": 1.0},
-            }
-        },
-    )
+    grouped_map = {
+        "labels": {"min_observations": 3},
+        "motion": {"z": 2.5},
+        "association": {"gate_perp_abs": 1.0},
+    }
+    new = a.create("t", "new", kitti_camera, SessionOptions.model_validate({"map": grouped_map}))
     assert new.options["map"] == config.as_dict()
     for k in range(12):
         T = ego_pose(k)
@@ -68,7 +63,13 @@ def test_a_session_stored_with_flat_map_options_runs_as_a_grouped_one(
     )
 
 
-def test_flat_options_given_twice_are_refused(kitti_camera, tmp_path):
-    service = SessionService(Store(tmp_path, fsync=False), registry=None)
-    with pytest.raises(InvalidInput, match=r"motion\.z: given twice"):
-        service.create("t", "s", kitti_camera, {"map": {"motion_z": 2.0, "motion": {"z": 3.0}}})
+def test_flat_options_given_twice_are_refused():
+    with pytest.raises(ValidationError, match=r"motion\.z: given twice"):
+        SessionOptions.model_validate({"map": {"motion_z": 2.0, "motion": {"z": 3.0}}})
+
+
+def test_stored_flat_options_read_as_the_typed_options():
+    stored = {"score_threshold": 0.3, "nms_iou": 0.5, "map": FLAT}
+    options = SessionOptions.from_store(stored)
+    assert options.map_config() == MapConfig.from_dict(FLAT)
+    assert SessionOptions.from_store({}) == SessionOptions()  # the oldest: defaults

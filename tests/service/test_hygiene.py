@@ -137,7 +137,7 @@ def test_a_model_failing_at_run_time_is_set_aside_and_the_previous_one_serves(
     v2 = registry.upload("t", (model_dir / "model_v2.onnx").read_bytes(), "v2")["version"]
     registry.activate("t", v2)
     registry._cache[v2] = _Broken(v2)  # loaded, and then it fails at run time
-    record = sessions.create("t", "s", camera, {"score_threshold": 0.3, "map": {}})
+    record = sessions.create("t", "s", camera)
     rng = np.random.default_rng(0)
     frame = FrameInput(0, 0.0, pose_forward(0).ravel().tolist(), image_bytes(rng))
     result = sessions.add_frame("t", record.id, frame)

@@ -29,7 +29,7 @@ def test_two_workers_catch_up_from_the_rows_written_since(
     b = SessionService(
         Store(tmp_path, database_url=database_url), registry=None
     )  # "another process" on the same files
-    sid = a.create("t", "drive", kitti_camera, {}).id
+    sid = a.create("t", "drive", kitti_camera).id
     reference = LandmarkMap(kitti_camera)
     full_loads = []
     load = b.store.load_map_parts
@@ -65,7 +65,7 @@ def test_a_commit_that_loses_the_race_is_redone_on_fresh_state(
     the labels computed meanwhile are dropped, the frame is redone on the new map."""
     a = SessionService(Store(tmp_path, database_url=database_url), registry=None)
     b = SessionService(Store(tmp_path, database_url=database_url), registry=None)
-    sid = a.create("t", "drive", kitti_camera, {}).id
+    sid = a.create("t", "drive", kitti_camera).id
     a.add_frame("t", sid, _frame(kitti_camera, 0))
     real_commit, calls = a.store.commit_frames, []
 
@@ -95,7 +95,7 @@ def test_the_pose_is_stored_once_in_the_frame_row(tmp_path, kitti_camera, databa
     back from the rows (a cold load, a catch-up) has every pose and the same labels."""
     a = SessionService(Store(tmp_path, database_url=database_url), registry=None)
     b = SessionService(Store(tmp_path, database_url=database_url), registry=None)
-    sid = a.create("t", "drive", kitti_camera, {}).id
+    sid = a.create("t", "drive", kitti_camera).id
     reference = LandmarkMap(kitti_camera)
     for k in range(8):
         f = _frame(kitti_camera, k)

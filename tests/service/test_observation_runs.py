@@ -42,7 +42,7 @@ def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
     store_a = Store(tmp_path, database_url=database_url, fsync=False)
     store_b = Store(tmp_path, database_url=database_url, fsync=False)
     a, b = SessionService(store_a, registry=None), SessionService(store_b, registry=None)
-    sid = a.create("t", "drive", kitti_camera, {}).id
+    sid = a.create("t", "drive", kitti_camera).id
     direct = LandmarkMap(kitti_camera, MapConfig())
     per_frame = []
     for k in range(FRAMES):
@@ -129,7 +129,7 @@ def test_a_revision_5_store_upgrades_to_observation_runs(tmp_path, kitti_camera,
     from service.store.migrate import HEAD, _config
 
     service = SessionService(Store(tmp_path, database_url=database_url), registry=None)
-    sid = service.create("t", "drive", kitti_camera, {}).id
+    sid = service.create("t", "drive", kitti_camera).id
     for k in range(12):
         service.add_frame("t", sid, _frame(kitti_camera, k))
     reference = service._maps.get(sid)[1].to_state()
@@ -192,8 +192,8 @@ def test_background_frames_leave_labels_for_when_they_are_asked(
 
     monkeypatch.setattr(LandmarkMap, "labels_for_frame", counted)
     service = SessionService(Store(tmp_path, fsync=False), registry=None)
-    job = service.create("t", "job", kitti_camera, {}).id
-    stream = service.create("t", "stream", kitti_camera, {}).id
+    job = service.create("t", "job", kitti_camera).id
+    stream = service.create("t", "stream", kitti_camera).id
     for k in range(20):
         service.add_frame("t", job, _frame(kitti_camera, k), background=True)
     assert calls == []

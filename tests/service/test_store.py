@@ -533,7 +533,7 @@ def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_cam
     from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
     service = SessionService(Store(tmp_path, database_url=database_url), registry=None)
-    sid = service.create("t", "drive", kitti_camera, {}).id
+    sid = service.create("t", "drive", kitti_camera).id
     for k in range(6):
         detections = observe(kitti_camera, ego_pose(k), STATIC_CARS)
         service.add_frame("t", sid, FrameInput(k, 0.1 * k, ego_pose(k).ravel().tolist(), None,

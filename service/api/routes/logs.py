@@ -33,7 +33,15 @@ async def upload_drive_log(
     tenant: Tenant,
     svc: Svc,
     name: Annotated[str, Query(max_length=200)] = "",
-    score_threshold: Annotated[float, Query(ge=0.0, le=1.0)] = 0.3,
+    score_threshold: Annotated[
+        float | None,
+        Query(
+            ge=0.0,
+            le=1.0,
+            description="Detector threshold (default: the "
+            "session default, SessionOptions.score_threshold).",
+        ),
+    ] = None,
     frame_window: Annotated[int | None, Query(ge=1, le=100000)] = None,
 ) -> SessionOut:
     """Uploads a drive log (tar or zip: image_2/, calib.txt, poses.txt, times.txt).
@@ -53,7 +61,8 @@ async def upload_drive_log(
     except BaseException:
         archive.unlink(missing_ok=True)
         raise
-    options = SessionOptions(score_threshold=score_threshold, frame_window=frame_window)
+    given = {"score_threshold": score_threshold, "frame_window": frame_window}
+    options = SessionOptions.model_validate({k: v for k, v in given.items() if v is not None})
     record = await run_in_threadpool(
         ingest_drive_log,
         svc.jobs,
@@ -61,7 +70,7 @@ async def upload_drive_log(
         archive,
         svc.store.data_dir / "logs" / token,
         name,
-        options.as_store(),
+        options,
         svc.settings.max_extracted_bytes,
     )
     return SessionOut.of(record)

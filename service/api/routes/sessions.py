@@ -16,9 +16,7 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"], responses=ERRORS)
 @router.post("", status_code=201, response_model=SessionOut)
 def create_session(body: SessionCreate, tenant: Tenant, svc: Svc) -> SessionOut:
     """Creates a streaming session for one camera."""
-    record = svc.sessions.create(
-        tenant, body.name, body.camera.to_camera(), body.options.as_store()
-    )
+    record = svc.sessions.create(tenant, body.name, body.camera.to_camera(), body.options)
     return SessionOut.of(record)
 
 
