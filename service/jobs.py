@@ -26,12 +26,12 @@ from typing import Any
 
 import numpy as np
 
-from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
 from mapping.landmark_map import LandmarkMap
 from service.drive_logs import extract_archive, find_image, read_drive_log
 from service.errors import Conflict, ResourceNotFound, ServiceError
-from service.images import decode_image
+from service.frame_step import CheckedFrame, Detect, Detected, FrameStep
+from service.inference import Detector
 from service.schemas import SessionOptions
 from service.sessions import FrameInput, SessionService
 from service.store import LeaseLost, NotFound, SessionRecord, VersionConflict
@@ -284,6 +284,8 @@ class JobRunner:
         shutil.rmtree(Path(job["dir"]), ignore_errors=True)
 
     def _rerun(self, tenant: str, session_id: str, job: dict[str, Any]) -> None:
+        """Every frame again through the per-frame step, on a new map: the images the model
+        detected with ``job['model_version']``, the fleet's frames with their detections."""
         detector = self.sessions.registry.get(tenant, job.get("model_version"))
         for _ in range(5):
             record = self.store.get_session(session_id)
@@ -291,30 +293,21 @@ class JobRunner:
             camera = Camera.from_dict(record.camera)
             options = SessionOptions.from_store(record.options)
             landmark_map = LandmarkMap(camera, options.map_config())
+            step = FrameStep(camera, _detect_with(detector, camera, options))
             frames = list(self.store.iter_frames(session_id))
             rows = []
             for k, frame in enumerate(frames):
                 self._check(session_id)
-                image = None
-                if frame.image_sha is not None:
-                    blob = self.store.get_blob(frame.image_sha)
-                    image, _ = decode_image(blob, (camera.width, camera.height))
-                if frame.source == "model" and image is not None:
-                    detections, *_ = detector.detect(
-                        image,
-                        camera,
-                        options.score_threshold,
-                        options.nms_iou,
-                    )
+                image = None if frame.image_sha is None else self.store.get_blob(frame.image_sha)
+                redetect = frame.source == "model" and image is not None
+                checked = CheckedFrame.of_record(frame, image, redetect)
+                detected = step(landmark_map, checked)
+                if redetect:
                     frame = replace(
                         frame,
-                        detections=[d.as_dict() for d in detections],
-                        model_version=detector.version,
+                        detections=[d.as_dict() for d in detected.detections],
+                        model_version=detected.model_version,
                     )
-                else:
-                    detections = [Detection.from_dict(d) for d in frame.detections]
-                T_world_cam = np.asarray(frame.T_world_cam, dtype=np.float64).reshape(4, 4)
-                landmark_map.add_frame(frame.index, T_world_cam, detections, image)
                 rows.append(frame)
                 if k % _PROGRESS_EVERY == 0:
                     self.store.update_session(session_id, job=dict(job, done=k, total=len(frames)))
@@ -325,6 +318,19 @@ class JobRunner:
             self._finish(session_id, status=job.get("resume_status", "open"))
             return
         raise ServiceError("the session kept changing during the re-run", "session_id")
+
+
+def _detect_with(detector: Detector, camera: Camera, options: SessionOptions) -> Detect:
+    """The re-run's detection: ``detector`` itself, no fallback (the job names its model)."""
+
+    def detect(image: np.ndarray) -> Detected:
+        detections, run_s, wait_s = detector.detect(
+            image, camera, options.score_threshold, options.nms_iou
+        )
+        spans = {"model_run": run_s, "inference_wait": wait_s}
+        return Detected(detections, "model", detector.version, spans)
+
+    return detect
 
 
 def ingest_drive_log(

@@ -1,9 +1,10 @@
 """Sessions: the domain logic of the labeling service (no FastAPI here).
 
-A session is one camera's stream of frames and its landmark map. Adding a frame runs the
-detector (or takes the fleet's precomputed detections), updates the map and commits the frame,
-its detections and the map delta it produced (the parts of the map it changed) in one store
-transaction; only then is it acknowledged.
+A session is one camera's stream of frames and its landmark map. Adding a frame — or a batch
+of frames — runs the detector (or takes the fleet's precomputed detections), updates the map
+and commits the frames, their detections and the map delta they produced (the parts of the
+map they changed) in one store transaction; only then are they acknowledged
+(:mod:`service.session_frames`, through the one per-frame step of :mod:`service.frame_step`).
 
 Workers keep no session state that is not in the store: the in-memory map of a session is a
 cache keyed by the session's store version and is reloaded whenever another worker (thread or
@@ -16,161 +17,24 @@ changed, not the session size); only a first touch or a re-run reloads the whole
 
 from __future__ import annotations
 
-import hashlib
-import json
-import time
 import uuid
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import Any
-
-import numpy as np
 
 from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
-from mapping.geometry.transforms import is_rigid
 from mapping.landmark_map import LandmarkMap
-from mapping.map.config import MapConfig
-from service.errors import Conflict, InvalidInput, NotReady, ResourceNotFound
-from service.images import decode_image
+from service.errors import Conflict, ResourceNotFound
+from service.frame_step import FrameInput
 from service.metrics import Metrics
 from service.models import ModelRegistry
 from service.schemas import SessionOptions
+from service.session_frames import FrameResult, SessionFrames
 from service.session_maps import SessionMaps
-from service.store import (
-    BlobMissing,
-    FrameRecord,
-    NotFound,
-    SessionRecord,
-    Store,
-    VersionConflict,
-)
+from service.store import FrameRecord, NotFound, SessionRecord, Store
 
-__all__ = [
-    "FrameInput",
-    "FrameResult",
-    "SessionService",
-    "parse_pose",
-]
-
-_MAX_COMMIT_RETRIES = 20
-_MAX_TRANSLATION = 1e7  # metres: beyond this a pose is garbage, not a drive
-
-
-def parse_pose(values: Sequence[float], field: str = "T_world_cam") -> np.ndarray:
-    """12 (row-major 3×4) or 16 (row-major 4×4) numbers → a rigid (4, 4) transform.
-
-    Raises:
-        InvalidInput: naming ``field`` for a wrong count, NaN/Inf or a non-rigid matrix.
-    """
-    array = np.asarray(values, dtype=np.float64).ravel()
-    if array.size not in (12, 16):
-        raise InvalidInput(f"expected 12 or 16 numbers, got {array.size}", field)
-    if not np.all(np.isfinite(array)):
-        raise InvalidInput("contains NaN or Inf", field)
-    T = np.eye(4)
-    T[: array.size // 4] = array.reshape(-1, 4)
-    if not is_rigid(T, tol=1e-3):
-        raise InvalidInput("not a rigid transform (R must be a rotation, last row 0 0 0 1)", field)
-    if np.abs(T[:3, 3]).max() > _MAX_TRANSLATION:
-        raise InvalidInput(f"translation beyond ±{_MAX_TRANSLATION:g} m", field)
-    return T
-
-
-@dataclass(frozen=True)
-class FrameInput:
-    """One frame as received.
-
-    Attributes:
-        index: frame index (≥ 0) in the session.
-        timestamp: seconds.
-        T_world_cam: 12 or 16 numbers (validated by :func:`parse_pose`).
-        image: JPEG/PNG bytes or None.
-        detections: precomputed (fleet-side) detections, or None to run the model.
-    """
-
-    index: int
-    timestamp: float
-    T_world_cam: Sequence[float]
-    image: bytes | None = None
-    detections: Sequence[Detection] | None = None
-
-
-@dataclass(frozen=True)
-class FrameResult:
-    """What a frame request returns: its detections and its labels at ``revision``."""
-
-    session_id: str
-    index: int
-    revision: int
-    detections: list[Detection]
-    labels: list[Detection]
-    source: str
-    model_version: str | None
-    replayed: bool  # True: an identical earlier request had already committed this frame
-    labels_deferred: bool = False  # True: not computed with the frame (see defers_labels)
-
-
-def defers_labels(config: MapConfig) -> bool:
-    """Whether a streamed frame's answer leaves its labels out (``labels_deferred``).
-
-    With ``existence.enabled`` every revision's labels re-collect each landmark's evidence
-    over every frame of the session, so computing them with each frame would make a frame
-    cost more the longer the session (727 ms of CPU at frame 600 of
-    ``bench/track_length.py``'s drive, against 8.5 without). Such a session's frames are
-    committed with the map update alone; their labels are computed when asked for
-    (``GET …/labels``), once per map revision.
-    """
-    return config.existence.enabled
-
-
-def _timed(fn, *args):
-    """(fn(*args), seconds it took)."""
-    start = time.perf_counter()
-    return fn(*args), time.perf_counter() - start
-
-
-def _request_hash(index: int, timestamp: float, T: np.ndarray, image_sha: str | None, dets) -> str:
-    # The keys are part of every stored request hash: renaming one ("pose") would turn an
-    # identical retry of a frame committed before into a 409.
-    payload = {
-        "index": index,
-        "timestamp": timestamp,
-        "pose": T.ravel().tolist(),
-        "image": image_sha,
-        "detections": None if dets is None else [d.as_dict() for d in dets],
-    }
-    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _checked(
-    frame: FrameInput, camera: Camera
-) -> tuple[np.ndarray, np.ndarray | None, str | None, str | None]:
-    """Validates a frame against its session camera.
-
-    Returns:
-        (T_world_cam (4, 4), decoded image (H, W, 3) or None, 'png'/'jpg' or None, SHA-256 of
-        the image bytes or None).
-
-    Raises:
-        InvalidInput: naming the field at fault.
-    """
-    if frame.index < 0:
-        raise InvalidInput("must be ≥ 0", "index")
-    if not np.isfinite(frame.timestamp):
-        raise InvalidInput("must be finite", "timestamp")
-    T_world_cam = parse_pose(frame.T_world_cam)
-    for i, det in enumerate(frame.detections or ()):
-        if not det.is_finite():
-            raise InvalidInput("contains NaN or Inf", f"detections[{i}]")
-    if frame.image is None:
-        if frame.detections is None:
-            raise InvalidInput("an image is required when no detections are given", "image")
-        return T_world_cam, None, None, None
-    # The header's size is checked before decoding: a pixel bomb is never allocated.
-    image, ext = decode_image(frame.image, (camera.width, camera.height))
-    return T_world_cam, image, ext, hashlib.sha256(frame.image).hexdigest()
+__all__ = ["FrameInput", "FrameResult", "SessionService"]
 
 
 class SessionService:
@@ -197,6 +61,7 @@ class SessionService:
         self.metrics = metrics or Metrics()
         self._maps = SessionMaps(store, self.metrics, map_cache_size, lock_timeout_s)
         self._io = ThreadPoolExecutor(max_workers=8, thread_name_prefix="selfsup3d-blob")
+        self._frames = SessionFrames(store, registry, self.metrics, self._maps, self._io)
 
     # -- sessions ---------------------------------------------------------------------------
 
@@ -268,7 +133,8 @@ class SessionService:
             tenant: the caller's tenant.
             session_id: the session.
             frame: the frame.
-            background: True for the drive-log worker (allowed while ``processing``).
+            background: True for the drive-log worker (allowed while ``processing``; the
+                answer has no labels: nobody reads it, they are computed when asked for).
 
         Raises:
             ResourceNotFound: unknown session.
@@ -277,190 +143,31 @@ class SessionService:
             InvalidInput: naming the field (pose, image, detections, index).
             NotReady: no model is available and no detections were given.
         """
-        t_start = time.perf_counter()
+        return self.add_frames(tenant, session_id, [frame], background, batch=False)[0]
+
+    def add_frames(
+        self,
+        tenant: str,
+        session_id: str,
+        frames: Sequence[FrameInput],
+        background: bool = False,
+        batch: bool = True,
+    ) -> list[FrameResult]:
+        """Adds a batch of frames in ONE commit (:mod:`service.session_frames`): all of them
+        durable, or none; each answered as :meth:`add_frame` answers it, in order.
+
+        Args:
+            batch: errors name a frame's fields ``frames[i].…`` (False: a lone frame's).
+
+        Raises:
+            As :meth:`add_frame`; InvalidInput and Conflict name the frame
+            (``frames[3].T_world_cam``, ``frames[0].index``), and then nothing is committed.
+        """
         record = self.get(tenant, session_id)
         allowed = {"open", "processing"} if background else {"open"}
         if record.status not in allowed:
             raise Conflict(f"session is {record.status}; frames are not accepted", "session_id")
-        camera = Camera.from_dict(record.camera)
-        T_world_cam, image, ext, image_sha = _checked(frame, camera)
-        request_hash = _request_hash(
-            frame.index, frame.timestamp, T_world_cam, image_sha, frame.detections
-        )
-        replay = self._replay(tenant, session_id, frame.index, request_hash)
-        if replay is not None:
-            return replay
-        t_decoded = time.perf_counter()
-        # The image's durable write (fsync) is I/O: overlap it with inference; the commit
-        # below waits for it, so the bytes are on disk before the row that references them.
-        blob = self._io.submit(self.store.put_blob, frame.image) if frame.image else None
-
-        run_s = wait_s = 0.0
-        if frame.detections is not None:
-            detections, source, version = list(frame.detections), "precomputed", None
-        else:
-            detector, (detections, run_s, wait_s) = self._detect(tenant, image, camera, record)
-            source, version = "model", detector.version
-        t_inferred = time.perf_counter()
-        if blob is not None:
-            blob.result()
-        t_durable = time.perf_counter()
-        row = FrameRecord(
-            session_id=session_id,
-            index=frame.index,
-            timestamp=float(frame.timestamp),
-            T_world_cam=T_world_cam.ravel().tolist(),
-            image_sha=image_sha,
-            image_ext=ext,
-            detections=[d.as_dict() for d in detections],
-            source=source,
-            model_version=version,
-            request_hash=request_hash,
-            created=time.time(),
-        )
-        # A background job's frames need no labels in their answer (nobody reads it): they are
-        # computed when asked for, once per map revision, not at every frame of the drive.
-        result, spans = self._commit(session_id, row, T_world_cam, detections, image, frame.image,
-                                     with_labels=not background)  # fmt: skip
-        if result.replayed:
-            return result
-        t_end = time.perf_counter()
-        stages = self.metrics.frame_stage_seconds
-        stages.labels("decode").observe(t_decoded - t_start)
-        stages.labels("inference").observe(t_inferred - t_decoded)
-        if source == "model":
-            stages.labels("model_run").observe(run_s)  # onnxruntime alone
-            stages.labels("inference_wait").observe(wait_s)  # for an inference slot
-        stages.labels("durable_wait").observe(t_durable - t_inferred)
-        for stage, seconds in spans.items():
-            stages.labels(stage).observe(seconds)
-        stages.labels("total").observe(t_end - t_start)
-        self.metrics.frames.labels(source, "committed").inc()
-        return result
-
-    def _detect(self, tenant: str, image: np.ndarray, camera: Camera, record: SessionRecord):
-        """(detector, its detect() result) with the tenant's active model.
-
-        The detector is held to the end: a swap cannot drop the frame. A model that fails
-        at run time is marked failed (the tenant's previous model becomes active again) and
-        the frame is detected once more with that one; NotReady when none is left.
-        """
-        options = SessionOptions.from_store(record.options)
-        for _ in range(3):
-            detector = self.registry.get(tenant)
-            try:
-                return detector, detector.detect(
-                    image, camera, options.score_threshold, options.nms_iou
-                )
-            except Exception as exc:  # the image was validated: the model is at fault
-                self.registry.fail(detector.version, exc)
-                self.metrics.model_failures.inc()
-        raise NotReady("the tenant's models failed at run time; upload or activate another")
-
-    def _replay(self, tenant: str, session_id: str, index: int, request_hash: str):
-        try:
-            existing = self.store.get_frame(session_id, index)
-        except NotFound:
-            return None
-        if existing.request_hash != request_hash:
-            raise Conflict(
-                f"frame {index} already exists with different content "
-                "(retries must repeat the same request)",
-                "index",
-            )
-        record = self.get(tenant, session_id)
-        deferred = defers_labels(SessionOptions.from_store(record.options).map_config())
-        if deferred:
-            revision, labels = record.map_revision, []
-        else:
-            revision, labels = self.labels(tenant, session_id, index)
-        self.metrics.frames.labels(existing.source, "replayed").inc()
-        return FrameResult(
-            session_id,
-            index,
-            revision,
-            [Detection.from_dict(d) for d in existing.detections],
-            labels,
-            existing.source,
-            existing.model_version,
-            replayed=True,
-            labels_deferred=deferred,
-        )
-
-    def _commit(
-        self, session_id, row, T_world_cam, detections, image, image_bytes=None, with_labels=True
-    ):
-        """Map update + durable commit under the session lock.
-
-        Returns:
-            (result, {stage: seconds}) with the stages ``map`` (association, fusion, delta),
-            ``commit`` (until the transaction is durable) and ``labels`` (the frame's labels,
-            computed in another thread while the commit is written; with ``with_labels``
-            false none are computed, and the result has no labels).
-        """
-        with self._maps.lock(session_id):
-            for _ in range(_MAX_COMMIT_RETRIES):
-                try:
-                    existing = self.store.get_frame(session_id, row.index)
-                except NotFound:
-                    existing = None
-                if existing is not None:  # a concurrent identical request won the race
-                    break
-                version, landmark_map = self._maps.get(session_id)
-                self._maps.drop(session_id)  # mutated below: only re-cached on success
-                t0 = time.perf_counter()
-                try:
-                    landmark_map.add_frame(row.index, T_world_cam, detections, image)
-                except ValueError as exc:
-                    raise InvalidInput(f"rejected by the landmark map: {exc}", "frame") from None
-                # Only what this frame changed (the cached map's earlier changes are stored).
-                delta = landmark_map.take_delta()
-                t1 = time.perf_counter()
-                # The frame's labels only read the updated map: compute them while this
-                # thread writes the commit (SQLite and the fsync release the GIL).
-                labels_job = None
-                deferred = with_labels and defers_labels(landmark_map.config)
-                if with_labels and not deferred:
-                    labels_job = self._io.submit(_timed, landmark_map.labels_for_frame, row.index)
-                try:
-                    new_version = self.store.commit_frames(
-                        session_id, version, [row], delta, landmark_map.revision
-                    )
-                except VersionConflict:  # the map is dropped; redo on fresh state
-                    self.metrics.conflicts.inc()
-                    continue
-                except BlobMissing:  # a deletion removed the same image meanwhile
-                    if labels_job is not None:
-                        labels_job.result()
-                    self.store.put_blob(image_bytes)
-                    continue
-                except NotFound:
-                    raise ResourceNotFound(
-                        f"unknown session {session_id!r}", "session_id"
-                    ) from None
-                labels, labels_s = labels_job.result() if labels_job is not None else ([], None)
-                t2 = time.perf_counter()
-                self._maps.put(session_id, new_version, landmark_map)
-                result = FrameResult(
-                    session_id,
-                    row.index,
-                    landmark_map.revision,
-                    list(detections),
-                    labels,
-                    row.source,
-                    row.model_version,
-                    replayed=False,
-                    labels_deferred=deferred,
-                )
-                spans = {"map": t1 - t0, "commit": t2 - t1}
-                if labels_s is not None:
-                    spans["labels"] = labels_s
-                return result, spans
-            else:
-                raise Conflict("the session is too busy; retry the frame", "session_id")
-        tenant = self.store.get_session(session_id).tenant
-        result = self._replay(tenant, session_id, row.index, row.request_hash)
-        return result, {}
+        return self._frames.add(record, frames, background, batch)
 
     def frame(self, tenant: str, session_id: str, index: int) -> FrameRecord:
         self.get(tenant, session_id)

@@ -7,7 +7,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -339,6 +339,16 @@ class Store(FrameCommits, JobRows, ModelRows):
         if row is None:
             raise NotFound((session_id, index))
         return _frame(row)
+
+    def get_frames(self, session_id: str, indices: Sequence[int]) -> dict[int, FrameRecord]:
+        """The stored frames among ``indices``, by index (one query; absent ones left out)."""
+        if not indices:
+            return {}
+        query = _FRAME.where(
+            t.frames.c.session_id == session_id, t.frames.c.idx.in_(sorted(set(indices)))
+        )
+        with self._reader.connect() as conn:
+            return {row.idx: _frame(row) for row in conn.execute(query)}
 
     def iter_frames(self, session_id: str) -> Iterator[FrameRecord]:
         """All frames of a session in index order (read in one snapshot)."""

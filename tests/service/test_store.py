@@ -19,8 +19,8 @@ from sqlalchemy.engine import make_url
 
 import service.store.frame_commits as commits_module
 from service.errors import InvalidInput
+from service.frame_step import parse_pose
 from service.images import decode_image
-from service.sessions import parse_pose
 from service.store import (
     HEAD,
     SCHEMA_VERSION,
