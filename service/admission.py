@@ -16,6 +16,10 @@ work and gives it back when done:
   once more when the slot is granted: a request whose client has left raises
   :class:`ClientGone` and its work never starts.
 
+A request carrying several frames (a batch) takes one slot with its ``weight`` (its
+frames): the time a slot is held is averaged per frame, and the expected wait counts the
+frames queued and running ahead, so a batch of 32 weighs as 32 single frames.
+
 Every refusal is counted in ``selfsup3d_requests_dropped_total{reason}``.
 """
 
@@ -78,7 +82,9 @@ class Admission:
         self.metrics = metrics
         self._free = max_inflight
         self._waiters: deque[asyncio.Future[None]] = deque()
-        self._hold_s = 0.05  # moving average of how long a slot is held (Retry-After)
+        self._hold_s = 0.05  # moving average of how long a slot is held per frame (Retry-After)
+        self._queued_weight = 0  # frames of the requests waiting
+        self._inflight_weight = 0  # frames of the requests holding a slot
 
     @property
     def inflight(self) -> int:
@@ -90,19 +96,27 @@ class Admission:
 
     def retry_after_s(self) -> int:
         """Whole seconds until the queue ahead has probably drained (1 … 60)."""
-        ahead = self.inflight + self.queued + 1
+        ahead = self._inflight_weight + self._queued_weight + 1  # frames
         estimate = self._hold_s * ahead / self.max_inflight
         return int(min(_MAX_RETRY_AFTER_S, max(1, math.ceil(estimate))))
 
     @asynccontextmanager
-    async def slot(self, gone: Callable[[], Awaitable[bool]] | None = None) -> AsyncIterator[None]:
+    async def slot(
+        self, gone: Callable[[], Awaitable[bool]] | None = None, weight: int = 1
+    ) -> AsyncIterator[None]:
         """Holds a slot for the body of the ``async with``.
+
+        Args:
+            gone: whether the client has left (polled while waiting).
+            weight: the frames the request carries (≥ 1; a batch counts by its frames).
 
         Raises:
             Shed: the queue is full, or no slot came within ``queue_timeout_s``.
             ClientGone: ``gone()`` said the client left before the slot was used.
         """
-        await self._acquire(gone)
+        weight = max(1, int(weight))
+        await self._acquire(gone, weight)
+        self._inflight_weight += weight
         start = time.monotonic()
         try:
             if gone is not None and await gone():
@@ -111,8 +125,9 @@ class Admission:
             yield
         finally:
             # one outlier (a large dataset snapshot) moves the estimate by at most queue_timeout_s
-            held = min(time.monotonic() - start, 10 * self.queue_timeout_s)
+            held = min((time.monotonic() - start) / weight, 10 * self.queue_timeout_s)
             self._hold_s += 0.1 * (held - self._hold_s)
+            self._inflight_weight -= weight
             self._release()
 
     def saturated(self) -> bool:
@@ -120,7 +135,9 @@ class Admission:
         or its expected wait exceeds ``queue_timeout_s``)."""
         if self._free > 0 and not self._waiters:
             return False
-        expected_wait_s = self._hold_s * (len(self._waiters) + 1) / self.max_inflight
+        # the frames ahead: those queued, and a running request's worth of the running ones
+        running = self._inflight_weight / max(1, self.inflight)
+        expected_wait_s = self._hold_s * (self._queued_weight + running) / self.max_inflight
         return len(self._waiters) >= self.max_queue or expected_wait_s > self.queue_timeout_s
 
     def shed_now(self) -> Shed:
@@ -132,7 +149,7 @@ class Admission:
             self.retry_after_s(),
         )
 
-    async def _acquire(self, gone: Callable[[], Awaitable[bool]] | None) -> None:
+    async def _acquire(self, gone: Callable[[], Awaitable[bool]] | None, weight: int) -> None:
         if self._free > 0 and not self._waiters:
             self._free -= 1
             self._gauges()
@@ -141,6 +158,7 @@ class Admission:
             raise self.shed_now()
         granted: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._waiters.append(granted)
+        self._queued_weight += weight
         self._gauges()
         deadline = time.monotonic() + self.queue_timeout_s
         try:
@@ -165,6 +183,8 @@ class Admission:
                 self._waiters.remove(granted)
                 self._gauges()
             raise
+        finally:
+            self._queued_weight -= weight
 
     def _release(self) -> None:
         while self._waiters:

@@ -261,3 +261,28 @@ def test_flood_is_shed_with_retry_after_and_healthz_stays_fast(tiny_server):
     # every probe answered; typically in milliseconds (the bound leaves room for a machine
     # shared with other jobs: the deterministic test above checks 0.5 s with every slot held)
     assert len(probes) >= 3 and float(np.median(probes)) < 0.5 and max(probes) < 2.0, probes
+
+
+def test_a_batch_weighs_as_its_frames_in_the_expected_wait():
+    """One slot held by a batch of 32 frames at 50 ms a frame: a newcomer can expect 1.6 s,
+    past the 1 s queue timeout, and is shed at once; held by one frame, it waits."""
+
+    async def main() -> None:
+        for weight, shed in ((32, True), (1, False)):
+            gate = Admission(max_inflight=1, max_queue=8, queue_timeout_s=1.0)
+            gate._hold_s = 0.05  # per frame
+            release = asyncio.Event()
+
+            async def holder(gate=gate, weight=weight, release=release) -> None:
+                async with gate.slot(weight=weight):
+                    await release.wait()
+
+            task = asyncio.create_task(holder())
+            await asyncio.sleep(0.01)
+            assert gate.saturated() is shed
+            release.set()
+            await task
+            # the slot was held ~10 ms for `weight` frames: the estimate moves per frame
+            assert gate._hold_s < 0.05 and (gate.inflight, gate.queued) == (0, 0)
+
+    asyncio.run(main())
