@@ -15,7 +15,8 @@ import os
 import tarfile
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ import numpy as np
 __all__ = [
     "CLIENT_ERRORS",
     "Client",
+    "Frame",
     "ServiceHTTPError",
     "describe_error",
     "drive_log_files",
@@ -118,6 +120,30 @@ def pack_drive_log(log_dir: str | os.PathLike, archive: str | os.PathLike) -> in
     return sum(name.startswith("image_2/") for name in files)
 
 
+@dataclass(frozen=True)
+class Frame:
+    """One frame to send: its index, pose (4×4 or 12/16 numbers), time, and its image
+    (JPEG/PNG bytes) and/or fleet-side detections (the service's wire form, ``DetectionWire``:
+    e.g. the ``detections`` of an earlier answer)."""
+
+    index: int
+    T_world_cam: np.ndarray | Sequence[float]
+    timestamp: float = 0.0
+    image: bytes | None = None
+    detections: Sequence[dict[str, Any]] | None = None
+
+    def meta(self) -> dict[str, Any]:
+        """The frame's ``FrameMeta`` JSON."""
+        meta: dict[str, Any] = {
+            "index": int(self.index),
+            "timestamp": float(self.timestamp),
+            "T_world_cam": np.asarray(self.T_world_cam, dtype=np.float64).ravel().tolist(),
+        }
+        if self.detections is not None:
+            meta["detections"] = list(self.detections)
+        return meta
+
+
 class Client:
     """Client of one service.
 
@@ -209,13 +235,7 @@ class Client:
         an earlier answer, which validate as they are. (This client imports nothing of the
         service, so the trainer can use it alone: it passes the dicts through.)
         """
-        meta: dict[str, Any] = {
-            "index": int(index),
-            "timestamp": float(timestamp),
-            "T_world_cam": np.asarray(T_world_cam, dtype=np.float64).ravel().tolist(),
-        }
-        if detections is not None:
-            meta["detections"] = list(detections)
+        meta = Frame(index, T_world_cam, timestamp, image, detections).meta()
         files = {"image": ("image", image, "application/octet-stream")} if image else None
         return self._request(
             "POST",
@@ -223,6 +243,44 @@ class Client:
             data={"meta": json.dumps(meta)},
             files=files,
         ).json()
+
+    def add_frames(self, session_id: str, frames: Sequence[Frame]) -> list[dict[str, Any]]:
+        """Adds a batch of frames in one request and ONE commit (all durable, or none, when
+        it answers); returns each frame's answer (``FrameOut``), in order. Re-sending a batch
+        (after a lost answer) is answered ``replayed`` frame by frame."""
+        body = json.dumps({"frames": [f.meta() for f in frames]})
+        files: list[tuple[str, tuple[str | None, Any, str]]] = [
+            ("meta", (None, body, "application/json"))
+        ]
+        for i, frame in enumerate(frames):
+            if frame.image is not None:
+                files.append(
+                    (f"frames[{i}].image", ("image", frame.image, "application/octet-stream"))
+                )
+        response = self._request(
+            "POST",
+            f"/v1/sessions/{session_id}/frames/batch",
+            params={"count": len(frames)},
+            files=files,
+        )
+        return response.json()["frames"]
+
+    def stream_frames(
+        self, session_id: str, frames: Iterable[Frame], batch_size: int = 8
+    ) -> Iterator[dict[str, Any]]:
+        """Sends ``frames`` in batches of ``batch_size`` (at most the service's 64), in order;
+        yields each frame's answer once its batch is committed. Frames are read from the
+        iterable as they are sent (a drive log's images need not all be in memory)."""
+        if not 1 <= batch_size <= 64:
+            raise ValueError(f"batch_size: expected 1 to 64, got {batch_size}")
+        batch: list[Frame] = []
+        for frame in frames:
+            batch.append(frame)
+            if len(batch) == batch_size:
+                yield from self.add_frames(session_id, batch)
+                batch = []
+        if batch:
+            yield from self.add_frames(session_id, batch)
 
     def frame(self, session_id: str, index: int) -> dict[str, Any]:
         """A committed frame (``FrameInfo``): ``T_world_cam``, its detections, its model."""

@@ -62,6 +62,11 @@ class Settings(BaseSettings):
     api_keys: SecretStr = SecretStr("")
     # Largest accepted request body for frames and other JSON/multipart requests, bytes (→ 413).
     max_body_bytes: int = Field(default=32 * 2**20, gt=0)
+    # Largest accepted batch of frames (POST …/frames/batch), bytes (→ 413).
+    max_batch_bytes: int = Field(default=64 * 2**20, gt=0)
+    # Longest time a frame request's body may take to arrive once the request holds an
+    # admission slot (its body is read only then), seconds (→ 408; the slot is freed).
+    body_timeout_s: float = Field(default=60.0, gt=0)
     # Largest accepted drive-log archive upload, bytes (→ 413).
     max_archive_bytes: int = Field(default=8 * 2**30, gt=0)
     # Largest accepted ONNX model upload, bytes (→ 413).

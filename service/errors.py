@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 __all__ = [
+    "BadRequest",
     "Busy",
     "Conflict",
     "InvalidInput",
     "NotReady",
     "ResourceNotFound",
     "ServiceError",
+    "TimedOut",
     "TooLarge",
 ]
 
@@ -32,6 +34,14 @@ class ResourceNotFound(ServiceError):
 
 class Conflict(ServiceError):
     """The request contradicts the current state, e.g. a closed session (→ 409)."""
+
+
+class BadRequest(ServiceError):
+    """The body cannot be parsed, e.g. malformed multipart (→ 400)."""
+
+
+class TimedOut(ServiceError):
+    """The request's body did not arrive in time (→ 408)."""
 
 
 class TooLarge(ServiceError):

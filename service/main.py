@@ -33,12 +33,14 @@ from service.api.deps import Services
 from service.api.routes import frames, health, logs, models, sessions
 from service.config import Settings
 from service.errors import (
+    BadRequest,
     Busy,
     Conflict,
     InvalidInput,
     NotReady,
     ResourceNotFound,
     ServiceError,
+    TimedOut,
     TooLarge,
 )
 from service.inference import ModelInvalid
@@ -56,7 +58,7 @@ from service.middleware import (
 )
 from service.models import ModelRegistry
 from service.readiness import ReadinessWatch, check_ready
-from service.schemas import FrameMeta
+from service.schemas import UPLOAD_SCHEMAS, FrameBatchMeta, FrameMeta
 from service.sessions import SessionService
 from service.store import Store
 
@@ -65,6 +67,8 @@ __all__ = ["build_services", "create_app"]
 log = logging.getLogger("selfsup3d.service")
 
 _STATUS = {
+    BadRequest: (400, "bad_request"),
+    TimedOut: (408, "timeout"),
     Busy: (503, "busy"),
     InvalidInput: (422, "invalid_input"),
     ResourceNotFound: (404, "not_found"),
@@ -194,7 +198,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         app.include_router(router)
 
     _add_error_handlers(app)
-    _document_form_json(app, FrameMeta)
+    _document_form_json(app, FrameMeta, FrameBatchMeta)
 
     # Outermost last: metrics → JSON 500s → body limits → admission control → routes.
     app.add_middleware(Admit)
@@ -215,7 +219,8 @@ def _without_nulls(value: Any) -> Any:
 
 def _document_form_json(app: FastAPI, *models: type[BaseModel]) -> None:
     """Adds ``models`` (JSON carried in a form field, e.g. a frame's ``meta``) and the models
-    they use to the OpenAPI components, so that the contract describes them. A model that
+    they use to the OpenAPI components, so that the contract describes them, with the
+    multipart bodies that carry them (:data:`~service.schemas.UPLOAD_SCHEMAS`). A model that
     they and a route both use must come out the same: one schema per model, in and out."""
     generate = app.openapi
 
@@ -229,6 +234,7 @@ def _document_form_json(app: FastAPI, *models: type[BaseModel]) -> None:
                     sub = _without_nulls(sub)
                     if components.setdefault(name, sub) != sub:
                         raise RuntimeError(f"OpenAPI: two different schemas named {name}")
+            components.update(UPLOAD_SCHEMAS)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

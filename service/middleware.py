@@ -157,6 +157,7 @@ class InternalErrors(_HttpMiddleware):
 # take theirs in the route once the body is in (service.api.routes.frames).
 _HEAVY_READS = re.compile(r"^/v1/sessions/[^/]+/(map|dataset|frames/[^/]+/preview)/?$")
 _FRAME_WRITES = re.compile(r"^/v1/sessions/[^/]+/frames(/[^/]+)?/?$")
+_FRAME_BATCH = re.compile(r"^/v1/sessions/[^/]+/frames/batch/?$")
 
 
 class Admit(_HttpMiddleware):
@@ -220,30 +221,33 @@ class BodyLimit(_HttpMiddleware):
         super().__init__(app)
         self.settings = settings
 
-    def _limit(self, path: str) -> int:
+    def _limit(self, path: str) -> tuple[int, str]:
         if path.startswith("/v1/logs"):
-            return self.settings.max_archive_bytes
+            return self.settings.max_archive_bytes, "SELFSUP3D_MAX_ARCHIVE_BYTES"
         if path.rstrip("/") == "/v1/models":
-            return self.settings.max_model_bytes
-        return self.settings.max_body_bytes
+            return self.settings.max_model_bytes, "SELFSUP3D_MAX_MODEL_BYTES"
+        if _FRAME_BATCH.match(path):
+            return self.settings.max_batch_bytes, "SELFSUP3D_MAX_BATCH_BYTES"
+        return self.settings.max_body_bytes, "SELFSUP3D_MAX_BODY_BYTES"
 
     async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
-        limit = self._limit(scope["path"])
+        limit, setting = self._limit(scope["path"])
+        message = f"body exceeds {limit} bytes ({setting})"
         declared = dict(scope["headers"]).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
-            response = error_response(413, "too_large", f"body exceeds {limit} bytes", "body")
+            response = error_response(413, "too_large", message, "body")
             await response(scope, receive, send)
             return
         seen = 0
 
         async def limited() -> Message:
             nonlocal seen
-            message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
+            received = await receive()
+            if received["type"] == "http.request":
+                seen += len(received.get("body", b""))
                 if seen > limit:
-                    raise HTTPException(413, f"body exceeds {limit} bytes")
-            return message
+                    raise HTTPException(413, message)
+            return received
 
         await self.app(scope, limited, send)
 

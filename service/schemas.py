@@ -26,12 +26,16 @@ from service.images import MAX_IMAGE_SIDE
 from service.store import SessionRecord
 
 __all__ = [
+    "MAX_BATCH_FRAMES",
     "MAX_DETECTIONS",
+    "UPLOAD_SCHEMAS",
     "CameraIn",
     "CameraOut",
     "DetectionWire",
     "ErrorBody",
     "ErrorOut",
+    "FrameBatchMeta",
+    "FrameBatchOut",
     "FrameInfo",
     "FrameList",
     "FrameMeta",
@@ -56,6 +60,9 @@ __all__ = [
 # Fleet-side detections one frame may carry. A street scene has a few dozen cars; the map
 # update is linear in a frame's detections (≈ 1–4 ms each), so 256 bound a frame to ~1 s.
 MAX_DETECTIONS = 256
+# Frames one batch may carry (POST …/frames/batch): its work is one request's, under one
+# session lock and one admission slot, so it is bounded like a frame's, 64 times over.
+MAX_BATCH_FRAMES = 64
 
 
 class _In(BaseModel):
@@ -426,6 +433,65 @@ class FrameOut(BaseModel):
         "more the longer the session, so they are not computed with each frame; ask for them "
         "with GET …/frames/{index}/labels (computed once per map revision).",
     )
+
+
+class FrameBatchMeta(_In):
+    """The ``meta`` part of a batch upload (JSON): the batch's frames, in order."""
+
+    frames: list[FrameMeta] = Field(
+        min_length=1,
+        max_length=MAX_BATCH_FRAMES,
+        description="At most MAX_BATCH_FRAMES frames of the session, as many as the query's "
+        "count; the image of frames[i] (optional with detections) is the part named "
+        "'frames[i].image'.",
+    )
+
+
+class FrameBatchOut(BaseModel):
+    session_id: str
+    frames: list[FrameOut] = Field(description="Each frame's answer, in the batch's order.")
+
+
+def _json_part(model: str, description: str) -> dict[str, Any]:
+    ref = {"$ref": f"#/components/schemas/{model}"}
+    return {"type": "string", "minLength": 2, "contentMediaType": "application/json",
+            "contentSchema": ref, "description": description}  # fmt: skip
+
+
+_IMAGE_PART = {"type": "string", "format": "binary", "description": "JPEG or PNG."}
+
+# The multipart bodies of the frame uploads, as OpenAPI components (the routes read their
+# bodies themselves, after admission: see service.uploads).
+UPLOAD_SCHEMAS: dict[str, dict[str, Any]] = {
+    "FrameUpload": {
+        "title": "FrameUpload",
+        "description": "The multipart body of POST …/frames: meta (JSON FrameMeta) and, "
+        "optionally with fleet-side detections, the image.",
+        "type": "object",
+        "properties": {
+            "meta": _json_part(
+                "FrameMeta",
+                "JSON: {index, timestamp, T_world_cam (12 or 16 numbers), detections "
+                "(optional, precomputed)} — see FrameMeta.",
+            ),
+            "image": _IMAGE_PART,
+        },
+        "required": ["meta"],
+        "additionalProperties": False,
+    },
+    "FrameBatchUpload": {
+        "title": "FrameBatchUpload",
+        "description": "The multipart body of POST …/frames/batch: meta (JSON FrameBatchMeta) "
+        "and one part per image, named frames[i].image for the meta's frames[i].",
+        "type": "object",
+        "properties": {
+            "meta": _json_part("FrameBatchMeta", "JSON: {frames: [FrameMeta, …]}."),
+        },
+        "patternProperties": {r"^frames\[[0-9]+\]\.image$": _IMAGE_PART},
+        "required": ["meta"],
+        "additionalProperties": False,
+    },
+}
 
 
 class FrameInfo(BaseModel):

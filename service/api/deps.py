@@ -76,8 +76,10 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         "1 MiB, JSON nested too deeply).",
         401: "Missing or invalid API key.",
         404: "Unknown (or another tenant's) session, frame or model.",
+        408: "A frame upload's body did not arrive within SELFSUP3D_BODY_TIMEOUT_S once the "
+        "request was admitted.",
         409: "Conflicts with the current state.",
-        413: "Body larger than the configured limit.",
+        413: "Body larger than the configured limit (the message names it).",
         422: "Invalid input; the error names the field.",
         503: "Not ready (e.g. no model), or overloaded: too many requests running and "
         "waiting (header Retry-After: seconds to wait before retrying).",

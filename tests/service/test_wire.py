@@ -59,7 +59,7 @@ def test_one_schema_for_a_detection_in_both_directions():
     assert meta["items"] == {"$ref": REF}  # the upload's ``meta`` …
     for answer in ("FrameOut", "FrameInfo"):  # … and the answers
         assert schemas[answer]["properties"]["detections"]["items"] == {"$ref": REF}
-    body = schemas["Body_add_frame_v1_sessions__session_id__frames_post"]["properties"]["meta"]
+    body = schemas["FrameUpload"]["properties"]["meta"]
     assert body["contentSchema"] == {"$ref": "#/components/schemas/FrameMeta"}
     assert body["contentMediaType"] == "application/json"
     wire, label = schemas["DetectionWire"], schemas["LabelOut"]
@@ -144,11 +144,11 @@ def test_the_three_uses_of_the_wire_form_agree(det, tmp_path, camera):
         def create_session(self, **_):
             return {"id": "s"}
 
-        def add_frame(self, sid, k, T, timestamp, image, detections):
-            sent.append(detections)
-            return {
-                "detections": [DetectionWire.model_validate(d).model_dump() for d in detections]
-            }
+        def stream_frames(self, sid, frames, batch_size):
+            for frame in frames:
+                sent.append(frame.detections)
+                wire = [DetectionWire.model_validate(d).model_dump() for d in frame.detections]
+                yield {"index": frame.index, "detections": wire}
 
         def close_session(self, sid):
             pass

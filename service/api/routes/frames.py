@@ -1,14 +1,15 @@
-"""Frame routes: add a frame (multipart or raw image body), read it, its labels, a preview."""
+"""Frame routes: add a frame (multipart or raw image body) or a batch of frames (multipart),
+read a frame, its labels, a preview."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Annotated, Literal
+from typing import IO, Annotated, Literal, TypeVar
 
-from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile
+from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
@@ -16,16 +17,29 @@ from service.api.deps import ERRORS, Svc, Tenant, detections_out
 from service.errors import InvalidInput
 from service.exports import labels_text, preview_reduction, render_preview
 from service.images import decode_image
-from service.schemas import FrameInfo, FrameList, FrameMeta, FrameOut, LabelOut, LabelsOut
+from service.schemas import (
+    MAX_BATCH_FRAMES,
+    FrameBatchMeta,
+    FrameBatchOut,
+    FrameInfo,
+    FrameList,
+    FrameMeta,
+    FrameOut,
+    LabelOut,
+    LabelsOut,
+)
 from service.sessions import FrameInput, FrameResult
+from service.uploads import BodyReader, form_parts
 
 router = APIRouter(prefix="/v1/sessions/{session_id}/frames", tags=["frames"], responses=ERRORS)
 
 Index = Annotated[int, Path(ge=0, le=10**9, description="Frame index.")]
+M = TypeVar("M", bound=BaseModel)
+_FORM_PART_BYTES = 1 << 20  # a single frame's meta: 256 detections are ≈ 90 KB
 
 
 def _frame_out(result: FrameResult) -> FrameOut:
-    return FrameOut(
+    return FrameOut.model_construct(
         session_id=result.session_id,
         index=result.index,
         revision=result.revision,
@@ -38,71 +52,139 @@ def _frame_out(result: FrameResult) -> FrameOut:
     )
 
 
-def _parse_meta(meta: str) -> FrameMeta:
+def _json(model: BaseModel) -> Response:
+    """The answer, serialised here (in the worker thread), not re-validated."""
+    return Response(model.model_dump_json(), media_type="application/json")
+
+
+def _validated(model: type[M], text: bytes | str, where: str) -> M:
+    """``text`` as JSON of ``model``; a 422 naming the first error's field under ``where``
+    (``meta.T_world_cam.0``; a batch's frames as ``frames[3].T_world_cam.0``)."""
     try:
-        return FrameMeta.model_validate_json(meta)
+        return model.model_validate_json(text)
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(p) for p in ("meta", *first["loc"]))
-        raise InvalidInput(first["msg"], where) from None
+        loc = [str(p) for p in first["loc"]]
+        if where == "batch" and len(loc) >= 2 and loc[0] == "frames":
+            field = ".".join([f"frames[{loc[1]}]", *loc[2:]])
+        else:
+            field = ".".join(["meta", *loc])
+        raise InvalidInput(first["msg"], field) from None
 
 
-async def _admitted(request: Request, work: Callable[[], FrameResult]) -> FrameOut:
-    """Runs ``work`` in the thread pool once the request has an admission slot (503 when the
-    service is overloaded; nothing runs when the client left while it waited)."""
-    async with request.app.state.admission.slot(gone=request.is_disconnected):
-        result = await run_in_threadpool(work)
-    return _frame_out(result)
+def _frame_input(meta: FrameMeta, image: bytes | None) -> FrameInput:
+    detections = None
+    if meta.detections is not None:
+        detections = [d.to_detection() for d in meta.detections]
+    return FrameInput(meta.index, meta.timestamp, meta.T_world_cam, image, detections)
 
 
-@router.post("", response_model=FrameOut)
-async def add_frame(
-    session_id: str,
-    request: Request,
-    tenant: Tenant,
-    svc: Svc,
-    meta: Annotated[
-        str,
-        Form(
-            description="JSON: {index, timestamp, T_world_cam (12 or 16 numbers), "
-            "detections (optional, precomputed)} — see FrameMeta.",
-            min_length=2,
-            json_schema_extra={
-                "contentMediaType": "application/json",
-                "contentSchema": {"$ref": "#/components/schemas/FrameMeta"},
-            },
-        ),
-    ],
-    image: Annotated[UploadFile | None, File(description="JPEG or PNG.")] = None,
-) -> FrameOut:
-    """Adds a frame (multipart). Acknowledged = durable: frame, detections and map update.
+def _one_each(parts: list[tuple[str, bytes]]) -> dict[str, bytes]:
+    """The parts by name; a name given twice is a 422 naming it."""
+    named: dict[str, bytes] = {}
+    for name, data in parts:
+        if name in named:
+            count = sum(n == name for n, _ in parts)
+            raise InvalidInput(f"one {name} part per frame, got {count}", name)
+        named[name] = data
+    return named
+
+
+async def _admitted(request: Request, weight: int, work: Callable[[IO[bytes]], Response]):
+    """Runs ``work`` on the request's spooled body in the thread pool, once the request has
+    an admission slot (503 when the service is overloaded; nothing runs when the client
+    left while it waited). The body is read only then, within ``body_timeout_s`` (408)."""
+    settings = request.app.state.services.settings
+    body = BodyReader(request.receive)
+    async with request.app.state.admission.slot(gone=body.gone, weight=weight):
+        spool = await body.spool(settings.body_timeout_s)
+        try:
+            return await run_in_threadpool(work, spool)
+        finally:
+            spool.close()
+
+
+def _upload(name: str) -> dict:
+    ref = {"$ref": f"#/components/schemas/{name}"}
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": ref}}}}
+
+
+@router.post("", response_model=FrameOut, openapi_extra=_upload("FrameUpload"))
+async def add_frame(session_id: str, request: Request, tenant: Tenant, svc: Svc) -> Response:
+    """Adds a frame (multipart: ``meta``, JSON FrameMeta, and ``image``). Acknowledged =
+    durable: frame, detections and map update.
 
     With ``detections`` in ``meta`` the model is not run and the image is optional. Retrying
     the same request is idempotent; frames may arrive in any order. Under overload it is
     refused at once (503 + Retry-After); it is dropped, uncommitted, when its client leaves
     before an admission slot frees up.
     """
+    content_type = request.headers.get("content-type", "")
+    limit = {"meta": _FORM_PART_BYTES, "*": svc.settings.max_body_bytes}
 
-    form = await request.form()  # already parsed for the parameters above: no second read
-    for name in ("meta", "image"):
-        if len(parts := form.getlist(name)) > 1:
-            raise InvalidInput(f"one {name} part per frame, got {len(parts)}", name)
+    def work(spool: IO[bytes]) -> Response:
+        parts = _one_each(form_parts(spool, content_type, 8, limit))
+        if set(parts) - {"meta", "image"}:
+            unknown = sorted(set(parts) - {"meta", "image"})[0]
+            raise InvalidInput("unknown part (expected meta and image)", unknown)
+        if "meta" not in parts:
+            raise InvalidInput("Field required", "meta")
+        meta = _validated(FrameMeta, parts["meta"], "meta")
+        result = svc.sessions.add_frame(tenant, session_id, _frame_input(meta, parts.get("image")))
+        return _json(_frame_out(result))
 
-    def work() -> FrameResult:
-        parsed = _parse_meta(meta)
-        data = image.file.read() if image is not None else None
-        frame = FrameInput(
-            index=parsed.index,
-            timestamp=parsed.timestamp,
-            T_world_cam=parsed.T_world_cam,
-            image=data,
-            detections=None
-            if parsed.detections is None
-            else [d.to_detection() for d in parsed.detections],
-        )
-        return svc.sessions.add_frame(tenant, session_id, frame)
+    return await _admitted(request, 1, work)
 
-    return await _admitted(request, work)
+
+@router.post("/batch", response_model=FrameBatchOut, openapi_extra=_upload("FrameBatchUpload"))
+async def add_frames(
+    session_id: str,
+    request: Request,
+    tenant: Tenant,
+    svc: Svc,
+    count: Annotated[
+        int,
+        Query(
+            ge=1,
+            le=MAX_BATCH_FRAMES,
+            description="The frames in the batch (as many as meta lists; at most "
+            "MAX_BATCH_FRAMES): admission control weighs the request by them before its "
+            "body is read.",
+        ),
+    ],
+) -> Response:
+    """Adds up to MAX_BATCH_FRAMES frames of one session in ONE commit (multipart: ``meta``,
+    JSON FrameBatchMeta, and ``frames[i].image`` for each frame with an image).
+
+    A 2xx means every frame of it is durable; a bad frame is a 422 naming it
+    (``frames[3].T_world_cam``) and nothing of the batch is committed. Frames stored already
+    (a re-sent batch) are answered ``replayed``. Each frame is answered as POST …/frames
+    answers it, in order.
+    """
+    content_type = request.headers.get("content-type", "")
+    limit = {"meta": svc.settings.max_batch_bytes, "*": svc.settings.max_batch_bytes}
+
+    def work(spool: IO[bytes]) -> Response:
+        parts = _one_each(form_parts(spool, content_type, 1 + count, limit))
+        if "meta" not in parts:
+            raise InvalidInput("Field required", "meta")
+        meta = _validated(FrameBatchMeta, parts.pop("meta"), "batch")
+        if len(meta.frames) != count:
+            raise InvalidInput(
+                f"lists {len(meta.frames)} frames; count says {count}", "meta.frames"
+            )
+        images = {f"frames[{i}].image" for i in range(count)}
+        if set(parts) - images:
+            raise InvalidInput("no such frame in meta (expected frames[i].image)",
+                               sorted(set(parts) - images)[0])  # fmt: skip
+        frames = [
+            _frame_input(f, parts.get(f"frames[{i}].image")) for i, f in enumerate(meta.frames)
+        ]
+        results = svc.sessions.add_frames(tenant, session_id, frames)
+        return _json(FrameBatchOut.model_construct(session_id=session_id,
+                                                   frames=[_frame_out(r) for r in results]))  # fmt: skip
+
+    return await _admitted(request, count, work)
 
 
 _IMAGE_BODY = {
@@ -145,15 +227,14 @@ async def put_frame(
         ),
     ],
     timestamp: Annotated[float, Query(allow_inf_nan=False)] = 0.0,
-) -> FrameOut:
+) -> Response:
     """Adds a frame whose body is the raw image (JPEG or PNG)."""
-    data = await request.body()
 
-    def work() -> FrameResult:
-        frame = FrameInput(index, timestamp, _pose_query(T_world_cam), image=data)
-        return svc.sessions.add_frame(tenant, session_id, frame)
+    def work(spool: IO[bytes]) -> Response:
+        frame = FrameInput(index, timestamp, _pose_query(T_world_cam), image=spool.read())
+        return _json(_frame_out(svc.sessions.add_frame(tenant, session_id, frame)))
 
-    return await _admitted(request, work)
+    return await _admitted(request, 1, work)
 
 
 @router.get("", response_model=FrameList)
