@@ -39,7 +39,7 @@ from mapping.contracts.kitti import (
 from mapping.evaluation.metrics import MODERATE, Difficulty, Evaluation, evaluate
 from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import alpha_from_rotation_y
-from service.client import Client
+from service.client import Client, Frame
 
 __all__ = [
     "LABEL_SOURCES",
@@ -141,8 +141,10 @@ def stream_sequence(
     options: dict,
     detections: dict[int, list[Detection]] | None = None,
     on_frame: Callable[[int], None] | None = None,
+    batch_size: int = 8,
 ) -> tuple[str, dict[int, list[Detection]]]:
-    """Streams a sequence into a new service session, frame by frame, over HTTP.
+    """Streams a sequence into a new service session over HTTP, in batches of frames (one
+    request and one commit each; the map sees the frames in the same order).
 
     Args:
         client: service client.
@@ -152,6 +154,7 @@ def stream_sequence(
         detections: precomputed per-frame detections (fleet-side inference): sent with each
             image, so the service runs no model; None = the service's model detects.
         on_frame: called after each acknowledged frame.
+        batch_size: frames per request.
 
     Returns:
         (session id, the detections the service recorded for each frame).
@@ -160,21 +163,18 @@ def stream_sequence(
     camera["height"] = seq.camera.height
     session = client.create_session(camera=camera, name=name, options=options)
     recorded: dict[int, list[Detection]] = {}
-    for k, path in enumerate(seq.images):
-        dets = None
-        if detections is not None:
-            dets = [d.as_wire() for d in detections.get(k, [])]
-        reply = client.add_frame(
-            session["id"],
-            k,
-            seq.T_world_cam[k],
-            timestamp=float(seq.times[k]),
-            image=path.read_bytes(),
-            detections=dets,
-        )
-        recorded[k] = [Detection.from_wire(d) for d in reply["detections"]]
+
+    def frames():  # read as they are sent
+        for k, path in enumerate(seq.images):
+            dets = None
+            if detections is not None:
+                dets = [d.as_wire() for d in detections.get(k, [])]
+            yield Frame(k, seq.T_world_cam[k], float(seq.times[k]), path.read_bytes(), dets)
+
+    for reply in client.stream_frames(session["id"], frames(), batch_size):
+        recorded[reply["index"]] = [Detection.from_wire(d) for d in reply["detections"]]
         if on_frame:
-            on_frame(k)
+            on_frame(reply["index"])
     client.close_session(session["id"])
     return session["id"], recorded
 

@@ -8,8 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import httpx
+
 from mapping.contracts.kitti import read_object_labels
-from tests.service.conftest import ROOT
+from tests.service.conftest import AUTH_A, ROOT
 from tests.service.test_drive_logs import make_log
 
 
@@ -34,6 +36,20 @@ def test_upload_then_labels(server, tmp_path, camera):
     for k in range(8):
         read_object_labels(out / "label_2" / f"{k:06d}.txt")  # well-formed KITTI
     assert (out / "calib" / "000007.txt").is_file() and (out / "manifest.json").is_file()
+
+
+def test_upload_in_batches_streams_the_frames_into_a_session(server, tmp_path, camera):
+    log = make_log(tmp_path / "drive", camera, 7, seed=4)
+    r = _cli("upload", str(log), "--server", server.url, "--batch-size", "3")
+    assert r.returncode == 0, r.stderr
+    session_id = r.stdout.strip()
+    assert "7 frames streamed" in r.stderr
+    with httpx.Client(base_url=server.url, headers=AUTH_A) as c:
+        session = c.get(f"/v1/sessions/{session_id}").json()
+        assert session["frames"] == 7 and session["status"] == "closed"
+        assert session["kind"] == "stream" and session["map_revision"] == 7
+    r = _cli("upload", str(log), "--server", server.url, "--batch-size", "65")
+    assert r.returncode == 2 and "--batch-size" in r.stderr
 
 
 def test_cli_errors_are_one_line_exit_2(server, tmp_path, camera):
