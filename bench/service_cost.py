@@ -29,8 +29,12 @@ poses), the shipped ``tiny`` model, everything measured in this one run:
   (no HTTP, no store, no client): what two cores give this work on this machine, against
   which the replicas' ratio is read.
 
+(c) also sends 1 session's frames in batches (``--batches``, default 8 and 32 frames per
+POST …/frames/batch; one commit each), and (d) streams in batches of ``--replica-batch``.
+
 Targets (from the fleet issue): server CPU per image frame ≤ 2.5× the network's; HTTP
-frames/s at 1 session ≥ 0.85× (b), with images and with detections; 2 replicas ≥ 1.7× 1.
+frames/s at 1 session ≥ 0.85× (b), with images and with detections — in batches of 8 images
+and of 32 fleet-side detection frames (issue 34); 2 replicas ≥ 1.7× 1, in batches.
 """
 
 from __future__ import annotations
@@ -168,17 +172,36 @@ def two_core_ceiling(folder: Path, model: Path, passes: int = 2) -> dict:
 # -- (c) and (d): clients ------------------------------------------------------------------
 
 
-def _payload(k: int, T: np.ndarray, jpeg: bytes | None, dets) -> dict:
+def _meta(k: int, T: np.ndarray, dets) -> dict:
     meta = {"index": k, "T_world_cam": T.ravel().tolist()}
     if dets is not None:
         meta["detections"] = [DetectionWire.of(d).model_dump() for d in dets]
-        return {"data": {"meta": json.dumps(meta)}}
-    return {"data": {"meta": json.dumps(meta)}, "files": {"image": ("f.jpg", jpeg, "image/jpeg")}}
+    return meta
 
 
-def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None) -> dict:
+def _payload(k: int, T: np.ndarray, jpeg: bytes | None, dets) -> dict:
+    """One frame's POST …/frames (multipart; the image left out with detections)."""
+    if dets is not None:
+        return {"data": {"meta": json.dumps(_meta(k, T, dets))}}
+    files = {"image": ("f.jpg", jpeg, "image/jpeg")}
+    return {"data": {"meta": json.dumps(_meta(k, T, dets))}, "files": files}
+
+
+def _batch_payload(ks, poses, jpegs, detections) -> dict:
+    """A batch's POST …/frames/batch: the meta part, then an image part per frame (none
+    with detections)."""
+    metas = [_meta(k, poses[k], None if detections is None else detections[k]) for k in ks]
+    files = [("meta", (None, json.dumps({"frames": metas}), "application/json"))]
+    if detections is None:
+        files += [(f"frames[{i}].image", ("f.jpg", jpegs[k], "image/jpeg"))
+                  for i, k in enumerate(ks)]  # fmt: skip
+    return {"params": {"count": len(ks)}, "files": files}
+
+
+def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None, batch=1) -> dict:
     """``sessions`` client threads, session s on ``servers[s % len(servers)]``, each sending
-    its frames one at a time (the next when the previous is acknowledged)."""
+    its frames in order, ``batch`` per request (1: one POST …/frames each; more: POST
+    …/frames/batch), the next request when the previous is acknowledged."""
     clients = []
     for s in range(sessions):
         server = servers[s % len(servers)]
@@ -187,16 +210,24 @@ def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None) -
         sid = c.post("/v1/sessions", json={"camera": camera_json}).raise_for_status().json()["id"]
         clients.append((c, sid))
     errors: list[BaseException] = []
-    latencies: list[float] = []
+    latencies: list[float] = []  # per request
+    sent = [0]
 
     def run(c: httpx.Client, sid: str) -> None:
         try:
-            for k, T in enumerate(poses):
-                dets = None if detections is None else detections[k]
+            for start in range(0, len(poses), batch):
+                ks = range(start, min(start + batch, len(poses)))
                 t0 = time.perf_counter()
-                r = c.post(f"/v1/sessions/{sid}/frames", **_payload(k, T, jpegs[k], dets))
+                if batch == 1:
+                    dets = None if detections is None else detections[start]
+                    payload = _payload(start, poses[start], jpegs[start], dets)
+                    r = c.post(f"/v1/sessions/{sid}/frames", **payload)
+                else:
+                    payload = _batch_payload(ks, poses, jpegs, detections)
+                    r = c.post(f"/v1/sessions/{sid}/frames/batch", **payload)
                 r.raise_for_status()
                 latencies.append(time.perf_counter() - t0)
+                sent[0] += len(ks)
         except BaseException as exc:  # reported by the caller
             errors.append(exc)
 
@@ -215,13 +246,14 @@ def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None) -
         c.close()
     if errors:
         raise RuntimeError(f"a client stream failed: {errors[0]!r}")
-    n = len(latencies)
+    n = sent[0]
     return {
         "fps": n / wall,
         "server_cpu_ms": server / n * 1e3,
         "client_cpu_ms": client / n * 1e3,
         "postgres_cpu_ms": pg / n * 1e3,
-        "p50_ms": float(np.percentile(latencies, 50) * 1e3),
+        "p50_ms": float(np.percentile(latencies, 50) * 1e3),  # per request
+        "batch": batch,
     }
 
 
@@ -264,6 +296,8 @@ def main() -> int:
     p.add_argument("--model", help="ONNX model (default: the shipped one)")
     p.add_argument("--frames", type=int, default=80, help="frames per session")
     p.add_argument("--sessions", default="1,4", help="concurrent sessions for (c)")
+    p.add_argument("--batches", default="8,32", help="batch sizes for (c), 1 session")
+    p.add_argument("--replica-batch", type=int, default=8, help="batch size in (d)")
     p.add_argument(
         "--postgres",
         default=os.environ.get(
@@ -286,6 +320,7 @@ def main() -> int:
     if not model.is_file():
         p.error(f"--model: no such file: {model}")
     counts = [int(s) for s in args.sessions.split(",")]
+    batches = [int(b) for b in args.batches.split(",") if b]
     cores = len(os.sched_getaffinity(0))
     results: dict = {"cores": cores}
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -311,6 +346,13 @@ def main() -> int:
                 results["c"][f"detections, {n}"] = stream(
                     [server], camera_json, jpegs, poses, n, detections
                 )
+            for b in batches:
+                results["c"][f"images, 1, batches of {b}"] = stream(
+                    [server], camera_json, jpegs, poses, 1, batch=b
+                )
+                results["c"][f"detections, 1, batches of {b}"] = stream(
+                    [server], camera_json, jpegs, poses, 1, detections, batch=b
+                )
         finally:
             server.stop()
         if not args.skip_replicas and cores >= 2:
@@ -321,7 +363,8 @@ def main() -> int:
                 for count in (1, 2):
                     started = replicas(model, tmp / f"r{count}", url, count, {})
                     try:
-                        results["d"][count] = stream(started, camera_json, jpegs, poses, 2 * count)
+                        results["d"][count] = stream(started, camera_json, jpegs, poses,
+                                                     2 * count, batch=args.replica_batch)  # fmt: skip
                     finally:
                         for r in started:
                             r.stop()
@@ -343,13 +386,13 @@ def report(r: dict, model: Path, width: int, height: int, frames: int) -> None:
         print(f"| (b) | in-process pipeline, {label} | {row['fps']:.1f} | {row['cpu_ms']:.1f} | "
               f"{row['cpu_ms'] / net:.2f} |")  # fmt: skip
     for label, row in r["c"].items():
-        print(f"| (c) | HTTP, {label} session(s) | {row['fps']:.1f} | "
+        print(f"| (c) | HTTP, {label} (session(s), batches) | {row['fps']:.1f} | "
               f"{row['server_cpu_ms']:.1f} (+{row['client_cpu_ms']:.1f} client) | "
               f"{row['server_cpu_ms'] / net:.2f} |")  # fmt: skip
     for count, row in r.get("d", {}).items():
         total = row["server_cpu_ms"] + row["client_cpu_ms"] + row["postgres_cpu_ms"]
         print(f"| (d) | {count} replica(s) on {count} core(s), PostgreSQL, {2 * int(count)} "
-              f"sessions | {row['fps']:.1f} | {row['server_cpu_ms']:.1f} (PostgreSQL "
+              f"sessions, batches of {row['batch']} | {row['fps']:.1f} | {row['server_cpu_ms']:.1f} (PostgreSQL "
               f"{row['postgres_cpu_ms']:.1f} = {row['postgres_cpu_ms'] / total:.0%} of all, "
               f"client {row['client_cpu_ms']:.1f}) | {row['server_cpu_ms'] / net:.2f} |")  # fmt: skip
     if "ceiling" in r:
@@ -363,15 +406,25 @@ def report(r: dict, model: Path, width: int, height: int, frames: int) -> None:
         ratio = server / net
         print(f"target: server CPU per image frame ≤ {CPU_TARGET}× the network's: "
               f"{ratio:.2f}× — {'met' if ratio <= CPU_TARGET else 'NOT met'}")  # fmt: skip
+    for kind, batch in (("images", 8), ("detections", 32)):
+        b = r["b"][kind]
+        for label in (f"{kind}, 1", f"{kind}, 1, batches of {batch}"):
+            if label in r["c"]:
+                ratio = r["c"][label]["fps"] / b["fps"]
+                print(f"target: HTTP frames/s ≥ {HTTP_TARGET}× (b), {label}: {ratio:.2f}× — "
+                      f"{'met' if ratio >= HTTP_TARGET else 'NOT met'}")  # fmt: skip
+    print("server CPU per frame against the network's, by batch size (1 session):")
     for kind in ("images", "detections"):
-        c, b = r["c"].get(f"{kind}, 1"), r["b"][kind]
-        if c is not None:
-            ratio = c["fps"] / b["fps"]
-            print(f"target: HTTP frames/s ≥ {HTTP_TARGET}× (b), 1 session, {kind}: "
-                  f"{ratio:.2f}× — {'met' if ratio >= HTTP_TARGET else 'NOT met'}")  # fmt: skip
+        by_batch = {1: r["c"].get(f"{kind}, 1")}
+        by_batch |= {row["batch"]: row for label, row in r["c"].items()
+                     if label.startswith(f"{kind}, 1, batches of ")}  # fmt: skip
+        cells = [f"{b}: {row['server_cpu_ms']:.1f} ms = {row['server_cpu_ms'] / net:.2f}×"
+                 for b, row in sorted(by_batch.items()) if row is not None]  # fmt: skip
+        print(f"  {kind}: " + "; ".join(cells))
     if "d" in r:
         ratio = r["d"][2]["fps"] / r["d"][1]["fps"]
-        print(f"target: 2 replicas ≥ {SCALING_TARGET}× 1 replica: {ratio:.2f}× — "
+        print(f"target: 2 replicas ≥ {SCALING_TARGET}× 1 replica (batches of "
+              f"{r['d'][2]['batch']}): {ratio:.2f}× — "
               f"{'met' if ratio >= SCALING_TARGET else 'NOT met'}")  # fmt: skip
         if "ceiling" in r:
             ceiling = r["ceiling"]["ratio"]

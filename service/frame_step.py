@@ -31,6 +31,7 @@ __all__ = [
     "Detected",
     "FrameInput",
     "FrameStep",
+    "Prepared",
     "check_frame",
     "parse_pose",
 ]
@@ -190,8 +191,17 @@ class Detected:
 Detect = Callable[[np.ndarray], Detected]
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """A frame ready for the map: its decoded image (or None) and its detections."""
+
+    image: np.ndarray | None
+    detected: Detected
+
+
 class FrameStep:
-    """decode → detect (unless the frame brings detections) → the map's ``add_frame``.
+    """decode → detect (unless the frame brings detections) → the map's ``add_frame``;
+    :meth:`prepare` (decode, detect) and :meth:`advance` (the map) may run apart.
 
     Args:
         camera: the session's camera (images are decoded at its size).
@@ -205,14 +215,19 @@ class FrameStep:
     def __call__(
         self, landmark_map: LandmarkMap, frame: CheckedFrame, known: Detected | None = None
     ) -> Detected:
-        """Advances ``landmark_map`` by ``frame``.
+        """Advances ``landmark_map`` by ``frame``: :meth:`prepare`, then :meth:`advance`."""
+        return self.advance(landmark_map, frame, self.prepare(frame, known))
+
+    def prepare(self, frame: CheckedFrame, known: Detected | None = None) -> Prepared:
+        """The frame's decoded image and its detections: the part of the step that does not
+        touch the map (so a batch prepares its next frame while the map takes this one).
 
         Args:
             known: the frame's detections found by an earlier try of the same step (a commit
                 retried on a newer map): not detected again.
 
         Raises:
-            InvalidInput: naming ``image`` (undecodable) or ``frame`` (the map refused it).
+            InvalidInput: naming ``image`` (undecodable).
         """
         t0 = time.perf_counter()
         image = None
@@ -227,12 +242,24 @@ class FrameStep:
             assert image is not None  # check_frame: no detections without an image
             detected = self.detect(image)
             detected.spans["inference"] = time.perf_counter() - t1
-        t2 = time.perf_counter()
+        detected.spans["decode"] = t1 - t0
+        return Prepared(image, detected)
+
+    @staticmethod
+    def advance(landmark_map: LandmarkMap, frame: CheckedFrame, prepared: Prepared) -> Detected:
+        """The map's ``add_frame`` with a prepared frame.
+
+        Raises:
+            InvalidInput: naming ``frame`` (the map refused it).
+        """
+        t0 = time.perf_counter()
+        detected = prepared.detected
         try:
-            landmark_map.add_frame(frame.index, frame.T_world_cam, detected.detections, image)
+            landmark_map.add_frame(frame.index, frame.T_world_cam, detected.detections,
+                                   prepared.image)  # fmt: skip
         except ValueError as exc:
             raise InvalidInput(f"rejected by the landmark map: {exc}", "frame") from None
-        detected.spans.update(decode=t1 - t0, map=time.perf_counter() - t2)
+        detected.spans["map"] = time.perf_counter() - t0
         return detected
 
     @staticmethod

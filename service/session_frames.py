@@ -24,7 +24,14 @@ from mapping.geometry.camera import Camera
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import MapConfig
 from service.errors import Conflict, InvalidInput, NotReady, ResourceNotFound, ServiceError
-from service.frame_step import CheckedFrame, Detected, FrameInput, FrameStep, check_frame
+from service.frame_step import (
+    CheckedFrame,
+    Detected,
+    FrameInput,
+    FrameStep,
+    Prepared,
+    check_frame,
+)
 from service.metrics import Metrics
 from service.models import ModelRegistry
 from service.schemas import SessionOptions
@@ -214,11 +221,12 @@ class SessionFrames:
                     return {}
                 version, landmark_map = self._maps.get(session_id)
                 self._maps.drop(session_id)  # mutated below: only re-cached on success
-                for name, frame in new:
-                    if frame.index in stored:
-                        continue
+                todo = [(n, f) for n, f in new if f.index not in stored]
+                for (name, frame), prepared in zip(
+                    todo, self._prepared(step, todo, known), strict=True
+                ):
                     with _naming(name):
-                        known[frame.index] = step(landmark_map, frame, known.get(frame.index))
+                        known[frame.index] = step.advance(landmark_map, frame, prepared.result())
                     if frame.image is not None and frame.index not in blobs:
                         blobs[frame.index] = self._io.submit(self.store.put_blob, frame.image)
                 try:
@@ -236,6 +244,20 @@ class SessionFrames:
                         f"unknown session {session_id!r}", "session_id"
                     ) from None
             raise Conflict("the session is too busy; retry the frame", "session_id")
+
+    def _prepared(
+        self, step: FrameStep, todo: list[tuple[str, CheckedFrame]], known: dict[int, Detected]
+    ) -> Iterator[Future[Prepared]]:
+        """Each frame's :meth:`FrameStep.prepare` (decode, detect), started one frame ahead
+        in another thread: the next frame is decoded and detected while the map takes this
+        one (onnxruntime and OpenCV release the GIL), at most one decoded image ahead."""
+        ahead: Future[Prepared] | None = None
+        for i, (_, frame) in enumerate(todo):
+            current = ahead or self._io.submit(step.prepare, frame, known.get(frame.index))
+            if i + 1 < len(todo):
+                after = todo[i + 1][1]
+                ahead = self._io.submit(step.prepare, after, known.get(after.index))
+            yield current
 
     def _write(
         self,
