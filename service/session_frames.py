@@ -216,12 +216,12 @@ class SessionFrames:
         with self._maps.lock(session_id):
             for _ in range(_MAX_COMMIT_RETRIES):
                 stored = self._stored(session_id, [n for n, _ in new], [f for _, f in new])
-                pending = [f for _, f in new if f.index not in stored]
+                todo = [(n, f) for n, f in new if f.index not in stored]
+                pending = [f for _, f in todo]
                 if not pending:
                     return {}
                 version, landmark_map = self._maps.get(session_id)
                 self._maps.drop(session_id)  # mutated below: only re-cached on success
-                todo = [(n, f) for n, f in new if f.index not in stored]
                 for (name, frame), prepared in zip(
                     todo, self._prepared(step, todo, known), strict=True
                 ):
@@ -250,13 +250,21 @@ class SessionFrames:
     ) -> Iterator[Future[Prepared]]:
         """Each frame's :meth:`FrameStep.prepare` (decode, detect), started one frame ahead
         in another thread: the next frame is decoded and detected while the map takes this
-        one (onnxruntime and OpenCV release the GIL), at most one decoded image ahead."""
+        one (onnxruntime and OpenCV release the GIL), at most one decoded image ahead. A
+        frame without an image has nothing to decode or detect: it is prepared here (a
+        thread would only take the GIL from the map)."""
+
+        def start(frame: CheckedFrame) -> Future[Prepared]:
+            if frame.image is not None:
+                return self._io.submit(step.prepare, frame, known.get(frame.index))
+            done: Future[Prepared] = Future()
+            done.set_result(step.prepare(frame, known.get(frame.index)))
+            return done
+
         ahead: Future[Prepared] | None = None
         for i, (_, frame) in enumerate(todo):
-            current = ahead or self._io.submit(step.prepare, frame, known.get(frame.index))
-            if i + 1 < len(todo):
-                after = todo[i + 1][1]
-                ahead = self._io.submit(step.prepare, after, known.get(after.index))
+            current = ahead or start(frame)
+            ahead = start(todo[i + 1][1]) if i + 1 < len(todo) else None
             yield current
 
     def _write(
