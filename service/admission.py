@@ -17,6 +17,10 @@ work and gives it back when done:
   once more when the slot is granted: a request whose client has left raises
   :class:`ClientGone` and its work never starts.
 
+A request carrying several frames (a batch) takes one slot with its ``weight`` (its
+frames): the time a slot is held is averaged per frame, and the expected wait counts the
+frames queued and running ahead, so a batch of 32 weighs as 32 single frames.
+
 Background jobs take the same slots from their worker threads (:class:`ThreadGate`, from
 :meth:`Admission.thread_gate`): a job's frame waits in the same line as the requests, without
 a timeout and without being refused, so a drive log's decodes and inference never run beside
@@ -90,7 +94,9 @@ class Admission:
         self._free = max_inflight
         self._waiters: deque[asyncio.Future[None]] = deque()
         self._clock = clock
-        self._hold_s = 0.05  # moving average of how long a slot is held (Retry-After)
+        self._hold_s = 0.05  # moving average of how long a slot is held per frame (Retry-After)
+        self._queued_weight = 0  # frames of the requests waiting
+        self._inflight_weight = 0  # frames of the requests holding a slot
         self._overloaded_since: float | None = None  # the first refusal since the last drain
         self._drain_s = 0.0  # how long the last overload took to drain (moving average)
         self._drained_at = -math.inf  # when it drained
@@ -106,8 +112,8 @@ class Admission:
     def retry_after_s(self) -> int:
         """Whole seconds until the queue has probably drained (1 … 30): the longest of
 
-        * the wait the queue ahead implies (the requests ahead × the mean time a slot is held
-          / ``max_inflight``) — bounded by the queue's limits, under a second or so;
+        * the wait the queue ahead implies (the frames ahead × the mean time a slot is held
+          per frame / ``max_inflight``) — bounded by the queue's limits, under a second or so;
         * how long the gate has been refusing requests without draining (from its first
           refusal, until every waiter is served and a slot is free): an overload that has
           lasted 20 s is not over in 1;
@@ -118,7 +124,7 @@ class Admission:
         full, and refused clients came straight back.
         """
         now = self._clock()
-        ahead = self.inflight + self.queued + 1
+        ahead = self._inflight_weight + self._queued_weight + 1  # frames
         estimate = self._hold_s * ahead / self.max_inflight
         if self._overloaded_since is not None:
             estimate = max(estimate, now - self._overloaded_since)
@@ -127,14 +133,22 @@ class Admission:
         return int(min(_MAX_RETRY_AFTER_S, max(1, math.ceil(estimate))))
 
     @asynccontextmanager
-    async def slot(self, gone: Callable[[], Awaitable[bool]] | None = None) -> AsyncIterator[None]:
+    async def slot(
+        self, gone: Callable[[], Awaitable[bool]] | None = None, weight: int = 1
+    ) -> AsyncIterator[None]:
         """Holds a slot for the body of the ``async with``.
+
+        Args:
+            gone: whether the client has left (polled while waiting).
+            weight: the frames the request carries (≥ 1; a batch counts by its frames).
 
         Raises:
             Shed: the queue is full, or no slot came within ``queue_timeout_s``.
             ClientGone: ``gone()`` said the client left before the slot was used.
         """
-        await self._acquire(gone)
+        weight = max(1, int(weight))
+        await self._acquire(gone, weight)
+        self._inflight_weight += weight
         start = self._clock()
         try:
             if gone is not None and await gone():
@@ -143,8 +157,9 @@ class Admission:
             yield
         finally:
             # one outlier (a large dataset snapshot) moves the estimate by at most queue_timeout_s
-            held = min(self._clock() - start, 10 * self.queue_timeout_s)
+            held = min((self._clock() - start) / weight, 10 * self.queue_timeout_s)
             self._hold_s += 0.1 * (held - self._hold_s)
+            self._inflight_weight -= weight
             self._release()
 
     def thread_gate(self) -> ThreadGate:
@@ -156,13 +171,16 @@ class Admission:
         background job's frame; cancelled when the job stops waiting)."""
         if self._free > 0 and not self._waiters:
             self._free -= 1
+            self._inflight_weight += 1
             self._gauges()
             return
         granted: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._waiters.append(granted)
+        self._queued_weight += 1
         self._gauges()
         try:
             await granted
+            self._inflight_weight += 1
         except BaseException:
             if granted.done() and not granted.cancelled():
                 self._release()  # handed a slot just now: pass it on
@@ -172,10 +190,13 @@ class Admission:
                     self._waiters.remove(granted)
                 self._gauges()
             raise
+        finally:
+            self._queued_weight -= 1
 
     def _release_held(self, held_s: float) -> None:
         """Gives back a slot held ``held_s`` seconds by a thread (on the event loop)."""
         self._hold_s += 0.1 * (min(held_s, 10 * self.queue_timeout_s) - self._hold_s)
+        self._inflight_weight -= 1
         self._release()
 
     def saturated(self) -> bool:
@@ -183,7 +204,9 @@ class Admission:
         or its expected wait exceeds ``queue_timeout_s``)."""
         if self._free > 0 and not self._waiters:
             return False
-        expected_wait_s = self._hold_s * (len(self._waiters) + 1) / self.max_inflight
+        # the frames ahead: those queued, and a running request's worth of the running ones
+        running = self._inflight_weight / max(1, self.inflight)
+        expected_wait_s = self._hold_s * (self._queued_weight + running) / self.max_inflight
         return len(self._waiters) >= self.max_queue or expected_wait_s > self.queue_timeout_s
 
     def shed_now(self) -> Shed:
@@ -195,7 +218,7 @@ class Admission:
             self.retry_after_s(),
         )
 
-    async def _acquire(self, gone: Callable[[], Awaitable[bool]] | None) -> None:
+    async def _acquire(self, gone: Callable[[], Awaitable[bool]] | None, weight: int) -> None:
         if self._free > 0 and not self._waiters:
             self._free -= 1
             self._gauges()
@@ -204,6 +227,7 @@ class Admission:
             raise self.shed_now()
         granted: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._waiters.append(granted)
+        self._queued_weight += weight
         self._gauges()
         deadline = self._clock() + self.queue_timeout_s
         try:
@@ -228,6 +252,8 @@ class Admission:
                 self._waiters.remove(granted)
                 self._gauges()
             raise
+        finally:
+            self._queued_weight -= weight
 
     def _release(self) -> None:
         while self._waiters:

@@ -33,15 +33,16 @@ from typing import Any
 
 import numpy as np
 
-from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
 from mapping.landmark_map import LandmarkMap
 from service.admission import ThreadGate
 from service.cameras import check_pixels
 from service.drive_logs import extract_archive, find_image, read_drive_log
 from service.errors import Conflict, ResourceNotFound, ServiceError
-from service.images import decode_image
-from service.sessions import FrameInput, SessionService, build_map_config
+from service.frame_step import CheckedFrame, Detect, Detected, FrameStep
+from service.inference import Detector
+from service.schemas import SessionOptions
+from service.sessions import FrameInput, SessionService
 from service.store import LeaseLost, NotFound, SessionRecord, VersionConflict
 
 __all__ = ["JobRunner"]
@@ -358,36 +359,30 @@ class JobRunner:
         shutil.rmtree(Path(job["dir"]), ignore_errors=True)
 
     def _rerun(self, tenant: str, session_id: str, job: dict[str, Any]) -> None:
+        """Every frame again through the per-frame step, on a new map: the images the model
+        detected with ``job['model_version']``, the fleet's frames with their detections."""
         detector = self.sessions.registry.get(tenant, job.get("model_version"))
         for _ in range(5):
             record = self.store.get_session(session_id)
             expected = record.version
             camera = Camera.from_dict(record.camera)
-            landmark_map = LandmarkMap(camera, build_map_config(record.options))
+            options = SessionOptions.from_store(record.options)
+            landmark_map = LandmarkMap(camera, options.map_config())
+            step = FrameStep(camera, _detect_with(detector, camera, options))
             frames = list(self.store.iter_frames(session_id))
             rows = []
             for k, frame in enumerate(frames):
                 self._check(session_id)
-                image = None
-                if frame.image_sha is not None:
-                    blob = self.store.get_blob(frame.image_sha)
-                    image, _ = decode_image(blob, (camera.width, camera.height))
-                if frame.source == "model" and image is not None:
-                    detections, *_ = detector.detect(
-                        image,
-                        camera,
-                        float(record.options.get("score_threshold", 0.3)),
-                        float(record.options.get("nms_iou", 0.5)),
-                    )
+                image = None if frame.image_sha is None else self.store.get_blob(frame.image_sha)
+                redetect = frame.source == "model" and image is not None
+                checked = CheckedFrame.of_record(frame, image, redetect)
+                detected = step(landmark_map, checked)
+                if redetect:
                     frame = replace(
                         frame,
-                        detections=[d.as_dict() for d in detections],
-                        model_version=detector.version,
+                        detections=[d.as_dict() for d in detected.detections],
+                        model_version=detected.model_version,
                     )
-                else:
-                    detections = [Detection.from_dict(d) for d in frame.detections]
-                T_world_cam = np.asarray(frame.T_world_cam, dtype=np.float64).reshape(4, 4)
-                landmark_map.add_frame(frame.index, T_world_cam, detections, image)
                 rows.append(frame)
                 if k % _PROGRESS_EVERY == 0:
                     self.store.update_session(session_id, job=dict(job, done=k, total=len(frames)))
@@ -400,13 +395,26 @@ class JobRunner:
         raise ServiceError("the session kept changing during the re-run", "session_id")
 
 
+def _detect_with(detector: Detector, camera: Camera, options: SessionOptions) -> Detect:
+    """The re-run's detection: ``detector`` itself, no fallback (the job names its model)."""
+
+    def detect(image: np.ndarray) -> Detected:
+        detections, run_s, wait_s = detector.detect(
+            image, camera, options.score_threshold, options.nms_iou
+        )
+        spans = {"model_run": run_s, "inference_wait": wait_s}
+        return Detected(detections, "model", detector.version, spans)
+
+    return detect
+
+
 def ingest_drive_log(
     runner: JobRunner,
     tenant: str,
     archive: Path,
     work_dir: Path,
     name: str,
-    options: dict[str, Any],
+    options: SessionOptions,
     max_extracted_bytes: int,
     max_image_pixels: int | None = None,
 ) -> Any:
@@ -418,7 +426,7 @@ def ingest_drive_log(
         archive: the uploaded archive file (deleted afterwards).
         work_dir: a fresh folder for the extracted log (removed when the job finishes).
         name: session name.
-        options: session options (see :class:`service.schemas.SessionOptions`).
+        options: the session's options.
         max_extracted_bytes: limit on the extracted size.
         max_image_pixels: the most pixels its images may have (None: no limit).
 

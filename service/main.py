@@ -26,7 +26,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service import __version__
 from service.admission import Admission, ClientGone, Shed
@@ -34,12 +33,14 @@ from service.api.deps import Services
 from service.api.routes import frames, health, logs, models, sessions
 from service.config import Settings
 from service.errors import (
+    BadRequest,
     Busy,
     Conflict,
     InvalidInput,
     NotReady,
     ResourceNotFound,
     ServiceError,
+    TimedOut,
     TooLarge,
 )
 from service.inference import ModelInvalid
@@ -58,7 +59,7 @@ from service.middleware import (
 )
 from service.models import ModelRegistry
 from service.readiness import ReadinessWatch, check_ready
-from service.schemas import FrameMeta
+from service.schemas import UPLOAD_SCHEMAS, FrameBatchMeta, FrameMeta
 from service.sessions import SessionService
 from service.store import Store
 
@@ -67,6 +68,8 @@ __all__ = ["build_services", "create_app"]
 log = logging.getLogger("selfsup3d.service")
 
 _STATUS = {
+    BadRequest: (400, "bad_request"),
+    TimedOut: (408, "timeout"),
     Busy: (503, "busy"),
     InvalidInput: (422, "invalid_input"),
     ResourceNotFound: (404, "not_found"),
@@ -76,8 +79,14 @@ _STATUS = {
 }
 
 
-def build_services(settings: Settings) -> Services:
-    """Opens the store, registers the default model (fail fast if it is broken)."""
+def build_services(settings: Settings, metrics: Metrics | None = None) -> Services:
+    """Opens the store, registers the default model (fail fast if it is broken).
+
+    Args:
+        settings: the service's settings.
+        metrics: where the services count (default: a new :class:`Metrics`); the app passes
+            the one its request metrics already use.
+    """
     store = Store(
         settings.data_dir,
         settings.db_timeout_s,
@@ -85,7 +94,7 @@ def build_services(settings: Settings) -> Services:
         settings.database_url,
         settings.blob_store,
     )
-    metrics = Metrics()
+    metrics = metrics or Metrics()
     registry = ModelRegistry(
         store, settings.intra_op_threads, settings.inference_slots, metrics.queue_wait
     )
@@ -161,11 +170,12 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         services: prebuilt services (tests); by default the lifespan builds them from settings.
     """
     settings = settings or (services.settings if services else Settings())
-    metrics_holder: dict[str, Metrics] = {}
+    # Built before the app, so that the request metrics count from the first request on.
+    metrics = services.metrics if services else Metrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        built = services or build_services(settings)
+        built = services or build_services(settings, metrics)
         app.state.services = built
         app.state.admission = Admission(
             built.settings.max_inflight,
@@ -177,7 +187,6 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         limiter = anyio.to_thread.current_default_thread_limiter()
         limiter.total_tokens = max(limiter.total_tokens, built.settings.max_inflight + 16)
         app.state.readiness = ReadinessWatch(lambda: check_ready(built.registry)).start()
-        metrics_holder["m"] = built.metrics
         built.jobs.gate = app.state.admission.thread_gate()  # a job's frames take slots too
         queued = built.jobs.resume_pending()  # claims its share of the shared queue
         if queued:
@@ -198,26 +207,14 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         app.include_router(router)
 
     _add_error_handlers(app)
-    _document_form_json(app, FrameMeta)
+    _document_form_json(app, FrameMeta, FrameBatchMeta)
 
     # Outermost last: metrics → HEAD as GET → JSON 500s → body limits → admission → routes.
     app.add_middleware(Admit)
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(InternalErrors)
     app.add_middleware(HeadAsGet)
-
-    class _LazyMetrics:
-        def __init__(self, inner: ASGIApp):
-            self.inner = inner
-
-        async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-            m = metrics_holder.get("m")
-            if m is None or scope["type"] != "http":
-                await self.inner(scope, receive, send)
-                return
-            await RequestMetrics(self.inner, m)(scope, receive, send)
-
-    app.add_middleware(_LazyMetrics)
+    app.add_middleware(RequestMetrics, metrics=metrics)
     return app
 
 
@@ -232,7 +229,8 @@ def _without_nulls(value: Any) -> Any:
 
 def _document_form_json(app: FastAPI, *models: type[BaseModel]) -> None:
     """Adds ``models`` (JSON carried in a form field, e.g. a frame's ``meta``) and the models
-    they use to the OpenAPI components, so that the contract describes them. A model that
+    they use to the OpenAPI components, so that the contract describes them, with the
+    multipart bodies that carry them (:data:`~service.schemas.UPLOAD_SCHEMAS`). A model that
     they and a route both use must come out the same: one schema per model, in and out."""
     generate = app.openapi
 
@@ -246,6 +244,7 @@ def _document_form_json(app: FastAPI, *models: type[BaseModel]) -> None:
                     sub = _without_nulls(sub)
                     if components.setdefault(name, sub) != sub:
                         raise RuntimeError(f"OpenAPI: two different schemas named {name}")
+            components.update(UPLOAD_SCHEMAS)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

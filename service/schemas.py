@@ -13,29 +13,37 @@ from pydantic import (
     StrictFloat,
     StrictInt,
     StrictStr,
+    ValidationError,
     create_model,
     model_validator,
 )
-from pydantic_core import PydanticCustomError, ValidationError
+from pydantic_core import PydanticCustomError
 
-from mapping.contracts.detections import Detection
+from mapping.contracts.detections import WIRE_FIELDS, Detection
 from mapping.geometry.camera import Camera
-from mapping.map.config import FLAT_NAMES, GROUPS, OptionSpec, grouped, option_specs
+from mapping.map.config import FLAT_NAMES, GROUPS, MapConfig, OptionSpec, grouped, option_specs
 from service.cameras import CameraInvalid, checked_camera
+from service.errors import InvalidInput
 from service.images import MAX_IMAGE_SIDE
+from service.store import SessionRecord
 
 __all__ = [
+    "MAX_BATCH_FRAMES",
     "MAX_DETECTIONS",
+    "UPLOAD_SCHEMAS",
     "CameraIn",
     "CameraOut",
     "DetectionWire",
     "ErrorBody",
     "ErrorOut",
+    "FrameBatchMeta",
+    "FrameBatchOut",
     "FrameInfo",
     "FrameList",
     "FrameMeta",
     "FrameOut",
     "Health",
+    "JobOut",
     "LabelOut",
     "LabelsOut",
     "MapOptions",
@@ -54,6 +62,9 @@ __all__ = [
 # Fleet-side detections one frame may carry. A street scene has a few dozen cars; the map
 # update is linear in a frame's detections (≈ 1–4 ms each), so 256 bound a frame to ~1 s.
 MAX_DETECTIONS = 256
+# Frames one batch may carry (POST …/frames/batch): its work is one request's, under one
+# session lock and one admission slot, so it is bounded like a frame's, 64 times over.
+MAX_BATCH_FRAMES = 64
 
 
 class _In(BaseModel):
@@ -187,15 +198,21 @@ MapOptions = create_model(
 
 
 class SessionOptions(_In):
-    """Detector and landmark-map settings of a session."""
+    """Detector and landmark-map settings of a session: the one typed form of a session's
+    options, in requests, answers and the service's own code (read from the store with
+    :meth:`from_store`). Strict types: ``"score_threshold": true`` is a 422 on
+    ``options.score_threshold``, not 1.0."""
 
-    score_threshold: float = Field(default=0.3, ge=0.0, le=1.0, description="Detector threshold.")
-    nms_iou: float = Field(default=0.5, gt=0.0, le=1.0, description="Detector NMS IoU.")
-    frame_window: int | None = Field(
+    score_threshold: StrictFloat = Field(
+        default=0.3, ge=0.0, le=1.0, description="Detector threshold."
+    )
+    nms_iou: StrictFloat = Field(default=0.5, gt=0.0, le=1.0, description="Detector NMS IoU.")
+    frame_window: StrictInt | None = Field(
         default=None,
         ge=1,
         le=100000,
-        description="MapConfig.labels.frame_window (None: map default).",
+        description="Shorthand for map.labels.frame_window (None: as map gives it). Answers "
+        "give it in map.labels.",
     )
     map: MapOptions = Field(  # type: ignore[valid-type]
         default_factory=MapOptions,
@@ -203,11 +220,49 @@ class SessionOptions(_In):
         "…); only the fields given change from their defaults.",
     )
 
-    def as_store(self) -> dict[str, Any]:
-        map_fields = self.map.model_dump(exclude_unset=True)
+    def map_config(self) -> MapConfig:
+        """The session's :class:`MapConfig`: the map fields given, ``frame_window`` in them.
+
+        Raises:
+            InvalidInput: on ``options.map``, for settings the map's own checks refuse.
+        """
+        fields = self.map.model_dump(exclude_unset=True)
         if self.frame_window is not None:
-            map_fields.setdefault("labels", {})["frame_window"] = self.frame_window
-        return {"score_threshold": self.score_threshold, "nms_iou": self.nms_iou, "map": map_fields}
+            fields.setdefault("labels", {})["frame_window"] = self.frame_window
+        try:
+            return MapConfig.from_dict(fields)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise InvalidInput(f"invalid map settings: {exc}", "options.map") from None
+
+    def as_store(self, config: MapConfig | None = None) -> dict[str, Any]:
+        """The stored form: the detector's settings and the whole map config (``config``,
+        default :meth:`map_config`)."""
+        config = config or self.map_config()
+        return {"score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
+                "map": config.as_dict()}  # fmt: skip
+
+    @classmethod
+    def from_store(cls, stored: dict[str, Any]) -> SessionOptions:
+        """The options of a stored session. Older stored forms load too: their map settings
+        by the flat names of before the groups, a missing field at its default.
+
+        Raises:
+            InvalidInput: on ``options``, for a stored form that no longer validates.
+        """
+        known = {k: stored[k] for k in ("score_threshold", "nms_iou", "map") if k in stored}
+        try:
+            return cls.model_validate(known)
+        except ValidationError as exc:
+            raise InvalidInput(f"stored options do not validate: {exc}", "options") from None
+
+
+class JobOut(BaseModel):
+    """A session's background job: a drive log being processed or a re-run."""
+
+    type: Literal["drive_log", "rerun"]
+    model_version: str | None = Field(default=None, description="Re-runs: the model used.")
+    done: int | None = Field(default=None, description="Re-runs: frames done so far.")
+    total: int | None = Field(default=None, description="Re-runs: frames to do.")
 
 
 class SessionCreate(_In):
@@ -222,15 +277,43 @@ class SessionOut(BaseModel):
     kind: Literal["stream", "drive_log"]
     status: Literal["open", "processing", "closed", "failed"]
     camera: CameraOut
-    options: dict[str, Any]
+    options: SessionOptions
     created: float = Field(description="Unix time, seconds.")
     updated: float
     frames: int = Field(description="Frames committed.")
     frames_expected: int | None = Field(description="Drive logs: frames in the log.")
     progress: float | None = Field(description="Background job progress in [0, 1], if any.")
-    job: dict[str, Any] | None
+    job: JobOut | None
     map_revision: int
     error: str | None
+
+    @classmethod
+    def of(cls, record: SessionRecord) -> SessionOut:
+        """The answer for a stored session (its job's server paths left out)."""
+        job = record.job
+        progress = None
+        if job and job.get("type") == "drive_log" and record.frames_expected:
+            progress = min(1.0, record.frame_count / record.frames_expected)
+        elif job and job.get("total"):
+            progress = min(1.0, job.get("done", 0) / job["total"])
+        elif record.kind == "drive_log" and record.status == "closed":
+            progress = 1.0
+        return cls(
+            id=record.id,
+            name=record.name,
+            kind=record.kind,
+            status=record.status,
+            camera=CameraOut(**record.camera),
+            options=SessionOptions.from_store(record.options),
+            created=record.created,
+            updated=record.updated,
+            frames=record.frame_count,
+            frames_expected=record.frames_expected,
+            progress=progress,
+            job=JobOut.model_validate(job) if job else None,
+            map_revision=record.map_revision,
+            error=record.error,
+        )
 
 
 class SessionList(BaseModel):
@@ -288,40 +371,12 @@ class DetectionWire(_In):
         return self
 
     @classmethod
-    def _fields_of(cls, det: Detection) -> dict[str, Any]:
-        return {
-            "type": det.type,
-            "truncated": float(det.truncated),
-            "occluded": int(det.occluded),
-            "alpha": float(det.alpha),
-            "bbox": [float(v) for v in det.bbox],
-            "dims": [float(v) for v in det.dims],
-            "location": [float(v) for v in det.location],
-            "rotation_y": float(det.rotation_y),
-            "score": _finite(det.score),
-            "sigma_depth": _finite(det.sigma_depth),
-            "sigma_alpha": _finite(det.sigma_alpha),
-        }
-
-    @classmethod
     def of(cls, det: Detection) -> DetectionWire:
         """The wire form of ``det`` (not validated: see the class docstring)."""
-        return cls.model_construct(**cls._fields_of(det))
+        return cls.model_construct(**det.as_wire())
 
     def to_detection(self) -> Detection:
-        return Detection(
-            type=self.type,
-            truncated=self.truncated,
-            occluded=self.occluded,
-            alpha=self.alpha,
-            bbox=tuple(self.bbox),
-            dims=tuple(self.dims),
-            location=tuple(self.location),
-            rotation_y=self.rotation_y,
-            score=self.score,
-            sigma_depth=self.sigma_depth,
-            sigma_alpha=self.sigma_alpha,
-        )
+        return Detection.from_wire({name: getattr(self, name) for name in WIRE_FIELDS})
 
 
 def _finite(value: float | None) -> float | None:
@@ -338,7 +393,7 @@ class LabelOut(DetectionWire):
     @classmethod
     def of(cls, det: Detection) -> LabelOut:
         return cls.model_construct(
-            **cls._fields_of(det), track_id=det.track_id, extra=_json_safe(det.extra)
+            **det.as_wire(), track_id=det.track_id, extra=_json_safe(det.extra)
         )
 
 
@@ -387,6 +442,65 @@ class FrameOut(BaseModel):
         "more the longer the session, so they are not computed with each frame; ask for them "
         "with GET …/frames/{index}/labels (computed once per map revision).",
     )
+
+
+class FrameBatchMeta(_In):
+    """The ``meta`` part of a batch upload (JSON): the batch's frames, in order."""
+
+    frames: list[FrameMeta] = Field(
+        min_length=1,
+        max_length=MAX_BATCH_FRAMES,
+        description="At most MAX_BATCH_FRAMES frames of the session, as many as the query's "
+        "count; the image of frames[i] (optional with detections) is the part named "
+        "'frames[i].image'.",
+    )
+
+
+class FrameBatchOut(BaseModel):
+    session_id: str
+    frames: list[FrameOut] = Field(description="Each frame's answer, in the batch's order.")
+
+
+def _json_part(model: str, description: str) -> dict[str, Any]:
+    ref = {"$ref": f"#/components/schemas/{model}"}
+    return {"type": "string", "minLength": 2, "contentMediaType": "application/json",
+            "contentSchema": ref, "description": description}  # fmt: skip
+
+
+_IMAGE_PART = {"type": "string", "format": "binary", "description": "JPEG or PNG."}
+
+# The multipart bodies of the frame uploads, as OpenAPI components (the routes read their
+# bodies themselves, after admission: see service.uploads).
+UPLOAD_SCHEMAS: dict[str, dict[str, Any]] = {
+    "FrameUpload": {
+        "title": "FrameUpload",
+        "description": "The multipart body of POST …/frames: meta (JSON FrameMeta) and, "
+        "optionally with fleet-side detections, the image.",
+        "type": "object",
+        "properties": {
+            "meta": _json_part(
+                "FrameMeta",
+                "JSON: {index, timestamp, T_world_cam (12 or 16 numbers), detections "
+                "(optional, precomputed)} — see FrameMeta.",
+            ),
+            "image": _IMAGE_PART,
+        },
+        "required": ["meta"],
+        "additionalProperties": False,
+    },
+    "FrameBatchUpload": {
+        "title": "FrameBatchUpload",
+        "description": "The multipart body of POST …/frames/batch: meta (JSON FrameBatchMeta) "
+        "and one part per image, named frames[i].image for the meta's frames[i].",
+        "type": "object",
+        "properties": {
+            "meta": _json_part("FrameBatchMeta", "JSON: {frames: [FrameMeta, …]}."),
+        },
+        "patternProperties": {r"^frames\[[0-9]+\]\.image$": _IMAGE_PART},
+        "required": ["meta"],
+        "additionalProperties": False,
+    },
+}
 
 
 class FrameInfo(BaseModel):

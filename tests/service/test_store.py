@@ -19,8 +19,8 @@ from sqlalchemy.engine import make_url
 
 import service.store.frame_commits as commits_module
 from service.errors import InvalidInput
+from service.frame_step import parse_pose
 from service.images import decode_image
-from service.sessions import parse_pose
 from service.store import (
     HEAD,
     SCHEMA_VERSION,
@@ -533,7 +533,7 @@ def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_cam
     from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
     service = SessionService(Store(tmp_path, database_url=database_url), registry=None)
-    sid = service.create("t", "drive", kitti_camera, {}).id
+    sid = service.create("t", "drive", kitti_camera).id
     for k in range(6):
         detections = observe(kitti_camera, ego_pose(k), STATIC_CARS)
         service.add_frame("t", sid, FrameInput(k, 0.1 * k, ego_pose(k).ravel().tolist(), None,
