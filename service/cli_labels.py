@@ -21,6 +21,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--server", required=True, help="service URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--api-key", help="bearer key (default: $SELFSUP3D_API_KEY)")
+    p.add_argument(
+        "--difficulty",
+        choices=("easy", "moderate", "hard", "all"),
+        default="all",
+        help="the labels of this KITTI difficulty (each carries truncated and occluded; "
+        "default: all)",
+    )
     return p
 
 
@@ -28,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     with Client(args.server, args.api_key) as client:
-        manifest = client.download_dataset(args.session, args.out)
+        manifest = client.download_dataset(args.session, args.out, args.difficulty)
     print(
         f"{len(manifest['frames'])} frames at map revision {manifest['revision']} → {args.out}",
         file=sys.stderr,

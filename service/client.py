@@ -286,8 +286,12 @@ class Client:
         """A committed frame (``FrameInfo``): ``T_world_cam``, its detections, its model."""
         return self._request("GET", f"/v1/sessions/{session_id}/frames/{index}").json()
 
-    def labels(self, session_id: str, index: int, kitti: bool = False) -> dict[str, Any] | str:
-        params = {"format": "kitti" if kitti else "json"}
+    def labels(
+        self, session_id: str, index: int, kitti: bool = False, difficulty: str = "all"
+    ) -> dict[str, Any] | str:
+        """A frame's labels now (JSON ``LabelsOut``, or a KITTI label file's text), those of
+        KITTI level ``difficulty`` (easy, moderate, hard, all)."""
+        params = {"format": "kitti" if kitti else "json", "difficulty": difficulty}
         response = self._request(
             "GET", f"/v1/sessions/{session_id}/frames/{index}/labels", params=params
         )
@@ -342,8 +346,11 @@ class Client:
                     headers={"Content-Type": "application/x-tar"},
                 ).json()
 
-    def download_dataset(self, session_id: str, out_dir: str | os.PathLike) -> dict[str, Any]:
-        """Downloads a session's KITTI object-layout dataset into ``out_dir``.
+    def download_dataset(
+        self, session_id: str, out_dir: str | os.PathLike, difficulty: str = "all"
+    ) -> dict[str, Any]:
+        """Downloads a session's KITTI object-layout dataset into ``out_dir``, with the labels
+        of KITTI level ``difficulty`` (easy, moderate, hard, all).
 
         Returns:
             The archive's manifest (session, map revision, frames, model versions).
@@ -352,7 +359,9 @@ class Client:
         out_dir.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory() as tmp:
             archive = Path(tmp) / "dataset.tar"
-            with self._http.stream("GET", f"/v1/sessions/{session_id}/dataset") as response:
+            url = f"/v1/sessions/{session_id}/dataset"
+            params = {"difficulty": difficulty}
+            with self._http.stream("GET", url, params=params) as response:
                 _raise_for(response)
                 with open(archive, "wb") as f:
                     for chunk in response.iter_bytes():

@@ -78,6 +78,7 @@ def dataset_tar(
     frames: list[FrameRecord],
     labels: dict[int, list[Detection]],
     images: Iterator[tuple[FrameRecord, bytes]],
+    difficulty: str = "all",
 ) -> Iterator[bytes]:
     """Streams a session's labeled dataset as a tar in KITTI object layout.
 
@@ -92,6 +93,7 @@ def dataset_tar(
         frames: the session's frames in index order.
         labels: frame index → labels at ``revision``.
         images: (frame, image bytes) for the frames with an image, lazily read.
+        difficulty: the KITTI level ``labels`` were chosen at (written to the manifest).
 
     Yields:
         Chunks of the tar stream.
@@ -117,6 +119,7 @@ def dataset_tar(
     manifest = {
         "session_id": session_id,
         "revision": revision,
+        "difficulty": difficulty,
         "frames": written,
         "frames_without_image": [f.index for f in frames if f.image_sha is None],
         "model_versions": sorted({f.model_version for f in frames if f.model_version}),

@@ -41,6 +41,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--source-weight", type=float, default=1.0)
     p.add_argument("--label-weight", type=float, default=1.0, help="all pulled sets together")
+    p.add_argument(
+        "--difficulty",
+        choices=("easy", "moderate", "hard", "all"),
+        default="all",
+        help="pull the labels of this KITTI difficulty (default: all)",
+    )
     p.add_argument("--export", help="write the fine-tuned model to this .onnx file")
     p.add_argument("--activate", action="store_true", help="upload --export and activate it")
     return p
@@ -70,7 +76,7 @@ def main(argv: list[str]) -> int:
     sources = [s for s in args.source.split(",") if s]
     out = Path(args.out)
     with Client(args.from_server, api_key=key) as client:
-        pulled = pull_sessions(client, sessions, out / "pulled")
+        pulled = pull_sessions(client, sessions, out / "pulled", args.difficulty)
         run = finetune(args.init, sources, pulled, out, finetune_config(args))
         if args.export:
             export(run, args.export)

@@ -25,9 +25,13 @@ log = logging.getLogger(__name__)
 
 
 def pull_sessions(
-    client: Client, session_ids: Sequence[str], out_dir: str | os.PathLike
+    client: Client,
+    session_ids: Sequence[str],
+    out_dir: str | os.PathLike,
+    difficulty: str = "all",
 ) -> list[Path]:
-    """Streams every session's labeled dataset into ``out_dir/<session id>/``.
+    """Streams every session's labeled dataset into ``out_dir/<session id>/``, with the
+    labels of KITTI level ``difficulty`` (easy, moderate, hard, all).
 
     Returns:
         The dataset folders, in the order of ``session_ids``.
@@ -35,7 +39,7 @@ def pull_sessions(
     folders = []
     for sid in session_ids:
         folder = Path(out_dir) / sid
-        manifest = client.download_dataset(sid, folder)
+        manifest = client.download_dataset(sid, folder, difficulty)
         log.info(
             "pulled session %s: %d frames, map revision %s",
             sid,

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import hmac
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from mapping.contracts.detections import Detection
@@ -20,11 +20,20 @@ from service.store import Store
 
 __all__ = [
     "ERRORS",
+    "DifficultyQuery",
     "Services",
     "Svc",
     "Tenant",
     "detections_out",
     "model_out",
+]
+
+
+# Which labels a consumer takes (mapping.labels.difficulty): KITTI's levels on each label's
+# own truncated / occluded / box height; "all" (the default) takes every car the map labels.
+DifficultyQuery = Annotated[
+    Literal["easy", "moderate", "hard", "all"],
+    Query(description="KITTI difficulty of the labels to return (easy, moderate, hard, all)"),
 ]
 
 

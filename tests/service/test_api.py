@@ -118,9 +118,28 @@ def test_precomputed_stream_gives_labels_json_kitti_map(client_a, camera):
     labels = r.json()
     assert int(r.headers["X-Map-Revision"]) == labels["revision"] == revisions[-1]
     assert len(labels["labels"]) >= 1
-    # every label is one of the ground-truth cars of that frame (precomputed = exact GT)
+
+    # Every car the map knows in view is labelled, those the stream's detector no longer sees
+    # (cut by the image border beside the camera) too; KITTI hard leaves those out.
+    def devkit(x: dict, height: float, occluded: int, truncated: float) -> bool:
+        return (
+            x["bbox"][3] - x["bbox"][1] >= height
+            and x["occluded"] <= occluded
+            and (x["truncated"] <= truncated)
+        )
+
+    for level, limits in {"moderate": (25, 1, 0.3), "hard": (25, 2, 0.5)}.items():
+        r = client_a.get(f"/v1/sessions/{sid}/frames/6/labels", params={"difficulty": level})
+        assert r.status_code == 200
+        assert r.json()["labels"] == [x for x in labels["labels"] if devkit(x, *limits)]
+    bad = client_a.get(f"/v1/sessions/{sid}/frames/6/labels", params={"difficulty": "extreme"})
+    assert bad.status_code == 422 and bad.json()["error"]["field"] == "difficulty"
+    cut = [x for x in labels["labels"] if x["truncated"] > 0.5]
+    assert cut and all(x["bbox"][0] >= 0 and x["bbox"][2] <= WIDTH - 1 for x in cut)
+    # every label the border does not cut is one of the ground-truth cars of that frame
+    # (precomputed = exact GT)
     gt = np.array([d.location for d in stream.detections[6]])
-    for label in labels["labels"]:
+    for label in [x for x in labels["labels"] if x["truncated"] <= 0.5]:
         assert np.min(np.linalg.norm(gt - np.array(label["location"]), axis=1)) < 0.05
         assert label["track_id"] is not None and label["extra"]["revision"] == labels["revision"]
     text = client_a.get(f"/v1/sessions/{sid}/frames/6/labels", params={"format": "kitti"}).text
@@ -149,8 +168,13 @@ def test_fleet_detections_that_score_lower_still_label_over_http(client_a, camer
     labels = {name: client_a.get(f"/v1/sessions/{sid}/frames/6/labels").json()["labels"]
               for name, sid in sids.items()}  # fmt: skip
     assert len(labels["plain"]) >= 1 and labels["off"] == []
-    assert np.allclose([x["location"] for x in labels["low"]],
-                       [x["location"] for x in labels["plain"]], atol=1e-9)  # fmt: skip
+
+    # The cars in view (those the border cuts past the detections' reach aside, where the
+    # labels lean on the young landmarks' own scores)
+    def inside(found: list[dict]) -> list[list[float]]:
+        return [x["location"] for x in found if x["truncated"] <= 0.5]
+
+    assert np.allclose(inside(labels["low"]), inside(labels["plain"]), atol=1e-9)
     assert all(x["extra"]["score_scale"] == 1.0 for x in labels["plain"])
     assert all(x["extra"]["score_scale"] < 1.0 for x in labels["low"])
 
@@ -346,6 +370,15 @@ def test_dataset_archive_is_kitti_object_layout(client_a, camera, rng, tmp_path)
     )
     (tmp_path / "calib.txt").write_bytes(calib)
     assert np.allclose(read_projection(tmp_path / "calib.txt"), camera.P)
+    assert manifest["difficulty"] == "all"
+    r = client_a.get(f"/v1/sessions/{sid}/dataset", params={"difficulty": "easy"})
+    with tarfile.open(fileobj=io.BytesIO(r.content)) as tar:
+        easy = json.loads(tar.extractfile("manifest.json").read())
+        easy_6 = tar.extractfile("label_2/000006.txt").read().decode()
+    wanted = client_a.get(f"/v1/sessions/{sid}/frames/6/labels",
+                          params={"format": "kitti", "difficulty": "easy"}).text  # fmt: skip
+    assert easy["difficulty"] == "easy" and easy_6 == wanted
+    assert set(easy_6.splitlines()) <= set(label_6.splitlines())
 
 
 def test_preview_is_a_png_with_boxes_drawn(client_a, camera, rng):

@@ -13,7 +13,8 @@ from pydantic import BaseModel, ValidationError
 
 from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
-from service.api.deps import ERRORS, Svc, Tenant, detections_out
+from mapping.labels.difficulty import select
+from service.api.deps import ERRORS, DifficultyQuery, Svc, Tenant, detections_out
 from service.errors import InvalidInput
 from service.exports import labels_text, preview_reduction, render_preview
 from service.images import decode_image
@@ -269,10 +270,13 @@ def get_labels(
     tenant: Tenant,
     svc: Svc,
     format: Annotated[Literal["json", "kitti"], Query(description="json or kitti")] = "json",
+    difficulty: DifficultyQuery = "all",
 ):
     """The frame's labels at the current map revision (header X-Map-Revision). ``kitti``
-    gives a KITTI label file (16 fields, the last the label confidence)."""
+    gives a KITTI label file (16 fields, the last the label confidence). ``difficulty`` keeps
+    the labels of that KITTI level (each label carries its ``truncated`` and ``occluded``)."""
     revision, labels = svc.sessions.labels(tenant, session_id, index)
+    labels = select(labels, difficulty)
     headers = {"X-Map-Revision": str(revision)}
     if format == "kitti":
         return PlainTextResponse(labels_text(labels), headers=headers)

@@ -6,7 +6,8 @@ from fastapi import APIRouter, Response
 from fastapi.responses import StreamingResponse
 
 from mapping.geometry.camera import Camera
-from service.api.deps import ERRORS, Svc, Tenant
+from mapping.labels.difficulty import select
+from service.api.deps import ERRORS, DifficultyQuery, Svc, Tenant
 from service.cameras import check_pixels
 from service.exports import dataset_tar
 from service.schemas import MapOut, RerunRequest, SessionCreate, SessionList, SessionOut
@@ -58,13 +59,17 @@ def get_map(session_id: str, tenant: Tenant, svc: Svc, response: Response) -> Ma
     response_class=StreamingResponse,
     responses={200: {"content": {"application/x-tar": {}}, "description": "KITTI object tar."}},
 )
-def get_dataset(session_id: str, tenant: Tenant, svc: Svc) -> StreamingResponse:
+def get_dataset(
+    session_id: str, tenant: Tenant, svc: Svc, difficulty: DifficultyQuery = "all"
+) -> StreamingResponse:
     """The labeled dataset in KITTI object layout (image_2/, label_2/, calib/), a streamed tar.
 
-    The labels are one snapshot of the map (revision in X-Map-Revision and manifest.json).
+    The labels are one snapshot of the map (revision in X-Map-Revision and manifest.json),
+    those of KITTI level ``difficulty`` (the manifest says which).
     """
     record = svc.sessions.get(tenant, session_id)
     revision, frames, labels = svc.sessions.all_labels(tenant, session_id)
+    labels = {k: select(v, difficulty) for k, v in labels.items()}
     stream = dataset_tar(
         session_id,
         revision,
@@ -72,6 +77,7 @@ def get_dataset(session_id: str, tenant: Tenant, svc: Svc) -> StreamingResponse:
         frames,
         labels,
         svc.sessions.iter_frame_images(frames),
+        difficulty,
     )
     return StreamingResponse(
         stream,
