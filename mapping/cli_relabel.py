@@ -111,9 +111,9 @@ def relabel(
             raise ValueError(f"{poses_path}:{k + 1}: {exc}") from None
         if ignored is not None and update.rejected:  # why, for the ones the map left out
             ignored.update(
-                intake_refusal(d, m.config)
+                why  # a detection without a landmark is one the map refused
                 for d, lid in zip(dets, update.landmark_ids, strict=True)
-                if lid is None
+                if lid is None and (why := intake_refusal(d, m.config)) is not None
             )
     out.mkdir(parents=True, exist_ok=True)
     for k in range(len(T_world_cam)):

@@ -118,7 +118,9 @@ def intake_refusal(det: Detection, config: MapConfig) -> str | None:
     return None
 
 
-def _digest(T_world_cam: np.ndarray, detections: Sequence[Detection], image) -> str:
+def _digest(
+    T_world_cam: np.ndarray, detections: Sequence[Detection], image: np.ndarray | None
+) -> str:
     h = hashlib.sha1(np.ascontiguousarray(T_world_cam, dtype="<f8").tobytes())
     for d in detections:
         h.update(repr((d.type, d.bbox, d.dims, d.location, d.rotation_y, d.score)).encode())
@@ -149,10 +151,10 @@ class LandmarkMap:
             max(c.motion.max_gap, c.labels.extrapolate_frames),
         )
         self._labeler = FrameLabeler(self.camera, self.config, self._settings, self._state.frames)
-        c = self.config.association
+        a = self.config.association
         self._weights = assoc.AssociationWeights(
-            c.iou_weight, c.distance_weight, c.descriptor_weight, c.iou_min, c.iou_rescue,
-            c.descriptor_rescue, c.max_cost,
+            a.iou_weight, a.distance_weight, a.descriptor_weight, a.iou_min, a.iou_rescue,
+            a.descriptor_rescue, a.max_cost,
         )  # fmt: skip
 
     @property
@@ -400,7 +402,11 @@ class LandmarkMap:
         return intake_refusal(det, self.config) is None
 
     def _associate_and_fuse(
-        self, index: int, T_world_cam: np.ndarray, detections: Sequence[Detection], image
+        self,
+        index: int,
+        T_world_cam: np.ndarray,
+        detections: Sequence[Detection],
+        image: np.ndarray | None,
     ) -> FrameUpdate:
         c = self.config.association
         update = FrameUpdate(index, self.revision, landmark_ids=[None] * len(detections))
@@ -444,7 +450,14 @@ class LandmarkMap:
         return update
 
     def _match(
-        self, index, T_world_cam, dets, rows, cam_world, candidates, descs
+        self,
+        index: int,
+        T_world_cam: np.ndarray,
+        dets: list[Detection],
+        rows: np.ndarray,
+        cam_world: np.ndarray,
+        candidates: list[int],
+        descs: list[np.ndarray] | None,
     ) -> list[tuple[int, int]]:
         """Global assignment of detections to candidate landmarks.
 
@@ -468,7 +481,7 @@ class LandmarkMap:
             fused + [nearest[i] for i in differs], np.concatenate([dims, dims[differs]]),
         )  # fmt: skip
         evidence = [(iou[:, :m], dist[:, :m])]
-        reach = (evidence[0][1] <= self.descriptor_reach).any(axis=0)
+        reach = np.any(evidence[0][1] <= self.descriptor_reach, axis=0)
         if differs:
             evidence.append((iou[:, m:], dist[:, m:]))
             reach[differs] |= (evidence[1][1] <= self.descriptor_reach).any(axis=0)
@@ -488,7 +501,13 @@ class LandmarkMap:
         return assoc.assign(cost, self.config.association.max_cost)
 
     def _evidence(
-        self, T_world_cam, det_boxes, rows, cam_world, poses, dims
+        self,
+        T_world_cam: np.ndarray,
+        det_boxes: np.ndarray,
+        rows: np.ndarray,
+        cam_world: np.ndarray,
+        poses: list[tuple[np.ndarray, np.ndarray]],
+        dims: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(IoU, normalised 3D distance), both (N, M), of detections vs landmarks at the given
         (loc, R) poses (see :func:`~mapping.map.association.association_costs`)."""

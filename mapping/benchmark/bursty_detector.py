@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.contracts.detections import Detection, seen_box
+from mapping.geometry.boxes import float3, float4
 from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import rotation_y_from_alpha, wrap_angle
 
@@ -135,7 +136,7 @@ class BurstyDetector:
         flipped = rng.random() < (0.7 if self._flips[key] else 0.03)
         alpha = g.alpha + rng.normal(0.0, math.radians(m.yaw_deg)) + (math.pi if flipped else 0)
         alpha = float(wrap_angle(alpha))
-        dims = tuple(float(d * math.exp(rng.normal(0.0, 0.04))) for d in MEAN_DIMS)
+        dims = float3(d * math.exp(rng.normal(0.0, 0.04)) for d in MEAN_DIMS)
         box = self._jitter(np.asarray(g.bbox, dtype=np.float64))
         score = float(np.clip(m.score_base + m.score_gain * q + rng.normal(0.0, m.score_noise),
                               0.01, 0.99))  # fmt: skip
@@ -158,15 +159,23 @@ class BurstyDetector:
         box[[1, 3]] = np.clip(np.sort(box[[1, 3]]), 0, self.camera.height - 1)
         return box
 
-    def _car(self, loc, alpha: float, dims, box, score: float, g: Detection | None) -> Detection:
+    def _car(
+        self,
+        loc: np.ndarray,
+        alpha: float,
+        dims: tuple[float, float, float],
+        box: np.ndarray,
+        score: float,
+        g: Detection | None,
+    ) -> Detection:
         return Detection(
             type="Car",
             truncated=0.0 if g is None else g.truncated,
             occluded=0 if g is None else max(g.occluded, 0),
             alpha=alpha,
-            bbox=tuple(float(v) for v in box),
+            bbox=float4(box),
             dims=dims,
-            location=tuple(float(v) for v in loc),
+            location=float3(loc),
             rotation_y=float(rotation_y_from_alpha(alpha, loc[0], loc[2])),
             score=score,
             extra={"gt_track_id": None if g is None else g.track_id},

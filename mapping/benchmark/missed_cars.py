@@ -79,8 +79,13 @@ def missed_cars(
     return missed, care
 
 
-def _reason(track, k: int, seen: dict, fates: dict[int, str]) -> str:
-    sightings = seen.get(track, [])
+def _reason(
+    track: int | None,
+    k: int,
+    seen: dict[int, list[tuple[int, int | None]]],
+    fates: dict[int, str],
+) -> str:
+    sightings = [] if track is None else seen.get(track, [])
     if not sightings:
         return NEVER_DETECTED
     taken = [(frame, lid) for frame, lid in sightings if lid is not None]

@@ -83,13 +83,18 @@ FP_ATTRIBUTION_IOU = 0.1  # a false positive overlapping a car this much is char
 # Tune on "dev", report on "heldout".
 SPLITS = {"dev": "0000-0005", "heldout": "0006-0010", "all": "0000-0010"}
 
+# One frame: (predictions, ground truth).
+Frame = tuple[list[Detection], list[Detection]]
+# evaluate_all's table: method → {"all", "static", "moving"} → Evaluation.
+MethodTable = dict[str, dict[str, metrics.Evaluation]]
+
 
 @dataclass
 class SequenceResult:
     """One sequence: per method, per frame (predictions, ground truth); plus timings."""
 
     name: str
-    frames: dict[str, list[tuple[list[Detection], list[Detection]]]]
+    frames: dict[str, list[Frame]]
     moving_tracks: set[int]
     observation_pairs: list[tuple]  # ((sequence, landmark id), (sequence, GT track id))
     label_pairs: list[tuple]
@@ -237,7 +242,12 @@ def fp_group(pred: Detection, gts: Sequence[Detection], moving: set[int]) -> str
     return "static"
 
 
-def _split(frames, moving: set[int], keep_moving: bool, difficulty=metrics.MODERATE):
+def _split(
+    frames: Sequence[Frame],
+    moving: set[int],
+    keep_moving: bool,
+    difficulty: metrics.Difficulty = metrics.MODERATE,
+) -> list[Frame]:
     """One group's view of the frames (with ``difficulty``: the ground truth that counts).
 
     Ground truth of the other group becomes an ignored class (a label matching it neither
@@ -261,12 +271,12 @@ def _split(frames, moving: set[int], keep_moving: bool, difficulty=metrics.MODER
 
 def evaluate_all(
     results: list[SequenceResult], difficulty: metrics.Difficulty = metrics.MODERATE
-) -> dict[str, dict[str, metrics.Evaluation]]:
+) -> MethodTable:
     """method → {"all", "static", "moving"} → Evaluation over every sequence, of the ground
     truth that ``difficulty`` admits (a set's: :attr:`GroundTruthSet.difficulty
     <mapping.evaluation.kitti_sets.GroundTruthSet.difficulty>`; by default
     :data:`~mapping.evaluation.metrics.MODERATE`, on tracking labels KITTI hard)."""
-    table: dict[str, dict[str, metrics.Evaluation]] = {}
+    table: MethodTable = {}
     for method in METHODS:
         every = [f for r in results for f in r.frames[method]]
         groups = {"all": every}
@@ -318,12 +328,12 @@ def equal_recall(
     return found, best
 
 
-def summary_markdown(table, results: list[SequenceResult]) -> str:
+def summary_markdown(table: MethodTable, results: list[SequenceResult]) -> str:
     """:func:`methods_markdown` of ``table`` and :func:`run_lines` of ``results``."""
     return methods_markdown(table) + "\n" + run_lines(results)
 
 
-def methods_markdown(table) -> str:
+def methods_markdown(table: MethodTable) -> str:
     """A row per method of :func:`evaluate_all`'s table: cars, recall and precision overall
     and per group, AP, depth and viewpoint figures."""
     lines = [
@@ -359,7 +369,7 @@ def run_lines(results: list[SequenceResult]) -> str:
     )
 
 
-def plot(table, path: Path) -> bool:
+def plot(table: MethodTable, path: Path) -> bool:
     """Per-10 m recall, AbsRel and MedErr of each method → PNG. False without matplotlib."""
     try:
         import matplotlib
@@ -384,7 +394,7 @@ def plot(table, path: Path) -> bool:
 
 
 def equal_recall_lines(
-    table,
+    table: MethodTable,
     results: list[SequenceResult],
     low: float,
     high: float,

@@ -98,7 +98,7 @@ import numpy as np
 from mapping.benchmark.bursty_detector import BurstyModel
 from mapping.benchmark.decoys import Decoys
 from mapping.contracts.detections import Detection, seen_box
-from mapping.geometry.boxes import box_corners, clip_boxes, project_boxes
+from mapping.geometry.boxes import box_corners, clip_boxes, float3, float4, project_boxes
 from mapping.geometry.camera import Camera
 from mapping.geometry.reprojection import truncation
 from mapping.geometry.transforms import rot_y, wrap_angle
@@ -310,6 +310,7 @@ def drive_detections(
         detections = detector.detect(truncation_fractions(camera, ground_truth.get(k, [])))
         if decoys is not None:
             seen = decoys.in_view(camera, T, placed)
+            assert isinstance(detector, SimulatedDetector)  # checked above
             detections += detector.detect_decoys(seen, decoys.rate, decoys.score)
         out.append(detections)
     return out
@@ -430,7 +431,7 @@ class SimulatedDetector:
             alpha += self._heading_bias[key]
         alpha = float(wrap_angle(alpha))
         rotation_y = float(wrap_angle(alpha + math.atan2(loc[0], loc[2])))
-        dims = tuple(float(d * math.exp(rng.normal(0.0, n.dims_rel))) for d in g.dims)
+        dims = float3(d * math.exp(rng.normal(0.0, n.dims_rel)) for d in g.dims)
         x1, y1, x2, y2 = g.bbox
         jitter = rng.normal(0.0, n.bbox_rel, 4) * np.array([x2 - x1, y2 - y1] * 2)
         bbox = np.array(g.bbox) + jitter
@@ -461,9 +462,9 @@ class SimulatedDetector:
             truncated=g.truncated,
             occluded=max(g.occluded, 0),
             alpha=alpha,
-            bbox=tuple(float(v) for v in bbox),
+            bbox=float4(bbox),
             dims=dims,
-            location=tuple(float(v) for v in loc),
+            location=float3(loc),
             rotation_y=rotation_y,
             score=float(score),
             sigma_depth=sigma_depth,
@@ -482,7 +483,7 @@ class SimulatedDetector:
                 box[[0, 2]] = np.clip(np.sort(box[[0, 2]]), 0, cam.width - 1)
                 box[[1, 3]] = np.clip(np.sort(box[[1, 3]]), 0, cam.height - 1)
                 score = float(np.clip((d.score or 0.0) + rng.uniform(-0.05, 0.05), 0.0, 1.0))
-                out.append(d.with_(bbox=tuple(float(v) for v in box), score=score))
+                out.append(d.with_(bbox=float4(box), score=score))
         for _ in range(rng.poisson(n.fp_rate)):
             z = float(rng.uniform(5.0, 60.0))
             u = float(rng.uniform(0.1, 0.9) * cam.width)
@@ -493,11 +494,11 @@ class SimulatedDetector:
                 float(rng.uniform(3.5, 4.5)),
             )
             ry = float(rng.uniform(-math.pi, math.pi))
-            d = seen_box(cam, dims, (x, 1.65, z), ry, extra={"gt_track_id": None})
-            if d is None:
+            fp = seen_box(cam, dims, (x, 1.65, z), ry, extra={"gt_track_id": None})
+            if fp is None:
                 continue
             out.append(
-                d.with_(
+                fp.with_(
                     score=float(rng.beta(2.0, 5.0)),
                     sigma_depth=0.1 * z if n.predict_sigma else None,
                     sigma_alpha=0.5 if n.predict_sigma else None,

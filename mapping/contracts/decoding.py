@@ -17,7 +17,7 @@ import numpy as np
 
 from mapping.contracts.detections import Detection
 from mapping.contracts.model_spec import ModelSpec
-from mapping.geometry.boxes import iou_2d
+from mapping.geometry.boxes import float3, float4, iou_2d
 from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import wrap_angle
 
@@ -246,7 +246,7 @@ def nms(
             raise ValueError(f"depths: expected {len(boxes)} values, got {len(depths)}")
     order = np.argsort(-scores, kind="stable")
     if depth_rel is None:
-        depths = None
+        depths, depth_rel = None, 0.0  # depth_rel is read only with depths
     if len(order) <= _NMS_MATRIX_MAX:
         keep = _nms_matrix(boxes, order, iou_threshold, max_keep, depths, depth_rel)
     else:
@@ -257,7 +257,14 @@ def nms(
 _NMS_MATRIX_MAX = 256  # boxes up to which NMS takes every pair's IoU at once (≤ 0.5 MB a matrix)
 
 
-def _nms_matrix(boxes, order, iou_threshold, max_keep, depths, depth_rel) -> list[int]:
+def _nms_matrix(
+    boxes: np.ndarray,
+    order: np.ndarray,
+    iou_threshold: float,
+    max_keep: int | None,
+    depths: np.ndarray | None,
+    depth_rel: float,
+) -> list[int]:
     """Greedy NMS from every pair's IoU at once (few boxes): the same keeps as
     :func:`_nms_greedy`, in one vectorised step instead of one per kept box."""
     b = boxes[order]
@@ -277,7 +284,14 @@ def _nms_matrix(boxes, order, iou_threshold, max_keep, depths, depth_rel) -> lis
     return keep
 
 
-def _nms_greedy(boxes, order, iou_threshold, max_keep, depths, depth_rel) -> list[int]:
+def _nms_greedy(
+    boxes: np.ndarray,
+    order: np.ndarray,
+    iou_threshold: float,
+    max_keep: int | None,
+    depths: np.ndarray | None,
+    depth_rel: float,
+) -> list[int]:
     """Greedy NMS one kept box at a time (memory linear in the boxes)."""
     keep: list[int] = []
     while order.size and (max_keep is None or len(keep) < max_keep):
@@ -351,9 +365,9 @@ def decode(
                 truncated=0.0,
                 occluded=0,
                 alpha=float(alpha[m]),
-                bbox=tuple(float(x) for x in box[m]),
-                dims=tuple(float(x) for x in dims[m]),
-                location=tuple(float(x) for x in location[m]),
+                bbox=float4(box[m]),
+                dims=float3(dims[m]),
+                location=float3(location[m]),
                 rotation_y=float(rotation_y[m]),
                 score=float(grid["score"][p]),
                 sigma_depth=float(sigma_depth[m]),

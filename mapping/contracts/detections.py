@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
-from mapping.geometry.boxes import box_corners, project_boxes
+from mapping.geometry.boxes import box_corners, float3, float4, project_boxes
 from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import alpha_from_rotation_y
 
@@ -27,7 +28,13 @@ __all__ = ["UNKNOWN_ALPHA", "Detection", "as_arrays", "heading_known"]
 UNKNOWN_ALPHA = -10.0
 
 
-def heading_known(alpha):
+@overload
+def heading_known(alpha: float) -> bool: ...
+@overload
+def heading_known(alpha: np.ndarray) -> np.ndarray: ...
+@overload
+def heading_known(alpha: Any) -> Any: ...  # a torch tensor: mapping does not import torch
+def heading_known(alpha: Any) -> Any:
     """Whether ``alpha`` is an angle rather than :data:`UNKNOWN_ALPHA` (elementwise for numpy
     arrays and torch tensors)."""
     return abs(alpha) <= math.pi + 1e-6
@@ -140,7 +147,13 @@ def as_arrays(detections: list[Detection]) -> dict[str, np.ndarray]:
     }
 
 
-def seen_box(camera: Camera, dims, location, rotation_y: float, **fields: Any) -> Detection | None:
+def seen_box(
+    camera: Camera,
+    dims: Sequence[float] | np.ndarray,
+    location: Sequence[float] | np.ndarray,
+    rotation_y: float,
+    **fields: Any,
+) -> Detection | None:
     """A 3D box in the camera frame as a detection of it: its projected 2D box (near-plane
     clipped, clipped to the image) and its ``alpha``, with ``fields`` (``type`` "Car" unless
     given); None when it projects outside the image.
@@ -151,7 +164,7 @@ def seen_box(camera: Camera, dims, location, rotation_y: float, **fields: Any) -
         location: (x, y, z) bottom centre, camera frame, metres.
         rotation_y: heading, radians.
     """
-    loc = tuple(float(v) for v in location)
+    loc = float3(location)
     corners = box_corners(np.asarray(dims, dtype=np.float64), np.asarray(loc), rotation_y)[None]
     box, valid = project_boxes(camera, corners)
     if not valid[0]:
@@ -159,8 +172,8 @@ def seen_box(camera: Camera, dims, location, rotation_y: float, **fields: Any) -
     return Detection(
         **{"type": "Car", **fields},
         alpha=float(alpha_from_rotation_y(rotation_y, loc[0], loc[2])),
-        bbox=tuple(float(v) for v in box[0]),
-        dims=tuple(float(v) for v in dims),
+        bbox=float4(box[0]),
+        dims=float3(dims),
         location=loc,
         rotation_y=float(rotation_y),
     )

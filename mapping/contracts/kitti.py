@@ -69,7 +69,7 @@ class KittiFormatError(ValueError):
         super().__init__(f"{where}: field {field!r}: {why}")
 
 
-def _float(token: str, path, line: int | None, field: str) -> float:
+def _float(token: str, path: str | os.PathLike | None, line: int | None, field: str) -> float:
     try:
         value = float(token)
     except ValueError:

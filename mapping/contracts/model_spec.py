@@ -36,11 +36,15 @@ needed to feed it and decode its output, stored as ONNX ``metadata_props``
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 from mapping.geometry.transforms import wrap_angle
+
+_T = TypeVar("_T")
 
 SPEC_VERSION = "1"
 BASE_CHANNELS = (
@@ -207,7 +211,7 @@ class ModelSpec:
                 raise ValueError(f"model metadata: missing key {key!r}")
             return meta[key]
 
-        def parse(key: str, convert):
+        def parse(key: str, convert: Callable[[str], _T]) -> _T:
             text = get(key)
             try:
                 return convert(text)

@@ -53,8 +53,8 @@ def draw_box_3d(
     for a, b in BOX_EDGES:
         if pts[a] is not None and pts[b] is not None:
             cv2.line(canvas, pts[a], pts[b], color, thickness, cv2.LINE_AA)
-    f = [pts[i] for i in _FRONT]
-    if all(p is not None for p in f):
+    f = [p for p in (pts[i] for i in _FRONT) if p is not None]
+    if len(f) == len(_FRONT):
         cv2.line(canvas, f[0], f[2], color, thickness, cv2.LINE_AA)
         cv2.line(canvas, f[1], f[3], color, thickness, cv2.LINE_AA)
     visible = [p for p in pts if p is not None]

@@ -398,7 +398,14 @@ def evaluate(
     )
 
 
-def _per_interval(pz, gz, pa, ga, care_depths, depth_bins) -> list[dict[str, float | str]]:
+def _per_interval(
+    pz: np.ndarray,
+    gz: np.ndarray,
+    pa: np.ndarray,
+    ga: np.ndarray,
+    care_depths: np.ndarray,
+    depth_bins: Sequence[float],
+) -> list[dict[str, float | str]]:
     """Recall, depth and viewpoint metrics of the matches per ground-truth depth interval."""
     rows: list[dict[str, float | str]] = []
     for lo, hi in itertools.pairwise(depth_bins):

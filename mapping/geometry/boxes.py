@@ -7,6 +7,7 @@ its own x axis, ``rotation_y`` turns it about the camera y axis.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,13 +27,27 @@ BOX_EDGES = np.array(
 )
 
 
+def float3(values: Iterable[float]) -> tuple[float, float, float]:
+    """Three numbers (an (h, w, l) or an (x, y, z), a list or a (3,) array) as a tuple of floats."""
+    x, y, z = values
+    return float(x), float(y), float(z)
+
+
+def float4(values: Iterable[float]) -> tuple[float, float, float, float]:
+    """Four numbers (an (x1, y1, x2, y2) box, a list or a (4,) array) as a tuple of floats."""
+    x1, y1, x2, y2 = values
+    return float(x1), float(y1), float(x2), float(y2)
+
+
 # box_corners' corners in the object frame, as multiples of (l/2, h, w/2).
 _CORNER_X = np.array([1.0, 1, -1, -1, 1, 1, -1, -1])
 _CORNER_Y = np.array([0.0, 0, 0, 0, -1, -1, -1, -1])
 _CORNER_Z = np.array([1.0, -1, -1, 1, 1, -1, -1, 1])
 
 
-def box_corners(dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray) -> np.ndarray:
+def box_corners(
+    dims: np.ndarray, location: np.ndarray, rotation_y: np.ndarray | float
+) -> np.ndarray:
     """The 8 corners of KITTI boxes.
 
     Args:
@@ -126,7 +141,7 @@ def _boxes(P: np.ndarray, corners_cam: np.ndarray, near: float) -> tuple[np.ndar
     hi = np.where(keep[..., None], uv, -np.inf).max(axis=1)
     x1, y1, x2, y2 = lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]
     boxes = np.stack([x1, y1, x2, y2], axis=1)
-    valid = keep.any(axis=1)
+    valid = np.any(keep, axis=1)
     boxes[~valid] = np.nan
     return boxes, valid
 
@@ -195,14 +210,14 @@ def box_to_world(
 
 def box_from_world(
     T_world_cam: np.ndarray, location_world: np.ndarray, R_world_obj: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray | float]:
     """World-frame boxes to camera-frame KITTI (location, rotation_y).
 
     The heading is the object's x axis seen in the camera's x–z plane (full circle), so a small
     camera pitch or roll between frames does not bend it.
 
     Returns:
-        location_cam: (N, 3); rotation_y: (N,).
+        location_cam: (N, 3); rotation_y: (N,) (a float for one box given as (3,), (3, 3)).
     """
     T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
     check_shape("T_world_cam", T_world_cam, (4, 4))
@@ -248,7 +263,7 @@ def world_boxes_in_camera(
 
 def _from_world(
     T_world_cam: np.ndarray, location_world: np.ndarray, R_world_obj: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray | float]:
     """:func:`box_from_world` of float64 arrays, unchecked."""
     R_wc, t_wc = T_world_cam[:3, :3], T_world_cam[:3, 3]
     location_cam = (location_world - t_wc) @ R_wc  # R_wcᵀ (p − t), row-wise
@@ -286,4 +301,4 @@ class Box3D:
         T_world_cam: np.ndarray,
     ) -> Box3D:
         loc, ry = box_from_world(T_world_cam, np.asarray(location_world)[None], R_world_obj[None])
-        return cls(tuple(map(float, dims)), tuple(map(float, loc[0])), float(ry[0]))
+        return cls(float3(dims), float3(loc[0]), float(np.ravel(ry)[0]))

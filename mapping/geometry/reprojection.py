@@ -108,6 +108,8 @@ def shown_boxes(
     fraction of each box covered by the nearer ones among them (:func:`occlusion_coverage`),
     its KITTI truncation (:func:`truncation`), and whether it is shown: covered less than
     ``hide_coverage`` and truncated at most ``max_truncated``."""
+    if proj.boxes_unclipped is None:
+        raise ValueError("proj: expected boxes_unclipped (project with unclipped=True), got None")
     boxes = proj.boxes[vis]
     coverage = occlusion_coverage(boxes, proj.depth[vis])
     trunc = truncation(boxes, proj.boxes_unclipped[vis])
@@ -168,8 +170,8 @@ _COVERAGE_CELLS = 1 << 20  # booleans per block of occlusion_coverage's comparis
 def _sample_grid(samples: int) -> tuple[np.ndarray, np.ndarray]:
     """(x, y) of a ``samples`` × ``samples`` grid of cell centres in the unit square, flat."""
     g = (np.arange(samples) + 0.5) / samples
-    gx, gy = np.meshgrid(g, g)
-    gx, gy = gx.ravel(), gy.ravel()
+    grid_x, grid_y = np.meshgrid(g, g)
+    gx, gy = grid_x.ravel(), grid_y.ravel()
     gx.flags.writeable = gy.flags.writeable = False  # shared by every call
     return gx, gy
 

@@ -21,7 +21,10 @@ Conventions (used everywhere in the project):
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
+from numpy.typing import NDArray
 
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 _EYE3 = np.eye(3)
@@ -37,6 +40,10 @@ def check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) -> 
         raise ValueError(f"{name}: expected shape {want}, got {array.shape}")
 
 
+@overload
+def wrap_angle(angle: float) -> float: ...
+@overload
+def wrap_angle(angle: np.ndarray) -> np.ndarray: ...
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     """Wraps angles to [-π, π). Scalars stay scalars."""
     wrapped = (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
@@ -83,13 +90,13 @@ def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
     )
 
 
-def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> NDArray[np.float64]:
     """Maps points (..., 3) in frame b to frame a with ``T_a_b`` (4, 4)."""
-    points_b = np.asarray(points_b, dtype=np.float64)
-    check_shape("points_b", points_b, (3,))
-    T_a_b = np.asarray(T_a_b, dtype=np.float64)
-    check_shape("T_a_b", T_a_b, (4, 4))
-    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+    p_b: NDArray[np.float64] = np.asarray(points_b, dtype=np.float64)
+    check_shape("points_b", p_b, (3,))
+    T: NDArray[np.float64] = np.asarray(T_a_b, dtype=np.float64)
+    check_shape("T_a_b", T, (4, 4))
+    return p_b @ T[:3, :3].T + T[:3, 3]
 
 
 def rot_y(angle: np.ndarray | float) -> np.ndarray:
@@ -133,11 +140,15 @@ def yaw_from_rotation_folded(R: np.ndarray) -> np.ndarray | float:
     return np.arctan2(-R[..., 2, 0], np.hypot(R[..., 0, 0], R[..., 1, 0]))
 
 
-def alpha_from_rotation_y(rotation_y: np.ndarray | float, x: np.ndarray | float, z) -> np.ndarray:
+def alpha_from_rotation_y(
+    rotation_y: np.ndarray | float, x: np.ndarray | float, z: np.ndarray | float
+) -> np.ndarray | float:
     """KITTI observation angle ``alpha = rotation_y - atan2(x, z)``, wrapped to [-π, π)."""
     return wrap_angle(np.asarray(rotation_y) - np.arctan2(x, z))
 
 
-def rotation_y_from_alpha(alpha: np.ndarray | float, x: np.ndarray | float, z) -> np.ndarray:
+def rotation_y_from_alpha(
+    alpha: np.ndarray | float, x: np.ndarray | float, z: np.ndarray | float
+) -> np.ndarray | float:
     """Inverse of :func:`alpha_from_rotation_y`: ``rotation_y = alpha + atan2(x, z)``."""
     return wrap_angle(np.asarray(alpha) + np.arctan2(x, z))

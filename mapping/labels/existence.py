@@ -72,6 +72,7 @@ import dataclasses
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.special import betaln
@@ -81,6 +82,10 @@ from mapping.geometry.camera import Camera
 from mapping.map.estimate import FusionSettings
 from mapping.map.landmark import Landmark
 from mapping.map.observations import OBS
+
+if TYPE_CHECKING:  # the map's types, for annotations only (the map imports this module)
+    from mapping.map.config import MapConfig
+    from mapping.map.state import FrameLog
 
 __all__ = [
     "DEPTH_EDGES",
@@ -300,7 +305,15 @@ def fit_calibration(
     return calibration, r
 
 
-def _m_step(hits, misses, scores, r, a, density, score_clutter) -> DetectorCalibration:
+def _m_step(
+    hits: np.ndarray,
+    misses: np.ndarray,
+    scores: np.ndarray,
+    r: np.ndarray,
+    a: float,
+    density: float,
+    score_clutter: np.ndarray,
+) -> DetectorCalibration:
     """Calibration from responsibility-weighted counts, each bin shrunk to the pooled one."""
     w = r[:, None]
     h_bin, m_bin = (w * hits).sum(0), (w * misses).sum(0)
@@ -349,7 +362,11 @@ class ExistenceView:
 
 
 def existence_view(
-    camera: Camera, frames, landmarks: list[Landmark], settings: FusionSettings, config
+    camera: Camera,
+    frames: FrameLog,
+    landmarks: list[Landmark],
+    settings: FusionSettings,
+    config: MapConfig,
 ) -> ExistenceView:
     """Every landmark's existence and the detector's calibration on this drive, from the
     landmarks' evidence over the frames (``config``: the map's
@@ -373,7 +390,7 @@ def existence_view(
 
 def collect_evidence(
     camera: Camera,
-    frames,
+    frames: FrameLog,
     landmarks: Iterable[Landmark],
     settings: FusionSettings,
     *,

@@ -49,7 +49,7 @@ import numpy as np
 
 from mapping.contracts.detections import UNKNOWN_ALPHA, Detection
 from mapping.geometry import reprojection as reproj
-from mapping.geometry.boxes import paired_iou
+from mapping.geometry.boxes import float3, float4, paired_iou
 from mapping.geometry.camera import Camera
 from mapping.geometry.transforms import alpha_from_rotation_y, transform_points
 from mapping.labels import confirmation
@@ -200,6 +200,7 @@ class FrameLabeler:
         index, cam_world, scale = frame.index, frame.cam_world, frame.drive.depth_scale
         if support == "own":
             row = lm.observation(index)
+            assert row is not None, "own support: observed in this frame"
             location = rescaled(row[OBS["loc"]], cam_world, scale)
             return _Candidate(lm, location, row[OBS["R"]].reshape(3, 3), 0, self._vouched(False, 1))
         if support == "static":
@@ -321,9 +322,9 @@ class FrameLabeler:
                     truncated=float(trunc[k]),
                     occluded=int(occl[k]),
                     alpha=alpha,
-                    bbox=tuple(float(v) for v in boxes[k]),
-                    dims=tuple(float(v) for v in lm.dims),
-                    location=tuple(float(v) for v in loc),
+                    bbox=float4(boxes[k]),
+                    dims=float3(lm.dims),
+                    location=float3(loc),
                     rotation_y=ry,
                     score=float(conf[k]),
                     track_id=lm.id,

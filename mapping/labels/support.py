@@ -261,7 +261,7 @@ class LabelSupport:
                 if leaned_on is not None and not self._box_agrees(lm, leaned_on):
                     return DISAGREES
         inside = before is not None and after is not None
-        if inside:
+        if before is not None and after is not None:  # inside, spelled out for the type checker
             first, last = before + 1, after - 1
         else:
             near = before if before is not None else after

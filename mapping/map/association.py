@@ -130,7 +130,7 @@ def orb_descriptors(
         scale = ORB_CROP_SIZE / short
         interpolation = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
         crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=interpolation)
-    orb = cv2.ORB_create(nfeatures=max_features, edgeThreshold=8, patchSize=15, fastThreshold=10)
+    orb = cv2.ORB.create(nfeatures=max_features, edgeThreshold=8, patchSize=15, fastThreshold=10)
     _, desc = orb.detectAndCompute(crop, None)
     if desc is None:
         return np.zeros((0, 32), dtype=np.uint8)

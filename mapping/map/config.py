@@ -34,7 +34,7 @@ import functools
 import math
 import types
 import typing
-from dataclasses import MISSING, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 __all__ = [
@@ -96,7 +96,8 @@ class _Group:
     fields)."""
 
     def __post_init__(self) -> None:
-        for name, kind, spec in _table(type(self)):
+        # A class is hashable; mypy checks type[_Group] against Hashable by its instances' hash.
+        for name, kind, spec in _table(type(self)):  # type: ignore[arg-type]
             object.__setattr__(self, name, _checked(name, getattr(self, name), kind, spec))
 
     def as_dict(self) -> dict:
@@ -109,7 +110,7 @@ class _Group:
 
     @classmethod
     def _names(cls) -> tuple[str, ...]:
-        return tuple(name for name, _, _ in _table(cls))
+        return tuple(name for name, _, _ in _table(cls))  # type: ignore[arg-type]  # as above
 
 
 @functools.cache
@@ -487,7 +488,7 @@ def grouped(data: dict) -> dict[str, Any]:
     return out
 
 
-GROUPS: dict[str, type] = {
+GROUPS: dict[str, type[_Group]] = {
     "association": AssociationOptions,
     "fusion": FusionOptions,
     "motion": MotionOptions,
@@ -536,7 +537,7 @@ def option_specs(group: type) -> list[tuple[str, Any, Any, OptionSpec]]:
     hints = typing.get_type_hints(group)
     out = []
     for f in fields(group):
-        default = f.default if f.default is not MISSING else f.default_factory()
+        default = f.default_factory() if callable(f.default_factory) else f.default
         out.append((f.name, hints[f.name], default, f.metadata["spec"]))
     return out
 

@@ -160,8 +160,8 @@ class Landmark:
             self._row_of = {}
             for i, frame in enumerate(self.obs[:, OBS["frame"]].tolist()):
                 self._row_of.setdefault(int(frame), i)
-        i = self._row_of.get(index)
-        return None if i is None else self.obs[i]
+        row = self._row_of.get(index)
+        return None if row is None else self.obs[row]
 
     def observed_box(self, index: int) -> np.ndarray | None:
         """(4,) the 2D box of the observation in frame ``index`` (None: none, or not stored)."""

@@ -13,7 +13,7 @@ whenever a landmark is fused, loaded or removed:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -132,7 +132,7 @@ class SpanIndex:
         """Removes ``item`` (no error if absent)."""
         self._leave(item, self._range(self._spans.pop(item, None)))
 
-    def _leave(self, item: int, blocks) -> None:
+    def _leave(self, item: int, blocks: Iterable[int]) -> None:
         for b in blocks:
             block = self._blocks[b]
             block.discard(item)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -267,7 +268,7 @@ class MapState:
         changes = self.changes
         frames = self.frames.indices() if full else sorted(changes.frames)
         landmarks = sorted(self.landmarks) if full else sorted(changes.landmarks)
-        delta = {
+        delta: dict[str, Any] = {
             "header": self.header(),
             "frames": [self.frames[i].as_dict(i) for i in frames],
             "landmarks": [],
