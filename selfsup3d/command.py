@@ -58,8 +58,11 @@ def command(
         describe: the line for an exception, where :func:`one_line` is not the best one
             (``None`` from it falls back to :func:`one_line`).
     """
-    codes = [*(errors or {}).items(), *((kind, 2) for kind in DOMAIN_ERRORS)]
-    caught = (CommandError, *(kind for kind, _ in codes))
+    codes: list[tuple[type[BaseException], int]] = [
+        *(errors or {}).items(),
+        *((kind, 2) for kind in DOMAIN_ERRORS),
+    ]
+    caught: tuple[type[BaseException], ...] = (CommandError, *(kind for kind, _ in codes))
 
     def wrap(main: Callable[..., int | None]) -> Callable[..., int]:
         @functools.wraps(main)
