@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from mapping.geometry.transforms import check_shape
 
@@ -50,20 +51,20 @@ class Camera:
         object.__setattr__(self, "center", -np.linalg.solve(P[:, :3], P[:, 3]))
 
     @classmethod
-    def from_P(cls, P: np.ndarray, width: int, height: int) -> Camera:
+    def from_P(cls, P: ArrayLike, width: int, height: int) -> Camera:
         """From a 3×4 projection (12 numbers accepted, row-major)."""
-        P = np.asarray(P, dtype=np.float64)
-        if P.size != 12:
-            raise ValueError(f"P: expected 12 numbers, got {P.size}")
-        return cls(P.reshape(3, 4), width, height)
+        P_arr = np.asarray(P, dtype=np.float64)
+        if P_arr.size != 12:
+            raise ValueError(f"P: expected 12 numbers, got {P_arr.size}")
+        return cls(P_arr.reshape(3, 4), width, height)
 
     @classmethod
-    def from_K(cls, K: np.ndarray, width: int, height: int) -> Camera:
+    def from_K(cls, K: ArrayLike, width: int, height: int) -> Camera:
         """From 3×3 intrinsics (9 numbers accepted), no stereo offset."""
-        K = np.asarray(K, dtype=np.float64)
-        if K.size != 9:
-            raise ValueError(f"K: expected 9 numbers, got {K.size}")
-        return cls(np.hstack([K.reshape(3, 3), np.zeros((3, 1))]), width, height)
+        K_arr = np.asarray(K, dtype=np.float64)
+        if K_arr.size != 9:
+            raise ValueError(f"K: expected 9 numbers, got {K_arr.size}")
+        return cls(np.hstack([K_arr.reshape(3, 3), np.zeros((3, 1))]), width, height)
 
     @property
     def fx(self) -> float:
