@@ -12,7 +12,9 @@ Only rank 0 writes checkpoints, logs and progress.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 import torch.distributed as dist
@@ -74,6 +76,14 @@ def mean_over_ranks(info: DistInfo, values: dict[str, float]) -> dict[str, float
     return {k: float(v) / info.world for k, v in zip(keys, t.tolist(), strict=True)}
 
 
+class EpochSampler(Protocol):
+    """A sampler with a length that reshuffles per epoch (``trainer.data.MixedSampler``)."""
+
+    def set_epoch(self, epoch: int) -> None: ...
+    def __len__(self) -> int: ...
+    def __iter__(self) -> Iterator[int]: ...
+
+
 class ShardedSampler(Sampler):
     """Every ``world``-th item of an inner sampler's epoch, starting at ``rank``.
 
@@ -82,7 +92,7 @@ class ShardedSampler(Sampler):
     process that has finished.
     """
 
-    def __init__(self, inner: Sampler, info: DistInfo):
+    def __init__(self, inner: EpochSampler, info: DistInfo):
         self.inner, self.info = inner, info
 
     def set_epoch(self, epoch: int) -> None:

@@ -114,7 +114,8 @@ def train_one_epoch(
         if progress and (n_batches % 5 == 0 or n_batches == 1):
             elapsed = time.perf_counter() - start
             shown = {k.removeprefix("loss_"): f"{sums[k] / n_batches:.3f}" for k in sums}
-            bar.set_postfix(**shown, img_s=f"{n_images / elapsed:.1f}")
+            shown["img_s"] = f"{n_images / elapsed:.1f}"
+            bar.set_postfix({k: shown[k] for k in sorted(shown)})  # as keywords: sorted
     seconds = time.perf_counter() - start
     out = {k: v / max(1, n_batches) for k, v in sums.items()}
     out.update(images=n_images, seconds=seconds, images_per_s=n_images / max(seconds, 1e-9))

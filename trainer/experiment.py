@@ -456,6 +456,15 @@ def _read_label_dir(folder: Path, count: int) -> dict[int, list[Detection]]:
     }
 
 
+def _ticker(bar: tqdm) -> Callable[[int], None]:
+    """``on_frame`` for :func:`stream_sequence`: one step of ``bar`` per acknowledged frame."""
+
+    def tick(_: int) -> None:
+        bar.update()
+
+    return tick
+
+
 def _label_sets(
     client: Client, seqs: list[PosedSequence], split_dir: Path, cfg: ExperimentConfig, say: _Clock
 ) -> tuple[dict[str, list[Path]], dict[str, list[dict]]]:
@@ -477,7 +486,7 @@ def _label_sets(
             seq,
             f"{split_dir.name}-{seq.name}-score",
             score_opts,
-            on_frame=lambda _, bar=bar: bar.update(),
+            on_frame=_ticker(bar),
         )
         sigma_opts = {**options, "map": cfg.labeling.map_options("sigma")}
         sid_sigma, _ = stream_sequence(
@@ -486,7 +495,7 @@ def _label_sets(
             f"{split_dir.name}-{seq.name}-sigma",
             sigma_opts,
             detections=dets,
-            on_frame=lambda _, bar=bar: bar.update(),
+            on_frame=_ticker(bar),
         )
         bar.close()
         for source, session in (("proposed", sid), ("proposed_sigma", sid_sigma)):
@@ -579,11 +588,10 @@ class _Split:
         _, train_dir, eval_dir = _data_dirs(self.root, s)
         split_dir = cfg.out / f"split{s}"
         seqs, held_out = load_sequences(train_dir), load_sequences(eval_dir)
-        if any(q.ground_truth is None for q in held_out):
+        truths = [q.ground_truth for q in held_out if q.ground_truth is not None]
+        if len(truths) != len(held_out):
             raise ValueError(f"{eval_dir}: held-out sequences need ground_truth/ to evaluate")
-        eval_set = write_object_dataset(
-            split_dir / "eval", held_out, [q.ground_truth for q in held_out]
-        )
+        eval_set = write_object_dataset(split_dir / "eval", held_out, truths)
         say(f"split {s}: streaming {len(seqs)} sequences into the service")
         dirs, labels = _label_sets(client, seqs, split_dir, cfg, say)
         quality = _label_quality(seqs, labels)

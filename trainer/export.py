@@ -55,7 +55,7 @@ def export(
     spec = config.model.spec()
     if spec != model.spec:
         raise ValueError("config.model does not describe this model (spec differs)")
-    net = copy.deepcopy(model).float().cpu().eval().to(memory_format=torch.contiguous_format)
+    net = copy.deepcopy(model).float().cpu().eval().to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]  # Module.to takes it; the stubs omit it
     dummy = torch.zeros(1, 3, spec.input_height, spec.input_width)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

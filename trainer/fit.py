@@ -211,7 +211,9 @@ class _Training:
         optim = config.optim
         optimizer = _optimizer(model, config)
         mixed = MixedDataset(datasets)
-        sampler = MixedSampler([len(d) for d in datasets], data.weights, epoch_size, config.seed)
+        sampler: MixedSampler | ShardedSampler = MixedSampler(
+            [len(d) for d in datasets], data.weights, epoch_size, config.seed
+        )
         if info.enabled:
             sampler = ShardedSampler(sampler, info)
         loader = _loader(mixed, sampler, config, optim.batch_size // info.world)
@@ -283,7 +285,7 @@ def _train_and_record(training: _Training, out: Path, val: PathLike | None, val_
         for epoch in range(training.start_epoch, config.optim.epochs):
             stats = training.run_epoch(epoch)
             stats["train_gflop_per_s"] = 3.0 * training.flops * stats["images_per_s"] / 1e9
-            record = {
+            record: dict[str, Any] = {
                 "epoch": epoch,
                 "lr": training.scheduler.get_last_lr()[0],
                 "time": time.time(),
@@ -350,7 +352,7 @@ def _data_and_model(
         if source is not None:
             model.load_state_dict(source["model"])
     if config.channels_last:
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes it; the stubs omit it
     return config, datasets, model
 
 

@@ -22,7 +22,9 @@ and ``gt_valid`` (B, M) bool.
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 
 import torch
 import torch.nn.functional as F
@@ -101,7 +103,7 @@ def detection_losses(
             losses[f"loss_{name}"] = zero
         if len(spec.class_names) > 1:
             losses["loss_cls"] = zero
-        losses["loss"] = sum(losses.values())
+        losses["loss"] = functools.reduce(operator.add, losses.values())
         return losses
     center = torch.stack([p[:, ch("cx")], p[:, ch("cy")]], dim=1)
     losses["loss_center"] = (
@@ -126,7 +128,7 @@ def detection_losses(
     if len(spec.class_names) > 1:
         logits = p[:, [ch(f"cls{c}") for c in range(len(spec.class_names))]]
         losses["loss_cls"] = weights.cls * F.cross_entropy(logits, targets["t_class"][pos])
-    losses["loss"] = sum(losses.values())
+    losses["loss"] = functools.reduce(operator.add, losses.values())
     return losses
 
 

@@ -117,6 +117,8 @@ class Darknet19(nn.Module):
 
 
 class Detector(nn.Module):
+    mean: torch.Tensor  # buffers (registered in __init__)
+    std: torch.Tensor
     """Backbone + 1×1 head emitting K predictors of C channels per cell."""
 
     def __init__(self, config: ModelConfig, loss_config: LossConfig | None = None):
@@ -124,6 +126,7 @@ class Detector(nn.Module):
         self.config = config
         self.spec = config.spec()
         self.loss_config = loss_config or LossConfig()
+        self.backbone: TinyBackbone | Darknet19
         if config.backbone == "tiny":
             self.backbone = TinyBackbone(tuple(config.width))
         elif config.backbone == "darknet19":
@@ -151,6 +154,7 @@ class Detector(nn.Module):
                 bias[:, self.spec.channel(f"cos{b}")] = 1.0  # residual 0 at init
         else:
             bias[:, self.spec.channel("cos")] = 0.1
+        assert self.head.bias is not None  # Conv2d(bias=True)
         with torch.no_grad():
             self.head.bias.copy_(bias.view(-1))
 

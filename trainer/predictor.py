@@ -37,7 +37,7 @@ def load_predictor(
     torch.set_num_threads(threads)
     net, config, _ = load_model(path)
     if config.channels_last:
-        net = net.to(memory_format=torch.channels_last)
+        net = net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes it; the stubs omit it
     return torch_predictor(net, config.channels_last), net.spec, f"torch:{path}"
 
 

@@ -62,7 +62,7 @@ def _mean(report: dict, variant: str, key: tuple[str, str], part: str = "results
 def _closed(b: float | None, v: float | None, u: float | None) -> float:
     """The share (b − v) / (b − u) of the baseline → upper-bound gap a model closes; NaN
     where a value is missing or there is no gap."""
-    if None in (b, v, u) or not math.isfinite(b - u) or abs(b - u) <= 1e-9:
+    if b is None or v is None or u is None or not math.isfinite(b - u) or abs(b - u) <= 1e-9:
         return float("nan")
     return (b - v) / (b - u)
 
@@ -248,8 +248,8 @@ def _plots(out: Path, report: dict) -> list[str]:
     for v in variants:
         rows = report["splits"][0]["results"][v]["tables"]["per_interval"]
         x = np.arange(len(rows))
-        for ax, key in zip(axes, ("abs_rel", "med_err_deg"), strict=True):
-            ax.plot(x, [np.nan if r[key] is None else r[key] for r in rows], "o-", label=v)
+        for ax, metric in zip(axes, ("abs_rel", "med_err_deg"), strict=True):
+            ax.plot(x, [np.nan if r[metric] is None else r[metric] for r in rows], "o-", label=v)
             ax.set_xticks(x)
             ax.set_xticklabels([r["interval"] for r in rows])
             ax.set_xlabel("ground-truth depth (m)")
@@ -343,6 +343,8 @@ def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
     for stem in picks:
         image_path = next((naive / "image_2").glob(f"{stem}.*"))
         image = cv2.imread(str(image_path))
+        if image is None:
+            raise OSError(f"{image_path}: not a readable image")
         camera = Camera(
             read_projection(naive / "calib" / f"{stem}.txt"), image.shape[1], image.shape[0]
         )

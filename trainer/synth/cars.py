@@ -14,10 +14,12 @@ about 1.1 m), which a car-mounted camera at ≈1.65 m always is.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from mapping.geometry.boxes import float3
 from trainer.synth.mesh import EMISSIVE, GLASS, Mesh, MeshBuilder, scaled_mesh
 
 __all__ = ["CarShape", "build_car_mesh", "build_car_mesh_exact", "sample_car_shape"]
@@ -80,15 +82,18 @@ def sample_car_shape(rng: np.random.Generator, palette, weights, hatchback_share
     colour = np.clip(base * rng.uniform(0.9, 1.1) + rng.normal(0.0, 6.0, 3), 0, 255)
     return CarShape(
         dims=(height, width, length),
-        colour=tuple(float(c) for c in colour),
+        colour=float3(colour),
         hatchback=hatchback,
         belt=float(BELTS[rng.integers(len(BELTS))]),
         clearance=float(CLEARANCES[rng.integers(len(CLEARANCES))]),
     )
 
 
-def _quad_grid(a, b, c, d, u0, u1, v0, v1) -> np.ndarray:
+def _quad_grid(
+    quad: Sequence[np.ndarray] | np.ndarray, u0: float, u1: float, v0: float, v1: float
+) -> np.ndarray:
     """Sub-quad of the quad (a, b, c, d) (a→b = u, a→d = v) over [u0, u1] × [v0, v1]."""
+    a, b, c, d = quad
 
     def at(u, v):
         return (1 - v) * ((1 - u) * a + u * b) + v * ((1 - u) * d + u * c)
@@ -160,18 +165,18 @@ def build_car_mesh_exact(shape: CarShape, headlamp=HEADLAMP, tail_lamp=TAIL_LAMP
 def _lamps_and_plates(mb: MeshBuilder, front_p, front_n, rear_p, rear_n, headlamp, tail_lamp):
     """The decals of the body's front (x = +L) and rear (x = −L) faces."""
     # Front: headlamps at the upper corners, a grille between them, a plate below.
-    a, bb, cc, d = front_p[0], front_p[3], front_p[2], front_p[1]  # u across, v up
-    mb.decal(_quad_grid(a, bb, cc, d, 0.0, 1.0, 0.0, 0.28), front_n, BUMPER)
+    quad = front_p[0], front_p[3], front_p[2], front_p[1]  # u across, v up
+    mb.decal(_quad_grid(quad, 0.0, 1.0, 0.0, 0.28), front_n, BUMPER)
     for u0, u1 in ((0.04, 0.27), (0.73, 0.96)):
-        mb.decal(_quad_grid(a, bb, cc, d, u0, u1, 0.58, 0.92), front_n, headlamp, EMISSIVE, 0.01)
-    mb.decal(_quad_grid(a, bb, cc, d, 0.32, 0.68, 0.52, 0.86), front_n, GRILLE, offset=0.01)
-    mb.decal(_quad_grid(a, bb, cc, d, 0.36, 0.64, 0.08, 0.24), front_n, PLATE, offset=0.012)
+        mb.decal(_quad_grid(quad, u0, u1, 0.58, 0.92), front_n, headlamp, EMISSIVE, 0.01)
+    mb.decal(_quad_grid(quad, 0.32, 0.68, 0.52, 0.86), front_n, GRILLE, offset=0.01)
+    mb.decal(_quad_grid(quad, 0.36, 0.64, 0.08, 0.24), front_n, PLATE, offset=0.012)
     # Rear: red tail lamps at the upper corners, the plate in the middle.
-    a, bb, cc, d = rear_p[1], rear_p[2], rear_p[3], rear_p[0]
-    mb.decal(_quad_grid(a, bb, cc, d, 0.0, 1.0, 0.0, 0.25), rear_n, BUMPER)
+    quad = rear_p[1], rear_p[2], rear_p[3], rear_p[0]
+    mb.decal(_quad_grid(quad, 0.0, 1.0, 0.0, 0.25), rear_n, BUMPER)
     for u0, u1 in ((0.02, 0.25), (0.75, 0.98)):
-        mb.decal(_quad_grid(a, bb, cc, d, u0, u1, 0.55, 0.95), rear_n, tail_lamp, EMISSIVE, 0.01)
-    mb.decal(_quad_grid(a, bb, cc, d, 0.36, 0.64, 0.3, 0.55), rear_n, PLATE, offset=0.01)
+        mb.decal(_quad_grid(quad, u0, u1, 0.55, 0.95), rear_n, tail_lamp, EMISSIVE, 0.01)
+    mb.decal(_quad_grid(quad, 0.36, 0.64, 0.3, 0.55), rear_n, PLATE, offset=0.01)
 
 
 def _wheels(mb: MeshBuilder, shape: CarShape, L, W, c, b, front_n, rear_n, side_pos_n,
@@ -216,10 +221,10 @@ def _cabin(mb: MeshBuilder, shape: CarShape, L, W, b, colour) -> None:
     cabin = mb.solid(cab_pts, cab_faces, colour, skip=(0,))
     glass = (70.0, 60.0, 55.0)
     windshield, wn = cabin[2]  # +x: (1, 2, 6, 5): bottom edge 1→2, top 5→6
-    mb.decal(_quad_grid(*windshield[[0, 1, 2, 3]], 0.05, 0.95, 0.06, 0.94), wn, glass, GLASS)
+    mb.decal(_quad_grid(windshield[[0, 1, 2, 3]], 0.05, 0.95, 0.06, 0.94), wn, glass, GLASS)
     rear_glass, rn = cabin[3]  # −x: (0, 3, 7, 4)
-    mb.decal(_quad_grid(*rear_glass[[0, 1, 2, 3]], 0.06, 0.94, 0.1, 0.9), rn, glass, GLASS)
+    mb.decal(_quad_grid(rear_glass[[0, 1, 2, 3]], 0.06, 0.94, 0.1, 0.9), rn, glass, GLASS)
     for k in (4, 5):  # sides: (3, 2, 6, 7) and (0, 1, 5, 4): rear→front along u
         p, sn = cabin[k]
-        mb.decal(_quad_grid(*p[[0, 1, 2, 3]], 0.04, 0.47, 0.1, 0.86), sn, glass, GLASS)
-        mb.decal(_quad_grid(*p[[0, 1, 2, 3]], 0.53, 0.93, 0.1, 0.86), sn, glass, GLASS)
+        mb.decal(_quad_grid(p[[0, 1, 2, 3]], 0.04, 0.47, 0.1, 0.86), sn, glass, GLASS)
+        mb.decal(_quad_grid(p[[0, 1, 2, 3]], 0.53, 0.93, 0.1, 0.86), sn, glass, GLASS)

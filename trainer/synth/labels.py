@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.contracts.detections import Detection
-from mapping.geometry.boxes import box_corners, box_from_world, project_boxes
+from mapping.geometry.boxes import box_corners, box_from_world, float3, project_boxes
 from mapping.geometry.transforms import alpha_from_rotation_y, rot_y
 
 __all__ = ["CarView", "LabelConfig", "kitti_labels"]
@@ -113,6 +113,7 @@ def kitti_labels(
         np.array([c.position for c in cars]),
         rot_y(np.array([c.yaw for c in cars])),
     )
+    assert isinstance(rotation_y, np.ndarray)  # (N,): N boxes in
     corners = box_corners(dims, location, rotation_y)
     boxes, valid = project_boxes(camera, corners, near=view.near)
     full, _ = project_boxes(camera, corners, near=view.near, clip=False)
@@ -149,7 +150,7 @@ def kitti_labels(
                 occluded=0 if fraction >= v0 else (1 if fraction >= v1 else 2),
                 alpha=float(alpha_from_rotation_y(ry, loc[0], loc[2])),
                 bbox=bbox,
-                dims=tuple(float(v) for v in dims[k]),
+                dims=float3(dims[k]),
                 location=(float(loc[0]), float(loc[1]), float(loc[2])),
                 rotation_y=ry,
                 track_id=car.track_id,

@@ -15,9 +15,12 @@ is always above the body's top face (see ``trainer.synth.cars``).
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+
+from mapping.geometry.boxes import float3
 
 __all__ = [
     "DIFFUSE",
@@ -69,7 +72,9 @@ class Mesh:
     starts: np.ndarray
 
 
-def scaled_mesh(mesh: Mesh, scale: np.ndarray, colour_map: dict | None = None) -> Mesh:
+def scaled_mesh(
+    mesh: Mesh, scale: np.ndarray | Sequence[float], colour_map: dict | None = None
+) -> Mesh:
     """``mesh`` scaled per axis by ``scale`` (3,) (normals transform with the inverse scale).
 
     Args:
@@ -141,7 +146,7 @@ class MeshBuilder:
     def _add_face(self, idx, normal, colour, material, writes_id, batch=None) -> None:
         self._faces.append(np.asarray(idx, dtype=np.int64))
         self._normals.append(np.asarray(normal, dtype=np.float64))
-        self._colours.append(tuple(float(c) for c in colour))
+        self._colours.append(float3(colour))
         self._materials.append(int(material))
         self._writes_id.append(bool(writes_id))
         if batch is None:
@@ -156,7 +161,7 @@ class MeshBuilder:
         colour,
         material: int = DIFFUSE,
         skip: tuple[int, ...] = (),
-        colours: dict[int, tuple] | None = None,
+        colours: Mapping[int, Sequence[float] | np.ndarray] | None = None,
     ) -> list[tuple[np.ndarray, np.ndarray]]:
         """Adds a convex solid; returns (vertex positions (n, 3), normal) of every face.
 

@@ -263,11 +263,13 @@ def _fill_faces(view: View, mesh: Mesh, todo: _Faces, image, ids, instance_id: i
         write_id = ids is not None and mesh.writes_id[k]
         if len(polys) == 1:
             if image is not None:
+                assert colours is not None  # shaded whenever there is an image
                 cv2.fillConvexPoly(image, polys[0], colours[k].tolist(), cv2.LINE_8, SHIFT)
             if write_id:
                 cv2.fillConvexPoly(ids, polys[0], instance_id, cv2.LINE_8, SHIFT)
         else:
             if image is not None:
+                assert colours is not None
                 cv2.fillPoly(image, polys, colours[k].tolist(), cv2.LINE_8, SHIFT)
             if write_id:
                 cv2.fillPoly(ids, polys, instance_id, cv2.LINE_8, SHIFT)

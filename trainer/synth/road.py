@@ -13,7 +13,7 @@ length axis points along heading ``psi`` has KITTI ``rotation_y = atan2(−cos p
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -48,6 +48,13 @@ class Road:
     parking_left: float
     sidewalk_right: float
     sidewalk_left: float
+    # Plain-float copies of s, xz and psi for the scalar fast path (set in __post_init__).
+    _s0: float = field(init=False, repr=False, compare=False)
+    _ds: float = field(init=False, repr=False, compare=False)
+    _n: int = field(init=False, repr=False, compare=False)
+    _x: list[float] = field(init=False, repr=False, compare=False)
+    _z: list[float] = field(init=False, repr=False, compare=False)
+    _psi: list[float] = field(init=False, repr=False, compare=False)
 
     @property
     def ds(self) -> float:
@@ -79,7 +86,7 @@ class Road:
         object.__setattr__(self, "_z", self.xz[:, 1].tolist())
         object.__setattr__(self, "_psi", self.psi.tolist())
 
-    def _interp(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _interp(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray | float]:
         if isinstance(s, float | int | np.floating):
             x, z, psi = self._interp_scalar(float(s))
             return np.array([x, z]), np.float64(psi)
@@ -91,20 +98,20 @@ class Road:
         psi = self.psi[i] * (1 - t) + self.psi[i + 1] * t
         return xz, psi
 
-    def heading(self, s: np.ndarray | float) -> np.ndarray:
+    def heading(self, s: np.ndarray | float) -> np.ndarray | float:
         """Heading (...,) at arc length s (...,)."""
         return self._interp(s)[1]
 
     def point(self, s: np.ndarray | float, d: np.ndarray | float) -> np.ndarray:
         """Ground positions (..., 2) (x, z) of road coordinates (s, d)."""
         if isinstance(s, float | int | np.floating) and isinstance(d, float | int | np.floating):
-            x, z, psi = self._interp_scalar(float(s))
-            c, sn = math.cos(psi), math.sin(psi)
+            x, z, heading = self._interp_scalar(float(s))
+            c, sn = math.cos(heading), math.sin(heading)
             return np.array([x + d * c, z - d * sn])
         xz, psi = self._interp(s)
-        d = np.asarray(d, dtype=np.float64)
+        offset = np.asarray(d, dtype=np.float64)
         right = np.stack([np.cos(psi), -np.sin(psi)], axis=-1)
-        return xz + d[..., None] * right
+        return xz + offset[..., None] * right
 
     def contains(self, s: np.ndarray | float) -> np.ndarray:
         s = np.asarray(s)

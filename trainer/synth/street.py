@@ -125,9 +125,7 @@ class _Builder:
         _, w, length = shape.dims
         thing = Thing(
             kind="car",
-            make_mesh=lambda shape=shape: build_car_mesh(
-                shape, dom.headlamp_colour, dom.tail_lamp_colour
-            ),
+            make_mesh=partial(build_car_mesh, shape, dom.headlamp_colour, dom.tail_lamp_colour),
             position=np.array([xz[0], 0.0, xz[1]]),
             yaw=float(rotation_y_from_heading(psi)),
             half_extent=np.array([length / 2, w / 2]),
@@ -145,7 +143,9 @@ class _Builder:
             return True
         return False
 
-    def add_prop(self, kind: str, make_mesh, s: float, d: float, psi: float, half, height=0.0):
+    def add_prop(
+        self, kind: str, make_mesh, s: float, d: float, psi: np.ndarray | float, half, height=0.0
+    ):
         xz = self.road.point(s, d)
         thing = Thing(
             kind=kind,
@@ -433,7 +433,7 @@ def generate_world(
             d = side * lane_w * (lane + 0.5)
             speed = side * rng.uniform(6.0, 14.0)
             ego_lane = side > 0 and lane == 0 and ego_speed is not None
-            if ego_lane:
+            if ego_lane and ego_speed is not None:  # the second test for the type checker
                 speed = ego_speed
             span_lo = s_lo - (abs(speed) * moving_duration if side > 0 else 0.0)
             span_hi = s_hi + (abs(speed) * moving_duration if side < 0 else 0.0)

@@ -87,7 +87,7 @@ BASELINES = {"P0": 0.0, "P1": -0.537150, "P3": -0.470560}
 def kitti_calib(camera: Camera) -> dict[str, np.ndarray]:
     """A KITTI object calib dict for ``camera`` (P2); P0, P1, P3 share its intrinsics."""
     K = camera.K
-    calib = {}
+    calib: dict[str, np.ndarray] = {}
     for key in ("P0", "P1", "P2", "P3"):
         if key == "P2":
             calib[key] = camera.P
