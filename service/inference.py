@@ -136,7 +136,7 @@ class Detector:
         camera: Camera,
         score_threshold: float,
         nms_iou: float = 0.5,
-    ) -> tuple[list[Detection], float]:
+    ) -> tuple[list[Detection], float, float]:
         """Detections in one image.
 
         Args:

@@ -29,7 +29,9 @@ __all__ = ["BlobDir", "DatabaseBlobs", "blob_store"]
 BLOB_STORES = ("directory", "postgres")
 
 
-def blob_store(kind: str, root: Path, fsync: bool, writer: Engine, reader: Engine):
+def blob_store(
+    kind: str, root: Path, fsync: bool, writer: Engine, reader: Engine
+) -> BlobDir | DatabaseBlobs:
     """The blob store ``kind`` names: ``directory`` (``root``, the default) or ``postgres``
     (rows of the store's PostgreSQL database; ``root`` only caches files).
 

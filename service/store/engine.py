@@ -101,7 +101,7 @@ def make_engine(url: URL, timeout_s: float, fsync: bool) -> Engine:
     )
 
     @event.listens_for(engine, "connect")
-    def _connect(dbapi_connection, _record) -> None:
+    def _connect(dbapi_connection: Any, _record: Any) -> None:  # the driver's, untyped
         dbapi_connection.isolation_level = None  # no implicit BEGIN/COMMIT by pysqlite
         cursor = dbapi_connection.cursor()
         _wal_mode(cursor, timeout_s)
@@ -120,7 +120,7 @@ def make_engine(url: URL, timeout_s: float, fsync: bool) -> Engine:
     return engine
 
 
-def _wal_mode(cursor, timeout_s: float) -> None:
+def _wal_mode(cursor: Any, timeout_s: float) -> None:
     """Puts the SQLite file in WAL mode (persistent: once it is, only a read of the mode).
 
     Switching the mode takes the file's exclusive lock without SQLite's busy handler, so a

@@ -6,11 +6,14 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from typing import Any
 
 from sqlalchemy import Connection, bindparam, delete, select, update
 
 from . import tables as t
+from .blobs import BlobDir, DatabaseBlobs
 from .engine import lock_blobs, upsert
 from .maps import write_map_delta
 from .records import BlobMissing, FrameRecord, NotFound, VersionConflict
@@ -87,6 +90,10 @@ def _commit_one(
 
 class FrameCommits:
     """``commit_frames``; mixed into the Store (needs its ``_write()`` and ``blobs``)."""
+
+    # Provided by the Store this is mixed into (declared for the type checker only).
+    _write: Callable[[], AbstractContextManager[Connection]]
+    blobs: BlobDir | DatabaseBlobs
 
     def _init_group_commit(self) -> None:
         self._group = threading.Condition()

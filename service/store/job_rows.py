@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from typing import Any
 
-from sqlalchemy import delete, func, insert, or_, select, update
+from sqlalchemy import Connection, Engine, delete, func, insert, or_, select, update
 
 from . import tables as t
 from .records import NotFound
@@ -34,6 +36,10 @@ class LeaseLost(RuntimeError):
 
 class JobRows:
     """Job-queue queries; mixed into the Store (needs its ``_reader`` and ``_write()``)."""
+
+    # Provided by the Store this is mixed into (declared for the type checker only).
+    _reader: Engine
+    _write: Callable[[], AbstractContextManager[Connection]]
 
     def queue_job(self, session_id: str, job: dict[str, Any]) -> bool:
         """Sets the session ``processing`` with ``job`` and queues it, unless the session is

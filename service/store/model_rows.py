@@ -4,9 +4,11 @@ one, the history of activations and the models that failed at run time."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from typing import Any
 
-from sqlalchemy import delete, insert, select, update
+from sqlalchemy import Connection, Engine, delete, insert, select, update
 
 from . import tables as t
 from .engine import insert_ignore, upsert
@@ -19,6 +21,10 @@ _MODEL_KEYS = ("tenant", "version", "name", "sha256", "size", "created")
 
 class ModelRows:
     """Model queries; mixed into the Store (needs its ``_reader`` and ``_write()``)."""
+
+    # Provided by the Store this is mixed into (declared for the type checker only).
+    _reader: Engine
+    _write: Callable[[], AbstractContextManager[Connection]]
 
     def add_model(self, tenant: str, version: str, name: str, sha256: str, size: int) -> None:
         with self._write() as conn:
