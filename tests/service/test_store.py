@@ -271,6 +271,7 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
     (user_version 1): session s1 (tenant-a), frames 0 and 1 of STATIC_CARS and their map,
     the builtin model active for tenant-a. Early version-1 stores lacked the model tables."""
     from mapping.landmark_map import LandmarkMap
+    from mapping.map.config import MapConfig
     from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
     db = tmp_path / "selfsup3d.sqlite"
@@ -288,14 +289,16 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
     assert (session.tenant, session.version, session.map_revision, session.frame_count) == (
         "tenant-a", 2, 2, 2)  # fmt: skip
     assert [s.id for s in store.list_sessions("tenant-a")] == ["s1"]
-    reference = LandmarkMap(kitti_camera)
+    version, header, frames, landmarks = store.load_map_parts("s1")
+    # The map as it was made then: with the settings stored in its header (the defaults of
+    # that time; labels.max_truncated, for one, has changed since).
+    reference = LandmarkMap(kitti_camera, MapConfig.from_dict(header["config"]))
     for k in (0, 1):
         detections = observe(kitti_camera, ego_pose(k), STATIC_CARS)
         reference.add_frame(k, ego_pose(k), detections)
         frame = store.get_frame("s1", k)
         assert frame.detections == [d.as_dict() for d in detections]
         assert np.allclose(np.reshape(frame.T_world_cam, (4, 4)), ego_pose(k))
-    version, header, frames, landmarks = store.load_map_parts("s1")
     assert version == 2 and len(landmarks) == 3
     # The map's frame records lost their pose ("T") to the frame rows; read, they have it back.
     assert not any({"T", "T_world_cam"} & set(r) for r in _stored_map_frames(store))
