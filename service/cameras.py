@@ -81,12 +81,12 @@ def checked_camera(
     if width <= 0 or height <= 0:
         raise ValueError(f"image size must be positive, got {width}×{height}")
     name, values, count = ("P", P, 12) if P is not None else ("K", K, 9)
-    matrix = np.asarray(values, dtype=np.float64).ravel()
-    if matrix.size != count:
-        raise CameraInvalid(name, f"expected {count} numbers, got {matrix.size}")
-    if not np.all(np.isfinite(matrix)):
+    flat = np.asarray(values, dtype=np.float64).ravel()
+    if flat.size != count:
+        raise CameraInvalid(name, f"expected {count} numbers, got {flat.size}")
+    if not np.all(np.isfinite(flat)):
         raise CameraInvalid(name, "must be finite (no NaN or Inf)")
-    matrix = matrix.reshape(3, count // 3)
+    matrix = flat.reshape(3, count // 3)
     _check_intrinsics(name, matrix[:, :3], width, height)
     if name == "P":
         offset = np.linalg.solve(matrix[:, :3], matrix[:, 3])  # t of P = K [I | t]

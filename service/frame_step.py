@@ -117,7 +117,13 @@ class CheckedFrame:
         )
 
 
-def _request_hash(index: int, timestamp: float, T: np.ndarray, image_sha: str | None, dets) -> str:
+def _request_hash(
+    index: int,
+    timestamp: float,
+    T: np.ndarray,
+    image_sha: str | None,
+    dets: Sequence[Detection] | None,
+) -> str:
     # The keys are part of every stored request hash: renaming one ("pose") would turn an
     # identical retry of a frame committed before into a 409.
     payload = {

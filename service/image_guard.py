@@ -20,6 +20,7 @@ writes from the file's structure alone, in Python, in linear time and a few mill
 
 from __future__ import annotations
 
+import mmap
 import re
 import struct
 
@@ -51,8 +52,13 @@ _SCAN_END = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
 # PNG colour type → channels (0 grey, 2 RGB, 3 palette, 4 grey + alpha, 6 RGBA).
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 
+# What the bytes of an image may come as: indexable by byte, searchable by a pattern.
+ImageBytes = bytes | bytearray | memoryview | mmap.mmap
 
-def check_decode_cost(data, ext: str, width: int, height: int, field: str = "image") -> None:
+
+def check_decode_cost(
+    data: ImageBytes, ext: str, width: int, height: int, field: str = "image"
+) -> None:
     """Refuses an image whose structure no camera writes, before it is decoded.
 
     Args:
@@ -72,7 +78,7 @@ def check_decode_cost(data, ext: str, width: int, height: int, field: str = "ima
         _check_png(data, width, height, field)
 
 
-def _check_jpeg(data, width: int, height: int, field: str) -> None:
+def _check_jpeg(data: ImageBytes, width: int, height: int, field: str) -> None:
     _walk_jpeg(data, field)
     pixels = width * height
     if len(data) > MAX_JPEG_BYTES_PER_PIXEL * pixels + SLACK_BYTES:
@@ -85,7 +91,7 @@ def _check_jpeg(data, width: int, height: int, field: str) -> None:
         )
 
 
-def _walk_jpeg(data, field: str) -> None:
+def _walk_jpeg(data: ImageBytes, field: str) -> None:
     """Counts a JPEG's frame headers, scans and other segments, up to their limits."""
     pos, n = 2, len(data)  # after SOI (checked by image_size)
     scans = segments = frames = 0
@@ -137,7 +143,7 @@ def _walk_jpeg(data, field: str) -> None:
         pos += length
 
 
-def _check_png(data, width: int, height: int, field: str) -> None:
+def _check_png(data: ImageBytes, width: int, height: int, field: str) -> None:
     if len(data) < 29:
         return  # a cut IHDR: refused as truncated by the caller
     depth, colour, interlace = data[24], data[25], data[28]

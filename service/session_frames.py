@@ -89,7 +89,9 @@ def _naming(prefix: str) -> Iterator[None]:
         raise
 
 
-def _labels_of(landmark_map: LandmarkMap, indices: list[int]):
+def _labels_of(
+    landmark_map: LandmarkMap, indices: list[int]
+) -> tuple[dict[int, list[Detection]], float]:
     """({index: labels}, seconds it took)."""
     start = time.perf_counter()
     labels = {i: landmark_map.labels_for_frame(i) for i in indices}

@@ -123,14 +123,14 @@ def form_parts(
     kind, options = parse_options_header(content_type)
     if kind == b"application/x-www-form-urlencoded":
         fields = parse_qsl(spool.read().decode("latin-1"), keep_blank_values=True)
-        parts = [(name, value.encode("utf-8", "surrogateescape")) for name, value in fields]
-        if len(parts) > max_parts:
+        pairs = [(name, value.encode("utf-8", "surrogateescape")) for name, value in fields]
+        if len(pairs) > max_parts:
             raise BadRequest(f"more than {max_parts} parts", "body")
-        for name, data in parts:
+        for name, payload in pairs:
             limit = max_part_bytes.get(name, max_part_bytes["*"])
-            if len(data) > limit:
+            if len(payload) > limit:
                 raise BadRequest(f"part {name!r} exceeds {limit} bytes", "body")
-        return parts
+        return pairs
     if kind != b"multipart/form-data":
         raise InvalidInput("expected a multipart/form-data body", "body")
     if b"boundary" not in options:
