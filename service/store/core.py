@@ -119,7 +119,8 @@ class Store(FrameCommits, JobRows, ModelRows):
         self.blob_dir = self.data_dir / "blobs"
         url = resolve_url(self.data_dir, database_url)
         self.url = redacted(url)  # for logs: never the password
-        self.db_path = Path(url.database) if url.get_backend_name() == "sqlite" else None
+        sqlite_file = url.database if url.get_backend_name() == "sqlite" else None
+        self.db_path = Path(sqlite_file) if sqlite_file is not None else None
         self.engine = make_engine(url, timeout_s, fsync)
         self._writer = self.engine.execution_options(**WRITE)
         self._snapshot = snapshot(self.engine)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import functools
 import sqlite3
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,6 @@ from pydantic import SecretStr
 from sqlalchemy import Connection, Engine, Table, create_engine, event, func, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.sql.dml import Insert
 
 __all__ = [
     "WRITE",
@@ -49,10 +48,14 @@ __all__ = [
 WRITE = {"selfsup3d_write": True}
 # Connections per process: the service's worker threads each may hold one.
 _POOL_SIZE, _MAX_OVERFLOW = 5, 35
-_INSERTS = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
-_SNAPSHOT = {"postgresql": {"isolation_level": "REPEATABLE READ"}}
+# Each dialect's own Insert: the one with ``excluded`` and ``on_conflict_do_*``.
+_INSERTS: dict[str, Callable[[Table], sqlite.Insert | postgresql.Insert]] = {
+    "sqlite": sqlite.insert,
+    "postgresql": postgresql.insert,
+}
+_SNAPSHOT: dict[str, dict[str, Any]] = {"postgresql": {"isolation_level": "REPEATABLE READ"}}
 # Reads of one statement need no transaction around it (one round trip, no BEGIN/ROLLBACK).
-_SINGLE_READ = {
+_SINGLE_READ: dict[str, dict[str, Any]] = {
     "postgresql": {"isolation_level": "AUTOCOMMIT"},
     "sqlite": {"selfsup3d_autocommit": True},
 }
@@ -156,7 +159,9 @@ def upsert(conn: Connection, table: Table, rows: list[dict[str, Any]]) -> None:
 
 
 @functools.cache
-def _upsert(dialect: str, table: Table, columns: tuple[str, ...]) -> Insert:
+def _upsert(
+    dialect: str, table: Table, columns: tuple[str, ...]
+) -> sqlite.Insert | postgresql.Insert:
     """The upsert statement, built once (building ``excluded`` costs milliseconds)."""
     stmt = _INSERTS[dialect](table)
     keys = [c.name for c in table.primary_key.columns]

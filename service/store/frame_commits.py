@@ -157,6 +157,7 @@ class FrameCommits:
                     self._group.notify_all()
         if request.error is not None:
             raise request.error
+        assert request.version is not None  # set by _write_batch wherever no error is
         return request.version
 
     def _write_batch(self, batch: list[_CommitRequest]) -> None:

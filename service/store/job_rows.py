@@ -206,7 +206,7 @@ class JobRows:
     def pending_jobs(self) -> int:
         """Jobs in the queue (queued or running, on any replica)."""
         with self._reader.connect() as conn:
-            return int(conn.execute(select(func.count()).select_from(t.jobs)).scalar())
+            return int(conn.execute(select(func.count()).select_from(t.jobs)).scalar_one())
 
 
 def _fair_order(now: float) -> tuple[Any, ...]:

@@ -32,7 +32,7 @@ import json
 from collections import defaultdict
 from typing import Any
 
-from sqlalchemy import Connection, and_, bindparam, delete, select, update
+from sqlalchemy import Connection, Select, and_, bindparam, delete, select, update
 
 from mapping.map.observations import LEGACY_COLUMNS
 
@@ -100,7 +100,7 @@ def _landmark_record(part: dict[str, Any], rows: bytes) -> dict[str, Any]:
     return record
 
 
-def _runs(conn: Connection, query, params: dict[str, Any]) -> dict[int, bytes]:
+def _runs(conn: Connection, query: Select[Any, Any], params: dict[str, Any]) -> dict[int, bytes]:
     """Observation bytes per landmark, its runs joined in row order."""
     runs: dict[int, list[bytes]] = defaultdict(list)
     for lid, rows in conn.execute(query, params):

@@ -55,7 +55,7 @@ def _pre_alembic_version(conn: Connection) -> int | None:
         return None
     if conn.dialect.name != "sqlite":
         return 0
-    return int(conn.exec_driver_sql("PRAGMA user_version").scalar())
+    return int(conn.exec_driver_sql("PRAGMA user_version").scalar_one())
 
 
 def upgrade_schema(conn: Connection) -> None:

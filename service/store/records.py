@@ -42,7 +42,8 @@ def encode_state(state: dict[str, Any]) -> bytes:
 
 def decode_state(blob: bytes) -> dict[str, Any]:
     """Inverse of :func:`encode_state`."""
-    return json.loads(zlib.decompress(blob))
+    state: dict[str, Any] = json.loads(zlib.decompress(blob))  # encoded from such a dict
+    return state
 
 
 @dataclass(frozen=True)

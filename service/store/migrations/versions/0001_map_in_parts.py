@@ -28,7 +28,8 @@ def _encode(state: dict) -> bytes:
 
 
 def _decode(blob: bytes) -> dict:
-    return json.loads(zlib.decompress(blob))
+    state: dict = json.loads(zlib.decompress(blob))  # encoded from a dict
+    return state
 
 
 def _create_missing(existing: set[str]) -> None:

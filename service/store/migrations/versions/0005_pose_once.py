@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import zlib
+from collections.abc import Callable
 
 import sqlalchemy as sa
 from alembic import op
@@ -32,10 +33,11 @@ def _encode(state: dict) -> bytes:
 
 
 def _decode(blob: bytes) -> dict:
-    return json.loads(zlib.decompress(blob))
+    state: dict = json.loads(zlib.decompress(blob))  # encoded from a dict
+    return state
 
 
-def _rewrite_map_frames(change) -> None:
+def _rewrite_map_frames(change: Callable[[dict, list], dict | None]) -> None:
     """Applies ``change(record, T_world_cam 16 numbers) -> record | None`` to every map frame
     record that has a frame row (None: leave it), in keyset-paged batches."""
     bind = op.get_bind()

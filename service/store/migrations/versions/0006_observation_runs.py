@@ -16,6 +16,8 @@ from __future__ import annotations
 import base64
 import json
 import zlib
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import sqlalchemy as sa
 from alembic import op
@@ -36,7 +38,8 @@ def _encode(state: dict) -> bytes:
 
 
 def _decode(blob: bytes) -> dict:
-    return json.loads(zlib.decompress(blob))
+    state: dict = json.loads(zlib.decompress(blob))  # encoded from a dict
+    return state
 
 
 _parts = sa.table(
@@ -61,7 +64,7 @@ _WRITE_PART = (
 )
 
 
-def _each_part_page():
+def _each_part_page() -> Iterator[Sequence[sa.Row[Any, Any, Any, Any]]]:
     """Pages of (session_id, landmark_id, version, state) of the live parts, keyset-paged."""
     bind = op.get_bind()
     query = (
