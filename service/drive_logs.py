@@ -17,6 +17,7 @@ import tarfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import IO
 
 import numpy as np
 
@@ -42,7 +43,7 @@ def _safe_name(name: str) -> PurePosixPath:
     return path
 
 
-def _copy_limited(src, dst_path: Path, budget: list[int], name: str) -> None:
+def _copy_limited(src: IO[bytes], dst_path: Path, budget: list[int], name: str) -> None:
     dst_path.parent.mkdir(parents=True, exist_ok=True)
     with open(dst_path, "wb") as dst:
         while chunk := src.read(_COPY_CHUNK):
@@ -83,9 +84,9 @@ def extract_archive(archive: Path, dest: Path, max_bytes: int) -> Path:
                         continue
                     if not member.isfile():
                         raise InvalidInput(f"member {member.name!r} is not a file", "archive")
-                    src = tf.extractfile(member)
-                    assert src is not None
-                    _copy_limited(src, dest / path, budget, member.name)
+                    extracted = tf.extractfile(member)
+                    assert extracted is not None
+                    _copy_limited(extracted, dest / path, budget, member.name)
         else:
             raise InvalidInput("not a tar or zip archive", "archive")
     except (tarfile.TarError, zipfile.BadZipFile, EOFError, OSError) as exc:

@@ -9,6 +9,7 @@ import tempfile
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -18,6 +19,9 @@ from mapping.contracts.kitti import format_object_line, write_calib_file
 from mapping.evaluation.drawing import draw_box_2d, draw_box_3d
 from mapping.geometry.camera import Camera
 from service.store import FrameRecord
+
+if TYPE_CHECKING:
+    from _typeshed import ReadableBuffer
 
 __all__ = [
     "PREVIEW_MAX_SIDE",
@@ -62,9 +66,10 @@ class _Chunks(io.RawIOBase):
     def writable(self) -> bool:
         return True
 
-    def write(self, data) -> int:
-        self._parts.append(bytes(data))
-        return len(data)
+    def write(self, data: ReadableBuffer) -> int:
+        chunk = memoryview(data)
+        self._parts.append(bytes(chunk))
+        return len(chunk)
 
     def drain(self) -> bytes:
         out, self._parts = b"".join(self._parts), []
@@ -188,6 +193,7 @@ def render_preview(
     """
     view = preview_camera(camera)
     size = (view.height, view.width)
+    canvas: np.ndarray
     if image_bgr is None:
         canvas = np.full((*size, 3), _CANVAS_GREY, dtype=np.uint8)
     elif image_bgr.shape[:2] != size:

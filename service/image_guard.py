@@ -31,6 +31,7 @@ __all__ = [
     "MAX_JPEG_SCANS",
     "MAX_JPEG_SEGMENTS",
     "SLACK_BYTES",
+    "ImageBytes",
     "check_decode_cost",
 ]
 

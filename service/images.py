@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from service.errors import InvalidInput
-from service.image_guard import check_decode_cost
+from service.image_guard import ImageBytes, check_decode_cost
 
 __all__ = ["MAX_IMAGE_SIDE", "decode_image", "image_extension", "image_size"]
 
@@ -39,7 +39,7 @@ def image_extension(data: bytes) -> str | None:
     return None
 
 
-def _png_size(data) -> tuple[int, int]:
+def _png_size(data: ImageBytes) -> tuple[int, int]:
     # Signature (8), then the IHDR chunk: length (4) = 13, type (4), width (4), height (4), ...
     if len(data) < 24 or data[12:16] != b"IHDR":
         raise ValueError("no IHDR chunk after the PNG signature")
@@ -49,7 +49,7 @@ def _png_size(data) -> tuple[int, int]:
     return width, height
 
 
-def _jpeg_size(data) -> tuple[int, int]:
+def _jpeg_size(data: ImageBytes) -> tuple[int, int]:
     pos, n = 2, len(data)  # after SOI
     while pos < n:
         if data[pos] != 0xFF:
@@ -79,7 +79,7 @@ def _jpeg_size(data) -> tuple[int, int]:
     raise ValueError("no frame header (SOF) before the end of the data")
 
 
-def image_size(data, field: str = "image") -> tuple[str, int, int]:
+def image_size(data: ImageBytes, field: str = "image") -> tuple[str, int, int]:
     """Reads an image's format and size from its header alone, without decoding it.
 
     Args:

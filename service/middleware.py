@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import re
 import time
+from collections.abc import Mapping
 from contextlib import AsyncExitStack
 
 import anyio
@@ -43,7 +44,11 @@ log = logging.getLogger("selfsup3d.service")
 
 
 def error_response(
-    status: int, kind: str, message: str, field: str | None, headers=None
+    status: int,
+    kind: str,
+    message: str,
+    field: str | None,
+    headers: Mapping[str, str] | None = None,
 ) -> JSONResponse:
     body = {"error": {"type": kind, "field": field, "message": message}}
     return JSONResponse(body, status_code=status, headers=headers)

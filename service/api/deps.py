@@ -50,7 +50,8 @@ class Services:
 
 
 def get_services(request: Request) -> Services:
-    return request.app.state.services
+    services: Services = request.app.state.services  # set by the lifespan
+    return services
 
 
 _bearer = HTTPBearer(auto_error=False, description="API key: 'Authorization: Bearer KEY'.")
