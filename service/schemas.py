@@ -42,6 +42,7 @@ __all__ = [
     "FrameList",
     "FrameMeta",
     "FrameOut",
+    "FrameSource",
     "Health",
     "JobOut",
     "LabelOut",
@@ -65,6 +66,8 @@ MAX_DETECTIONS = 256
 # Frames one batch may carry (POST …/frames/batch): its work is one request's, under one
 # session lock and one admission slot, so it is bounded like a frame's, 64 times over.
 MAX_BATCH_FRAMES = 64
+# Who found a frame's detections: the service's model, or the fleet (precomputed).
+FrameSource = Literal["model", "precomputed"]
 
 
 class _In(BaseModel):
@@ -431,7 +434,7 @@ class FrameOut(BaseModel):
     session_id: str
     index: int
     revision: int = Field(description="Map revision the labels reflect.")
-    source: Literal["model", "precomputed"]
+    source: FrameSource
     model_version: str | None
     replayed: bool = Field(description="True when this repeats an already committed request.")
     detections: list[DetectionWire]
@@ -509,7 +512,7 @@ class FrameInfo(BaseModel):
     timestamp: float
     T_world_cam: list[float]
     has_image: bool
-    source: Literal["model", "precomputed"]
+    source: FrameSource
     model_version: str | None
     detections: list[DetectionWire]
 

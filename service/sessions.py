@@ -17,6 +17,7 @@ changed, not the session size); only a first touch or a re-run reloads the whole
 
 from __future__ import annotations
 
+import builtins  # "list" in the class below names SessionService.list
 import uuid
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -152,7 +153,7 @@ class SessionService:
         frames: Sequence[FrameInput],
         background: bool = False,
         batch: bool = True,
-    ) -> list[FrameResult]:
+    ) -> builtins.list[FrameResult]:
         """Adds a batch of frames in ONE commit (:mod:`service.session_frames`): all of them
         durable, or none; each answered as :meth:`add_frame` answers it, in order.
 
@@ -176,11 +177,13 @@ class SessionService:
         except NotFound:
             raise ResourceNotFound(f"unknown frame {index}", "index") from None
 
-    def frame_indices(self, tenant: str, session_id: str) -> list[int]:
+    def frame_indices(self, tenant: str, session_id: str) -> builtins.list[int]:
         self.get(tenant, session_id)
         return self.store.frame_indices(session_id)
 
-    def labels(self, tenant: str, session_id: str, index: int) -> tuple[int, list[Detection]]:
+    def labels(
+        self, tenant: str, session_id: str, index: int
+    ) -> tuple[int, builtins.list[Detection]]:
         """(map revision, labels) of a frame at the session's current map."""
         self.frame(tenant, session_id, index)
         with self._maps.lock(session_id):
@@ -189,7 +192,7 @@ class SessionService:
 
     def all_labels(
         self, tenant: str, session_id: str
-    ) -> tuple[int, list[FrameRecord], dict[int, list[Detection]]]:
+    ) -> tuple[int, builtins.list[FrameRecord], dict[int, builtins.list[Detection]]]:
         """One consistent snapshot: (revision, frames, labels of every frame)."""
         self.get(tenant, session_id)
         with self._maps.lock(session_id):
@@ -198,7 +201,7 @@ class SessionService:
             labels = {f.index: landmark_map.labels_for_frame(f.index) for f in frames}
             return landmark_map.revision, frames, labels
 
-    def landmarks(self, tenant: str, session_id: str) -> tuple[int, list[dict[str, Any]]]:
+    def landmarks(self, tenant: str, session_id: str) -> tuple[int, builtins.list[dict[str, Any]]]:
         """(map revision, the landmark map as JSON-ready dicts)."""
         self.get(tenant, session_id)
         with self._maps.lock(session_id):
@@ -209,7 +212,7 @@ class SessionService:
         self,
         session_id: str,
         expected_version: int,
-        rows: list[FrameRecord],
+        rows: builtins.list[FrameRecord],
         landmark_map: LandmarkMap,
     ) -> None:
         """Commits a re-run: every frame's new detections and the rebuilt map, atomically."""

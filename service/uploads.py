@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import tempfile
 from collections import deque
-from collections.abc import Awaitable, Callable
-from typing import IO, Any
+from typing import IO
 from urllib.parse import parse_qsl
 
 import anyio
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.types import Message, Receive
 
 from service.admission import ClientGone
 from service.errors import BadRequest, InvalidInput, TimedOut
@@ -28,8 +28,6 @@ __all__ = ["SPOOL_MEMORY_BYTES", "BodyReader", "form_parts"]
 
 SPOOL_MEMORY_BYTES = 1 << 20
 _CHUNK = 1 << 20
-
-Receive = Callable[[], Awaitable[dict[str, Any]]]
 
 
 class BodyReader:
@@ -42,7 +40,7 @@ class BodyReader:
 
     def __init__(self, receive: Receive):
         self._receive = receive
-        self._kept: deque[dict[str, Any]] = deque()
+        self._kept: deque[Message] = deque()
         self._disconnected = False
 
     async def gone(self) -> bool:
@@ -56,7 +54,7 @@ class BodyReader:
                     self._kept.append(message)
         return self._disconnected
 
-    async def _next(self) -> dict[str, Any]:
+    async def _next(self) -> Message:
         return self._kept.popleft() if self._kept else await self._receive()
 
     async def spool(self, timeout_s: float) -> IO[bytes]:

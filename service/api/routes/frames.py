@@ -4,7 +4,7 @@ read a frame, its labels, a preview."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import IO, Annotated, Literal, TypeVar
+from typing import IO, Annotated, Literal, TypeVar, cast
 
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -26,6 +26,7 @@ from service.schemas import (
     FrameList,
     FrameMeta,
     FrameOut,
+    FrameSource,
     LabelOut,
     LabelsOut,
 )
@@ -91,7 +92,9 @@ def _one_each(parts: list[tuple[str, bytes]]) -> dict[str, bytes]:
     return named
 
 
-async def _admitted(request: Request, weight: int, work: Callable[[IO[bytes]], Response]):
+async def _admitted(
+    request: Request, weight: int, work: Callable[[IO[bytes]], Response]
+) -> Response:
     """Runs ``work`` on the request's spooled body in the thread pool, once the request has
     an admission slot (503 when the service is overloaded; nothing runs when the client
     left while it waited). The body is read only then, within ``body_timeout_s`` (408)."""
@@ -253,7 +256,7 @@ def get_frame(session_id: str, index: Index, tenant: Tenant, svc: Svc) -> FrameI
         timestamp=frame.timestamp,
         T_world_cam=frame.T_world_cam,
         has_image=frame.image_sha is not None,
-        source=frame.source,
+        source=cast(FrameSource, frame.source),  # checked by FrameInfo
         model_version=frame.model_version,
         detections=detections_out([Detection.from_dict(d) for d in frame.detections]),
     )
@@ -271,7 +274,7 @@ def get_labels(
     svc: Svc,
     format: Annotated[Literal["json", "kitti"], Query(description="json or kitti")] = "json",
     difficulty: DifficultyQuery = "all",
-):
+) -> Response:
     """The frame's labels at the current map revision (header X-Map-Revision). ``kitti``
     gives a KITTI label file (16 fields, the last the label confidence). ``difficulty`` keeps
     the labels of that KITTI level (each label carries its ``truncated`` and ``occluded``)."""
