@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+from collections.abc import AsyncIterator, Mapping
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -24,7 +25,7 @@ import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, SecretStr
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import __version__
@@ -131,7 +132,9 @@ def _add_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        first = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
+        first: Mapping[str, Any] = (
+            exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
+        )
         loc = [str(p) for p in first.get("loc", ())]
         message = str(first.get("msg"))
         if first.get("type") == "json_invalid":  # loc is ("body", byte position)
@@ -174,7 +177,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     metrics = services.metrics if services else Metrics()
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         built = services or build_services(settings, metrics)
         app.state.services = built
         app.state.admission = Admission(
@@ -245,6 +248,7 @@ def _document_form_json(app: FastAPI, *models: type[BaseModel]) -> None:
                     if components.setdefault(name, sub) != sub:
                         raise RuntimeError(f"OpenAPI: two different schemas named {name}")
             components.update(UPLOAD_SCHEMAS)
+        assert app.openapi_schema is not None  # generate() keeps the schema there
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
@@ -252,7 +256,7 @@ def _document_form_json(app: FastAPI, *models: type[BaseModel]) -> None:
 
 def openapi_json() -> str:
     """The app's OpenAPI schema as stable, committed JSON text."""
-    app = create_app(Settings(api_keys=""))
+    app = create_app(Settings(api_keys=SecretStr("")))
     return json.dumps(app.openapi(), indent=2, sort_keys=True) + "\n"
 
 
