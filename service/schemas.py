@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
 from pydantic import (
     BaseModel,
@@ -68,6 +68,8 @@ MAX_DETECTIONS = 256
 MAX_BATCH_FRAMES = 64
 # Who found a frame's detections: the service's model, or the fleet (precomputed).
 FrameSource = Literal["model", "precomputed"]
+SessionKind = Literal["stream", "drive_log"]
+SessionStatus = Literal["open", "processing", "closed", "failed"]
 
 
 class _In(BaseModel):
@@ -105,17 +107,22 @@ class CameraIn(_In):
     )
 
     # Not Optional: absent means None (the default), but an explicit null is a 422, as the
-    # schema says. The lengths are checked below (the error names the camera).
-    P: list[float] = Field(
-        default=None,
-        description="12 numbers, row-major 3×4.",
-        json_schema_extra={"minItems": 12, "maxItems": 12},
-    )
-    K: list[float] = Field(
-        default=None,
-        description="9 numbers, row-major 3×3.",
-        json_schema_extra={"minItems": 9, "maxItems": 9},
-    )
+    # schema says. The lengths are checked below (the error names the camera). What the
+    # type checker sees is what the attributes hold: a list, or None when absent.
+    if TYPE_CHECKING:
+        P: list[float] | None = None
+        K: list[float] | None = None
+    else:
+        P: list[float] = Field(
+            default=None,
+            description="12 numbers, row-major 3×4.",
+            json_schema_extra={"minItems": 12, "maxItems": 12},
+        )
+        K: list[float] = Field(
+            default=None,
+            description="9 numbers, row-major 3×3.",
+            json_schema_extra={"minItems": 9, "maxItems": 9},
+        )
     width: int = Field(gt=0, le=MAX_IMAGE_SIDE, description="Image width, pixels.")
     height: int = Field(gt=0, le=MAX_IMAGE_SIDE, description="Image height, pixels.")
 
@@ -147,7 +154,8 @@ class CameraOut(BaseModel):
 def _map_option(kind: Any, default: Any, spec: OptionSpec) -> tuple[Any, Any]:
     """A pydantic (type, Field) pair for one MapConfig field: strict types, its bounds."""
     numeric = {"ge": spec.ge, "le": spec.le, "gt": spec.gt}
-    bounds = {k: v for k, v in numeric.items() if v is not None}
+    bounds: dict[str, Any] = {k: v for k, v in numeric.items() if v is not None}
+    typed: Any  # a type expression, built at run time
     if kind is bool:
         typed = StrictBool
     elif kind is int:
@@ -157,7 +165,7 @@ def _map_option(kind: Any, default: Any, spec: OptionSpec) -> tuple[Any, Any]:
     elif kind == float | None:
         typed = Annotated[StrictFloat, Field(**bounds)] | None
     elif kind is str:
-        typed = Literal[spec.choices]  # type: ignore[valid-type]
+        typed = Literal[spec.choices]
     else:  # tuple[str, ...]: a list of class names
         name = Annotated[StrictStr, Field(min_length=1, max_length=64)]
         typed = Annotated[list[name], Field(min_length=1, max_length=spec.max_items)]
@@ -191,13 +199,17 @@ class _MapOptionsBase(_In):
 
 _GROUP_MODELS = {key: _group_model(key, group) for key, group in GROUPS.items()}
 
-MapOptions = create_model(
-    "MapOptions",
-    __base__=_MapOptionsBase,
-    __doc__="Landmark-map settings (mapping.map.config.MapConfig), by group: types, defaults, "
-    "bounds. The flat names of earlier versions (such as existence_labels) are accepted too.",
-    **{key: (model, Field(default_factory=model)) for key, model in _GROUP_MODELS.items()},
-)
+if TYPE_CHECKING:  # built at run time: to the type checker, a _MapOptionsBase
+    MapOptions = _MapOptionsBase
+else:
+    MapOptions = create_model(
+        "MapOptions",
+        __base__=_MapOptionsBase,
+        __doc__="Landmark-map settings (mapping.map.config.MapConfig), by group: types, "
+        "defaults, bounds. The flat names of earlier versions (such as existence_labels) are "
+        "accepted too.",
+        **{key: (model, Field(default_factory=model)) for key, model in _GROUP_MODELS.items()},
+    )
 
 
 class SessionOptions(_In):
@@ -217,7 +229,7 @@ class SessionOptions(_In):
         description="Shorthand for map.labels.frame_window (None: as map gives it). Answers "
         "give it in map.labels.",
     )
-    map: MapOptions = Field(  # type: ignore[valid-type]
+    map: MapOptions = Field(
         default_factory=MapOptions,
         description="Landmark-map settings by group (association gates, fusion weighting, "
         "…); only the fields given change from their defaults.",
@@ -277,8 +289,8 @@ class SessionCreate(_In):
 class SessionOut(BaseModel):
     id: str
     name: str
-    kind: Literal["stream", "drive_log"]
-    status: Literal["open", "processing", "closed", "failed"]
+    kind: SessionKind
+    status: SessionStatus
     camera: CameraOut
     options: SessionOptions
     created: float = Field(description="Unix time, seconds.")
@@ -304,8 +316,8 @@ class SessionOut(BaseModel):
         return cls(
             id=record.id,
             name=record.name,
-            kind=record.kind,
-            status=record.status,
+            kind=cast(SessionKind, record.kind),  # a stored string, checked here
+            status=cast(SessionStatus, record.status),
             camera=CameraOut(**record.camera),
             options=SessionOptions.from_store(record.options),
             created=record.created,
