@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import httpx
 import numpy as np
@@ -58,6 +58,16 @@ def describe_error(exc: BaseException) -> str | None:
 
 # What a command that talks to the service turns into exit 2 (see selfsup3d.command).
 CLIENT_ERRORS: dict[type[BaseException], int] = {ServiceHTTPError: 2, httpx.HTTPError: 2}
+
+
+def _object(data: Any) -> dict[str, Any]:
+    """Parsed JSON that the API documents as an object (not checked here: the contract)."""
+    return cast(dict[str, Any], data)
+
+
+def _objects(data: Any) -> list[dict[str, Any]]:
+    """Parsed JSON that the API documents as a list of objects (not checked here)."""
+    return cast(list[dict[str, Any]], data)
 
 
 def _raise_for(response: httpx.Response) -> httpx.Response:
@@ -178,10 +188,10 @@ class Client:
     def __enter__(self) -> Client:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _request(self, method: str, url: str, **kwargs) -> httpx.Response:
+    def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
         for attempt in range(self._retries + 1):
             try:
                 response = self._http.request(method, url, **kwargs)
@@ -199,22 +209,22 @@ class Client:
     # -- sessions ---------------------------------------------------------------------------
 
     def health(self) -> dict[str, Any]:
-        return self._request("GET", "/healthz").json()
+        return _object(self._request("GET", "/healthz").json())
 
     def create_session(
         self, camera: dict[str, Any], name: str = "", options: dict[str, Any] | None = None
     ) -> dict[str, Any]:
         body = {"name": name, "camera": camera, "options": options or {}}
-        return self._request("POST", "/v1/sessions", json=body).json()
+        return _object(self._request("POST", "/v1/sessions", json=body).json())
 
     def session(self, session_id: str) -> dict[str, Any]:
-        return self._request("GET", f"/v1/sessions/{session_id}").json()
+        return _object(self._request("GET", f"/v1/sessions/{session_id}").json())
 
     def sessions(self) -> list[dict[str, Any]]:
-        return self._request("GET", "/v1/sessions").json()["sessions"]
+        return _objects(self._request("GET", "/v1/sessions").json()["sessions"])
 
     def close_session(self, session_id: str) -> dict[str, Any]:
-        return self._request("POST", f"/v1/sessions/{session_id}/close").json()
+        return _object(self._request("POST", f"/v1/sessions/{session_id}/close").json())
 
     def delete_session(self, session_id: str) -> None:
         self._request("DELETE", f"/v1/sessions/{session_id}")
@@ -237,12 +247,14 @@ class Client:
         """
         meta = Frame(index, T_world_cam, timestamp, image, detections).meta()
         files = {"image": ("image", image, "application/octet-stream")} if image else None
-        return self._request(
-            "POST",
-            f"/v1/sessions/{session_id}/frames",
-            data={"meta": json.dumps(meta)},
-            files=files,
-        ).json()
+        return _object(
+            self._request(
+                "POST",
+                f"/v1/sessions/{session_id}/frames",
+                data={"meta": json.dumps(meta)},
+                files=files,
+            ).json()
+        )
 
     def add_frames(self, session_id: str, frames: Sequence[Frame]) -> list[dict[str, Any]]:
         """Adds a batch of frames in one request and ONE commit (all durable, or none, when
@@ -263,7 +275,7 @@ class Client:
             params={"count": len(frames)},
             files=files,
         )
-        return response.json()["frames"]
+        return _objects(response.json()["frames"])
 
     def stream_frames(
         self, session_id: str, frames: Iterable[Frame], batch_size: int = 8
@@ -284,7 +296,7 @@ class Client:
 
     def frame(self, session_id: str, index: int) -> dict[str, Any]:
         """A committed frame (``FrameInfo``): ``T_world_cam``, its detections, its model."""
-        return self._request("GET", f"/v1/sessions/{session_id}/frames/{index}").json()
+        return _object(self._request("GET", f"/v1/sessions/{session_id}/frames/{index}").json())
 
     def labels(
         self, session_id: str, index: int, kitti: bool = False, difficulty: str = "all"
@@ -298,11 +310,11 @@ class Client:
         return response.text if kitti else response.json()
 
     def landmark_map(self, session_id: str) -> dict[str, Any]:
-        return self._request("GET", f"/v1/sessions/{session_id}/map").json()
+        return _object(self._request("GET", f"/v1/sessions/{session_id}/map").json())
 
     def rerun(self, session_id: str, model_version: str | None = None) -> dict[str, Any]:
         body = {"model_version": model_version} if model_version else {}
-        return self._request("POST", f"/v1/sessions/{session_id}/rerun", json=body).json()
+        return _object(self._request("POST", f"/v1/sessions/{session_id}/rerun", json=body).json())
 
     def wait(
         self,
@@ -338,13 +350,15 @@ class Client:
             archive = Path(tmp) / "log.tar"
             pack_drive_log(log_dir, archive)
             with open(archive, "rb") as f:
-                return self._request(
-                    "POST",
-                    "/v1/logs",
-                    params=params,
-                    content=f,
-                    headers={"Content-Type": "application/x-tar"},
-                ).json()
+                return _object(
+                    self._request(
+                        "POST",
+                        "/v1/logs",
+                        params=params,
+                        content=f,
+                        headers={"Content-Type": "application/x-tar"},
+                    ).json()
+                )
 
     def download_dataset(
         self, session_id: str, out_dir: str | os.PathLike, difficulty: str = "all"
@@ -368,22 +382,24 @@ class Client:
                         f.write(chunk)
             with tarfile.open(archive) as tar:
                 tar.extractall(out_dir, filter="data")
-        return json.loads((out_dir / "manifest.json").read_text(encoding="utf-8"))
+        return _object(json.loads((out_dir / "manifest.json").read_text(encoding="utf-8")))
 
     # -- models -----------------------------------------------------------------------------
 
     def models(self) -> dict[str, Any]:
-        return self._request("GET", "/v1/models").json()
+        return _object(self._request("GET", "/v1/models").json())
 
     def upload_model(self, path: str | os.PathLike, name: str = "") -> dict[str, Any]:
         data = Path(path).read_bytes()
-        return self._request(
-            "POST",
-            "/v1/models",
-            params={"name": name or Path(path).name},
-            content=data,
-            headers={"Content-Type": "application/octet-stream"},
-        ).json()
+        return _object(
+            self._request(
+                "POST",
+                "/v1/models",
+                params={"name": name or Path(path).name},
+                content=data,
+                headers={"Content-Type": "application/octet-stream"},
+            ).json()
+        )
 
     def activate_model(self, version: str) -> dict[str, Any]:
-        return self._request("POST", f"/v1/models/{version}/activate").json()
+        return _object(self._request("POST", f"/v1/models/{version}/activate").json())
