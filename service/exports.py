@@ -9,7 +9,6 @@ import tempfile
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -19,9 +18,6 @@ from mapping.contracts.kitti import format_object_line, write_calib_file
 from mapping.evaluation.drawing import draw_box_2d, draw_box_3d
 from mapping.geometry.camera import Camera
 from service.store import FrameRecord
-
-if TYPE_CHECKING:
-    from _typeshed import ReadableBuffer
 
 __all__ = [
     "PREVIEW_MAX_SIDE",
@@ -66,10 +62,11 @@ class _Chunks(io.RawIOBase):
     def writable(self) -> bool:
         return True
 
-    def write(self, data: ReadableBuffer) -> int:
-        chunk = memoryview(data)
-        self._parts.append(bytes(chunk))
-        return len(chunk)
+    # tarfile writes bytes; RawIOBase declares any buffer, which 3.11 cannot name outside
+    # typeshed (_typeshed, which no image holds).
+    def write(self, data: bytes) -> int:  # type: ignore[override]
+        self._parts.append(bytes(data))
+        return len(data)
 
     def drain(self) -> bytes:
         out, self._parts = b"".join(self._parts), []
