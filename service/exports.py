@@ -62,7 +62,9 @@ class _Chunks(io.RawIOBase):
     def writable(self) -> bool:
         return True
 
-    def write(self, data) -> int:
+    # tarfile writes bytes; RawIOBase declares any buffer, which 3.11 cannot name outside
+    # typeshed (_typeshed, which no image holds).
+    def write(self, data: bytes) -> int:  # type: ignore[override]
         self._parts.append(bytes(data))
         return len(data)
 
@@ -188,6 +190,7 @@ def render_preview(
     """
     view = preview_camera(camera)
     size = (view.height, view.width)
+    canvas: np.ndarray
     if image_bgr is None:
         canvas = np.full((*size, 3), _CANVAS_GREY, dtype=np.uint8)
     elif image_bgr.shape[:2] != size:
