@@ -3,8 +3,12 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The AB3DMOT peer of bench/ab3dmot_peer.py has an environment of its own: its numpy pin is
+# not the project's.
+AB3DMOT_VENV ?= .venv-ab3dmot
+AB3DMOT_STAMP := $(AB3DMOT_VENV)/.installed
 
-.PHONY: venv demo test lint format bench clean
+.PHONY: venv demo test lint format bench clean ab3dmot-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -35,5 +39,12 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/relabel_kitti_tracking.py
 
+$(AB3DMOT_STAMP): bench/peers/requirements-ab3dmot.txt
+	test -x $(AB3DMOT_VENV)/bin/python || $(PYTHON) -m venv $(AB3DMOT_VENV)
+	$(AB3DMOT_VENV)/bin/python -m pip install -q -r bench/peers/requirements-ab3dmot.txt
+	touch $(AB3DMOT_STAMP)
+
+ab3dmot-venv: $(AB3DMOT_STAMP)
+
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(AB3DMOT_VENV) build *.egg-info
