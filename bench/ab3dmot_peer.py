@@ -4,7 +4,7 @@
     OMP_NUM_THREADS=1 .venv/bin/python bench/ab3dmot_peer.py --split dev --noise all \\
         --settings sweep --out runs/ab3dmot_dev
     OMP_NUM_THREADS=1 .venv/bin/python bench/ab3dmot_peer.py --split heldout --noise all \\
-        --best-from runs/ab3dmot_dev/results.json --out runs/ab3dmot_heldout
+        --best-from runs/ab3dmot_dev/results.json --repeat 2 --out runs/ab3dmot_heldout
 
 Per noise model, each sequence's detections come from the relabel benchmark's own simulated
 detector (the seeds of :func:`mapping.benchmark.relabel_benchmark.run_sequence`, the map's poses
@@ -16,17 +16,21 @@ what it outputs per frame (confirmed tracks, and tracks coasting on their predic
 missed frames, fewer than ``max_age``) comes back, is projected into that frame as KITTI labels
 (the 2D box: the 3D box's projection clipped to the image) and is scored by
 :func:`~mapping.benchmark.relabel_benchmark.evaluate_all`, the benchmark's own evaluation, in
-the slot of the relabel labels, so both are scored on the same sets.
+the slot of the relabel labels, so both are scored on the same sets. AB3DMOT runs online, as
+it is built to: a frame's labels are what it outputs in that frame.
 
 Frames per CPU-second: :func:`time.process_time` over ``add_frame`` + ``labels_for_frame``
 for ``relabel`` (a pass of its own, on the same detections), and over the runner's frame loop
-(world transform, tracker, output) plus the projection into labels for AB3DMOT.
+(world transform, tracker, output) plus the projection into labels for AB3DMOT; with
+``--repeat N`` each is the least of N passes.
 
 ``--settings defaults|sweep|FILE.json`` picks the AB3DMOT settings (a JSON list of
 :data:`SWEEP`-like dicts); every run marks, per noise model, the setting of highest recall at
-precision ≥ ``--min-precision`` (0.95), and ``--best-from`` runs the settings that a dev run's
-``results.json`` chose, beside the defaults. A markdown table per noise model goes to stdout
-(and ``report.md``), every figure to ``results.json``; progress goes to stderr.
+precision ≥ ``--min-precision`` (0.95), and ``--best-from`` runs, per noise model, the setting
+that a dev run's ``results.json`` chose, beside the others. ``--sequences`` replaces
+``--split``. A markdown table per noise model goes to stdout (and ``report.md``), every figure
+to ``results.json``; progress goes to stderr. Without the peer's environment it exits 2 with
+the command that makes it.
 """
 
 from __future__ import annotations
@@ -158,9 +162,16 @@ def tracks_to_labels(
 
 
 def prepare(
-    data: Path, name: str, noise: NamedNoise, seed: int, size: tuple[int, int], config: MapConfig
+    data: Path,
+    name: str,
+    noise: NamedNoise,
+    seed: int,
+    size: tuple[int, int],
+    config: MapConfig,
+    repeat: int = 1,
 ) -> PeerSequence:
-    """One sequence's detections (the benchmark's), relabel's scored result and CPU time."""
+    """One sequence's detections (the benchmark's), relabel's scored result and CPU time (the
+    least of ``repeat`` passes)."""
     camera = Camera.from_P(read_projection(data / "calib" / f"{name}.txt"), *size)
     poses = read_poses(data / "poses" / f"{name}.txt")
     gt = read_tracking_labels(data / "label_02" / f"{name}.txt")
@@ -168,15 +179,17 @@ def prepare(
     if noise.trajectory is not None:  # the map's poses; the camera saw with the true ones
         poses = noise.trajectory.apply(poses, np.random.default_rng([seed, int(name), 1]))
     result = run_sequence(data, name, seed, config, noise, 0.7, 0.3, size)
-    start = time.process_time()
-    m = LandmarkMap(camera, config)
-    for k, T in enumerate(poses):
-        m.add_frame(k, T, detections[k])
-    labels = [m.labels_for_frame(k) for k in range(len(poses))]
-    cpu = time.process_time() - start
-    if sum(map(len, labels)) != sum(len(p) for p, _ in result.frames["relabel"]):
-        raise AssertionError(f"sequence {name}: the timed relabel pass labelled other cars")
-    return PeerSequence(name, camera, poses, detections, result, cpu)
+    cpu = np.inf
+    for _ in range(repeat):
+        start = time.process_time()
+        m = LandmarkMap(camera, config)
+        for k, T in enumerate(poses):
+            m.add_frame(k, T, detections[k])
+        labels = [m.labels_for_frame(k) for k in range(len(poses))]
+        cpu = min(cpu, time.process_time() - start)
+        if sum(map(len, labels)) != sum(len(p) for p, _ in result.frames["relabel"]):
+            raise AssertionError(f"sequence {name}: the timed relabel pass labelled other cars")
+    return PeerSequence(name, camera, poses, detections, result, float(cpu))
 
 
 def peer_python(venv: Path) -> Path:
@@ -188,9 +201,10 @@ def peer_python(venv: Path) -> Path:
 
 
 def run_peer(
-    python: Path, settings: list[dict], sequences: list[PeerSequence]
+    python: Path, settings: list[dict], sequences: list[PeerSequence], repeat: int = 1
 ) -> list[dict[str, tuple[np.ndarray, float]]]:
-    """Per setting: sequence → (the runner's tracks (K, 11), its CPU seconds)."""
+    """Per setting: sequence → (the runner's tracks (K, 11), its CPU seconds: the least of
+    ``repeat`` passes)."""
     with tempfile.TemporaryDirectory(prefix="ab3dmot-") as tmp:
         in_dir, out_dir = Path(tmp) / "in", Path(tmp) / "out"
         in_dir.mkdir()
@@ -201,7 +215,8 @@ def run_peer(
                 T_world_cam=s.T_world_cam,
                 detections=detection_rows(s.detections),
             )
-        subprocess.run([str(python), str(RUNNER), str(in_dir), str(out_dir)], check=True)
+        command = [str(python), str(RUNNER), str(in_dir), str(out_dir), str(repeat)]
+        subprocess.run(command, check=True)
         found = []
         for i in range(len(settings)):
             per_sequence = {}
@@ -271,13 +286,15 @@ def run_noise(
     seed: int,
     min_precision: float,
     config: MapConfig = BENCH_CONFIG,
+    repeat: int = 1,
 ) -> dict:
     """relabel and every AB3DMOT setting on one noise model: {"rows", "best", "markdown"}."""
     noise = NOISE_MODELS[noise_name]
     sizes = image_sizes(data)
     sequences = []
     for name in names:
-        sequences.append(prepare(data, name, noise, seed, sizes.get(name, (1242, 375)), config))
+        size = sizes.get(name, (1242, 375))
+        sequences.append(prepare(data, name, noise, seed, size, config, repeat))
         s = sequences[-1]
         print(
             f"{noise_name} {name}: {len(s.T_world_cam)} frames, relabel {s.relabel_cpu:.2f} CPU s",
@@ -288,23 +305,30 @@ def run_noise(
     rows = [
         row("relabel", score(sequences, relabel), n_frames, sum(s.relabel_cpu for s in sequences))
     ]
-    for setting, found in zip(settings, run_peer(python, settings, sequences), strict=True):
+    for setting, found in zip(settings, run_peer(python, settings, sequences, repeat), strict=True):
         start = time.process_time()
-        labels = {s.name: tracks_to_labels(s.camera, s.T_world_cam, found[s.name][0])
-                  for s in sequences}  # fmt: skip
-        cpu = sum(c for _, c in found.values()) + time.process_time() - start
-        r = row(f"AB3DMOT {setting.get('name', '?')}", score(sequences, labels), n_frames, cpu)
-        r["setting"] = setting
+        labels = {
+            s.name: tracks_to_labels(s.camera, s.T_world_cam, found[s.name][0]) for s in sequences
+        }
+        projection = time.process_time() - start
+        tracker = sum(c for _, c in found.values())
+        name = f"AB3DMOT {setting.get('name', '?')}"
+        r = row(name, score(sequences, labels), n_frames, tracker + projection)
+        r.update(setting=setting, tracker_cpu_seconds=tracker, projection_cpu_seconds=projection)
         rows.append(r)
     best = best_setting(rows[1:], min_precision)
-    text = f"Noise model {noise_name} ({noise.help}); sequences {','.join(names)}; {n_frames} frames.\n\n"
-    text += markdown(rows)
-    ratio = rows[0]["frames_per_cpu_second"] / rows[1]["frames_per_cpu_second"]
-    text += f"\nrelabel / {rows[1]['source']} frames per CPU-second: {ratio:.2f}x\n"
+    text = f"Noise model {noise_name} ({noise.help}); sequences {','.join(names)}; "
+    text += f"{n_frames} frames.\n\n" + markdown(rows)
+    shown = [rows[1]] + [r for r in rows[2:] if r is best or r["source"].endswith("(best on dev)")]
+    speed = "; ".join(
+        f"{r['source']} {rows[0]['frames_per_cpu_second'] / r['frames_per_cpu_second']:.2f}x"
+        for r in shown
+    )
+    text += f"\nrelabel's frames per CPU-second over AB3DMOT's: {speed}.\n"
     if best is None:
         text += f"No AB3DMOT setting reaches precision {min_precision}.\n"
     else:
-        text += f"Best AB3DMOT setting at precision ≥ {min_precision}: {best['source']}.\n"
+        text += f"Best AB3DMOT setting here at precision ≥ {min_precision}: {best['source']}.\n"
     return {"rows": rows, "best": best["setting"] if best else None, "markdown": text}
 
 
@@ -312,7 +336,9 @@ def run_noise(
 def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog="bench/ab3dmot_peer.py", description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="kitti_tracking folder")
-    parser.add_argument("--split", choices=("dev", "heldout"), default="heldout")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--split", choices=("dev", "heldout"), default="heldout")
+    which.add_argument("--sequences", help="e.g. 0006-0010 or 0001,0004 (instead of --split)")
     parser.add_argument("--noise", default="default", help="a noise model, or all")
     parser.add_argument(
         "--settings", default="defaults", help="defaults, sweep, or a JSON list of settings"
@@ -320,9 +346,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--best-from", type=Path, help="a dev run's results.json: its choices too")
     parser.add_argument("--min-precision", type=float, default=0.95)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=1, help="CPU times: the least of N passes")
     parser.add_argument("--peer-venv", type=Path, default=PEER_VENV)
     parser.add_argument("--out", type=Path, default=Path("runs/ab3dmot_peer"))
     args = parser.parse_args(argv)
+    if args.repeat < 1:
+        raise ValueError(f"--repeat: expected at least 1, got {args.repeat}")
     noises = list(NOISE_MODELS) if args.noise == "all" else [args.noise]
     if any(n not in NOISE_MODELS for n in noises):
         raise ValueError(f"--noise: expected one of {', '.join(NOISE_MODELS)} or all")
@@ -337,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         dev = json.loads(args.best_from.read_text(encoding="utf-8"))
         chosen = {n: dev["noise"][n]["best"] for n in noises if dev["noise"].get(n, {}).get("best")}
     python = peer_python(args.peer_venv)
-    names = available_sequences(args.data, None, SPLITS[args.split])
+    names = available_sequences(args.data, args.sequences, SPLITS[args.split])
     report, found = "", {}
     for noise_name in noises:
         mine = list(settings)
@@ -345,17 +374,25 @@ def main(argv: list[str] | None = None) -> int:
             best = chosen[noise_name]
             mine.append({**best, "name": f"{best.get('name', '?')} (best on dev)"})
         found[noise_name] = run_noise(
-            args.data, names, noise_name, mine, python, args.seed, args.min_precision
+            args.data,
+            names,
+            noise_name,
+            mine,
+            python,
+            args.seed,
+            args.min_precision,
+            repeat=args.repeat,
         )
         print(found[noise_name]["markdown"], flush=True)
         report += found[noise_name]["markdown"] + "\n"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.md").write_text(report, encoding="utf-8")
     summary = {
-        "split": args.split,
+        "split": args.sequences or args.split,
         "sequences": names,
         "seed": args.seed,
         "min_precision": args.min_precision,
+        "repeat": args.repeat,
         "noise": {n: {"rows": v["rows"], "best": v["best"]} for n, v in found.items()},
     }
     (args.out / "results.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")

@@ -1,6 +1,6 @@
 """Runs AB3DMOT (``pure-ab-3d-mot``, unedited) on detections written by ``bench/ab3dmot_peer.py``.
 
-    .venv-ab3dmot/bin/python bench/peers/ab3dmot_runner.py IN_DIR OUT_DIR
+    .venv-ab3dmot/bin/python bench/peers/ab3dmot_runner.py IN_DIR OUT_DIR [REPEAT]
 
 Imports only numpy and the tracker, so that it runs in the peer's own environment
 (``make ab3dmot-venv``), whose numpy pin the project's does not meet. ``IN_DIR`` holds
@@ -19,7 +19,8 @@ axis), calls ``Ab3DMot.track`` once per frame, and writes ``OUT_DIR/<setting>/NN
   for fewer than ``max_age`` frames), world frame; ``score`` and ``observed`` are those of the
   track's last detection (``observed`` < ``frame``: the box is a coasting prediction).
 * ``cpu_seconds``: :func:`time.process_time` over the frame loop (the world transform, the
-  tracker and the output rows); not the library's import, nor file input or output.
+  tracker and the output rows), the least of ``REPEAT`` (1) passes; not the library's import,
+  nor file input or output.
 """
 
 from __future__ import annotations
@@ -110,10 +111,11 @@ def track_sequence(
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
-    if len(args) != 2:
-        print("usage: ab3dmot_runner.py IN_DIR OUT_DIR", file=sys.stderr)
+    if len(args) not in (2, 3):
+        print("usage: ab3dmot_runner.py IN_DIR OUT_DIR [REPEAT]", file=sys.stderr)
         return 2
     in_dir, out_dir = Path(args[0]), Path(args[1])
+    repeat = int(args[2]) if len(args) == 3 else 1
     settings = json.loads((in_dir / "settings.json").read_text(encoding="utf-8"))
     sequences = sorted(in_dir.glob("*.npz"))
     for i, setting in enumerate(settings):
@@ -124,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
             with np.load(path) as data:
                 T, dets = data["T_world_cam"], data["detections"]
             tracks, cpu = track_sequence(setting, T, dets)
+            for _ in range(repeat - 1):  # the same tracks again (the tracker is deterministic)
+                cpu = min(cpu, track_sequence(setting, T, dets)[1])
             total += cpu
             np.savez(folder / path.name, tracks=tracks, cpu_seconds=cpu)
         print(f"AB3DMOT {setting.get('name', i)}: {total:.2f} CPU s", file=sys.stderr)

@@ -3,6 +3,8 @@ labels, and (where its environment exists) the real tracker beside relabel."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -131,14 +133,31 @@ def test_the_default_data_is_the_shared_folder_beside_the_repository():
     not (peer.PEER_VENV / "bin" / "python").is_file(),
     reason="no AB3DMOT environment (make ab3dmot-venv)",
 )
-def test_the_real_tracker_runs_beside_relabel(kitti_tracking_dir):
-    python = peer.peer_python(peer.PEER_VENV)
-    found = peer.run_noise(
-        kitti_tracking_dir, ["0000"], "default", [peer.DEFAULTS], python, 0, 0.95
-    )
-    relabel, ab3dmot = found["rows"]
-    assert relabel["source"] == "relabel" and ab3dmot["source"] == "AB3DMOT defaults"
-    for r in (relabel, ab3dmot):
+def test_the_real_tracker_runs_beside_relabel_and_a_dev_choice_carries_over(
+    kitti_tracking_dir, tmp_path, capsys
+):
+    settings = tmp_path / "settings.json"
+    settings.write_text(json.dumps([peer.DEFAULTS, {"name": "s0.5", "min_score": 0.5}]))
+    common = ["--data", str(kitti_tracking_dir), "--sequences", "0000", "--noise", "default"]
+    dev_run = [
+        "--settings",
+        str(settings),
+        "--min-precision",
+        "0.5",
+        "--out",
+        str(tmp_path / "dev"),
+    ]
+    assert peer.main([*common, *dev_run]) == 0
+    dev = json.loads((tmp_path / "dev" / "results.json").read_text())
+    rows = dev["noise"]["default"]["rows"]
+    assert [r["source"] for r in rows] == ["relabel", "AB3DMOT defaults", "AB3DMOT s0.5"]
+    for r in rows:
         assert 0.2 < r["recall"] <= 1 and 0.5 < r["precision"] <= 1
         assert r["frames_per_cpu_second"] > 0 and {"all", "static", "moving"} <= set(r["sets"])
-    assert "| AB3DMOT defaults |" in found["markdown"]
+    best = dev["noise"]["default"]["best"]
+    assert best == max(rows[1:], key=lambda r: r["recall"])["setting"]
+    # The held-out run (here the same sequence) runs the defaults and the dev run's choice.
+    heldout_run = ["--best-from", str(tmp_path / "dev" / "results.json"), "--out", str(tmp_path)]
+    assert peer.main([*common, *heldout_run]) == 0
+    out = capsys.readouterr().out
+    assert "| AB3DMOT defaults |" in out and f"| AB3DMOT {best['name']} (best on dev) |" in out
