@@ -51,13 +51,15 @@ from mapping.benchmark.relabel_benchmark import (
     SPLITS,
     SequenceResult,
     available_sequences,
-    evaluate_all,
     image_sizes,
     run_sequence,
 )
+from mapping.benchmark.set_scores import TRACK_IOUS, SetScores, score_sets
 from mapping.benchmark.simulate import NOISE_MODELS, NamedNoise, drive_detections
 from mapping.contracts.detections import Detection
 from mapping.contracts.kitti import read_poses, read_projection, read_tracking_labels
+from mapping.evaluation.kitti_sets import HEADLINE, SETS, GroundTruthSet
+from mapping.geometry.boxes import float3, float4
 from mapping.geometry.camera import Camera
 from mapping.geometry.reprojection import project_landmarks
 from mapping.geometry.transforms import alpha_from_rotation_y, rot_y
@@ -149,9 +151,9 @@ def tracks_to_labels(
             out[k].append(
                 Detection(
                     alpha=float(alpha_from_rotation_y(ry, x[0], x[2])),
-                    bbox=tuple(float(v) for v in proj.boxes[i]),
-                    dims=tuple(float(v) for v in dims[i]),
-                    location=tuple(float(v) for v in x),
+                    bbox=float4(proj.boxes[i]),
+                    dims=float3(dims[i]),
+                    location=float3(x),
                     rotation_y=ry,
                     score=float(rows[i, 9]),
                     track_id=int(rows[i, 1]),
@@ -227,18 +229,26 @@ def run_peer(
     return found
 
 
-def score(sequences: list[PeerSequence], labels: dict[str, list[list[Detection]]]) -> dict:
-    """{set: Evaluation} of ``labels`` (sequence → per-frame labels): the benchmark's own
-    evaluation, with the labels in the relabel slot of each sequence's result."""
+def score(
+    sequences: list[PeerSequence],
+    labels: dict[str, list[list[Detection]]],
+    sets: dict[str, GroundTruthSet] = SETS,
+) -> dict[str, SetScores]:
+    """Set key → the benchmark's own figures (:func:`~mapping.benchmark.set_scores.score_sets`)
+    of ``labels`` (sequence → per-frame labels), put in the relabel slot of each sequence's
+    result: read them as ``table["relabel"]`` and ``tracks["relabel"]``."""
     results = []
     for s in sequences:
         frames = [(labels[s.name][k], g) for k, (_, g) in enumerate(s.result.frames["relabel"])]
         results.append(replace(s.result, frames={**s.result.frames, "relabel": frames}))
-    return evaluate_all(results)["relabel"]
+    return score_sets(results, sets)
 
 
-def row(source: str, table: dict, frames: int, cpu: float) -> dict:
-    """One label source's figures (the report's row and its JSON)."""
+def row(source: str, scores: dict[str, SetScores], frames: int, cpu: float) -> dict:
+    """One label source's figures on the first (headline) set of ``scores``, the report's row,
+    and every set's evaluations and track shares for results.json."""
+    headline = next(iter(scores.values()))
+    table = headline.table["relabel"]
     a = table["all"]
     return {
         "source": source,
@@ -249,9 +259,19 @@ def row(source: str, table: dict, frames: int, cpu: float) -> dict:
         "abs_rel": a.depth["abs_rel"],
         "med_err_deg": a.viewpoint["med_err_deg"],
         "with_heading": a.viewpoint["count"] / a.tp if a.tp else float("nan"),
+        "tracks": headline.tracks["relabel"][TRACK_IOUS[0]]["all"].share,
         "cpu_seconds": cpu,
         "frames_per_cpu_second": frames / cpu if cpu > 0 else float("inf"),
-        "sets": {key: ev.as_dict() for key, ev in table.items()},
+        "sets": {
+            key: {
+                "evaluations": {g: e.as_dict() for g, e in sc.table["relabel"].items()},
+                "tracks": {
+                    str(iou): {g: c.as_dict() for g, c in by_group.items()}
+                    for iou, by_group in sc.tracks["relabel"].items()
+                },
+            }
+            for key, sc in scores.items()
+        },
     }
 
 
@@ -261,19 +281,31 @@ def best_setting(rows: list[dict], min_precision: float) -> dict | None:
     return max(ok, key=lambda r: r["recall"]) if ok else None
 
 
-def markdown(rows: list[dict]) -> str:
+def markdown(rows: list[dict], sets: dict[str, GroundTruthSet]) -> str:
+    """The headline set's table, then recall / precision on every scored set."""
     lines = [
         "| label source | recall | static | moving | precision | AbsRel | MedErr (°) | "
-        "with heading | frames per CPU-second |",
-        "|---|" + "---:|" * 8,
+        f"with heading | tracks @{TRACK_IOUS[0]} | frames per CPU-second |",
+        "|---|" + "---:|" * 9,
     ]
     for r in rows:
         lines.append(
             f"| {r['source']} | {r['recall']:.3f} | {r['static_recall']:.3f} | "
             f"{r['moving_recall']:.3f} | {r['precision']:.3f} | {r['abs_rel']:.3f} | "
-            f"{r['med_err_deg']:.2f} | {r['with_heading']:.3f} | "
+            f"{r['med_err_deg']:.2f} | {r['with_heading']:.3f} | {r['tracks']:.3f} | "
             f"{r['frames_per_cpu_second']:,.0f} |"
         )
+    lines += [
+        "",
+        "Recall / precision per scored set:",
+        "",
+        "| label source | " + " | ".join(s.title for s in sets.values()) + " |",
+        "|---|" + "---:|" * len(sets),
+    ]
+    for r in rows:
+        cells = [r["sets"][key]["evaluations"]["all"] for key in sets]
+        text = " | ".join(f"{e['recall']:.3f} / {e['precision']:.3f}" for e in cells)
+        lines.append(f"| {r['source']} | {text} |")
     return "\n".join(lines) + "\n"
 
 
@@ -287,9 +319,12 @@ def run_noise(
     min_precision: float,
     config: MapConfig = BENCH_CONFIG,
     repeat: int = 1,
+    headline: str = HEADLINE,
 ) -> dict:
-    """relabel and every AB3DMOT setting on one noise model: {"rows", "best", "markdown"}."""
+    """relabel and every AB3DMOT setting on one noise model: {"rows", "best", "markdown"}, the
+    rows' figures and the best setting on the ``headline`` set (every set in the JSON)."""
     noise = NOISE_MODELS[noise_name]
+    sets = {headline: SETS[headline]} | SETS  # the headline first
     sizes = image_sizes(data)
     sequences = []
     for name in names:
@@ -303,7 +338,12 @@ def run_noise(
     n_frames = sum(len(s.T_world_cam) for s in sequences)
     relabel = {s.name: [p for p, _ in s.result.frames["relabel"]] for s in sequences}
     rows = [
-        row("relabel", score(sequences, relabel), n_frames, sum(s.relabel_cpu for s in sequences))
+        row(
+            "relabel",
+            score(sequences, relabel, sets),
+            n_frames,
+            sum(s.relabel_cpu for s in sequences),
+        )
     ]
     for setting, found in zip(settings, run_peer(python, settings, sequences, repeat), strict=True):
         start = time.process_time()
@@ -313,12 +353,13 @@ def run_noise(
         projection = time.process_time() - start
         tracker = sum(c for _, c in found.values())
         name = f"AB3DMOT {setting.get('name', '?')}"
-        r = row(name, score(sequences, labels), n_frames, tracker + projection)
+        r = row(name, score(sequences, labels, sets), n_frames, tracker + projection)
         r.update(setting=setting, tracker_cpu_seconds=tracker, projection_cpu_seconds=projection)
         rows.append(r)
     best = best_setting(rows[1:], min_precision)
     text = f"Noise model {noise_name} ({noise.help}); sequences {','.join(names)}; "
-    text += f"{n_frames} frames.\n\n" + markdown(rows)
+    text += f"{n_frames} frames; {sets[headline].title} ({sets[headline].describe()}).\n\n"
+    text += markdown(rows, sets)
     shown = [rows[1]] + [r for r in rows[2:] if r is best or r["source"].endswith("(best on dev)")]
     speed = "; ".join(
         f"{r['source']} {rows[0]['frames_per_cpu_second'] / r['frames_per_cpu_second']:.2f}x"
@@ -345,6 +386,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--best-from", type=Path, help="a dev run's results.json: its choices too")
     parser.add_argument("--min-precision", type=float, default=0.95)
+    parser.add_argument(
+        "--headline", choices=tuple(SETS), default=HEADLINE, help="the set the table is of"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeat", type=int, default=1, help="CPU times: the least of N passes")
     parser.add_argument("--peer-venv", type=Path, default=PEER_VENV)
@@ -382,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
             args.seed,
             args.min_precision,
             repeat=args.repeat,
+            headline=args.headline,
         )
         print(found[noise_name]["markdown"], flush=True)
         report += found[noise_name]["markdown"] + "\n"
@@ -393,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "min_precision": args.min_precision,
         "repeat": args.repeat,
+        "headline": args.headline,
+        "sets": {key: {"title": s.title, "describe": s.describe()} for key, s in SETS.items()},
         "noise": {n: {"rows": v["rows"], "best": v["best"]} for n, v in found.items()},
     }
     (args.out / "results.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")

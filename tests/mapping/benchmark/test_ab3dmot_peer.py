@@ -12,6 +12,7 @@ from bench import ab3dmot_peer as peer
 from bench.peers.ab3dmot_runner import boxes_to_world
 from mapping.benchmark.relabel_benchmark import DEFAULT_DATA
 from mapping.contracts.detections import Detection
+from mapping.evaluation.kitti_sets import HEADLINE, SETS
 from mapping.geometry.boxes import box_corners, box_to_world, project_boxes
 from mapping.geometry.transforms import make_transform, rot_y, wrap_angle, yaw_from_rotation
 from selfsup3d.command import CommandError
@@ -153,7 +154,11 @@ def test_the_real_tracker_runs_beside_relabel_and_a_dev_choice_carries_over(
     assert [r["source"] for r in rows] == ["relabel", "AB3DMOT defaults", "AB3DMOT s0.5"]
     for r in rows:
         assert 0.2 < r["recall"] <= 1 and 0.5 < r["precision"] <= 1
-        assert r["frames_per_cpu_second"] > 0 and {"all", "static", "moving"} <= set(r["sets"])
+        assert r["frames_per_cpu_second"] > 0 and list(r["sets"]) == list(SETS)  # headline first
+        for by_set in r["sets"].values():
+            assert set(by_set["evaluations"]) == {"all", "static", "moving"}
+        headline = r["sets"][HEADLINE]["evaluations"]["all"]
+        assert (r["recall"], r["precision"]) == (headline["recall"], headline["precision"])
     best = dev["noise"]["default"]["best"]
     assert best == max(rows[1:], key=lambda r: r["recall"])["setting"]
     # The held-out run (here the same sequence) runs the defaults and the dev run's choice.
