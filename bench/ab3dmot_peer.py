@@ -239,8 +239,11 @@ def score(
     result: read them as ``table["relabel"]`` and ``tracks["relabel"]``."""
     results = []
     for s in sequences:
-        frames = [(labels[s.name][k], g) for k, (_, g) in enumerate(s.result.frames["relabel"])]
-        results.append(replace(s.result, frames={**s.result.frames, "relabel": frames}))
+        gts = [g for _, g in s.result.frames["relabel"]]
+        # The other methods' slots get no labels: their figures are not read here.
+        frames = {m: [([], g) for g in gts] for m in s.result.frames}
+        frames["relabel"] = [(labels[s.name][k], g) for k, g in enumerate(gts)]
+        results.append(replace(s.result, frames=frames))
     return score_sets(results, sets)
 
 
