@@ -7,11 +7,13 @@ onnxruntime, real HTTP through httpx. ``database_url`` runs a store test on both
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import socket
 import subprocess
 import sys
+import tarfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -70,6 +72,18 @@ def image_bytes(rng: np.random.Generator, ext: str = ".png", size=(WIDTH, HEIGHT
     ok, data = cv2.imencode(ext, image)
     assert ok
     return data.tobytes()
+
+
+def drive_log_tar(members: dict[str, bytes]) -> bytes:
+    """A drive log's archive: ``members`` (``calib.txt``, ``image_2/000000.png``, …) under one
+    folder ``seq/``, as an uploader packs it."""
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        for name, data in members.items():
+            info = tarfile.TarInfo(f"seq/{name}")
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return buf.getvalue()
 
 
 def pose_forward(z: float) -> np.ndarray:

@@ -9,9 +9,7 @@ message that says what is wrong.
 
 from __future__ import annotations
 
-import io
 import math
-import tarfile
 
 import numpy as np
 import pytest
@@ -19,7 +17,7 @@ import pytest
 from mapping.contracts.kitti import read_projection
 from service.cameras import MAX_FOV_DEG, MIN_FOV_DEG, CameraInvalid, checked_camera
 from tests.conftest import KITTI_TRACKING
-from tests.service.conftest import CAMERA_JSON, K, image_bytes
+from tests.service.conftest import CAMERA_JSON, K, drive_log_tar, image_bytes
 
 # KITTI's original P2 (camera 2 of the raw/tracking calibrations): the stereo offset makes
 # its last row 0 0 1 0.0027 — a valid camera.
@@ -139,13 +137,7 @@ def _drive_log_tar(P2_line: str) -> bytes:
     rng = np.random.default_rng(0)
     for i in range(n):
         members[f"image_2/{i:06d}.png"] = image_bytes(rng)  # 320×96, the test camera's size
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(f"seq/{name}")
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
-    return buf.getvalue()
+    return drive_log_tar(members)
 
 
 @pytest.mark.parametrize(

@@ -15,7 +15,6 @@ from __future__ import annotations
 import io
 import json
 import struct
-import tarfile
 import time
 import zlib
 
@@ -33,6 +32,7 @@ from service.image_guard import (
     check_decode_cost,
 )
 from service.images import decode_image
+from tests.service.conftest import drive_log_tar
 
 KITTI_CAMERA = {
     "K": [721.5377, 0.0, 609.5593, 0.0, 721.5377, 172.854, 0.0, 0.0, 1.0],
@@ -238,14 +238,8 @@ def test_a_drive_log_holding_the_scan_bomb_is_refused_at_upload(client_a):
         "image_2/000001.jpg": scan_bomb(W, H),
         "image_2/000002.jpg": REAL_IMAGES["baseline"](W, H),
     }
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(f"seq/{name}")
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
     before = client_a.get("/v1/sessions").json()["sessions"]
-    r = client_a.post("/v1/logs", params={"name": "bomb"}, content=buf.getvalue())
+    r = client_a.post("/v1/logs", params={"name": "bomb"}, content=drive_log_tar(members))
     assert r.status_code == 422, r.text
     error = r.json()["error"]
     assert error["field"] == "image_2/000001.jpg" and "scans" in error["message"], error

@@ -7,10 +7,8 @@ them, and render previews of large cameras scaled down.
 
 from __future__ import annotations
 
-import io
 import json
 import struct
-import tarfile
 import time
 import zlib
 from pathlib import Path
@@ -40,6 +38,7 @@ from tests.service.conftest import (
     K,
     ServerProcess,
     det_json,
+    drive_log_tar,
     image_bytes,
     synthetic_stream,
 )
@@ -317,7 +316,7 @@ def test_a_drive_log_over_the_pixel_budget_is_refused_at_upload(server, client_a
     )
     members["calib.txt"] = (tmp_path / "calib.txt").read_bytes()
     before = _sessions(client_a)
-    r = client_a.post("/v1/logs", params={"name": "big"}, content=_tar(members))
+    r = client_a.post("/v1/logs", params={"name": "big"}, content=drive_log_tar(members))
     assert r.status_code == 422, r.text
     error = r.json()["error"]
     assert error["field"] == "image_2/000000.png", error
@@ -336,16 +335,6 @@ def _log_members(tmp_path: Path, first_image: bytes, n: int = 3) -> dict[str, by
     for i in range(n):
         members[f"image_2/{i:06d}.png"] = first_image if i == 0 else image_bytes(rng)
     return members
-
-
-def _tar(members: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(f"seq/{name}")
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
-    return buf.getvalue()
 
 
 def _sessions(client: httpx.Client) -> list:
@@ -371,7 +360,7 @@ def test_drive_log_with_a_bad_image_header_is_refused_at_upload(
     before = _sessions(client_a)
     hwm = vm_hwm_kib(server)
     t0 = time.perf_counter()
-    r = client_a.post("/v1/logs", params={"name": case}, content=_tar(members))
+    r = client_a.post("/v1/logs", params={"name": case}, content=drive_log_tar(members))
     elapsed = time.perf_counter() - t0
     assert r.status_code == 422, r.text
     assert r.json()["error"]["field"] == member, r.text
