@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mapping.labels.difficulty import DIFFICULTIES
 from selfsup3d.command import ArgumentParser, command
 from service.client import CLIENT_ERRORS, Client, describe_error
 
@@ -23,7 +24,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--api-key", help="bearer key (default: $SELFSUP3D_API_KEY)")
     p.add_argument(
         "--difficulty",
-        choices=("easy", "moderate", "hard", "all"),
+        choices=list(DIFFICULTIES),
         default="all",
         help="the labels of this KITTI difficulty (each carries truncated and occluded; "
         "default: all)",

@@ -20,6 +20,7 @@ import os
 import sys
 from pathlib import Path
 
+from mapping.labels.difficulty import DIFFICULTIES
 from selfsup3d.command import ArgumentParser, CommandError, command
 from service.client import CLIENT_ERRORS, Client, describe_error
 from trainer.finetune import FinetuneConfig, finetune, pull_sessions
@@ -43,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label-weight", type=float, default=1.0, help="all pulled sets together")
     p.add_argument(
         "--difficulty",
-        choices=("easy", "moderate", "hard", "all"),
+        choices=list(DIFFICULTIES),
         default="all",
         help="pull the labels of this KITTI difficulty (default: all)",
     )

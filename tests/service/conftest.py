@@ -74,13 +74,13 @@ def image_bytes(rng: np.random.Generator, ext: str = ".png", size=(WIDTH, HEIGHT
     return data.tobytes()
 
 
-def drive_log_tar(members: dict[str, bytes]) -> bytes:
+def drive_log_tar(members: dict[str, bytes], folder: str = "seq") -> bytes:
     """A drive log's archive: ``members`` (``calib.txt``, ``image_2/000000.png``, …) under one
-    folder ``seq/``, as an uploader packs it."""
+    ``folder``, as an uploader packs it."""
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w") as tar:
         for name, data in members.items():
-            info = tarfile.TarInfo(f"seq/{name}")
+            info = tarfile.TarInfo(f"{folder}/{name}")
             info.size = len(data)
             tar.addfile(info, io.BytesIO(data))
     return buf.getvalue()

@@ -406,3 +406,13 @@ def test_metrics_count_frames_and_errors(client_a, camera):
     assert "selfsup3d_inference_queue_depth" in text
     assert 'selfsup3d_errors_total{kind="422"}' in text
     assert 'route="/v1/sessions/{session_id}/frames"' in text
+
+
+def test_the_service_and_the_command_lines_offer_the_same_levels():
+    from typing import get_args
+
+    from mapping.labels.difficulty import DIFFICULTIES
+    from service.api.deps import DifficultyQuery
+
+    literal, _query = get_args(DifficultyQuery)
+    assert get_args(literal) == tuple(DIFFICULTIES)

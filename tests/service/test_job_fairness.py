@@ -9,9 +9,7 @@ and ran the network beside the requests the admission gate had already let in.
 
 from __future__ import annotations
 
-import io
 import json
-import tarfile
 import time
 
 import httpx
@@ -24,6 +22,7 @@ from tests.service.conftest import (
     AUTH_B,
     CAMERA_JSON,
     ServerProcess,
+    drive_log_tar,
     image_bytes,
     pose_forward,
 )
@@ -107,13 +106,7 @@ def _log_tar(n: int, seed: int) -> bytes:
     images = [image_bytes(rng) for _ in range(4)]
     for i in range(n):
         members[f"image_2/{i:06d}.png"] = images[i % 4]
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(f"log/{name}")
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
-    return buf.getvalue()
+    return drive_log_tar(members, "log")
 
 
 def _session(client: httpx.Client, session_id: str) -> dict:
