@@ -45,8 +45,11 @@ SLACK_BYTES = 256 * 1024
 """Metadata any image may carry beyond its pixels (EXIF, ICC profile, XMP), bytes."""
 
 _PROGRESSIVE_SOF = frozenset({0xC2, 0xC6, 0xCA, 0xCE})
-_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-_STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})  # TEM, RST0..7: no length field
+# SOF0..SOF15 are C0..CF except DHT (C4), JPG (C8) and DAC (CC), which are not frame headers
+# (also what service.images reads a JPEG's size from).
+JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# Markers without a length field: TEM, RST0..RST7 (SOI/EOI are handled apart).
+JPEG_STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})
 # The end of a scan's entropy-coded data: 0xFF followed by a marker that is not a stuffed
 # zero, a restart marker (RST0..7, inside the scan) or a fill byte.
 _SCAN_END = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
@@ -106,14 +109,14 @@ def _walk_jpeg(data: ImageBytes, field: str) -> None:
             return
         marker = data[pos]
         pos += 1
-        if marker in _STANDALONE:
+        if marker in JPEG_STANDALONE:
             continue
         if marker == 0xD9:  # EOI
             return
         if pos + 2 > n:
             return
         (length,) = struct.unpack_from(">H", data, pos)
-        if marker in _SOF:
+        if marker in JPEG_SOF:
             frames += 1
             if frames > 1:
                 raise InvalidInput("a JPEG of more than one frame header (SOF)", field)

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from service.errors import InvalidInput
-from service.image_guard import ImageBytes, check_decode_cost
+from service.image_guard import JPEG_SOF, JPEG_STANDALONE, ImageBytes, check_decode_cost
 
 __all__ = ["MAX_IMAGE_SIDE", "decode_image", "image_extension", "image_size"]
 
@@ -22,10 +22,6 @@ MAX_IMAGE_SIDE = 16384
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_MAGIC = b"\xff\xd8\xff"
-# SOF0..SOF15 are C0..CF except DHT (C4), JPG (C8) and DAC (CC), which are not frame headers.
-_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-# Markers without a length field: TEM, RST0..RST7 (SOI/EOI are handled apart).
-_JPEG_STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})
 _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4}
 _REDUCED[8] = cv2.IMREAD_REDUCED_COLOR_8
 
@@ -60,7 +56,7 @@ def _jpeg_size(data: ImageBytes) -> tuple[int, int]:
             break
         marker = data[pos]
         pos += 1
-        if marker in _JPEG_STANDALONE:
+        if marker in JPEG_STANDALONE:
             continue
         if marker in (0xD8, 0xD9, 0xDA):  # SOI, EOI or SOS before any frame header
             raise ValueError(f"marker FF{marker:02X} before a frame header (SOF)")
@@ -69,7 +65,7 @@ def _jpeg_size(data: ImageBytes) -> tuple[int, int]:
         (length,) = struct.unpack_from(">H", data, pos)
         if length < 2:
             raise ValueError(f"segment FF{marker:02X} of length {length}")
-        if marker in _JPEG_SOF:
+        if marker in JPEG_SOF:
             # Length (2), precision (1), height (2), width (2).
             if length < 7 or pos + 7 > n:
                 break
