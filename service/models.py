@@ -53,6 +53,7 @@ class ModelRegistry:
             made through this registry take effect at once; those made through another
             replica within this time. Reading it costs up to three queries, once per frame
             otherwise.
+        clock: the monotonic clock the TTL is measured on (a test passes its own).
     """
 
     def __init__(
@@ -63,6 +64,7 @@ class ModelRegistry:
         on_wait: Callable[[int], None] | None = None,
         cache_size: int = 4,
         active_ttl_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
     ):
         self.store = store
         self._threads = intra_op_threads
@@ -72,6 +74,7 @@ class ModelRegistry:
         self._cache_size = cache_size
         self._lock = threading.Lock()
         self._active_ttl_s = active_ttl_s
+        self._clock = clock
         self._active: dict[str, tuple[float, str | None]] = {}  # tenant → (read at, version)
         self._generation = 0  # bumped by every change made here: older reads are not kept
 
@@ -170,7 +173,7 @@ class ModelRegistry:
 
     def _active_version_cached(self, tenant: str) -> str | None:
         """:meth:`active_version`, as read at most ``active_ttl_s`` ago."""
-        now = time.monotonic()
+        now = self._clock()
         with self._lock:
             hit, generation = self._active.get(tenant), self._generation
         if hit is not None and now - hit[0] < self._active_ttl_s:

@@ -62,15 +62,15 @@ def test_upload_activate_and_rerun(server, model_dir):
 def test_active_version_is_read_once_per_ttl_and_at_once_after_a_local_change(tmp_path, model_dir):
     """Two registries on one store stand for two replicas: a change made through one is
     what the other serves once its cached read is older than ``active_ttl_s``; the one
-    that made it serves it at once. Within the TTL, frames read no model rows."""
-    import time
-
+    that made it serves it at once. Within the TTL, frames read no model rows. The TTL runs
+    on a clock the test moves, so a slow machine cannot expire it early."""
     from service.models import ModelRegistry
     from service.store import Store
 
     store = Store(tmp_path / "store", fsync=False)
-    here = ModelRegistry(store, slots=1, active_ttl_s=0.5)
-    there = ModelRegistry(store, slots=1, active_ttl_s=0.5)
+    now = [0.0]
+    here = ModelRegistry(store, slots=1, active_ttl_s=0.5, clock=lambda: now[0])
+    there = ModelRegistry(store, slots=1, active_ttl_s=0.5, clock=lambda: now[0])
     builtin = here.register_builtin(model_dir / "model.onnx")["version"]
     assert there.get("t").version == builtin
     v2 = here.upload("t", (model_dir / "model_v2.onnx").read_bytes(), "v2")["version"]
@@ -85,5 +85,7 @@ def test_active_version_is_read_once_per_ttl_and_at_once_after_a_local_change(tm
     for _ in range(20):
         there.get("t")
     assert reads == []
-    time.sleep(0.6)
+    now[0] += 0.4
+    assert there.get("t").version == builtin  # still inside the TTL
+    now[0] += 0.2
     assert there.get("t").version == v2  # ... until its TTL has passed
