@@ -7,7 +7,7 @@ import json
 import tarfile
 import tempfile
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -81,11 +81,15 @@ def dataset_tar(
     labels: dict[int, list[Detection]],
     images: Iterator[tuple[FrameRecord, bytes]],
     difficulty: str = "all",
+    *,
+    reviewed: Sequence[int] = (),
 ) -> Iterator[bytes]:
     """Streams a session's labeled dataset as a tar in KITTI object layout.
 
     ``image_2/NNNNNN.{png,jpg}``, ``label_2/NNNNNN.txt``, ``calib/NNNNNN.txt`` for every frame
-    that has an image, plus ``manifest.json`` (session, map revision, frames, model versions).
+    that has an image, plus ``manifest.json`` (session, map revision, frames, reviewed frames,
+    model versions). A frame's files are named by its index, zero-padded to six digits (frame 12:
+    ``000012``); the manifest lists frames by index.
     One member at a time is produced, so memory does not grow with the dataset.
 
     Args:
@@ -96,6 +100,8 @@ def dataset_tar(
         labels: frame index → labels at ``revision``.
         images: (frame, image bytes) for the frames with an image, lazily read.
         difficulty: the KITTI level ``labels`` were chosen at (written to the manifest).
+        reviewed: indices of the frames a person reviewed (their labels are complete), written
+            to the manifest sorted as ``reviewed_frames``.
 
     Yields:
         Chunks of the tar stream.
@@ -124,6 +130,7 @@ def dataset_tar(
         "difficulty": difficulty,
         "frames": written,
         "frames_without_image": [f.index for f in frames if f.image_sha is None],
+        "reviewed_frames": sorted({int(i) for i in reviewed}),
         "model_versions": sorted({f.model_version for f in frames if f.model_version}),
     }
     yield add("manifest.json", json.dumps(manifest, indent=1).encode())
