@@ -18,7 +18,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -203,7 +203,9 @@ class KittiObjectDataset(Dataset):
         frames: only these frame ids (default: all).
         complete: every car is labelled; False (self-training labels, which miss the cars the
             detector missed) makes its samples' ``targets["negatives"]`` False: no background
-            loss from them (see :mod:`trainer.losses`).
+            loss from them (see :mod:`trainer.losses`). A collection of frame ids (file stems,
+            as :attr:`Frame.frame_id`) instead: only those frames' labels are complete (for
+            example the frames a person reviewed); the others' samples are as for False.
     """
 
     def __init__(
@@ -213,7 +215,7 @@ class KittiObjectDataset(Dataset):
         config: DataConfig | None = None,
         train: bool = True,
         frames: Sequence[str] | None = None,
-        complete: bool = True,
+        complete: bool | Collection[str] = True,
     ):
         self.root = Path(root)
         self.spec = spec
@@ -224,7 +226,10 @@ class KittiObjectDataset(Dataset):
             wanted = set(frames)
             all_frames = [f for f in all_frames if f.frame_id in wanted]
         self.frames = all_frames
+        if isinstance(complete, str):
+            raise TypeError("complete: expected a bool or a collection of frame ids, got a str")
         self.complete = complete
+        self._complete_ids = None if isinstance(complete, bool) else frozenset(complete)
         self._cache: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
@@ -305,7 +310,8 @@ class KittiObjectDataset(Dataset):
         objects = labels_to_objects(labels, camera, affine, spec)
         objects["box"] = _clip_boxes(objects["box"], spec)
         targets = encode(objects, spec, min_height=cfg.min_height, min_depth=cfg.min_depth)
-        targets["negatives"] = torch.tensor(self.complete)
+        ids = self._complete_ids
+        targets["negatives"] = torch.tensor(self.complete if ids is None else frame.frame_id in ids)
         others = [d for d in labels if d.type in IGNORE_TYPES]
         other_boxes = np.array([d.bbox for d in others], dtype=np.float64).reshape(-1, 2, 2)
         other_boxes = other_boxes @ affine[:2, :2].T + affine[:2, 2]

@@ -26,7 +26,7 @@ from trainer.data import (
     mirror_labels,
 )
 
-from .conftest import FIXTURE_CAMERA, random_cars, small_config
+from .conftest import FIXTURE_CAMERA, random_cars, small_config, write_fixture_dataset
 
 
 def test_mirror_is_the_flipped_image(kitti_camera):
@@ -107,6 +107,27 @@ def test_eval_items_and_collate(fixture_dataset):
     assert batch["image"].shape == (2, 3, spec.input_height, spec.input_width)
     assert batch["targets"]["pos"].shape == (2, *spec.grid, spec.num_anchors)
     assert batch["targets"]["gt_boxes"].shape[0] == 2
+
+
+def test_complete_frame_ids_give_background_loss_to_those_frames_only(tmp_path):
+    root = write_fixture_dataset(tmp_path, 4)
+    spec = small_config().model.spec()
+
+    def negatives(complete) -> list[bool]:
+        ds = KittiObjectDataset(root, spec, complete=complete)
+        return [bool(ds[(i, 0)]["targets"]["negatives"]) for i in range(len(ds))]
+
+    assert [f.frame_id for f in KittiObjectDataset(root, spec).frames] == [
+        "000000",
+        "000001",
+        "000002",
+        "000003",
+    ]
+    assert negatives({"000001", "000003", "000099"}) == [False, True, False, True]
+    assert negatives([]) == negatives(False) == [False] * 4
+    assert negatives(True) == [True] * 4
+    with pytest.raises(TypeError, match="complete"):
+        KittiObjectDataset(root, spec, complete="000001")
 
 
 def test_mixed_sampler_weights_and_determinism():
