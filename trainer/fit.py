@@ -26,7 +26,7 @@ import os
 import random
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,7 +63,9 @@ class Source:
 
     root: PathLike  # the folder
     weight: float = 1.0  # sampling weight (relative to the other sources)
-    complete: bool = True  # every car is labelled; False (self-training labels): no background
+    # Every car is labelled; False (self-training labels): no background loss from its images;
+    # frame ids (file stems): only those frames' labels are complete (e.g. reviewed ones).
+    complete: bool | Collection[str] = True
 
 
 @dataclass(frozen=True)
@@ -173,14 +175,21 @@ class _Data:
 
     roots: list[str]
     weights: list[float]
-    complete: list[bool]
+    complete: list[bool | list[str]]  # per folder: a flag, or its complete frames' ids, sorted
     fingerprint: str  # of their manifests, file names and sizes (``resume`` checks it)
 
     @classmethod
     def of(cls, sources: list[Source]) -> _Data:
         roots = [str(s.root) for s in sources]
         return cls(roots, [float(s.weight) for s in sources],
-                   [bool(s.complete) for s in sources], data_fingerprint(roots))  # fmt: skip
+                   [_complete(s.complete) for s in sources], data_fingerprint(roots))  # fmt: skip
+
+
+def _complete(complete: bool | Collection[str]) -> bool | list[str]:
+    """A :attr:`Source.complete` as the checkpoint records it."""
+    if isinstance(complete, str):
+        raise TypeError("complete: expected a bool or a collection of frame ids, got a str")
+    return sorted(complete) if isinstance(complete, Collection) else bool(complete)
 
 
 @dataclass
@@ -326,7 +335,7 @@ def _resumed(
 def _data_and_model(
     config: TrainConfig,
     roots: list[str],
-    complete: list[bool],
+    complete: list[bool | list[str]],
     state: dict[str, Any] | None,
     init: PathLike | None,
 ) -> tuple[TrainConfig, list[KittiObjectDataset], torch.nn.Module]:

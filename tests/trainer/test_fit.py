@@ -39,11 +39,14 @@ def test_fit_and_export_as_library_calls(fixture_dataset, tmp_path):
     session = ort.InferenceSession(str(path))
     out = session.run(None, {"image": np.zeros((2, 3, 96, 256), np.float32)})[0]
     assert out.shape[0] == 2
-    # Fine-tuning: a second source, weighted, with incomplete labels, from the first run.
+    # Fine-tuning from the first run: more sources, weighted, with incomplete labels, or
+    # complete only on some frames (reviewed ones).
     mix = [Source(fixture_dataset), Source(fixture_dataset, 0.5, complete=False)]
+    mix.append(Source(fixture_dataset, 0.5, complete=frozenset({"000003", "000001"})))
     tuned = fit(config, mix, tmp_path / "ft", init=run.dir, epoch_size=8, progress=False)
     state = load_checkpoint(tuned.dir)
-    assert state["data_weights"] == [1.0, 0.5] and state["data_complete"] == [True, False]
+    assert state["data_weights"] == [1.0, 0.5, 0.5]
+    assert state["data_complete"] == [True, False, ["000001", "000003"]]
     assert tuned.config.model.anchors == run.config.model.anchors
 
 
