@@ -8,6 +8,7 @@ on the mix.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 from collections.abc import Sequence
@@ -19,7 +20,7 @@ from trainer.checkpoint import CHECKPOINT_NAME
 from trainer.config import TrainConfig, get_config
 from trainer.fit import Run, Source, fit
 
-__all__ = ["FinetuneConfig", "finetune", "pull_sessions"]
+__all__ = ["FinetuneConfig", "finetune", "label_sources", "pull_sessions", "reviewed_frames"]
 
 log = logging.getLogger(__name__)
 
@@ -31,7 +32,8 @@ def pull_sessions(
     difficulty: str = "all",
 ) -> list[Path]:
     """Streams every session's labeled dataset into ``out_dir/<session id>/``, with the
-    labels of KITTI level ``difficulty`` (easy, moderate, hard, all).
+    labels of KITTI level ``difficulty`` (easy, moderate, hard, all). Each manifest lists the
+    frames a person reviewed (see :func:`reviewed_frames`); the log line counts them.
 
     Returns:
         The dataset folders, in the order of ``session_ids``.
@@ -41,13 +43,55 @@ def pull_sessions(
         folder = Path(out_dir) / sid
         manifest = client.download_dataset(sid, folder, difficulty)
         log.info(
-            "pulled session %s: %d frames, map revision %s",
+            "pulled session %s: %d frames (%d reviewed: complete labels), map revision %s",
             sid,
             len(manifest["frames"]),
+            len(reviewed_frames(folder)),
             manifest["revision"],
         )
         folders.append(folder)
     return folders
+
+
+def reviewed_frames(folder: str | os.PathLike) -> frozenset[str]:
+    """The frame ids (file stems) of a pulled dataset's reviewed frames, whose labels a person
+    completed: its ``manifest.json``'s ``reviewed_frames`` (frame indices).
+
+    Empty for a folder without a manifest or a manifest without the list (a service from
+    before reviews).
+
+    Raises:
+        ValueError: ``reviewed_frames`` is not a list of frame indices.
+    """
+    path = Path(folder) / "manifest.json"
+    if not path.is_file():
+        return frozenset()
+    manifest = json.loads(path.read_text(encoding="utf-8"))
+    indices = manifest.get("reviewed_frames", []) if isinstance(manifest, dict) else None
+    if not isinstance(indices, list) or not all(
+        isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in indices
+    ):
+        raise ValueError(f"{path}: reviewed_frames: expected a list of frame indices")
+    # The service names frame i's files by i, zero-padded to six digits (service.exports).
+    return frozenset(f"{i:06d}" for i in indices)
+
+
+def label_sources(
+    labels: Sequence[str | os.PathLike], weight: float, labels_complete: bool = False
+) -> list[Source]:
+    """The label folders as training sources, ``weight`` each.
+
+    With ``labels_complete`` every frame's labels are complete; else only those of a folder's
+    reviewed frames (:func:`reviewed_frames`), and a folder without any gives no background
+    loss at all.
+    """
+    sources = []
+    for folder in labels:
+        complete: bool | frozenset[str] = True
+        if not labels_complete:
+            complete = reviewed_frames(folder) or False
+        sources.append(Source(folder, weight, complete))
+    return sources
 
 
 def _finetune_train() -> TrainConfig:
@@ -90,7 +134,9 @@ def finetune(
         config: the fine-tuning settings (default: :class:`FinetuneConfig`).
         labels_complete: the label folders label every car (ground truth). False (the
             default: labels pulled from the service are high-precision, low-recall) — their
-            images give no background loss, so missed cars are not taught as background.
+            images give no background loss, so missed cars are not taught as background,
+            except a folder's reviewed frames (its manifest's ``reviewed_frames``), which a
+            person completed.
         progress: progress bars where stderr is a terminal.
 
     Returns:
@@ -100,7 +146,7 @@ def finetune(
     if not labels:
         raise ValueError("labels: expected at least one label folder")
     mix = [Source(s, config.source_weight) for s in sources]
-    mix += [Source(p, config.label_weight / len(labels), labels_complete) for p in labels]
+    mix += label_sources(labels, config.label_weight / len(labels), labels_complete)
     return fit(
         config.train,
         mix,
