@@ -60,6 +60,7 @@ from service.middleware import (
 )
 from service.models import ModelRegistry
 from service.readiness import ReadinessWatch, check_ready
+from service.review_page import mount_review_page
 from service.schemas import UPLOAD_SCHEMAS, FrameBatchMeta, FrameMeta
 from service.sessions import SessionService
 from service.store import Store
@@ -208,6 +209,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     )
     for router in (health.router, sessions.router, frames.router, logs.router, models.router):
         app.include_router(router)
+    mount_review_page(app)
 
     _add_error_handlers(app)
     _document_form_json(app, FrameMeta, FrameBatchMeta)
