@@ -87,7 +87,6 @@ function boot() {
   });
   wireToolbar();
   document.addEventListener("keydown", onKey);
-  window.addEventListener("resize", () => bevView.updateViewBox());
   start();
 }
 

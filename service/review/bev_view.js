@@ -31,6 +31,12 @@ export class BevView {
     this.touched = [];
     this.drag = null;
     this.center = [0, 0];
+    this.size = [1, 1]; // the element's size in pixels, kept by a ResizeObserver: reading
+    // it while drawing would force a layout on every frame change
+    new ResizeObserver(([entry]) => {
+      this.size = [entry.contentRect.width || 1, entry.contentRect.height || 1];
+      this.updateViewBox();
+    }).observe(svg);
     svg.addEventListener("pointermove", (e) => this.pointerMove(e));
     svg.addEventListener("pointerup", (e) => this.pointerUp(e));
     svg.addEventListener("pointercancel", () => this.cancelDrag());
@@ -143,8 +149,7 @@ export class BevView {
   }
 
   updateViewBox() {
-    const width = this.svg.clientWidth || 1;
-    const height = this.svg.clientHeight || 1;
+    const [width, height] = this.size;
     const spanY = (this.span * height) / width;
     const [x, y] = this.center;
     this.svg.setAttribute(
