@@ -309,6 +309,34 @@ class Client:
         )
         return response.text if kitti else response.json()
 
+    def all_labels(
+        self, session_id: str, first: int = 0, last: int | None = None
+    ) -> dict[str, Any]:
+        """Every frame's corrected labels in ``first..last`` (JSON ``AllLabelsOut``)."""
+        params: dict[str, Any] = {"first": first} | ({} if last is None else {"last": last})
+        return _object(
+            self._request("GET", f"/v1/sessions/{session_id}/labels", params=params).json()
+        )
+
+    def correct(
+        self, session_id: str, op: str, revision: int, reviewer: str, **fields: Any
+    ) -> dict[str, Any]:
+        """Makes one correction (``op`` and its fields, see the API); returns it as stored
+        (``revision``: the session revision after it). A 409 names the later correction."""
+        body = {"op": op, "revision": revision, "reviewer": reviewer, **fields}
+        return _object(
+            self._request("POST", f"/v1/sessions/{session_id}/corrections", json=body).json()
+        )
+
+    def corrections(self, session_id: str) -> dict[str, Any]:
+        """The live corrections, in order, each with where it attaches now."""
+        return _object(self._request("GET", f"/v1/sessions/{session_id}/corrections").json())
+
+    def undo(self, session_id: str, correction_id: str) -> dict[str, Any]:
+        """Undoes a correction; returns the session revision after it."""
+        url = f"/v1/sessions/{session_id}/corrections/{correction_id}"
+        return _object(self._request("DELETE", url).json())
+
     def landmark_map(self, session_id: str) -> dict[str, Any]:
         return _object(self._request("GET", f"/v1/sessions/{session_id}/map").json())
 

@@ -28,10 +28,11 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, SecretStr
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from mapping.review.corrections import OPS as CORRECTION_OPS
 from service import __version__
 from service.admission import Admission, ClientGone, Shed
 from service.api.deps import Services
-from service.api.routes import frames, health, logs, models, sessions
+from service.api.routes import frames, health, logs, models, reviews, sessions
 from service.config import Settings
 from service.errors import (
     BadRequest,
@@ -61,6 +62,7 @@ from service.middleware import (
 from service.models import ModelRegistry
 from service.readiness import ReadinessWatch, check_ready
 from service.schemas import UPLOAD_SCHEMAS, FrameBatchMeta, FrameMeta
+from service.session_reviews import ConflictingCorrection
 from service.sessions import SessionService
 from service.store import Store
 
@@ -124,7 +126,8 @@ def _add_error_handlers(app: FastAPI) -> None:
             (v for cls, v in _STATUS.items() if isinstance(exc, cls)), (500, "internal")
         )
         headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, Busy) else None
-        return error_response(status, kind, exc.message, exc.field, headers)
+        more = {"correction": exc.correction} if isinstance(exc, ConflictingCorrection) else {}
+        return error_response(status, kind, exc.message, exc.field, headers, **more)
 
     @app.exception_handler(ModelInvalid)
     async def _model_invalid(_: Request, exc: ModelInvalid) -> JSONResponse:
@@ -143,6 +146,11 @@ def _add_error_handlers(app: FastAPI) -> None:
             return error_response(
                 422, "invalid_input", f"{message} at byte {position}: {reason}", "body"
             )
+        if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
+            tag = str((first.get("ctx") or {}).get("discriminator", "")).strip("'")
+            loc = [*loc, tag]  # the tag names the field: a correction's "op"
+        elif len(loc) > 2 and loc[0] == "body" and loc[1] in CORRECTION_OPS:
+            loc = [loc[0], *loc[2:]]  # the tagged model's name is not a field
         field = ".".join(loc[1:] if loc and loc[0] in {"body", "query", "path"} else loc)
         return error_response(422, "invalid_input", message, field or None)
 
@@ -206,7 +214,9 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         summary="Streams of images + poses in; detections, landmark maps and 3D labels out.",
         lifespan=lifespan,
     )
-    for router in (health.router, sessions.router, frames.router, logs.router, models.router):
+    routers = (health.router, sessions.router, frames.router, reviews.router, logs.router,
+               models.router)  # fmt: skip
+    for router in routers:
         app.include_router(router)
 
     _add_error_handlers(app)

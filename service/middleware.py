@@ -49,8 +49,9 @@ def error_response(
     message: str,
     field: str | None,
     headers: Mapping[str, str] | None = None,
+    **more: str,
 ) -> JSONResponse:
-    body = {"error": {"type": kind, "field": field, "message": message}}
+    body = {"error": {"type": kind, "field": field, "message": message, **more}}
     return JSONResponse(body, status_code=status, headers=headers)
 
 

@@ -82,6 +82,9 @@ class ErrorBody(BaseModel):
     type: str = Field(description="Error class, e.g. invalid_input, not_found, too_large.")
     field: str | None = Field(description="The offending input, e.g. 'image' or 'camera.P'.")
     message: str
+    correction: str | None = Field(
+        default=None, description="A 409 on a correction: the later correction it conflicts with."
+    )
 
 
 class ErrorOut(BaseModel):
@@ -403,12 +406,22 @@ class LabelOut(DetectionWire):
     (revision, n_obs, …)."""
 
     track_id: int | None
+    origin: Literal["machine", "human", "interpolated"] = Field(
+        default="machine",
+        description="machine: the map's; human: a box a person set (a pinned parked car, a "
+        "keyframe, a car a person added); interpolated: between a person's keyframes.",
+    )
+    corrections: list[str] = Field(default=[], description="Ids of the corrections behind it.")
     extra: dict[str, Any]
 
     @classmethod
     def of(cls, det: Detection) -> LabelOut:
         return cls.model_construct(
-            **det.as_wire(), track_id=det.track_id, extra=_json_safe(det.extra)
+            **det.as_wire(),
+            track_id=det.track_id,
+            origin=det.extra.get("origin", "machine"),
+            corrections=list(det.extra.get("corrections", ())),
+            extra=_json_safe(det.extra),
         )
 
 

@@ -26,6 +26,7 @@ from typing import Any
 from mapping.contracts.detections import Detection
 from mapping.geometry.camera import Camera
 from mapping.landmark_map import LandmarkMap
+from mapping.review.review import Review
 from service.errors import Conflict, ResourceNotFound
 from service.frame_step import FrameInput
 from service.metrics import Metrics
@@ -33,6 +34,7 @@ from service.models import ModelRegistry
 from service.schemas import SessionOptions
 from service.session_frames import FrameResult, SessionFrames
 from service.session_maps import SessionMaps
+from service.session_reviews import SessionReviews
 from service.store import FrameRecord, NotFound, SessionRecord, Store
 
 __all__ = ["FrameInput", "FrameResult", "SessionService"]
@@ -63,6 +65,7 @@ class SessionService:
         self._maps = SessionMaps(store, self.metrics, map_cache_size, lock_timeout_s)
         self._io = ThreadPoolExecutor(max_workers=8, thread_name_prefix="selfsup3d-blob")
         self._frames = SessionFrames(store, registry, self.metrics, self._maps, self._io)
+        self.reviews = SessionReviews(store, self._maps)
 
     # -- sessions ---------------------------------------------------------------------------
 
@@ -183,23 +186,26 @@ class SessionService:
 
     def labels(
         self, tenant: str, session_id: str, index: int
-    ) -> tuple[int, builtins.list[Detection]]:
-        """(map revision, labels) of a frame at the session's current map."""
+    ) -> tuple[int, int, builtins.list[Detection]]:
+        """(review revision, map revision, labels) of a frame, corrections applied."""
         self.frame(tenant, session_id, index)
-        with self._maps.lock(session_id):
-            _, landmark_map = self._maps.get(session_id)
-            return landmark_map.revision, landmark_map.labels_for_frame(index)
+        return self.reviews.read(
+            session_id, lambda version, review: (version, review.map.revision, review.labels(index))
+        )
 
     def all_labels(
         self, tenant: str, session_id: str
-    ) -> tuple[int, builtins.list[FrameRecord], dict[int, builtins.list[Detection]]]:
-        """One consistent snapshot: (revision, frames, labels of every frame)."""
+    ) -> tuple[int, int, builtins.list[FrameRecord], dict[int, builtins.list[Detection]], Review]:
+        """One consistent snapshot: (review revision, map revision, frames, labels of every
+        frame with the corrections applied, the review)."""
         self.get(tenant, session_id)
-        with self._maps.lock(session_id):
-            _, landmark_map = self._maps.get(session_id)
+
+        def read(version: int, review: Review) -> tuple:
             frames = list(self.store.iter_frames(session_id))
-            labels = {f.index: landmark_map.labels_for_frame(f.index) for f in frames}
-            return landmark_map.revision, frames, labels
+            labels = {f.index: review.labels(f.index) for f in frames}
+            return version, review.map.revision, frames, labels, review
+
+        return self.reviews.read(session_id, read)
 
     def landmarks(self, tenant: str, session_id: str) -> tuple[int, builtins.list[dict[str, Any]]]:
         """(map revision, the landmark map as JSON-ready dicts)."""

@@ -122,6 +122,30 @@ class Review:
                 return c
         return None
 
+    def anchor(self, car: int, frame: int | None = None) -> tuple[int, WorldBox] | None:
+        """(frame, world box) of ``car`` to anchor a correction of it: in ``frame``, or else
+        in the middle of its observed frames (None: nothing places it)."""
+        car = self.resolve(car)
+        if frame is None:
+            c = self.cars.get(car)
+            frames: list[int] = []
+            if c is not None:
+                frames = sorted(c.keyframes) + ([c.pin_frame] if c.pin_frame is not None else [])
+                ids = [p.landmark for p in c.parts]
+            else:
+                ids = [car]
+            for lid in ids:
+                lm = self.map.state.landmarks.get(lid)
+                if lm is not None and lm.n_obs:
+                    seen = lm.observed_frames
+                    frames.append(int(seen[len(seen) // 2]))
+            frames = [f for f in frames if f in self.map.state.frames]
+            if not frames:
+                return None
+            frame = frames[0]
+        box = self.box_of(car, frame)
+        return None if box is None else (frame, box)
+
     def box_of(self, car: int, frame: int) -> WorldBox | None:
         """The car's world box in ``frame`` as its label there shows it, or else its fused or
         placed box (None: nothing places it)."""

@@ -17,6 +17,7 @@ from sqlalchemy import Connection, Row, bindparam, delete, func, insert, select,
 
 from . import tables as t
 from .blobs import blob_store as make_blob_store
+from .correction_rows import CorrectionRows
 from .engine import (
     WRITE,
     lock_blobs,
@@ -99,7 +100,7 @@ def _blob_referenced(conn: Connection, sha: str) -> bool:
     )
 
 
-class Store(FrameCommits, JobRows, ModelRows):
+class Store(FrameCommits, JobRows, ModelRows, CorrectionRows):
     """Rows in SQLite (WAL) under ``data_dir`` or in PostgreSQL (``database_url``), blobs
     under ``data_dir/blobs`` or (``blob_store="postgres"``) in the database; safe to share
     between threads (one Engine, a pool of connections). Opening migrates the schema to this
@@ -282,7 +283,8 @@ class Store(FrameCommits, JobRows, ModelRows):
                     .where(t.frames.c.session_id == session_id, t.frames.c.image_sha.is_not(None))
                 ).scalars().all()  # fmt: skip
                 lock_blobs(conn, shas, exclusive=True)  # before any row lock (no cycles)
-                for table in (t.jobs, t.frames, t.map_frames, t.map_landmarks, t.map_observations):
+                for table in (t.jobs, t.frames, t.map_frames, t.map_landmarks, t.map_observations,
+                              t.corrections):  # fmt: skip
                     conn.execute(delete(table).where(table.c.session_id == session_id))
                 gone = conn.execute(delete(t.sessions).where(t.sessions.c.id == session_id))
                 if gone.rowcount == 0:

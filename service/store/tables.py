@@ -24,6 +24,7 @@ from sqlalchemy import (
 __all__ = [
     "active_models",
     "blobs",
+    "corrections",
     "frames",
     "jobs",
     "map_frames",
@@ -173,4 +174,18 @@ jobs = Table(  # the queue of background jobs (the job itself is described in se
     Column("attempts", Integer, nullable=False, server_default="0"),  # claims so far
     Column("created", Double, nullable=False),
     Index("jobs_claim", "state", "lease_until"),
+)
+
+corrections = Table(  # a person's corrections of a session's labels, in the order made
+    "corrections",
+    metadata,
+    Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
+    Column("seq", Integer, primary_key=True),  # 1, 2, … per session
+    Column("id", Text, nullable=False),  # "c" + seq, six digits
+    Column("op", Text, nullable=False),
+    Column("reviewer", Text, nullable=False),
+    Column("body", Text, nullable=False),  # JSON mapping.review.Correction.as_dict()
+    Column("version", Integer, nullable=False),  # the session version it committed
+    Column("undone", Integer),  # the session version that undid it (NULL: live)
+    Column("created", Double, nullable=False),
 )

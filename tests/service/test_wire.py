@@ -47,8 +47,10 @@ def test_an_answered_detection_validates_as_input_and_is_the_same(det):
     )
     assert meta.detections[0].to_detection() == _finite(det)
     label = json.loads(LabelOut.of(det.with_(track_id=7, extra={"n": 1.5})).model_dump_json())
-    assert {k: label.pop(k) for k in ("track_id", "extra")} == {"track_id": 7, "extra": {"n": 1.5}}
-    assert label == wire  # a label is a detection plus its landmark id and extra
+    keys = ("track_id", "origin", "corrections", "extra")
+    assert {k: label.pop(k) for k in keys} == {
+        "track_id": 7, "origin": "machine", "corrections": [], "extra": {"n": 1.5}}  # fmt: skip
+    assert label == wire  # a label is a detection plus its landmark id, origin and extra
 
 
 def test_one_schema_for_a_detection_in_both_directions():
@@ -63,7 +65,8 @@ def test_one_schema_for_a_detection_in_both_directions():
     assert body["contentSchema"] == {"$ref": "#/components/schemas/FrameMeta"}
     assert body["contentMediaType"] == "application/json"
     wire, label = schemas["DetectionWire"], schemas["LabelOut"]
-    assert list(label["properties"]) == [*wire["properties"], "track_id", "extra"]
+    assert list(label["properties"]) == [*wire["properties"], "track_id", "origin", "corrections",
+                                         "extra"]  # fmt: skip
     assert {k: label["properties"][k] for k in wire["properties"]} == wire["properties"]
     assert schemas["LabelsOut"]["properties"]["labels"]["items"] == {
         "$ref": "#/components/schemas/LabelOut"

@@ -275,12 +275,14 @@ def get_labels(
     format: Annotated[Literal["json", "kitti"], Query(description="json or kitti")] = "json",
     difficulty: DifficultyQuery = "all",
 ) -> Response:
-    """The frame's labels at the current map revision (header X-Map-Revision). ``kitti``
-    gives a KITTI label file (16 fields, the last the label confidence). ``difficulty`` keeps
+    """The frame's labels at the current map revision (header X-Map-Revision), with the
+    session's corrections applied (its revision in X-Session-Version; each label's ``origin``
+    says where it came from). ``kitti`` gives a KITTI label file (16 fields, the last the
+    label confidence). ``difficulty`` keeps
     the labels of that KITTI level (each label carries its ``truncated`` and ``occluded``)."""
-    revision, labels = svc.sessions.labels(tenant, session_id, index)
+    version, revision, labels = svc.sessions.labels(tenant, session_id, index)
     labels = select(labels, difficulty)
-    headers = {"X-Map-Revision": str(revision)}
+    headers = {"X-Map-Revision": str(revision), "X-Session-Version": str(version)}
     if format == "kitti":
         return PlainTextResponse(labels_text(labels), headers=headers)
     body = LabelsOut(
@@ -303,7 +305,7 @@ def get_preview(session_id: str, index: Index, tenant: Tenant, svc: Svc) -> Resp
     Cameras larger than 2048 px on a side (``PREVIEW_MAX_SIDE``) render scaled down to it."""
     record = svc.sessions.get(tenant, session_id)
     frame = svc.sessions.frame(tenant, session_id, index)
-    revision, labels = svc.sessions.labels(tenant, session_id, index)
+    _, revision, labels = svc.sessions.labels(tenant, session_id, index)
     camera = Camera.from_dict(record.camera)
     image = None
     if frame.image_sha is not None:

@@ -64,12 +64,15 @@ def get_dataset(
 ) -> StreamingResponse:
     """The labeled dataset in KITTI object layout (image_2/, label_2/, calib/), a streamed tar.
 
-    The labels are one snapshot of the map (revision in X-Map-Revision and manifest.json),
-    those of KITTI level ``difficulty`` (the manifest says which).
+    The labels are one snapshot of the map (revision in X-Map-Revision and manifest.json)
+    with the session's corrections applied, those of KITTI level ``difficulty`` (the manifest
+    says which); the manifest lists the frames a person reviewed (``reviewed_frames``).
     """
     record = svc.sessions.get(tenant, session_id)
-    revision, frames, labels = svc.sessions.all_labels(tenant, session_id)
+    version, revision, frames, labels, review = svc.sessions.all_labels(tenant, session_id)
     labels = {k: select(v, difficulty) for k, v in labels.items()}
+    exported = {f.index for f in frames if f.image_sha is not None}
+    reviewed = sorted({k for a, b in review.reviewed for k in range(a, b + 1)} & exported)
     stream = dataset_tar(
         session_id,
         revision,
@@ -78,6 +81,7 @@ def get_dataset(
         labels,
         svc.sessions.iter_frame_images(frames),
         difficulty,
+        reviewed=reviewed,
     )
     return StreamingResponse(
         stream,
@@ -85,6 +89,7 @@ def get_dataset(
         headers={
             "Content-Disposition": f'attachment; filename="{session_id}.tar"',
             "X-Map-Revision": str(revision),
+            "X-Session-Version": str(version),
         },
     )
 
