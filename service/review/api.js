@@ -52,27 +52,17 @@ export class Api {
   }
 
   /** The review bundle: camera, frames with poses, cars, reviewed ranges, corrections. */
-  async bundle(id) {
-    try {
-      return await this.json("GET", `/sessions/${id}/review`);
-    } catch (err) {
-      if (!(err instanceof ApiError && err.status === 404 && err.message === "Not Found")) throw err;
-      return (await import("./fallback.js")).bundleFromParts(this, id);
-    }
+  bundle(id) {
+    return this.json("GET", `/sessions/${id}/review`);
   }
 
   /** Every frame's corrected labels (or frames first..last) in one answer. */
-  async labels(id, first, last) {
+  labels(id, first, last) {
     const query = new URLSearchParams();
     if (first !== undefined) query.set("first", first);
     if (last !== undefined) query.set("last", last);
     const q = query.toString();
-    try {
-      return await this.json("GET", `/sessions/${id}/labels${q ? `?${q}` : ""}`);
-    } catch (err) {
-      if (!(err instanceof ApiError && err.status === 404 && err.message === "Not Found")) throw err;
-      return (await import("./fallback.js")).labelsFromParts(this, id);
-    }
+    return this.json("GET", `/sessions/${id}/labels${q ? `?${q}` : ""}`);
   }
 
   /** A frame's image as a Blob, or null when the frame has none (404). */

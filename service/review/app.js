@@ -173,7 +173,7 @@ async function openSession(id, frameIndex) {
   if (state.images) state.images.clear();
   state.sessionId = id;
   state.selected = [];
-  state.images = new ImageCache(state.api, id);
+  state.images = new ImageCache(state.api, id, new Set());
   crops = new CropStrip($("crops"), state.images, (index) => goToIndex(index));
   state.bundle = null;
   showMessage("");
@@ -202,6 +202,7 @@ async function load() {
     })
     .sort((a, b) => a.index - b.index);
   state.cars = new Map(bundle.cars.map((car) => [car.id, car]));
+  state.images.withImage = new Set(bundle.frames.filter((f) => f.has_image).map((f) => f.index));
   state.labels = new Map(labels.frames.map((frame) => [frame.index, frame.labels]));
   state.selected = state.selected.filter((id) => state.cars.has(id) || labelledAnywhere(id));
   timings.loads.push(performance.now() - t0);
@@ -292,10 +293,11 @@ function isReviewed(index) {
   return (state.bundle.reviewed || []).some(([a, b]) => a <= index && index <= b);
 }
 
+/** Selects car ``id``; ``additive`` (shift) makes it the second of two (for a merge). */
 function select(id, additive) {
   if (additive && state.selected.length && state.selected[0] !== id) {
     state.selected = [state.selected[0], id];
-  } else if (!additive) {
+  } else if (!additive || !state.selected.length) {
     state.selected = [id];
   }
   redraw();
@@ -322,7 +324,7 @@ function drawCarPanel() {
   $("car-id").textContent = `L${id}`;
   $("car-origin").textContent = label ? label.origin || "machine" : car ? car.origin : "?";
   $("car-motion").textContent = car ? car.motion : "?";
-  $("car-frames").textContent = car ? `${car.frames[0]}–${car.frames[1]}` : "?";
+  $("car-frames").textContent = car && car.frames.length ? `${car.frames[0]}–${car.frames[1]}` : "—";
   $("car-second").textContent = state.selected[1] !== undefined ? `L${state.selected[1]}` : "—";
   const dims = label ? label.dims : car ? car.dims : null;
   if (dims && document.activeElement?.closest?.("#size-form") == null) {
@@ -383,8 +385,8 @@ async function correct(op, after) {
   } catch (err) {
     if (err instanceof ApiError && err.status === 409) {
       const named = err.correction && !err.message.includes(err.correction) ? ` (${err.correction})` : "";
-      showMessage(`Conflict: ${err.message}${named}. Reloaded: check the car and edit again.`,
-        "error conflict");
+      showMessage(`Conflict: ${err.message}${named} The page now shows the session as it is: ` +
+        "check the car and edit again.", "error conflict");
     } else {
       failed(err, `Could not ${op.op.replace("_", " ")}`);
     }

@@ -165,24 +165,20 @@ export class BevView {
       this.handlers.onSelect(id, true);
       return;
     }
-    const node = event.currentTarget.closest ? event.currentTarget.closest(".bev-car") : null;
-    const group = node || event.currentTarget;
-    const transform = group.getAttribute("transform");
-    const match = /translate\(([-\d.e]+) ([-\d.e]+)\) rotate\(([-\d.e]+)\)/.exec(transform);
-    const start = svgPoint(this.svg, event);
+    this.handlers.onSelect(id, false); // redraws: the car's node is a new one
+    const group =
+      this.current.querySelector(`.bev-car[data-car="${id}"]`) || this.ghostById.get(id);
+    if (!group) return;
+    const [, x, y, deg] = /translate\(([-\d.e]+) ([-\d.e]+)\) rotate\(([-\d.e]+)\)/
+      .exec(group.getAttribute("transform"))
+      .map(Number);
     this.drag = {
-      id,
-      mode,
-      group,
-      start,
-      x: Number(match[1]),
-      y: Number(match[2]),
-      deg: Number(match[3]),
+      id, mode, group, x, y, deg,
+      start: svgPoint(this.svg, event),
       moved: false,
       pointerId: event.pointerId,
     };
     this.svg.setPointerCapture(event.pointerId);
-    this.handlers.onSelect(id, false);
   }
 
   pointerMove(event) {

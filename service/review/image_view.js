@@ -63,10 +63,12 @@ export class ImageView {
     if (!on) this.cancelDrawing();
   }
 
-  /** Draws ``labels`` (LabelOut) of frame ``frameIndex``, through P (12 numbers). */
+  /** Draws ``labels`` (LabelOut) of frame ``frameIndex``, through P (12 numbers): far to
+   * near, so that a click where two overlap picks the nearer car. */
   draw(P, frameIndex, labels, selected) {
     const layer = el("g", { id: "image-labels", "data-frame": frameIndex });
-    for (const label of labels) layer.appendChild(this.drawLabel(P, frameIndex, label, selected));
+    const order = [...labels].sort((a, b) => b.location[2] - a.location[2]);
+    for (const label of order) layer.appendChild(this.drawLabel(P, frameIndex, label, selected));
     this.svg.replaceChild(layer, this.layer);
     this.layer = layer;
   }
@@ -134,9 +136,9 @@ export class ImageView {
     if (!this.drawing) return;
     const { x0, y0, x1, y1 } = this.drawing;
     this.cancelDrawing();
+    if (this.svg.hasPointerCapture(event.pointerId)) this.svg.releasePointerCapture(event.pointerId);
     const bbox = [Math.min(x0, x1), Math.min(y0, y1), Math.max(x0, x1), Math.max(y0, y1)];
     if (bbox[2] - bbox[0] < 3 || bbox[3] - bbox[1] < 3) return; // a click, not a box
-    if (this.svg.hasPointerCapture(event.pointerId)) this.svg.releasePointerCapture(event.pointerId);
     this.handlers.onDrawBox(bbox);
   }
 

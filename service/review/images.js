@@ -1,11 +1,12 @@
 // Frame images, fetched with the API key (an <img src> cannot carry it) and kept as Blobs in
 // a small least-recently-used cache, each with its object URL; null marks a frame without an
-// image.
+// image (the bundle says which frames have one: those are never asked for).
 
 export class ImageCache {
-  constructor(api, sessionId, capacity = 96) {
+  constructor(api, sessionId, withImage, capacity = 96) {
     this.api = api;
     this.sessionId = sessionId;
+    this.withImage = withImage; // the frame indices that have an image
     this.capacity = capacity;
     this.entries = new Map(); // frame index -> {blob, url} or null (no image)
     this.pending = new Map(); // frame index -> Promise
@@ -13,6 +14,7 @@ export class ImageCache {
 
   /** The cached entry now ({blob, url}, null for no image), or undefined when not fetched. */
   peek(index) {
+    if (!this.withImage.has(index)) return null;
     if (!this.entries.has(index)) return undefined;
     const entry = this.entries.get(index);
     this.entries.delete(index); // most recently used last

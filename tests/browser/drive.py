@@ -2,7 +2,8 @@
 cars, a car that drives ahead of it, and a false car (a static object the detector keeps
 reading as a car); detections are the projected ground truth, posted as precomputed
 detections, so no model runs. Images (optional) are flat renders of the cars' 3D boxes, enough
-for the page's crops to show something."""
+for the page's crops to show something. Also: such a drive uploaded to the service, and its
+labels read back (by frame, by car, in the world)."""
 
 from __future__ import annotations
 
@@ -70,8 +71,15 @@ def yaw_of(R_world_cam: np.ndarray) -> float:
 
 
 def make_drive(
-    cars: list[Car], n_frames: int, step: float = 1.0, turn: float = 0.004, images: bool = True
+    cars: list[Car],
+    n_frames: int,
+    step: float = 1.0,
+    turn: float = 0.004,
+    images: bool = True,
+    without_image: frozenset[int] = frozenset(),
 ) -> Drive:
+    """The drive past ``cars``; frames in ``without_image`` (or all, without ``images``)
+    come without an image."""
     camera = Camera.from_K(np.array(K), WIDTH, HEIGHT)
     drive = Drive(camera, cars)
     for k in range(n_frames):
@@ -104,7 +112,9 @@ def make_drive(
                 )
         drive.poses.append(T_world_cam)
         drive.detections.append(dets)
-        drive.images.append(render(camera, boxes_drawn) if images else None)
+        drive.images.append(
+            render(camera, boxes_drawn) if images and k not in without_image else None
+        )
     return drive
 
 
@@ -148,3 +158,31 @@ def upload(client: httpx.Client, drive: Drive, name: str, batch: int = 64) -> st
         )
         answer.raise_for_status()
     return session
+
+
+def served_labels(api, session: str) -> dict[int, list[dict]]:
+    body = api.get(f"/v1/sessions/{session}/labels").json()
+    return {frame["index"]: frame["labels"] for frame in body["frames"]}
+
+
+def frames_of(labels: dict[int, list[dict]], car: int) -> list[int]:
+    return sorted(k for k, frame in labels.items() if any(lab["track_id"] == car for lab in frame))
+
+
+def label_of(labels: dict[int, list[dict]], k: int, car: int) -> dict:
+    return next(lab for lab in labels[k] if lab["track_id"] == car)
+
+
+def to_world(drive: Drive, k: int, location) -> np.ndarray:
+    T_world_cam = drive.poses[k]
+    return T_world_cam[:3, :3] @ np.asarray(location) + T_world_cam[:3, 3]
+
+
+def car_id(api, session: str, drive: Drive, car: Car, frame: int = 0) -> int:
+    """The service's id of ``car``: the label of frame ``frame`` nearest its place there."""
+    labels = served_labels(api, session)[frame]
+    where = car.at(frame)
+    gaps = [np.hypot(*(to_world(drive, frame, lab["location"]) - where)[[0, 2]]) for lab in labels]
+    best = int(np.argmin(gaps))
+    assert gaps[best] < 1.5, (car.name, gaps)
+    return labels[best]["track_id"]
