@@ -220,3 +220,24 @@ def test_reload_keeps_everything(api, review_page, small_session, small_drive):
     page.shot("reloaded")
     page.edit(lambda: page.page.keyboard.press("u"))  # undo still works after the reload
     assert page.page.locator("#corrections li").count() == 2
+
+
+def test_keyframes_of_a_moving_car(api, review_page, small_session, small_drive):
+    car = car_id(api, small_session, small_drive, MOVING)
+    page = review_page.open(session=small_session)
+    for k in (10, 16):  # two keyframes, each a drag in that frame's bird's-eye view
+        page.go(k)
+        page.edit(lambda: page.drag_bev(car, (0.6, 0.0)))
+    labels = served_labels(api, small_session)
+    origins = {k: label_of(labels, k, car)["origin"] for k in range(8, 19)}
+    assert origins[10] == origins[16] == "human"
+    assert {origins[k] for k in range(11, 16)} == {"interpolated"}
+    assert origins[8] == origins[18] == "machine"
+    page.go(13)
+    shown = drawn(page, car)
+    assert shown["origin"] == "interpolated"
+    stroke = page.page.eval_on_selector(
+        f"#image-labels .label[data-car='{car}'] .box", "n => getComputedStyle(n).stroke"
+    )
+    assert stroke == "rgb(61, 155, 255)"  # interpolated: blue (human orange, machine green)
+    page.shot("interpolated")
