@@ -176,6 +176,8 @@ async function openSession(id, frameIndex) {
   state.images = new ImageCache(state.api, id, new Set());
   crops = new CropStrip($("crops"), state.images, (index) => goToIndex(index));
   state.bundle = null;
+  $("review-first").value = "";
+  $("review-last").value = "";
   showMessage("");
   try {
     await load();
@@ -186,14 +188,20 @@ async function openSession(id, frameIndex) {
   }
 }
 
-/** Fetches the review bundle and every frame's labels; redraws the drive-wide parts. */
+/** Fetches the review bundle and every frame's labels, of one session version (fetched again
+ * while another edit lands between the two); redraws the drive-wide parts. */
 async function load() {
   setStatus("loading");
   const t0 = performance.now();
-  const [bundle, labels] = await Promise.all([
-    state.api.bundle(state.sessionId),
-    state.api.labels(state.sessionId),
-  ]);
+  let bundle;
+  let labels;
+  for (let attempt = 0; attempt < 4; attempt++) {
+    [bundle, labels] = await Promise.all([
+      state.api.bundle(state.sessionId),
+      state.api.labels(state.sessionId),
+    ]);
+    if (bundle.version === labels.version) break;
+  }
   state.bundle = bundle;
   state.frames = bundle.frames
     .map((frame) => {
