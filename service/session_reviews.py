@@ -19,6 +19,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
+from dataclasses import replace
 from typing import Any, TypeVar
 
 from mapping.contracts.detections import Detection
@@ -26,6 +27,7 @@ from mapping.landmark_map import LandmarkMap
 from mapping.review.corrections import HUMAN_ID_BASE, Correction, CorrectionError, parse_fields
 from mapping.review.review import UNATTACHED, Review
 from service.errors import Conflict, InvalidInput, ResourceNotFound, ServiceError
+from service.session_frames import FrameResult
 from service.session_maps import SessionMaps
 from service.store import NotFound, Store, VersionConflict
 
@@ -96,6 +98,25 @@ class SessionReviews:
             while len(self._machine) > self._cache_size:
                 self._machine.popitem(last=False)
             return cached[2]
+
+    def corrected(self, session_id: str, results: list[FrameResult]) -> list[FrameResult]:
+        """Frame answers with the session's corrections applied to their labels (one query
+        when there are none: the answers as they are)."""
+        try:
+            _, rows = self.store.corrections(session_id)
+        except NotFound:
+            return results
+        if not rows:
+            return results
+
+        def read(_: int, review: Review) -> list[FrameResult]:
+            return [
+                r if r.labels_deferred or r.index not in review.map.state.frames
+                else replace(r, labels=review.labels(r.index))
+                for r in results
+            ]  # fmt: skip
+
+        return self.read(session_id, read)
 
     # ------------------------------------------------------------------ writing
 

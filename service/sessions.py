@@ -171,7 +171,10 @@ class SessionService:
         allowed = {"open", "processing"} if background else {"open"}
         if record.status not in allowed:
             raise Conflict(f"session is {record.status}; frames are not accepted", "session_id")
-        return self._frames.add(record, frames, background, batch)
+        results = self._frames.add(record, frames, background, batch)
+        if background or all(r.labels_deferred or not r.labels for r in results):
+            return results
+        return self.reviews.corrected(session_id, results)
 
     def frame(self, tenant: str, session_id: str, index: int) -> FrameRecord:
         self.get(tenant, session_id)

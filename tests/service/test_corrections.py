@@ -216,3 +216,26 @@ def test_corrections_hold_through_new_frames_and_a_restart(tmp_path, model_path,
         assert [c["op"] for c in listed["corrections"]] == ["set_box"]
     finally:
         server.stop()
+
+
+def test_a_frame_answer_and_a_rerun_keep_the_corrections(server, client_a, stream):
+    sid = drive(client_a, stream, range(12))
+    k = 11
+    d = max(all_labels(client_a, sid)[k], key=lambda x: x["location"][2])
+    box = {"dims": d["dims"], "location": [d["location"][0] - 0.7, *d["location"][1:]],
+           "rotation_y": d["rotation_y"]}  # fmt: skip
+    c = correct(client_a, sid, "set_box", landmark=d["track_id"], frame=k, box=box).json()
+    r = post_batch(client_a, sid, [meta_of(12, stream.poses[12], stream.detections[12])])
+    answer = r.json()["frames"][0]["labels"]
+    mine = [x for x in answer if x["track_id"] == d["track_id"]]
+    assert mine and mine[0]["origin"] == "human" and mine[0]["corrections"] == [c["id"]]
+    before = all_labels(client_a, sid)
+    client = Client(server.url, KEY)
+    client.rerun(sid)
+    client.wait(sid, timeout=120)
+    listed = client.corrections(sid)
+    assert listed["corrections"][0]["attached"]["status"] in ("attached", "reattached")
+    after = all_labels(client_a, sid)
+    assert {k: sorted(x["location"] for x in v) for k, v in after.items()} == {
+        k: sorted(x["location"] for x in v) for k, v in before.items()
+    }

@@ -19,7 +19,7 @@ import pytest
 from mapping.contracts.detections import Detection
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import MapConfig
-from service.client import Client
+from service.client import Client, ServiceHTTPError
 from tests.service.conftest import (
     CAMERA_JSON,
     ServerProcess,
@@ -86,6 +86,41 @@ def test_frames_alternating_between_two_replicas_give_the_in_process_labels(
             assert labels_key(served["labels"]) == labels_key(expected), k
         for c in clients:
             c.close()
+    finally:
+        for replica in replicas:
+            replica.stop()
+
+
+def test_corrections_through_one_replica_are_served_and_checked_by_the_other(
+    tmp_path, model_path, camera, database_url
+):
+    """A correction committed through replica a is in b's labels at once; b refuses a second
+    reviewer's change of the same car (409 naming it); an undo through b is a's too."""
+    stream = synthetic_stream(camera, 16, seed=3)
+    replicas = start_replicas(2, tmp_path / "data", model_path, database_url)
+    try:
+        a, b = (Client(r.url, "key-a") for r in replicas)
+        session_id = a.create_session(CAMERA_JSON)["id"]
+        for k in range(16):
+            dets = [det_json(d) for d in stream.detections[k]]
+            (a, b)[k % 2].add_frame(session_id, k, stream.poses[k], detections=dets)
+        seen = b.all_labels(session_id)
+        car = seen["frames"][8]["labels"][0]["track_id"]
+        made = a.correct(session_id, "set_motion", seen["version"], "ana", landmark=car,
+                         motion="parked")  # fmt: skip
+        served = b.all_labels(session_id)
+        assert served["version"] == made["revision"]
+        mine = [x for f in served["frames"] for x in f["labels"] if x["track_id"] == car]
+        assert mine and all(x["corrections"] == [made["id"]] for x in mine)
+        with pytest.raises(ServiceHTTPError) as conflict:
+            b.correct(session_id, "delete", seen["version"], "ben", landmark=car)
+        assert conflict.value.status == 409 and made["id"] in str(conflict.value)
+        undone = b.undo(session_id, made["id"])
+        assert a.corrections(session_id) == {"session_id": session_id,
+                                             "revision": undone["revision"],
+                                             "corrections": [], "unattached": []}  # fmt: skip
+        a.close()
+        b.close()
     finally:
         for replica in replicas:
             replica.stop()
