@@ -85,6 +85,11 @@ class Review:
         for c in self.corrections:
             self._apply(c)
         self.reviewed = _union(self.reviewed)
+        self._cars_of: dict[int, list[Car]] = {}  # machine landmark → the cars made of it
+        for car in self.cars.values():
+            for part in car.parts:
+                self._cars_of.setdefault(part.landmark, []).append(car)
+        self._fused = {car.id: self._fused_box(car) for car in self.cars.values()}
 
     # ------------------------------------------------------------------ reading
 
@@ -180,7 +185,7 @@ class Review:
                 continue
             box = car.world_box(frame)
             if box is None and car.motion == "parked":
-                fused = car.refit or self._fused_box(car)
+                fused = car.refit or self._fused[car.id]
                 box = None if fused is None or not car.holds(frame) else (fused, "machine")
             if box is not None:
                 placed.append((car, *box))
@@ -207,7 +212,7 @@ class Review:
         touched = touched or len(rest) < len(best)
         if not touched:
             return machine
-        return self._finish(labels + rest, frame)
+        return self._finish(labels + rest)
 
     def cars_json(self) -> list[dict[str, Any]]:
         """Every car of the review in the world (the machine's landmarks, corrected), for a
@@ -395,16 +400,12 @@ class Review:
     def _car_of(self, lid: int, frame: int) -> int | None:
         """The car machine landmark ``lid``'s label of ``frame`` belongs to (None: to none)."""
         owner = self._owner.get(lid, lid)
-        car = self.cars.get(owner)
-        if car is None:
+        if owner not in self.cars:
             return owner
-        for c in (car, *self._split_parts(lid)):
+        for c in self._cars_of.get(lid, ()):
             if any(p.landmark == lid and p.holds(frame) for p in c.parts):
                 return None if c.deleted else c.id
         return None
-
-    def _split_parts(self, lid: int) -> list[Car]:
-        return [c for c in self.cars.values() if any(p.landmark == lid for p in c.parts)]
 
     def _machine_motion(self, car: Car) -> str:
         for part in car.parts:
@@ -465,13 +466,15 @@ class Review:
         if placed is None or placed[2][0] is None:
             return None
         return d.with_(dims=float3(box.dims), location=placed[0][0], rotation_y=placed[1][0],
-                       bbox=placed[2][0])  # fmt: skip
+                       bbox=placed[2][0], truncated=float(placed[3][0]))  # fmt: skip
 
     # ------------------------------------------------------------------ placing
 
     def _project(
         self, T: np.ndarray, boxes: Sequence[WorldBox]
     ) -> tuple[list[tuple[float, float, float]], list[float], list[Any], np.ndarray] | None:
+        """(locations, headings, 2D boxes (None: not in view), truncations) of world boxes
+        seen from pose ``T``; None for no boxes."""
         if not boxes:
             return None
         proj = project_landmarks(
@@ -480,11 +483,13 @@ class Review:
             np.stack([b.dims for b in boxes]), self.map.config.labels.min_depth,
         )  # fmt: skip
         ok = proj.visible & (proj.depth <= self.map.config.association.max_range)
+        assert proj.boxes_unclipped is not None
+        clipped = np.where(ok[:, None], proj.boxes, 0.0)
         return (
             [float3(x) for x in proj.location_cam],
             [float(x) for x in proj.rotation_y],
             [float4(b) if v else None for b, v in zip(proj.boxes, ok, strict=True)],
-            ok,
+            truncation(clipped, np.where(ok[:, None], proj.boxes_unclipped, 0.0)),
         )
 
     def _placed_labels(
@@ -493,14 +498,15 @@ class Review:
         projected = self._project(T, [box for _, box, _ in placed])
         if projected is None:
             return []
-        locations, headings, boxes, _ = projected
+        locations, headings, boxes, truncated = projected
         labels = []
-        for (car, box, origin), loc, ry, bbox in zip(placed, locations, headings, boxes,
-                                                     strict=True):  # fmt: skip
+        for (car, box, origin), loc, ry, bbox, trunc in zip(placed, locations, headings, boxes,
+                                                            truncated, strict=True):  # fmt: skip
             if bbox is None:
                 continue
             labels.append(Detection(
                 type="Car",
+                truncated=float(trunc),
                 alpha=float(alpha_from_rotation_y(ry, loc[0], loc[2])),
                 bbox=bbox,
                 dims=float3(box.dims),
@@ -533,9 +539,9 @@ class Review:
                 keep &= ~(iou >= threshold).any(axis=1)
         return [d for d, k in zip(machine, keep, strict=True) if k]
 
-    def _finish(self, labels: list[Detection], frame: int) -> list[Detection]:
-        """Truncation and occlusion afresh over the frame's labels; placed cars covered
-        beyond ``hide_coverage`` or truncated beyond ``max_truncated`` dropped."""
+    def _finish(self, labels: list[Detection]) -> list[Detection]:
+        """Occlusion afresh over the frame's labels; placed cars covered beyond
+        ``hide_coverage`` or truncated beyond ``max_truncated`` dropped."""
         if not labels:
             return labels
         c = self.map.config.labels
@@ -543,7 +549,6 @@ class Review:
         depth = np.array([d.location[2] for d in labels])
         coverage = occlusion_coverage(boxes, depth)
         level = occlusion_level(coverage)
-        T = self.pose(frame)
         out = []
         for k, d in enumerate(labels):
             origin = d.extra.get("origin", "machine")
@@ -551,21 +556,13 @@ class Review:
                 extra = {**d.extra, "origin": "machine", "corrections": []}
                 out.append(d.with_(occluded=int(level[k]), extra=extra))
                 continue
-            trunc = self._truncation(d, T)
-            if d.extra.get("origin") != "machine" and (
-                coverage[k] >= c.hide_coverage or trunc > c.max_truncated
+            if origin != "machine" and (
+                coverage[k] >= c.hide_coverage or d.truncated > c.max_truncated
             ):
                 continue
-            out.append(d.with_(truncated=trunc, occluded=int(level[k])))
+            out.append(d.with_(occluded=int(level[k])))
         out.sort(key=lambda d: d.location[2])
         return out
-
-    def _truncation(self, d: Detection, T: np.ndarray) -> float:
-        box = _label_world_box(d, T)
-        proj = project_landmarks(self.map.camera, T, box.location[None], box.R[None],
-                                 box.dims[None], 0.0)  # fmt: skip
-        assert proj.boxes_unclipped is not None
-        return float(truncation(proj.boxes[:1], proj.boxes_unclipped[:1])[0])
 
 
 def _label_world_box(d: Detection, T_world_cam: np.ndarray) -> WorldBox:
