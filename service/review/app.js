@@ -172,6 +172,7 @@ async function openSession(id, frameIndex) {
   $("drive").hidden = false;
   if (state.images) state.images.clear();
   state.sessionId = id;
+  hashFrame = null;
   state.selected = [];
   state.images = new ImageCache(state.api, id, new Set());
   crops = new CropStrip($("crops"), state.images, (index) => goToIndex(index));
@@ -278,14 +279,27 @@ function showFrame(pos) {
   scheduleHash();
 }
 
+// The address keeps the session and frame, so that a reload comes back to them: written when
+// the frame changes, at most every HASH_MS while scrubbing (browsers throttle history calls),
+// the last change always written.
+const HASH_MS = 300;
 let hashTimer = null;
+let hashWritten = 0;
+let hashFrame = null;
+
 function scheduleHash() {
+  const frame = state.frames[state.pos];
+  const index = frame ? frame.index : 0;
+  if (index === hashFrame) return;
+  hashFrame = index;
   clearTimeout(hashTimer);
-  hashTimer = setTimeout(() => {
-    const frame = state.frames[state.pos];
-    const hash = `#session=${encodeURIComponent(state.sessionId)}&frame=${frame ? frame.index : 0}`;
-    history.replaceState(null, "", hash);
-  }, 250);
+  const write = () => {
+    hashWritten = performance.now();
+    history.replaceState(null, "", `#session=${encodeURIComponent(state.sessionId)}&frame=${index}`);
+  };
+  const wait = hashWritten + HASH_MS - performance.now();
+  if (wait <= 0) write();
+  else hashTimer = setTimeout(write, wait);
 }
 
 function currentFrame() {

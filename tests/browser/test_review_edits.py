@@ -210,6 +210,7 @@ def test_reload_keeps_everything(api, review_page, small_session, small_drive):
     page.edit(lambda: page.page.click("#mark-all"))
     shown = drawn(page, moved_car)
     version = page.version()
+    page.page.wait_for_function("location.hash.endsWith('&frame=7')")
     page.page.reload()  # the key is the tab's; the session and frame are in the address
     page.wait_ready(small_session)
     assert page.version() == version and page.frame() == 7
