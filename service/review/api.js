@@ -9,7 +9,7 @@ export class ApiError extends Error {
     this.status = status;
     this.type = error.type || null;
     this.field = error.field || null;
-    this.correction = (body && body.correction) || null; // a 409's conflicting correction
+    this.correction = error.correction || null; // a 409's conflicting correction
   }
 }
 

@@ -56,6 +56,7 @@ function showMessage(text, kind = "info") {
   const node = $("message");
   node.textContent = text;
   node.className = kind;
+  node.dataset.correction = "";
   node.hidden = !text;
 }
 
@@ -409,6 +410,7 @@ async function correct(op, after) {
       const named = err.correction && !err.message.includes(err.correction) ? ` (${err.correction})` : "";
       showMessage(`Conflict: ${err.message}${named} The page now shows the session as it is: ` +
         "check the car and edit again.", "error conflict");
+      $("message").dataset.correction = err.correction || "";
     } else {
       failed(err, `Could not ${op.op.replace("_", " ")}`);
     }

@@ -186,6 +186,7 @@ def test_two_reviewers_conflict(api, review_page, second_page, small_session, sm
     ben.edit(lambda: ben.drag_bev(car, (-1.0, 0.0)))  # seen before ana's: a 409
     text, kind = ben.message()
     assert "error" in kind and "onflict" in text and made[0]["id"] in text, text
+    assert ben.page.get_attribute("#message", "data-correction") == made[0]["id"]
     assert ben.version() > stale  # reloaded: ben now sees ana's move
     labels = served_labels(api, small_session)
     want = to_world(small_drive, 6, label_of(labels, 6, car)["location"])
