@@ -49,7 +49,7 @@ def main() -> int:
             cpu.append(time.process_time() - start)
             deferred.add(result.labels_deferred)
         start = time.process_time()
-        _, labels = service.labels("bench", sid, args.frames - 1)
+        *_, labels = service.labels("bench", sid, args.frames - 1)
         asked = time.process_time() - start
         service.store.close()
     print(f"{args.frames} frames through SessionService (SQLite, fsync off); map options "

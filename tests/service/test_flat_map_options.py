@@ -55,8 +55,8 @@ def test_a_session_stored_with_flat_map_options_runs_as_a_grouped_one(
         assert answers[0].labels == answers[1].labels
     assert a._maps.get(old)[1].config == config
     for k in (0, 6, 11):
-        assert a.labels("t", old, k)[1] == b.labels("t", new.id, k)[1]
-        assert len(a.labels("t", old, k)[1]) == len(STATIC_CARS)
+        assert a.labels("t", old, k)[2] == b.labels("t", new.id, k)[2]
+        assert len(a.labels("t", old, k)[2]) == len(STATIC_CARS)
     assert (
         a._maps.get(old)[1].to_state()["landmarks"]
         == b._maps.get(new.id)[1].to_state()["landmarks"]

@@ -201,8 +201,8 @@ def test_background_frames_leave_labels_for_when_they_are_asked(
         streamed = service.add_frame("t", stream, _frame(kitti_camera, k))
     assert len(calls) == 20
     for k in (0, 9, 19):
-        asked = service.labels("t", job, k)[1]
-        again = service.labels("t", stream, k)[1]
+        asked = service.labels("t", job, k)[2]
+        again = service.labels("t", stream, k)[2]
         assert [d.as_dict() for d in asked] == [d.as_dict() for d in again]
     assert [d.as_dict() for d in streamed.labels] == [d.as_dict() for d in again]
     service.store.close()
