@@ -89,11 +89,12 @@ def main() -> None:
             m.add_frame(k, pose(k), dets)
             t0 = time.perf_counter()
             delta = m.take_delta()
-            version = store.commit_frames("s", version, [row], delta, m.revision)
+            version = store.commit_frames("s", version, [row], delta)
             new_ms.append(1000 * (time.perf_counter() - t0))
             new_bytes.append(
-                sum(len(encode_state(x)) for x in delta["frames"] + delta["landmarks"])
-                + len(encode_state(delta["header"]))
+                sum(len(f.record) for f in delta.frames)
+                + sum(len(lm.fused) + len(lm.rows()) for lm in delta.landmarks)
+                + len(delta.header or b"")
             )
             n = k + 1
             if n in checkpoints:
@@ -103,8 +104,8 @@ def main() -> None:
                     old_bytes = _old_persist(old, m, k, row)
                     old_ms.append(1000 * (time.perf_counter() - t0))
                 t0 = time.perf_counter()
-                _, header, frames, landmarks = store.load_map_parts("s")
-                LandmarkMap.from_parts(header, frames, landmarks)
+                _, parts, poses = store.load_map_parts("s")
+                LandmarkMap.from_parts(parts, poses)
                 load_new = 1000 * (time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 blob = old.execute("SELECT map_state FROM sessions").fetchone()[0]

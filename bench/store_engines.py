@@ -33,6 +33,7 @@ from map_scaling import CAMERA, ground_truth, parked_cars, pose
 from mapping.benchmark.simulate import SimulatedDetector
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import MapConfig
+from mapping.map.delta import MapDelta
 from service.store import FrameRecord, Store
 
 
@@ -41,12 +42,12 @@ def _plain(value):
     return json.loads(json.dumps(value, default=lambda x: x.item()))
 
 
-def drive(frames: int) -> tuple[dict, list[tuple[FrameRecord, dict, int]]]:
-    """(initial full delta, [(frame row, delta, revision)]) of one simulated drive."""
+def drive(frames: int) -> tuple[MapDelta, list[tuple[FrameRecord, MapDelta]]]:
+    """(initial full delta, [(frame row, delta)]) of one simulated drive."""
     cars = parked_cars(int(frames / 4) + 40, 8.0, start=10.0)
     det = SimulatedDetector(CAMERA, seed=2)
     m = LandmarkMap(CAMERA, MapConfig())
-    initial = _plain(m.take_delta(full=True))
+    initial = m.take_delta(full=True)
     steps = []
     for k in range(frames):
         dets = det.detect(ground_truth(pose(k), cars))
@@ -54,16 +55,16 @@ def drive(frames: int) -> tuple[dict, list[tuple[FrameRecord, dict, int]]]:
         row = FrameRecord("s", k, 0.1 * k, pose(k).ravel().tolist(), None, None,
                           _plain([d.as_dict() for d in dets]), "precomputed", None, f"h{k}",
                           0.0)  # fmt: skip
-        steps.append((row, _plain(m.take_delta()), m.revision))
+        steps.append((row, m.take_delta()))
     return initial, steps
 
 
 def replay(store: Store, initial: dict, steps) -> tuple[list[float], list[float]]:
     store.create_session("s", "t", "bench", "stream", "open", CAMERA.as_dict(), {}, initial)
     version, commits, reads = 0, [], []
-    for row, delta, revision in steps:
+    for row, delta in steps:
         t0 = time.perf_counter()
-        version = store.commit_frames("s", version, [row], delta, revision)
+        version = store.commit_frames("s", version, [row], delta)
         commits.append(1000 * (time.perf_counter() - t0))
         t0 = time.perf_counter()
         store.session_version("s")

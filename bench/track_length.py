@@ -11,10 +11,10 @@ into two sessions, interleaved frame by frame:
 
 * **runs** — the delta as the map gives it: a landmark that gained observations sends its
   new rows, which the store appends as a run (``map_observations``);
-* **whole** — the same delta with every touched landmark's complete record
-  (``mapping.map.landmark_record.to_record``, all its rows), which the store writes as one
-  run, plus the JSON + zlib encoding of each such record that the store did before: what
-  each frame cost before the rows were appended.
+* **whole** — the same delta with every touched landmark's part holding all its rows, which
+  the store writes as one run, plus the JSON + zlib encoding of each such landmark's
+  complete record (``mapping.map.landmark_record.to_record``) that the store did before:
+  what each frame cost before the rows were appended.
 
 Prints, in windows of ``--window`` frames ending at each ``--at`` frame: the map's CPU per
 frame, and for each way of storing it the CPU of encoding and committing and the bytes the
@@ -27,6 +27,7 @@ each revision, so its map CPU grows with the drive.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -44,6 +45,7 @@ from bench.map_scaling import CAMERA, ground_truth, pose  # noqa: E402
 from mapping.contracts.detections import Detection  # noqa: E402
 from mapping.landmark_map import LandmarkMap  # noqa: E402
 from mapping.map.config import MapConfig  # noqa: E402
+from mapping.map.delta import LandmarkPart  # noqa: E402
 from mapping.map.landmark_record import to_record  # noqa: E402
 from service.store import FrameRecord, Store, encode_state  # noqa: E402
 from service.store.tables import map_landmarks, map_observations  # noqa: E402
@@ -133,16 +135,15 @@ def main() -> None:
             touched = sorted(m.state.changes.landmarks)
             t1 = time.process_time()
             delta = m.take_delta()
-            version["runs"] = store.commit_frames(
-                "runs", version["runs"], [_row("runs", k, T)], delta, m.revision
-            )
+            version["runs"] = store.commit_frames("runs", version["runs"], [_row("runs", k, T)],
+                                                  delta)  # fmt: skip
             t2 = time.process_time()
             # Before: the delta held each touched landmark's complete record.
-            whole = {**delta, "landmarks": [to_record(m.state.landmarks[i]) for i in touched]}
-            _ = [encode_state(lm) for lm in whole["landmarks"]]  # as the store encoded them
-            version["whole"] = store.commit_frames(
-                "whole", version["whole"], [_row("whole", k, T)], whole, m.revision
-            )
+            lms = [m.state.landmarks[i] for i in touched]
+            whole = dataclasses.replace(delta, landmarks=tuple(LandmarkPart.of(lm) for lm in lms))
+            _ = [encode_state(to_record(lm)) for lm in lms]  # as the store encoded them
+            version["whole"] = store.commit_frames("whole", version["whole"],
+                                                   [_row("whole", k, T)], whole)  # fmt: skip
             t3 = time.process_time()
             sample = {
                 "map": t1 - t0,

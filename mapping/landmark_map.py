@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -59,11 +59,12 @@ from mapping.labels.labeling import FrameLabeler
 from mapping.map import association as assoc
 from mapping.map import landmark_record
 from mapping.map.config import MapConfig
+from mapping.map.delta import MapDelta, decode_part
 from mapping.map.estimate import FusionSettings
 from mapping.map.landmark import Landmark
 from mapping.map.landmark_index import LandmarkIndex
 from mapping.map.observations import N_COLUMNS, OBS, ObservationNoise
-from mapping.map.state import FrameRecord, FrameUpdate, MapState, Reindex, check_header
+from mapping.map.state import FrameRecord, FrameUpdate, MapState, Pose, Reindex, check_header
 
 __all__ = [
     "FrameUpdate",
@@ -170,46 +171,57 @@ class LandmarkMap:
 
     @classmethod
     def from_state(cls, state: dict) -> LandmarkMap:
-        """Rebuilds a map from :meth:`to_state`; the result behaves identically.
+        """Rebuilds a map from :meth:`to_state`; the result behaves identically (its first
+        delta carries the header).
 
         Raises:
             ValueError: not a landmark-map state, or an unsupported version.
         """
-        check_header(state)
-        return cls.from_parts(state, state["frames"], state["landmarks"])
+        m = cls._for_header(state)
+        m._reindex(m._state.load_state(state))
+        return m
 
     @classmethod
-    def from_parts(
-        cls, header: dict, frames: Sequence[dict], landmarks: Sequence[dict]
-    ) -> LandmarkMap:
+    def from_parts(cls, parts: MapDelta, poses: Mapping[int, Pose]) -> LandmarkMap:
         """Rebuilds a map from its stored parts (see :meth:`take_delta`).
 
         Args:
-            header: the ``header`` of the latest delta (or a :meth:`to_state` dict).
-            frames: every frame record, any order.
-            landmarks: every landmark record, any order.
+            parts: every part, as one delta: the header, the latest counters, every frame
+                and every landmark with all its observation rows.
+            poses: each frame's pose by index, (4, 4) or its 16 numbers (a frame record that
+                holds its own, as stores kept some before, may be left out).
 
         Raises:
-            ValueError: not a landmark-map header, or an unsupported version.
+            ValueError: no header, not a landmark-map header, or an unsupported version; a
+                frame without a pose.
         """
-        m = cls(Camera.from_dict(check_header(header)["camera"]),
-                MapConfig.from_dict(header["config"]))  # fmt: skip
-        m._reindex(m._state.load(header, frames, landmarks))
+        if parts.header is None:
+            raise ValueError("parts: no header")
+        m = cls._for_header(decode_part(parts.header))
+        m._reindex(m._state.apply_delta(parts, poses))
+        m._state.header_stored = True  # it came with the parts
         return m
 
-    def take_delta(self, full: bool = False) -> dict:
+    @classmethod
+    def _for_header(cls, header: dict) -> LandmarkMap:
+        """An empty map of a header's camera and settings."""
+        check_header(header)
+        return cls(Camera.from_dict(header["camera"]), MapConfig.from_dict(header["config"]))
+
+    def take_delta(self, full: bool = False) -> MapDelta:
         """What changed since the previous call, then forgets it (see
         :meth:`MapState.take_delta`)."""
         return self._state.take_delta(full)
 
-    def apply_delta(self, delta: dict) -> None:
-        """Brings this map up to date with a later :meth:`take_delta` of another copy (see
-        :meth:`MapState.apply_delta`).
+    def apply_delta(self, delta: MapDelta, poses: Mapping[int, Pose]) -> None:
+        """Brings this map up to date with a later :meth:`take_delta` of another copy, with
+        the poses of its frames (see :meth:`MapState.apply_delta`).
 
         Raises:
-            ValueError: a bad header, or one of another camera or configuration.
+            ValueError: a bad header, or one of another camera or configuration; a frame
+                without a pose; a landmark that continues rows this map lacks.
         """
-        self._reindex(self._state.apply_delta(delta))
+        self._reindex(self._state.apply_delta(delta, poses))
 
     # ------------------------------------------------------------------ public API
 

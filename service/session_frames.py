@@ -296,9 +296,7 @@ class SessionFrames:
         if with_labels and not deferred:
             labels_job = self._io.submit(_labels_of, landmark_map, [f.index for f in frames])
         try:
-            new_version = self.store.commit_frames(
-                session_id, version, rows, delta, landmark_map.revision
-            )
+            new_version = self.store.commit_frames(session_id, version, rows, delta)
         except BaseException:
             if labels_job is not None:
                 labels_job.result()  # not left reading a map that is dropped

@@ -79,16 +79,16 @@ class SessionMaps:
             changes = self.store.load_map_changes(session_id, cached[0])
             self._maps.pop(session_id, None)
             if changes is not None:
-                new_version, delta = changes
+                new_version, delta, poses = changes
                 try:
-                    cached[1].apply_delta(delta)
+                    cached[1].apply_delta(delta, poses)
                 except ValueError:  # the copy cannot take it (rows it lacks): reload below
                     pass
                 else:
                     self.put(session_id, new_version, cached[1])
                     return new_version, cached[1]
-        version, header, frames, landmarks = self.store.load_map_parts(session_id)
-        landmark_map = LandmarkMap.from_parts(header, frames, landmarks)
+        version, parts, poses = self.store.load_map_parts(session_id)
+        landmark_map = LandmarkMap.from_parts(parts, poses)
         self.put(session_id, version, landmark_map)
         return version, landmark_map
 

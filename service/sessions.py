@@ -232,7 +232,6 @@ class SessionService:
                 expected_version,
                 rows,
                 landmark_map.take_delta(full=True),
-                landmark_map.revision,
                 replace_all=True,
             )
             self._maps.put(session_id, new_version, landmark_map)

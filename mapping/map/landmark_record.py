@@ -2,8 +2,10 @@
 lists), a partial record that carries only the rows a receiver lacks, and its summary.
 
 :func:`to_record` / :func:`from_record` round-trip a :class:`~mapping.map.landmark.Landmark`
-exactly; the map's state and deltas (:mod:`mapping.map.state`) and the service's stored parts
-are made of them. :func:`summary` is the landmark as the API shows it.
+exactly; the map's state (:mod:`mapping.map.state`) is made of them. A map delta's landmark
+part (:mod:`mapping.map.delta`) holds the record without its rows (:func:`fused_fields`) and
+the rows apart, as an array (:func:`from_fields` takes both). :func:`summary` is the landmark
+as the API shows it.
 """
 
 from __future__ import annotations
@@ -17,7 +19,17 @@ from mapping.map.estimate import Estimate
 from mapping.map.landmark import Landmark
 from mapping.map.observations import LEGACY_COLUMNS, N_COLUMNS, OBS
 
-__all__ = ["decode_array", "encode_array", "from_record", "summary", "to_record"]
+__all__ = [
+    "decode_array",
+    "encode_array",
+    "from_fields",
+    "from_record",
+    "fused_fields",
+    "obs_width",
+    "summary",
+    "to_record",
+    "widened",
+]
 
 
 def encode_array(array: np.ndarray, dtype: str) -> str:
@@ -52,6 +64,31 @@ def summary(lm: Landmark) -> dict:
     }
 
 
+def fused_fields(lm: Landmark) -> dict:
+    """The landmark's record without its observation rows: its type, fused values and
+    descriptors (what :func:`to_record` holds besides ``"obs"``), in the same order."""
+    return {"id": lm.id, "type": lm.type, **_fused(lm)}
+
+
+def _fused(lm: Landmark) -> dict:
+    return {
+        "obs_columns": N_COLUMNS,
+        "descriptors": encode_array(lm.descriptors, "u1"),
+        "status": lm.status,
+        "location": lm.location.tolist(),
+        "R": lm.R.ravel().tolist(),
+        "dims": lm.dims.tolist(),
+        "anchor": lm.anchor.tolist(),
+        "velocity": lm.velocity.tolist(),
+        "n_inliers": lm.n_inliers,
+        "quality": lm.quality,
+        "best_score": lm.best_score,
+        "agreement": lm.agreement,
+        "mean_depth": lm.mean_depth,
+        "speed_bound": None if math.isinf(lm.speed_bound) else lm.speed_bound,
+    }
+
+
 def to_record(lm: Landmark, obs_from: int = 0) -> dict:
     """The landmark's state.
 
@@ -71,21 +108,29 @@ def to_record(lm: Landmark, obs_from: int = 0) -> dict:
         "type": lm.type,
         "obs": encode_array(lm.obs[obs_from:], "<f8"),
         **partial,
-        "obs_columns": N_COLUMNS,
-        "descriptors": encode_array(lm.descriptors, "u1"),
-        "status": lm.status,
-        "location": lm.location.tolist(),
-        "R": lm.R.ravel().tolist(),
-        "dims": lm.dims.tolist(),
-        "anchor": lm.anchor.tolist(),
-        "velocity": lm.velocity.tolist(),
-        "n_inliers": lm.n_inliers,
-        "quality": lm.quality,
-        "best_score": lm.best_score,
-        "agreement": lm.agreement,
-        "mean_depth": lm.mean_depth,
-        "speed_bound": None if math.isinf(lm.speed_bound) else lm.speed_bound,
+        **_fused(lm),
     }
+
+
+def obs_width(data: dict) -> int:
+    """How many columns the observation rows of a record (or of its fused fields) have:
+    :data:`~mapping.map.observations.N_COLUMNS`, or fewer for one saved before the box
+    columns.
+
+    Raises:
+        ValueError: a width this code does not read.
+    """
+    width = int(data.get("obs_columns", LEGACY_COLUMNS))
+    if width not in (N_COLUMNS, LEGACY_COLUMNS):
+        raise ValueError(f"landmark {data.get('id')}: obs_columns {width} is not supported")
+    return width
+
+
+def widened(obs: np.ndarray) -> np.ndarray:
+    """Observation rows as wide as this code's (the columns added since: NaN)."""
+    if obs.shape[1] < N_COLUMNS:
+        obs = np.hstack([obs, np.full((len(obs), N_COLUMNS - obs.shape[1]), np.nan)])
+    return obs
 
 
 def from_record(data: dict, held: Landmark | None = None) -> Landmark:
@@ -100,22 +145,29 @@ def from_record(data: dict, held: Landmark | None = None) -> Landmark:
     Raises:
         ValueError: unsupported columns, or a partial ``data`` that ``held`` cannot complete.
     """
+    obs = widened(decode_array(data["obs"], "<f8", obs_width(data)))
+    return from_fields(data, obs, int(data.get("obs_from", 0)), held)
+
+
+def from_fields(
+    data: dict, obs: np.ndarray, obs_from: int = 0, held: Landmark | None = None
+) -> Landmark:
+    """A landmark from its fused fields (:func:`fused_fields`, or a whole record) and its
+    observation rows from ``obs_from`` on (``obs``, :data:`~mapping.map.observations.N_COLUMNS`
+    wide; ``held``'s first ``obs_from`` rows come before them).
+
+    Raises:
+        ValueError: a partial landmark (``obs_from`` > 0) that ``held`` cannot complete.
+    """
     lm = Landmark(int(data["id"]), data["type"])
-    width = int(data.get("obs_columns", LEGACY_COLUMNS))
-    if width not in (N_COLUMNS, LEGACY_COLUMNS):
-        raise ValueError(f"landmark {data['id']}: obs_columns {width} is not supported")
-    obs = decode_array(data["obs"], "<f8", width)
-    if width < N_COLUMNS:
-        obs = np.hstack([obs, np.full((len(obs), N_COLUMNS - width), np.nan)])
-    start = int(data.get("obs_from", 0))
-    if start:
-        if held is None or held.id != lm.id or len(held.obs) < start:
+    if obs_from:
+        if held is None or held.id != lm.id or len(held.obs) < obs_from:
             have = "none" if held is None else f"{len(held.obs)} rows of {held.id}"
             raise ValueError(
-                f"landmark {lm.id}: its observations continue from row {start}, "
+                f"landmark {lm.id}: its observations continue from row {obs_from}, "
                 f"but the map holds {have}"
             )
-        obs = np.vstack([held.obs[:start], obs])
+        obs = np.vstack([held.obs[:obs_from], obs])
     # Maps saved before best_score existed: the best score of all observations.
     best = data.get("best_score")
     bound = data.get("speed_bound")

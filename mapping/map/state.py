@@ -1,26 +1,27 @@
 """The landmark map's state: the frames it has taken in, its stored parts and their deltas.
 
-A map is stored as three kinds of parts: a small header (format, camera, config, revision, id
-counter), one record per frame (``T_world_cam``, digest, the landmark id of each detection)
-and one record per landmark (:func:`mapping.map.landmark_record.to_record`, observations included;
-a delta's record carries only the observation rows added since the previous delta).
-:class:`MapState`, a component of :class:`mapping.landmark_map.LandmarkMap`, holds the map's
-data and its persistence over those parts: the whole state (:meth:`~MapState.to_state`), what
-changed since the last look (:meth:`~MapState.take_delta`), parts taken in
-(:meth:`~MapState.load`) and a copy brought up to date (:meth:`~MapState.apply_delta`).
+A map is stored in parts (:mod:`mapping.map.delta`): a small header (format, camera, config),
+two counters (revision, next landmark id), one part per frame (digest, the landmark id of
+each detection; the frame's pose ``T_world_cam`` is its own, stored with it and given apart)
+and one part per landmark (its fused fields, and its observation rows: in a delta, only
+those added since the previous one). :class:`MapState`, a component of
+:class:`mapping.landmark_map.LandmarkMap`, holds the map's data and its persistence: the
+whole state as JSON (:meth:`~MapState.to_state`, :meth:`~MapState.load_state`), what changed
+since the last look (:meth:`~MapState.take_delta`) and parts taken in, by a copy brought up
+to date or a map rebuilt (:meth:`~MapState.apply_delta`).
 """
 
 from __future__ import annotations
 
 import bisect
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from mapping.geometry.camera import Camera
 from mapping.map.config import MapConfig
+from mapping.map.delta import FramePart, LandmarkPart, MapDelta, decode_part, encode_part
 from mapping.map.landmark import Landmark
 from mapping.map.landmark_record import from_record, to_record
 
@@ -32,6 +33,7 @@ __all__ = [
     "FrameRecord",
     "FrameUpdate",
     "MapState",
+    "Pose",
     "Reindex",
     "check_header",
 ]
@@ -40,6 +42,17 @@ STATE_FORMAT = "selfsup3d.landmark_map"
 # 2: a frame record's pose is "T_world_cam" (was "T"); version-1 states still load.
 STATE_VERSION = 2
 _READABLE_VERSIONS = (1, 2)
+_POSE_KEYS = ("T_world_cam", "T")  # "T": frame records of version 1
+
+# A frame's pose as given to a load: (4, 4) or its top 3×4 rows, or their 16 or 12 numbers
+# row-major (the top 3×4 count).
+Pose = np.ndarray | Sequence[float]
+
+
+def _pose(values: Pose) -> np.ndarray:
+    T_world_cam = np.eye(4)
+    T_world_cam[:3] = np.asarray(values, dtype=np.float64).reshape(-1)[:12].reshape(3, 4)
+    return T_world_cam
 
 
 @dataclass
@@ -94,19 +107,42 @@ class FrameRecord:
             "landmark_ids": list(u.landmark_ids),
         }
 
+    def part(self, index: int) -> FramePart:
+        """The frame as a delta holds it: :meth:`as_dict` without the pose."""
+        u = self.update
+        return FramePart(index, encode_part({
+            "index": index, "digest": self.digest, "associated": u.associated, "new": u.new,
+            "rejected": u.rejected, "landmark_ids": list(u.landmark_ids),
+        }))  # fmt: skip
+
     @classmethod
-    def from_dict(cls, data: dict, revision: int) -> tuple[int, FrameRecord]:
+    def from_dict(
+        cls, data: dict, revision: int, pose: Pose | None = None
+    ) -> tuple[int, FrameRecord]:
         """(index, record) of a frame dict of :meth:`as_dict` (or of a version-1 state, whose
-        pose is ``"T"``)."""
-        T_world_cam = np.eye(4)
-        values = data["T_world_cam"] if "T_world_cam" in data else data["T"]
-        T_world_cam[:3] = np.asarray(values, dtype=np.float64).reshape(3, 4)
+        pose is ``"T"``), or of a :meth:`part`'s record with its ``pose`` given.
+
+        Raises:
+            ValueError: no pose (none given, none in ``data``).
+        """
         index = int(data["index"])
+        if pose is None:
+            pose = next((data[k] for k in _POSE_KEYS if k in data), None)
+            if pose is None:
+                raise ValueError(f"frame {index}: no pose (T_world_cam) given for it")
         update = FrameUpdate(
             index, revision, data["associated"], data["new"], data["rejected"],
             list(data["landmark_ids"]),
         )  # fmt: skip
-        return index, cls(T_world_cam, data["digest"], update)
+        return index, cls(_pose(pose), data["digest"], update)
+
+    @classmethod
+    def from_part(cls, part: FramePart, revision: int, pose: Pose | None) -> FrameRecord:
+        """Inverse of :meth:`part`, with the frame's pose (None: a record that holds its own,
+        as stores kept some before the pose was stored once)."""
+        data = decode_part(part.record)
+        data["index"] = part.index
+        return cls.from_dict(data, revision, pose)[1]
 
 
 class FrameLog:
@@ -205,16 +241,21 @@ class MapState:
 
     A component that :class:`~mapping.landmark_map.LandmarkMap` owns: the frames, the
     landmarks by id, the revision, the next landmark id and what changed since the last
-    :meth:`take_delta`. It knows nothing of the map's indexes: :meth:`load` and
+    :meth:`take_delta`. It knows nothing of the map's indexes: :meth:`load_state` and
     :meth:`apply_delta` return a :class:`Reindex` for the owner to apply.
 
     Attributes:
-        camera, config: the map's camera and settings (written to the header).
+        camera, config: the map's camera and settings (written to the header); fixed for
+            the map's life (a map of other settings is another map, whose first delta
+            carries its header).
         revision: advances with every change of the map.
         next_id: the id of the next new landmark (ids are never reused).
         frames: the frames taken in.
         landmarks: the landmarks by id.
         changes: what changed since the last :meth:`take_delta`.
+        header_stored: whether the receiver of the deltas holds this map's header (a delta
+            has it, or the map was rebuilt from parts that had it): the next delta leaves
+            it out.
     """
 
     def __init__(self, camera: Camera, config: MapConfig) -> None:
@@ -224,6 +265,7 @@ class MapState:
         self.frames = FrameLog()
         self.landmarks: dict[int, Landmark] = {}
         self.changes = ChangeLog()
+        self.header_stored = False
 
     def new_landmark(self, type_: str) -> Landmark:
         """A landmark with the next id, held (not yet in any delta: it has no observation)."""
@@ -240,45 +282,51 @@ class MapState:
             "landmarks": [to_record(self.landmarks[i]) for i in sorted(self.landmarks)],
         }
 
-    def take_delta(self, full: bool = False) -> dict:
+    def take_delta(self, full: bool = False) -> MapDelta:
         """What changed since the previous call (or since construction), then forgets it.
 
         Upserting ``frames`` and ``landmarks`` by key, deleting ``deleted_landmarks`` and
-        replacing the header — delta after delta, in order — keeps a copy whose
-        :meth:`load` equals this map (``to_state()`` identical). A delta holds only what
-        ``add_frame`` touched: the added frame, frames whose assignments a merge rewrote, and
-        the landmarks that gained, lost or merged observations — its size does not grow with
-        the number of frames or landmarks. Frames are never deleted (a re-added index replaces
-        its record). Ids are never reused, so a deleted landmark stays deleted.
+        keeping the latest header and counters — delta after delta, in order — keeps a copy
+        whose :meth:`apply_delta` equals this map (``to_state()`` identical). A delta holds
+        only what ``add_frame`` touched: the added frame, frames whose assignments a merge
+        rewrote, and the landmarks that gained, lost or merged observations — its size does
+        not grow with the number of frames or landmarks. Frames are never deleted (a
+        re-added index replaces its record). Ids are never reused, so a deleted landmark
+        stays deleted. The header is in the first delta (and in a full one) only.
 
-        A landmark record carries only the observation rows added since the previous delta
-        (``"obs_from": k``: the receiver keeps its first ``k`` rows, see
-        :func:`~mapping.map.landmark_record.to_record`), unless its rows were
+        A landmark part carries only the observation rows added since the previous delta
+        (``obs_from`` = ``k``: the receiver keeps its first ``k`` rows), unless its rows were
         removed or reordered (a replaced frame, a merge) or ``full``: then all of them. So
         a landmark tracked for thousands of frames costs each delta its new rows.
 
-        Args:
-            full: return every frame and landmark (``"full": True``: the receiver drops
-                what it held first), e.g. for a map rebuilt from scratch.
+        A frame part has no pose: the receiver gets each frame's pose with the frame (the
+        ``T_world_cam`` given to ``add_frame``), and gives them back to :meth:`apply_delta`.
 
-        Returns:
-            ``{"header": dict, "frames": [dict], "landmarks": [dict],
-            "deleted_landmarks": [int], "full": bool}``, JSON-serialisable.
+        Args:
+            full: every frame and landmark, and the header (``full``: the receiver drops
+                what it held first), e.g. for a map rebuilt from scratch.
         """
         changes = self.changes
         frames = self.frames.indices() if full else sorted(changes.frames)
         landmarks = sorted(self.landmarks) if full else sorted(changes.landmarks)
-        delta: dict[str, Any] = {
-            "header": self.header(),
-            "frames": [self.frames[i].as_dict(i) for i in frames],
-            "landmarks": [],
-            "deleted_landmarks": [] if full else sorted(changes.deleted),
-            "full": bool(full),
-        }
+        header = None
+        if full or not self.header_stored:
+            header = encode_part(self.static_header())
+            self.header_stored = True
+        parts = []
         for i in landmarks:
             lm = self.landmarks[i]
-            delta["landmarks"].append(to_record(lm, 0 if full else lm.obs_stored))
+            parts.append(LandmarkPart.of(lm, 0 if full else lm.obs_stored))
             lm.obs_stored = lm.n_obs
+        delta = MapDelta(
+            revision=self.revision,
+            next_id=self.next_id,
+            header=header,
+            frames=tuple(self.frames[i].part(i) for i in frames),
+            landmarks=tuple(parts),
+            deleted_landmarks=() if full else tuple(sorted(changes.deleted)),
+            full=bool(full),
+        )
         changes.clear()
         return delta
 
@@ -292,48 +340,66 @@ class MapState:
         except ValueError:
             return False
 
-    def apply_delta(self, delta: dict) -> Reindex:
+    def apply_delta(self, delta: MapDelta, poses: Mapping[int, Pose]) -> Reindex:
         """Brings this state up to date with a later :meth:`take_delta` of another copy.
 
         For a reader that holds the map at an earlier point of the same history (e.g. a
         worker whose cached map another worker has moved on): applying the deltas of the
-        commits it missed, in order, gives the same map as loading its parts would.
+        commits it missed, in order, gives the same map as loading its parts would. A map
+        rebuilt from its stored parts applies them as one full delta.
+
+        Args:
+            delta: the delta (or the stored parts, ``full``).
+            poses: the pose of each frame of ``delta.frames``, by index (a frame record
+                that holds its own, as stores kept some before, may be left out).
 
         Raises:
-            ValueError: a bad header, or one of another camera or configuration.
+            ValueError: a bad header, or one of another camera or configuration; a frame
+                without a pose; a landmark that continues rows this state lacks.
         """
-        header = check_header(delta["header"])
-        if header["camera"] != self.camera.as_dict() or not self.same_config(header["config"]):
-            raise ValueError("delta: camera or config differ from this map's")
-        reindex = Reindex(cleared=bool(delta.get("full")))
+        if delta.header is not None:
+            header = check_header(decode_part(delta.header))
+            if header["camera"] != self.camera.as_dict() or not self.same_config(header["config"]):
+                raise ValueError("delta: camera or config differ from this map's")
+        reindex = Reindex(cleared=delta.full)
         if reindex.cleared:
             self.frames.clear()
             self.landmarks.clear()
-        for lid in delta["deleted_landmarks"]:
-            self.landmarks.pop(int(lid), None)
-            reindex.forgotten.append(int(lid))
-        reindex.put = self.load(header, delta["frames"], delta["landmarks"]).put
+        for lid in delta.deleted_landmarks:
+            self.landmarks.pop(lid, None)
+            reindex.forgotten.append(lid)
+        self.revision, self.next_id = int(delta.revision), int(delta.next_id)
+        for f in delta.frames:
+            self.frames.put(f.index, FrameRecord.from_part(f, self.revision, poses.get(f.index)))
+        for part in delta.landmarks:
+            lm = part.landmark(self.landmarks.get(part.id))
+            self.landmarks[lm.id] = lm
+            reindex.put.append(lm)
         return reindex
 
-    def load(self, header: dict, frames: Sequence[dict], landmarks: Sequence[dict]) -> Reindex:
-        """Takes in stored parts (see :meth:`take_delta`) over what this state holds."""
-        self.revision = int(header["revision"])
-        self.next_id = int(header["next_id"])
-        for f in frames:
+    def load_state(self, state: dict) -> Reindex:
+        """Takes in a :meth:`to_state` dict (its header checked by the caller) over what this
+        state holds."""
+        self.revision = int(state["revision"])
+        self.next_id = int(state["next_id"])
+        for f in state["frames"]:
             self.frames.put(*FrameRecord.from_dict(f, self.revision))
         put = []
-        for data in landmarks:
+        for data in state["landmarks"]:
             lm = from_record(data, self.landmarks.get(int(data["id"])))
             self.landmarks[lm.id] = lm
             put.append(lm)
         return Reindex(put=put)
 
-    def header(self) -> dict:
+    def static_header(self) -> dict:
+        """The header without the counters: what a delta carries when it changed."""
         return {
             "format": STATE_FORMAT,
             "version": STATE_VERSION,
             "camera": self.camera.as_dict(),
             "config": self.config.as_dict(),
-            "revision": self.revision,
-            "next_id": self.next_id,
         }
+
+    def header(self) -> dict:
+        """The header of :meth:`to_state`: :meth:`static_header` and the counters."""
+        return {**self.static_header(), "revision": self.revision, "next_id": self.next_id}

@@ -10,8 +10,9 @@ into place *before* the transaction that references them commits; SQLite runs
 power loss. A committed frame therefore survives ``kill -9`` together with its image, its
 detections and the map state it produced — all written in one transaction.
 
-The landmark map is stored in parts (see :meth:`mapping.landmark_map.LandmarkMap.take_delta`
-and :mod:`.maps`): a small header on the session row, one row per map frame (``map_frames``)
+The landmark map is stored in parts (see :meth:`mapping.landmark_map.LandmarkMap.take_delta`,
+:mod:`mapping.map.delta` and :mod:`.maps`), the map's own bytes kept as they are: a small
+header and the map's counters on the session row, one row per map frame (``map_frames``)
 one per landmark (``map_landmarks``) and the landmarks' observation rows in appended runs
 (``map_observations``). A frame commit upserts only what that frame changed — the rows a
 landmark gained, not all of its rows — and deletes merged-away landmarks (a tombstone row),

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -14,6 +15,8 @@ from typing import Any
 
 from pydantic import SecretStr
 from sqlalchemy import Connection, Row, bindparam, delete, func, insert, select, update
+
+from mapping.map.delta import MapDelta
 
 from . import tables as t
 from .blobs import blob_store as make_blob_store
@@ -29,7 +32,7 @@ from .engine import (
 from .engine import database_url as resolve_url
 from .frame_commits import FrameCommits
 from .job_rows import JobRows
-from .maps import read_map_changes, read_map_parts, write_map_delta
+from .maps import Poses, map_columns, read_map_changes, read_map_parts, write_map_delta
 from .migrate import upgrade_schema
 from .model_rows import ModelRows
 from .records import FrameRecord, NotFound, SessionRecord
@@ -204,23 +207,24 @@ class Store(FrameCommits, JobRows, ModelRows, CorrectionRows):
         status: str,
         camera: dict[str, Any],
         options: dict[str, Any],
-        map_delta: dict[str, Any],
+        map_delta: MapDelta,
         frames_expected: int | None = None,
         job: dict[str, Any] | None = None,
     ) -> SessionRecord:
         """Inserts a session with its initial map (``LandmarkMap.take_delta(full=True)``);
         with a ``job``, the job is queued in the same transaction."""
         now = time.time()
+        initial = dataclasses.replace(map_delta, full=True)
         with self._write() as conn:
             conn.execute(
                 insert(t.sessions).values(
                     id=session_id, tenant=tenant, name=name, kind=kind, status=status,
                     camera=json.dumps(camera), options=json.dumps(options), created=now,
-                    updated=now, version=0, map_revision=0, frames_expected=frames_expected,
-                    job=json.dumps(job) if job else None,
+                    updated=now, version=0, frames_expected=frames_expected,
+                    job=json.dumps(job) if job else None, **map_columns(initial, 0),
                 )
             )  # fmt: skip
-            write_map_delta(conn, session_id, {**map_delta, "full": True}, 0)
+            write_map_delta(conn, session_id, initial, 0)
             if job:
                 conn.execute(
                     insert(t.jobs).values(session_id=session_id, state="queued", created=now)
@@ -302,24 +306,25 @@ class Store(FrameCommits, JobRows, ModelRows, CorrectionRows):
             removal.done()
         return len(removed)
 
-    def load_map_parts(
-        self, session_id: str
-    ) -> tuple[int, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
-        """(version, header, frame records, landmark records) of a session's map.
+    def load_map_parts(self, session_id: str) -> tuple[int, MapDelta, Poses]:
+        """(version, every part of a session's map as one full delta, the poses of its
+        frames: the 16 numbers of each frame row, by index); for ``LandmarkMap.from_parts``.
 
         Read in one transaction, so the parts are one consistent snapshot.
         """
         with self._read() as conn:
             return read_map_parts(conn, session_id)
 
-    def load_map_changes(self, session_id: str, since: int) -> tuple[int, dict[str, Any]] | None:
+    def load_map_changes(self, session_id: str, since: int) -> tuple[int, MapDelta, Poses] | None:
         """What a reader holding the map at version ``since`` lacks, as one map delta.
 
         Returns:
-            (version, delta) with the latest header, every frame and landmark row written
-            after ``since`` and the landmarks merged away since (``delta`` suits
-            ``LandmarkMap.apply_delta``), read in one snapshot; None when a full rewrite
-            (a re-run) happened after ``since``: then reload with :meth:`load_map_parts`.
+            (version, delta, poses): the latest counters, the header when it was written
+            after ``since``, every frame and landmark part written after ``since``, the
+            landmarks merged away since, and the poses of the delta's frames (``delta`` and
+            ``poses`` suit ``LandmarkMap.apply_delta``), read in one snapshot; None when a
+            full rewrite (a re-run) happened after ``since``: then reload with
+            :meth:`load_map_parts`.
 
         Raises:
             NotFound: no such session.

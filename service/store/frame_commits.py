@@ -12,10 +12,12 @@ from typing import Any
 
 from sqlalchemy import Connection, bindparam, delete, select, update
 
+from mapping.map.delta import MapDelta
+
 from . import tables as t
 from .blobs import BlobDir, DatabaseBlobs
 from .engine import lock_blobs, upsert
-from .maps import write_map_delta
+from .maps import map_columns, write_map_delta
 from .records import BlobMissing, FrameRecord, NotFound, VersionConflict
 
 __all__ = ["FrameCommits"]
@@ -24,12 +26,13 @@ __all__ = ["FrameCommits"]
 _LOCK_VERSION = (
     select(t.sessions.c.version).where(t.sessions.c.id == bindparam("sid")).with_for_update()
 )
+_BUMP = {"version": t.sessions.c.version + 1, "updated": bindparam("now")}
+# The session row of a commit whose delta carries no header, nor is full (most of them).
 _NEXT_VERSION = (
     update(t.sessions)
     .where(t.sessions.c.id == bindparam("sid"))
-    .values(version=t.sessions.c.version + 1, map_revision=bindparam("rev"),
-            updated=bindparam("now"), map_header=bindparam("header"))
-)  # fmt: skip
+    .values(**_BUMP, map_revision=bindparam("rev"), map_next_id=bindparam("next_id"))
+)
 
 
 def _frame_row(f: FrameRecord) -> dict[str, Any]:
@@ -65,8 +68,7 @@ def _commit_one(
     session_id: str,
     expected_version: int,
     frames: list[FrameRecord],
-    map_delta: dict[str, Any],
-    map_revision: int,
+    map_delta: MapDelta,
     replace_all: bool,
 ) -> int:
     """The writes of one :meth:`Store.commit_frames` request, inside the caller's transaction.
@@ -82,10 +84,20 @@ def _commit_one(
     if replace_all:
         conn.execute(delete(t.frames).where(t.frames.c.session_id == session_id))
     upsert(conn, t.frames, [{**_frame_row(f), "session_id": session_id} for f in frames])
-    header = write_map_delta(conn, session_id, map_delta, expected_version + 1, header=False)
-    conn.execute(_NEXT_VERSION, {"sid": session_id, "rev": map_revision, "now": time.time(),
-                                 "header": header})  # fmt: skip
-    return expected_version + 1
+    version = expected_version + 1
+    write_map_delta(conn, session_id, map_delta, version)
+    now = time.time()
+    if map_delta.header is None and not map_delta.full:
+        conn.execute(_NEXT_VERSION, {"sid": session_id, "now": now, "rev": map_delta.revision,
+                                     "next_id": map_delta.next_id})  # fmt: skip
+    else:
+        conn.execute(
+            update(t.sessions)
+            .where(t.sessions.c.id == session_id)
+            .values(**_BUMP, **map_columns(map_delta, version)),
+            {"now": now},
+        )
+    return version
 
 
 class FrameCommits:
@@ -105,8 +117,8 @@ class FrameCommits:
         session_id: str,
         expected_version: int,
         frames: list[FrameRecord],
-        map_delta: dict[str, Any],
-        map_revision: int,
+        map_delta: MapDelta,
+        *,
         replace_all: bool = False,
     ) -> int:
         """Writes frames and the map update they produced in ONE transaction.
@@ -123,9 +135,9 @@ class FrameCommits:
             session_id: the session.
             expected_version: the session version the map update was computed from.
             frames: rows to insert or replace.
-            map_delta: the map's ``take_delta()`` for these frames (``full=True`` when the
-                map was rebuilt: its stored parts are replaced).
-            map_revision: the map's revision after these frames.
+            map_delta: the map's ``take_delta()`` for these frames (``full`` when the map
+                was rebuilt: its stored parts are replaced); its revision is the session's
+                ``map_revision`` after these frames.
             replace_all: delete the session's other frames first (a re-run rewrites them all).
 
         Returns:
@@ -135,9 +147,7 @@ class FrameCommits:
             VersionConflict: the session's version is no longer ``expected_version``.
             NotFound: the session does not exist (deleted meanwhile).
         """
-        request = _CommitRequest(
-            (session_id, expected_version, frames, map_delta, map_revision, replace_all)
-        )
+        request = _CommitRequest((session_id, expected_version, frames, map_delta, replace_all))
         batch: list[_CommitRequest] = []
         with self._group:
             self._queue.append(request)

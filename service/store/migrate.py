@@ -7,7 +7,8 @@ database, with the whole map state in ``sessions.map_state``, is split into map 
 ``frames.pose`` to ``T_world_cam`` and drops the pose from the map's frame records (stored
 once, in the frame row); ``0006`` moves each landmark's observation rows out of its map
 part into ``map_observations`` (appended in runs); ``0007`` adds ``corrections`` (a
-person's corrections of the labels). On SQLite each
+person's corrections of the labels); ``0008`` moves the map's counters out of its header
+into columns of the session row (the header is written when it changes). On SQLite each
 revision also sets ``PRAGMA user_version`` to its number, so code from before Alembic
 refuses a database it does not know.
 
@@ -32,9 +33,9 @@ from sqlalchemy import Connection, func, inspect, select
 __all__ = ["HEAD", "SCHEMA_VERSION", "SchemaTooNew", "upgrade_schema"]
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
-HEAD = "0007"
+HEAD = "0008"
 # PRAGMA user_version of a SQLite store at HEAD (the revision's number).
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 _LEGACY_STAMP = {1: "0001"}  # user_version of a pre-Alembic store → its revision
 _MIGRATION_LOCK = -17  # advisory lock key (blob locks use non-negative keys)
 

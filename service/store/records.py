@@ -1,4 +1,4 @@
-"""The store's record types, errors and the map-part encoding (no database here)."""
+"""The store's record types, errors and a JSON state's encoding (no database here)."""
 
 from __future__ import annotations
 
@@ -36,7 +36,12 @@ class NotFound(KeyError):
 
 
 def encode_state(state: dict[str, Any]) -> bytes:
-    """Map state → compact zlib-compressed JSON bytes."""
+    """A JSON state (e.g. ``LandmarkMap.to_state()``) → compact zlib-compressed JSON bytes.
+
+    The store writes none: the map's parts are the map's own bytes (``mapping.map.delta``,
+    the same encoding), kept as they are. For tools and tests that read stored rows, and
+    stores of before the map was split into parts (a whole state per session).
+    """
     return zlib.compress(json.dumps(state, separators=(",", ":")).encode(), level=1)
 
 

@@ -1,7 +1,7 @@
 """The store's tables, declared once (SQLAlchemy Core); the same on SQLite and PostgreSQL.
 
 JSON documents (camera, options, frame poses ``T_world_cam``, detections, job) are TEXT; map
-parts are zlib(JSON) bytes (:func:`service.store.records.encode_state`). Times are seconds
+parts are the map's own bytes (``mapping.map.delta``), kept as they are. Times are seconds
 since the epoch. These declarations are the current head of the Alembic revisions in
 ``migrations/versions``.
 """
@@ -53,10 +53,14 @@ sessions = Table(
     Column("updated", Double, nullable=False),
     # advances on every committed change of frames/map
     Column("version", Integer, nullable=False, server_default="0"),
-    Column("map_header", LargeBinary),  # zlib(JSON) take_delta()["header"]
+    Column("map_header", LargeBinary),  # the map's header bytes (MapDelta.header)
     # version of the last full map write (readers older than it reload)
     Column("map_base", Integer, nullable=False, server_default="0"),
+    # the map's counters (MapDelta.revision, MapDelta.next_id), with every commit
     Column("map_revision", Integer, nullable=False, server_default="0"),
+    Column("map_next_id", Integer, nullable=False, server_default="0"),
+    # version that wrote map_header (readers at it or later hold that header)
+    Column("map_header_version", Integer, nullable=False, server_default="0"),
     Column("frames_expected", Integer),  # drive logs: frames in the log
     Column("job", Text),  # JSON description of a pending background job
     Column("error", Text),
@@ -88,7 +92,7 @@ map_frames = Table(  # the map's record of each frame
     Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
     Column("idx", Integer, primary_key=True),
     Column("version", Integer, nullable=False),  # the session version that wrote it
-    Column("state", LargeBinary, nullable=False),  # zlib(JSON) take_delta()["frames"] item
+    Column("state", LargeBinary, nullable=False),  # FramePart.record (no pose: see maps.py)
     Index("map_frames_version", "session_id", "version"),
     sqlite_with_rowid=False,
 )
@@ -99,8 +103,8 @@ map_landmarks = Table(
     Column("session_id", Text, ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True),
     Column("landmark_id", Integer, primary_key=True),
     Column("version", Integer, nullable=False),  # the session version that wrote it
-    # zlib(JSON) mapping.map.landmark_record.to_record() without its observation rows ("obs_rows": how many it
-    # has, in map_observations); NULL: merged away
+    # LandmarkPart.fused: its fields without its observation rows (those are in
+    # map_observations); NULL: merged away
     Column("state", LargeBinary),
     Index("map_landmarks_version", "session_id", "version"),
     sqlite_with_rowid=False,
@@ -113,7 +117,7 @@ map_observations = Table(  # a landmark's observation rows, in appended runs (se
     Column("landmark_id", Integer, primary_key=True),
     Column("first_row", Integer, primary_key=True),  # the run's first row in the landmark's
     Column("version", Integer, nullable=False),  # the session version that wrote it
-    Column("rows", LargeBinary, nullable=False),  # little-endian float64, obs_columns wide
+    Column("rows", LargeBinary, nullable=False),  # LandmarkPart.rows() from first_row on
     Index("map_observations_version", "session_id", "version"),
     sqlite_with_rowid=False,
 )

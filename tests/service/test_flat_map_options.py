@@ -4,11 +4,14 @@ a second service catches up on are those of the same session created today."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 from pydantic import ValidationError
 
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import FLAT_NAMES, MapConfig
+from mapping.map.delta import decode_part, encode_part
 from service.schemas import SessionOptions
 from service.sessions import FrameInput, SessionService
 from service.store import Store
@@ -33,7 +36,8 @@ def test_a_session_stored_with_flat_map_options_runs_as_a_grouped_one(
     assert config.labels.min_observations == 3 and config.motion.z == 2.5
     # As the earlier version stored it: flat options, and a flat config in the map header.
     initial = LandmarkMap(kitti_camera, config).take_delta(full=True)
-    initial["header"]["config"] = _flat(config)
+    header = {**decode_part(initial.header), "config": _flat(config)}
+    initial = dataclasses.replace(initial, header=encode_part(header))
     old = store.create_session(
         "old", "t", "old", "stream", "open", kitti_camera.as_dict(),
         {"score_threshold": 0.3, "nms_iou": 0.5, "map": _flat(config)}, initial,

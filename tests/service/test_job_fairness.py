@@ -16,6 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
+from mapping.map.delta import MapDelta
 from service.store import Store
 from tests.service.conftest import (
     AUTH_A,
@@ -30,7 +31,7 @@ from tests.service.databases import ENGINES, database
 from tests.service.inprocess import serving
 from tests.service.test_overload import HeldApp, wait_until
 
-_EMPTY_MAP = {"header": {}, "frames": [], "landmarks": [], "deleted_landmarks": []}
+_EMPTY_MAP = MapDelta(0, 0)
 
 
 def _queued(store: Store, session_id: str, tenant: str) -> None:

@@ -8,13 +8,14 @@ import time
 
 import pytest
 
+from mapping.map.delta import MapDelta
 from service.store import LeaseLost, NotFound, Store
 
 
 def _session(store: Store, session_id: str, job: dict | None = None) -> None:
     status = "processing" if job else "open"
-    store.create_session(session_id, "t", "n", "stream", status, {}, {}, {"header": {},
-                         "frames": [], "landmarks": [], "deleted_landmarks": []}, job=job)  # fmt: skip
+    store.create_session(session_id, "t", "n", "stream", status, {}, {}, MapDelta(0, 0),
+                         job=job)  # fmt: skip
 
 
 def test_a_job_is_claimed_once_and_finished_by_its_owner(tmp_path, database_url):

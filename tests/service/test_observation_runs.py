@@ -72,8 +72,8 @@ def test_a_long_track_writes_its_new_rows_and_every_reader_gets_the_map(
     reference = direct.to_state()
     for service in (a, b):
         assert service._maps.get(sid)[1].to_state() == reference
-    _, header, frames, landmarks = store_b.load_map_parts(sid)
-    assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == reference
+    _, parts, poses = store_b.load_map_parts(sid)
+    assert LandmarkMap.from_parts(parts, poses).to_state() == reference
     # A cached copy that lacks rows a partial record continues (here: cut short by hand)
     # cannot take the delta: the service reloads the map instead of failing the frame.
     _, cached = b._maps.get(sid)
@@ -103,16 +103,16 @@ def test_a_replaced_frame_rewrites_the_runs_of_its_landmarks(tmp_path, kitti_cam
         m.add_frame(k, ego_pose(k), _frame(kitti_camera, k).detections)
         delta = m.take_delta()
         if k > 3:
-            assert all(lm.get("obs_from", 0) > 0 for lm in delta["landmarks"])
-        version = store.commit_frames("s", version, [_row("s", k, "h")], delta, m.revision)
+            assert all(lm.obs_from > 0 for lm in delta.landmarks)
+        version = store.commit_frames("s", version, [_row("s", k, "h")], delta)
     m.add_frame(10, ego_pose(10), [])
     delta = m.take_delta()
-    assert delta["landmarks"] and all("obs_from" not in lm for lm in delta["landmarks"])
-    version = store.commit_frames("s", version, [_row("s", 10, "empty")], delta, m.revision)
+    assert delta.landmarks and all(lm.obs_from == 0 for lm in delta.landmarks)
+    version = store.commit_frames("s", version, [_row("s", 10, "empty")], delta)
     m.add_frame(30, ego_pose(30), _frame(kitti_camera, 30).detections)  # appends again
-    version = store.commit_frames("s", version, [_row("s", 30, "h")], m.take_delta(), m.revision)
-    _, header, frames, landmarks = store.load_map_parts("s")
-    assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == m.to_state()
+    version = store.commit_frames("s", version, [_row("s", 30, "h")], m.take_delta())
+    _, parts, poses = store.load_map_parts("s")
+    assert LandmarkMap.from_parts(parts, poses).to_state() == m.to_state()
     with store.engine.connect() as conn:
         firsts = conn.execute(
             select(map_observations.c.first_row).where(map_observations.c.session_id == "s")
@@ -149,8 +149,8 @@ def test_a_revision_5_store_upgrades_to_observation_runs(tmp_path, kitti_camera,
             select(map_landmarks.c.state).where(map_landmarks.c.state.is_not(None))).scalars()]  # fmt: skip
         runs = conn.execute(select(func.count()).select_from(map_observations)).scalar()
     assert all("obs" not in p and p["obs_rows"] > 0 for p in parts) and runs == len(parts)
-    _, header, frames, landmarks = upgraded.load_map_parts(sid)
-    assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == reference
+    _, parts, poses = upgraded.load_map_parts(sid)
+    assert LandmarkMap.from_parts(parts, poses).to_state() == reference
     # The upgraded store carries on: the next frames append runs to the moved rows.
     service = SessionService(upgraded, registry=None)
     direct = LandmarkMap.from_state(reference)

@@ -4,6 +4,7 @@ deletes, migrations of stores made by earlier code; images and poses."""
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import shutil
 import sqlite3
@@ -18,6 +19,8 @@ from sqlalchemy import func, inspect, select, text
 from sqlalchemy.engine import make_url
 
 import service.store.frame_commits as commits_module
+from mapping.map.delta import FramePart, LandmarkPart, MapDelta, decode_part, encode_part
+from mapping.map.observations import N_COLUMNS
 from service.errors import InvalidInput
 from service.frame_step import parse_pose
 from service.images import decode_image
@@ -63,63 +66,113 @@ def _frame(session_id: str, index: int) -> FrameRecord:
                        [], "precomputed", None, f"h{index}", 0.0)  # fmt: skip
 
 
-_EYE = np.eye(4)[:3].ravel().tolist()  # _frame's pose, as the map's frame records carry it
+_EYE = np.eye(4).ravel().tolist()  # _frame's pose, as its frame row holds it
 
 
-def _f(index: int, m: int) -> dict:
-    """A map frame record of _delta (with its frame's pose, as the map writes it)."""
-    return {"index": index, "v": m, "T_world_cam": _EYE}
+def _header(m: int) -> bytes:
+    return encode_part({"m": m})  # the store keeps a header's bytes as they are
 
 
-def _delta(m, frames=(), landmarks=(), deleted=()) -> dict:
-    return {"header": {"m": m}, "frames": [_f(i, m) for i in frames],
-            "landmarks": [{"id": i, "v": m} for i in landmarks],
-            "deleted_landmarks": list(deleted), "full": False}  # fmt: skip
+def _f(index: int, m: int) -> FramePart:
+    """A map frame part of _delta (opaque bytes to the store)."""
+    return FramePart(index, f"frame {index} of {m}".encode())
+
+
+def _lm(lid: int, m: int) -> LandmarkPart:
+    """A landmark part of _delta without observation rows (its fused fields say so)."""
+    fused = encode_part({"id": lid, "v": m, "obs_columns": N_COLUMNS, "obs_rows": 0})
+    return LandmarkPart(lid, fused, np.zeros((0, N_COLUMNS)))
+
+
+def _delta(m, frames=(), landmarks=(), deleted=(), header: bool = False) -> MapDelta:
+    """A delta of map revision ``m`` (next landmark id ``10 m``); ``header``: with one."""
+    return MapDelta(m, 10 * m, _header(m) if header else None,
+                    tuple(_f(i, m) for i in frames), tuple(_lm(i, m) for i in landmarks),
+                    tuple(deleted))  # fmt: skip
+
+
+_NEW = _delta(0, header=True)  # a new session's map
+
+
+def _parts(m: int, frames=(), landmarks=(), header: int = 0) -> MapDelta:
+    """What ``load_map_parts`` gives back: the latest counters (revision ``m``), the header of
+    revision ``header``, the frame and landmark parts as written."""
+    return MapDelta(m, 10 * m, _header(header), tuple(frames), tuple(landmarks), full=True)
 
 
 @pytest.mark.parametrize("fsync", [True, False])
 def test_commit_checks_the_version(tmp_path, fsync, database_url):
     store = Store(tmp_path, fsync=fsync, database_url=database_url)
-    store.create_session("s", "t", "n", "stream", "open", {"P": [1] * 12}, {}, _delta(0))
-    assert store.load_map_parts("s") == (0, {"m": 0}, [], [])
-    v1 = store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0], [7, 8]), 1)
+    store.create_session("s", "t", "n", "stream", "open", {"P": [1] * 12}, {}, _NEW)
+    assert store.load_map_parts("s") == (0, _parts(0), {})
+    v1 = store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0], [7, 8]))
     assert v1 == 1
     assert store.load_map_parts("s") == (
         1,
-        {"m": 1},
-        [_f(0, 1)],
-        [{"id": 7, "v": 1}, {"id": 8, "v": 1}],
+        _parts(1, [_f(0, 1)], [_lm(7, 1), _lm(8, 1)]),
+        {0: _EYE},
     )
     with pytest.raises(VersionConflict):  # a writer that read version 0 lost the race
-        store.commit_frames("s", 0, [_frame("s", 1)], _delta(99, [1], [9]), 2)
-    assert store.frame_indices("s") == [0] and store.load_map_parts("s")[1] == {"m": 1}
+        store.commit_frames("s", 0, [_frame("s", 1)], _delta(99, [1], [9], header=True))
+    assert store.frame_indices("s") == [0] and store.load_map_parts("s")[1] == _parts(
+        1, [_f(0, 1)], [_lm(7, 1), _lm(8, 1)]
+    )
     assert store.get_session("s").frame_count == 1 and store.get_session("s").map_revision == 1
     # A delta upserts by key and deletes merged-away landmarks; the rest is untouched.
-    v2 = store.commit_frames("s", 1, [_frame("s", 1)], _delta(2, [1], [8], [7]), 2)
-    _, header, frames, landmarks = store.load_map_parts("s")
-    assert v2 == 2 and header == {"m": 2}
-    assert frames == [_f(0, 1), _f(1, 2)]
-    assert landmarks == [{"id": 8, "v": 2}]
-    # A reader at version 1 gets only what was written after it, deletions included.
-    assert store.load_map_changes("s", 1) == (2, {"header": {"m": 2},
-        "frames": [_f(1, 2)], "landmarks": [{"id": 8, "v": 2}],
-        "deleted_landmarks": [7], "full": False})  # fmt: skip
-    assert store.load_map_changes("s", 2)[1]["frames"] == []
+    v2 = store.commit_frames("s", 1, [_frame("s", 1)], _delta(2, [1], [8], [7]))
+    _, parts, poses = store.load_map_parts("s")
+    assert v2 == 2 and parts == _parts(2, [_f(0, 1), _f(1, 2)], [_lm(8, 2)])
+    assert poses == {0: _EYE, 1: _EYE}
+    # A reader at version 1 gets only what was written after it, deletions included, and
+    # no header (none was written since).
+    assert store.load_map_changes("s", 1) == (
+        2,
+        MapDelta(2, 20, None, (_f(1, 2),), (_lm(8, 2),), (7,)),
+        {1: _EYE},
+    )
+    assert store.load_map_changes("s", 2)[1] == MapDelta(2, 20)
     assert store.load_map_changes("s", 5) is None  # newer than the store: reload
+    # A delta with a header (another config) replaces it; a reader from before gets it.
+    v3 = store.commit_frames("s", 2, [], _delta(3, header=True))
+    assert store.load_map_parts("s")[1].header == _header(3)
+    assert store.load_map_changes("s", 2) == (v3, MapDelta(3, 30, _header(3)), {})
+    assert store.load_map_changes("s", 3)[1].header is None
     # a second Store on the same files (another process) sees the same rows
     other = Store(tmp_path, database_url=database_url)
     assert other.get_frame("s", 0).timestamp == 0.0
-    assert other.load_map_parts("s")[3] == [{"id": 8, "v": 2}]
+    assert other.load_map_parts("s")[1].landmarks == (_lm(8, 2),)
     store.delete_session("s")
     with pytest.raises(NotFound):
         other.get_frame("s", 0)
     with pytest.raises(NotFound):
         other.load_map_parts("s")
     with pytest.raises(NotFound):
-        store.commit_frames("s", 2, [], _delta(3), 0)
+        store.commit_frames("s", 3, [], _delta(4))
     with store.engine.connect() as conn:
         for table in (map_frames, map_landmarks):
             assert conn.execute(select(func.count()).select_from(table)).scalar() == 0
+
+
+def test_the_store_keeps_a_landmarks_rows_in_runs(tmp_path, database_url):
+    """A part that continues the stored rows appends a run; one with all its rows replaces
+    them; a load gives all of them back, a reader catching up the ones written since."""
+    store = Store(tmp_path, database_url=database_url, fsync=False)
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _NEW)
+    rows = np.arange(5 * N_COLUMNS, dtype=np.float64).reshape(5, N_COLUMNS)
+
+    def part(obs_from: int, upto: int) -> LandmarkPart:
+        fused = encode_part({"id": 3, "obs_columns": N_COLUMNS, "obs_rows": upto})
+        return LandmarkPart(3, fused, rows[obs_from:upto], obs_from)
+
+    version = 0
+    for obs_from, upto in ((0, 2), (2, 3), (3, 5)):
+        delta = MapDelta(version + 1, 4, landmarks=(part(obs_from, upto),))
+        version = store.commit_frames("s", version, [], delta)
+    assert store.load_map_parts("s")[1].landmarks == (part(0, 5),)
+    assert store.load_map_changes("s", 1)[1].landmarks == (part(2, 5),)
+    version = store.commit_frames("s", version, [], MapDelta(4, 4, landmarks=(part(0, 4),)))
+    assert store.load_map_parts("s")[1].landmarks == (part(0, 4),)
+    assert store.load_map_changes("s", 2)[1].landmarks == (part(0, 4),)  # rewritten since
 
 
 def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch, database_url):
@@ -127,7 +180,7 @@ def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch, databas
     with its own version check; a conflicting one fails alone; all return only once written."""
     store = Store(tmp_path, database_url=database_url)
     for sid in "abcd":
-        store.create_session(sid, "t", "n", "stream", "open", {}, {}, _delta(0))
+        store.create_session(sid, "t", "n", "stream", "open", {}, {}, _NEW)
     entered, release = threading.Event(), threading.Event()
     real_one, real_batch = commits_module._commit_one, store._write_batch
 
@@ -150,7 +203,7 @@ def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch, databas
     def commit(sid: str, expected: int) -> None:
         try:
             results[sid] = store.commit_frames(sid, expected, [_frame(sid, 0)],
-                                               _delta(1, [0], [1]), 1)  # fmt: skip
+                                               _delta(1, [0], [1]))  # fmt: skip
         except Exception as exc:
             results[sid] = exc
 
@@ -171,31 +224,31 @@ def test_concurrent_commits_share_one_transaction(tmp_path, monkeypatch, databas
     assert results["a"] == results["b"] == results["d"] == 1
     assert isinstance(results["c"], VersionConflict)
     assert [store.frame_indices(s) for s in "abcd"] == [[0], [0], [], [0]]
-    assert store.load_map_parts("c") == (0, {"m": 0}, [], [])
-    assert store.load_map_parts("d")[1:] == ({"m": 1}, [_f(0, 1)], [{"id": 1, "v": 1}])
+    assert store.load_map_parts("c") == (0, _parts(0), {})
+    assert store.load_map_parts("d")[1:] == (_parts(1, [_f(0, 1)], [_lm(1, 1)]), {0: _EYE})
 
 
 def test_a_failed_transaction_fails_every_request_of_its_batch(tmp_path, monkeypatch, database_url):
     store = Store(tmp_path, database_url=database_url)
-    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _NEW)
 
     def broken_write():
         raise sqlite3.OperationalError("disk I/O error")
 
     monkeypatch.setattr(store, "_write", broken_write)
     with pytest.raises(sqlite3.OperationalError):
-        store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]), 1)
+        store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]))
     monkeypatch.undo()
-    assert store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0]), 1) == 1  # not stuck
+    assert store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0])) == 1  # not stuck
 
 
 def test_full_delta_replaces_the_map(tmp_path, database_url):
     store = Store(tmp_path, database_url=database_url)
-    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
-    store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0, 1], [1, 2]), 1)
-    full = {**_delta(2, [0], [5]), "full": True}
-    store.commit_frames("s", 1, [_frame("s", 0)], full, 2, replace_all=True)
-    assert store.load_map_parts("s") == (2, {"m": 2}, [_f(0, 2)], [{"id": 5, "v": 2}])
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _NEW)
+    store.commit_frames("s", 0, [_frame("s", 0)], _delta(1, [0, 1], [1, 2]))
+    full = dataclasses.replace(_delta(2, [0], [5], header=True), full=True)
+    store.commit_frames("s", 1, [_frame("s", 0)], full, replace_all=True)
+    assert store.load_map_parts("s") == (2, _parts(2, [_f(0, 2)], [_lm(5, 2)], 2), {0: _EYE})
     assert store.load_map_changes("s", 1) is None  # rewritten since: a catch-up cannot know
     assert store.load_map_changes("s", 2)[0] == 2
 
@@ -216,9 +269,9 @@ def test_a_version_0_database_is_migrated(tmp_path, kitti_camera):
             (encode_state(m.to_state()), m.revision),
         )
     store = Store(tmp_path)
-    version, header, frames, landmarks = store.load_map_parts("s")
-    assert version == 3
-    assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == m.to_state()
+    version, parts, poses = store.load_map_parts("s")
+    assert version == 3 and poses == {}  # no frame rows: each record kept its pose
+    assert LandmarkMap.from_parts(parts, poses).to_state() == m.to_state()
     assert _versions(store.db_path) == (SCHEMA_VERSION, HEAD)
     Store(tmp_path)  # opening again is a no-op
     assert store.load_map_parts("s")[0] == 3
@@ -289,7 +342,9 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
     assert (session.tenant, session.version, session.map_revision, session.frame_count) == (
         "tenant-a", 2, 2, 2)  # fmt: skip
     assert [s.id for s in store.list_sessions("tenant-a")] == ["s1"]
-    version, header, frames, landmarks = store.load_map_parts("s1")
+    version, parts, poses = store.load_map_parts("s1")
+    header = decode_part(parts.header)
+    assert (parts.revision, parts.next_id) == (2, 3) and "revision" not in header
     # The map as it was made then: with the settings stored in its header (the defaults of
     # that time; labels.max_truncated, for one, has changed since).
     reference = LandmarkMap(kitti_camera, MapConfig.from_dict(header["config"]))
@@ -299,16 +354,23 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
         frame = store.get_frame("s1", k)
         assert frame.detections == [d.as_dict() for d in detections]
         assert np.allclose(np.reshape(frame.T_world_cam, (4, 4)), ego_pose(k))
-    assert version == 2 and len(landmarks) == 3
-    # The map's frame records lost their pose ("T") to the frame rows; read, they have it back.
+    assert version == 2 and len(parts.landmarks) == 3
+    # The map's frame records lost their pose ("T") to the frame rows; read, the frame rows
+    # give it with them.
     assert not any({"T", "T_world_cam"} & set(r) for r in _stored_map_frames(store))
     renamed = [{("T_world_cam" if k == "T" else k): v for k, v in json.loads(r).items()}
                for r in raw["map_frames"]]  # fmt: skip
+    frames = [{**decode_part(f.record), "T_world_cam": poses[f.index][:12]} for f in parts.frames]
+    landmarks = [
+        {**{k: v for k, v in lm.fields().items() if k != "obs_rows"},
+         "obs": base64.b64encode(lm.rows()).decode("ascii")}
+        for lm in parts.landmarks
+    ]  # fmt: skip
     assert (_canonical(frames), _canonical(landmarks)) == (
         _canonical(renamed),
         raw["map_landmarks"],
     )
-    stored = LandmarkMap.from_parts(header, frames, landmarks)
+    stored = LandmarkMap.from_parts(parts, poses)
     # The stored map was computed on another machine: equal up to the last bits of its floats.
     _assert_alike(stored.to_state(), reference.to_state())
     for k in (0, 1):  # the labels survive
@@ -320,14 +382,14 @@ def test_a_version_1_store_made_by_the_previous_code_is_upgraded(tmp_path, kitti
     store.set_active_model("tenant-a", "builtin")  # the run-time model tables are there
     store.fail_model("other", "x")
     assert store.failed_models() == {"other"}
-    assert store.commit_frames("s1", 2, [_frame("s1", 2)], _delta(3, [2]), 3) == 3
+    assert store.commit_frames("s1", 2, [_frame("s1", 2)], _delta(3, [2])) == 3
     Store(tmp_path)  # at head: opening again changes nothing
     assert _versions(db) == (SCHEMA_VERSION, HEAD) and store.session_version("s1") == 3
 
 
 def test_a_newer_schema_is_refused(tmp_path, database_url):
     store = Store(tmp_path, database_url=database_url)
-    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _NEW)
     with store.engine.begin() as conn:
         conn.execute(text("UPDATE alembic_version SET version_num = '9999'"))
     with pytest.raises(SchemaTooNew, match="9999 is newer than this service knows"):
@@ -375,7 +437,7 @@ def test_the_revisions_downgrade_and_upgrade_again(tmp_path, database_url):
     from service.store.migrate import _config
 
     store = Store(tmp_path, database_url=database_url)
-    store.create_session("s", "t", "n", "stream", "open", {}, {}, _delta(0))
+    store.create_session("s", "t", "n", "stream", "open", {}, {}, _NEW)
     with store.engine.begin() as conn:
         command.downgrade(_config(conn), "0001")
         assert "model_failures" not in inspect(conn).get_table_names()
@@ -406,7 +468,7 @@ def test_commits_of_one_session_are_ordered_across_stores(tmp_path, database_url
             while True:
                 seen = store.session_version("s")
                 try:
-                    v = store.commit_frames("s", seen, [_frame("s", k)], _delta(seen + 1, [k]), k)
+                    v = store.commit_frames("s", seen, [_frame("s", k)], _delta(seen + 1, [k]))
                 except VersionConflict:
                     with lock:
                         conflicts[0] += 1
@@ -423,9 +485,9 @@ def test_commits_of_one_session_are_ordered_across_stores(tmp_path, database_url
     assert sorted(versions) == list(range(1, 41))
     assert stores[1].session_version("s") == 40
     assert stores[1].frame_indices("s") == list(range(40))
-    _, header, frames, _ = stores[0].load_map_parts("s")
-    assert header == {"m": 40} and sorted(f["index"] for f in frames) == list(range(40))
-    changes = stores[1].load_map_changes("s", 39)[1]["frames"]
+    _, parts, _ = stores[0].load_map_parts("s")
+    assert parts.revision == 40 and sorted(f.index for f in parts.frames) == list(range(40))
+    changes = stores[1].load_map_changes("s", 39)[1].frames
     assert len(changes) == 1  # exactly one commit wrote version 40
 
 
@@ -462,21 +524,21 @@ def test_deleting_a_session_deletes_the_blobs_only_it_named(tmp_path, engine, bl
         assert store.blob_path(own).read_bytes() == b"own"  # a file, for onnxruntime
         store.add_model("t", "m1", "m", model, 5)
         for sid, shas in (("gone", (shared, own, model)), ("kept", (shared,))):
-            store.create_session(sid, "t", "n", "stream", "open", {}, {}, _delta(0))
+            store.create_session(sid, "t", "n", "stream", "open", {}, {}, _NEW)
             rows = [_frame(sid, k) for k in range(len(shas))]
             rows = [FrameRecord(**{**r.__dict__, "image_sha": sha, "image_ext": "png"})
                     for r, sha in zip(rows, shas, strict=True)]  # fmt: skip
-            store.commit_frames(sid, 0, rows, _delta(1, range(len(shas))), 1)
+            store.commit_frames(sid, 0, rows, _delta(1, range(len(shas))))
         assert store.delete_session("gone") == 1  # own: no other frame or model names it
         assert store.get_blob(shared) == b"shared" and store.get_blob(model) == b"model"
         with pytest.raises(FileNotFoundError):
             store.get_blob(own)
         with pytest.raises(BlobMissing):  # a frame naming the deleted blob must write it again
             store.commit_frames("kept", 1, [FrameRecord(**{**_frame("kept", 5).__dict__,
-                                "image_sha": own, "image_ext": "png"})], _delta(2, [5]), 2)  # fmt: skip
+                                "image_sha": own, "image_ext": "png"})], _delta(2, [5]))  # fmt: skip
         assert store.put_blob(b"own") == own
         assert store.commit_frames("kept", 1, [FrameRecord(**{**_frame("kept", 5).__dict__,
-                                   "image_sha": own, "image_ext": "png"})], _delta(2, [5]), 2) == 2  # fmt: skip
+                                   "image_sha": own, "image_ext": "png"})], _delta(2, [5])) == 2  # fmt: skip
         on_disk = {p.name for p in (tmp_path / "blobs").glob("*/*")}
         assert on_disk == (set() if blob_store == "postgres" else {shared, own, model})
         store.close()
@@ -557,5 +619,5 @@ def test_a_revision_4_store_upgrades_to_the_pose_stored_once(tmp_path, kitti_cam
     assert revision == HEAD and "T_world_cam" in columns and "pose" not in columns
     assert not any({"T", "T_world_cam"} & set(r) for r in _stored_map_frames(upgraded))
     assert upgraded.get_frame(sid, 4).T_world_cam == ego_pose(4).ravel().tolist()
-    _, header, frames, landmarks = upgraded.load_map_parts(sid)
-    assert LandmarkMap.from_parts(header, frames, landmarks).to_state() == reference
+    _, parts, poses = upgraded.load_map_parts(sid)
+    assert LandmarkMap.from_parts(parts, poses).to_state() == reference

@@ -103,7 +103,8 @@ def test_a_map_saved_with_a_flat_config_loads_and_takes_deltas(kitti_camera):
     old = LandmarkMap.from_state({**state, "config": flat})
     assert old.config == m.config
     m.add_frame(1, T, _same_car(1))
-    old.apply_delta(m.take_delta())  # a delta of the grouped config applies to it
+    delta = m.take_delta(full=True)  # with the header: its grouped config
+    old.apply_delta(delta, {0: T, 1: T})  # applies to the map of the flat one
     assert old.to_state() == m.to_state()
 
 

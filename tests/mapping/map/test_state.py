@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mapping.landmark_map import LandmarkMap
+from mapping.map.delta import FramePart, LandmarkPart, MapDelta, decode_part, encode_part
 from mapping.map.state import STATE_VERSION
 from tests.mapping.drives import ego_pose, run
 
@@ -29,7 +30,8 @@ def test_frame_records_name_the_pose_T_world_cam(kitti_camera):
         assert "T" not in f
         T_world_cam = np.vstack([np.reshape(f["T_world_cam"], (3, 4)), [0, 0, 0, 1]])
         assert np.array_equal(T_world_cam, ego_pose(f["index"]))
-    assert all("T" not in f for f in m.take_delta(full=True)["frames"])
+    parts = m.take_delta(full=True).frames
+    assert not any({"T", "T_world_cam"} & set(decode_part(f.record)) for f in parts)
 
 
 def test_a_version_1_state_loads_to_the_same_map(kitti_camera, tmp_path):
@@ -42,10 +44,21 @@ def test_a_version_1_state_loads_to_the_same_map(kitti_camera, tmp_path):
         assert [d.as_dict() for d in old.labels_for_frame(k)] == [
             d.as_dict() for d in m.labels_for_frame(k)
         ]
-    # Parts of version 1 (as a store of that version holds them) rebuild the same map too.
+    # Parts of version 1 (as a store of that version held them: each frame record with its
+    # pose, "T"; each landmark record with its rows) rebuild the same map too.
     v1 = _as_version_1(m.to_state())
-    rebuilt = LandmarkMap.from_parts(v1, v1["frames"], v1["landmarks"])
-    assert rebuilt.to_state() == m.to_state()
+    header = {k: v for k, v in v1.items() if k not in ("frames", "landmarks")}
+    parts = MapDelta(
+        revision=v1["revision"],
+        next_id=v1["next_id"],
+        header=encode_part(header),
+        frames=tuple(FramePart(f["index"], encode_part(f)) for f in v1["frames"]),
+        landmarks=tuple(
+            LandmarkPart.from_stored(lm["id"], encode_part(lm), b"") for lm in v1["landmarks"]
+        ),
+        full=True,
+    )
+    assert LandmarkMap.from_parts(parts, {}).to_state() == m.to_state()
 
 
 def test_an_unknown_state_version_is_refused(kitti_camera):

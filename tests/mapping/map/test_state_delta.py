@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+import dataclasses
 
 import numpy as np
 import pytest
@@ -11,46 +11,70 @@ from mapping.benchmark.simulate import SimulatedDetector
 from mapping.contracts.kitti import read_poses, read_tracking_labels
 from mapping.landmark_map import LandmarkMap
 from mapping.map.config import AssociationOptions, LabelOptions, MapConfig
-from mapping.map.landmark_record import decode_array, encode_array
+from mapping.map.delta import FramePart, LandmarkPart, MapDelta, decode_part, encode_part
 from mapping.map.observations import N_COLUMNS
 from tests.mapping.drives import STATIC_CARS, ego_pose, observe
 
 
+def _poses(m: LandmarkMap, delta: MapDelta) -> dict[int, np.ndarray]:
+    """The poses of a delta's frames, as its receiver has them (each frame's own input)."""
+    return {f.index: m.state.frames.T_world_cam(f.index) for f in delta.frames}
+
+
 class PartStore:
-    """What the service stores: header, frame rows and landmark rows, upserted by key."""
+    """What the service stores, as opaque bytes by key: the header, the counters, frame
+    parts, landmark parts and their observation rows (kept whole here, not in runs), and
+    each frame's pose (taken with the frame, apart from the map's parts)."""
 
     def __init__(self):
-        self.header: dict | None = None
-        self.frames: dict[int, str] = {}
-        self.landmarks: dict[int, str] = {}
+        self.header: bytes | None = None
+        self.counters = (0, 0)
+        self.frames: dict[int, bytes] = {}
+        self.poses: dict[int, np.ndarray] = {}
+        self.landmarks: dict[int, tuple[bytes, bytes]] = {}
         self.sizes: list[int] = []
 
-    def apply(self, delta: dict) -> None:
-        delta = json.loads(json.dumps(delta))  # what a store gets back: plain JSON
-        if delta["full"]:
+    def apply(self, delta: MapDelta, poses: dict[int, np.ndarray]) -> None:
+        if delta.full:
             self.frames.clear()
             self.landmarks.clear()
-        self.header = delta["header"]
-        for lid in delta["deleted_landmarks"]:
+        if delta.header is not None:
+            self.header = delta.header
+        self.counters = (delta.revision, delta.next_id)
+        for lid in delta.deleted_landmarks:
             self.landmarks.pop(lid, None)
-        for f in delta["frames"]:
-            self.frames[f["index"]] = json.dumps(f)
-        for lm in delta["landmarks"]:
-            start = lm.pop("obs_from", 0)
-            if start:  # continues the rows stored: keep the first ``start`` of them
-                held = json.loads(self.landmarks[lm["id"]])
-                rows = decode_array(held["obs"], "<f8", N_COLUMNS)[:start]
-                new = decode_array(lm["obs"], "<f8", N_COLUMNS)
-                lm["obs"] = encode_array(np.vstack([rows, new]), "<f8")
-            self.landmarks[lm["id"]] = json.dumps(lm)
-        self.sizes.append(len(delta["frames"]) + len(delta["landmarks"]))
+        for f in delta.frames:
+            self.frames[f.index] = f.record
+            self.poses[f.index] = poses[f.index]
+        for lm in delta.landmarks:
+            rows = lm.rows()
+            if lm.obs_from:  # continues the rows stored: keep the first ``obs_from`` of them
+                rows = self.landmarks[lm.id][1][: lm.obs_from * 8 * N_COLUMNS] + rows
+            self.landmarks[lm.id] = (lm.fused, rows)
+        self.sizes.append(len(delta.frames) + len(delta.landmarks))
+
+    def parts(self) -> MapDelta:
+        return MapDelta(
+            revision=self.counters[0],
+            next_id=self.counters[1],
+            header=self.header,
+            frames=tuple(FramePart(i, r) for i, r in self.frames.items()),
+            landmarks=tuple(
+                LandmarkPart.from_stored(lid, fused, rows)
+                for lid, (fused, rows) in self.landmarks.items()
+            ),
+            full=True,
+        )
 
     def load(self) -> LandmarkMap:
-        return LandmarkMap.from_parts(
-            self.header,
-            [json.loads(v) for v in self.frames.values()],
-            [json.loads(v) for v in self.landmarks.values()],
-        )
+        return LandmarkMap.from_parts(self.parts(), self.poses)
+
+
+def _stored(delta: MapDelta) -> MapDelta:
+    """The delta as a store gives it back: its landmark parts read again from their bytes."""
+    parts = tuple(LandmarkPart.from_stored(lm.id, lm.fused, lm.rows()) for lm in delta.landmarks)
+    assert parts == delta.landmarks
+    return dataclasses.replace(delta, landmarks=parts)
 
 
 def _sequence(kitti_tracking_dir, kitti_camera, n: int):
@@ -68,6 +92,13 @@ def _check_consistent(m: LandmarkMap) -> None:
                 assert m.state.landmarks[lid].observed_in(index), (index, lid)
 
 
+def _give(store: PartStore, follower: LandmarkMap, m: LandmarkMap, delta: MapDelta) -> None:
+    """``delta`` to the store and (as the store gives it back) to the follower."""
+    poses = _poses(m, delta)
+    store.apply(delta, poses)
+    follower.apply_delta(_stored(delta), poses)
+
+
 def test_deltas_in_order_reproduce_the_map(kitti_tracking_dir, kitti_camera, rng):
     frames = _sequence(kitti_tracking_dir, kitti_camera, 120)
     order = list(range(len(frames)))
@@ -78,7 +109,7 @@ def test_deltas_in_order_reproduce_the_map(kitti_tracking_dir, kitti_camera, rng
         order[a : a + 10] = block
     m = LandmarkMap(kitti_camera, MapConfig())
     store, follower = PartStore(), LandmarkMap(kitti_camera, MapConfig())
-    store.apply(m.take_delta())
+    _give(store, follower, m, m.take_delta())
     deleted = 0
     for step, k in enumerate(order):
         m.add_frame(*frames[k])
@@ -86,15 +117,15 @@ def test_deltas_in_order_reproduce_the_map(kitti_tracking_dir, kitti_camera, rng
             delta = m.take_delta()
             m.add_frame(*frames[k])  # identical retry: nothing more to store
             retry = m.take_delta()
-            assert retry["frames"] == retry["landmarks"] == retry["deleted_landmarks"] == []
-            store.apply(delta)
-            follower.apply_delta(json.loads(json.dumps(delta)))
+            assert retry.frames == retry.landmarks == retry.deleted_landmarks == ()
+            assert (retry.revision, retry.next_id) == (delta.revision, delta.next_id)
+            _give(store, follower, m, delta)
         if step % 29 == 7:
             m.add_frame(frames[k][0], frames[k][1], [])  # replaced
         delta = m.take_delta()
-        deleted += len(delta["deleted_landmarks"])
-        store.apply(delta)
-        follower.apply_delta(json.loads(json.dumps(delta)))
+        assert delta.header is None and not delta.full  # the first delta had it
+        deleted += len(delta.deleted_landmarks)
+        _give(store, follower, m, delta)
         if step % 40 == 39:
             assert store.load().to_state() == m.to_state()
     assert deleted > 0  # replacements emptied landmarks
@@ -117,20 +148,56 @@ def test_deltas_in_order_reproduce_the_map(kitti_tracking_dir, kitti_camera, rng
 
 def test_full_delta_and_headers(kitti_tracking_dir, kitti_camera):
     m = LandmarkMap(kitti_camera, MapConfig())
+    first = m.take_delta()
+    header = decode_part(first.header)
+    assert header == {"format": "selfsup3d.landmark_map", "version": 2,
+                      "camera": kitti_camera.as_dict(), "config": MapConfig().as_dict()}  # fmt: skip
     for k, T, dets in _sequence(kitti_tracking_dir, kitti_camera, 30):
         m.add_frame(k, T, dets)
     store = PartStore()
-    store.frames[999] = "stale"
-    store.apply(m.take_delta(full=True))
+    store.frames[999] = b"stale"
+    full = m.take_delta(full=True)
+    assert full.full and full.header == first.header  # a full delta has the header again
+    store.apply(full, _poses(m, full))
     assert store.load().to_state() == m.to_state()
     empty = m.take_delta()
-    assert empty["frames"] == empty["landmarks"] == empty["deleted_landmarks"] == []
-    assert empty["header"]["revision"] == m.revision
+    assert empty.frames == empty.landmarks == empty.deleted_landmarks == ()
+    assert empty.header is None and (empty.revision, empty.next_id) == (m.revision, m.state.next_id)
+    with pytest.raises(ValueError, match="no header"):
+        LandmarkMap.from_parts(MapDelta(0, 0), {})
     with pytest.raises(ValueError, match="format"):
-        LandmarkMap.from_parts({"format": "other"}, [], [])
+        LandmarkMap.from_parts(dataclasses.replace(full, header=encode_part({"format": "x"})), {})
+    with pytest.raises(ValueError, match="frame 0: no pose"):
+        LandmarkMap.from_parts(full, {})
     other = LandmarkMap(kitti_camera, MapConfig(labels=LabelOptions(frame_window=3)))
     with pytest.raises(ValueError, match="config"):
-        other.apply_delta(m.take_delta())
+        other.apply_delta(m.take_delta(full=True), store.poses)
+    # A map rebuilt from its parts: the store holds its header, its deltas leave it out.
+    rebuilt = store.load()
+    assert rebuilt.take_delta().header is None
+    # One from a saved state may go to a store that never saw it: its first delta has it.
+    assert LandmarkMap.from_state(m.to_state()).take_delta().header == first.header
+
+
+def test_frame_parts_hold_no_pose(kitti_camera):
+    """A frame part is the frame's record without its pose; a map is loaded with the poses
+    given apart (the given one counts, over one a legacy record holds)."""
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in range(3):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS))
+    delta = m.take_delta()
+    records = [decode_part(f.record) for f in delta.frames]
+    assert [r["index"] for r in records] == [0, 1, 2]
+    assert not any({"T", "T_world_cam"} & set(r) for r in records)
+    poses = {k: ego_pose(k).ravel().tolist() for k in range(3)}  # as a frame row holds them
+    assert LandmarkMap.from_parts(delta, poses).to_state() == m.to_state()
+    # A record that kept its own pose (as a store of map state version 1 held some).
+    own = dataclasses.replace(delta, frames=tuple(
+        FramePart(f.index, encode_part({**decode_part(f.record),
+                                        "T": ego_pose(f.index)[:3].ravel().tolist()}))
+        for f in delta.frames))  # fmt: skip
+    assert LandmarkMap.from_parts(own, {}).to_state() == m.to_state()
+    assert LandmarkMap.from_parts(own, poses).to_state() == m.to_state()
 
 
 def test_a_merge_rewrites_old_frames_in_the_delta(kitti_camera):
@@ -145,35 +212,40 @@ def test_a_merge_rewrites_old_frames_in_the_delta(kitti_camera):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS[:1]))
     assert len(m) == 3
     store = PartStore()
-    store.apply(m.take_delta(full=True))
+    full = m.take_delta(full=True)
+    store.apply(full, _poses(m, full))
     state = m.to_state()
     m = LandmarkMap.from_state({**state, "config": MapConfig().as_dict()})
-    store.header = m.take_delta()["header"]
+    changed = m.take_delta()  # another config: the delta has its header
+    assert decode_part(changed.header)["config"] == MapConfig().as_dict()
+    store.apply(changed, {})
     m.add_frame(3, ego_pose(3), observe(kitti_camera, ego_pose(3), STATIC_CARS[:1]))
     delta = m.take_delta()
-    assert len(m) == 2 and len(delta["deleted_landmarks"]) == 1  # one merge per add
-    rewritten = sorted(f["index"] for f in delta["frames"])
+    assert len(m) == 2 and len(delta.deleted_landmarks) == 1  # one merge per add
+    rewritten = [f.index for f in delta.frames]
     assert len(rewritten) == 2 and rewritten[0] < 3 == rewritten[1]  # an old frame renamed
-    store.apply(delta)
+    store.apply(delta, _poses(m, delta))
     _check_consistent(m)
     assert store.load().to_state() == m.to_state()
 
 
-def test_a_landmark_record_carries_only_its_new_rows(kitti_camera):
+def test_a_landmark_part_carries_only_its_new_rows(kitti_camera):
     """A landmark seen in frame after frame sends each delta its new row, not all of them;
-    a receiver without its earlier rows refuses such a record."""
+    a receiver without its earlier rows refuses such a part."""
     m = LandmarkMap(kitti_camera, MapConfig())
     follower = LandmarkMap(kitti_camera, MapConfig())
-    follower.apply_delta(m.take_delta(full=True))
+    follower.apply_delta(m.take_delta(full=True), {})
     for k in range(12):
         m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS))
-        delta = json.loads(json.dumps(m.take_delta()))
+        delta = _stored(m.take_delta())
         if k >= 1:
-            assert [lm["obs_from"] for lm in delta["landmarks"]] == [k] * len(STATIC_CARS)
-            assert all(len(decode_array(lm["obs"], "<f8", N_COLUMNS)) == 1
-                       for lm in delta["landmarks"])  # fmt: skip
-        follower.apply_delta(delta)
+            assert [lm.obs_from for lm in delta.landmarks] == [k] * len(STATIC_CARS)
+            assert all(lm.obs.shape == (1, N_COLUMNS) for lm in delta.landmarks)
+            assert all(decode_part(lm.fused)["obs_rows"] == k + 1 for lm in delta.landmarks)
+        follower.apply_delta(delta, {k: ego_pose(k)})
     assert follower.to_state() == m.to_state()
     stranger = LandmarkMap(kitti_camera, MapConfig())
     with pytest.raises(ValueError, match="continue from row 11"):
-        stranger.apply_delta(delta)
+        stranger.apply_delta(delta, {11: ego_pose(11)})
+    with pytest.raises(ValueError, match="corrupt"):
+        LandmarkPart.from_stored(0, delta.landmarks[0].fused, b"\0" * 12)
