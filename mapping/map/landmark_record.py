@@ -156,6 +156,10 @@ def from_fields(
     observation rows from ``obs_from`` on (``obs``, :data:`~mapping.map.observations.N_COLUMNS`
     wide; ``held``'s first ``obs_from`` rows come before them).
 
+    Rows saved narrower than this code's (``"obs_columns"``) count as not stored yet: the
+    next delta of such a landmark carries all its rows, in the current width, so that none of
+    the narrower rows is ever continued by wider ones.
+
     Raises:
         ValueError: a partial landmark (``obs_from`` > 0) that ``held`` cannot complete.
     """
@@ -189,4 +193,6 @@ def from_fields(
         speed_bound=math.inf if bound is None else float(bound),
     )
     lm.load(obs, decode_array(data["descriptors"], "u1", 32), estimate)
+    if obs_width(data) < N_COLUMNS:
+        lm.obs_stored = 0
     return lm

@@ -249,3 +249,22 @@ def test_a_landmark_part_carries_only_its_new_rows(kitti_camera):
         stranger.apply_delta(delta, {11: ego_pose(11)})
     with pytest.raises(ValueError, match="corrupt"):
         LandmarkPart.from_stored(0, delta.landmarks[0].fused, b"\0" * 12)
+
+
+def test_rows_saved_narrower_are_written_again_whole(kitti_camera):
+    """A landmark whose rows were saved before the box columns (25 wide) loads with NaN
+    boxes, and its next part carries all its rows in the current width: none of the stored
+    narrower rows is continued by wider ones."""
+    m = LandmarkMap(kitti_camera, MapConfig())
+    for k in range(4):
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), STATIC_CARS[:1]))
+    (part,) = m.take_delta(full=True).landmarks
+    fields = {k: v for k, v in decode_part(part.fused).items() if k != "obs_columns"}
+    narrow = LandmarkPart.from_stored(part.id, encode_part(fields), part.obs[:, :25].tobytes())
+    assert narrow.obs.shape == (4, N_COLUMNS) and np.isnan(narrow.obs[:, 25:]).all()
+    old = m.take_delta(full=True)
+    old = dataclasses.replace(old, landmarks=(narrow,))
+    loaded = LandmarkMap.from_parts(old, {k: ego_pose(k) for k in range(4)})
+    loaded.add_frame(4, ego_pose(4), observe(kitti_camera, ego_pose(4), STATIC_CARS[:1]))
+    (again,) = loaded.take_delta().landmarks
+    assert again.obs_from == 0 and len(again.obs) == 5
