@@ -442,7 +442,11 @@ class Review:
         return WorldBox(e.location, e.R, e.dims)
 
     def _frames_of(self, car: Car) -> list[int]:
+        """(first, last) frame the car is labelled in, about: its keyframes, its landmarks'
+        observed frames, and where its pin is in view."""
         frames: list[float] = list(car.keyframes)
+        if car.pin is not None and car.motion != "moving":
+            frames += self._in_view(car.pin)
         for part in car.parts:
             lm = self.map.state.landmarks.get(part.landmark)
             if lm is not None and lm.n_obs:
@@ -450,6 +454,27 @@ class Review:
                 seen = seen[(seen >= part.first) & (seen <= part.last)]
                 frames += [float(seen.min()), float(seen.max())] if len(seen) else []
         return [int(min(frames)), int(max(frames))] if frames else []
+
+    def _in_view(self, box: WorldBox) -> list[float]:
+        """First and last frame whose camera sees ``box`` in range, about (its centre in the
+        image widened by its extent), or none."""
+        indices = np.array(self.map.state.frames.indices())
+        if not len(indices):
+            return []
+        T = np.stack([self.map.state.frames[int(i)].T_world_cam for i in indices])
+        centre = box.location - np.array([0.0, 0.5 * box.dims[0], 0.0])
+        cam = np.einsum("fji,fj->fi", T[:, :3, :3], centre - T[:, :3, 3])  # Rᵀ (x − t)
+        P = self.map.camera.P
+        image = cam @ P[:, :3].T + P[:, 3]
+        depth = image[:, 2]
+        c = self.map.config
+        ok = (depth >= c.labels.min_depth) & (depth <= c.association.max_range)
+        safe = np.where(ok, depth, 1.0)
+        u = image[:, 0] / safe
+        half = 0.5 * P[0, 0] * float(max(box.dims[1], box.dims[2])) / safe  # its extent, pixels
+        ok &= (u >= -half) & (u <= self.map.camera.width + half)
+        seen = indices[ok]
+        return [float(seen.min()), float(seen.max())] if len(seen) else []
 
     def _machine_label(self, d: Detection, car: Car, T: np.ndarray) -> Detection | None:
         """A machine label of a corrected car: its refit box or its person's size (None: that

@@ -131,6 +131,9 @@ def test_add_labels_a_missed_car_where_it_is_in_view(drive, kitti_camera):
     assert max(added) < 18  # gone once the camera has passed it
     for j, d in added.items():
         assert np.allclose(_world(d, j).location, [3.0, 1.6, 18.0], atol=1e-6)
+    (car,) = [c for c in review.cars_json() if c["id"] == HUMAN_ID_BASE + 1]
+    assert car["origin"] == "human" and car["frames"][0] == 0
+    assert min(added) >= car["frames"][0] and car["frames"][1] >= max(added) - 1
 
 
 def test_merge_and_split(drive):
