@@ -128,6 +128,9 @@ class LabelingConfig:
     detector_threshold: float = 0.6  # score threshold of the service's detector
     naive_threshold: float = 0.6  # naive self-training keeps detections scoring ≥ this
     map: MapConfig = field(default_factory=MapConfig)  # the sessions' map settings
+    # A simulated reviewer who knows the ground truth corrects the proposed labels through
+    # the review API (the "reviewed" variant): what review buys the model.
+    review: bool = True
 
     def map_options(self, weighting: str) -> dict[str, Any]:
         """The sessions' ``map`` options: the fields that differ from the map's defaults."""
@@ -467,11 +470,13 @@ def _ticker(bar: tqdm) -> Callable[[int], None]:
 
 def _label_sets(
     client: Client, seqs: list[PosedSequence], split_dir: Path, cfg: ExperimentConfig, say: _Clock
-) -> tuple[dict[str, list[Path]], dict[str, list[dict]]]:
-    """Streams the sequences through the service; returns (training dirs, labels) per source."""
+) -> tuple[dict[str, list[Path]], dict[str, list[dict]], list[dict]]:
+    """Streams the sequences through the service; returns (training dirs, labels) per source
+    and what the simulated reviewer did on each sequence (the "reviewed" source)."""
     options = {"score_threshold": cfg.labeling.detector_threshold}
     dirs: dict[str, list[Path]] = {k: [] for k in LABEL_SOURCES}
     labels: dict[str, list[dict]] = {k: [] for k in dirs}
+    reviews: list[dict] = []
     for seq in seqs:
         bar = tqdm(  # on a terminal only (disable=None); a log gets the stage lines
             total=2 * len(seq),
@@ -507,6 +512,11 @@ def _label_sets(
             say(f"pulled the {source} labels of sequence {seq.name} from session {session}")
             dirs[source].append(pulled)
             labels[source].append(_read_label_dir(pulled, len(seq)))
+        if cfg.labeling.review and seq.ground_truth is not None:
+            pulled, outcome = _reviewed(client, sid, seq, split_dir, cfg, say)
+            dirs["reviewed"].append(pulled)
+            labels["reviewed"].append(_read_label_dir(pulled, len(seq)))
+            reviews.append(outcome)
         naive = {
             k: [d for d in v if (d.score or 0) >= cfg.labeling.naive_threshold]
             for k, v in dets.items()
@@ -520,7 +530,47 @@ def _label_sets(
             dirs[source] = [
                 write_object_dataset(split_dir / f"labels_{source}", seqs, labels[source])
             ]
-    return dirs, labels
+    return dirs, labels, reviews
+
+
+def _reviewed(
+    client: Client,
+    session: str,
+    seq: PosedSequence,
+    split_dir: Path,
+    cfg: ExperimentConfig,
+    say: _Clock,
+) -> tuple[Path, dict]:
+    """The proposed session's labels after a simulated reviewer who knows the ground truth
+    corrected them through the review API (:mod:`mapping.benchmark.reviewer`: the fewest
+    corrections it finds to recall ≥ 0.95 at precision ≥ 0.99). Frames of a drive it brought
+    to that target are marked reviewed, so they train with background loss."""
+    from mapping.benchmark.reviewer import Reviewer
+
+    assert seq.ground_truth is not None
+    config = MapConfig().updated(cfg.labeling.map_options("score"))
+    outcome = Reviewer(
+        client, session, seq.camera, np.asarray(seq.T_world_cam), seq.ground_truth,
+        {t for t, m in seq.moving.items() if m},
+        min_depth=config.labels.min_depth, max_range=config.association.max_range,
+        nms_iou=config.labels.nms_iou, hide_coverage=config.labels.hide_coverage,
+    ).run()  # fmt: skip
+    if outcome.reached:
+        version = client.all_labels(session, 0, 0)["version"]
+        client.correct(session, "mark_reviewed", version, "simulated-reviewer",
+                       frames=[0, len(seq) - 1])  # fmt: skip
+    ops = dict(outcome.by_op())
+    say(f"reviewed sequence {seq.name}: {len(outcome.corrections)} corrections {ops}, "
+        f"target {'reached' if outcome.reached else 'not reached (' + outcome.stopped + ')'}")  # fmt: skip
+    pulled = split_dir / "pulled" / f"reviewed-{seq.name}"
+    for stale in (pulled, split_dir / "pulled" / session):
+        if stale.exists():
+            shutil.rmtree(stale)
+    pull_sessions(client, [session], split_dir / "pulled")[0].rename(pulled)
+    summary = {"sequence": seq.name, "corrections": len(outcome.corrections), "by_op": ops,
+               "reached": outcome.reached, "stopped": outcome.stopped,
+               "start": list(outcome.start), "end": list(outcome.end)}  # fmt: skip
+    return pulled, summary
 
 
 def run_experiment(cfg: ExperimentConfig) -> dict:
@@ -593,7 +643,7 @@ class _Split:
             raise ValueError(f"{eval_dir}: held-out sequences need ground_truth/ to evaluate")
         eval_set = write_object_dataset(split_dir / "eval", held_out, truths)
         say(f"split {s}: streaming {len(seqs)} sequences into the service")
-        dirs, labels = _label_sets(client, seqs, split_dir, cfg, say)
+        dirs, labels, reviews = _label_sets(client, seqs, split_dir, cfg, say)
         quality = _label_quality(seqs, labels)
         results = {"baseline": _evaluate(self.baseline_onnx, eval_set, cfg)}
         say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
@@ -606,6 +656,7 @@ class _Split:
             "label_quality": quality,
             "common": common_set(results),
             "eval_frames": sum(len(q) for q in held_out),
+            "review": reviews,
         }
 
     def _finetuned(self, variant: str, label_dirs, split_dir: Path, eval_set: Path) -> dict:

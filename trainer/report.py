@@ -29,6 +29,7 @@ NAMES = {
     "naive_no_heading": "naive, headings left out (control)",
     "proposed": "proposed (map, score-weighted)",
     "proposed_sigma": "proposed + uncertainty (σ-weighted)",
+    "reviewed": "proposed, reviewed (a simulated reviewer's corrections)",
     "upper": "upper bound (ground truth)",
 }
 
@@ -39,6 +40,7 @@ SHORT_NAMES = {
     "naive_no_heading": "naive, no heading",
     "proposed": "proposed",
     "proposed_sigma": "proposed σ",
+    "reviewed": "reviewed",
     "upper": "upper bound",
 }
 
@@ -378,6 +380,31 @@ def _label_images(out: Path, split_dir: Path, count: int = 3) -> list[str]:
     return names
 
 
+def _review_table(reviews: list[dict]) -> str:
+    """Per sequence: the corrections the simulated reviewer made, by op, and the drive's
+    recall / precision (IoU ≥ 0.7, every car in view) before and after."""
+
+    def quality(tp: int, fp: int, scored: int) -> str:
+        recall = tp / scored if scored else float("nan")
+        precision = tp / (tp + fp) if tp + fp else float("nan")
+        return f"{_f(recall)} / {_f(precision)}"
+
+    rows = [
+        "| sequence | corrections | by op | recall / precision before | after | target |",
+        "|---|---:|---|---|---|---|",
+    ]
+    for r in reviews:
+        ops = ", ".join(f"{k} {v}" for k, v in sorted(r["by_op"].items())) or "–"
+        reached = "reached" if r["reached"] else f"not reached ({r['stopped']})"
+        rows.append(f"| {r['sequence']} | {r['corrections']} | {ops} | {quality(*r['start'])} | "
+                    f"{quality(*r['end'])} | {reached} |")  # fmt: skip
+    rows += ["", "The reviewer knows the ground truth and makes the fewest corrections it finds "
+             "(through the service's review API) to recall ≥ 0.95 at precision ≥ 0.99; the "
+             "frames of a drive that reached it are marked reviewed and train with background "
+             "loss (`reviewed`).", ""]  # fmt: skip
+    return "\n".join(rows)
+
+
 def write_report(out: Path, report: dict, data_root: Path) -> None:
     """Writes ``report.md``, ``report.json``, the plots and the label images into ``out``."""
     (out / "report.json").write_text(json.dumps(nan_to_none(report), indent=1) + "\n")
@@ -423,6 +450,8 @@ def write_report(out: Path, report: dict, data_root: Path) -> None:
         md += [f"## Split {s} ({split['eval_frames']} held-out frames)", "", "### Models", ""]
         md += [_model_table(split["results"]), "### Per 10 m interval (AbsRel / MedErr°)", ""]
         md += [_interval_table(split["results"])]
+        if split.get("review"):
+            md += ["### The simulated review", "", _review_table(split["review"])]
         if split["label_quality"]:
             md += ["### Label quality on the unlabeled sequences (vs. ground truth)", ""]
             md += [_quality_table(split["label_quality"])]

@@ -52,7 +52,9 @@ __all__ = [
     "write_object_dataset",
 ]
 
-LABEL_SOURCES = ("naive", "naive_no_heading", "proposed", "proposed_sigma", "upper")
+LABEL_SOURCES = (
+    "naive", "naive_no_heading", "proposed", "proposed_sigma", "reviewed", "upper"
+)  # fmt: skip
 
 
 @dataclass
