@@ -4,8 +4,9 @@
 * :class:`HeadAsGet`: HEAD answered wherever GET is (as GET, without the body);
 * :class:`InternalErrors`: an unexpected exception becomes the JSON 500 here, so the
   keep-alive connection survives it;
-* :class:`Admit`: admission control of heavy reads (previews, maps, datasets) and the early
-  refusal of frame uploads while saturated (:mod:`service.admission`);
+* :class:`Admit`: admission control of heavy reads (previews, maps, datasets, a drive's labels
+  and its review bundle) and the early refusal of frame uploads while saturated
+  (:mod:`service.admission`);
 * :class:`BodyLimit`: 413 for bodies over their route's limit, while streaming;
 * :class:`RequestMetrics`: per-route request counts and latency histograms.
 """
@@ -189,9 +190,12 @@ class InternalErrors(_HttpMiddleware):
                 await response(scope, receive, send)
 
 
-# Heavy reads that take an admission slot until their response starts; frame uploads, which
+# Heavy reads that take an admission slot until their response starts (a drive's labels at
+# once cost every frame's label policy on a map revision's first read); frame uploads, which
 # take theirs in the route once the body is in (service.api.routes.frames).
-_HEAVY_READS = re.compile(r"^/v1/sessions/[^/]+/(map|dataset|frames/[^/]+/preview)/?$")
+_HEAVY_READS = re.compile(
+    r"^/v1/sessions/[^/]+/(map|dataset|labels|review|frames/[^/]+/preview)/?$"
+)
 _FRAME_WRITES = re.compile(r"^/v1/sessions/[^/]+/frames(/[^/]+)?/?$")
 _FRAME_BATCH = re.compile(r"^/v1/sessions/[^/]+/frames/batch/?$")
 

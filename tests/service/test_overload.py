@@ -167,6 +167,7 @@ def test_full_queue_sheds_at_once_and_a_gone_client_is_not_committed(tmp_path, m
         assert_shed(c.send(frame_request(url, sid, 2)))
         assert_shed(c.get(f"/v1/sessions/{sid}/frames/1/preview"))
         assert_shed(c.get(f"/v1/sessions/{sid}/map"))
+        assert_shed(c.get(f"/v1/sessions/{sid}/labels"))  # a drive's labels at once too
         assert time.monotonic() - t0 < 2.0  # refused at once, not after waiting
         for path in ("/healthz", "/readyz"):  # answered while every slot is taken
             t0 = time.monotonic()
@@ -179,7 +180,7 @@ def test_full_queue_sheds_at_once_and_a_gone_client_is_not_committed(tmp_path, m
         waiter.join(timeout=30)
         assert answers[0].status_code == 200, answers[0].text
         assert c.get(f"/v1/sessions/{sid}/frames").json()["indices"] == [1]
-        assert held.dropped("queue_full") == 3
+        assert held.dropped("queue_full") == 4
         text = c.get("/metrics").text
         assert 'selfsup3d_requests_dropped_total{reason="client_gone"} 1.0' in text
         assert held.admission.inflight == 0 and held.admission.queued == 0
