@@ -239,3 +239,21 @@ def test_a_frame_answer_and_a_rerun_keep_the_corrections(server, client_a, strea
     assert {k: sorted(x["location"] for x in v) for k, v in after.items()} == {
         k: sorted(x["location"] for x in v) for k, v in before.items()
     }
+
+
+def test_reviewed_frames_reach_the_trainer_through_the_dataset(server, client_a, stream, tmp_path):
+    """Frames marked reviewed are listed in the dataset's manifest (those exported, with an
+    image), and the trainer's pull reads them as complete."""
+    from tests.service.conftest import image_bytes
+    from trainer.finetune import pull_sessions, reviewed_frames
+
+    sid = new_session(client_a)
+    rng = np.random.default_rng(0)
+    metas = [meta_of(k, stream.poses[k], stream.detections[k]) for k in range(8)]
+    images = {k: image_bytes(rng) for k in range(8) if k != 5}  # frame 5 comes without one
+    assert post_batch(client_a, sid, metas, images).status_code == 200
+    assert correct(client_a, sid, "mark_reviewed", frames=[2, 6]).status_code == 201
+    tar = tarfile.open(fileobj=BytesIO(client_a.get(f"/v1/sessions/{sid}/dataset").content))
+    assert json.loads(tar.extractfile("manifest.json").read())["reviewed_frames"] == [2, 3, 4, 6]
+    (folder,) = pull_sessions(Client(server.url, KEY), [sid], tmp_path)
+    assert reviewed_frames(folder) == {"000002", "000003", "000004", "000006"}
