@@ -42,7 +42,9 @@ def test_metrics_were_computed_on_held_out_frames(smoke):
     split = report["splits"][0]
     expected = cfg["eval_sequences"] * cfg["eval_frames"]
     assert split["eval_frames"] == expected
-    for variant in ("baseline", "naive", "naive_no_heading", "proposed", "proposed_sigma", "upper"):
+    variants = ("baseline", "naive", "naive_no_heading", "proposed", "proposed_sigma", "reviewed",
+                "upper")  # fmt: skip
+    for variant in variants:
         assert split["results"][variant]["tables"]["n_frames"] == expected
     # Moderate cars at the rendered scale (25 px at KITTI's 375 px image height).
     assert split["results"]["baseline"]["min_height_px"] == pytest.approx(25.0 * 0.25, rel=0.01)
@@ -66,7 +68,7 @@ def test_metrics_were_computed_on_held_out_frames(smoke):
 def test_labels_were_pulled_from_the_service(smoke):
     out, report = smoke
     pulled = sorted((out / "split0" / "pulled").iterdir())
-    assert [p.name.split("-")[0] for p in pulled] == ["proposed", "proposed_sigma"]
+    assert [p.name.split("-")[0] for p in pulled] == ["proposed", "proposed_sigma", "reviewed"]
     manifest = json.loads((pulled[0] / "manifest.json").read_text())
     assert (
         manifest["revision"] >= 1
@@ -76,8 +78,18 @@ def test_labels_were_pulled_from_the_service(smoke):
         "naive",
         "proposed",
         "proposed_sigma",
+        "reviewed",
         "upper",
     }
+    # The simulated reviewer corrected the proposed labels through the service: its labels
+    # are at least as good as the ones it started from, and the frames it brought to the
+    # target are marked reviewed in what the trainer pulled.
+    quality = report["splits"][0]["label_quality"]
+    assert quality["reviewed"]["recall"] >= quality["proposed"]["recall"]
+    (review,) = report["splits"][0]["review"]
+    assert review["corrections"] > 0
+    reviewed = json.loads((pulled[2] / "manifest.json").read_text())["reviewed_frames"]
+    assert reviewed == (list(range(len(manifest["frames"]))) if review["reached"] else [])
     # The ground truth scores perfectly against itself: the label-quality plumbing is honest.
     upper = report["splits"][0]["label_quality"]["upper"]
     assert upper["precision"] == 1.0 and upper["recall"] == 1.0
@@ -94,7 +106,7 @@ def test_the_control_is_written_for_every_naive_frame(smoke):
 def test_report_files(smoke):
     out, _ = smoke
     text = (out / "report.md").read_text()
-    assert "## Summary" in text and "upper bound" in text
+    assert "## Summary" in text and "upper bound" in text and "The simulated review" in text
     assert "The same cars for every model" in text
     assert (out / "metrics.png").stat().st_size > 1000
     assert (out / "error_vs_depth.png").stat().st_size > 1000
