@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import json
-import zlib
 from dataclasses import dataclass
 from typing import Any
+
+from mapping.map.delta import decode_part, encode_part
 
 __all__ = [
     "BlobMissing",
@@ -35,20 +35,12 @@ class NotFound(KeyError):
     """No such row (the caller maps it to its own domain error)."""
 
 
-def encode_state(state: dict[str, Any]) -> bytes:
-    """A JSON state (e.g. ``LandmarkMap.to_state()``) → compact zlib-compressed JSON bytes.
-
-    The store writes none: the map's parts are the map's own bytes (``mapping.map.delta``,
-    the same encoding), kept as they are. For tools and tests that read stored rows, and
-    stores of before the map was split into parts (a whole state per session).
-    """
-    return zlib.compress(json.dumps(state, separators=(",", ":")).encode(), level=1)
-
-
-def decode_state(blob: bytes) -> dict[str, Any]:
-    """Inverse of :func:`encode_state`."""
-    state: dict[str, Any] = json.loads(zlib.decompress(blob))  # encoded from such a dict
-    return state
+# A JSON state (e.g. ``LandmarkMap.to_state()``) as compact zlib-compressed JSON bytes, and
+# back. The store writes none: the map's parts are the map's own bytes (``mapping.map.delta``,
+# this encoding), kept as they are. For tools and tests that read stored rows, and stores of
+# before the map was split into parts (a whole state per session).
+encode_state = encode_part
+decode_state = decode_part
 
 
 @dataclass(frozen=True)
