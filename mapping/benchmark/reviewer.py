@@ -419,6 +419,12 @@ class _Plan:
         return len(self.steps)
 
 
+def _signature(plan: _Plan) -> tuple:
+    """What identifies a plan across rounds: its kind, car, cars and corrections."""
+    steps = tuple((s.op, repr(sorted(s.fields.items()))) for s in plan.steps)
+    return (plan.kind, plan.track, tuple(sorted(plan.cars, key=str)), steps)
+
+
 class Reviewer:
     """The simulated reviewer of one session (see the module docstring).
 
@@ -500,6 +506,7 @@ class Reviewer:
         self.made: list[MadeCorrection] = []
         self.made_ids: list[int] = []  # the cars the plan being made made (add, split)
         self.history: list[dict[str, Any]] = []  # per plan made: predicted and actual ΔTP, ΔFP
+        self._futile: set[tuple] = set()  # plans made that changed nothing: not made again
         self._cache: dict[tuple[str, int], tuple[int, np.ndarray, list[_Plan]]] = {}
         self._reach: dict[int, np.ndarray] = {}
         # Where the reviewer's cars' boxes are placed (shown or hidden): frame → car → (box,
@@ -556,6 +563,8 @@ class Reviewer:
             best: _Plan | None = None
             best_gain = 1e-9
             for plan in plans:
+                if _signature(plan) in self._futile:
+                    continue
                 gain = self._gain(plan)
                 if plan.risky == risky and gain > best_gain:
                     best, best_gain = plan, gain
@@ -641,6 +650,10 @@ class Reviewer:
             self._read(0, self.n_frames - 1)
         elif touched:
             self._read(min(touched), max(touched))
+        if [int(self.tp.sum()) - tp, int(self.fp.sum()) - fp] == [0, 0]:
+            # The service did not do what the plan predicted (a rule the prediction does not
+            # model, e.g. a placed car truncated beyond labels.max_truncated): not again.
+            self._futile.add(_signature(plan))
         self.history.append(
             {
                 "plan": plan.kind,
