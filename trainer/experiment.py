@@ -129,8 +129,10 @@ class LabelingConfig:
     naive_threshold: float = 0.6  # naive self-training keeps detections scoring ≥ this
     map: MapConfig = field(default_factory=MapConfig)  # the sessions' map settings
     # A simulated reviewer who knows the ground truth corrects the proposed labels through
-    # the review API (the "reviewed" variant): what review buys the model.
+    # the review API (the "reviewed" variant), in the first ``review_splits`` splits: what
+    # review buys the model.
     review: bool = True
+    review_splits: int = 1
 
     def map_options(self, weighting: str) -> dict[str, Any]:
         """The sessions' ``map`` options: the fields that differ from the map's defaults."""
@@ -469,7 +471,12 @@ def _ticker(bar: tqdm) -> Callable[[int], None]:
 
 
 def _label_sets(
-    client: Client, seqs: list[PosedSequence], split_dir: Path, cfg: ExperimentConfig, say: _Clock
+    client: Client,
+    seqs: list[PosedSequence],
+    split_dir: Path,
+    cfg: ExperimentConfig,
+    say: _Clock,
+    review: bool = False,
 ) -> tuple[dict[str, list[Path]], dict[str, list[dict]], list[dict]]:
     """Streams the sequences through the service; returns (training dirs, labels) per source
     and what the simulated reviewer did on each sequence (the "reviewed" source)."""
@@ -512,7 +519,7 @@ def _label_sets(
             say(f"pulled the {source} labels of sequence {seq.name} from session {session}")
             dirs[source].append(pulled)
             labels[source].append(_read_label_dir(pulled, len(seq)))
-        if cfg.labeling.review and seq.ground_truth is not None:
+        if review and seq.ground_truth is not None:
             pulled, outcome = _reviewed(client, sid, seq, split_dir, cfg, say)
             dirs["reviewed"].append(pulled)
             labels["reviewed"].append(_read_label_dir(pulled, len(seq)))
@@ -554,6 +561,7 @@ def _reviewed(
         {t for t, m in seq.moving.items() if m},
         min_depth=config.labels.min_depth, max_range=config.association.max_range,
         nms_iou=config.labels.nms_iou, hide_coverage=config.labels.hide_coverage,
+        read_all=False,
     ).run()  # fmt: skip
     if outcome.reached:
         version = client.all_labels(session, 0, 0)["version"]
@@ -643,7 +651,8 @@ class _Split:
             raise ValueError(f"{eval_dir}: held-out sequences need ground_truth/ to evaluate")
         eval_set = write_object_dataset(split_dir / "eval", held_out, truths)
         say(f"split {s}: streaming {len(seqs)} sequences into the service")
-        dirs, labels, reviews = _label_sets(client, seqs, split_dir, cfg, say)
+        review = cfg.labeling.review and s < cfg.labeling.review_splits
+        dirs, labels, reviews = _label_sets(client, seqs, split_dir, cfg, say, review)
         quality = _label_quality(seqs, labels)
         results = {"baseline": _evaluate(self.baseline_onnx, eval_set, cfg)}
         say(f"split {s}: baseline AP {results['baseline']['ap']:.3f}")
