@@ -29,7 +29,10 @@ Definitions (what the benchmark reports rests on them):
   plus ``error_weight`` (0.1) times the errors it fixes, ``ΔTP − w ΔFP`` with w = the misses
   the target allows per false positive it allows (≈ 5), all per correction. The second term
   keeps the reviewer from buying a false positive's removal with true labels it must win back
-  later. The best plan is made, every frame's labels are read back, and the round repeats.
+  later. The best plan is made, every frame's labels are read back, and the round repeats
+  (lazily: a plan whose frames changed since it was predicted is predicted again only when it
+  would be chosen; on the dev sequences this chose the same corrections as predicting every
+  changed plan every round, at a third of the time).
   The plans, per ground-truth car (static or moving as
   :func:`mapping.benchmark.relabel_benchmark.moving_tracks` says) and per labelled car:
 
@@ -67,7 +70,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol, overload
 
 import numpy as np
 
@@ -413,6 +416,7 @@ class _Plan:
     placements: dict[int, dict[int, tuple[np.ndarray, float]]] = field(default_factory=dict)
     # Its prediction leaves out what the service refits (tried only when nothing else gains).
     risky: bool = False
+    subject: tuple[str, int] = ("", 0)  # the ground-truth car ("track") or label ("car")
 
     @property
     def cost(self) -> int:
@@ -439,6 +443,8 @@ class Reviewer:
             the target it closes (see the module docstring).
         read_all: read every frame's labels back after each plan (else the frames the plan
             was expected to reach, and every frame once the target seems reached).
+        lazy: evaluate a subject's plans again only when a stale one of them would be chosen
+            (lazy greedy; else every stale subject every round).
         progress: called with a line now and then.
         name: the reviewer's name on its corrections.
     """
@@ -459,6 +465,7 @@ class Reviewer:
         max_corrections: int | None = None,
         error_weight: float = 0.1,
         read_all: bool = True,
+        lazy: bool = True,
         progress: Callable[[str], None] | None = None,
         name: str = "simulated-reviewer",
     ):
@@ -471,6 +478,7 @@ class Reviewer:
         self.progress = progress
         self.error_weight = error_weight
         self.read_all = read_all
+        self.lazy = lazy
         self.name = name
         difficulty = self.target.difficulty
         self.truth = [_Truth.of(ground_truth.get(k, []), difficulty) for k in range(self.n_frames)]
@@ -551,16 +559,30 @@ class Reviewer:
         return (before - after + self.error_weight * fixed) / plan.cost
 
     def _best(self) -> _Plan | None:
-        plans = self._plans()
+        """The plan of the largest gain, risky ones only if no other gains. With ``lazy``,
+        a subject (a ground-truth car, a labelled car) whose plans read frames that have
+        changed since is evaluated again only when one of its stale plans would be chosen:
+        a stale gain stands in for the fresh one until then (lazy greedy)."""
+        if not self.lazy:
+            plans = [(p, False) for p in self._plans()]
+        else:
+            plans = self._plans(stale_ok=True)
         for risky in (False, True):
-            best: _Plan | None = None
-            best_gain = 1e-9
-            for plan in plans:
-                gain = self._gain(plan)
-                if plan.risky == risky and gain > best_gain:
-                    best, best_gain = plan, gain
-            if best is not None:
-                return best
+            while True:
+                best: tuple[_Plan, bool] | None = None
+                best_gain = 1e-9
+                for plan, stale in plans:
+                    gain = self._gain(plan)
+                    if plan.risky == risky and gain > best_gain:
+                        best, best_gain = (plan, stale), gain
+                if best is None:
+                    break
+                plan, stale = best
+                if not stale:
+                    return plan
+                key = plan.subject
+                fresh = self._evaluate(key)
+                plans = [(p, s) for p, s in plans if p.subject != key] + [(p, False) for p in fresh]
         return None
 
     # ------------------------------------------------------------------ reading labels
@@ -655,25 +677,38 @@ class Reviewer:
 
     # ------------------------------------------------------------------ plans
 
-    def _plans(self) -> list[_Plan]:
-        """Every plan, from the cache where nothing it read has changed since."""
-        out: list[_Plan] = []
+    def _subjects(self) -> list[tuple[str, int]]:
         subjects: list[tuple[str, int]] = [("track", t) for t in self.tracks]
         cars = {int(c) for lab in self.labels for c in lab.cars}
-        subjects += [("car", c) for c in sorted(cars)]
-        for key in subjects:
+        return subjects + [("car", c) for c in sorted(cars)]
+
+    @overload
+    def _plans(self) -> list[_Plan]: ...
+    @overload
+    def _plans(self, stale_ok: Literal[True]) -> list[tuple[_Plan, bool]]: ...
+    def _plans(self, stale_ok: bool = False) -> list[_Plan] | list[tuple[_Plan, bool]]:
+        """Every plan, from the cache where nothing it read has changed since (with
+        ``stale_ok``: from the cache also where it has, as (plan, stale))."""
+        out: list[tuple[_Plan, bool]] = []
+        for key in self._subjects():
             cached = self._cache.get(key)
-            if cached is not None and self._fresh(*cached[:2], cached[2]):
-                out += cached[2]
-                continue
-            plans, frames = (
-                self._track_plans(self.tracks[key[1]])
-                if key[0] == "track"
-                else self._car_plans(key[1])
-            )
-            self._cache[key] = (self.round, frames, plans)
-            out += plans
-        return out
+            if cached is not None:
+                fresh = self._fresh(*cached[:2], cached[2])
+                if fresh or stale_ok:
+                    out += [(p, not fresh) for p in cached[2]]
+                    continue
+            out += [(p, False) for p in self._evaluate(key)]
+        return out if stale_ok else [p for p, _ in out]
+
+    def _evaluate(self, key: tuple[str, int]) -> list[_Plan]:
+        """The plans of one subject, evaluated now (and cached)."""
+        plans, frames = (
+            self._track_plans(self.tracks[key[1]]) if key[0] == "track" else self._car_plans(key[1])
+        )
+        for p in plans:
+            p.subject = key
+        self._cache[key] = (self.round, frames, plans)
+        return plans
 
     def _fresh(self, stamp: int, frames: np.ndarray, plans: list[_Plan]) -> bool:
         if len(frames) and int(self.stamp[frames].max()) > stamp:
