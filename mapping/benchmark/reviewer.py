@@ -31,8 +31,8 @@ Definitions (what the benchmark reports rests on them):
   keeps the reviewer from buying a false positive's removal with true labels it must win back
   later. The best plan is made, every frame's labels are read back, and the round repeats
   (lazily: a plan whose frames changed since it was predicted is predicted again only when it
-  would be chosen; on the dev sequences this chose the same corrections as predicting every
-  changed plan every round, at a third of the time).
+  would be chosen; on dev sequence 0005, default noise, it made the same 20 corrections as
+  predicting every changed plan every round, in a third of the time).
   The plans, per ground-truth car (static or moving as
   :func:`mapping.benchmark.relabel_benchmark.moving_tracks` says) and per labelled car:
 

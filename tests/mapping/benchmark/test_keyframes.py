@@ -91,7 +91,7 @@ def test_a_turning_car_needs_keyframes_until_every_frame_fits(kitti_camera):
 
 
 def test_only_scored_frames_ask_for_keyframes(kitti_camera):
-    poses, labels = drive(kitti_camera, [lambda k: (2.5, 45.0 - 0.6 * k, 0.0)], n=40)
+    _, labels = drive(kitti_camera, [lambda k: (2.5, 45.0 - 0.6 * k, 0.0)], n=40)
     labels = {k: [d.with_(occluded=3) if k % 2 else d for d in v] for k, v in labels.items()}
     (track,) = ground_truth_tracks(labels, {0})
     assert len(track.scored_frames) > 5 and all(track.scored_frames % 2 == 0)
