@@ -305,7 +305,7 @@ class LandmarkMap:
         if index not in self._state.frames:
             raise KeyError(f"frame {index} has not been added to the map")
         frame = self._labeler.context(index, self.revision, self._calibration.at(self.revision))
-        ids = self._index.in_frame(index, frame.T_world_cam, frame.cam_world, self._state.landmarks)
+        ids = self._index.in_frame(index, frame.T_world_cam, frame.cam_world)
         nearby = [self._state.landmarks[i] for i in ids]
         return self._labeler.labels(frame, nearby, fates)
 
@@ -427,7 +427,7 @@ class LandmarkMap:
             descs = [assoc.orb_descriptors(image, d.bbox, c.orb_features) for d in dets]
         candidates = [
             lid
-            for lid in self._index.in_frame(index, T_world_cam, cam_world, self._state.landmarks)
+            for lid in self._index.in_frame(index, T_world_cam, cam_world)
             if not self._state.landmarks[lid].observed_in(index)
         ]
         pairs: list[tuple[int, int]] = []

@@ -13,7 +13,7 @@ whenever a landmark is fused, loaded or removed:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -40,6 +40,10 @@ class AnchorIndex:
         self._where: dict[int, np.ndarray] = {}  # id → its position now
         self._tree: cKDTree | None = None
         self._tree_ids = np.zeros(0, dtype=np.int64)
+        self._tree_row: dict[int, int] = {}  # id → its row in the tree
+        # (rows of the tree,) whether the row still stands for its id: False once the id
+        # is removed or moved (then pending).
+        self._tree_live = np.zeros(0, dtype=bool)
         self._pending: dict[int, int] = {}  # id → its row in _pending_pos
         self._pending_ids: list[int] = []
         self._pending_pos = np.zeros((16, 3))
@@ -53,6 +57,7 @@ class AnchorIndex:
         self._where[item] = position
         row = self._pending.get(item)
         if row is None:
+            self._retire(item)
             row = len(self._pending_ids)
             if row == len(self._pending_pos):
                 self._pending_pos = np.vstack([self._pending_pos, np.zeros_like(self._pending_pos)])
@@ -66,6 +71,7 @@ class AnchorIndex:
         """Removes ``item`` (no error if absent)."""
         if self._where.pop(item, None) is None:
             return
+        self._retire(item)
         row = self._pending.pop(item, None)
         if row is not None:  # the last pending row takes its place
             last = self._pending_ids.pop()
@@ -74,26 +80,45 @@ class AnchorIndex:
                 self._pending[last] = row
                 self._pending_pos[row] = self._pending_pos[len(self._pending_ids)]
 
+    def _retire(self, item: int) -> None:
+        """Marks the tree's row of ``item`` (if any) as no longer standing for it."""
+        row = self._tree_row.pop(item, None)
+        if row is not None:
+            self._tree_live[row] = False
+
     def query(self, center: np.ndarray, radius: float) -> list[int]:
         """The ids within ``radius`` of ``center``, sorted (so that the result does not depend
         on the order of earlier inserts: a map rebuilt from its stored state associates
         exactly like the one that was stored)."""
-        found: list[int] = []
+        return self.query_positions(center, radius)[0].tolist()
+
+    def query_positions(self, center: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """(ids (K,) int64 sorted, their positions (K, 3)) within ``radius`` of ``center``
+        (see :meth:`query`); the positions are the ones filed, value for value."""
+        ids, positions = [], []
         if self._tree is not None:
-            for i in self._tree.query_ball_point(center, radius):
-                item = int(self._tree_ids[i])
-                if item in self._where and item not in self._pending:
-                    found.append(item)
+            rows = np.array(self._tree.query_ball_point(center, radius, return_sorted=False),
+                            dtype=np.intp)  # fmt: skip
+            rows = rows[self._tree_live[rows]]
+            ids.append(self._tree_ids[rows])
+            positions.append(self._tree.data[rows])
         n = len(self._pending_ids)
         if n:
             d = self._pending_pos[:n] - center
             near = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius * radius)
-            found.extend(self._pending_ids[i] for i in near.tolist())
-        return sorted(found)
+            ids.append(np.array(self._pending_ids, dtype=np.int64)[near])
+            positions.append(self._pending_pos[near])
+        if not ids:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        found, where = np.concatenate(ids), np.concatenate(positions)
+        order = np.argsort(found, kind="stable")
+        return found[order], where[order]
 
     def _rebuild(self) -> None:
         ids = sorted(self._where)
         self._tree_ids = np.array(ids, dtype=np.int64)
+        self._tree_row = {item: row for row, item in enumerate(ids)}
+        self._tree_live = np.ones(len(ids), dtype=bool)
         self._tree = cKDTree(np.array([self._where[i] for i in ids])) if ids else None
         self._pending.clear()
         self._pending_ids.clear()
@@ -182,21 +207,15 @@ class LandmarkIndex:
         """Ids whose anchor lies within ``radius`` of ``point``, sorted."""
         return self._anchors.query(point, radius)
 
-    def in_frame(
-        self,
-        index: int,
-        T_world_cam: np.ndarray,
-        cam_world: np.ndarray,
-        landmarks: Mapping[int, Landmark],
-    ) -> list[int]:
+    def in_frame(self, index: int, T_world_cam: np.ndarray, cam_world: np.ndarray) -> list[int]:
         """Landmarks that can take part in frame ``index``: near the camera and not behind
         it (with a margin of ``BEHIND_MARGIN`` metres for the extent of a car and one frame
         of its motion), then the moving ones whose frames hold ``index``, in id order."""
-        ids = self._anchors.query(cam_world, self.max_range + 10.0)
-        if ids:
-            anchors = np.array([landmarks[i].anchor for i in ids])
+        found_ids, anchors = self._anchors.query_positions(cam_world, self.max_range + 10.0)
+        ids: list[int] = []
+        if len(found_ids):
             depth = (anchors - T_world_cam[:3, 3]) @ T_world_cam[:3, 2]  # along the optical axis
-            ids = [i for i, z in zip(ids, depth.tolist(), strict=True) if z > -BEHIND_MARGIN]
+            ids = found_ids[depth > -BEHIND_MARGIN].tolist()
         tracks = self._tracks.query(index)
         if not tracks:
             return ids
