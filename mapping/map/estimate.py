@@ -114,7 +114,7 @@ def ego_travel(obs: np.ndarray) -> tuple[float, float]:
     frames = obs[:, OBS["frame"]]
     if len(frames) == 0:
         return 0.0, 0.0
-    first, last = np.argmin(frames), np.argmax(frames)
+    first, last = frames.argmin(), frames.argmax()
     step = obs[last, OBS["cam"]] - obs[first, OBS["cam"]]
     return math.sqrt(step @ step), float(frames[last] - frames[first])
 
@@ -197,10 +197,12 @@ def fuse(obs: np.ndarray, weights: Weights, settings: FusionSettings) -> Estimat
         inliers = pos_in.copy()
         inliers[np.flatnonzero(pos_in)[~rot_in]] = False
         anchor = location
-    some = bool(inliers.any())
-    w_in = w_pos[inliers] if some else w_pos
-    dims = fusion.weighted_median(obs[inliers, OBS["dims"]] if some else obs[:, OBS["dims"]], w_in)
-    scores = obs[:, OBS["score"]]
+    n_in = int(np.count_nonzero(inliers))
+    w_in = w_pos[inliers] if n_in else w_pos
+    dims = fusion.weighted_median(obs[inliers, OBS["dims"]] if n_in else obs[:, OBS["dims"]], w_in)
+    scores = obs[:, OBS["score"]][inliers]
+    # The sums and means below are the ufunc reductions that np.average, .max() and np.mean
+    # run, called without their wrappers: the same arithmetic.
     return Estimate(
         status=status,
         location=location,
@@ -208,13 +210,12 @@ def fuse(obs: np.ndarray, weights: Weights, settings: FusionSettings) -> Estimat
         dims=dims,
         anchor=anchor,
         velocity=velocity,
-        n_inliers=int(inliers.sum()),
-        # np.average(scores[inliers], weights=w_in) without its checks: the same arithmetic
-        quality=float((scores[inliers] * w_in).sum() / w_in.sum()) if some else 0.0,
-        best_score=float(scores[inliers].max()) if some else 0.0,
-        agreement=int(inliers.sum()) / n,
-        mean_depth=float(np.mean(np.abs(obs[:, OBS["depth"]]))),
-        mean_frame=float(frames.mean()),
+        n_inliers=n_in,
+        quality=float(np.add.reduce(scores * w_in) / np.add.reduce(w_in)) if n_in else 0.0,
+        best_score=float(np.maximum.reduce(scores)) if n_in else 0.0,
+        agreement=n_in / n,
+        mean_depth=float(np.add.reduce(np.abs(obs[:, OBS["depth"]])) / n),
+        mean_frame=float(np.add.reduce(frames) / n),
         speed_bound=speed_bound,
         track=track,
     )

@@ -90,11 +90,11 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     values = np.asarray(values, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
     flat = values.reshape(len(values), -1)
-    order = np.argsort(flat, axis=0)
-    cum = np.cumsum(w[order], axis=0)
-    idx = np.argmax(cum >= 0.5 * cum[-1], axis=0)
-    result = flat[order[idx, np.arange(flat.shape[1])], np.arange(flat.shape[1])]
-    return result.reshape(values.shape[1:])
+    order = flat.argsort(axis=0)
+    cum = w[order].cumsum(axis=0)
+    idx = (cum >= 0.5 * cum[-1]).argmax(axis=0)
+    columns = np.arange(flat.shape[1])
+    return flat[order[idx, columns], columns].reshape(values.shape[1:])
 
 
 def information_matrices(
@@ -119,7 +119,7 @@ def information_matrices(
 
 
 def _solve_weighted(info: np.ndarray, points: np.ndarray) -> np.ndarray:
-    A = info.sum(axis=0)
+    A = np.add.reduce(info, axis=0)
     b = np.einsum("nij,nj->i", info, points)
     return np.linalg.solve(A + _EYE3_TINY, b)
 
@@ -149,10 +149,10 @@ def fuse_position(
     for _ in range(iterations):
         res = normalised_residuals(points, p, info_unit)
         new = res <= reject
-        if new.sum() < max(2, (len(points) + 1) // 2):
+        if np.count_nonzero(new) < max(2, (len(points) + 1) // 2):
             # Too few survive: keep the best half instead of trusting the gate.
             new = res <= np.quantile(res, 0.5)
-        if np.array_equal(new, inliers):
+        if (new == inliers).all():  # np.array_equal of two (N,) masks
             return p, inliers, res  # the residuals to this p
         inliers = new
         p = _solve_weighted(info[inliers], points[inliers])

@@ -10,6 +10,7 @@ frames is a far better heading than appearance, which confuses front and back.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -68,12 +69,12 @@ def fit_constant_velocity(
     Returns:
         The fit, or None when fewer than 3 observations or fewer than 2 distinct frames.
     """
-    if len(points) < 3 or times.max() <= times.min():
+    if len(points) < 3 or np.maximum.reduce(times) <= np.minimum.reduce(times):
         return None
     n = len(points)
     info9 = info.reshape(n, 9)
     trace = info9[:, 0] + info9[:, 4] + info9[:, 8]
-    t_ref = float(trace @ times / trace.sum())
+    t_ref = float(trace @ times / np.add.reduce(trace))
     dt = times - t_ref
     # Normal equations for x = (p, v): A = Σ [Λ, dtΛ; dtΛ, dt²Λ], b = Σ [Λp; dtΛp].
     powers = np.empty((3, n))
@@ -159,18 +160,23 @@ def motion_test(
     """
     if fit is None or span_frames <= 0:
         return False
-    speed = float(np.linalg.norm(fit.velocity))
+    speed = _norm(fit.velocity)
     displacement = speed * span_frames
     if speed > 0:
-        sigma_speed = float(np.linalg.norm(fit.velocity * fit.velocity_sigma) / speed)
+        sigma_speed = _norm(fit.velocity * fit.velocity_sigma) / speed
     else:
-        sigma_speed = float(np.linalg.norm(fit.velocity_sigma))
+        sigma_speed = _norm(fit.velocity_sigma)
     limit = max(
         min_displacement,
         scale_tolerance * ego_displacement,
         z_threshold * sigma_speed * span_frames,
     )
     return displacement > limit
+
+
+def _norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a 1-D float64 array, as it computes it (sqrt of ``v.dot(v)``)."""
+    return math.sqrt(v.dot(v))
 
 
 def heading_from_motion(
