@@ -36,7 +36,7 @@ def test_a_frame_context_holds_the_frame_and_the_drive_at_its_revision(kitti_cam
     np.testing.assert_allclose(frame.cam_world, transform_points(ego_pose(7), kitti_camera.center))
     assert frame.thresholds.confirm == m.config.labels.confirm_score * drive.score_scale
     # The labels of a frame are the labeler's answer for that context.
-    ids = m._index.in_frame(7, frame.T_world_cam, frame.cam_world, m.state.landmarks)
+    ids = m._index.in_frame(7, frame.T_world_cam, frame.cam_world)
     nearby = [m.state.landmarks[i] for i in ids]
     assert m._labeler.labels(frame, nearby) == m.labels_for_frame(7)
 
