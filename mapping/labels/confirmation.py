@@ -59,6 +59,7 @@ class Runs:
         rows: (N,) the observation row of each, in that order.
         run_of: (N,) the run of each (0, 1, ...).
         best: (R,) each run's best score.
+        first, last: (R,) each run's first and last frame.
     """
 
     def __init__(self, lm: Landmark, window: int):
@@ -66,8 +67,30 @@ class Runs:
         self.frames = lm.obs[self.rows, OBS["frame"]]
         new_run = np.r_[True, np.diff(self.frames) > window]
         self.run_of = np.cumsum(new_run) - 1
-        self.best = np.maximum.reduceat(lm.obs[self.rows, OBS["score"]], np.flatnonzero(new_run))
+        starts = np.flatnonzero(new_run)
+        self.best = np.maximum.reduceat(lm.obs[self.rows, OBS["score"]], starts)
+        self.first = self.frames[starts]
+        self.last = self.frames[np.r_[starts[1:], len(self.frames)] - 1]
         self.window = window
+        self._reach: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def confirmed_by_score(self, index: int, confirm: float) -> bool:
+        """Whether a run near ``index`` (:meth:`near`) has an observation scoring at least
+        ``confirm``.
+
+        A run has an observation within ``window`` of ``index`` exactly when ``index`` lies in
+        ``[first − window, last + window]`` (its successive frames are at most ``window``
+        apart), so the frames the confident runs confirm are a few sorted intervals, found
+        once per threshold.
+        """
+        reach = self._reach.get(confirm)
+        if reach is None:
+            confident = self.best >= confirm
+            reach = (self.first[confident] - self.window, self.last[confident] + self.window)
+            self._reach[confirm] = reach
+        lo, hi = reach
+        i = int(hi.searchsorted(index))  # the first interval that does not end before index
+        return i < len(hi) and lo[i] <= index
 
     def near(self, index: int) -> range:
         """The runs with an observation within ``window`` frames of ``index``."""
@@ -123,11 +146,11 @@ def confirmed(
     if lm.n_obs == 0:
         return False
     r = runs(lm, config.labels.frame_window, cache)
-    near = r.near(index)
-    if any(r.best[k] >= confirm for k in near):
+    if r.confirmed_by_score(index, confirm):
         return True
     if not _by_parallax(lm, config.labels):
         return False
+    near = r.near(index)
     agreeing = lm.agreeing_mask(settings)
     for k in near:
 

@@ -59,6 +59,7 @@ from mapping.labels.support import (
     NOT_EXISTING,
     REFUSALS,
     UNCONFIRMED,
+    YOUNG,
     LabelSupport,
     contradicted,
 )
@@ -152,7 +153,7 @@ class FrameLabeler:
         if fates is not None:
             refused = NOT_EXISTING if existence is not None else UNCONFIRMED
             fates.update((lm.id, refused) for lm in nearby)
-        for lm in self._candidates(nearby, frame):
+        for lm in self._candidates(nearby, frame, fates):
             support = self._support.support(lm, frame)
             if isinstance(support, str):
                 if fates is not None:
@@ -174,23 +175,33 @@ class FrameLabeler:
 
     # ------------------------------------------------------------------ steps
 
-    def _candidates(self, nearby: Sequence[Landmark], frame: FrameContext) -> list[Landmark]:
+    def _candidates(
+        self, nearby: Sequence[Landmark], frame: FrameContext, fates: dict[int, str] | None
+    ) -> list[Landmark]:
         """Young landmarks (their own detections may pass through) and ones that may be
-        confirmed (:mod:`mapping.labels.confirmation`)."""
+        confirmed (:mod:`mapping.labels.confirmation`). Without existence labels a young
+        landmark not observed in the frame is refused here, as the support step would refuse
+        it (:data:`~mapping.labels.support.YOUNG`, recorded in ``fates``): most landmarks
+        near a frame are young ones seen elsewhere."""
         c = self.config
+        young = c.labels.min_observations
         existence = frame.drive.existence
         if existence is not None:
             return [
-                lm
-                for lm in nearby
-                if lm.n_inliers < c.labels.min_observations or self._support.exists(lm, existence)
-            ]
-        confirm = frame.thresholds.confirm
-        return [
-            lm for lm in nearby
-            if lm.n_inliers < c.labels.min_observations
-            or confirmation.may_confirm(lm, confirm, c.labels)
-        ]  # fmt: skip
+                lm for lm in nearby
+                if lm.n_inliers < young or self._support.exists(lm, existence)
+            ]  # fmt: skip
+        confirm, index = frame.thresholds.confirm, frame.index
+        found = []
+        for lm in nearby:
+            if lm.n_inliers >= young:
+                if confirmation.may_confirm(lm, confirm, c.labels):
+                    found.append(lm)
+            elif lm.observation(index) is not None:
+                found.append(lm)
+            elif fates is not None:
+                fates[lm.id] = YOUNG
+        return found
 
     def _pose(self, lm: Landmark, frame: FrameContext, support: str, gap: int) -> _Candidate | None:
         """The pose ``lm`` labels ``frame`` with, under ``support``."""
