@@ -10,6 +10,8 @@ from the map's :class:`~mapping.map.config.MapConfig` in one place,
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -20,6 +22,12 @@ from mapping.map.motion import MotionFit, fit_constant_velocity
 from mapping.map.observations import N_COLUMNS, OBS, ObservationNoise, Weights, weights
 
 __all__ = ["Landmark"]
+
+T = TypeVar("T")
+# A moving landmark's local fit (Landmark._local_fit): the constant-velocity fit (None: too
+# few observations), the fixed position used without one, the orientation and whether the
+# direction of travel set it.
+_LocalFit = tuple[MotionFit | None, np.ndarray | None, np.ndarray, bool]
 
 
 class Landmark:
@@ -107,7 +115,11 @@ class Landmark:
 
     def add(self, row: np.ndarray, descriptors: np.ndarray | None, max_descriptors: int) -> None:
         self.obs = np.vstack([self.obs, row[None]])  # appended: the weight cache stays valid
-        self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
+        frame = int(row[OBS["frame"]])
+        if len(self._frames) == 0 or frame >= self._frames[-1]:  # frames arriving in order
+            self._frames = np.append(self._frames, frame)
+        else:
+            self._frames = np.sort(self.obs[:, OBS["frame"]].astype(np.int64))
         if self._row_of is not None:
             self._row_of.setdefault(int(row[OBS["frame"]]), len(self.obs) - 1)
         if descriptors is not None and len(descriptors):
@@ -154,14 +166,36 @@ class Landmark:
     def shares_frames(self, other: Landmark) -> bool:
         return bool(np.intersect1d(self._frames, other._frames).size)
 
-    def observation(self, index: int) -> np.ndarray | None:
-        """The observation row of frame ``index`` (None: not observed there)."""
+    def _rows(self) -> dict[int, int]:
+        """Frame → its first row of ``obs``, built when first asked for."""
         if self._row_of is None:
             self._row_of = {}
             for i, frame in enumerate(self.obs[:, OBS["frame"]].tolist()):
                 self._row_of.setdefault(int(frame), i)
-        row = self._row_of.get(index)
+        return self._row_of
+
+    def observation(self, index: int) -> np.ndarray | None:
+        """The observation row of frame ``index`` (None: not observed there)."""
+        row = self._rows().get(index)
         return None if row is None else self.obs[row]
+
+    def _nearest_row(self, index: int) -> int:
+        """The row of the observation nearest in time to frame ``index`` (observations exist):
+        the first row whose frame is nearest, as ``argmin`` of ``|frame − index|`` over the
+        rows gives it, found from the sorted frames."""
+        frames, rows = self._frames, self._rows()
+        i = int(frames.searchsorted(index))
+        if i == 0:
+            return rows[int(frames[0])]
+        before = int(frames[i - 1])
+        if i == len(frames):
+            return rows[before]
+        after = int(frames[i])
+        if index - before < after - index:
+            return rows[before]
+        if after - index < index - before:
+            return rows[after]
+        return min(rows[before], rows[after])  # equally near: the one whose row comes first
 
     def observed_box(self, index: int) -> np.ndarray | None:
         """(4,) the 2D box of the observation in frame ``index`` (None: none, or not stored)."""
@@ -198,7 +232,7 @@ class Landmark:
         c = key = noise
         cache = self._weight_cache
         n = len(self.obs)
-        if cache is None or cache[0] != key or len(cache[3]) > n:
+        if cache is None or (cache[0] is not key and cache[0] != key) or len(cache[3]) > n:
             cache = (key, *weights(self.obs, c))
         elif len(cache[3]) < n:
             new = weights(self.obs[len(cache[3]) :], c)
@@ -210,12 +244,22 @@ class Landmark:
         whole = Weights(*cache[1:])
         return whole if rows is None else whole.rows(rows)
 
+    def _derive(self, key: tuple, given: object, compute: Callable[[], T]) -> T:
+        """``compute()`` for ``key`` under ``given`` (the settings it depends on), kept until
+        the landmark is fused again. ``given`` is compared by identity first: a map passes the
+        same settings every time, and hashing them costs more than most of these lookups."""
+        found = self._derived.get(key)
+        if found is None or (found[0] is not given and found[0] != given):
+            found = (given, compute())
+            self._derived[key] = found
+        return found[1]
+
     def fuse(self, settings: FusionSettings) -> None:
         """Recomputes the fused estimate and the static/moving status from all observations
         (:func:`mapping.map.estimate.fuse`)."""
         self._derived = {}
         self.estimate = est.fuse(self.obs, self.cached_weights(settings.noise), settings)
-        self._derived[("track_fit", settings.noise)] = self.estimate.track
+        self._derived[("track_fit",)] = (settings.noise, self.estimate.track)
 
     def moving_pose(
         self, index: int, settings: FusionSettings
@@ -227,66 +271,75 @@ class Landmark:
         The window is centred on the observed frame nearest ``index``, so the same code
         interpolates inside the track and extrapolates a frame or two beyond it.
         """
+        local = self._local(index, settings)
+        if local is None:
+            return None
+        fit, fixed, R, driven = local
+        location = fit.at(float(index)) if fit is not None else fixed
+        assert location is not None  # a local fit without a constant-velocity fit is fixed
+        return location, R, driven
+
+    def _local(self, index: int, settings: FusionSettings) -> _LocalFit | None:
+        """The local fit :meth:`moving_pose` places the landmark by at frame ``index`` (None:
+        no observations). It depends only on the window around the observed frame nearest
+        ``index``: kept until the landmark is fused again."""
         if len(self._frames) == 0:
             return None
+        nearest = float(self.obs[self._nearest_row(index), OBS["frame"]])
+        return self._derive(
+            ("moving_pose", nearest), settings, lambda: self._local_fit(nearest, settings)
+        )
+
+    def _local_fit(self, nearest: float, settings: FusionSettings) -> _LocalFit:
+        """(fit, fixed position where there is no fit, R, driven) of the observations within
+        ``moving_window`` frames of observed frame ``nearest``."""
         c = settings
-        frames = self.obs[:, OBS["frame"]]
-        nearest = float(frames[np.abs(frames - index).argmin()])
-        # The local fit depends only on the window around ``nearest``: cached until refused.
-        key = ("moving_pose", nearest, c)
-        if key not in self._derived:
-            local = np.abs(frames - nearest) <= c.moving_window
-            obs = self.obs[local]
-            info, info_unit, _, w_rot = self.cached_weights(c.noise, local)
-            fit = fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
-            fixed = None
-            if fit is None:
-                fixed = fusion.fuse_position(obs[:, OBS["loc"]], info, info_unit, 1e9, 0)[0]
-            R_local = obs[:, OBS["R"]].reshape(-1, 3, 3)
-            R, _ = est.orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
-            driven = False
-            if c.motion_heading and self.status == "moving":
-                # Only where the motion test found motion: a parked car's apparent drift (a
-                # depth scale error times the ego motion) must not turn it.
-                track = self.track_fit(c.noise)
-                R, driven = est.heading_from_track(R, fit, track, est.ego_travel(self.obs), c)
-            self._derived[key] = (fit, fixed, R, driven)
-        fit, fixed, R, driven = self._derived[key]
-        location = fit.at(float(index)) if fit is not None else fixed
-        return location, R, driven
+        local = np.abs(self.obs[:, OBS["frame"]] - nearest) <= c.moving_window
+        obs = self.obs[local]
+        info, info_unit, _, w_rot = self.cached_weights(c.noise, local)
+        fit = fit_constant_velocity(obs[:, OBS["loc"]], obs[:, OBS["frame"]], info)
+        fixed = None
+        if fit is None:
+            fixed = fusion.fuse_position(obs[:, OBS["loc"]], info, info_unit, 1e9, 0)[0]
+        R_local = obs[:, OBS["R"]].reshape(-1, 3, 3)
+        R, _ = est.orientation(R_local, w_rot, math.radians(c.axis_tolerance_deg))
+        driven = False
+        if c.motion_heading and self.status == "moving":
+            # Only where the motion test found motion: a parked car's apparent drift (a
+            # depth scale error times the ego motion) must not turn it.
+            track = self.track_fit(c.noise)
+            R, driven = est.heading_from_track(R, fit, track, est.ego_travel(self.obs), c)
+        return fit, fixed, R, driven
 
     def moving_speed_sigma(self, index: int, settings: FusionSettings) -> float:
         """|σ_v| (metres per frame) of the local fit :meth:`moving_pose` uses at frame
         ``index`` (inf: no fit): how fast the fit's position uncertainty grows away from its
         observations."""
-        if self.moving_pose(index, settings) is None:
+        local = self._local(index, settings)
+        if local is None or local[0] is None:
             return math.inf
-        frames = self.obs[:, OBS["frame"]]
-        nearest = float(frames[np.abs(frames - index).argmin()])
-        fit = self._derived[("moving_pose", nearest, settings)][0]
-        if fit is None:
-            return math.inf
-        return math.sqrt(float(fit.velocity_sigma @ fit.velocity_sigma))
+        sigma = local[0].velocity_sigma
+        return math.sqrt(float(sigma @ sigma))
 
     def track_fit(self, noise: ObservationNoise) -> MotionFit | None:
         """The constant-velocity fit of all observations (None: too few). Cached until refused."""
-        key = ("track_fit", noise)
-        if key not in self._derived:
-            self._derived[key] = est.track_fit(self.obs, self.cached_weights(noise))
-        return self._derived[key]
+        return self._derive(
+            ("track_fit",), noise, lambda: est.track_fit(self.obs, self.cached_weights(noise))
+        )
 
     def agreeing_mask(self, settings: FusionSettings) -> np.ndarray:
         """(N,) bool: the observations the fused position keeps as inliers (normalised
         residual at most ``outlier_threshold``). Cached until refused."""
         c = settings
-        key = ("agreeing", c.outlier_threshold, c.noise)
-        if key not in self._derived:
+
+        def agreeing() -> np.ndarray:
             _, info_unit, _, _ = self.cached_weights(c.noise)
             residual = fusion.normalised_residuals(
                 self.obs[:, OBS["loc"]], self.location, info_unit
             )
-            self._derived[key] = residual <= c.outlier_threshold
-        return self._derived[key]
+            return residual <= c.outlier_threshold
+
+        return self._derive(("agreeing", c.outlier_threshold), c.noise, agreeing)
 
     def agreeing_rows(self, settings: FusionSettings) -> np.ndarray:
         """(M, N_COLUMNS) the observations the fused position keeps as inliers."""
@@ -309,8 +362,7 @@ class Landmark:
 
     def nearest_pose(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(location, R) of the observation nearest in time to frame ``index``."""
-        obs = self.obs
-        row = obs[0] if len(obs) == 1 else obs[np.abs(obs[:, OBS["frame"]] - index).argmin()]
+        row = self.obs[self._nearest_row(index)]
         return row[OBS["loc"]], row[OBS["R"]].reshape(3, 3)
 
     def predict(self, index: int, settings: FusionSettings) -> tuple[np.ndarray, np.ndarray]:
