@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.geometry.camera import Camera, project_unchecked
+from mapping.geometry.camera import Camera, project_in_front, project_unchecked
 from mapping.geometry.transforms import (
     alpha_from_rotation_y,
     check_shape,
@@ -124,9 +124,9 @@ def _boxes(P: np.ndarray, corners_cam: np.ndarray, near: float) -> tuple[np.ndar
     n = corners_cam.shape[0]
     # Depth in front of camera 2 is the homogeneous w of the projection.
     depth = corners_cam @ P[2, :3] + P[2, 3]  # (N, 8)
-    if depth.min() > near:  # the common case: every corner in front, no edge to cut
-        uv, _ = project_unchecked(P, corners_cam)
-        lo, hi = uv.min(axis=1), uv.max(axis=1)
+    if np.minimum.reduce(depth, axis=None) > near:  # the common case: no edge to cut
+        uv = project_in_front(P, corners_cam)
+        lo, hi = np.minimum.reduce(uv, axis=1), np.maximum.reduce(uv, axis=1)
         return np.concatenate([lo, hi], axis=1), np.ones(n, dtype=bool)
     a, b = BOX_EDGES[:, 0], BOX_EDGES[:, 1]
     da, db = depth[:, a] - near, depth[:, b] - near  # (N, 12)
@@ -153,8 +153,7 @@ def clip_boxes(
 
     Returns new (boxes, valid): boxes wholly outside the image become invalid (NaN).
     """
-    w, h = camera.width - 1.0, camera.height - 1.0
-    boxes = np.clip(boxes, 0.0, np.array([w, h, w, h]))  # a new array; NaN stays NaN
+    boxes = boxes.clip(0.0, camera.box_limits)  # a new array; NaN stays NaN
     valid = valid & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     if not valid.all():
         boxes[~valid] = np.nan
@@ -186,7 +185,14 @@ def iou_2d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     area_b = (boxes_b[:, 2] - boxes_b[:, 0]) * (boxes_b[:, 3] - boxes_b[:, 1])
     with np.errstate(divide="ignore", invalid="ignore"):
         iou = inter / (area_a[:, None] + area_b[None, :] - inter)
-    return np.nan_to_num(iou, nan=0.0)
+    return nan_to_zero(iou)
+
+
+def nan_to_zero(x: np.ndarray) -> np.ndarray:
+    """``np.nan_to_num(x, nan=0.0)`` of a float array (a new array: NaN → 0, ±inf → the
+    largest finite values), for a fraction of its cost where nothing is infinite."""
+    x = np.where(np.isnan(x), 0.0, x)
+    return x if np.isfinite(x).all() else np.nan_to_num(x)
 
 
 def box_to_world(

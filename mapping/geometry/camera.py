@@ -23,6 +23,8 @@ class Camera:
         P: (3, 4) projection from the reference camera frame to pixels (KITTI ``P2``).
         width: image width in pixels.
         height: image height in pixels.
+        box_limits: (4,) the largest pixel coordinates of a 2D box (x1, y1, x2, y2) in the
+            image: ``width − 1``, ``height − 1``, ``width − 1``, ``height − 1``.
     """
 
     P: np.ndarray
@@ -30,6 +32,7 @@ class Camera:
     height: int
     K: np.ndarray = field(init=False, repr=False)
     center: np.ndarray = field(init=False, repr=False)
+    box_limits: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         P = np.asarray(self.P, dtype=np.float64)
@@ -49,6 +52,8 @@ class Camera:
         object.__setattr__(self, "height", int(self.height))
         # P = K [I | t]: the optical centre c satisfies P [c; 1] = 0, so c = -t.
         object.__setattr__(self, "center", -np.linalg.solve(P[:, :3], P[:, 3]))
+        w, h = self.width - 1.0, self.height - 1.0
+        object.__setattr__(self, "box_limits", np.array([w, h, w, h]))
 
     @classmethod
     def from_P(cls, P: ArrayLike, width: int, height: int) -> Camera:
@@ -102,6 +107,13 @@ def project_points(P: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, n
     points_cam = np.asarray(points_cam, dtype=np.float64)
     check_shape("points_cam", points_cam, (3,))
     return project_unchecked(np.asarray(P, dtype=np.float64), points_cam)
+
+
+def project_in_front(P: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
+    """The pixels ``uv`` of :func:`project_unchecked` for float64 points all in front of the
+    camera (``w`` > 0 everywhere: no division needs its floating-point errors silenced)."""
+    h = points_cam @ P[:, :3].T + P[:, 3]
+    return h[..., :2] / h[..., 2:3]
 
 
 def project_unchecked(P: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

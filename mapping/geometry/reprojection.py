@@ -22,7 +22,7 @@ import functools
 
 import numpy as np
 
-from mapping.geometry.boxes import clip_boxes, iou_2d, world_boxes_in_camera
+from mapping.geometry.boxes import clip_boxes, iou_2d, nan_to_zero, world_boxes_in_camera
 from mapping.geometry.camera import Camera
 
 __all__ = [
@@ -35,6 +35,9 @@ __all__ = [
     "suppress_duplicates",
     "truncation",
 ]
+
+
+_HALF_UP = np.array([0.0, 0.5, 0.0])  # half a box's height up the camera y axis, per metre
 
 
 class ProjectedBoxes:
@@ -63,7 +66,7 @@ class ProjectedBoxes:
         self.location_cam, self.rotation_y, raw, front = world_boxes_in_camera(
             camera, T_world_cam, location_world, R_world_obj, dims
         )
-        centre = self.location_cam - np.array([0.0, 0.5, 0.0]) * dims[:, :1]
+        centre = self.location_cam - _HALF_UP * dims[:, :1]
         self.depth = centre @ camera.P[2, :3] + camera.P[2, 3]
         self.boxes, valid = clip_boxes(camera, raw, front)
         self.boxes_unclipped = raw if unclipped else None
@@ -125,7 +128,7 @@ def truncation(boxes: np.ndarray, boxes_unclipped: np.ndarray) -> np.ndarray:
     full = _area(boxes_unclipped)
     with np.errstate(divide="ignore", invalid="ignore"):
         kept = np.where(full > 0, _area(boxes) / full, 0.0)
-    return np.clip(1.0 - np.nan_to_num(kept, nan=0.0), 0.0, 1.0)
+    return (1.0 - nan_to_zero(kept)).clip(0.0, 1.0)
 
 
 def occlusion_coverage(boxes: np.ndarray, depths: np.ndarray, samples: int = 12) -> np.ndarray:

@@ -46,8 +46,9 @@ def wrap_angle(angle: float) -> float: ...
 def wrap_angle(angle: np.ndarray) -> np.ndarray: ...
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     """Wraps angles to [-π, π). Scalars stay scalars."""
-    wrapped = (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
-    return float(wrapped) if np.ndim(angle) == 0 else wrapped
+    a = np.asarray(angle, dtype=np.float64)
+    wrapped = (a + np.pi) % (2.0 * np.pi) - np.pi
+    return float(wrapped) if a.ndim == 0 else wrapped
 
 
 # ---------------------------------------------------------------------------------------------
