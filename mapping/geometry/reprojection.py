@@ -201,11 +201,12 @@ def label_confidence(
         gap: frames between the labelled frame and the nearest observation.
         window: the frame window (> 0).
     """
-    quality = np.clip(np.asarray(quality, dtype=np.float64), 0.0, 1.0)
+    # ndarray.clip is np.clip without its dispatch: the same arithmetic.
+    quality = np.asarray(quality, dtype=np.float64).clip(0.0, 1.0)
     support = 1.0 - np.exp(-np.asarray(n_inliers, dtype=np.float64) / 3.0)
-    agreement = np.clip(np.asarray(agreement, dtype=np.float64), 0.0, 1.0)
-    recency = 1.0 - 0.5 * np.clip(np.asarray(gap, dtype=np.float64) / max(window, 1e-9), 0, 1)
-    return np.clip(np.sqrt(quality) * support * np.sqrt(agreement) * recency, 0.0, 1.0)
+    agreement = np.asarray(agreement, dtype=np.float64).clip(0.0, 1.0)
+    recency = 1.0 - 0.5 * (np.asarray(gap, dtype=np.float64) / max(window, 1e-9)).clip(0, 1)
+    return (np.sqrt(quality) * support * np.sqrt(agreement) * recency).clip(0.0, 1.0)
 
 
 def suppress_duplicates(
@@ -213,9 +214,9 @@ def suppress_duplicates(
 ) -> np.ndarray:
     """Greedy NMS: (M,) bool mask of the boxes kept (highest score first)."""
     m = len(boxes)
+    if m < 2:  # nothing to suppress
+        return np.ones(m, dtype=bool)
     keep = np.zeros(m, dtype=bool)
-    if m == 0:
-        return keep
     iou = iou_2d(boxes, boxes)
     suppressed = np.zeros(m, dtype=bool)
     for i in np.argsort(-np.asarray(scores), kind="stable"):

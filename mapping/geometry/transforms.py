@@ -80,14 +80,16 @@ def invert_transform(T: np.ndarray) -> np.ndarray:
 def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
     """True if ``T`` (4, 4) is finite, has last row (0, 0, 0, 1) and an orthonormal R, det +1."""
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.isfinite(T).all():
         return False
     R = T[:3, :3]
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     # np.allclose(a, b, atol=tol) without its overhead: |a − b| ≤ tol + 1e-5 |b|.
     return bool(
-        np.all(np.abs(T[3] - _LAST_ROW) <= tol + 1e-5 * _LAST_ROW)
-        and np.all(np.abs(R @ R.T - _EYE3) <= tol + 1e-5 * _EYE3)
-        and abs(np.linalg.det(R) - 1.0) < tol
+        (np.abs(T[3] - _LAST_ROW) <= tol + 1e-5 * _LAST_ROW).all()
+        and (np.abs(R @ R.T - _EYE3) <= tol + 1e-5 * _EYE3).all()
+        and abs(det - 1.0) < tol
     )
 
 
