@@ -517,14 +517,24 @@ class LandmarkMap:
         dims: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(IoU, normalised 3D distance), both (N, M), of detections vs landmarks at the given
-        (loc, R) poses (see :func:`~mapping.map.association.association_costs`)."""
+        (loc, R) poses (see :func:`~mapping.map.association.association_costs`).
+
+        Only the landmarks within :data:`~mapping.map.association.RESCUE_REACH` of some
+        detection are projected: no IoU admits a pair farther apart, so the others' IoU is
+        left NaN (no 2D evidence), which leaves their costs as they were.
+        """
         loc_w = np.array([p[0] for p in poses])
-        R_w = np.array([p[1] for p in poses])
-        proj = project_landmarks(self.camera, T_world_cam, loc_w, R_w, dims, 0.1, unclipped=False)
-        iou = iou_2d(det_boxes, np.where(proj.visible[:, None], proj.boxes, np.nan))
-        iou = np.where(proj.visible[None, :], iou, np.nan)  # NaN: no 2D evidence
         gate_a, gate_p = self._gates(rows[:, OBS["depth"]])
         dist = assoc.normalised_distances(rows[:, OBS["loc"]], cam_world, loc_w, gate_a, gate_p)
+        iou = np.full(dist.shape, np.nan)  # NaN: no 2D evidence
+        near = np.flatnonzero((dist <= assoc.RESCUE_REACH).any(axis=0))
+        if near.size:
+            R_w = np.array([poses[j][1] for j in near.tolist()])
+            proj = project_landmarks(
+                self.camera, T_world_cam, loc_w[near], R_w, dims[near], 0.1, unclipped=False
+            )
+            seen = iou_2d(det_boxes, np.where(proj.visible[:, None], proj.boxes, np.nan))
+            iou[:, near] = np.where(proj.visible[None, :], seen, np.nan)
         return iou, dist
 
     # ------------------------------------------------------------------ fusion and merging
