@@ -22,7 +22,7 @@ import functools
 
 import numpy as np
 
-from mapping.geometry.boxes import clip_boxes, iou_2d, world_boxes_in_camera
+from mapping.geometry.boxes import clip_boxes, iou_2d, nan_to_zero, world_boxes_in_camera
 from mapping.geometry.camera import Camera
 
 __all__ = [
@@ -35,6 +35,9 @@ __all__ = [
     "suppress_duplicates",
     "truncation",
 ]
+
+
+_HALF_UP = np.array([0.0, 0.5, 0.0])  # half a box's height up the camera y axis, per metre
 
 
 class ProjectedBoxes:
@@ -63,7 +66,7 @@ class ProjectedBoxes:
         self.location_cam, self.rotation_y, raw, front = world_boxes_in_camera(
             camera, T_world_cam, location_world, R_world_obj, dims
         )
-        centre = self.location_cam - np.array([0.0, 0.5, 0.0]) * dims[:, :1]
+        centre = self.location_cam - _HALF_UP * dims[:, :1]
         self.depth = centre @ camera.P[2, :3] + camera.P[2, 3]
         self.boxes, valid = clip_boxes(camera, raw, front)
         self.boxes_unclipped = raw if unclipped else None
@@ -125,7 +128,7 @@ def truncation(boxes: np.ndarray, boxes_unclipped: np.ndarray) -> np.ndarray:
     full = _area(boxes_unclipped)
     with np.errstate(divide="ignore", invalid="ignore"):
         kept = np.where(full > 0, _area(boxes) / full, 0.0)
-    return np.clip(1.0 - np.nan_to_num(kept, nan=0.0), 0.0, 1.0)
+    return (1.0 - nan_to_zero(kept)).clip(0.0, 1.0)
 
 
 def occlusion_coverage(boxes: np.ndarray, depths: np.ndarray, samples: int = 12) -> np.ndarray:
@@ -198,11 +201,12 @@ def label_confidence(
         gap: frames between the labelled frame and the nearest observation.
         window: the frame window (> 0).
     """
-    quality = np.clip(np.asarray(quality, dtype=np.float64), 0.0, 1.0)
+    # ndarray.clip is np.clip without its dispatch: the same arithmetic.
+    quality = np.asarray(quality, dtype=np.float64).clip(0.0, 1.0)
     support = 1.0 - np.exp(-np.asarray(n_inliers, dtype=np.float64) / 3.0)
-    agreement = np.clip(np.asarray(agreement, dtype=np.float64), 0.0, 1.0)
-    recency = 1.0 - 0.5 * np.clip(np.asarray(gap, dtype=np.float64) / max(window, 1e-9), 0, 1)
-    return np.clip(np.sqrt(quality) * support * np.sqrt(agreement) * recency, 0.0, 1.0)
+    agreement = np.asarray(agreement, dtype=np.float64).clip(0.0, 1.0)
+    recency = 1.0 - 0.5 * (np.asarray(gap, dtype=np.float64) / max(window, 1e-9)).clip(0, 1)
+    return (np.sqrt(quality) * support * np.sqrt(agreement) * recency).clip(0.0, 1.0)
 
 
 def suppress_duplicates(
@@ -210,9 +214,9 @@ def suppress_duplicates(
 ) -> np.ndarray:
     """Greedy NMS: (M,) bool mask of the boxes kept (highest score first)."""
     m = len(boxes)
+    if m < 2:  # nothing to suppress
+        return np.ones(m, dtype=bool)
     keep = np.zeros(m, dtype=bool)
-    if m == 0:
-        return keep
     iou = iou_2d(boxes, boxes)
     suppressed = np.zeros(m, dtype=bool)
     for i in np.argsort(-np.asarray(scores), kind="stable"):
