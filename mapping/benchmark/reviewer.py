@@ -3,66 +3,15 @@ the review API, that bring a drive's labels to a target quality (the review-effo
 ``bench/review_effort.py``; the from-scratch baselines it is compared with:
 :mod:`mapping.benchmark.keyframes`).
 
-Definitions (what the benchmark reports rests on them):
-
-* **Quality** is scored as the relabel benchmark scores it
-  (:func:`mapping.evaluation.metrics.match_frame`, per frame, greedy by score; :func:`count_frame`
-  is the same count) at 2D IoU ≥ :attr:`Target.iou` (0.7) on the cars of
-  :attr:`Target.difficulty` (the benchmark's *all in view* set), over the whole drive: recall =
-  TP / scored cars, precision = TP / (TP + FP). The **target** is recall ≥ 0.95 at precision
-  ≥ 0.99; the reviewer stops as soon as the drive's labels, as the service answers them (every
-  frame read back), reach it.
-* **A correction** is one ``POST …/corrections`` (one op: set_box, add, delete, merge, split,
-  set_motion); every one made is counted, whatever it turned out to be worth. A box is the
-  ground truth's 3D box of one frame, in that frame's camera (what a person draws), taken from
-  a frame whose own box fits its 2D box (IoU ≥ the target's: *reachable*).
-* **The reviewer** is greedy by gain per correction. Each round it lists *plans* (one to a few
-  corrections that belong together) and predicts how each would change TP and FP, from the
-  labels the service answered and the service's documented rules (:mod:`mapping.review`): a
-  parked car's set box is placed, in the world, in every frame where it is in view; a moving
-  car's keyframes are interpolated in the world between the first and the last; machine labels
-  that duplicate a placed box (IoU ≥ ``labels.nms_iou``) give way; a placed box covered wholly
-  by nearer labels (``labels.hide_coverage``) is hidden; a deleted parked car keeps machine
-  labels off its box (IoU ≥ 0.5) in every frame; a merged car's labels take the size a person
-  gave the car. A plan's gain is the drop in the distance to the target,
-  ``max(0, R·S − TP) + max(0, FP − TP (1 − P) / P)`` (R, P the targets, S the scored cars),
-  plus ``error_weight`` (0.1) times the errors it fixes, ``ΔTP − w ΔFP`` with w = the misses
-  the target allows per false positive it allows (≈ 5), all per correction. The second term
-  keeps the reviewer from buying a false positive's removal with true labels it must win back
-  later. The best plan is made, every frame's labels are read back, and the round repeats
-  (lazily: a plan whose frames changed since it was predicted is predicted again only when it
-  would be chosen; on dev sequence 0005, default noise, it made the same 20 corrections as
-  predicting every changed plan every round, in a third of the time).
-  The plans, per ground-truth car (static or moving as
-  :func:`mapping.benchmark.relabel_benchmark.moving_tracks` says) and per labelled car:
-
-  - *pin*: set_box on the car that labels the ground-truth car (the label id with most frames
-    nearest it at IoU ≥ 0.5, not one the reviewer placed for another car), in the frame whose
-    box fits the most of its scored frames (a parked car is then pinned in every frame where it
-    is in view); set_motion parked first if the service takes the car for a moving one;
-  - *keyframes*: set_motion moving (unless the car already is) and set_box keyframes, the
-    world interpolation between them replacing the car's labels: at the ends of its scored
-    frames or of its longest run of missed frames, then at the worst frame, one at a time, until
-    every scored frame between fits (each step a plan of its own; the world baseline's rule), or
-    a single keyframe at a missed frame; with keyframes already, the rest of that completion or
-    an extension to an end not yet covered — for moving cars, and for pinned parked cars whose
-    pin the pose error keeps below the IoU in some frames;
-  - *add*: a car no label has: add with the box of its best frame (parked), or add moving plus
-    keyframes as above;
-  - *delete*: a labelled car whose labels do more harm than good (a false car);
-  - *merge*: a second label id on the same ground-truth car (the map split it) into the first;
-  - *split*: a label id that covers one ground-truth car and then another: split where the
-    second begins and set_box the later part; or, to trim a car's labels where the car it is
-    for is not there (before it appears or after it is gone), split and delete that part.
-
-  A split of a landmark the map takes for parked refits its parts' machine labels (the service
-  does, whatever motion a person set), which the reviewer cannot predict: such plans are made
-  only when no other plan gains. The reviewer stops, short of the target, when no plan is
-  predicted to gain anything (or at ``max_corrections``).
-
-What the reviewer needs of the service is :class:`ReviewService` (``all_labels`` and
-``correct``), which :class:`service.client.Client` satisfies; mapping imports nothing of the
-service.
+It is greedy by predicted gain per correction toward recall ≥ 0.95 at precision ≥ 0.99 (2D IoU
+≥ 0.7, every car in view): each round it lists plans (pin a parked car, world keyframes, add,
+delete, merge, split, trim), predicts from the labels the service answered and the service's
+documented rules (:mod:`mapping.review`) how each changes the true and false positives, makes
+the best, reads the labels back, and repeats; a plan that changed nothing is not made again.
+The full definitions, which the benchmark's figures rest on, are in ``bench/RESULTS.md``
+("The simulated reviewer"). What it needs of the service is :class:`ReviewService`
+(``all_labels`` and ``correct``), which :class:`service.client.Client` satisfies; mapping
+imports nothing of the service.
 """
 
 from __future__ import annotations
