@@ -89,6 +89,14 @@ class SetMotionIn(_Correction):
     motion: Motion
 
 
+class TrimIn(_Correction):
+    """The car is there only in these frames: no label of it outside them."""
+
+    op: Literal["trim"]
+    landmark: Id
+    frames: list[Id] = Field(min_length=2, max_length=2, description="first, last")
+
+
 class MarkReviewedIn(_Correction):
     """A person checked these frames: their labels are complete."""
 
@@ -97,7 +105,7 @@ class MarkReviewedIn(_Correction):
 
 
 CorrectionIn = Annotated[
-    SetBoxIn | AddIn | DeleteIn | MergeIn | SplitIn | SetMotionIn | MarkReviewedIn,
+    SetBoxIn | AddIn | DeleteIn | MergeIn | SplitIn | SetMotionIn | TrimIn | MarkReviewedIn,
     Field(discriminator="op"),
 ]
 

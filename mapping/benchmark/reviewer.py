@@ -46,11 +46,13 @@ __all__ = [
     "count_frame",
 ]
 
-OPS = ("set_box", "add", "delete", "merge", "split", "set_motion")
+OPS = ("set_box", "add", "delete", "merge", "split", "set_motion", "trim")
 _NEW = -1  # a step's landmark: the car the plan's add or split made
 _SERVES_IOU = 0.5  # a label this close to a ground-truth car is that car's (which car serves it)
 _DONTCARE_OVERLAP = 0.5  # as metrics.match_frame
-_DELETED_IOU = 0.5  # a deleted parked car's box keeps machine labels this close off (the service's)
+# A deleted parked car's box keeps machine labels this close off (the service's), of the
+# landmarks not taken for moving that no correction touched.
+_DELETED_IOU = 0.5
 
 
 class ReviewService(Protocol):
@@ -363,8 +365,6 @@ class _Plan:
     # Updates the reviewer's record of the cars once made: (ids the plan's add/split made).
     done: Callable[[int | None], None]
     placements: dict[int, dict[int, tuple[np.ndarray, float]]] = field(default_factory=dict)
-    # Its prediction leaves out what the service refits (tried only when nothing else gains).
-    risky: bool = False
     subject: tuple[str, int] = ("", 0)  # the ground-truth car ("track") or label ("car")
 
     @property
@@ -455,6 +455,7 @@ class Reviewer:
         self.machine_moving: dict[int, bool] = {}  # landmark → the map's own motion test
         self.frame_cars = [_Truth.cars_of(ground_truth.get(k, [])) for k in range(self.n_frames)]
         self.cars: dict[int, _Car] = {}
+        self.corrected: set[int] = set()  # the cars a correction named or made
         self.owner: dict[int, int] = {}  # a car merged into another → that one
         self.revision = 0
         self.round = 0
@@ -515,33 +516,31 @@ class Reviewer:
         return (before - after + self.error_weight * fixed) / plan.cost
 
     def _best(self) -> _Plan | None:
-        """The plan of the largest gain, risky ones only if no other gains. With ``lazy``,
-        a subject (a ground-truth car, a labelled car) whose plans read frames that have
-        changed since is evaluated again only when one of its stale plans would be chosen:
-        a stale gain stands in for the fresh one until then (lazy greedy)."""
+        """The plan of the largest gain. With ``lazy``, a subject (a ground-truth car, a
+        labelled car) whose plans read frames that have changed since is evaluated again only
+        when one of its stale plans would be chosen: a stale gain stands in for the fresh one
+        until then (lazy greedy)."""
         if not self.lazy:
             plans = [(p, False) for p in self._plans()]
         else:
             plans = self._plans(stale_ok=True)
-        for risky in (False, True):
-            while True:
-                best: tuple[_Plan, bool] | None = None
-                best_gain = 1e-9
-                for plan, stale in plans:
-                    if _signature(plan) in self._futile:
-                        continue
-                    gain = self._gain(plan)
-                    if plan.risky == risky and gain > best_gain:
-                        best, best_gain = (plan, stale), gain
-                if best is None:
-                    break
-                plan, stale = best
-                if not stale:
-                    return plan
-                key = plan.subject
-                fresh = self._evaluate(key)
-                plans = [(p, s) for p, s in plans if p.subject != key] + [(p, False) for p in fresh]
-        return None
+        while True:
+            best: tuple[_Plan, bool] | None = None
+            best_gain = 1e-9
+            for plan, stale in plans:
+                if _signature(plan) in self._futile:
+                    continue
+                gain = self._gain(plan)
+                if gain > best_gain:
+                    best, best_gain = (plan, stale), gain
+            if best is None:
+                return None
+            plan, stale = best
+            if not stale:
+                return plan
+            key = plan.subject
+            fresh = self._evaluate(key)
+            plans = [(p, s) for p, s in plans if p.subject != key] + [(p, False) for p in fresh]
 
     # ------------------------------------------------------------------ reading labels
 
@@ -611,6 +610,7 @@ class Reviewer:
                 MadeCorrection(step.op, fields, plan.track, plan.group, plan.kind, self._gain(plan))
             )
         plan.done(made)
+        self.corrected |= set(plan.cars) | set(self.made_ids)
         for car, placement in plan.placements.items():
             self._place(self.made_ids[0] if car == _NEW else car, placement)
         for car in plan.cars | ({made} if made is not None else set()):
@@ -886,8 +886,8 @@ class Reviewer:
     def _pin_plans(self, track: GroundTruthTrack, group: str, car: int) -> list[_Plan]:
         """Pin ``car`` to the track's box (set_motion parked first if the service takes it
         for a moving car), alone or with its labels trimmed where the pin shows a car the
-        ground truth does not have there: before the first frame the pin is right in (split
-        there, delete the earlier part) and after the last (split, delete the later part)."""
+        ground truth does not have there: before the first frame the pin is right in and
+        after the last (one trim)."""
         c = self._car(car)
         if c.pin is not None or c.keyframes:
             return []  # a car the reviewer placed is not pinned again
@@ -908,30 +908,18 @@ class Reviewer:
             first, last = min(right), max(right)
             before = [k for k in wrong if k < first]
             after = [k for k in wrong if k > last]
-            fused = None if unpark else self.machine_box.get(self._base(car))
-            for trim_before, trim_after in ((False, False), (True, False), (False, True),
-                                            (True, True)):  # fmt: skip
-                if (trim_before and not before) or (trim_after and not after):
+            for trim in (False, True):
+                if trim and not (before or after):
                     continue
-                if (trim_before and frame < first) or (trim_after and frame > last):
-                    continue
+                lo = first if trim and before else c.first
+                hi = last if trim and after else min(c.last, self.n_frames - 1)
                 cut = _Changes(car, changes.placement)
                 cut.update(changes)
-                more = []
-                lo, hi = (first if trim_before else 0), (last if trim_after else self.n_frames - 1)
                 for k in self._frames_of(car).tolist() + list(changes):
                     if not lo <= k <= hi:
                         labels = cut.get(k, self.labels[k])
                         cut[k] = labels.without(labels.cars != car)
-                if trim_before:
-                    more += [_Step("split", {"landmark": car, "frame": first}),
-                             _Step("delete", {"landmark": car})]  # fmt: skip
-                if trim_after:
-                    name = _NEW if trim_before else car
-                    more += [_Step("split", {"landmark": name, "frame": last + 1}),
-                             _Step("delete", {"landmark": _NEW})]  # fmt: skip
-                if trim_before or trim_after:
-                    self._suppress(cut, fused)
+                more = [_Step("trim", {"landmark": car, "frames": [lo, hi]})] if trim else []
                 cut.placement = {k: v for k, v in changes.placement.items() if lo <= k <= hi}
 
                 def done(
@@ -940,23 +928,13 @@ class Reviewer:
                     frame: int = frame,
                     box: _Box = box,
                     bounds: tuple[int, int] = (lo, hi),
-                    trims: tuple[bool, bool] = (trim_before, trim_after),
                 ) -> None:
                     keep = self._car(car)
-                    if trims[0]:  # the later part of the first split keeps the pin
-                        keep.deleted = True
-                        keep = self._car(self.made_ids[0])
-                        keep.landmark = self._base(car)
-                    if trims[1]:
-                        gone = self._car(self.made_ids[-1])
-                        gone.deleted, gone.landmark = True, self._base(car)
                     keep.motion = "parked"
                     keep.pin, keep.track, keep.dims = (frame, box), track.track_id, box[2]
                     keep.first, keep.last = bounds
 
                 plans.append(self._plan("pin", steps + more, track, group, cut, {car}, done))
-                if trim_before:  # the plan's placement is the later part's
-                    plans[-1].placements = {_NEW: cut.placement}
         return plans
 
     def _right_and_wrong(
@@ -1358,10 +1336,15 @@ class Reviewer:
 
     def _refits(self, car: int, frames: Sequence[int] | None = None) -> bool:
         """Whether a split changes ``car``'s labels in ``frames`` (None: any): the service
-        refits the parts of a landmark its map takes for parked, whatever a person said, and
-        a refit moves every machine label of it that no box of a person's covers."""
+        refits the parts of a parked car (as a person set it, else as the map's motion test
+        says), and a refit moves every machine label of it that no box of a person's covers."""
         c = self._car(car)
-        if c.pin is not None or self.machine_moving.get(self._base(car), False):
+        moving = (
+            self.machine_moving.get(self._base(car), False)
+            if c.motion is None
+            else (c.motion == "moving")
+        )
+        if moving or c.pin is not None:
             return False
         if frames is None:
             return True
@@ -1387,8 +1370,10 @@ class Reviewer:
             if not labels.machine.any():
                 continue
             near = _iou(labels.boxes, boxes[k : k + 1])[:, 0] >= _DELETED_IOU
-            if (near & labels.machine).any():
-                changes[k] = labels.without(~(near & labels.machine))
+            near &= labels.machine & ~labels.moving
+            near &= ~np.isin(labels.cars, list(self.corrected))
+            if near.any():
+                changes[k] = labels.without(~near)
 
     def _group_of(self, car: int, frames: np.ndarray) -> tuple[str, GroundTruthTrack | None]:
         """The group and ground-truth car a car's corrections are charged to: the car its
@@ -1412,61 +1397,23 @@ class Reviewer:
     def _trim_plans(
         self, car: int, frames: np.ndarray, group: str, track: GroundTruthTrack | None
     ) -> list[_Plan]:
-        """A placed car's false labels before its first or after its last true one: split
-        there and delete that part."""
+        """A car's false labels before its first or after its last true one: trim it to the
+        frames between (one correction for both ends)."""
         c = self._car(car)
         true = [
             k for k in frames.tolist() if (self.outcome[k][self.labels[k].cars == car] >= 0).any()
         ]
         if not true:
             return []
-        plans = []
-        after = frames[frames > max(true)]
-        cut = int(max(true)) + 1
-        pin_earlier = c.pin is None or c.pin[0] < cut
-        keys_earlier = all(k < cut for k in c.keyframes)
-        kept = frames[frames < cut].tolist()
-        if len(after) and pin_earlier and keys_earlier and any(self.fp[k] for k in after.tolist()):
-            changes = {
-                k: self.labels[k].without(self.labels[k].cars != car) for k in after.tolist()
-            }
-            self._suppress(changes, self._deleted_box(car, pinned=False))
-            steps = [
-                _Step("split", {"landmark": car, "frame": cut}),
-                _Step("delete", {"landmark": _NEW}),
-            ]
+        first, last = max(int(min(true)), c.first), min(int(max(true)), c.last)
+        outside = frames[(frames < first) | (frames > last)].tolist()
+        if not any(self.fp[k] for k in outside):
+            return []
+        changes = {k: self.labels[k].without(self.labels[k].cars != car) for k in outside}
+        step = _Step("trim", {"landmark": car, "frames": [first, min(last, self.n_frames - 1)]})
 
-            def done_after(made: int | None, car: int = car, cut: int = cut) -> None:
-                self._car(car).last = cut - 1
-                later = self._car(int(made or 0))
-                later.deleted, later.landmark = True, self._base(car)
+        def done(_: int | None, car: int = car, span: tuple[int, int] = (first, last)) -> None:
+            trimmed = self._car(car)
+            trimmed.first, trimmed.last = span
 
-            plans.append(self._plan("trim", steps, track, group, changes, {car}, done_after))
-            plans[-1].risky = self._refits(car, kept)
-        before = frames[frames < min(true)]
-        pin_later = c.pin is None or c.pin[0] >= min(true)
-        keys_later = all(k >= min(true) for k in c.keyframes)
-        kept = frames[frames >= min(true)].tolist()
-        if len(before) and pin_later and keys_later and any(self.fp[k] for k in before.tolist()):
-            cut = int(min(true))
-            changes = {
-                k: self.labels[k].without(self.labels[k].cars != car) for k in before.tolist()
-            }
-            self._suppress(changes, self._deleted_box(car, pinned=False))
-            steps = [
-                _Step("split", {"landmark": car, "frame": cut}),
-                _Step("delete", {"landmark": car}),
-            ]
-
-            def done_before(made: int | None, car: int = car, cut: int = cut) -> None:
-                old = self._car(car)
-                later = self._car(int(made or 0))
-                later.motion, later.pin, later.keyframes = old.motion, old.pin, dict(old.keyframes)
-                later.dims = old.dims
-                later.first, later.last, later.track = cut, old.last, old.track
-                later.landmark = old.landmark if old.landmark is not None else car
-                old.deleted, old.pin, old.keyframes = True, None, {}
-
-            plans.append(self._plan("trim", steps, track, group, changes, {car}, done_before))
-            plans[-1].risky = self._refits(car, kept)
-        return plans
+        return [self._plan("trim", [step], track, group, changes, {car}, done)]

@@ -54,6 +54,7 @@ class Car:
         dims: (h, w, l) a person set (None: the machine's).
         refit: a split part's own fused box (parked landmarks only).
         first, last: the frames it can be labelled in (a split parts a car at a frame).
+        span: (first, last) frames a person said the car is there in (trim; None: all).
         corrections: ids of the corrections behind it, in order.
     """
 
@@ -69,9 +70,12 @@ class Car:
     refit: WorldBox | None = None
     first: float = -np.inf
     last: float = np.inf
+    span: tuple[int, int] | None = None
     corrections: list[str] = field(default_factory=list)
 
     def holds(self, frame: int) -> bool:
+        if self.span is not None and not self.span[0] <= frame <= self.span[1]:
+            return False
         return self.first <= frame <= self.last
 
     def world_box(self, frame: int) -> tuple[WorldBox, str] | None:

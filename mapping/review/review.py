@@ -21,7 +21,9 @@ Semantics:
   where its box is in view: in front of the camera, within the map's range, truncated at most
   ``labels.max_truncated``, covered by nearer cars less than ``labels.hide_coverage``. Machine
   labels that duplicate it (IoU ≥ ``labels.nms_iou``) give way, and so do those of a new
-  landmark where a person deleted a parked car: a deleted car is not resurrected.
+  landmark where a person deleted a parked car (unless the map takes it for moving, or a
+  correction names it): a deleted car is not resurrected, and a car passing is not hidden.
+* A trimmed car is labelled only in the frames a person gave it.
 * In a frame a correction reaches, occlusion is computed afresh over all its labels (and the
   truncation of the corrected ones); elsewhere the machine's fields stand.
 """
@@ -271,6 +273,8 @@ class Review:
                 self._deleted_boxes.append(car.pin or fused)
         elif c.op == "set_motion":
             car.motion = c.fields["motion"]
+        elif c.op == "trim":
+            car.span = (int(c.fields["frames"][0]), int(c.fields["frames"][1]))
         elif c.op == "merge":
             self._merge(car, self._car(cars[1]))  # type: ignore[arg-type]
         elif c.op == "split":
@@ -372,13 +376,17 @@ class Review:
         keep.dims = keep.dims if keep.dims is not None else gone.dims
         keep.corrections += [x for x in gone.corrections if x not in keep.corrections]
         keep.first, keep.last = min(keep.first, gone.first), max(keep.last, gone.last)
+        if keep.span is None or gone.span is None:
+            keep.span = None
+        else:
+            keep.span = (min(keep.span[0], gone.span[0]), max(keep.span[1], gone.span[1]))
         del self.cars[gone.id]
 
     def _split(self, car: Car, c: Correction) -> None:
         assert c.landmark is not None
         at = c.fields["frame"]
         later = Car(c.landmark, human=True, motion=car.motion, dims=car.dims,
-                    first=max(at, car.first), last=car.last)  # fmt: skip
+                    first=max(at, car.first), last=car.last, span=car.span)  # fmt: skip
         later.corrections = [c.id]
         car.last = min(car.last, at - 1)
         for part in list(car.parts):
@@ -390,7 +398,7 @@ class Review:
         car.keyframes = {k: b for k, b in car.keyframes.items() if k < at}
         if car.pin is not None and car.pin_frame is not None and car.pin_frame >= at:
             later.pin, later.pin_frame, car.pin, car.pin_frame = car.pin, car.pin_frame, None, None
-        if self._machine_motion(car) == "parked":
+        if (car.motion or self._machine_motion(car)) == "parked":
             car.refit, later.refit = self._refit(car), self._refit(later)
         self.cars[later.id] = later
         self.attachments[c.id] = (car.id, self.attachments[c.id][1])
@@ -404,7 +412,7 @@ class Review:
             return owner
         for c in self._cars_of.get(lid, ()):
             if any(p.landmark == lid and p.holds(frame) for p in c.parts):
-                return None if c.deleted else c.id
+                return None if c.deleted or not c.holds(frame) else c.id
         return None
 
     def _machine_motion(self, car: Car) -> str:
@@ -453,7 +461,12 @@ class Review:
                 seen = lm.observed_frames
                 seen = seen[(seen >= part.first) & (seen <= part.last)]
                 frames += [float(seen.min()), float(seen.max())] if len(seen) else []
-        return [int(min(frames)), int(max(frames))] if frames else []
+        if not frames:
+            return []
+        first, last = min(frames), max(frames)
+        if car.span is not None:
+            first, last = max(first, car.span[0]), min(last, car.span[1])
+        return [int(first), int(last)] if first <= last else []
 
     def _in_view(self, box: WorldBox) -> list[float]:
         """First and last frame whose camera sees ``box`` in range, about (its centre in the
@@ -548,7 +561,10 @@ class Review:
     def _not_duplicates(
         self, machine: list[Detection], placed: list[Detection], T: np.ndarray
     ) -> list[Detection]:
-        """The machine labels that neither duplicate a placed car nor sit on a deleted one."""
+        """The machine labels that neither duplicate a placed car nor sit on a deleted one
+        (a parked car a person deleted keeps off the labels of other landmarks the map does
+        not take for moving, and no one corrected: a false car come back, not a car
+        passing)."""
         if not machine:
             return machine
         walls = [d.bbox for d in placed]
@@ -558,11 +574,21 @@ class Review:
             return machine
         boxes = np.array([d.bbox for d in machine], dtype=np.float64)
         keep = np.ones(len(machine), dtype=bool)
-        for others, threshold in ((walls, self.map.config.labels.nms_iou), (deleted, _DELETED_IOU)):
-            if others:
-                iou = iou_2d(boxes, np.array(others, dtype=np.float64))
-                keep &= ~(iou >= threshold).any(axis=1)
+        if walls:
+            iou = iou_2d(boxes, np.array(walls, dtype=np.float64))
+            keep &= ~(iou >= self.map.config.labels.nms_iou).any(axis=1)
+        if deleted:
+            iou = iou_2d(boxes, np.array(deleted, dtype=np.float64))
+            parked = np.array([self._parked_machine(d.track_id) for d in machine])
+            keep &= ~((iou >= _DELETED_IOU).any(axis=1) & parked)
         return [d for d, k in zip(machine, keep, strict=True) if k]
+
+    def _parked_machine(self, lid: int | None) -> bool:
+        """Whether ``lid`` is a machine landmark no one corrected that is not moving."""
+        if lid is None or lid in self.cars:
+            return False
+        lm = self.map.state.landmarks.get(lid)
+        return lm is not None and lm.status != "moving"
 
     def _finish(self, labels: list[Detection]) -> list[Detection]:
         """Occlusion afresh over the frame's labels; placed cars covered beyond

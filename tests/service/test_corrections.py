@@ -137,9 +137,14 @@ def test_delete_add_merge_split_and_motion(client_a, stream, camera):
     assert all(j < cut for j in split[a]) and all(j >= cut for j in split[later])
     r = correct(client_a, sid, "set_motion", landmark=cars[3], motion="parked")
     assert r.status_code == 201
+    frames_c = sorted(split[cars[3]])
+    span = [frames_c[1], frames_c[-2]]
+    assert correct(client_a, sid, "trim", landmark=cars[3], frames=span).status_code == 201
+    trimmed = tracks(all_labels(client_a, sid))[cars[3]]
+    assert sorted(trimmed) == [j for j in frames_c if span[0] <= j <= span[1]]
     assert correct(client_a, sid, "mark_reviewed", frames=[0, 5]).status_code == 201
     review = client_a.get(f"/v1/sessions/{sid}/review").json()
-    assert review["reviewed"] == [[0, 5]] and len(review["corrections"]) == 6
+    assert review["reviewed"] == [[0, 5]] and len(review["corrections"]) == 7
     assert {c["id"] for c in review["cars"]} >= {a, later, added}
     tar = tarfile.open(fileobj=BytesIO(client_a.get(f"/v1/sessions/{sid}/dataset").content))
     manifest = json.loads(tar.extractfile("manifest.json").read())

@@ -221,3 +221,37 @@ def test_mark_reviewed_ranges_are_merged(drive):
           _correction(2, "mark_reviewed", frames=[5, 9]),
           _correction(3, "mark_reviewed", frames=[20, 22])]  # fmt: skip
     assert Review(drive, cs).reviewed == [(0, 9), (20, 22)]
+
+
+def test_trim_keeps_a_car_to_its_frames_and_undo_restores_it(drive):
+    base = Review(drive, [])
+    labels = _by_id(base)
+    lid, seen = max(labels.items(), key=lambda kv: len(kv[1]))
+    first, last = min(seen) + 3, max(seen) - 4
+    review = Review(drive, [_correction(1, "trim", base, landmark=lid, frames=[first, last])])
+    after = _by_id(review)
+    assert set(after[lid]) == {k for k in seen if first <= k <= last}
+    assert all(d.extra["corrections"] == ["c000001"] for d in after[lid].values())
+    for other, frames in labels.items():
+        if other != lid:
+            assert set(after[other]) == set(frames)
+    (car,) = [c for c in review.cars_json() if c["id"] == lid]
+    assert first <= car["frames"][0] and car["frames"][1] <= last
+    with pytest.raises(CorrectionError) as e:
+        parse_fields("trim", {"landmark": lid, "frames": [9, 3]})
+    assert e.value.field == "frames"
+
+
+def test_deleting_a_parked_car_keeps_a_moving_car_passing_it(kitti_camera):
+    m = LandmarkMap(kitti_camera)
+    for k in range(30):  # a car overtakes in the lane of the parked car at 40 m
+        cars = [*STATIC_CARS, (7, np.array([4.3, 1.6, 20.0 + 2.0 * k]), 0.0)]
+        m.add_frame(k, ego_pose(k), observe(kitti_camera, ego_pose(k), cars))
+    base = Review(m, [])
+    before = _by_id(base, range(30))
+    parked = next(i for i, lm in m.state.landmarks.items() if abs(lm.location[2] - 40) < 1)
+    moving = next(i for i, lm in m.state.landmarks.items() if lm.status == "moving")
+    review = Review(m, [_correction(1, "delete", base, landmark=parked)])
+    after = _by_id(review, range(30))
+    assert parked not in after
+    assert set(after[moving]) == set(before[moving])  # its boxes overlap the deleted one's
