@@ -342,10 +342,10 @@ def markdown(noise: str, sequences: str, s: dict[str, Any]) -> str:
     lines = [
         f"### Noise model {noise}, sequences {sequences}",
         "",
-        "| group | tracks | set_box | add | delete | merge | split | set_motion | ours total "
+        "| group | tracks | " + " | ".join(OPS) + " | ours total "
         "| image kf | world kf | world kf, parked one box | image/ours | world/ours "
         "| world one box/ours |",
-        "|---|" + "---:|" * 14,
+        "|---|" + "---:|" * (len(OPS) + 8),
     ]
     for group in (*GROUPS, "all"):
         row = s[group]

@@ -97,6 +97,14 @@ class TrimIn(_Correction):
     frames: list[Id] = Field(min_length=2, max_length=2, description="first, last")
 
 
+class HideIn(_Correction):
+    """The car is not labelled in these frames (not there, or not this car)."""
+
+    op: Literal["hide"]
+    landmark: Id
+    frames: list[Id] = Field(min_length=2, max_length=2, description="first, last")
+
+
 class MarkReviewedIn(_Correction):
     """A person checked these frames: their labels are complete."""
 
@@ -105,7 +113,15 @@ class MarkReviewedIn(_Correction):
 
 
 CorrectionIn = Annotated[
-    SetBoxIn | AddIn | DeleteIn | MergeIn | SplitIn | SetMotionIn | TrimIn | MarkReviewedIn,
+    SetBoxIn
+    | AddIn
+    | DeleteIn
+    | MergeIn
+    | SplitIn
+    | SetMotionIn
+    | TrimIn
+    | HideIn
+    | MarkReviewedIn,
     Field(discriminator="op"),
 ]
 

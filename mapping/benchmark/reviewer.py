@@ -33,7 +33,7 @@ from mapping.contracts.detections import Detection
 from mapping.evaluation.kitti_sets import ALL_IN_VIEW
 from mapping.evaluation.metrics import Difficulty
 from mapping.geometry.boxes import iou_2d, paired_iou
-from mapping.geometry.reprojection import occlusion_coverage
+from mapping.geometry.reprojection import exact_coverage, occlusion_coverage
 from mapping.geometry.transforms import rot_y
 
 __all__ = [
@@ -46,7 +46,7 @@ __all__ = [
     "count_frame",
 ]
 
-OPS = ("set_box", "add", "delete", "merge", "split", "set_motion", "trim")
+OPS = ("set_box", "add", "delete", "merge", "split", "set_motion", "trim", "hide")
 _NEW = -1  # a step's landmark: the car the plan's add or split made
 _SERVES_IOU = 0.5  # a label this close to a ground-truth car is that car's (which car serves it)
 _DONTCARE_OVERLAP = 0.5  # as metrics.match_frame
@@ -193,7 +193,10 @@ class _Labels:
         if not ((inter * nearer).sum(axis=1) >= hide_coverage * area - 1e-9).any():
             return labels
         coverage = occlusion_coverage(labels.boxes, labels.depth)
-        return labels.without(labels.machine | (coverage < hide_coverage))
+        full = np.flatnonzero(~labels.machine & (coverage >= hide_coverage))
+        hidden = np.zeros(len(labels.cars), dtype=bool)
+        hidden[full] = exact_coverage(labels.boxes, labels.depth, full) >= hide_coverage
+        return labels.without(~hidden)
 
     def same(self, other: _Labels) -> bool:
         return (
@@ -327,6 +330,28 @@ class _Car:
     track: int | None = None  # the ground-truth car its box was set for
     landmark: int | None = None  # the machine landmark it is a part of (after a split)
     dims: np.ndarray | None = None  # (h, w, l) of the last box set (the service sizes by it)
+    hidden: set[int] = field(default_factory=set)  # frames it was hidden in
+    trim: tuple[int, int] | None = None  # the frames it was trimmed to (a box set extends it)
+
+    def holds(self, frame: int) -> bool:
+        if self.trim is not None and not self.trim[0] <= frame <= self.trim[1]:
+            return False
+        return self.first <= frame <= self.last and frame not in self.hidden
+
+    def bounds(self, n_frames: int, boxes_at: Sequence[int] = ()) -> tuple[int, int]:
+        """The frames it can be labelled in, once boxes are set in ``boxes_at``."""
+        lo, hi = self.first, min(self.last, n_frames - 1)
+        if self.trim is not None:
+            t0, t1 = self.trim
+            if len(boxes_at):
+                t0, t1 = min(t0, min(boxes_at)), max(t1, max(boxes_at))
+            lo, hi = max(lo, t0), min(hi, t1)
+        return lo, hi
+
+    def boxes_set(self, frames: Sequence[int]) -> None:
+        """A box was set in ``frames``: a trim extends to them (as the service's)."""
+        if self.trim is not None and len(frames):
+            self.trim = (min(self.trim[0], min(frames)), max(self.trim[1], max(frames)))
 
     @property
     def placed(self) -> bool:
@@ -518,8 +543,8 @@ class Reviewer:
     def _best(self) -> _Plan | None:
         """The plan of the largest gain. With ``lazy``, a subject (a ground-truth car, a
         labelled car) whose plans read frames that have changed since is evaluated again only
-        when one of its stale plans would be chosen: a stale gain stands in for the fresh one
-        until then (lazy greedy)."""
+        when one of its stale plans would be chosen, or when no plan gains: a stale gain
+        stands in for the fresh one until then (lazy greedy)."""
         if not self.lazy:
             plans = [(p, False) for p in self._plans()]
         else:
@@ -534,7 +559,14 @@ class Reviewer:
                 if gain > best_gain:
                     best, best_gain = (plan, stale), gain
             if best is None:
-                return None
+                # Only fresh plans may end the review: a stale subject may have new plans
+                # (a change elsewhere can make one), which its stale ones do not show.
+                stale_keys = {p.subject for p, st in plans if st}
+                if not stale_keys:
+                    return None
+                plans = [(p, s) for p, s in plans if p.subject not in stale_keys]
+                plans += [(p, False) for key in stale_keys for p in self._evaluate(key)]
+                continue
             plan, stale = best
             if not stale:
                 return plan
@@ -719,7 +751,7 @@ class Reviewer:
             if car in exclude or (labels.cars == car).any():
                 continue
             c = self._car(car)
-            if c.deleted or not c.first <= frame <= c.last:
+            if c.deleted or not c.holds(frame):
                 continue
             labels, added = labels.plus(car, box, depth), True
         return labels.shown(self.hide_coverage) if added else labels
@@ -819,6 +851,8 @@ class Reviewer:
     ) -> _Changes:
         """The frames' labels with ``car``'s box placed where visible (machine labels that
         duplicate it give way; placed labels covered wholly by nearer ones are hidden)."""
+        if car != _NEW and self._car(car).hidden:
+            visible = visible & ~np.isin(frames, list(self._car(car).hidden))
         placement = {int(frames[i]): (boxes[i], float(depth[i])) for i in np.flatnonzero(visible)}
         changes = _Changes(car, placement)
         where = dict(zip(frames.tolist(), range(len(frames)), strict=True))
@@ -848,10 +882,13 @@ class Reviewer:
         return boxes, depth, visible
 
     def _pin_changes(
-        self, car: int, box: _Box, first: int = 0, last: int | None = None
+        self, car: int, box: _Box, first: int = 0, last: int | None = None, at: int | None = None
     ) -> _Changes:
+        """``car``'s labels pinned to ``box`` (set in frame ``at``), within frames
+        ``first..last``."""
         c = self._car(car) if car != _NEW else _Car(_NEW)
-        lo, hi = max(first, c.first), min(self.n_frames - 1 if last is None else last, c.last)
+        lo, hi = c.bounds(self.n_frames, () if at is None else (at,))
+        lo, hi = max(first, lo), min(self.n_frames - 1 if last is None else last, hi)
         frames = np.arange(lo, hi + 1)
         loc, R, dims = box
         n = len(frames)
@@ -901,18 +938,19 @@ class Reviewer:
                 steps.append(_Step("set_motion", {"landmark": car, "motion": "parked"}))
             fields = {"landmark": car, "frame": frame, "box": self._box_fields(track, row)}
             steps.append(_Step("set_box", fields))
-            changes = self._pin_changes(car, box)
+            changes = self._pin_changes(car, box, at=frame)
             right, wrong = self._right_and_wrong(changes, car, track.track_id)
             if not right:
                 continue
             first, last = min(right), max(right)
             before = [k for k in wrong if k < first]
             after = [k for k in wrong if k > last]
+            lo_now, hi_now = c.bounds(self.n_frames, (frame,))
             for trim in (False, True):
                 if trim and not (before or after):
                     continue
-                lo = first if trim and before else c.first
-                hi = last if trim and after else min(c.last, self.n_frames - 1)
+                lo = first if trim and before else lo_now
+                hi = last if trim and after else hi_now
                 cut = _Changes(car, changes.placement)
                 cut.update(changes)
                 for k in self._frames_of(car).tolist() + list(changes):
@@ -927,12 +965,14 @@ class Reviewer:
                     car: int = car,
                     frame: int = frame,
                     box: _Box = box,
-                    bounds: tuple[int, int] = (lo, hi),
+                    bounds: tuple[int, int] | None = (lo, hi) if trim else None,
                 ) -> None:
                     keep = self._car(car)
                     keep.motion = "parked"
                     keep.pin, keep.track, keep.dims = (frame, box), track.track_id, box[2]
-                    keep.first, keep.last = bounds
+                    keep.boxes_set([frame])
+                    if bounds is not None:
+                        keep.trim = bounds
 
                 plans.append(self._plan("pin", steps + more, track, group, cut, {car}, done))
         return plans
@@ -961,7 +1001,8 @@ class Reviewer:
         """``car``'s labels with ``keys`` as its keyframes (as a moving car)."""
         c = self._car(car) if car != _NEW else _Car(_NEW)
         order = sorted(keys)
-        lo, hi = max(order[0], c.first), min(order[-1], c.last)
+        lo, hi = c.bounds(self.n_frames, order)
+        lo, hi = max(order[0], lo), min(order[-1], hi)
         frames = np.arange(lo, hi + 1)
         if not len(frames):
             return _Changes(car)
@@ -1060,6 +1101,7 @@ class Reviewer:
                 c = self._car(car if car is not None else int(made or 0))
                 c.motion, c.pin, c.keyframes = "moving", None, dict(keys)
                 c.dims, c.track = dims, track.track_id
+                c.boxes_set(list(keys))
 
             changes = self._keyframe_changes(car if car is not None else _NEW, keys)
             cars = set() if car is None else {car}
@@ -1287,6 +1329,8 @@ class Reviewer:
                 later.dims = box[2]
                 later.landmark = self._base(car)
                 later.motion = self._car(car).motion
+                later.trim, later.hidden = self._car(car).trim, set(self._car(car).hidden)
+                later.boxes_set([frame])
 
             plans.append(self._plan("split", steps, track, group, changes, {car}, done))
         return plans
@@ -1320,6 +1364,7 @@ class Reviewer:
                 )
             )
         plans += self._trim_plans(car, frames, group, track)
+        plans += self._hide_plans(car, frames, group, track)
         return plans, frames
 
     def _deleted_box(self, car: int, pinned: bool = True) -> _Box | None:
@@ -1405,15 +1450,46 @@ class Reviewer:
         ]
         if not true:
             return []
-        first, last = max(int(min(true)), c.first), min(int(max(true)), c.last)
+        lo, hi = c.bounds(self.n_frames)
+        first, last = max(int(min(true)), lo), min(int(max(true)), hi)
         outside = frames[(frames < first) | (frames > last)].tolist()
         if not any(self.fp[k] for k in outside):
             return []
         changes = {k: self.labels[k].without(self.labels[k].cars != car) for k in outside}
-        step = _Step("trim", {"landmark": car, "frames": [first, min(last, self.n_frames - 1)]})
+        step = _Step("trim", {"landmark": car, "frames": [first, last]})
 
         def done(_: int | None, car: int = car, span: tuple[int, int] = (first, last)) -> None:
-            trimmed = self._car(car)
-            trimmed.first, trimmed.last = span
+            self._car(car).trim = span
 
         return [self._plan("trim", [step], track, group, changes, {car}, done)]
+
+    def _hide_plans(
+        self, car: int, frames: np.ndarray, group: str, track: GroundTruthTrack | None
+    ) -> list[_Plan]:
+        """A car's false labels between true ones (a run of its labelled frames in which none
+        is true): hide it there."""
+        false = [
+            k for k in frames.tolist() if (self.outcome[k][self.labels[k].cars == car] == -1).all()
+        ]
+        true = {
+            k for k in frames.tolist() if (self.outcome[k][self.labels[k].cars == car] >= 0).any()
+        }
+        runs: list[list[int]] = []
+        for k in false:
+            between = runs and not any(j in true for j in range(runs[-1][-1], k))
+            if between:
+                runs[-1].append(k)
+            else:
+                runs.append([k])
+        plans = []
+        for run in runs:
+            lo, hi = run[0], run[-1]
+            inside = frames[(frames >= lo) & (frames <= hi)].tolist()
+            changes = {k: self.labels[k].without(self.labels[k].cars != car) for k in inside}
+            step = _Step("hide", {"landmark": car, "frames": [lo, hi]})
+
+            def done(_: int | None, car: int = car, lo: int = lo, hi: int = hi) -> None:
+                self._car(car).hidden |= set(range(lo, hi + 1))
+
+            plans.append(self._plan("hide", [step], track, group, changes, {car}, done))
+        return plans

@@ -169,6 +169,47 @@ def occlusion_coverage(boxes: np.ndarray, depths: np.ndarray, samples: int = 12)
 _COVERAGE_CELLS = 1 << 20  # booleans per block of occlusion_coverage's comparisons
 
 
+def exact_coverage(boxes: np.ndarray, depths: np.ndarray, which: np.ndarray) -> np.ndarray:
+    """Fraction of the area of each box ``which`` indexes that nearer boxes cover, exactly
+    (the union of the nearer boxes within it, over the cells their edges cut it into; where
+    :func:`occlusion_coverage`'s samples can miss a sliver and read 1).
+
+    Args:
+        boxes: (M, 4) finite 2D boxes.
+        depths: (M,) depths (smaller = nearer).
+        which: indices of the boxes to measure.
+
+    Returns:
+        (len(which),) coverage in [0, 1].
+    """
+    out = np.zeros(len(which))
+    for n, i in enumerate(np.asarray(which, dtype=np.int64).tolist()):
+        x0, y0, x1, y1 = (float(v) for v in boxes[i])
+        area = (x1 - x0) * (y1 - y0)
+        others = boxes[depths < depths[i]]
+        if area <= 0 or not len(others):
+            continue
+        clipped = np.stack(
+            [others[:, 0].clip(x0, x1), others[:, 1].clip(y0, y1),
+             others[:, 2].clip(x0, x1), others[:, 3].clip(y0, y1)], axis=1,
+        )  # fmt: skip
+        clipped = clipped[(clipped[:, 2] > clipped[:, 0]) & (clipped[:, 3] > clipped[:, 1])]
+        if not len(clipped):
+            continue
+        xs = np.unique(np.concatenate([[x0, x1], clipped[:, 0], clipped[:, 2]]))
+        ys = np.unique(np.concatenate([[y0, y1], clipped[:, 1], clipped[:, 3]]))
+        cx, cy = 0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1])
+        inside = (
+            (cx[:, None, None] > clipped[None, None, :, 0])
+            & (cx[:, None, None] < clipped[None, None, :, 2])
+            & (cy[None, :, None] > clipped[None, None, :, 1])
+            & (cy[None, :, None] < clipped[None, None, :, 3])
+        ).any(axis=2)
+        cells = np.diff(xs)[:, None] * np.diff(ys)[None, :]
+        out[n] = min(1.0, float((cells * inside).sum()) / area)
+    return out
+
+
 @functools.cache
 def _sample_grid(samples: int) -> tuple[np.ndarray, np.ndarray]:
     """(x, y) of a ``samples`` × ``samples`` grid of cell centres in the unit square, flat."""

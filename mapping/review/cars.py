@@ -55,6 +55,7 @@ class Car:
         refit: a split part's own fused box (parked landmarks only).
         first, last: the frames it can be labelled in (a split parts a car at a frame).
         span: (first, last) frames a person said the car is there in (trim; None: all).
+        hidden: (first, last) frame ranges a person said it is not labelled in (hide).
         corrections: ids of the corrections behind it, in order.
     """
 
@@ -71,10 +72,13 @@ class Car:
     first: float = -np.inf
     last: float = np.inf
     span: tuple[int, int] | None = None
+    hidden: list[tuple[int, int]] = field(default_factory=list)
     corrections: list[str] = field(default_factory=list)
 
     def holds(self, frame: int) -> bool:
         if self.span is not None and not self.span[0] <= frame <= self.span[1]:
+            return False
+        if any(a <= frame <= b for a, b in self.hidden):
             return False
         return self.first <= frame <= self.last
 

@@ -35,7 +35,9 @@ __all__ = [
     "parse_fields",
 ]
 
-OPS = ("set_box", "add", "delete", "merge", "split", "set_motion", "trim", "mark_reviewed")
+OPS = (
+    "set_box", "add", "delete", "merge", "split", "set_motion", "trim", "hide", "mark_reviewed",
+)  # fmt: skip
 MOTIONS = ("parked", "moving")
 # Cars a person made (add, the later part of a split) have ids from here on: machine landmark
 # ids count up from 0 and never get there.
@@ -50,6 +52,7 @@ _FIELDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "split": (("landmark", "frame"), ()),
     "set_motion": (("landmark", "motion"), ()),
     "trim": (("landmark", "frames"), ()),
+    "hide": (("landmark", "frames"), ()),
     "mark_reviewed": (("frames",), ()),
 }
 

@@ -23,7 +23,8 @@ Semantics:
   labels that duplicate it (IoU ≥ ``labels.nms_iou``) give way, and so do those of a new
   landmark where a person deleted a parked car (unless the map takes it for moving, or a
   correction names it): a deleted car is not resurrected, and a car passing is not hidden.
-* A trimmed car is labelled only in the frames a person gave it.
+* A trimmed car is labelled only in the frames a person gave it (a box set later in a frame
+  outside them extends them to it); a hidden one not in the frames a person hid it in.
 * In a frame a correction reaches, occlusion is computed afresh over all its labels (and the
   truncation of the corrected ones); elsewhere the machine's fields stand.
 """
@@ -39,6 +40,7 @@ import numpy as np
 from mapping.contracts.detections import Detection
 from mapping.geometry.boxes import box_to_world, float3, float4, iou_2d
 from mapping.geometry.reprojection import (
+    exact_coverage,
     occlusion_coverage,
     occlusion_level,
     project_landmarks,
@@ -275,6 +277,8 @@ class Review:
             car.motion = c.fields["motion"]
         elif c.op == "trim":
             car.span = (int(c.fields["frames"][0]), int(c.fields["frames"][1]))
+        elif c.op == "hide":
+            car.hidden.append((int(c.fields["frames"][0]), int(c.fields["frames"][1])))
         elif c.op == "merge":
             self._merge(car, self._car(cars[1]))  # type: ignore[arg-type]
         elif c.op == "split":
@@ -360,6 +364,8 @@ class Review:
         frame = c.fields["frame"]
         box = c.box.to_world(self.pose(frame))
         car.dims = box.dims
+        if car.span is not None:  # a person's box says the car is there in that frame
+            car.span = (min(car.span[0], frame), max(car.span[1], frame))
         if (car.motion or self._machine_motion(car)) == "moving":
             car.keyframes[frame] = box
         else:
@@ -376,6 +382,7 @@ class Review:
         keep.dims = keep.dims if keep.dims is not None else gone.dims
         keep.corrections += [x for x in gone.corrections if x not in keep.corrections]
         keep.first, keep.last = min(keep.first, gone.first), max(keep.last, gone.last)
+        keep.hidden += gone.hidden
         if keep.span is None or gone.span is None:
             keep.span = None
         else:
@@ -386,7 +393,8 @@ class Review:
         assert c.landmark is not None
         at = c.fields["frame"]
         later = Car(c.landmark, human=True, motion=car.motion, dims=car.dims,
-                    first=max(at, car.first), last=car.last, span=car.span)  # fmt: skip
+                    first=max(at, car.first), last=car.last, span=car.span,
+                    hidden=list(car.hidden))  # fmt: skip
         later.corrections = [c.id]
         car.last = min(car.last, at - 1)
         for part in list(car.parts):
@@ -600,6 +608,10 @@ class Review:
         depth = np.array([d.location[2] for d in labels])
         coverage = occlusion_coverage(boxes, depth)
         level = occlusion_level(coverage)
+        placed = np.array([d.extra.get("origin", "machine") != "machine" for d in labels])
+        full = np.flatnonzero(placed & (coverage >= c.hide_coverage))
+        hidden = np.zeros(len(labels), dtype=bool)  # a person's box: hidden if wholly covered
+        hidden[full] = exact_coverage(boxes, depth, full) >= c.hide_coverage
         out = []
         for k, d in enumerate(labels):
             origin = d.extra.get("origin", "machine")
@@ -607,9 +619,7 @@ class Review:
                 extra = {**d.extra, "origin": "machine", "corrections": []}
                 out.append(d.with_(occluded=int(level[k]), extra=extra))
                 continue
-            if origin != "machine" and (
-                coverage[k] >= c.hide_coverage or d.truncated > c.max_truncated
-            ):
+            if origin != "machine" and (hidden[k] or d.truncated > c.max_truncated):
                 continue
             out.append(d.with_(occluded=int(level[k])))
         out.sort(key=lambda d: d.location[2])

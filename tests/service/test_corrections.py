@@ -142,9 +142,12 @@ def test_delete_add_merge_split_and_motion(client_a, stream, camera):
     assert correct(client_a, sid, "trim", landmark=cars[3], frames=span).status_code == 201
     trimmed = tracks(all_labels(client_a, sid))[cars[3]]
     assert sorted(trimmed) == [j for j in frames_c if span[0] <= j <= span[1]]
+    hide = [span[0] + 1, span[0] + 1]
+    assert correct(client_a, sid, "hide", landmark=cars[3], frames=hide).status_code == 201
+    assert span[0] + 1 not in tracks(all_labels(client_a, sid))[cars[3]]
     assert correct(client_a, sid, "mark_reviewed", frames=[0, 5]).status_code == 201
     review = client_a.get(f"/v1/sessions/{sid}/review").json()
-    assert review["reviewed"] == [[0, 5]] and len(review["corrections"]) == 7
+    assert review["reviewed"] == [[0, 5]] and len(review["corrections"]) == 8
     assert {c["id"] for c in review["cars"]} >= {a, later, added}
     tar = tarfile.open(fileobj=BytesIO(client_a.get(f"/v1/sessions/{sid}/dataset").content))
     manifest = json.loads(tar.extractfile("manifest.json").read())

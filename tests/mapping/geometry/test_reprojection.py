@@ -87,6 +87,24 @@ def test_occlusion_coverage_is_its_definition(rng, m, monkeypatch):
     )
 
 
+def test_exact_coverage_sees_the_sliver_the_samples_miss(rng):
+    boxes = np.array([
+        [8.0, 0.0, 400.0, 100.0],   # near: all but a strip 8 px wide of the next
+        [0.0, 5.0, 271.0, 90.0],    # far
+        [0.0, 0.0, 4.0, 100.0],     # nearer still, half of the strip
+    ])  # fmt: skip
+    depth = np.array([5.0, 9.0, 3.0])
+    assert reproj.occlusion_coverage(boxes[:2], depth[:2])[1] == 1.0  # the grid misses it
+    np.testing.assert_allclose(reproj.exact_coverage(boxes[:2], depth[:2], [1]), [263 / 271])
+    np.testing.assert_allclose(reproj.exact_coverage(boxes, depth, [1, 0, 2]), [267 / 271, 0, 0])
+    # Against a fine sample grid, on random boxes.
+    xy = rng.uniform(0, 800, (12, 2))
+    boxes = np.c_[xy, xy + rng.uniform(5, 300, (12, 2))]
+    depths = rng.uniform(2, 60, 12)
+    fine = reproj.occlusion_coverage(boxes, depths, samples=400)
+    np.testing.assert_allclose(reproj.exact_coverage(boxes, depths, range(12)), fine, atol=0.01)
+
+
 def test_label_confidence_is_monotone_and_bounded():
     c = reproj.label_confidence
     assert c(0.9, 10, 1.0, 0, 15) > c(0.9, 2, 1.0, 0, 15)  # more observations

@@ -255,3 +255,29 @@ def test_deleting_a_parked_car_keeps_a_moving_car_passing_it(kitti_camera):
     after = _by_id(review, range(30))
     assert parked not in after
     assert set(after[moving]) == set(before[moving])  # its boxes overlap the deleted one's
+
+
+def test_hide_takes_a_car_out_of_some_frames_only(drive):
+    base = Review(drive, [])
+    labels = _by_id(base)
+    lid, seen = max(labels.items(), key=lambda kv: len(kv[1]))
+    frames = sorted(seen)
+    gone = {frames[2], frames[3], frames[-3]}
+    cs = [_correction(1, "hide", base, landmark=lid, frames=[frames[2], frames[3]]),
+          _correction(2, "hide", base, landmark=lid, frames=[frames[-3], frames[-3]])]  # fmt: skip
+    after = _by_id(Review(drive, cs))
+    assert set(after[lid]) == set(frames) - gone
+    assert set(_by_id(Review(drive, cs[1:]))[lid]) == set(frames) - {frames[-3]}  # undo one
+
+
+def test_a_box_set_outside_a_trim_extends_it(drive):
+    base = Review(drive, [])
+    labels = _by_id(base)
+    lid, seen = max(labels.items(), key=lambda kv: len(kv[1]))
+    frames = sorted(seen)
+    trim = _correction(1, "trim", base, landmark=lid, frames=[frames[0], frames[4]])
+    d = seen[frames[-1]]
+    box = {"dims": list(d.dims), "location": list(d.location), "rotation_y": d.rotation_y}
+    pin = _correction(2, "set_box", base, landmark=lid, frame=frames[-1], box=box)
+    assert max(_by_id(Review(drive, [trim]))[lid]) == frames[4]
+    assert max(_by_id(Review(drive, [trim, pin]))[lid]) == frames[-1]
