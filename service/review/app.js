@@ -502,6 +502,36 @@ function splitSelected() {
   });
 }
 
+function hideSelected() {
+  const id = state.selected[0];
+  if (id === undefined) return;
+  const k = currentFrame().index;
+  correct({ op: "hide", landmark: id, frames: [k, k] });
+}
+
+/** The selected car only in the frames of the range fields. */
+function trimSelected() {
+  const id = state.selected[0];
+  if (id === undefined) {
+    showMessage("Select a car to trim.", "error");
+    return;
+  }
+  const range = frameRange();
+  if (range) correct({ op: "trim", landmark: id, frames: range });
+}
+
+/** [first, last] from the range fields, or null (and a message). */
+function frameRange() {
+  const first = Number($("review-first").value);
+  const last = Number($("review-last").value);
+  const given = $("review-first").value !== "" && $("review-last").value !== "";
+  if (!given || !Number.isInteger(first) || !Number.isInteger(last) || first > last) {
+    showMessage("Give a frame range first ≤ last.", "error");
+    return null;
+  }
+  return [first, last];
+}
+
 function setMotion(motion) {
   const id = state.selected[0];
   if (id === undefined) return;
@@ -557,17 +587,10 @@ async function undo() {
 }
 
 function markReviewed(all) {
-  let first = Number($("review-first").value);
-  let last = Number($("review-last").value);
-  if (all) {
-    first = state.frames[0].index;
-    last = state.frames[state.frames.length - 1].index;
-  }
-  if (!Number.isInteger(first) || !Number.isInteger(last) || first > last) {
-    showMessage("Give a frame range first ≤ last.", "error");
-    return;
-  }
-  correct({ op: "mark_reviewed", frames: [first, last] });
+  const range = all
+    ? [state.frames[0].index, state.frames[state.frames.length - 1].index]
+    : frameRange();
+  if (range) correct({ op: "mark_reviewed", frames: range });
 }
 
 function wireToolbar() {
@@ -577,6 +600,8 @@ function wireToolbar() {
   $("delete").addEventListener("click", deleteSelected);
   $("merge").addEventListener("click", mergeSelected);
   $("split").addEventListener("click", splitSelected);
+  $("hide").addEventListener("click", hideSelected);
+  $("trim").addEventListener("click", trimSelected);
   $("parked").addEventListener("click", () => setMotion("parked"));
   $("moving").addEventListener("click", () => setMotion("moving"));
   $("add").addEventListener("click", () => setAddMode(!state.addMode));
@@ -628,6 +653,7 @@ function onKey(event) {
   else if (event.key === "a") setAddMode(!state.addMode);
   else if (event.key === "m") mergeSelected();
   else if (event.key === "s") splitSelected();
+  else if (event.key === "h") hideSelected();
   else if (event.key === "p") toggleMotion();
   else handled = false;
   if (handled) event.preventDefault();

@@ -243,3 +243,30 @@ def test_keyframes_of_a_moving_car(api, review_page, small_session, small_drive)
     )
     assert stroke == "rgb(61, 155, 255)"  # interpolated: blue (human orange, machine green)
     page.shot("interpolated")
+
+
+def test_hide_in_a_frame_and_trim(api, review_page, small_session, small_drive):
+    car = car_id(api, small_session, small_drive, PARKED)
+    before = frames_of(served_labels(api, small_session), car)
+    assert len(before) > 6
+    page = review_page.open(session=small_session)
+    page.go(before[2])
+    page.click_label(car)
+    page.edit(lambda: page.page.keyboard.press("h"))  # hide it in this frame only
+    assert frames_of(served_labels(api, small_session), car) == [
+        k for k in before if k != before[2]
+    ]
+    assert drawn(page, car) is None
+    page.shot("hidden")
+    page.go(before[4])
+    page.click_label(car)
+    page.page.fill("#review-first", str(before[3]))
+    page.page.fill("#review-last", str(before[5]))
+    page.edit(lambda: page.page.click("#trim"))
+    assert frames_of(served_labels(api, small_session), car) == before[3:6]
+    page.go(before[6])
+    assert drawn(page, car) is None
+    page.shot("trimmed")
+    ops = [c["op"] for c in api.get(f"/v1/sessions/{small_session}/corrections").json()[
+        "corrections"]]  # fmt: skip
+    assert ops == ["hide", "trim"]
