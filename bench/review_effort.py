@@ -256,6 +256,7 @@ def review_drive(
         min_depth=config.labels.min_depth,
         max_range=config.association.max_range,
         nms_iou=config.labels.nms_iou,
+        max_truncated=config.labels.max_truncated,
         max_corrections=max_corrections,
         progress=(lambda line: log(f"  {drive.name}: {line}")) if log else None,
     )

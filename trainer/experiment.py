@@ -550,18 +550,20 @@ def _reviewed(
 ) -> tuple[Path, dict]:
     """The proposed session's labels after a simulated reviewer who knows the ground truth
     corrected them through the review API (:mod:`mapping.benchmark.reviewer`: the fewest
-    corrections it finds to recall ≥ 0.95 at precision ≥ 0.99). Frames of a drive it brought
-    to that target are marked reviewed, so they train with background loss."""
-    from mapping.benchmark.reviewer import Reviewer
+    corrections it finds to recall ≥ 0.95 at precision ≥ 0.99, on the cars the study scores
+    its labels on, :func:`moderate_for`: these sessions label no car truncated beyond 0.7, so
+    some of the cars "all in view" holds are never labelled). Frames of a drive
+    it brought to that target are marked reviewed, so they train with background loss."""
+    from mapping.benchmark.reviewer import Reviewer, Target
 
     assert seq.ground_truth is not None
     config = MapConfig().updated(cfg.labeling.map_options("score"))
     outcome = Reviewer(
         client, session, seq.camera, np.asarray(seq.T_world_cam), seq.ground_truth,
         {t for t, m in seq.moving.items() if m},
+        Target(difficulty=moderate_for(seq.camera.height)),
         min_depth=config.labels.min_depth, max_range=config.association.max_range,
-        nms_iou=config.labels.nms_iou, hide_coverage=config.labels.hide_coverage,
-        read_all=False,
+        nms_iou=config.labels.nms_iou, max_truncated=config.labels.max_truncated, read_all=False,
     ).run()  # fmt: skip
     if outcome.reached:
         version = client.all_labels(session, 0, 0)["version"]

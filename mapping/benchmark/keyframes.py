@@ -45,8 +45,9 @@ from scipy.spatial.transform import Rotation, Slerp
 from mapping.contracts.detections import Detection
 from mapping.evaluation.kitti_sets import ALL_IN_VIEW
 from mapping.evaluation.metrics import Difficulty
-from mapping.geometry.boxes import box_corners, paired_iou, project_boxes
+from mapping.geometry.boxes import box_corners, clip_boxes, paired_iou, project_boxes
 from mapping.geometry.camera import Camera
+from mapping.geometry.reprojection import truncation
 from mapping.geometry.transforms import heading_of_axis, rot_y
 
 __all__ = [
@@ -160,6 +161,7 @@ def project_world_boxes(
     dims: np.ndarray,
     min_depth: float = 0.0,
     max_depth: float = math.inf,
+    max_truncated: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """N world boxes, each seen from its own pose: what
     :func:`mapping.geometry.reprojection.project_landmarks` gives box by box, in one call.
@@ -169,6 +171,8 @@ def project_world_boxes(
         T_world_cam: (N, 4, 4) the poses (or (4, 4): one pose for every box).
         location_world: (N, 3) bottom centres; R_world_obj: (N, 3, 3); dims: (N, 3).
         min_depth, max_depth: the box centre's depth in front of camera 2 must lie within.
+        max_truncated: the largest share of the box's projection outside the image (KITTI's
+            ``truncated``) of a visible box.
 
     Returns:
         boxes: (N, 4) clipped to the image (NaN where not visible); visible: (N,) bool.
@@ -188,10 +192,14 @@ def project_world_boxes(
     location_cam = np.einsum("nji,nj->ni", R_wc, loc - t_wc)  # R_wcᵀ (p − t)
     rotation_y = np.asarray(heading_of_axis(np.einsum("nji,nj->ni", R_wc, R[:, :, 0])))
     corners = box_corners(dims, location_cam, rotation_y)
-    boxes, valid = project_boxes(camera, corners, near=0.1)
+    unclipped, valid = project_boxes(camera, corners, near=0.1, clip=False)
+    boxes, valid = clip_boxes(camera, unclipped, valid)
     centre = location_cam - np.array([0.0, 0.5, 0.0]) * dims[:, :1]
     depth = centre @ camera.P[2, :3] + camera.P[2, 3]
     visible = valid & (depth >= min_depth) & (depth <= max_depth)
+    if max_truncated < 1.0:
+        shown = np.where(valid[:, None], boxes, 0.0)
+        visible &= truncation(shown, np.where(valid[:, None], unclipped, 0.0)) <= max_truncated
     boxes[~visible] = np.nan
     return boxes, visible
 

@@ -171,8 +171,8 @@ class _Labels:
             )
         )
 
-    def shown(self, hide_coverage: float) -> _Labels:
-        """Without the placed labels that nearer labels cover ``hide_coverage`` or more (the
+    def shown(self) -> _Labels:
+        """Without the placed labels that nearer labels cover wholly (the
         service's rule; machine labels keep theirs), nearest first as the service answers."""
         labels = self.without(np.argsort(self.depth, kind="stable"))
         placed = np.flatnonzero(~labels.machine)
@@ -190,12 +190,12 @@ class _Labels:
         inter = np.maximum(w, 0.0) * np.maximum(h, 0.0)
         nearer = labels.depth[None, :] < labels.depth[placed, None]
         area = (b[placed, 2] - b[placed, 0]) * (b[placed, 3] - b[placed, 1])
-        if not ((inter * nearer).sum(axis=1) >= hide_coverage * area - 1e-9).any():
+        if not ((inter * nearer).sum(axis=1) >= area - 1e-9).any():
             return labels
         coverage = occlusion_coverage(labels.boxes, labels.depth)
-        full = np.flatnonzero(~labels.machine & (coverage >= hide_coverage))
+        full = np.flatnonzero(~labels.machine & (coverage >= 1.0))
         hidden = np.zeros(len(labels.cars), dtype=bool)
-        hidden[full] = exact_coverage(labels.boxes, labels.depth, full) >= hide_coverage
+        hidden[full] = exact_coverage(labels.boxes, labels.depth, full) >= 1.0
         return labels.without(~hidden)
 
     def same(self, other: _Labels) -> bool:
@@ -414,10 +414,9 @@ class Reviewer:
         ground_truth: frame → KITTI tracking labels.
         moving: track ids of the moving cars.
         target: the end quality.
-        min_depth, max_range, nms_iou, hide_coverage: the session's ``labels.min_depth``,
-            ``association.max_range``, ``labels.nms_iou`` and ``labels.hide_coverage`` (where
-            a placed box is labelled, which machine labels give way to it, when nearer labels
-            hide it).
+        min_depth, max_range, nms_iou, max_truncated: the session's ``labels.min_depth``,
+            ``association.max_range``, ``labels.nms_iou`` and ``labels.max_truncated`` (where
+            a placed box is labelled, which machine labels give way to it).
         max_corrections: a bound on the corrections (None: 20 per ground-truth car + 50).
         error_weight: what the errors a plan fixes weigh in its gain beside the distance to
             the target it closes (see the module docstring).
@@ -441,7 +440,7 @@ class Reviewer:
         min_depth: float = 1.0,
         max_range: float = 100.0,
         nms_iou: float = 0.7,
-        hide_coverage: float = 1.0,
+        max_truncated: float = 1.0,
         max_corrections: int | None = None,
         error_weight: float = 0.1,
         read_all: bool = True,
@@ -454,7 +453,7 @@ class Reviewer:
         self.n_frames = len(self.T)
         self.target = target or Target()
         self.min_depth, self.max_range, self.nms_iou = min_depth, max_range, nms_iou
-        self.hide_coverage = hide_coverage
+        self.max_truncated = max_truncated
         self.progress = progress
         self.error_weight = error_weight
         self.read_all = read_all
@@ -754,7 +753,7 @@ class Reviewer:
             if c.deleted or not c.holds(frame):
                 continue
             labels, added = labels.plus(car, box, depth), True
-        return labels.shown(self.hide_coverage) if added else labels
+        return labels.shown() if added else labels
 
     def _place(self, car: int, placement: dict[int, tuple[np.ndarray, float]]) -> None:
         """Records where ``car``'s box is placed now (replacing where it was)."""
@@ -867,7 +866,7 @@ class Reviewer:
                     dup = _iou(labels.boxes, box[None])[:, 0] >= self.nms_iou
                     keep &= ~(dup & labels.machine)
                 changes[k] = labels.without(keep).plus(car, box, float(depth[i]))
-                changes[k] = changes[k].shown(self.hide_coverage)
+                changes[k] = changes[k].shown()
         return changes
 
     def _seen(
@@ -876,7 +875,7 @@ class Reviewer:
         """(boxes, depth, visible) of world boxes, one per frame, as the service places them."""
         T = self.T[frames]
         boxes, visible = project_world_boxes(
-            self.camera, T, loc, R, dims, self.min_depth, self.max_range
+            self.camera, T, loc, R, dims, self.min_depth, self.max_range, self.max_truncated
         )
         depth = np.einsum("ni,ni->n", T[:, :3, 2], loc - T[:, :3, 3])  # camera z
         return boxes, depth, visible

@@ -19,7 +19,9 @@ Semantics:
   :data:`REATTACH_GATE` car lengths, at least 2 m), or is listed as unattached and not applied.
 * A car a person placed (a pin, keyframes, or one confirmed parked) is labelled in every frame
   where its box is in view: in front of the camera, within the map's range, truncated at most
-  ``labels.max_truncated``, covered by nearer cars less than ``labels.hide_coverage``. Machine
+  ``labels.max_truncated``, not wholly covered by nearer cars (``labels.hide_coverage`` is the
+  machine's doubt of its own labels; a person's box is not doubted: its ``occluded`` says how
+  hidden it is). Machine
   labels that duplicate it (IoU ≥ ``labels.nms_iou``) give way, and so do those of a new
   landmark where a person deleted a parked car (unless the map takes it for moving, or a
   correction names it): a deleted car is not resurrected, and a car passing is not hidden.
@@ -600,7 +602,7 @@ class Review:
 
     def _finish(self, labels: list[Detection]) -> list[Detection]:
         """Occlusion afresh over the frame's labels; placed cars covered beyond
-        ``hide_coverage`` or truncated beyond ``max_truncated`` dropped."""
+        wholly or truncated beyond ``max_truncated`` dropped."""
         if not labels:
             return labels
         c = self.map.config.labels
@@ -609,9 +611,9 @@ class Review:
         coverage = occlusion_coverage(boxes, depth)
         level = occlusion_level(coverage)
         placed = np.array([d.extra.get("origin", "machine") != "machine" for d in labels])
-        full = np.flatnonzero(placed & (coverage >= c.hide_coverage))
+        full = np.flatnonzero(placed & (coverage >= 1.0))
         hidden = np.zeros(len(labels), dtype=bool)  # a person's box: hidden if wholly covered
-        hidden[full] = exact_coverage(boxes, depth, full) >= c.hide_coverage
+        hidden[full] = exact_coverage(boxes, depth, full) >= 1.0
         out = []
         for k, d in enumerate(labels):
             origin = d.extra.get("origin", "machine")
