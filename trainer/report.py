@@ -70,7 +70,10 @@ def _closed(b: float | None, v: float | None, u: float | None) -> float:
 
 
 def _gap(report: dict, key: tuple[str, str], variant: str, part: str = "results") -> float:
-    return _closed(*(_mean(report, x, key, part) for x in ("baseline", variant, "upper")))
+    """The gap closed, over the splits ``variant`` ran in (its baseline and upper bound
+    those splits' too)."""
+    ran = {"splits": [s for s in report["splits"] if variant in s.get(part, {})]}
+    return _closed(*(_mean(ran, x, key, part) for x in ("baseline", variant, "upper")))
 
 
 def _table_cells(report: dict, variant: str, part: str = "results") -> str:
@@ -136,7 +139,9 @@ def summary_table(report: dict) -> str:
     present = [v for v in NAMES if any(v in s["results"] for s in report["splits"])]
     for v in present:
         ap = np.mean([s["results"][v]["ap"] for s in report["splits"] if v in s["results"]])
-        lines.append(f"| {NAMES[v]} | {_f(ap)} | {_table_cells(report, v)}")
+        splits = [str(s["split"]) for s in report["splits"] if v in s["results"]]
+        only = "" if len(splits) == len(report["splits"]) else f" (split {', '.join(splits)} only)"
+        lines.append(f"| {NAMES[v]}{only} | {_f(ap)} | {_table_cells(report, v)}")
     return "\n".join(lines) + "\n"
 
 
@@ -209,6 +214,14 @@ def _quality_table(quality: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _metric(result: dict | None, key: tuple[str, str | None]) -> float | None:
+    """One metric of a variant's result (None: the variant did not run in that split, as
+    "reviewed" beyond ``labeling.review_splits``)."""
+    if result is None:
+        return None
+    return result[key[0]] if key[1] is None else result[key[0]][key[1]]
+
+
 def _plots(out: Path, report: dict) -> list[str]:
     import matplotlib
 
@@ -229,12 +242,7 @@ def _plots(out: Path, report: dict) -> list[str]:
     ):
         width = 0.8 / max(len(report["splits"]), 1)
         for s, split in enumerate(report["splits"]):
-            vals = [
-                split["results"][v][key[0]]
-                if key[1] is None
-                else split["results"][v][key[0]][key[1]]
-                for v in variants
-            ]
+            vals = [_metric(split["results"].get(v), key) for v in variants]
             vals = [np.nan if x is None else x for x in vals]
             ax.bar(np.arange(len(variants)) + s * width, vals, width, label=f"split {s}")
         ax.set_xticks(np.arange(len(variants)) + width * (len(report["splits"]) - 1) / 2)

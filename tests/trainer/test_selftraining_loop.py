@@ -114,6 +114,24 @@ def test_report_files(smoke):
     assert frames and all(f.name in text for f in frames)
 
 
+def test_report_with_a_variant_in_one_split_only(smoke, tmp_path):
+    """The reviewed variant runs in the first ``labeling.review_splits`` splits only: the
+    report (tables and plots) takes a split without it."""
+    import copy
+
+    from trainer.report import write_report
+
+    out, report = smoke
+    assert "reviewed" in report["splits"][0]["results"]
+    second = copy.deepcopy(report["splits"][0])
+    second["split"] = 1
+    for part in ("results", "common"):
+        (second.get(part) or {}).pop("reviewed", None)
+    write_report(tmp_path, {**report, "splits": [report["splits"][0], second]}, out / "data")
+    text = (tmp_path / "report.md").read_text()
+    assert "(split 0 only)" in text and (tmp_path / "metrics.png").stat().st_size > 1000
+
+
 def test_finetune_cli_pulls_from_a_live_service_and_activates(smoke, tmp_path, capsys):
     from service.client import Client
     from trainer.cli_finetune import main as finetune_main
