@@ -40,17 +40,10 @@ from typing import Any
 import numpy as np
 
 from mapping.contracts.detections import Detection
-from mapping.geometry.boxes import box_to_world, float3, float4, iou_2d
-from mapping.geometry.reprojection import (
-    exact_coverage,
-    occlusion_coverage,
-    occlusion_level,
-    project_landmarks,
-    truncation,
-)
-from mapping.geometry.transforms import alpha_from_rotation_y, wrap_angle
+from mapping.geometry.boxes import box_to_world, float3, iou_2d
 from mapping.landmark_map import LandmarkMap, fusion_settings
 from mapping.map import estimate as est
+from mapping.review import placing
 from mapping.review.cars import Car, Part
 from mapping.review.corrections import Correction, CorrectionError, WorldBox
 
@@ -195,7 +188,7 @@ class Review:
                 box = None if fused is None or not car.holds(frame) else (fused, "machine")
             if box is not None:
                 placed.append((car, *box))
-        labels = self._placed_labels(frame, T, placed)
+        labels = placing.placed_labels(self.map, T, placed)
         taken = {d.track_id for d in labels}
         best: dict[int, Detection] = {}
         touched = bool(labels)
@@ -218,7 +211,7 @@ class Review:
         touched = touched or len(rest) < len(best)
         if not touched:
             return machine
-        return self._finish(labels + rest)
+        return placing.finish(self.map.config, labels + rest)
 
     def cars_json(self) -> list[dict[str, Any]]:
         """Every car of the review in the world (the machine's landmarks, corrected), for a
@@ -464,7 +457,7 @@ class Review:
         observed frames, and where its pin is in view."""
         frames: list[float] = list(car.keyframes)
         if car.pin is not None and car.motion != "moving":
-            frames += self._in_view(car.pin)
+            frames += placing.in_view(self.map, car.pin)
         for part in car.parts:
             lm = self.map.state.landmarks.get(part.landmark)
             if lm is not None and lm.n_obs:
@@ -478,27 +471,6 @@ class Review:
             first, last = max(first, car.span[0]), min(last, car.span[1])
         return [int(first), int(last)] if first <= last else []
 
-    def _in_view(self, box: WorldBox) -> list[float]:
-        """First and last frame whose camera sees ``box`` in range, about (its centre in the
-        image widened by its extent), or none."""
-        indices = np.array(self.map.state.frames.indices())
-        if not len(indices):
-            return []
-        T = np.stack([self.map.state.frames[int(i)].T_world_cam for i in indices])
-        centre = box.location - np.array([0.0, 0.5 * box.dims[0], 0.0])
-        cam = np.einsum("fji,fj->fi", T[:, :3, :3], centre - T[:, :3, 3])  # Rᵀ (x − t)
-        P = self.map.camera.P
-        image = cam @ P[:, :3].T + P[:, 3]
-        depth = image[:, 2]
-        c = self.map.config
-        ok = (depth >= c.labels.min_depth) & (depth <= c.association.max_range)
-        safe = np.where(ok, depth, 1.0)
-        u = image[:, 0] / safe
-        half = 0.5 * P[0, 0] * float(max(box.dims[1], box.dims[2])) / safe  # its extent, pixels
-        ok &= (u >= -half) & (u <= self.map.camera.width + half)
-        seen = indices[ok]
-        return [float(seen.min()), float(seen.max())] if len(seen) else []
-
     def _machine_label(self, d: Detection, car: Car, T: np.ndarray) -> Detection | None:
         """A machine label of a corrected car: its refit box or its person's size (None: that
         box is out of view)."""
@@ -510,63 +482,11 @@ class Review:
         box = car.refit or _label_world_box(d, T)
         if car.dims is not None:
             box = WorldBox(box.location, box.R, car.dims)
-        placed = self._project(T, [box])
+        placed = placing.project(self.map, T, [box])
         if placed is None or placed[2][0] is None:
             return None
         return d.with_(dims=float3(box.dims), location=placed[0][0], rotation_y=placed[1][0],
                        bbox=placed[2][0], truncated=float(placed[3][0]))  # fmt: skip
-
-    # ------------------------------------------------------------------ placing
-
-    def _project(
-        self, T: np.ndarray, boxes: Sequence[WorldBox]
-    ) -> tuple[list[tuple[float, float, float]], list[float], list[Any], np.ndarray] | None:
-        """(locations, headings, 2D boxes (None: not in view), truncations) of world boxes
-        seen from pose ``T``; None for no boxes."""
-        if not boxes:
-            return None
-        proj = project_landmarks(
-            self.map.camera, T,
-            np.stack([b.location for b in boxes]), np.stack([b.R for b in boxes]),
-            np.stack([b.dims for b in boxes]), self.map.config.labels.min_depth,
-        )  # fmt: skip
-        ok = proj.visible & (proj.depth <= self.map.config.association.max_range)
-        assert proj.boxes_unclipped is not None
-        clipped = np.where(ok[:, None], proj.boxes, 0.0)
-        return (
-            [float3(x) for x in proj.location_cam],
-            [float(x) for x in proj.rotation_y],
-            [float4(b) if v else None for b, v in zip(proj.boxes, ok, strict=True)],
-            truncation(clipped, np.where(ok[:, None], proj.boxes_unclipped, 0.0)),
-        )
-
-    def _placed_labels(
-        self, frame: int, T: np.ndarray, placed: list[tuple[Car, WorldBox, str]]
-    ) -> list[Detection]:
-        projected = self._project(T, [box for _, box, _ in placed])
-        if projected is None:
-            return []
-        locations, headings, boxes, truncated = projected
-        labels = []
-        for (car, box, origin), loc, ry, bbox, trunc in zip(placed, locations, headings, boxes,
-                                                            truncated, strict=True):  # fmt: skip
-            if bbox is None:
-                continue
-            labels.append(Detection(
-                type="Car",
-                truncated=float(trunc),
-                alpha=float(alpha_from_rotation_y(ry, loc[0], loc[2])),
-                bbox=bbox,
-                dims=float3(box.dims),
-                location=loc,
-                rotation_y=float(wrap_angle(ry)),
-                score=1.0 if origin != "machine" else 0.99,
-                track_id=car.id,
-                extra={"landmark_id": car.id, "origin": origin, "heading_vouched": True,
-                       "corrections": list(car.corrections), "status": car.motion or "",
-                       "revision": self.map.revision},
-            ))  # fmt: skip
-        return labels
 
     def _not_duplicates(
         self, machine: list[Detection], placed: list[Detection], T: np.ndarray
@@ -578,7 +498,7 @@ class Review:
         if not machine:
             return machine
         walls = [d.bbox for d in placed]
-        projected = self._project(T, self._deleted_boxes)
+        projected = placing.project(self.map, T, self._deleted_boxes)
         deleted = [] if projected is None else [b for b in projected[2] if b is not None]
         if not walls and not deleted:
             return machine
@@ -599,33 +519,6 @@ class Review:
             return False
         lm = self.map.state.landmarks.get(lid)
         return lm is not None and lm.status != "moving"
-
-    def _finish(self, labels: list[Detection]) -> list[Detection]:
-        """Occlusion afresh over the frame's labels; placed cars covered beyond
-        wholly or truncated beyond ``max_truncated`` dropped."""
-        if not labels:
-            return labels
-        c = self.map.config.labels
-        boxes = np.array([d.bbox for d in labels], dtype=np.float64)
-        depth = np.array([d.location[2] for d in labels])
-        coverage = occlusion_coverage(boxes, depth)
-        level = occlusion_level(coverage)
-        placed = np.array([d.extra.get("origin", "machine") != "machine" for d in labels])
-        full = np.flatnonzero(placed & (coverage >= 1.0))
-        hidden = np.zeros(len(labels), dtype=bool)  # a person's box: hidden if wholly covered
-        hidden[full] = exact_coverage(boxes, depth, full) >= 1.0
-        out = []
-        for k, d in enumerate(labels):
-            origin = d.extra.get("origin", "machine")
-            if origin == "machine" and "corrections" not in d.extra:
-                extra = {**d.extra, "origin": "machine", "corrections": []}
-                out.append(d.with_(occluded=int(level[k]), extra=extra))
-                continue
-            if origin != "machine" and (hidden[k] or d.truncated > c.max_truncated):
-                continue
-            out.append(d.with_(occluded=int(level[k])))
-        out.sort(key=lambda d: d.location[2])
-        return out
 
 
 def _label_world_box(d: Detection, T_world_cam: np.ndarray) -> WorldBox:
