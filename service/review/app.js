@@ -41,7 +41,7 @@ const state = {
 
 // Frame-change times (ms: the synchronous redraw after the frame changes, image swap
 // included when the image is cached), for tests and benches to read.
-const timings = { frameChanges: [], last: null, loads: [], edits: [] };
+const timings = { frameChanges: [], last: null, loads: [], edits: [], syncs: [] };
 window.reviewTimings = timings;
 
 let imageView;
@@ -204,6 +204,37 @@ async function load() {
     ]);
     if (bundle.version === labels.version) break;
   }
+  applyBundle(bundle, labels.frames);
+  timings.loads.push(performance.now() - t0);
+}
+
+/** The frames within this many of the current one come first after an edit. */
+const NEAR_FRAMES = 30;
+
+/** After an edit: the bundle and the labels of the frames near the current one (the page
+ * redraws from them at once), then, from the function it returns, every frame's labels
+ * (a version that moved on between the two: everything again). */
+async function refresh() {
+  const here = currentFrame() ? currentFrame().index : 0;
+  const [bundle, near] = await Promise.all([
+    state.api.bundle(state.sessionId),
+    state.api.labels(state.sessionId, Math.max(0, here - NEAR_FRAMES), here + NEAR_FRAMES),
+  ]);
+  if (bundle.version !== near.version) {
+    await load();
+    return async () => {};
+  }
+  applyBundle(bundle, near.frames, true);
+  return async () => {
+    const all = await state.api.labels(state.sessionId);
+    if (all.version !== state.bundle.version) await load();
+    else state.labels = new Map(all.frames.map((frame) => [frame.index, frame.labels]));
+  };
+}
+
+/** Takes a bundle and the labels of some frames (``merge``: over those the page has, else
+ * for all); redraws the drive-wide parts. */
+function applyBundle(bundle, frames, merge = false) {
   state.bundle = bundle;
   state.frames = bundle.frames
     .map((frame) => {
@@ -213,9 +244,9 @@ async function load() {
     .sort((a, b) => a.index - b.index);
   state.cars = new Map(bundle.cars.map((car) => [car.id, car]));
   state.images.withImage = new Set(bundle.frames.filter((f) => f.has_image).map((f) => f.index));
-  state.labels = new Map(labels.frames.map((frame) => [frame.index, frame.labels]));
+  if (!merge) state.labels = new Map();
+  for (const frame of frames) state.labels.set(frame.index, frame.labels);
   state.selected = state.selected.filter((id) => state.cars.has(id) || labelledAnywhere(id));
-  timings.loads.push(performance.now() - t0);
   document.body.dataset.version = bundle.version;
   $("session-name").textContent = bundle.session_id;
   const { camera } = bundle;
@@ -415,9 +446,24 @@ async function correct(op, after) {
       failed(err, `Could not ${op.op.replace("_", " ")}`);
     }
   }
-  await reload();
+  let rest = null;
+  try {
+    rest = await refresh();
+  } catch (err) {
+    failed(err, "Could not reload the session");
+  }
   if (answer && after) after(answer);
-  timings.edits.push(performance.now() - t0);
+  redraw();
+  timings.edits.push(performance.now() - t0); // the edit shown in this frame
+  if (rest) {
+    setStatus("syncing");
+    try {
+      await rest();
+    } catch (err) {
+      failed(err, "Could not reload the session");
+    }
+    timings.syncs.push(performance.now() - t0);
+  }
   editing = false;
   redraw();
   setStatus("ready");

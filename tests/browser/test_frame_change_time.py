@@ -56,14 +56,16 @@ def test_frame_change_time(api, review_page):
     labels = len(page.labels())
     page.shot("frame-600")
     car = min(page.labels(), key=lambda lab: abs(lab["location"][2] - 15.0))["car"]
-    page.edit(lambda: page.drag_bev(car, (0.5, 0.0)))  # an edit: post, then reload it all
+    page.edit(lambda: page.drag_bev(car, (0.5, 0.0)))  # an edit: post, near frames, then all
     edit = page.page.evaluate("window.reviewTimings.edits.at(-1)")
+    synced = page.page.evaluate("window.reviewTimings.syncs.at(-1)")
     median, p95 = np.median(steps), np.percentile(steps, 95)
     print(
         f"\n{FRAMES} frames, {landmarks} landmarks, {labels} labels at frame 600: "
         f"frame change {median:.2f} ms median, {p95:.2f} ms p95 (redraw alone "
         f"{np.median(redraws):.2f} ms); page load {loaded:.0f} ms, an edit {edit:.0f} ms "
-        f"(posted, bundle and all labels fetched again, redrawn); upload {uploaded:.1f} s"
+        f"(posted, the bundle and the labels of the frames near this one fetched, redrawn), "
+        f"every frame's labels again after {synced:.0f} ms; upload {uploaded:.1f} s"
     )
     assert landmarks >= 0.9 * CARS
     assert p95 < 2000.0

@@ -270,3 +270,34 @@ def test_hide_in_a_frame_and_trim(api, review_page, small_session, small_drive):
     ops = [c["op"] for c in api.get(f"/v1/sessions/{small_session}/corrections").json()[
         "corrections"]]  # fmt: skip
     assert ops == ["hide", "trim"]
+
+
+def test_an_edit_shows_in_this_frame_before_every_frame_is_fetched(
+    api, review_page, small_session, small_drive
+):
+    car = car_id(api, small_session, small_drive, PARKED)
+    page = review_page.open(session=small_session)
+    page.go(6)
+    held: list = []
+
+    def hold_all_labels(route):  # the labels of every frame (no range): held back
+        if "first=" in route.request.url:
+            route.continue_()
+        else:
+            held.append(route)
+
+    page.page.route("**/labels*", hold_all_labels)
+    page.drag_bev(car, (1.5, -1.0))
+    page.page.wait_for_function("document.body.dataset.state === 'syncing'", timeout=30_000)
+    moved = np.add(PARKED.location_world, [1.5, 0.0, -1.0])
+    shown = drawn(page, car)
+    assert shown is not None and shown["origin"] == "human"
+    np.testing.assert_allclose(to_world(small_drive, 6, shown["location"])[[0, 2]],
+                               moved[[0, 2]], atol=0.2)  # fmt: skip
+    assert len(held) == 1
+    held[0].continue_()
+    page.page.wait_for_function("document.body.dataset.state === 'ready'", timeout=30_000)
+    far = max(frames_of(served_labels(api, small_session), car))
+    page.go(far)
+    assert drawn(page, car)["origin"] == "human"  # every frame's labels, once they came
+    page.page.unroute("**/labels*")
