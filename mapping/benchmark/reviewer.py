@@ -31,7 +31,7 @@ from mapping.benchmark.keyframes import (
 )
 from mapping.contracts.detections import Detection
 from mapping.evaluation.kitti_sets import ALL_IN_VIEW
-from mapping.evaluation.metrics import Difficulty
+from mapping.evaluation.metrics import Difficulty, intersection_over_first
 from mapping.geometry.boxes import iou_2d, paired_iou
 from mapping.geometry.reprojection import exact_coverage, occlusion_coverage
 from mapping.geometry.transforms import rot_y
@@ -247,16 +247,6 @@ def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.asarray(np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0))
 
 
-def _over_first(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ix1 = np.maximum(a[:, None, 0], b[None, :, 0])
-    iy1 = np.maximum(a[:, None, 1], b[None, :, 1])
-    ix2 = np.minimum(a[:, None, 2], b[None, :, 2])
-    iy2 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
-    area = np.clip((a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]), 1e-9, None)
-    return np.asarray(inter / area[:, None])
-
-
 def count_frame(
     boxes: np.ndarray, scores: np.ndarray, truth: _Truth, iou: float, min_height: float
 ) -> tuple[int, int, np.ndarray]:
@@ -283,7 +273,7 @@ def count_frame(
     hit_dontcare = np.zeros(m, dtype=bool)
     if len(truth.dontcare):
         hit_dontcare = np.asarray(
-            (_over_first(boxes, truth.dontcare) >= _DONTCARE_OVERLAP).any(axis=1)
+            (intersection_over_first(boxes, truth.dontcare) >= _DONTCARE_OVERLAP).any(axis=1)
         )
     short = (boxes[:, 3] - boxes[:, 1]) < min_height
     hits = iou_care >= iou

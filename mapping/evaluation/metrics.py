@@ -47,6 +47,7 @@ __all__ = [
     "average_precision",
     "depth_metrics",
     "evaluate",
+    "intersection_over_first",
     "match_frame",
     "viewpoint_errors",
     "viewpoint_metrics",
@@ -100,7 +101,9 @@ class FrameMatch:
     care: list[int] = field(default_factory=list)
 
 
-def _intersection_over_first(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
+def intersection_over_first(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
+    """(A, B) the share of each box of ``boxes_a`` that each box of ``boxes_b`` covers (how
+    much of a label lies in a DontCare region)."""
     ix1 = np.maximum(boxes_a[:, None, 0], boxes_b[None, :, 0])
     iy1 = np.maximum(boxes_a[:, None, 1], boxes_b[None, :, 1])
     ix2 = np.minimum(boxes_a[:, None, 2], boxes_b[None, :, 2])
@@ -134,7 +137,7 @@ def match_frame(
     pred_boxes = boxes(preds, pred_idx)
     iou_care = iou_2d(pred_boxes, boxes(gts, care))
     iou_ignore = iou_2d(pred_boxes, boxes(gts, ignore))
-    over_dontcare = _intersection_over_first(pred_boxes, boxes(gts, dontcare))
+    over_dontcare = intersection_over_first(pred_boxes, boxes(gts, dontcare))
     order = sorted(range(len(pred_idx)), key=lambda k: -(preds[pred_idx[k]].score or 0.0))
     taken = np.zeros(len(care), dtype=bool)
     for k in order:
