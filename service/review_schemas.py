@@ -21,6 +21,7 @@ __all__ = [
 
 Id = Annotated[int, Field(ge=0, le=2**62)]
 Motion = Literal["parked", "moving"]
+FrameRange = Annotated[list[Id], Field(min_length=2, max_length=2, description="first, last")]
 
 
 class BoxIn(_In):
@@ -94,7 +95,7 @@ class TrimIn(_Correction):
 
     op: Literal["trim"]
     landmark: Id
-    frames: list[Id] = Field(min_length=2, max_length=2, description="first, last")
+    frames: FrameRange
 
 
 class HideIn(_Correction):
@@ -102,14 +103,14 @@ class HideIn(_Correction):
 
     op: Literal["hide"]
     landmark: Id
-    frames: list[Id] = Field(min_length=2, max_length=2, description="first, last")
+    frames: FrameRange
 
 
 class MarkReviewedIn(_Correction):
     """A person checked these frames: their labels are complete."""
 
     op: Literal["mark_reviewed"]
-    frames: list[Id] = Field(min_length=2, max_length=2, description="first, last")
+    frames: FrameRange
 
 
 CorrectionIn = Annotated[
