@@ -1352,8 +1352,11 @@ class Reviewer:
                     done,
                 )
             )
-        plans += self._trim_plans(car, frames, group, track)
-        plans += self._hide_plans(car, frames, group, track)
+        own = {k: self.outcome[k][self.labels[k].cars == car] for k in frames.tolist()}
+        true = [k for k, o in own.items() if (o >= 0).any()]  # ascending, as frames
+        false = [k for k, o in own.items() if (o == -1).all()]
+        plans += self._trim_plans(car, frames, true, group, track)
+        plans += self._hide_plans(car, frames, true, false, group, track)
         return plans, frames
 
     def _deleted_box(self, car: int, pinned: bool = True) -> _Box | None:
@@ -1429,14 +1432,17 @@ class Reviewer:
         return ("moving" if track.moving else "static"), track
 
     def _trim_plans(
-        self, car: int, frames: np.ndarray, group: str, track: GroundTruthTrack | None
+        self,
+        car: int,
+        frames: np.ndarray,
+        true: list[int],
+        group: str,
+        track: GroundTruthTrack | None,
     ) -> list[_Plan]:
-        """A car's false labels before its first or after its last true one: trim it to the
-        frames between (one correction for both ends)."""
+        """A car's false labels before its first or after its last true one (``true``: the
+        frames where a label of it is true): trim it to the frames between (one correction
+        for both ends)."""
         c = self._car(car)
-        true = [
-            k for k in frames.tolist() if (self.outcome[k][self.labels[k].cars == car] >= 0).any()
-        ]
         if not true:
             return []
         lo, hi = c.bounds(self.n_frames)
@@ -1453,19 +1459,21 @@ class Reviewer:
         return [self._plan("trim", [step], track, group, changes, {car}, done)]
 
     def _hide_plans(
-        self, car: int, frames: np.ndarray, group: str, track: GroundTruthTrack | None
+        self,
+        car: int,
+        frames: np.ndarray,
+        true: list[int],
+        false: list[int],
+        group: str,
+        track: GroundTruthTrack | None,
     ) -> list[_Plan]:
-        """A car's false labels between true ones (a run of its labelled frames in which none
-        is true): hide it there."""
-        false = [
-            k for k in frames.tolist() if (self.outcome[k][self.labels[k].cars == car] == -1).all()
-        ]
-        true = {
-            k for k in frames.tolist() if (self.outcome[k][self.labels[k].cars == car] >= 0).any()
-        }
+        """A car's false labels between true ones (a run of its labelled frames in which every
+        label of it is false, ``false``, with no frame of ``true`` inside): hide it there."""
+        true_at = np.array(true, dtype=np.int64)
         runs: list[list[int]] = []
         for k in false:
-            between = runs and not any(j in true for j in range(runs[-1][-1], k))
+            # The run goes on while no true frame lies between its last frame and this one.
+            between = runs and np.searchsorted(true_at, runs[-1][-1]) == np.searchsorted(true_at, k)
             if between:
                 runs[-1].append(k)
             else:
