@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, overload
 
@@ -56,14 +56,23 @@ _TEXT = frozenset({"type"})
 _NOT_ON_THE_WIRE = frozenset({"track_id", "extra"})
 
 
-def _wire_value(name: str, value: Any) -> Any:
+def _wire_vector(value: Any) -> list[float]:
+    return [float(v) for v in value]
+
+
+def _wire_optional(value: Any) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _wire_converter(name: str) -> Callable[[Any], Any]:
+    """How a field's value becomes its wire form (chosen by the field's kind)."""
     if name in _VECTORS:
-        return [float(v) for v in value]
+        return _wire_vector
     if name in _OPTIONAL:
-        return None if value is None or not math.isfinite(value) else float(value)
+        return _wire_optional
     if name in _TEXT:
-        return str(value)
-    return int(value) if name in _INTEGERS else float(value)
+        return str
+    return int if name in _INTEGERS else float
 
 
 @dataclass(frozen=True)
@@ -126,10 +135,10 @@ class Detection:
         ≈ 20× slower: the service converts every detection of every frame. NumPy scalars
         (an ``np.int64`` track id) become the Python number of the same value.
         """
-        data = {f.name: _plain(getattr(self, f.name)) for f in fields(self)}
+        data = {name: _plain(getattr(self, name)) for name in _FIELD_NAMES}
         for key in _VECTORS:
             data[key] = [_plain(v) for v in data[key]]
-        data["extra"] = copy.deepcopy(data["extra"])
+        data["extra"] = copy.deepcopy(self.extra) if self.extra else {}
         return data
 
     @classmethod
@@ -137,13 +146,13 @@ class Detection:
         data = dict(data)
         for key in _VECTORS:
             if key in data:
-                data[key] = tuple(float(v) for v in data[key])
+                data[key] = tuple(map(float, data[key]))
         return cls(**data)
 
     def as_wire(self) -> dict[str, Any]:
         """The wire form: :data:`WIRE_FIELDS` in order, as JSON numbers (vectors as lists,
         ``occluded`` an int); a non-finite score or σ is None (JSON has no Inf)."""
-        return {name: _wire_value(name, getattr(self, name)) for name in WIRE_FIELDS}
+        return {name: convert(getattr(self, name)) for name, convert in _WIRE_CONVERTERS}
 
     @classmethod
     def from_wire(cls, data: dict[str, Any]) -> Detection:
@@ -152,9 +161,10 @@ class Detection:
         return cls.from_dict({k: data[k] for k in WIRE_FIELDS if k in data})
 
 
-WIRE_FIELDS: tuple[str, ...] = tuple(
-    f.name for f in fields(Detection) if f.name not in _NOT_ON_THE_WIRE
-)
+_FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(Detection))
+WIRE_FIELDS: tuple[str, ...] = tuple(n for n in _FIELD_NAMES if n not in _NOT_ON_THE_WIRE)
+# Each wire field with its converter, chosen once (the service converts every detection).
+_WIRE_CONVERTERS = tuple((name, _wire_converter(name)) for name in WIRE_FIELDS)
 
 
 def as_arrays(detections: list[Detection]) -> dict[str, np.ndarray]:
