@@ -15,6 +15,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -90,6 +91,8 @@ class CheckedFrame:
         image_sha: SHA-256 of ``image``, or None.
         detections: the fleet's detections, or None: the model detects.
         request_hash: identity of the request (an identical retry is a replay).
+        stored_detections: ``detections`` in their stored form (:meth:`Detection.as_dict`),
+            made once for the request hash and the frame's row; None when not made.
     """
 
     index: int
@@ -100,6 +103,7 @@ class CheckedFrame:
     image_sha: str | None
     detections: list[Detection] | None
     request_hash: str
+    stored_detections: list[dict[str, Any]] | None = None
 
     @classmethod
     def of_record(cls, record: FrameRecord, image: bytes | None, redetect: bool) -> CheckedFrame:
@@ -122,7 +126,7 @@ def _request_hash(
     timestamp: float,
     T: np.ndarray,
     image_sha: str | None,
-    dets: Sequence[Detection] | None,
+    stored_detections: list[dict[str, Any]] | None,
 ) -> str:
     # The keys are part of every stored request hash: renaming one ("pose") would turn an
     # identical retry of a frame committed before into a 409.
@@ -131,7 +135,7 @@ def _request_hash(
         "timestamp": timestamp,
         "pose": T.ravel().tolist(),
         "image": image_sha,
-        "detections": None if dets is None else [d.as_dict() for d in dets],
+        "detections": stored_detections,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -163,6 +167,7 @@ def check_frame(frame: FrameInput, camera: Camera) -> CheckedFrame:
             )
         sha = hashlib.sha256(frame.image).hexdigest()
     detections = None if frame.detections is None else list(frame.detections)
+    stored = None if detections is None else [d.as_dict() for d in detections]
     return CheckedFrame(
         frame.index,
         float(frame.timestamp),
@@ -171,7 +176,8 @@ def check_frame(frame: FrameInput, camera: Camera) -> CheckedFrame:
         ext,
         sha,
         detections,
-        _request_hash(frame.index, frame.timestamp, T_world_cam, sha, frame.detections),
+        _request_hash(frame.index, frame.timestamp, T_world_cam, sha, stored),
+        stored,
     )
 
 
@@ -271,6 +277,9 @@ class FrameStep:
     @staticmethod
     def row(session_id: str, frame: CheckedFrame, detected: Detected) -> FrameRecord:
         """The frame's ``frames`` row."""
+        stored = frame.stored_detections
+        if stored is None or detected.detections is not frame.detections:
+            stored = [d.as_dict() for d in detected.detections]
         return FrameRecord(
             session_id=session_id,
             index=frame.index,
@@ -278,7 +287,7 @@ class FrameStep:
             T_world_cam=frame.T_world_cam.ravel().tolist(),
             image_sha=frame.image_sha,
             image_ext=frame.image_ext,
-            detections=[d.as_dict() for d in detected.detections],
+            detections=stored,
             source=detected.source,
             model_version=detected.model_version,
             request_hash=frame.request_hash,
