@@ -57,6 +57,7 @@ __all__ = [
     "SessionList",
     "SessionOptions",
     "SessionOut",
+    "label_wire",
 ]
 
 
@@ -416,13 +417,19 @@ class LabelOut(DetectionWire):
 
     @classmethod
     def of(cls, det: Detection) -> LabelOut:
-        return cls.model_construct(
-            **det.as_wire(),
-            track_id=det.track_id,
-            origin=det.extra.get("origin", "machine"),
-            corrections=list(det.extra.get("corrections", ())),
-            extra=_json_safe(det.extra),
-        )
+        return cls.model_construct(**label_wire(det))
+
+
+def label_wire(det: Detection) -> dict[str, Any]:
+    """A map label's :class:`LabelOut` fields, in order, as JSON-ready values: its wire
+    form, ``track_id``, ``origin``, ``corrections`` and ``extra`` (non-finite numbers null)."""
+    return {
+        **det.as_wire(),
+        "track_id": None if det.track_id is None else int(det.track_id),
+        "origin": det.extra.get("origin", "machine"),
+        "corrections": list(det.extra.get("corrections", ())),
+        "extra": _json_safe(det.extra),
+    }
 
 
 def _json_safe(value: Any) -> Any:

@@ -160,3 +160,35 @@ def test_the_three_uses_of_the_wire_form_agree(det, tmp_path, camera):
     seq = selftrain.PosedSequence("s", [tmp_path / "0.png"], np.eye(4)[None], camera, np.zeros(1))
     _, recorded = selftrain.stream_sequence(FakeClient(), seq, "n", {}, {0: [det]})
     assert sent == [[wire]] and recorded[0] == [_finite(det)]
+
+
+def test_a_frame_is_answered_as_its_models_would_dump_it():
+    """The frame routes answer plain JSON data (no model per detection); it is what
+    FrameOut, with DetectionWire.of and LabelOut.of, dumps: the same fields, in order, the
+    same values (non-finite ones null, a NumPy track id a number)."""
+    from service.api.routes.frames import _frame_answer
+    from service.schemas import FrameOut
+    from service.session_frames import FrameResult
+
+    labels = [
+        EDGE_CASES[0].with_(track_id=np.int64(4), extra={"origin": "human", "corrections": ["c1"],
+                                                         "n_obs": 3, "r": math.nan}),
+        EDGE_CASES[2].with_(track_id=9, extra={"revision": 5, "nested": {"x": [math.inf, 1.0]}}),
+    ]  # fmt: skip
+    result = FrameResult("s1", 3, 7, list(EDGE_CASES), labels, "precomputed", None, False)
+    model = FrameOut.model_construct(
+        session_id=result.session_id,
+        index=result.index,
+        revision=result.revision,
+        source=result.source,
+        model_version=result.model_version,
+        replayed=result.replayed,
+        detections=[DetectionWire.of(d) for d in result.detections],
+        labels=[LabelOut.of(d) for d in result.labels],
+        labels_deferred=result.labels_deferred,
+    )
+    answer = _frame_answer(result)
+    assert list(answer) == list(FrameOut.model_fields)
+    assert json.dumps(answer) == json.dumps(json.loads(model.model_dump_json()))
+    assert json.loads(json.dumps(answer))["labels"][0]["extra"]["r"] is None
+    assert FrameOut.model_validate(answer).labels[0].track_id == 4

@@ -4,8 +4,9 @@ read a frame, its labels, a preview."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import IO, Annotated, Literal, TypeVar, cast
+from typing import IO, Annotated, Any, Literal, TypeVar, cast
 
+import pydantic_core
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse
@@ -29,6 +30,7 @@ from service.schemas import (
     FrameSource,
     LabelOut,
     LabelsOut,
+    label_wire,
 )
 from service.sessions import FrameInput, FrameResult
 from service.uploads import BodyReader, form_parts
@@ -40,23 +42,27 @@ M = TypeVar("M", bound=BaseModel)
 _FORM_PART_BYTES = 1 << 20  # a single frame's meta: 256 detections are ≈ 90 KB
 
 
-def _frame_out(result: FrameResult) -> FrameOut:
-    return FrameOut.model_construct(
-        session_id=result.session_id,
-        index=result.index,
-        revision=result.revision,
-        source=result.source,
-        model_version=result.model_version,
-        replayed=result.replayed,
-        detections=detections_out(result.detections),
-        labels=[LabelOut.of(d) for d in result.labels],
-        labels_deferred=result.labels_deferred,
-    )
+def _frame_answer(result: FrameResult) -> dict[str, Any]:
+    """``result`` as :class:`FrameOut`'s JSON data, field by field: what ``FrameOut`` with
+    :meth:`DetectionWire.of` and :meth:`LabelOut.of` would dump (a test holds the two
+    equal), without a model per detection: a batch of 32 answers ≈ 700 detections and
+    labels, and a model each cost more than the JSON of it."""
+    return {
+        "session_id": result.session_id,
+        "index": result.index,
+        "revision": result.revision,
+        "source": result.source,
+        "model_version": result.model_version,
+        "replayed": result.replayed,
+        "detections": [d.as_wire() for d in result.detections],
+        "labels": [label_wire(d) for d in result.labels],
+        "labels_deferred": result.labels_deferred,
+    }
 
 
-def _json(model: BaseModel) -> Response:
-    """The answer, serialised here (in the worker thread), not re-validated."""
-    return Response(model.model_dump_json(), media_type="application/json")
+def _json(data: dict[str, Any]) -> Response:
+    """The answer, serialised here (in the worker thread), not validated again."""
+    return Response(pydantic_core.to_json(data), media_type="application/json")
 
 
 def _validated(model: type[M], text: bytes | str, where: str) -> M:
@@ -135,7 +141,7 @@ async def add_frame(session_id: str, request: Request, tenant: Tenant, svc: Svc)
             raise InvalidInput("Field required", "meta")
         meta = _validated(FrameMeta, parts["meta"], "meta")
         result = svc.sessions.add_frame(tenant, session_id, _frame_input(meta, parts.get("image")))
-        return _json(_frame_out(result))
+        return _json(_frame_answer(result))
 
     return await _admitted(request, 1, work)
 
@@ -185,8 +191,7 @@ async def add_frames(
             _frame_input(f, parts.get(f"frames[{i}].image")) for i, f in enumerate(meta.frames)
         ]
         results = svc.sessions.add_frames(tenant, session_id, frames)
-        return _json(FrameBatchOut.model_construct(session_id=session_id,
-                                                   frames=[_frame_out(r) for r in results]))  # fmt: skip
+        return _json({"session_id": session_id, "frames": [_frame_answer(r) for r in results]})
 
     return await _admitted(request, count, work)
 
@@ -236,7 +241,7 @@ async def put_frame(
 
     def work(spool: IO[bytes]) -> Response:
         frame = FrameInput(index, timestamp, _pose_query(T_world_cam), image=spool.read())
-        return _json(_frame_out(svc.sessions.add_frame(tenant, session_id, frame)))
+        return _json(_frame_answer(svc.sessions.add_frame(tenant, session_id, frame)))
 
     return await _admitted(request, 1, work)
 
