@@ -10,12 +10,14 @@ Example::
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import tarfile
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -84,6 +86,12 @@ def _raise_for(response: httpx.Response) -> httpx.Response:
 
 DRIVE_LOG_FILES = ("calib.txt", "poses.txt", "times.txt")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _batches(frames: Iterator[Frame], size: int) -> Iterator[list[Frame]]:
+    """``frames`` in lists of ``size`` (the last one shorter)."""
+    while batch := list(itertools.islice(frames, size)):
+        yield batch
 
 
 def drive_log_files(log_dir: str | os.PathLike) -> dict[str, Path]:
@@ -192,9 +200,15 @@ class Client:
         self.close()
 
     def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
+        return self._send(self._http.build_request(method, url, **kwargs))
+
+    def _send(self, request: httpx.Request) -> httpx.Response:
+        """Sends ``request`` (its body read, so that it can be sent again), retried on
+        connection errors and 503; a non-2xx answer raises :class:`ServiceHTTPError`."""
+        request.read()
         for attempt in range(self._retries + 1):
             try:
-                response = self._http.request(method, url, **kwargs)
+                response = self._http.send(request)
             except httpx.TransportError:
                 if attempt == self._retries:
                     raise
@@ -260,6 +274,10 @@ class Client:
         """Adds a batch of frames in one request and ONE commit (all durable, or none, when
         it answers); returns each frame's answer (``FrameOut``), in order. Re-sending a batch
         (after a lost answer) is answered ``replayed`` frame by frame."""
+        return _objects(self._send(self._batch_request(session_id, frames)).json()["frames"])
+
+    def _batch_request(self, session_id: str, frames: Sequence[Frame]) -> httpx.Request:
+        """The POST …/frames/batch of ``frames``, its multipart body encoded."""
         body = json.dumps({"frames": [f.meta() for f in frames]})
         files: list[tuple[str, tuple[str | None, Any, str]]] = [
             ("meta", (None, body, "application/json"))
@@ -269,30 +287,42 @@ class Client:
                 files.append(
                     (f"frames[{i}].image", ("image", frame.image, "application/octet-stream"))
                 )
-        response = self._request(
+        request = self._http.build_request(
             "POST",
             f"/v1/sessions/{session_id}/frames/batch",
             params={"count": len(frames)},
             files=files,
         )
-        return _objects(response.json()["frames"])
+        request.read()
+        return request
 
     def stream_frames(
         self, session_id: str, frames: Iterable[Frame], batch_size: int = 8
     ) -> Iterator[dict[str, Any]]:
         """Sends ``frames`` in batches of ``batch_size`` (at most the service's 64), in order;
-        yields each frame's answer once its batch is committed. Frames are read from the
-        iterable as they are sent (a drive log's images need not all be in memory)."""
+        yields each frame's answer once its batch is committed.
+
+        One batch at a time is in flight (the service takes a session's frames in order);
+        the next one is read from ``frames`` and encoded in another thread meanwhile, so
+        the service does not wait for the client between batches. ``frames`` is read
+        only that far ahead (a drive log's images need not all be in memory).
+        """
         if not 1 <= batch_size <= 64:
             raise ValueError(f"batch_size: expected 1 to 64, got {batch_size}")
-        batch: list[Frame] = []
-        for frame in frames:
-            batch.append(frame)
-            if len(batch) == batch_size:
-                yield from self.add_frames(session_id, batch)
-                batch = []
-        if batch:
-            yield from self.add_frames(session_id, batch)
+        batches = _batches(iter(frames), batch_size)
+
+        def encoded() -> tuple[list[Frame], httpx.Request] | None:
+            batch = next(batches, None)
+            return None if batch is None else (batch, self._batch_request(session_id, batch))
+
+        with ThreadPoolExecutor(1, thread_name_prefix="selfsup3d-encode") as encoder:
+            ahead = encoder.submit(encoded)
+            while (current := ahead.result()) is not None:
+                ahead = encoder.submit(encoded)
+                answers = _objects(self._send(current[1]).json()["frames"])
+                if len(answers) != len(current[0]):
+                    raise RuntimeError(f"{len(current[0])} frames sent, {len(answers)} answered")
+                yield from answers
 
     def frame(self, session_id: str, index: int) -> dict[str, Any]:
         """A committed frame (``FrameInfo``): ``T_world_cam``, its detections, its model."""

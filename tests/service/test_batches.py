@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mapping.contracts.detections import Detection
-from service.client import Client, Frame
+from service.client import Client, Frame, ServiceHTTPError
 from tests.service.conftest import CAMERA_JSON, image_bytes, synthetic_stream
 from tests.service.test_api import error_of, new_session, post_frame
 
@@ -159,3 +159,30 @@ def test_the_client_streams_frames_in_batches(server, stream):
         assert [a["index"] for a in answers] == list(range(12))
         assert client.session(sid)["frames"] == 12
         assert client.add_frames(sid, frames[:3])[0]["replayed"]
+
+
+def test_the_client_reads_one_batch_ahead_and_stops_at_a_refused_one(server, stream):
+    """stream_frames encodes the next batch while one is in flight, never more: the frames
+    are read at most one batch ahead of the answers, and a refused batch (a bad frame) is
+    raised before any later batch is sent."""
+    read: list[int] = []
+
+    def frames(bad: int | None):
+        for k in range(12):
+            read.append(k)
+            dets = _metas(stream, [k])[0]["detections"]
+            pose = np.full(16, np.nan) if k == bad else stream.poses[k]
+            yield Frame(k, pose, 0.1 * k, detections=dets)
+
+    with Client(server.url, api_key="key-a") as client:
+        sid = client.create_session(CAMERA_JSON)["id"]
+        for answer in client.stream_frames(sid, frames(None), batch_size=4):
+            assert len(read) <= (answer["index"] // 4 + 2) * 4
+        assert len(read) == 12
+        read.clear()
+        sid = client.create_session(CAMERA_JSON)["id"]
+        with pytest.raises(ServiceHTTPError) as refused:
+            list(client.stream_frames(sid, frames(5), batch_size=4))
+        assert refused.value.status == 422 and refused.value.field == "frames[1].T_world_cam.0"
+        assert client.session(sid)["frames"] == 4  # the first batch; none after the bad one
+        assert len(read) <= 12
