@@ -22,7 +22,7 @@ poses), the shipped ``tiny`` model, everything measured in this one run:
 * **(d) replicas** — 1 replica pinned to one core against 2 replicas pinned to one core
   each (``sched_setaffinity`` before exec, as ``taskset -c``), on one PostgreSQL database
   (created here, dropped after) and one blob directory; 2 sessions per replica, with images.
-  The load generator is this process, sending pre-encoded frames. PostgreSQL's share is the
+  The load generator is this process (the product's client). PostgreSQL's share is the
   CPU time of its processes over the run against everything measured. **The machine's own
   ceiling** for the same question is measured in the same run: (b)'s pipeline with images,
   in a process pinned to one core, alone and then as two such processes on one core each
@@ -31,10 +31,15 @@ poses), the shipped ``tiny`` model, everything measured in this one run:
 
 (c) also sends 1 session's frames in batches (``--batches``, default 8 and 32 frames per
 POST …/frames/batch; one commit each), and (d) streams in batches of ``--replica-batch``.
+Every stream goes through the product's client (:class:`service.client.Client`), whose
+``stream_frames`` encodes a session's next batch while the last one is in flight.
 
 Targets (from the fleet issue): server CPU per image frame ≤ 2.5× the network's; HTTP
 frames/s at 1 session ≥ 0.85× (b), with images and with detections — in batches of 8 images
-and of 32 fleet-side detection frames (issue 34); 2 replicas ≥ 1.7× 1, in batches.
+and of 32 fleet-side detection frames (issue 34); 2 replicas ≥ 1.7× 1, in batches. The
+two batched frames/s targets are read from ``--pairs`` runs of (b) each followed at once by
+its (c) (the median of their ratios): on a shared machine the speed of one stretch of a few
+seconds differs from the next by more than the gap the target measures.
 """
 
 from __future__ import annotations
@@ -52,7 +57,6 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
-import httpx
 import numpy as np
 import onnxruntime as ort
 
@@ -66,6 +70,7 @@ from mapping.contracts.decoding import preprocess  # noqa: E402
 from mapping.geometry.camera import Camera  # noqa: E402
 from mapping.landmark_map import LandmarkMap  # noqa: E402
 from mapping.map.config import MapConfig  # noqa: E402
+from service.client import Client, Frame  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 from service.images import decode_image  # noqa: E402
 from service.inference import Detector  # noqa: E402
@@ -73,6 +78,8 @@ from service.schemas import DetectionWire  # noqa: E402
 from trainer.service_process import ServiceProcess  # noqa: E402
 
 CPU_TARGET, HTTP_TARGET, SCALING_TARGET = 2.5, 0.85, 1.7
+# The batch size of each HTTP frames/s target (issue 34).
+TARGET_BATCHES = {"images": 8, "detections": 32}
 
 
 def _postgres_cpu() -> float:
@@ -172,62 +179,39 @@ def two_core_ceiling(folder: Path, model: Path, passes: int = 2) -> dict:
 # -- (c) and (d): clients ------------------------------------------------------------------
 
 
-def _meta(k: int, T: np.ndarray, dets) -> dict:
-    meta = {"index": k, "T_world_cam": T.ravel().tolist()}
-    if dets is not None:
-        meta["detections"] = [DetectionWire.of(d).model_dump() for d in dets]
-    return meta
-
-
-def _payload(k: int, T: np.ndarray, jpeg: bytes | None, dets) -> dict:
-    """One frame's POST …/frames (multipart; the image left out with detections)."""
-    if dets is not None:
-        return {"data": {"meta": json.dumps(_meta(k, T, dets))}}
-    files = {"image": ("f.jpg", jpeg, "image/jpeg")}
-    return {"data": {"meta": json.dumps(_meta(k, T, dets))}, "files": files}
-
-
-def _batch_payload(ks, poses, jpegs, detections) -> dict:
-    """A batch's POST …/frames/batch: the meta part, then an image part per frame (none
-    with detections)."""
-    metas = [_meta(k, poses[k], None if detections is None else detections[k]) for k in ks]
-    files = [("meta", (None, json.dumps({"frames": metas}), "application/json"))]
-    if detections is None:
-        files += [(f"frames[{i}].image", ("f.jpg", jpegs[k], "image/jpeg"))
-                  for i, k in enumerate(ks)]  # fmt: skip
-    return {"params": {"count": len(ks)}, "files": files}
+def _frames(poses, jpegs, detections):
+    """The session's frames as the product's client sends them (the image left out with
+    detections), made as they are read."""
+    for k, T in enumerate(poses):
+        if detections is None:
+            yield Frame(k, T, image=jpegs[k])
+        else:
+            yield Frame(k, T, detections=[DetectionWire.of(d).model_dump() for d in detections[k]])
 
 
 def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None, batch=1) -> dict:
     """``sessions`` client threads, session s on ``servers[s % len(servers)]``, each sending
-    its frames in order, ``batch`` per request (1: one POST …/frames each; more: POST
-    …/frames/batch), the next request when the previous is acknowledged."""
+    its frames in order through the product's client: ``batch`` 1, one POST …/frames each
+    (``Client.add_frame``), the next when the last is acknowledged; more,
+    ``Client.stream_frames`` (POST …/frames/batch, one batch in flight, the next encoded
+    meanwhile)."""
     clients = []
     for s in range(sessions):
         server = servers[s % len(servers)]
-        headers = {"Authorization": f"Bearer {server.api_key}"}
-        c = httpx.Client(base_url=server.url, headers=headers, timeout=120)
-        sid = c.post("/v1/sessions", json={"camera": camera_json}).raise_for_status().json()["id"]
-        clients.append((c, sid))
+        c = Client(server.url, api_key=server.api_key, timeout=120)
+        clients.append((c, c.create_session(camera_json)["id"]))
     errors: list[BaseException] = []
-    latencies: list[float] = []  # per request
     sent = [0]
 
-    def run(c: httpx.Client, sid: str) -> None:
+    def run(c: Client, sid: str) -> None:
         try:
-            for start in range(0, len(poses), batch):
-                ks = range(start, min(start + batch, len(poses)))
-                t0 = time.perf_counter()
-                if batch == 1:
-                    dets = None if detections is None else detections[start]
-                    payload = _payload(start, poses[start], jpegs[start], dets)
-                    r = c.post(f"/v1/sessions/{sid}/frames", **payload)
-                else:
-                    payload = _batch_payload(ks, poses, jpegs, detections)
-                    r = c.post(f"/v1/sessions/{sid}/frames/batch", **payload)
-                r.raise_for_status()
-                latencies.append(time.perf_counter() - t0)
-                sent[0] += len(ks)
+            if batch == 1:
+                for f in _frames(poses, jpegs, detections):
+                    c.add_frame(sid, f.index, f.T_world_cam, image=f.image, detections=f.detections)
+                    sent[0] += 1
+            else:
+                for _ in c.stream_frames(sid, _frames(poses, jpegs, detections), batch):
+                    sent[0] += 1
         except BaseException as exc:  # reported by the caller
             errors.append(exc)
 
@@ -252,7 +236,6 @@ def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None, b
         "server_cpu_ms": server / n * 1e3,
         "client_cpu_ms": client / n * 1e3,
         "postgres_cpu_ms": pg / n * 1e3,
-        "p50_ms": float(np.percentile(latencies, 50) * 1e3),  # per request
         "batch": batch,
     }
 
@@ -305,6 +288,8 @@ def main() -> int:
         ),
         help="PostgreSQL admin URL for (d) (a database is created and dropped)",
     )
+    p.add_argument("--pairs", type=int, default=3,
+                   help="(b)-then-(c) pairs per batched target row (the median ratio counts)")  # fmt: skip
     p.add_argument("--skip-replicas", action="store_true", help="leave out (d)")
     p.add_argument("--out", help="write the figures as JSON here")
     p.add_argument("--pipeline-worker", type=Path, help=argparse.SUPPRESS)
@@ -353,6 +338,17 @@ def main() -> int:
                 results["c"][f"detections, 1, batches of {b}"] = stream(
                     [server], camera_json, jpegs, poses, 1, detections, batch=b
                 )
+            results["pairs"] = {}
+            for kind, b in TARGET_BATCHES.items():
+                if b not in batches:
+                    continue
+                dets = detections if kind == "detections" else None
+                ratios = []
+                for _ in range(args.pairs):
+                    inproc = pipeline(camera, jpegs, poses, detector, dets)
+                    http = stream([server], camera_json, jpegs, poses, 1, dets, batch=b)
+                    ratios.append(http["fps"] / inproc["fps"])
+                results["pairs"][f"{kind}, 1, batches of {b}"] = ratios
         finally:
             server.stop()
         if not args.skip_replicas and cores >= 2:
@@ -406,13 +402,20 @@ def report(r: dict, model: Path, width: int, height: int, frames: int) -> None:
         ratio = server / net
         print(f"target: server CPU per image frame ≤ {CPU_TARGET}× the network's: "
               f"{ratio:.2f}× — {'met' if ratio <= CPU_TARGET else 'NOT met'}")  # fmt: skip
-    for kind, batch in (("images", 8), ("detections", 32)):
+    for kind, batch in TARGET_BATCHES.items():
         b = r["b"][kind]
-        for label in (f"{kind}, 1", f"{kind}, 1, batches of {batch}"):
-            if label in r["c"]:
-                ratio = r["c"][label]["fps"] / b["fps"]
-                print(f"target: HTTP frames/s ≥ {HTTP_TARGET}× (b), {label}: {ratio:.2f}× — "
-                      f"{'met' if ratio >= HTTP_TARGET else 'NOT met'}")  # fmt: skip
+        label = f"{kind}, 1"
+        if label in r["c"]:
+            ratio = r["c"][label]["fps"] / b["fps"]
+            print(f"HTTP frames/s against (b), {label}: {ratio:.2f}×")
+        label = f"{kind}, 1, batches of {batch}"
+        if label in r.get("pairs", {}):
+            ratios = r["pairs"][label]
+            ratio = float(np.median(ratios))
+            each = ", ".join(f"{x:.2f}" for x in ratios)
+            print(f"target: HTTP frames/s ≥ {HTTP_TARGET}× (b), {label}: {ratio:.2f}× (median of "
+                  f"{len(ratios)} (b)-then-(c) pairs: {each}) — "
+                  f"{'met' if ratio >= HTTP_TARGET else 'NOT met'}")  # fmt: skip
     print("server CPU per frame against the network's, by batch size (1 session):")
     for kind in ("images", "detections"):
         by_batch = {1: r["c"].get(f"{kind}, 1")}
