@@ -74,7 +74,6 @@ from service.client import Client, Frame  # noqa: E402
 from service.config import DEFAULT_MODEL_PATH  # noqa: E402
 from service.images import decode_image  # noqa: E402
 from service.inference import Detector  # noqa: E402
-from service.schemas import DetectionWire  # noqa: E402
 from trainer.service_process import ServiceProcess  # noqa: E402
 
 CPU_TARGET, HTTP_TARGET, SCALING_TARGET = 2.5, 0.85, 1.7
@@ -186,7 +185,7 @@ def _frames(poses, jpegs, detections):
         if detections is None:
             yield Frame(k, T, image=jpegs[k])
         else:
-            yield Frame(k, T, detections=[DetectionWire.of(d).model_dump() for d in detections[k]])
+            yield Frame(k, T, detections=[d.as_wire() for d in detections[k]])
 
 
 def stream(servers, camera_json, jpegs, poses, sessions: int, detections=None, batch=1) -> dict:
