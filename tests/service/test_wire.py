@@ -176,13 +176,9 @@ def test_a_frame_is_answered_as_its_models_would_dump_it():
         EDGE_CASES[2].with_(track_id=9, extra={"revision": 5, "nested": {"x": [math.inf, 1.0]}}),
     ]  # fmt: skip
     result = FrameResult("s1", 3, 7, list(EDGE_CASES), labels, "precomputed", None, False)
+    plain = ("session_id", "index", "revision", "source", "model_version", "replayed")
     model = FrameOut.model_construct(
-        session_id=result.session_id,
-        index=result.index,
-        revision=result.revision,
-        source=result.source,
-        model_version=result.model_version,
-        replayed=result.replayed,
+        **{name: getattr(result, name) for name in plain},
         detections=[DetectionWire.of(d) for d in result.detections],
         labels=[LabelOut.of(d) for d in result.labels],
         labels_deferred=result.labels_deferred,
