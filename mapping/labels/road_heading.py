@@ -71,12 +71,37 @@ class RoadHeadings:
         sigma_deg: the aligned cars' deviation scale on this drive (nan: not calibrated).
         aligned_share: the mixture's share of aligned cars (nan: not calibrated).
         count: static landmarks with a direction of travel (what the fit saw).
+        aligned: the ids of the static landmarks whose posterior of lining up with the road
+            reaches the threshold, whatever their views say of the front
+            (:mod:`mapping.labels.confirmation`'s road confirmation asks for the axis only).
+        seen: the ids of the static landmarks with a direction of travel (``count`` of them).
+        min_posterior: the posterior ``aligned`` asks for.
     """
 
     rotations: dict[int, np.ndarray] = field(default_factory=dict)
     sigma_deg: float = math.nan
     aligned_share: float = math.nan
     count: int = 0
+    aligned: frozenset[int] = frozenset()
+    seen: frozenset[int] = frozenset()
+    min_posterior: float = math.nan
+
+    def clutter_share(self) -> float:
+        """The share of landmarks of random heading (uniform deviation on [0°, 45°]) that the
+        fit takes as aligned: the deviations whose posterior reaches ``min_posterior`` are
+        those below one bound, found in closed form (nan: not calibrated)."""
+        sigma, share, p = math.radians(self.sigma_deg), self.aligned_share, self.min_posterior
+        if math.isnan(sigma) or math.isnan(share) or math.isnan(p):
+            return math.nan
+        if p <= 0.0:
+            return 1.0
+        if p >= 1.0:
+            return 0.0
+        norm = math.sqrt(2.0 / math.pi) / sigma / math.erf(_HALF_RANGE / (sigma * math.sqrt(2)))
+        ratio = p * (1.0 - share) / (_HALF_RANGE * (1.0 - p) * share * norm)
+        if ratio >= 1.0:
+            return 0.0
+        return min(sigma * math.sqrt(-2.0 * math.log(ratio)), _HALF_RANGE) / _HALF_RANGE
 
     def summary(self) -> dict:
         """JSON-ready figures of the calibration."""
@@ -203,4 +228,7 @@ def road_headings(
         for lid, s, p, end in zip(ids, snapped, post, ends, strict=True)
         if p >= min_posterior and end >= min_front_back
     }  # fmt: skip
-    return RoadHeadings(rotations, math.degrees(sigma), share, len(ids))
+    aligned = frozenset(lid for lid, p in zip(ids, post, strict=True) if p >= min_posterior)
+    return RoadHeadings(
+        rotations, math.degrees(sigma), share, len(ids), aligned, frozenset(ids), min_posterior
+    )
