@@ -10,7 +10,11 @@ confirmed
   drive's score scale, :mod:`mapping.labels.score_scale`); or
 * **by parallax** (``labels.parallax_confirmation``, opt-in, static landmarks): its observations
   that agree with the fused pose (at least ``labels.min_observations`` of them) follow a point
-  fixed in the world rather than one fixed in the image (:func:`follows_world`).
+  fixed in the world rather than one fixed in the image (:func:`follows_world`); or
+* **by the road** (``labels.road_confirm_score``, static landmarks): one of its
+  observations scores at least ``labels.road_confirm_score`` (times the score scale) and the
+  landmark lines up with the road (:func:`confirmed_by_road`), on a drive whose low scores
+  the road vouches for (:func:`road_confirmable`).
 
 A confident sighting confirms its own run, not another run of the same landmark far away in
 time: one place can hold a detector's artefacts at one time and a real car at another (a
@@ -34,21 +38,44 @@ Parallax cannot tell a parked car from a static object the detector keeps readin
 kiosk, a hedge): only the confirmation score keeps those out. Hence opt-in: it suits a detector
 whose false positives come and go or stay fixed in the image, and whose low scores are real
 cars it sees badly, as the calibrated-score model's are. Measurements: ``bench/RESULTS.md``.
+
+The road uses what parked cars share and the detector's other static readings need not: most
+parked cars line up with the road (:mod:`mapping.labels.road_heading`, calibrated on the drive),
+while a static object read as a car, or clutter of image-locked artefacts, heads any way. A
+detector whose score says how likely it found the car (far, truncated, occluded cars found
+often, always at low scores) leaves many real parked cars below ``confirm_score``; one whose
+well-seen cars all score high leaves mostly such objects there. The drive tells which it has
+(:func:`road_confirmable`): among its parked landmarks that score below ``confirm_score`` but at
+least ``road_confirm_score``, the share that line up with the road is compared with the share
+among its confident ones (cars) and with the share that random headings reach (clutter).
+Only where the low-scoring ones line up more often than clutter would (a binomial test at
+``labels.road_confirm_alpha``) and the estimated share of cars among those that line up
+reaches ``labels.road_confirm_purity`` does the road confirm them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Mapping, Set
 
 import numpy as np
 
 from mapping.labels.estimate_cache import EstimateCache
+from mapping.labels.road_heading import RoadHeadings
 from mapping.map.config import LabelOptions, MapConfig
 from mapping.map.estimate import FusionSettings
 from mapping.map.landmark import Landmark
 from mapping.map.observations import OBS
 
-__all__ = ["Runs", "confirmed", "follows_world", "may_confirm", "runs"]
+__all__ = [
+    "Runs",
+    "confirmed",
+    "confirmed_by_road",
+    "follows_world",
+    "may_confirm",
+    "road_confirmable",
+    "runs",
+]
 
 
 class Runs:
@@ -111,11 +138,112 @@ def runs(lm: Landmark, window: int, cache: EstimateCache | None = None) -> Runs:
     return cache.get(lm, ("runs", window, lm.n_obs), lambda: Runs(lm, window))
 
 
-def may_confirm(lm: Landmark, confirm: float, labels: LabelOptions) -> bool:
+def may_confirm(
+    lm: Landmark,
+    confirm: float,
+    labels: LabelOptions,
+    road_confirm: float | None = None,
+    aligned: Set[int] = frozenset(),
+) -> bool:
     """Whether some run of established ``lm`` can be confirmed at all: one of its inlier
-    observations scores at least ``confirm``, or parallax may confirm it (a parked car, with
-    ``labels.parallax_confirmation``). The labeler's cheap first cut before :func:`confirmed`."""
-    return lm.best_score >= confirm or _by_parallax(lm, labels)
+    observations scores at least ``confirm``, parallax may confirm it (a parked car, with
+    ``labels.parallax_confirmation``), or the road may (:func:`confirmed_by_road`). The
+    labeler's cheap first cut before :func:`confirmed`."""
+    return (
+        lm.best_score >= confirm or _by_parallax(lm, labels) or _by_road(lm, road_confirm, aligned)
+    )
+
+
+def _by_road(lm: Landmark, road_confirm: float | None, aligned: Set[int]) -> bool:
+    return (
+        road_confirm is not None
+        and lm.status == "static"
+        and lm.id in aligned
+        and lm.best_score >= road_confirm
+    )
+
+
+def road_confirmable(
+    road: RoadHeadings,
+    best: Mapping[int, float],
+    confirm: float,
+    road_confirm: float,
+    labels: LabelOptions,
+) -> frozenset[int]:
+    """The parked landmarks the road may confirm on this drive: those that line up with it
+    (``road.aligned``) where the drive's low-scoring parked landmarks are mostly cars by the
+    road's measure (module docstring), else none.
+
+    Args:
+        road: the road's calibration on this drive.
+        best: the best inlier score of each established landmark, by id.
+        confirm: ``labels.confirm_score`` at the drive's score scale.
+        road_confirm: ``labels.road_confirm_score`` at the drive's score scale.
+        labels: the label options (``road_confirm_alpha``, ``road_confirm_purity``).
+    """
+    clutter = road.clutter_share()
+    seen = [(lid, best.get(lid, 0.0)) for lid in sorted(road.seen)]
+    confident = [lid for lid, score in seen if score >= confirm]
+    low = [lid for lid, score in seen if road_confirm <= score < confirm]
+    if not confident or not low or math.isnan(clutter):
+        return frozenset()
+    cars = sum(lid in road.aligned for lid in confident) / len(confident)
+    k = sum(lid in road.aligned for lid in low)
+    if (
+        cars <= clutter
+        or k == 0
+        or _binomial_tail(k, len(low), clutter) > labels.road_confirm_alpha
+    ):
+        return frozenset()
+    share = k / len(low)
+    car_share = min(max((share - clutter) / (cars - clutter), 0.0), 1.0)
+    if car_share * cars / share < labels.road_confirm_purity:
+        return frozenset()
+    return road.aligned
+
+
+def _binomial_tail(k: int, n: int, p: float) -> float:
+    """P(X ≥ k) for X ~ Binomial(n, p)."""
+    return float(sum(math.comb(n, j) * p**j * (1.0 - p) ** (n - j) for j in range(k, n + 1)))
+
+
+def confirmed_by_road(
+    lm: Landmark,
+    index: int,
+    road_confirm: float | None,
+    aligned: Set[int],
+    labels: LabelOptions,
+    settings: FusionSettings,
+    cache: EstimateCache | None = None,
+) -> bool:
+    """Whether a run of static ``lm``'s observations around frame ``index`` is confirmed by
+    the road: ``lm`` lines up with the road, and a run near ``index`` has an observation
+    scoring at least ``road_confirm`` and ``labels.min_observations`` observations that agree
+    with the fused pose (a few image-locked artefacts joined to one landmark do not).
+
+    Args:
+        lm: an established landmark.
+        index: the frame to label.
+        road_confirm: ``labels.road_confirm_score`` at the drive's score scale (None: off).
+        aligned: the ids of the parked landmarks whose posterior of lining up with the road
+            reaches ``calibration.road_heading_posterior`` on this drive
+            (:class:`mapping.labels.road_heading.RoadHeadings`).
+        labels: the label options (``frame_window``: the runs' gap; ``min_observations``).
+        settings: the fusion's settings (which observations agree with the fused pose).
+        cache: where the runs are kept with the fused estimate.
+    """
+    if road_confirm is None or lm.n_obs == 0 or not _by_road(lm, road_confirm, aligned):
+        return False
+    r = runs(lm, labels.frame_window, cache)
+    if not r.confirmed_by_score(index, road_confirm):
+        return False
+    agreeing = lm.agreeing_mask(settings)
+    for k in r.near(index):
+        rows = r.rows_of(k)
+        scores = lm.obs[rows, OBS["score"]]
+        if scores.max() >= road_confirm and agreeing[rows].sum() >= labels.min_observations:
+            return True
+    return False
 
 
 def _by_parallax(lm: Landmark, labels: LabelOptions) -> bool:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from mapping.geometry.camera import Camera
-from mapping.labels import depth_scale, road_heading, score_scale
+from mapping.labels import confirmation, depth_scale, road_heading, score_scale
 from mapping.labels import existence as exist
 from mapping.labels.estimate_cache import EstimateCache
 from mapping.map.config import MapConfig
@@ -44,12 +44,17 @@ class Calibrations:
         existence: every landmark's existence (None: ``existence.enabled`` is off).
         road: the parked landmarks that line up with the road, by id, and their heading
             along it (empty: ``calibration.road_heading_prior`` is off).
+        road_aligned: the ids of the parked landmarks that line up with the road, whatever
+            their views say of the front, on a drive where the road may confirm them
+            (:func:`mapping.labels.confirmation.road_confirmable`; empty: it may not, or
+            ``labels.road_confirm_score`` is off).
     """
 
     depth_scale: float = 1.0
     score_scale: float = 1.0
     existence: exist.ExistenceView | None = None
     road: Mapping[int, np.ndarray] = field(default_factory=dict)
+    road_aligned: frozenset[int] = frozenset()
 
 
 class DriveCalibration:
@@ -101,10 +106,26 @@ class DriveCalibration:
     def at(self, revision: int) -> Calibrations:
         """All four at ``revision`` (each computed once per revision, and only where on)."""
         existence = self.existence(revision) if self.config.existence.enabled else None
+        road = self._road(revision)
         return Calibrations(
             self.depth_scale(revision), self.score_scale(revision), existence,
-            self.road_headings(revision).rotations,
+            road.rotations if self.config.calibration.road_heading_prior else {},
+            self.road_confirmable(revision),
         )  # fmt: skip
+
+    def road_confirmable(self, revision: int) -> frozenset[int]:
+        """The parked landmarks the road may confirm on this drive
+        (:func:`mapping.labels.confirmation.road_confirmable`; empty while
+        ``labels.road_confirm_score`` is off)."""
+        labels = self.config.labels
+        if labels.road_confirm_score is None:
+            return frozenset()
+        th = score_scale.thresholds(labels, self.score_scale(revision))
+        road = th.road_confirm
+        assert road is not None
+        return self._at("road_confirmable", revision, lambda: confirmation.road_confirmable(
+            self._road(revision), self._established.as_dict(), th.confirm, road, labels,
+        ))  # fmt: skip
 
     def _at(self, name: str, revision: int, compute: Callable[[], Any]) -> Any:
         """``compute()``'s value at ``revision``, computed once per revision."""
@@ -126,8 +147,15 @@ class DriveCalibration:
     def road_headings(self, revision: int) -> road_heading.RoadHeadings:
         """The road heading prior on this drive (empty while
         ``calibration.road_heading_prior`` is off)."""
+        if not self.config.calibration.road_heading_prior:
+            return road_heading.RoadHeadings()
+        return self._road(revision)
+
+    def _road(self, revision: int) -> road_heading.RoadHeadings:
+        """The road's calibration on this drive, wherever a label option reads it (the
+        heading prior, or the road confirmation: :mod:`mapping.labels.confirmation`)."""
         c = self.config.calibration
-        if not c.road_heading_prior:
+        if not c.road_heading_prior and self.config.labels.road_confirm_score is None:
             return road_heading.RoadHeadings()
         return self._at("road", revision, lambda: road_heading.road_headings(
             self._in_id_order(), self._frames, self.config.labels.min_observations,

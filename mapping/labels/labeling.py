@@ -191,11 +191,11 @@ class FrameLabeler:
                 lm for lm in nearby
                 if lm.n_inliers < young or self._support.exists(lm, existence)
             ]  # fmt: skip
-        confirm, index = frame.thresholds.confirm, frame.index
+        th, index, aligned = frame.thresholds, frame.index, frame.drive.road_aligned
         found = []
         for lm in nearby:
             if lm.n_inliers >= young:
-                if confirmation.may_confirm(lm, confirm, c.labels):
+                if confirmation.may_confirm(lm, th.confirm, c.labels, th.road_confirm, aligned):
                     found.append(lm)
             elif lm.observation(index) is not None:
                 found.append(lm)

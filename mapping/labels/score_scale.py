@@ -1,11 +1,12 @@
 """The detector's score scale on one drive, self-calibrated from the map's established landmarks.
 
-The label policy's score thresholds (``labels.confirm_score``, ``labels.passthrough_score``,
-``labels.passthrough_backed_score``) are absolute: they suit a detector whose well-seen cars
-score about 0.9 at best. Detectors differ: a score that multiplies a class probability by a
-centre-ness or an IoU estimate, a model run on a domain it was not trained on, or a calibrated
-detector with a cautious top end reach 0.5–0.7 for the same cars, and thresholds stated for
-another detector's scores then leave the drive unlabelled (measured: ``bench/RESULTS.md``).
+The label policy's score thresholds (``labels.confirm_score``, ``labels.road_confirm_score``,
+``labels.passthrough_score``, ``labels.passthrough_backed_score``) are absolute: they suit a
+detector whose well-seen cars score about 0.9 at best. Detectors differ: a score that
+multiplies a class probability by a centre-ness or an IoU estimate, a model run on a domain it
+was not trained on, or a calibrated detector with a cautious top end reach 0.5–0.7 for the same
+cars, and thresholds stated for another detector's scores then leave the drive unlabelled
+(measured: ``bench/RESULTS.md``).
 
 The drive measures its own scale. A landmark with at least ``labels.min_observations`` inlier
 observations is established by geometry alone: association and fusion do not depend on a
@@ -44,6 +45,7 @@ class Thresholds:
     confirm: float  # labels.confirm_score × scale
     passthrough: float  # labels.passthrough_score × scale; above 1: pass-through off, unscaled
     passthrough_backed: float | None  # labels.passthrough_backed_score × scale (None: off)
+    road_confirm: float | None = None  # labels.road_confirm_score × scale (None: off)
 
 
 def thresholds(labels: LabelOptions, scale: float = 1.0) -> Thresholds:
@@ -51,10 +53,11 @@ def thresholds(labels: LabelOptions, scale: float = 1.0) -> Thresholds:
     passthrough = labels.passthrough_score
     if passthrough <= 1.0:  # above 1 it turns passing through off, at any scale
         passthrough *= scale
-    backed = labels.passthrough_backed_score
+    backed, road = labels.passthrough_backed_score, labels.road_confirm_score
     return Thresholds(
-        scale, labels.confirm_score * scale, passthrough, None if backed is None else backed * scale
-    )
+        scale, labels.confirm_score * scale, passthrough, None if backed is None else backed * scale,
+        None if road is None else road * scale,
+    )  # fmt: skip
 
 
 class BestScores:

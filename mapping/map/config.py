@@ -325,6 +325,19 @@ class LabelOptions(_Group):
         "point fixed in the world, not one fixed in the image (mapping.labels.confirmation; it "
         "also confirms static non-cars that the detector keeps reading as cars)",
     )  # fmt: skip
+    road_confirm_score: float | None = option(
+        0.45, "... or, for a parked car that lines up with the road (the drive's own "
+        "calibration, mapping.labels.road_heading: posterior ≥ calibration.road_heading_posterior), "
+        "one scoring at least this (mapping.labels.confirmation; null: off)", ge=0.0, le=1.0,
+    )  # fmt: skip
+    road_confirm_alpha: float = option(
+        0.05, "... on a drive whose parked landmarks scoring below confirm_score line up with "
+        "the road more often than random headings would, at this significance", ge=0.0, le=1.0,
+    )  # fmt: skip
+    road_confirm_purity: float = option(
+        0.9, "... and whose estimated share of cars among those that line up is at least this",
+        ge=0.0, le=1.0,
+    )  # fmt: skip
     passthrough_score: float = option(
         0.8, "before that, detections this confident label their frame (> 1: none do)",
         ge=0.0, le=2.0,

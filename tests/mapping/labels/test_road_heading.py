@@ -1,16 +1,25 @@
-"""The road heading prior for parked cars: its geometry, its calibration, and its labels."""
+"""The road heading prior for parked cars: its geometry, its calibration, and its labels; and
+the confirmation of parked cars that line up with the road (``labels.road_confirm_score``)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from mapping.contracts.detections import UNKNOWN_ALPHA
-from mapping.labels.road_heading import fit_alignment, front_back_share, snap_to_road, travel_yaw
-from mapping.landmark_map import LandmarkMap
-from mapping.map.config import CalibrationOptions, MapConfig
+from mapping.labels.confirmation import confirmed_by_road, road_confirmable
+from mapping.labels.road_heading import (
+    RoadHeadings,
+    fit_alignment,
+    front_back_share,
+    snap_to_road,
+    travel_yaw,
+)
+from mapping.landmark_map import LandmarkMap, fusion_settings
+from mapping.map.config import CalibrationOptions, LabelOptions, MapConfig
 from mapping.map.landmark import Landmark
 from mapping.map.observations import OBS
 from mapping.map.state import FrameLog, FrameRecord, FrameUpdate
@@ -174,3 +183,89 @@ def _track_of(m: LandmarkMap, landmark_id: int) -> int:
     """The PARKED track a landmark stands for (the nearest car to its fused position)."""
     loc = np.array(next(d["location_world"] for d in m.landmarks_json() if d["id"] == landmark_id))
     return min(PARKED, key=lambda c: np.linalg.norm(c[1] - loc))[0]
+
+
+CONFIDENT = (1, 2)  # the tracks the detector scores 0.9 in _low_scoring_map; the others 0.5
+
+
+def _low_scoring_map(camera, road_confirm: float | None, **labels) -> LandmarkMap:
+    """PARKED, tracks 1 and 2 detected at 0.9, the others at 0.5 (below confirm_score 0.7),
+    the score scale off."""
+    config = MapConfig(
+        labels=LabelOptions(road_confirm_score=road_confirm, **labels),
+        calibration=CalibrationOptions(score_scale_landmarks=0),
+    )
+    m = LandmarkMap(camera, config)
+    off = lambda t: math.radians(READ_OFF[t])  # noqa: E731
+    for k in range(45):
+        dets = [
+            *observe(camera, ego_pose(k), [c for c in PARKED if c[0] in CONFIDENT], 0.9, off),
+            *observe(camera, ego_pose(k), [c for c in PARKED if c[0] not in CONFIDENT], 0.5, off),
+        ]
+        m.add_frame(k, ego_pose(k), dets)
+    return m
+
+
+GATE = {"road_confirm_alpha": 0.05, "road_confirm_purity": 0.8}  # the drive's gate
+
+
+def _labelled(m: LandmarkMap) -> set[int]:
+    return {_track_of(m, lab.track_id) for k in (0, 10, 20) for lab in m.labels_for_frame(k)}
+
+
+def test_parked_cars_that_line_up_with_the_road_are_confirmed_at_the_road_score(kitti_camera):
+    # Without road confirmation only the confident cars are labelled.
+    assert _labelled(_low_scoring_map(kitti_camera, None, **GATE)) == set(CONFIDENT)
+    m = _low_scoring_map(kitti_camera, 0.45, **GATE)
+    drive = m._calibration.at(m.revision)
+    assert {_track_of(m, lid) for lid in drive.road_aligned} == {1, 2, 3, 4, 5, 6}
+    assert dict(drive.road) == {}  # the heading prior itself stays off
+    assert _labelled(m) == {1, 2, 3, 4, 5, 6}  # the angled ones (7, 8) stay unconfirmed
+    # Above the road score, or where the drive's gate stays shut, nothing more is confirmed.
+    assert _labelled(_low_scoring_map(kitti_camera, 0.55, **GATE)) == set(CONFIDENT)
+    shut = _low_scoring_map(kitti_camera, 0.45, road_confirm_alpha=1e-6)
+    assert (
+        _labelled(shut) == set(CONFIDENT)
+        and shut._calibration.at(shut.revision).road_aligned == set()
+    )
+
+
+def _fit(confident: int, low_aligned: int, low_angled: int) -> tuple[RoadHeadings, dict]:
+    """A drive's road calibration (σ 3°, 70 % aligned): ``confident`` aligned landmarks at
+    0.9, ``low_aligned`` aligned and ``low_angled`` angled ones at 0.5."""
+    n = confident + low_aligned + low_angled
+    aligned = frozenset(range(confident + low_aligned))
+    best = {i: 0.9 if i < confident else 0.5 for i in range(n)}
+    road = RoadHeadings(sigma_deg=3.0, aligned_share=0.7, count=n, aligned=aligned,
+                        seen=frozenset(range(n)), min_posterior=0.8)  # fmt: skip
+    return road, best
+
+
+def test_the_drive_lets_the_road_confirm_only_low_scores_that_line_up_like_its_cars():
+    labels = LabelOptions(road_confirm_score=0.45)
+    road, best = _fit(10, 0, 0)
+    assert road.clutter_share() == pytest.approx(0.131, abs=0.01)  # random headings that pass
+    road, best = _fit(10, 9, 1)  # low scores that line up like cars: the road vouches
+    assert road_confirmable(road, best, 0.7, 0.45, labels) == road.aligned
+    road, best = _fit(10, 2, 8)  # as often as random headings would: mostly not cars
+    assert road_confirmable(road, best, 0.7, 0.45, labels) == frozenset()
+    road, best = _fit(10, 6, 4)  # beyond clutter, but too few cars among those that line up
+    assert road_confirmable(road, best, 0.7, 0.45, labels) == frozenset()
+    assert road_confirmable(road, best, 0.7, 0.45, replace(labels, road_confirm_purity=0.6))
+    road, best = _fit(0, 9, 1)  # no confident parked car to say how cars line up here
+    assert road_confirmable(road, best, 0.7, 0.45, labels) == frozenset()
+
+
+def test_road_confirmation_asks_for_the_road_the_score_and_a_parked_landmark(kitti_camera):
+    m = _low_scoring_map(kitti_camera, 0.45, **GATE)
+    aligned = m._calibration.at(m.revision).road_aligned
+    lm = next(lm for lm in m.state.landmarks.values() if lm.id in aligned and lm.best_score < 0.7)
+    labels, settings = m.config.labels, fusion_settings(m.config)
+    assert confirmed_by_road(lm, 10, 0.45, aligned, labels, settings)
+    assert not confirmed_by_road(lm, 10, None, aligned, labels, settings)  # off
+    assert not confirmed_by_road(lm, 10, 0.55, aligned, labels, settings)  # none scores that
+    assert not confirmed_by_road(lm, 10, 0.45, frozenset(), labels, settings)  # not the road's
+    assert not confirmed_by_road(lm, 200, 0.45, aligned, labels, settings)  # no run near it
+    # A run needs min_observations views that agree with the fused pose.
+    few = LabelOptions(min_observations=lm.n_obs + 1)
+    assert not confirmed_by_road(lm, 10, 0.45, aligned, few, settings)

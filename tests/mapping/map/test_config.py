@@ -61,14 +61,14 @@ def test_every_field_has_a_spec_its_default_passes():
             assert spec.help, name
             MapConfig.from_dict({group: {name: default}})  # the default is within its bounds
             count += 1
-    assert count == len(FLAT_NAMES) == 71  # every field, each in one group, by its flat name too
+    assert count == len(FLAT_NAMES) == 74  # every field, each in one group, by its flat name too
 
 
 def test_old_flat_configs_load_into_their_groups():
     # A flat config as written before the groups (map states, stored session options and
     # --config files hold it), every field at its default: the default config.
     flat = {old: MapConfig().as_dict()[group][name] for old, (group, name) in FLAT_NAMES.items()}
-    assert len(flat) == 71 and "motion_z" in flat and "existence_labels" in flat
+    assert len(flat) == 74 and "motion_z" in flat and "existence_labels" in flat
     assert MapConfig.from_dict(flat) == MapConfig()
     old = MapConfig.from_dict({"min_obs_motion": 6, "existence_labels": True, "hash_cell": 10})
     assert old.motion.min_observations == 6 and old.labels.min_observations == 5
