@@ -11,7 +11,7 @@ confirmed
 * **by parallax** (``labels.parallax_confirmation``, opt-in, static landmarks): its observations
   that agree with the fused pose (at least ``labels.min_observations`` of them) follow a point
   fixed in the world rather than one fixed in the image (:func:`follows_world`); or
-* **by the road** (``labels.road_confirm_score``, static landmarks): one of its
+* **by the road** (``labels.road_confirm_score``, opt-in, static landmarks): one of its
   observations scores at least ``labels.road_confirm_score`` (times the score scale) and the
   landmark lines up with the road (:func:`confirmed_by_road`), on a drive whose low scores
   the road vouches for (:func:`road_confirmable`).
@@ -21,36 +21,13 @@ time: one place can hold a detector's artefacts at one time and a real car at an
 waiting camera sees both), or a car can be joined by false detections after it left, and the
 real car's confident detection must not turn the other run into labels.
 
-Parallax uses the camera's own motion. An artefact tied to the image (a reflection, a repeated
-false positive) drifts through the world with the camera; a parked car stays put while its
-image moves. For each pair of successive agreeing observations ``i, j`` the test predicts
-observation ``j`` from ``i`` twice: the same world point, and the same point in the camera's
-frame carried along with the camera (its pose at ``j``). With ``S = Σ_i + Σ_j`` (the fusion's
-ray-anisotropic position covariances, :mod:`mapping.map.fusion`), each pair gives
-``d = |r_image|²_S − |r_world|²_S``, twice the log-likelihood ratio in favour of the world.
-The run follows the world when ``Σ d ≥ motion.z²`` and the median pair favours it
-(``median d > 0``), so that two image-fixed artefacts that meet in the world once do not pass
-on that one pair. A camera that does not move cannot tell the two apart (every ``d`` is 0):
-such a run still needs a confident detection. Moving landmarks are confirmed by score alone
-(a lead car keeps its place in the image too).
-
-Parallax cannot tell a parked car from a static object the detector keeps reading as a car (a
-kiosk, a hedge): only the confirmation score keeps those out. Hence opt-in: it suits a detector
-whose false positives come and go or stay fixed in the image, and whose low scores are real
-cars it sees badly, as the calibrated-score model's are. Measurements: ``bench/RESULTS.md``.
-
-The road uses what parked cars share and the detector's other static readings need not: most
-parked cars line up with the road (:mod:`mapping.labels.road_heading`, calibrated on the drive),
-while a static object read as a car, or clutter of image-locked artefacts, heads any way. A
-detector whose score says how likely it found the car (far, truncated, occluded cars found
-often, always at low scores) leaves many real parked cars below ``confirm_score``; one whose
-well-seen cars all score high leaves mostly such objects there. The drive tells which it has
-(:func:`road_confirmable`): among its parked landmarks that score below ``confirm_score`` but at
-least ``road_confirm_score``, the share that line up with the road is compared with the share
-among its confident ones (cars) and with the share that random headings reach (clutter).
-Only where the low-scoring ones line up more often than clutter would (a binomial test at
-``labels.road_confirm_alpha``) and the estimated share of cars among those that line up
-reaches ``labels.road_confirm_purity`` does the road confirm them.
+Parallax (:func:`follows_world`) uses the camera's own motion: an artefact tied to the image
+drifts through the world with the camera, a parked car stays put. A camera that does not move
+cannot tell them apart, and moving landmarks are confirmed by score alone (a lead car keeps
+its place in the image too). Parallax cannot tell a parked car from a static object the
+detector keeps reading as a car (a kiosk, a hedge): hence opt-in. The road
+(:func:`road_confirmable`, opt-in) can: parked cars line up with it, such objects head any
+way. Measurements of both: ``bench/RESULTS.md``.
 """
 
 from __future__ import annotations
@@ -172,7 +149,17 @@ def road_confirmable(
 ) -> frozenset[int]:
     """The parked landmarks the road may confirm on this drive: those that line up with it
     (``road.aligned``) where the drive's low-scoring parked landmarks are mostly cars by the
-    road's measure (module docstring), else none.
+    road's measure, else none.
+
+    Most parked cars line up with the road, while a static object read as a car, or clutter of
+    image-locked artefacts, heads any way. A detector whose score says how likely it found the
+    car leaves many real parked cars below ``confirm_score``; one whose well-seen cars all score
+    high leaves mostly such objects there. Among the drive's parked landmarks that score below
+    ``confirm_score`` but at least ``road_confirm_score``, the share that line up with the road
+    is compared with the share among its confident ones (cars) and with the share random
+    headings reach (clutter): only where the low-scoring ones line up more often than clutter
+    would (a binomial test at ``labels.road_confirm_alpha``) and the estimated share of cars
+    among those that line up reaches ``labels.road_confirm_purity`` does the road confirm them.
 
     Args:
         road: the road's calibration on this drive.
@@ -299,7 +286,18 @@ def confirmed(
 
 def follows_world(points: np.ndarray, info: np.ndarray, T_world_cam: np.ndarray, z: float) -> bool:
     """Whether successive observations follow a point fixed in the world rather than one
-    fixed in the camera's frame (module docstring).
+    fixed in the camera's frame.
+
+    An artefact tied to the image (a reflection, a repeated false positive) drifts through the
+    world with the camera; a parked car stays put while its image moves. For each pair of
+    successive observations ``i, j`` the test predicts observation ``j`` from ``i`` twice: the
+    same world point, and the same point in the camera's frame carried along with the camera
+    (its pose at ``j``). With ``S = Σ_i + Σ_j`` (the fusion's ray-anisotropic position
+    covariances, :mod:`mapping.map.fusion`), each pair gives ``d = |r_image|²_S − |r_world|²_S``,
+    twice the log-likelihood ratio in favour of the world. The run follows the world when
+    ``Σ d ≥ z²`` and the median pair favours it (``median d > 0``), so that two image-fixed
+    artefacts that meet in the world once do not pass on that one pair. A camera that does not
+    move cannot tell the two apart (every ``d`` is 0).
 
     Args:
         points: (N, 3) observed positions, world frame, in frame order.
