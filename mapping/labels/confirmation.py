@@ -245,9 +245,12 @@ def confirmed(
     settings: FusionSettings,
     T_world_cam: Callable[[int], np.ndarray],
     cache: EstimateCache,
+    road_confirm: float | None = None,
+    aligned: Set[int] = frozenset(),
 ) -> bool:
     """Whether a run of ``lm``'s observations around frame ``index`` is confirmed, by score
-    (an observation scoring at least ``confirm``) or by parallax (module docstring).
+    (an observation scoring at least ``confirm``), by the road (:func:`confirmed_by_road`) or
+    by parallax (module docstring).
 
     Args:
         lm: an established landmark (``labels.min_observations`` inliers or more).
@@ -257,11 +260,16 @@ def confirmed(
         settings: the fusion's settings (which observations agree with the fused pose).
         T_world_cam: the pose of an added frame, by index.
         cache: where the runs and the parallax tests are kept with the fused estimate.
+        road_confirm: ``labels.road_confirm_score`` at the drive's score scale (None: off).
+        aligned: the parked landmarks the road may confirm on this drive
+            (:func:`road_confirmable`).
     """
     if lm.n_obs == 0:
         return False
     r = runs(lm, config.labels.frame_window, cache)
     if r.confirmed_by_score(index, confirm):
+        return True
+    if confirmed_by_road(lm, index, road_confirm, aligned, config.labels, settings, cache):
         return True
     if not _by_parallax(lm, config.labels):
         return False

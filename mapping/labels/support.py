@@ -129,10 +129,8 @@ class LabelSupport:
                 floor = min(floor, backed)
             return ("own", 0, 1.0) if row is not None and row[OBS["score"]] >= floor else YOUNG
         if not confirmation.confirmed(
-            lm, index, th.confirm, c, self.settings, self.frames.T_world_cam, self.cache
-        ) and not confirmation.confirmed_by_road(
-            lm, index, th.road_confirm, frame.drive.road_aligned, c.labels, self.settings,
-            self.cache,
+            lm, index, th.confirm, c, self.settings, self.frames.T_world_cam, self.cache,
+            th.road_confirm, frame.drive.road_aligned,
         ):  # fmt: skip
             return UNCONFIRMED
         gap = lm.gap_to(index)
