@@ -200,22 +200,27 @@ class Client:
         self.close()
 
     def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
-        return self._send(self._http.build_request(method, url, **kwargs))
+        """One request, made anew for each attempt (a body streamed from a file, as a
+        drive log's, is read as it is sent, never whole into memory)."""
+        return self._retried(lambda: self._http.request(method, url, **kwargs))
 
     def _send(self, request: httpx.Request) -> httpx.Response:
-        """Sends ``request`` (its body read, so that it can be sent again), retried on
-        connection errors and 503; a non-2xx answer raises :class:`ServiceHTTPError`."""
-        request.read()
-        for attempt in range(self._retries + 1):
+        """``request``, built and its body read beforehand (so it can be sent again)."""
+        return self._retried(lambda: self._http.send(request))
+
+    def _retried(self, attempt: Callable[[], httpx.Response]) -> httpx.Response:
+        """``attempt()`` again on connection errors and 503; a non-2xx answer raises
+        :class:`ServiceHTTPError`."""
+        for n in range(self._retries + 1):
             try:
-                response = self._http.send(request)
+                response = attempt()
             except httpx.TransportError:
-                if attempt == self._retries:
+                if n == self._retries:
                     raise
-                time.sleep(0.2 * 2**attempt)
+                time.sleep(0.2 * 2**n)
                 continue
-            if response.status_code == 503 and attempt < self._retries:
-                time.sleep(0.2 * 2**attempt)
+            if response.status_code == 503 and n < self._retries:
+                time.sleep(0.2 * 2**n)
                 continue
             return _raise_for(response)
         raise AssertionError("unreachable")
@@ -274,7 +279,11 @@ class Client:
         """Adds a batch of frames in one request and ONE commit (all durable, or none, when
         it answers); returns each frame's answer (``FrameOut``), in order. Re-sending a batch
         (after a lost answer) is answered ``replayed`` frame by frame."""
-        return _objects(self._send(self._batch_request(session_id, frames)).json()["frames"])
+        return self._answers(self._batch_request(session_id, frames))
+
+    def _answers(self, batch: httpx.Request) -> list[dict[str, Any]]:
+        """The frames' answers to a batch request."""
+        return _objects(self._send(batch).json()["frames"])
 
     def _batch_request(self, session_id: str, frames: Sequence[Frame]) -> httpx.Request:
         """The POST …/frames/batch of ``frames``, its multipart body encoded."""
@@ -311,18 +320,15 @@ class Client:
             raise ValueError(f"batch_size: expected 1 to 64, got {batch_size}")
         batches = _batches(iter(frames), batch_size)
 
-        def encoded() -> tuple[list[Frame], httpx.Request] | None:
+        def encoded() -> httpx.Request | None:
             batch = next(batches, None)
-            return None if batch is None else (batch, self._batch_request(session_id, batch))
+            return None if batch is None else self._batch_request(session_id, batch)
 
         with ThreadPoolExecutor(1, thread_name_prefix="selfsup3d-encode") as encoder:
             ahead = encoder.submit(encoded)
-            while (current := ahead.result()) is not None:
+            while (request := ahead.result()) is not None:
                 ahead = encoder.submit(encoded)
-                answers = _objects(self._send(current[1]).json()["frames"])
-                if len(answers) != len(current[0]):
-                    raise RuntimeError(f"{len(current[0])} frames sent, {len(answers)} answered")
-                yield from answers
+                yield from self._answers(request)
 
     def frame(self, session_id: str, index: int) -> dict[str, Any]:
         """A committed frame (``FrameInfo``): ``T_world_cam``, its detections, its model."""
