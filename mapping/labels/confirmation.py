@@ -33,9 +33,10 @@ way. Measurements of both: ``bench/RESULTS.md``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Set
+from collections.abc import Callable, Set
 
 import numpy as np
+from scipy.special import bdtrc
 
 from mapping.labels.estimate_cache import EstimateCache
 from mapping.labels.road_heading import RoadHeadings
@@ -141,12 +142,8 @@ def _by_road(lm: Landmark, road_confirm: float | None, aligned: Set[int]) -> boo
 
 
 def road_confirmable(
-    road: RoadHeadings,
-    best: Mapping[int, float],
-    confirm: float,
-    road_confirm: float,
-    labels: LabelOptions,
-) -> frozenset[int]:
+    road: RoadHeadings, confirm: float, road_confirm: float, labels: LabelOptions
+) -> Set[int]:
     """The parked landmarks the road may confirm on this drive: those that line up with it
     (``road.aligned``) where the drive's low-scoring parked landmarks are mostly cars by the
     road's measure, else none.
@@ -162,27 +159,23 @@ def road_confirmable(
     among those that line up reaches ``labels.road_confirm_purity`` does the road confirm them.
 
     Args:
-        road: the road's calibration on this drive.
-        best: the best inlier score of each established landmark, by id.
+        road: the road's calibration on this drive (with each landmark's best inlier score).
         confirm: ``labels.confirm_score`` at the drive's score scale.
         road_confirm: ``labels.road_confirm_score`` at the drive's score scale.
         labels: the label options (``road_confirm_alpha``, ``road_confirm_purity``).
     """
     clutter = road.clutter_share()
-    seen = [(lid, best.get(lid, 0.0)) for lid in sorted(road.seen)]
-    confident = [lid for lid, score in seen if score >= confirm]
-    low = [lid for lid, score in seen if road_confirm <= score < confirm]
-    if not confident or not low or math.isnan(clutter):
+    score, aligned = road.best_score, road.posterior >= road.min_posterior
+    confident = score >= confirm
+    low = (score >= road_confirm) & (score < confirm)
+    n_confident, n_low = int(confident.sum()), int(low.sum())
+    if not n_confident or not n_low or math.isnan(clutter):
         return frozenset()
-    cars = sum(lid in road.aligned for lid in confident) / len(confident)
-    k = sum(lid in road.aligned for lid in low)
-    if (
-        cars <= clutter
-        or k == 0
-        or _binomial_tail(k, len(low), clutter) > labels.road_confirm_alpha
-    ):
+    cars = int(aligned[confident].sum()) / n_confident
+    k = int(aligned[low].sum())
+    if cars <= clutter or k == 0 or _binomial_tail(k, n_low, clutter) > labels.road_confirm_alpha:
         return frozenset()
-    share = k / len(low)
+    share = k / n_low
     car_share = min(max((share - clutter) / (cars - clutter), 0.0), 1.0)
     if car_share * cars / share < labels.road_confirm_purity:
         return frozenset()
@@ -190,8 +183,9 @@ def road_confirmable(
 
 
 def _binomial_tail(k: int, n: int, p: float) -> float:
-    """P(X ≥ k) for X ~ Binomial(n, p)."""
-    return float(sum(math.comb(n, j) * p**j * (1.0 - p) ** (n - j) for j in range(k, n + 1)))
+    """P(X ≥ k) for X ~ Binomial(n, p) (SciPy's complemented binomial distribution: a sum
+    of ``comb(n, j)`` terms overflows a float from n ≈ 1,030)."""
+    return float(bdtrc(k - 1, n, p))
 
 
 def confirmed_by_road(

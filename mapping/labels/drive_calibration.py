@@ -11,12 +11,14 @@ has moved since:
   kept in one array as the map re-fuses them, so reading it does not visit every landmark);
 * the landmarks' **existence** (:mod:`mapping.labels.existence`: hits and explained misses);
 * the **road heading prior** (:mod:`mapping.labels.road_heading`: which parked cars line up with the
-  road).
+  road; each parked landmark's reading of the road kept as the map changes,
+  :mod:`mapping.labels.road_ledger`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +28,7 @@ from mapping.geometry.camera import Camera
 from mapping.labels import confirmation, depth_scale, road_heading, score_scale
 from mapping.labels import existence as exist
 from mapping.labels.estimate_cache import EstimateCache
+from mapping.labels.road_ledger import RoadLedger
 from mapping.map.config import MapConfig
 from mapping.map.estimate import FusionSettings
 from mapping.map.landmark import Landmark
@@ -54,7 +57,7 @@ class Calibrations:
     score_scale: float = 1.0
     existence: exist.ExistenceView | None = None
     road: Mapping[int, np.ndarray] = field(default_factory=dict)
-    road_aligned: frozenset[int] = frozenset()
+    road_aligned: AbstractSet[int] = frozenset()
 
 
 class DriveCalibration:
@@ -79,6 +82,11 @@ class DriveCalibration:
         self.camera, self.config, self._settings = camera, config, settings
         self._frames, self._landmarks = frames, landmarks
         self._established = score_scale.BestScores()  # landmarks with min_observations inliers
+        self._road_ledger = (  # kept only where a label option reads the road
+            RoadLedger(frames, landmarks, config.labels.min_observations)
+            if config.calibration.road_heading_prior or config.labels.road_confirm_score is not None
+            else None
+        )
         self._cache: dict[str, tuple[int, Any]] = {}  # name → (revision, value)
         self._derived = EstimateCache()  # per landmark: what the calibrations derive from it
 
@@ -89,19 +97,26 @@ class DriveCalibration:
 
     def file(self, lm: Landmark) -> None:
         """Counts a new or re-fused landmark among the established ones (whose best scores
-        measure the score scale) while it has ``labels.min_observations`` inliers."""
+        measure the score scale) while it has ``labels.min_observations`` inliers, and marks
+        its reading of the road for an update."""
         if lm.n_inliers >= self.config.labels.min_observations:
             self._established.set(lm.id, lm.best_score)
         else:
             self._established.remove(lm.id)
+        if self._road_ledger is not None:
+            self._road_ledger.mark(lm.id)
 
     def forget(self, lid: int) -> None:
         """Drops a landmark the map no longer holds."""
         self._established.remove(lid)
+        if self._road_ledger is not None:
+            self._road_ledger.remove(lid)
 
     def clear(self) -> None:
         """Drops every landmark (the map is being rebuilt)."""
         self._established.clear()
+        if self._road_ledger is not None:
+            self._road_ledger.clear()
 
     def at(self, revision: int) -> Calibrations:
         """All four at ``revision`` (each computed once per revision, and only where on)."""
@@ -113,7 +128,7 @@ class DriveCalibration:
             self.road_confirmable(revision),
         )  # fmt: skip
 
-    def road_confirmable(self, revision: int) -> frozenset[int]:
+    def road_confirmable(self, revision: int) -> AbstractSet[int]:
         """The parked landmarks the road may confirm on this drive
         (:func:`mapping.labels.confirmation.road_confirmable`; empty while
         ``labels.road_confirm_score`` is off)."""
@@ -124,7 +139,7 @@ class DriveCalibration:
         road = th.road_confirm
         assert road is not None
         return self._at("road_confirmable", revision, lambda: confirmation.road_confirmable(
-            self._road(revision), self._established.as_dict(), th.confirm, road, labels,
+            self._road(revision), th.confirm, road, labels,
         ))  # fmt: skip
 
     def _at(self, name: str, revision: int, compute: Callable[[], Any]) -> Any:
@@ -154,11 +169,10 @@ class DriveCalibration:
     def _road(self, revision: int) -> road_heading.RoadHeadings:
         """The road's calibration on this drive, wherever a label option reads it (the
         heading prior, or the road confirmation: :mod:`mapping.labels.confirmation`)."""
-        c = self.config.calibration
-        if not c.road_heading_prior and self.config.labels.road_confirm_score is None:
+        c, ledger = self.config.calibration, self._road_ledger
+        if ledger is None:
             return road_heading.RoadHeadings()
-        return self._at("road", revision, lambda: road_heading.road_headings(
-            self._in_id_order(), self._frames, self.config.labels.min_observations,
+        return self._at("road", revision, lambda: ledger.headings(
             c.road_heading_landmarks, c.road_heading_posterior, c.road_heading_front_back,
         ))  # fmt: skip
 

@@ -33,22 +33,28 @@ those cars unvouched, rather than teaching the network their majority reading.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterator, Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
-from mapping.geometry.transforms import rot_y, wrap_angle, yaw_from_rotation
+from mapping.geometry.transforms import rot_y, wrap_angle
 from mapping.map.landmark import Landmark
 from mapping.map.observations import OBS
 from mapping.map.state import FrameLog
 
 __all__ = [
+    "IdSet",
     "RoadHeadings",
+    "RoadRotations",
+    "calibrate",
     "fit_alignment",
     "front_back_share",
-    "road_headings",
+    "nearest_view",
     "snap_to_road",
+    "travel_around",
     "travel_direction",
     "travel_yaw",
 ]
@@ -63,28 +69,57 @@ _EM_ITERATIONS = 100
 
 @dataclass(frozen=True)
 class RoadHeadings:
-    """The prior on one drive: the snapped headings and the calibration behind them.
+    """The prior on one drive: the calibration and each parked landmark's place in it.
+
+    The arrays hold one entry per static landmark with a direction of travel (what the fit
+    saw), in ascending id order.
 
     Attributes:
-        rotations: landmark id → (3, 3) R_world_obj along its road direction, for the static
-            landmarks taken as aligned with the road.
+        ids: (N,) their landmark ids.
+        snapped: (N,) the yaw of the road direction nearest each one's fused heading.
+        posterior: (N,) each one's posterior of lining up with the road (0: not calibrated).
+        front_back: (N,) :func:`front_back_share` of each.
+        best_score: (N,) the best inlier score of each.
         sigma_deg: the aligned cars' deviation scale on this drive (nan: not calibrated).
         aligned_share: the mixture's share of aligned cars (nan: not calibrated).
-        count: static landmarks with a direction of travel (what the fit saw).
-        aligned: the ids of the static landmarks whose posterior of lining up with the road
-            reaches the threshold, whatever their views say of the front
-            (:mod:`mapping.labels.confirmation`'s road confirmation asks for the axis only).
-        seen: the ids of the static landmarks with a direction of travel (``count`` of them).
-        min_posterior: the posterior ``aligned`` asks for.
+        min_posterior: the posterior :attr:`aligned` asks for.
+        min_front_back: the :func:`front_back_share` :attr:`rotations` asks for besides.
     """
 
-    rotations: dict[int, np.ndarray] = field(default_factory=dict)
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    snapped: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    posterior: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    front_back: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    best_score: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sigma_deg: float = math.nan
     aligned_share: float = math.nan
-    count: int = 0
-    aligned: frozenset[int] = frozenset()
-    seen: frozenset[int] = frozenset()
     min_posterior: float = math.nan
+    min_front_back: float = 0.0
+
+    @property
+    def count(self) -> int:
+        """Static landmarks with a direction of travel (what the fit saw)."""
+        return len(self.ids)
+
+    @property
+    def seen(self) -> IdSet:
+        """The ids of the static landmarks with a direction of travel."""
+        return IdSet(self.ids)
+
+    @cached_property
+    def aligned(self) -> IdSet:
+        """The ids of the static landmarks whose posterior of lining up with the road reaches
+        ``min_posterior``, whatever their views say of the front
+        (:mod:`mapping.labels.confirmation`'s road confirmation asks for the axis only)."""
+        return IdSet(self.ids[self.posterior >= self.min_posterior])
+
+    @cached_property
+    def rotations(self) -> RoadRotations:
+        """Landmark id → (3, 3) R_world_obj along its road direction, for the aligned
+        landmarks whose views agree on the front (``min_front_back``): those the prior
+        vouches for."""
+        vouched = (self.posterior >= self.min_posterior) & (self.front_back >= self.min_front_back)
+        return RoadRotations(self.ids[vouched], self.snapped[vouched])
 
     def clutter_share(self) -> float:
         """The share of landmarks of random heading (uniform deviation on [0°, 45°]) that the
@@ -115,18 +150,65 @@ class RoadHeadings:
         }
 
 
-def travel_yaw(lm: Landmark, frames: FrameLog) -> float | None:
-    """Yaw (about the world y axis, as :func:`mapping.geometry.transforms.yaw_from_rotation`) of the
-    camera's travel over the added frames within :data:`TRAVEL_HALF_WINDOW` of the landmark's
-    nearest view (its observation of least depth); None where the camera moved less than
-    :data:`MIN_TRAVEL_M` there."""
-    if lm.n_obs == 0:
-        return None
-    nearest = int(lm.obs[np.argmin(np.abs(lm.obs[:, OBS["depth"]])), OBS["frame"]])
-    span = frames.span_between(nearest - TRAVEL_HALF_WINDOW, nearest + TRAVEL_HALF_WINDOW)
+class IdSet(AbstractSet[int]):
+    """Landmark ids held in an ascending array (membership by binary search: a drive's
+    calibration hands them on without building a Python set of them)."""
+
+    def __init__(self, ids: np.ndarray):
+        self._ids = ids
+
+    def __contains__(self, lid: object) -> bool:
+        if not isinstance(lid, int | np.integer):
+            return False
+        k = int(np.searchsorted(self._ids, lid))
+        return k < len(self._ids) and int(self._ids[k]) == lid
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._ids.tolist())
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+
+class RoadRotations(Mapping[int, np.ndarray]):
+    """Landmark id → (3, 3) R_world_obj along its road direction (made when asked)."""
+
+    def __init__(self, ids: np.ndarray, yaws: np.ndarray):
+        self._ids, self._yaws = IdSet(ids), yaws
+
+    def __getitem__(self, lid: int) -> np.ndarray:
+        if lid not in self._ids:
+            raise KeyError(lid)
+        return rot_y(float(self._yaws[int(np.searchsorted(self._ids._ids, lid))]))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._ids)
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+
+def nearest_view(lm: Landmark) -> int:
+    """The frame of the landmark's nearest view (its observation of least depth; it has one)."""
+    return int(lm.obs[np.argmin(np.abs(lm.obs[:, OBS["depth"]])), OBS["frame"]])
+
+
+def travel_around(frame: int, frames: FrameLog) -> float | None:
+    """Yaw of the camera's travel over the added frames within :data:`TRAVEL_HALF_WINDOW` of
+    ``frame`` (None where it moved less than :data:`MIN_TRAVEL_M` there)."""
+    span = frames.span_between(frame - TRAVEL_HALF_WINDOW, frame + TRAVEL_HALF_WINDOW)
     if span is None:
         return None
     return travel_direction(frames.T_world_cam(span[0]), frames.T_world_cam(span[1]))
+
+
+def travel_yaw(lm: Landmark, frames: FrameLog) -> float | None:
+    """Yaw (about the world y axis, as :func:`mapping.geometry.transforms.yaw_from_rotation`) of the
+    camera's travel around the landmark's nearest view (:func:`travel_around`); None where it
+    has no observation or the camera moved less than :data:`MIN_TRAVEL_M` there."""
+    if lm.n_obs == 0:
+        return None
+    return travel_around(nearest_view(lm), frames)
 
 
 def travel_direction(T_from: np.ndarray, T_to: np.ndarray) -> float | None:
@@ -190,45 +272,35 @@ def fit_alignment(deviations: np.ndarray) -> tuple[float, float, np.ndarray]:
     return sigma, share, post
 
 
-def road_headings(
-    landmarks: Iterable[Landmark],
-    frames: FrameLog,
-    min_observations: int,
+def calibrate(
+    ids: np.ndarray,
+    deviation: np.ndarray,
+    snapped: np.ndarray,
+    front_back: np.ndarray,
+    best_score: np.ndarray,
     min_landmarks: int,
     min_posterior: float,
     min_front_back: float = 0.0,
 ) -> RoadHeadings:
-    """The prior over a map's static landmarks (see the module docstring).
+    """The prior over a drive's static landmarks with a direction of travel (see the module
+    docstring; :class:`mapping.labels.road_ledger.RoadLedger` keeps their readings).
 
     Args:
-        landmarks: every landmark of the map.
-        frames: the map's frames (their poses give the direction of travel).
-        min_observations: inlier observations a static landmark needs to take part.
-        min_landmarks: static landmarks with a direction of travel needed to calibrate.
+        ids: (N,) their landmark ids, ascending.
+        deviation: (N,) each one's deviation from its nearest road direction (:func:`snap_to_road`).
+        snapped: (N,) that direction's yaw.
+        front_back: (N,) each one's :func:`front_back_share`.
+        best_score: (N,) each one's best inlier score.
+        min_landmarks: landmarks needed to calibrate (fewer: no landmark is aligned).
         min_posterior: the posterior of being aligned a landmark needs to be snapped.
         min_front_back: the :func:`front_back_share` a snapped landmark needs to be vouched
             for (fewer: it takes part in the calibration but keeps its appearance heading).
     """
-    ids, yaws, roads, ends = [], [], [], []
-    for lm in landmarks:
-        if lm.status != "static" or lm.n_inliers < min_observations:
-            continue
-        road = travel_yaw(lm, frames)
-        if road is not None:
-            ids.append(lm.id)
-            yaws.append(float(yaw_from_rotation(lm.R)))
-            roads.append(road)
-            ends.append(front_back_share(lm))
+    readings = (ids, snapped, np.zeros(len(ids)), front_back, best_score)
     if len(ids) < max(min_landmarks, 1):
-        return RoadHeadings(count=len(ids))
-    snapped, deviation = np.array([snap_to_road(y, r) for y, r in zip(yaws, roads, strict=True)]).T
+        return RoadHeadings(*readings, min_posterior=min_posterior, min_front_back=min_front_back)
     sigma, share, post = fit_alignment(deviation)
-    rotations = {
-        lid: rot_y(float(s))
-        for lid, s, p, end in zip(ids, snapped, post, ends, strict=True)
-        if p >= min_posterior and end >= min_front_back
-    }  # fmt: skip
-    aligned = frozenset(lid for lid, p in zip(ids, post, strict=True) if p >= min_posterior)
     return RoadHeadings(
-        rotations, math.degrees(sigma), share, len(ids), aligned, frozenset(ids), min_posterior
-    )
+        ids, snapped, post, front_back, best_score, math.degrees(sigma), share, min_posterior,
+        min_front_back,
+    )  # fmt: skip

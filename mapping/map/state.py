@@ -146,11 +146,15 @@ class FrameRecord:
 
 
 class FrameLog:
-    """The frames a map has taken in, by index (kept sorted for range counts)."""
+    """The frames a map has taken in, by index (kept sorted for range counts), and the order
+    they came in (:meth:`put_since`: what a reader that keeps its own derived data up to date
+    has not seen yet)."""
 
     def __init__(self) -> None:
         self._records: dict[int, FrameRecord] = {}
         self._sorted: list[int] = []  # the keys of _records, ascending
+        self._puts: list[int] = []  # every index put since the last clear, in that order
+        self._clears = 0
 
     def __contains__(self, index: int) -> bool:
         return index in self._records
@@ -172,10 +176,23 @@ class FrameLog:
         if index not in self._records:
             bisect.insort(self._sorted, index)
         self._records[index] = record
+        self._puts.append(index)
 
     def clear(self) -> None:
         self._records.clear()
         self._sorted.clear()
+        self._puts.clear()
+        self._clears += 1
+
+    def mark(self) -> tuple[int, int]:
+        """Where the log stands now, for a later :meth:`put_since`."""
+        return self._clears, len(self._puts)
+
+    def put_since(self, mark: tuple[int, int]) -> list[int] | None:
+        """The indices put (added, or replaced) since ``mark``, in order; None where the log
+        was cleared since (everything may have changed)."""
+        clears, count = mark
+        return self._puts[count:] if clears == self._clears else None
 
     def indices(self) -> list[int]:
         """Indices of the frames, ascending."""

@@ -230,30 +230,30 @@ def test_parked_cars_that_line_up_with_the_road_are_confirmed_at_the_road_score(
     )
 
 
-def _fit(confident: int, low_aligned: int, low_angled: int) -> tuple[RoadHeadings, dict]:
+def _fit(confident: int, low_aligned: int, low_angled: int) -> RoadHeadings:
     """A drive's road calibration (σ 3°, 70 % aligned): ``confident`` aligned landmarks at
     0.9, ``low_aligned`` aligned and ``low_angled`` angled ones at 0.5."""
     n = confident + low_aligned + low_angled
-    aligned = frozenset(range(confident + low_aligned))
-    best = {i: 0.9 if i < confident else 0.5 for i in range(n)}
-    road = RoadHeadings(sigma_deg=3.0, aligned_share=0.7, count=n, aligned=aligned,
-                        seen=frozenset(range(n)), min_posterior=0.8)  # fmt: skip
-    return road, best
+    ids = np.arange(n)
+    return RoadHeadings(
+        ids, np.zeros(n), np.where(ids < confident + low_aligned, 0.99, 0.01), np.ones(n),
+        np.where(ids < confident, 0.9, 0.5), sigma_deg=3.0, aligned_share=0.7, min_posterior=0.8,
+    )  # fmt: skip
 
 
 def test_the_drive_lets_the_road_confirm_only_low_scores_that_line_up_like_its_cars():
     labels = LabelOptions(road_confirm_score=0.45)
-    road, best = _fit(10, 0, 0)
+    road = _fit(10, 0, 0)
     assert road.clutter_share() == pytest.approx(0.131, abs=0.01)  # random headings that pass
-    road, best = _fit(10, 9, 1)  # low scores that line up like cars: the road vouches
-    assert road_confirmable(road, best, 0.7, 0.45, labels) == road.aligned
-    road, best = _fit(10, 2, 8)  # as often as random headings would: mostly not cars
-    assert road_confirmable(road, best, 0.7, 0.45, labels) == frozenset()
-    road, best = _fit(10, 6, 4)  # beyond clutter, but too few cars among those that line up
-    assert road_confirmable(road, best, 0.7, 0.45, labels) == frozenset()
-    assert road_confirmable(road, best, 0.7, 0.45, replace(labels, road_confirm_purity=0.6))
-    road, best = _fit(0, 9, 1)  # no confident parked car to say how cars line up here
-    assert road_confirmable(road, best, 0.7, 0.45, labels) == frozenset()
+    road = _fit(10, 9, 1)  # low scores that line up like cars: the road vouches
+    assert road_confirmable(road, 0.7, 0.45, labels) == road.aligned
+    road = _fit(10, 2, 8)  # as often as random headings would: mostly not cars
+    assert road_confirmable(road, 0.7, 0.45, labels) == frozenset()
+    road = _fit(10, 6, 4)  # beyond clutter, but too few cars among those that line up
+    assert road_confirmable(road, 0.7, 0.45, labels) == frozenset()
+    assert road_confirmable(road, 0.7, 0.45, replace(labels, road_confirm_purity=0.6))
+    road = _fit(0, 9, 1)  # no confident parked car to say how cars line up here
+    assert road_confirmable(road, 0.7, 0.45, labels) == frozenset()
 
 
 def test_road_confirmation_asks_for_the_road_the_score_and_a_parked_landmark(kitti_camera):
