@@ -11,7 +11,7 @@ confirmed
 * **by parallax** (``labels.parallax_confirmation``, opt-in, static landmarks): its observations
   that agree with the fused pose (at least ``labels.min_observations`` of them) follow a point
   fixed in the world rather than one fixed in the image (:func:`follows_world`); or
-* **by the road** (``labels.road_confirm_score``, opt-in, static landmarks): one of its
+* **by the road** (``labels.road_confirm_score``, static landmarks): one of its
   observations scores at least ``labels.road_confirm_score`` (times the score scale) and the
   landmark lines up with the road (:func:`confirmed_by_road`), on a drive whose low scores
   the road vouches for (:func:`road_confirmable`).
@@ -26,8 +26,7 @@ drifts through the world with the camera, a parked car stays put. A camera that 
 cannot tell them apart, and moving landmarks are confirmed by score alone (a lead car keeps
 its place in the image too). Parallax cannot tell a parked car from a static object the
 detector keeps reading as a car (a kiosk, a hedge): hence opt-in. The road
-(:func:`road_confirmable`, opt-in) can: parked cars line up with it, such objects head any
-way. Measurements of both: ``bench/RESULTS.md``.
+(:func:`road_confirmable`) can: parked cars line up with it, such objects head any way. Measurements of both: ``bench/RESULTS.md``.
 """
 
 from __future__ import annotations

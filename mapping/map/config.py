@@ -326,11 +326,9 @@ class LabelOptions(_Group):
         "also confirms static non-cars that the detector keeps reading as cars)",
     )  # fmt: skip
     road_confirm_score: float | None = option(
-        None, "... or, for a parked car that lines up with the road (the drive's own "
+        0.45, "... or, for a parked car that lines up with the road (the drive's own "
         "calibration, mapping.labels.road_heading: posterior ≥ calibration.road_heading_posterior), "
-        "one scoring at least this (mapping.labels.confirmation; 0.45 measured; null: off, the "
-        "default: the road's calibration over every parked landmark at every revision makes a "
-        "streamed frame cost more the larger the map)", ge=0.0, le=1.0,
+        "one scoring at least this (mapping.labels.confirmation; null: off)", ge=0.0, le=1.0,
     )  # fmt: skip
     road_confirm_alpha: float = option(
         0.05, "... on a drive whose parked landmarks scoring below confirm_score line up with "
