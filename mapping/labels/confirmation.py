@@ -26,7 +26,8 @@ drifts through the world with the camera, a parked car stays put. A camera that 
 cannot tell them apart, and moving landmarks are confirmed by score alone (a lead car keeps
 its place in the image too). Parallax cannot tell a parked car from a static object the
 detector keeps reading as a car (a kiosk, a hedge): hence opt-in. The road
-(:func:`road_confirmable`) can: parked cars line up with it, such objects head any way. Measurements of both: ``bench/RESULTS.md``.
+(:func:`road_confirmable`) can: parked cars line up with it, such objects head any way.
+Measurements of both: ``bench/RESULTS.md``.
 """
 
 from __future__ import annotations

@@ -157,11 +157,15 @@ class IdSet(AbstractSet[int]):
     def __init__(self, ids: np.ndarray):
         self._ids = ids
 
-    def __contains__(self, lid: object) -> bool:
+    def position(self, lid: object) -> int | None:
+        """Where ``lid`` stands in the array (None: not held)."""
         if not isinstance(lid, int | np.integer):
-            return False
+            return None
         k = int(np.searchsorted(self._ids, lid))
-        return k < len(self._ids) and int(self._ids[k]) == lid
+        return k if k < len(self._ids) and int(self._ids[k]) == lid else None
+
+    def __contains__(self, lid: object) -> bool:
+        return self.position(lid) is not None
 
     def __iter__(self) -> Iterator[int]:
         return iter(self._ids.tolist())
@@ -177,9 +181,10 @@ class RoadRotations(Mapping[int, np.ndarray]):
         self._ids, self._yaws = IdSet(ids), yaws
 
     def __getitem__(self, lid: int) -> np.ndarray:
-        if lid not in self._ids:
+        k = self._ids.position(lid)
+        if k is None:
             raise KeyError(lid)
-        return rot_y(float(self._yaws[int(np.searchsorted(self._ids._ids, lid))]))
+        return rot_y(float(self._yaws[k]))
 
     def __iter__(self) -> Iterator[int]:
         return iter(self._ids)

@@ -52,9 +52,6 @@ class RoadLedger:
         self._dirty: set[int] = set()
         self._seen_frames = frames.mark()
 
-    def __len__(self) -> int:
-        return len(self._row)
-
     def mark(self, lid: int) -> None:
         """The landmark is new or changed: its row is recomputed before the next reading."""
         self._dirty.add(lid)
