@@ -257,20 +257,23 @@ def fit_alignment(deviations: np.ndarray) -> tuple[float, float, np.ndarray]:
         (σ radians, aligned share, (N,) posterior of each being aligned).
     """
     d = np.asarray(deviations, dtype=np.float64)
+    d2, n = d**2, len(d)
     sigma, share = math.radians(10.0), 0.5
     uniform = 1.0 / _HALF_RANGE
     post = np.full(d.shape, share)
+    # Each step's arithmetic on scalars in Python and once per array: a drive holds tens of
+    # parked landmarks, where NumPy's per-call cost is most of an iteration.
     for _ in range(_EM_ITERATIONS):
         # Half-normal truncated to [0, π/4]: its mass there is erf(π/4 / (σ√2)).
         norm = math.sqrt(2.0 / math.pi) / sigma / math.erf(_HALF_RANGE / (sigma * math.sqrt(2)))
         aligned = share * norm * np.exp(-0.5 * (d / sigma) ** 2)
         new = aligned / (aligned + (1.0 - share) * uniform)
-        share = float(np.clip(new.mean(), 1e-3, 1.0 - 1e-3))
         weight = float(new.sum())
+        share = min(max(weight / n, 1e-3), 1.0 - 1e-3)
         if weight <= 0:
             break
-        sigma = max(math.sqrt(float(new @ d**2) / weight), _SIGMA_FLOOR)
-        converged = np.max(np.abs(new - post)) < 1e-6
+        sigma = max(math.sqrt(float(new @ d2) / weight), _SIGMA_FLOOR)
+        converged = float(np.abs(new - post).max()) < 1e-6
         post = new
         if converged:
             break
