@@ -29,6 +29,10 @@ poses), the shipped ``tiny`` model, everything measured in this one run:
   (no HTTP, no store, no client): what two cores give this work on this machine, against
   which the replicas' ratio is read.
 
+The batched targets are also read against (b) doing a batch request's work (its labels
+asked once a batch, at the batch's last revision, as the service answers one): what the
+service costs beyond the same work, apart from what batching saves the work itself.
+
 (c) also sends 1 session's frames in batches (``--batches``, default 8 and 32 frames per
 POST …/frames/batch; one commit each), and (d) streams in batches of ``--replica-batch``.
 Every stream goes through the product's client (:class:`service.client.Client`), whose
@@ -109,10 +113,14 @@ def network_alone(model: Path, detector: Detector, inputs: list[np.ndarray], n: 
     return out
 
 
-def pipeline(camera: Camera, jpegs, poses, detector: Detector, detections=None) -> dict:
-    """(b): frames/s and CPU ms per frame of a frame request's work, in a loop."""
+def pipeline(
+    camera: Camera, jpegs, poses, detector: Detector, detections=None, batch: int = 1
+) -> dict:
+    """(b): frames/s and CPU ms per frame of a frame request's work, in a loop. ``batch`` > 1:
+    the work of a batch request instead, each ``batch`` frames added, then their delta taken
+    and their labels asked once, at the batch's last revision (as the service answers one)."""
     landmark_map = LandmarkMap(camera, MapConfig())
-    found = []
+    found, pending = [], []
     start, cpu = time.perf_counter(), time.process_time()
     for k, T in enumerate(poses):
         if detections is None:
@@ -121,8 +129,12 @@ def pipeline(camera: Camera, jpegs, poses, detector: Detector, detections=None) 
         else:
             image, dets = None, detections[k]
         landmark_map.add_frame(k, T, dets, image)
-        landmark_map.take_delta()
-        landmark_map.labels_for_frame(k)
+        pending.append(k)
+        if len(pending) == batch or k == len(poses) - 1:
+            landmark_map.take_delta()
+            for i in pending:
+                landmark_map.labels_for_frame(i)
+            pending = []
         found.append(dets)
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     return {"fps": len(poses) / wall, "cpu_ms": cpu / len(poses) * 1e3, "detections": found}
@@ -337,17 +349,20 @@ def main() -> int:
                 results["c"][f"detections, 1, batches of {b}"] = stream(
                     [server], camera_json, jpegs, poses, 1, detections, batch=b
                 )
-            results["pairs"] = {}
+            results["pairs"], results["pairs_batched"] = {}, {}
             for kind, b in TARGET_BATCHES.items():
                 if b not in batches:
                     continue
                 dets = detections if kind == "detections" else None
-                ratios = []
+                ratios, batched = [], []
                 for _ in range(args.pairs):
                     inproc = pipeline(camera, jpegs, poses, detector, dets)
+                    inproc_batched = pipeline(camera, jpegs, poses, detector, dets, batch=b)
                     http = stream([server], camera_json, jpegs, poses, 1, dets, batch=b)
                     ratios.append(http["fps"] / inproc["fps"])
+                    batched.append(http["fps"] / inproc_batched["fps"])
                 results["pairs"][f"{kind}, 1, batches of {b}"] = ratios
+                results["pairs_batched"][f"{kind}, 1, batches of {b}"] = batched
         finally:
             server.stop()
         if not args.skip_replicas and cores >= 2:
@@ -415,6 +430,10 @@ def report(r: dict, model: Path, width: int, height: int, frames: int) -> None:
             print(f"target: HTTP frames/s ≥ {HTTP_TARGET}× (b), {label}: {ratio:.2f}× (median of "
                   f"{len(ratios)} (b)-then-(c) pairs: {each}) — "
                   f"{'met' if ratio >= HTTP_TARGET else 'NOT met'}")  # fmt: skip
+            batched = r["pairs_batched"][label]
+            each = ", ".join(f"{x:.2f}" for x in batched)
+            print(f"  against (b) doing a batch request's work (labels asked once a batch): "
+                  f"{float(np.median(batched)):.2f}× ({each})")  # fmt: skip
     print("server CPU per frame against the network's, by batch size (1 session):")
     for kind in ("images", "detections"):
         by_batch = {1: r["c"].get(f"{kind}, 1")}
