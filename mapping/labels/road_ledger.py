@@ -10,7 +10,7 @@ dense arrays, and recomputes a landmark's row only when something it depends on 
 * the landmark itself (new, re-fused, merged, loaded: the map files it, :meth:`RoadLedger.mark`);
 * the frames around its nearest view (the direction of travel there:
   :func:`mapping.labels.road_heading.travel_around`), as read from the map's frame log
-  (:meth:`mapping.map.state.FrameLog.put_since`).
+  (:meth:`mapping.map.state.FrameLog.take_puts`).
 
 What it hands :func:`~mapping.labels.road_heading.calibrate` is exactly what a pass over every
 landmark in id order would give, so the calibration and the labels are the same either way.
@@ -50,7 +50,7 @@ class RoadLedger:
         self._nearest: dict[int, int] = {}  # id → nearest view, of each parked landmark
         self._near_frame: dict[int, set[int]] = {}  # nearest view → those ids
         self._dirty: set[int] = set()
-        self._seen_frames = frames.mark()
+        frames.take_puts()  # the frames' journal starts: what is put from now on
 
     def mark(self, lid: int) -> None:
         """The landmark is new or changed: its row is recomputed before the next reading."""
@@ -67,7 +67,7 @@ class RoadLedger:
         self._nearest.clear()
         self._near_frame.clear()
         self._dirty.clear()
-        self._seen_frames = self._frames.mark()
+        self._frames.take_puts()  # every landmark is filed again, whatever its frames did
 
     def headings(
         self, min_landmarks: int, min_posterior: float, min_front_back: float
@@ -85,8 +85,7 @@ class RoadLedger:
 
     def _refresh(self) -> None:
         """Recomputes the rows whose landmark, or frames around its nearest view, changed."""
-        put = self._frames.put_since(self._seen_frames)
-        self._seen_frames = self._frames.mark()
+        put = self._frames.take_puts()
         if put is None:  # the frames were rebuilt: every parked landmark's travel may differ
             self._dirty.update(self._nearest)
         else:

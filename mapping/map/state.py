@@ -146,15 +146,14 @@ class FrameRecord:
 
 
 class FrameLog:
-    """The frames a map has taken in, by index (kept sorted for range counts), and the order
-    they came in (:meth:`put_since`: what a reader that keeps its own derived data up to date
-    has not seen yet)."""
+    """The frames a map has taken in, by index (kept sorted for range counts), and, once a
+    reader asks (:meth:`take_puts`), the order they came in since it last asked."""
 
     def __init__(self) -> None:
         self._records: dict[int, FrameRecord] = {}
         self._sorted: list[int] = []  # the keys of _records, ascending
-        self._puts: list[int] = []  # every index put since the last clear, in that order
-        self._clears = 0
+        self._puts: list[int] | None = None  # indices put since take_puts (None: not asked)
+        self._cleared = False  # cleared since take_puts
 
     def __contains__(self, index: int) -> bool:
         return index in self._records
@@ -176,23 +175,28 @@ class FrameLog:
         if index not in self._records:
             bisect.insort(self._sorted, index)
         self._records[index] = record
-        self._puts.append(index)
+        if self._puts is not None:
+            self._puts.append(index)
 
     def clear(self) -> None:
         self._records.clear()
         self._sorted.clear()
-        self._puts.clear()
-        self._clears += 1
+        if self._puts is not None:
+            self._puts, self._cleared = [], True
 
-    def mark(self) -> tuple[int, int]:
-        """Where the log stands now, for a later :meth:`put_since`."""
-        return self._clears, len(self._puts)
-
-    def put_since(self, mark: tuple[int, int]) -> list[int] | None:
-        """The indices put (added, or replaced) since ``mark``, in order; None where the log
-        was cleared since (everything may have changed)."""
-        clears, count = mark
-        return self._puts[count:] if clears == self._clears else None
+    def take_puts(self) -> list[int] | None:
+        """The indices put (added, or replaced) since the last call, in order, forgotten here
+        once handed over; None where the log was cleared since (everything may have changed).
+        The first call starts the journal and answers ``[]``. One reader: a map's
+        :class:`mapping.labels.road_ledger.RoadLedger`, which keeps derived data up to date."""
+        if self._puts is None:
+            self._puts = []
+            return []
+        puts, self._puts = self._puts, []
+        if self._cleared:
+            self._cleared = False
+            return None
+        return puts
 
     def indices(self) -> list[int]:
         """Indices of the frames, ascending."""

@@ -100,17 +100,20 @@ def test_a_loaded_map_reads_the_road_as_the_map_it_came_from(kitti_camera):
     assert loaded.road_headings().count == len(PARKED)
 
 
-def test_the_frame_log_says_what_was_put_since_a_mark():
+def test_the_frame_log_hands_its_reader_what_was_put_since_it_last_asked():
     log = FrameLog()
     record = FrameRecord(np.eye(4), "", FrameUpdate(index=0, revision=0))
-    log.put(3, record)
-    mark = log.mark()
+    log.put(1, record)  # before anyone asked: not kept
+    assert log.take_puts() == []
     log.put(5, record)
     log.put(3, record)
-    assert log.put_since(mark) == [5, 3]
-    assert log.put_since(log.mark()) == []
+    assert log.take_puts() == [5, 3]
+    assert log.take_puts() == []
+    log.put(7, record)
     log.clear()
-    assert log.put_since(mark) is None
+    assert log.take_puts() is None
+    log.put(2, record)
+    assert log.take_puts() == [2]
 
 
 @pytest.mark.parametrize("missing", [5, 17])
