@@ -177,6 +177,8 @@ class FrameLog:
         self._records[index] = record
         if self._puts is not None:
             self._puts.append(index)
+            if len(self._puts) > max(1024, len(self._records)):  # unread for long: as cleared
+                self._puts, self._cleared = [], True
 
     def clear(self) -> None:
         self._records.clear()
@@ -186,7 +188,8 @@ class FrameLog:
 
     def take_puts(self) -> list[int] | None:
         """The indices put (added, or replaced) since the last call, in order, forgotten here
-        once handed over; None where the log was cleared since (everything may have changed).
+        once handed over; None where the log was cleared since, or more were put than it holds
+        (everything may have changed: reading them all is then as much work).
         The first call starts the journal and answers ``[]``. One reader: a map's
         :class:`mapping.labels.road_ledger.RoadLedger`, which keeps derived data up to date."""
         if self._puts is None:

@@ -114,6 +114,9 @@ def test_the_frame_log_hands_its_reader_what_was_put_since_it_last_asked():
     assert log.take_puts() is None
     log.put(2, record)
     assert log.take_puts() == [2]
+    for k in range(1100):  # unread for longer than the log is long: read as everything
+        log.put(k % 3, record)
+    assert log.take_puts() is None
 
 
 @pytest.mark.parametrize("missing", [5, 17])
