@@ -317,6 +317,11 @@ class JobRunner:
             self._wake.set()  # claim the next one
 
     def _finish(self, session_id: str, **fields: Any) -> None:
+        """Ends the job in the store, its last frame's admission slot given back first: the
+        slot is a frame's, and whoever sees the session done finds it free."""
+        claim = self._active.get(session_id)
+        if claim is not None:
+            self._release_slot(claim)
         self.store.finish_job(session_id, self.owner, **fields)
 
     def _fail(self, session_id: str, message: str) -> None:
