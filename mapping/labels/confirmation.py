@@ -165,7 +165,7 @@ def road_confirmable(
         labels: the label options (``road_confirm_alpha``, ``road_confirm_purity``).
     """
     clutter = road.clutter_share()
-    score, aligned = road.best_score, road.posterior >= road.min_posterior
+    score, aligned = road.best_score, road.aligned_mask
     confident = score >= confirm
     low = (score >= road_confirm) & (score < confirm)
     n_confident, n_low = int(confident.sum()), int(low.sum())

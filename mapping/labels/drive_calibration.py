@@ -82,9 +82,10 @@ class DriveCalibration:
         self.camera, self.config, self._settings = camera, config, settings
         self._frames, self._landmarks = frames, landmarks
         self._established = score_scale.BestScores()  # landmarks with min_observations inliers
+        prior = config.calibration.road_heading_prior
         self._road_ledger = (  # kept only where a label option reads the road
-            RoadLedger(frames, landmarks, config.labels.min_observations)
-            if config.calibration.road_heading_prior or config.labels.road_confirm_score is not None
+            RoadLedger(frames, landmarks, config.labels.min_observations, front_back=prior)
+            if prior or config.labels.road_confirm_score is not None
             else None
         )
         self._cache: dict[str, tuple[int, Any]] = {}  # name → (revision, value)
@@ -192,5 +193,5 @@ class DriveCalibration:
         if c.score_scale_landmarks <= 0:
             return 1.0
         return self._at("score", revision, lambda: score_scale.estimate(
-            self._established.values(), c.score_scale_landmarks, c.score_reference,
+            self._established.scores(), c.score_scale_landmarks, c.score_reference,
         ))  # fmt: skip

@@ -4,7 +4,7 @@ A parked car's heading read from appearance is the detector's own reading, with 
 errors, so by default the map vouches for no parked car's heading (:mod:`mapping.labels.labeling`).
 Most parked cars, though, line up with the road: along the kerb, or across it in bays (as
 measured on KITTI tracking: ``bench/RESULTS.md``). The poses give that direction: the camera's
-travel over the frames around the one where it saw the car nearest (:func:`travel_yaw`). The
+travel over the frames around the one where it saw the car nearest (:func:`travel_around`). The
 car's fused appearance heading then says which of the four road directions it faces (along,
 against, across either way: the nearest), or that it faces none of them (an angled bay, a lot,
 a car left askew).
@@ -56,7 +56,6 @@ __all__ = [
     "snap_to_road",
     "travel_around",
     "travel_direction",
-    "travel_yaw",
 ]
 
 TRAVEL_HALF_WINDOW = 10  # frames either side of the nearest view over which the travel counts
@@ -78,7 +77,8 @@ class RoadHeadings:
         ids: (N,) their landmark ids.
         snapped: (N,) the yaw of the road direction nearest each one's fused heading.
         posterior: (N,) each one's posterior of lining up with the road (0: not calibrated).
-        front_back: (N,) :func:`front_back_share` of each.
+        front_back: (N,) :func:`front_back_share` of each (nan: not measured, as where the
+            heading prior is off).
         best_score: (N,) the best inlier score of each.
         sigma_deg: the aligned cars' deviation scale on this drive (nan: not calibrated).
         aligned_share: the mixture's share of aligned cars (nan: not calibrated).
@@ -107,18 +107,24 @@ class RoadHeadings:
         return IdSet(self.ids)
 
     @cached_property
+    def aligned_mask(self) -> np.ndarray:
+        """(N,) whether each one's posterior of lining up with the road reaches
+        ``min_posterior``."""
+        return self.posterior >= self.min_posterior
+
+    @cached_property
     def aligned(self) -> IdSet:
         """The ids of the static landmarks whose posterior of lining up with the road reaches
         ``min_posterior``, whatever their views say of the front
         (:mod:`mapping.labels.confirmation`'s road confirmation asks for the axis only)."""
-        return IdSet(self.ids[self.posterior >= self.min_posterior])
+        return IdSet(self.ids[self.aligned_mask])
 
     @cached_property
     def rotations(self) -> RoadRotations:
         """Landmark id → (3, 3) R_world_obj along its road direction, for the aligned
         landmarks whose views agree on the front (``min_front_back``): those the prior
         vouches for."""
-        vouched = (self.posterior >= self.min_posterior) & (self.front_back >= self.min_front_back)
+        vouched = self.aligned_mask & (self.front_back >= self.min_front_back)
         return RoadRotations(self.ids[vouched], self.snapped[vouched])
 
     def clutter_share(self) -> float:
@@ -205,15 +211,6 @@ def travel_around(frame: int, frames: FrameLog) -> float | None:
     if span is None:
         return None
     return travel_direction(frames.T_world_cam(span[0]), frames.T_world_cam(span[1]))
-
-
-def travel_yaw(lm: Landmark, frames: FrameLog) -> float | None:
-    """Yaw (about the world y axis, as :func:`mapping.geometry.transforms.yaw_from_rotation`) of the
-    camera's travel around the landmark's nearest view (:func:`travel_around`); None where it
-    has no observation or the camera moved less than :data:`MIN_TRAVEL_M` there."""
-    if lm.n_obs == 0:
-        return None
-    return travel_around(nearest_view(lm), frames)
 
 
 def travel_direction(T_from: np.ndarray, T_to: np.ndarray) -> float | None:

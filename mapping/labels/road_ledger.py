@@ -18,18 +18,18 @@ landmark in id order would give, so the calibration and the labels are the same 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import numpy as np
 
 from mapping.geometry.transforms import yaw_from_rotation
 from mapping.labels import road_heading
+from mapping.labels.id_rows import IdRows
 from mapping.map.landmark import Landmark
 from mapping.map.state import FrameLog
 
 __all__ = ["RoadLedger"]
-
-_FIELDS = ("deviation", "snapped", "front_back", "best_score")
 
 
 class RoadLedger:
@@ -39,14 +39,21 @@ class RoadLedger:
         frames: the map's frames (read, never changed here).
         landmarks: its landmarks by id (read, never changed here).
         min_observations: inlier observations a static landmark needs to take part.
+        front_back: whether to measure each one's front/back share (what the heading prior
+            vouches by; nan where not measured).
     """
 
-    def __init__(self, frames: FrameLog, landmarks: Mapping[int, Landmark], min_observations: int):
+    def __init__(
+        self,
+        frames: FrameLog,
+        landmarks: Mapping[int, Landmark],
+        min_observations: int,
+        front_back: bool = True,
+    ):
         self._frames, self._landmarks = frames, landmarks
-        self._min_observations = min_observations
-        self._ids = np.zeros(64, np.int64)
-        self._values = np.zeros((64, len(_FIELDS)))
-        self._row: dict[int, int] = {}  # id → row of the arrays
+        self._min_observations, self._front_back = min_observations, front_back
+        # Per parked landmark with a direction of travel: deviation, snapped, front/back, best score.
+        self._rows = IdRows(4)
         self._nearest: dict[int, int] = {}  # id → nearest view, of each parked landmark
         self._near_frame: dict[int, set[int]] = {}  # nearest view → those ids
         self._dirty: set[int] = set()
@@ -63,7 +70,7 @@ class RoadLedger:
 
     def clear(self) -> None:
         """The map is being rebuilt: every landmark is filed again."""
-        self._row.clear()
+        self._rows.clear()
         self._nearest.clear()
         self._near_frame.clear()
         self._dirty.clear()
@@ -74,9 +81,8 @@ class RoadLedger:
     ) -> road_heading.RoadHeadings:
         """The drive's road calibration now (:func:`mapping.labels.road_heading.calibrate`)."""
         self._refresh()
-        n = len(self._row)
-        order = np.argsort(self._ids[:n], kind="stable")
-        ids, values = self._ids[:n][order], self._values[:n][order]
+        order = np.argsort(self._rows.ids(), kind="stable")
+        ids, values = self._rows.ids()[order], self._rows.values()[order]
         deviation, snapped, front_back, best = values.T
         return road_heading.calibrate(
             ids, deviation, snapped, front_back, best, min_landmarks, min_posterior,
@@ -112,14 +118,8 @@ class RoadLedger:
         if road is None:
             return
         snapped, deviation = road_heading.snap_to_road(float(yaw_from_rotation(lm.R)), road)
-        k = len(self._row)
-        if k == len(self._ids):
-            self._ids = np.concatenate([self._ids, np.zeros(k, np.int64)])
-            self._values = np.concatenate([self._values, np.zeros_like(self._values)])
-        self._row[lm.id] = k
-        self._ids[k] = lm.id
-        front_back = road_heading.front_back_share(lm)
-        self._values[k] = (deviation, snapped, front_back, lm.best_score)
+        front_back = road_heading.front_back_share(lm) if self._front_back else math.nan
+        self._rows.set(lm.id, deviation, snapped, front_back, lm.best_score)
 
     def _drop(self, lid: int) -> None:
         """Drops the landmark's row and its place in the nearest-view index."""
@@ -129,11 +129,4 @@ class RoadLedger:
             ids.discard(lid)
             if not ids:
                 del self._near_frame[nearest]
-        k = self._row.pop(lid, None)
-        if k is None:
-            return
-        last = len(self._row)  # the last row fills the hole
-        if k != last:
-            moved = int(self._ids[last])
-            self._ids[k], self._values[k] = moved, self._values[last]
-            self._row[moved] = k
+        self._rows.remove(lid)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping.labels.id_rows import IdRows
 from mapping.map.config import LabelOptions
 
 __all__ = ["BestScores", "Thresholds", "estimate", "thresholds"]
@@ -60,49 +61,20 @@ def thresholds(labels: LabelOptions, scale: float = 1.0) -> Thresholds:
     )  # fmt: skip
 
 
-class BestScores:
-    """The best inlier score of each established landmark, by id, in one dense array: the map
-    updates a landmark's entry as it re-fuses it (O(1)), and :func:`estimate` reads them all
-    without a pass over the map's landmarks (a frame's cost stays flat in their number)."""
+class BestScores(IdRows):
+    """The best inlier score of each established landmark, by id (:class:`IdRows` of one
+    column): the map updates a landmark's entry as it re-fuses it, and :func:`estimate` reads
+    them all without a pass over the map's landmarks."""
 
     def __init__(self) -> None:
-        self._values = np.empty(64)
-        self._slot: dict[int, int] = {}  # id → index into _values
-        self._ids: list[int] = []  # index → id
+        super().__init__(1)
 
-    def __len__(self) -> int:
-        return len(self._ids)
+    def scores(self) -> np.ndarray:
+        """(N,) a view of the scores, in no particular order."""
+        return self.values()[:, 0]
 
     def as_dict(self) -> dict[int, float]:
-        return {lid: float(self._values[k]) for lid, k in self._slot.items()}
-
-    def values(self) -> np.ndarray:
-        """(N,) a view of the scores, in no particular order."""
-        return self._values[: len(self._ids)]
-
-    def set(self, lid: int, score: float) -> None:
-        k = self._slot.get(lid)
-        if k is None:
-            k = len(self._ids)
-            if k == len(self._values):
-                self._values = np.concatenate([self._values, np.empty(k)])
-            self._slot[lid] = k
-            self._ids.append(lid)
-        self._values[k] = score
-
-    def remove(self, lid: int) -> None:
-        k = self._slot.pop(lid, None)
-        if k is None:
-            return
-        last = self._ids.pop()
-        if last != lid:  # the last entry fills the hole
-            self._values[k] = self._values[len(self._ids)]
-            self._ids[k] = last
-            self._slot[last] = k
-
-    def clear(self) -> None:
-        self._slot.clear()
-        self._ids.clear()
+        return dict(zip(self.ids().tolist(), self.scores().tolist(), strict=True))
 
 
 def estimate(best_scores: np.ndarray, min_landmarks: int, reference: float) -> float:

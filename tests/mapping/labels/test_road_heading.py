@@ -15,8 +15,9 @@ from mapping.labels.road_heading import (
     RoadHeadings,
     fit_alignment,
     front_back_share,
+    nearest_view,
     snap_to_road,
-    travel_yaw,
+    travel_around,
 )
 from mapping.landmark_map import LandmarkMap, fusion_settings
 from mapping.map.config import CalibrationOptions, LabelOptions, MapConfig
@@ -85,10 +86,10 @@ def test_travel_is_the_cameras_near_the_nearest_view():
     # The camera drives along +z, then turns to +x from frame 30 on.
     pos = [(0.0, 0.0, float(k)) for k in range(30)] + [(k - 29.0, 0.0, 29.0) for k in range(30, 60)]
     frames = _frames(pos)
-    assert travel_yaw(_landmark_seen_nearest_at(12), frames) == pytest.approx(ROAD)
-    assert travel_yaw(_landmark_seen_nearest_at(50), frames) == pytest.approx(0.0)
+    assert travel_around(nearest_view(_landmark_seen_nearest_at(12)), frames) == pytest.approx(ROAD)
+    assert travel_around(nearest_view(_landmark_seen_nearest_at(50)), frames) == pytest.approx(0.0)
     standing = _frames([(0.0, 0.0, 0.01 * k) for k in range(40)])
-    assert travel_yaw(_landmark_seen_nearest_at(20), standing) is None
+    assert travel_around(nearest_view(_landmark_seen_nearest_at(20)), standing) is None
 
 
 # Parked cars both sides of a straight road (track, location, world yaw): six line up with it
